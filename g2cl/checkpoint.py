@@ -105,10 +105,15 @@ def save_checkpoint(
 
 
 def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
-    """The checkpoint's content, with its config as a :class:`TrainConfig` under "config"."""
+    """The checkpoint's content, with its config as a :class:`TrainConfig` under "config".
+
+    A run directory means its ``last.pt``: the model at the end of the planned schedule.
+    ``best.pt`` is chosen on the validation queries, which are the test split's when the index
+    has one, so a number reported from it would be tuned on the test set; name the file to use it.
+    """
     path = Path(path)
     if path.is_dir():
-        path = path / "best.pt" if (path / "best.pt").is_file() else path / "last.pt"
+        path = path / "last.pt"
     if not path.is_file():
         raise InputError(path, "checkpoint not found")
     try:
@@ -132,8 +137,8 @@ def encoder_from_config(config: TrainConfig, weights: str | None = None) -> Enco
 
 def load_encoder(path: str | os.PathLike, device: str | torch.device = "cpu"
                  ) -> tuple[Encoder, TrainConfig]:
-    """The trained encoder of a checkpoint (a file, or a run directory: its best.pt, else
-    last.pt), in eval mode on ``device``, and the config it was trained with."""
+    """The trained encoder of a checkpoint (a file, or a run directory: its last.pt, see
+    :func:`load_checkpoint`), in eval mode on ``device``, and the config it was trained with."""
     content = load_checkpoint(path, device="cpu")
     config = content["config"]
     encoder = encoder_from_config(config, weights="random")

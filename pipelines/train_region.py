@@ -95,33 +95,7 @@ def run_pipeline(args) -> Path:
     progress = not args.quiet and sys.stderr.isatty()
     started = time.perf_counter()
 
-    if not run.done("cut"):
-        log("cutting satellite tiles")
-        options = CutOptions(scales=preset.scales, spacing=preset.spacing_m, size=preset.size_m,
-                             tile_px=preset.tile_px, nodata=args.nodata, max_nodata=preset.max_nodata)
-        cut(args.rasters, data, options, overwrite=True, progress=progress)
-        run.finish("cut", seconds=round(time.perf_counter() - started, 1))
-
-    if not run.done("simulate"):
-        log("simulating UAV views")
-        config = SimulateConfig(altitudes_m=preset.altitudes_m, views_per_altitude=preset.views_per_altitude,
-                                width_px=preset.view_size[0], height_px=preset.view_size[1],
-                                hfov_deg=preset.hfov_deg, jitter_m=preset.jitter_m,
-                                max_invalid_fraction=preset.max_nodata, seed=preset.seed)
-        report = simulate(args.ortho or args.rasters[0], data, config, nodata=args.nodata,
-                          overwrite=True, progress=progress)
-        run.finish("simulate", views=report.views_written, skipped=report.views_skipped,
-                   seconds=round(time.perf_counter() - started, 1))
-
-    if not run.done("neighbours"):
-        compute_neighbours(data, preset.neighbours_k)
-        run.finish("neighbours", k=preset.neighbours_k)
-
-    if not run.done("split"):
-        log("splitting by spatial blocks")
-        report = split_dataset(data, test_fraction=preset.test_fraction, buffer_m=preset.buffer_m,
-                               seed=preset.seed, block_m=None, overwrite=True)
-        run.finish("split", report=_jsonable(report))
+    prepare_data(run, preset, args.rasters, args.ortho or args.rasters[0], args.nodata, progress)
 
     if not run.done("train"):
         log("training")
@@ -150,6 +124,42 @@ def run_pipeline(args) -> Path:
     write_report(out, run, metrics, "Region run", photos)
     log(f"done in {time.perf_counter() - started:.0f} s: {out / 'report.md'}")
     return out / "report.md"
+
+
+def prepare_data(run: Run, preset: Preset, rasters, ortho, nodata: float | None,
+                 progress: bool) -> Path:
+    """Cut, simulate, neighbours and split into RUN/data, skipping the steps already done."""
+    data = run.out / "data"
+    started = time.perf_counter()
+    if not run.done("cut"):
+        log("cutting satellite tiles")
+        options = CutOptions(scales=preset.scales, spacing=preset.spacing_m, size=preset.size_m,
+                             tile_px=preset.tile_px, nodata=nodata, max_nodata=preset.max_nodata)
+        cut(rasters, data, options, overwrite=True, progress=progress)
+        run.finish("cut", seconds=round(time.perf_counter() - started, 1))
+
+    if not run.done("simulate"):
+        log("simulating UAV views")
+        config = SimulateConfig(altitudes_m=preset.altitudes_m, views_per_altitude=preset.views_per_altitude,
+                                width_px=preset.view_size[0], height_px=preset.view_size[1],
+                                hfov_deg=preset.hfov_deg, jitter_m=preset.jitter_m,
+                                max_invalid_fraction=preset.max_nodata, seed=preset.seed)
+        report = simulate(ortho, data, config, nodata=nodata,
+                          overwrite=True, progress=progress)
+        run.finish("simulate", views=report.views_written, skipped=report.views_skipped,
+                   seconds=round(time.perf_counter() - started, 1))
+
+    if not run.done("neighbours"):
+        compute_neighbours(data, preset.neighbours_k)
+        run.finish("neighbours", k=preset.neighbours_k)
+
+    if not run.done("split"):
+        log("splitting by spatial blocks")
+        report = split_dataset(data, test_fraction=preset.test_fraction, buffer_m=preset.buffer_m,
+                               seed=preset.seed, block_m=None, overwrite=True)
+        run.finish("split", report=_jsonable(report))
+
+    return data
 
 
 def _jsonable(report) -> dict:

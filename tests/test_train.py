@@ -105,6 +105,16 @@ def test_a_run_writes_config_metrics_and_checkpoints(tmp_path, dataset):
     assert result.best_epoch == load_checkpoint(run / "best.pt")["epoch"]
 
 
+def test_a_run_directory_means_its_last_checkpoint_not_the_one_picked_on_test_views(tmp_path, dataset):
+    import shutil
+
+    train(tiny_config(dataset, epochs=2), tmp_path / "run")
+    train(tiny_config(dataset, epochs=1), tmp_path / "other")
+    shutil.copy(tmp_path / "other" / "last.pt", tmp_path / "run" / "best.pt")
+    assert load_checkpoint(tmp_path / "run")["epoch"] == 2
+    assert load_checkpoint(tmp_path / "run" / "best.pt")["epoch"] == 1
+
+
 def test_load_encoder_rebuilds_the_trained_weights(tmp_path, dataset):
     train(tiny_config(dataset, epochs=1), tmp_path / "run")
     encoder, config = load_encoder(tmp_path / "run" / "last.pt")

@@ -1,0 +1,311 @@
+"""The paper's ablation (Tables 2-4) on real regions, under one fixed budget for every row.
+
+    python benchmarks/ablation.py --region banepa-xp                 # every row, seeds 0 1 2
+    python benchmarks/ablation.py --region naip-xt --rows 1,8        # some rows
+    python benchmarks/ablation.py --region banepa-xp --push          # the full method, 30 min budget
+    python benchmarks/ablation.py --region banepa-xp --table-only    # rewrite the tables
+
+Rows: Table 2's eight combinations of L_GS, L_GU, L_GC on top of L_P (``1`` .. ``8``),
+Table 4's L_P + triplet and L_P + hard-mined triplet (``triplet``, ``hard-triplet``) and the
+alpha sweep of Table 3 (``alpha1`` .. ``alpha5``; ``alpha3`` is row 8, the paper's alpha).
+Every row of a region trains on the same data, with the same seeds and the same budget
+(epochs, batch, image size, schedule) and differs only in its loss.
+
+Regions (``benchmarks/regions.py``) are prepared once with the region pipeline's own steps into
+``WORK/REGION/prep/data``. Each (row, seed) trains into ``WORK/REGION/runs/ROW/seedN/train`` and is
+evaluated from its **last** checkpoint (no checkpoint is picked on the test queries:
+validation is off) into ``.../eval``. A finished run is skipped on a rerun with the same
+settings; an unfinished or differently configured one starts again from nothing. The tables
+(``benchmarks/results/ablation_REGION.md`` and ``.csv``) are rewritten from every finished run
+after each one, so an interrupted study still leaves a correct, smaller table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "pipelines"))
+
+from regions import REGIONS, Region  # noqa: E402
+
+from g2cl.config import TrainConfig  # noqa: E402
+from geotiles.errors import InputError  # noqa: E402
+
+RESULTS = HERE / "results"
+DEFAULT_WORK = HERE / "_work" / "ablation"
+ALL = ("P", "GS", "GU", "GC")
+
+
+@dataclass(frozen=True)
+class Row:
+    name: str
+    label: str
+    overrides: dict = field(default_factory=dict)  # TrainConfig fields
+
+
+def _parts(*geographic: str) -> dict:
+    return {"parts": ("P", *geographic)}
+
+
+ROWS = [
+    Row("1", "L_P (baseline)", _parts()),
+    Row("2", "L_P + L_GS", _parts("GS")),
+    Row("3", "L_P + L_GU", _parts("GU")),
+    Row("4", "L_P + L_GC", _parts("GC")),
+    Row("5", "L_P + L_GS + L_GU", _parts("GS", "GU")),
+    Row("6", "L_P + L_GU + L_GC", _parts("GU", "GC")),
+    Row("7", "L_P + L_GS + L_GC", _parts("GS", "GC")),
+    Row("8", "L_P + L_G (all three), alpha 3", _parts("GS", "GU", "GC")),
+    Row("triplet", "L_P + triplet", _parts("triplet")),
+    Row("hard-triplet", "L_P + hard-mined triplet", _parts("hard_triplet")),
+    *[Row(f"alpha{a}", f"L_P + L_G, alpha {a}", {"parts": ALL, "alpha": float(a)})
+      for a in (1, 2, 4, 5)],
+]
+ROW_BY_NAME = {row.name: row for row in ROWS}
+
+# One budget for every ablation row: small enough for 3 seeds x 14 rows x 2 regions on 2 cores.
+ABLATION_BUDGET = dict(epochs=6, batch_size=64, image_size=96, lr=3e-4, warmup_epochs=1.0,
+                       val_every=0)
+
+# The full method pushed within 30 minutes of training on the 2-core machine.
+PUSH_ROWS = [Row("push", "L_P + L_G, pushed recipe", {"parts": ALL})]
+PUSH_BUDGET = dict(epochs=20, batch_size=64, image_size=128, lr=3e-4, warmup_epochs=1.0,
+                   val_every=0)
+
+
+def prepare_region(region: Region, work: Path, progress: bool) -> Path:
+    """The region's dataset (tiles, views, neighbours, split) in WORK/REGION/prep/data."""
+    from runs import Run
+    from train_region import PRESETS, prepare_data
+
+    preset = dataclasses.replace(PRESETS["default"], **region.preset)
+    out = work / region.name / "prep"
+    rasters, ortho = region.inputs(work / region.name / "inputs")
+    settings = {"region": region.name, "rasters": rasters, "ortho": ortho, "nodata": region.nodata,
+                "preset": dataclasses.asdict(preset)}
+    run = Run(out, json.loads(json.dumps(settings)), overwrite=False)
+    return prepare_data(run, preset, rasters, ortho, region.nodata, progress)
+
+
+def run_config(data: Path, row: Row, seed: int, budget: dict, cache: Path, device: str) -> TrainConfig:
+    return TrainConfig(index=str(data), seed=seed, device=device, cache_dir=str(cache),
+                       **{**budget, **row.overrides})
+
+
+def run_one(data: Path, out: Path, config: TrainConfig, progress: bool) -> dict:
+    """Train and evaluate one (row, seed) into ``out``; skipped when already finished alike."""
+    from g2cl.checkpoint import load_encoder
+    from g2cl.evaluate import evaluate
+    from g2cl.train import LAST, train
+    from geotiles.index import read_index
+
+    settings = json.loads(json.dumps(dataclasses.asdict(config)))
+    done_file = out / "result.json"
+    if done_file.is_file():
+        result = json.loads(done_file.read_text())
+        if result["config"] == settings:
+            return result
+    if out.exists():
+        shutil.rmtree(out)  # unfinished or other settings: start clean, never mix
+    started = time.perf_counter()
+    train(config, out / "train", overwrite=True, progress=progress)
+    train_seconds = time.perf_counter() - started
+    encoder, _ = load_encoder(out / "train" / LAST, device=_device(config.device))
+    metrics = evaluate(encoder, read_index(data), out / "eval", image_size=config.image_size,
+                       temperature=config.tau, north_up=config.north_up,
+                       device=_device(config.device), overwrite=True, progress=progress)
+    result = {"config": settings, "train_seconds": round(train_seconds, 1),
+              "eval_seconds": round(time.perf_counter() - started - train_seconds, 1),
+              "metrics": {k: v for k, v in metrics.items() if k != "files"}}
+    temporary = out / "result.json.partial"
+    temporary.write_text(json.dumps(result, indent=1))
+    os.replace(temporary, done_file)
+    return result
+
+
+def _device(requested: str) -> str:
+    import torch
+
+    if requested != "auto":
+        return requested
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def result_frame(work: Path, region: Region, rows: list[Row], seeds: list[int], budget: dict,
+                 data: Path, device: str) -> pd.DataFrame:
+    """One line per finished (row, seed) whose settings are the current ones."""
+    records = []
+    for row in rows:
+        for seed in seeds:
+            path = work / region.name / "runs" / row.name / f"seed{seed}" / "result.json"
+            if not path.is_file():
+                continue
+            result = json.loads(path.read_text())
+            expected = run_config(data, row, seed, budget, work / region.name / "cache", device)
+            if result["config"] != json.loads(json.dumps(dataclasses.asdict(expected))):
+                continue
+            m = result["metrics"]
+            records.append({
+                "row": row.name, "loss": row.label, "seed": seed,
+                "recall@1": m["recall@1"], "recall@5": m["recall@5"], "ap": m["ap"],
+                **{f"sdm@{k}": m[f"sdm@{k}"] for k in (1, 3, 5, 10)},
+                "median_error_m": m["localisation"]["top1"]["median_m"],
+                "refined_median_error_m": next(v["median_m"] for k, v in m["localisation"].items()
+                                               if k.startswith("refined")),
+                "train_seconds": result["train_seconds"], "eval_seconds": result["eval_seconds"],
+                "queries": m["queries"], "gallery_images": m["gallery_images"],
+            })
+    return pd.DataFrame.from_records(records)
+
+
+PERCENT = ("recall@1", "sdm@1", "sdm@3", "sdm@5", "sdm@10")
+
+
+def _cell(values: pd.Series, scale: float, digits: int) -> str:
+    values = values.to_numpy(np.float64) * scale
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{values.mean():.{digits}f} ± {values.std(ddof=1):.{digits}f}"
+
+
+def markdown_table(frame: pd.DataFrame, rows: list[Row], baseline: str | None = "1") -> list[str]:
+    """Mean ± sample standard deviation over seeds; Δ R@1 is paired by seed against ``baseline``."""
+    header = ["row", "loss", "seeds", "R@1 %", "SDM@1 %", "SDM@3 %", "SDM@5 %", "SDM@10 %",
+              "median error m", "Δ R@1 vs row 1 (paired)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    if frame.empty:
+        return lines
+    base = frame[frame["row"] == baseline].set_index("seed")["recall@1"] if baseline else None
+    for row in rows:
+        part = frame[frame["row"] == row.name]
+        if part.empty:
+            continue
+        cells = [row.name, row.label, str(len(part))]
+        cells += [_cell(part[c], 100, 1) for c in PERCENT]
+        cells.append(_cell(part["median_error_m"], 1, 1))
+        delta = "–"
+        if base is not None and row.name != baseline:
+            paired = part.set_index("seed")["recall@1"] - base
+            paired = paired.dropna()
+            if len(paired):
+                delta = _cell(paired, 100, 1)
+        cells.append(delta)
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def write_tables(frame: pd.DataFrame, region: Region, rows: list[Row], budget: dict, data: Path,
+                 command: str, stem: Path) -> Path:
+    from geotiles.index import read_index
+
+    index = read_index(data)
+    split = index.locations["split"].value_counts().to_dict()
+    lines = [f"# {stem.name.split('_')[0].capitalize()} on `{region.name}`", "",
+             f"Region: {region.kind}.", "",
+             f"Data: {split.get('train', 0)} train and {split.get('test', 0)} test locations "
+             f"({split.get('buffer', 0)} in the buffer); "
+             + (f"{int(frame['queries'].iloc[0])} queries (UAV views of the test locations) against "
+                f"{int(frame['gallery_images'].iloc[0])} satellite tiles." if len(frame) else ""),
+             "",
+             "Budget, the same for every row: `" + json.dumps(budget) + "` (MobileNetV2, "
+             "ImageNet weights, AdamW, warm-up then cosine; the last checkpoint is evaluated).", "",
+             f"Command: `{command}`", "",
+             f"Compute: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
+             + (f"training {frame['train_seconds'].mean():.0f} s and evaluation "
+                f"{frame['eval_seconds'].mean():.0f} s per run on average." if len(frame) else ""),
+             "",
+             "Mean ± sample standard deviation over seeds. Median error: top-1 tile centre to the "
+             "view's true position, metres.", ""]
+    lines += markdown_table(frame, rows, baseline="1" if "1" in set(frame.get("row", [])) else None)
+    lines.append("")
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    target = stem.with_suffix(".md")
+    temporary = target.with_name(target.name + ".partial")
+    temporary.write_text("\n".join(lines))
+    os.replace(temporary, target)
+    csv = stem.with_suffix(".csv")
+    frame.to_csv(csv.with_name(csv.name + ".partial"), index=False)
+    os.replace(csv.with_name(csv.name + ".partial"), csv)
+    return target
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--region", required=True, choices=sorted(REGIONS))
+    parser.add_argument("--rows", default="all", help="comma-separated row names, or 'all'")
+    parser.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
+    parser.add_argument("--push", action="store_true", help="the pushed full-method recipe instead")
+    parser.add_argument("--work", default=str(DEFAULT_WORK), help="where data and runs are kept")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="change a budget field for every row, e.g. --set epochs=20 (a "
+                             "different study: its runs and table are kept apart only by settings)")
+    parser.add_argument("--results", default=str(RESULTS), help="where the tables are written")
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--table-only", action="store_true", help="only rewrite the tables")
+    parser.add_argument("-q", "--quiet", action="store_true")
+    args = parser.parse_args(argv)
+
+    region = REGIONS[args.region]
+    work = Path(args.work).resolve()
+    catalogue = PUSH_ROWS if args.push else ROWS
+    budget = dict(PUSH_BUDGET if args.push else ABLATION_BUDGET)
+    for item in args.overrides:
+        key, sep, value = item.partition("=")
+        if not sep or key not in TrainConfig.__dataclass_fields__ or key in ("parts", "alpha", "seed"):
+            raise InputError(None, f"--set {item!r}: expected KEY=VALUE with KEY a training "
+                                   "setting other than the rows' own parts, alpha and seed")
+        budget[key] = yaml.safe_load(value)
+    if args.rows == "all":
+        rows = catalogue
+    else:
+        names = {row.name: row for row in catalogue}
+        unknown = [n for n in args.rows.split(",") if n not in names]
+        if unknown:
+            raise InputError(None, f"unknown row(s) {', '.join(unknown)}; rows are "
+                                   + ", ".join(names))
+        rows = [names[n] for n in args.rows.split(",")]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    progress = not args.quiet and sys.stderr.isatty()
+    data = prepare_region(region, work, progress)
+    stem = f"{'push' if args.push else 'ablation'}_{region.name}"
+    command = " ".join(["python benchmarks/ablation.py --region", region.name]
+                       + (["--push"] if args.push else []) + [f"--set {o}" for o in args.overrides])
+    results = Path(args.results)
+    cache = work / region.name / "cache"
+
+    if not args.table_only:
+        for seed in seeds:  # seed-major: an interrupted study still covers every row
+            for row in rows:
+                config = run_config(data, row, seed, budget, cache, args.device)
+                out = work / region.name / "runs" / row.name / f"seed{seed}"
+                result = run_one(data, out, config, progress)
+                m = result["metrics"]
+                print(f"[ablation] {region.name} row {row.name} seed {seed}: "
+                      f"R@1 {m['recall@1']:.3f} SDM@1 {m['sdm@1']:.3f} "
+                      f"median {m['localisation']['top1']['median_m']:.1f} m "
+                      f"(train {result['train_seconds']:.0f} s)", file=sys.stderr, flush=True)
+                frame = result_frame(work, region, catalogue, seeds, budget, data, args.device)
+                write_tables(frame, region, catalogue, budget, data, command, results / stem)
+    frame = result_frame(work, region, catalogue, seeds, budget, data, args.device)
+    print(write_tables(frame, region, catalogue, budget, data, command, results / stem))
+    return 0
+
+
+if __name__ == "__main__":
+    from runs import exit_cleanly
+
+    exit_cleanly(main)

@@ -82,18 +82,24 @@ ABLATION_BUDGET = dict(epochs=6, batch_size=64, image_size=96, lr=3e-4, warmup_e
                        val_every=0)
 
 # The full method pushed within 30 minutes of training on the 2-core machine.
-PUSH_ROWS = [Row("push", "L_P + L_G, pushed recipe", {"parts": ALL})]
-PUSH_BUDGET = dict(epochs=20, batch_size=64, image_size=128, lr=3e-4, warmup_epochs=1.0,
+# Chosen on zanzibar-xp (a 60-epoch run at 160 px: validation Recall@1 flat from epoch 15 on, the
+# loss still falling: the data, not the schedule, runs out), hence 3 views per altitude.
+PUSH_ROWS = [Row("push", "L_P + L_G, pushed recipe (3 views per altitude)", {"parts": ALL})]
+PUSH_BUDGET = dict(epochs=60, batch_size=64, image_size=160, lr=3e-4, warmup_epochs=2.0,
                    val_every=0)
+# The pushed model is also evaluated on the ablation's own queries (1 view per altitude).
+ALSO_ROWS = [Row("push-on-ablation-queries", "the same model, the ablation's queries")]
 
 
-def prepare_region(region: Region, work: Path, progress: bool) -> Path:
-    """The region's dataset (tiles, views, neighbours, split) in WORK/REGION/prep/data."""
+def prepare_region(region: Region, work: Path, progress: bool, push: bool = False) -> Path:
+    """The region's dataset (tiles, views, neighbours, split) in WORK/REGION/prep/data, or with
+    ``push`` its denser variant (``Region.push_preset``) in WORK/REGION/prep-push/data."""
     from runs import Run
     from train_region import PRESETS, prepare_data
 
-    preset = dataclasses.replace(PRESETS["default"], **region.preset)
-    out = work / region.name / "prep"
+    preset = dataclasses.replace(PRESETS["default"], **region.preset,
+                                 **(region.push_preset if push else {}))
+    out = work / region.name / ("prep-push" if push else "prep")
     rasters, ortho = region.inputs(work / region.name / "inputs")
     settings = {"region": region.name, "rasters": rasters, "ortho": ortho, "nodata": region.nodata,
                 "preset": dataclasses.asdict(preset)}
@@ -106,8 +112,12 @@ def run_config(data: Path, row: Row, seed: int, budget: dict, cache: Path, devic
                        **{**budget, **row.overrides})
 
 
-def run_one(data: Path, out: Path, config: TrainConfig, progress: bool) -> dict:
-    """Train and evaluate one (row, seed) into ``out``; skipped when already finished alike."""
+def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
+            also_on: Path | None = None) -> dict:
+    """Train and evaluate one (row, seed) into ``out``; skipped when already finished alike.
+
+    ``also_on``: a second dataset to evaluate the same model on (into ``out/eval-also``), e.g. the
+    ablation's own queries for the pushed recipe trained on denser data."""
     from g2cl.checkpoint import load_encoder
     from g2cl.evaluate import evaluate
     from g2cl.train import LAST, train
@@ -131,6 +141,12 @@ def run_one(data: Path, out: Path, config: TrainConfig, progress: bool) -> dict:
     result = {"config": settings, "train_seconds": round(train_seconds, 1),
               "eval_seconds": round(time.perf_counter() - started - train_seconds, 1),
               "metrics": {k: v for k, v in metrics.items() if k != "files"}}
+    if also_on is not None:
+        also = evaluate(encoder, read_index(also_on), out / "eval-also", image_size=config.image_size,
+                        temperature=config.tau, north_up=config.north_up,
+                        device=_device(config.device), overwrite=True, progress=progress)
+        result["also_on"] = str(also_on)
+        result["metrics_also"] = {k: v for k, v in also.items() if k != "files"}
     temporary = out / "result.json.partial"
     temporary.write_text(json.dumps(result, indent=1))
     os.replace(temporary, done_file)
@@ -158,18 +174,23 @@ def result_frame(work: Path, region: Region, rows: list[Row], seeds: list[int], 
             expected = run_config(data, row, seed, budget, work / region.name / "cache", device)
             if result["config"] != json.loads(json.dumps(dataclasses.asdict(expected))):
                 continue
-            m = result["metrics"]
-            records.append({
-                "row": row.name, "loss": row.label, "seed": seed,
-                "recall@1": m["recall@1"], "recall@5": m["recall@5"], "ap": m["ap"],
-                **{f"sdm@{k}": m[f"sdm@{k}"] for k in (1, 3, 5, 10)},
-                "median_error_m": m["localisation"]["top1"]["median_m"],
-                "refined_median_error_m": next(v["median_m"] for k, v in m["localisation"].items()
-                                               if k.startswith("refined")),
-                "train_seconds": result["train_seconds"], "eval_seconds": result["eval_seconds"],
-                "queries": m["queries"], "gallery_images": m["gallery_images"],
-            })
+            records.append(_record(row, seed, result["metrics"], result))
+            if "metrics_also" in result:
+                records.append(_record(ALSO_ROWS[0], seed, result["metrics_also"], result))
     return pd.DataFrame.from_records(records)
+
+
+def _record(row: Row, seed: int, m: dict, result: dict) -> dict:
+    return {
+        "row": row.name, "loss": row.label, "seed": seed,
+        "recall@1": m["recall@1"], "recall@5": m["recall@5"], "ap": m["ap"],
+        **{f"sdm@{k}": m[f"sdm@{k}"] for k in (1, 3, 5, 10)},
+        "median_error_m": m["localisation"]["top1"]["median_m"],
+        "refined_median_error_m": next(v["median_m"] for k, v in m["localisation"].items()
+                                       if k.startswith("refined")),
+        "train_seconds": result["train_seconds"], "eval_seconds": result["eval_seconds"],
+        "queries": m["queries"], "gallery_images": m["gallery_images"],
+    }
 
 
 PERCENT = ("recall@1", "sdm@1", "sdm@3", "sdm@5", "sdm@10")
@@ -208,8 +229,18 @@ def markdown_table(frame: pd.DataFrame, rows: list[Row], baseline: str | None = 
     return lines
 
 
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def write_tables(frame: pd.DataFrame, region: Region, rows: list[Row], budget: dict, data: Path,
-                 command: str, stem: Path) -> Path:
+                 command: str, stem: Path, device: str = "cpu") -> Path:
     from geotiles.index import read_index
 
     index = read_index(data)
@@ -224,9 +255,11 @@ def write_tables(frame: pd.DataFrame, region: Region, rows: list[Row], budget: d
              "Budget, the same for every row: `" + json.dumps(budget) + "` (MobileNetV2, "
              "ImageNet weights, AdamW, warm-up then cosine; the last checkpoint is evaluated).", "",
              f"Command: `{command}`", "",
-             f"Compute: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
-             + (f"training {frame['train_seconds'].mean():.0f} s and evaluation "
-                f"{frame['eval_seconds'].mean():.0f} s per run on average." if len(frame) else ""),
+             f"Compute: {_cpu_name()}, {os.cpu_count()} cores, torch device {device}; "
+             + (f"training {frame['train_seconds'].median():.0f} s and evaluation "
+                f"{frame['eval_seconds'].median():.0f} s per run (median; the machine was at "
+                "times shared with other jobs, which slows a run but does not change its "
+                "result)." if len(frame) else ""),
              "",
              "Mean ± sample standard deviation over seeds. Median error: top-1 tile centre to the "
              "view's true position, metres.", ""]
@@ -247,7 +280,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--region", required=True, choices=sorted(REGIONS))
     parser.add_argument("--rows", default="all", help="comma-separated row names, or 'all'")
-    parser.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
+    parser.add_argument("--seeds", help="comma-separated seeds [default: 0,1,2; with --push: 0, "
+                                         "one 20-minute run]")
     parser.add_argument("--push", action="store_true", help="the pushed full-method recipe instead")
     parser.add_argument("--work", default=str(DEFAULT_WORK), help="where data and runs are kept")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -262,6 +296,7 @@ def main(argv=None) -> int:
     region = REGIONS[args.region]
     work = Path(args.work).resolve()
     catalogue = PUSH_ROWS if args.push else ROWS
+    table_rows = PUSH_ROWS + ALSO_ROWS if args.push else ROWS
     budget = dict(PUSH_BUDGET if args.push else ABLATION_BUDGET)
     for item in args.overrides:
         key, sep, value = item.partition("=")
@@ -278,9 +313,10 @@ def main(argv=None) -> int:
             raise InputError(None, f"unknown row(s) {', '.join(unknown)}; rows are "
                                    + ", ".join(names))
         rows = [names[n] for n in args.rows.split(",")]
-    seeds = [int(s) for s in args.seeds.split(",")]
+    seeds = [int(s) for s in (args.seeds or ("0" if args.push else "0,1,2")).split(",")]
     progress = not args.quiet and sys.stderr.isatty()
-    data = prepare_region(region, work, progress)
+    data = prepare_region(region, work, progress, push=args.push)
+    also_on = prepare_region(region, work, progress) if args.push else None
     stem = f"{'push' if args.push else 'ablation'}_{region.name}"
     command = " ".join(["python benchmarks/ablation.py --region", region.name]
                        + (["--push"] if args.push else []) + [f"--set {o}" for o in args.overrides])
@@ -292,16 +328,18 @@ def main(argv=None) -> int:
             for row in rows:
                 config = run_config(data, row, seed, budget, cache, args.device)
                 out = work / region.name / "runs" / row.name / f"seed{seed}"
-                result = run_one(data, out, config, progress)
+                result = run_one(data, out, config, progress, also_on=also_on)
                 m = result["metrics"]
                 print(f"[ablation] {region.name} row {row.name} seed {seed}: "
                       f"R@1 {m['recall@1']:.3f} SDM@1 {m['sdm@1']:.3f} "
                       f"median {m['localisation']['top1']['median_m']:.1f} m "
                       f"(train {result['train_seconds']:.0f} s)", file=sys.stderr, flush=True)
                 frame = result_frame(work, region, catalogue, seeds, budget, data, args.device)
-                write_tables(frame, region, catalogue, budget, data, command, results / stem)
+                write_tables(frame, region, table_rows, budget, data, command, results / stem,
+                             _device(args.device))
     frame = result_frame(work, region, catalogue, seeds, budget, data, args.device)
-    print(write_tables(frame, region, catalogue, budget, data, command, results / stem))
+    print(write_tables(frame, region, table_rows, budget, data, command, results / stem,
+                       _device(args.device)))
     return 0
 
 

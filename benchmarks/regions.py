@@ -39,6 +39,9 @@ class Region:
     satellite: tuple[str, ...]  # idem; a name starting with "derived:" is made by satellite_version
     nodata: float | None
     preset: dict = field(default_factory=dict)  # Preset fields that differ from the default
+    # Further Preset fields of the pushed recipe's dataset: same rasters, locations and split,
+    # more simulated views per location.
+    push_preset: dict = field(default_factory=lambda: dict(views_per_altitude=3))
 
     def inputs(self, work: Path) -> tuple[list[str], str]:
         """(satellite rasters, orthophoto), deriving the satellite version when needed."""

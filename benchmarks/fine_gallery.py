@@ -1,0 +1,126 @@
+"""How close the pushed model places the UAV when the satellite gallery is cut finer.
+
+    python benchmarks/fine_gallery.py --region banepa-xp [--spacing 5]
+
+The training grid puts a location every 20 m, so a correct top-1 tile is up to half a grid step
+(plus the view's own offset) from the truth. Localisation does not need the training grid: the
+region's satellite raster is cut again with locations every SPACING m (same tile sizes and
+scales) into WORK/REGION/fine-SPACINGm, and the queries of the ablation's test split (UAV views
+with their true positions) are localised against it with the pushed run's last checkpoint
+(``ablation.py --region REGION --push`` first). The estimate is the top-1 tile centre or the
+softmax-weighted mean of the top-k centres (``g2cl localise --refine-k``). The 20 m gallery is
+measured in the same run, the same way, as the baseline. Written to
+``benchmarks/results/fine_gallery_REGION.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "pipelines"))
+
+from ablation import DEFAULT_WORK, RESULTS, _device, prepare_region  # noqa: E402
+from regions import REGIONS  # noqa: E402
+
+REFINE_KS = (1, 3, 5)
+
+
+def fine_gallery(region, work: Path, spacing: float, progress: bool) -> Path:
+    """The region's satellite rasters cut with locations every ``spacing`` m (made once)."""
+    from geotiles.cut import CutOptions, cut
+    from train_region import PRESETS
+
+    preset = dataclasses.replace(PRESETS["default"], **region.preset)
+    out = work / region.name / f"fine-{spacing:g}m"
+    if not (out / "index.gpkg").is_file():
+        rasters, _ = region.inputs(work / region.name / "inputs")
+        options = CutOptions(scales=preset.scales, spacing=spacing, size=preset.size_m,
+                             tile_px=preset.tile_px, nodata=region.nodata,
+                             max_nodata=preset.max_nodata)
+        cut(rasters, out, options, overwrite=True, progress=progress)
+    return out
+
+
+def main(argv=None) -> int:
+    from g2cl.checkpoint import load_encoder
+    from g2cl.data import embed_images
+    from g2cl.evaluate import gallery_tiles, query_views
+    from g2cl.localise import localise_features
+    from g2cl.metrics import localisation_errors
+    from geotiles.errors import InputError
+    from geotiles.index import read_index
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--region", required=True, choices=sorted(REGIONS))
+    parser.add_argument("--spacing", type=float, default=5.0, help="fine gallery spacing, m")
+    parser.add_argument("--work", default=str(DEFAULT_WORK))
+    parser.add_argument("--results", default=str(RESULTS))
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("-q", "--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    region = REGIONS[args.region]
+    work = Path(args.work).resolve()
+    progress = not args.quiet and sys.stderr.isatty()
+    device = _device(args.device)
+
+    checkpoint = work / region.name / "runs" / "push" / "seed0" / "train" / "last.pt"
+    if not checkpoint.is_file():
+        raise InputError(checkpoint, "missing: run `benchmarks/ablation.py --region "
+                                     f"{region.name} --push` first")
+    encoder, config = load_encoder(checkpoint, device=device)
+    data = prepare_region(region, work, progress)
+    index = read_index(data)
+    queries, _ = query_views(index)
+    truth = queries[["lon", "lat"]].to_numpy(np.float64)
+    embed = dict(image_size=config.image_size, device=device, progress=progress)
+    query_features = embed_images(encoder, [index.image_path(p) for p in queries["image"]],
+                                  headings=queries["heading_deg"].to_numpy(), **embed)
+
+    lines = [f"# Localisation against a finer gallery on `{region.name}`", "",
+             f"Model: `{checkpoint.relative_to(work)}` (the pushed recipe). Queries: the "
+             f"{len(queries)} UAV views of the ablation's test locations, true positions known "
+             "(up to 5 m off their grid point).", "",
+             f"Command: `python benchmarks/fine_gallery.py --region {region.name} "
+             f"--spacing {args.spacing:g}`", "",
+             "| gallery | tiles | estimate | median m | p90 m | within 5 m | within 10 m |",
+             "|---|---|---|---|---|---|---|"]
+    for name, gallery_index in (("training grid, 20 m", index),
+                                (f"fine, {args.spacing:g} m",
+                                 read_index(fine_gallery(region, work, args.spacing, progress)))):
+        started = time.perf_counter()
+        gallery = gallery_tiles(gallery_index)
+        features = embed_images(encoder, [gallery_index.image_path(p) for p in gallery["location"]],
+                                **embed)
+        for k in REFINE_KS:
+            table = localise_features(query_features, features, gallery, temperature=config.tau,
+                                      refine_k=k, device=device)
+            errors = localisation_errors(table[["lon", "lat"]].to_numpy(np.float64), truth)
+            estimate = "top-1 centre" if k == 1 else f"top-{k} weighted"
+            lines.append(f"| {name} | {len(gallery)} | {estimate} | {np.median(errors):.2f} | "
+                         f"{np.percentile(errors, 90):.2f} | {(errors <= 5).mean():.1%} | "
+                         f"{(errors <= 10).mean():.1%} |")
+            print(lines[-1], file=sys.stderr, flush=True)
+        print(f"[fine_gallery] {name}: {time.perf_counter() - started:.0f} s", file=sys.stderr)
+    lines.append("")
+    results = Path(args.results)
+    results.mkdir(parents=True, exist_ok=True)
+    target = results / f"fine_gallery_{region.name}.md"
+    temporary = target.with_name(target.name + ".partial")
+    temporary.write_text("\n".join(lines))
+    os.replace(temporary, target)
+    print(target)
+    return 0
+
+
+if __name__ == "__main__":
+    from runs import exit_cleanly
+
+    exit_cleanly(main)

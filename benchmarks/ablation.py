@@ -77,7 +77,8 @@ ROWS = [
 ]
 ROW_BY_NAME = {row.name: row for row in ROWS}
 
-# One budget for every ablation row: small enough for 3 seeds x 14 rows x 2 regions on 2 cores.
+# One budget for every ablation row of a region (``Region.budget`` may change a field for a
+# region): small enough for 3 seeds x 14 rows x 2 regions on 2 cores.
 ABLATION_BUDGET = dict(epochs=6, batch_size=64, image_size=96, lr=3e-4, warmup_epochs=1.0,
                        val_every=0)
 
@@ -297,7 +298,7 @@ def main(argv=None) -> int:
     work = Path(args.work).resolve()
     catalogue = PUSH_ROWS if args.push else ROWS
     table_rows = PUSH_ROWS + ALSO_ROWS if args.push else ROWS
-    budget = dict(PUSH_BUDGET if args.push else ABLATION_BUDGET)
+    budget = dict(PUSH_BUDGET) if args.push else {**ABLATION_BUDGET, **region.budget}
     for item in args.overrides:
         key, sep, value = item.partition("=")
         if not sep or key not in TrainConfig.__dataclass_fields__ or key in ("parts", "alpha", "seed"):

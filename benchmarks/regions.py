@@ -42,6 +42,8 @@ class Region:
     # Further Preset fields of the pushed recipe's dataset: same rasters, locations and split,
     # more simulated views per location.
     push_preset: dict = field(default_factory=lambda: dict(views_per_altitude=3))
+    # Ablation budget fields that differ from ablation.ABLATION_BUDGET for this region.
+    budget: dict = field(default_factory=dict)
 
     def inputs(self, work: Path) -> tuple[list[str], str]:
         """(satellite rasters, orthophoto), deriving the satellite version when needed."""
@@ -84,6 +86,9 @@ REGIONS = {
         # (0.77 A of a north-up view, see Preset); 25 m jitter is the Banepa 5 m scaled up.
         preset=dict(size_m=300.0, spacing_m=150.0, tile_px=64, altitudes_m=(390.0, 440.0, 490.0),
                     view_size=(160, 120), jitter_m=25.0, buffer_m=300.0),
+        # The tiles are 64 px: 80 px leaves MobileNetV2 the same 3 x 3 last feature map as 96 px
+        # at 0.69 times the cost (64 px, a 2 x 2 map, halved Recall@1 in a first try).
+        budget=dict(image_size=80),
     ),
     # Made like banepa-xp, for choosing the pushed recipe without looking at banepa-xp's test set.
     "zanzibar-xp": Region(

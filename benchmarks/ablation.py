@@ -15,7 +15,9 @@ Regions (``benchmarks/regions.py``) are prepared once with the region pipeline's
 ``WORK/REGION/prep/data``. Each (row, seed) trains into ``WORK/REGION/runs/ROW/seedN/train`` and is
 evaluated from its **last** checkpoint (no checkpoint is picked on the test queries:
 validation is off) into ``.../eval``. A finished run is skipped on a rerun with the same
-settings; an unfinished or differently configured one starts again from nothing. The tables
+settings; an unfinished or differently configured one starts again from nothing. Several
+workers may run the same command on one machine (e.g. one per core or GPU): each (row, seed)
+is claimed with a lock file, and a worker skips the runs another live one holds. The tables
 (``benchmarks/results/ablation_REGION.md`` and ``.csv``) are rewritten from every finished run
 after each one, so an interrupted study still leaves a correct, smaller table.
 """
@@ -152,6 +154,46 @@ def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
     temporary.write_text(json.dumps(result, indent=1))
     os.replace(temporary, done_file)
     return result
+
+
+def _lock(out: Path) -> Path:
+    return out.with_name(out.name + ".lock")
+
+
+def claim(out: Path) -> bool:
+    """Take the (row, seed) run ``out`` for this process, so that several workers on one
+    machine can share a study; False while another live process holds it. A lock left by a
+    process that is gone is taken over."""
+    lock = _lock(out)
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        handle = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        try:
+            holder = int(lock.read_text() or 0)
+        except (OSError, ValueError):
+            holder = 0
+        if holder and holder != os.getpid() and _alive(holder):
+            return False
+        lock.unlink(missing_ok=True)
+        return claim(out)
+    with os.fdopen(handle, "w") as stream:
+        stream.write(str(os.getpid()))
+    return True
+
+
+def release(out: Path) -> None:
+    _lock(out).unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _device(requested: str) -> str:
@@ -329,7 +371,14 @@ def main(argv=None) -> int:
             for row in rows:
                 config = run_config(data, row, seed, budget, cache, args.device)
                 out = work / region.name / "runs" / row.name / f"seed{seed}"
-                result = run_one(data, out, config, progress, also_on=also_on)
+                if not claim(out):
+                    print(f"[ablation] {region.name} row {row.name} seed {seed}: another worker "
+                          "has it", file=sys.stderr, flush=True)
+                    continue
+                try:
+                    result = run_one(data, out, config, progress, also_on=also_on)
+                finally:
+                    release(out)
                 m = result["metrics"]
                 print(f"[ablation] {region.name} row {row.name} seed {seed}: "
                       f"R@1 {m['recall@1']:.3f} SDM@1 {m['sdm@1']:.3f} "

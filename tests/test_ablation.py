@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -125,3 +127,20 @@ def test_a_small_study_runs_resumes_and_tabulates(tmp_path, monkeypatch):
     assert ablation.main(other) == 0
     table = (tmp_path / "results" / f"ablation_{region.name}.md").read_text()
     assert "| 8 |" not in table and "| 1 |" not in table
+
+
+def test_workers_claim_runs_and_take_over_locks_of_dead_ones(tmp_path):
+    out = tmp_path / "runs" / "8" / "seed0"
+    assert ablation.claim(out)
+    lock = out.with_name("seed0.lock")
+    assert lock.read_text() == str(os.getpid())
+
+    lock.write_text(str(os.getppid()))  # held by a live process
+    assert not ablation.claim(out)
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    lock.write_text(gone)  # its holder has exited
+    assert ablation.claim(out)
+    ablation.release(out)
+    assert not lock.exists()

@@ -43,6 +43,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "pipelines"))
 
 from regions import REGIONS, Region  # noqa: E402
+from runs import device_name  # noqa: E402
 
 from g2cl.config import TrainConfig  # noqa: E402
 from geotiles.errors import InputError  # noqa: E402
@@ -85,8 +86,9 @@ ABLATION_BUDGET = dict(epochs=6, batch_size=64, image_size=96, lr=3e-4, warmup_e
                        val_every=0)
 
 # The full method pushed within 30 minutes of training on the 2-core machine.
-# Chosen on zanzibar-xp (a 60-epoch run at 160 px: validation Recall@1 flat from epoch 15 on, the
-# loss still falling: the data, not the schedule, runs out), hence 3 views per altitude.
+# Chosen on zanzibar-xp (a 60-epoch run at 160 px on its 1-view data: validation Recall@1 flat
+# from epoch 15 on, the loss still falling: the data, not the schedule, runs out), hence 3 views
+# per altitude.
 PUSH_ROWS = [Row("push", "L_P + L_G, pushed recipe (3 views per altitude)", {"parts": ALL})]
 PUSH_BUDGET = dict(epochs=60, batch_size=64, image_size=160, lr=3e-4, warmup_epochs=2.0,
                    val_every=0)
@@ -115,6 +117,11 @@ def run_config(data: Path, row: Row, seed: int, budget: dict, cache: Path, devic
                        **{**budget, **row.overrides})
 
 
+def _settings(config: TrainConfig) -> dict:
+    """The config as result.json stores it (tuples as lists), for comparing runs."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
 def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
             also_on: Path | None = None) -> dict:
     """Train and evaluate one (row, seed) into ``out``; skipped when already finished alike.
@@ -126,7 +133,7 @@ def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
     from g2cl.train import LAST, train
     from geotiles.index import read_index
 
-    settings = json.loads(json.dumps(dataclasses.asdict(config)))
+    settings = _settings(config)
     done_file = out / "result.json"
     if done_file.is_file():
         result = json.loads(done_file.read_text())
@@ -137,17 +144,17 @@ def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
     started = time.perf_counter()
     train(config, out / "train", overwrite=True, progress=progress)
     train_seconds = time.perf_counter() - started
-    encoder, _ = load_encoder(out / "train" / LAST, device=_device(config.device))
+    encoder, _ = load_encoder(out / "train" / LAST, device=device_name(config.device))
     metrics = evaluate(encoder, read_index(data), out / "eval", image_size=config.image_size,
                        temperature=config.tau, north_up=config.north_up,
-                       device=_device(config.device), overwrite=True, progress=progress)
+                       device=device_name(config.device), overwrite=True, progress=progress)
     result = {"config": settings, "train_seconds": round(train_seconds, 1),
               "eval_seconds": round(time.perf_counter() - started - train_seconds, 1),
               "metrics": {k: v for k, v in metrics.items() if k != "files"}}
     if also_on is not None:
         also = evaluate(encoder, read_index(also_on), out / "eval-also", image_size=config.image_size,
                         temperature=config.tau, north_up=config.north_up,
-                        device=_device(config.device), overwrite=True, progress=progress)
+                        device=device_name(config.device), overwrite=True, progress=progress)
         result["also_on"] = str(also_on)
         result["metrics_also"] = {k: v for k, v in also.items() if k != "files"}
     temporary = out / "result.json.partial"
@@ -196,14 +203,6 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def _device(requested: str) -> str:
-    import torch
-
-    if requested != "auto":
-        return requested
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
 def result_frame(work: Path, region: Region, rows: list[Row], seeds: list[int], budget: dict,
                  data: Path, device: str) -> pd.DataFrame:
     """One line per finished (row, seed) whose settings are the current ones."""
@@ -215,7 +214,7 @@ def result_frame(work: Path, region: Region, rows: list[Row], seeds: list[int], 
                 continue
             result = json.loads(path.read_text())
             expected = run_config(data, row, seed, budget, work / region.name / "cache", device)
-            if result["config"] != json.loads(json.dumps(dataclasses.asdict(expected))):
+            if result["config"] != _settings(expected):
                 continue
             records.append(_record(row, seed, result["metrics"], result))
             if "metrics_also" in result:
@@ -386,10 +385,10 @@ def main(argv=None) -> int:
                       f"(train {result['train_seconds']:.0f} s)", file=sys.stderr, flush=True)
                 frame = result_frame(work, region, catalogue, seeds, budget, data, args.device)
                 write_tables(frame, region, table_rows, budget, data, command, results / stem,
-                             _device(args.device))
+                             device_name(args.device))
     frame = result_frame(work, region, catalogue, seeds, budget, data, args.device)
     print(write_tables(frame, region, table_rows, budget, data, command, results / stem,
-                       _device(args.device)))
+                       device_name(args.device)))
     return 0
 
 

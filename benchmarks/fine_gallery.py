@@ -27,8 +27,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "pipelines"))
 
-from ablation import DEFAULT_WORK, RESULTS, _device, prepare_region  # noqa: E402
+from ablation import DEFAULT_WORK, RESULTS, prepare_region  # noqa: E402
 from regions import REGIONS  # noqa: E402
+from runs import device_name  # noqa: E402
 
 REFINE_KS = (1, 3, 5)
 
@@ -69,7 +70,7 @@ def main(argv=None) -> int:
     region = REGIONS[args.region]
     work = Path(args.work).resolve()
     progress = not args.quiet and sys.stderr.isatty()
-    device = _device(args.device)
+    device = device_name(args.device)
 
     checkpoint = work / region.name / "runs" / "push" / "seed0" / "train" / "last.pt"
     if not checkpoint.is_file():

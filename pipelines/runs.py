@@ -76,7 +76,8 @@ def train_step(run: Run, config, progress: bool) -> None:
 
 
 def evaluate_step(run: Run, data: Path, device: str, progress: bool) -> dict:
-    """Evaluate RUN/train's last checkpoint (never one picked on the test views) on the index in ``data`` into RUN/eval."""
+    """Evaluate RUN/train's last checkpoint (never one picked on the test views) on the index in
+    ``data`` into RUN/eval."""
     from g2cl.checkpoint import load_encoder
     from g2cl.evaluate import evaluate
 

@@ -9,15 +9,15 @@ GDAL's warper for a tile whose map is not affine to within AFFINE_TOLERANCE_PX. 
 resamples the full-resolution window of every tile separately; neighbouring tiles overlap many
 times over at a 20 m spacing, so that work is repeated many times (see benchmarks/bench_cut.py).
 
-Outputs are built in a staging directory beside the target and renamed into place at the end, so
-an interrupted run never leaves a directory that looks finished.
+Outputs are built in a staging directory unique to the run, beside the target, under the target's
+lock, and renamed into place at the end (geotiles.outputs), so an interrupted run never leaves a
+directory that looks finished and two runs to one target never share a staging folder.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import shutil
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
@@ -38,9 +38,14 @@ from tqdm import tqdm
 from . import __version__
 from .errors import InputError
 from .grid import LocationGrid, grid_over, region_crs, to_ground
+from .limits import MAX_PLANNED_TILES, MAX_SCALES, MAX_TILE_PX
 from .index import INDEX_FILE, make_locations, make_tiles, write_index
+from .outputs import check_destination, free_disk_bytes, staged_folder
 from .raster import RasterSource, open_source, valid_pixel_bounds
 
+# Disk estimate per tile pixel and per index row (JPEG at q95 of aerial imagery is ~0.3 B/px).
+BYTES_PER_PIXEL = {"jpg": 0.5, "png": 3.0}
+INDEX_BYTES_PER_TILE = 1024
 # Target decoded-buffer side (in tile-resolution pixels) that sets how many locations a chunk has.
 CHUNK_BUFFER_PX = 2048
 # GDAL's block cache per process: large enough to serve the scales of one chunk from one decode.
@@ -63,10 +68,16 @@ class CutOptions:
         return self.size * self.scale_ratio**scale
 
     def check(self) -> None:
+        numbers = (self.spacing, self.size, self.scale_ratio, self.max_nodata)
+        if not all(math.isfinite(v) for v in numbers) or (
+                self.nodata is not None and not math.isfinite(self.nodata)):
+            raise ValueError("spacing, size, scale ratio, nodata and max_nodata must be finite")
         if self.scales < 1 or self.spacing <= 0 or self.size <= 0 or self.scale_ratio <= 0:
             raise ValueError("scales, spacing, size and scale ratio must be positive")
-        if self.tile_px < 8:
-            raise ValueError("tile_px must be at least 8")
+        if not 1 <= self.scales <= MAX_SCALES:
+            raise ValueError(f"scales must be 1 to {MAX_SCALES}")
+        if not 8 <= self.tile_px <= MAX_TILE_PX:
+            raise ValueError(f"tile_px must be 8 to {MAX_TILE_PX}")
         if not 0 <= self.max_nodata <= 1:
             raise ValueError("max_nodata is a fraction in [0, 1]")
 
@@ -294,42 +305,42 @@ def _run_chunk(args):
         return len(flat), cut_chunk(plan, flat, staging)
 
 
-def _prepare_output(out: Path, overwrite: bool) -> Path:
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "exists and is not a directory")
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise InputError(out, "already exists; pass --overwrite to replace it")
-    staging = out.parent / f".{out.name}.partial"
-    if staging.exists():
-        shutil.rmtree(staging)  # left by an interrupted run: never resumed half-made
-    staging.mkdir(parents=True)
-    return staging
-
-
-def _publish(staging: Path, out: Path) -> None:
-    """Swap the finished staging directory into place."""
-    old = out.parent / f".{out.name}.old"
-    if old.exists():
-        shutil.rmtree(old)
-    if out.exists():
-        os.replace(out, old)
-    os.replace(staging, out)
-    if old.exists():
-        shutil.rmtree(old)
-
-
 def cut(rasters, out, options: CutOptions = CutOptions(), *, workers: int = 1,
-        overwrite: bool = False, progress: bool = False) -> Path:
-    """Cut ``rasters`` (epochs of one area) into tiles under ``out`` with ``out/index.gpkg``."""
+        overwrite: bool = False, force: bool = False, progress: bool = False) -> Path:
+    """Cut ``rasters`` (epochs of one area) into tiles under ``out`` with ``out/index.gpkg``.
+
+    ``force`` lets a plan past :data:`MAX_PLANNED_TILES` or the estimated free disk go ahead.
+    """
     out = Path(out)
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):
-        return _cut(list(rasters), out, options, workers, overwrite, progress)
+        return _cut(list(rasters), out, options, workers, overwrite, force, progress)
 
 
-def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool, progress: bool) -> Path:
+def check_plan(plan: Plan, out: Path, *, force: bool = False) -> None:
+    """Stop before any large allocation when the plan is past a sane size or the free disk."""
+    options = plan.options
+    tiles = plan.grid.size * options.scales * len(plan.sources)
+    per_tile = options.tile_px**2 * (BYTES_PER_PIXEL[options.image_format])
+    needed = tiles * (per_tile + INDEX_BYTES_PER_TILE)
+    summary = (f"the plan is {plan.grid.rows} x {plan.grid.cols} locations, up to {tiles:,} tiles, "
+               f"about {needed / 1e9:.1f} GB")
+    if force:
+        return
+    if tiles > MAX_PLANNED_TILES:
+        raise InputError(out, f"{summary}: more than {MAX_PLANNED_TILES:,} tiles; raise --spacing "
+                              "or lower --scales, or pass --force if you mean it")
+    free = free_disk_bytes(out)
+    if needed > free:
+        raise InputError(out, f"{summary}, and {free / 1e9:.1f} GB are free there; "
+                              "free space, lower --tile-px, or pass --force")
+
+
+def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool, force: bool,
+         progress: bool) -> Path:
+    check_destination(out, rasters, overwrite=overwrite)  # before minutes of planning
     plan = plan_cut(rasters, options)
-    staging = _prepare_output(out, overwrite)
-    try:
+    check_plan(plan, out, force=force)
+    with staged_folder(out, "geotiles cut", rasters, overwrite=overwrite) as staging:
         kept = _execute(plan, staging, workers, progress)
         if not kept:
             raise InputError(
@@ -337,11 +348,7 @@ def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool,
                 f"no tile has at most {options.max_nodata:g} of nodata; nothing to index",
             )
         _write_cut_index(plan, kept, staging)
-        _publish(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    return out / INDEX_FILE
+    return Path(os.path.abspath(out)) / INDEX_FILE
 
 
 def _execute(plan: Plan, staging: Path, workers: int, progress: bool):

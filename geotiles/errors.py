@@ -12,3 +12,29 @@ class InputError(Exception):
         self.path = None if path is None else os.fspath(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path else problem)
+
+
+def describe_failure(exc: BaseException) -> str | None:
+    """One line for an expected failure that did not come as an InputError, else None (a bug).
+
+    The CLIs call this at their boundary, so a failure of the file system, of GDAL or of an image
+    decoder reaches the user as a message that names the file, not as a traceback.
+    """
+    if isinstance(exc, InputError):
+        return str(exc)
+    if isinstance(exc, MemoryError):
+        return "not enough memory for this job (lower the sizes asked for)"
+    module = type(exc).__module__.split(".")[0]
+    if module in ("rasterio", "pyogrio", "fiona", "PIL"):
+        return _one_line(str(exc) or type(exc).__name__)
+    if isinstance(exc, UnicodeError):
+        return _one_line(f"text that is not UTF-8 ({exc})")
+    if isinstance(exc, OSError):
+        where = exc.filename if exc.filename is not None else None
+        what = exc.strerror or str(exc) or type(exc).__name__
+        return _one_line(f"{where}: {what}" if where else what)
+    return None
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())

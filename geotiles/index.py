@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import pandas as pd
 import pyogrio
 
 from .errors import InputError
+from .outputs import atomic_file, locked
 
 INDEX_FILE = "index.gpkg"
 CRS = "EPSG:4326"
@@ -135,15 +135,9 @@ def write_index(
         "metadata": _meta_frame(meta),
     }
     target = index_path(directory)
-    fd, tmp = tempfile.mkstemp(prefix=".index-", suffix=".partial.gpkg", dir=directory)
-    os.close(fd)
-    os.unlink(tmp)
-    try:
-        _write_all(Path(tmp), layers)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_file(target) as tmp:
+        tmp.unlink()  # GDAL creates the GeoPackage itself
+        _write_all(tmp, layers)
     return target
 
 
@@ -158,8 +152,15 @@ def update_index(
     """Replace some layers of an existing index (and merge ``meta`` keys), atomically.
 
     The untouched layers are carried over by copying the file, not by reading and rewriting
-    them, so adding neighbours to a million-tile index does not rewrite its tiles.
+    them, so adding neighbours to a million-tile index does not rewrite its tiles. The update
+    holds the dataset's lock; a caller that read the index to compute the update should hold
+    it from before that read (``with locked(directory):``), so no concurrent update is lost.
     """
+    with locked(directory):
+        return _update_index(directory, locations, tiles, neighbours, meta)
+
+
+def _update_index(directory, locations, tiles, neighbours, meta) -> Path:
     target = index_path(directory)
     merged_meta = read_index_meta(target)
     merged_meta.update(meta or {})
@@ -169,18 +170,12 @@ def update_index(
         "neighbours": None if neighbours is None else _conform(neighbours, NEIGHBOUR_COLUMNS),
         "metadata": _meta_frame(merged_meta),
     }
-    fd, tmp = tempfile.mkstemp(prefix=".index-", suffix=".partial.gpkg", dir=Path(directory))
-    os.close(fd)
-    try:
+    with atomic_file(target) as tmp:
         shutil.copyfile(target, tmp)
         for name, frame in layers.items():
             if frame is not None:
                 pyogrio.write_dataframe(frame, tmp, layer=name, driver="GPKG",
                                         layer_options={"OVERWRITE": "YES"})
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return target
 
 

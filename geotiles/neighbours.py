@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from .errors import InputError
 from .geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
 from .index import Index, index_path, read_index, update_index
+from .outputs import holds_lock
 
 
 def _invalid_positions(lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
@@ -95,6 +96,7 @@ def neighbour_table(
     })
 
 
+@holds_lock("directory")
 def compute_neighbours(directory: str | os.PathLike, k: int, workers: int = -1) -> pd.DataFrame:
     """Compute the neighbour sets of an index's locations and store them in that index."""
     index = read_index(directory)

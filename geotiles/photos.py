@@ -27,6 +27,7 @@ from shapely.geometry import Polygon
 from .errors import InputError
 from .geodesy import haversine_m, unit_vectors
 from .index import index_path, make_tiles, read_index, update_index
+from .outputs import holds_lock
 
 PHOTO_SUFFIXES = {".jpg", ".jpeg"}
 TILE_PREFIX = "photo_"
@@ -331,6 +332,7 @@ def photo_tiles(
     return PhotoImport(make_tiles(records, footprints), skipped)
 
 
+@holds_lock("dataset_dir")
 def add_photos(
     photo_dir: str | os.PathLike,
     dataset_dir: str | os.PathLike,

@@ -56,9 +56,12 @@ from .camera import (
 )
 from .errors import InputError
 from .index import index_path, make_tiles, read_index, update_index
+from .limits import MAX_ALTITUDE_M, MAX_PLANNED_TILES, MAX_VIEW_PX, MAX_VIEWS_PER_ALTITUDE
+from .outputs import free_disk_bytes, holds_lock
 from .raster import RasterSource, open_source
 
 DEFAULT_SIZE = (512, 384)
+JPEG_BYTES_PER_PIXEL = 0.5  # disk estimate of a view saved as JPEG at q95
 # The local affine replacing the CRS transform must stay this close to the exact transform:
 # a quarter pixel is below what bilinear sampling resolves.
 MAX_AFFINE_ERROR_PX = 0.25
@@ -88,10 +91,20 @@ class SimulateConfig:
     appearance: AppearanceRanges = field(default_factory=AppearanceRanges)
 
     def __post_init__(self):
-        if not self.altitudes_m or min(self.altitudes_m) <= 0:
-            raise ValueError(f"altitudes must be positive, got {self.altitudes_m}")
-        if self.views_per_altitude < 1:
-            raise ValueError(f"views per altitude must be >= 1, got {self.views_per_altitude}")
+        numbers = (*self.altitudes_m, self.hfov_deg, self.max_tilt_deg, self.jitter_m,
+                   self.max_invalid_fraction, 0.0 if self.heading_deg is None else self.heading_deg)
+        if not all(math.isfinite(v) for v in numbers):
+            raise ValueError("altitudes, field of view, heading, tilt, jitter and max invalid "
+                             "share must be finite numbers")
+        if not self.altitudes_m or min(self.altitudes_m) <= 0 or max(self.altitudes_m) > MAX_ALTITUDE_M:
+            raise ValueError(f"altitudes must be positive and at most {MAX_ALTITUDE_M:g} m, "
+                             f"got {self.altitudes_m}")
+        if not 1 <= self.views_per_altitude <= MAX_VIEWS_PER_ALTITUDE:
+            raise ValueError(f"views per altitude must be 1 to {MAX_VIEWS_PER_ALTITUDE}, "
+                             f"got {self.views_per_altitude}")
+        if not (8 <= self.width_px <= MAX_VIEW_PX and 8 <= self.height_px <= MAX_VIEW_PX):
+            raise ValueError(f"a view is 8 to {MAX_VIEW_PX} pixels a side, got "
+                             f"{self.width_px}x{self.height_px}")
         if self.max_tilt_deg < 0 or self.jitter_m < 0:
             raise ValueError("tilt and jitter must be >= 0")
         if not 0.0 <= self.max_invalid_fraction < 1.0:
@@ -360,6 +373,21 @@ def _simulate_location(job: _Job, location: tuple[str, float, float]) -> list[di
     return records
 
 
+def check_view_plan(config: SimulateConfig, locations: int, root: Path, *, force: bool = False) -> None:
+    """Stop before rendering when the views would not fit the free disk or are past a sane count."""
+    views = locations * len(config.altitudes_m) * config.views_per_altitude
+    needed = views * config.width_px * config.height_px * JPEG_BYTES_PER_PIXEL
+    summary = f"{views:,} views of {config.width_px}x{config.height_px} px, about {needed / 1e9:.1f} GB"
+    if force:
+        return
+    if views > MAX_PLANNED_TILES:
+        raise InputError(root, f"{summary}: more than {MAX_PLANNED_TILES:,}; pass --force if you mean it")
+    free = free_disk_bytes(root)
+    if needed > free:
+        raise InputError(root, f"{summary}, and {free / 1e9:.1f} GB are free there; "
+                               "lower --size or pass --force")
+
+
 def _check_location_ids(ids, where: Path) -> None:
     for location_id in ids:
         if not location_id or location_id in (".", "..") or any(c in location_id for c in "/\\"):
@@ -387,6 +415,7 @@ def _publish(staging: Path, target: Path, write_index) -> None:
         shutil.rmtree(previous)
 
 
+@holds_lock("directory")
 def simulate(
     ortho: str | os.PathLike,
     directory: str | os.PathLike,
@@ -395,6 +424,7 @@ def simulate(
     nodata: float | None = None,
     epoch: str | None = None,
     overwrite: bool = False,
+    force: bool = False,
     workers: int = 1,
     progress: bool = False,
 ) -> SimulateReport:
@@ -418,6 +448,9 @@ def simulate(
         raise InputError(target, "already holds views of this orthophoto (use --overwrite to replace them)")
 
     locations = list(zip(index.locations["location_id"], index.locations["lon"], index.locations["lat"]))
+    check_view_plan(config, len(locations), index.root, force=force)
+    for stale in index.root.glob(f".{UAV_DIR}-{stem}.*.partial"):  # of an interrupted run
+        shutil.rmtree(stale, ignore_errors=True)
     # Staged beside the index, so that a failed run leaves no trace under uav/.
     staging = Path(tempfile.mkdtemp(prefix=f".{UAV_DIR}-{stem}.", suffix=".partial", dir=index.root))
     try:

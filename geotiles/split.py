@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .index import index_path, read_index, update_index
+from .outputs import holds_lock
 
 TRAIN, TEST, BUFFER = "train", "test", "buffer"
 BLOCKS_ALONG_LONGEST_SIDE = 5
@@ -132,6 +133,7 @@ def assign_split(
     return labels, report
 
 
+@holds_lock("directory")
 def split_dataset(
     directory: str | os.PathLike,
     *,

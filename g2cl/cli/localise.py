@@ -29,7 +29,7 @@ from .evaluate import (
               default="localise.csv", show_default=True, help="CSV with one row per image.")
 @click.option("--top-k", type=click.IntRange(min=1), default=5, show_default=True,
               help="Best-matching locations listed per image.")
-@click.option("--heading", type=float, default=None,
+@click.option("--heading", type=options.finite(), default=None,
               help="Compass bearing (deg) of the images' top edge, for images without DJI XMP yaw.")
 @refine_k_option
 @setting_option

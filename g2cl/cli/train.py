@@ -31,7 +31,7 @@ def _settings(pairs: tuple[str, ...]) -> dict[str, str]:
 @click.option("--epochs", type=click.IntRange(min=1), help="Epochs in total [config: 50].")
 @click.option("--batch-size", type=click.IntRange(min=1),
               help="Pairs per global batch [config: 128].")
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True),
+@click.option("--lr", type=options.finite(min=0, min_open=True),
               help="Peak learning rate of AdamW [config: 1e-4].")
 @click.option("--backbone", help="Encoder backbone [config: mobilenet_v2].")
 @click.option("--weights", help='"imagenet", "random" or a weights file [config: imagenet].')

@@ -7,10 +7,11 @@ stays fast and a command's heavy imports are paid only by that command.
 from __future__ import annotations
 
 import importlib
+import signal
 
 import click
 
-from ..errors import InputError
+from ..errors import describe_failure
 
 # command name -> "module:attribute"; each module defines one click command.
 COMMANDS = {
@@ -42,10 +43,26 @@ class LazyGroup(click.Group):
         return getattr(importlib.import_module(module), attribute)
 
     def invoke(self, ctx):
+        # SIGTERM (a scheduler, `kill`) unwinds like Ctrl-C, so temporary files are removed.
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, _interrupt)
         try:
             return super().invoke(ctx)
-        except InputError as exc:
-            raise click.ClickException(str(exc)) from exc
+        except (click.ClickException, click.exceptions.Exit, click.exceptions.Abort):
+            raise
+        except Exception as exc:
+            from ..outputs import OutputExists
+
+            message = describe_failure(exc)
+            if message is None:
+                raise
+            if isinstance(exc, OutputExists):
+                message += "; pass --overwrite to replace it"
+            raise click.ClickException(message) from exc
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 @click.group(cls=LazyGroup, commands_spec=COMMANDS)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 
 import click
@@ -19,3 +20,28 @@ workers = click.option(
 def show_progress(quiet_flag: bool) -> bool:
     """Progress bars go to stderr, and only when a person is watching it."""
     return not quiet_flag and sys.stderr.isatty()
+
+
+class FiniteFloat(click.FloatRange):
+    """A float option that also refuses NaN and infinity (click's FloatRange lets NaN through)."""
+
+    name = "float"
+
+    def _describe_range(self) -> str:
+        return "finite" if self.min is None and self.max is None else super()._describe_range()
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number
+
+
+def finite(min=None, max=None, *, min_open=False, max_open=False) -> FiniteFloat:
+    return FiniteFloat(min, max, min_open=min_open, max_open=max_open)
+
+
+force = click.option(
+    "--force", is_flag=True,
+    help="Go ahead although the plan is past the sane size or the estimated free disk.",
+)

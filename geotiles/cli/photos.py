@@ -14,7 +14,7 @@ from . import options
     help="Dataset directory (made by `geotiles cut`) whose index the photos join.",
 )
 @click.option(
-    "--max-offset", type=click.FloatRange(min=0), default=None,
+    "--max-offset", type=options.finite(min=0), default=None,
     help="Refuse a photo farther than this many metres from every location.",
 )
 @click.option("--skip-bad", is_flag=True, help="Skip and list faulty photos instead of stopping.")

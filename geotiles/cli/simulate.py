@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from ..camera import DEFAULT_HFOV_DEG
+from ..limits import MAX_ALTITUDE_M, MAX_VIEW_PX, MAX_VIEWS_PER_ALTITUDE
 from . import options
 
 
@@ -17,16 +18,19 @@ def _altitudes(ctx, param, values):
         parsed = tuple(float(v) for text in values for v in re.split(r"[,\s]+", text.strip()) if v)
     except ValueError as exc:
         raise click.BadParameter(f"expected numbers such as 80,90,100 ({exc})") from exc
-    if not parsed or min(parsed) <= 0:
-        raise click.BadParameter("altitudes must be positive metres")
+    if not parsed or not all(0 < v <= MAX_ALTITUDE_M for v in parsed):  # NaN fails this too
+        raise click.BadParameter(f"altitudes must be positive metres, at most {MAX_ALTITUDE_M:g}")
     return parsed
 
 
 def _size(ctx, param, value):
     found = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", value)
-    if not found or min(map(int, found.groups())) < 1:
+    if not found:
         raise click.BadParameter(f"expected WIDTHxHEIGHT such as 512x384, got {value!r}")
-    return tuple(map(int, found.groups()))
+    size = tuple(map(int, found.groups()))
+    if not all(8 <= side <= MAX_VIEW_PX for side in size):
+        raise click.BadParameter(f"each side is 8 to {MAX_VIEW_PX} pixels, got {value!r}")
+    return size
 
 
 @click.command()
@@ -35,32 +39,33 @@ def _size(ctx, param, value):
               help="Dataset directory made by `geotiles cut` (its index.gpkg gains the views).")
 @click.option("--altitudes", multiple=True, default=("80,90,100",), show_default=True,
               callback=_altitudes, help="Heights above ground in metres, comma-separated.")
-@click.option("--views-per-altitude", type=click.IntRange(min=1), default=1, show_default=True,
+@click.option("--views-per-altitude", type=click.IntRange(1, MAX_VIEWS_PER_ALTITUDE), default=1, show_default=True,
               help="Views of each location at each altitude, each with its own random draws.")
 @click.option("--size", default="512x384", show_default=True, callback=_size,
-              help="Image size WIDTHxHEIGHT in pixels (4:3 like most drone stills).")
-@click.option("--hfov", type=click.FloatRange(0, 180, min_open=True, max_open=True),
+              help="Image size WIDTHxHEIGHT in pixels (4:3 like most drone stills; 8 to 4096 a side).")
+@click.option("--hfov", type=options.finite(0, 180, min_open=True, max_open=True),
               default=DEFAULT_HFOV_DEG, show_default=True,
               help="Horizontal field of view in degrees: a 24 mm-equivalent drone lens "
                    "(DJI Mini/Air/Mavic class, ~84 deg diagonal) on a 4:3 frame.")
-@click.option("--heading", type=float, default=None,
+@click.option("--heading", type=options.finite(), default=None,
               help="Compass bearing of the image top in degrees [default: random per view].")
-@click.option("--max-tilt", type=click.FloatRange(min=0), default=3.0, show_default=True,
+@click.option("--max-tilt", type=options.finite(min=0), default=3.0, show_default=True,
               help="Largest random off-nadir tilt in degrees.")
-@click.option("--jitter-m", type=click.FloatRange(min=0), default=0.0, show_default=True,
+@click.option("--jitter-m", type=options.finite(min=0), default=0.0, show_default=True,
               help="Largest random horizontal offset of the camera from the location centre.")
-@click.option("--max-invalid", type=click.FloatRange(0, 1, max_open=True), default=0.01,
+@click.option("--max-invalid", type=options.finite(0, 1, max_open=True), default=0.01,
               show_default=True,
               help="Skip a view when more than this share of it is off the raster or nodata.")
-@click.option("--nodata", type=float, default=None,
+@click.option("--nodata", type=options.finite(), default=None,
               help="Treat this sample value as nodata where the file does not say so.")
 @click.option("--epoch", default=None, help="Epoch label [default: the orthophoto's date, else its name].")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @options.workers
 @options.overwrite
+@options.force
 @options.quiet
 def simulate(ortho, directory, altitudes, views_per_altitude, size, hfov, heading, max_tilt,
-             jitter_m, max_invalid, nodata, epoch, seed, workers, overwrite, quiet):
+             jitter_m, max_invalid, nodata, epoch, seed, workers, overwrite, force, quiet):
     """Render what a nadir UAV camera would see over every location of OUT from ORTHO."""
     from ..simulate import SimulateConfig, simulate as run_simulate
 
@@ -73,7 +78,7 @@ def simulate(ortho, directory, altitudes, views_per_altitude, size, hfov, headin
     except ValueError as exc:
         raise click.UsageError(str(exc)) from exc
     report = run_simulate(
-        ortho, directory, config, nodata=nodata, epoch=epoch, overwrite=overwrite,
+        ortho, directory, config, nodata=nodata, epoch=epoch, overwrite=overwrite, force=force,
         workers=workers, progress=options.show_progress(quiet),
     )
     click.echo(

@@ -10,16 +10,16 @@ from . import options
 @click.command(short_help="Split locations into train/test by spatial blocks with a buffer.")
 @click.argument("directory", type=click.Path(file_okay=False))
 @click.option(
-    "--test-fraction", type=click.FloatRange(0, 1, min_open=True, max_open=True), required=True,
+    "--test-fraction", type=options.finite(0, 1, min_open=True, max_open=True), required=True,
     help="Share of all locations to put in test (whole blocks, so approximately).",
 )
 @click.option(
-    "--buffer", "buffer_m", type=click.FloatRange(min=0), required=True,
+    "--buffer", "buffer_m", type=options.finite(min=0), required=True,
     help="Metres: other locations whose centre is closer than this to a test centre are set "
     "aside as 'buffer' (neither train nor query).",
 )
 @click.option(
-    "--block", "block_m", type=click.FloatRange(min=0, min_open=True), default=None,
+    "--block", "block_m", type=options.finite(min=0, min_open=True), default=None,
     help="Side of the square blocks in metres [default: a fifth of the region's longest "
     "side, at least the buffer].",
 )

@@ -1,0 +1,301 @@
+"""The rules that keep a user's data safe, in one place: what an output may replace, one writer
+at a time, and files and folders that appear whole or not at all.
+
+- **Ownership.** Every folder a command of this project makes carries a manifest
+  (:data:`MANIFEST`) naming that command. ``--overwrite`` replaces only a folder with a manifest,
+  and never one that is, or holds, an input of the command.
+- **Locks.** One lock per output folder or dataset, a hidden file beside it
+  (``.NAME.lock``, :func:`locked`). A second writer fails at once with a message that names the
+  holder (its command, process and start time) instead of waiting or mixing outputs. The lock
+  is held for a whole read-modify-replace of an index, so concurrent updates never lose one.
+- **Atomic files and staged folders.** A file is written under a unique temporary name and
+  renamed into place (:func:`atomic_file`); a folder is built in a staging folder unique to the
+  run and swapped into place when complete (:func:`staged_folder`). Stale staging folders of
+  interrupted runs are cleared by the next run, under the lock.
+"""
+
+from __future__ import annotations
+
+import datetime
+import functools
+import inspect
+import json
+import os
+import shutil
+import socket
+import sys
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+from . import __version__
+from .errors import InputError
+
+MANIFEST = ".geotiles-g2cl.json"
+TOOL = "geotiles-g2cl"
+
+
+class OutputExists(InputError):
+    """The output is already there and ``overwrite`` was not asked for. The CLI names its flag."""
+
+
+class OutputBusy(InputError):
+    """Another process holds the output's lock."""
+
+
+def file_mode() -> int:
+    """The mode a plain ``open(path, 'w')`` would give: 0666 less the umask (mkstemp uses 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def folder_mode() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o777 & ~umask
+
+
+@contextmanager
+def atomic_file(path: str | os.PathLike):
+    """Yield a unique temporary path beside ``path``; on success it replaces ``path`` in one rename.
+
+    On any failure (an exception, Ctrl-C) the temporary file is removed and ``path`` is untouched.
+    The file gets the usual permissions, not mkstemp's 0600.
+    """
+    path = Path(path)
+    fd, temporary = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}",
+                                     dir=path.parent)
+    os.close(fd)
+    temporary = Path(temporary)
+    try:
+        yield temporary
+        if temporary.exists():
+            os.chmod(temporary, file_mode())
+            os.replace(temporary, path)
+    finally:
+        if temporary.exists():
+            temporary.unlink()
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    with atomic_file(path) as temporary:
+        temporary.write_text(text)
+
+
+def free_disk_bytes(out: str | os.PathLike) -> int:
+    """Free bytes on the file system that ``out`` (or its nearest existing ancestor) is on."""
+    place = Path(os.path.abspath(out))
+    while not place.exists():
+        place = place.parent
+    return shutil.disk_usage(place).free
+
+
+# --- ownership ----------------------------------------------------------------------------------
+
+
+def read_manifest(folder: str | os.PathLike) -> dict | None:
+    """The manifest of a folder this project made, or None."""
+    try:
+        content = json.loads((Path(folder) / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    return content if isinstance(content, dict) and content.get("tool") == TOOL else None
+
+
+def write_manifest(folder: str | os.PathLike, command: str, **facts) -> None:
+    # No time stamp: a rerun with the same arguments makes the same bytes.
+    content = {"tool": TOOL, "made_by": command, "version": __version__, **facts}
+    write_text_atomic(Path(folder) / MANIFEST, json.dumps(content, indent=2, sort_keys=True) + "\n")
+
+
+def _is_within(path: Path, folder: Path) -> bool:
+    return path == folder or folder in path.parents
+
+
+def check_writable_place(out: Path) -> None:
+    """Refuse an output whose nearest existing ancestor is a file or cannot be written."""
+    ancestor = out.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(out, f"cannot be made: {ancestor} is a file, not a folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(out, f"cannot be written: no write permission in {ancestor}")
+
+
+def check_destination(out: str | os.PathLike, inputs=(), *, overwrite: bool = False,
+                      folder: bool = True) -> Path:
+    """The absolute ``out`` after the ownership rules; raises before anything is written.
+
+    ``inputs`` are the files and folders the command reads: ``out`` may not be one of them nor
+    hold one. An existing non-empty ``out`` needs ``overwrite`` and, for a folder, a manifest.
+    """
+    out = Path(os.path.abspath(out))
+    if out == Path(out.anchor):
+        raise InputError(out, "is the root of the file system; choose a folder for the output")
+    for item in inputs:
+        item = Path(os.path.abspath(item))
+        for candidate in {item, item.resolve()}:
+            if _is_within(candidate, out) or _is_within(candidate, out.resolve()):
+                raise InputError(out, f"holds the input {item}; choose another output")
+    if out.exists() or out.is_symlink():
+        if folder and not out.is_dir():
+            raise InputError(out, "exists and is not a folder")
+        if not folder and out.is_dir():
+            raise InputError(out, "is a folder; give a file name for the output")
+        if folder and not any(out.iterdir()):
+            check_writable_place(out)
+            return out
+        if not overwrite:
+            raise OutputExists(out, "already exists")
+        if folder and read_manifest(out) is None:
+            raise InputError(out, "was not made by geotiles/g2cl (no manifest), so --overwrite "
+                                  "will not replace it; remove it yourself or choose another output")
+    check_writable_place(out)
+    return out
+
+
+# --- locks --------------------------------------------------------------------------------------
+
+
+def lock_path(target: str | os.PathLike) -> Path:
+    target = Path(os.path.abspath(target))
+    return target.parent / f".{target.name}.lock"
+
+
+def _holder_note(fd: int) -> None:
+    note = {"pid": os.getpid(), "host": socket.gethostname(),
+            "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])[:300],
+            "since": datetime.datetime.now().isoformat(timespec="seconds")}
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, json.dumps(note).encode(), 0)
+
+
+def _holder(lock_file: Path) -> str:
+    try:
+        note = json.loads(lock_file.read_text())
+        return (f"process {note['pid']} on {note['host']} ({note['command']}), "
+                f"running since {note['since']}")
+    except (OSError, ValueError, KeyError, TypeError):
+        return "another process"
+
+
+@contextmanager
+def locked(target: str | os.PathLike):
+    """Hold the lock of an output folder or dataset for the block; fail at once when it is held.
+
+    Re-entrant within a process: a function that holds a dataset's lock may call another that
+    takes it again (an update inside a read-modify-replace).
+    """
+    from filelock import FileLock, Timeout
+
+    target = Path(os.path.abspath(target))
+    check_writable_place(target)
+    lock_file = lock_path(target)
+    lock_file.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(lock_file, timeout=0, is_singleton=True, on_acquired=_holder_note)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise OutputBusy(target, f"is in use by {_holder(lock_file)}; wait for it to finish") from None
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def holds_lock(argument: str):
+    """Decorate a function that reads, changes and replaces a dataset: it runs holding the lock
+    of the folder given as its parameter ``argument``, so no concurrent update is lost."""
+
+    def decorate(function):
+        signature = inspect.signature(function)
+
+        @functools.wraps(function)
+        def wrapper(*args, **kwargs):
+            folder = signature.bind(*args, **kwargs).arguments[argument]
+            with locked(folder):
+                return function(*args, **kwargs)
+
+        return wrapper
+
+    return decorate
+
+
+# --- staged folders -----------------------------------------------------------------------------
+
+
+def _stale_staging(out: Path) -> list[Path]:
+    return sorted(out.parent.glob(f".{out.name}.*.partial")) + [
+        p for p in (out.parent / f".{out.name}.partial", out.parent / f".{out.name}.old") if p.exists()
+    ]
+
+
+@contextmanager
+def staged_folder(out: str | os.PathLike, command: str, inputs=(), *, overwrite: bool = False,
+                  **facts):
+    """Build a folder in a staging folder unique to this run; publish it whole when the block ends.
+
+    Checks the ownership rules first and holds ``out``'s lock throughout, so a concurrent run
+    stops at once instead of sharing the staging folder. On success the staging folder gets the
+    manifest and replaces ``out`` (a replaced folder is removed only after the swap). On failure
+    it is removed and ``out`` stays as it was.
+    """
+    out = check_destination(out, inputs, overwrite=overwrite)
+    with locked(out):
+        for stale in _stale_staging(out):  # left by an interrupted run: never resumed half-made
+            shutil.rmtree(stale, ignore_errors=True)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+        os.chmod(staging, folder_mode())
+        try:
+            yield staging
+            write_manifest(staging, command, **facts)
+            publish(staging, out)
+        finally:
+            if staging.exists():
+                shutil.rmtree(staging, ignore_errors=True)
+
+
+def publish(staging: Path, out: Path) -> None:
+    """Swap a finished staging folder into place (the caller holds ``out``'s lock)."""
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+        os.replace(out, old / out.name)
+    os.replace(staging, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def owned_folder(out: str | os.PathLike, command: str, inputs=(), *, overwrite: bool = False,
+                 keep: bool = False, worth_keeping=None, **facts):
+    """A folder written in place (a training run, a pipeline run), with its manifest and lock.
+
+    ``keep``: an existing folder that this project made is continued (a resume), not replaced.
+    With ``overwrite`` an owned folder is emptied first. If the block fails, a folder that did
+    not exist before is removed unless ``worth_keeping(folder)`` says it holds results (a
+    checkpoint to resume from): a failed start leaves nothing behind.
+    """
+    out = Path(os.path.abspath(out))
+    if not (keep and read_manifest(out) is not None):
+        out = check_destination(out, inputs, overwrite=overwrite)
+    with locked(out):
+        existed = out.exists()
+        if existed and not keep and any(out.iterdir()):
+            for child in out.iterdir():
+                if child.is_dir() and not child.is_symlink():
+                    shutil.rmtree(child)
+                else:
+                    child.unlink()
+        out.mkdir(parents=True, exist_ok=True)
+        if read_manifest(out) is None:
+            write_manifest(out, command, **facts)
+        try:
+            yield out
+        except BaseException:
+            if not existed and not (worth_keeping is not None and worth_keeping(out)):
+                shutil.rmtree(out, ignore_errors=True)
+            raise

@@ -9,6 +9,7 @@ and saved as RUN/config.yaml, so a run can be read back, resumed or rebuilt for 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +17,7 @@ from pathlib import Path
 import yaml
 
 from geotiles.errors import InputError
+from geotiles.limits import MAX_IMAGE_SIZE
 
 from .backbones import BACKBONES, DEFAULT_BACKBONE
 from .losses import GEOGRAPHIC_PARTS, PARTS
@@ -172,8 +174,12 @@ def validate(config: TrainConfig, world_size: int = 1, source=None) -> None:
     for name in ("epochs", "batch_size", "pairs_per_location", "cluster_size"):
         if getattr(config, name) < 1:
             fail(f"{name} must be at least 1, not {getattr(config, name)}")
-    if config.image_size is not None and config.image_size < 16:
-        fail(f"image_size must be at least 16 pixels, not {config.image_size}")
+    if config.image_size is not None and not 16 <= config.image_size <= MAX_IMAGE_SIZE:
+        fail(f"image_size must be 16 to {MAX_IMAGE_SIZE} pixels, not {config.image_size}")
+    for item in dataclasses.fields(config):
+        value = getattr(config, item.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            fail(f"{item.name} must be a finite number, not {value}")
     if config.embed_dim is not None and config.embed_dim < 1:
         fail(f"embed_dim must be positive, not {config.embed_dim}")
     if config.workers < 0:

@@ -24,6 +24,7 @@ from torch import Tensor
 from geotiles.denseuav import select_setting
 from geotiles.errors import InputError
 from geotiles.index import Index, index_path
+from geotiles.outputs import free_disk_bytes
 from geotiles.split import TEST, TRAIN
 
 from .backbones import autocast_dtype
@@ -185,6 +186,24 @@ def cache_file(cache_dir: str | os.PathLike, paths: Sequence[Path], size: int,
     return Path(cache_dir) / f"images-{size}px-{digest.hexdigest()[:16]}.npy"
 
 
+def _remove_orphans(target: Path) -> None:
+    """Remove the partial caches of builds whose process is gone (killed with SIGKILL)."""
+    for partial in target.parent.glob(f".{target.name}.*.partial"):
+        pid = partial.name[len(target.name) + 2:-len(".partial")]
+        if pid.isdigit() and not _process_alive(int(pid)):
+            partial.unlink(missing_ok=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def build_image_cache(paths: Sequence[Path], size: int, cache_dir: str | os.PathLike, *,
                       headings: Sequence[float] | None = None, workers: int = 2,
                       progress: bool = False) -> np.ndarray:
@@ -199,7 +218,14 @@ def build_image_cache(paths: Sequence[Path], size: int, cache_dir: str | os.Path
     target = cache_file(cache_dir, paths, size, headings)
     if target.is_file():
         return np.load(target, mmap_mode="r")
+    needed = len(paths) * size * size * 3
+    free = free_disk_bytes(target.parent)
+    if needed > free:
+        raise InputError(target.parent, f"the decoded-image cache of {len(paths):,} images at "
+                                        f"{size} px needs {needed / 1e9:.1f} GB, {free / 1e9:.1f} GB "
+                                        "are free there; lower image_size or free space")
     target.parent.mkdir(parents=True, exist_ok=True)
+    _remove_orphans(target)
     tmp = target.with_name(f".{target.name}.{os.getpid()}.partial")
     try:
         array = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8,

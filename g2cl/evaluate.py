@@ -36,13 +36,13 @@ import torch
 from geotiles.denseuav import select_setting
 from geotiles.errors import InputError
 from geotiles.index import Index, index_path
+from geotiles.outputs import check_destination, staged_folder
 
 from .export import (
     plot_error_cdf,
     plot_error_map,
     plot_recall_curve,
     results_layers,
-    staged_outputs,
     write_csv,
     write_json,
     write_results_gpkg,
@@ -278,23 +278,18 @@ def summarise(rankings, queries, gallery, locations, scale_rankings, *, refine_k
     return metrics
 
 
-def check_output(out_dir: str | os.PathLike, overwrite: bool) -> Path:
-    """The output directory, made if missing; refuses to replace an evaluation unasked."""
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(out_dir, "exists and is not a directory")
-    if (out_dir / METRICS_FILE).exists() and not overwrite:
-        raise InputError(out_dir, f"already holds an evaluation ({METRICS_FILE}); "
-                                  "use --overwrite to replace it")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    return out_dir
+def check_output(out_dir: str | os.PathLike, overwrite: bool, inputs=()) -> Path:
+    """The output directory after the ownership rules (:mod:`geotiles.outputs`); makes nothing:
+    the evaluation is built in a staging folder and appears whole, or not at all."""
+    return check_destination(out_dir, inputs, overwrite=overwrite)
 
 
 def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context: dict) -> dict:
     """Write every output into ``out_dir``; returns the metrics.json content.
 
     ``context`` (how the sets were chosen) is added to metrics.json beside the metrics. All files
-    are staged and renamed together, metrics.json last, so its presence marks a complete run.
+    are written into a staging folder that replaces ``out_dir`` whole when they are complete
+    (the caller has applied the ownership rules with :func:`check_output`).
     """
     out_dir = Path(out_dir)
     scale_files = {key: f"rankings_scale_{key}.csv" for key in evaluation.scale_rankings}
@@ -304,7 +299,8 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
     content = {**evaluation.metrics, **context, "files": files}
     gallery_columns = ["tile_id", "location_id", "lon", "lat", "scale", "epoch", "location"]
     predictions = evaluation.predictions
-    with staged_outputs(out_dir) as stage:
+    with staged_folder(out_dir, "g2cl evaluate", overwrite=True) as folder:
+        stage = folder.joinpath
         write_csv(evaluation.rankings, stage(files["rankings"]))
         for key, name in scale_files.items():
             write_csv(evaluation.scale_rankings[key], stage(name))
@@ -322,9 +318,6 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
         })
         plot_recall_curve(stage(recall_plot), _recall_curve(evaluation))
         write_json(content, stage(METRICS_FILE))
-    for stale in out_dir.glob("rankings_scale_*.csv"):
-        if stale.name not in scale_files.values():
-            stale.unlink()
     return content
 
 
@@ -398,7 +391,7 @@ def evaluate(
     """
     from .data import embed_images
 
-    out_dir = check_output(out_dir, overwrite)
+    out_dir = check_output(out_dir, overwrite, inputs=[index.root])
     queries, used_split = query_views(index, query_split)
     gallery = gallery_tiles(index, setting=setting, splits=gallery_splits)
     embed = dict(image_size=image_size, batch_size=batch_size, device=device, progress=progress)

@@ -21,6 +21,7 @@ from shapely.geometry import LineString
 
 from geotiles.geodesy import EARTH_RADIUS_M
 from geotiles.index import CRS
+from geotiles.outputs import file_mode
 
 RESULT_LAYERS = ("queries", "predictions", "errors", "gallery")
 
@@ -56,6 +57,7 @@ def staged_outputs(directory: str | os.PathLike):
     try:
         yield stage
         for temporary, target in staged:
+            os.chmod(temporary, file_mode())  # mkstemp's 0600 is not what the user expects
             os.replace(temporary, target)
     finally:
         for temporary, _ in staged:

@@ -22,7 +22,7 @@ import math
 import os
 import random
 import time
-from contextlib import nullcontext
+from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +34,7 @@ from tqdm import tqdm
 from geotiles.errors import InputError
 from geotiles.index import read_index
 from geotiles.neighbours import neighbour_tensors
+from geotiles.outputs import OutputExists, owned_folder
 
 from .backbones import autocast_dtype
 from .checkpoint import (
@@ -237,19 +238,31 @@ def train(config: TrainConfig, out: str | os.PathLike, *, resume: bool = False,
     out = Path(out)
     ranks = start_processes(config.device)
     try:
-        return _train(config, out, ranks, resume=resume, overwrite=overwrite,
-                      stop_after=stop_after, progress=progress and ranks.is_main)
+        with ExitStack() as claimed:
+            def claim() -> None:
+                """Rank 0 takes the run folder (lock, manifest) once the data checks passed;
+                a first run that fails before its first checkpoint leaves no folder."""
+                if not ranks.is_main:
+                    return
+                try:
+                    claimed.enter_context(owned_folder(
+                        out, "g2cl train", [config.index] if config.index else [],
+                        overwrite=overwrite, keep=resume,
+                        worth_keeping=lambda folder: (folder / LAST).is_file()))
+                except OutputExists:
+                    raise OutputExists(out, "already holds a run; continue it with --resume") from None
+
+            return _train(config, out, ranks, resume=resume, stop_after=stop_after,
+                          progress=progress and ranks.is_main, claim=claim)
     finally:
         if ranks.world_size > 1 and dist.is_initialized():
             dist.destroy_process_group()
 
 
-def _train(config, out: Path, ranks: Ranks, *, resume, overwrite, stop_after, progress):
+def _train(config, out: Path, ranks: Ranks, *, resume, stop_after, progress, claim):
     validate(config, world_size=ranks.world_size)
     if not config.index:
         raise InputError(None, "no index given (--index DIR)")
-    if not resume and (out / LAST).exists() and not overwrite:
-        raise InputError(out, "already holds a run; continue it with --resume or pass --overwrite")
     checkpoint = load_checkpoint(out / LAST) if resume else None
     device = ranks.device
 
@@ -267,8 +280,8 @@ def _train(config, out: Path, ranks: Ranks, *, resume, overwrite, stop_after, pr
     encoder = encoder_from_config(config, weights="random" if resume else None).to(device)
     image_size = config.image_size or encoder.input_size
     cache_dir = Path(config.cache_dir) if config.cache_dir else out / "cache"
+    claim()
     if ranks.is_main:
-        out.mkdir(parents=True, exist_ok=True)
         if not resume:
             for stale in (LAST, BEST, METRICS_FILE):
                 (out / stale).unlink(missing_ok=True)

@@ -274,13 +274,13 @@ def owned_folder(out: str | os.PathLike, command: str, inputs=(), *, overwrite: 
                  keep: bool = False, worth_keeping=None, **facts):
     """A folder written in place (a training run, a pipeline run), with its manifest and lock.
 
-    ``keep``: an existing folder that this project made is continued (a resume), not replaced.
+    ``keep``: the existing folder is continued (a resume), not checked or replaced.
     With ``overwrite`` an owned folder is emptied first. If the block fails, a folder that did
     not exist before is removed unless ``worth_keeping(folder)`` says it holds results (a
     checkpoint to resume from): a failed start leaves nothing behind.
     """
     out = Path(os.path.abspath(out))
-    if not (keep and read_manifest(out) is not None):
+    if not keep:
         out = check_destination(out, inputs, overwrite=overwrite)
     with locked(out):
         existed = out.exists()

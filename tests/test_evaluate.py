@@ -301,7 +301,7 @@ def test_cli_evaluate_end_to_end(tmp_path, checkpoint):
     assert layers == {"queries", "predictions", "errors", "gallery"}
 
     again = CliRunner().invoke(main, args)
-    assert again.exit_code == 1 and "use --overwrite" in again.output
+    assert again.exit_code == 1 and "pass --overwrite" in again.output
     assert CliRunner().invoke(main, args + ["--overwrite"]).exit_code == 0
 
 

@@ -112,6 +112,6 @@ def test_cli_localise_images_and_a_gps_photo(tmp_path, checkpoint):  # noqa: F81
     assert table.loc[1, "error_m"] == pytest.approx(expected, rel=1e-6)
 
     again = CliRunner().invoke(main, args)
-    assert again.exit_code == 1 and "use --overwrite" in again.output
+    assert again.exit_code == 1 and "pass --overwrite" in again.output
     missing = CliRunner().invoke(main, args[:-2] + ["--overwrite", str(tmp_path / "nothing.jpg")])
     assert missing.exit_code == 1 and "nothing.jpg: no such image file" in missing.output

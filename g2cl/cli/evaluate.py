@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from geotiles.cli import options
+from geotiles.limits import MAX_IMAGE_SIZE
 
 device_option = click.option(
     "--device", default="auto", show_default=True,
@@ -31,8 +32,8 @@ gallery_split_option = click.option(
     help="Keep only gallery locations of this split (repeatable) [default: every location].",
 )
 image_size_option = click.option(
-    "--image-size", type=click.IntRange(min=16), default=None,
-    help="Square side fed to the encoder [default: the training size].",
+    "--image-size", type=click.IntRange(16, MAX_IMAGE_SIZE), default=None,
+    help=f"Square side fed to the encoder, 16 to {MAX_IMAGE_SIZE} [default: the training size].",
 )
 batch_size_option = click.option(
     "--batch-size", type=click.IntRange(min=1), default=64, show_default=True,
@@ -98,7 +99,7 @@ def evaluate(checkpoint, index_dir, out_dir, setting, gallery_splits, query_spli
     """
     from ..evaluate import check_output, evaluate as run_evaluation
 
-    check_output(out_dir, overwrite)  # before minutes of embedding, not after
+    check_output(out_dir, overwrite, inputs=[index_dir, checkpoint])  # before minutes of embedding
     encoder, config, index, device, setting, image_size = load_model(
         checkpoint, index_dir, device, setting, image_size)
     metrics = run_evaluation(

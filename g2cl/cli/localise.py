@@ -51,13 +51,12 @@ def localise(images, checkpoint, index_dir, out_file, top_k, heading, refine_k, 
     """
     import pandas as pd
 
-    from geotiles.errors import InputError
+    from geotiles.outputs import check_destination
 
     from ..export import staged_outputs, write_csv
     from ..localise import localise as run_localise
 
-    if out_file.exists() and not overwrite:
-        raise InputError(out_file, "exists; use --overwrite to replace it")
+    check_destination(out_file, [*images, index_dir, checkpoint], overwrite=overwrite, folder=False)
     encoder, config, index, device, setting, image_size = load_model(
         checkpoint, index_dir, device, setting, image_size)
     table = run_localise(

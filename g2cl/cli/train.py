@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from geotiles.cli import options
+from geotiles.limits import MAX_IMAGE_SIZE
 
 
 def _settings(pairs: tuple[str, ...]) -> dict[str, str]:
@@ -35,8 +36,8 @@ def _settings(pairs: tuple[str, ...]) -> dict[str, str]:
               help="Peak learning rate of AdamW [config: 1e-4].")
 @click.option("--backbone", help="Encoder backbone [config: mobilenet_v2].")
 @click.option("--weights", help='"imagenet", "random" or a weights file [config: imagenet].')
-@click.option("--image-size", type=click.IntRange(min=16),
-              help="Square input side in pixels [config: the backbone's].")
+@click.option("--image-size", type=click.IntRange(16, MAX_IMAGE_SIZE),
+              help=f"Square input side in pixels, 16 to {MAX_IMAGE_SIZE} [config: the backbone's].")
 @click.option("--seed", type=int, help="Random seed [config: 0].")
 @click.option("--device", help="auto, cpu, cuda or cuda:N [config: auto].")
 @click.option("--workers", type=click.IntRange(min=0), help="Image-decoding threads [config: 2].")

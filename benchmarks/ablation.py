@@ -108,8 +108,8 @@ def prepare_region(region: Region, work: Path, progress: bool, push: bool = Fals
     rasters, ortho = region.inputs(work / region.name / "inputs")
     settings = {"region": region.name, "rasters": rasters, "ortho": ortho, "nodata": region.nodata,
                 "preset": dataclasses.asdict(preset)}
-    run = Run(out, json.loads(json.dumps(settings)), overwrite=False)
-    return prepare_data(run, preset, rasters, ortho, region.nodata, progress)
+    with Run(out, json.loads(json.dumps(settings)), overwrite=False) as run:
+        return prepare_data(run, preset, rasters, ortho, region.nodata, progress)
 
 
 def run_config(data: Path, row: Row, seed: int, budget: dict, cache: Path, device: str) -> TrainConfig:

@@ -20,7 +20,7 @@ from torch import nn
 
 from geotiles.errors import InputError
 
-from .config import TrainConfig, config_from_dict, config_to_dict
+from .config import TrainConfig, config_from_dict, config_to_dict, validate
 from .model import Encoder, build_encoder
 
 CHECKPOINT_FORMAT = 1
@@ -119,13 +119,21 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     try:
         content = torch.load(path, map_location=device, weights_only=True)
     except Exception as exc:  # torch.load raises many unrelated types for a foreign file
-        raise InputError(path, f"not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
+        # torch's own text advises weights_only=False, which would run code from the file.
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if "weights_only" in reason or len(reason) > 160:
+            reason = type(exc).__name__
+        raise InputError(path, f"not a readable g2cl checkpoint, damaged or of another kind "
+                               f"({reason})") from None
     if not isinstance(content, dict) or any(key not in content for key in REQUIRED_KEYS):
         raise InputError(path, "not a g2cl training checkpoint (keys missing)")
     if content["format"] != CHECKPOINT_FORMAT:
         raise InputError(path, f"checkpoint format {content['format']}, this version reads "
                                f"{CHECKPOINT_FORMAT}")
+    if not isinstance(content["config"], dict):
+        raise InputError(path, "not a g2cl training checkpoint (its config is not a mapping)")
     content["config"] = config_from_dict(content["config"], source=path)
+    validate(content["config"], source=path)  # an unknown backbone, say, named inside the file
     content["path"] = path
     return content
 
@@ -142,8 +150,22 @@ def load_encoder(path: str | os.PathLike, device: str | torch.device = "cpu"
     content = load_checkpoint(path, device="cpu")
     config = content["config"]
     encoder = encoder_from_config(config, weights="random")
-    try:
-        encoder.load_state_dict(content["model"])
-    except RuntimeError as exc:
-        raise InputError(content["path"], f"weights do not fit {config.backbone}: {exc}") from exc
+    check_weights_fit(encoder, content["model"], content["path"], config.backbone)
+    encoder.load_state_dict(content["model"])
     return encoder.to(device).eval(), config
+
+
+def check_weights_fit(model: nn.Module, state: dict, path: Path, backbone: str) -> None:
+    """One line saying how a state dict fails to fit ``model`` (torch lists every key)."""
+    if not isinstance(state, dict):
+        raise InputError(path, "not a g2cl training checkpoint (its model is not a state dict)")
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    reshaped = [k for k in expected if k in state and (
+        not isinstance(state[k], torch.Tensor) or state[k].shape != expected[k].shape)]
+    if missing or unexpected or reshaped:
+        first = (missing or unexpected or reshaped)[0]
+        raise InputError(path, f"weights do not fit {backbone}: {len(missing)} missing, "
+                               f"{len(unexpected)} unexpected and {len(reshaped)} of another "
+                               f"shape (first: {first})")

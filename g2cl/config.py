@@ -135,6 +135,8 @@ def load_yaml(path: str | os.PathLike) -> dict:
         raise InputError(path, "config file not found") from None
     except yaml.YAMLError as exc:
         raise InputError(path, f"not valid YAML ({exc})") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file (not UTF-8)") from None
     if content is None:
         return {}
     if not isinstance(content, dict):

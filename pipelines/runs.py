@@ -10,36 +10,73 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 
 import click
 import pandas as pd
 
-from geotiles.errors import InputError
+from geotiles.errors import InputError, describe_failure
+from geotiles.outputs import (
+    OutputExists,
+    check_destination,
+    locked,
+    read_manifest,
+    write_manifest,
+    write_text_atomic,
+)
 from geotiles.index import read_index
 
 STATE_FILE = "pipeline.json"
 
 
 class Run:
-    """RUN/pipeline.json: the settings and the steps finished with them."""
+    """RUN/pipeline.json: the settings and the steps finished with them.
 
-    def __init__(self, out: Path, settings: dict, overwrite: bool):
+    The run holds RUN's lock for the life of the process, so a second pipeline on the same RUN
+    stops at once. ``--overwrite`` starts again only in a folder this project made
+    (geotiles.outputs) that holds none of the ``inputs``.
+    """
+
+    def __init__(self, out: Path, settings: dict, overwrite: bool, inputs=(),
+                 command: str = "pipeline"):
         settings = json.loads(json.dumps(settings))  # as stored: tuples become lists
-        self.out = out
+        self.out = out = Path(os.path.abspath(out))
         self.path = out / STATE_FILE
+        self._held = ExitStack()
+        self._held.enter_context(locked(out))
         if out.exists() and any(out.iterdir()):
-            state = json.loads(self.path.read_text()) if self.path.is_file() else None
+            state = _read_state(self.path)
             if state is None or state["settings"] != settings:
                 if not overwrite:
                     why = "was made with other settings" if state else "is not a pipeline run"
                     raise InputError(out, f"{why}; pass --overwrite to start it again")
-                shutil.rmtree(out)
+                check_destination(out, inputs, overwrite=True)
+                for child in out.iterdir():
+                    if child.is_dir() and not child.is_symlink():
+                        shutil.rmtree(child)
+                    else:
+                        child.unlink()
+        else:
+            check_destination(out, inputs)
         out.mkdir(parents=True, exist_ok=True)
+        if read_manifest(out) is None:
+            write_manifest(out, command)
         self.state = json.loads(self.path.read_text()) if self.path.is_file() else {
             "settings": settings, "done": {}}
         self._save()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info):
+        self.close()
+
+    def close(self) -> None:
+        """Release RUN's lock (it is released at process exit otherwise)."""
+        self._held.close()
 
     def done(self, step: str) -> bool:
         return step in self.state["done"]
@@ -49,9 +86,15 @@ class Run:
         self._save()
 
     def _save(self) -> None:
-        tmp = self.path.with_suffix(".json.partial")
-        tmp.write_text(json.dumps(self.state, indent=2))
-        os.replace(tmp, self.path)
+        write_text_atomic(self.path, json.dumps(self.state, indent=2))
+
+
+def _read_state(path: Path) -> dict | None:
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return state if isinstance(state, dict) and "settings" in state and "done" in state else None
 
 
 def log(message: str) -> None:
@@ -108,15 +151,27 @@ def write_report(out: Path, run: Run, metrics: dict, title: str, photos: pd.Data
                   "| photo | error (m) | confidence |", "|---|---|---|"]
         lines += [f"| {Path(r.image).name} | {r.error_m:.1f} | {r.confidence:.2f} |" for r in photos.itertuples()]
         lines.append("")
-    tmp = out / "report.md.partial"
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, out / "report.md")
+    write_text_atomic(out / "report.md", "\n".join(lines))
 
 
 def exit_cleanly(main) -> None:
-    """Run ``main`` and turn an InputError into one line on stderr and exit code 1."""
+    """Run ``main``; an expected failure (bad input, a file system or decoder error) becomes
+    one line on stderr and exit code 1, and SIGTERM unwinds like Ctrl-C so temporary files go."""
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         sys.exit(main())
-    except InputError as exc:
-        click.ClickException(str(exc)).show()
+    except KeyboardInterrupt:
+        click.echo("Aborted!", err=True)
         sys.exit(1)
+    except Exception as exc:
+        message = describe_failure(exc)
+        if message is None:
+            raise
+        if isinstance(exc, OutputExists):
+            message += "; pass --overwrite to replace it"
+        click.ClickException(" ".join(message.split())).show()
+        sys.exit(1)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt

@@ -30,7 +30,7 @@ def run_pipeline(args) -> Path:
     settings = {"root": str(Path(args.root).resolve()), "setting": args.setting, "k": args.k,
                 "train": {k: getattr(config, k) for k in ("epochs", "batch_size", "image_size", "backbone",
                                                           "weights", "device", "seed")}}
-    run = Run(out, settings, args.overwrite)
+    run = Run(out, settings, args.overwrite, [args.root], "pipelines/train_denseuav.py")
     progress = not args.quiet and sys.stderr.isatty()
     data = out / "data"
     started = time.perf_counter()

@@ -29,6 +29,7 @@ from g2cl.config import TrainConfig
 from geotiles.cut import CutOptions, cut
 from geotiles.index import read_index
 from geotiles.neighbours import compute_neighbours
+from geotiles.outputs import atomic_file
 from geotiles.simulate import SimulateConfig, simulate
 from geotiles.split import split_dataset
 from runs import Run, device_name, evaluate_step, exit_cleanly, log, train_step, write_report
@@ -90,7 +91,8 @@ def run_pipeline(args) -> Path:
     overrides = {name: getattr(args, name) for name in OVERRIDABLE if getattr(args, name) is not None}
     preset = replace(preset, **overrides)
     out = Path(args.out)
-    run = Run(out, _settings(args, preset), args.overwrite)
+    inputs = [*args.rasters, *([args.ortho] if args.ortho else []), *([args.photos] if args.photos else [])]
+    run = Run(out, _settings(args, preset), args.overwrite, inputs, "pipelines/train_region.py")
     data = out / "data"
     progress = not args.quiet and sys.stderr.isatty()
     started = time.perf_counter()
@@ -176,9 +178,8 @@ def photos_step(run: Run, data: Path, args) -> None:
     encoder, config = load_encoder(run.out / "train", device=device_name(args.device))
     table = localise(encoder, read_index(data), find_photos(args.photos), image_size=config.image_size,
                      temperature=config.tau, north_up=config.north_up, device=device_name(args.device))
-    tmp = run.out / "photos.csv.partial"
-    table.to_csv(tmp, index=False)
-    os.replace(tmp, run.out / "photos.csv")
+    with atomic_file(run.out / "photos.csv") as temporary:
+        table.to_csv(temporary, index=False)
 
 
 OVERRIDABLE = ("size_m", "spacing_m", "scales", "tile_px", "altitudes_m", "hfov_deg", "view_size",

@@ -58,7 +58,7 @@ class LazyGroup(click.Group):
                 raise
             if isinstance(exc, OutputExists):
                 message += "; pass --overwrite to replace it"
-            raise click.ClickException(message) from exc
+            raise click.ClickException(" ".join(message.split())) from exc
 
 
 def _interrupt(signum, frame):

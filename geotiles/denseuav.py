@@ -26,7 +26,8 @@ from pathlib import Path
 import geopandas as gpd
 
 from .errors import InputError
-from .index import index_path, make_locations, make_tiles, write_index
+from .index import IMAGE_ROOTS, index_path, make_locations, make_tiles, write_index
+from .outputs import check_destination, staged_folder
 from .photos import ground_rectangle
 
 HEIGHTS = (80, 90, 100)
@@ -73,22 +74,33 @@ def _parse_gps_line(line: str, path: Path, number: int) -> tuple[list[str], floa
     except ValueError:
         problem = f"{where}: {line.strip()!r} has a field that is not a number"
         raise InputError(path, problem) from None
+    if any(part in ("", ".", "..") for part in parts):
+        raise InputError(path, f"{where}: {image!r} has an empty, '.' or '..' part")
     if not (-180 <= lon <= 180 and -90 <= lat <= 90):
         raise InputError(path, f"{where}: position ({lon}, {lat}) is outside the globe")
     return parts, lon, lat
 
 
+def _decode_line(raw: bytes, path: Path, number: int) -> str:
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(path, f"line {number} is not UTF-8 text (byte {raw[exc.start]:#04x} at "
+                               f"column {exc.start + 1})") from None
+
+
 def read_gps_file(path: Path, skipped: list[str] | None = None) -> _GpsFile:
     """Positions from a Dense_GPS file; a malformed line raises, or is listed in ``skipped``."""
     try:
-        lines = path.read_text().splitlines()
+        lines = path.read_bytes().splitlines()
     except OSError as exc:
         raise InputError(path, f"cannot read ({exc.strerror})") from exc
     result = _GpsFile({}, {})
-    for number, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
+    for number, raw in enumerate(lines, start=1):
         try:
+            line = _decode_line(raw, path, number)
+            if not line.strip():
+                continue
             parts, lon, lat = _parse_gps_line(line, path, number)
         except InputError as exc:
             if skipped is None:
@@ -237,13 +249,10 @@ def import_denseuav(
     overwrite: bool = False,
 ) -> DenseUavImport:
     """Write the index of a DenseUAV tree into ``out_dir`` without copying any image."""
-    out_dir = Path(out_dir)
-    if index_path(out_dir).exists() and not overwrite:
-        raise InputError(index_path(out_dir), "already exists; use --overwrite to replace it")
+    out_dir = check_destination(out_dir, [root], overwrite=overwrite)
     result = read_denseuav(root, out_dir, skip_bad=skip_bad)
     if setting is not None:
         result.tiles = select_setting(result.tiles, setting)
-    out_dir.mkdir(parents=True, exist_ok=True)
     meta = {
         "source": "DenseUAV",
         "denseuav_root": os.fspath(Path(root).resolve()),
@@ -252,5 +261,7 @@ def import_denseuav(
         "footprints": "nominal north-up squares, side in metres = height label (H80 -> 80 m)",
         "skipped": len(result.skipped),
     }
-    write_index(out_dir, result.locations, result.tiles, meta)
+    meta[IMAGE_ROOTS] = [os.fspath(Path(root).resolve())]
+    with staged_folder(out_dir, "geotiles import-denseuav", [root], overwrite=overwrite) as staging:
+        write_index(staging, result.locations, result.tiles, meta)
     return result

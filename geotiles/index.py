@@ -30,6 +30,8 @@ from .errors import InputError
 from .outputs import atomic_file, locked
 
 INDEX_FILE = "index.gpkg"
+# Metadata key: folders outside the dataset that hold its images (a DenseUAV tree, photos).
+IMAGE_ROOTS = "image_roots"
 CRS = "EPSG:4326"
 
 LOCATION_COLUMNS = {"location_id": str, "lon": float, "lat": float, "split": str}
@@ -63,7 +65,15 @@ class Index:
     meta: dict = field(default_factory=dict)
 
     def image_path(self, relative: str) -> Path:
-        return (self.root / relative).resolve()
+        """The image file of a tile, which must lie in the dataset folder or in one of the
+        image folders recorded when the index was built: an index is data, and a crafted
+        ``location`` such as ``../../../etc/passwd`` must not make the tools open other files."""
+        path = (self.root / relative).resolve()
+        allowed = [self.root, *(Path(p).resolve() for p in self.meta.get(IMAGE_ROOTS, []))]
+        if not any(path == root or root in path.parents for root in allowed):
+            raise InputError(index_path(self.root), f"tile image {relative!r} lies outside the "
+                                                    "dataset folder and its recorded image folders")
+        return path
 
     def satellite(self) -> gpd.GeoDataFrame:
         return self.tiles[self.tiles["platform"] == "satellite"]

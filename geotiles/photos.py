@@ -1,8 +1,7 @@
 """Real drone photos as UAV views: their pose from EXIF and DJI XMP, and their place in an index.
 
-The EXIF reader here walks the JPEG segments and TIFF directories itself instead of going through
-an imaging library: it needs a handful of tags, reads no pixels, and keeps the position arithmetic
-(degrees, minutes, seconds as rationals) in one place that tests can check against PIL's parse.
+EXIF is read by Pillow (headers only, no pixels); every value is then checked for its type, count
+and range here, since a malformed file can hold anything. The DJI XMP packet is parsed here.
 
 A photo sits at the camera's true position, which is usually between grid locations; it joins the
 index as a UAV view of its nearest location, with the distance to that location as ``offset_m``.
@@ -10,9 +9,10 @@ index as a UAV view of its nearest location, with the distance to that location 
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
 import re
-import struct
 import xml.etree.ElementTree as ElementTree
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,15 +21,17 @@ import geopandas as gpd
 import numpy as np
 import pandas as pd
 import pyproj
+from PIL import Image
 from scipy.spatial import cKDTree
 from shapely.geometry import Polygon
 
 from .errors import InputError
 from .geodesy import haversine_m, unit_vectors
-from .index import index_path, make_tiles, read_index, update_index
+from .index import IMAGE_ROOTS, index_path, make_tiles, read_index, update_index
 from .outputs import holds_lock
 
 PHOTO_SUFFIXES = {".jpg", ".jpeg"}
+MIN_MAX_OFFSET_M = 50.0
 TILE_PREFIX = "photo_"
 
 # The 35 mm equivalent focal length is defined on the 43.27 mm diagonal of a 36 x 24 mm frame.
@@ -39,11 +41,6 @@ EQUIVALENT_FRAME_WIDTH_MM = 43.27 * 0.8
 
 _WGS84 = pyproj.Geod(ellps="WGS84")
 _DJI_NS = "http://www.dji.com/drone-dji/1.0/"
-_EXIF_HEADER = b"Exif\x00\x00"
-_XMP_HEADER = b"http://ns.adobe.com/xap/1.0/\x00"
-# Start-of-frame markers carry the image size; C4 (Huffman tables), C8 and CC are not frames.
-_SOF_MARKERS = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-_TIFF_TYPE_SIZES = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 7: 1, 9: 4, 10: 8, 11: 4, 12: 8}
 _GPS_IFD, _EXIF_IFD = 0x8825, 0x8769
 _FOCAL_35MM, _DATE_ORIGINAL = 0xA405, 0x9003
 
@@ -97,79 +94,35 @@ def ground_rectangle(lon, lat, width_m, height_m, heading_deg=0.0) -> Polygon:
     return Polygon(zip(corner_lon, corner_lat))
 
 
-def _jpeg_segments(data: bytes, path: Path):
-    """Yield (marker, payload) for the header segments of a JPEG, up to the compressed data."""
-    if data[:2] != b"\xff\xd8":
-        raise InputError(path, "not a JPEG file")
-    position = 2
-    while position + 4 <= len(data):
-        if data[position] != 0xFF:
-            raise InputError(path, f"corrupt JPEG: no segment marker at byte {position}")
-        marker = data[position + 1]
-        if marker == 0xFF:  # fill byte before a marker
-            position += 1
-            continue
-        if marker == 0xDA:  # start of scan: no more metadata
-            return
-        (length,) = struct.unpack(">H", data[position + 2 : position + 4])
-        yield marker, data[position + 4 : position + 2 + length]
-        position += 2 + length
+def _number(value) -> float | None:
+    """A finite float from an EXIF number (int, float or Pillow's IFDRational), else None."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        return None
+    try:
+        number = float(value)
+    except (ValueError, ZeroDivisionError, OverflowError):
+        return None
+    return number if math.isfinite(number) else None
 
 
-class _Tiff:
-    """Reads the directories of the TIFF structure inside an EXIF segment."""
-
-    def __init__(self, data: bytes, path: Path):
-        self.data, self.path = data, path
-        order = data[:2]
-        if order not in (b"II", b"MM"):
-            raise InputError(path, "corrupt EXIF: unknown byte order")
-        self.order = "<" if order == b"II" else ">"
-        magic, self.first_ifd = self._unpack("HI", 2)
-        if magic != 42:
-            raise InputError(path, "corrupt EXIF: bad TIFF header")
-
-    def _unpack(self, fmt: str, offset: int):
-        try:
-            return struct.unpack_from(self.order + fmt, self.data, offset)
-        except struct.error as exc:
-            raise InputError(self.path, f"corrupt EXIF: directory runs past the segment ({exc})")
-
-    def directory(self, offset: int) -> dict[int, object]:
-        """Tag -> value (a tuple for numbers, str for ASCII, bytes for undefined)."""
-        (count,) = self._unpack("H", offset)
-        entries = {}
-        for entry in range(offset + 2, offset + 2 + 12 * count, 12):
-            tag, kind, n = self._unpack("HHI", entry)
-            size = _TIFF_TYPE_SIZES.get(kind)
-            if size is None:
-                continue
-            start = entry + 8 if n * size <= 4 else self._unpack("I", entry + 8)[0]
-            entries[tag] = self._value(kind, n, start)
-        return entries
-
-    def _value(self, kind: int, n: int, start: int):
-        raw = self.data[start : start + n * _TIFF_TYPE_SIZES[kind]]
-        if len(raw) < n * _TIFF_TYPE_SIZES[kind]:
-            raise InputError(self.path, "corrupt EXIF: value runs past the segment")
-        if kind == 2:
-            return raw.split(b"\x00", 1)[0].decode("ascii", "replace").strip()
-        if kind == 7:
-            return raw
-        if kind in (5, 10):
-            parts = struct.unpack(self.order + ("I" if kind == 5 else "i") * (2 * n), raw)
-            return tuple(
-                num / den if den else float("nan") for num, den in zip(parts[::2], parts[1::2])
-            )
-        code = {1: "B", 3: "H", 4: "I", 9: "i", 11: "f", 12: "d"}[kind]
-        return struct.unpack(self.order + code * n, raw)
+def _degrees(dms, ref, path: Path, name: str, limit: float) -> float:
+    """Degrees from EXIF's (degrees, minutes, seconds) rationals and its N/S or E/W reference."""
+    parts = [_number(v) for v in dms] if isinstance(dms, tuple) and len(dms) == 3 else [None]
+    if None in parts or min(parts) < 0 or parts[1] >= 60 or parts[2] >= 60 + 1e-6:
+        raise InputError(path, f"EXIF GPS {name} is not three valid rationals ({dms!r:.60})")
+    value = parts[0] + parts[1] / 60 + parts[2] / 3600
+    if value > limit:
+        raise InputError(path, f"EXIF GPS {name} {value:g} is beyond {limit:g} degrees")
+    if isinstance(ref, bytes):
+        ref = ref.decode("ascii", "replace")
+    ref = ref.strip("\x00 ").upper() if isinstance(ref, str) else ""
+    return -value if ref in ("S", "W") else value
 
 
-def _degrees(dms, ref: str, path: Path, name: str) -> float:
-    if not isinstance(dms, tuple) or len(dms) != 3 or not all(np.isfinite(dms)):
-        raise InputError(path, f"EXIF GPS {name} is not three valid rationals")
-    value = dms[0] + dms[1] / 60 + dms[2] / 3600
-    return -value if ref.upper() in ("S", "W") else value
+def _ifd(exif, tag: int) -> dict:
+    """A sub-directory of the EXIF data as a dict ({} when absent)."""
+    directory = exif.get_ifd(tag)
+    return dict(directory) if directory else {}
 
 
 def _dji_values(xmp: bytes, path: Path) -> dict[str, float]:
@@ -191,60 +144,91 @@ def _dji_values(xmp: bytes, path: Path) -> dict[str, float]:
         for key, text in pairs:
             if key.startswith(prefix):
                 try:
-                    values[key[len(prefix) :]] = float(text)
+                    number = float(text)
                 except ValueError:
-                    pass
+                    continue
+                if math.isfinite(number):
+                    values[key[len(prefix) :]] = number
     return values
 
 
-def read_pose(path: str | os.PathLike) -> PhotoPose:
-    """The pose of one JPEG photo: EXIF GPS position, DJI XMP height above ground and heading."""
-    path = Path(path)
+def _headers(path: Path):
+    """(width, height, GPS directory, EXIF directory, XMP packet) read by Pillow, no pixels."""
     try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(path, f"cannot read ({exc.strerror})") from exc
-    gps, exif, xmp, size = None, {}, {}, None
-    for marker, payload in _jpeg_segments(data, path):
-        if marker == 0xE1 and payload.startswith(_EXIF_HEADER) and gps is None:
-            tiff = _Tiff(payload[len(_EXIF_HEADER) :], path)
-            first = tiff.directory(tiff.first_ifd)
-            gps = tiff.directory(first[_GPS_IFD][0]) if _GPS_IFD in first else {}
-            exif = tiff.directory(first[_EXIF_IFD][0]) if _EXIF_IFD in first else {}
-        elif marker == 0xE1 and payload.startswith(_XMP_HEADER):
-            xmp = _dji_values(payload[len(_XMP_HEADER) :], path)
-        elif marker in _SOF_MARKERS and len(payload) >= 5:
-            height_px, width_px = struct.unpack(">HH", payload[1:5])
-            size = (width_px, height_px)
-    if not gps or 2 not in gps or 4 not in gps:
-        raise InputError(path, "no GPS position in EXIF")
-    if size is None or 0 in size:
+        with Image.open(path) as image:
+            if image.format not in ("JPEG", "MPO"):  # DJI writes MPO: JPEG plus a preview
+                raise InputError(path, f"not a JPEG file ({image.format or 'unknown'} format)")
+            exif = image.getexif()
+            return (*image.size, _ifd(exif, _GPS_IFD), _ifd(exif, _EXIF_IFD),
+                    image.info.get("xmp", b""))
+    except InputError:
+        raise
+    except OSError as exc:  # not found, unreadable, UnidentifiedImageError
+        raise InputError(path, f"cannot read the photo ({exc.strerror or exc})") from None
+    except Exception as exc:  # noqa: BLE001 - malformed EXIF makes Pillow raise many types
+        raise InputError(path, f"corrupt EXIF or JPEG header ({type(exc).__name__}: {exc})"
+                         ) from None
+
+
+def read_pose(path: str | os.PathLike) -> PhotoPose:
+    """The pose of one JPEG photo: EXIF GPS position, DJI XMP height above ground and heading.
+
+    Every value is checked for its type and range, so a malformed file gives one InputError
+    naming it, never a wrong pose or another exception.
+    """
+    path = Path(path)
+    width_px, height_px, gps, exif, xmp_packet = _headers(path)
+    if width_px < 1 or height_px < 1:
         raise InputError(path, "corrupt JPEG: no image size")
-    lat = _degrees(gps[2], str(gps.get(1, "N")), path, "latitude")
-    lon = _degrees(gps[4], str(gps.get(3, "E")), path, "longitude")
-    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-        raise InputError(path, f"EXIF GPS position ({lon}, {lat}) is outside the globe")
-    altitude = None
-    if 6 in gps and np.isfinite(gps[6][0]):
-        below_sea = isinstance(gps.get(5), bytes) and gps[5][:1] == b"\x01"
-        altitude = -gps[6][0] if below_sea else gps[6][0]
+    if 2 not in gps or 4 not in gps:
+        raise InputError(path, "no GPS position in EXIF")
+    lat = _degrees(gps[2], gps.get(1, "N"), path, "latitude", 90.0)
+    lon = _degrees(gps[4], gps.get(3, "E"), path, "longitude", 180.0)
+    altitude = _number(gps.get(6))
+    if altitude is not None:
+        reference = gps.get(5)
+        below_sea = reference in (1, b"\x01") or (isinstance(reference, bytes) and reference[:1] == b"\x01")
+        altitude = -altitude if below_sea else altitude
+    xmp = _dji_values(xmp_packet if isinstance(xmp_packet, bytes) else b"", path)
     # The gimbal carries the camera, so its yaw is the image's heading; the airframe's is a
     # fallback for cameras fixed to the body.
     heading = xmp.get("GimbalYawDegree", xmp.get("FlightYawDegree"))
-    focal = exif.get(_FOCAL_35MM)
+    height = xmp.get("RelativeAltitude")
+    focal = _number(exif.get(_FOCAL_35MM))
     date = exif.get(_DATE_ORIGINAL)
     return PhotoPose(
         path=path,
         lon=lon,
         lat=lat,
-        width_px=size[0],
-        height_px=size[1],
+        width_px=width_px,
+        height_px=height_px,
         altitude_msl_m=altitude,
-        height_above_ground_m=xmp.get("RelativeAltitude"),
+        height_above_ground_m=height if height is not None and height > 0 else None,
         heading_deg=None if heading is None else heading % 360.0,
-        focal_length_35mm=float(focal[0]) if focal and focal[0] else None,
-        date=date[:10].replace(":", "-") if isinstance(date, str) and len(date) >= 10 else None,
+        focal_length_35mm=focal if focal is not None and focal > 0 else None,
+        date=_exif_date(date),
     )
+
+
+def _exif_date(value) -> str | None:
+    """'YYYY-MM-DD' from EXIF's 'YYYY:MM:DD HH:MM:SS', or None when it is not that."""
+    if isinstance(value, bytes):
+        value = value.decode("ascii", "replace")
+    if not isinstance(value, str):
+        return None
+    found = re.match(r"(\d{4}):(\d{2}):(\d{2})", value.strip())
+    return "-".join(found.groups()) if found else None
+
+
+def check_decodes(path: Path) -> None:
+    """Decode the whole photo (at 1/8 scale, which still reads every byte of the scan) so a
+    truncated or corrupt file is refused when it is added, not when it is first used."""
+    try:
+        with Image.open(path) as image:
+            image.draft("RGB", (max(1, image.width // 8), max(1, image.height // 8)))
+            image.load()
+    except Exception as exc:  # noqa: BLE001 - a decoder reports damage with many types
+        raise InputError(path, f"the image data is damaged ({exc})") from None
 
 
 def find_photos(directory: str | os.PathLike) -> list[Path]:
@@ -289,7 +273,9 @@ def photo_tiles(
     poses, skipped = [], []
     for photo in photos:
         try:
-            poses.append(read_pose(photo))
+            pose = read_pose(photo)
+            check_decodes(pose.path)
+            poses.append(pose)
         except InputError as exc:
             if not skip_bad:
                 raise
@@ -332,6 +318,19 @@ def photo_tiles(
     return PhotoImport(make_tiles(records, footprints), skipped)
 
 
+def default_max_offset_m(locations: gpd.GeoDataFrame) -> float:
+    """How far from its nearest location a photo of the dataset's area can be: twice the
+    median spacing of the locations, at least MIN_MAX_OFFSET_M (a photo 11,000 km away is a
+    mistake, not a view)."""
+    if len(locations) < 2:
+        return MIN_MAX_OFFSET_M
+    points = unit_vectors(locations["lon"].to_numpy(), locations["lat"].to_numpy())
+    _, nearest = cKDTree(points).query(points, k=2)
+    lon, lat = locations["lon"].to_numpy(), locations["lat"].to_numpy()
+    spacing = np.median(haversine_m(lon, lat, lon[nearest[:, 1]], lat[nearest[:, 1]]))
+    return max(MIN_MAX_OFFSET_M, 2.0 * float(spacing))
+
+
 @holds_lock("dataset_dir")
 def add_photos(
     photo_dir: str | os.PathLike,
@@ -345,6 +344,8 @@ def add_photos(
     index = read_index(dataset_dir)
     if index.locations.empty:
         raise InputError(index_path(dataset_dir), "the index has no locations to attach photos to")
+    if max_offset_m is None:
+        max_offset_m = default_max_offset_m(index.locations)
     result = photo_tiles(
         find_photos(photo_dir), index.locations, index.root,
         skip_bad=skip_bad, max_offset_m=max_offset_m,
@@ -363,6 +364,8 @@ def add_photos(
     update_index(
         dataset_dir,
         tiles=gpd.GeoDataFrame(tiles, geometry="geometry", crs=existing.crs),
-        meta={"photos": {"source": os.fspath(photo_dir), "count": len(result.tiles)}},
+        meta={"photos": {"source": os.fspath(photo_dir), "count": len(result.tiles)},
+              IMAGE_ROOTS: sorted({*index.meta.get(IMAGE_ROOTS, []),
+                                   os.fspath(Path(photo_dir).resolve())})},
     )
     return result

@@ -15,7 +15,8 @@ from . import options
 )
 @click.option(
     "--max-offset", type=options.finite(min=0), default=None,
-    help="Refuse a photo farther than this many metres from every location.",
+    help="Refuse a photo farther than this many metres from every location "
+         "[default: twice the locations' median spacing, at least 50 m].",
 )
 @click.option("--skip-bad", is_flag=True, help="Skip and list faulty photos instead of stopping.")
 @options.overwrite

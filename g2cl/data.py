@@ -75,8 +75,11 @@ def load_resized(path: str | os.PathLike, size: int, heading_deg: float | None =
     try:
         with Image.open(path) as image:
             return resized_array(image, size, heading_deg)
-    except (OSError, ValueError) as exc:  # PIL's UnidentifiedImageError is an OSError
-        raise InputError(path, f"cannot be read as an image ({exc})") from exc
+    except Image.DecompressionBombError as exc:
+        raise InputError(path, f"its header claims a huge image ({exc})".split(", could be")[0]
+                         ) from None
+    except (OSError, ValueError, SyntaxError) as exc:  # UnidentifiedImageError is an OSError
+        raise InputError(path, f"cannot be read as an image ({exc})") from None
 
 
 def normalise(images: Tensor, mean: Sequence[float], std: Sequence[float]) -> Tensor:

@@ -22,7 +22,7 @@ import math
 import os
 import random
 import time
-from contextlib import ExitStack, nullcontext
+from contextlib import ExitStack, contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,7 +34,7 @@ from tqdm import tqdm
 from geotiles.errors import InputError
 from geotiles.index import read_index
 from geotiles.neighbours import neighbour_tensors
-from geotiles.outputs import OutputExists, owned_folder
+from geotiles.outputs import OutputExists, check_destination, owned_folder
 
 from .backbones import autocast_dtype
 from .checkpoint import (
@@ -237,26 +237,35 @@ def train(config: TrainConfig, out: str | os.PathLike, *, resume: bool = False,
     """
     out = Path(out)
     ranks = start_processes(config.device)
+    inputs = [config.index] if config.index else []
     try:
         with ExitStack() as claimed:
             def claim() -> None:
                 """Rank 0 takes the run folder (lock, manifest) once the data checks passed;
                 a first run that fails before its first checkpoint leaves no folder."""
-                if not ranks.is_main:
-                    return
-                try:
-                    claimed.enter_context(owned_folder(
-                        out, "g2cl train", [config.index] if config.index else [],
-                        overwrite=overwrite, keep=resume,
-                        worth_keeping=lambda folder: (folder / LAST).is_file()))
-                except OutputExists:
-                    raise OutputExists(out, "already holds a run; continue it with --resume") from None
+                if ranks.is_main:
+                    with _naming_resume(out):
+                        claimed.enter_context(owned_folder(
+                            out, "g2cl train", inputs, overwrite=overwrite, keep=resume,
+                            worth_keeping=lambda folder: (folder / LAST).is_file()))
 
+            if ranks.is_main and not resume:  # the cheap refusal, before reading any data
+                with _naming_resume(out):
+                    check_destination(out, inputs, overwrite=overwrite)
             return _train(config, out, ranks, resume=resume, stop_after=stop_after,
                           progress=progress and ranks.is_main, claim=claim)
     finally:
         if ranks.world_size > 1 and dist.is_initialized():
             dist.destroy_process_group()
+
+
+@contextmanager
+def _naming_resume(out: Path):
+    """An existing run folder: say how to continue it, not only how to replace it."""
+    try:
+        yield
+    except OutputExists:
+        raise OutputExists(out, "already holds a run; continue it with --resume") from None
 
 
 def _train(config, out: Path, ranks: Ranks, *, resume, stop_after, progress, claim):

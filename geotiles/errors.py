@@ -26,7 +26,15 @@ def describe_failure(exc: BaseException) -> str | None:
         return "not enough memory for this job (lower the sizes asked for)"
     module = type(exc).__module__.split(".")[0]
     if module in ("rasterio", "pyogrio", "fiona", "PIL"):
-        return _one_line(str(exc) or type(exc).__name__)
+        # rasterio's "Read failed. See previous exception" hides GDAL's message, which names
+        # the file, in the exception chain.
+        messages, cause = [], exc
+        while cause is not None and len(messages) < 2:
+            text = str(cause)
+            if text and "previous exception" not in text:
+                messages.append(text)
+            cause = cause.__cause__ or cause.__context__
+        return _one_line("; ".join(messages) or type(exc).__name__)
     if isinstance(exc, UnicodeError):
         return _one_line(f"text that is not UTF-8 ({exc})")
     if isinstance(exc, OSError):

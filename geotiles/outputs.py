@@ -120,8 +120,12 @@ def check_writable_place(out: Path) -> None:
         ancestor = ancestor.parent
     if not ancestor.is_dir():
         raise InputError(out, f"cannot be made: {ancestor} is a file, not a folder")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise InputError(out, f"cannot be written: no write permission in {ancestor}")
+    try:  # a real probe: permissions, read-only mounts and /proc all answer it truthfully
+        with tempfile.TemporaryFile(dir=ancestor):
+            pass
+    except OSError as exc:
+        raise InputError(out, f"cannot be written: {ancestor} refuses new files "
+                              f"({exc.strerror or exc})") from None
 
 
 def check_destination(out: str | os.PathLike, inputs=(), *, overwrite: bool = False,
@@ -202,6 +206,10 @@ def locked(target: str | os.PathLike):
     try:
         yield
     finally:
+        if lock.lock_counter == 1:
+            # Unlinked while still held, so nothing is left behind and no later process can
+            # lock the old file (filelock retries when it finds its lock file unlinked).
+            lock_file.unlink(missing_ok=True)
         lock.release()
 
 

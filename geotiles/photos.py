@@ -163,6 +163,8 @@ def _headers(path: Path):
                     image.info.get("xmp", b""))
     except InputError:
         raise
+    except Image.DecompressionBombError as exc:
+        raise InputError(path, str(exc).split(", could be")[0]) from None
     except OSError as exc:  # not found, unreadable, UnidentifiedImageError
         raise InputError(path, f"cannot read the photo ({exc.strerror or exc})") from None
     except Exception as exc:  # noqa: BLE001 - malformed EXIF makes Pillow raise many types
@@ -227,6 +229,8 @@ def check_decodes(path: Path) -> None:
         with Image.open(path) as image:
             image.draft("RGB", (max(1, image.width // 8), max(1, image.height // 8)))
             image.load()
+    except Image.DecompressionBombError as exc:
+        raise InputError(path, str(exc).split(", could be")[0]) from None
     except Exception as exc:  # noqa: BLE001 - a decoder reports damage with many types
         raise InputError(path, f"the image data is damaged ({exc})") from None
 

@@ -48,6 +48,10 @@ class LazyGroup(click.Group):
             signal.signal(signal.SIGTERM, _interrupt)
         try:
             return super().invoke(ctx)
+        except click.BadParameter as exc:
+            # A bad value is bad input: one line and exit 1. A malformed command line (an
+            # unknown option, a missing argument) stays a usage error: usage, hint, exit 2.
+            raise click.ClickException(" ".join(exc.format_message().split())) from exc
         except (click.ClickException, click.exceptions.Exit, click.exceptions.Abort):
             raise
         except Exception as exc:

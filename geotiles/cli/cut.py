@@ -47,7 +47,7 @@ def cut(rasters, out, scales, spacing, size, scale_ratio, tile_px, nodata, max_n
     try:
         cut_options.check()
     except ValueError as exc:
-        raise click.UsageError(str(exc)) from exc
+        raise click.ClickException(str(exc)) from exc
     path = run_cut(rasters, out, cut_options, workers=workers, overwrite=overwrite, force=force,
                    progress=options.show_progress(quiet))
     index = read_index(path)

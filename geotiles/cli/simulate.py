@@ -76,7 +76,7 @@ def simulate(ortho, directory, altitudes, views_per_altitude, size, hfov, headin
             jitter_m=jitter_m, max_invalid_fraction=max_invalid, seed=seed,
         )
     except ValueError as exc:
-        raise click.UsageError(str(exc)) from exc
+        raise click.ClickException(str(exc)) from exc
     report = run_simulate(
         ortho, directory, config, nodata=nodata, epoch=epoch, overwrite=overwrite, force=force,
         workers=workers, progress=options.show_progress(quiet),

@@ -13,6 +13,7 @@ import math
 import numbers
 import os
 import re
+import warnings
 import xml.etree.ElementTree as ElementTree
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,12 +156,15 @@ def _dji_values(xmp: bytes, path: Path) -> dict[str, float]:
 def _headers(path: Path):
     """(width, height, GPS directory, EXIF directory, XMP packet) read by Pillow, no pixels."""
     try:
-        with Image.open(path) as image:
-            if image.format not in ("JPEG", "MPO"):  # DJI writes MPO: JPEG plus a preview
-                raise InputError(path, f"not a JPEG file ({image.format or 'unknown'} format)")
-            exif = image.getexif()
-            return (*image.size, _ifd(exif, _GPS_IFD), _ifd(exif, _EXIF_IFD),
-                    image.info.get("xmp", b""))
+        with warnings.catch_warnings():
+            # Pillow warns about each malformed tag; read_pose judges the values instead.
+            warnings.simplefilter("ignore")
+            with Image.open(path) as image:
+                if image.format not in ("JPEG", "MPO"):  # DJI writes MPO: JPEG plus a preview
+                    raise InputError(path, f"not a JPEG file ({image.format or 'unknown'} format)")
+                exif = image.getexif()
+                return (*image.size, _ifd(exif, _GPS_IFD), _ifd(exif, _EXIF_IFD),
+                        image.info.get("xmp", b""))
     except InputError:
         raise
     except Image.DecompressionBombError as exc:

@@ -54,6 +54,9 @@ def _exif_with_gps(entries: list[tuple[int, int, int, bytes]]) -> bytes:
     ifd0 = struct.pack("<HHHII", 1, 0x8825, 4, 1, gps_offset) + struct.pack("<I", 0)
     directory, data = struct.pack("<H", len(entries)), b""
     for tag, kind, count, value in entries:
+        if len(value) <= 4:  # TIFF keeps a value of up to 4 bytes in the entry itself
+            directory += struct.pack("<HHI", tag, kind, count) + value.ljust(4, b"\x00")
+            continue
         directory += struct.pack("<HHII", tag, kind, count, data_offset + len(data))
         data += value
     return b"Exif\x00\x00" + b"II*\x00" + struct.pack("<I", 8) + ifd0 + directory + struct.pack("<I", 0) + data

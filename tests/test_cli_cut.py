@@ -89,11 +89,11 @@ def test_existing_output_without_overwrite(tmp_path):
 
 
 @pytest.mark.parametrize("bad", [["--scales", "0"], ["--max-nodata", "1.5"], ["--spacing", "-3"], []])
-def test_usage_errors_exit_2(tmp_path, bad):
+def test_bad_values_exit_1_and_a_missing_option_2(tmp_path, bad):
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 130, 1.0)
     args = ["cut", str(raster), *bad] if bad else ["cut", str(raster)]  # [] : --out missing
     if bad:
         args += ["--out", str(tmp_path / "out")]
     result = _run(args)
-    assert result.exit_code == 2, result.output
+    assert result.exit_code == (1 if bad else 2), result.output
     assert not (tmp_path / "out").exists()

@@ -81,9 +81,9 @@ def test_neighbours_k_too_large_fails_cleanly_and_leaves_the_index_alone(dataset
 
 
 @pytest.mark.parametrize("k", ["0", "-3", "two"])
-def test_neighbours_bad_k_is_a_usage_error(dataset, k):
+def test_neighbours_bad_k_is_one_line_and_exit_1(dataset, k):
     result = run("neighbours", dataset, "--k", k)
-    assert result.exit_code == 2
+    assert result.exit_code == 1 and result.output.count("\n") == 1
 
 
 def test_neighbours_without_k_is_a_usage_error(dataset):

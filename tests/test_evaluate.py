@@ -317,4 +317,4 @@ def test_cli_evaluate_bad_inputs_are_one_line_errors(tmp_path):
     result = CliRunner().invoke(main, ["evaluate", "--checkpoint", missing, "--index",
                                        str(dataset), "--out", str(tmp_path / "e"),
                                        "--setting", "7"])
-    assert result.exit_code == 2  # a usage error
+    assert result.exit_code == 1 and "--setting" in result.output  # a bad value

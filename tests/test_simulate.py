@@ -309,8 +309,8 @@ def test_cli_writes_views_and_rejects_bad_options(tmp_path):
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     assert "4 views written" in result.output and len(images_of(out)) == 4
-    assert CliRunner().invoke(main, args[:4] + ["--size", "128by96"]).exit_code == 2
-    assert CliRunner().invoke(main, args[:4] + ["--hfov", "170", "--max-tilt", "20"]).exit_code == 2
+    assert CliRunner().invoke(main, args[:4] + ["--size", "128by96"]).exit_code == 1
+    assert CliRunner().invoke(main, args[:4] + ["--hfov", "170", "--max-tilt", "20"]).exit_code == 1
 
 
 def test_local_affine_matches_the_exact_transform():

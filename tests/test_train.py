@@ -212,4 +212,4 @@ def test_cli_trains_stops_and_resumes(tmp_path, dataset):
 def test_cli_rejects_a_malformed_set_option(tmp_path, dataset):
     result = CliRunner().invoke(main, ["train", "--index", str(dataset), "--out",
                                        str(tmp_path / "r"), "--set", "parts"])
-    assert result.exit_code == 2 and "NAME=VALUE" in result.output
+    assert result.exit_code == 1 and "NAME=VALUE" in result.output  # a bad value: one line, exit 1

@@ -48,6 +48,8 @@ class LazyGroup(click.Group):
             signal.signal(signal.SIGTERM, _interrupt)
         try:
             return super().invoke(ctx)
+        except click.MissingParameter:
+            raise
         except click.BadParameter as exc:
             # A bad value is bad input: one line and exit 1. A malformed command line (an
             # unknown option, a missing argument) stays a usage error: usage, hint, exit 2.

@@ -7,7 +7,9 @@ checkpoint); other settings are refused without --overwrite, so outputs never mi
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import os
 import shutil
 import signal
@@ -47,6 +49,7 @@ class Run:
         self.path = out / STATE_FILE
         self._held = ExitStack()
         self._held.enter_context(locked(out))
+        self._made_here = not out.exists()
         if out.exists() and any(out.iterdir()):
             state = _read_state(self.path)
             if state is None or state["settings"] != settings:
@@ -71,7 +74,10 @@ class Run:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc_info):
+    def __exit__(self, exc_type, exc, traceback):
+        """A run that failed before any step finished, in a folder it made, leaves nothing."""
+        if exc_type is not None and self._made_here and not self.state["done"]:
+            shutil.rmtree(self.out, ignore_errors=True)
         self.close()
 
     def close(self) -> None:
@@ -97,8 +103,30 @@ def _read_state(path: Path) -> dict | None:
     return state if isinstance(state, dict) and "settings" in state and "done" in state else None
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors are one line on stderr and exit code 1, like the CLIs'."""
+
+    def error(self, message):
+        self.exit(1, f"{self.prog}: error: {' '.join(message.split())} (see --help)\n")
+
+
+def finite_float(text: str) -> float:
+    """An argparse type: a float that is neither NaN nor infinite."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+QUIET = False  # set by a pipeline's -q: then only errors reach stderr
+
+
 def log(message: str) -> None:
-    print(f"[{Path(sys.argv[0]).stem}] {message}", file=sys.stderr, flush=True)
+    if not QUIET:
+        print(f"[{Path(sys.argv[0]).stem}] {message}", file=sys.stderr, flush=True)
 
 
 def device_name(requested: str) -> str:

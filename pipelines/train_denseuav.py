@@ -11,7 +11,6 @@ RUN/report.md. Reruns pick up where a run stopped (see runs.py).
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -20,7 +19,8 @@ from g2cl.backbones import DEFAULT_BACKBONE
 from g2cl.config import TrainConfig
 from geotiles.denseuav import import_denseuav
 from geotiles.neighbours import compute_neighbours
-from runs import Run, evaluate_step, exit_cleanly, log, train_step, write_report
+import runs
+from runs import OneLineParser, Run, evaluate_step, exit_cleanly, log, train_step, write_report
 
 def run_pipeline(args) -> Path:
     out = Path(args.out)
@@ -30,7 +30,12 @@ def run_pipeline(args) -> Path:
     settings = {"root": str(Path(args.root).resolve()), "setting": args.setting, "k": args.k,
                 "train": {k: getattr(config, k) for k in ("epochs", "batch_size", "image_size", "backbone",
                                                           "weights", "device", "seed")}}
-    run = Run(out, settings, args.overwrite, [args.root], "pipelines/train_denseuav.py")
+    with Run(out, settings, args.overwrite, [args.root], "pipelines/train_denseuav.py") as run:
+        return _run_steps(run, args, config)
+
+
+def _run_steps(run: Run, args, config: TrainConfig) -> Path:
+    out = run.out
     progress = not args.quiet and sys.stderr.isatty()
     data = out / "data"
     started = time.perf_counter()
@@ -55,7 +60,7 @@ def run_pipeline(args) -> Path:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("root", help="DenseUAV root (train/, test/, Dense_GPS_*.txt)")
     parser.add_argument("--setting", type=int, choices=range(1, 7), required=True,
                         help="satellite images per location as in the paper's Table 1")
@@ -70,7 +75,9 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
-    run_pipeline(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    runs.QUIET = args.quiet
+    run_pipeline(args)
     return 0
 
 

@@ -27,12 +27,14 @@ import pandas as pd
 
 from g2cl.config import TrainConfig
 from geotiles.cut import CutOptions, cut
+from geotiles.errors import InputError
 from geotiles.index import read_index
 from geotiles.neighbours import compute_neighbours
 from geotiles.outputs import atomic_file
 from geotiles.simulate import SimulateConfig, simulate
 from geotiles.split import split_dataset
-from runs import Run, device_name, evaluate_step, exit_cleanly, log, train_step, write_report
+import runs
+from runs import OneLineParser, finite_float, Run, device_name, evaluate_step, exit_cleanly, log, train_step, write_report
 
 
 @dataclass(frozen=True)
@@ -90,9 +92,15 @@ def run_pipeline(args) -> Path:
     preset = PRESETS["quick" if args.quick else "default"]
     overrides = {name: getattr(args, name) for name in OVERRIDABLE if getattr(args, name) is not None}
     preset = replace(preset, **overrides)
+    check_preset(preset, args.nodata)
     out = Path(args.out)
     inputs = [*args.rasters, *([args.ortho] if args.ortho else []), *([args.photos] if args.photos else [])]
-    run = Run(out, _settings(args, preset), args.overwrite, inputs, "pipelines/train_region.py")
+    with Run(out, _settings(args, preset), args.overwrite, inputs, "pipelines/train_region.py") as run:
+        return _run_steps(run, args, preset)
+
+
+def _run_steps(run: Run, args, preset: Preset) -> Path:
+    out = run.out
     data = out / "data"
     progress = not args.quiet and sys.stderr.isatty()
     started = time.perf_counter()
@@ -128,6 +136,31 @@ def run_pipeline(args) -> Path:
     return out / "report.md"
 
 
+def cut_options(preset: Preset, nodata: float | None) -> CutOptions:
+    options = CutOptions(scales=preset.scales, spacing=preset.spacing_m, size=preset.size_m,
+                         tile_px=preset.tile_px, nodata=nodata, max_nodata=preset.max_nodata)
+    options.check()
+    return options
+
+
+def simulate_config(preset: Preset) -> SimulateConfig:
+    return SimulateConfig(altitudes_m=preset.altitudes_m, views_per_altitude=preset.views_per_altitude,
+                          width_px=preset.view_size[0], height_px=preset.view_size[1],
+                          hfov_deg=preset.hfov_deg, jitter_m=preset.jitter_m,
+                          max_invalid_fraction=preset.max_nodata, seed=preset.seed)
+
+
+def check_preset(preset: Preset, nodata: float | None) -> None:
+    """Refuse settings that cannot work before any folder is made."""
+    try:
+        cut_options(preset, nodata)
+        simulate_config(preset)
+    except ValueError as exc:
+        raise InputError(None, f"bad setting: {exc}") from None
+    if not 0 < preset.test_fraction < 1 or not preset.buffer_m >= 0:
+        raise InputError(None, "bad setting: --test-fraction lies in (0, 1) and --buffer is >= 0")
+
+
 def prepare_data(run: Run, preset: Preset, rasters, ortho, nodata: float | None,
                  progress: bool) -> Path:
     """Cut, simulate, neighbours and split into RUN/data, skipping the steps already done."""
@@ -135,18 +168,12 @@ def prepare_data(run: Run, preset: Preset, rasters, ortho, nodata: float | None,
     started = time.perf_counter()
     if not run.done("cut"):
         log("cutting satellite tiles")
-        options = CutOptions(scales=preset.scales, spacing=preset.spacing_m, size=preset.size_m,
-                             tile_px=preset.tile_px, nodata=nodata, max_nodata=preset.max_nodata)
-        cut(rasters, data, options, overwrite=True, progress=progress)
+        cut(rasters, data, cut_options(preset, nodata), overwrite=True, progress=progress)
         run.finish("cut", seconds=round(time.perf_counter() - started, 1))
 
     if not run.done("simulate"):
         log("simulating UAV views")
-        config = SimulateConfig(altitudes_m=preset.altitudes_m, views_per_altitude=preset.views_per_altitude,
-                                width_px=preset.view_size[0], height_px=preset.view_size[1],
-                                hfov_deg=preset.hfov_deg, jitter_m=preset.jitter_m,
-                                max_invalid_fraction=preset.max_nodata, seed=preset.seed)
-        report = simulate(ortho, data, config, nodata=nodata,
+        report = simulate(ortho, data, simulate_config(preset), nodata=nodata,
                           overwrite=True, progress=progress)
         run.finish("simulate", views=report.views_written, skipped=report.views_skipped,
                    seconds=round(time.perf_counter() - started, 1))
@@ -187,7 +214,7 @@ OVERRIDABLE = ("size_m", "spacing_m", "scales", "tile_px", "altitudes_m", "hfov_
 
 
 def _floats(text: str) -> tuple[float, ...]:
-    return tuple(float(v) for v in text.split(","))
+    return tuple(finite_float(v) for v in text.split(","))
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -196,23 +223,23 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("rasters", nargs="+", help="satellite raster(s): epochs of one region")
     parser.add_argument("--out", required=True, help="run directory")
     parser.add_argument("--ortho", help="orthophoto the UAV views are rendered from (default: first raster)")
-    parser.add_argument("--nodata", type=float, help="value of empty areas in files without a nodata tag")
+    parser.add_argument("--nodata", type=finite_float, help="value of empty areas in files without a nodata tag")
     parser.add_argument("--quick", action="store_true", help="the small preset (embedded sample, minutes)")
     parser.add_argument("--photos", help="a folder of real drone photos with EXIF GPS to localise after training")
-    parser.add_argument("--size", dest="size_m", type=float, help="ground footprint of the smallest tile, m")
-    parser.add_argument("--spacing", dest="spacing_m", type=float, help="distance between locations, m")
+    parser.add_argument("--size", dest="size_m", type=finite_float, help="ground footprint of the smallest tile, m")
+    parser.add_argument("--spacing", dest="spacing_m", type=finite_float, help="distance between locations, m")
     parser.add_argument("--scales", type=int, help="tile scales")
     parser.add_argument("--tile-px", type=int, help="satellite tile side, pixels")
     parser.add_argument("--altitudes", dest="altitudes_m", type=_floats, help="UAV altitudes, e.g. 80,90,100")
-    parser.add_argument("--hfov", dest="hfov_deg", type=float, help="UAV camera horizontal field of view, degrees")
+    parser.add_argument("--hfov", dest="hfov_deg", type=finite_float, help="UAV camera horizontal field of view, degrees")
     parser.add_argument("--view-size", type=_size, help="simulated view size WxH, e.g. 256x144")
-    parser.add_argument("--max-nodata", type=float, help="largest invalid share of a kept tile or view")
-    parser.add_argument("--test-fraction", type=float, help="share of locations in test blocks")
-    parser.add_argument("--buffer", dest="buffer_m", type=float,
+    parser.add_argument("--max-nodata", type=finite_float, help="largest invalid share of a kept tile or view")
+    parser.add_argument("--test-fraction", type=finite_float, help="share of locations in test blocks")
+    parser.add_argument("--buffer", dest="buffer_m", type=finite_float,
                         help="metres around test locations left out of training")
     parser.add_argument("--epochs", type=int, help="training epochs")
     parser.add_argument("--batch-size", type=int, help="pairs per training batch")
@@ -221,6 +248,7 @@ def main(argv=None) -> int:
     parser.add_argument("--overwrite", action="store_true", help="start again in an existing RUN")
     parser.add_argument("-q", "--quiet", action="store_true")
     args = parser.parse_args(argv)
+    runs.QUIET = args.quiet
     run_pipeline(args)
     return 0
 

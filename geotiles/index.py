@@ -5,7 +5,10 @@ Layers (all geometries in WGS84, EPSG:4326):
 - ``tiles``: footprint polygons; ``tile_id``, ``location_id``, ``platform`` ('satellite'|'uav'),
   ``scale``, ``epoch``, ``altitude_m``, ``heading_deg``, ``gsd_m``, ``lon``/``lat`` (the image
   centre, which for a jittered or real UAV view differs from the location centre),
-  ``nodata_fraction`` and ``location`` (image path relative to the directory: GDAL's GTI name).
+  ``nodata_fraction``, ``location`` (image path relative to the directory: GDAL's GTI name) and,
+  for the frames of a flight, ``sequence_id``, ``frame`` (0, 1, ... in flight order) and
+  ``time_s`` (seconds since the flight's first frame); '' / null for every other tile, and
+  filled in so when an older index lacks them.
 - ``neighbours``: table; ``location_id``, ``rank`` (1..K), ``neighbour_id``, ``distance_m``.
 - ``metadata``: table of ``key``/``value`` (JSON) pairs: how the dataset was made.
 
@@ -46,6 +49,9 @@ TILE_COLUMNS = {
     "lat": float,
     "nodata_fraction": float,
     "location": str,
+    "sequence_id": str,
+    "frame": "Int64",
+    "time_s": float,
 }
 NEIGHBOUR_COLUMNS = {"location_id": str, "rank": int, "neighbour_id": str, "distance_m": float}
 SPATIAL_LAYERS = ("locations", "tiles")

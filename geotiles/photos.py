@@ -15,6 +15,7 @@ import re
 import struct
 import xml.etree.ElementTree as ElementTree
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 
 import geopandas as gpd
@@ -44,7 +45,7 @@ _XMP_HEADER = b"http://ns.adobe.com/xap/1.0/\x00"
 _SOF_MARKERS = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 _TIFF_TYPE_SIZES = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 7: 1, 9: 4, 10: 8, 11: 4, 12: 8}
 _GPS_IFD, _EXIF_IFD = 0x8825, 0x8769
-_FOCAL_35MM, _DATE_ORIGINAL = 0xA405, 0x9003
+_FOCAL_35MM, _DATE_ORIGINAL, _SUBSEC_ORIGINAL = 0xA405, 0x9003, 0x9291
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,15 @@ class PhotoPose:
     heading_deg: float | None = None
     focal_length_35mm: float | None = None
     date: str | None = None
+    # EXIF DateTimeOriginal as ISO 8601 local time (EXIF has no zone), with SubSecTimeOriginal.
+    taken_at: str | None = None
+
+    def seconds_since(self, earlier: "PhotoPose") -> float | None:
+        """Seconds from ``earlier``'s shot to this one, or None when either lacks a time."""
+        if self.taken_at is None or earlier.taken_at is None:
+            return None
+        return (datetime.fromisoformat(self.taken_at)
+                - datetime.fromisoformat(earlier.taken_at)).total_seconds()
 
     def ground_size_m(self) -> tuple[float, float] | None:
         """Width and height on the ground of a nadir shot, or None without height or lens."""
@@ -243,7 +253,22 @@ def read_pose(path: str | os.PathLike) -> PhotoPose:
         heading_deg=None if heading is None else heading % 360.0,
         focal_length_35mm=float(focal[0]) if focal and focal[0] else None,
         date=date[:10].replace(":", "-") if isinstance(date, str) and len(date) >= 10 else None,
+        taken_at=_taken_at(date, exif.get(_SUBSEC_ORIGINAL)),
     )
+
+
+def _taken_at(date, subsec) -> str | None:
+    """'YYYY:MM:DD HH:MM:SS' (+ sub-second digits) as ISO 8601; None when absent or malformed
+    (cameras without a set clock write blanks or zeros)."""
+    if not isinstance(date, str):
+        return None
+    try:
+        moment = datetime.strptime(date[:19], "%Y:%m:%d %H:%M:%S")
+    except ValueError:
+        return None
+    if isinstance(subsec, str) and subsec.isdigit():
+        moment = moment.replace(microsecond=int(subsec[:6].ljust(6, "0")))
+    return moment.isoformat()
 
 
 def find_photos(directory: str | os.PathLike) -> list[Path]:

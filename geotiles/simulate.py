@@ -298,10 +298,53 @@ def _ground_to_raster(dataset, source: RasterSource, frame: Proj, reach_m: float
     return matrix
 
 
-def _simulate_location(job: _Job, location: tuple[str, float, float]) -> list[dict]:
-    """Render, save (under the staging directory) and describe every view of one location.
+@dataclass
+class RenderedView:
+    """One rendered view: RGB in [0, 1] (height, width, 3), where the orthophoto was valid, and
+    the ground (east, north) metres of the image corners in the view's local frame."""
+
+    image: np.ndarray
+    inside: np.ndarray
+    corners_m: np.ndarray
+
+    @property
+    def invalid_fraction(self) -> float:
+        return 1.0 - float(self.inside.mean())
+
+
+def render_views(source: RasterSource, camera: Camera, frame: Proj,
+                 poses: list[Pose]) -> list[RenderedView | None]:
+    """Render ``poses`` (relative to the centre of the local ``frame``) from the orthophoto;
+    None for a view that misses the raster.
 
     Views that need the same decimation share one read of the orthophoto."""
+    to_ground = [image_to_ground(camera, pose) for pose in poses]
+    corners_m = [apply_homography(matrix, camera.corners_px()) for matrix in to_ground]
+    reach = max(float(np.abs(c).max()) for c in corners_m) + 1.0
+    with source.open() as dataset:
+        ground_to_raster = _ground_to_raster(dataset, source, frame, reach)
+        to_raster = [ground_to_raster @ matrix for matrix in to_ground]
+        factors = [decimation(matrix, camera) for matrix in to_raster]
+        patches = {
+            factor: read_patch(dataset, source, np.vstack([
+                apply_homography(matrix, camera.corners_px())
+                for matrix, f in zip(to_raster, factors) if f == factor
+            ]), factor)
+            for factor in sorted(set(factors))
+        }
+    rendered = []
+    for matrix, factor, corners in zip(to_raster, factors, corners_m):
+        patch = patches[factor]
+        if patch is None:
+            rendered.append(None)
+            continue
+        image, inside = sample_patch(patch, matrix, camera)
+        rendered.append(RenderedView(image, inside, corners))
+    return rendered
+
+
+def _simulate_location(job: _Job, location: tuple[str, float, float]) -> list[dict]:
+    """Render, save (under the staging directory) and describe every view of one location."""
     location_id, lon, lat = location
     config, camera = job.config, job.config.camera()
     frame = local_frame(lon, lat)
@@ -310,27 +353,13 @@ def _simulate_location(job: _Job, location: tuple[str, float, float]) -> list[di
         for altitude in config.altitudes_m
         for k in range(config.views_per_altitude)
     ]
-    to_ground = [image_to_ground(camera, plan.pose) for _, _, plan in views]
-    corners_m = [apply_homography(matrix, camera.corners_px()) for matrix in to_ground]
-    reach = max(float(np.abs(c).max()) for c in corners_m) + 1.0
+    rendered = render_views(job.source, camera, frame, [plan.pose for _, _, plan in views])
     records = []
-    with job.source.open() as dataset:
-        ground_to_raster = _ground_to_raster(dataset, job.source, frame, reach)
-        to_raster = [ground_to_raster @ matrix for matrix in to_ground]
-        factors = [decimation(matrix, camera) for matrix in to_raster]
-        patches = {
-            factor: read_patch(dataset, job.source, np.vstack([
-                apply_homography(matrix, camera.corners_px())
-                for matrix, f in zip(to_raster, factors) if f == factor
-            ]), factor)
-            for factor in sorted(set(factors))
-        }
-    for (altitude, k, plan), matrix, factor, corners in zip(views, to_raster, factors, corners_m):
-        patch = patches[factor]
-        if patch is None:
+    for (altitude, k, plan), view in zip(views, rendered):
+        if view is None:
             continue
-        image, inside = sample_patch(patch, matrix, camera)
-        invalid_fraction = 1.0 - float(inside.mean())
+        image, inside, corners = view.image, view.inside, view.corners_m
+        invalid_fraction = view.invalid_fraction
         if invalid_fraction > config.max_invalid_fraction:
             continue
         image = apply_appearance(fill_invalid(image, inside), plan.appearance)
@@ -374,7 +403,7 @@ def _publish(staging: Path, target: Path, write_index) -> None:
         if previous.exists():
             shutil.rmtree(previous)
         os.replace(target, previous)
-    target.parent.mkdir(exist_ok=True)
+    target.parent.mkdir(parents=True, exist_ok=True)
     os.replace(staging, target)
     try:
         write_index()

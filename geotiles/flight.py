@@ -176,11 +176,11 @@ def draw_trajectory(config: FlightConfig, rng: np.random.Generator) -> Trajector
                       np.arange(len(points)) * config.frame_interval_s)
 
 
-def grid_spacing_m(locations) -> float:
+def grid_spacing_m(lon, lat) -> float:
     """Median distance from a location to its nearest other one: the grid's spacing."""
-    if len(locations) < 2:
+    if len(lon) < 2:
         raise ValueError("a grid spacing needs at least two locations")
-    tree = cKDTree(unit_vectors(locations["lon"].to_numpy(), locations["lat"].to_numpy()))
+    tree = cKDTree(unit_vectors(lon, lat))
     chord, _ = tree.query(tree.data, k=2)
     return float(np.median(2 * EARTH_RADIUS_M * np.arcsin(chord[:, 1] / 2)))
 
@@ -279,7 +279,7 @@ def fly(
     if config.split is not None and not (locations["split"] == config.split).any():
         raise InputError(index_path(directory), f"has no location of split {config.split!r} "
                          "(run `geotiles split` first)")
-    spacing = grid_spacing_m(locations)
+    spacing = grid_spacing_m(locations["lon"].to_numpy(), locations["lat"].to_numpy())
     source = open_source(ortho, nodata)
     stem, epoch = source.path.stem, epoch or source.epoch
     owned = f"{FLIGHT_DIR}/{stem}/{flight_set(config)}"

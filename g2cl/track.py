@@ -1,0 +1,380 @@
+"""Positioning a whole flight: a hidden Markov model over the location grid.
+
+Why an HMM on the grid rather than a particle filter: the retrieval emission only exists at the
+gallery's locations, so a grid state loses nothing retrieval can tell, the sums are exact (a
+5-state chain can be checked by hand), and a sparse transition keeps a frame at a sparse
+matrix-vector product (about 1 ms per 100,000 states, see ``benchmarks/bench_track.py``).
+
+- **State**: the UAV is at one of the gallery's distinct locations (the ground nearer to it
+  than to any other: its cell).
+- **Transition** from a frame to the next, ``dt`` seconds later: uniform over the locations
+  within ``max_speed_m_s * dt + slack`` of the current one and exactly 0 beyond, so the speed
+  bound is hard. The slack is the cell diagonal (``sqrt 2`` grid spacings): a move within the
+  bound between any points of two cells is never excluded. Gaps in time only widen the disc;
+  a disc that would hold more than ``max_row_states`` locations (a long gap on a dense grid) is
+  applied as several smaller steps whose reach adds up to at least the same bound.
+- **Emission** of a frame at each location: the softmax, at ``temperature``, of the location's
+  best retrieval similarity (over its gallery tiles), mixed with a uniform floor ``floor``: a
+  retrieval can be confidently wrong (a repeated roof, a changed field), and without a floor one
+  such frame would make the true position impossible for the rest of the flight. Optional
+  per-frame fixes (``lon, lat, sigma_m``: e.g. registered positions, pending) multiply in a
+  Gaussian likelihood; the start prior (``--start``) is the same Gaussian, cut at 3 sigma.
+- **Filtering** (online, one frame at a time, :class:`ForwardFilter`):
+  ``alpha_t = L_t * (K_t^T alpha_{t-1})``, normalised. **Smoothing** (after the flight):
+  ``beta_{t-1} = K_t (L_t * beta_t)`` and ``gamma_t = alpha_t * beta_t``, normalised.
+- **Estimate**: the posterior-weighted mean of the locations within ``estimate_spacings`` grid
+  spacings of the most probable one (filtered or smoothed; 0: that location alone). The UAV
+  flies between grid points, and neighbouring locations' tiles overlap, so their shares of the
+  posterior say where between them it is. **Confidence**: the posterior mass within
+  ``confidence_radius_m`` of the estimate.
+- **Rejection**: a frame's raw fix (its top-1 retrieved location) is rejected as impossible when
+  it lies in the least likely ``gate`` share of the prediction: the predicted probability of
+  every location within one spacing of the fix is no higher than that of locations holding, all
+  together, less than ``gate`` of the mass. A start without a prior rejects nothing (a uniform
+  prediction has no unlikely part). The rejected frame's emission still enters the update: the
+  floor keeps it from dragging the track, and its second-best locations may still be right.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from geotiles.flight import grid_spacing_m
+from geotiles.geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
+
+# A multirotor survey drone cruises at 5-15 m/s (DJI Phantom / Mavic class tops out near 16-20):
+# 15 m/s lets any plausible survey through and still rules out jumps of a few hundred metres
+# between frames seconds apart.
+DEFAULT_MAX_SPEED_M_S = 15.0
+WITHIN_M = (5, 10, 20)
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    max_speed_m_s: float = DEFAULT_MAX_SPEED_M_S
+    temperature: float = 0.1  # the training tau of G2CL's InfoNCE: its scores' own scale
+    floor: float = 1e-3
+    gate: float = 1e-3
+    confidence_radius_m: float = 10.0
+    estimate_spacings: float = 1.5  # the 8 neighbours of a square grid, not the next ring
+    start_sigma_m: float = 20.0
+    max_row_states: int = 2000
+
+    def __post_init__(self):
+        if not self.max_speed_m_s > 0 or not self.temperature > 0:
+            raise ValueError("the maximum speed and the temperature must be positive")
+        if not 0.0 <= self.floor < 1.0 or not 0.0 <= self.gate < 1.0:
+            raise ValueError("floor and gate must lie in [0, 1)")
+        if self.confidence_radius_m < 0 or self.estimate_spacings < 0 or not self.start_sigma_m > 0 or self.max_row_states < 1:
+            raise ValueError("radius >= 0, start sigma > 0 and max_row_states >= 1 are needed")
+
+
+def _chord(metres: float) -> float:
+    """Unit-sphere chord of a great-circle distance: the kd-tree's radius for it."""
+    return 2.0 * math.sin(min(metres / EARTH_RADIUS_M, math.pi) / 2.0)
+
+
+class StateGrid:
+    """The states: locations (lon, lat in degrees) and their exact haversine neighbourhoods."""
+
+    def __init__(self, lon, lat, spacing_m: float | None = None):
+        self.lon = np.asarray(lon, dtype=np.float64)
+        self.lat = np.asarray(lat, dtype=np.float64)
+        if self.lon.shape != self.lat.shape or self.lon.ndim != 1 or len(self.lon) < 2:
+            raise ValueError("a state grid needs at least two locations as 1-D lon/lat arrays")
+        self.tree = cKDTree(unit_vectors(self.lon, self.lat))
+        self.spacing_m = spacing_m or grid_spacing_m(self.lon, self.lat)
+        self._kernels: dict[float, tuple[sparse.csr_matrix, sparse.csr_matrix]] = {}
+
+    def __len__(self) -> int:
+        return len(self.lon)
+
+    def within(self, lon: float, lat: float, radius_m: float) -> np.ndarray:
+        """Indices of the states within ``radius_m`` of (lon, lat)."""
+        found = self.tree.query_ball_point(unit_vectors(lon, lat), _chord(radius_m) * (1 + 1e-12))
+        return np.asarray(found, dtype=np.intp)
+
+    def distances_m(self, lon: float, lat: float) -> np.ndarray:
+        return haversine_m(lon, lat, self.lon, self.lat)
+
+    def kernel(self, radius_m: float) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
+        """(K, K^T): K[i, j] = 1 / |disc(i)| for j within ``radius_m`` of i, else 0.
+
+        Cached by radius; radii are rounded up to a quarter spacing so that frames a few
+        milliseconds apart share one matrix."""
+        quantum = self.spacing_m / 4
+        radius = quantum * math.ceil(radius_m / quantum - 1e-9)
+        if radius not in self._kernels:
+            rows = self.tree.query_ball_point(self.tree.data, _chord(radius) * (1 + 1e-12))
+            counts = np.fromiter((len(r) for r in rows), dtype=np.int64, count=len(rows))
+            columns = np.concatenate([np.asarray(r, dtype=np.int64) for r in rows])
+            pointers = np.concatenate([[0], np.cumsum(counts)])
+            weights = np.repeat(1.0 / counts, counts)
+            matrix = sparse.csr_matrix((weights, columns, pointers), shape=(len(self), len(self)))
+            self._kernels[radius] = (matrix, matrix.T.tocsr())
+        return self._kernels[radius]
+
+    def transition_steps(self, dt_s: float, config: TrackConfig):
+        """The (K, K^T) kernels that carry a posterior over ``dt_s`` seconds, in order."""
+        slack = self.spacing_m * math.sqrt(2.0)
+        reach = config.max_speed_m_s * dt_s
+        states_per_disc = math.pi * (reach + slack) ** 2 / self.spacing_m**2
+        steps = max(1, math.ceil(math.sqrt(states_per_disc / config.max_row_states)))
+        return [self.kernel(reach / steps + slack)] * steps
+
+
+def retrieval_likelihood(similarities, temperature: float, floor: float) -> np.ndarray:
+    """(F, N) emission of each frame at each state from (F, N) similarities: softmax at the
+    temperature, mixed with a uniform share ``floor``; each row sums to 1."""
+    scores = np.asarray(similarities, dtype=np.float64)
+    weights = np.exp((scores - scores.max(axis=-1, keepdims=True)) / temperature)
+    softmax = weights / weights.sum(axis=-1, keepdims=True)
+    return (1.0 - floor) * softmax + floor / scores.shape[-1]
+
+
+def fix_likelihood(grid: StateGrid, lon: float, lat: float, sigma_m: float,
+                   cut_sigmas: float | None = None) -> np.ndarray:
+    """(N,) Gaussian likelihood of a position fix at each state, 0 beyond ``cut_sigmas``."""
+    distance = grid.distances_m(lon, lat)
+    likelihood = np.exp(-0.5 * (distance / sigma_m) ** 2)
+    if cut_sigmas is not None:
+        likelihood[distance > cut_sigmas * sigma_m] = 0.0
+    return likelihood
+
+
+def outside_credible(predicted: np.ndarray, candidates: np.ndarray, gate: float) -> bool:
+    """Whether every state of ``candidates`` is among the least likely ``gate`` of ``predicted``:
+    the states no more likely than the best candidate hold less than ``gate`` of the mass."""
+    best = predicted[candidates].max()
+    return bool(predicted[predicted <= best].sum() < gate * predicted.sum())
+
+
+class ForwardFilter:
+    """Online filtering, one frame at a time (on board): :meth:`update` per frame."""
+
+    def __init__(self, grid: StateGrid, config: TrackConfig, prior: np.ndarray | None = None):
+        self.grid, self.config = grid, config
+        self.prior = (np.full(len(grid), 1.0 / len(grid)) if prior is None
+                      else np.asarray(prior, dtype=np.float64) / np.sum(prior))
+        self.posterior: np.ndarray | None = None
+        self.time_s: float | None = None
+
+    def predict(self, time_s: float) -> np.ndarray:
+        """Where the UAV may be at ``time_s``: the last posterior carried over the elapsed time
+        (the prior before the first frame)."""
+        if self.posterior is None:
+            return self.prior
+        if not time_s > self.time_s:
+            raise ValueError(f"frame times must increase: {time_s} s after {self.time_s} s")
+        predicted = self.posterior
+        for _, transposed in self.grid.transition_steps(time_s - self.time_s, self.config):
+            predicted = transposed @ predicted
+        return predicted
+
+    def update(self, likelihood: np.ndarray, time_s: float,
+               raw_fix: int | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(prediction, posterior, rejected) after the frame at ``time_s``.
+
+        ``rejected``: whether the state ``raw_fix`` (the frame's top-1) was impossible under the
+        prediction (module notes); a frame whose likelihood is 0 wherever the prediction is not
+        leaves the prediction as the posterior and counts as rejected."""
+        predicted = self.predict(time_s)
+        rejected = False
+        if raw_fix is not None and self.posterior is not None:
+            near = self.grid.within(self.grid.lon[raw_fix], self.grid.lat[raw_fix],
+                                    self.grid.spacing_m)
+            rejected = outside_credible(predicted, np.union1d(near, [raw_fix]), self.config.gate)
+        posterior = predicted * likelihood
+        total = posterior.sum()
+        if total > 0:
+            posterior = posterior / total
+        else:
+            posterior, rejected = predicted, True
+        self.posterior, self.time_s = posterior, float(time_s)
+        return predicted, posterior, rejected
+
+
+def smooth(alphas: np.ndarray, likelihoods: np.ndarray, time_s, grid: StateGrid,
+           config: TrackConfig) -> np.ndarray:
+    """(F, N) smoothed marginals from the filtered ``alphas`` (forward-backward)."""
+    gammas = np.empty_like(alphas)
+    beta = np.ones(alphas.shape[1])
+    gammas[-1] = alphas[-1]
+    for t in range(len(alphas) - 1, 0, -1):
+        message = likelihoods[t] * beta
+        for matrix, _ in reversed(grid.transition_steps(time_s[t] - time_s[t - 1], config)):
+            message = matrix @ message
+        beta = message / message.max()  # rescaled: only its shape matters
+        gamma = alphas[t - 1] * beta
+        gammas[t - 1] = gamma / gamma.sum()
+    return gammas
+
+
+@dataclass
+class TrackResult:
+    """Per frame: ``raw`` (the top-1 state), ``filtered`` and ``smoothed`` (F, 2) lon/lat
+    estimates, their confidences, ``rejected``; and the marginals (F, N) themselves."""
+
+    raw: np.ndarray
+    filtered: np.ndarray
+    smoothed: np.ndarray
+    filtered_confidence: np.ndarray
+    smoothed_confidence: np.ndarray
+    rejected: np.ndarray
+    alphas: np.ndarray = field(repr=False)
+    gammas: np.ndarray = field(repr=False)
+
+
+def estimate(grid: StateGrid, marginal: np.ndarray, config: TrackConfig) -> tuple[np.ndarray, float]:
+    """(lon, lat) estimate of one marginal and its confidence (module notes)."""
+    best = int(np.argmax(marginal))
+    near = grid.within(grid.lon[best], grid.lat[best], config.estimate_spacings * grid.spacing_m)
+    near = np.union1d(near, [best])
+    # The weighted mean of unit vectors, pushed back onto the sphere: exact at any longitude.
+    mean = marginal[near] @ unit_vectors(grid.lon[near], grid.lat[near])
+    lon = math.degrees(math.atan2(mean[1], mean[0]))
+    lat = math.degrees(math.atan2(mean[2], math.hypot(mean[0], mean[1])))
+    confidence = float(marginal[grid.within(lon, lat, config.confidence_radius_m)].sum())
+    return np.array([lon, lat]), confidence
+
+
+def start_prior(grid: StateGrid, lon: float, lat: float, config: TrackConfig) -> np.ndarray:
+    """The prior of a known start: a Gaussian of ``start_sigma_m`` cut at 3 sigma, or the
+    nearest state when no state lies that close."""
+    prior = fix_likelihood(grid, lon, lat, config.start_sigma_m, cut_sigmas=3.0)
+    if prior.sum() == 0:
+        prior[np.argmin(grid.distances_m(lon, lat))] = 1.0
+    return prior / prior.sum()
+
+
+def track(grid: StateGrid, likelihoods, time_s, config: TrackConfig = TrackConfig(), *,
+          prior: np.ndarray | None = None, raw=None) -> TrackResult:
+    """Filter and smooth one sequence: ``likelihoods`` (F, N) of each frame at each state,
+    ``time_s`` (F,) strictly increasing, ``raw`` (F,) the top-1 state of each frame (default:
+    the most likely state of its emission)."""
+    likelihoods = np.asarray(likelihoods, dtype=np.float64)
+    time_s = np.asarray(time_s, dtype=np.float64)
+    if likelihoods.ndim != 2 or likelihoods.shape[1] != len(grid):
+        raise ValueError(f"likelihoods must be (frames, {len(grid)}), not {likelihoods.shape}")
+    if len(time_s) != len(likelihoods) or len(time_s) < 2:
+        raise ValueError("a sequence needs at least two frames, each with one time")
+    if not np.all(np.diff(time_s) > 0):
+        raise ValueError("frame times must increase strictly")
+    raw = likelihoods.argmax(axis=1) if raw is None else np.asarray(raw, dtype=np.intp)
+    online = ForwardFilter(grid, config, prior)
+    alphas = np.empty_like(likelihoods)
+    rejected = np.zeros(len(time_s), bool)
+    for t, (likelihood, moment) in enumerate(zip(likelihoods, time_s)):
+        _, alphas[t], rejected[t] = online.update(likelihood, moment, int(raw[t]))
+    gammas = smooth(alphas, likelihoods, time_s, grid, config)
+    filtered = [estimate(grid, alpha, config) for alpha in alphas]
+    smoothed = [estimate(grid, gamma, config) for gamma in gammas]
+    return TrackResult(
+        raw=raw,
+        filtered=np.array([position for position, _ in filtered]),
+        smoothed=np.array([position for position, _ in smoothed]),
+        filtered_confidence=np.array([confidence for _, confidence in filtered]),
+        smoothed_confidence=np.array([confidence for _, confidence in smoothed]),
+        rejected=rejected, alphas=alphas, gammas=gammas,
+    )
+
+
+def location_similarities(frame_features, gallery_features, gallery_location_ids):
+    """(states' location ids, (F, N) best cosine similarity of each frame to each location's
+    gallery tiles). Features are L2-normalised rows, so the dot product is the cosine."""
+    codes, ids = pd.factorize(pd.Series(np.asarray(gallery_location_ids)), sort=True)
+    scores = np.asarray(frame_features, np.float32) @ np.asarray(gallery_features, np.float32).T
+    best = np.full((scores.shape[0], len(ids)), -np.inf, dtype=np.float32)
+    np.maximum.at(best.T, codes, scores.T)
+    return np.asarray(ids), best
+
+
+def sequence_table(grid: StateGrid, result: TrackResult, time_s) -> pd.DataFrame:
+    """One row per frame: raw, filtered and smoothed lon/lat, confidences, rejected."""
+    table = pd.DataFrame({"time_s": np.asarray(time_s, dtype=np.float64)})
+    table["raw_lon"], table["raw_lat"] = grid.lon[result.raw], grid.lat[result.raw]
+    for name in ("filtered", "smoothed"):
+        table[f"{name}_lon"], table[f"{name}_lat"] = getattr(result, name).T
+    table["filtered_confidence"] = result.filtered_confidence
+    table["smoothed_confidence"] = result.smoothed_confidence
+    table["rejected"] = result.rejected
+    return table
+
+
+def flight_metrics(table: pd.DataFrame, *, after_frames: int = 5,
+                   near_m: float = 10.0) -> dict[str, dict[str, float]]:
+    """Errors of one sequence against its truth (``true_lon``/``true_lat``), for each estimate.
+
+    Per estimate: mean, median and max error, the share within 5, 10 and 20 m, the worst error
+    after the first ``after_frames`` frames, and the time from the first frame to the first
+    frame within ``near_m`` (None when none is).
+    """
+    true = table[["true_lon", "true_lat"]].to_numpy(np.float64)
+    metrics = {}
+    for name in ("raw", "filtered", "smoothed"):
+        errors = haversine_m(table[f"{name}_lon"].to_numpy(), table[f"{name}_lat"].to_numpy(),
+                             true[:, 0], true[:, 1])
+        near = np.flatnonzero(errors <= near_m)
+        later = errors[after_frames:]
+        metrics[name] = {
+            "mean_m": float(errors.mean()),
+            "median_m": float(np.median(errors)),
+            "max_m": float(errors.max()),
+            **{f"within_{m}m": float(np.mean(errors <= m)) for m in WITHIN_M},
+            f"worst_after_{after_frames}_m": float(later.max()) if len(later) else None,
+            f"time_to_{near_m:g}m_s": (float(table["time_s"].iloc[near[0]] - table["time_s"].iloc[0])
+                                       if len(near) else None),
+        }
+    return metrics
+
+
+def track_sequences(encoder, index, sequences, config: TrackConfig = TrackConfig(), *,
+                    image_size: int, north_up: bool = True, start=None, setting=None,
+                    batch_size: int = 64, device: str = "cpu", progress: bool = False):
+    """Retrieve every frame of ``sequences`` (:mod:`g2cl.sequences`) against the satellite
+    gallery of ``index``, then filter and smooth each sequence over the gallery's locations.
+
+    ``start``: (lon, lat) of the first frame of every sequence, else no prior. Returns (frames,
+    metrics): one row per frame (``sequence_id``, ``frame``, ``frame_id``, ``image``, the
+    :func:`sequence_table` columns, ``true_lon``/``true_lat``, NaN without truth) and
+    :func:`flight_metrics` per sequence with truth.
+    """
+    from .data import embed_images
+    from .evaluate import gallery_tiles
+
+    gallery = gallery_tiles(index, setting=setting)
+    embed = dict(image_size=image_size, batch_size=batch_size, device=device, progress=progress)
+    gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
+                                    **embed)
+    centres = index.locations.set_index("location_id")
+    tables, metrics = [], {}
+    grid = None
+    for sequence in sequences:
+        headings = sequence.heading_deg if north_up else None
+        features = embed_images(encoder, sequence.images, headings=headings, **embed)
+        ids, similarities = location_similarities(features, gallery_features,
+                                                  gallery["location_id"])
+        if grid is None:  # one grid for all sequences: its transition kernels are shared
+            grid = StateGrid(centres.loc[ids, "lon"].to_numpy(), centres.loc[ids, "lat"].to_numpy())
+        prior = None if start is None else start_prior(grid, start[0], start[1], config)
+        likelihoods = retrieval_likelihood(similarities, config.temperature, config.floor)
+        result = track(grid, likelihoods, sequence.time_s, config, prior=prior,
+                       raw=similarities.argmax(axis=1))
+        table = sequence_table(grid, result, sequence.time_s)
+        table.insert(0, "sequence_id", sequence.sequence_id)
+        table.insert(1, "frame", np.arange(len(table)))
+        table.insert(2, "frame_id", sequence.frame_ids)
+        table.insert(3, "image", [os.fspath(p) for p in sequence.images])
+        table["raw_location_id"] = ids[result.raw]
+        table["true_lon"], table["true_lat"] = sequence.true_lonlat.T
+        if sequence.has_truth():
+            metrics[sequence.sequence_id] = flight_metrics(table)
+        tables.append(table)
+    return pd.concat(tables, ignore_index=True), metrics

@@ -373,6 +373,7 @@ def track_sequences(encoder, index, sequences, config: TrackConfig = TrackConfig
         table.insert(2, "frame_id", sequence.frame_ids)
         table.insert(3, "image", [os.fspath(p) for p in sequence.images])
         table["raw_location_id"] = ids[result.raw]
+        table["heading_deg"], table["altitude_m"] = sequence.heading_deg, sequence.altitude_m
         table["true_lon"], table["true_lat"] = sequence.true_lonlat.T
         if sequence.has_truth():
             metrics[sequence.sequence_id] = flight_metrics(table)

@@ -1,4 +1,4 @@
-"""The `g2cl` command line: train, evaluate and localise; a thin layer over the library."""
+"""The `g2cl` command line: train, evaluate, localise and track; a thin layer over the library."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ COMMANDS = {
     "train": "g2cl.cli.train:train",
     "evaluate": "g2cl.cli.evaluate:evaluate",
     "localise": "g2cl.cli.localise:localise",
+    "track": "g2cl.cli.track:track",
 }
 
 

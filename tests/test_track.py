@@ -1,0 +1,297 @@
+"""The flight filter: a 5-state chain against brute-force path sums and hand values, rejection
+of an impossible fix, the speed bound, sequence inputs and `g2cl track` end to end."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyogrio
+import pytest
+from click.testing import CliRunner
+from pyproj import Geod
+
+from g2cl.cli import main
+from g2cl.sequences import csv_sequence, photo_sequence
+from g2cl.track import (
+    ForwardFilter,
+    StateGrid,
+    TrackConfig,
+    fix_likelihood,
+    retrieval_likelihood,
+    start_prior,
+    track,
+)
+from geotiles.errors import InputError
+from geotiles.geodesy import EARTH_RADIUS_M, haversine_m
+from tests.test_evaluate import checkpoint, write_dataset  # noqa: F401 (a fixture)
+from tests.test_photos import BRIGHTON, pil_position, write_photo
+
+GEOD = Geod(ellps="WGS84")
+METRE_DEG = math.degrees(1 / EARTH_RADIUS_M)  # degrees of longitude per metre on the equator
+
+
+def chain(n=5, spacing=10.0):
+    """n states on the equator ``spacing`` m apart; with a 15 m disc each reaches only +-1."""
+    return StateGrid(np.arange(n) * spacing * METRE_DEG, np.zeros(n), spacing_m=spacing)
+
+
+# 0.5 m/s for 1 s plus the cell diagonal (14.1 m) rounds up to a 15 m disc: +-1 state, not +-2.
+CHAIN = TrackConfig(max_speed_m_s=0.5, confidence_radius_m=0.0, estimate_spacings=0.0)
+
+
+def chain_matrix(n=5):
+    """The chain's transition by hand: uniform over self and the +-1 neighbours."""
+    k = np.zeros((n, n))
+    for i in range(n):
+        reach = [j for j in (i - 1, i, i + 1) if 0 <= j < n]
+        k[i, reach] = 1 / len(reach)
+    return k
+
+
+def brute_force(prior, k, likelihoods):
+    """Filtered and smoothed marginals by summing over every path of states."""
+    frames, n = likelihoods.shape
+    filtered = np.zeros((frames, n))
+    smoothed = np.zeros((frames, n))
+    for path in itertools.product(range(n), repeat=frames):
+        weight = prior[path[0]] * likelihoods[0, path[0]]
+        for t in range(1, frames):
+            weight *= k[path[t - 1], path[t]] * likelihoods[t, path[t]]
+        smoothed[np.arange(frames), path] += weight
+    for t in range(frames):  # filtering at t sees only the frames up to t
+        for path in itertools.product(range(n), repeat=t + 1):
+            weight = prior[path[0]] * likelihoods[0, path[0]]
+            for s in range(1, t + 1):
+                weight *= k[path[s - 1], path[s]] * likelihoods[s, path[s]]
+            filtered[t, path[t]] += weight
+    return (filtered / filtered.sum(axis=1, keepdims=True),
+            smoothed / smoothed.sum(axis=1, keepdims=True))
+
+
+def test_chain_kernel_is_the_hand_made_matrix():
+    matrix, transposed = chain().kernel(0.5 + 10 * math.sqrt(2))
+    assert matrix.toarray() == pytest.approx(chain_matrix())
+    assert transposed.toarray() == pytest.approx(chain_matrix().T)
+
+
+def test_five_state_chain_against_hand_values():
+    # Frame 0 says state 0; frame 1 prefers state 1 three to one; frame 2 says state 2.
+    likelihoods = np.array([[1, 0, 0, 0, 0], [1, 3, 1, 1, 1], [0, 0, 1, 0, 0]], float)
+    result = track(chain(), likelihoods, [0.0, 1.0, 2.0], CHAIN)
+    # Filtering: K^T e0 = [1/2, 1/2, 0, 0, 0]; times [1, 3, ...] -> [1/4, 3/4, 0, 0, 0];
+    # K^T of that = [1/8 + 1/4, 1/8 + 1/4, 1/4, 0, 0] times [0, 0, 1, 0, 0] -> state 2.
+    assert result.alphas[0] == pytest.approx([1, 0, 0, 0, 0])
+    assert result.alphas[1] == pytest.approx([0.25, 0.75, 0, 0, 0])
+    assert result.alphas[2] == pytest.approx([0, 0, 1, 0, 0])
+    # Smoothing: state 2 at frame 2 is reachable only from state 1, so frame 1 was there.
+    assert result.gammas[1] == pytest.approx([0, 1, 0, 0, 0])
+    assert result.gammas[0] == pytest.approx([1, 0, 0, 0, 0])
+
+
+def test_five_state_chain_against_brute_force_path_sums():
+    rng = np.random.default_rng(3)
+    likelihoods = rng.uniform(0.05, 1.0, (4, 5))
+    prior = rng.uniform(0.1, 1.0, 5)
+    result = track(chain(), likelihoods, [0.0, 1.0, 1.5, 2.5], CHAIN, prior=prior)
+    filtered, smoothed = brute_force(prior / prior.sum(), chain_matrix(), likelihoods)
+    assert result.alphas == pytest.approx(filtered, rel=1e-12)
+    assert result.gammas == pytest.approx(smoothed, rel=1e-12)
+
+
+def test_retrieval_likelihood_is_a_floored_softmax():
+    likelihood = retrieval_likelihood(np.array([[0.9, 0.8, 0.5]]), temperature=0.1, floor=0.01)
+    softmax = np.exp([0.0, -1.0, -4.0]) / np.exp([0.0, -1.0, -4.0]).sum()
+    assert likelihood[0] == pytest.approx(0.99 * softmax + 0.01 / 3)
+
+
+def square_grid(n=12, spacing=20.0, lon0=85.52, lat0=27.63):
+    """An n x n grid ``spacing`` m apart placed with geodesic steps; (grid, east, north)."""
+    east, north = (a.ravel() for a in np.meshgrid(np.arange(n) * spacing, np.arange(n) * spacing))
+    lon, lat, _ = GEOD.fwd(np.full(east.size, lon0), np.full(east.size, lat0),
+                           np.degrees(np.arctan2(east, north)), np.hypot(east, north))
+    return StateGrid(lon, lat, spacing_m=spacing), east, north
+
+
+def test_a_far_wrong_fix_is_rejected_and_does_not_move_the_track():
+    grid, east, north = square_grid()
+    rng = np.random.default_rng(0)
+    # The UAV flies east along the bottom row, one state (20 m) every 4 s (5 m/s).
+    truth = [int(np.flatnonzero((north == 0) & (east == 20 * k))[0]) for k in range(8)]
+    similarities = rng.uniform(0.2, 0.4, (8, len(grid)))
+    similarities[np.arange(8), truth] = 0.8
+    wrong = int(np.flatnonzero((north == 220) & (east == 220))[0])  # 280 m away, far corner
+    similarities[5, wrong] = 0.95  # frame 5's retrieval is confidently wrong
+    config = TrackConfig(max_speed_m_s=10.0)
+    likelihoods = retrieval_likelihood(similarities, config.temperature, config.floor)
+    result = track(grid, likelihoods, np.arange(8) * 4.0, config,
+                   raw=similarities.argmax(axis=1))
+    assert result.raw[5] == wrong
+    assert result.rejected.tolist() == [False] * 5 + [True] + [False] * 2
+    true_lonlat = np.column_stack([grid.lon[truth], grid.lat[truth]])
+    for estimate in (result.filtered, result.smoothed):
+        errors = haversine_m(estimate[:, 0], estimate[:, 1], *true_lonlat.T)
+        assert errors[1:].max() < 10.0  # frame 0 alone has no motion to lean on
+
+
+def test_the_speed_bound_holds_and_widens_with_the_gap():
+    grid, east, north = square_grid(n=15)
+    start = int(np.flatnonzero((east == 0) & (north == 0))[0])
+    far = int(np.flatnonzero((east == 280) & (north == 280))[0])
+    config = TrackConfig(max_speed_m_s=10.0, start_sigma_m=1.0)
+    prior = start_prior(grid, grid.lon[start], grid.lat[start], config)
+    assert prior[start] == 1.0  # the 3-sigma cut leaves the start alone
+    pulling_away = np.full(len(grid), 1e-6)
+    pulling_away[far] = 1.0  # every frame's emission points to the far corner
+    for gap in (1.0, 4.0, 10.0):
+        online = ForwardFilter(grid, config, prior)
+        online.update(np.ones(len(grid)), 0.0)
+        _, posterior, _ = online.update(pulling_away, gap)
+        reach = haversine_m(grid.lon[start], grid.lat[start], grid.lon, grid.lat)
+        bound = 10.0 * gap + 20.0 * math.sqrt(2)
+        quantum = 20.0 / 4  # kernel radii round up to a quarter spacing
+        assert posterior[reach > bound + quantum].sum() == 0.0
+        # The mass went as far towards the corner as the bound lets it.
+        moved = reach[posterior > 0.5 * posterior.max()].max()
+        assert moved > bound - 20.0 * math.sqrt(2)
+
+
+def test_long_gaps_are_split_into_steps_that_still_reach_the_bound():
+    grid, _, _ = square_grid(n=4)
+    config = TrackConfig(max_speed_m_s=10.0, max_row_states=10)
+    steps = grid.transition_steps(100.0, config)
+    assert len(steps) > 1
+    one_radius = 1000.0 / len(steps) + 20.0 * math.sqrt(2)
+    assert len(steps) * one_radius >= 1000.0 + 20.0 * math.sqrt(2)
+
+
+def test_fix_likelihood_is_a_gaussian_in_metres():
+    grid, _, _ = square_grid(n=3)
+    likelihood = fix_likelihood(grid, grid.lon[0], grid.lat[0], sigma_m=20.0)
+    sphere = Geod(a=EARTH_RADIUS_M, b=EARTH_RADIUS_M)  # the project's metres: the mean sphere
+    distance = sphere.inv(np.full(9, grid.lon[0]), np.full(9, grid.lat[0]), grid.lon, grid.lat)[2]
+    assert likelihood == pytest.approx(np.exp(-0.5 * (distance / 20.0) ** 2), rel=1e-6)
+
+
+def test_frame_times_must_increase_and_a_sequence_needs_two_frames():
+    grid = chain()
+    with pytest.raises(ValueError, match="increase"):
+        track(grid, np.ones((3, 5)), [0.0, 2.0, 2.0], CHAIN)
+    with pytest.raises(ValueError, match="at least two frames"):
+        track(grid, np.ones((1, 5)), [0.0], CHAIN)
+
+
+def write_frames_csv(path: Path, rows: list[str]) -> Path:
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_csv_sequence_reads_optional_columns_and_refuses_bad_ones(tmp_path):
+    for name in ("a.jpg", "b.jpg"):
+        write_photo(tmp_path / name)
+    good = csv_sequence(write_frames_csv(tmp_path / "f.csv",
+                                         ["path,time_s,heading_deg", "a.jpg,0,10", "b.jpg,1.5,"]))
+    assert good.time_s.tolist() == [0.0, 1.5]
+    assert good.heading_deg[0] == 10.0 and np.isnan(good.heading_deg[1])
+    assert good.images == [(tmp_path / "a.jpg").resolve(), (tmp_path / "b.jpg").resolve()]
+    cases = {
+        "lacks the column(s) time_s": ["path,heading_deg", "a.jpg,0", "b.jpg,1"],
+        "times do not increase": ["path,time_s", "a.jpg,3", "b.jpg,3"],
+        "has 1 frame(s)": ["path,time_s", "a.jpg,0"],
+        "non-number on line 3": ["path,time_s", "a.jpg,0", "b.jpg,soon"],
+    }
+    for message, rows in cases.items():
+        with pytest.raises(InputError, match=re.escape(message)):
+            csv_sequence(write_frames_csv(tmp_path / "bad.csv", rows))
+
+
+def test_photos_without_a_time_are_refused_unless_ordered_by_name(tmp_path):
+    import PIL.Image
+
+    folder = tmp_path / "flight"
+    folder.mkdir()
+    for k, name in enumerate(["b.jpg", "a.jpg"]):
+        exif = PIL.Image.Exif()
+        exif[0x8825] = {1: "N", 2: (45.0, 0.0, float(k)), 3: "E", 4: (7.0, 0.0, 0.0)}
+        PIL.Image.new("RGB", (40, 30)).save(folder / name, exif=exif)
+    with pytest.raises(InputError, match="no EXIF DateTimeOriginal"):
+        photo_sequence(folder)
+    ordered = photo_sequence(folder, interval_s=2.0)
+    assert ordered.frame_ids == ["a.jpg", "b.jpg"] and ordered.time_s.tolist() == [0.0, 2.0]
+
+
+def test_cli_bad_csv_fails_in_one_line_and_leaves_nothing(tmp_path):
+    write_photo(tmp_path / "a.jpg")
+    frames = write_frames_csv(tmp_path / "f.csv", ["path,heading_deg", "a.jpg,0"])
+    out = tmp_path / "track"
+    result = CliRunner().invoke(main, ["track", "--checkpoint", str(tmp_path / "none.pt"),
+                                       "--index", str(tmp_path), "--frames", str(frames),
+                                       "--out", str(out)])
+    assert result.exit_code == 1
+    assert result.output.strip().count("\n") == 0 and "lacks the column(s) time_s" in result.output
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_cli_track_writes_every_output_for_a_csv_of_frames(tmp_path, checkpoint):  # noqa: F811
+    import torch
+
+    torch.set_num_threads(1)
+    dataset = write_dataset(tmp_path / "data")
+    frames = write_frames_csv(tmp_path / "data" / "frames.csv", [
+        "path,time_s,heading_deg,altitude_m", "uav_L0_80.jpg,0,0,80", "uav_L1_80.jpg,2,0,80",
+        "uav_L0_100.jpg,4,0,100"])
+    out = tmp_path / "track"
+    args = ["track", "--checkpoint", str(checkpoint), "--index", str(dataset), "--frames",
+            str(frames), "--out", str(out), "--device", "cpu", "-q"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    table = pd.read_csv(out / "track.csv")
+    assert table["frame_id"].tolist() == ["uav_L0_80.jpg", "uav_L1_80.jpg", "uav_L0_100.jpg"]
+    layers = dict(pyogrio.list_layers(out / "track.gpkg"))
+    assert set(layers) == {"frames", "tracks"}
+    tracks = pyogrio.read_dataframe(out / "track.gpkg", layer="tracks")
+    assert sorted(tracks["estimate"]) == ["filtered", "raw", "smoothed"]  # no truth in a CSV
+    gpx = pyogrio.read_dataframe(out / "track.gpx", layer="track_points")
+    assert len(gpx) == 3 and gpx["ele"].tolist() == [80.0, 80.0, 100.0]
+    assert (out / "track.png").read_bytes()[:4] == b"\x89PNG"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"] == 3 and metrics["stage"].startswith("retrieval")
+    again = CliRunner().invoke(main, args)
+    assert again.exit_code == 1 and "already holds a track" in again.output
+
+
+@pytest.mark.slow
+@pytest.mark.shared_data
+@pytest.mark.skipif(not BRIGHTON.is_dir(), reason=f"real drone photos absent ({BRIGHTON})")
+def test_brighton_photos_are_tracked_in_exif_time_order(tmp_path, checkpoint):  # noqa: F811
+    """Structure, not quality (the encoder here is random): EXIF time order, GPS truth, files."""
+    import torch
+
+    from geotiles.cli import main as geotiles_main
+
+    torch.set_num_threads(1)
+    sequence = photo_sequence(BRIGHTON)
+    assert sequence.frame_ids == [f"DJI_00{k}.JPG" for k in range(18, 36)]
+    assert sequence.time_s[:3].tolist() == [0.0, 7.0, 14.0] and sequence.time_s[-1] == 124.0
+    data = tmp_path / "data"
+    cut = CliRunner().invoke(geotiles_main, [
+        "cut", str(BRIGHTON / "brighton_pointcloud_rgb_0p1m.tif"), "--size", "28", "--spacing",
+        "5", "--tile-px", "32", "--scales", "1", "--max-nodata", "0.3", "--out", str(data), "-q"])
+    assert cut.exit_code == 0, cut.output
+    out = tmp_path / "track"
+    result = CliRunner().invoke(main, [
+        "track", "--checkpoint", str(checkpoint), "--index", str(data), "--photos",
+        str(BRIGHTON), "--out", str(out), "--max-speed", "4", "--device", "cpu", "-q"])
+    assert result.exit_code == 0, result.output
+    table = pd.read_csv(out / "track.csv")
+    for photo, row in zip(sorted(BRIGHTON.glob("DJI_*.JPG")), table.itertuples()):
+        assert (row.true_lon, row.true_lat) == pytest.approx(pil_position(photo), abs=1e-7)
+    assert len(pyogrio.read_dataframe(out / "track.gpx", layer="track_points")) == 18
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["sequences"]["brighton_uav"]) == {"raw", "filtered", "smoothed"}

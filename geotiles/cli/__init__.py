@@ -21,6 +21,7 @@ COMMANDS = {
     "import-denseuav": "geotiles.cli.import_denseuav:import_denseuav",
     "split": "geotiles.cli.split:split",
     "simulate": "geotiles.cli.simulate:simulate",
+    "fly": "geotiles.cli.fly:fly",
 }
 
 

@@ -7,9 +7,12 @@ matrix-vector product (about 1 ms per 100,000 states, see ``benchmarks/bench_tra
 
 - **State**: the UAV is at one of the gallery's distinct locations (the ground nearer to it
   than to any other: its cell).
-- **Transition** from a frame to the next, ``dt`` seconds later: uniform over the locations
-  within ``max_speed_m_s * dt + slack`` of the current one and exactly 0 beyond, so the speed
-  bound is hard. The slack is the cell diagonal (``sqrt 2`` grid spacings): a move within the
+- **Transition** from a frame to the next, ``dt`` seconds later: over the locations within
+  ``max_speed_m_s * dt + slack`` of the current one and exactly 0 beyond, so the speed bound is
+  hard. Inside that disc the weight falls off as a Gaussian of ``falloff`` times its radius
+  (``None``: uniform): a UAV rarely flies at its top speed, and on five exploratory banepa-xp
+  flights (seeds 0 and 1, not those of the benchmark) a falloff of 0.5 cut the worst filtered
+  error after the fifth frame from 27 to 19 m against the uniform disc. The slack is the cell diagonal (``sqrt 2`` grid spacings): a move within the
   bound between any points of two cells is never excluded. Gaps in time only widen the disc;
   a disc that would hold more than ``max_row_states`` locations (a long gap on a dense grid) is
   applied as several smaller steps whose reach adds up to at least the same bound.
@@ -66,6 +69,7 @@ class TrackConfig:
     estimate_spacings: float = 1.5  # the 8 neighbours of a square grid, not the next ring
     start_sigma_m: float = 20.0
     max_row_states: int = 2000
+    falloff: float | None = 0.5
 
     def __post_init__(self):
         if not self.max_speed_m_s > 0 or not self.temperature > 0:
@@ -104,22 +108,32 @@ class StateGrid:
     def distances_m(self, lon: float, lat: float) -> np.ndarray:
         return haversine_m(lon, lat, self.lon, self.lat)
 
-    def kernel(self, radius_m: float) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
-        """(K, K^T): K[i, j] = 1 / |disc(i)| for j within ``radius_m`` of i, else 0.
+    def kernel(self, radius_m: float, falloff: float | None = None
+               ) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
+        """(K, K^T): row i spreads over the states within ``radius_m`` of i, uniformly, or with
+        ``falloff`` as exp(-d^2 / 2 (falloff * radius)^2); 0 beyond the radius.
 
-        Cached by radius; radii are rounded up to a quarter spacing so that frames a few
-        milliseconds apart share one matrix."""
+        Cached; radii are rounded up to a quarter spacing so that frames a few milliseconds
+        apart share one matrix."""
         quantum = self.spacing_m / 4
         radius = quantum * math.ceil(radius_m / quantum - 1e-9)
-        if radius not in self._kernels:
+        key = (radius, falloff)
+        if key not in self._kernels:
             rows = self.tree.query_ball_point(self.tree.data, _chord(radius) * (1 + 1e-12))
             counts = np.fromiter((len(r) for r in rows), dtype=np.int64, count=len(rows))
             columns = np.concatenate([np.asarray(r, dtype=np.int64) for r in rows])
             pointers = np.concatenate([[0], np.cumsum(counts)])
-            weights = np.repeat(1.0 / counts, counts)
+            if falloff is None:
+                weights = np.repeat(1.0 / counts, counts)
+            else:
+                origin = np.repeat(np.arange(len(self)), counts)
+                metres = haversine_m(self.lon[origin], self.lat[origin], self.lon[columns],
+                                     self.lat[columns])
+                weights = np.exp(-0.5 * (metres / (falloff * radius)) ** 2)
+                weights /= np.add.reduceat(weights, pointers[:-1])[origin]
             matrix = sparse.csr_matrix((weights, columns, pointers), shape=(len(self), len(self)))
-            self._kernels[radius] = (matrix, matrix.T.tocsr())
-        return self._kernels[radius]
+            self._kernels[key] = (matrix, matrix.T.tocsr())
+        return self._kernels[key]
 
     def transition_steps(self, dt_s: float, config: TrackConfig):
         """The (K, K^T) kernels that carry a posterior over ``dt_s`` seconds, in order."""
@@ -127,7 +141,7 @@ class StateGrid:
         reach = config.max_speed_m_s * dt_s
         states_per_disc = math.pi * (reach + slack) ** 2 / self.spacing_m**2
         steps = max(1, math.ceil(math.sqrt(states_per_disc / config.max_row_states)))
-        return [self.kernel(reach / steps + slack)] * steps
+        return [self.kernel(reach / steps + slack, config.falloff)] * steps
 
 
 def retrieval_likelihood(similarities, temperature: float, floor: float) -> np.ndarray:

@@ -42,7 +42,8 @@ def chain(n=5, spacing=10.0):
 
 
 # 0.5 m/s for 1 s plus the cell diagonal (14.1 m) rounds up to a 15 m disc: +-1 state, not +-2.
-CHAIN = TrackConfig(max_speed_m_s=0.5, confidence_radius_m=0.0, estimate_spacings=0.0)
+CHAIN = TrackConfig(max_speed_m_s=0.5, confidence_radius_m=0.0, estimate_spacings=0.0,
+                    falloff=None)
 
 
 def chain_matrix(n=5):
@@ -78,6 +79,11 @@ def test_chain_kernel_is_the_hand_made_matrix():
     matrix, transposed = chain().kernel(0.5 + 10 * math.sqrt(2))
     assert matrix.toarray() == pytest.approx(chain_matrix())
     assert transposed.toarray() == pytest.approx(chain_matrix().T)
+    # With a falloff the disc's (15 m) weights are exp(-d^2 / 2 (0.5 * 15)^2), row-normalised.
+    sloped, _ = chain().kernel(0.5 + 10 * math.sqrt(2), falloff=0.5)
+    near = math.exp(-0.5 * (10 / 7.5) ** 2)
+    assert sloped.toarray()[0, :2] == pytest.approx([1 / (1 + near), near / (1 + near)])
+    assert sloped.toarray()[2, 1:4] == pytest.approx(np.array([near, 1, near]) / (1 + 2 * near))
 
 
 def test_five_state_chain_against_hand_values():
@@ -139,11 +145,12 @@ def test_a_far_wrong_fix_is_rejected_and_does_not_move_the_track():
         assert errors[1:].max() < 10.0  # frame 0 alone has no motion to lean on
 
 
-def test_the_speed_bound_holds_and_widens_with_the_gap():
+@pytest.mark.parametrize("falloff", [None, 0.5])
+def test_the_speed_bound_holds_and_widens_with_the_gap(falloff):
     grid, east, north = square_grid(n=15)
     start = int(np.flatnonzero((east == 0) & (north == 0))[0])
     far = int(np.flatnonzero((east == 280) & (north == 280))[0])
-    config = TrackConfig(max_speed_m_s=10.0, start_sigma_m=1.0)
+    config = TrackConfig(max_speed_m_s=10.0, start_sigma_m=1.0, falloff=falloff)
     prior = start_prior(grid, grid.lon[start], grid.lat[start], config)
     assert prior[start] == 1.0  # the 3-sigma cut leaves the start alone
     pulling_away = np.full(len(grid), 1e-6)
@@ -156,9 +163,12 @@ def test_the_speed_bound_holds_and_widens_with_the_gap():
         bound = 10.0 * gap + 20.0 * math.sqrt(2)
         quantum = 20.0 / 4  # kernel radii round up to a quarter spacing
         assert posterior[reach > bound + quantum].sum() == 0.0
-        # The mass went as far towards the corner as the bound lets it.
-        moved = reach[posterior > 0.5 * posterior.max()].max()
-        assert moved > bound - 20.0 * math.sqrt(2)
+        # The mass reaches as far as the bound lets it: the states within the disc's last
+        # ring (one cell diagonal) hold some.
+        assert posterior[reach > bound - 20.0 * math.sqrt(2)].sum() > 0.0
+        if falloff is None:  # a flat emission inside the disc leaves the disc flat
+            moved = reach[posterior > 0.5 * posterior.max()].max()
+            assert moved > bound - 20.0 * math.sqrt(2)
 
 
 def test_long_gaps_are_split_into_steps_that_still_reach_the_bound():

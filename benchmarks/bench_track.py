@@ -301,15 +301,20 @@ def bench_speed() -> None:
     kernel, _ = grid.kernel(config.max_speed_m_s * 1.0 + spacing * np.sqrt(2))
     build = time.perf_counter() - started
     rng = np.random.default_rng(0)
-    frames = 100
+    frames = 50
     similarities = rng.uniform(0.0, 1.0, (frames, len(grid))).astype(np.float32)
-    online = ForwardFilter(grid, config)
-    online.update(retrieval_likelihood(similarities[0], config.temperature, config.floor), 0.0)
-    started = time.perf_counter()
-    for t in range(1, frames):
-        likelihood = retrieval_likelihood(similarities[t], config.temperature, config.floor)
-        online.update(likelihood, float(t), int(np.argmax(similarities[t])))
-    sparse_ms = 1000 * (time.perf_counter() - started) / (frames - 1)
+    # Other jobs share the cores: the best of five passes is the filter's own cost, the median
+    # what a shared machine gave.
+    passes = []
+    for _ in range(5):
+        online = ForwardFilter(grid, config)
+        online.update(retrieval_likelihood(similarities[0], config.temperature, config.floor), 0.0)
+        started = time.perf_counter()
+        for t in range(1, frames):
+            likelihood = retrieval_likelihood(similarities[t], config.temperature, config.floor)
+            online.update(likelihood, float(t), int(np.argmax(similarities[t])))
+        passes.append(1000 * (time.perf_counter() - started) / (frames - 1))
+    sparse_ms, median_ms = min(passes), float(np.median(passes))
     started = time.perf_counter()
     result = track(grid, retrieval_likelihood(similarities[:20], config.temperature, config.floor),
                    np.arange(20.0), config)
@@ -330,12 +335,15 @@ def bench_speed() -> None:
              "(the filter's cost does not depend on their values). Measured on 2 CPU cores "
              "shared with other jobs, one thread.", "",
              "| what | ms per frame |", "|---|---|",
-             f"| forward filter (predict, emission softmax, update, rejection test) | {sparse_ms:.1f} |",
+             f"| forward filter (predict, emission softmax, update, rejection test), best of 5 "
+             f"passes of {frames - 1} frames | {sparse_ms:.1f} |",
+             f"| the same, median pass | {median_ms:.1f} |",
              f"| forward filter + smoothing + estimates, 20 frames | {smooth_ms:.1f} |",
              f"| baseline: dense transition matrix-vector product alone (measured on {small:,} "
              f"locations, x {(len(grid) / small) ** 2:.0f}) | {dense_ms:.0f} |", "",
-             f"Sparse filter vs dense baseline: **{dense_ms / sparse_ms:.0f}x** faster "
-             f"(goal: <= 10 ms per frame: {'met' if sparse_ms <= 10 else 'missed'})."]
+             f"Sparse filter (median pass) vs dense baseline: **{dense_ms / median_ms:.0f}x** "
+             f"faster (goal: <= 10 ms per frame, judged on the median pass: "
+             f"{'met' if median_ms <= 10 else 'missed'})."]
     target = RESULTS / "track_speed.md"
     target.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -215,6 +215,14 @@ def bench_region(name: str) -> None:
     frames, metrics, seconds, config = run_tracking(checkpoint, data, index_sequences, config)
     ms = filter_ms_per_frame(frames, data, config)
     summary = pooled(frames)
+    from geotiles.geodesy import haversine_m
+
+    raw_error = haversine_m(frames["raw_lon"], frames["raw_lat"], frames["true_lon"],
+                            frames["true_lat"])
+    rejected = frames["rejected"].to_numpy()
+    rejection = (f"Rejection: of {int((raw_error > 50).sum())} raw fixes more than 50 m off, "
+                 f"{int((rejected & (raw_error > 50)).sum())} were rejected; of "
+                 f"{int((raw_error <= 20).sum())} within 20 m, {int((rejected & (raw_error <= 20)).sum())}.")
     spec = FLIGHTS[name]
     lines = [
         f"# Tracking simulated flights: {name}", "",
@@ -229,7 +237,7 @@ def bench_region(name: str) -> None:
         f"{int(frames['rejected'].sum())} raw fixes rejected. Embedding + filtering + smoothing: "
         f"{1000 * seconds / len(frames):.0f} ms per frame (gallery embedded once, included); the "
         f"filter alone: {ms:.2f} ms per frame on this grid. Measured on 2 CPU cores shared with "
-        "other jobs.", "", "## All frames pooled", "",
+        "other jobs.", rejection, "", "## All frames pooled", "",
         *pooled_rows(summary), "", "## Per flight", "", *metrics_rows(metrics), "",
         f"Per-frame table: `benchmarks/results/track_{name}.csv`.",
     ]

@@ -230,7 +230,10 @@ def bench_region(name: str) -> None:
         f"ablation's budget (`benchmarks/ablation.py`), `last.pt`. Flights: `geotiles fly` "
         f"inside the test split: {json.dumps(spec)}.",
         f"Filter: {json.dumps(dataclasses.asdict(config))} (temperature = the training tau; "
-        "the other settings are the documented defaults, chosen before this run: see below).",
+        "the rest are `g2cl/track.py`'s defaults: the falloff 0.5 and the estimate radius 1.5 "
+        "spacings were chosen on five exploratory banepa-xp flights (seeds 0 and 1) over the "
+        "same test blocks, not on these flights; the others were set before any run (other "
+        "temperatures, floors and speeds tried there were no better and were not kept).",
         "Positions come from retrieval only; **registration is pending** (another branch), so "
         "the issue's with-registration goal (99% of filtered frames within 5 m) is not measured.",
         "", f"{len(frames)} frames in {frames['sequence_id'].nunique()} flights; "

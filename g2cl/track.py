@@ -76,8 +76,10 @@ class TrackConfig:
             raise ValueError("the maximum speed and the temperature must be positive")
         if not 0.0 <= self.floor < 1.0 or not 0.0 <= self.gate < 1.0:
             raise ValueError("floor and gate must lie in [0, 1)")
-        if self.confidence_radius_m < 0 or self.estimate_spacings < 0 or not self.start_sigma_m > 0 or self.max_row_states < 1:
-            raise ValueError("radius >= 0, start sigma > 0 and max_row_states >= 1 are needed")
+        if min(self.confidence_radius_m, self.estimate_spacings) < 0 or not self.start_sigma_m > 0:
+            raise ValueError("radius and estimate spacings >= 0 and start sigma > 0 are needed")
+        if self.max_row_states < 1 or (self.falloff is not None and not self.falloff > 0):
+            raise ValueError("max_row_states >= 1 and a positive falloff (or None) are needed")
 
 
 def _chord(metres: float) -> float:
@@ -95,7 +97,7 @@ class StateGrid:
             raise ValueError("a state grid needs at least two locations as 1-D lon/lat arrays")
         self.tree = cKDTree(unit_vectors(self.lon, self.lat))
         self.spacing_m = spacing_m or grid_spacing_m(self.lon, self.lat)
-        self._kernels: dict[float, tuple[sparse.csr_matrix, sparse.csr_matrix]] = {}
+        self._kernels: dict[tuple, tuple[sparse.csr_matrix, sparse.csr_matrix]] = {}
 
     def __len__(self) -> int:
         return len(self.lon)

@@ -31,7 +31,8 @@ CSV_OPTIONAL = ("heading_deg", "altitude_m")
 @dataclass
 class Sequence:
     """One flight's frames in order. ``heading_deg``, ``altitude_m`` and ``true_lonlat`` (F, 2)
-    are NaN where unknown."""
+    are NaN where unknown. ``fixes`` (F, 3): lon, lat and sigma in metres of a position fix of
+    another stage (registration, pending), NaN where a frame has none; None: no fixes at all."""
 
     sequence_id: str
     frame_ids: list[str]
@@ -40,6 +41,7 @@ class Sequence:
     heading_deg: np.ndarray
     altitude_m: np.ndarray
     true_lonlat: np.ndarray
+    fixes: np.ndarray | None = None
 
     def has_truth(self) -> bool:
         return bool(np.isfinite(self.true_lonlat).all())

@@ -165,6 +165,18 @@ def fix_likelihood(grid: StateGrid, lon: float, lat: float, sigma_m: float,
     return likelihood
 
 
+def frame_likelihoods(grid: StateGrid, similarities, config: TrackConfig,
+                      fixes=None) -> np.ndarray:
+    """(F, N) emissions: the retrieval likelihood of each frame, times the Gaussian likelihood
+    of its fix where ``fixes`` (F, 3: lon, lat, sigma_m; NaN rows for none) gives one."""
+    likelihoods = retrieval_likelihood(similarities, config.temperature, config.floor)
+    if fixes is not None:
+        for frame, (lon, lat, sigma) in enumerate(np.asarray(fixes, dtype=np.float64)):
+            if np.isfinite([lon, lat, sigma]).all():
+                likelihoods[frame] *= fix_likelihood(grid, lon, lat, sigma)
+    return likelihoods
+
+
 def outside_credible(predicted: np.ndarray, candidates: np.ndarray, gate: float) -> bool:
     """Whether every state of ``candidates`` is among the least likely ``gate`` of ``predicted``:
     the states no more likely than the best candidate hold less than ``gate`` of the mass."""
@@ -380,7 +392,7 @@ def track_sequences(encoder, index, sequences, config: TrackConfig = TrackConfig
         if grid is None:  # one grid for all sequences: its transition kernels are shared
             grid = StateGrid(centres.loc[ids, "lon"].to_numpy(), centres.loc[ids, "lat"].to_numpy())
         prior = None if start is None else start_prior(grid, start[0], start[1], config)
-        likelihoods = retrieval_likelihood(similarities, config.temperature, config.floor)
+        likelihoods = frame_likelihoods(grid, similarities, config, sequence.fixes)
         result = track(grid, likelihoods, sequence.time_s, config, prior=prior,
                        raw=similarities.argmax(axis=1))
         table = sequence_table(grid, result, sequence.time_s)

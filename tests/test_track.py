@@ -23,6 +23,7 @@ from g2cl.track import (
     StateGrid,
     TrackConfig,
     fix_likelihood,
+    frame_likelihoods,
     retrieval_likelihood,
     start_prior,
     track,
@@ -186,6 +187,19 @@ def test_fix_likelihood_is_a_gaussian_in_metres():
     sphere = Geod(a=EARTH_RADIUS_M, b=EARTH_RADIUS_M)  # the project's metres: the mean sphere
     distance = sphere.inv(np.full(9, grid.lon[0]), np.full(9, grid.lat[0]), grid.lon, grid.lat)[2]
     assert likelihood == pytest.approx(np.exp(-0.5 * (distance / 20.0) ** 2), rel=1e-6)
+
+
+def test_a_fix_multiplies_its_frame_and_no_other():
+    grid, _, _ = square_grid(n=3)
+    config = TrackConfig()
+    similarities = np.random.default_rng(2).uniform(0, 1, (2, 9))
+    fixes = np.array([[grid.lon[4], grid.lat[4], 15.0], [np.nan, np.nan, np.nan]])
+    combined = frame_likelihoods(grid, similarities, config, fixes)
+    retrieval = retrieval_likelihood(similarities, config.temperature, config.floor)
+    assert combined[1] == pytest.approx(retrieval[1])
+    assert combined[0] == pytest.approx(retrieval[0] * fix_likelihood(grid, grid.lon[4],
+                                                                       grid.lat[4], 15.0))
+    assert combined[0, 4] == pytest.approx(retrieval[0, 4])  # the fix's own state: weight 1
 
 
 def test_frame_times_must_increase_and_a_sequence_needs_two_frames():

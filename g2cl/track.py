@@ -10,9 +10,11 @@ matrix-vector product (about 1 ms per 100,000 states, see ``benchmarks/bench_tra
 - **Transition** from a frame to the next, ``dt`` seconds later: over the locations within
   ``max_speed_m_s * dt + slack`` of the current one and exactly 0 beyond, so the speed bound is
   hard. Inside that disc the weight falls off as a Gaussian of ``falloff`` times its radius
-  (``None``: uniform): a UAV rarely flies at its top speed, and on five exploratory banepa-xp
-  flights (seeds 0 and 1, not those of the benchmark) a falloff of 0.5 cut the worst filtered
-  error after the fifth frame from 27 to 19 m against the uniform disc. The slack is the cell diagonal (``sqrt 2`` grid spacings): a move within the
+  (``None``: uniform): a UAV rarely flies at its top speed. Chosen on exploratory banepa-xp
+  flights, not those of the benchmark: on five (seeds 0 and 1) a falloff of 0.5 cut the worst
+  filtered error after the fifth frame from 27 to 19 m against the uniform disc; on 17 (seeds
+  0-3) it left 3 filtered / 1 smoothed frames beyond 20 m after the fifth, against 7 / 6
+  uniform, 8 / 2 at 0.3 and 4 / 4 at 0.7. The slack is the cell diagonal (``sqrt 2`` grid spacings): a move within the
   bound between any points of two cells is never excluded. Gaps in time only widen the disc;
   a disc that would hold more than ``max_row_states`` locations (a long gap on a dense grid) is
   applied as several smaller steps whose reach adds up to at least the same bound.

@@ -30,6 +30,7 @@ from g2cl.track import (
 )
 from geotiles.errors import InputError
 from geotiles.geodesy import EARTH_RADIUS_M, haversine_m
+from geotiles.index import read_index
 from tests.test_evaluate import checkpoint, write_dataset  # noqa: F401 (a fixture)
 from tests.test_photos import BRIGHTON, pil_position, write_photo
 
@@ -319,3 +320,36 @@ def test_brighton_photos_are_tracked_in_exif_time_order(tmp_path, checkpoint):  
     assert len(pyogrio.read_dataframe(out / "track.gpx", layer="track_points")) == 18
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["sequences"]["brighton_uav"]) == {"raw", "filtered", "smoothed"}
+
+
+@pytest.mark.slow
+def test_cli_tracks_the_flights_of_an_index(tmp_path, checkpoint):  # noqa: F811
+    """`geotiles cut`, `split`, `fly`, then `g2cl track` on the index's own flights."""
+    import torch
+
+    from geotiles.cli import main as geotiles_main
+    from tests.test_simulate import utm_ortho
+
+    torch.set_num_threads(1)
+    ortho = utm_ortho(tmp_path / "ortho.tif", size_m=300.0, pixel_m=0.5)
+    data = tmp_path / "data"
+    for args in (["cut", str(ortho), "--size", "40", "--spacing", "20", "--tile-px", "32",
+                  "--scales", "1", "--out", str(data), "-q"],
+                 ["split", str(data), "--test-fraction", "0.5", "--buffer", "0"],
+                 ["fly", str(ortho), "--out", str(data), "--pattern", "random", "--frames", "4",
+                  "--flights", "2", "--size", "64x48", "--hfov", "60", "--altitude", "30",
+                  "--split", "test"]):
+        result = CliRunner().invoke(geotiles_main, args)
+        assert result.exit_code == 0, result.output
+    out = tmp_path / "track"
+    result = CliRunner().invoke(main, ["track", "--checkpoint", str(checkpoint), "--index",
+                                       str(data), "--out", str(out), "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert sorted(metrics["sequences"]) == ["random-s0:000", "random-s0:001"]
+    tracks = pyogrio.read_dataframe(out / "track.gpkg", layer="tracks")
+    assert sorted(tracks["estimate"]) == sorted(["raw", "filtered", "smoothed", "true"] * 2)
+    table = pd.read_csv(out / "track.csv")
+    frames = read_index(data).tiles.set_index("tile_id")
+    truth = frames.loc[table["frame_id"], ["lon", "lat"]].to_numpy()
+    assert table[["true_lon", "true_lat"]].to_numpy() == pytest.approx(truth)

@@ -31,6 +31,7 @@ from g2cl.track import (
 from geotiles.errors import InputError
 from geotiles.geodesy import EARTH_RADIUS_M, haversine_m
 from geotiles.index import read_index
+from geotiles.photos import read_pose
 from tests.test_evaluate import checkpoint, write_dataset  # noqa: F401 (a fixture)
 from tests.test_photos import BRIGHTON, pil_position, write_photo
 
@@ -248,6 +249,9 @@ def test_photos_without_a_time_are_refused_unless_ordered_by_name(tmp_path):
         photo_sequence(folder)
     ordered = photo_sequence(folder, interval_s=2.0)
     assert ordered.frame_ids == ["a.jpg", "b.jpg"] and ordered.time_s.tolist() == [0.0, 2.0]
+    # write_photo's EXIF DateTimeOriginal is "2021:05:06 10:11:12".
+    timed = read_pose(write_photo(tmp_path / "timed.jpg", lon=7.0, lat=45.0))
+    assert timed.taken_at == "2021-05-06T10:11:12"
 
 
 def test_cli_bad_csv_fails_in_one_line_and_leaves_nothing(tmp_path):

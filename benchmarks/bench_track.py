@@ -10,6 +10,8 @@
   the seeds the filter's settings were looked at with) and `g2cl track` on them.
 - ``brighton``: the README's Brighton region run (``pipelines/train_region.py``), then the 18
   real photos as one sequence in EXIF time order.
+- ``explore``: the flights the filter's falloff and estimate radius were chosen on (banepa-xp,
+  seeds 0-3, in a copy of the dataset) and the settings compared there.
 - ``speed``: the forward filter on a synthetic 100,000-location grid (20 m spacing, frames 1 s
   apart, 15 m/s), against a dense transition (measured on 5,000 locations and scaled by the
   square of the size, the cost of a dense matrix-vector product).
@@ -247,6 +249,90 @@ def bench_region(name: str) -> None:
     write_result(name, lines, frames)
 
 
+# The exploratory flights (made before the benchmark's, with these settings).
+EXPLORE_FLIGHTS = [
+    dict(pattern="lawnmower", flights=3, legs=3, leg_length_m=80.0, leg_spacing_m=20.0, seed=0,
+         split="test"),
+    dict(pattern="random", flights=2, frames=12, speed_m_s=4.0, seed=1, split="test"),
+    dict(pattern="lawnmower", flights=6, legs=3, leg_length_m=80.0, leg_spacing_m=20.0, seed=2,
+         **FLIGHTS["banepa-xp"]["common"]),
+    dict(pattern="random", flights=6, frames=15, seed=3, **FLIGHTS["banepa-xp"]["common"]),
+]
+EXPLORE_SETTINGS = [dict(falloff=None), dict(), dict(falloff=0.3), dict(falloff=0.7),
+                    dict(estimate_spacings=0.0), dict(estimate_spacings=1.0),
+                    dict(estimate_spacings=2.1), dict(max_speed_m_s=10.0),
+                    dict(max_speed_m_s=20.0), dict(temperature=0.05), dict(temperature=0.15),
+                    dict(floor=1e-2), dict(floor=1e-4)]
+
+
+def bench_explore() -> None:
+    import shutil
+
+    import torch
+
+    from g2cl.checkpoint import load_encoder
+    from g2cl.data import embed_images
+    from g2cl.evaluate import gallery_tiles
+    from g2cl.sequences import index_sequences
+    from g2cl.track import frame_likelihoods, location_similarities
+    from geotiles.flight import fly
+    from geotiles.geodesy import haversine_m
+    from geotiles.index import read_index
+
+    torch.set_num_threads(1)
+    data, checkpoint = region_model("banepa-xp")
+    explore = WORK / "banepa-xp" / "explore"
+    if not (explore / "done").is_file():
+        shutil.rmtree(explore, ignore_errors=True)
+        shutil.copytree(data, explore / "data")
+        _, ortho = REGIONS["banepa-xp"].inputs(WORK / "banepa-xp" / "inputs")
+        for spec in EXPLORE_FLIGHTS:
+            fly(ortho, explore / "data", FlightConfig(**spec), nodata=REGIONS["banepa-xp"].nodata)
+        (explore / "done").write_text("")
+    encoder, train_config = load_encoder(checkpoint)
+    index = read_index(explore / "data")
+    gallery = gallery_tiles(index)
+    embed = dict(image_size=train_config.image_size)
+    gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
+                                    **embed)
+    # The dataset copy also holds the benchmark's flights: keep only the exploratory ones.
+    mine = tuple(f"{spec['pattern']}-s{spec['seed']}:" for spec in EXPLORE_FLIGHTS)
+    frames = index.uav()
+    ids = sorted(i for i in frames["sequence_id"].unique() if i.startswith(mine))
+    flights = []
+    for sequence in index_sequences(index, ids):
+        features = embed_images(encoder, sequence.images, headings=sequence.heading_deg, **embed)
+        ids, similarities = location_similarities(features, gallery_features,
+                                                  gallery["location_id"])
+        flights.append((sequence, similarities))
+    centres = index.locations.set_index("location_id").loc[ids]
+    grid = StateGrid(centres["lon"].to_numpy(), centres["lat"].to_numpy())
+    lines = ["# Exploratory flights: what the filter's settings were chosen on", "",
+             f"banepa-xp, {len(flights)} flights ({sum(len(s.time_s) for s, _ in flights)} "
+             f"frames), seeds 0-3: {json.dumps(EXPLORE_FLIGHTS)}. The benchmark "
+             "(`track_banepa-xp.md`) flies seeds 100 and 101. Only the falloff (0.5) and the "
+             "estimate radius (1.5 spacings) were chosen here; the rest kept their defaults.", "",
+             "| setting (changed from the defaults) | filtered: worst after frame 5 m | frames > 20 m "
+             "| median m | smoothed: worst after frame 5 m | frames > 20 m | median m |",
+             "|" + "---|" * 7]
+    for change in EXPLORE_SETTINGS:
+        config = dataclasses.replace(TrackConfig(temperature=train_config.tau), **change)
+        cells = []
+        for name in ("filtered", "smoothed"):
+            errors = []
+            for sequence, similarities in flights:
+                result = track(grid, frame_likelihoods(grid, similarities, config),
+                               sequence.time_s, config, raw=similarities.argmax(axis=1))
+                errors.append(haversine_m(*getattr(result, name).T, *sequence.true_lonlat.T))
+            later = np.concatenate([e[AFTER:] for e in errors])
+            cells += [f"{later.max():.1f}", str(int((later > 20).sum())),
+                      f"{np.median(np.concatenate(errors)):.1f}"]
+        lines.append(f"| {json.dumps(change) if change else 'defaults'} | " + " | ".join(cells) + " |")
+    target = RESULTS / "track_explore_banepa-xp.md"
+    target.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def brighton_run() -> tuple[Path, Path]:
     run = WORK / "brighton"
     if not (run / "report.md").is_file():
@@ -363,7 +449,7 @@ def bench_speed() -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--parts", default="banepa-xp,brighton,speed",
-                        help="comma-separated: banepa-xp, naip-xt, brighton, speed")
+                        help="comma-separated: banepa-xp, naip-xt, brighton, explore, speed")
     args = parser.parse_args(argv)
     for part in args.parts.split(","):
         started = time.perf_counter()
@@ -373,6 +459,8 @@ def main(argv=None) -> int:
             bench_brighton()
         elif part == "speed":
             bench_speed()
+        elif part == "explore":
+            bench_explore()
         else:
             parser.error(f"unknown part {part!r}")
         log(f"{part} done in {time.perf_counter() - started:.0f} s")

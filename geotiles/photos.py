@@ -16,6 +16,7 @@ import re
 import warnings
 import xml.etree.ElementTree as ElementTree
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 
 import geopandas as gpd
@@ -43,7 +44,7 @@ EQUIVALENT_FRAME_WIDTH_MM = 43.27 * 0.8
 _WGS84 = pyproj.Geod(ellps="WGS84")
 _DJI_NS = "http://www.dji.com/drone-dji/1.0/"
 _GPS_IFD, _EXIF_IFD = 0x8825, 0x8769
-_FOCAL_35MM, _DATE_ORIGINAL = 0xA405, 0x9003
+_FOCAL_35MM, _DATE_ORIGINAL, _SUBSEC_ORIGINAL = 0xA405, 0x9003, 0x9291
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,15 @@ class PhotoPose:
     heading_deg: float | None = None
     focal_length_35mm: float | None = None
     date: str | None = None
+    # EXIF DateTimeOriginal as ISO 8601 local time (EXIF has no zone), with SubSecTimeOriginal.
+    taken_at: str | None = None
+
+    def seconds_since(self, earlier: "PhotoPose") -> float | None:
+        """Seconds from ``earlier``'s shot to this one, or None when either lacks a time."""
+        if self.taken_at is None or earlier.taken_at is None:
+            return None
+        return (datetime.fromisoformat(self.taken_at)
+                - datetime.fromisoformat(earlier.taken_at)).total_seconds()
 
     def ground_size_m(self) -> tuple[float, float] | None:
         """Width and height on the ground of a nadir shot, or None without height or lens."""
@@ -213,6 +223,7 @@ def read_pose(path: str | os.PathLike) -> PhotoPose:
         heading_deg=None if heading is None else heading % 360.0,
         focal_length_35mm=focal if focal is not None and focal > 0 else None,
         date=_exif_date(date),
+        taken_at=_taken_at(date, exif.get(_SUBSEC_ORIGINAL)),
     )
 
 
@@ -224,6 +235,20 @@ def _exif_date(value) -> str | None:
         return None
     found = re.match(r"(\d{4}):(\d{2}):(\d{2})", value.strip())
     return "-".join(found.groups()) if found else None
+
+
+def _taken_at(date, subsec) -> str | None:
+    """'YYYY:MM:DD HH:MM:SS' (+ sub-second digits) as ISO 8601; None when absent or malformed
+    (cameras without a set clock write blanks or zeros)."""
+    if not isinstance(date, str):
+        return None
+    try:
+        moment = datetime.strptime(date[:19], "%Y:%m:%d %H:%M:%S")
+    except ValueError:
+        return None
+    if isinstance(subsec, str) and subsec.strip().isdigit():
+        moment = moment.replace(microsecond=int(subsec.strip()[:6].ljust(6, "0")))
+    return moment.isoformat()
 
 
 def check_decodes(path: Path) -> None:

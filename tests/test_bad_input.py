@@ -159,6 +159,11 @@ def world(tmp_path_factory) -> Path:
     update_index(evil, tiles=tiles)
     assert small.is_dir()
 
+    holey = make_dataset(root / "holey", splits={0: "test", 1: "test", 2: "buffer"})
+    for image in holey.glob("L001_satellite_*.jpg"):
+        image.unlink()
+    (inputs / "frames.csv").write_text("path\nsmall/L000_uav_80.jpg\n")
+
     models = root / "models"
     models.mkdir()
     _checkpoints(models)
@@ -343,6 +348,24 @@ CASES = {
                                                      str(w / "models" / "good.pt"), "--index", str(w / "small"),
                                                      "--out", str(w / "o.csv"), "--heading", "nan", *G2],
                                  r"not a finite"),
+    # --- flights and tracks
+    "fly/frame 100000x100000": Case("geotiles", lambda w: ["fly", str(w / "inputs" / "ortho.tif"), "--out", str(w / "ds"),
+                                                          "--size", "100000x100000"], r"4096|--size"),
+    "fly/speed nan": Case("geotiles", lambda w: ["fly", str(w / "inputs" / "ortho.tif"), "--out", str(w / "ds"),
+                                                 "--speed", "nan"], r"not a finite"),
+    "track/CSV without times": Case("g2cl", lambda w: ["track", "--checkpoint", str(w / "models" / "good.pt"), "--index",
+                                                      str(w / "small"), "--frames", str(w / "inputs" / "frames.csv"),
+                                                      "--out", str(w / "o"), *G2], r"frames\.csv: lacks the column"),
+    "track/max speed inf": Case("g2cl", lambda w: ["track", "--checkpoint", str(w / "models" / "good.pt"), "--index",
+                                                  str(w / "small"), "--frames", str(w / "inputs" / "frames.csv"),
+                                                  "--out", str(w / "o"), "--max-speed", "inf", *G2], r"not a finite"),
+    # --- images missing or unreadable inside a dataset
+    "evaluate/a gallery image is missing": Case("g2cl", lambda w: ["evaluate", "--checkpoint", str(w / "models" / "good.pt"),
+                                                                    "--index", str(w / "holey"), "--out", str(w / "o"), *G2],
+                                                r"L001_satellite_\w+\.jpg"),
+    "train/weights file missing": Case("g2cl", lambda w: ["train", "--index", str(w / "small"), "--out", str(w / "o"),
+                                                           "--weights", str(w / "nope.pth"), "--batch-size", "8", *G2],
+                                       r"nope\.pth"),
     # --- the pipeline scripts (a real process each)
     "train_region/--overwrite on a user's folder": Case("pipelines/train_region.py",
                                                          lambda w: [str(w / "inputs" / "ortho.tif"), "--out",

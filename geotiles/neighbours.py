@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
-from .index import Index, index_path, read_index, update_index
+from .index import Index, index_path, read_locations, update_index
 from .outputs import holds_lock
 
 
@@ -99,8 +99,8 @@ def neighbour_table(
 @holds_lock("directory")
 def compute_neighbours(directory: str | os.PathLike, k: int, workers: int = -1) -> pd.DataFrame:
     """Compute the neighbour sets of an index's locations and store them in that index."""
-    index = read_index(directory)
-    table = neighbour_table(index.locations, k, source=index_path(index.root), workers=workers)
+    table = neighbour_table(read_locations(directory), k, source=index_path(directory),
+                            workers=workers)
     update_index(directory, neighbours=table,
                  meta={"neighbours_k": k, "neighbours_earth_radius_m": EARTH_RADIUS_M})
     return table

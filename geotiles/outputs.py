@@ -154,8 +154,9 @@ def check_destination(out: str | os.PathLike, inputs=(), *, overwrite: bool = Fa
         if not overwrite:
             raise OutputExists(out, "already exists")
         if folder and read_manifest(out) is None:
-            raise InputError(out, "was not made by geotiles/g2cl (no manifest), so --overwrite "
-                                  "will not replace it; remove it yourself or choose another output")
+            raise InputError(out, f"has no manifest ({MANIFEST}): it was not made by this "
+                                  "version of geotiles/g2cl, so --overwrite will not replace it; "
+                                  "remove it yourself or choose another output")
     check_writable_place(out)
     return out
 

@@ -143,6 +143,7 @@ class Evaluation:
     locations: pd.DataFrame
     predictions: pd.DataFrame
     scale_rankings: dict[str, pd.DataFrame] = field(default_factory=dict)
+    registered: pd.DataFrame | None = None  # registered.csv, with --register
 
 
 def scale_key(scale) -> str:
@@ -301,9 +302,15 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
     files = {"rankings": "rankings.csv", "queries": "queries.csv", "gallery": "gallery.csv",
              "locations": "locations.csv", "rankings_by_scale": scale_files,
              "results": RESULTS_FILE, "plots": list(PLOT_FILES)}
+    predictions = evaluation.predictions
+    layers = results_layers(predictions, evaluation.gallery)
+    if evaluation.registered is not None:
+        from .register import REGISTERED_FILE, registered_layer
+
+        files["registered"] = REGISTERED_FILE
+        layers["registered"] = registered_layer(evaluation.registered)
     content = {**evaluation.metrics, **context, "files": files}
     gallery_columns = ["tile_id", "location_id", "lon", "lat", "scale", "epoch", "location"]
-    predictions = evaluation.predictions
     with staged_outputs(out_dir) as stage:
         write_csv(evaluation.rankings, stage(files["rankings"]))
         for key, name in scale_files.items():
@@ -311,7 +318,9 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
         write_csv(evaluation.queries, stage(files["queries"]))
         write_csv(pd.DataFrame(evaluation.gallery[gallery_columns]), stage(files["gallery"]))
         write_csv(evaluation.locations, stage(files["locations"]))
-        write_results_gpkg(results_layers(predictions, evaluation.gallery), stage(RESULTS_FILE))
+        if evaluation.registered is not None:
+            write_csv(evaluation.registered, stage(files["registered"]))
+        write_results_gpkg(layers, stage(RESULTS_FILE))
         error_map, error_cdf, recall_plot = PLOT_FILES
         plot_error_map(stage(error_map), predictions,
                        evaluation.gallery[["lon", "lat"]].to_numpy(np.float64))
@@ -325,6 +334,8 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
     for stale in out_dir.glob("rankings_scale_*.csv"):
         if stale.name not in scale_files.values():
             stale.unlink()
+    if "registered" not in files:
+        (out_dir / "registered.csv").unlink(missing_ok=True)  # of an earlier --register run
     return content
 
 
@@ -388,11 +399,13 @@ def evaluate(
     device: str = "cpu",
     overwrite: bool = False,
     progress: bool = False,
+    register=None,
 ) -> dict:
     """Embed the query and gallery images of ``index``, evaluate, write ``out_dir``.
 
     ``north_up``: turn each UAV view north-up by its recorded heading, as the model was trained
-    (``TrainConfig.north_up``).
+    (``TrainConfig.north_up``). ``register``: a :class:`g2cl.register.RegisterConfig` to also
+    register each query against its top-k tiles (``registered.csv``, the ``registered`` block).
 
     Returns the content of ``out_dir/metrics.json``.
     """
@@ -411,6 +424,8 @@ def evaluate(
         queries, query_features, gallery, gallery_features, index.locations,
         temperature=temperature, depth=depth, refine_k=refine_k, device=device,
     )
+    if register is not None:
+        _register(evaluation, index, register, north_up=north_up, progress=progress)
     queried = set(queries["location_id"])
     gallery_locations = set(gallery["location_id"])
     context = {
@@ -432,3 +447,25 @@ def evaluate(
         "image_size": image_size,
     }
     return write_evaluation(evaluation, out_dir, context)
+
+
+def _register(evaluation: Evaluation, index: Index, config, *, north_up: bool,
+              progress: bool) -> None:
+    """Register every query against its top-k tiles: ``evaluation.registered`` and the
+    ``registered`` block of its metrics (the retrieval metrics stay as they are)."""
+    from .register import (RERANKED_RECALL_KS, TileCache, register_queries, registered_metrics,
+                           registered_table, uav_views)
+
+    depth = evaluation.metrics["ranking_depth"]
+    gallery = evaluation.gallery
+    row_of = pd.Series(np.arange(len(gallery)), index=gallery["tile_id"].to_numpy())
+    # rankings.csv is query-major in the queries' order (g2cl.metrics.rankings_frame).
+    ranked = row_of.loc[evaluation.rankings["tile_id"].to_numpy()].to_numpy().reshape(-1, depth)
+    views = uav_views(index, evaluation.queries["query_id"])
+    if not north_up:
+        views["heading_deg"] = np.nan
+    found = register_queries(views, TileCache(index, gallery, config), ranked, progress=progress)
+    evaluation.registered = registered_table(evaluation.queries, gallery, ranked, found,
+                                             max(config.k, *RERANKED_RECALL_KS))
+    evaluation.metrics["registered"] = registered_metrics(evaluation.registered, k=config.k,
+                                                          matcher=config.matcher)

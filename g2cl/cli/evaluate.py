@@ -38,6 +38,29 @@ batch_size_option = click.option(
     "--batch-size", type=click.IntRange(min=1), default=64, show_default=True,
     help="Images per forward pass.",
 )
+register_option = click.option(
+    "--register", is_flag=True,
+    help="Also register each view against its top --register-k tiles by local features and "
+         "re-rank them by verified inliers (g2cl.register).",
+)
+register_k_option = click.option(
+    "--register-k", type=int, default=5, show_default=True,
+    help="Retrieved tiles each view is registered against.",
+)
+matcher_option = click.option(
+    "--matcher", default="sift", show_default=True,
+    help="Local features for --register: sift (LightGlue is not implemented).",
+)
+
+
+def register_config(register: bool, register_k: int, matcher: str):
+    """The registration settings, or None without --register; checked before any work."""
+    from ..register import RegisterConfig
+
+    config = RegisterConfig(matcher=matcher, k=register_k)  # refuses unknown matchers
+    return config if register else None
+
+
 refine_k_option = click.option(
     "--refine-k", type=click.IntRange(min=1), default=5, show_default=True,
     help="The estimate is the similarity-weighted mean of this many best tile centres.",
@@ -83,21 +106,27 @@ def load_model(checkpoint: Path, index_dir: Path, device: str, setting: int | No
 @click.option("--depth", type=click.IntRange(min=10), default=100, show_default=True,
               help="Ranks kept per query in rankings.csv.")
 @refine_k_option
+@register_option
+@register_k_option
+@matcher_option
 @image_size_option
 @batch_size_option
 @device_option
 @options.overwrite
 @options.quiet
 def evaluate(checkpoint, index_dir, out_dir, setting, gallery_splits, query_split, depth,
-             refine_k, image_size, batch_size, device, overwrite, quiet):
+             refine_k, register, register_k, matcher, image_size, batch_size, device, overwrite,
+             quiet):
     """Rank every query UAV view of --index against all its satellite tiles and score it.
 
     Writes OUT/metrics.json (with per-altitude and per-scale breakdowns), OUT/rankings.csv
     (top --depth of every query) and the tables needed to recompute every metric from it,
-    OUT/results.gpkg (queries, predictions, errors, gallery) and PNG plots.
+    OUT/results.gpkg (queries, predictions, errors, gallery) and PNG plots. With --register,
+    also OUT/registered.csv, a `registered` block in metrics.json and a `registered` layer.
     """
     from ..evaluate import check_output, evaluate as run_evaluation
 
+    registration = register_config(register, register_k, matcher)
     check_output(out_dir, overwrite)  # before minutes of embedding, not after
     encoder, config, index, device, setting, image_size = load_model(
         checkpoint, index_dir, device, setting, image_size)
@@ -105,7 +134,7 @@ def evaluate(checkpoint, index_dir, out_dir, setting, gallery_splits, query_spli
         encoder, index, out_dir, image_size=image_size, temperature=config.tau,
         north_up=config.north_up, setting=setting, gallery_splits=gallery_splits, query_split=query_split, depth=depth,
         refine_k=refine_k, batch_size=batch_size, device=device, overwrite=overwrite,
-        progress=options.show_progress(quiet),
+        progress=options.show_progress(quiet), register=registration,
     )
     if not quiet:
         top1 = metrics["localisation"]["top1"]
@@ -116,3 +145,11 @@ def evaluate(checkpoint, index_dir, out_dir, setting, gallery_splits, query_spli
             f"median error top-1 {top1['median_m']:.1f} m, refined {refined['median_m']:.1f} m "
             f"-> {out_dir}"
         )
+        if registration is not None:
+            block = metrics["registered"]
+            click.echo(
+                f"registered {block['registration_rate']:.1%} of the queries against their top "
+                f"{block['k']}: median error {block['localisation']['median_m']:.2f} m "
+                f"(unregistered ones keep the retrieval top-1), re-ranked R@1 "
+                f"{block['reranked_recall@1']:.4f}"
+            )

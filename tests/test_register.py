@@ -1,0 +1,220 @@
+"""Registration of views against tiles, checked against the simulator's known truth.
+
+The scene: a textured orthophoto made in code (UTM, fixed seed), cut by `geotiles cut` into
+north-up tiles and rendered by `geotiles simulate` into UAV views with known camera positions
+(jittered off the grid), headings, tilts and altitudes. Nothing about the registration is
+known to the simulator: the truth it records is independent of the code under test.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+from PIL import Image
+from rasterio.transform import from_origin
+from scipy import ndimage
+
+from g2cl.cli import main
+from g2cl.register import (
+    RegisterConfig,
+    TileCache,
+    footprint_corners,
+    register_queries,
+    register_view,
+    registered_metrics,
+    registered_table,
+    reranked_order,
+    uav_views,
+)
+from geotiles.cut import CutOptions, cut
+from geotiles.errors import InputError
+from geotiles.geodesy import haversine_m
+from geotiles.index import read_index
+from geotiles.simulate import SimulateConfig, simulate
+from tests.rasters import SHARED_DATA, write_raster
+
+UTM = "EPSG:32632"  # around 9 E, 45 N
+X0, Y0 = 500_000.0, 4_985_000.0
+BRIGHTON = SHARED_DATA / "brighton_uav"
+
+
+def scene(seed: int, n: int = 800) -> np.ndarray:
+    """(3, n, n) uint8 ground of random rectangles and discs over grain: the corners and blobs
+    that buildings, cars and trees give SIFT on real imagery."""
+    from PIL import ImageDraw
+
+    rng = np.random.default_rng(seed)
+    grain = ndimage.gaussian_filter(rng.normal(size=(n, n)), 1.5)
+    base = (110 + 60 * grain / grain.std()).clip(40, 255).astype(np.uint8)
+    image = Image.fromarray(np.stack([base] * 3, axis=-1))
+    draw = ImageDraw.Draw(image)
+    for _ in range(n * n // 700):
+        x, y = rng.uniform(0, n, 2)
+        w, h = rng.uniform(4, 30, 2)
+        colour = tuple(int(c) for c in rng.integers(40, 256, 3))
+        shape = draw.rectangle if rng.uniform() < 0.7 else draw.ellipse
+        shape([x, y, x + w, y + h], fill=colour)
+    return np.asarray(image).transpose(2, 0, 1).copy()
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """240 m of textured ground at 0.3 m: 50 m tiles every 50 m, views from 50 m up (a 38 m
+    north-up crop), jittered up to 6 m, tilted up to 3 deg, random headings."""
+    root = tmp_path_factory.mktemp("register")
+    ortho = write_raster(root / "ortho.tif", scene(0), UTM, from_origin(X0, Y0, 0.3, 0.3))
+    data = root / "data"
+    cut([ortho], data, CutOptions(scales=1, spacing=50.0, size=50.0, tile_px=160))
+    simulate(ortho, data, SimulateConfig(altitudes_m=(50.0,), width_px=256, height_px=192,
+                                         hfov_deg=72.0, jitter_m=6.0, max_tilt_deg=3.0, seed=1))
+    return data
+
+
+def own_tiles(index, gallery, views):
+    """Each view's own location's tile first, then its other tiles: a perfect retrieval."""
+    return np.array([np.argsort(gallery["location_id"].to_numpy() != location, kind="stable")
+                     for location in views["location_id"]])
+
+
+def test_simulated_views_register_to_the_simulators_truth(dataset):
+    index = read_index(dataset)
+    gallery = index.satellite().reset_index(drop=True)
+    views = index.uav().reset_index(drop=True)
+    assert len(views) >= 4
+    table = uav_views(index, views["tile_id"])
+    # The compass is 4 degrees off: the fit must see it and say by how much.
+    table["heading_deg"] = table["heading_deg"] + 4.0
+    found = register_queries(table, TileCache(index, gallery, RegisterConfig(k=1)),
+                             own_tiles(index, gallery, views))
+    assert found["registered"].all(), found["failure"].tolist()
+    errors = haversine_m(found["lon"], found["lat"], views["lon"], views["lat"])
+    jitter = haversine_m(gallery.set_index("location_id").loc[views["location_id"], "lon"],
+                         gallery.set_index("location_id").loc[views["location_id"], "lat"],
+                         views["lon"], views["lat"])
+    assert jitter.max() > 2.0  # the views really are off their tiles' centres
+    assert errors.max() < 0.3, errors
+    assert np.abs(found["heading_correction_deg"] + 4.0).max() < 1.0
+    assert found["altitude_m"].to_numpy() == pytest.approx(views["altitude_m"], rel=0.03)
+    assert (found["inlier_share"] > 0.5).all()
+
+
+def test_view_of_another_place_does_not_register(dataset):
+    index = read_index(dataset)
+    view_row = index.uav().iloc[0]
+    elsewhere = scene(7, n=400)[:, :160, :160].transpose(1, 2, 0).copy()  # unrelated ground
+    view = np.asarray(Image.open(index.image_path(view_row["location"])).convert("RGB"))
+    corners = footprint_corners(index.satellite().geometry.iloc[0], "t", None)
+    result = register_view(view, (128, 96), [elsewhere, elsewhere[::-1].copy()],
+                           [corners, corners], expected_scales=[0.9, 0.9])
+    assert not result.registered and result.tile == -1 and np.isnan(result.lon)
+    assert result.failure and result.verified_inliers == (0, 0)
+
+
+def test_featureless_tile_falls_back_to_the_retrieval_estimate(dataset):
+    index = read_index(dataset)
+    gallery = index.satellite().reset_index(drop=True)
+    view_row = index.uav().reset_index(drop=True).iloc[[0]]
+    blank = np.full((160, 160, 3), 128, np.uint8)
+    view = np.asarray(Image.open(index.image_path(view_row["location"].iloc[0])).convert("RGB"))
+    corners = footprint_corners(gallery.geometry.iloc[0], "t", None)
+    result = register_view(view, (128, 96), [blank], [corners])
+    assert not result.registered and "0 matches" in result.failure
+    registrations = pd.DataFrame([{
+        **{name: getattr(result, name) for name in (
+            "registered", "lon", "lat", "heading_correction_deg", "scale", "altitude_m",
+            "inliers", "matches", "inlier_share", "failure")},
+        "tile_row": -1, "reranked_rows": np.array([3]),
+        "ms_view": 0.0, "ms_view_features": 0.0, "ms_tile_features": 0.0, "ms_match": 0.0}])
+    queries = view_row.rename(columns={"tile_id": "query_id"})
+    table = registered_table(queries, gallery, np.array([[3, 1, 2, 0, 4]]), registrations, 5)
+    assert table["source"].iloc[0] == "retrieval top-1" and not table["registered"].iloc[0]
+    assert (table["lon"].iloc[0], table["lat"].iloc[0]) == (gallery["lon"].iloc[3],
+                                                            gallery["lat"].iloc[3])
+
+
+def test_reranking_orders_by_verified_inliers_with_retrieval_breaking_ties():
+    assert reranked_order([0, 30, 0, 30, 12], 7).tolist() == [1, 3, 4, 0, 2, 5, 6]
+    assert reranked_order([0, 0, 0], 3).tolist() == [0, 1, 2]
+
+
+def test_registered_metrics_are_recomputed_from_the_table():
+    table = pd.DataFrame({
+        "location_id": ["a", "b", "c", "d"],
+        "registered": [True, True, False, True],
+        "error_m": [0.4, 1.5, 30.0, 0.9],
+        "top1_error_m": [4.0, 30.0, 30.0, 3.0],
+        **{f"reranked_location_{n}": col for n, col in enumerate(
+            [["a", "x", "c", "x"], ["x", "b", "x", "x"], ["x", "x", "x", "x"],
+             ["x", "x", "x", "x"], ["x", "x", "x", "d"]], start=1)},
+        **{name: [1.0, 2.0, 3.0, 4.0] for name in ("ms_view", "ms_view_features",
+                                                  "ms_tile_features", "ms_match")},
+    })
+    block = registered_metrics(table, k=5, matcher="sift")
+    assert block["registration_rate"] == 0.75
+    assert block["reranked_recall@1"] == 0.5 and block["reranked_recall@5"] == 1.0
+    assert block["localisation"]["median_m"] == pytest.approx(1.2)
+    assert block["localisation"]["within_1m"] == 0.5 and block["localisation"]["within_2m"] == 0.75
+    assert block["localisation_registered_only"]["within_1m"] == pytest.approx(2 / 3)
+
+
+def test_bad_inputs_are_named(dataset, tmp_path):
+    index = read_index(dataset)
+    tile = np.zeros((64, 64, 3), np.uint8)
+    corners = footprint_corners(index.satellite().geometry.iloc[0], "t", None)
+    with pytest.raises(InputError, match="too small to register"):
+        register_view(np.zeros((20, 40, 3), np.uint8), (10, 10), [tile], [corners])
+    with pytest.raises(InputError, match="unknown matcher 'lightglue'"):
+        RegisterConfig(matcher="lightglue")
+    gallery = index.satellite().reset_index(drop=True)
+    no_footprint = gallery.copy()
+    no_footprint.loc[0, "geometry"] = None
+    with pytest.raises(InputError, match="has no footprint"):
+        TileCache(index, no_footprint, RegisterConfig()).get(0)
+    moved = gallery.copy()
+    moved.loc[0, "location"] = "satellite/nowhere.jpg"
+    with pytest.raises(InputError, match="nowhere.jpg: image of gallery tile .* is missing"):
+        TileCache(index, moved, RegisterConfig()).get(0)
+
+
+def test_cli_refuses_an_unknown_matcher_in_one_line(tmp_path):
+    result = CliRunner().invoke(main, ["evaluate", "--checkpoint", str(tmp_path / "x.pt"),
+                                       "--index", str(tmp_path), "--out", str(tmp_path / "e"),
+                                       "--register", "--matcher", "lightglue"])
+    assert result.exit_code == 1
+    assert result.output.strip().count("\n") == 0 and "unknown matcher" in result.output
+    assert not (tmp_path / "e").exists()
+
+
+@pytest.mark.shared_data
+@pytest.mark.skipif(not BRIGHTON.is_dir(), reason=f"real drone photos absent ({BRIGHTON})")
+def test_brighton_photo_registers_near_its_gps_position(tmp_path):
+    """A real DJI photo against tiles of the site's point-cloud orthophoto: its registered
+    position lies within 3 m of its EXIF GPS position (the GPS of a consumer drone is itself
+    good to a metre or two), although the nearest tile centre is several metres away."""
+    from geotiles.photos import read_pose
+
+    photo = BRIGHTON / "DJI_0030.JPG"
+    data = tmp_path / "brighton"
+    cut([BRIGHTON / "brighton_pointcloud_rgb_0p1m.tif"], data,
+        CutOptions(scales=1, spacing=10.0, size=28.0, tile_px=128, max_nodata=0.3))
+    index = read_index(data)
+    gallery = index.satellite().reset_index(drop=True)
+    pose = read_pose(photo)
+    distances = haversine_m(gallery["lon"], gallery["lat"], pose.lon, pose.lat)
+    nearest = np.argsort(distances)[:3]
+    assert distances[nearest[0]] > 2.0
+    width, _ = pose.ground_size_m()
+    views = pd.DataFrame([{"image": photo, "heading_deg": pose.heading_deg,
+                           "altitude_m": pose.height_above_ground_m,
+                           "gsd_m": width / pose.width_px, "tilt_deg": 0.0,
+                           "tilt_azimuth_deg": 0.0}])
+    found = register_queries(views, TileCache(index, gallery, RegisterConfig(k=3)),
+                             nearest[None, :])
+    assert found["registered"].iloc[0], found["failure"].iloc[0]
+    error = haversine_m(found["lon"].iloc[0], found["lat"].iloc[0], pose.lon, pose.lat)
+    assert error < 3.0

@@ -31,6 +31,7 @@ from pathlib import Path
 import geopandas as gpd
 import numpy as np
 import pandas as pd
+import pyogrio
 import torch
 
 from geotiles.denseuav import select_setting
@@ -303,12 +304,10 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
              "locations": "locations.csv", "rankings_by_scale": scale_files,
              "results": RESULTS_FILE, "plots": list(PLOT_FILES)}
     predictions = evaluation.predictions
-    layers = results_layers(predictions, evaluation.gallery)
     if evaluation.registered is not None:
-        from .register import REGISTERED_FILE, registered_layer
+        from .register import REGISTERED_FILE
 
         files["registered"] = REGISTERED_FILE
-        layers["registered"] = registered_layer(evaluation.registered)
     content = {**evaluation.metrics, **context, "files": files}
     gallery_columns = ["tile_id", "location_id", "lon", "lat", "scale", "epoch", "location"]
     with staged_outputs(out_dir) as stage:
@@ -320,7 +319,13 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
         write_csv(evaluation.locations, stage(files["locations"]))
         if evaluation.registered is not None:
             write_csv(evaluation.registered, stage(files["registered"]))
-        write_results_gpkg(layers, stage(RESULTS_FILE))
+        results = stage(RESULTS_FILE)
+        write_results_gpkg(results_layers(predictions, evaluation.gallery), results)
+        if evaluation.registered is not None:
+            from .register import registered_layer
+
+            pyogrio.write_dataframe(registered_layer(evaluation.registered), results,
+                                    layer="registered", driver="GPKG")
         error_map, error_cdf, recall_plot = PLOT_FILES
         plot_error_map(stage(error_map), predictions,
                        evaluation.gallery[["lon", "lat"]].to_numpy(np.float64))
@@ -425,7 +430,7 @@ def evaluate(
         temperature=temperature, depth=depth, refine_k=refine_k, device=device,
     )
     if register is not None:
-        _register(evaluation, index, register, north_up=north_up, progress=progress)
+        register_evaluation(evaluation, index, register, north_up=north_up, progress=progress)
     queried = set(queries["location_id"])
     gallery_locations = set(gallery["location_id"])
     context = {
@@ -449,7 +454,7 @@ def evaluate(
     return write_evaluation(evaluation, out_dir, context)
 
 
-def _register(evaluation: Evaluation, index: Index, config, *, north_up: bool,
+def register_evaluation(evaluation: Evaluation, index: Index, config, *, north_up: bool,
               progress: bool) -> None:
     """Register every query against its top-k tiles: ``evaluation.registered`` and the
     ``registered`` block of its metrics (the retrieval metrics stay as they are)."""

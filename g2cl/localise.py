@@ -143,6 +143,7 @@ def localise(
     batch_size: int = 64,
     device: str = "cpu",
     progress: bool = False,
+    register=None,
 ) -> pd.DataFrame:
     """Localise each image against the satellite gallery of ``index``, as
     :func:`localise_features` describes.
@@ -154,6 +155,10 @@ def localise(
     ``north_up`` (the model's ``TrainConfig.north_up``): each image is turned north-up by its
     heading, from ``headings`` (degrees per image, NaN for none) where given, else from its DJI
     XMP yaw; an image with neither is used as it is, and ``heading_deg`` says which was used.
+
+    ``register`` (a :class:`g2cl.register.RegisterConfig`): also register each image against its
+    top-k tiles; adds the ``registered_*`` columns and the fix (``fix_lon``, ``fix_lat``,
+    ``fix_source``: the registered position, else the retrieval estimate, said as such).
     """
     from .data import embed_images
     from .evaluate import gallery_tiles
@@ -185,4 +190,34 @@ def localise(
     if known.any():
         table.loc[known, "error_m"] = localisation_errors(
             table.loc[known, ["lon", "lat"]].to_numpy(), gps[known])
+    if register is not None:
+        _register(table, image_paths, used_headings, query_features, gallery_features, gallery,
+                  index, register, gps, device=device, progress=progress)
     return table
+
+
+def _register(table, image_paths, headings, query_features, gallery_features, gallery, index,
+              config, gps, *, device, progress) -> None:
+    """The registration columns of :func:`localise`'s table, filled in place."""
+    from .register import TileCache, photo_views, register_queries
+
+    found = search(query_features, gallery_features, config.k, device=device)
+    registered = register_queries(photo_views(image_paths, headings),
+                                  TileCache(index, gallery, config), found.indices,
+                                  progress=progress)
+    ok = registered["registered"].to_numpy(bool)
+    winner = registered["tile_row"].to_numpy()
+    table["registered"] = ok
+    table["registered_lon"], table["registered_lat"] = registered["lon"], registered["lat"]
+    table["registered_tile_id"] = np.where(ok, gallery["tile_id"].to_numpy()[winner], "")
+    for column in ("heading_correction_deg", "scale", "inliers", "inlier_share", "failure"):
+        table[f"registered_{column}"] = registered[column].to_numpy()
+    table["registered_altitude_m"] = registered["altitude_m"].to_numpy()
+    table["fix_lon"] = np.where(ok, registered["lon"], table["lon"])
+    table["fix_lat"] = np.where(ok, registered["lat"], table["lat"])
+    table["fix_source"] = np.where(ok, "registered", "retrieval")
+    known = np.isfinite(gps).all(axis=1)
+    table["fix_error_m"] = np.nan
+    if known.any():
+        table.loc[known, "fix_error_m"] = localisation_errors(
+            table.loc[known, ["fix_lon", "fix_lat"]].to_numpy(), gps[known])

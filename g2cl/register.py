@@ -477,6 +477,28 @@ def uav_views(index, view_ids) -> "pd.DataFrame":
     return table
 
 
+def photo_views(image_paths, headings) -> "pd.DataFrame":
+    """:data:`VIEW_COLUMNS` of image files: height above ground and GSD from their EXIF and
+    DJI XMP where they have them (NaN otherwise), ``headings`` as given, nadir assumed."""
+    import pandas as pd
+
+    from geotiles.photos import read_pose
+
+    rows = []
+    for path, heading in zip(image_paths, headings):
+        altitude = gsd = math.nan
+        try:
+            pose = read_pose(path)
+        except InputError:  # no EXIF GPS: a simulated view or a screenshot
+            pose = None
+        if pose is not None and pose.ground_size_m() is not None:
+            altitude = pose.height_above_ground_m
+            gsd = pose.ground_size_m()[0] / pose.width_px
+        rows.append({"image": Path(path), "heading_deg": heading, "altitude_m": altitude,
+                     "gsd_m": gsd, "tilt_deg": 0.0, "tilt_azimuth_deg": 0.0})
+    return pd.DataFrame(rows, columns=list(VIEW_COLUMNS))
+
+
 def registered_table(queries, gallery, ranked_rows: np.ndarray, registrations,
                      recall_depth: int) -> "pd.DataFrame":
     """One row per query of registered.csv: truth, the estimate and where it came from

@@ -112,16 +112,27 @@ def run_pipeline(args) -> Path:
     else:
         metrics = json.loads((out / "eval" / "metrics.json").read_text())
 
+    registered = None
+    if args.register:  # additive, like the photos: registration never changes the retrieval
+        if not run.done("register"):
+            log("registering the test views against their retrieved tiles")
+            register_step(run, data, args)
+            run.finish("register", seconds=round(time.perf_counter() - started, 1))
+        registered = json.loads((out / "eval-registered" / "metrics.json").read_text())
+
     photos = None
     if args.photos:  # additive: photos never take part in training, so they may come later
         photo_dir = str(Path(args.photos).resolve())
-        if run.state["done"].get("photos", {}).get("dir") != photo_dir:
+        facts = {"dir": photo_dir, "register": bool(args.register)}
+        if {k: run.state["done"].get("photos", {}).get(k) for k in facts} != facts:
             log("localising the real photos")
             photos_step(run, data, args)
-            run.finish("photos", dir=photo_dir, seconds=round(time.perf_counter() - started, 1))
+            run.finish("photos", **facts, seconds=round(time.perf_counter() - started, 1))
         photos = pd.read_csv(out / "photos.csv")
 
     write_report(out, run, metrics, "Region run", photos)
+    if registered is not None or (photos is not None and "fix_error_m" in photos):
+        add_registration_report(out / "report.md", registered, photos)
     log(f"done in {time.perf_counter() - started:.0f} s: {out / 'report.md'}")
     return out / "report.md"
 
@@ -173,12 +184,57 @@ def photos_step(run: Run, data: Path, args) -> None:
     from g2cl.localise import localise
     from geotiles.photos import find_photos
 
+    from g2cl.register import RegisterConfig
+
     encoder, config = load_encoder(run.out / "train", device=device_name(args.device))
     table = localise(encoder, read_index(data), find_photos(args.photos), image_size=config.image_size,
-                     temperature=config.tau, north_up=config.north_up, device=device_name(args.device))
+                     temperature=config.tau, north_up=config.north_up, device=device_name(args.device),
+                     register=RegisterConfig() if args.register else None)
     tmp = run.out / "photos.csv.partial"
     table.to_csv(tmp, index=False)
     os.replace(tmp, run.out / "photos.csv")
+
+
+def register_step(run: Run, data: Path, args) -> None:
+    """The test views registered against their top-5 tiles (g2cl evaluate --register) into
+    RUN/eval-registered; RUN/eval, the retrieval evaluation, is left as it is."""
+    from g2cl.checkpoint import load_encoder
+    from g2cl.evaluate import evaluate
+    from g2cl.register import RegisterConfig
+
+    device = device_name(args.device)
+    encoder, config = load_encoder(run.out / "train", device=device)
+    evaluate(encoder, read_index(data), run.out / "eval-registered", image_size=config.image_size,
+             temperature=config.tau, north_up=config.north_up, setting=config.setting,
+             device=device, overwrite=True, progress=not args.quiet and sys.stderr.isatty(),
+             register=RegisterConfig())
+
+
+def add_registration_report(report: Path, metrics: dict | None, photos: pd.DataFrame | None) -> None:
+    """Append the retrieval and registered estimates side by side to report.md."""
+    lines = ["## Registration against the retrieved tiles (g2cl.register, SIFT, top 5)", ""]
+    if metrics is not None:
+        block = metrics["registered"]
+        retrieval, fixed = block["retrieval_top1_localisation"], block["localisation"]
+        lines += [f"Test views, {block['registration_rate']:.1%} registered; the others keep the "
+                  "retrieval top-1 tile centre (`eval-registered/registered.csv`, column `source`).", "",
+                  "| | retrieval (top-1 tile centre) | registered, else top-1 |", "|---|---|---|"]
+        lines += [f"| {name} | {retrieval[key]:.2f} m | {fixed[key]:.2f} m |"
+                  for name, key in (("median", "median_m"), ("p90", "p90_m"), ("mean", "mean_m"))]
+        lines += [f"| within {m} m | {retrieval[f'within_{m}m']:.1%} | {fixed[f'within_{m}m']:.1%} |"
+                  for m in (1, 2, 5, 10)]
+        lines += [f"| Recall@{k} | {metrics[f'recall@{k}']:.1%} | {block[f'reranked_recall@{k}']:.1%} "
+                  "(re-ranked) |" for k in (1, 5)]
+        lines.append("")
+    if photos is not None and "fix_error_m" in photos:
+        lines += ["Real photos (metres from the EXIF GPS position):", "",
+                  "| photo | retrieval | registered, else retrieval | source |", "|---|---|---|---|"]
+        lines += [f"| {Path(r.image).name} | {r.error_m:.1f} | {r.fix_error_m:.1f} | {r.fix_source} |"
+                  for r in photos.itertuples()]
+        lines.append("")
+    tmp = report.with_name(report.name + ".partial")
+    tmp.write_text(report.read_text() + "\n".join(lines))
+    os.replace(tmp, report)
 
 
 OVERRIDABLE = ("size_m", "spacing_m", "scales", "tile_px", "altitudes_m", "hfov_deg", "view_size",
@@ -216,6 +272,8 @@ def main(argv=None) -> int:
     parser.add_argument("--epochs", type=int, help="training epochs")
     parser.add_argument("--batch-size", type=int, help="pairs per training batch")
     parser.add_argument("--image-size", type=int, help="encoder input side, pixels")
+    parser.add_argument("--register", action="store_true",
+                        help="also register the test views (and photos) against their top-5 tiles")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--overwrite", action="store_true", help="start again in an existing RUN")
     parser.add_argument("-q", "--quiet", action="store_true")

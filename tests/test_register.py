@@ -218,3 +218,95 @@ def test_brighton_photo_registers_near_its_gps_position(tmp_path):
     assert found["registered"].iloc[0], found["failure"].iloc[0]
     error = haversine_m(found["lon"].iloc[0], found["lat"].iloc[0], pose.lon, pose.lat)
     assert error < 3.0
+
+
+@pytest.fixture
+def random_checkpoint(tmp_path):
+    """An untrained MobileNetV2 at 32 px: retrieval is poor, registration must not care."""
+    import torch
+
+    from g2cl.checkpoint import capture_rng_state, save_checkpoint
+    from g2cl.config import TrainConfig
+    from g2cl.model import build_encoder
+
+    torch.manual_seed(0)
+    encoder = build_encoder("mobilenet_v2", "random")
+    optimizer = torch.optim.AdamW(encoder.parameters())
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    config = TrainConfig(backbone="mobilenet_v2", weights="random", image_size=32)
+    return save_checkpoint(tmp_path / "model.pt", model=encoder, optimizer=optimizer,
+                           scheduler=scheduler, epoch=1, config=config,
+                           rng_state=capture_rng_state(), metrics={})
+
+
+@pytest.mark.slow
+def test_cli_evaluate_register_adds_its_block_and_leaves_retrieval_alone(dataset, tmp_path,
+                                                                         random_checkpoint,
+                                                                         one_thread):
+    import pyogrio
+
+    base = ["evaluate", "--checkpoint", str(random_checkpoint), "--index", str(dataset),
+            "--device", "cpu", "-q"]
+    plain, registered = tmp_path / "plain", tmp_path / "registered"
+    assert CliRunner().invoke(main, base + ["--out", str(plain)]).exit_code == 0
+    result = CliRunner().invoke(main, base + ["--out", str(registered), "--register",
+                                              "--register-k", "16"])
+    assert result.exit_code == 0, result.output
+    before = json.loads((plain / "metrics.json").read_text())
+    after = json.loads((registered / "metrics.json").read_text())
+    block = after.pop("registered")
+    for key in ("recall@1", "recall@5", "ap", "sdm@1", "localisation", "by_scale"):
+        assert after[key] == before[key]
+    table = pd.read_csv(registered / "registered.csv", keep_default_na=False,
+                        na_values={c: [""] for c in ("scale", "altitude_estimate_m",
+                                                     "heading_correction_deg", "inlier_share")})
+    assert registered_metrics(table, k=16, matcher="sift") == block
+    # every tile of the scene is among the 16 registered, so geometry finds the right one
+    assert block["registration_rate"] == 1.0 and block["reranked_recall@1"] == 1.0
+    assert block["localisation"]["p90_m"] < 0.3
+    index = read_index(dataset)
+    truth = index.uav().set_index("tile_id").loc[table["query_id"]]
+    assert haversine_m(table["lon"], table["lat"], truth["lon"], truth["lat"]).max() < 0.3
+    layers = {name for name, _ in pyogrio.list_layers(registered / "results.gpkg")}
+    assert "registered" in layers
+
+
+def diagonal_crossing(corners_lonlat: np.ndarray) -> np.ndarray:
+    """lon/lat where the diagonals of a quadrilateral cross, computed in local metres."""
+    from pyproj import Transformer
+
+    from geotiles.grid import ground_crs
+
+    local = Transformer.from_crs("EPSG:4326", ground_crs(*corners_lonlat.mean(axis=0)),
+                                 always_xy=True)
+    (a, b, c, d) = np.column_stack(local.transform(corners_lonlat[:, 0], corners_lonlat[:, 1]))
+    # a + t (c - a) = b + u (d - b)
+    t, _ = np.linalg.solve(np.column_stack([c - a, b - d]), b - a)
+    return np.array(local.transform(*(a + t * (c - a)), direction="INVERSE"))
+
+
+@pytest.mark.slow
+def test_cli_localise_register_places_images_without_heading_or_altitude(dataset, tmp_path,
+                                                                         random_checkpoint,
+                                                                         one_thread):
+    """Plain JPEGs with no EXIF: no compass, no altitude prior; SIFT's rotation and scale
+    invariance must still place them."""
+    index = read_index(dataset)
+    views = index.uav().iloc[:3]
+    out = tmp_path / "where.csv"
+    result = CliRunner().invoke(main, [
+        "localise", *[str(index.image_path(p)) for p in views["location"]],
+        "--checkpoint", str(random_checkpoint), "--index", str(dataset), "--out", str(out),
+        "--device", "cpu", "--register", "--register-k", "16"])
+    assert result.exit_code == 0, result.output
+    table = pd.read_csv(out)
+    assert table["registered"].all() and (table["fix_source"] == "registered").all()
+    # Without the camera's attitude the fix is the ground point of the image centre, which the
+    # simulator's footprint gives: where its diagonals cross (a homography keeps lines).
+    centres = np.array([diagonal_crossing(np.asarray(g.exterior.coords)[:4])
+                        for g in views.geometry])
+    errors = haversine_m(table["fix_lon"], table["fix_lat"], centres[:, 0], centres[:, 1])
+    assert errors.max() < 0.3
+    # the heading of each image is what the fit recovers: none was given
+    recovered = np.asarray(table["registered_heading_correction_deg"]) % 360
+    assert np.abs((recovered - views["heading_deg"].to_numpy() + 180) % 360 - 180).max() < 1.0

@@ -16,7 +16,11 @@ from .evaluate import (
     image_size_option,
     index_option,
     load_model,
+    matcher_option,
     refine_k_option,
+    register_config,
+    register_k_option,
+    register_option,
     setting_option,
 )
 
@@ -32,6 +36,9 @@ from .evaluate import (
 @click.option("--heading", type=float, default=None,
               help="Compass bearing (deg) of the images' top edge, for images without DJI XMP yaw.")
 @refine_k_option
+@register_option
+@register_k_option
+@matcher_option
 @setting_option
 @gallery_split_option
 @image_size_option
@@ -39,15 +46,18 @@ from .evaluate import (
 @device_option
 @options.overwrite
 @options.quiet
-def localise(images, checkpoint, index_dir, out_file, top_k, heading, refine_k, setting,
-             gallery_splits, image_size, batch_size, device, overwrite, quiet):
+def localise(images, checkpoint, index_dir, out_file, top_k, heading, refine_k, register,
+             register_k, matcher, setting, gallery_splits, image_size, batch_size, device,
+             overwrite, quiet):
     """Localise each IMAGE against the satellite tiles of --index.
 
     For every image: the estimated lon/lat, the --top-k best locations with their scores and
     a confidence (the softmax probability of the best location at the training temperature,
     see g2cl.localise). Photos with EXIF GPS (real drone photos) also get the GPS position and
     the error of the estimate. A model trained north-up turns each image by its heading: the
-    DJI XMP yaw, or --heading.
+    DJI XMP yaw, or --heading. With --register, each image is also registered against its
+    top --register-k tiles: the fix is the registered position where one registered, else the
+    retrieval estimate, and the fix_source column says which.
     """
     import pandas as pd
 
@@ -56,6 +66,7 @@ def localise(images, checkpoint, index_dir, out_file, top_k, heading, refine_k, 
     from ..export import staged_outputs, write_csv
     from ..localise import localise as run_localise
 
+    registration = register_config(register, register_k, matcher)
     if out_file.exists() and not overwrite:
         raise InputError(out_file, "exists; use --overwrite to replace it")
     encoder, config, index, device, setting, image_size = load_model(
@@ -65,7 +76,7 @@ def localise(images, checkpoint, index_dir, out_file, top_k, heading, refine_k, 
         north_up=config.north_up, headings=None if heading is None else [heading] * len(images),
         setting=setting,
         gallery_splits=gallery_splits, top_k=top_k, refine_k=refine_k, batch_size=batch_size,
-        device=device, progress=options.show_progress(quiet),
+        device=device, progress=options.show_progress(quiet), register=registration,
     )
     out_file.parent.mkdir(parents=True, exist_ok=True)
     with staged_outputs(out_file.parent) as stage:
@@ -78,5 +89,12 @@ def localise(images, checkpoint, index_dir, out_file, top_k, heading, refine_k, 
                     f"confidence {row['confidence']:.3f}; top locations {best}")
             if pd.notna(row["error_m"]):  # only photos with EXIF GPS have one
                 line += f"; {row['error_m']:.1f} m from its GPS position"
+            if registration is not None:
+                line += (f"; registered at lon {row['fix_lon']:.7f} lat {row['fix_lat']:.7f} "
+                         f"({row['registered_inliers']} inliers)" if row["registered"] else
+                         f"; not registered ({row['registered_failure']}): the retrieval "
+                         "estimate stands")
+                if pd.notna(row["fix_error_m"]):
+                    line += f", {row['fix_error_m']:.1f} m from its GPS position"
             click.echo(line)
         click.echo(f"-> {out_file}")

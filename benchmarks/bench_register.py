@@ -1,0 +1,282 @@
+"""Registration after retrieval: metres below the grid, and Recall@1 re-ranked by geometry.
+
+    python benchmarks/bench_register.py --region banepa-xp     # cross-platform (1.44 m shifted map)
+    python benchmarks/bench_register.py --region banepa-ss     # same source: views and tiles
+                                                               # from the 13 cm orthophoto
+    python benchmarks/bench_register.py --region brighton      # the 18 real DJI photos
+
+Each region is prepared with the region pipeline's own steps and a model is trained once with
+the ablation's row-8 budget (L_P + L_G, seed 0, the last checkpoint; ``benchmarks/ablation.py``
+reuses the same run directories), so registration is measured behind a cheap but reasonable
+retrieval. Then, in one run, the baseline (retrieval: the top-1 tile centre) and registration
+against the top ``--k`` tiles are measured on the same queries: the error against the truth,
+against the map's own frame where the map is shifted by design (banepa-xp's satellite version,
+``regions.satellite_version``), Recall@1/5 before and after re-ranking and milliseconds per
+query per stage. Written to ``benchmarks/results/register_REGION.md``.
+
+Nothing here reads ``../shared/data/holdout``. The registration settings are
+``g2cl.register.RegisterConfig``'s defaults, set before any of these runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "pipelines"))
+
+from ablation import (  # noqa: E402
+    ABLATION_BUDGET, DEFAULT_WORK, RESULTS, ROW_BY_NAME, _cpu_name, prepare_region, run_config,
+    run_one,
+)
+from regions import REGIONS, SHARED_DATA, Region, satellite_version  # noqa: E402
+from runs import device_name  # noqa: E402
+
+BRIGHTON_PHOTOS = "brighton_uav"
+EXTRA_REGIONS = {
+    "banepa-ss": Region(
+        name="banepa-ss",
+        kind="same source: UAV views and satellite tiles both from the 13 cm Banepa orthophoto",
+        ortho="oam/banepa_13cm.tif", satellite=("oam/banepa_13cm.tif",), nodata=0.0),
+    # The README's Brighton recipe: the point-cloud orthophoto is 60% empty, so tiles are small
+    # and may be partly empty; the photos are the queries, the simulated views only train.
+    "brighton": Region(
+        name="brighton",
+        kind="real DJI photos (EXIF GPS as truth) against the site's point-cloud orthophoto",
+        ortho="brighton_uav/brighton_pointcloud_rgb_0p1m.tif",
+        satellite=("brighton_uav/brighton_pointcloud_rgb_0p1m.tif",), nodata=None,
+        preset=dict(size_m=28.0, spacing_m=5.0, tile_px=128, altitudes_m=(35.0, 40.0, 45.0),
+                    hfov_deg=81.0, view_size=(256, 144), max_nodata=0.3, buffer_m=10.0,
+                    test_fraction=0.2),
+        budget=dict(epochs=20, batch_size=16, image_size=128)),
+}
+ALL_REGIONS = {**REGIONS, **EXTRA_REGIONS}
+WITHIN = (1, 2, 5)
+
+
+def trained_model(region: Region, work: Path, device: str, progress: bool) -> tuple[Path, Path]:
+    """(dataset, last checkpoint) of the region's row-8 seed-0 run, trained when missing."""
+    data = prepare_region(region, work, progress)
+    budget = {**ABLATION_BUDGET, **region.budget}
+    out = work / region.name / "runs" / "8" / "seed0"
+    config = run_config(data, ROW_BY_NAME["8"], 0, budget, work / region.name / "cache", device)
+    run_one(data, out, config, progress)
+    return data, out / "train" / "last.pt"
+
+
+def map_shift_m(region: Region) -> tuple[float, float] | None:
+    """(east, north) metres by which the region's map is shifted by design, or None."""
+    if not any(name.startswith("derived:") for name in region.satellite):
+        return None
+    return tuple(inspect.signature(satellite_version).parameters["shift_m"].default)
+
+
+def moved(lon, lat, shift):
+    """Positions moved by (east, north) metres, in a transverse Mercator centred on them."""
+    from pyproj import Transformer
+
+    from geotiles.grid import ground_crs
+
+    local = Transformer.from_crs("EPSG:4326", ground_crs(np.mean(lon), np.mean(lat)),
+                                 always_xy=True)
+    east, north = local.transform(lon, lat)
+    return local.transform(np.asarray(east) + shift[0], np.asarray(north) + shift[1],
+                           direction="INVERSE")
+
+
+def error_row(name: str, against: str, errors) -> dict:
+    errors = np.asarray(errors, np.float64)
+    return {"estimate": name, "against": against, "median_m": np.median(errors),
+            "p90_m": np.percentile(errors, 90),
+            **{f"within_{m}m": np.mean(errors < m) for m in WITHIN}}
+
+
+def measure_views(region: Region, work: Path, k: int, device: str, progress: bool) -> dict:
+    """Simulated views of the test split: retrieval, then registration, in one run."""
+    from g2cl.checkpoint import load_encoder
+    from g2cl.data import embed_images
+    from g2cl.evaluate import (evaluate_features, gallery_tiles, query_views,
+                               register_evaluation, write_evaluation)
+    from g2cl.register import RegisterConfig
+    from geotiles.geodesy import haversine_m
+    from geotiles.index import read_index
+
+    data, checkpoint = trained_model(region, work, device, progress)
+    encoder, config = load_encoder(checkpoint, device=device)
+    index = read_index(data)
+    queries, _ = query_views(index)
+    gallery = gallery_tiles(index)
+    embed = dict(image_size=config.image_size, device=device, progress=progress)
+    gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
+                                    **embed)
+    started = time.perf_counter()
+    query_features = embed_images(encoder, [index.image_path(p) for p in queries["image"]],
+                                  headings=queries["heading_deg"].to_numpy(), **embed)
+    embedded = time.perf_counter()
+    evaluation = evaluate_features(queries, query_features, gallery, gallery_features,
+                                   index.locations, temperature=config.tau, device=device)
+    searched = time.perf_counter()
+    register_evaluation(evaluation, index, RegisterConfig(k=k), north_up=config.north_up,
+                        progress=progress)
+    registered_at = time.perf_counter()
+    out = work / region.name / f"register-k{k}"
+    out.mkdir(parents=True, exist_ok=True)
+    write_evaluation(evaluation, out, {"checkpoint": str(checkpoint)})
+
+    table = evaluation.registered
+    count = len(table)
+    rows = [error_row("retrieval: top-1 tile centre", "truth", table["top1_error_m"]),
+            error_row(f"registered (top-{k}), else top-1", "truth", table["error_m"])]
+    shift = map_shift_m(region)
+    if shift is not None:
+        lon, lat = moved(table["true_lon"].to_numpy(), table["true_lat"].to_numpy(), shift)
+        top1 = gallery.set_index("tile_id").loc[
+            evaluation.predictions["top1_tile_id"], ["lon", "lat"]].to_numpy()
+        rows += [error_row("retrieval: top-1 tile centre", "map frame",
+                           haversine_m(top1[:, 0], top1[:, 1], lon, lat)),
+                 error_row(f"registered (top-{k}), else top-1", "map frame",
+                           haversine_m(table["lon"], table["lat"], lon, lat))]
+    block = evaluation.metrics["registered"]
+    stages = {"query embedding (north-up, encoder)": (embedded - started) / count * 1e3,
+              "search and metrics": (searched - embedded) / count * 1e3,
+              **{f"registration: {name.removeprefix('ms_').replace('_', ' ')} (median)":
+                 float(table[name].median()) for name in
+                 ("ms_view", "ms_view_features", "ms_tile_features", "ms_match")},
+              "registration, whole (mean, tile features cached after first use)":
+                  (registered_at - searched) / count * 1e3}
+    return {"region": region, "queries": count, "gallery": len(gallery), "errors": rows,
+            "shift": shift, "recall": {
+                "retrieval R@1": evaluation.metrics["recall@1"],
+                "retrieval R@5": evaluation.metrics["recall@5"],
+                "re-ranked R@1": block["reranked_recall@1"],
+                "re-ranked R@5": block["reranked_recall@5"],
+                "registration rate": block["registration_rate"]},
+            "stages_ms": stages,
+            "ratio": (registered_at - searched) / (searched - started),
+            "checkpoint": checkpoint, "out": out}
+
+
+def measure_photos(region: Region, work: Path, k: int, device: str, progress: bool) -> dict:
+    """The real photos, localised (top-1 tile centre) and registered in one run."""
+    from g2cl.checkpoint import load_encoder
+    from g2cl.localise import localise
+    from g2cl.register import RegisterConfig
+    from geotiles.index import read_index
+    from geotiles.photos import find_photos
+
+    data, checkpoint = trained_model(region, work, device, progress)
+    encoder, config = load_encoder(checkpoint, device=device)
+    photos = find_photos(SHARED_DATA / BRIGHTON_PHOTOS)
+    common = dict(image_size=config.image_size, temperature=config.tau, north_up=config.north_up,
+                  refine_k=1, device=device)
+    started = time.perf_counter()
+    retrieval = localise(encoder, read_index(data), photos, **common)
+    retrieved = time.perf_counter()
+    table = localise(encoder, read_index(data), photos, register=RegisterConfig(k=k), **common)
+    registered_at = time.perf_counter()
+    out = work / region.name / f"register-k{k}"
+    out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out / "photos.csv", index=False)
+    count = len(table)
+    rows = [error_row("retrieval: top-1 tile centre", "EXIF GPS", retrieval["error_m"]),
+            error_row(f"registered (top-{k}), else top-1", "EXIF GPS", table["fix_error_m"])]
+    per_photo = pd.DataFrame({"photo": [Path(p).stem for p in table["image"]],
+                              "retrieval_m": retrieval["error_m"].round(1),
+                              "registered": table["registered"],
+                              "fix_m": table["fix_error_m"].round(2),
+                              "inliers": table["registered_inliers"],
+                              "failure": table["registered_failure"]})
+    stages = {"localise, retrieval only (gallery embedding included)":
+                  (retrieved - started) / count * 1e3,
+              "localise with registration (gallery embedding included)":
+                  (registered_at - retrieved) / count * 1e3}
+    return {"region": region, "queries": count, "gallery": None, "errors": rows, "shift": None,
+            "recall": {"registration rate": float(table["registered"].mean())},
+            "stages_ms": stages, "per_photo": per_photo,
+            "ratio": (registered_at - retrieved) / (retrieved - started),
+            "checkpoint": checkpoint, "out": out}
+
+
+def write_markdown(result: dict, k: int, command: str, target: Path) -> Path:
+    region = result["region"]
+    lines = [f"# Registration on `{region.name}`", "", f"Region: {region.kind}.", "",
+             f"Command: `{command}`", "",
+             f"Model: the ablation's row-8 budget (`{json.dumps({**ABLATION_BUDGET, **region.budget})}`,"
+             " L_P + L_G, seed 0, last checkpoint). Registration: `g2cl.register.RegisterConfig()`"
+             f" defaults (SIFT, ratio 0.8, mutual, RANSAC similarity, set before these runs), k = {k}.",
+             "", f"Queries: {result['queries']}"
+             + (f", gallery {result['gallery']} tiles." if result["gallery"] else "."), ""]
+    if result["shift"] is not None:
+        east, north = result["shift"]
+        lines += [f"The map is shifted by design ({east:+.1f} m east, {north:+.1f} m north, "
+                  f"{np.hypot(east, north):.2f} m): 'map frame' is the truth moved by that "
+                  "offset, the best any registration to this map can do.", ""]
+    frame = pd.DataFrame(result["errors"])
+    header = ["estimate", "against", "median m", "p90 m"] + [f"within {m} m" for m in WITHIN]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for _, row in frame.iterrows():
+        lines.append(f"| {row['estimate']} | {row['against']} | {row['median_m']:.2f} | "
+                     f"{row['p90_m']:.2f} | "
+                     + " | ".join(f"{100 * row[f'within_{m}m']:.1f}%" for m in WITHIN) + " |")
+    lines += ["", "| recall / rate | value |", "|---|---|"]
+    lines += [f"| {name} | {100 * value:.1f}% |" for name, value in result["recall"].items()]
+    lines += ["", f"Milliseconds per query, {_cpu_name()}, {os.cpu_count()} cores, one thread, "
+              "measured while other jobs shared the 2 cores:", "",
+              "| stage | ms per query |", "|---|---|"]
+    lines += [f"| {name} | {value:.1f} |" for name, value in result["stages_ms"].items()]
+    lines += ["", f"Ratio of registration time to retrieval time in this run: "
+              f"{result['ratio']:.2f}.", ""]
+    if "per_photo" in result:
+        photos = result["per_photo"]
+        lines += ["Per photo (metres from the EXIF GPS position):", "",
+                  "| " + " | ".join(photos.columns) + " |", "|" + "---|" * len(photos.columns)]
+        lines += ["| " + " | ".join(str(v) for v in row) + " |"
+                  for row in photos.itertuples(index=False)]
+        lines.append("")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    temporary = target.with_name(target.name + ".partial")
+    temporary.write_text("\n".join(lines))
+    os.replace(temporary, target)
+    return target
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--region", required=True, choices=sorted(ALL_REGIONS))
+    parser.add_argument("--k", type=int, default=5, help="tiles registered per query")
+    parser.add_argument("--work", default=str(DEFAULT_WORK), help="the ablation's work folder")
+    parser.add_argument("--results", default=str(RESULTS))
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("-q", "--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    region = ALL_REGIONS[args.region]
+    work = Path(args.work).resolve()
+    device = device_name(args.device)
+    progress = not args.quiet and sys.stderr.isatty()
+    measure = measure_photos if region.name == "brighton" else measure_views
+    result = measure(region, work, args.k, device, progress)
+    command = f"python benchmarks/bench_register.py --region {region.name} --k {args.k}"
+    target = write_markdown(result, args.k, command,
+                            Path(args.results) / f"register_{region.name}.md")
+    for row in result["errors"]:
+        print(f"{row['estimate']:<36} vs {row['against']:<9} median {row['median_m']:6.2f} m  "
+              + "  ".join(f"<{m} m {100 * row[f'within_{m}m']:5.1f}%" for m in WITHIN))
+    for name, value in result["recall"].items():
+        print(f"{name}: {100 * value:.1f}%")
+    print(f"registration / retrieval time: {result['ratio']:.2f} -> {target}")
+    return 0
+
+
+if __name__ == "__main__":
+    from runs import exit_cleanly
+
+    exit_cleanly(main)

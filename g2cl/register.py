@@ -36,6 +36,7 @@ from pyproj import Transformer
 
 from geotiles.camera import Camera, Pose, apply_homography, ground_to_image
 from geotiles.errors import InputError
+from geotiles.geodesy import haversine_m
 from geotiles.grid import ground_crs
 
 from .data import north_up
@@ -262,8 +263,6 @@ def register_view(view: np.ndarray, point_px, tiles: list[np.ndarray], tile_corn
 
 def _tile_gsd(corners_lonlat: np.ndarray, tile_width: int) -> float:
     """Ground metres per tile pixel along the top edge."""
-    from geotiles.geodesy import haversine_m
-
     (lon0, lat0), (lon1, lat1) = corners_lonlat[0], corners_lonlat[1]
     return float(haversine_m(lon0, lat0, lon1, lat1)) / tile_width
 

@@ -310,3 +310,21 @@ def test_cli_localise_register_places_images_without_heading_or_altitude(dataset
     # the heading of each image is what the fit recovers: none was given
     recovered = np.asarray(table["registered_heading_correction_deg"]) % 360
     assert np.abs((recovered - views["heading_deg"].to_numpy() + 180) % 360 - 180).max() < 1.0
+
+
+def test_cli_evaluate_register_names_a_missing_tile_and_writes_nothing(dataset, tmp_path,
+                                                                      random_checkpoint,
+                                                                      one_thread):
+    import shutil
+
+    copy = tmp_path / "data"
+    shutil.copytree(dataset, copy)
+    tile = read_index(copy).satellite()["location"].iloc[0]
+    (copy / tile).unlink()
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(main, [
+        "evaluate", "--checkpoint", str(random_checkpoint), "--index", str(copy), "--out",
+        str(out), "--device", "cpu", "-q", "--register", "--register-k", "16"])
+    assert result.exit_code == 1
+    assert result.output.strip().count("\n") == 0 and Path(tile).name in result.output
+    assert not out.exists() or not any(out.iterdir())

@@ -171,7 +171,8 @@ def measure_photos(region: Region, work: Path, k: int, device: str, progress: bo
     from g2cl.localise import localise
     from g2cl.register import RegisterConfig
     from geotiles.index import read_index
-    from geotiles.photos import find_photos
+    from geotiles.geodesy import haversine_m
+    from geotiles.photos import find_photos, read_pose
 
     data, checkpoint = trained_model(region, work, device, progress)
     encoder, config = load_encoder(checkpoint, device=device)
@@ -183,24 +184,40 @@ def measure_photos(region: Region, work: Path, k: int, device: str, progress: bo
     retrieved = time.perf_counter()
     table = localise(encoder, read_index(data), photos, register=RegisterConfig(k=k), **common)
     registered_at = time.perf_counter()
+    # Diagnostic, chosen after seeing the photos: DJI_0024-0029's XMP yaw is ~180 deg off their
+    # content, which the heading check rightly refuses; without it, what would register?
+    unchecked = localise(encoder, read_index(data), photos,
+                         register=RegisterConfig(k=k, max_rotation_deg=180.0), **common)
+    index = read_index(data)
+    gallery = index.satellite()
+    poses = [read_pose(p) for p in photos]
+    nearest = [float(haversine_m(gallery["lon"], gallery["lat"], q.lon, q.lat).min())
+               for q in poses]
     out = work / region.name / f"register-k{k}"
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "photos.csv", index=False)
     count = len(table)
     rows = [error_row("retrieval: top-1 tile centre", "EXIF GPS", retrieval["error_m"]),
-            error_row(f"registered (top-{k}), else top-1", "EXIF GPS", table["fix_error_m"])]
+            error_row(f"registered (top-{k}), else top-1", "EXIF GPS", table["fix_error_m"]),
+            error_row(f"diagnostic: no heading check (top-{k})", "EXIF GPS",
+                      unchecked["fix_error_m"])]
     per_photo = pd.DataFrame({"photo": [Path(p).stem for p in table["image"]],
+                              "nearest tile centre m": np.round(nearest, 1),
                               "retrieval_m": retrieval["error_m"].round(1),
                               "registered": table["registered"],
                               "fix_m": table["fix_error_m"].round(2),
                               "inliers": table["registered_inliers"],
-                              "failure": table["registered_failure"]})
+                              "failure": table["registered_failure"],
+                              "no heading check: fix_m": unchecked["fix_error_m"].round(2),
+                              "rotation deg": unchecked["registered_heading_correction_deg"].round(1)})
     stages = {"localise, retrieval only (gallery embedding included)":
                   (retrieved - started) / count * 1e3,
               "localise with registration (gallery embedding included)":
                   (registered_at - retrieved) / count * 1e3}
     return {"region": region, "queries": count, "gallery": None, "errors": rows, "shift": None,
-            "recall": {"registration rate": float(table["registered"].mean())},
+            "recall": {"registration rate": float(table["registered"].mean()),
+                       "registration rate, no heading check (diagnostic)":
+                           float(unchecked["registered"].mean())},
             "stages_ms": stages, "per_photo": per_photo,
             "ratio": (registered_at - retrieved) / (retrieved - started),
             "checkpoint": checkpoint, "out": out}

@@ -328,3 +328,28 @@ def test_cli_evaluate_register_names_a_missing_tile_and_writes_nothing(dataset, 
     assert result.exit_code == 1
     assert result.output.strip().count("\n") == 0 and Path(tile).name in result.output
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_region_report_shows_retrieval_and_registered_estimates_side_by_side(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
+    from train_region import add_registration_report
+
+    summary = {"mean_m": 2.0, "median_m": 1.5, "p90_m": 3.0,
+               **{f"within_{m}m": m / 100 for m in (1, 2, 5, 10, 20, 50)}}
+    retrieval = {**summary, "median_m": 3.9}
+    metrics = {"recall@1": 0.8, "recall@5": 0.95, "registered": {
+        "registration_rate": 0.9, "localisation": summary,
+        "retrieval_top1_localisation": retrieval,
+        "reranked_recall@1": 0.92, "reranked_recall@5": 0.95}}
+    photos = pd.DataFrame({"image": ["a/DJI_1.JPG"], "error_m": [9.7], "fix_error_m": [1.3],
+                           "fix_source": ["registered"]})
+    report = tmp_path / "report.md"
+    report.write_text("# Region run\n")
+    add_registration_report(report, metrics, photos)
+    text = report.read_text()
+    assert text.startswith("# Region run\n")
+    assert "| median | 3.90 m | 1.50 m |" in text
+    assert "| Recall@1 | 80.0% | 92.0% (re-ranked) |" in text
+    assert "| DJI_1.JPG | 9.7 | 1.3 | registered |" in text

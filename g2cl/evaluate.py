@@ -298,18 +298,18 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
     ``context`` (how the sets were chosen) is added to metrics.json beside the metrics. All files
     are staged and renamed together, metrics.json last, so its presence marks a complete run.
     """
+    from .register import REGISTERED_FILE, registered_layer  # OpenCV: not at module import
+
     out_dir = Path(out_dir)
     scale_files = {key: f"rankings_scale_{key}.csv" for key in evaluation.scale_rankings}
     files = {"rankings": "rankings.csv", "queries": "queries.csv", "gallery": "gallery.csv",
              "locations": "locations.csv", "rankings_by_scale": scale_files,
              "results": RESULTS_FILE, "plots": list(PLOT_FILES)}
-    predictions = evaluation.predictions
     if evaluation.registered is not None:
-        from .register import REGISTERED_FILE
-
         files["registered"] = REGISTERED_FILE
     content = {**evaluation.metrics, **context, "files": files}
     gallery_columns = ["tile_id", "location_id", "lon", "lat", "scale", "epoch", "location"]
+    predictions = evaluation.predictions
     with staged_outputs(out_dir) as stage:
         write_csv(evaluation.rankings, stage(files["rankings"]))
         for key, name in scale_files.items():
@@ -322,8 +322,6 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
         results = stage(RESULTS_FILE)
         write_results_gpkg(results_layers(predictions, evaluation.gallery), results)
         if evaluation.registered is not None:
-            from .register import registered_layer
-
             pyogrio.write_dataframe(registered_layer(evaluation.registered), results,
                                     layer="registered", driver="GPKG")
         error_map, error_cdf, recall_plot = PLOT_FILES
@@ -340,7 +338,7 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
         if stale.name not in scale_files.values():
             stale.unlink()
     if "registered" not in files:
-        (out_dir / "registered.csv").unlink(missing_ok=True)  # of an earlier --register run
+        (out_dir / REGISTERED_FILE).unlink(missing_ok=True)  # of an earlier --register run
     return content
 
 
@@ -455,7 +453,7 @@ def evaluate(
 
 
 def register_evaluation(evaluation: Evaluation, index: Index, config, *, north_up: bool,
-              progress: bool) -> None:
+                        progress: bool) -> None:
     """Register every query against its top-k tiles: ``evaluation.registered`` and the
     ``registered`` block of its metrics (the retrieval metrics stay as they are)."""
     from .register import (RERANKED_RECALL_KS, TileCache, register_queries, registered_metrics,

@@ -60,6 +60,9 @@ class RegisterConfig:
     - ``scale_tolerance`` 0.25: the altitude prior (barometer or plan) may be 25 % off.
     - ``max_rotation_deg`` 10: a compass is good to a few degrees.
     - ``min_spread`` 0.03: the inliers' convex hull covers at least 3 % of the view.
+    - ``agree_m`` 2: fits that place the view this close verify the same position
+      (:func:`reranked_order`); added after the first banepa-xp run, where the larger tile of
+      a neighbouring location often won on inliers.
     """
 
     matcher: str = "sift"
@@ -71,6 +74,7 @@ class RegisterConfig:
     scale_tolerance: float = 0.25
     max_rotation_deg: float = 10.0
     min_spread: float = 0.03
+    agree_m: float = 2.0
 
     def __post_init__(self):
         if self.matcher not in MATCHERS:
@@ -209,7 +213,8 @@ class Registration:
     matches: int
     inlier_share: float
     failure: str
-    verified_inliers: tuple[int, ...]  # per tile given, for re-ranking
+    verified_inliers: tuple[int, ...]  # per tile given
+    reranked: tuple[int, ...]  # the tiles given, re-ranked (see :func:`reranked_order`)
 
 
 def register_view(view: np.ndarray, point_px, tiles: list[np.ndarray], tile_corners_lonlat,
@@ -242,23 +247,31 @@ def register_view(view: np.ndarray, point_px, tiles: list[np.ndarray], tile_corn
     verified = tuple(fit.verified_inliers for fit in fits)
     if not fits:
         return Registration(False, -1, math.nan, math.nan, math.nan, math.nan, math.nan, 0, 0,
-                            math.nan, "no tiles", verified)
+                            math.nan, "no tiles", verified, ())
     if max(verified) == 0:
         best = max(fits, key=lambda fit: (fit.inliers, fit.matches))
         return Registration(False, -1, math.nan, math.nan, math.nan, math.nan, math.nan,
-                            best.inliers, best.matches, math.nan, best.failure, verified)
+                            best.inliers, best.matches, math.nan, best.failure, verified,
+                            tuple(range(len(fits))))
+    point = np.array([*np.asarray(point_px, np.float64), 1.0])
+    fixes = [tile_point_lonlat(np.asarray(corners), (tile.shape[1], tile.shape[0]),
+                               fit.matrix @ point) if fit.plausible else (math.nan, math.nan)
+             for fit, tile, corners in zip(fits, tiles, tile_corners_lonlat)]
     winner = int(np.argmax(verified))  # first of the best: retrieval order breaks ties
     fit = fits[winner]
-    tile_point = fit.matrix @ np.array([*np.asarray(point_px, np.float64), 1.0])
-    tile_height, tile_width = tiles[winner].shape[:2]
-    lon, lat = tile_point_lonlat(np.asarray(tile_corners_lonlat[winner]),
-                                 (tile_width, tile_height), tile_point)
+    lon, lat = fixes[winner]
+    agrees = haversine_m(*np.array(fixes).T, lon, lat) <= config.agree_m
+    centres = np.array([np.asarray(corners)[:4].mean(axis=0) for corners in tile_corners_lonlat])
+    from_centre = np.where(agrees, haversine_m(centres[:, 0], centres[:, 1], lon, lat), np.inf)
+    order = reranked_order(np.where(agrees, verified[winner], verified), from_centre)
+    tile_width = tiles[winner].shape[1]
     altitude = math.nan
     if focal_px:
         ground_per_tile_px = _tile_gsd(np.asarray(tile_corners_lonlat[winner]), tile_width)
         altitude = fit.scale * ground_per_tile_px * focal_px
     return Registration(True, winner, lon, lat, fit.rotation_deg, fit.scale, altitude,
-                        fit.inliers, fit.matches, fit.inliers / fit.matches, "", verified)
+                        fit.inliers, fit.matches, fit.inliers / fit.matches, "", verified,
+                        tuple(int(i) for i in order))
 
 
 def _tile_gsd(corners_lonlat: np.ndarray, tile_width: int) -> float:
@@ -267,12 +280,16 @@ def _tile_gsd(corners_lonlat: np.ndarray, tile_width: int) -> float:
     return float(haversine_m(lon0, lat0, lon1, lat1)) / tile_width
 
 
-def reranked_order(verified_inliers, count: int) -> np.ndarray:
-    """Positions 0..count-1 of a retrieval ranking with its first ``len(verified_inliers)``
-    re-ordered by verified inliers, the retrieval order breaking ties (a stable sort)."""
-    verified = np.asarray(verified_inliers)
-    head = np.argsort(-verified, kind="stable")
-    return np.concatenate([head, np.arange(len(verified), count)])
+def reranked_order(verified_inliers, from_centre_m) -> np.ndarray:
+    """Tiles (given in retrieval order) re-ranked by verified inliers, most first.
+
+    Tiles that place the view where the winner does (within ``RegisterConfig.agree_m``) all
+    verify that one position: the inliers between them only say how much of the view each
+    covers (a neighbour's larger tile may cover more), so they tie at the winner's count and
+    the one whose centre is nearest the position comes first (``from_centre_m``, inf for the
+    other tiles). Remaining ties keep the retrieval order.
+    """
+    return np.lexsort((np.asarray(from_centre_m, np.float64), -np.asarray(verified_inliers)))
 
 
 # --- from an index: views turned north-up at their working resolution ----------------------
@@ -442,7 +459,7 @@ def register_queries(views, tiles: TileCache, ranked: np.ndarray, *, progress: b
             "registered", "lon", "lat", "heading_correction_deg", "scale", "altitude_m",
             "inliers", "matches", "inlier_share", "failure")}
         record["tile_row"] = int(rows[result.tile]) if result.registered else -1
-        record["reranked_rows"] = rows[reranked_order(result.verified_inliers, len(rows))]
+        record["reranked_rows"] = rows[list(result.reranked)]
         record.update(zip(TIMING_COLUMNS, np.array([viewed - started, featured - viewed,
                                                     tiled - featured, done - tiled]) * 1e3))
         records.append(record)

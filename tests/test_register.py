@@ -137,9 +137,15 @@ def test_featureless_tile_falls_back_to_the_retrieval_estimate(dataset):
                                                             gallery["lat"].iloc[3])
 
 
-def test_reranking_orders_by_verified_inliers_with_retrieval_breaking_ties():
-    assert reranked_order([0, 30, 0, 30, 12], 7).tolist() == [1, 3, 4, 0, 2, 5, 6]
-    assert reranked_order([0, 0, 0], 3).tolist() == [0, 1, 2]
+def test_reranking_orders_by_verified_inliers_then_by_distance_to_the_agreed_position():
+    inf = np.inf
+    # no agreement information: inliers, retrieval order breaking ties
+    assert reranked_order([0, 30, 0, 30, 12], [inf] * 5).tolist() == [1, 3, 4, 0, 2]
+    # tiles 0, 2 and 3 place the view where the winner does: tied at the winner's 45 inliers,
+    # nearest centre first, before tile 4 (30 inliers, elsewhere) and tile 1 (none)
+    assert reranked_order([45, 0, 45, 45, 30], [9.0, inf, 3.0, 6.0, inf]).tolist() == [2, 3, 0,
+                                                                                        4, 1]
+    assert reranked_order([0, 0, 0], [inf] * 3).tolist() == [0, 1, 2]
 
 
 def test_registered_metrics_are_recomputed_from_the_table():

@@ -56,8 +56,8 @@ class RegisterConfig:
     - ``ratio`` 0.8: Lowe's ratio test value.
     - ``ransac_px`` 3: tile pixels; a few pixels of residual leave room for small tilts and the
       blur of a coarser map.
-    - ``min_inliers`` 12: three times the 4 a similarity needs from two points plus margin
-      against chance alignments of mutual matches.
+    - ``min_inliers`` 12: six times the two points that fix a similarity, so that a chance
+      alignment of a few wrong mutual matches cannot pass.
     - ``scale_tolerance`` 0.25: the altitude prior (barometer or plan) may be 25 % off.
     - ``max_rotation_deg`` 10: a compass is good to a few degrees.
     - ``min_spread`` 0.03: the inliers' convex hull covers at least 3 % of the view.

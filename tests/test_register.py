@@ -37,6 +37,7 @@ from geotiles.geodesy import haversine_m
 from geotiles.index import read_index
 from geotiles.simulate import SimulateConfig, simulate
 from tests.rasters import SHARED_DATA, write_raster
+from tests.test_evaluate import checkpoint  # noqa: F401  (an untrained MobileNetV2 at 32 px)
 
 UTM = "EPSG:32632"  # around 9 E, 45 N
 X0, Y0 = 500_000.0, 4_985_000.0
@@ -75,7 +76,7 @@ def dataset(tmp_path_factory):
     return data
 
 
-def own_tiles(index, gallery, views):
+def own_tiles(gallery, views):
     """Each view's own location's tile first, then its other tiles: a perfect retrieval."""
     return np.array([np.argsort(gallery["location_id"].to_numpy() != location, kind="stable")
                      for location in views["location_id"]])
@@ -90,7 +91,7 @@ def test_simulated_views_register_to_the_simulators_truth(dataset):
     # The compass is 4 degrees off: the fit must see it and say by how much.
     table["heading_deg"] = table["heading_deg"] + 4.0
     found = register_queries(table, TileCache(index, gallery, RegisterConfig(k=1)),
-                             own_tiles(index, gallery, views))
+                             own_tiles(gallery, views))
     assert found["registered"].all(), found["failure"].tolist()
     errors = haversine_m(found["lon"], found["lat"], views["lon"], views["lat"])
     jitter = haversine_m(gallery.set_index("location_id").loc[views["location_id"], "lon"],
@@ -104,11 +105,23 @@ def test_simulated_views_register_to_the_simulators_truth(dataset):
 
 
 def test_view_of_another_place_does_not_register(dataset):
+    """Every view against the three tiles farthest from it (ground of the same kind, no
+    overlap) and against unrelated ground: no fix at all."""
     index = read_index(dataset)
-    view_row = index.uav().iloc[0]
+    gallery = index.satellite().reset_index(drop=True)
+    views = index.uav().reset_index(drop=True)
+    far = np.array([np.argsort(-haversine_m(gallery["lon"], gallery["lat"], lon, lat))[:3]
+                    for lon, lat in zip(views["lon"], views["lat"])])
+    assert min(haversine_m(gallery["lon"].to_numpy()[far[:, 2]],
+                           gallery["lat"].to_numpy()[far[:, 2]], views["lon"], views["lat"])) > 60
+    found = register_queries(uav_views(index, views["tile_id"]),
+                             TileCache(index, gallery, RegisterConfig(k=3)), far)
+    assert not found["registered"].any() and (found["tile_row"] == -1).all()
+    assert found["lon"].isna().all()
+
     elsewhere = scene(7, n=400)[:, :160, :160].transpose(1, 2, 0).copy()  # unrelated ground
-    view = np.asarray(Image.open(index.image_path(view_row["location"])).convert("RGB"))
-    corners = footprint_corners(index.satellite().geometry.iloc[0], "t", None)
+    view = np.asarray(Image.open(index.image_path(views["location"].iloc[0])).convert("RGB"))
+    corners = footprint_corners(gallery.geometry.iloc[0], "t", None)
     result = register_view(view, (128, 96), [elsewhere, elsewhere[::-1].copy()],
                            [corners, corners], expected_scales=[0.9, 0.9])
     assert not result.registered and result.tile == -1 and np.isnan(result.lon)
@@ -226,32 +239,12 @@ def test_brighton_photo_registers_near_its_gps_position(tmp_path):
     assert error < 3.0
 
 
-@pytest.fixture
-def random_checkpoint(tmp_path):
-    """An untrained MobileNetV2 at 32 px: retrieval is poor, registration must not care."""
-    import torch
-
-    from g2cl.checkpoint import capture_rng_state, save_checkpoint
-    from g2cl.config import TrainConfig
-    from g2cl.model import build_encoder
-
-    torch.manual_seed(0)
-    encoder = build_encoder("mobilenet_v2", "random")
-    optimizer = torch.optim.AdamW(encoder.parameters())
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
-    config = TrainConfig(backbone="mobilenet_v2", weights="random", image_size=32)
-    return save_checkpoint(tmp_path / "model.pt", model=encoder, optimizer=optimizer,
-                           scheduler=scheduler, epoch=1, config=config,
-                           rng_state=capture_rng_state(), metrics={})
-
-
 @pytest.mark.slow
-def test_cli_evaluate_register_adds_its_block_and_leaves_retrieval_alone(dataset, tmp_path,
-                                                                         random_checkpoint,
-                                                                         one_thread):
+def test_cli_evaluate_register_adds_its_block_and_leaves_retrieval_alone(
+        dataset, tmp_path, checkpoint, one_thread):
     import pyogrio
 
-    base = ["evaluate", "--checkpoint", str(random_checkpoint), "--index", str(dataset),
+    base = ["evaluate", "--checkpoint", str(checkpoint), "--index", str(dataset),
             "--device", "cpu", "-q"]
     plain, registered = tmp_path / "plain", tmp_path / "registered"
     assert CliRunner().invoke(main, base + ["--out", str(plain)]).exit_code == 0
@@ -292,9 +285,8 @@ def diagonal_crossing(corners_lonlat: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.slow
-def test_cli_localise_register_places_images_without_heading_or_altitude(dataset, tmp_path,
-                                                                         random_checkpoint,
-                                                                         one_thread):
+def test_cli_localise_register_places_images_without_heading_or_altitude(
+        dataset, tmp_path, checkpoint, one_thread):
     """Plain JPEGs with no EXIF: no compass, no altitude prior; SIFT's rotation and scale
     invariance must still place them."""
     index = read_index(dataset)
@@ -302,7 +294,7 @@ def test_cli_localise_register_places_images_without_heading_or_altitude(dataset
     out = tmp_path / "where.csv"
     result = CliRunner().invoke(main, [
         "localise", *[str(index.image_path(p)) for p in views["location"]],
-        "--checkpoint", str(random_checkpoint), "--index", str(dataset), "--out", str(out),
+        "--checkpoint", str(checkpoint), "--index", str(dataset), "--out", str(out),
         "--device", "cpu", "--register", "--register-k", "16"])
     assert result.exit_code == 0, result.output
     table = pd.read_csv(out)
@@ -318,9 +310,8 @@ def test_cli_localise_register_places_images_without_heading_or_altitude(dataset
     assert np.abs((recovered - views["heading_deg"].to_numpy() + 180) % 360 - 180).max() < 1.0
 
 
-def test_cli_evaluate_register_names_a_missing_tile_and_writes_nothing(dataset, tmp_path,
-                                                                      random_checkpoint,
-                                                                      one_thread):
+def test_cli_evaluate_register_names_a_missing_tile_and_writes_nothing(
+        dataset, tmp_path, checkpoint, one_thread):
     import shutil
 
     copy = tmp_path / "data"
@@ -329,7 +320,7 @@ def test_cli_evaluate_register_names_a_missing_tile_and_writes_nothing(dataset, 
     (copy / tile).unlink()
     out = tmp_path / "eval"
     result = CliRunner().invoke(main, [
-        "evaluate", "--checkpoint", str(random_checkpoint), "--index", str(copy), "--out",
+        "evaluate", "--checkpoint", str(checkpoint), "--index", str(copy), "--out",
         str(out), "--device", "cpu", "-q", "--register", "--register-k", "16"])
     assert result.exit_code == 1
     assert result.output.strip().count("\n") == 0 and Path(tile).name in result.output

@@ -456,11 +456,15 @@ def register_queries(views, tiles: TileCache, ranked: np.ndarray, *, progress: b
         tiled = time.perf_counter()
         expected = [prepared.gsd_m / gsd if np.isfinite(prepared.gsd_m) else None
                     for _, _, _, gsd in cached]
-        result = register_view(
-            prepared.image, prepared.point_px, [c[0] for c in cached], [c[2] for c in cached],
-            expected_scales=expected, check_rotation=prepared.turned,
-            focal_px=prepared.focal_px if np.isfinite(prepared.focal_px) else None,
-            tile_features=[c[1] for c in cached], view_features=view_features, config=config)
+        try:
+            result = register_view(
+                prepared.image, prepared.point_px, [c[0] for c in cached],
+                [c[2] for c in cached], expected_scales=expected, check_rotation=prepared.turned,
+                focal_px=prepared.focal_px if np.isfinite(prepared.focal_px) else None,
+                tile_features=[c[1] for c in cached], view_features=view_features,
+                config=config)
+        except InputError as exc:  # name the file whose view is at fault
+            raise InputError(view.image, exc.problem) from None
         done = time.perf_counter()
         record = {name: getattr(result, name) for name in (
             "registered", "lon", "lat", "heading_correction_deg", "scale", "altitude_m",

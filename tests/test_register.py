@@ -187,6 +187,13 @@ def test_bad_inputs_are_named(dataset, tmp_path):
     corners = footprint_corners(index.satellite().geometry.iloc[0], "t", None)
     with pytest.raises(InputError, match="too small to register"):
         register_view(np.zeros((20, 40, 3), np.uint8), (10, 10), [tile], [corners])
+    tiny = tmp_path / "tiny.jpg"
+    Image.fromarray(np.full((30, 40, 3), 128, np.uint8)).save(tiny)
+    views = pd.DataFrame([{"image": tiny, "heading_deg": 10.0, "altitude_m": np.nan,
+                           "gsd_m": np.nan, "tilt_deg": 0.0, "tilt_azimuth_deg": 0.0}])
+    with pytest.raises(InputError, match="tiny.jpg: view of 22x22 px is too small"):
+        register_queries(views, TileCache(index, index.satellite().reset_index(drop=True),
+                                          RegisterConfig(k=1)), np.array([[0]]))
     with pytest.raises(InputError, match="unknown matcher 'lightglue'"):
         RegisterConfig(matcher="lightglue")
     gallery = index.satellite().reset_index(drop=True)

@@ -182,9 +182,8 @@ def photos_step(run: Run, data: Path, args) -> None:
     """Real drone photos (EXIF GPS = truth) localised against the satellite tiles."""
     from g2cl.checkpoint import load_encoder
     from g2cl.localise import localise
-    from geotiles.photos import find_photos
-
     from g2cl.register import RegisterConfig
+    from geotiles.photos import find_photos
 
     encoder, config = load_encoder(run.out / "train", device=device_name(args.device))
     table = localise(encoder, read_index(data), find_photos(args.photos), image_size=config.image_size,
@@ -197,7 +196,8 @@ def photos_step(run: Run, data: Path, args) -> None:
 
 def register_step(run: Run, data: Path, args) -> None:
     """The test views registered against their top-5 tiles (g2cl evaluate --register) into
-    RUN/eval-registered; RUN/eval, the retrieval evaluation, is left as it is."""
+    RUN/eval-registered; RUN/eval, the retrieval evaluation, is left as it is (the images are
+    embedded a second time for it)."""
     from g2cl.checkpoint import load_encoder
     from g2cl.evaluate import evaluate
     from g2cl.register import RegisterConfig
@@ -228,7 +228,8 @@ def add_registration_report(report: Path, metrics: dict | None, photos: pd.DataF
         lines.append("")
     if photos is not None and "fix_error_m" in photos:
         lines += ["Real photos (metres from the EXIF GPS position):", "",
-                  "| photo | retrieval | registered, else retrieval | source |", "|---|---|---|---|"]
+                  "| photo | retrieval estimate | registered, else retrieval | source |",
+                  "|---|---|---|---|"]
         lines += [f"| {Path(r.image).name} | {r.error_m:.1f} | {r.fix_error_m:.1f} | {r.fix_source} |"
                   for r in photos.itertuples()]
         lines.append("")

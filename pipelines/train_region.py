@@ -212,7 +212,7 @@ def register_step(run: Run, data: Path, args) -> None:
 
 def add_registration_report(report: Path, metrics: dict | None, photos: pd.DataFrame | None) -> None:
     """Append the retrieval and registered estimates side by side to report.md."""
-    lines = ["## Registration against the retrieved tiles (g2cl.register, SIFT, top 5)", ""]
+    lines = ["", "## Registration against the retrieved tiles (g2cl.register, SIFT, top 5)", ""]
     if metrics is not None:
         block = metrics["registered"]
         retrieval, fixed = block["retrieval_top1_localisation"], block["localisation"]
@@ -234,7 +234,7 @@ def add_registration_report(report: Path, metrics: dict | None, photos: pd.DataF
                   for r in photos.itertuples()]
         lines.append("")
     tmp = report.with_name(report.name + ".partial")
-    tmp.write_text(report.read_text() + "\n".join(lines))
+    tmp.write_text(report.read_text().rstrip("\n") + "\n" + "\n".join(lines))
     os.replace(tmp, report)
 
 

@@ -353,7 +353,7 @@ def test_region_report_shows_retrieval_and_registered_estimates_side_by_side(tmp
     report.write_text("# Region run\n")
     add_registration_report(report, metrics, photos)
     text = report.read_text()
-    assert text.startswith("# Region run\n")
+    assert text.startswith("# Region run\n\n## Registration")
     assert "| median | 3.90 m | 1.50 m |" in text
     assert "| Recall@1 | 80.0% | 92.0% (re-ranked) |" in text
     assert "| DJI_1.JPG | 9.7 | 1.3 | registered |" in text

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -389,15 +390,17 @@ def footprint_corners(geometry, tile_id: str, where) -> np.ndarray:
 
 
 class TileCache:
-    """Gallery tiles' pixels and features, computed once per tile: a map's local features are
-    a property of the map, as its embeddings are."""
+    """Gallery tiles' pixels and features, computed once per tile while they are in use: a
+    map's local features are a property of the map, as its embeddings are. The ``size`` most
+    recently used tiles are kept (a few hundred kB each), so a large gallery stays bounded."""
 
-    def __init__(self, index, gallery, config: RegisterConfig):
+    def __init__(self, index, gallery, config: RegisterConfig, size: int = 2048):
         from geotiles.index import index_path
 
-        self.index, self.gallery, self.config = index, gallery, config
+        self.index, self.gallery, self.config, self.size = index, gallery, config, size
         self.where = index_path(index.root)
-        self._tiles: dict[int, tuple[np.ndarray, Features, np.ndarray, float]] = {}
+        self._tiles: OrderedDict[int, tuple[np.ndarray, Features, np.ndarray, float]] = (
+            OrderedDict())
 
     def get(self, row: int) -> tuple[np.ndarray, Features, np.ndarray, float]:
         """(pixels, features, footprint corners, ground metres per pixel) of gallery row."""
@@ -417,6 +420,9 @@ class TileCache:
                 gsd = _tile_gsd(corners, pixels.shape[1])
             self._tiles[row] = (pixels, sift_features(pixels, self.config.max_features), corners,
                                 float(gsd))
+            if len(self._tiles) > self.size:
+                self._tiles.popitem(last=False)
+        self._tiles.move_to_end(row)
         return self._tiles[row]
 
 

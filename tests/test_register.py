@@ -161,6 +161,17 @@ def test_reranking_orders_by_verified_inliers_then_by_distance_to_the_agreed_pos
     assert reranked_order([0, 0, 0], [inf] * 3).tolist() == [0, 1, 2]
 
 
+def test_tile_cache_keeps_only_the_most_recently_used_tiles(dataset):
+    index = read_index(dataset)
+    cache = TileCache(index, index.satellite().reset_index(drop=True), RegisterConfig(), size=2)
+    first, second = cache.get(0), cache.get(1)
+    assert cache.get(0) is first  # kept, and now the most recent
+    cache.get(2)  # evicts tile 1, the least recently used
+    assert cache.get(0) is first
+    again = cache.get(1)
+    assert again is not second and np.array_equal(again[1].points, second[1].points)
+
+
 def test_registered_metrics_are_recomputed_from_the_table():
     table = pd.DataFrame({
         "location_id": ["a", "b", "c", "d"],

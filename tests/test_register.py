@@ -368,3 +368,24 @@ def test_region_report_shows_retrieval_and_registered_estimates_side_by_side(tmp
     assert "| median | 3.90 m | 1.50 m |" in text
     assert "| Recall@1 | 80.0% | 92.0% (re-ranked) |" in text
     assert "| DJI_1.JPG | 9.7 | 1.3 | registered |" in text
+
+
+def test_cli_evaluate_register_refuses_tiles_without_footprints(dataset, tmp_path, checkpoint,
+                                                                 one_thread):
+    import shutil
+
+    from geotiles.index import update_index
+
+    copy = tmp_path / "data"
+    shutil.copytree(dataset, copy)
+    tiles = read_index(copy).tiles
+    tiles.loc[tiles["platform"] == "satellite", "geometry"] = None
+    update_index(copy, tiles=tiles)
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(main, [
+        "evaluate", "--checkpoint", str(checkpoint), "--index", str(copy), "--out", str(out),
+        "--device", "cpu", "-q", "--register"])
+    assert result.exit_code == 1
+    assert result.output.strip().count("\n") == 0
+    assert "index.gpkg: tile" in result.output and "has no footprint polygon" in result.output
+    assert not (out / "metrics.json").exists() and not (out / "registered.csv").exists()

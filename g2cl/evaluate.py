@@ -31,6 +31,7 @@ from pathlib import Path
 import geopandas as gpd
 import numpy as np
 import pandas as pd
+import pyogrio
 import torch
 
 from geotiles.denseuav import select_setting
@@ -95,9 +96,12 @@ def query_views(index: Index, split: str = QUERY_SPLIT) -> tuple[pd.DataFrame, s
 
     Returns ``(queries, split used or None)``. ``queries`` has ``query_id`` (the view's
     tile_id), ``location_id``, ``lon``/``lat`` (the view's own centre: for a real photo its GPS
-    position, which lies off its location's centre), ``altitude_m`` and ``image``.
+    position, which lies off its location's centre), ``altitude_m`` and ``image``. The frames of
+    simulated flights (`geotiles fly`) are left out: they are judged as sequences by `g2cl track`,
+    and adding a flight must not change an index's retrieval metrics.
     """
     uav = index.uav()
+    uav = uav[uav["sequence_id"] == ""]
     has_split = (index.locations["split"] != "").any()
     if has_split:
         in_split = index.locations.loc[index.locations["split"] == split, "location_id"]
@@ -143,6 +147,7 @@ class Evaluation:
     locations: pd.DataFrame
     predictions: pd.DataFrame
     scale_rankings: dict[str, pd.DataFrame] = field(default_factory=dict)
+    registered: pd.DataFrame | None = None  # registered.csv, with --register
 
 
 def scale_key(scale) -> str:
@@ -291,11 +296,15 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
     are written into a staging folder that replaces ``out_dir`` whole when they are complete
     (the caller has applied the ownership rules with :func:`check_output`).
     """
+    from .register import REGISTERED_FILE, registered_layer  # OpenCV: not at module import
+
     out_dir = Path(out_dir)
     scale_files = {key: f"rankings_scale_{key}.csv" for key in evaluation.scale_rankings}
     files = {"rankings": "rankings.csv", "queries": "queries.csv", "gallery": "gallery.csv",
              "locations": "locations.csv", "rankings_by_scale": scale_files,
              "results": RESULTS_FILE, "plots": list(PLOT_FILES)}
+    if evaluation.registered is not None:
+        files["registered"] = REGISTERED_FILE
     content = {**evaluation.metrics, **context, "files": files}
     gallery_columns = ["tile_id", "location_id", "lon", "lat", "scale", "epoch", "location"]
     predictions = evaluation.predictions
@@ -307,7 +316,13 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
         write_csv(evaluation.queries, stage(files["queries"]))
         write_csv(pd.DataFrame(evaluation.gallery[gallery_columns]), stage(files["gallery"]))
         write_csv(evaluation.locations, stage(files["locations"]))
-        write_results_gpkg(results_layers(predictions, evaluation.gallery), stage(RESULTS_FILE))
+        if evaluation.registered is not None:
+            write_csv(evaluation.registered, stage(files["registered"]))
+        results = stage(RESULTS_FILE)
+        write_results_gpkg(results_layers(predictions, evaluation.gallery), results)
+        if evaluation.registered is not None:
+            pyogrio.write_dataframe(registered_layer(evaluation.registered), results,
+                                    layer="registered", driver="GPKG")
         error_map, error_cdf, recall_plot = PLOT_FILES
         plot_error_map(stage(error_map), predictions,
                        evaluation.gallery[["lon", "lat"]].to_numpy(np.float64))
@@ -381,11 +396,13 @@ def evaluate(
     device: str = "cpu",
     overwrite: bool = False,
     progress: bool = False,
+    register=None,
 ) -> dict:
     """Embed the query and gallery images of ``index``, evaluate, write ``out_dir``.
 
     ``north_up``: turn each UAV view north-up by its recorded heading, as the model was trained
-    (``TrainConfig.north_up``).
+    (``TrainConfig.north_up``). ``register``: a :class:`g2cl.register.RegisterConfig` to also
+    register each query against its top-k tiles (``registered.csv``, the ``registered`` block).
 
     Returns the content of ``out_dir/metrics.json``.
     """
@@ -404,6 +421,8 @@ def evaluate(
         queries, query_features, gallery, gallery_features, index.locations,
         temperature=temperature, depth=depth, refine_k=refine_k, device=device,
     )
+    if register is not None:
+        register_evaluation(evaluation, index, register, north_up=north_up, progress=progress)
     queried = set(queries["location_id"])
     gallery_locations = set(gallery["location_id"])
     context = {
@@ -425,3 +444,25 @@ def evaluate(
         "image_size": image_size,
     }
     return write_evaluation(evaluation, out_dir, context)
+
+
+def register_evaluation(evaluation: Evaluation, index: Index, config, *, north_up: bool,
+                        progress: bool) -> None:
+    """Register every query against its top-k tiles: ``evaluation.registered`` and the
+    ``registered`` block of its metrics (the retrieval metrics stay as they are)."""
+    from .register import (RERANKED_RECALL_KS, TileCache, register_queries, registered_metrics,
+                           registered_table, uav_views)
+
+    depth = evaluation.metrics["ranking_depth"]
+    gallery = evaluation.gallery
+    row_of = pd.Series(np.arange(len(gallery)), index=gallery["tile_id"].to_numpy())
+    # rankings.csv is query-major in the queries' order (g2cl.metrics.rankings_frame).
+    ranked = row_of.loc[evaluation.rankings["tile_id"].to_numpy()].to_numpy().reshape(-1, depth)
+    views = uav_views(index, evaluation.queries["query_id"])
+    if not north_up:
+        views["heading_deg"] = np.nan
+    found = register_queries(views, TileCache(index, gallery, config), ranked, progress=progress)
+    evaluation.registered = registered_table(evaluation.queries, gallery, ranked, found,
+                                             max(config.k, *RERANKED_RECALL_KS))
+    evaluation.metrics["registered"] = registered_metrics(evaluation.registered, k=config.k,
+                                                          matcher=config.matcher)

@@ -26,7 +26,7 @@ from pathlib import Path
 import geopandas as gpd
 
 from .errors import InputError
-from .index import IMAGE_ROOTS, index_path, make_locations, make_tiles, write_index
+from .index import IMAGE_ROOTS, make_locations, make_tiles, write_index
 from .outputs import check_destination, staged_folder
 from .photos import ground_rectangle
 

@@ -146,3 +146,18 @@ def test_an_index_without_flight_columns_still_reads(tmp_path):
     tiles = read_index(dataset).tiles
     assert tiles["sequence_id"].tolist() == [""] and tiles["frame"].isna().all()
     assert tiles["time_s"].isna().all()
+
+
+def test_flight_frames_are_not_single_view_queries(site):
+    """`g2cl evaluate` judges single views; a flight over the test split must not change it."""
+    from g2cl.evaluate import query_views
+    from geotiles.simulate import SimulateConfig, simulate
+
+    ortho, dataset = site
+    simulate(ortho, dataset, SimulateConfig(altitudes_m=(30.0,), width_px=64, height_px=48,
+                                            hfov_deg=60.0, appearance=NEUTRAL))
+    before, _ = query_views(read_index(dataset))
+    fly(ortho, dataset, FlightConfig(**SMALL, split="test", seed=1))
+    after, _ = query_views(read_index(dataset))
+    assert len(flight_rows(dataset)) > 0
+    assert sorted(after["query_id"]) == sorted(before["query_id"])

@@ -1,8 +1,9 @@
 """Where a UAV image was taken: its estimated position, the best-matching locations, a confidence.
 
-The estimate is the similarity-weighted mean of the centres of the ``refine_k`` best gallery
-images, softmax weights at the training temperature (:func:`g2cl.metrics.refined_positions`;
-``refine_k = 1`` is the plain top-1 centre).
+The estimate is the centre of the best gallery image by default (``refine_k = 1``); with
+``refine_k`` > 1 it is the similarity-weighted mean of the centres of the ``refine_k`` best,
+softmax weights at the training temperature (:func:`g2cl.metrics.refined_positions`), which our
+evaluations found no better (see the README).
 
 Confidence is the probability of the top-1 location under a softmax, at the training
 temperature tau, over the best score of each *distinct* location among the ``confidence_k``
@@ -23,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from geotiles.errors import InputError
+from geotiles.geodesy import haversine_m
 from geotiles.photos import read_pose
 
 from .metrics import localisation_errors, refined_positions
@@ -76,7 +78,7 @@ def localise_features(
     *,
     temperature: float,
     top_k: int = 5,
-    refine_k: int = 5,
+    refine_k: int = 1,
     confidence_k: int = CONFIDENCE_K,
     device=None,
 ) -> pd.DataFrame:
@@ -88,6 +90,14 @@ def localise_features(
     """
     depth = max(top_k, refine_k, confidence_k)
     found = search(query_features, gallery_features, depth, device=device)
+    return localise_ranked(found, gallery, temperature=temperature, top_k=top_k,
+                           refine_k=refine_k, confidence_k=confidence_k)
+
+
+def localise_ranked(found, gallery: pd.DataFrame, *, temperature: float, top_k: int = 5,
+                    refine_k: int = 1, confidence_k: int = CONFIDENCE_K) -> pd.DataFrame:
+    """:func:`localise_features` from a search already made (``found``: a
+    :class:`g2cl.retrieval.SearchResult` of gallery rows), e.g. in a saved gallery."""
     depth = found.indices.shape[1]  # a gallery smaller than asked for
     ranked = gallery[["tile_id", "location_id", "lon", "lat"]].iloc[found.indices.reshape(-1)]
     ranked_location = ranked["location_id"].to_numpy().reshape(found.indices.shape)
@@ -109,21 +119,102 @@ def localise_features(
     return table
 
 
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+# Columns of photo_poses.
+POSE_COLUMNS = ("gps_lon", "gps_lat", "heading_deg", "altitude_m", "hfov_deg")
+
+
+def image_files(arguments) -> list[Path]:
+    """The images named on a command line: files as given, folders as their images (sorted)."""
+    images = []
+    for argument in map(Path, arguments):
+        if argument.is_dir():
+            found = sorted(p for p in argument.iterdir()
+                           if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+            if not found:
+                raise InputError(argument, f"no images here ({', '.join(sorted(IMAGE_SUFFIXES))})")
+            images.extend(found)
+        elif argument.is_file():
+            images.append(argument)
+        else:
+            raise InputError(argument, "no such image file")
+    return images
+
+
 def photo_poses(image_paths) -> np.ndarray:
-    """(N, 3) lon, lat and heading from each image's EXIF GPS and DJI XMP, NaN where absent.
+    """(N, 5) per image, as POSE_COLUMNS: lon, lat, heading, height above ground and horizontal
+    field of view from its EXIF GPS and DJI XMP, NaN where absent.
 
     A simulated view or a screenshot has no GPS and is still localised; only its error is
     unknown. The heading (the camera's yaw, which a UAV knows from its compass without GPS)
     turns the photo north-up for a model trained that way.
     """
-    poses = np.full((len(image_paths), 3), np.nan)
+    poses = np.full((len(image_paths), len(POSE_COLUMNS)), np.nan)
     for row, path in enumerate(image_paths):
         try:
             pose = read_pose(path)
         except InputError:
             continue
-        poses[row] = pose.lon, pose.lat, np.nan if pose.heading_deg is None else pose.heading_deg
+        fov = pose.horizontal_fov_deg()
+        poses[row] = (pose.lon, pose.lat, np.nan if pose.heading_deg is None else pose.heading_deg,
+                      np.nan if pose.height_above_ground_m is None else pose.height_above_ground_m,
+                      np.nan if fov is None else fov)
     return poses
+
+
+def query_headings(image_paths, poses: np.ndarray, headings=None, *, north_up: bool,
+                   unrotated: bool = False) -> np.ndarray:
+    """The bearing each image is turned north-up by: ``headings`` (per image, NaN for none)
+    where given, else its DJI XMP yaw. For a model trained north-up an image with neither is
+    an error, unless ``unrotated`` says such images are north-up already (used as they are)."""
+    if not north_up:
+        return np.full(len(image_paths), np.nan)
+    used = poses[:, 2].copy()
+    if headings is not None:
+        given = np.asarray(headings, dtype=np.float64)
+        used = np.where(np.isfinite(given), given, used)
+    missing = np.flatnonzero(~np.isfinite(used))
+    if len(missing) and not unrotated:
+        raise InputError(image_paths[missing[0]], "no usable heading (no DJI XMP yaw) and the "
+                         "model was trained north-up; give it with --heading DEG, or pass "
+                         "--unrotated if the image is north-up already")
+    return used
+
+
+def with_photo_columns(table: pd.DataFrame, image_paths, poses: np.ndarray,
+                       used_headings: np.ndarray) -> pd.DataFrame:
+    """``image`` first; then the heading used, the EXIF pose and, with GPS, the error."""
+    table.insert(0, "image", [os.fspath(p) for p in image_paths])
+    table["stage"] = "retrieval"
+    gps = poses[:, :2]
+    table["heading_deg"] = used_headings
+    table["gps_lon"], table["gps_lat"] = gps[:, 0], gps[:, 1]
+    table["altitude_m"], table["hfov_deg"] = poses[:, 3], poses[:, 4]
+    known = np.isfinite(gps).all(axis=1)
+    table["error_m"] = np.nan
+    if known.any():
+        table.loc[known, "error_m"] = localisation_errors(
+            table.loc[known, ["lon", "lat"]].to_numpy(), gps[known])
+    return table
+
+
+def outside_extent(poses: np.ndarray, extent) -> np.ndarray:
+    """Rows whose EXIF GPS lies outside the (west, south, east, north) extent of the gallery."""
+    west, south, east, north = extent
+    lon, lat = poses[:, 0], poses[:, 1]
+    known = np.isfinite(lon) & np.isfinite(lat)
+    return np.flatnonzero(known & ~((lon >= west) & (lon <= east) & (lat >= south) & (lat <= north)))
+
+
+def extent_warnings(image_paths, poses: np.ndarray, extent, tile_lonlat: np.ndarray) -> list[str]:
+    """One line per photo whose EXIF GPS lies outside the gallery: probably the wrong map."""
+    lines = []
+    for row in outside_extent(poses, extent):
+        nearest = haversine_m(tile_lonlat[:, 0], tile_lonlat[:, 1], poses[row, 0], poses[row, 1]).min()
+        lines.append(f"{image_paths[row]}: its EXIF GPS {poses[row, 0]:.6f},{poses[row, 1]:.6f} "
+                     f"lies outside the gallery's extent, {nearest / 1000:.1f} km from its "
+                     "nearest tile")
+    return lines
 
 
 def localise(
@@ -135,25 +226,26 @@ def localise(
     temperature: float,
     north_up: bool = True,
     headings=None,
+    unrotated: bool = False,
     setting: int | None = None,
     gallery_splits=None,
     top_k: int = 5,
-    refine_k: int = 5,
+    refine_k: int = 1,
     confidence_k: int = CONFIDENCE_K,
     batch_size: int = 64,
     device: str = "cpu",
     progress: bool = False,
 ) -> pd.DataFrame:
     """Localise each image against the satellite gallery of ``index``, as
-    :func:`localise_features` describes.
+    :func:`localise_features` describes; the estimate is the top-1 tile's centre by default
+    (``refine_k`` 1).
 
     Adds ``image`` first and, for photos with EXIF GPS (real drone photos, as `geotiles photos`
     reads them), ``gps_lon``, ``gps_lat`` and ``error_m``: the haversine distance from the GPS
     position to the estimate.
 
     ``north_up`` (the model's ``TrainConfig.north_up``): each image is turned north-up by its
-    heading, from ``headings`` (degrees per image, NaN for none) where given, else from its DJI
-    XMP yaw; an image with neither is used as it is, and ``heading_deg`` says which was used.
+    heading, see :func:`query_headings`; ``heading_deg`` says which was used.
     """
     from .data import embed_images
     from .evaluate import gallery_tiles
@@ -163,26 +255,63 @@ def localise(
         if not path.is_file():
             raise InputError(path, "no such image file")
     gallery = gallery_tiles(index, setting=setting, splits=gallery_splits)
+    poses = photo_poses(image_paths)
+    used_headings = query_headings(image_paths, poses, headings, north_up=north_up,
+                                   unrotated=unrotated)
     embed = dict(image_size=image_size, batch_size=batch_size, device=device, progress=progress)
     gallery_features = embed_images(
         encoder, [index.image_path(p) for p in gallery["location"]], **embed)
-    poses = photo_poses(image_paths)
-    if headings is not None:
-        given = np.asarray(headings, dtype=np.float64)
-        poses[:, 2] = np.where(np.isfinite(given), given, poses[:, 2])
-    used_headings = poses[:, 2] if north_up else np.full(len(image_paths), np.nan)
     query_features = embed_images(encoder, image_paths, headings=used_headings, **embed)
     table = localise_features(
         query_features, gallery_features, gallery, temperature=temperature, top_k=top_k,
         refine_k=refine_k, confidence_k=confidence_k, device=device,
     )
-    table.insert(0, "image", [os.fspath(p) for p in image_paths])
-    gps = poses[:, :2]
-    table["heading_deg"] = used_headings
-    table["gps_lon"], table["gps_lat"] = gps[:, 0], gps[:, 1]
-    known = np.isfinite(gps).all(axis=1)
-    table["error_m"] = np.nan
-    if known.any():
-        table.loc[known, "error_m"] = localisation_errors(
-            table.loc[known, ["lon", "lat"]].to_numpy(), gps[known])
-    return table
+    return with_photo_columns(table, image_paths, poses, used_headings)
+
+
+def localise_in_gallery(
+    engine,
+    gallery,
+    image_paths,
+    *,
+    headings=None,
+    unrotated: bool = False,
+    near: tuple[float, float] | None = None,
+    radius_m: float | None = None,
+    use_faiss: bool = True,
+    top_k: int = 5,
+    refine_k: int = 1,
+    confidence_k: int = CONFIDENCE_K,
+    batch_size: int = 64,
+    progress: bool = False,
+) -> tuple[pd.DataFrame, list[str]]:
+    """Localise each image in a saved gallery (:mod:`g2cl.gallery`), embedding only the images.
+
+    ``engine`` (:func:`g2cl.engines.load_engine`) must be the gallery's model. ``near`` (lon,
+    lat) with ``radius_m`` searches only the tiles within that radius (a last fix, an INS
+    estimate). Returns the table of :func:`localise` and one warning per photo whose EXIF GPS
+    lies outside the gallery's extent.
+    """
+    from .gallery import search_gallery
+
+    if engine.checkpoint_sha256 != gallery.meta["checkpoint_sha256"]:
+        raise InputError(gallery.folder, f"was built with another model (checkpoint sha256 "
+                                         f"{gallery.meta['checkpoint_sha256'][:12]}..., this model "
+                                         f"{engine.checkpoint_sha256[:12]}...); build a gallery "
+                                         "with this model")
+    if engine.image_size != gallery.meta["image_size"]:
+        raise InputError(gallery.folder, f"was embedded at {gallery.meta['image_size']} px, the "
+                                         f"model runs at {engine.image_size} px")
+    image_paths = [Path(p) for p in image_paths]
+    poses = photo_poses(image_paths)
+    used_headings = query_headings(image_paths, poses, headings, north_up=engine.north_up,
+                                   unrotated=unrotated)
+    warnings = extent_warnings(image_paths, poses, gallery.extent(),
+                               gallery.tiles[["lon", "lat"]].to_numpy(np.float64))
+    features = engine.embed_files(image_paths, headings=used_headings, batch_size=batch_size,
+                                  progress=progress)
+    found = search_gallery(gallery, features, max(top_k, refine_k, confidence_k), near=near,
+                           radius_m=radius_m, use_faiss=use_faiss)
+    table = localise_ranked(found, gallery.tiles, temperature=engine.tau, top_k=top_k,
+                            refine_k=refine_k, confidence_k=confidence_k)
+    return with_photo_columns(table, image_paths, poses, used_headings), warnings

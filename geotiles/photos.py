@@ -68,6 +68,12 @@ class PhotoPose:
         width = self.height_above_ground_m * EQUIVALENT_FRAME_WIDTH_MM / self.focal_length_35mm
         return width, width * self.height_px / self.width_px
 
+    def horizontal_fov_deg(self) -> float | None:
+        """The camera's horizontal field of view from the 35 mm equivalent focal length, or None."""
+        if not self.focal_length_35mm:
+            return None
+        return math.degrees(2.0 * math.atan(EQUIVALENT_FRAME_WIDTH_MM / (2.0 * self.focal_length_35mm)))
+
     def footprint(self) -> Polygon | None:
         """The ground rectangle of a nadir shot, image top towards the heading (else north)."""
         size = self.ground_size_m()

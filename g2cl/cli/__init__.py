@@ -1,4 +1,4 @@
-"""The `g2cl` command line: train, evaluate and localise; a thin layer over the library."""
+"""The `g2cl` command line: train, evaluate, localise, export an encoder, build a gallery; a thin layer over the library."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ COMMANDS = {
     "train": "g2cl.cli.train:train",
     "evaluate": "g2cl.cli.evaluate:evaluate",
     "localise": "g2cl.cli.localise:localise",
+    "export": "g2cl.cli.export:export",
+    "gallery": "g2cl.cli.gallery:gallery",
 }
 
 

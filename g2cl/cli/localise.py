@@ -10,28 +10,52 @@ from geotiles.cli import options
 
 from .evaluate import (
     batch_size_option,
-    checkpoint_option,
     device_option,
     gallery_split_option,
     image_size_option,
-    index_option,
-    load_model,
-    refine_k_option,
     setting_option,
 )
+from .gallery import engine_option, model_option
+
+
+def _lonlat(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        lon, lat = (float(part) for part in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not LON,LAT in degrees", param=param) from None
+    if not (-180 <= lon <= 180 and -90 <= lat <= 90):
+        raise click.BadParameter(f"{value!r} is not LON,LAT in degrees", param=param)
+    return lon, lat
 
 
 @click.command(short_help="Estimate where UAV images were taken.")
 @click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path))
-@checkpoint_option
-@index_option
+@model_option
+@click.option("--index", "index_dir", type=click.Path(path_type=Path), default=None,
+              help="Dataset directory whose satellite tiles are embedded at every call.")
+@click.option("--gallery", "gallery_dir", type=click.Path(path_type=Path), default=None,
+              help="A gallery from g2cl gallery build: the map is not embedded again.")
 @click.option("--out", "out_file", type=click.Path(dir_okay=False, path_type=Path),
-              default="localise.csv", show_default=True, help="CSV with one row per image.")
+              default="localise.csv", show_default=True,
+              help="One fix per image; the suffix picks the format: .csv, .geojson, .gpx, .gpkg.")
 @click.option("--top-k", type=click.IntRange(min=1), default=5, show_default=True,
               help="Best-matching locations listed per image.")
 @click.option("--heading", type=options.finite(), default=None,
-              help="Compass bearing (deg) of the images' top edge, for images without DJI XMP yaw.")
-@refine_k_option
+              help="Compass bearing (deg) of the images' top edge; overrides each photo's DJI "
+                   "XMP yaw.")
+@click.option("--unrotated", is_flag=True,
+              help="Images without a heading are north-up already: use them as they are.")
+@click.option("--near", type=str, callback=_lonlat, default=None, metavar="LON,LAT",
+              help="Prior position (a last fix, an INS estimate); needs --radius and --gallery.")
+@click.option("--radius", "radius_m", type=options.finite(min=0, min_open=True), default=None,
+              help="Search only the tiles whose centre lies within this many metres of --near.")
+@click.option("--exact", is_flag=True, help="Exact search even when the gallery has a faiss index.")
+@click.option("--refine-k", type=click.IntRange(min=1), default=1, show_default=True,
+              help="The estimate is the similarity-weighted mean of this many best tile centres "
+                   "(1: the best tile's centre, the better estimate in our evaluations).")
+@engine_option
 @setting_option
 @gallery_split_option
 @image_size_option
@@ -39,43 +63,94 @@ from .evaluate import (
 @device_option
 @options.overwrite
 @options.quiet
-def localise(images, checkpoint, index_dir, out_file, top_k, heading, refine_k, setting,
-             gallery_splits, image_size, batch_size, device, overwrite, quiet):
-    """Localise each IMAGE against the satellite tiles of --index.
+def localise(images, checkpoint, index_dir, gallery_dir, out_file, top_k, heading, unrotated,
+             near, radius_m, exact, refine_k, engine, setting, gallery_splits, image_size,
+             batch_size, device, overwrite, quiet):
+    """Localise each IMAGE (a file, or a folder of images) against --gallery or --index.
 
-    For every image: the estimated lon/lat, the --top-k best locations with their scores and
-    a confidence (the softmax probability of the best location at the training temperature,
-    see g2cl.localise). Photos with EXIF GPS (real drone photos) also get the GPS position and
-    the error of the estimate. A model trained north-up turns each image by its heading: the
-    DJI XMP yaw, or --heading.
+    For every image: the estimated lon/lat (the best tile's centre), the --top-k best
+    locations with their scores and a confidence (the softmax probability of the best location
+    at the training temperature, see g2cl.localise). Photos with EXIF GPS also get the GPS
+    position and the error of the estimate; one outside the gallery's extent gets a warning.
+    A model trained north-up turns each image by its heading: its DJI XMP yaw, or --heading.
     """
-    import pandas as pd
-
+    from geotiles.errors import InputError
     from geotiles.outputs import check_destination
 
-    from ..export import staged_outputs, write_csv
-    from ..localise import localise as run_localise
+    from ..fixes import check_fix_suffix, write_fixes
+    from ..localise import image_files
 
-    check_destination(out_file, [*images, index_dir, checkpoint], overwrite=overwrite, folder=False)
+    if (index_dir is None) == (gallery_dir is None):
+        raise click.UsageError("give one of --index or --gallery")
+    if (near is None) != (radius_m is None):
+        raise click.UsageError("--near and --radius go together")
+    if near is not None and gallery_dir is None:
+        raise click.UsageError("--near needs --gallery")
+    if gallery_dir is not None and (setting is not None or gallery_splits):
+        raise click.UsageError("a gallery's tiles were chosen when it was built: --setting and "
+                               "--gallery-split go with --index")
+    check_fix_suffix(out_file)
+    check_destination(out_file, [*images, index_dir or gallery_dir, checkpoint],
+                      overwrite=overwrite, folder=False)
+    paths = image_files(images)
+    headings = None if heading is None else [heading] * len(paths)
+    if gallery_dir is not None:
+        table = _from_gallery(paths, checkpoint, gallery_dir, engine, device, image_size,
+                              headings, unrotated, near, radius_m, exact, top_k, refine_k,
+                              batch_size, quiet)
+    else:
+        if engine != "torch":
+            raise InputError(None, "--engine onnx serves --gallery; build one with g2cl gallery build")
+        table = _from_index(paths, checkpoint, index_dir, device, setting, image_size, headings,
+                            unrotated, gallery_splits, top_k, refine_k, batch_size, quiet)
+    write_fixes(table, out_file)
+    if not quiet:
+        _report(table, top_k)
+        click.echo(f"-> {out_file}")
+
+
+def _from_index(paths, checkpoint, index_dir, device, setting, image_size, headings, unrotated,
+                gallery_splits, top_k, refine_k, batch_size, quiet):
+    from ..localise import localise as run_localise
+    from .evaluate import load_model
+
     encoder, config, index, device, setting, image_size = load_model(
         checkpoint, index_dir, device, setting, image_size)
-    table = run_localise(
-        encoder, index, images, image_size=image_size, temperature=config.tau,
-        north_up=config.north_up, headings=None if heading is None else [heading] * len(images),
-        setting=setting,
+    return run_localise(
+        encoder, index, paths, image_size=image_size, temperature=config.tau,
+        north_up=config.north_up, headings=headings, unrotated=unrotated, setting=setting,
         gallery_splits=gallery_splits, top_k=top_k, refine_k=refine_k, batch_size=batch_size,
         device=device, progress=options.show_progress(quiet),
     )
-    out_file.parent.mkdir(parents=True, exist_ok=True)
-    with staged_outputs(out_file.parent) as stage:
-        write_csv(table, stage(out_file.name))
-    if not quiet:
-        for _, row in table.iterrows():
-            best = ", ".join(f"{row[f'location_{k}']} {row[f'score_{k}']:.3f}"
-                             for k in range(1, top_k + 1) if row[f"location_{k}"])
-            line = (f"{row['image']}: lon {row['lon']:.7f} lat {row['lat']:.7f} "
-                    f"confidence {row['confidence']:.3f}; top locations {best}")
-            if pd.notna(row["error_m"]):  # only photos with EXIF GPS have one
-                line += f"; {row['error_m']:.1f} m from its GPS position"
-            click.echo(line)
-        click.echo(f"-> {out_file}")
+
+
+def _from_gallery(paths, checkpoint, gallery_dir, engine, device, image_size, headings,
+                  unrotated, near, radius_m, exact, top_k, refine_k, batch_size, quiet):
+    from ..engines import load_engine
+    from ..gallery import read_gallery
+    from ..localise import localise_in_gallery
+    from .evaluate import resolve_device
+
+    gallery = read_gallery(gallery_dir)
+    model = load_engine(checkpoint, engine, device=resolve_device(device),
+                        image_size=image_size or gallery.meta["image_size"])
+    table, warnings = localise_in_gallery(
+        model, gallery, paths, headings=headings, unrotated=unrotated, near=near,
+        radius_m=radius_m, use_faiss=not exact, top_k=top_k, refine_k=refine_k,
+        batch_size=batch_size, progress=options.show_progress(quiet))
+    for line in warnings:
+        click.echo(f"Warning: {line}", err=True)
+    return table
+
+
+def _report(table, top_k):
+    import pandas as pd
+
+    for _, row in table.iterrows():
+        best = ", ".join(f"{row[f'location_{k}']} {row[f'score_{k}']:.3f}"
+                         for k in range(1, top_k + 1) if row[f"location_{k}"])
+        line = (f"{row['image']}: lon {row['lon']:.7f} lat {row['lat']:.7f} "
+                f"confidence {row['confidence']:.3f}; top locations {best}")
+        if pd.notna(row["error_m"]):  # only photos with EXIF GPS have one
+            line += f"; {row['error_m']:.1f} m from its GPS position"
+        click.echo(line)

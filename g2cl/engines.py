@@ -1,0 +1,111 @@
+"""One interface to embed image files with a trained encoder, through torch or onnxruntime.
+
+A model argument is a checkpoint (a file or a run directory) or an exported ``.onnx`` file
+(:mod:`g2cl.onnx_export`). Both carry the checkpoint's sha256, which ties a gallery to the
+network that embedded it, and the settings inference needs (image size, temperature, north-up).
+A checkpoint asked to run under onnxruntime is exported to a temporary file first (a few
+seconds); export once with ``g2cl export`` to skip that.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from geotiles.errors import InputError
+
+ENGINES = ("torch", "onnx")
+
+
+@dataclass
+class Engine:
+    """A loaded encoder: what it is and how to run it."""
+
+    kind: str  # "torch" | "onnx"
+    checkpoint_sha256: str
+    backbone: str
+    image_size: int
+    embed_dim: int
+    tau: float
+    north_up: bool
+    setting: int | None
+    runner: object  # the torch Encoder or a g2cl.onnx_export.OnnxEncoder
+    device: str = "cpu"
+
+    def embed_arrays(self, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
+        """(N, D) float32 embeddings of uint8 (N, S, S, 3) images already resized."""
+        if self.kind == "onnx":
+            return np.concatenate([self.runner.embed(images[s:s + batch_size])
+                                   for s in range(0, len(images), batch_size)]
+                                  or [np.empty((0, self.embed_dim), np.float32)])
+        from .data import embed_arrays
+
+        return embed_arrays(self.runner, images, batch_size=batch_size,
+                            device=self.device).numpy()
+
+    def embed_files(self, paths, *, headings=None, batch_size: int = 64,
+                    progress: bool = False) -> np.ndarray:
+        """(N, D) float32 embeddings of image files, each decoded and resized exactly as in
+        training (:func:`g2cl.data.load_resized`), turned north-up by its heading (NaN: as is)."""
+        if self.kind == "torch":
+            from .data import embed_images
+
+            return embed_images(self.runner, paths, image_size=self.image_size, headings=headings,
+                                batch_size=batch_size, device=self.device,
+                                progress=progress).numpy()
+        from tqdm import tqdm
+
+        from .data import load_resized
+
+        paths = list(paths)
+        headings = np.full(len(paths), np.nan) if headings is None else np.asarray(headings, float)
+        chunks = [np.empty((0, self.embed_dim), np.float32)]
+        for start in tqdm(range(0, len(paths), batch_size), disable=not progress, desc="embed",
+                          leave=False):
+            rows = range(start, min(start + batch_size, len(paths)))
+            chunks.append(self.runner.embed(np.stack(
+                [load_resized(paths[row], self.image_size, headings[row]) for row in rows])))
+        return np.concatenate(chunks)
+
+
+def load_engine(model: str | os.PathLike, kind: str = "torch", *, device: str = "cpu",
+                image_size: int | None = None, threads: int | None = None) -> Engine:
+    """The encoder of ``model`` (checkpoint, run directory or .onnx export) under ``kind``.
+
+    ``image_size`` overrides a checkpoint's training size; an export has its size fixed in the
+    graph, so another size is an error there. ``threads``: onnxruntime's intra-op threads.
+    """
+    from .onnx_export import OnnxEncoder, checkpoint_file, export_onnx, file_sha256
+
+    if kind not in ENGINES:
+        raise InputError(None, f"engine {kind!r} is not one of {', '.join(ENGINES)}")
+    model = Path(model)
+    if model.suffix.lower() == ".onnx":
+        if kind != "onnx":
+            raise InputError(model, "is an ONNX export: use --engine onnx, or give the checkpoint")
+        if not model.is_file():
+            raise InputError(model, "ONNX model not found")
+        runner = OnnxEncoder(model, threads=threads)
+        meta = runner.metadata
+        if image_size is not None and image_size != meta["image_size"]:
+            raise InputError(model, f"was exported for {meta['image_size']} px images, not "
+                                    f"{image_size}; export again with --image-size {image_size}")
+        return Engine("onnx", meta["checkpoint_sha256"], meta["backbone"], int(meta["image_size"]),
+                      int(meta["embed_dim"]), float(meta["tau"]), bool(meta["north_up"]),
+                      meta["setting"], runner)
+    if kind == "onnx":
+        with tempfile.TemporaryDirectory(prefix="g2cl-onnx-") as folder:
+            export_onnx(model, Path(folder) / "encoder.onnx", image_size=image_size)
+            # The session holds the model in memory, so the file may go with the folder.
+            return load_engine(Path(folder) / "encoder.onnx", "onnx", threads=threads)
+    from .checkpoint import load_encoder
+
+    source = checkpoint_file(model)
+    encoder, config = load_encoder(source, device=device)
+    size = image_size or config.image_size or encoder.input_size
+    return Engine("torch", file_sha256(source), config.backbone, int(size), int(encoder.embed_dim),
+                  float(config.tau), bool(config.north_up), config.setting, encoder, device)

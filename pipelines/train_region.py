@@ -88,8 +88,32 @@ def _settings(args, preset: Preset) -> dict:
     }
 
 
+def photo_camera(photo_dir, view_width_px: int) -> dict:
+    """The simulated camera that matches the real photos: ``hfov_deg`` from their 35 mm
+    equivalent focal length and ``view_size`` of ``view_width_px`` with their aspect (medians
+    over the photos; {} for what no photo says), so that training views look like the photos."""
+    import numpy as np
+
+    from geotiles.photos import find_photos, read_pose
+
+    poses = [read_pose(path) for path in find_photos(photo_dir)]
+    camera = {}
+    fovs = [fov for fov in (pose.horizontal_fov_deg() for pose in poses) if fov is not None]
+    if fovs:
+        camera["hfov_deg"] = float(np.median(fovs))
+    aspect = float(np.median([pose.height_px / pose.width_px for pose in poses]))
+    camera["view_size"] = (view_width_px, max(8, round(view_width_px * aspect)))
+    return camera
+
+
 def run_pipeline(args) -> Path:
     preset = PRESETS["quick" if args.quick else "default"]
+    if args.photos:  # the photos' camera unless --hfov / --view-size say otherwise
+        camera = photo_camera(args.photos, preset.view_size[0])
+        preset = replace(preset, **camera)
+        log("simulated camera from the photos' EXIF: " + ", ".join(
+            f"{name} {value:.1f}" if name == "hfov_deg" else f"{name} {value[0]}x{value[1]}"
+            for name, value in camera.items()))
     overrides = {name: getattr(args, name) for name in OVERRIDABLE if getattr(args, name) is not None}
     preset = replace(preset, **overrides)
     check_preset(preset, args.nodata)
@@ -229,7 +253,8 @@ def main(argv=None) -> int:
     parser.add_argument("--ortho", help="orthophoto the UAV views are rendered from (default: first raster)")
     parser.add_argument("--nodata", type=finite_float, help="value of empty areas in files without a nodata tag")
     parser.add_argument("--quick", action="store_true", help="the small preset (embedded sample, minutes)")
-    parser.add_argument("--photos", help="a folder of real drone photos with EXIF GPS to localise after training")
+    parser.add_argument("--photos", help="a folder of real drone photos with EXIF GPS to localise after training; "
+                        "the simulated camera (field of view, aspect) is taken from their EXIF")
     parser.add_argument("--size", dest="size_m", type=finite_float, help="ground footprint of the smallest tile, m")
     parser.add_argument("--spacing", dest="spacing_m", type=finite_float, help="distance between locations, m")
     parser.add_argument("--scales", type=int, help="tile scales")

@@ -105,6 +105,10 @@ def _checkpoints(folder: Path) -> dict[str, Path]:
     content = torch.load(good, weights_only=True)
     content["model"] = {k: v for i, (k, v) in enumerate(content["model"].items()) if i % 3}
     torch.save(content, folder / "mismatch.pt")
+    torch.manual_seed(1)
+    other = build_encoder("mobilenet_v2", "random")
+    save_checkpoint(folder / "other.pt", model=other, optimizer=torch.optim.AdamW(other.parameters()),
+                    scheduler=scheduler, epoch=1, config=config, rng_state=capture_rng_state(), metrics={})
     (folder / "garbage.pt").write_bytes(os.urandom(4096))
     (folder / "notes.txt").write_text("a checkpoint this is not\n")
     return {"good": good}
@@ -162,7 +166,24 @@ def world(tmp_path_factory) -> Path:
     models = root / "models"
     models.mkdir()
     _checkpoints(models)
+    _galleries(root, small, models)
     return root
+
+
+def _galleries(root: Path, dataset: Path, models: Path) -> None:
+    """A gallery of good.pt, one of another model, and a copy of the first with damaged data."""
+    import shutil
+
+    from g2cl.engines import load_engine
+    from g2cl.gallery import EMBEDDINGS, build_gallery
+
+    index = read_index(dataset)
+    build_gallery(load_engine(models / "good.pt"), index, root / "galleries" / "good")
+    build_gallery(load_engine(models / "other.pt"), index, root / "galleries" / "other")
+    shutil.copytree(root / "galleries" / "good", root / "galleries" / "damaged")
+    raw = bytearray((root / "galleries" / "damaged" / EMBEDDINGS).read_bytes())
+    raw[len(raw) // 2] ^= 0x40
+    (root / "galleries" / "damaged" / EMBEDDINGS).write_bytes(bytes(raw))
 
 
 def tree_state(root: Path) -> dict[str, tuple[str, int]]:
@@ -343,6 +364,58 @@ CASES = {
                                                      str(w / "models" / "good.pt"), "--index", str(w / "small"),
                                                      "--out", str(w / "o.csv"), "--heading", "nan", *G2],
                                  r"not a finite"),
+    # --- exported encoders and galleries
+    "export/garbage checkpoint": Case("g2cl", lambda w: ["export", str(w / "models" / "garbage.pt"), "--out",
+                                                          str(w / "o.onnx")], r"garbage\.pt: not a readable g2cl checkpoint"),
+    "export/not an .onnx name": Case("g2cl", lambda w: ["export", str(w / "models" / "good.pt"), "--out",
+                                                         str(w / "o.txt")], r"o\.txt: give the output a \.onnx name"),
+    "gallery build/out is the index": Case("g2cl", lambda w: ["gallery", "build", "--checkpoint",
+                                                               str(w / "models" / "good.pt"), "--index", str(w / "small"),
+                                                               "--out", str(w / "small"), "--overwrite", *G2],
+                                           r"holds the input"),
+    "gallery build/garbage checkpoint": Case("g2cl", lambda w: ["gallery", "build", "--checkpoint",
+                                                                 str(w / "models" / "garbage.pt"), "--index",
+                                                                 str(w / "small"), "--out", str(w / "o"), *G2],
+                                             r"garbage\.pt: not a readable"),
+    "localise/gallery from another model": Case("g2cl", lambda w: ["localise", str(w / "small" / "L000_uav_80.jpg"),
+                                                                    "--checkpoint", str(w / "models" / "good.pt"),
+                                                                    "--gallery", str(w / "galleries" / "other"),
+                                                                    "--heading", "0", "--out", str(w / "o.csv"), *G2],
+                                                r"galleries/other: was built with another model"),
+    "localise/damaged gallery file": Case("g2cl", lambda w: ["localise", str(w / "small" / "L000_uav_80.jpg"),
+                                                              "--checkpoint", str(w / "models" / "good.pt"),
+                                                              "--gallery", str(w / "galleries" / "damaged"),
+                                                              "--heading", "0", "--out", str(w / "o.csv"), *G2],
+                                          r"embeddings\.npy: gallery file is damaged"),
+    "localise/not a gallery": Case("g2cl", lambda w: ["localise", str(w / "small" / "L000_uav_80.jpg"),
+                                                       "--checkpoint", str(w / "models" / "good.pt"),
+                                                       "--gallery", str(w / "user_folder"), "--heading", "0",
+                                                       "--out", str(w / "o.csv"), *G2], r"not a gallery"),
+    "localise/folder with no images": Case("g2cl", lambda w: ["localise", str(w / "photos" / "none"), "--checkpoint",
+                                                               str(w / "models" / "good.pt"), "--gallery",
+                                                               str(w / "galleries" / "good"), "--out", str(w / "o.csv"),
+                                                               *G2], r"none: no images here"),
+    "localise/no heading for a north-up model": Case("g2cl", lambda w: ["localise", str(w / "small" / "L000_uav_80.jpg"),
+                                                                         "--checkpoint", str(w / "models" / "good.pt"),
+                                                                         "--gallery", str(w / "galleries" / "good"),
+                                                                         "--out", str(w / "o.csv"), *G2],
+                                                     r"L000_uav_80\.jpg: no usable heading .*--heading DEG"),
+    "localise/unknown output format": Case("g2cl", lambda w: ["localise", str(w / "small" / "L000_uav_80.jpg"),
+                                                               "--checkpoint", str(w / "models" / "good.pt"),
+                                                               "--gallery", str(w / "galleries" / "good"), "--heading",
+                                                               "0", "--out", str(w / "o.kml"), *G2],
+                                           r"o\.kml: unknown output format"),
+    "localise/no tile near the prior": Case("g2cl", lambda w: ["localise", str(w / "small" / "L000_uav_80.jpg"),
+                                                                "--checkpoint", str(w / "models" / "good.pt"),
+                                                                "--gallery", str(w / "galleries" / "good"), "--heading",
+                                                                "0", "--near", "100,0", "--radius", "50",
+                                                                "--out", str(w / "o.csv"), *G2],
+                                            r"no gallery tile within 50 m"),
+    "localise/prior not lon,lat": Case("g2cl", lambda w: ["localise", str(w / "small" / "L000_uav_80.jpg"),
+                                                           "--checkpoint", str(w / "models" / "good.pt"),
+                                                           "--gallery", str(w / "galleries" / "good"), "--heading",
+                                                           "0", "--near", "east", "--radius", "50",
+                                                           "--out", str(w / "o.csv"), *G2], r"not LON,LAT"),
     # --- the pipeline scripts (a real process each)
     "train_region/--overwrite on a user's folder": Case("pipelines/train_region.py",
                                                          lambda w: [str(w / "inputs" / "ortho.tif"), "--out",
@@ -416,6 +489,8 @@ def test_the_table_covers_every_category():
         "text files": ["import-denseuav/GPS file not UTF-8"],
         "checkpoints": ["evaluate/garbage checkpoint", "evaluate/unknown backbone inside",
                         "evaluate/weights do not fit"],
+        "galleries": ["localise/gallery from another model", "localise/damaged gallery file",
+                      "localise/not a gallery"],
         "paths inside an index": ["evaluate/tile path leaves the dataset"],
         "pipelines": ["train_region/--overwrite on a user's folder", "train_region/garbage raster"],
     }

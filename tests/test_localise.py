@@ -88,7 +88,8 @@ def test_cli_localise_images_and_a_gps_photo(tmp_path, checkpoint):  # noqa: F81
     view = dataset / "uav_L1_80.jpg"
     out = tmp_path / "positions.csv"
     args = ["localise", "--checkpoint", str(checkpoint), "--index", str(dataset), "--out",
-            str(out), "--refine-k", "1", "--top-k", "2", "--device", "cpu", str(view), str(photo)]
+            str(out), "--refine-k", "1", "--top-k", "2", "--unrotated", "--device", "cpu", str(view),
+            str(photo)]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     assert "photo.jpg" in result.output and "m from its GPS position" in result.output

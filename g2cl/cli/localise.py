@@ -89,9 +89,9 @@ def localise(images, checkpoint, index_dir, gallery_dir, out_file, top_k, headin
     if gallery_dir is not None and (setting is not None or gallery_splits):
         raise click.UsageError("a gallery's tiles were chosen when it was built: --setting and "
                                "--gallery-split go with --index")
-    check_fix_suffix(out_file)
     check_destination(out_file, [*images, index_dir or gallery_dir, checkpoint],
                       overwrite=overwrite, folder=False)
+    check_fix_suffix(out_file)
     paths = image_files(images)
     headings = None if heading is None else [heading] * len(paths)
     if gallery_dir is not None:

@@ -49,7 +49,7 @@ def resized_array(image: Image.Image, size: int, heading_deg: float | None = Non
     ``size`` wide (PIL's draft mode), several times faster than a full decode for large photos;
     training and evaluation both come through here, so they see identical pixels.
     """
-    if image.format == "JPEG":
+    if image.format in ("JPEG", "MPO"):  # DJI cameras write MPO: a JPEG plus a preview
         image.draft("RGB", (size, size) if heading_deg is None else (2 * size, 2 * size))
     image = image.convert("RGB")
     if heading_deg is not None and np.isfinite(heading_deg):

@@ -74,15 +74,18 @@ def build_faiss(features: np.ndarray, kind: str, *, seed: int = 0):
         index.hnsw.efConstruction = 80
         index.hnsw.efSearch = 128
     elif kind == "ivfpq":
-        # About 4 sqrt(G) lists (faiss' rule of thumb), at least 39 training points per list;
-        # sub-quantizers of 8 bits over 16 dimensions each (1280-D -> 80 bytes a vector).
-        lists = int(max(1, min(4 * np.sqrt(count), count // 39)))
+        # sqrt(G) lists (1,000 for a million tiles), trained on 64 points per list: faiss'
+        # k-means cost grows with lists x sample, and 4 sqrt(G) lists trained on 256 points each
+        # took far too long on two CPU cores. Sub-quantizers of 8 bits over 16 dimensions each
+        # (1280-D -> 80 bytes a vector); candidates are re-scored exactly, so PQ only ranks them.
+        lists = int(max(1, min(np.sqrt(count), count // 39)))
         parts = next(m for m in (dim // 16, dim // 8, dim // 4, dim // 2, dim, 1) if m and dim % m == 0)
         bits = 8 if count >= 39 * 256 else max(1, int(np.log2(max(2, count // 39))))
         quantizer = faiss.IndexFlatIP(dim)
         index = faiss.IndexIVFPQ(quantizer, dim, lists, parts, bits, faiss.METRIC_INNER_PRODUCT)
         rng = np.random.default_rng(seed)
-        sample = features[np.sort(rng.choice(count, min(count, 256 * lists), replace=False))]
+        sample = features[np.sort(rng.choice(count, min(count, max(64 * lists, 10_000)),
+                                             replace=False))]
         index.train(np.ascontiguousarray(sample, dtype=np.float32))
         index.nprobe = min(lists, 32)
     else:

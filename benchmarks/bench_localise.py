@@ -1,0 +1,279 @@
+"""Per-frame latency of localisation, stage by stage, and search in synthetic galleries of millions.
+
+    python benchmarks/bench_localise.py [--tiles 1000000] [--threads 1] [--out benchmarks/results/localise.md]
+
+Stages, each timed per frame (p50 / p95 over --frames frames, after a warm-up):
+
+- decode: a real DJI photo (4000 x 2250, ../shared/data/brighton_uav; else a JPEG of the
+  embedded sample scaled to that size), opened with PIL's draft mode as g2cl.data does;
+- north-up: the turn by the photo's heading, the crop and the resize to the network's side;
+- embed: the default encoder (mobilenet_v2, 128 px, 1280-D, untrained weights: the speed does
+  not depend on them) at batch 1, torch against onnxruntime, the same thread count;
+- search: a synthetic gallery of --tiles unit vectors at the default encoder's 1280 dimensions,
+  stored float16 as `g2cl gallery build --float16` stores it; exact (g2cl.retrieval.search)
+  against faiss IVF-PQ with exact re-scoring of its 100 candidates (g2cl.gallery), with
+  Recall@1 against exact on --queries queries;
+- whole frame: decode + north-up + onnxruntime embed + faiss search, timed end to end.
+
+Synthetic gallery: each vector is a point of a random 32-dimensional subspace (standing in for
+the low intrinsic dimension of real embeddings) plus isotropic noise, normalised; a query is a
+gallery vector plus noise of norm 0.5, normalised (cosine about 0.9 with its tile). Recall and
+speed of an approximate index depend on this model of the data: real galleries must be measured
+on their own (`g2cl gallery build --faiss` prints its Recall@1 when it builds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+PHOTOS = REPO.parent / "shared" / "data" / "brighton_uav"
+LATENT_DIM, NOISE_NORM, QUERY_NOISE_NORM = 32, 0.3, 0.5
+
+
+def percentiles(seconds) -> tuple[float, float]:
+    ms = np.asarray(seconds) * 1000
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
+
+
+def timed(function, repeats: int, warmup: int = 2):
+    for _ in range(warmup):
+        function()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def rss_bytes() -> int:
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+def a_photo(folder: Path) -> tuple[Path, float]:
+    """A real DJI photo and its gimbal yaw, else the sample at the DJI size with heading 30."""
+    from PIL import Image
+
+    from geotiles.photos import read_pose
+
+    if PHOTOS.is_dir():
+        path = sorted(PHOTOS.glob("*.JPG"))[0]
+        return path, read_pose(path).heading_deg
+    import rasterio
+
+    with rasterio.open(REPO / "sample" / "banepa_sample.tif") as dataset:
+        pixels = np.moveaxis(dataset.read([1, 2, 3]), 0, -1)
+    path = folder / "frame.jpg"
+    Image.fromarray(pixels).resize((4000, 2250)).save(path, quality=90)
+    return path, 30.0
+
+
+def frame_stages(photo: Path, heading: float, size: int, frames: int) -> dict:
+    from PIL import Image
+
+    from g2cl.data import RESAMPLE, north_up
+
+    def decode():
+        with Image.open(photo) as image:
+            image.draft("RGB", (2 * size, 2 * size))
+            return image.convert("RGB")
+
+    decoded = decode()
+    return {
+        "decode": timed(decode, frames),
+        "north-up": timed(lambda: np.array(north_up(decoded, heading).resize((size, size), RESAMPLE)),
+                          frames),
+    }
+
+
+def embed_stages(size: int, frames: int, threads: int, folder: Path):
+    """(torch times, onnxruntime times, the onnx encoder, max |cosine - 1| between them)."""
+    import torch
+
+    from g2cl.checkpoint import capture_rng_state, save_checkpoint
+    from g2cl.config import TrainConfig
+    from g2cl.data import embed_arrays
+    from g2cl.model import build_encoder
+    from g2cl.onnx_export import OnnxEncoder, export_onnx
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    encoder = build_encoder("mobilenet_v2", "random").eval()
+    optimizer = torch.optim.AdamW(encoder.parameters())
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    save_checkpoint(folder / "model.pt", model=encoder, optimizer=optimizer, scheduler=scheduler,
+                    epoch=1, config=TrainConfig(weights="random", image_size=size),
+                    rng_state=capture_rng_state(), metrics={})
+    export_onnx(folder / "model.pt", folder / "model.onnx")
+    onnx_encoder = OnnxEncoder(folder / "model.onnx", threads=threads)
+    image = np.random.default_rng(0).integers(0, 256, (1, size, size, 3), dtype=np.uint8)
+    torch_times = timed(lambda: embed_arrays(encoder, image, batch_size=1), frames, warmup=5)
+    onnx_times = timed(lambda: onnx_encoder.embed(image), frames, warmup=5)
+    a, b = embed_arrays(encoder, image).numpy()[0], onnx_encoder.embed(image)[0]
+    return torch_times, onnx_times, onnx_encoder, float(abs(a @ b - 1))
+
+
+def synthetic_gallery(count: int, dim: int, seed: int = 0) -> np.ndarray:
+    """(count, dim) float16 unit vectors, made in chunks (float32 only one chunk at a time)."""
+    rng = np.random.default_rng(seed)
+    basis = np.linalg.qr(rng.standard_normal((dim, LATENT_DIM)))[0].T.astype(np.float32)
+    out = np.empty((count, dim), np.float16)
+    for start in range(0, count, 50_000):
+        rows = min(50_000, count - start)
+        latent = rng.standard_normal((rows, LATENT_DIM), dtype=np.float32)
+        latent /= np.linalg.norm(latent, axis=1, keepdims=True)
+        noise = rng.standard_normal((rows, dim), dtype=np.float32)
+        noise *= NOISE_NORM / np.linalg.norm(noise, axis=1, keepdims=True)
+        chunk = latent @ basis + noise
+        out[start:start + rows] = chunk / np.linalg.norm(chunk, axis=1, keepdims=True)
+    return out
+
+
+def noisy_queries(gallery: np.ndarray, count: int, seed: int = 1) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(len(gallery), count, replace=False)
+    noise = rng.standard_normal((count, gallery.shape[1]), dtype=np.float32)
+    noise *= QUERY_NOISE_NORM / np.linalg.norm(noise, axis=1, keepdims=True)
+    queries = gallery[rows].astype(np.float32) + noise
+    return queries / np.linalg.norm(queries, axis=1, keepdims=True)
+
+
+def search_stages(tiles: int, dim: int, queries: int, exact_queries: int, folder: Path) -> dict:
+    import faiss
+
+    from g2cl.gallery import FAISS_CANDIDATES, build_faiss, faiss_candidates, rescore
+    from g2cl.retrieval import search
+
+    before = rss_bytes()
+    started = time.perf_counter()
+    gallery = synthetic_gallery(tiles, dim)
+    made_s = time.perf_counter() - started
+    loaded = rss_bytes() - before
+    probe = noisy_queries(gallery, queries)
+
+    started = time.perf_counter()
+    exact = search(probe, gallery, 1).indices[:, 0]  # all queries at once: the truth for recall
+    truth_s = time.perf_counter() - started
+    exact_times = []
+    for row in range(exact_queries):  # one query at a time, as a flight searches
+        start = time.perf_counter()
+        search(probe[row:row + 1], gallery, 10)
+        exact_times.append(time.perf_counter() - start)
+
+    started = time.perf_counter()
+    index = build_faiss(gallery, "ivfpq")
+    build_s = time.perf_counter() - started
+    faiss.write_index(index, os.fspath(folder / "faiss.index"))
+    faiss_times, found = [], []
+    for row in range(queries):
+        start = time.perf_counter()
+        result = rescore(probe[row:row + 1], gallery,
+                         faiss_candidates(index, probe[row:row + 1], FAISS_CANDIDATES), 10)
+        faiss_times.append(time.perf_counter() - start)
+        found.append(result.indices[0, 0])
+    return {
+        "tiles": tiles, "dim": dim, "made_s": made_s, "truth_s": truth_s, "build_s": build_s,
+        "exact": exact_times, "faiss": faiss_times,
+        "recall": float(np.mean(np.array(found) == exact)), "queries": queries,
+        "embeddings_bytes": gallery.nbytes + 128,  # the .npy header of a 2-D array is 128 bytes
+        "faiss_bytes": (folder / "faiss.index").stat().st_size, "loaded_bytes": loaded,
+        "lists": index.nlist, "nprobe": index.nprobe,
+        "gallery": gallery, "index": index,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tiles", type=int, default=1_000_000)
+    parser.add_argument("--dim", type=int, default=1280, help="the default encoder's dimension")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--frames", type=int, default=50)
+    parser.add_argument("--queries", type=int, default=500, help="faiss queries (recall, latency)")
+    parser.add_argument("--exact-queries", type=int, default=5, help="exact single-query timings")
+    parser.add_argument("--size", type=int, default=128, help="network input side")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "localise.md")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    import faiss
+
+    faiss.omp_set_num_threads(args.threads)
+
+    from g2cl.data import load_resized
+    from g2cl.gallery import FAISS_CANDIDATES, faiss_candidates, rescore
+
+    with tempfile.TemporaryDirectory(prefix="bench-localise-") as temporary:
+        folder = Path(temporary)
+        photo, heading = a_photo(folder)
+        stages = frame_stages(photo, heading, args.size, args.frames)
+        torch_times, onnx_times, onnx_encoder, parity = embed_stages(args.size, args.frames,
+                                                                     args.threads, folder)
+        search_result = search_stages(args.tiles, args.dim, args.queries, args.exact_queries, folder)
+        # The whole frame: a real photo to a fix, every stage in one call (no registration);
+        # only when the synthetic gallery has the encoder's dimension.
+        gallery, index = search_result.pop("gallery"), search_result.pop("index")
+
+        def frame():
+            vector = onnx_encoder.embed(load_resized(photo, args.size, heading)[None])
+            return rescore(vector, gallery, faiss_candidates(index, vector, FAISS_CANDIDATES), 10)
+
+        whole = timed(frame, args.frames) if args.dim == onnx_encoder.metadata["embed_dim"] else []
+
+    rows = [("decode (DJI 4000x2250 JPEG, draft)", stages["decode"]),
+            ("north-up turn + resize", stages["north-up"]),
+            (f"embed, torch, batch 1, {args.size} px", torch_times),
+            (f"embed, onnxruntime, batch 1, {args.size} px", onnx_times),
+            (f"search exact, {args.tiles:,} x {args.dim} float16", search_result["exact"]),
+            (f"search faiss IVF-PQ + exact re-score, {args.tiles:,}", search_result["faiss"]),
+            ("whole frame (decode, north-up, onnx embed, faiss search)", whole)]
+    speedup = np.median(torch_times) / np.median(onnx_times)
+    exact_vs_faiss = np.median(search_result["exact"]) / np.median(search_result["faiss"])
+    lines = [
+        "# Localisation latency per frame",
+        "",
+        f"`python benchmarks/bench_localise.py --tiles {args.tiles} --threads {args.threads} "
+        f"--frames {args.frames} --queries {args.queries}`; {os.cpu_count()} cores **shared with "
+        "other jobs** while it ran (timings are noisy; the ratios were measured in the same run). "
+        f"Photo: {photo.name}.",
+        "",
+        "| stage | p50 ms | p95 ms | n |",
+        "|---|---:|---:|---:|",
+        *[f"| {name} | {percentiles(t)[0]:.2f} | {percentiles(t)[1]:.2f} | {len(t)} |"
+          for name, t in rows if len(t)],
+        "",
+        f"- onnxruntime vs torch at batch 1 ({args.threads} thread(s) each): **{speedup:.2f}x** "
+        f"(p50 ratio); cosine of their embeddings differs from 1 by {parity:.1e}.",
+        f"- faiss IVF-PQ ({search_result['lists']} lists, nprobe {search_result['nprobe']}, "
+        f"80-byte codes, {FAISS_CANDIDATES} candidates re-scored exactly) vs exact search: "
+        f"**{exact_vs_faiss:.0f}x** faster at p50; Recall@1 vs exact "
+        f"**{search_result['recall']:.4f}** on {search_result['queries']} queries.",
+        f"- Gallery: embeddings {search_result['embeddings_bytes'] / 1e9:.2f} GB on disk "
+        f"(float16), faiss index {search_result['faiss_bytes'] / 1e6:.0f} MB; resident memory "
+        f"of the loaded embeddings {search_result['loaded_bytes'] / 1e9:.2f} GB.",
+        f"- Made the synthetic gallery in {search_result['made_s']:.0f} s, exact top-1 of all "
+        f"{search_result['queries']} queries in {search_result['truth_s']:.0f} s (batched), "
+        f"built the faiss index in {search_result['build_s']:.0f} s.",
+        "",
+    ]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines))
+    print("\n".join(lines))
+    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f} GB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

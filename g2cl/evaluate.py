@@ -90,6 +90,19 @@ def gallery_tiles(index: Index, *, setting: int | None = None, splits=None) -> g
     return _with_centres(gallery, index).reset_index(drop=True)
 
 
+def saved_tiles(index: Index, saved_gallery) -> gpd.GeoDataFrame:
+    """The index's tiles of a saved gallery, in its row order, as :func:`gallery_tiles` gives."""
+    satellite = index.satellite()
+    position = pd.Series(np.arange(len(satellite)), index=satellite["tile_id"].to_numpy())
+    wanted = saved_gallery.tiles["tile_id"]
+    missing = ~wanted.isin(position.index)
+    if missing.any():
+        raise InputError(saved_gallery.folder, f"tile {wanted[missing].iloc[0]!r} is not a "
+                                               f"satellite tile of {index_path(index.root)}")
+    rows = satellite.iloc[position[wanted].to_numpy()]
+    return _with_centres(rows, index).reset_index(drop=True)
+
+
 def query_views(index: Index, split: str = QUERY_SPLIT) -> tuple[pd.DataFrame, str | None]:
     """UAV views of the locations of ``split``, or of all locations when none has a split.
 
@@ -381,11 +394,13 @@ def evaluate(
     device: str = "cpu",
     overwrite: bool = False,
     progress: bool = False,
+    saved_gallery=None,
 ) -> dict:
     """Embed the query and gallery images of ``index``, evaluate, write ``out_dir``.
 
     ``north_up``: turn each UAV view north-up by its recorded heading, as the model was trained
-    (``TrainConfig.north_up``).
+    (``TrainConfig.north_up``). ``saved_gallery`` (a :class:`g2cl.gallery.Gallery` of this
+    model and index) replaces the gallery's embedding: only the queries are embedded.
 
     Returns the content of ``out_dir/metrics.json``.
     """
@@ -393,13 +408,16 @@ def evaluate(
 
     out_dir = check_output(out_dir, overwrite, inputs=[index.root])
     queries, used_split = query_views(index, query_split)
-    gallery = gallery_tiles(index, setting=setting, splits=gallery_splits)
     embed = dict(image_size=image_size, batch_size=batch_size, device=device, progress=progress)
     headings = queries["heading_deg"].to_numpy() if north_up else None
     query_features = embed_images(encoder, [index.image_path(p) for p in queries["image"]],
                                   headings=headings, **embed)
-    gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
-                                    **embed)
+    if saved_gallery is not None:
+        gallery, gallery_features = saved_tiles(index, saved_gallery), saved_gallery.embeddings
+    else:
+        gallery = gallery_tiles(index, setting=setting, splits=gallery_splits)
+        gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
+                                        **embed)
     evaluation = evaluate_features(
         queries, query_features, gallery, gallery_features, index.locations,
         temperature=temperature, depth=depth, refine_k=refine_k, device=device,
@@ -424,4 +442,6 @@ def evaluate(
                                      f"{CONFIDENCE_K} images", "temperature": temperature},
         "image_size": image_size,
     }
+    if saved_gallery is not None:
+        context["gallery"]["folder"] = os.fspath(saved_gallery.folder)
     return write_evaluation(evaluation, out_dir, context)

@@ -51,6 +51,14 @@ def test_gallery_then_localise_ranks_as_evaluate(tmp_path, checkpoint, one_threa
     invoke(["evaluate", "--checkpoint", str(checkpoint), "--index", str(dataset), "--out",
             str(tmp_path / "eval"), "-q"])
     rankings = pd.read_csv(tmp_path / "eval" / "rankings.csv")
+    invoke(["evaluate", "--checkpoint", str(checkpoint), "--index", str(dataset), "--gallery",
+            str(gallery), "--out", str(tmp_path / "eval-gallery"), "-q"])
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "eval-gallery" / "rankings.csv"), rankings)
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    from_gallery = json.loads((tmp_path / "eval-gallery" / "metrics.json").read_text())
+    assert from_gallery.pop("gallery").pop("folder") == str(gallery)
+    metrics.pop("gallery")
+    assert from_gallery == metrics
     first = rankings[rankings["rank"] == 1].set_index("query_id")
 
     images = [str(dataset / name) for name in QUERIES]

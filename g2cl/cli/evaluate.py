@@ -77,6 +77,9 @@ def load_model(checkpoint: Path, index_dir: Path, device: str, setting: int | No
 @index_option
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Directory for metrics.json, rankings.csv, results.gpkg and plots.")
+@click.option("--gallery", "gallery_dir", type=click.Path(path_type=Path), default=None,
+              help="A gallery of this checkpoint and index (g2cl gallery build): only the "
+                   "queries are embedded.")
 @setting_option
 @gallery_split_option
 @click.option("--query-split", default="test", show_default=True,
@@ -89,8 +92,8 @@ def load_model(checkpoint: Path, index_dir: Path, device: str, setting: int | No
 @device_option
 @options.overwrite
 @options.quiet
-def evaluate(checkpoint, index_dir, out_dir, setting, gallery_splits, query_split, depth,
-             refine_k, image_size, batch_size, device, overwrite, quiet):
+def evaluate(checkpoint, index_dir, out_dir, gallery_dir, setting, gallery_splits, query_split,
+             depth, refine_k, image_size, batch_size, device, overwrite, quiet):
     """Rank every query UAV view of --index against all its satellite tiles and score it.
 
     Writes OUT/metrics.json (with per-altitude and per-scale breakdowns), OUT/rankings.csv
@@ -99,14 +102,18 @@ def evaluate(checkpoint, index_dir, out_dir, setting, gallery_splits, query_spli
     """
     from ..evaluate import check_output, evaluate as run_evaluation
 
+    if gallery_dir is not None and (setting is not None or gallery_splits):
+        raise click.UsageError("a gallery's tiles were chosen when it was built: --setting and "
+                               "--gallery-split go without --gallery")
     check_output(out_dir, overwrite, inputs=[index_dir, checkpoint])  # before minutes of embedding
+    saved = None if gallery_dir is None else _saved_gallery(gallery_dir, checkpoint, index_dir)
     encoder, config, index, device, setting, image_size = load_model(
-        checkpoint, index_dir, device, setting, image_size)
+        checkpoint, index_dir, device, setting, saved.meta["image_size"] if saved else image_size)
     metrics = run_evaluation(
         encoder, index, out_dir, image_size=image_size, temperature=config.tau,
         north_up=config.north_up, setting=setting, gallery_splits=gallery_splits, query_split=query_split, depth=depth,
         refine_k=refine_k, batch_size=batch_size, device=device, overwrite=overwrite,
-        progress=options.show_progress(quiet),
+        progress=options.show_progress(quiet), saved_gallery=saved,
     )
     if not quiet:
         top1 = metrics["localisation"]["top1"]
@@ -117,3 +124,21 @@ def evaluate(checkpoint, index_dir, out_dir, setting, gallery_splits, query_spli
             f"median error top-1 {top1['median_m']:.1f} m, refined {refined['median_m']:.1f} m "
             f"-> {out_dir}"
         )
+
+
+def _saved_gallery(gallery_dir: Path, checkpoint: Path, index_dir: Path):
+    """The gallery, refused unless this checkpoint made it from this index."""
+    from geotiles.errors import InputError
+    from geotiles.index import read_index
+
+    from ..gallery import read_gallery
+    from ..onnx_export import checkpoint_file, file_sha256
+
+    source = checkpoint_file(checkpoint)
+    if not source.is_file():
+        raise InputError(source, "checkpoint not found")
+    saved = read_gallery(gallery_dir, file_sha256(source))
+    if saved.meta["index"] != str(read_index(index_dir).root.resolve()):
+        raise InputError(gallery_dir, f"was built from the index {saved.meta['index']}, not "
+                                      f"{index_dir}")
+    return saved

@@ -95,15 +95,17 @@ def localise(images, checkpoint, index_dir, gallery_dir, out_file, top_k, headin
     paths = image_files(images)
     headings = None if heading is None else [heading] * len(paths)
     if gallery_dir is not None:
-        table = _from_gallery(paths, checkpoint, gallery_dir, engine, device, image_size,
+        table, warnings = _from_gallery(paths, checkpoint, gallery_dir, engine, device, image_size,
                               headings, unrotated, near, radius_m, exact, top_k, refine_k,
                               batch_size, quiet)
     else:
         if engine != "torch":
             raise InputError(None, "--engine onnx serves --gallery; build one with g2cl gallery build")
-        table = _from_index(paths, checkpoint, index_dir, device, setting, image_size, headings,
+        table, warnings = _from_index(paths, checkpoint, index_dir, device, setting, image_size, headings,
                             unrotated, gallery_splits, top_k, refine_k, batch_size, quiet)
     write_fixes(table, out_file)
+    for line in warnings:  # after the output: a failed run says one thing, its error
+        click.echo(f"Warning: {line}", err=True)
     if not quiet:
         _report(table, top_k)
         click.echo(f"-> {out_file}")
@@ -111,17 +113,21 @@ def localise(images, checkpoint, index_dir, gallery_dir, out_file, top_k, headin
 
 def _from_index(paths, checkpoint, index_dir, device, setting, image_size, headings, unrotated,
                 gallery_splits, top_k, refine_k, batch_size, quiet):
-    from ..localise import localise as run_localise
+    from ..evaluate import gallery_tiles
+    from ..localise import extent_warnings, localise as run_localise, photo_poses
     from .evaluate import load_model
 
     encoder, config, index, device, setting, image_size = load_model(
         checkpoint, index_dir, device, setting, image_size)
+    tiles = gallery_tiles(index, setting=setting, splits=gallery_splits)
+    warnings = extent_warnings(paths, photo_poses(paths), tiles.total_bounds,
+                               tiles[["lon", "lat"]].to_numpy(float))
     return run_localise(
         encoder, index, paths, image_size=image_size, temperature=config.tau,
         north_up=config.north_up, headings=headings, unrotated=unrotated, setting=setting,
         gallery_splits=gallery_splits, top_k=top_k, refine_k=refine_k, batch_size=batch_size,
         device=device, progress=options.show_progress(quiet),
-    )
+    ), warnings
 
 
 def _from_gallery(paths, checkpoint, gallery_dir, engine, device, image_size, headings,
@@ -138,9 +144,7 @@ def _from_gallery(paths, checkpoint, gallery_dir, engine, device, image_size, he
         model, gallery, paths, headings=headings, unrotated=unrotated, near=near,
         radius_m=radius_m, use_faiss=not exact, top_k=top_k, refine_k=refine_k,
         batch_size=batch_size, progress=options.show_progress(quiet))
-    for line in warnings:
-        click.echo(f"Warning: {line}", err=True)
-    return table
+    return table, warnings
 
 
 def _report(table, top_k):

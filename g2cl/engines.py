@@ -36,17 +36,6 @@ class Engine:
     runner: object  # the torch Encoder or a g2cl.onnx_export.OnnxEncoder
     device: str = "cpu"
 
-    def embed_arrays(self, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
-        """(N, D) float32 embeddings of uint8 (N, S, S, 3) images already resized."""
-        if self.kind == "onnx":
-            return np.concatenate([self.runner.embed(images[s:s + batch_size])
-                                   for s in range(0, len(images), batch_size)]
-                                  or [np.empty((0, self.embed_dim), np.float32)])
-        from .data import embed_arrays
-
-        return embed_arrays(self.runner, images, batch_size=batch_size,
-                            device=self.device).numpy()
-
     def embed_files(self, paths, *, headings=None, batch_size: int = 64,
                     progress: bool = False) -> np.ndarray:
         """(N, D) float32 embeddings of image files, each decoded and resized exactly as in

@@ -33,7 +33,7 @@ import pandas as pd
 
 from geotiles.errors import InputError
 from geotiles.geodesy import haversine_m
-from geotiles.outputs import staged_folder
+from geotiles.outputs import check_destination, staged_folder
 
 from .onnx_export import file_sha256
 from .retrieval import SearchResult, search
@@ -152,8 +152,6 @@ def build_gallery(engine, index, out: str | os.PathLike, *, setting: int | None 
                   progress: bool = False) -> dict:
     """Embed the satellite tiles of ``index`` (as :func:`g2cl.evaluate.gallery_tiles` picks
     them) with ``engine`` and write the gallery folder ``out``; returns its gallery.json."""
-    from geotiles.outputs import check_destination
-
     from .evaluate import gallery_tiles
 
     check_destination(out, inputs, overwrite=overwrite)  # before minutes of embedding

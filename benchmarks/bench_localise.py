@@ -244,8 +244,8 @@ def main(argv=None) -> int:
     lines = [
         "# Localisation latency per frame",
         "",
-        f"`python benchmarks/bench_localise.py --tiles {args.tiles} --threads {args.threads} "
-        f"--frames {args.frames} --queries {args.queries}`; {os.cpu_count()} cores **shared with "
+        f"`python benchmarks/bench_localise.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
+        f"; {os.cpu_count()} cores **shared with "
         "other jobs** while it ran (timings are noisy; the ratios were measured in the same run). "
         f"Photo: {photo.name}.",
         "",

@@ -119,7 +119,8 @@ def localise_ranked(found, gallery: pd.DataFrame, *, temperature: float, top_k: 
     return table
 
 
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+# What a folder of frames holds; a GeoTIFF beside them is more likely the map than a frame.
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 # Columns of photo_poses.
 POSE_COLUMNS = ("gps_lon", "gps_lat", "heading_deg", "altitude_m", "hfov_deg")
 
@@ -211,9 +212,9 @@ def extent_warnings(image_paths, poses: np.ndarray, extent, tile_lonlat: np.ndar
     lines = []
     for row in outside_extent(poses, extent):
         nearest = haversine_m(tile_lonlat[:, 0], tile_lonlat[:, 1], poses[row, 0], poses[row, 1]).min()
+        away = f"{nearest / 1000:.1f} km" if nearest >= 1000 else f"{nearest:.0f} m"
         lines.append(f"{image_paths[row]}: its EXIF GPS {poses[row, 0]:.6f},{poses[row, 1]:.6f} "
-                     f"lies outside the gallery's extent, {nearest / 1000:.1f} km from its "
-                     "nearest tile")
+                     f"lies outside the gallery's extent, {away} from its nearest tile")
     return lines
 
 

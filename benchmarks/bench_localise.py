@@ -191,7 +191,7 @@ def search_stages(tiles: int, dim: int, queries: int, exact_queries: int, folder
         "recall": float(np.mean(np.array(found) == exact)), "queries": queries,
         "embeddings_bytes": gallery.nbytes + 128,  # the .npy header of a 2-D array is 128 bytes
         "faiss_bytes": (folder / "faiss.index").stat().st_size, "loaded_bytes": loaded,
-        "lists": index.nlist, "nprobe": index.nprobe,
+        "lists": index.nlist, "nprobe": index.nprobe, "code_bytes": index.code_size,
         "gallery": gallery, "index": index,
     }
 
@@ -257,7 +257,8 @@ def main(argv=None) -> int:
         f"- onnxruntime vs torch at batch 1 ({args.threads} thread(s) each): **{speedup:.2f}x** "
         f"(p50 ratio); cosine of their embeddings differs from 1 by {parity:.1e}.",
         f"- faiss IVF-PQ ({search_result['lists']} lists, nprobe {search_result['nprobe']}, "
-        f"80-byte codes, {FAISS_CANDIDATES} candidates re-scored exactly) vs exact search: "
+        f"{search_result['code_bytes']}-byte codes, {FAISS_CANDIDATES} candidates re-scored "
+        "exactly) vs exact search: "
         f"**{exact_vs_faiss:.0f}x** faster at p50; Recall@1 vs exact "
         f"**{search_result['recall']:.4f}** on {search_result['queries']} queries.",
         f"- Gallery: embeddings {search_result['embeddings_bytes'] / 1e9:.2f} GB on disk "

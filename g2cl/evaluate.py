@@ -398,6 +398,7 @@ def evaluate(
 ) -> dict:
     """Embed the query and gallery images of ``index``, evaluate, write ``out_dir``.
 
+    ``encoder``: a torch Encoder, or a :class:`g2cl.engines.Engine` (onnxruntime).
     ``north_up``: turn each UAV view north-up by its recorded heading, as the model was trained
     (``TrainConfig.north_up``). ``saved_gallery`` (a :class:`g2cl.gallery.Gallery` of this
     model and index) replaces the gallery's embedding: only the queries are embedded.
@@ -405,19 +406,25 @@ def evaluate(
     Returns the content of ``out_dir/metrics.json``.
     """
     from .data import embed_images
+    from .engines import Engine
 
     out_dir = check_output(out_dir, overwrite, inputs=[index.root])
     queries, used_split = query_views(index, query_split)
-    embed = dict(image_size=image_size, batch_size=batch_size, device=device, progress=progress)
+
+    def embed(paths, headings=None):
+        if isinstance(encoder, Engine):
+            return encoder.embed_files(paths, headings=headings, batch_size=batch_size,
+                                       progress=progress)
+        return embed_images(encoder, paths, image_size=image_size, headings=headings,
+                            batch_size=batch_size, device=device, progress=progress)
+
     headings = queries["heading_deg"].to_numpy() if north_up else None
-    query_features = embed_images(encoder, [index.image_path(p) for p in queries["image"]],
-                                  headings=headings, **embed)
+    query_features = embed([index.image_path(p) for p in queries["image"]], headings)
     if saved_gallery is not None:
         gallery, gallery_features = saved_tiles(index, saved_gallery), saved_gallery.embeddings
     else:
         gallery = gallery_tiles(index, setting=setting, splits=gallery_splits)
-        gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
-                                        **embed)
+        gallery_features = embed([index.image_path(p) for p in gallery["location"]])
     evaluation = evaluate_features(
         queries, query_features, gallery, gallery_features, index.locations,
         temperature=temperature, depth=depth, refine_k=refine_k, device=device,

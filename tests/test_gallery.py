@@ -54,6 +54,11 @@ def test_gallery_then_localise_ranks_as_evaluate(tmp_path, checkpoint, one_threa
     invoke(["evaluate", "--checkpoint", str(checkpoint), "--index", str(dataset), "--gallery",
             str(gallery), "--out", str(tmp_path / "eval-gallery"), "-q"])
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "eval-gallery" / "rankings.csv"), rankings)
+    invoke(["evaluate", "--checkpoint", str(checkpoint), "--index", str(dataset), "--engine",
+            "onnx", "--out", str(tmp_path / "eval-onnx"), "-q"])
+    onnx_rankings = pd.read_csv(tmp_path / "eval-onnx" / "rankings.csv")
+    assert onnx_rankings["tile_id"].tolist() == rankings["tile_id"].tolist()
+    np.testing.assert_allclose(onnx_rankings["score"], rankings["score"], atol=1e-4)
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     from_gallery = json.loads((tmp_path / "eval-gallery" / "metrics.json").read_text())
     assert from_gallery.pop("gallery").pop("folder") == str(gallery)

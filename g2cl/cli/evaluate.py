@@ -80,6 +80,9 @@ def load_model(checkpoint: Path, index_dir: Path, device: str, setting: int | No
 @click.option("--gallery", "gallery_dir", type=click.Path(path_type=Path), default=None,
               help="A gallery of this checkpoint and index (g2cl gallery build): only the "
                    "queries are embedded.")
+@click.option("--engine", type=click.Choice(["torch", "onnx"]), default="torch", show_default=True,
+              help="Run the encoder with torch or onnxruntime (--checkpoint may then be an "
+                   "exported .onnx; a checkpoint is exported on the fly).")
 @setting_option
 @gallery_split_option
 @click.option("--query-split", default="test", show_default=True,
@@ -92,8 +95,8 @@ def load_model(checkpoint: Path, index_dir: Path, device: str, setting: int | No
 @device_option
 @options.overwrite
 @options.quiet
-def evaluate(checkpoint, index_dir, out_dir, gallery_dir, setting, gallery_splits, query_split,
-             depth, refine_k, image_size, batch_size, device, overwrite, quiet):
+def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, gallery_splits,
+             query_split, depth, refine_k, image_size, batch_size, device, overwrite, quiet):
     """Rank every query UAV view of --index against all its satellite tiles and score it.
 
     Writes OUT/metrics.json (with per-altitude and per-scale breakdowns), OUT/rankings.csv
@@ -106,12 +109,34 @@ def evaluate(checkpoint, index_dir, out_dir, gallery_dir, setting, gallery_split
         raise click.UsageError("a gallery's tiles were chosen when it was built: --setting and "
                                "--gallery-split go without --gallery")
     check_output(out_dir, overwrite, inputs=[index_dir, checkpoint])  # before minutes of embedding
-    saved = None if gallery_dir is None else _saved_gallery(gallery_dir, checkpoint, index_dir)
-    encoder, config, index, device, setting, image_size = load_model(
-        checkpoint, index_dir, device, setting, saved.meta["image_size"] if saved else image_size)
+    saved = None if gallery_dir is None else _saved_gallery(gallery_dir, index_dir)
+    if saved is not None:
+        image_size = saved.meta["image_size"]
+    if engine == "onnx":
+        from geotiles.index import read_index
+
+        from ..engines import load_engine
+
+        index = read_index(index_dir)
+        encoder = load_engine(checkpoint, "onnx", image_size=image_size)
+        sha256, tau, north_up = encoder.checkpoint_sha256, encoder.tau, encoder.north_up
+        setting = encoder.setting if setting is None else setting
+        image_size, device = encoder.image_size, "cpu"
+    else:
+        from ..onnx_export import checkpoint_file, file_sha256
+
+        encoder, config, index, device, setting, image_size = load_model(
+            checkpoint, index_dir, device, setting, image_size)
+        sha256, tau, north_up = file_sha256(checkpoint_file(checkpoint)), config.tau, config.north_up
+    if saved is not None and saved.meta["checkpoint_sha256"] != sha256:
+        from geotiles.errors import InputError
+
+        raise InputError(gallery_dir, f"was built with another model (checkpoint sha256 "
+                                      f"{saved.meta['checkpoint_sha256'][:12]}..., this model "
+                                      f"{sha256[:12]}...); build a gallery with this model")
     metrics = run_evaluation(
-        encoder, index, out_dir, image_size=image_size, temperature=config.tau,
-        north_up=config.north_up, setting=setting, gallery_splits=gallery_splits, query_split=query_split, depth=depth,
+        encoder, index, out_dir, image_size=image_size, temperature=tau,
+        north_up=north_up, setting=setting, gallery_splits=gallery_splits, query_split=query_split, depth=depth,
         refine_k=refine_k, batch_size=batch_size, device=device, overwrite=overwrite,
         progress=options.show_progress(quiet), saved_gallery=saved,
     )
@@ -126,18 +151,14 @@ def evaluate(checkpoint, index_dir, out_dir, gallery_dir, setting, gallery_split
         )
 
 
-def _saved_gallery(gallery_dir: Path, checkpoint: Path, index_dir: Path):
-    """The gallery, refused unless this checkpoint made it from this index."""
+def _saved_gallery(gallery_dir: Path, index_dir: Path):
+    """The gallery, checked, and refused unless it was made from this index."""
     from geotiles.errors import InputError
     from geotiles.index import read_index
 
     from ..gallery import read_gallery
-    from ..onnx_export import checkpoint_file, file_sha256
 
-    source = checkpoint_file(checkpoint)
-    if not source.is_file():
-        raise InputError(source, "checkpoint not found")
-    saved = read_gallery(gallery_dir, file_sha256(source))
+    saved = read_gallery(gallery_dir)
     if saved.meta["index"] != str(read_index(index_dir).root.resolve()):
         raise InputError(gallery_dir, f"was built from the index {saved.meta['index']}, not "
                                       f"{index_dir}")

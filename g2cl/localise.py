@@ -25,7 +25,7 @@ import pandas as pd
 
 from geotiles.errors import InputError
 from geotiles.geodesy import haversine_m
-from geotiles.photos import read_pose
+from geotiles.photos import read_heading, read_pose
 
 from .metrics import localisation_errors, refined_positions
 from .retrieval import search
@@ -147,14 +147,20 @@ def photo_poses(image_paths) -> np.ndarray:
     field of view from its EXIF GPS and DJI XMP, NaN where absent.
 
     A simulated view or a screenshot has no GPS and is still localised; only its error is
-    unknown. The heading (the camera's yaw, which a UAV knows from its compass without GPS)
-    turns the photo north-up for a model trained that way.
+    unknown. The heading (the camera's yaw, which a UAV knows from its compass without GPS, so
+    it is read from photos without GPS too) turns the photo north-up for a model trained that
+    way.
     """
     poses = np.full((len(image_paths), len(POSE_COLUMNS)), np.nan)
     for row, path in enumerate(image_paths):
         try:
             pose = read_pose(path)
-        except InputError:
+        except InputError:  # no GPS (a GPS-denied frame) or not a JPEG: the heading may remain
+            try:
+                heading = read_heading(path)
+            except InputError:
+                heading = None
+            poses[row, 2] = np.nan if heading is None else heading
             continue
         fov = pose.horizontal_fov_deg()
         poses[row] = (pose.lon, pose.lat, np.nan if pose.heading_deg is None else pose.heading_deg,

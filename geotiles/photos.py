@@ -182,6 +182,21 @@ def _headers(path: Path):
                          ) from None
 
 
+def _heading(xmp: dict[str, float]) -> float | None:
+    # The gimbal carries the camera, so its yaw is the image's heading; the airframe's is a
+    # fallback for cameras fixed to the body.
+    return xmp.get("GimbalYawDegree", xmp.get("FlightYawDegree"))
+
+
+def read_heading(path: str | os.PathLike) -> float | None:
+    """The DJI XMP heading of a JPEG photo, in [0, 360), or None: with or without GPS, since a
+    UAV whose GPS is lost still knows its heading from its compass."""
+    path = Path(path)
+    *_, xmp_packet = _headers(path)
+    heading = _heading(_dji_values(xmp_packet if isinstance(xmp_packet, bytes) else b"", path))
+    return None if heading is None else heading % 360.0
+
+
 def read_pose(path: str | os.PathLike) -> PhotoPose:
     """The pose of one JPEG photo: EXIF GPS position, DJI XMP height above ground and heading.
 
@@ -202,9 +217,7 @@ def read_pose(path: str | os.PathLike) -> PhotoPose:
         below_sea = reference in (1, b"\x01") or (isinstance(reference, bytes) and reference[:1] == b"\x01")
         altitude = -altitude if below_sea else altitude
     xmp = _dji_values(xmp_packet if isinstance(xmp_packet, bytes) else b"", path)
-    # The gimbal carries the camera, so its yaw is the image's heading; the airframe's is a
-    # fallback for cameras fixed to the body.
-    heading = xmp.get("GimbalYawDegree", xmp.get("FlightYawDegree"))
+    heading = _heading(xmp)
     height = xmp.get("RelativeAltitude")
     focal = _number(exif.get(_FOCAL_35MM))
     date = exif.get(_DATE_ORIGINAL)

@@ -66,6 +66,16 @@ def test_localise_features_estimates_from_the_best_tiles():
     assert table.loc[1, "confidence"] == pytest.approx(1 / (1 + math.exp(-gap / 0.1)))
 
 
+def test_heading_of_a_photo_without_gps(tmp_path):
+    from tests.test_photos import dji_xmp
+
+    denied = write_photo(tmp_path / "denied.jpg", xmp=dji_xmp(GimbalYawDegree=-30))
+    plain = write_photo(tmp_path / "plain.jpg")
+    poses = photo_poses([denied, plain])
+    assert np.isnan(poses[:, :2]).all()  # no GPS in either
+    assert poses[0, 2] == pytest.approx(330.0) and np.isnan(poses[1, 2])
+
+
 def test_gps_positions_of_photos_and_of_images_without_gps(tmp_path):
     photo = write_photo(tmp_path / "drone.jpg", lon=7.00012, lat=45.00034)
     plain = write_photo(tmp_path / "plain.jpg")

@@ -60,6 +60,17 @@ class Gallery:
     def extent(self) -> tuple[float, float, float, float]:
         return tuple(self.meta["extent"])
 
+    def check_model(self, checkpoint_sha256: str) -> None:
+        """Refuse a model other than the one that embedded the gallery."""
+        check_model(self.folder, self.meta, checkpoint_sha256)
+
+
+def check_model(folder: Path, meta: dict, checkpoint_sha256: str) -> None:
+    if meta["checkpoint_sha256"] != checkpoint_sha256:
+        raise InputError(folder, f"was built with another model (checkpoint sha256 "
+                                 f"{meta['checkpoint_sha256'][:12]}..., this model "
+                                 f"{checkpoint_sha256[:12]}...); build a gallery with this model")
+
 
 # --- faiss --------------------------------------------------------------------------------------
 
@@ -212,10 +223,8 @@ def read_gallery(folder: str | os.PathLike, checkpoint_sha256: str | None = None
         count, dim = int(meta["count"]), int(meta["embed_dim"])
     except (ValueError, KeyError, TypeError) as exc:
         raise InputError(meta_path, f"corrupt gallery metadata ({exc})") from None
-    if checkpoint_sha256 is not None and meta["checkpoint_sha256"] != checkpoint_sha256:
-        raise InputError(folder, f"was built with another model (checkpoint sha256 "
-                                 f"{meta['checkpoint_sha256'][:12]}..., this model "
-                                 f"{checkpoint_sha256[:12]}...); build a gallery with this model")
+    if checkpoint_sha256 is not None:
+        check_model(folder, meta, checkpoint_sha256)
     for name, digest in digests.items():
         path = folder / name
         if not path.is_file():

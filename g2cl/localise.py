@@ -301,11 +301,7 @@ def localise_in_gallery(
     """
     from .gallery import search_gallery
 
-    if engine.checkpoint_sha256 != gallery.meta["checkpoint_sha256"]:
-        raise InputError(gallery.folder, f"was built with another model (checkpoint sha256 "
-                                         f"{gallery.meta['checkpoint_sha256'][:12]}..., this model "
-                                         f"{engine.checkpoint_sha256[:12]}...); build a gallery "
-                                         "with this model")
+    gallery.check_model(engine.checkpoint_sha256)
     if engine.image_size != gallery.meta["image_size"]:
         raise InputError(gallery.folder, f"was embedded at {gallery.meta['image_size']} px, the "
                                          f"model runs at {engine.image_size} px")

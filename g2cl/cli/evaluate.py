@@ -128,12 +128,8 @@ def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, galle
         encoder, config, index, device, setting, image_size = load_model(
             checkpoint, index_dir, device, setting, image_size)
         sha256, tau, north_up = file_sha256(checkpoint_file(checkpoint)), config.tau, config.north_up
-    if saved is not None and saved.meta["checkpoint_sha256"] != sha256:
-        from geotiles.errors import InputError
-
-        raise InputError(gallery_dir, f"was built with another model (checkpoint sha256 "
-                                      f"{saved.meta['checkpoint_sha256'][:12]}..., this model "
-                                      f"{sha256[:12]}...); build a gallery with this model")
+    if saved is not None:
+        saved.check_model(sha256)
     metrics = run_evaluation(
         encoder, index, out_dir, image_size=image_size, temperature=tau,
         north_up=north_up, setting=setting, gallery_splits=gallery_splits, query_split=query_split, depth=depth,

@@ -95,14 +95,15 @@ def localise(images, checkpoint, index_dir, gallery_dir, out_file, top_k, headin
     paths = image_files(images)
     headings = None if heading is None else [heading] * len(paths)
     if gallery_dir is not None:
-        table, warnings = _from_gallery(paths, checkpoint, gallery_dir, engine, device, image_size,
-                              headings, unrotated, near, radius_m, exact, top_k, refine_k,
-                              batch_size, quiet)
+        table, warnings = _from_gallery(paths, checkpoint, gallery_dir, engine, device,
+                                        image_size, headings, unrotated, near, radius_m, exact,
+                                        top_k, refine_k, batch_size, quiet)
     else:
         if engine != "torch":
             raise InputError(None, "--engine onnx serves --gallery; build one with g2cl gallery build")
-        table, warnings = _from_index(paths, checkpoint, index_dir, device, setting, image_size, headings,
-                            unrotated, gallery_splits, top_k, refine_k, batch_size, quiet)
+        table, warnings = _from_index(paths, checkpoint, index_dir, device, setting, image_size,
+                                      headings, unrotated, gallery_splits, top_k, refine_k,
+                                      batch_size, quiet)
     write_fixes(table, out_file)
     for line in warnings:  # after the output: a failed run says one thing, its error
         click.echo(f"Warning: {line}", err=True)

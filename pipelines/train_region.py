@@ -147,7 +147,9 @@ def _run_steps(run: Run, args, preset: Preset) -> Path:
         metrics = json.loads((out / "eval" / "metrics.json").read_text())
 
     photos = None
-    if args.photos:  # additive: photos never take part in training, so they may come later
+    # Photos never take part in training; only their camera (above) shapes it, so they may come
+    # later when --hfov and --view-size give the run's camera.
+    if args.photos:
         photo_dir = str(Path(args.photos).resolve())
         if run.state["done"].get("photos", {}).get("dir") != photo_dir:
             log("localising the real photos")

@@ -91,6 +91,19 @@ def gallery_tiles(index: Index, *, setting: int | None = None, splits=None) -> g
     return _with_centres(gallery, index).reset_index(drop=True)
 
 
+def saved_tiles(index: Index, saved_gallery) -> gpd.GeoDataFrame:
+    """The index's tiles of a saved gallery, in its row order, as :func:`gallery_tiles` gives."""
+    satellite = index.satellite()
+    position = pd.Series(np.arange(len(satellite)), index=satellite["tile_id"].to_numpy())
+    wanted = saved_gallery.tiles["tile_id"]
+    missing = ~wanted.isin(position.index)
+    if missing.any():
+        raise InputError(saved_gallery.folder, f"tile {wanted[missing].iloc[0]!r} is not a "
+                                               f"satellite tile of {index_path(index.root)}")
+    rows = satellite.iloc[position[wanted].to_numpy()]
+    return _with_centres(rows, index).reset_index(drop=True)
+
+
 def query_views(index: Index, split: str = QUERY_SPLIT) -> tuple[pd.DataFrame, str | None]:
     """UAV views of the locations of ``split``, or of all locations when none has a split.
 
@@ -397,26 +410,39 @@ def evaluate(
     overwrite: bool = False,
     progress: bool = False,
     register=None,
+    saved_gallery=None,
 ) -> dict:
     """Embed the query and gallery images of ``index``, evaluate, write ``out_dir``.
 
+    ``encoder``: a torch Encoder, or a :class:`g2cl.engines.Engine` (onnxruntime).
     ``north_up``: turn each UAV view north-up by its recorded heading, as the model was trained
     (``TrainConfig.north_up``). ``register``: a :class:`g2cl.register.RegisterConfig` to also
     register each query against its top-k tiles (``registered.csv``, the ``registered`` block).
+    ``saved_gallery`` (a :class:`g2cl.gallery.Gallery` of this model and index) replaces the
+    gallery's embedding: only the queries are embedded.
 
     Returns the content of ``out_dir/metrics.json``.
     """
     from .data import embed_images
+    from .engines import Engine
 
     out_dir = check_output(out_dir, overwrite, inputs=[index.root])
     queries, used_split = query_views(index, query_split)
-    gallery = gallery_tiles(index, setting=setting, splits=gallery_splits)
-    embed = dict(image_size=image_size, batch_size=batch_size, device=device, progress=progress)
+
+    def embed(paths, headings=None):
+        if isinstance(encoder, Engine):
+            return encoder.embed_files(paths, headings=headings, batch_size=batch_size,
+                                       progress=progress)
+        return embed_images(encoder, paths, image_size=image_size, headings=headings,
+                            batch_size=batch_size, device=device, progress=progress)
+
     headings = queries["heading_deg"].to_numpy() if north_up else None
-    query_features = embed_images(encoder, [index.image_path(p) for p in queries["image"]],
-                                  headings=headings, **embed)
-    gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
-                                    **embed)
+    query_features = embed([index.image_path(p) for p in queries["image"]], headings)
+    if saved_gallery is not None:
+        gallery, gallery_features = saved_tiles(index, saved_gallery), saved_gallery.embeddings
+    else:
+        gallery = gallery_tiles(index, setting=setting, splits=gallery_splits)
+        gallery_features = embed([index.image_path(p) for p in gallery["location"]])
     evaluation = evaluate_features(
         queries, query_features, gallery, gallery_features, index.locations,
         temperature=temperature, depth=depth, refine_k=refine_k, device=device,
@@ -443,6 +469,8 @@ def evaluate(
                                      f"{CONFIDENCE_K} images", "temperature": temperature},
         "image_size": image_size,
     }
+    if saved_gallery is not None:
+        context["gallery"]["folder"] = os.fspath(saved_gallery.folder)
     return write_evaluation(evaluation, out_dir, context)
 
 

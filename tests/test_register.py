@@ -313,10 +313,11 @@ def test_cli_localise_register_places_images_without_heading_or_altitude(
     result = CliRunner().invoke(main, [
         "localise", *[str(index.image_path(p)) for p in views["location"]],
         "--checkpoint", str(checkpoint), "--index", str(dataset), "--out", str(out),
-        "--device", "cpu", "--register", "--register-k", "16"])
+        "--device", "cpu", "--register", "--register-k", "16", "--unrotated"])
     assert result.exit_code == 0, result.output
     table = pd.read_csv(out)
     assert table["registered"].all() and (table["fix_source"] == "registered").all()
+    assert (table["stage"] == "registered").all()
     # Without the camera's attitude the fix is the ground point of the image centre, which the
     # simulator's footprint gives: where its diagonals cross (a homography keeps lines).
     centres = np.array([diagonal_crossing(np.asarray(g.exterior.coords)[:4])

@@ -1,4 +1,5 @@
-"""The `g2cl` command line: train, evaluate, localise and track; a thin layer over the library."""
+"""The `g2cl` command line: train, evaluate, localise, track, export an encoder, build a
+gallery; a thin layer over the library."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ COMMANDS = {
     "evaluate": "g2cl.cli.evaluate:evaluate",
     "localise": "g2cl.cli.localise:localise",
     "track": "g2cl.cli.track:track",
+    "export": "g2cl.cli.export:export",
+    "gallery": "g2cl.cli.gallery:gallery",
 }
 
 

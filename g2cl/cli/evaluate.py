@@ -100,6 +100,12 @@ def load_model(checkpoint: Path, index_dir: Path, device: str, setting: int | No
 @index_option
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Directory for metrics.json, rankings.csv, results.gpkg and plots.")
+@click.option("--gallery", "gallery_dir", type=click.Path(path_type=Path), default=None,
+              help="A gallery of this checkpoint and index (g2cl gallery build): only the "
+                   "queries are embedded.")
+@click.option("--engine", type=click.Choice(["torch", "onnx"]), default="torch", show_default=True,
+              help="Run the encoder with torch or onnxruntime (--checkpoint may then be an "
+                   "exported .onnx; a checkpoint is exported on the fly).")
 @setting_option
 @gallery_split_option
 @click.option("--query-split", default="test", show_default=True,
@@ -115,9 +121,9 @@ def load_model(checkpoint: Path, index_dir: Path, device: str, setting: int | No
 @device_option
 @options.overwrite
 @options.quiet
-def evaluate(checkpoint, index_dir, out_dir, setting, gallery_splits, query_split, depth,
-             refine_k, register, register_k, matcher, image_size, batch_size, device, overwrite,
-             quiet):
+def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, gallery_splits,
+             query_split, depth, refine_k, register, register_k, matcher, image_size, batch_size,
+             device, overwrite, quiet):
     """Rank every query UAV view of --index against all its satellite tiles and score it.
 
     Writes OUT/metrics.json (with per-altitude and per-scale breakdowns), OUT/rankings.csv
@@ -128,14 +134,36 @@ def evaluate(checkpoint, index_dir, out_dir, setting, gallery_splits, query_spli
     from ..evaluate import check_output, evaluate as run_evaluation
 
     registration = register_config(register, register_k, matcher)
+    if gallery_dir is not None and (setting is not None or gallery_splits):
+        raise click.UsageError("a gallery's tiles were chosen when it was built: --setting and "
+                               "--gallery-split go without --gallery")
     check_output(out_dir, overwrite, inputs=[index_dir, checkpoint])  # before minutes of embedding
-    encoder, config, index, device, setting, image_size = load_model(
-        checkpoint, index_dir, device, setting, image_size)
+    saved = None if gallery_dir is None else _saved_gallery(gallery_dir, index_dir)
+    if saved is not None:
+        image_size = saved.meta["image_size"]
+    if engine == "onnx":
+        from geotiles.index import read_index
+
+        from ..engines import load_engine
+
+        index = read_index(index_dir)
+        encoder = load_engine(checkpoint, "onnx", image_size=image_size)
+        sha256, tau, north_up = encoder.checkpoint_sha256, encoder.tau, encoder.north_up
+        setting = encoder.setting if setting is None else setting
+        image_size, device = encoder.image_size, "cpu"
+    else:
+        from ..onnx_export import checkpoint_file, file_sha256
+
+        encoder, config, index, device, setting, image_size = load_model(
+            checkpoint, index_dir, device, setting, image_size)
+        sha256, tau, north_up = file_sha256(checkpoint_file(checkpoint)), config.tau, config.north_up
+    if saved is not None:
+        saved.check_model(sha256)
     metrics = run_evaluation(
-        encoder, index, out_dir, image_size=image_size, temperature=config.tau,
-        north_up=config.north_up, setting=setting, gallery_splits=gallery_splits, query_split=query_split, depth=depth,
+        encoder, index, out_dir, image_size=image_size, temperature=tau,
+        north_up=north_up, setting=setting, gallery_splits=gallery_splits, query_split=query_split, depth=depth,
         refine_k=refine_k, batch_size=batch_size, device=device, overwrite=overwrite,
-        progress=options.show_progress(quiet), register=registration,
+        progress=options.show_progress(quiet), register=registration, saved_gallery=saved,
     )
     if not quiet:
         top1 = metrics["localisation"]["top1"]
@@ -154,3 +182,17 @@ def evaluate(checkpoint, index_dir, out_dir, setting, gallery_splits, query_spli
                 f"(unregistered ones keep the retrieval top-1), re-ranked R@1 "
                 f"{block['reranked_recall@1']:.4f}"
             )
+
+
+def _saved_gallery(gallery_dir: Path, index_dir: Path):
+    """The gallery, checked, and refused unless it was made from this index."""
+    from geotiles.errors import InputError
+    from geotiles.index import read_index
+
+    from ..gallery import read_gallery
+
+    saved = read_gallery(gallery_dir)
+    if saved.meta["index"] != str(read_index(index_dir).root.resolve()):
+        raise InputError(gallery_dir, f"was built from the index {saved.meta['index']}, not "
+                                      f"{index_dir}")
+    return saved

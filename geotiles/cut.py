@@ -1,13 +1,14 @@
 """Cutting rasters into multi-scale, north-up, ground-sized tiles around grid locations.
 
 How it stays fast and bounded in memory: locations are processed in square chunks. For each
-chunk, input and scale, the window of the raster that covers all the chunk's tiles is read once,
-already decimated to about the tile resolution (GDAL uses overviews when the file has them), and
-each tile is rendered from that in-memory buffer: the map from tile pixels to buffer pixels is
-fitted per tile by an affine (exact CRS transforms on a 3 x 3 lattice) and resampled by PIL, with
-GDAL's warper for a tile whose map is not affine to within AFFINE_TOLERANCE_PX. A naive cutter reads and
-resamples the full-resolution window of every tile separately; neighbouring tiles overlap many
-times over at a 20 m spacing, so that work is repeated many times (see benchmarks/bench_cut.py).
+chunk and input, the window of the raster that covers all the chunk's tiles is decoded once at
+full resolution; for each scale it is box-averaged (OpenCV, integer factor) to about the tile
+resolution, and each tile is rendered from that in-memory buffer: the map from tile pixels to
+buffer pixels is fitted per tile by an affine (exact CRS transforms on a 3 x 3 lattice) and
+resampled bilinearly on uint8 by OpenCV, with GDAL's warper for a tile whose map is not affine to
+within AFFINE_TOLERANCE_PX. A naive cutter reads and resamples the full-resolution window of
+every tile separately; neighbouring tiles overlap many times over at a 20 m spacing, so that work
+is repeated many times (see benchmarks/bench_cut.py, which also prints where the time goes).
 
 Outputs are built in a staging directory beside the target and renamed into place at the end, so
 an interrupted run never leaves a directory that looks finished.
@@ -15,6 +16,7 @@ an interrupted run never leaves a directory that looks finished.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import shutil
@@ -23,6 +25,7 @@ from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
+import cv2
 import numpy as np
 from PIL import Image
 from pyproj import Transformer
@@ -39,10 +42,14 @@ from . import __version__
 from .errors import InputError
 from .grid import LocationGrid, grid_over, region_crs, to_ground
 from .index import INDEX_FILE, make_locations, make_tiles, write_index
-from .raster import RasterSource, open_source, valid_pixel_bounds
+from .raster import RasterSource, all_valid, open_source, valid_pixel_bounds
+from .timing import StageTimes
 
 # Target decoded-buffer side (in tile-resolution pixels) that sets how many locations a chunk has.
 CHUNK_BUFFER_PX = 2048
+# Largest side (in full-resolution source pixels) of a chunk's window, decoded at once in memory:
+# 8192 px of 3 bands and a mask are 270 MB, which bounds the memory of a very fine raster.
+CHUNK_SOURCE_PX = 8192
 # GDAL's block cache per process: large enough to serve the scales of one chunk from one decode.
 GDAL_CACHE_BYTES = 256 * 1024 * 1024  # rasterio passes a bare number to GDAL as bytes
 
@@ -84,9 +91,10 @@ class Plan:
     sources: tuple[SourcePlan, ...]
 
     def chunks(self) -> list[np.ndarray]:
-        """Square blocks of flat location indices, each read as one window per input and scale."""
-        extent_px = CHUNK_BUFFER_PX * self.options.size / self.options.tile_px
-        side = max(1, int((extent_px - self.options.footprint_m(self.options.scales - 1)) // self.grid.spacing) + 1)
+        """Square blocks of flat location indices, each decoded as one window per input."""
+        extent_m = min(CHUNK_BUFFER_PX * self.options.size / self.options.tile_px,
+                       CHUNK_SOURCE_PX * min(s.ground_res_m for s in self.sources))
+        side = max(1, int((extent_m - self.options.footprint_m(self.options.scales - 1)) // self.grid.spacing) + 1)
         blocks = []
         for r0 in range(0, self.grid.rows, side):
             for c0 in range(0, self.grid.cols, side):
@@ -165,19 +173,66 @@ def _pixel_window(window: Window, full: Window) -> Window | None:
     return Window(col0, row0, col1 - col0, row1 - row0)
 
 
-def _read_buffer(dataset, source: RasterSource, window: Window, factor: int):
-    """The window decimated by ``factor``: colour bands plus a 0/255 validity band, uint8."""
-    shape = (max(1, math.ceil(window.height / factor)), max(1, math.ceil(window.width / factor)))
-    data = dataset.read(
-        list(source.bands), window=window, out_shape=(len(source.bands), *shape),
-        resampling=Resampling.average if factor > 1 else Resampling.nearest,
-    )
-    valid = dataset.dataset_mask(window=window, out_shape=shape, resampling=Resampling.nearest)
-    stack = np.concatenate([source.scaling.apply(data), np.where(valid > 0, 255, 0).astype(np.uint8)[None]])
-    transform = dataset.window_transform(window) @ Affine.scale(
-        window.width / shape[1], window.height / shape[0]
-    )
-    return stack, transform
+def _whole_blocks(start: int, stop: int, factor: int, limit: int) -> tuple[int, int]:
+    """[start, stop) grown within [0, limit) to a multiple of ``factor`` where the raster allows:
+    OpenCV's box average is exact and several times faster for an integer ratio."""
+    length = -(-(stop - start) // factor) * factor
+    if length > limit:
+        return start, stop
+    start = min(start, limit - length)
+    return start, start + length
+
+
+def _scale_windows(dataset, grid, source_plan: SourcePlan, options: CutOptions, xs, ys):
+    """Per scale, (pixel window covering the chunk's tiles, decimation factor) or None outside."""
+    full = Window(0, 0, dataset.width, dataset.height)
+    windows = []
+    for scale in range(options.scales):
+        footprint = options.footprint_m(scale)
+        half = footprint / 2 + 2 * source_plan.ground_res_m
+        bounds = transform_bounds(
+            grid.crs, dataset.crs, xs.min() - half, ys.min() - half,
+            xs.max() + half, ys.max() + half, densify_pts=21,
+        )
+        window = _pixel_window(from_bounds(*bounds, transform=dataset.transform), full)
+        if window is None:
+            windows.append(None)
+            continue
+        factor = max(1, int(footprint / options.tile_px / source_plan.ground_res_m))
+        col0, col1 = _whole_blocks(window.col_off, window.col_off + window.width, factor, dataset.width)
+        row0, row1 = _whole_blocks(window.row_off, window.row_off + window.height, factor, dataset.height)
+        windows.append((Window(col0, row0, col1 - col0, row1 - row0), factor))
+    return windows
+
+
+def _read_full(dataset, source: RasterSource, window: Window):
+    """Raw samples (bands, rows, cols) of the window and its validity mask (None: all valid)."""
+    samples = dataset.read(list(source.bands), window=window)
+    valid = None if all_valid(dataset) else dataset.dataset_mask(window=window)
+    return samples, valid
+
+
+def _decimate(samples, valid, outer: Window, window: Window, factor: int, source: RasterSource, dataset):
+    """The part ``window`` of a full-resolution read over ``outer``, box-averaged by ``factor``
+    like GDAL's average resampling (validity: nearest, like GDAL's mask decimation), as one
+    interleaved uint8 buffer of colour bands plus a 0/255 validity band, with its transform."""
+    rows = slice(window.row_off - outer.row_off, window.row_off - outer.row_off + window.height)
+    cols = slice(window.col_off - outer.col_off, window.col_off - outer.col_off + window.width)
+    height, width = -(-window.height // factor), -(-window.width // factor)
+    bands = [
+        band[rows, cols] if factor == 1 else cv2.resize(band[rows, cols], (width, height), interpolation=cv2.INTER_AREA)
+        for band in samples
+    ]
+    if valid is None:
+        mask = np.full((height, width), 255, np.uint8)
+    else:
+        # Nearest: the source pixel under each output pixel's centre.
+        pick_rows = rows.start + ((np.arange(height) + 0.5) * window.height / height).astype(int)
+        pick_cols = cols.start + ((np.arange(width) + 0.5) * window.width / width).astype(int)
+        mask = np.where(valid[np.ix_(pick_rows, pick_cols)] > 0, 255, 0).astype(np.uint8)
+    buffer = np.dstack([*source.scaling.apply(np.stack(bands)), mask])
+    transform = dataset.window_transform(window) @ Affine.scale(window.width / width, window.height / height)
+    return buffer, transform
 
 
 def tile_affines(ground_crs, src_crs, buffer_transform, xs, ys, footprint, tile_px):
@@ -206,7 +261,9 @@ def tile_affines(ground_crs, src_crs, buffer_transform, xs, ys, footprint, tile_
 
 
 def warp_tile(stack, src_transform, src_crs, ground_crs, x, y, footprint, tile_px):
-    """One north-up ground square centred on (x, y) warped by GDAL: exact for any CRS, slower."""
+    """One north-up ground square centred on (x, y) warped by GDAL: exact for any CRS, slower.
+
+    ``stack`` is bands-first, and so is the result."""
     out = np.zeros((stack.shape[0], tile_px, tile_px), dtype=stack.dtype)
     gsd = footprint / tile_px
     reproject(
@@ -217,81 +274,118 @@ def warp_tile(stack, src_transform, src_crs, ground_crs, x, y, footprint, tile_p
     return out
 
 
-def _band_images(stack: np.ndarray) -> list[Image.Image]:
-    """One float image per band: PIL's 8-bit bilinear truncates, its float one does not."""
-    return [Image.fromarray(band.astype(np.float32)) for band in stack]
+def render_tile(buffer: np.ndarray, coeffs, tile_px: int) -> np.ndarray:
+    """Bilinear affine resampling of an interleaved uint8 buffer (outside it: 0, so invalid).
+
+    OpenCV samples with pixel centres at whole coordinates, the fit with centres at +0.5 on both
+    sides, hence the half-pixel terms. Its fixed-point bilinear places samples to 1/32 pixel and
+    rounds once to uint8.
+    """
+    a, b, c, d, e, f = coeffs
+    matrix = np.array([[a, b, c + (a + b) / 2 - 0.5], [d, e, f + (d + e) / 2 - 0.5]])
+    return cv2.warpAffine(
+        buffer, matrix, (tile_px, tile_px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+    ).reshape(tile_px, tile_px, buffer.shape[2])
 
 
-def render_tile(bands: list[Image.Image], coeffs, tile_px: int) -> np.ndarray:
-    """Bilinear affine resampling of every band; rounded once, to uint8."""
-    out = np.stack([
-        np.asarray(band.transform((tile_px, tile_px), Image.AFFINE, tuple(coeffs), Image.BILINEAR))
-        for band in bands
-    ])
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+def _colour(tile: np.ndarray) -> np.ndarray:
+    """The colour bands of a tile with its validity band last, contiguous (rows x cols x bands).
+
+    OpenCV copies the channels out in microseconds; a numpy copy of that strided view takes
+    longer than encoding the tile.
+    """
+    if tile.shape[2] == 4:
+        return cv2.cvtColor(tile, cv2.COLOR_RGBA2RGB)
+    return cv2.extractChannel(tile, 0)[..., None]
 
 
-def save_image(pixels: np.ndarray, path: Path, image_format: str, quality: int) -> None:
-    """Bands-first array to an image file; deterministic bytes for the same pixels."""
-    image = Image.fromarray(pixels[0] if pixels.shape[0] == 1 else np.moveaxis(pixels, 0, -1))
-    path.parent.mkdir(parents=True, exist_ok=True)
+def encode_image(pixels: np.ndarray, image_format: str, quality: int) -> bytes:
+    """Rows x cols x bands uint8 to image file bytes; deterministic bytes for the same pixels."""
+    image = Image.fromarray(pixels[..., 0] if pixels.shape[2] == 1 else pixels)
+    encoded = io.BytesIO()
     if image_format == "jpg":
-        image.save(path, "JPEG", quality=quality)
+        image.save(encoded, "JPEG", quality=quality)
     else:
-        image.save(path, "PNG")
+        image.save(encoded, "PNG")
+    return encoded.getvalue()
 
 
 # Largest deviation (in buffer pixels) of the true map from its affine fit that is rendered by
-# PIL's affine resampler; beyond it a tile goes through GDAL's exact warper.
+# the affine resampler; beyond it a tile goes through GDAL's exact warper.
 AFFINE_TOLERANCE_PX = 0.05
 
 
-def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path) -> list[tuple[int, int, int, float]]:
-    """Cut every tile of one chunk; returns (location, source, scale, nodata_fraction) kept."""
+def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path):
+    """Cut every tile of one chunk.
+
+    Returns (location, source, scale, nodata_fraction) of the tiles kept and the seconds spent
+    per stage (read, decimate, resample, encode, write).
+    """
     options, grid = plan.options, plan.grid
     xs, ys = grid.xy(flat)
     ids = grid.location_ids(flat)
     n = options.tile_px
+    times = StageTimes()
     kept = []
     for source_index, source_plan in enumerate(plan.sources):
         source = source_plan.source
         with source.open() as dataset:
-            full = Window(0, 0, dataset.width, dataset.height)
-            for scale in range(options.scales):
-                footprint = options.footprint_m(scale)
-                half = footprint / 2 + 2 * source_plan.ground_res_m
-                bounds = transform_bounds(
-                    grid.crs, dataset.crs, xs.min() - half, ys.min() - half,
-                    xs.max() + half, ys.max() + half, densify_pts=21,
-                )
-                window = _pixel_window(from_bounds(*bounds, transform=dataset.transform), full)
-                if window is None:
+            windows = _scale_windows(dataset, grid, source_plan, options, xs, ys)
+            present = [w for w, _ in filter(None, windows)]
+            if not present:
+                continue
+            col0, row0 = min(w.col_off for w in present), min(w.row_off for w in present)
+            outer = Window(col0, row0, max(w.col_off + w.width for w in present) - col0,
+                           max(w.row_off + w.height for w in present) - row0)
+            with times.stage("read"):
+                samples, valid = _read_full(dataset, source, outer)
+            for scale, planned in enumerate(windows):
+                if planned is None:
                     continue
-                factor = max(1, int(footprint / n / source_plan.ground_res_m))
-                stack, transform = _read_buffer(dataset, source, window, factor)
-                bands = _band_images(stack)
-                coeffs, residual = tile_affines(grid.crs, dataset.crs, transform, xs, ys, footprint, n)
+                window, factor = planned
+                footprint = options.footprint_m(scale)
+                with times.stage("decimate"):
+                    buffer, transform = _decimate(samples, valid, outer, window, factor, source, dataset)
+                with times.stage("resample"):
+                    coeffs, residual = tile_affines(grid.crs, dataset.crs, transform, xs, ys, footprint, n)
+                planar = None  # bands-first copy for GDAL's warper, made if a tile needs it
+                (staging / tile_path(source.epoch, scale, "_", options.image_format)).parent.mkdir(
+                    parents=True, exist_ok=True)
                 for k in range(len(flat)):
-                    if residual[k] <= AFFINE_TOLERANCE_PX:
-                        tile = render_tile(bands, coeffs[k], n)
-                    else:
-                        tile = warp_tile(stack, transform, dataset.crs, grid.crs, xs[k], ys[k], footprint, n)
-                    mask, pixels = tile[-1], tile[:-1]
-                    invalid = 1.0 - float(mask.mean()) / 255.0
-                    if invalid > options.max_nodata + 1e-6:
-                        continue
-                    if invalid > 1e-6:
-                        pixels = np.where(mask >= 128, pixels, 0).astype(np.uint8)
+                    with times.stage("resample"):
+                        if residual[k] <= AFFINE_TOLERANCE_PX:
+                            tile = render_tile(buffer, coeffs[k], n)
+                        else:
+                            if planar is None:
+                                planar = np.ascontiguousarray(np.moveaxis(buffer, -1, 0))
+                            tile = np.moveaxis(warp_tile(planar, transform, dataset.crs, grid.crs,
+                                                         xs[k], ys[k], footprint, n), 0, -1)
+                        invalid = 1.0 - cv2.mean(tile)[tile.shape[2] - 1] / 255.0
+                        if invalid > options.max_nodata + 1e-6:
+                            continue
+                        pixels = _colour(tile)
+                        if invalid > 1e-6:
+                            pixels = np.where(tile[..., -1:] >= 128, pixels, 0).astype(np.uint8)
+                    with times.stage("encode"):
+                        encoded = encode_image(pixels, options.image_format, options.quality)
                     relative = tile_path(source.epoch, scale, ids[k], options.image_format)
-                    save_image(pixels, staging / relative, options.image_format, options.quality)
+                    with times.stage("write"):
+                        (staging / relative).write_bytes(encoded)
                     kept.append((int(flat[k]), source_index, scale, round(invalid, 6)))
-    return kept
+    return kept, dict(times.seconds)
 
 
 def _run_chunk(args):
     plan, flat, staging = args
-    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):  # worker processes start with GDAL's default
-        return len(flat), cut_chunk(plan, flat, staging)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # one worker, one core: --workers is the parallelism
+    try:
+        with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):  # worker processes start with GDAL's default
+            kept, seconds = cut_chunk(plan, flat, staging)
+    finally:
+        cv2.setNumThreads(threads)
+    return len(flat), kept, seconds
 
 
 def _prepare_output(out: Path, overwrite: bool) -> Path:
@@ -319,24 +413,30 @@ def _publish(staging: Path, out: Path) -> None:
 
 
 def cut(rasters, out, options: CutOptions = CutOptions(), *, workers: int = 1,
-        overwrite: bool = False, progress: bool = False) -> Path:
-    """Cut ``rasters`` (epochs of one area) into tiles under ``out`` with ``out/index.gpkg``."""
+        overwrite: bool = False, progress: bool = False, times: StageTimes | None = None) -> Path:
+    """Cut ``rasters`` (epochs of one area) into tiles under ``out`` with ``out/index.gpkg``.
+
+    ``times``, when given, collects the seconds spent per stage, summed over worker processes.
+    """
     out = Path(out)
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):
-        return _cut(list(rasters), out, options, workers, overwrite, progress)
+        return _cut(list(rasters), out, options, workers, overwrite, progress, times or StageTimes())
 
 
-def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool, progress: bool) -> Path:
-    plan = plan_cut(rasters, options)
+def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool, progress: bool,
+         times: StageTimes) -> Path:
+    with times.stage("plan"):
+        plan = plan_cut(rasters, options)
     staging = _prepare_output(out, overwrite)
     try:
-        kept = _execute(plan, staging, workers, progress)
+        kept = _execute(plan, staging, workers, progress, times)
         if not kept:
             raise InputError(
                 plan.sources[0].source.path if len(plan.sources) == 1 else out,
                 f"no tile has at most {options.max_nodata:g} of nodata; nothing to index",
             )
-        _write_cut_index(plan, kept, staging)
+        with times.stage("index"):
+            _write_cut_index(plan, kept, staging)
         _publish(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -344,7 +444,7 @@ def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool,
     return out / INDEX_FILE
 
 
-def _execute(plan: Plan, staging: Path, workers: int, progress: bool):
+def _execute(plan: Plan, staging: Path, workers: int, progress: bool, times: StageTimes):
     chunks = plan.chunks()
     tasks = [(plan, flat, staging) for flat in chunks]
     kept: list[tuple[int, int, int, float]] = []
@@ -352,14 +452,16 @@ def _execute(plan: Plan, staging: Path, workers: int, progress: bool):
     with bar:
         if workers == 1:
             results = map(_run_chunk, tasks)
-            for done, rows in results:
+            for done, rows, seconds in results:
                 kept.extend(rows)
+                times.add(seconds)
                 bar.update(done)
         else:
             context = get_context("spawn")
             with ProcessPoolExecutor(workers, mp_context=context) as pool:
-                for done, rows in pool.map(_run_chunk, tasks):
+                for done, rows, seconds in pool.map(_run_chunk, tasks):
                     kept.extend(rows)
+                    times.add(seconds)
                     bar.update(done)
     kept.sort()
     return kept

@@ -17,7 +17,7 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 import rasterio
-from rasterio.enums import ColorInterp, Resampling
+from rasterio.enums import ColorInterp, MaskFlags, Resampling
 from rasterio.errors import RasterioIOError
 from rasterio.transform import Affine
 
@@ -167,9 +167,18 @@ def open_source(path: str | os.PathLike, nodata: float | None = None) -> RasterS
     return RasterSource(path, source.epoch, bands, nodata, scaling)
 
 
+def all_valid(dataset) -> bool:
+    """True when no band has a nodata value, alpha or mask: GDAL then calls every pixel valid."""
+    return all(list(flags) == [MaskFlags.all_valid] for flags in dataset.mask_flag_enums)
+
+
 def valid_pixel_bounds(source: RasterSource) -> tuple[float, float, float, float] | None:
     """Bounds (left, bottom, right, top) in the raster's CRS of its valid pixels, or None."""
     with source.open() as dataset:
+        t = dataset.transform
+        if all_valid(dataset):  # the probe would decode the whole file to learn nothing
+            xs, ys = t @ (np.array([0, dataset.width]), np.array([0, dataset.height]))
+            return (min(xs), min(ys), max(xs), max(ys))
         _, valid = _probe(dataset, source.bands)
         rows = np.flatnonzero(valid.any(axis=1))
         cols = np.flatnonzero(valid.any(axis=0))
@@ -177,6 +186,5 @@ def valid_pixel_bounds(source: RasterSource) -> tuple[float, float, float, float
             return None
         sy = dataset.height / valid.shape[0]
         sx = dataset.width / valid.shape[1]
-        t = dataset.transform
         xs, ys = t @ (np.array([cols[0], cols[-1] + 1]) * sx, np.array([rows[0], rows[-1] + 1]) * sy)
         return (min(xs), min(ys), max(xs), max(ys))

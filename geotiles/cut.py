@@ -174,12 +174,12 @@ def _pixel_window(window: Window, full: Window) -> Window | None:
 
 
 def _whole_blocks(start: int, stop: int, factor: int, limit: int) -> tuple[int, int]:
-    """[start, stop) grown within [0, limit) to a multiple of ``factor`` where the raster allows:
-    OpenCV's box average is exact and several times faster for an integer ratio."""
+    """[start, stop) grown evenly on both sides, within [0, limit), to a multiple of ``factor``
+    where the raster allows: OpenCV's box average is then exact and several times faster."""
     length = -(-(stop - start) // factor) * factor
     if length > limit:
         return start, stop
-    start = min(start, limit - length)
+    start = min(max(0, start - (length - (stop - start)) // 2), limit - length)
     return start, start + length
 
 
@@ -195,44 +195,85 @@ def _scale_windows(dataset, grid, source_plan: SourcePlan, options: CutOptions, 
             xs.max() + half, ys.max() + half, densify_pts=21,
         )
         window = _pixel_window(from_bounds(*bounds, transform=dataset.transform), full)
-        if window is None:
-            windows.append(None)
-            continue
         factor = max(1, int(footprint / options.tile_px / source_plan.ground_res_m))
-        col0, col1 = _whole_blocks(window.col_off, window.col_off + window.width, factor, dataset.width)
-        row0, row1 = _whole_blocks(window.row_off, window.row_off + window.height, factor, dataset.height)
-        windows.append((Window(col0, row0, col1 - col0, row1 - row0), factor))
+        windows.append(None if window is None else (window, factor))
     return windows
 
 
-def _read_full(dataset, source: RasterSource, window: Window):
-    """Raw samples (bands, rows, cols) of the window and its validity mask (None: all valid)."""
-    samples = dataset.read(list(source.bands), window=window)
-    valid = None if all_valid(dataset) else dataset.dataset_mask(window=window)
-    return samples, valid
+def _interleaved(bands: np.ndarray, valid: np.ndarray | None, source: RasterSource) -> np.ndarray:
+    """Rows x cols x (colour bands + a 0/255 validity band), uint8, from bands-first raw samples."""
+    mask = np.full(bands.shape[1:], 255, np.uint8) if valid is None else np.where(valid > 0, 255, 0).astype(np.uint8)
+    return np.dstack([*source.scaling.apply(bands), mask])
+
+
+def _read_decimated(dataset, source: RasterSource, window: Window, factor: int):
+    """The window decimated by ``factor`` by GDAL (average; the mask nearest), from the file's
+    overviews where it has them, as an interleaved buffer with its transform."""
+    shape = (max(1, math.ceil(window.height / factor)), max(1, math.ceil(window.width / factor)))
+    data = dataset.read(
+        list(source.bands), window=window, out_shape=(len(source.bands), *shape),
+        resampling=Resampling.average if factor > 1 else Resampling.nearest,
+    )
+    valid = dataset.dataset_mask(window=window, out_shape=shape, resampling=Resampling.nearest)
+    transform = dataset.window_transform(window) @ Affine.scale(
+        window.width / shape[1], window.height / shape[0]
+    )
+    return _interleaved(data, valid, source), transform
 
 
 def _decimate(samples, valid, outer: Window, window: Window, factor: int, source: RasterSource, dataset):
     """The part ``window`` of a full-resolution read over ``outer``, box-averaged by ``factor``
-    like GDAL's average resampling (validity: nearest, like GDAL's mask decimation), as one
-    interleaved uint8 buffer of colour bands plus a 0/255 validity band, with its transform."""
+    as GDAL's average resampling does (validity: nearest, as GDAL's mask decimation), as an
+    interleaved buffer with its transform."""
     rows = slice(window.row_off - outer.row_off, window.row_off - outer.row_off + window.height)
     cols = slice(window.col_off - outer.col_off, window.col_off - outer.col_off + window.width)
     height, width = -(-window.height // factor), -(-window.width // factor)
-    bands = [
+    bands = np.stack([
         band[rows, cols] if factor == 1 else cv2.resize(band[rows, cols], (width, height), interpolation=cv2.INTER_AREA)
         for band in samples
-    ]
-    if valid is None:
-        mask = np.full((height, width), 255, np.uint8)
-    else:
-        # Nearest: the source pixel under each output pixel's centre.
+    ])
+    if valid is not None:  # the source pixel under each output pixel's centre
         pick_rows = rows.start + ((np.arange(height) + 0.5) * window.height / height).astype(int)
         pick_cols = cols.start + ((np.arange(width) + 0.5) * window.width / width).astype(int)
-        mask = np.where(valid[np.ix_(pick_rows, pick_cols)] > 0, 255, 0).astype(np.uint8)
-    buffer = np.dstack([*source.scaling.apply(np.stack(bands)), mask])
+        valid = valid[np.ix_(pick_rows, pick_cols)]
     transform = dataset.window_transform(window) @ Affine.scale(window.width / width, window.height / height)
-    return buffer, transform
+    return _interleaved(bands, valid, source), transform
+
+
+def _scale_buffers(dataset, source: RasterSource, windows, times: StageTimes):
+    """(scale, interleaved buffer, its transform) for each scale with a window.
+
+    A file with overviews is read decimated by GDAL, once per scale, from the overview it picks
+    (less to decode than full resolution). Any other file is decoded once over the union of the
+    scales' windows, each grown to whole decimation blocks, and decimated in memory per scale:
+    GDAL would decode the window again per scale once it outgrows its block cache, and its
+    averaging costs more than the decoding.
+    """
+    if dataset.overviews(source.bands[0]):
+        for scale, planned in enumerate(windows):
+            if planned is not None:
+                with times.stage("read"):
+                    buffer, transform = _read_decimated(dataset, source, *planned)
+                yield scale, buffer, transform
+        return
+    grown = {}
+    for scale, planned in enumerate(windows):
+        if planned is not None:
+            window, factor = planned
+            col0, col1 = _whole_blocks(window.col_off, window.col_off + window.width, factor, dataset.width)
+            row0, row1 = _whole_blocks(window.row_off, window.row_off + window.height, factor, dataset.height)
+            grown[scale] = (Window(col0, row0, col1 - col0, row1 - row0), factor)
+    col0 = min(w.col_off for w, _ in grown.values())
+    row0 = min(w.row_off for w, _ in grown.values())
+    outer = Window(col0, row0, max(w.col_off + w.width for w, _ in grown.values()) - col0,
+                   max(w.row_off + w.height for w, _ in grown.values()) - row0)
+    with times.stage("read"):
+        samples = dataset.read(list(source.bands), window=outer)
+        valid = None if all_valid(dataset) else dataset.dataset_mask(window=outer)
+    for scale, (window, factor) in grown.items():
+        with times.stage("decimate"):
+            buffer, transform = _decimate(samples, valid, outer, window, factor, source, dataset)
+        yield scale, buffer, transform
 
 
 def tile_affines(ground_crs, src_crs, buffer_transform, xs, ys, footprint, tile_px):
@@ -332,21 +373,10 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path):
         source = source_plan.source
         with source.open() as dataset:
             windows = _scale_windows(dataset, grid, source_plan, options, xs, ys)
-            present = [w for w, _ in filter(None, windows)]
-            if not present:
+            if not any(windows):
                 continue
-            col0, row0 = min(w.col_off for w in present), min(w.row_off for w in present)
-            outer = Window(col0, row0, max(w.col_off + w.width for w in present) - col0,
-                           max(w.row_off + w.height for w in present) - row0)
-            with times.stage("read"):
-                samples, valid = _read_full(dataset, source, outer)
-            for scale, planned in enumerate(windows):
-                if planned is None:
-                    continue
-                window, factor = planned
+            for scale, buffer, transform in _scale_buffers(dataset, source, windows, times):
                 footprint = options.footprint_m(scale)
-                with times.stage("decimate"):
-                    buffer, transform = _decimate(samples, valid, outer, window, factor, source, dataset)
                 with times.stage("resample"):
                     coeffs, residual = tile_affines(grid.crs, dataset.crs, transform, xs, ys, footprint, n)
                 planar = None  # bands-first copy for GDAL's warper, made if a tile needs it

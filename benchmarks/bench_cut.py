@@ -1,20 +1,25 @@
-"""Cutting speed and memory: geotiles' chunked cutter against a naive per-tile cutter, same run.
+"""Cutting speed and memory: geotiles' chunked cutter against its floor and a naive cutter, same run.
 
-    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1]
+    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1 2]
 
 Builds (once, under benchmarks/_work/) a PX x PX RGB GeoTIFF at 0.1 m, JPEG-compressed in 256 px
 blocks and without overviews, like an OpenAerialMap mosaic, from mirrored copies of the shipped
 Banepa sample. Then, each in its own process:
 - fast: `geotiles.cut.cut` over the whole raster, 3 scales, 20 m spacing (all other options at
-  their defaults);
+  their defaults), once per --workers value, with the seconds per stage of the cut;
+- floor (in the process of the first fast run, right after it): decoding every block of the
+  raster once, plus JPEG-encoding as many 256 px tiles as the cut wrote, once each. No cutter
+  can do less on one core;
 - naive: for a random sample of the same tiles, one independent full-resolution windowed read and
   one warp per tile per scale, writing the same JPEGs.
-Prints tiles/s of both, their ratio, and each process's peak RSS.
+Prints tiles/s, floor / cut (1 = at the floor), the speed-up of more workers, fast / naive, and
+each process's peak RSS.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import resource
 import shutil
@@ -63,11 +68,38 @@ def build_raster(px: int) -> Path:
 def run_fast(raster: Path, out: Path, workers: int) -> dict:
     from geotiles.cut import CutOptions, cut
     from geotiles.index import read_index
+    from geotiles.timing import StageTimes
 
+    times = StageTimes()
     start = time.perf_counter()
-    cut([raster], out, CutOptions(scales=3, spacing=20), workers=workers, overwrite=True)
+    cut([raster], out, CutOptions(scales=3, spacing=20), workers=workers, overwrite=True, times=times)
     seconds = time.perf_counter() - start
-    return {"tiles": len(read_index(out).tiles), "seconds": seconds}
+    return {"tiles": len(read_index(out).tiles), "seconds": seconds, "stages": dict(times.seconds)}
+
+
+def run_floor(raster: Path, tiles: int) -> dict:
+    """Decode every block once; JPEG-encode ``tiles`` tiles of scale-0-like content once each."""
+    import cv2
+    import rasterio
+    from PIL import Image
+
+    from geotiles.cut import CutOptions
+
+    options = CutOptions()
+    start = time.perf_counter()
+    samples = []  # 3 x 3 decoded blocks, box-averaged like a scale-0 tile: realistic content
+    with rasterio.open(raster) as dataset:
+        for (row, col), window in dataset.block_windows(1):
+            block = dataset.read(window=window)
+            if row % 3 == 0 and col % 3 == 0 and len(samples) < 256:
+                samples.append(cv2.resize(np.moveaxis(block, 0, -1), (86, 86), interpolation=cv2.INTER_AREA))
+    decode = time.perf_counter() - start
+    pool = [cv2.resize(np.tile(s, (3, 3, 1)), (options.tile_px, options.tile_px)) for s in samples]
+    start = time.perf_counter()
+    for i in range(tiles):
+        Image.fromarray(pool[i % len(pool)]).save(io.BytesIO(), "JPEG", quality=options.quality)
+    encode = time.perf_counter() - start
+    return {"decode_seconds": decode, "encode_seconds": encode}
 
 
 def run_naive(raster: Path, out: Path, count: int) -> dict:
@@ -75,7 +107,7 @@ def run_naive(raster: Path, out: Path, count: int) -> dict:
     from rasterio.warp import transform_bounds
     from rasterio.windows import Window, from_bounds
 
-    from geotiles.cut import CutOptions, _pixel_window, plan_cut, save_image, warp_tile
+    from geotiles.cut import CutOptions, _pixel_window, encode_image, plan_cut, warp_tile
 
     options = CutOptions(scales=3, spacing=20)
     plan = plan_cut([raster], options)
@@ -99,51 +131,70 @@ def run_naive(raster: Path, out: Path, count: int) -> dict:
             tile = warp_tile(stack, dataset.window_transform(window), dataset.crs, plan.grid.crs,
                              x[0], y[0], options.footprint_m(scale), options.tile_px)
             pixels = np.clip(np.rint(tile[:-1]), 0, 255).astype(np.uint8)
-            save_image(pixels, out / f"{pick}.jpg", "jpg", options.quality)
+            (out / f"{pick}.jpg").write_bytes(encode_image(np.moveaxis(pixels, 0, -1), "jpg", options.quality))
     return {"tiles": count, "seconds": time.perf_counter() - start}
 
 
-def child(mode: str, raster: Path, workers: int, count: int) -> None:
+def child(mode: str, raster: Path, workers: int, count: int, floor: bool) -> None:
     import rasterio
 
     from geotiles.cut import GDAL_CACHE_BYTES
 
     out = WORK / f"out_{mode}"
-    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):  # the same block cache for both
+    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):  # the same block cache for all
         result = run_fast(raster, out, workers) if mode == "fast" else run_naive(raster, out, count)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if mode == "fast" and workers > 1:
         result["peak_rss_mb_children"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     shutil.rmtree(out, ignore_errors=True)
+    if floor:
+        result.update(run_floor(raster, result["tiles"]))
     print(json.dumps(result))
+
+
+def _child(mode: str, args, workers: int, floor: bool = False) -> dict:
+    command = [sys.executable, __file__, "--child", mode, "--px", str(args.px),
+               "--naive-tiles", str(args.naive_tiles), "--workers", str(workers)]
+    if floor:
+        command.append("--floor")
+    output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+    return json.loads(output.strip().splitlines()[-1])
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--px", type=int, default=20000)
+    parser.add_argument("--px", type=int, default=20000, help="raster side in pixels (0.1 m each)")
     parser.add_argument("--naive-tiles", type=int, default=300)
-    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--workers", type=int, nargs="+", default=[1])
     parser.add_argument("--child", choices=["fast", "naive"])
+    parser.add_argument("--floor", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     raster = build_raster(args.px)
     if args.child:
-        child(args.child, raster, args.workers, args.naive_tiles)
+        child(args.child, raster, args.workers[0], args.naive_tiles, args.floor)
         return
-    results = {}
-    for mode in ("fast", "naive"):
-        command = [sys.executable, __file__, "--child", mode, "--px", str(args.px),
-                   "--naive-tiles", str(args.naive_tiles), "--workers", str(args.workers)]
-        output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
-        results[mode] = json.loads(output.strip().splitlines()[-1])
-    fast, naive = results["fast"], results["naive"]
-    fast_rate = fast["tiles"] / fast["seconds"]
-    naive_rate = naive["tiles"] / naive["seconds"]
+    fast = {w: _child("fast", args, w, floor=i == 0) for i, w in enumerate(args.workers)}
+    naive = _child("naive", args, 1)
+    first = fast[args.workers[0]]
+    floor = first["decode_seconds"] + first["encode_seconds"]
     print(f"raster: {args.px} x {args.px} RGB, 0.1 m, JPEG in 256 px blocks, no overviews")
-    print(f"fast : {fast['tiles']} tiles in {fast['seconds']:.1f} s = {fast_rate:.1f} tiles/s, "
-          f"peak RSS {fast['peak_rss_mb']:.0f} MB (workers={args.workers})")
+    for workers, run in fast.items():
+        stages = run["stages"]
+        other = run["seconds"] - sum(stages.values()) / workers
+        print(f"fast (workers={workers}): {run['tiles']} tiles in {run['seconds']:.1f} s = "
+              f"{run['tiles'] / run['seconds']:.1f} tiles/s, peak RSS {run['peak_rss_mb']:.0f} MB"
+              + (f" (workers {run['peak_rss_mb_children']:.0f} MB each at most)" if workers > 1 else ""))
+        print("  stages (s, summed over workers): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+              + f"; wall time outside them {other:.1f}")
+        if workers != args.workers[0]:
+            print(f"  speed-up over workers={args.workers[0]}: {first['seconds'] / run['seconds']:.2f}x")
+    print(f"floor: decode every block once {first['decode_seconds']:.1f} s + encode {first['tiles']} "
+          f"tiles once {first['encode_seconds']:.1f} s = {floor:.1f} s")
+    print(f"floor / cut (workers={args.workers[0]}): {floor / first['seconds']:.2f}")
+    naive_rate = naive["tiles"] / naive["seconds"]
     print(f"naive: {naive['tiles']} tiles in {naive['seconds']:.1f} s = {naive_rate:.1f} tiles/s, "
           f"peak RSS {naive['peak_rss_mb']:.0f} MB")
-    print(f"ratio fast/naive: {fast_rate / naive_rate:.2f}x")
+    print(f"ratio fast/naive: {first['tiles'] / first['seconds'] / naive_rate:.2f}x")
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 How it stays fast and bounded in memory: locations are processed in square chunks. For each
 chunk and input, the window of the raster that covers all the chunk's tiles is decoded once at
 full resolution; for each scale it is box-averaged (OpenCV, integer factor) to about the tile
-resolution, and each tile is rendered from that in-memory buffer: the map from tile pixels to
+resolution (a file with overviews is read decimated by GDAL instead), and each tile is rendered from that in-memory buffer: the map from tile pixels to
 buffer pixels is fitted per tile by an affine (exact CRS transforms on a 3 x 3 lattice) and
 resampled bilinearly on uint8 by OpenCV, with GDAL's warper for a tile whose map is not affine to
 within AFFINE_TOLERANCE_PX. A naive cutter reads and resamples the full-resolution window of
@@ -50,7 +50,8 @@ CHUNK_BUFFER_PX = 2048
 # Largest side (in full-resolution source pixels) of a chunk's window, decoded at once in memory:
 # 8192 px of 3 bands and a mask are 270 MB, which bounds the memory of a very fine raster.
 CHUNK_SOURCE_PX = 8192
-# GDAL's block cache per process: large enough to serve the scales of one chunk from one decode.
+# GDAL's block cache per process: it keeps the blocks that the windows of neighbouring chunks
+# share, and serves the scales of one chunk from one decode in a file with overviews.
 GDAL_CACHE_BYTES = 256 * 1024 * 1024  # rasterio passes a bare number to GDAL as bytes
 
 
@@ -380,7 +381,7 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path):
                 with times.stage("resample"):
                     coeffs, residual = tile_affines(grid.crs, dataset.crs, transform, xs, ys, footprint, n)
                 planar = None  # bands-first copy for GDAL's warper, made if a tile needs it
-                (staging / tile_path(source.epoch, scale, "_", options.image_format)).parent.mkdir(
+                (staging / tile_path(source.epoch, scale, ids[0], options.image_format)).parent.mkdir(
                     parents=True, exist_ok=True)
                 for k in range(len(flat)):
                     with times.stage("resample"):

@@ -297,3 +297,35 @@ def test_gdal_fallback_agrees_with_the_affine_path(tmp_path, monkeypatch):
         pa = np.asarray(Image.open(affine.image_path(a)), np.int16)
         pb = np.asarray(Image.open(gdal.image_path(b)), np.int16)
         assert np.median(np.abs(pa[..., :2] - pb[..., :2])) <= 1
+
+
+def test_valid_extent_of_a_raster_without_masks_is_its_bounds(tmp_path):
+    """No nodata, alpha or mask: the extent is taken from the header (no probe decoding the
+    file), and agrees with the probe's answer for the same pixels under a nodata tag they never
+    hold, and with rasterio's bounds."""
+    from geotiles.raster import open_source, valid_pixel_bounds
+
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 130, 1.0)
+    with rasterio.open(raster) as src:
+        data, transform, crs, bounds = src.read(), src.transform, src.crs, src.bounds
+    tagged = write_raster(tmp_path / "tagged.tif", np.maximum(data, 1), crs, transform, nodata=0)
+    header = valid_pixel_bounds(open_source(raster))
+    probed = valid_pixel_bounds(open_source(tagged))
+    assert header == pytest.approx(tuple(bounds), abs=1e-6)
+    assert probed == pytest.approx(header, abs=1e-6)
+
+
+def test_fine_rasters_get_smaller_chunks(tmp_path, monkeypatch):
+    """A chunk's full-resolution window stays within CHUNK_SOURCE_PX pixels a side."""
+    import geotiles.cut as cut_module
+
+    monkeypatch.setattr(cut_module, "CHUNK_SOURCE_PX", 400)
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 200, 0.25)
+    plan = cut_module.plan_cut([raster], TILE)
+    largest = TILE.footprint_m(TILE.scales - 1)
+    for flat in plan.chunks():
+        xs, ys = plan.grid.xy(flat)
+        span_m = max(np.ptp(xs), np.ptp(ys)) + largest
+        assert span_m <= 400 * plan.sources[0].ground_res_m + 1e-6
+    # 400 px of 0.25 m = 100 m: (100 - 60) // 20 + 1 = 3 locations a side, not the 9 x 9 grid.
+    assert max(len(flat) for flat in plan.chunks()) == 9

@@ -8,8 +8,8 @@ Banepa sample. Then, each in its own process:
 - fast: `geotiles.cut.cut` over the whole raster, 3 scales, 20 m spacing (all other options at
   their defaults), once per --workers value, with the seconds per stage of the cut;
 - floor (in the process of the first fast run, right after it): decoding every block of the
-  raster once, plus JPEG-encoding as many 256 px tiles as the cut wrote, once each. No cutter
-  can do less on one core;
+  raster once, plus JPEG-encoding as many 256 px tiles as the cut wrote, once each (cycling
+  through 256 of the tiles it wrote). No cutter can do less on one core;
 - naive: for a random sample of the same tiles, one independent full-resolution windowed read and
   one warp per tile per scale, writing the same JPEGs.
 Prints tiles/s, floor / cut (1 = at the floor), the speed-up of more workers, fast / naive, and
@@ -77,27 +77,22 @@ def run_fast(raster: Path, out: Path, workers: int) -> dict:
     return {"tiles": len(read_index(out).tiles), "seconds": seconds, "stages": dict(times.seconds)}
 
 
-def run_floor(raster: Path, tiles: int) -> dict:
-    """Decode every block once; JPEG-encode ``tiles`` tiles of scale-0-like content once each."""
-    import cv2
+def run_floor(raster: Path, tiles: list[np.ndarray], count: int) -> dict:
+    """Decode every block of ``raster`` once; JPEG-encode ``count`` tiles once each, cycling
+    through ``tiles`` (a sample of what the cut wrote: encoding time depends on content)."""
     import rasterio
     from PIL import Image
 
     from geotiles.cut import CutOptions
 
-    options = CutOptions()
     start = time.perf_counter()
-    samples = []  # 3 x 3 decoded blocks, box-averaged like a scale-0 tile: realistic content
     with rasterio.open(raster) as dataset:
-        for (row, col), window in dataset.block_windows(1):
-            block = dataset.read(window=window)
-            if row % 3 == 0 and col % 3 == 0 and len(samples) < 256:
-                samples.append(cv2.resize(np.moveaxis(block, 0, -1), (86, 86), interpolation=cv2.INTER_AREA))
+        for _, window in dataset.block_windows(1):
+            dataset.read(window=window)
     decode = time.perf_counter() - start
-    pool = [cv2.resize(np.tile(s, (3, 3, 1)), (options.tile_px, options.tile_px)) for s in samples]
     start = time.perf_counter()
-    for i in range(tiles):
-        Image.fromarray(pool[i % len(pool)]).save(io.BytesIO(), "JPEG", quality=options.quality)
+    for i in range(count):
+        Image.fromarray(tiles[i % len(tiles)]).save(io.BytesIO(), "JPEG", quality=CutOptions().quality)
     encode = time.perf_counter() - start
     return {"decode_seconds": decode, "encode_seconds": encode}
 
@@ -137,6 +132,7 @@ def run_naive(raster: Path, out: Path, count: int) -> dict:
 
 def child(mode: str, raster: Path, workers: int, count: int, floor: bool) -> None:
     import rasterio
+    from PIL import Image
 
     from geotiles.cut import GDAL_CACHE_BYTES
 
@@ -146,9 +142,12 @@ def child(mode: str, raster: Path, workers: int, count: int, floor: bool) -> Non
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if mode == "fast" and workers > 1:
         result["peak_rss_mb_children"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    if floor:
+        written = sorted(out.rglob("*.jpg"))
+        sample = [np.asarray(Image.open(path)) for path in written[:: max(1, len(written) // 256)]]
     shutil.rmtree(out, ignore_errors=True)
     if floor:
-        result.update(run_floor(raster, result["tiles"]))
+        result.update(run_floor(raster, sample, result["tiles"]))
     print(json.dumps(result))
 
 
@@ -180,12 +179,11 @@ def main() -> None:
     print(f"raster: {args.px} x {args.px} RGB, 0.1 m, JPEG in 256 px blocks, no overviews")
     for workers, run in fast.items():
         stages = run["stages"]
-        other = run["seconds"] - sum(stages.values()) / workers
         print(f"fast (workers={workers}): {run['tiles']} tiles in {run['seconds']:.1f} s = "
               f"{run['tiles'] / run['seconds']:.1f} tiles/s, peak RSS {run['peak_rss_mb']:.0f} MB"
               + (f" (workers {run['peak_rss_mb_children']:.0f} MB each at most)" if workers > 1 else ""))
         print("  stages (s, summed over workers): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
-              + f"; wall time outside them {other:.1f}")
+              + (f"; outside them {run['seconds'] - sum(stages.values()):.1f}" if workers == 1 else ""))
         if workers != args.workers[0]:
             print(f"  speed-up over workers={args.workers[0]}: {first['seconds'] / run['seconds']:.2f}x")
     print(f"floor: decode every block once {first['decode_seconds']:.1f} s + encode {first['tiles']} "

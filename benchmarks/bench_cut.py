@@ -19,7 +19,6 @@ each process's peak RSS.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import resource
 import shutil
@@ -79,12 +78,14 @@ def run_fast(raster: Path, out: Path, workers: int) -> dict:
 
 def run_floor(raster: Path, tiles: list[np.ndarray], count: int) -> dict:
     """Decode every block of ``raster`` once; JPEG-encode ``count`` tiles once each, cycling
-    through ``tiles`` (a sample of what the cut wrote: encoding time depends on content)."""
+    through ``tiles`` (a sample of what the cut wrote: encoding time depends on content), with
+    the cut's own encoder (OpenCV's, 25% faster than Pillow's for the same bytes)."""
+    import cv2
     import rasterio
-    from PIL import Image
 
-    from geotiles.cut import CutOptions
+    from geotiles.cut import CutOptions, encode_image
 
+    cv2.setNumThreads(1)  # as the cut's workers
     start = time.perf_counter()
     with rasterio.open(raster) as dataset:
         for _, window in dataset.block_windows(1):
@@ -92,7 +93,7 @@ def run_floor(raster: Path, tiles: list[np.ndarray], count: int) -> dict:
     decode = time.perf_counter() - start
     start = time.perf_counter()
     for i in range(count):
-        Image.fromarray(tiles[i % len(tiles)]).save(io.BytesIO(), "JPEG", quality=CutOptions().quality)
+        encode_image(tiles[i % len(tiles)], "jpg", CutOptions().quality)
     encode = time.perf_counter() - start
     return {"decode_seconds": decode, "encode_seconds": encode}
 

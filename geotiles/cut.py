@@ -21,6 +21,7 @@ import math
 import os
 import shutil
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -367,6 +368,33 @@ def encode_image(pixels: np.ndarray, image_format: str, quality: int) -> bytes:
 AFFINE_TOLERANCE_PX = 0.05
 
 
+# While a one-process cut runs, its datasets stay open from one chunk to the next: GDAL drops a
+# dataset's cached blocks when it is closed, and a chunk shares the blocks under its overlap with
+# the chunk before. (Worker processes take chunks in turn, so they would gain little.)
+_kept_open: tuple[ExitStack, dict] | None = None
+
+
+@contextmanager
+def _keeping_datasets_open():
+    global _kept_open
+    with ExitStack() as closers:
+        _kept_open = (closers, {})
+        try:
+            yield
+        finally:
+            _kept_open = None
+
+
+def _dataset(source: RasterSource, closers: ExitStack):
+    """The source opened, until ``closers`` closes, or longer within _keeping_datasets_open."""
+    if _kept_open is None:
+        return closers.enter_context(source.open())
+    kept_closers, datasets = _kept_open
+    if source not in datasets:
+        datasets[source] = kept_closers.enter_context(source.open())
+    return datasets[source]
+
+
 def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path):
     """Cut every tile of one chunk.
 
@@ -379,9 +407,10 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path):
     n = options.tile_px
     times = StageTimes()
     kept = []
-    for source_index, source_plan in enumerate(plan.sources):
-        source = source_plan.source
-        with source.open() as dataset:
+    with ExitStack() as closers:
+        for source_index, source_plan in enumerate(plan.sources):
+            source = source_plan.source
+            dataset = _dataset(source, closers)
             windows = _scale_windows(dataset, grid, source_plan, options, xs, ys)
             if not any(windows):
                 continue
@@ -491,11 +520,11 @@ def _execute(plan: Plan, staging: Path, workers: int, progress: bool, times: Sta
     bar = tqdm(total=plan.grid.size, unit="loc", desc="cut", disable=not progress)
     with bar:
         if workers == 1:
-            results = map(_run_chunk, tasks)
-            for done, rows, seconds in results:
-                kept.extend(rows)
-                times.add(seconds)
-                bar.update(done)
+            with _keeping_datasets_open():
+                for done, rows, seconds in map(_run_chunk, tasks):
+                    kept.extend(rows)
+                    times.add(seconds)
+                    bar.update(done)
         else:
             context = get_context("spawn")
             with ProcessPoolExecutor(workers, mp_context=context) as pool:

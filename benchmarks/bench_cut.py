@@ -70,10 +70,11 @@ def run_fast(raster: Path, out: Path, workers: int) -> dict:
     from geotiles.timing import StageTimes
 
     times = StageTimes()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     cut([raster], out, CutOptions(scales=3, spacing=20), workers=workers, overwrite=True, times=times)
-    seconds = time.perf_counter() - start
-    return {"tiles": len(read_index(out).tiles), "seconds": seconds, "stages": dict(times.seconds)}
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+    return {"tiles": len(read_index(out).tiles), "seconds": seconds, "cpu_seconds": cpu,
+            "stages": dict(times.seconds)}
 
 
 def run_floor(raster: Path, tiles: list[np.ndarray], count: int) -> dict:
@@ -86,16 +87,16 @@ def run_floor(raster: Path, tiles: list[np.ndarray], count: int) -> dict:
     from geotiles.cut import CutOptions, encode_image
 
     cv2.setNumThreads(1)  # as the cut's workers
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     with rasterio.open(raster) as dataset:
         for _, window in dataset.block_windows(1):
             dataset.read(window=window)
-    decode = time.perf_counter() - start
-    start = time.perf_counter()
+    decode, decode_cpu = time.perf_counter() - start, time.process_time() - cpu
+    start, cpu = time.perf_counter(), time.process_time()
     for i in range(count):
         encode_image(tiles[i % len(tiles)], "jpg", CutOptions().quality)
-    encode = time.perf_counter() - start
-    return {"decode_seconds": decode, "encode_seconds": encode}
+    encode, encode_cpu = time.perf_counter() - start, time.process_time() - cpu
+    return {"decode_seconds": decode, "encode_seconds": encode, "floor_cpu_seconds": decode_cpu + encode_cpu}
 
 
 def run_naive(raster: Path, out: Path, count: int) -> dict:
@@ -189,7 +190,10 @@ def main() -> None:
             print(f"  speed-up over workers={args.workers[0]}: {first['seconds'] / run['seconds']:.2f}x")
     print(f"floor: decode every block once {first['decode_seconds']:.1f} s + encode {first['tiles']} "
           f"tiles once {first['encode_seconds']:.1f} s = {floor:.1f} s")
-    print(f"floor / cut (workers={args.workers[0]}): {floor / first['seconds']:.2f}")
+    print(f"floor / cut (workers={args.workers[0]}): {floor / first['seconds']:.2f} by wall time; "
+          f"{first['floor_cpu_seconds']:.1f} / {first['cpu_seconds']:.1f} = "
+          f"{first['floor_cpu_seconds'] / first['cpu_seconds']:.2f} by CPU time of the process "
+          "(steadier on shared cores; one worker only)")
     naive_rate = naive["tiles"] / naive["seconds"]
     print(f"naive: {naive['tiles']} tiles in {naive['seconds']:.1f} s = {naive_rate:.1f} tiles/s, "
           f"peak RSS {naive['peak_rss_mb']:.0f} MB")

@@ -368,9 +368,9 @@ def encode_image(pixels: np.ndarray, image_format: str, quality: int) -> bytes:
 AFFINE_TOLERANCE_PX = 0.05
 
 
-# While a one-process cut runs, its datasets stay open from one chunk to the next: GDAL drops a
-# dataset's cached blocks when it is closed, and a chunk shares the blocks under its overlap with
-# the chunk before. (Worker processes take chunks in turn, so they would gain little.)
+# While a cut runs, its datasets stay open from one chunk to the next (in a worker process, until
+# it exits): GDAL drops a dataset's cached blocks when it is closed, and a chunk shares the blocks
+# under its overlap with the chunk before.
 _kept_open: tuple[ExitStack, dict] | None = None
 
 
@@ -383,6 +383,11 @@ def _keeping_datasets_open():
             yield
         finally:
             _kept_open = None
+
+
+def _keep_datasets_open_in_worker() -> None:
+    global _kept_open
+    _kept_open = (ExitStack(), {})
 
 
 def _dataset(source: RasterSource, closers: ExitStack):
@@ -527,8 +532,11 @@ def _execute(plan: Plan, staging: Path, workers: int, progress: bool, times: Sta
                     bar.update(done)
         else:
             context = get_context("spawn")
-            with ProcessPoolExecutor(workers, mp_context=context) as pool:
-                for done, rows, seconds in pool.map(_run_chunk, tasks):
+            # Runs of neighbouring chunks go to one worker, so that the blocks they share are
+            # decoded once; four runs a worker keep the load balanced.
+            run = max(1, math.ceil(len(tasks) / (4 * workers)))
+            with ProcessPoolExecutor(workers, mp_context=context, initializer=_keep_datasets_open_in_worker) as pool:
+                for done, rows, seconds in pool.map(_run_chunk, tasks, chunksize=run):
                     kept.extend(rows)
                     times.add(seconds)
                     bar.update(done)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import resource
 import shutil
 import subprocess
@@ -64,17 +65,24 @@ def build_raster(px: int) -> Path:
     return path
 
 
+def _cpu_seconds() -> float:
+    """CPU time of this process and of its finished children (worker processes)."""
+    own, children = (resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def run_fast(raster: Path, out: Path, workers: int) -> dict:
-    from geotiles.cut import CutOptions, cut
+    from geotiles.cut import CutOptions, cut, plan_cut
     from geotiles.index import read_index
     from geotiles.timing import StageTimes
 
+    options = CutOptions(scales=3, spacing=20)
     times = StageTimes()
-    start, cpu = time.perf_counter(), time.process_time()
-    cut([raster], out, CutOptions(scales=3, spacing=20), workers=workers, overwrite=True, times=times)
-    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+    start, cpu = time.perf_counter(), _cpu_seconds()
+    cut([raster], out, options, workers=workers, overwrite=True, times=times)
+    seconds, cpu = time.perf_counter() - start, _cpu_seconds() - cpu
     return {"tiles": len(read_index(out).tiles), "seconds": seconds, "cpu_seconds": cpu,
-            "stages": dict(times.seconds)}
+            "stages": dict(times.seconds), "chunks": len(plan_cut([raster], options).chunks())}
 
 
 def run_floor(raster: Path, tiles: list[np.ndarray], count: int) -> dict:
@@ -186,14 +194,20 @@ def main() -> None:
               + (f" (workers {run['peak_rss_mb_children']:.0f} MB each at most)" if workers > 1 else ""))
         print("  stages (s, summed over workers): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
               + (f"; outside them {run['seconds'] - sum(stages.values()):.1f}" if workers == 1 else ""))
+        print(f"  CPU time of all its processes {run['cpu_seconds']:.1f} s over {run['chunks']} chunks")
         if workers != args.workers[0]:
-            print(f"  speed-up over workers={args.workers[0]}: {first['seconds'] / run['seconds']:.2f}x")
+            # On idle cores: no better than the CPU-time ratio times the most even share of
+            # whole chunks (9 chunks on 2 workers: 9 / 5 = 1.8).
+            balance = run["chunks"] / math.ceil(run["chunks"] / workers)
+            balance_first = first["chunks"] / math.ceil(first["chunks"] / args.workers[0])
+            bound = first["cpu_seconds"] / run["cpu_seconds"] * balance / balance_first
+            print(f"  speed-up over workers={args.workers[0]}: {first['seconds'] / run['seconds']:.2f}x by wall "
+                  f"time; bound on idle cores {bound:.2f}x (CPU-time ratio x chunk balance {balance:.2f})")
     print(f"floor: decode every block once {first['decode_seconds']:.1f} s + encode {first['tiles']} "
           f"tiles once {first['encode_seconds']:.1f} s = {floor:.1f} s")
     print(f"floor / cut (workers={args.workers[0]}): {floor / first['seconds']:.2f} by wall time; "
           f"{first['floor_cpu_seconds']:.1f} / {first['cpu_seconds']:.1f} = "
-          f"{first['floor_cpu_seconds'] / first['cpu_seconds']:.2f} by CPU time of the process "
-          "(steadier on shared cores; one worker only)")
+          f"{first['floor_cpu_seconds'] / first['cpu_seconds']:.2f} by CPU time (steadier on shared cores)")
     naive_rate = naive["tiles"] / naive["seconds"]
     print(f"naive: {naive['tiles']} tiles in {naive['seconds']:.1f} s = {naive_rate:.1f} tiles/s, "
           f"peak RSS {naive['peak_rss_mb']:.0f} MB")

@@ -42,7 +42,6 @@ from tqdm import tqdm
 from . import __version__
 from .errors import InputError
 from .grid import LocationGrid, grid_over, region_crs, to_ground
-from .index import INDEX_FILE, make_locations, make_tiles, write_index
 from .raster import RasterSource, all_valid, open_source, valid_pixel_bounds
 from .timing import StageTimes
 
@@ -515,6 +514,7 @@ def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool,
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+    from .index import INDEX_FILE  # imported late, as in _write_cut_index
     return out / INDEX_FILE
 
 
@@ -545,6 +545,10 @@ def _execute(plan: Plan, staging: Path, workers: int, progress: bool, times: Sta
 
 
 def _write_cut_index(plan: Plan, kept, staging: Path) -> None:
+    # Imported here: the worker processes, which import this module, need none of geopandas
+    # (0.5 s and 150 MB each).
+    from .index import make_locations, make_tiles, write_index
+
     options, grid = plan.options, plan.grid
     flat = np.array([k[0] for k in kept])
     source_index = np.array([k[1] for k in kept])

@@ -333,6 +333,21 @@ def render_tile(buffer: np.ndarray, coeffs, tile_px: int) -> np.ndarray:
     ).reshape(tile_px, tile_px, buffer.shape[2])
 
 
+def _surely_valid(buffer: np.ndarray, coeffs: np.ndarray, tile_px: int) -> np.ndarray:
+    """Per tile, whether its affine rendering is valid everywhere without looking: the buffer is
+    valid everywhere and every sample lies a pixel inside it, so that each bilinear validity is
+    exactly 255 (OpenCV's weights sum to one exactly). Saves averaging most tiles' validity."""
+    height, width = buffer.shape[:2]
+    if cv2.minMaxLoc(cv2.extractChannel(buffer, buffer.shape[2] - 1))[0] < 255:
+        return np.zeros(len(coeffs), bool)
+    centres = np.array([0.5, tile_px - 0.5])  # the outermost tile pixel centres
+    u, v = (grid.ravel() for grid in np.meshgrid(centres, centres))
+    a, b, c, d, e, f = (column[:, None] for column in coeffs.T)
+    col = a * u + b * v + c - 0.5  # buffer coordinates with pixel centres at whole numbers
+    row = d * u + e * v + f - 0.5
+    return (col.min(axis=1) >= 1) & (col.max(axis=1) <= width - 2) & (row.min(axis=1) >= 1) & (row.max(axis=1) <= height - 2)
+
+
 def _colour(tile: np.ndarray) -> np.ndarray:
     """The colour bands of a tile with its validity band last, contiguous (rows x cols x bands).
 
@@ -422,6 +437,7 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path):
                 footprint = options.footprint_m(scale)
                 with times.stage("resample"):
                     coeffs, residual = tile_affines(grid.crs, dataset.crs, transform, xs, ys, footprint, n)
+                    surely_valid = _surely_valid(buffer, coeffs, n)
                 planar = None  # bands-first copy for GDAL's warper, made if a tile needs it
                 (staging / tile_path(source.epoch, scale, ids[0], options.image_format)).parent.mkdir(
                     parents=True, exist_ok=True)
@@ -434,7 +450,10 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path):
                                 planar = np.ascontiguousarray(np.moveaxis(buffer, -1, 0))
                             tile = np.moveaxis(warp_tile(planar, transform, dataset.crs, grid.crs,
                                                          xs[k], ys[k], footprint, n), 0, -1)
-                        invalid = 1.0 - cv2.mean(tile)[tile.shape[2] - 1] / 255.0
+                        if surely_valid[k] and residual[k] <= AFFINE_TOLERANCE_PX:
+                            invalid = 0.0
+                        else:
+                            invalid = 1.0 - cv2.mean(tile)[tile.shape[2] - 1] / 255.0
                         if invalid > options.max_nodata + 1e-6:
                             continue
                         pixels = _colour(tile)

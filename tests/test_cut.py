@@ -329,3 +329,19 @@ def test_fine_rasters_get_smaller_chunks(tmp_path, monkeypatch):
         assert span_m <= 400 * plan.sources[0].ground_res_m + 1e-6
     # 400 px of 0.25 m = 100 m: (100 - 60) // 20 + 1 = 3 locations a side, not the 9 x 9 grid.
     assert max(len(flat) for flat in plan.chunks()) == 9
+
+
+def test_validity_shortcut_changes_no_byte(tmp_path, monkeypatch):
+    """Tiles inside a fully valid buffer skip averaging their validity; averaging every tile
+    gives the same files, including the partial tiles at the raster's edge."""
+    import geotiles.cut as cut_module
+
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 130, 1.0)
+    options = CutOptions(**{**TILE.__dict__, "max_nodata": 0.3})  # keeps tiles that overhang the edge
+    index = read_index(cut([raster], tmp_path / "fast", options).parent)
+    assert (index.tiles.nodata_fraction > 0).any() and (index.tiles.nodata_fraction == 0).any()
+    monkeypatch.setattr(cut_module, "_surely_valid", lambda buffer, coeffs, n: np.zeros(len(coeffs), bool))
+    cut([raster], tmp_path / "averaged", options)
+    assert _tree_digest(tmp_path / "fast") == _tree_digest(tmp_path / "averaged")
+    averaged = read_index(tmp_path / "averaged")
+    assert index.tiles.drop(columns="geometry").equals(averaged.tiles.drop(columns="geometry"))

@@ -20,6 +20,7 @@ import io
 import math
 import os
 import shutil
+import threading
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
@@ -384,31 +385,30 @@ AFFINE_TOLERANCE_PX = 0.05
 
 # While a cut runs, its datasets stay open from one chunk to the next (in a worker process, until
 # it exits): GDAL drops a dataset's cached blocks when it is closed, and a chunk shares the blocks
-# under its overlap with the chunk before.
-_kept_open: tuple[ExitStack, dict] | None = None
+# under its overlap with the chunk before. Per thread, as GDAL handles are.
+_kept_open = threading.local()
 
 
 @contextmanager
 def _keeping_datasets_open():
-    global _kept_open
     with ExitStack() as closers:
-        _kept_open = (closers, {})
+        _kept_open.datasets = (closers, {})
         try:
             yield
         finally:
-            _kept_open = None
+            del _kept_open.datasets
 
 
 def _keep_datasets_open_in_worker() -> None:
-    global _kept_open
-    _kept_open = (ExitStack(), {})
+    _kept_open.datasets = (ExitStack(), {})
 
 
 def _dataset(source: RasterSource, closers: ExitStack):
     """The source opened, until ``closers`` closes, or longer within _keeping_datasets_open."""
-    if _kept_open is None:
+    kept = getattr(_kept_open, "datasets", None)
+    if kept is None:
         return closers.enter_context(source.open())
-    kept_closers, datasets = _kept_open
+    kept_closers, datasets = kept
     if source not in datasets:
         datasets[source] = kept_closers.enter_context(source.open())
     return datasets[source]

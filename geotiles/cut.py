@@ -2,13 +2,14 @@
 
 How it stays fast and bounded in memory: locations are processed in square chunks. For each
 chunk and input, the window of the raster that covers all the chunk's tiles is decoded once at
-full resolution; for each scale it is box-averaged (OpenCV, integer factor) to about the tile
-resolution (a file with overviews is read decimated by GDAL instead), and each tile is rendered from that in-memory buffer: the map from tile pixels to
-buffer pixels is fitted per tile by an affine (exact CRS transforms on a 3 x 3 lattice) and
-resampled bilinearly on uint8 by OpenCV, with GDAL's warper for a tile whose map is not affine to
-within AFFINE_TOLERANCE_PX. A naive cutter reads and resamples the full-resolution window of
-every tile separately; neighbouring tiles overlap many times over at a 20 m spacing, so that work
-is repeated many times (see benchmarks/bench_cut.py, which also prints where the time goes).
+full resolution and box-averaged per scale (OpenCV) to about the tile resolution; a file with
+overviews is read decimated by GDAL instead. Each tile is rendered from that in-memory buffer:
+the map from tile pixels to buffer pixels is fitted per tile by an affine (exact CRS transforms
+on a 3 x 3 lattice) and resampled bilinearly on uint8 by OpenCV, with GDAL's warper for a tile
+whose map is not affine to within AFFINE_TOLERANCE_PX. A naive cutter reads and resamples the
+full-resolution window of every tile separately; neighbouring tiles overlap many times over at
+a 20 m spacing, so that work is repeated many times (see benchmarks/bench_cut.py, which also
+prints where the time goes, against the floor of decoding once and encoding once).
 
 Outputs are built in a staging directory beside the target and renamed into place at the end, so
 an interrupted run never leaves a directory that looks finished.

@@ -8,7 +8,7 @@ from contextlib import contextmanager
 
 
 class StageTimes:
-    """Accumulated seconds per stage; cheap enough (~0.1 us a stage) to time every tile."""
+    """Accumulated seconds per stage; cheap enough (about a microsecond a stage) to time every tile."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = defaultdict(float)

@@ -345,3 +345,18 @@ def test_validity_shortcut_changes_no_byte(tmp_path, monkeypatch):
     assert _tree_digest(tmp_path / "fast") == _tree_digest(tmp_path / "averaged")
     averaged = read_index(tmp_path / "averaged")
     assert index.tiles.drop(columns="geometry").equals(averaged.tiles.drop(columns="geometry"))
+
+
+def test_stage_times_add_up_within_the_wall_time(tmp_path):
+    import time
+
+    from geotiles.timing import StageTimes
+
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 130, 1.0)
+    times = StageTimes()
+    start = time.perf_counter()
+    cut([raster], tmp_path / "out", TILE, times=times)
+    wall = time.perf_counter() - start
+    assert set(times.seconds) == {"plan", "read", "decimate", "resample", "encode", "write", "index"}
+    assert all(seconds > 0 for seconds in times.seconds.values())
+    assert sum(times.seconds.values()) <= wall

@@ -30,13 +30,12 @@ def peak_shift(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     spectrum = np.fft.fft2((a - a.mean()) * window) * np.conj(np.fft.fft2((b - b.mean()) * window))
     corr = np.fft.fftshift(np.real(np.fft.ifft2(spectrum)))
     peak = np.array(np.unravel_index(np.argmax(corr), corr.shape))
-    shift = peak - np.array(corr.shape) // 2
+    shift = (peak - np.array(corr.shape) // 2).astype(float)
     for axis in (0, 1):
         before, after = peak.copy(), peak.copy()
         before[axis] -= 1
         after[axis] = (after[axis] + 1) % corr.shape[axis]
         m, z, p = corr[tuple(before)], corr[tuple(peak)], corr[tuple(after)]
-        shift = shift.astype(float)
         shift[axis] += 0.5 * (m - p) / (m - 2 * z + p) if m - 2 * z + p != 0 else 0.0
     return shift
 

@@ -13,6 +13,10 @@ class InputError(Exception):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path else problem)
 
+    def __reduce__(self):
+        # Raised in worker processes (cut, simulate --workers N): it must survive pickling.
+        return type(self), (self.path, self.problem)
+
 
 def describe_failure(exc: BaseException) -> str | None:
     """One line for an expected failure that did not come as an InputError, else None (a bug).

@@ -233,6 +233,10 @@ CASES = {
     "cut/corrupt raster blocks": Case("geotiles", lambda w: ["cut", str(w / "inputs" / "corrupt_blocks.tif"),
                                                              "--out", str(w / "o"), "--size", "60"],
                                       r"corrupt_blocks\.tif"),
+    "cut/corrupt raster blocks, 2 workers": Case("geotiles", lambda w: ["cut", str(w / "inputs" / "corrupt_blocks.tif"),
+                                                                        "--out", str(w / "o"), "--size", "60",
+                                                                        "--workers", "2"],
+                                                 r"corrupt_blocks\.tif", marks=(pytest.mark.slow,)),
     "cut/raster smaller than a tile": Case("geotiles", CUT("--out", "{w}/o", "--size", "1e6"), r"smaller than one"),
     # --- outputs that must never be replaced or cannot be written
     "cut/out is the input's folder": Case("geotiles", CUT("--out", "{w}/inputs"), r"holds the input"),
@@ -570,3 +574,14 @@ def test_a_manifest_of_another_tool_is_not_ours(tmp_path):
         check_destination(folder, overwrite=True)
     write_manifest(folder, "geotiles cut")
     assert check_destination(folder, overwrite=True) == folder
+
+
+def test_an_input_error_survives_the_trip_from_a_worker_process():
+    import pickle
+
+    from geotiles.errors import InputError
+    from geotiles.outputs import OutputBusy
+
+    for error in (InputError("/data/x.tif", "unreadable"), OutputBusy("/runs/r", "is in use")):
+        back = pickle.loads(pickle.dumps(error))
+        assert type(back) is type(error) and (back.path, back.problem) == (error.path, error.problem)

@@ -29,7 +29,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from . import __version__
-from .errors import InputError
+from .errors import InputError, describe_failure
 
 MANIFEST = ".geotiles-g2cl.json"
 TOOL = "geotiles-g2cl"
@@ -89,6 +89,17 @@ def free_disk_bytes(out: str | os.PathLike) -> int:
     while not place.exists():
         place = place.parent
     return shutil.disk_usage(place).free
+
+
+def failure_message(exc: BaseException) -> str | None:
+    """The one line a command prints for an expected failure (None: a bug, keep the traceback).
+    An output that exists is worded with the flag that replaces it."""
+    message = describe_failure(exc)
+    if message is None:
+        return None
+    if isinstance(exc, OutputExists):
+        message += "; pass --overwrite to replace it"
+    return " ".join(message.split())
 
 
 # --- ownership ----------------------------------------------------------------------------------

@@ -20,10 +20,10 @@ from pathlib import Path
 import click
 import pandas as pd
 
-from geotiles.errors import InputError, describe_failure
+from geotiles.errors import InputError
 from geotiles.outputs import (
-    OutputExists,
     check_destination,
+    failure_message,
     locked,
     read_manifest,
     write_manifest,
@@ -192,12 +192,10 @@ def exit_cleanly(main) -> None:
         click.echo("Aborted!", err=True)
         sys.exit(1)
     except Exception as exc:
-        message = describe_failure(exc)
+        message = failure_message(exc)
         if message is None:
             raise
-        if isinstance(exc, OutputExists):
-            message += "; pass --overwrite to replace it"
-        click.ClickException(" ".join(message.split())).show()
+        click.ClickException(message).show()
         sys.exit(1)
 
 

@@ -22,17 +22,6 @@ from .evaluate import (
 from .gallery import engine_option, model_option
 
 
-def _lonlat(ctx, param, value):
-    if value is None:
-        return None
-    try:
-        lon, lat = (float(part) for part in value.split(","))
-    except ValueError:
-        raise click.BadParameter(f"{value!r} is not LON,LAT in degrees", param=param) from None
-    if not (-180 <= lon <= 180 and -90 <= lat <= 90):
-        raise click.BadParameter(f"{value!r} is not LON,LAT in degrees", param=param)
-    return lon, lat
-
 
 @click.command(short_help="Estimate where UAV images were taken.")
 @click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path))
@@ -51,7 +40,7 @@ def _lonlat(ctx, param, value):
                    "XMP yaw.")
 @click.option("--unrotated", is_flag=True,
               help="Images without a heading are north-up already: use them as they are.")
-@click.option("--near", type=str, callback=_lonlat, default=None, metavar="LON,LAT",
+@click.option("--near", type=str, callback=options.lonlat, default=None, metavar="LON,LAT",
               help="Prior position (a last fix, an INS estimate); needs --radius and --gallery.")
 @click.option("--radius", "radius_m", type=options.finite(min=0, min_open=True), default=None,
               help="Search only the tiles whose centre lies within this many metres of --near.")

@@ -19,18 +19,6 @@ from .evaluate import (
 )
 
 
-def _lonlat(ctx, param, value):
-    if value is None:
-        return None
-    try:
-        lon, lat = (float(v) for v in value.split(","))
-    except ValueError:
-        raise click.BadParameter(f"expected LON,LAT such as 85.52,27.63, got {value!r}") from None
-    if not (-180 <= lon <= 180 and -90 <= lat <= 90):
-        raise click.BadParameter(f"{value!r} is not a longitude,latitude pair")
-    return lon, lat
-
-
 @click.command(short_help="Position a whole flight: filtered and smoothed tracks.")
 @checkpoint_option
 @index_option
@@ -45,7 +33,7 @@ def _lonlat(ctx, param, value):
                    "without an EXIF time, which are refused otherwise).")
 @click.option("--frames", "frames_csv", type=click.Path(dir_okay=False, path_type=Path),
               help="A CSV path,time_s[,heading_deg,altitude_m] of frames (e.g. from a video).")
-@click.option("--start", callback=_lonlat, default=None,
+@click.option("--start", callback=options.lonlat, default=None,
               help="LON,LAT of the first frame [default: no prior, anywhere on the grid].")
 @click.option("--max-speed", type=options.finite(min=0, min_open=True), default=None,
               help="Fastest ground speed in m/s the transition allows [default: 15, a "

@@ -11,7 +11,6 @@ import signal
 
 import click
 
-from ..errors import describe_failure
 
 # command name -> "module:attribute"; each module defines one click command.
 COMMANDS = {
@@ -58,14 +57,12 @@ class LazyGroup(click.Group):
         except (click.ClickException, click.exceptions.Exit, click.exceptions.Abort):
             raise
         except Exception as exc:
-            from ..outputs import OutputExists
+            from ..outputs import failure_message
 
-            message = describe_failure(exc)
+            message = failure_message(exc)
             if message is None:
                 raise
-            if isinstance(exc, OutputExists):
-                message += "; pass --overwrite to replace it"
-            raise click.ClickException(" ".join(message.split())) from exc
+            raise click.ClickException(message) from exc
 
 
 def _interrupt(signum, frame):

@@ -41,6 +41,19 @@ def finite(min=None, max=None, *, min_open=False, max_open=False) -> FiniteFloat
     return FiniteFloat(min, max, min_open=min_open, max_open=max_open)
 
 
+def lonlat(ctx, param, value):
+    """Callback of a LON,LAT option (degrees): a (lon, lat) tuple, or None when not given."""
+    if value is None:
+        return None
+    try:
+        lon, lat = (float(part) for part in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not LON,LAT in degrees", param=param) from None
+    if not (-180 <= lon <= 180 and -90 <= lat <= 90):  # NaN fails this too
+        raise click.BadParameter(f"{value!r} is not LON,LAT in degrees", param=param)
+    return lon, lat
+
+
 force = click.option(
     "--force", is_flag=True,
     help="Go ahead although the plan is past the sane size or the estimated free disk.",

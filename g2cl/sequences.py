@@ -31,8 +31,10 @@ CSV_OPTIONAL = ("heading_deg", "altitude_m")
 @dataclass
 class Sequence:
     """One flight's frames in order. ``heading_deg``, ``altitude_m`` and ``true_lonlat`` (F, 2)
-    are NaN where unknown. ``fixes`` (F, 3): lon, lat and sigma in metres of a position fix of
-    another stage (registration, pending), NaN where a frame has none; None: no fixes at all."""
+    are NaN where unknown. ``source``: where the frames come from, 'index' (a simulated flight:
+    ``frame_ids`` are its UAV tile ids), 'photos' or 'csv'. ``fixes`` (F, 3): lon, lat and sigma
+    in metres of a position fix of another stage, NaN where a frame has none; None: no fixes
+    at all (`g2cl track --register` makes them from registration instead)."""
 
     sequence_id: str
     frame_ids: list[str]
@@ -41,6 +43,7 @@ class Sequence:
     heading_deg: np.ndarray
     altitude_m: np.ndarray
     true_lonlat: np.ndarray
+    source: str
     fixes: np.ndarray | None = None
 
     def has_truth(self) -> bool:
@@ -88,6 +91,7 @@ def index_sequences(index: Index, sequence_ids=None) -> list[Sequence]:
             heading_deg=rows["heading_deg"].to_numpy(np.float64),
             altitude_m=rows["altitude_m"].to_numpy(np.float64),
             true_lonlat=rows[["lon", "lat"]].to_numpy(np.float64),
+            source="index",
         ), source))
     return sequences
 
@@ -122,6 +126,7 @@ def photo_sequence(directory: str | os.PathLike, *, interval_s: float | None = N
         heading_deg=np.array([optional(p.heading_deg) for p in poses], dtype=np.float64),
         altitude_m=np.array([optional(p.height_above_ground_m) for p in poses], dtype=np.float64),
         true_lonlat=np.array([[p.lon, p.lat] for p in poses], dtype=np.float64),
+        source="photos",
     ), directory)
 
 
@@ -154,4 +159,5 @@ def csv_sequence(path: str | os.PathLike) -> Sequence:
         heading_deg=numbers["heading_deg"],
         altitude_m=numbers["altitude_m"],
         true_lonlat=np.full((len(table), 2), np.nan),
+        source="csv",
     ), path)

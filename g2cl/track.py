@@ -21,17 +21,28 @@ matrix-vector product (about 1 ms per 100,000 states, see ``benchmarks/bench_tra
 - **Emission** of a frame at each location: the softmax, at ``temperature``, of the location's
   best retrieval similarity (over its gallery tiles), mixed with a uniform floor ``floor``: a
   retrieval can be confidently wrong (a repeated roof, a changed field), and without a floor one
-  such frame would make the true position impossible for the rest of the flight. Optional
-  per-frame fixes (``lon, lat, sigma_m``: e.g. registered positions, pending) multiply in a
-  Gaussian likelihood; the start prior (``--start``) is the same Gaussian, cut at 3 sigma.
+  such frame would make the true position impossible for the rest of the flight. The start
+  prior (``--start``) is a Gaussian in metres, cut at 3 sigma.
+- **Position fixes** (``lon, lat, sigma_m`` per frame, e.g. registered positions): a fix
+  multiplies the frame's emission by its Gaussian likelihood at each state, evaluated for the
+  state's *cell*: sigma widened by the cell's own spread (``spacing / sqrt 12`` per axis), since
+  the state stands for all the ground nearer to it than to any other location. A fix is first
+  gated as the raw fix is (below): one that lies in the least likely ``gate`` share of the
+  prediction is rejected and the frame contributes its retrieval only, in filtering and in
+  smoothing alike, so a wrong fix beyond the speed bound cannot drag the track.
 - **Filtering** (online, one frame at a time, :class:`ForwardFilter`):
   ``alpha_t = L_t * (K_t^T alpha_{t-1})``, normalised. **Smoothing** (after the flight):
   ``beta_{t-1} = K_t (L_t * beta_t)`` and ``gamma_t = alpha_t * beta_t``, normalised.
 - **Estimate**: the posterior-weighted mean of the locations within ``estimate_spacings`` grid
   spacings of the most probable one (filtered or smoothed; 0: that location alone). The UAV
   flies between grid points, and neighbouring locations' tiles overlap, so their shares of the
-  posterior say where between them it is. **Confidence**: the posterior mass within
-  ``confidence_radius_m`` of the estimate.
+  posterior say where between them it is. A frame with an accepted fix knows more than the
+  grid: when the most probable location lies within one spacing of the fix, the posterior mass
+  of the neighbourhood's locations within one spacing of the fix is placed at the fix itself
+  (retrieval says which cell, the fix where in it), the rest stays at its locations: the
+  *fix-weighted* estimate (``on_fix``). Otherwise the fix and the posterior disagree and the
+  grid estimate stands. **Confidence**: the posterior mass within ``confidence_radius_m`` of
+  the estimate.
 - **Rejection**: a frame's raw fix (its top-1 retrieved location) is rejected as impossible when
   it lies in the least likely ``gate`` share of the prediction: the predicted probability of
   every location within one spacing of the fix is no higher than that of locations holding, all
@@ -59,6 +70,11 @@ from geotiles.geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
 # between frames seconds apart.
 DEFAULT_MAX_SPEED_M_S = 15.0
 WITHIN_M = (5, 10, 20)
+# Registered fixes' sigma: their measured errors (benchmarks/results/register_*.md) are 1.45 m
+# median, 1.57 m p90 against the truth on banepa-xp (its map's designed 1.44 m shift; 0.10 m
+# against the map's own frame) and 1.3-2.0 m against the EXIF GPS for the 6 Brighton photos
+# that register: 2 m covers all of them at one sigma.
+REGISTERED_SIGMA_M = 2.0
 
 
 @dataclass(frozen=True)
@@ -167,23 +183,24 @@ def fix_likelihood(grid: StateGrid, lon: float, lat: float, sigma_m: float,
     return likelihood
 
 
-def frame_likelihoods(grid: StateGrid, similarities, config: TrackConfig,
-                      fixes=None) -> np.ndarray:
-    """(F, N) emissions: the retrieval likelihood of each frame, times the Gaussian likelihood
-    of its fix where ``fixes`` (F, 3: lon, lat, sigma_m; NaN rows for none) gives one."""
-    likelihoods = retrieval_likelihood(similarities, config.temperature, config.floor)
-    if fixes is not None:
-        for frame, (lon, lat, sigma) in enumerate(np.asarray(fixes, dtype=np.float64)):
-            if np.isfinite([lon, lat, sigma]).all():
-                likelihoods[frame] *= fix_likelihood(grid, lon, lat, sigma)
-    return likelihoods
-
-
 def outside_credible(predicted: np.ndarray, candidates: np.ndarray, gate: float) -> bool:
     """Whether every state of ``candidates`` is among the least likely ``gate`` of ``predicted``:
     the states no more likely than the best candidate hold less than ``gate`` of the mass."""
     best = predicted[candidates].max()
     return bool(predicted[predicted <= best].sum() < gate * predicted.sum())
+
+
+@dataclass(frozen=True)
+class FrameUpdate:
+    """What :meth:`ForwardFilter.update` did with one frame: the prediction and the posterior,
+    whether the raw fix was rejected, whether the position fix was used, and the likelihood
+    that entered (retrieval, times the fix where used: what smoothing must use too)."""
+
+    predicted: np.ndarray
+    posterior: np.ndarray
+    rejected: bool
+    fix_used: bool
+    likelihood: np.ndarray
 
 
 class ForwardFilter:
@@ -208,27 +225,44 @@ class ForwardFilter:
             predicted = transposed @ predicted
         return predicted
 
-    def update(self, likelihood: np.ndarray, time_s: float,
-               raw_fix: int | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
-        """(prediction, posterior, rejected) after the frame at ``time_s``.
+    def update(self, likelihood: np.ndarray, time_s: float, raw_fix: int | None = None,
+               fix=None) -> FrameUpdate:
+        """The frame at ``time_s``: its retrieval ``likelihood`` (N,), its top-1 state
+        ``raw_fix`` and an optional position ``fix`` (lon, lat, sigma_m) (module notes).
 
-        ``rejected``: whether the state ``raw_fix`` (the frame's top-1) was impossible under the
-        prediction (module notes); a frame whose likelihood is 0 wherever the prediction is not
-        leaves the prediction as the posterior and counts as rejected."""
+        A raw fix or a fix is rejected when impossible under the prediction; a frame whose
+        likelihood is 0 wherever the prediction is not leaves the prediction as the posterior
+        and counts as rejected."""
         predicted = self.predict(time_s)
-        rejected = False
+        rejected = fix_rejected = False
         if raw_fix is not None and self.posterior is not None:
-            near = self.grid.within(self.grid.lon[raw_fix], self.grid.lat[raw_fix],
-                                    self.grid.spacing_m)
-            rejected = outside_credible(predicted, np.union1d(near, [raw_fix]), self.config.gate)
-        posterior = predicted * likelihood
+            rejected = self._impossible(predicted, self.grid.lon[raw_fix],
+                                        self.grid.lat[raw_fix], extra=raw_fix)
+        used = likelihood
+        if fix is not None:
+            lon, lat, sigma = fix
+            fix_rejected = self.posterior is not None and self._impossible(predicted, lon, lat)
+            if not fix_rejected:
+                cell_sigma = math.hypot(sigma, self.grid.spacing_m / math.sqrt(12.0))
+                used = likelihood * fix_likelihood(self.grid, lon, lat, cell_sigma)
+                if not (predicted * used).sum() > 0:  # a fix off the grid: nothing to weigh
+                    used, fix_rejected = likelihood, True
+        posterior = predicted * used
         total = posterior.sum()
         if total > 0:
             posterior = posterior / total
         else:
             posterior, rejected = predicted, True
         self.posterior, self.time_s = posterior, float(time_s)
-        return predicted, posterior, rejected
+        return FrameUpdate(predicted, posterior, rejected, fix is not None and not fix_rejected,
+                           used)
+
+    def _impossible(self, predicted: np.ndarray, lon: float, lat: float, extra=None) -> bool:
+        """Whether every state within one spacing of (lon, lat), and its nearest state (or
+        ``extra``), lies among the least likely ``gate`` of the prediction."""
+        near = self.grid.within(lon, lat, self.grid.spacing_m)
+        anchor = int(np.argmin(self.grid.distances_m(lon, lat))) if extra is None else extra
+        return outside_credible(predicted, np.union1d(near, [anchor]), self.config.gate)
 
 
 def smooth(alphas: np.ndarray, likelihoods: np.ndarray, time_s, grid: StateGrid,
@@ -250,7 +284,9 @@ def smooth(alphas: np.ndarray, likelihoods: np.ndarray, time_s, grid: StateGrid,
 @dataclass
 class TrackResult:
     """Per frame: ``raw`` (the top-1 state), ``filtered`` and ``smoothed`` (F, 2) lon/lat
-    estimates, their confidences, ``rejected``; and the marginals (F, N) themselves."""
+    estimates, their confidences, ``rejected`` (the raw fix); ``fix_used`` (a position fix
+    entered the filter), ``filtered_on_fix`` / ``smoothed_on_fix`` (the estimate is
+    fix-weighted); and the marginals (F, N) themselves."""
 
     raw: np.ndarray
     filtered: np.ndarray
@@ -258,21 +294,32 @@ class TrackResult:
     filtered_confidence: np.ndarray
     smoothed_confidence: np.ndarray
     rejected: np.ndarray
+    fix_used: np.ndarray
+    filtered_on_fix: np.ndarray
+    smoothed_on_fix: np.ndarray
     alphas: np.ndarray = field(repr=False)
     gammas: np.ndarray = field(repr=False)
 
 
-def estimate(grid: StateGrid, marginal: np.ndarray, config: TrackConfig) -> tuple[np.ndarray, float]:
-    """(lon, lat) estimate of one marginal and its confidence (module notes)."""
+def estimate(grid: StateGrid, marginal: np.ndarray, config: TrackConfig,
+             fix=None) -> tuple[np.ndarray, float, bool]:
+    """(lon, lat) estimate of one marginal, its confidence, and whether it is fix-weighted:
+    ``fix`` (lon, lat), an accepted position fix of the frame, or None (module notes)."""
     best = int(np.argmax(marginal))
     near = grid.within(grid.lon[best], grid.lat[best], config.estimate_spacings * grid.spacing_m)
     near = np.union1d(near, [best])
+    points = unit_vectors(grid.lon[near], grid.lat[near])
+    on_fix = fix is not None and float(haversine_m(grid.lon[best], grid.lat[best], *fix)) <= (
+        grid.spacing_m)
+    if on_fix:
+        agree = haversine_m(grid.lon[near], grid.lat[near], *fix) <= grid.spacing_m
+        points[agree] = unit_vectors(*fix)
     # The weighted mean of unit vectors, pushed back onto the sphere: exact at any longitude.
-    mean = marginal[near] @ unit_vectors(grid.lon[near], grid.lat[near])
+    mean = marginal[near] @ points
     lon = math.degrees(math.atan2(mean[1], mean[0]))
     lat = math.degrees(math.atan2(mean[2], math.hypot(mean[0], mean[1])))
     confidence = float(marginal[grid.within(lon, lat, config.confidence_radius_m)].sum())
-    return np.array([lon, lat]), confidence
+    return np.array([lon, lat]), confidence, on_fix
 
 
 def start_prior(grid: StateGrid, lon: float, lat: float, config: TrackConfig) -> np.ndarray:
@@ -285,10 +332,11 @@ def start_prior(grid: StateGrid, lon: float, lat: float, config: TrackConfig) ->
 
 
 def track(grid: StateGrid, likelihoods, time_s, config: TrackConfig = TrackConfig(), *,
-          prior: np.ndarray | None = None, raw=None) -> TrackResult:
+          prior: np.ndarray | None = None, raw=None, fixes=None) -> TrackResult:
     """Filter and smooth one sequence: ``likelihoods`` (F, N) of each frame at each state,
     ``time_s`` (F,) strictly increasing, ``raw`` (F,) the top-1 state of each frame (default:
-    the most likely state of its emission)."""
+    the most likely state of its emission), ``fixes`` (F, 3) position fixes (lon, lat,
+    sigma_m; NaN rows: none) or None."""
     likelihoods = np.asarray(likelihoods, dtype=np.float64)
     time_s = np.asarray(time_s, dtype=np.float64)
     if likelihoods.ndim != 2 or likelihoods.shape[1] != len(grid):
@@ -297,22 +345,32 @@ def track(grid: StateGrid, likelihoods, time_s, config: TrackConfig = TrackConfi
         raise ValueError("a sequence needs at least two frames, each with one time")
     if not np.all(np.diff(time_s) > 0):
         raise ValueError("frame times must increase strictly")
+    fixes = (np.full((len(time_s), 3), np.nan) if fixes is None
+             else np.asarray(fixes, dtype=np.float64))
+    if fixes.shape != (len(time_s), 3):
+        raise ValueError(f"fixes must be (frames, 3): lon, lat, sigma_m, not {fixes.shape}")
+    given = np.isfinite(fixes).all(axis=1)
     raw = likelihoods.argmax(axis=1) if raw is None else np.asarray(raw, dtype=np.intp)
     online = ForwardFilter(grid, config, prior)
-    alphas = np.empty_like(likelihoods)
-    rejected = np.zeros(len(time_s), bool)
+    alphas, used = np.empty_like(likelihoods), np.empty_like(likelihoods)
+    rejected, fix_used = np.zeros(len(time_s), bool), np.zeros(len(time_s), bool)
     for t, (likelihood, moment) in enumerate(zip(likelihoods, time_s)):
-        _, alphas[t], rejected[t] = online.update(likelihood, moment, int(raw[t]))
-    gammas = smooth(alphas, likelihoods, time_s, grid, config)
-    filtered = [estimate(grid, alpha, config) for alpha in alphas]
-    smoothed = [estimate(grid, gamma, config) for gamma in gammas]
+        update = online.update(likelihood, moment, int(raw[t]), fixes[t] if given[t] else None)
+        alphas[t], used[t], rejected[t], fix_used[t] = (
+            update.posterior, update.likelihood, update.rejected, update.fix_used)
+    gammas = smooth(alphas, used, time_s, grid, config)
+    accepted = [fixes[t, :2] if fix_used[t] else None for t in range(len(time_s))]
+    filtered = [estimate(grid, alpha, config, fix) for alpha, fix in zip(alphas, accepted)]
+    smoothed = [estimate(grid, gamma, config, fix) for gamma, fix in zip(gammas, accepted)]
+
+    def column(estimates, k):
+        return np.array([e[k] for e in estimates])
+
     return TrackResult(
-        raw=raw,
-        filtered=np.array([position for position, _ in filtered]),
-        smoothed=np.array([position for position, _ in smoothed]),
-        filtered_confidence=np.array([confidence for _, confidence in filtered]),
-        smoothed_confidence=np.array([confidence for _, confidence in smoothed]),
-        rejected=rejected, alphas=alphas, gammas=gammas,
+        raw=raw, filtered=column(filtered, 0), smoothed=column(smoothed, 0),
+        filtered_confidence=column(filtered, 1), smoothed_confidence=column(smoothed, 1),
+        rejected=rejected, fix_used=fix_used, filtered_on_fix=column(filtered, 2),
+        smoothed_on_fix=column(smoothed, 2), alphas=alphas, gammas=gammas,
     )
 
 
@@ -327,7 +385,9 @@ def location_similarities(frame_features, gallery_features, gallery_location_ids
 
 
 def sequence_table(grid: StateGrid, result: TrackResult, time_s) -> pd.DataFrame:
-    """One row per frame: raw, filtered and smoothed lon/lat, confidences, rejected."""
+    """One row per frame: raw, filtered and smoothed lon/lat, confidences, whether the raw fix
+    was rejected, whether a position fix entered the filter (``fix_used``) and whether each estimate is
+    fix-weighted (``filtered_on_fix``, ``smoothed_on_fix``)."""
     table = pd.DataFrame({"time_s": np.asarray(time_s, dtype=np.float64)})
     table["raw_lon"], table["raw_lat"] = grid.lon[result.raw], grid.lat[result.raw]
     for name in ("filtered", "smoothed"):
@@ -335,6 +395,9 @@ def sequence_table(grid: StateGrid, result: TrackResult, time_s) -> pd.DataFrame
     table["filtered_confidence"] = result.filtered_confidence
     table["smoothed_confidence"] = result.smoothed_confidence
     table["rejected"] = result.rejected
+    table["fix_used"] = result.fix_used
+    table["filtered_on_fix"] = result.filtered_on_fix
+    table["smoothed_on_fix"] = result.smoothed_on_fix
     return table
 
 
@@ -365,15 +428,59 @@ def flight_metrics(table: pd.DataFrame, *, after_frames: int = 5,
     return metrics
 
 
+def register_sequence(sequence, index, tiles, frame_features, gallery_features, *,
+                      north_up: bool, sigma_m: float, device: str = "cpu",
+                      progress: bool = False) -> tuple[np.ndarray, pd.DataFrame]:
+    """Register each frame of ``sequence`` against its top-k gallery tiles (g2cl.register;
+    ``tiles`` a :class:`g2cl.register.TileCache`, whose config gives k).
+
+    Returns (fixes (F, 3): lon, lat, ``sigma_m`` of the registered frames, NaN rows for the
+    others; per frame ``registered``, ``registered_lon``/``_lat``, ``registered_inliers``,
+    ``registered_inlier_share``, ``registered_tile_id``, ``registered_failure`` and
+    ``registration_ms``, the registration's own time: view, features, match)."""
+    from .register import TIMING_COLUMNS, photo_views, register_queries, uav_views
+    from .retrieval import search
+
+    if sequence.source == "index":  # simulated frames: the index knows their GSD and tilt
+        views = uav_views(index, sequence.frame_ids)
+    else:
+        views = photo_views(sequence.images, sequence.heading_deg)
+    if not north_up:
+        views["heading_deg"] = np.nan
+    ranked = search(frame_features, gallery_features, tiles.config.k, device=device).indices
+    found = register_queries(views, tiles, ranked, progress=progress)
+    ok = found["registered"].to_numpy(bool)
+    table = pd.DataFrame({
+        "registered": ok,
+        "registered_lon": found["lon"].to_numpy(np.float64),
+        "registered_lat": found["lat"].to_numpy(np.float64),
+        "registered_inliers": found["inliers"].to_numpy(),
+        "registered_inlier_share": found["inlier_share"].to_numpy(np.float64),
+        "registered_tile_id": np.where(ok, tiles.gallery["tile_id"].to_numpy()[
+            found["tile_row"].to_numpy()], ""),
+        "registered_failure": found["failure"].to_numpy(),
+        "registration_ms": found[list(TIMING_COLUMNS)].sum(axis=1).to_numpy(),
+    })
+    fixes = np.full((len(table), 3), np.nan)
+    fixes[ok] = np.column_stack([table["registered_lon"], table["registered_lat"],
+                                 np.full(len(table), sigma_m)])[ok]
+    return fixes, table
+
+
 def track_sequences(encoder, index, sequences, config: TrackConfig = TrackConfig(), *,
                     image_size: int, north_up: bool = True, start=None, setting=None,
+                    register=None, register_sigma_m: float = REGISTERED_SIGMA_M,
                     batch_size: int = 64, device: str = "cpu", progress: bool = False):
     """Retrieve every frame of ``sequences`` (:mod:`g2cl.sequences`) against the satellite
     gallery of ``index``, then filter and smooth each sequence over the gallery's locations.
 
-    ``start``: (lon, lat) of the first frame of every sequence, else no prior. Returns (frames,
-    metrics): one row per frame (``sequence_id``, ``frame``, ``frame_id``, ``image``, the
-    :func:`sequence_table` columns, ``true_lon``/``true_lat``, NaN without truth) and
+    ``start``: (lon, lat) of the first frame of every sequence, else no prior. ``register``: a
+    :class:`g2cl.register.RegisterConfig` to register every frame against its top-k tiles and
+    feed the registered positions to the filter as fixes of ``register_sigma_m``
+    (:func:`register_sequence`); without it, a sequence's own ``fixes`` are used, if any.
+    Returns (frames, metrics): one row per frame (``sequence_id``, ``frame``, ``frame_id``,
+    ``image``, the :func:`sequence_table` columns, ``source``, ``true_lon``/``true_lat``, NaN
+    without truth, and with ``register`` the registration's columns) and
     :func:`flight_metrics` per sequence with truth.
     """
     from .data import embed_images
@@ -383,6 +490,11 @@ def track_sequences(encoder, index, sequences, config: TrackConfig = TrackConfig
     embed = dict(image_size=image_size, batch_size=batch_size, device=device, progress=progress)
     gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
                                     **embed)
+    tiles = None
+    if register is not None:
+        from .register import TileCache
+
+        tiles = TileCache(index, gallery, register)
     centres = index.locations.set_index("location_id")
     tables, metrics = [], {}
     grid = None
@@ -394,17 +506,27 @@ def track_sequences(encoder, index, sequences, config: TrackConfig = TrackConfig
         if grid is None:  # one grid for all sequences: its transition kernels are shared
             grid = StateGrid(centres.loc[ids, "lon"].to_numpy(), centres.loc[ids, "lat"].to_numpy())
         prior = None if start is None else start_prior(grid, start[0], start[1], config)
-        likelihoods = frame_likelihoods(grid, similarities, config, sequence.fixes)
+        fixes, registration = sequence.fixes, None
+        if tiles is not None:
+            fixes, registration = register_sequence(
+                sequence, index, tiles, features, gallery_features, north_up=north_up,
+                sigma_m=register_sigma_m, device=device, progress=progress)
+        likelihoods = retrieval_likelihood(similarities, config.temperature, config.floor)
         result = track(grid, likelihoods, sequence.time_s, config, prior=prior,
-                       raw=similarities.argmax(axis=1))
+                       raw=similarities.argmax(axis=1), fixes=fixes)
         table = sequence_table(grid, result, sequence.time_s)
         table.insert(0, "sequence_id", sequence.sequence_id)
         table.insert(1, "frame", np.arange(len(table)))
         table.insert(2, "frame_id", sequence.frame_ids)
         table.insert(3, "image", [os.fspath(p) for p in sequence.images])
+        table["source"] = np.where(result.fix_used,
+                                   "registered" if tiles is not None else "given fix", "retrieval")
         table["raw_location_id"] = ids[result.raw]
         table["heading_deg"], table["altitude_m"] = sequence.heading_deg, sequence.altitude_m
         table["true_lon"], table["true_lat"] = sequence.true_lonlat.T
+        if registration is not None:
+            table = pd.concat([table, registration], axis=1)
+            table["fix_rejected"] = table["registered"] & ~table["fix_used"]
         if sequence.has_truth():
             metrics[sequence.sequence_id] = flight_metrics(table)
         tables.append(table)

@@ -1,6 +1,7 @@
 """What `g2cl track` writes: the per-frame table, the tracks for a GIS and for flight tools, a map.
 
-- ``track.csv``: one row per frame (:func:`g2cl.track.track_sequences`);
+- ``track.csv``: one row per frame (:func:`g2cl.track.track_sequences`), with `--register`
+  also how each frame registered;
 - ``track.gpkg``: layer ``frames`` (points at the smoothed position, every column) and layer
   ``tracks`` (a LineString per sequence and estimate: ``raw``, ``filtered``, ``smoothed`` and,
   when known, ``true``);
@@ -40,6 +41,21 @@ def check_track_output(out_dir: str | os.PathLike, overwrite: bool, inputs=()) -
     return check_destination(out_dir, inputs, overwrite=overwrite)
 
 
+def registration_summary(frames: pd.DataFrame, config, sigma_m: float) -> dict:
+    """metrics.json's `registration` block of a `--register` track: how many frames registered,
+    how many of those fixes the filter used or rejected, and the registration's time."""
+    return {
+        "matcher": config.matcher,
+        "k": config.k,
+        "sigma_m": sigma_m,
+        "frames_registered": int(frames["registered"].sum()),
+        "registration_rate": float(frames["registered"].mean()),
+        "fixes_used": int(frames["fix_used"].sum()),
+        "fixes_rejected": int(frames["fix_rejected"].sum()),
+        "median_ms_per_frame": float(frames["registration_ms"].median()),
+    }
+
+
 def track_layers(frames: pd.DataFrame) -> dict[str, gpd.GeoDataFrame]:
     points = gpd.GeoDataFrame(frames.copy(), crs=CRS, geometry=gpd.points_from_xy(
         frames["smoothed_lon"], frames["smoothed_lat"]))
@@ -59,9 +75,10 @@ def write_gpx(frames: pd.DataFrame, path: str | os.PathLike) -> None:
         "track_fid": codes,
         "track_seg_id": 0,
         "name": frames["frame_id"].astype(str),
-        "desc": [f"{s} t={t:.1f} s confidence {c:.2f}{' rejected fix' if r else ''}"
-                 for s, t, c, r in zip(frames["sequence_id"], frames["time_s"],
-                                       frames["smoothed_confidence"], frames["rejected"])],
+        "desc": [f"{s} t={t:.1f} s confidence {c:.2f} {source}{' rejected fix' if r else ''}"
+                 for s, t, c, source, r in zip(frames["sequence_id"], frames["time_s"],
+                                               frames["smoothed_confidence"], frames["source"],
+                                               frames["rejected"])],
         "ele": frames["altitude_m"] if "altitude_m" in frames else np.nan,
     }, geometry=gpd.points_from_xy(frames["smoothed_lon"], frames["smoothed_lat"]), crs=CRS)
     pyogrio.write_dataframe(points, path, layer="track_points", driver="GPX")

@@ -3,6 +3,7 @@ of an impossible fix, the speed bound, sequence inputs and `g2cl track` end to e
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -22,8 +23,8 @@ from g2cl.track import (
     ForwardFilter,
     StateGrid,
     TrackConfig,
+    estimate,
     fix_likelihood,
-    frame_likelihoods,
     retrieval_likelihood,
     start_prior,
     track,
@@ -161,7 +162,7 @@ def test_the_speed_bound_holds_and_widens_with_the_gap(falloff):
     for gap in (1.0, 4.0, 10.0):
         online = ForwardFilter(grid, config, prior)
         online.update(np.ones(len(grid)), 0.0)
-        _, posterior, _ = online.update(pulling_away, gap)
+        posterior = online.update(pulling_away, gap).posterior
         reach = haversine_m(grid.lon[start], grid.lat[start], grid.lon, grid.lat)
         bound = 10.0 * gap + 20.0 * math.sqrt(2)
         quantum = 20.0 / 4  # kernel radii round up to a quarter spacing
@@ -191,17 +192,63 @@ def test_fix_likelihood_is_a_gaussian_in_metres():
     assert likelihood == pytest.approx(np.exp(-0.5 * (distance / 20.0) ** 2), rel=1e-6)
 
 
-def test_a_fix_multiplies_its_frame_and_no_other():
-    grid, _, _ = square_grid(n=3)
-    config = TrackConfig()
-    similarities = np.random.default_rng(2).uniform(0, 1, (2, 9))
-    fixes = np.array([[grid.lon[4], grid.lat[4], 15.0], [np.nan, np.nan, np.nan]])
-    combined = frame_likelihoods(grid, similarities, config, fixes)
-    retrieval = retrieval_likelihood(similarities, config.temperature, config.floor)
-    assert combined[1] == pytest.approx(retrieval[1])
-    assert combined[0] == pytest.approx(retrieval[0] * fix_likelihood(grid, grid.lon[4],
-                                                                       grid.lat[4], 15.0))
-    assert combined[0, 4] == pytest.approx(retrieval[0, 4])  # the fix's own state: weight 1
+def test_a_registered_fix_pulls_the_track_onto_it_by_hand():
+    # Frame 0 says state 0 (x = 0 m); frame 1's retrieval is flat, its fix says x = 12 m with
+    # sigma 2 m. The prediction is [1/2, 1/2, 0, 0, 0]; a cell's fix sigma is
+    # hypot(2, 10 / sqrt 12): its variance 4 + 100 / 12.
+    config = dataclasses.replace(CHAIN, estimate_spacings=1.5)
+    likelihoods = np.array([[1, 0, 0, 0, 0], [1, 1, 1, 1, 1]], float)
+    fixes = np.array([[np.nan] * 3, [12 * METRE_DEG, 0.0, 2.0]])
+    variance = 4 + 100 / 12
+    q = math.exp(-0.5 * (144 - 4) / variance)  # state 0 (12 m off) against state 1 (2 m off)
+    result = track(chain(), likelihoods, [0.0, 1.0], config, fixes=fixes)
+    assert result.fix_used.tolist() == [False, True]
+    assert result.alphas[1] == pytest.approx([q / (1 + q), 1 / (1 + q), 0, 0, 0])
+    # The mode (state 1, 2 m from the fix) agrees: its neighbourhood is states 0-2, of which
+    # 1 and 2 lie within a spacing of the fix and count at the fix; state 0 stays at 0 m.
+    assert result.filtered_on_fix.tolist() == [False, True]
+    assert result.filtered[1, 0] / METRE_DEG == pytest.approx(12 / (1 + q), abs=1e-6)
+    assert result.smoothed[1] == pytest.approx(result.filtered[1])
+    # Without the fix the flat frame leaves the track between states 0 and 1.
+    alone = track(chain(), likelihoods, [0.0, 1.0], config)
+    assert alone.filtered[1, 0] / METRE_DEG == pytest.approx(5.0, abs=1e-6)
+    assert not alone.fix_used.any() and not alone.filtered_on_fix.any()
+
+
+def test_a_fix_that_disagrees_with_the_mode_leaves_the_grid_estimate():
+    grid = chain()
+    marginal = np.array([0.0, 0.0, 0.1, 0.9, 0.0])
+    config = dataclasses.replace(CHAIN, estimate_spacings=1.5)
+    position, _, on_fix = estimate(grid, marginal, config, fix=(12 * METRE_DEG, 0.0))
+    assert not on_fix  # the mode (30 m) is 18 m from the fix: more than the 10 m spacing
+    assert position[0] / METRE_DEG == pytest.approx(0.1 * 20 + 0.9 * 30, abs=1e-6)
+    position, _, on_fix = estimate(grid, marginal, config, fix=(33 * METRE_DEG, 0.0))
+    assert on_fix and position[0] / METRE_DEG == pytest.approx(0.1 * 20 + 0.9 * 33, abs=1e-6)
+
+
+def test_a_far_wrong_registered_fix_is_rejected_by_the_speed_bound():
+    grid, east, north = square_grid()
+    rng = np.random.default_rng(1)
+    # East along the bottom row, 20 m every 4 s; every frame registers 3 m east of its state.
+    truth = [int(np.flatnonzero((north == 0) & (east == 20 * k))[0]) for k in range(8)]
+    similarities = rng.uniform(0.2, 0.4, (8, len(grid)))
+    similarities[np.arange(8), truth] = 0.8
+    fixes = np.array([(*GEOD.fwd(grid.lon[s], grid.lat[s], 90.0, 3.0)[:2], 2.0) for s in truth])
+    corner = int(np.flatnonzero((north == 220) & (east == 220))[0])  # 280 m away
+    fixes[5, :2] = grid.lon[corner], grid.lat[corner]
+    config = TrackConfig(max_speed_m_s=10.0)
+    result = track(grid, retrieval_likelihood(similarities, config.temperature, config.floor),
+                   np.arange(8) * 4.0, config, fixes=fixes)
+    assert result.fix_used.tolist() == [True] * 5 + [False] + [True] * 2
+    assert not result.rejected.any()  # retrieval's own top-1 was right throughout
+    right = np.array([GEOD.fwd(grid.lon[s], grid.lat[s], 90.0, 3.0)[:2] for s in truth])
+    for track_estimate, on_fix in ((result.filtered, result.filtered_on_fix),
+                                   (result.smoothed, result.smoothed_on_fix)):
+        errors = haversine_m(*track_estimate.T, *right.T)
+        used = result.fix_used
+        assert on_fix.tolist() == used.tolist()
+        assert errors[used].max() < 0.05  # on the registered fixes, below the 20 m grid
+        assert errors[5] < 10.0  # the wrong fix did not drag frame 5 toward the corner
 
 
 def test_frame_times_must_increase_and_a_sequence_needs_two_frames():
@@ -327,33 +374,54 @@ def test_brighton_photos_are_tracked_in_exif_time_order(tmp_path, checkpoint):  
 
 
 @pytest.mark.slow
-def test_cli_tracks_the_flights_of_an_index(tmp_path, checkpoint):  # noqa: F811
-    """`geotiles cut`, `split`, `fly`, then `g2cl track` on the index's own flights."""
+def test_cli_tracks_the_flights_of_an_index_with_registration(tmp_path, checkpoint):  # noqa: F811
+    """`geotiles cut`, `split`, `fly`, then `g2cl track --register` on the index's own flights:
+    the registration columns, and registered fixes that land where the simulator put the UAV."""
     import torch
 
+    from rasterio.transform import from_origin
+
     from geotiles.cli import main as geotiles_main
-    from tests.test_simulate import utm_ortho
+    from tests.rasters import write_raster
+    from tests.test_register import UTM, X0, Y0, scene
 
     torch.set_num_threads(1)
-    ortho = utm_ortho(tmp_path / "ortho.tif", size_m=300.0, pixel_m=0.5)
+    # test_register's ground (240 m at 0.3 m): 50 m tiles 50 m apart, flights from 50 m up.
+    ortho = write_raster(tmp_path / "ortho.tif", scene(0), UTM, from_origin(X0, Y0, 0.3, 0.3))
     data = tmp_path / "data"
-    for args in (["cut", str(ortho), "--size", "40", "--spacing", "20", "--tile-px", "32",
+    for args in (["cut", str(ortho), "--size", "50", "--spacing", "50", "--tile-px", "160",
                   "--scales", "1", "--out", str(data), "-q"],
-                 ["split", str(data), "--test-fraction", "0.5", "--buffer", "0"],
                  ["fly", str(ortho), "--out", str(data), "--pattern", "random", "--frames", "4",
-                  "--flights", "2", "--size", "64x48", "--hfov", "60", "--altitude", "30",
-                  "--split", "test"]):
+                  "--flights", "2", "--hfov", "72", "--altitude", "50", "--speed", "8"]):
         result = CliRunner().invoke(geotiles_main, args)
         assert result.exit_code == 0, result.output
     out = tmp_path / "track"
     result = CliRunner().invoke(main, ["track", "--checkpoint", str(checkpoint), "--index",
-                                       str(data), "--out", str(out), "--device", "cpu"])
+                                       str(data), "--out", str(out), "--device", "cpu",
+                                       "--register", "--register-k", "16"])
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert sorted(metrics["sequences"]) == ["random-s0:000", "random-s0:001"]
+    assert metrics["stage"] == "retrieval + registered fixes"
     tracks = pyogrio.read_dataframe(out / "track.gpkg", layer="tracks")
     assert sorted(tracks["estimate"]) == sorted(["raw", "filtered", "smoothed", "true"] * 2)
     table = pd.read_csv(out / "track.csv")
     frames = read_index(data).tiles.set_index("tile_id")
     truth = frames.loc[table["frame_id"], ["lon", "lat"]].to_numpy()
     assert table[["true_lon", "true_lat"]].to_numpy() == pytest.approx(truth)
+    # Every tile is registered against (16 of 16), so each frame registers however poor the
+    # untrained encoder's retrieval, and the filter must follow the fixes, not the retrieval.
+    registered = table["registered"].to_numpy(bool)
+    assert registered.all(), table["registered_failure"].tolist()
+    block = metrics["registration"]
+    assert (block["k"], block["sigma_m"], block["frames_registered"]) == (16, 2.0, len(table))
+    assert block["fixes_used"] == table["source"].eq("registered").sum() == len(table)
+    assert not table["fix_rejected"].any() and (table["registered_inliers"] >= 12).all()
+    assert (table["registration_ms"] > 0).all()
+    assert table["filtered_on_fix"].all() and table["smoothed_on_fix"].all()
+    for name in ("registered", "filtered", "smoothed"):
+        errors = haversine_m(table[f"{name}_lon"], table[f"{name}_lat"], table["true_lon"],
+                             table["true_lat"])
+        assert errors.max() < 1.0, (name, errors)  # the tiles come from the views' own ortho
+    raw = haversine_m(table["raw_lon"], table["raw_lat"], table["true_lon"], table["true_lat"])
+    assert raw.max() > 20.0  # retrieval alone was wrong: the fixes did the work

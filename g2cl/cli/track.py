@@ -15,6 +15,10 @@ from .evaluate import (
     image_size_option,
     index_option,
     load_model,
+    matcher_option,
+    register_config,
+    register_k_option,
+    register_option,
     setting_option,
 )
 
@@ -54,6 +58,12 @@ def _lonlat(ctx, param, value):
               help="Softmax temperature of the retrieval emission [default: the training tau].")
 @click.option("--confidence-radius", type=options.finite(min=0), default=10.0,
               show_default=True, help="Confidence = posterior mass within this many metres.")
+@register_option
+@register_k_option
+@matcher_option
+@click.option("--register-sigma", type=options.finite(min=0, min_open=True), default=None,
+              help="Sigma in metres of a registered fix in the filter [default: 2, the "
+                   "registration errors measured in benchmarks/results/register_*.md].")
 @setting_option
 @image_size_option
 @batch_size_option
@@ -61,22 +71,28 @@ def _lonlat(ctx, param, value):
 @options.overwrite
 @options.quiet
 def track(checkpoint, index_dir, out_dir, sequence_ids, photo_dir, interval, frames_csv, start,
-          max_speed, temperature, confidence_radius, setting, image_size, batch_size, device,
-          overwrite, quiet):
+          max_speed, temperature, confidence_radius, register, register_k, matcher,
+          register_sigma, setting, image_size, batch_size, device, overwrite, quiet):
     """Filter (online) and smooth (after the flight) the positions of a flight's frames.
 
     Each frame is retrieved against the satellite tiles of --index; an HMM over the index's
     locations combines the retrieval scores (softmax at --temperature) with a transition that
     allows what the elapsed time at --max-speed allows (see g2cl.track). Per frame: the raw
     top-1 fix, the filtered and smoothed positions, a confidence, and whether the raw fix was
-    rejected as impossible. Positions come from retrieval only: registration is not used.
+    rejected as impossible.
+
+    With --register, each frame is also registered against its top --register-k tiles by
+    local features (g2cl.register); a registered position enters the filter as a Gaussian fix
+    of --register-sigma metres, unless the filter rejects it as impossible, and a frame whose
+    most probable location agrees with its fix is placed at the fix. Frames that do not
+    register contribute retrieval only; track.csv's `source` says which did what.
     """
     import dataclasses
 
     from ..evaluate import gallery_tiles
     from ..sequences import csv_sequence, index_sequences, photo_sequence
-    from ..track import DEFAULT_MAX_SPEED_M_S, TrackConfig, track_sequences
-    from ..track_export import check_track_output, write_track
+    from ..track import DEFAULT_MAX_SPEED_M_S, REGISTERED_SIGMA_M, TrackConfig, track_sequences
+    from ..track_export import check_track_output, registration_summary, write_track
 
     if photo_dir is not None and frames_csv is not None:
         raise click.UsageError("give --photos or --frames, not both")
@@ -85,6 +101,8 @@ def track(checkpoint, index_dir, out_dir, sequence_ids, photo_dir, interval, fra
                                "--photos or --frames")
     if interval is not None and photo_dir is None:
         raise click.UsageError("--interval orders --photos by name; it needs --photos")
+    registration = register_config(register, register_k, matcher)
+    sigma = register_sigma or REGISTERED_SIGMA_M
     inputs = [p for p in (index_dir, checkpoint, photo_dir, frames_csv) if p is not None]
     check_track_output(out_dir, overwrite, inputs)
     # Frames from files are checked before the model loads: a bad input fails at once.
@@ -102,15 +120,18 @@ def track(checkpoint, index_dir, out_dir, sequence_ids, photo_dir, interval, fra
                          confidence_radius_m=confidence_radius)
     frames, metrics = track_sequences(
         encoder, index, sequences, config, image_size=image_size, north_up=train_config.north_up,
-        start=start, setting=setting, batch_size=batch_size, device=device,
-        progress=options.show_progress(quiet))
+        start=start, setting=setting, register=registration, register_sigma_m=sigma,
+        batch_size=batch_size, device=device, progress=options.show_progress(quiet))
     content = {
         "sequences": metrics,
         "frames": len(frames),
         "rejected": int(frames["rejected"].sum()),
         "settings": dataclasses.asdict(config),
         "start": start,
-        "stage": "retrieval (registration not used)",
+        "stage": ("retrieval (registration not used)" if registration is None else
+                  "retrieval + registered fixes"),
+        "registration": None if registration is None else registration_summary(
+            frames, registration, sigma),
         "checkpoint": str(checkpoint),
         "index": str(index_dir),
     }
@@ -120,4 +141,7 @@ def track(checkpoint, index_dir, out_dir, sequence_ids, photo_dir, interval, fra
             parts = [f"{name} median {m['median_m']:.1f} m, max {m['max_m']:.1f} m, "
                      f"{100 * m['within_10m']:.0f}% within 10 m" for name, m in by_estimate.items()]
             click.echo(f"{sequence_id}: " + "; ".join(parts))
-        click.echo(f"{len(frames)} frames, {content['rejected']} raw fixes rejected -> {out_dir}")
+        registered = ("" if registration is None else
+                      f", {content['registration']['fixes_used']} registered fixes used")
+        click.echo(f"{len(frames)} frames, {content['rejected']} raw fixes rejected{registered} "
+                   f"-> {out_dir}")

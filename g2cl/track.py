@@ -37,12 +37,13 @@ matrix-vector product (about 1 ms per 100,000 states, see ``benchmarks/bench_tra
   spacings of the most probable one (filtered or smoothed; 0: that location alone). The UAV
   flies between grid points, and neighbouring locations' tiles overlap, so their shares of the
   posterior say where between them it is. A frame with an accepted fix knows more than the
-  grid: when the most probable location lies within one spacing of the fix, the posterior mass
-  of the neighbourhood's locations within one spacing of the fix is placed at the fix itself
-  (retrieval says which cell, the fix where in it), the rest stays at its locations: the
-  *fix-weighted* estimate (``on_fix``). Otherwise the fix and the posterior disagree and the
-  grid estimate stands. **Confidence**: the posterior mass within ``confidence_radius_m`` of
-  the estimate.
+  grid. A location *agrees* with the fix when some point of its cell may lie within 3 sigma of
+  it: the location is within ``spacing / sqrt 2 + 3 sigma`` of the fix (half a square cell's
+  diagonal). When the most probable location agrees, the posterior mass of every agreeing
+  location of the neighbourhood is placed at the fix itself (retrieval says which cell, the fix
+  where in it) and the rest stays at its locations: the *fix-weighted* estimate (``on_fix``).
+  Otherwise the fix and the posterior disagree and the grid estimate stands.
+  **Confidence**: the posterior mass within ``confidence_radius_m`` of the estimate.
 - **Rejection**: a frame's raw fix (its top-1 retrieved location) is rejected as impossible when
   it lies in the least likely ``gate`` share of the prediction: the predicted probability of
   every location within one spacing of the fix is no higher than that of locations holding, all
@@ -304,16 +305,19 @@ class TrackResult:
 def estimate(grid: StateGrid, marginal: np.ndarray, config: TrackConfig,
              fix=None) -> tuple[np.ndarray, float, bool]:
     """(lon, lat) estimate of one marginal, its confidence, and whether it is fix-weighted:
-    ``fix`` (lon, lat), an accepted position fix of the frame, or None (module notes)."""
+    ``fix`` (lon, lat, sigma_m), an accepted position fix of the frame, or None (module notes)."""
     best = int(np.argmax(marginal))
     near = grid.within(grid.lon[best], grid.lat[best], config.estimate_spacings * grid.spacing_m)
     near = np.union1d(near, [best])
     points = unit_vectors(grid.lon[near], grid.lat[near])
-    on_fix = fix is not None and float(haversine_m(grid.lon[best], grid.lat[best], *fix)) <= (
-        grid.spacing_m)
-    if on_fix:
-        agree = haversine_m(grid.lon[near], grid.lat[near], *fix) <= grid.spacing_m
-        points[agree] = unit_vectors(*fix)
+    on_fix = False
+    if fix is not None:
+        lon, lat, sigma = fix
+        from_fix = haversine_m(grid.lon[near], grid.lat[near], lon, lat)
+        agree = from_fix <= grid.spacing_m / math.sqrt(2.0) + 3.0 * sigma
+        on_fix = bool(agree[near == best][0])
+        if on_fix:
+            points[agree] = unit_vectors(lon, lat)
     # The weighted mean of unit vectors, pushed back onto the sphere: exact at any longitude.
     mean = marginal[near] @ points
     lon = math.degrees(math.atan2(mean[1], mean[0]))
@@ -359,7 +363,7 @@ def track(grid: StateGrid, likelihoods, time_s, config: TrackConfig = TrackConfi
         alphas[t], used[t], rejected[t], fix_used[t] = (
             update.posterior, update.likelihood, update.rejected, update.fix_used)
     gammas = smooth(alphas, used, time_s, grid, config)
-    accepted = [fixes[t, :2] if fix_used[t] else None for t in range(len(time_s))]
+    accepted = [fixes[t] if fix_used[t] else None for t in range(len(time_s))]
     filtered = [estimate(grid, alpha, config, fix) for alpha, fix in zip(alphas, accepted)]
     smoothed = [estimate(grid, gamma, config, fix) for gamma, fix in zip(gammas, accepted)]
 

@@ -204,10 +204,10 @@ def test_a_registered_fix_pulls_the_track_onto_it_by_hand():
     result = track(chain(), likelihoods, [0.0, 1.0], config, fixes=fixes)
     assert result.fix_used.tolist() == [False, True]
     assert result.alphas[1] == pytest.approx([q / (1 + q), 1 / (1 + q), 0, 0, 0])
-    # The mode (state 1, 2 m from the fix) agrees: its neighbourhood is states 0-2, of which
-    # 1 and 2 lie within a spacing of the fix and count at the fix; state 0 stays at 0 m.
+    # The mode (state 1) agrees with the fix, and so do states 0 and 2: each lies within
+    # 10 / sqrt 2 + 3 sigma = 13.1 m of it. All the neighbourhood's mass counts at the fix.
     assert result.filtered_on_fix.tolist() == [False, True]
-    assert result.filtered[1, 0] / METRE_DEG == pytest.approx(12 / (1 + q), abs=1e-6)
+    assert result.filtered[1, 0] / METRE_DEG == pytest.approx(12.0, abs=1e-6)
     assert result.smoothed[1] == pytest.approx(result.filtered[1])
     # Without the fix the flat frame leaves the track between states 0 and 1.
     alone = track(chain(), likelihoods, [0.0, 1.0], config)
@@ -215,15 +215,19 @@ def test_a_registered_fix_pulls_the_track_onto_it_by_hand():
     assert not alone.fix_used.any() and not alone.filtered_on_fix.any()
 
 
-def test_a_fix_that_disagrees_with_the_mode_leaves_the_grid_estimate():
+def test_a_fix_weighs_only_the_locations_that_agree_and_only_when_the_mode_does():
     grid = chain()
-    marginal = np.array([0.0, 0.0, 0.1, 0.9, 0.0])
-    config = dataclasses.replace(CHAIN, estimate_spacings=1.5)
-    position, _, on_fix = estimate(grid, marginal, config, fix=(12 * METRE_DEG, 0.0))
-    assert not on_fix  # the mode (30 m) is 18 m from the fix: more than the 10 m spacing
-    assert position[0] / METRE_DEG == pytest.approx(0.1 * 20 + 0.9 * 30, abs=1e-6)
-    position, _, on_fix = estimate(grid, marginal, config, fix=(33 * METRE_DEG, 0.0))
-    assert on_fix and position[0] / METRE_DEG == pytest.approx(0.1 * 20 + 0.9 * 33, abs=1e-6)
+    marginal = np.array([0.0, 0.1, 0.0, 0.9, 0.0])
+    config = dataclasses.replace(CHAIN, estimate_spacings=2.5)  # neighbourhood: states 1-4
+    position, _, on_fix = estimate(grid, marginal, config)
+    assert not on_fix and position[0] / METRE_DEG == pytest.approx(0.1 * 10 + 0.9 * 30)
+    # A location agrees with a fix of sigma 2 m within 10 / sqrt 2 + 6 = 13.1 m of it. Fix at
+    # 33 m: the mode (state 3) agrees and counts at the fix, state 1 (23 m) stays at 10 m.
+    position, _, on_fix = estimate(grid, marginal, config, fix=(33 * METRE_DEG, 0.0, 2.0))
+    assert on_fix and position[0] / METRE_DEG == pytest.approx(0.1 * 10 + 0.9 * 33, abs=1e-6)
+    # Fix at 12 m: the mode is 18 m from it: they disagree, the grid estimate stands.
+    position, _, on_fix = estimate(grid, marginal, config, fix=(12 * METRE_DEG, 0.0, 2.0))
+    assert not on_fix and position[0] / METRE_DEG == pytest.approx(0.1 * 10 + 0.9 * 30, abs=1e-6)
 
 
 def test_a_far_wrong_registered_fix_is_rejected_by_the_speed_bound():
@@ -419,9 +423,13 @@ def test_cli_tracks_the_flights_of_an_index_with_registration(tmp_path, checkpoi
     assert not table["fix_rejected"].any() and (table["registered_inliers"] >= 12).all()
     assert (table["registration_ms"] > 0).all()
     assert table["filtered_on_fix"].all() and table["smoothed_on_fix"].all()
-    for name in ("registered", "filtered", "smoothed"):
+    # The fixes are as good as registration (the tiles come from the views' own ortho); the
+    # estimates keep the posterior mass of the locations 50 m off that disagree with the fix
+    # (a few per cent under an untrained encoder), so they sit a little off it, far below the
+    # grid's 50 m.
+    for name, bound in (("registered", 1.0), ("filtered", 5.0), ("smoothed", 5.0)):
         errors = haversine_m(table[f"{name}_lon"], table[f"{name}_lat"], table["true_lon"],
                              table["true_lat"])
-        assert errors.max() < 1.0, (name, errors)  # the tiles come from the views' own ortho
+        assert errors.max() < bound, (name, errors)
     raw = haversine_m(table["raw_lon"], table["raw_lat"], table["true_lon"], table["true_lat"])
     assert raw.max() > 20.0  # retrieval alone was wrong: the fixes did the work

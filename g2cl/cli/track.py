@@ -18,7 +18,6 @@ from .evaluate import (
     matcher_option,
     register_config,
     register_k_option,
-    register_option,
     setting_option,
 )
 
@@ -58,7 +57,9 @@ def _lonlat(ctx, param, value):
               help="Softmax temperature of the retrieval emission [default: the training tau].")
 @click.option("--confidence-radius", type=options.finite(min=0), default=10.0,
               show_default=True, help="Confidence = posterior mass within this many metres.")
-@register_option
+@click.option("--register", is_flag=True,
+              help="Also register each frame against its top --register-k tiles by local "
+                   "features (g2cl.register) and feed the registered positions to the filter.")
 @register_k_option
 @matcher_option
 @click.option("--register-sigma", type=options.finite(min=0, min_open=True), default=None,

@@ -491,10 +491,12 @@ def bench_brighton() -> None:
     within = {name: int((e <= 10).sum()) for name, e in errors.items()}
     within_fixes = {name: int((e <= 10).sum()) for name, e in with_fixes.items()}
     reachable = int((off_map <= 10).sum())
+    missing = 18 - within_fixes["smoothed"]
+    verdict = "met" if missing == 0 else f"missed by {missing}"
     lines += ["", f"Within 10 m, retrieval only: raw {within['raw']}/18, filtered "
               f"{within['filtered']}/18, smoothed {within['smoothed']}/18; with registration: "
               f"filtered {within_fixes['filtered']}/18, smoothed **{within_fixes['smoothed']}/18** "
-              f"(goal: 18/18 smoothed, {'met' if within_fixes['smoothed'] == 18 else 'missed by ' + str(18 - within_fixes['smoothed'])}). "
+              f"(goal: 18/18 smoothed, {verdict}). "
               f"Only {reachable} of the 18 photos lie within 10 m of any gallery location: the "
               "orthophoto (from the photos' point cloud, 60% empty) has no tile within 10 m of "
               "the others, so neither retrieval nor registration (which needs a tile showing "

@@ -390,8 +390,8 @@ def location_similarities(frame_features, gallery_features, gallery_location_ids
 
 def sequence_table(grid: StateGrid, result: TrackResult, time_s) -> pd.DataFrame:
     """One row per frame: raw, filtered and smoothed lon/lat, confidences, whether the raw fix
-    was rejected, whether a position fix entered the filter (``fix_used``) and whether each estimate is
-    fix-weighted (``filtered_on_fix``, ``smoothed_on_fix``)."""
+    was rejected, whether a position fix entered the filter (``fix_used``) and whether each
+    estimate is fix-weighted (``filtered_on_fix``, ``smoothed_on_fix``)."""
     table = pd.DataFrame({"time_s": np.asarray(time_s, dtype=np.float64)})
     table["raw_lon"], table["raw_lat"] = grid.lon[result.raw], grid.lat[result.raw]
     for name in ("filtered", "smoothed"):

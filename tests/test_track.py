@@ -144,8 +144,8 @@ def test_a_far_wrong_fix_is_rejected_and_does_not_move_the_track():
     assert result.raw[5] == wrong
     assert result.rejected.tolist() == [False] * 5 + [True] + [False] * 2
     true_lonlat = np.column_stack([grid.lon[truth], grid.lat[truth]])
-    for estimate in (result.filtered, result.smoothed):
-        errors = haversine_m(estimate[:, 0], estimate[:, 1], *true_lonlat.T)
+    for positions in (result.filtered, result.smoothed):
+        errors = haversine_m(positions[:, 0], positions[:, 1], *true_lonlat.T)
         assert errors[1:].max() < 10.0  # frame 0 alone has no motion to lean on
 
 
@@ -314,6 +314,20 @@ def test_cli_bad_csv_fails_in_one_line_and_leaves_nothing(tmp_path):
                                        "--out", str(out)])
     assert result.exit_code == 1
     assert result.output.strip().count("\n") == 0 and "lacks the column(s) time_s" in result.output
+    assert not out.exists()
+
+
+def test_cli_register_k_below_one_fails_in_one_line_and_leaves_nothing(tmp_path):
+    write_photo(tmp_path / "a.jpg")
+    write_photo(tmp_path / "b.jpg")
+    frames = write_frames_csv(tmp_path / "f.csv", ["path,time_s", "a.jpg,0", "b.jpg,1"])
+    out = tmp_path / "track"
+    result = CliRunner().invoke(main, ["track", "--checkpoint", str(tmp_path / "none.pt"),
+                                       "--index", str(tmp_path), "--frames", str(frames),
+                                       "--out", str(out), "--register", "--register-k", "0"])
+    assert result.exit_code == 1
+    assert result.output.strip().count("\n") == 0
+    assert "--register-k must be at least 1" in result.output
     assert not out.exists()
 
 

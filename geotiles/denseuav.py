@@ -1,6 +1,6 @@
 """The DenseUAV benchmark read in place into an index, and the paper's satellite settings.
 
-Layout (see DESIGN.md): ``train/drone/<id>/H80.JPG H90.JPG H100.JPG``, ``train/satellite/<id>/``
+Layout (as DenseUAV publishes it): ``train/drone/<id>/H80.JPG H90.JPG H100.JPG``, ``train/satellite/<id>/``
 with ``H80.tif H90.tif H100.tif`` and their ``_old`` twins, the same under ``test/query_drone``
 and ``test/gallery_satellite``, and GPS lines ``<path> E<lon> N<lat> [<altitude>]`` in
 ``Dense_GPS_train.txt`` / ``Dense_GPS_test.txt``. Folder names are the location ids.

@@ -414,7 +414,7 @@ def check_view_plan(config: SimulateConfig, locations: int, root: Path, *, force
     free = free_disk_bytes(root)
     if needed > free:
         raise InputError(root, f"{summary}, and {free / 1e9:.1f} GB are free there; "
-                               "lower --size or pass --force")
+                               "lower --view-px or pass --force")
 
 
 def _check_location_ids(ids, where: Path) -> None:

@@ -316,7 +316,8 @@ def main(argv=None) -> int:
     parser.add_argument("--tile-px", type=int, help="satellite tile side, pixels")
     parser.add_argument("--altitudes", dest="altitudes_m", type=_floats, help="UAV altitudes, e.g. 80,90,100")
     parser.add_argument("--hfov", dest="hfov_deg", type=finite_float, help="UAV camera horizontal field of view, degrees")
-    parser.add_argument("--view-size", type=_size, help="simulated view size WxH, e.g. 256x144")
+    parser.add_argument("--view-px", "--view-size", dest="view_size", type=_size,
+                        help="simulated view size in pixels WxH, e.g. 256x144")
     parser.add_argument("--max-nodata", type=finite_float, help="largest invalid share of a kept tile or view")
     parser.add_argument("--test-fraction", type=finite_float, help="share of locations in test blocks")
     parser.add_argument("--buffer", dest="buffer_m", type=finite_float,

@@ -42,7 +42,7 @@ from .simulate import _size
               help="Largest crab angle (heading minus course) in degrees, one per flight.")
 @click.option("--max-tilt", type=options.finite(min=0), default=3.0, show_default=True,
               help="Largest random off-nadir tilt in degrees.")
-@click.option("--size", default="256x192", show_default=True, callback=_size,
+@click.option("--view-px", "--size", "size", default="256x192", show_default=True, callback=_size,
               help="Image size WIDTHxHEIGHT in pixels.")
 @click.option("--hfov", type=options.finite(0, 180, min_open=True, max_open=True),
               default=DEFAULT_HFOV_DEG, show_default=True, help="Horizontal field of view (deg).")

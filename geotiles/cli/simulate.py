@@ -41,7 +41,7 @@ def _size(ctx, param, value):
               callback=_altitudes, help="Heights above ground in metres, comma-separated.")
 @click.option("--views-per-altitude", type=click.IntRange(1, MAX_VIEWS_PER_ALTITUDE), default=1, show_default=True,
               help="Views of each location at each altitude, each with its own random draws.")
-@click.option("--size", default="512x384", show_default=True, callback=_size,
+@click.option("--view-px", "--size", "size", default="512x384", show_default=True, callback=_size,
               help="Image size WIDTHxHEIGHT in pixels (4:3 like most drone stills; 8 to 4096 a side).")
 @click.option("--hfov", type=options.finite(0, 180, min_open=True, max_open=True),
               default=DEFAULT_HFOV_DEG, show_default=True,

@@ -27,6 +27,7 @@ from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
+from xml.sax.saxutils import escape
 
 import cv2
 import numpy as np
@@ -73,6 +74,7 @@ class CutOptions:
     max_nodata: float = 0.01
     image_format: str = "jpg"
     quality: int = 95
+    world_files: bool = False  # a world file and a .aux.xml (CRS) beside each tile, for GIS
 
     def footprint_m(self, scale: int) -> float:
         return self.size * self.scale_ratio**scale
@@ -547,6 +549,8 @@ def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool,
             )
         with times.stage("index"):
             _write_cut_index(plan, kept, staging)
+            if options.world_files:
+                write_world_files(plan, kept, staging)
     from .index import INDEX_FILE  # imported late, as in _write_cut_index
     return Path(os.path.abspath(out)) / INDEX_FILE
 
@@ -575,6 +579,33 @@ def _execute(plan: Plan, staging: Path, workers: int, progress: bool, times: Sta
                     bar.update(done)
     kept.sort()
     return kept
+
+
+def world_file_suffix(image_format: str) -> str:
+    """GDAL's world-file name for an image: first and last letters of its suffix, then 'w'."""
+    return f".{image_format[0]}{image_format[-1]}w"
+
+
+def write_world_files(plan: Plan, kept, staging: Path) -> None:
+    """Beside each tile, the world file of its north-up square in the grid's ground CRS and a
+    GDAL ``.aux.xml`` holding that CRS, so GDAL and QGIS open the tile georeferenced.
+
+    A tile covers ``[x - half, x + half] x [y - half, y + half]`` of the ground CRS with square
+    pixels; a world file names the centre of the upper-left pixel.
+    """
+    options, grid = plan.options, plan.grid
+    aux = f'<PAMDataset>\n  <SRS dataAxisToSRSAxisMapping="1,2">{escape(grid.crs_wkt)}</SRS>\n</PAMDataset>\n'
+    ids = grid.location_ids(np.array([k[0] for k in kept]))
+    for (flat, source_index, scale, _), location_id in zip(kept, ids):
+        x, y = grid.xy(flat)
+        half = options.footprint_m(scale) / 2
+        gsd = 2 * half / options.tile_px
+        image = staging / tile_path(plan.sources[source_index].source.epoch, scale, location_id,
+                                    options.image_format)
+        lines = [gsd, 0.0, 0.0, -gsd, float(x) - half + gsd / 2, float(y) + half - gsd / 2]
+        image.with_suffix(world_file_suffix(options.image_format)).write_text(
+            "".join(f"{value:.10f}\n" for value in lines))
+        image.with_name(image.name + ".aux.xml").write_text(aux)
 
 
 def _write_cut_index(plan: Plan, kept, staging: Path) -> None:

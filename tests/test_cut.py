@@ -360,3 +360,22 @@ def test_stage_times_add_up_within_the_wall_time(tmp_path):
     assert set(times.seconds) == {"plan", "read", "decimate", "resample", "encode", "write", "index"}
     assert all(seconds > 0 for seconds in times.seconds.values())
     assert sum(times.seconds.values()) <= wall
+
+
+def test_world_files_open_each_tile_georeferenced(tmp_path):
+    """GDAL reads a tile with its world file and .aux.xml; the pixel centre of the tile maps,
+    through pyproj, to the tile's lon/lat in the index, and its corners to the footprint."""
+    from pyproj import Transformer
+
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 160, 0.5)
+    options = CutOptions(scales=2, spacing=20, size=60, tile_px=48, world_files=True)
+    cut([raster], tmp_path / "out", options)
+    index = read_index(tmp_path / "out")
+    for row in index.tiles.sample(6, random_state=0).itertuples():
+        with rasterio.open(tmp_path / "out" / row.location) as tile:
+            assert tile.crs is not None and tile.width == 48
+            to_wgs84 = Transformer.from_crs(tile.crs, "EPSG:4326", always_xy=True)
+            centre = to_wgs84.transform(*(tile.transform @ (24, 24)))
+            corners = [to_wgs84.transform(*(tile.transform @ c)) for c in ((0, 0), (48, 0), (48, 48), (0, 48))]
+        assert centre == pytest.approx((row.lon, row.lat), abs=1e-9)
+        assert np.asarray(corners) == pytest.approx(np.asarray(row.geometry.exterior.coords)[:4], abs=1e-9)

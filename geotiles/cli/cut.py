@@ -26,12 +26,15 @@ from . import options
               help="Skip a tile whose invalid share exceeds this fraction.")
 @click.option("--format", "image_format", type=click.Choice(["jpg", "png"]), default="jpg", show_default=True)
 @click.option("--quality", type=click.IntRange(1, 100), default=95, show_default=True, help="JPEG quality.")
+@click.option("--world-files", is_flag=True,
+              help="Write a world file and a .aux.xml (the CRS) beside each tile, so that GDAL "
+                   "and QGIS open it georeferenced.")
 @options.workers
 @options.overwrite
 @options.force
 @options.quiet
 def cut(rasters, out, scales, spacing, size, scale_ratio, tile_px, nodata, max_nodata, image_format,
-        quality, workers, overwrite, force, quiet):
+        quality, world_files, workers, overwrite, force, quiet):
     """Cut RASTERS (epochs of one area, any CRS) into north-up tiles around a shared grid.
 
     Writes images under OUT and OUT/index.gpkg with the layers `locations` and `tiles`. A plan
@@ -43,7 +46,7 @@ def cut(rasters, out, scales, spacing, size, scale_ratio, tile_px, nodata, max_n
 
     cut_options = CutOptions(scales=scales, spacing=spacing, size=size, scale_ratio=scale_ratio,
                              tile_px=tile_px, nodata=nodata, max_nodata=max_nodata,
-                             image_format=image_format, quality=quality)
+                             image_format=image_format, quality=quality, world_files=world_files)
     try:
         cut_options.check()
     except ValueError as exc:

@@ -111,6 +111,52 @@ def results_layers(predictions: pd.DataFrame,
 def write_results_gpkg(layers: dict[str, gpd.GeoDataFrame], path: str | os.PathLike) -> None:
     for name in RESULT_LAYERS:
         pyogrio.write_dataframe(layers[name], path, layer=name, driver="GPKG")
+    write_layer_styles(path, LAYER_STYLES)
+
+
+# QGIS draws a layer with the default style that the GeoPackage's ``layer_styles`` table holds
+# for it: one symbol each (kind, RGBA fill or line colour, size or width in mm). A style may
+# name a layer that a run does not write (``registered`` comes with --register).
+LAYER_STYLES = {
+    "queries": ("marker", "35,139,69,255", 2.2),  # the truth: green
+    "predictions": ("marker", "227,26,28,255", 2.2),  # the estimate: red
+    "registered": ("marker", "31,120,180,255", 2.2),  # a registered fix: blue
+    "errors": ("line", "227,26,28,180", 0.4),  # truth -> estimate
+    "gallery": ("fill", "120,120,120,255", 0.2),  # tile footprints, outline only
+}
+_SYMBOL_LAYER = {"marker": "SimpleMarker", "line": "SimpleLine", "fill": "SimpleFill"}
+
+
+def style_qml(kind: str, colour: str, size: float) -> str:
+    """A QGIS style document (QML) with one simple symbol."""
+    options = {
+        "marker": {"name": "circle", "color": colour, "size": size,
+                   "outline_color": "255,255,255,255", "outline_width": 0.2},
+        "line": {"line_color": colour, "line_width": size},
+        "fill": {"style": "no", "color": "0,0,0,0", "outline_color": colour,
+                 "outline_width": size},
+    }[kind]
+    values = "".join(f'<Option type="QString" name="{k}" value="{v}"/>' for k, v in options.items())
+    return ("<!DOCTYPE qgis PUBLIC 'http://mrcc.com/qgis.dtd' 'SYSTEM'>"
+            '<qgis version="3.28" styleCategories="Symbology"><renderer-v2 type="singleSymbol" '
+            'symbollevels="0" enableorderby="0" forceraster="0"><symbols>'
+            f'<symbol type="{kind}" name="0" alpha="1" clip_to_extent="1" force_rhr="0">'
+            f'<layer class="{_SYMBOL_LAYER[kind]}" enabled="1" pass="0" locked="0">'
+            f'<Option type="Map">{values}</Option></layer></symbol></symbols></renderer-v2></qgis>')
+
+
+def write_layer_styles(path: str | os.PathLike, styles: dict) -> None:
+    """The ``layer_styles`` table QGIS reads from a GeoPackage, one default style a layer."""
+    names = list(styles)
+    table = pd.DataFrame({
+        "f_table_catalog": "", "f_table_schema": "", "f_table_name": names,
+        "f_geometry_column": "geom", "styleName": names,
+        "styleQML": [style_qml(*styles[name]) for name in names], "styleSLD": "",
+        "useAsDefault": True, "description": "g2cl default", "owner": "", "ui": "",
+        "update_time": pd.Timestamp("2000-01-01"),  # fixed: same inputs, same bytes
+    })
+    pyogrio.write_dataframe(table, path, layer="layer_styles", driver="GPKG",
+                            layer_options={"FID": "id"})
 
 
 def _figure():

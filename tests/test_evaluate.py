@@ -298,7 +298,7 @@ def test_cli_evaluate_end_to_end(tmp_path, checkpoint):
     assert recomputed["recall@1"] == metrics["recall@1"]
     assert recomputed["by_scale"] == metrics["by_scale"]
     layers = {name for name, _ in pyogrio.list_layers(out / "results.gpkg")}
-    assert layers == {"queries", "predictions", "errors", "gallery"}
+    assert layers == {"queries", "predictions", "errors", "gallery", "layer_styles"}
 
     again = CliRunner().invoke(main, args)
     assert again.exit_code == 1 and "pass --overwrite" in again.output

@@ -52,7 +52,7 @@ def test_results_gpkg_holds_the_four_layers_a_gis_reads(tmp_path):
     predictions, gallery = predictions_table(), gallery_table()
     write_results_gpkg(results_layers(predictions, gallery), path)
     assert {name for name, _ in pyogrio.list_layers(path)} == {"queries", "predictions",
-                                                               "errors", "gallery"}
+                                                               "errors", "gallery", "layer_styles"}
     queries = gpd.read_file(path, layer="queries")
     assert queries.crs.to_epsg() == 4326
     np.testing.assert_allclose(np.c_[queries.geometry.x, queries.geometry.y],
@@ -102,3 +102,25 @@ def test_staged_outputs_appear_together_or_not_at_all(tmp_path):
         assert not (tmp_path / "b.txt").exists()  # nothing is in place before the end
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt"]
     assert (tmp_path / "a.txt").read_text() == "new"
+
+
+def test_results_gpkg_carries_a_qgis_style_for_each_layer(tmp_path):
+    """QGIS reads layer_styles: one default style a layer, valid QML whose symbol kind fits the
+    layer's geometry (points, lines, polygons)."""
+    import xml.etree.ElementTree as ElementTree
+
+    from g2cl.export import write_layer_styles, LAYER_STYLES
+
+    path = tmp_path / "r.gpkg"
+    points = gpd.GeoDataFrame({"a": [1]}, geometry=gpd.points_from_xy([0.0], [0.0]), crs="EPSG:4326")
+    pyogrio.write_dataframe(points, path, layer="queries", driver="GPKG")
+    write_layer_styles(path, LAYER_STYLES)
+    styles = pyogrio.read_dataframe(path, layer="layer_styles", read_geometry=False)
+    assert sorted(styles["f_table_name"]) == sorted(LAYER_STYLES)
+    assert styles["useAsDefault"].all() and (styles["f_geometry_column"] == "geom").all()
+    expected = {"queries": "marker", "predictions": "marker", "registered": "marker",
+                "errors": "line", "gallery": "fill"}
+    for row in styles.itertuples():
+        symbol = ElementTree.fromstring(row.styleQML.split(">", 1)[1]).find(".//symbol")
+        assert symbol.get("type") == expected[row.f_table_name]
+    assert pyogrio.read_info(path, layer="queries")["geometry_name"] == "geom"

@@ -121,19 +121,18 @@ def run_tracking(checkpoint: Path, data: Path, sequences_of, config: TrackConfig
     """(frames table, metrics, seconds of embedding (+ registration) + filtering, config)."""
     import torch
 
-    from g2cl.checkpoint import load_encoder
-    from g2cl.track import track_sequences
+    from g2cl.engines import load_engine
+    from g2cl.track import index_map, track_sequences
     from geotiles.index import read_index
 
     torch.set_num_threads(1)
-    encoder, train_config = load_encoder(checkpoint)
+    engine = load_engine(checkpoint)
     index = read_index(data)
     sequences = sequences_of(index)
-    config = dataclasses.replace(config, temperature=train_config.tau)
+    config = dataclasses.replace(config, temperature=engine.tau)
     started = time.perf_counter()
-    frames, metrics = track_sequences(encoder, index, sequences, config,
-                                      image_size=train_config.image_size,
-                                      north_up=train_config.north_up, register=register)
+    frames, metrics = track_sequences(engine, index_map(engine, index), sequences, config,
+                                      register=register)
     seconds = time.perf_counter() - started
     return frames, metrics, seconds, config
 

@@ -64,6 +64,31 @@ class Gallery:
         """Refuse a model other than the one that embedded the gallery."""
         check_model(self.folder, self.meta, checkpoint_sha256)
 
+    def check_engine(self, engine) -> None:
+        """Refuse an engine (:class:`g2cl.engines.Engine`) of another model or image size."""
+        self.check_model(engine.checkpoint_sha256)
+        if engine.image_size != self.meta["image_size"]:
+            raise InputError(self.folder, f"was embedded at {self.meta['image_size']} px, the "
+                                          f"model runs at {engine.image_size} px")
+
+    def check_index(self, index) -> None:
+        """Refuse an index other than the one the gallery was built from: its tiles' images
+        (registration, plots) and flights must be those of the gallery's tiles."""
+        if self.meta["index"] != str(Path(index.root).resolve()):
+            raise InputError(self.folder, f"was built from the index {self.meta['index']}, not "
+                                          f"{index.root}")
+
+    def load_engine(self, model, kind: str = "torch", *, device: str = "cpu",
+                    image_size: int | None = None):
+        """``model``'s engine (:func:`g2cl.engines.load_engine`) at the gallery's image size
+        unless ``image_size`` overrides it, checked with :meth:`check_engine`."""
+        from .engines import load_engine
+
+        engine = load_engine(model, kind, device=device,
+                             image_size=image_size or self.meta["image_size"])
+        self.check_engine(engine)
+        return engine
+
 
 def check_model(folder: Path, meta: dict, checkpoint_sha256: str) -> None:
     if meta["checkpoint_sha256"] != checkpoint_sha256:

@@ -338,10 +338,7 @@ def localise_in_gallery(
     """
     from .gallery import search_gallery
 
-    gallery.check_model(engine.checkpoint_sha256)
-    if engine.image_size != gallery.meta["image_size"]:
-        raise InputError(gallery.folder, f"was embedded at {gallery.meta['image_size']} px, the "
-                                         f"model runs at {engine.image_size} px")
+    gallery.check_engine(engine)
     image_paths = [Path(p) for p in image_paths]
     poses = photo_poses(image_paths)
     used_headings = query_headings(image_paths, poses, headings, north_up=engine.north_up,

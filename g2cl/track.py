@@ -58,6 +58,7 @@ import math
 import os
 from dataclasses import dataclass, field
 
+import geopandas as gpd
 import numpy as np
 import pandas as pd
 from scipy import sparse
@@ -65,6 +66,7 @@ from scipy.spatial import cKDTree
 
 from geotiles.flight import grid_spacing_m
 from geotiles.geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
+from geotiles.index import CRS, Index
 
 # A multirotor survey drone cruises at 5-15 m/s (DJI Phantom / Mavic class tops out near 16-20):
 # 15 m/s lets any plausible survey through and still rules out jumps of a few hundred metres
@@ -471,50 +473,96 @@ def register_sequence(sequence, index, tiles, frame_features, gallery_features, 
     return fixes, table
 
 
-def track_sequences(encoder, index, sequences, config: TrackConfig = TrackConfig(), *,
-                    image_size: int, north_up: bool = True, start=None, setting=None,
-                    register=None, register_sigma_m: float = REGISTERED_SIGMA_M,
-                    batch_size: int = 64, device: str = "cpu", progress: bool = False):
-    """Retrieve every frame of ``sequences`` (:mod:`g2cl.sequences`) against the satellite
-    gallery of ``index``, then filter and smooth each sequence over the gallery's locations.
+@dataclass
+class TrackMap:
+    """What flights are tracked over: the satellite tiles (``tile_id``, ``location_id``,
+    ``lon``, ``lat``, ``scale``, ``epoch``, footprint ``geometry`` in WGS84) and their
+    embeddings, row for row. ``index``: the dataset of the tiles' images, where one is at hand;
+    registration and the plot's backdrop read those images, which a gallery alone lacks."""
+
+    tiles: gpd.GeoDataFrame
+    features: np.ndarray
+    index: Index | None = None
+
+    def state_centres(self, location_ids) -> np.ndarray:
+        """(N, 2) lon/lat of each location: the median of its tiles' centres, which is the
+        location's own centre wherever its tiles are centred on it (`geotiles cut` tiles)."""
+        centres = self.tiles.groupby("location_id")[["lon", "lat"]].median()
+        return centres.loc[np.asarray(location_ids)].to_numpy(np.float64)
+
+
+def index_map(engine, index, *, setting=None, batch_size: int = 64,
+              progress: bool = False) -> TrackMap:
+    """The satellite tiles of ``index`` (:func:`g2cl.evaluate.gallery_tiles`), embedded now by
+    ``engine`` (:func:`g2cl.engines.load_engine`)."""
+    from .evaluate import gallery_tiles
+
+    tiles = gallery_tiles(index, setting=setting)
+    features = engine.embed_files([index.image_path(p) for p in tiles["location"]],
+                                  batch_size=batch_size, progress=progress)
+    return TrackMap(tiles, features, index)
+
+
+def gallery_map(gallery, engine, index=None) -> TrackMap:
+    """A saved gallery (:mod:`g2cl.gallery`) as the map: nothing is embedded. ``engine`` must
+    be the gallery's model; ``index``, when given, must be the gallery's own (its tiles'
+    images then serve registration and the plot)."""
+    from .evaluate import saved_tiles
+
+    gallery.check_engine(engine)
+    if index is not None:
+        gallery.check_index(index)
+        tiles = saved_tiles(index, gallery)
+    else:
+        tiles = gpd.GeoDataFrame(gallery.tiles.drop(columns="footprint_wkt"), crs=CRS,
+                                 geometry=gpd.GeoSeries.from_wkt(gallery.tiles["footprint_wkt"]))
+    return TrackMap(tiles, gallery.embeddings, index)
+
+
+def track_sequences(engine, track_map: TrackMap, sequences, config: TrackConfig = TrackConfig(),
+                    *, start=None, register=None,
+                    register_sigma_m: float = REGISTERED_SIGMA_M, batch_size: int = 64,
+                    progress: bool = False):
+    """Retrieve every frame of ``sequences`` (:mod:`g2cl.sequences`), embedded by ``engine``
+    (:func:`g2cl.engines.load_engine`, north-up when its model was trained so), against the
+    tiles of ``track_map`` (:func:`index_map` or :func:`gallery_map`), then filter and smooth
+    each sequence over the map's locations.
 
     ``start``: (lon, lat) of the first frame of every sequence, else no prior. ``register``: a
     :class:`g2cl.register.RegisterConfig` to register every frame against its top-k tiles and
     feed the registered positions to the filter as fixes of ``register_sigma_m``
-    (:func:`register_sequence`); without it, a sequence's own ``fixes`` are used, if any.
+    (:func:`register_sequence`; the map needs its index); without it, a sequence's own
+    ``fixes`` are used, if any.
     Returns (frames, metrics): one row per frame (``sequence_id``, ``frame``, ``frame_id``,
     ``image``, the :func:`sequence_table` columns, ``source``, ``true_lon``/``true_lat``, NaN
     without truth, and with ``register`` the registration's columns) and
     :func:`flight_metrics` per sequence with truth.
     """
-    from .data import embed_images
-    from .evaluate import gallery_tiles
-
-    gallery = gallery_tiles(index, setting=setting)
-    embed = dict(image_size=image_size, batch_size=batch_size, device=device, progress=progress)
-    gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
-                                    **embed)
     tiles = None
     if register is not None:
         from .register import TileCache
 
-        tiles = TileCache(index, gallery, register)
-    centres = index.locations.set_index("location_id")
+        if track_map.index is None:
+            raise ValueError("registration reads the tiles' images: the map needs its index")
+        tiles = TileCache(track_map.index, track_map.tiles, register)
     tables, metrics = [], {}
     grid = None
     for sequence in sequences:
-        headings = sequence.heading_deg if north_up else None
-        features = embed_images(encoder, sequence.images, headings=headings, **embed)
-        ids, similarities = location_similarities(features, gallery_features,
-                                                  gallery["location_id"])
+        headings = sequence.heading_deg if engine.north_up else None
+        features = engine.embed_files(sequence.images, headings=headings,
+                                      batch_size=batch_size, progress=progress)
+        ids, similarities = location_similarities(features, track_map.features,
+                                                  track_map.tiles["location_id"])
         if grid is None:  # one grid for all sequences: its transition kernels are shared
-            grid = StateGrid(centres.loc[ids, "lon"].to_numpy(), centres.loc[ids, "lat"].to_numpy())
+            centres = track_map.state_centres(ids)
+            grid = StateGrid(centres[:, 0], centres[:, 1])
         prior = None if start is None else start_prior(grid, start[0], start[1], config)
         fixes, registration = sequence.fixes, None
         if tiles is not None:
             fixes, registration = register_sequence(
-                sequence, index, tiles, features, gallery_features, north_up=north_up,
-                sigma_m=register_sigma_m, device=device, progress=progress)
+                sequence, track_map.index, tiles, features, track_map.features,
+                north_up=engine.north_up, sigma_m=register_sigma_m, device=engine.device,
+                progress=progress)
         likelihoods = retrieval_likelihood(similarities, config.temperature, config.floor)
         result = track(grid, likelihoods, sequence.time_s, config, prior=prior,
                        raw=similarities.argmax(axis=1), fixes=fixes)

@@ -84,9 +84,10 @@ def write_gpx(frames: pd.DataFrame, path: str | os.PathLike) -> None:
     pyogrio.write_dataframe(points, path, layer="track_points", driver="GPX")
 
 
-def plot_track(path, frames: pd.DataFrame, gallery: gpd.GeoDataFrame, root: Path,
+def plot_track(path, frames: pd.DataFrame, gallery: gpd.GeoDataFrame, root: Path | None,
                margin_m: float = 30.0) -> None:
-    """The estimates of every sequence over the satellite tiles (one scale and epoch) near them."""
+    """The estimates of every sequence over the satellite tiles (one scale and epoch) near them:
+    their images under ``root``, or their outlines without one (a gallery alone)."""
     plt, figure, axes = _figure()
     try:
         columns = [c for name in ESTIMATES for c in (f"{name}_lon", f"{name}_lat")]
@@ -101,6 +102,10 @@ def plot_track(path, frames: pd.DataFrame, gallery: gpd.GeoDataFrame, root: Path
             west, south, east, north = tile.geometry.bounds
             (x0, y0), (x1, y1) = _local_metres(np.array([[west, south], [east, north]]), origin)
             if x1 < low[0] or x0 > high[0] or y1 < low[1] or y0 > high[1]:
+                continue
+            if root is None:  # a gallery alone holds no images: its footprints show the map
+                axes.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="0.75",
+                          linewidth=0.5)
                 continue
             with Image.open(root / tile["location"]) as image:
                 axes.imshow(np.asarray(image.convert("RGB")), extent=(x0, x1, y0, y1),
@@ -129,7 +134,7 @@ def plot_track(path, frames: pd.DataFrame, gallery: gpd.GeoDataFrame, root: Path
 
 
 def write_track(out_dir: str | os.PathLike, frames: pd.DataFrame, content: dict,
-                gallery: gpd.GeoDataFrame, root: Path) -> dict:
+                gallery: gpd.GeoDataFrame, root: Path | None) -> dict:
     """Write every output (module notes) into ``out_dir``, metrics.json last; returns its content."""
     content = {**content, "files": TRACK_FILES}
     with staged_folder(out_dir, "g2cl track", overwrite=True) as folder:

@@ -167,6 +167,8 @@ def world(tmp_path_factory) -> Path:
     for image in holey.glob("L001_satellite_*.jpg"):
         image.unlink()
     (inputs / "frames.csv").write_text("path\nsmall/L000_uav_80.jpg\n")
+    (inputs / "timed_frames.csv").write_text(
+        "path,time_s\n../small/L000_uav_80.jpg,0\n../small/L001_uav_80.jpg,1\n")
 
     models = root / "models"
     models.mkdir()
@@ -409,6 +411,16 @@ CASES = {
                                                                     "--gallery", str(w / "galleries" / "other"),
                                                                     "--heading", "0", "--out", str(w / "o.csv"), *G2],
                                                 r"galleries/other: was built with another model"),
+    "track/gallery from another model": Case("g2cl", lambda w: ["track", "--checkpoint", str(w / "models" / "good.pt"),
+                                                                 "--gallery", str(w / "galleries" / "other"), "--frames",
+                                                                 str(w / "inputs" / "timed_frames.csv"), "--out",
+                                                                 str(w / "o"), *G2],
+                                             r"galleries/other: was built with another model"),
+    "track/--register with a gallery alone": Case("g2cl", lambda w: ["track", "--checkpoint", str(w / "models" / "good.pt"),
+                                                                      "--gallery", str(w / "galleries" / "good"), "--frames",
+                                                                      str(w / "inputs" / "timed_frames.csv"), "--register",
+                                                                      "--out", str(w / "o"), *G2],
+                                                  r"galleries/good: holds no tile images.*give --index \S*small"),
     "evaluate/gallery from another model": Case("g2cl", lambda w: ["evaluate", "--checkpoint", str(w / "models" / "good.pt"),
                                                                     "--index", str(w / "small"), "--gallery",
                                                                     str(w / "galleries" / "other"), "--out", str(w / "o"), *G2],
@@ -525,7 +537,7 @@ def test_the_table_covers_every_category():
         "checkpoints": ["evaluate/garbage checkpoint", "evaluate/unknown backbone inside",
                         "evaluate/weights do not fit"],
         "galleries": ["localise/gallery from another model", "localise/damaged gallery file",
-                      "localise/not a gallery"],
+                      "localise/not a gallery", "track/gallery from another model"],
         "paths inside an index": ["evaluate/tile path leaves the dataset"],
         "pipelines": ["train_region/--overwrite on a user's folder", "train_region/garbage raster"],
     }

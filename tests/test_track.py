@@ -447,3 +447,67 @@ def test_cli_tracks_the_flights_of_an_index_with_registration(tmp_path, checkpoi
         assert errors.max() < bound, (name, errors)
     raw = haversine_m(table["raw_lon"], table["raw_lat"], table["true_lon"], table["true_lat"])
     assert raw.max() > 20.0  # retrieval alone was wrong: the fixes did the work
+    # The same with the map from a gallery of this index: the index then lends its flights and
+    # its tiles' images; only the frames are embedded.
+    gallery = tmp_path / "gallery"
+    for args in (["gallery", "build", "--checkpoint", str(checkpoint), "--index", str(data),
+                  "--out", str(gallery), "-q"],
+                 ["track", "--checkpoint", str(checkpoint), "--index", str(data), "--gallery",
+                  str(gallery), "--out", str(tmp_path / "track-gallery"), "--device", "cpu",
+                  "--register", "--register-k", "16", "-q"]):
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 0, result.output
+    from_gallery = pd.read_csv(tmp_path / "track-gallery" / "track.csv")
+    pd.testing.assert_frame_equal(from_gallery.drop(columns="registration_ms"),
+                                  table.drop(columns="registration_ms"))
+
+
+@pytest.mark.slow
+def test_cli_track_with_a_gallery_gives_the_index_track(tmp_path, checkpoint):  # noqa: F811
+    """`--gallery` embeds only the frames: the same raw fixes and tracks as `--index`, which
+    embeds the map at every call; under onnxruntime the same within float tolerance."""
+    import torch
+
+    from g2cl.checkpoint import load_encoder
+    from g2cl.data import embed_images
+
+    torch.set_num_threads(1)
+    dataset = write_dataset(tmp_path / "data")
+    names = ["uav_L0_80.jpg", "uav_L1_80.jpg", "uav_L0_100.jpg"]
+    frames = write_frames_csv(tmp_path / "data" / "frames.csv", [
+        "path,time_s,heading_deg", *(f"{name},{2 * k},0" for k, name in enumerate(names))])
+    gallery = tmp_path / "gallery"
+    built = CliRunner().invoke(main, ["gallery", "build", "--checkpoint", str(checkpoint),
+                                      "--index", str(dataset), "--out", str(gallery), "-q"])
+    assert built.exit_code == 0, built.output
+
+    def run(name, *source):
+        out = tmp_path / f"track-{name}"
+        result = CliRunner().invoke(main, ["track", "--checkpoint", str(checkpoint), *source,
+                                           "--frames", str(frames), "--out", str(out),
+                                           "--device", "cpu", "-q"])
+        assert result.exit_code == 0, result.output
+        return pd.read_csv(out / "track.csv"), json.loads((out / "metrics.json").read_text())
+
+    by_index, _ = run("index", "--index", str(dataset))
+    by_gallery, metrics = run("gallery", "--gallery", str(gallery))
+    by_onnx, onnx_metrics = run("onnx", "--gallery", str(gallery), "--engine", "onnx")
+    with_index, _ = run("both", "--gallery", str(gallery), "--index", str(dataset))
+    assert (metrics["gallery"], metrics["index"], metrics["engine"]) == (str(gallery), None, "torch")
+    assert onnx_metrics["engine"] == "onnx"
+    # Independent truth for the raw fixes: the frames' best location by brute-force cosine.
+    encoder, _ = load_encoder(checkpoint)
+    features = embed_images(encoder, [dataset / name for name in names], image_size=32,
+                            headings=np.zeros(3)).numpy()  # the CSV's headings
+    saved = np.load(gallery / "embeddings.npy")
+    locations = pd.read_csv(gallery / "tiles.csv")["location_id"].to_numpy()
+    assert by_gallery["raw_location_id"].tolist() == locations[(features @ saved.T).argmax(1)].tolist()
+    positions = [f"{estimate}_{axis}" for estimate in ("raw", "filtered", "smoothed")
+                 for axis in ("lon", "lat")]
+    confidences = ["filtered_confidence", "smoothed_confidence"]
+    pd.testing.assert_frame_equal(by_gallery.drop(columns="image"), by_index.drop(columns="image"))
+    pd.testing.assert_frame_equal(with_index.drop(columns="image"), by_index.drop(columns="image"))
+    assert by_onnx["raw_location_id"].tolist() == by_index["raw_location_id"].tolist()
+    np.testing.assert_allclose(by_onnx[positions], by_index[positions], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(by_onnx[confidences], by_index[confidences], rtol=0, atol=1e-4)
+    assert by_onnx["rejected"].tolist() == by_index["rejected"].tolist()

@@ -186,13 +186,10 @@ def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, galle
 
 def _saved_gallery(gallery_dir: Path, index_dir: Path):
     """The gallery, checked, and refused unless it was made from this index."""
-    from geotiles.errors import InputError
     from geotiles.index import read_index
 
     from ..gallery import read_gallery
 
     saved = read_gallery(gallery_dir)
-    if saved.meta["index"] != str(read_index(index_dir).root.resolve()):
-        raise InputError(gallery_dir, f"was built from the index {saved.meta['index']}, not "
-                                      f"{index_dir}")
+    saved.check_index(read_index(index_dir))
     return saved

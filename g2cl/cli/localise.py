@@ -135,14 +135,13 @@ def _from_index(paths, checkpoint, index_dir, device, setting, image_size, headi
 
 def _from_gallery(paths, checkpoint, gallery_dir, engine, device, image_size, headings,
                   unrotated, near, radius_m, exact, top_k, refine_k, batch_size, quiet):
-    from ..engines import load_engine
     from ..gallery import read_gallery
     from ..localise import localise_in_gallery
     from .evaluate import resolve_device
 
     gallery = read_gallery(gallery_dir)
-    model = load_engine(checkpoint, engine, device=resolve_device(device),
-                        image_size=image_size or gallery.meta["image_size"])
+    model = gallery.load_engine(checkpoint, engine, device=resolve_device(device),
+                                image_size=image_size)
     table, warnings = localise_in_gallery(
         model, gallery, paths, headings=headings, unrotated=unrotated, near=near,
         radius_m=radius_m, use_faiss=not exact, top_k=top_k, refine_k=refine_k,

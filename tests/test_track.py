@@ -493,6 +493,7 @@ def test_cli_track_with_a_gallery_gives_the_index_track(tmp_path, checkpoint):  
     by_gallery, metrics = run("gallery", "--gallery", str(gallery))
     by_onnx, onnx_metrics = run("onnx", "--gallery", str(gallery), "--engine", "onnx")
     with_index, _ = run("both", "--gallery", str(gallery), "--index", str(dataset))
+    onnx_index, _ = run("onnx-index", "--index", str(dataset), "--engine", "onnx")
     assert (metrics["gallery"], metrics["index"], metrics["engine"]) == (str(gallery), None, "torch")
     assert onnx_metrics["engine"] == "onnx"
     # Independent truth for the raw fixes: the frames' best location by brute-force cosine.
@@ -505,9 +506,10 @@ def test_cli_track_with_a_gallery_gives_the_index_track(tmp_path, checkpoint):  
     positions = [f"{estimate}_{axis}" for estimate in ("raw", "filtered", "smoothed")
                  for axis in ("lon", "lat")]
     confidences = ["filtered_confidence", "smoothed_confidence"]
-    pd.testing.assert_frame_equal(by_gallery.drop(columns="image"), by_index.drop(columns="image"))
-    pd.testing.assert_frame_equal(with_index.drop(columns="image"), by_index.drop(columns="image"))
-    assert by_onnx["raw_location_id"].tolist() == by_index["raw_location_id"].tolist()
-    np.testing.assert_allclose(by_onnx[positions], by_index[positions], rtol=0, atol=1e-8)
-    np.testing.assert_allclose(by_onnx[confidences], by_index[confidences], rtol=0, atol=1e-4)
-    assert by_onnx["rejected"].tolist() == by_index["rejected"].tolist()
+    pd.testing.assert_frame_equal(by_gallery, by_index)
+    pd.testing.assert_frame_equal(with_index, by_index)
+    for onnx in (by_onnx, onnx_index):
+        assert onnx["raw_location_id"].tolist() == by_index["raw_location_id"].tolist()
+        np.testing.assert_allclose(onnx[positions], by_index[positions], rtol=0, atol=1e-8)
+        np.testing.assert_allclose(onnx[confidences], by_index[confidences], rtol=0, atol=1e-4)
+        assert onnx["rejected"].tolist() == by_index["rejected"].tolist()

@@ -459,7 +459,7 @@ def test_cli_tracks_the_flights_of_an_index_with_registration(tmp_path, checkpoi
         assert result.exit_code == 0, result.output
     from_gallery = pd.read_csv(tmp_path / "track-gallery" / "track.csv")
     pd.testing.assert_frame_equal(from_gallery.drop(columns="registration_ms"),
-                                  table.drop(columns="registration_ms"))
+                                  table.drop(columns="registration_ms"), check_exact=True)
 
 
 @pytest.mark.slow
@@ -506,8 +506,8 @@ def test_cli_track_with_a_gallery_gives_the_index_track(tmp_path, checkpoint):  
     positions = [f"{estimate}_{axis}" for estimate in ("raw", "filtered", "smoothed")
                  for axis in ("lon", "lat")]
     confidences = ["filtered_confidence", "smoothed_confidence"]
-    pd.testing.assert_frame_equal(by_gallery, by_index)
-    pd.testing.assert_frame_equal(with_index, by_index)
+    pd.testing.assert_frame_equal(by_gallery, by_index, check_exact=True)
+    pd.testing.assert_frame_equal(with_index, by_index, check_exact=True)
     for onnx in (by_onnx, onnx_index):
         assert onnx["raw_location_id"].tolist() == by_index["raw_location_id"].tolist()
         np.testing.assert_allclose(onnx[positions], by_index[positions], rtol=0, atol=1e-8)

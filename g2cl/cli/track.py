@@ -64,9 +64,9 @@ from .gallery import engine_option, model_option
 @device_option
 @options.overwrite
 @options.quiet
-def track(checkpoint, index_dir, gallery_dir, engine, out_dir, sequence_ids, photo_dir, interval, frames_csv, start,
-          max_speed, temperature, confidence_radius, register, register_k, matcher,
-          register_sigma, setting, image_size, batch_size, device, overwrite, quiet):
+def track(checkpoint, index_dir, gallery_dir, engine, out_dir, sequence_ids, photo_dir, interval,
+          frames_csv, start, max_speed, temperature, confidence_radius, register, register_k,
+          matcher, register_sigma, setting, image_size, batch_size, device, overwrite, quiet):
     """Filter (online) and smooth (after the flight) the positions of a flight's frames.
 
     Each frame is retrieved against the satellite tiles of --index, or of --gallery (the map

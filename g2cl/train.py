@@ -1,5 +1,10 @@
 """The G2CL trainer, readable top to bottom: data, model, optimiser, the epoch loop, checkpoints.
 
+In parts: :func:`_prepare` (data, the decoded-image cache, model, optimiser, schedule),
+:func:`_start` (resume or epoch 0), then per epoch :func:`_run_epoch` over :func:`_step` (one
+batch: pairs, augmentation, forward, loss, backward) and :func:`_end_epoch` (validation,
+checkpoints, metrics.csv). Pairs and batches are drawn in g2cl.sampler, images in g2cl.data.
+
 One process, or several under ``torchrun`` (detected from RANK / WORLD_SIZE / LOCAL_RANK): every
 rank draws the same global batch of clustered locations, embeds its own contiguous share of the
 locations, and all features are gathered, with their gradients, before the loss, so the
@@ -23,7 +28,7 @@ import os
 import random
 import time
 from contextlib import ExitStack, contextmanager, nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -268,14 +273,58 @@ def _naming_resume(out: Path):
         raise OutputExists(out, "already holds a run; continue it with --resume") from None
 
 
+@dataclass
+class Trainer:
+    """What one run trains with: its data, model and optimiser, and where it writes."""
+
+    config: TrainConfig
+    out: Path
+    ranks: Ranks
+    tables: PairTables
+    cache: np.ndarray  # decoded images, (N, S, S, 3) uint8
+    neighbour_index: np.ndarray
+    loss_neighbours: tuple | None  # (index, distance) tensors when a geographic part is on
+    encoder: Encoder
+    model: torch.nn.Module  # the encoder, or its DDP wrapper
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    scaler: torch.amp.GradScaler | None
+    amp_dtype: torch.dtype | None
+    locations_per_batch: int
+    local_pairs: slice  # this rank's share of a global batch
+    validating: bool  # the run validates (the index has queries and val_every > 0)
+    columns: list[str]
+
+
+@dataclass
+class Progress:
+    """Where the run stands: the epochs done, the best score so far, the metrics rows."""
+
+    epoch: int = 0
+    best_score: list | None = None
+    best_epoch: int | None = None
+    history: list[dict] = field(default_factory=list)
+
+
 def _train(config, out: Path, ranks: Ranks, *, resume, stop_after, progress, claim):
     validate(config, world_size=ranks.world_size)
     if not config.index:
         raise InputError(None, "no index given (--index DIR)")
     checkpoint = load_checkpoint(out / LAST) if resume else None
-    device = ranks.device
+    trainer = _prepare(config, out, ranks, resume=resume, progress=progress, claim=claim)
+    state = _start(trainer, checkpoint, progress)
+    last_epoch = min(config.epochs, stop_after) if stop_after is not None else config.epochs
+    for epoch in range(state.epoch + 1, last_epoch + 1):
+        row = _run_epoch(trainer, epoch, progress)
+        _end_epoch(trainer, state, row, final=epoch == last_epoch, progress=progress)
+    return TrainResult(out=out, encoder=trainer.encoder, history=state.history,
+                       best_epoch=state.best_epoch)
 
-    # data: which images each location has, its neighbours, and the decoded-image cache
+
+def _prepare(config: TrainConfig, out: Path, ranks: Ranks, *, resume, progress, claim) -> Trainer:
+    """The data (pairs, neighbours, the decoded-image cache), the model, the optimiser, the
+    schedule and mixed precision; the run folder is claimed once the data checks passed."""
+    device = ranks.device
     seed_everything(config.seed)
     index = read_index(config.index)
     tables = pair_tables(index, config)
@@ -305,12 +354,10 @@ def _train(config, out: Path, ranks: Ranks, *, resume, stop_after, progress, cla
     if uses_neighbours(config):
         loss_neighbours = (torch.from_numpy(neighbour_index).to(device),
                            torch.from_numpy(neighbour_distance_m).float().to(device))
-
     local_locations = locations_per_batch // ranks.world_size
     local_pairs = slice(ranks.rank * local_locations * config.pairs_per_location,
                         (ranks.rank + 1) * local_locations * config.pairs_per_location)
 
-    # model, optimiser, schedule, mixed precision
     optimizer = torch.optim.AdamW(encoder.parameters(), lr=config.lr,
                                   weight_decay=config.weight_decay)
     warmup_steps = round(config.warmup_epochs * steps_per_epoch)
@@ -322,127 +369,156 @@ def _train(config, out: Path, ranks: Ranks, *, resume, stop_after, progress, cla
     if ranks.world_size > 1:
         model = torch.nn.parallel.DistributedDataParallel(
             encoder, device_ids=[device.index] if device.type == "cuda" else None)
+    validating = tables.has_validation and config.val_every > 0
+    return Trainer(config, out, ranks, tables, cache, neighbour_index, loss_neighbours, encoder,
+                   model, optimizer, scheduler, scaler, amp_dtype, locations_per_batch,
+                   local_pairs, validating, metric_columns(config, validating))
 
-    start_epoch, best_score, best_epoch = 0, None, None
-    metrics_path = out / METRICS_FILE
-    validating_run = tables.has_validation and config.val_every > 0
-    columns = metric_columns(config, validating_run)
-    history: list[dict] = []
+
+def _start(trainer: Trainer, checkpoint: dict | None, progress: bool) -> Progress:
+    """A resumed run's state from its checkpoint; a new run's epoch 0 (the untrained encoder,
+    the baseline training must beat) when it validates."""
+    state = Progress()
+    ranks = trainer.ranks
+    metrics_path = trainer.out / METRICS_FILE
     if checkpoint is not None:
-        encoder.load_state_dict(checkpoint["model"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        scheduler.load_state_dict(checkpoint["scheduler"])
-        if scaler is not None and checkpoint["scaler"] is not None:
-            scaler.load_state_dict(checkpoint["scaler"])
+        trainer.encoder.load_state_dict(checkpoint["model"])
+        trainer.optimizer.load_state_dict(checkpoint["optimizer"])
+        trainer.scheduler.load_state_dict(checkpoint["scheduler"])
+        if trainer.scaler is not None and checkpoint["scaler"] is not None:
+            trainer.scaler.load_state_dict(checkpoint["scaler"])
         restore_rng_state(checkpoint["rng_state"])
-        start_epoch = checkpoint["epoch"]
-        best_score = checkpoint["metrics"].get("best_score")
-        best_epoch = checkpoint["metrics"].get("best_epoch")
-        history = read_metrics(metrics_path, start_epoch) if ranks.is_main else []
-    elif ranks.is_main and validating_run:
-        # Epoch 0: the untrained (ImageNet-only) encoder, the baseline training must beat.
-        history.append({"epoch": 0, **validation_metrics(encoder, tables, cache, device, progress)})
+        state.epoch = checkpoint["epoch"]
+        state.best_score = checkpoint["metrics"].get("best_score")
+        state.best_epoch = checkpoint["metrics"].get("best_epoch")
+        state.history = read_metrics(metrics_path, state.epoch) if ranks.is_main else []
+    elif ranks.is_main and trainer.validating:
+        state.history.append({"epoch": 0, **validation_metrics(
+            trainer.encoder, trainer.tables, trainer.cache, ranks.device, progress)})
     if ranks.is_main:
-        write_metrics(metrics_path, columns, history)
+        write_metrics(metrics_path, trainer.columns, state.history)
     ranks.barrier()
+    return state
 
-    last_epoch = min(config.epochs, stop_after) if stop_after is not None else config.epochs
-    for epoch in range(start_epoch + 1, last_epoch + 1):
-        model.train()
-        batches = cluster_batches(tables.train_rows, neighbour_index,
-                                  locations_per_batch=locations_per_batch,
-                                  cluster_size=config.cluster_size, seed=config.seed, epoch=epoch)
-        pair_rng = epoch_rng(config.seed, epoch, PAIR_STREAM)
-        augment_rng = epoch_rng(config.seed, epoch, AUGMENT_STREAM)
-        sums: dict[str, float] = {}
-        counts: dict[str, int] = {}
-        started = time.perf_counter()
-        for step, batch_rows in enumerate(tqdm(batches, desc=f"epoch {epoch}", leave=False,
-                                               disable=not progress)):
-            # Every rank draws the whole global batch, so all agree on it; each keeps its share.
-            satellite_ids, uav_ids, location_rows = draw_pairs(
-                batch_rows, tables.satellite_of, tables.uav_of, config.pairs_per_location,
-                pair_rng)
-            draws = torch.from_numpy(augment_rng.random((2, config.batch_size, AUGMENT_DRAWS),
-                                                        dtype=np.float32))
-            images = []
-            for view_ids, view_draws in ((satellite_ids, draws[0]), (uav_ids, draws[1])):
-                pixels = torch.from_numpy(np.asarray(cache[view_ids[local_pairs]]))
-                # Left channels-last after the permute: on a 2-core CPU MobileNetV2 trained
-                # about a fifth faster from such a batch than from a contiguous NCHW copy.
-                pixels = pixels.to(device, non_blocking=True).permute(0, 3, 1, 2)
-                images.append(normalise(
-                    augment(pixels, view_draws[local_pairs], probability=config.augment_probability,
-                            jitter=config.jitter), encoder.mean, encoder.std))
-            location = torch.from_numpy(location_rows).to(device)
 
-            autocast = (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None
-                        else nullcontext())
-            with autocast:
-                embeddings = model(torch.cat(images))  # both views in one pass, as forward_pair
-            local_count = len(images[0])
-            satellite = gathered(embeddings[:local_count], ranks)
-            uav = gathered(embeddings[local_count:], ranks)
-            losses = g2cl_loss(
-                satellite, uav, location, *(loss_neighbours or (None, None)),
-                tau=config.tau, alpha=config.alpha, parts=config.parts,
-                symmetric=config.symmetric, label_smoothing=config.label_smoothing,
-                margin=config.margin)
-            total = losses["total"]
-            if not torch.isfinite(total):
-                kept = f"{out / LAST} keeps epoch {epoch - 1}" if epoch > 1 else \
-                    "no checkpoint was written"
-                raise NonFiniteLoss(f"loss is {total.item()} at epoch {epoch}, step {step + 1}; "
-                                    f"training stopped, {kept}")
+def _run_epoch(trainer: Trainer, epoch: int, progress: bool) -> dict:
+    """One pass over the training locations; returns the epoch's metrics row (losses averaged)."""
+    config = trainer.config
+    trainer.model.train()
+    batches = cluster_batches(trainer.tables.train_rows, trainer.neighbour_index,
+                              locations_per_batch=trainer.locations_per_batch,
+                              cluster_size=config.cluster_size, seed=config.seed, epoch=epoch)
+    pair_rng = epoch_rng(config.seed, epoch, PAIR_STREAM)
+    augment_rng = epoch_rng(config.seed, epoch, AUGMENT_STREAM)
+    sums: dict[str, float] = {}
+    counts: dict[str, int] = {}
+    started = time.perf_counter()
+    for step, batch_rows in enumerate(tqdm(batches, desc=f"epoch {epoch}", leave=False,
+                                           disable=not progress)):
+        losses = _step(trainer, batch_rows, pair_rng, augment_rng, epoch, step)
+        for name, value in losses.items():
+            value = float(value.detach())
+            if not math.isnan(value):  # a share is NaN when no anchor had a negative
+                sums[name] = sums.get(name, 0.0) + value
+                counts[name] = counts.get(name, 0) + 1
+    seconds = time.perf_counter() - started
+    row = {"epoch": epoch, "lr": trainer.scheduler.get_last_lr()[0],
+           "pairs_per_s": len(batches) * config.batch_size / seconds, "seconds": seconds}
+    for name in sums:
+        column = name if name.endswith("_neighbour_share") else f"loss_{name}"
+        row[column] = sums[name] / counts[name]
+    return row
 
-            optimizer.zero_grad(set_to_none=True)
-            if scaler is not None:
-                scaler.scale(total).backward()
-                scaler.unscale_(optimizer)
-            else:
-                total.backward()
-            if config.grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            if scaler is not None:
-                scaler.step(optimizer)
-                scaler.update()
-            else:
-                optimizer.step()
-            scheduler.step()
 
-            for name, value in losses.items():
-                value = float(value.detach())
-                if not math.isnan(value):  # a share is NaN when no anchor had a negative
-                    sums[name] = sums.get(name, 0.0) + value
-                    counts[name] = counts.get(name, 0) + 1
-        seconds = time.perf_counter() - started
+def _batch_images(trainer: Trainer, view_ids: np.ndarray, draws: torch.Tensor) -> torch.Tensor:
+    """This rank's share of one side of a batch: decoded, augmented and normalised."""
+    config, device = trainer.config, trainer.ranks.device
+    pixels = torch.from_numpy(np.asarray(trainer.cache[view_ids[trainer.local_pairs]]))
+    # Left channels-last after the permute: on a 2-core CPU MobileNetV2 trained about a fifth
+    # faster from such a batch than from a contiguous NCHW copy.
+    pixels = pixels.to(device, non_blocking=True).permute(0, 3, 1, 2)
+    augmented = augment(pixels, draws[trainer.local_pairs], probability=config.augment_probability,
+                        jitter=config.jitter)
+    return normalise(augmented, trainer.encoder.mean, trainer.encoder.std)
 
-        row = {"epoch": epoch, "lr": scheduler.get_last_lr()[0],
-               "pairs_per_s": len(batches) * config.batch_size / seconds, "seconds": seconds}
-        for name in sums:
-            column = name if name.endswith("_neighbour_share") else f"loss_{name}"
-            row[column] = sums[name] / counts[name]
-        validating = validating_run and (epoch % config.val_every == 0 or epoch == last_epoch)
-        if ranks.is_main:
-            if validating:
-                row.update(validation_metrics(encoder, tables, cache, device, progress))
-            score = ((row["val_recall_1"], row["val_sdm_1"]) if validating
-                     else (-row["loss_total"],) if not validating_run else None)
-            improved = score is not None and (best_score is None or tuple(score) > tuple(best_score))
-            if improved:
-                best_score, best_epoch = list(score), epoch
-            state = dict(model=model, optimizer=optimizer, scheduler=scheduler, epoch=epoch,
-                         config=config, rng_state=capture_rng_state(), scaler=scaler,
-                         metrics={**row, "best_score": best_score, "best_epoch": best_epoch})
-            save_checkpoint(out / LAST, **state)
-            if improved:
-                save_checkpoint(out / BEST, **state)
-            history.append(row)
-            write_metrics(metrics_path, columns, history)
-            if progress:
-                tqdm.write(_summary(row))
-        ranks.barrier()
-    return TrainResult(out=out, encoder=encoder, history=history, best_epoch=best_epoch)
+
+def _step(trainer: Trainer, batch_rows, pair_rng, augment_rng, epoch: int, step: int) -> dict:
+    """One optimiser step on one global batch; returns the losses (tensors)."""
+    config, ranks, device = trainer.config, trainer.ranks, trainer.ranks.device
+    # Every rank draws the whole global batch, so all agree on it; each keeps its share.
+    satellite_ids, uav_ids, location_rows = draw_pairs(
+        batch_rows, trainer.tables.satellite_of, trainer.tables.uav_of, config.pairs_per_location,
+        pair_rng)
+    draws = torch.from_numpy(augment_rng.random((2, config.batch_size, AUGMENT_DRAWS),
+                                                dtype=np.float32))
+    images = [_batch_images(trainer, satellite_ids, draws[0]),
+              _batch_images(trainer, uav_ids, draws[1])]
+    location = torch.from_numpy(location_rows).to(device)
+
+    autocast = (torch.autocast(device.type, dtype=trainer.amp_dtype)
+                if trainer.amp_dtype is not None else nullcontext())
+    with autocast:
+        embeddings = trainer.model(torch.cat(images))  # both views in one pass, as forward_pair
+    local_count = len(images[0])
+    satellite = gathered(embeddings[:local_count], ranks)
+    uav = gathered(embeddings[local_count:], ranks)
+    losses = g2cl_loss(
+        satellite, uav, location, *(trainer.loss_neighbours or (None, None)),
+        tau=config.tau, alpha=config.alpha, parts=config.parts, symmetric=config.symmetric,
+        label_smoothing=config.label_smoothing, margin=config.margin)
+    total = losses["total"]
+    if not torch.isfinite(total):
+        kept = f"{trainer.out / LAST} keeps epoch {epoch - 1}" if epoch > 1 else \
+            "no checkpoint was written"
+        raise NonFiniteLoss(f"loss is {total.item()} at epoch {epoch}, step {step + 1}; "
+                            f"training stopped, {kept}")
+
+    optimizer, scaler = trainer.optimizer, trainer.scaler
+    optimizer.zero_grad(set_to_none=True)
+    if scaler is not None:
+        scaler.scale(total).backward()
+        scaler.unscale_(optimizer)
+    else:
+        total.backward()
+    if config.grad_clip is not None:
+        torch.nn.utils.clip_grad_norm_(trainer.model.parameters(), config.grad_clip)
+    if scaler is not None:
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        optimizer.step()
+    trainer.scheduler.step()
+    return losses
+
+
+def _end_epoch(trainer: Trainer, state: Progress, row: dict, *, final: bool, progress: bool) -> None:
+    """Rank 0 validates when due, keeps the best score, and writes last.pt (best.pt when it
+    improved) and metrics.csv."""
+    config, ranks, epoch = trainer.config, trainer.ranks, row["epoch"]
+    validating = trainer.validating and (epoch % config.val_every == 0 or final)
+    if ranks.is_main:
+        if validating:
+            row.update(validation_metrics(trainer.encoder, trainer.tables, trainer.cache,
+                                          ranks.device, progress))
+        score = ((row["val_recall_1"], row["val_sdm_1"]) if validating
+                 else (-row["loss_total"],) if not trainer.validating else None)
+        improved = score is not None and (state.best_score is None
+                                          or tuple(score) > tuple(state.best_score))
+        if improved:
+            state.best_score, state.best_epoch = list(score), epoch
+        saved = dict(model=trainer.model, optimizer=trainer.optimizer, scheduler=trainer.scheduler,
+                     epoch=epoch, config=config, rng_state=capture_rng_state(),
+                     scaler=trainer.scaler,
+                     metrics={**row, "best_score": state.best_score, "best_epoch": state.best_epoch})
+        save_checkpoint(trainer.out / LAST, **saved)
+        if improved:
+            save_checkpoint(trainer.out / BEST, **saved)
+        state.history.append(row)
+        write_metrics(trainer.out / METRICS_FILE, trainer.columns, state.history)
+        if progress:
+            tqdm.write(_summary(row))
+    state.epoch = epoch
+    ranks.barrier()
 
 
 def _summary(row: dict) -> str:

@@ -47,6 +47,7 @@ from runs import device_name  # noqa: E402
 
 from g2cl.config import TrainConfig  # noqa: E402
 from geotiles.errors import InputError  # noqa: E402
+from geotiles.outputs import process_alive  # noqa: E402
 
 RESULTS = HERE / "results"
 DEFAULT_WORK = HERE / "_work" / "ablation"
@@ -180,7 +181,7 @@ def claim(out: Path) -> bool:
             holder = int(lock.read_text() or 0)
         except (OSError, ValueError):
             holder = 0
-        if holder and holder != os.getpid() and _alive(holder):
+        if holder and holder != os.getpid() and process_alive(holder):
             return False
         lock.unlink(missing_ok=True)
         return claim(out)
@@ -191,16 +192,6 @@ def claim(out: Path) -> bool:
 
 def release(out: Path) -> None:
     _lock(out).unlink(missing_ok=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def result_frame(work: Path, region: Region, rows: list[Row], seeds: list[int], budget: dict,

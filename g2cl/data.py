@@ -24,7 +24,7 @@ from torch import Tensor
 from geotiles.denseuav import select_setting
 from geotiles.errors import InputError
 from geotiles.index import Index, index_path
-from geotiles.outputs import free_disk_bytes
+from geotiles.outputs import free_disk_bytes, process_alive
 from geotiles.split import TEST, TRAIN
 
 from .backbones import autocast_dtype
@@ -193,18 +193,8 @@ def _remove_orphans(target: Path) -> None:
     """Remove the partial caches of builds whose process is gone (killed with SIGKILL)."""
     for partial in target.parent.glob(f".{target.name}.*.partial"):
         pid = partial.name[len(target.name) + 2:-len(".partial")]
-        if pid.isdigit() and not _process_alive(int(pid)):
+        if pid.isdigit() and not process_alive(int(pid)):
             partial.unlink(missing_ok=True)
-
-
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def build_image_cache(paths: Sequence[Path], size: int, cache_dir: str | os.PathLike, *,

@@ -83,6 +83,17 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
         temporary.write_text(text)
 
 
+def process_alive(pid: int) -> bool:
+    """Whether a process of this machine has that id (a stale marker's writer, say)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, owned by another user
+        return True
+    return True
+
+
 def free_disk_bytes(out: str | os.PathLike) -> int:
     """Free bytes on the file system that ``out`` (or its nearest existing ancestor) is on."""
     place = Path(os.path.abspath(out))

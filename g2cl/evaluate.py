@@ -19,6 +19,10 @@ Breakdowns:
   a search of its own (ranked into ``rankings_scale_<s>.csv``), since the best image of one
   scale may lie below the top ``depth`` of the full gallery. Given only when the gallery has
   more than one scale.
+
+Flights: when the index holds simulated flights over the query split, each is also tracked by
+:mod:`g2cl.track` on the same embeddings (:mod:`g2cl.evaluate_flights`): ``flights.csv`` and a
+``flights`` block in metrics.json; the single-view metrics are the same with or without them.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from geotiles.errors import InputError
 from geotiles.index import Index, index_path
 from geotiles.outputs import check_destination, staged_folder
 
+from .evaluate_flights import FLIGHTS_FILE, flights_block, flights_of_split, track_flights
 from .export import (
     plot_error_cdf,
     plot_error_map,
@@ -58,6 +63,7 @@ from .metrics import (
     refined_positions,
 )
 from .retrieval import positives_from_labels, search
+from .track import TrackConfig
 
 RANKING_DEPTH = 100
 REFINE_K = 5
@@ -110,8 +116,9 @@ def query_views(index: Index, split: str = QUERY_SPLIT) -> tuple[pd.DataFrame, s
     Returns ``(queries, split used or None)``. ``queries`` has ``query_id`` (the view's
     tile_id), ``location_id``, ``lon``/``lat`` (the view's own centre: for a real photo its GPS
     position, which lies off its location's centre), ``altitude_m`` and ``image``. The frames of
-    simulated flights (`geotiles fly`) are left out: they are judged as sequences by `g2cl track`,
-    and adding a flight must not change an index's retrieval metrics.
+    simulated flights (`geotiles fly`) are left out: they are judged as sequences (`g2cl track`,
+    the ``flights`` block of :func:`evaluate`), and adding a flight must not change an index's
+    retrieval metrics.
     """
     uav = index.uav()
     uav = uav[uav["sequence_id"] == ""]
@@ -161,6 +168,7 @@ class Evaluation:
     predictions: pd.DataFrame
     scale_rankings: dict[str, pd.DataFrame] = field(default_factory=dict)
     registered: pd.DataFrame | None = None  # registered.csv, with --register
+    flights: pd.DataFrame | None = None  # flights.csv, when the index holds flights to track
 
 
 def scale_key(scale) -> str:
@@ -318,6 +326,8 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
              "results": RESULTS_FILE, "plots": list(PLOT_FILES)}
     if evaluation.registered is not None:
         files["registered"] = REGISTERED_FILE
+    if evaluation.flights is not None:
+        files["flights"] = FLIGHTS_FILE
     content = {**evaluation.metrics, **context, "files": files}
     gallery_columns = ["tile_id", "location_id", "lon", "lat", "scale", "epoch", "location"]
     predictions = evaluation.predictions
@@ -331,6 +341,8 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
         write_csv(evaluation.locations, stage(files["locations"]))
         if evaluation.registered is not None:
             write_csv(evaluation.registered, stage(files["registered"]))
+        if evaluation.flights is not None:
+            write_csv(evaluation.flights, stage(files["flights"]))
         results = stage(RESULTS_FILE)
         write_results_gpkg(results_layers(predictions, evaluation.gallery), results)
         if evaluation.registered is not None:
@@ -411,6 +423,7 @@ def evaluate(
     progress: bool = False,
     register=None,
     saved_gallery=None,
+    track=None,
 ) -> dict:
     """Embed the query and gallery images of ``index``, evaluate, write ``out_dir``.
 
@@ -419,7 +432,9 @@ def evaluate(
     (``TrainConfig.north_up``). ``register``: a :class:`g2cl.register.RegisterConfig` to also
     register each query against its top-k tiles (``registered.csv``, the ``registered`` block).
     ``saved_gallery`` (a :class:`g2cl.gallery.Gallery` of this model and index) replaces the
-    gallery's embedding: only the queries are embedded.
+    gallery's embedding: only the queries are embedded. Flights of the index over the query
+    split are tracked too (:mod:`g2cl.evaluate_flights`) with ``track``, a
+    :class:`g2cl.track.TrackConfig` (default: its defaults at ``temperature``).
 
     Returns the content of ``out_dir/metrics.json``.
     """
@@ -449,6 +464,13 @@ def evaluate(
     )
     if register is not None:
         register_evaluation(evaluation, index, register, north_up=north_up, progress=progress)
+    sequences, left_out = flights_of_split(index, used_split)
+    if sequences:
+        track = track or TrackConfig(temperature=temperature)
+        frame_features = [embed(s.images, s.heading_deg if north_up else None) for s in sequences]
+        evaluation.flights = track_flights(sequences, frame_features, gallery, gallery_features,
+                                           index, track)
+        evaluation.metrics["flights"] = flights_block(evaluation.flights, track, left_out)
     queried = set(queries["location_id"])
     gallery_locations = set(gallery["location_id"])
     context = {

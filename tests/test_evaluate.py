@@ -318,3 +318,97 @@ def test_cli_evaluate_bad_inputs_are_one_line_errors(tmp_path):
                                        str(dataset), "--out", str(tmp_path / "e"),
                                        "--setting", "7"])
     assert result.exit_code == 1 and "--setting" in result.output  # a bad value
+
+
+# --- flights of the query split: the `flights` block --------------------------------------------
+
+
+def flown_dataset(root):
+    """test_register's ground (240 m at 0.3 m): 50 m tiles 25 m apart, single views and two
+    random flights from 50 m up. Every location is in the test split except those only the
+    second flight visits, so the first flight is tracked and the second left out."""
+    from rasterio.transform import from_origin
+
+    from geotiles.cut import CutOptions, cut
+    from geotiles.flight import FlightConfig, fly
+    from geotiles.index import update_index
+    from geotiles.simulate import SimulateConfig, simulate
+    from tests.rasters import write_raster
+    from tests.test_register import UTM, X0, Y0, scene
+
+    ortho = write_raster(root / "ortho.tif", scene(0), UTM, from_origin(X0, Y0, 0.3, 0.3))
+    data = root / "data"
+    cut([ortho], data, CutOptions(scales=1, spacing=25.0, size=50.0, tile_px=32))
+    simulate(ortho, data, SimulateConfig(altitudes_m=(50.0,), width_px=64, height_px=48))
+    locations = read_index(data).locations
+    update_index(data, locations=locations.assign(split="test"))
+    before = data.with_name("before")  # the same index before any flight
+    import shutil
+
+    shutil.copytree(data, before)
+    fly(ortho, data, FlightConfig(pattern="random", flights=2, frames=7, speed_m_s=8.0,
+                                  altitude_m=50.0, width_px=64, height_px=48))
+    frames = read_index(data).uav().query("sequence_id != ''")
+    visited = frames.groupby("sequence_id")["location_id"].agg(set)
+    only_second = visited["random-s0:001"] - visited["random-s0:000"]
+    assert only_second, "the seed's second flight must visit a location of its own"
+    split = np.where(locations["location_id"].isin(only_second), "train", "test")
+    for directory in (data, before):
+        update_index(directory, locations=locations.assign(split=split))
+    return data, before
+
+
+@pytest.mark.slow
+def test_flights_block_is_what_track_gives_and_flights_csv_recomputes_it(tmp_path, checkpoint):
+    from g2cl.checkpoint import load_encoder
+    from g2cl.evaluate import evaluate
+    from g2cl.evaluate_flights import recompute_flights
+    from g2cl.sequences import index_sequences
+    from g2cl.track import TrackConfig, track_sequences
+
+    torch.set_num_threads(1)
+    data, before = flown_dataset(tmp_path)
+    encoder, config = load_encoder(checkpoint)
+    plain = evaluate(encoder, read_index(before), tmp_path / "plain", image_size=32,
+                     temperature=config.tau)
+    assert "flights" not in plain and "flights" not in plain["files"]
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(main, ["evaluate", "--checkpoint", str(checkpoint), "--index",
+                                       str(data), "--out", str(out), "--device", "cpu", "-q"])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    block = metrics.pop("flights")
+    # The single-view metrics are those of the index before it was flown.
+    assert metrics.pop("files") == {**plain.pop("files"), "flights": "flights.csv"}
+    assert metrics == json.loads(json.dumps(plain))
+
+    assert block["left_out"] == ["random-s0:001"] and block["flights"] == 1
+    assert block["stage"].startswith("retrieval") and block["settings"]["temperature"] == TAU
+    # An independent `g2cl track` run over the same flight with the same checkpoint.
+    _, expected = track_sequences(encoder, read_index(data),
+                                  index_sequences(read_index(data), ["random-s0:000"]),
+                                  TrackConfig(temperature=config.tau), image_size=32)
+    assert list(block["sequences"]) == ["random-s0:000"]
+    for name, values in expected["random-s0:000"].items():
+        for key, value in values.items():
+            assert block["sequences"]["random-s0:000"][name][key] == pytest.approx(value), key
+
+    # flights.csv alone gives the block back: by the project's recomputation, and by hand
+    # with pyproj from the written positions.
+    assert json.loads(json.dumps(recompute_flights(out))) == {
+        "sequences": block["sequences"], "all": block["all"]}
+    frames = pd.read_csv(out / "flights.csv")
+    assert len(frames) == block["frames"] == 7 and frames["frame"].tolist() == list(range(7))
+    for name in ("raw", "filtered", "smoothed"):
+        errors = np.array([sphere_m((r[f"{name}_lon"], r[f"{name}_lat"]),
+                                    (r["true_lon"], r["true_lat"])) for _, r in frames.iterrows()])
+        assert frames[f"{name}_error_m"].to_numpy() == pytest.approx(errors, abs=1e-3)
+        written = block["sequences"]["random-s0:000"][name]
+        assert written["max_m"] == pytest.approx(errors.max(), abs=1e-3)
+        assert written["median_m"] == pytest.approx(np.median(errors), abs=1e-3)
+        for m in (5, 10, 20):
+            assert written[f"within_{m}m"] == pytest.approx(np.mean(errors <= m))
+        assert written["worst_after_5_m"] == pytest.approx(errors[5:].max(), abs=1e-3)
+        near = np.flatnonzero(errors <= 10)
+        assert written["time_to_10m_s"] == (frames["time_s"][near[0]] if len(near) else None)
+        assert block["all"][name]["max_m"] == pytest.approx(errors.max(), abs=1e-3)

@@ -130,6 +130,11 @@ def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, galle
     (top --depth of every query) and the tables needed to recompute every metric from it,
     OUT/results.gpkg (queries, predictions, errors, gallery) and PNG plots. With --register,
     also OUT/registered.csv, a `registered` block in metrics.json and a `registered` layer.
+
+    Simulated flights of --index (`geotiles fly`) are not single-view queries: those whose
+    frames all lie in --query-split are tracked as `g2cl track` does by default (no start
+    prior, retrieval only, the training temperature) on the same embeddings, into
+    OUT/flights.csv and a `flights` block (raw, filtered and smoothed errors per flight).
     """
     from ..evaluate import check_output, evaluate as run_evaluation
 
@@ -182,6 +187,19 @@ def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, galle
                 f"(unregistered ones keep the retrieval top-1), re-ranked R@1 "
                 f"{block['reranked_recall@1']:.4f}"
             )
+        if "flights" in metrics:
+            block = metrics["flights"]
+            pooled = {name: block["all"][name] for name in ("raw", "filtered", "smoothed")}
+            click.echo(
+                f"{block['flights']} flights, {block['frames']} frames tracked: within 10 m "
+                + ", ".join(f"{name} {m['within_10m']:.1%}" for name, m in pooled.items())
+                + f"; smoothed median {pooled['smoothed']['median_m']:.1f} m, worst after the "
+                  f"5th frame {_metres(pooled['smoothed']['worst_after_5_m'])}"
+            )
+
+
+def _metres(value) -> str:
+    return "-" if value is None else f"{value:.1f} m"
 
 
 def _saved_gallery(gallery_dir: Path, index_dir: Path):

@@ -1,11 +1,18 @@
 """The whole chain for one region: cut, simulate UAV views, neighbours, split, train, evaluate.
 
     python pipelines/train_region.py RASTER [RASTER ...] --out RUN [--ortho ORTHO] [--quick]
+        [--register] [--photos DIR] [--flights N]
 
 RASTER(s) are the satellite epochs of the region; UAV views are rendered from ORTHO (default:
 the first RASTER), so a finer or differently processed orthophoto gives a real cross-platform
 gap. Results: RUN/data (tiles, views, index.gpkg), RUN/train (checkpoints, metrics.csv),
 RUN/eval (metrics.json, rankings.csv, results.gpkg, plots) and RUN/report.md.
+
+Optional, additive steps after training (each leaves RUN/eval as it is): --register (test views
+registered against their tiles, RUN/eval-registered), --photos (real photos localised,
+RUN/photos.csv) and --flights N (N lawnmower surveys flown over the test split into RUN/data
+after training, tracked by g2cl.track into RUN/eval-flights: flights.csv and the `flights`
+block of its metrics.json; see :func:`flight_config` for the survey).
 
 Each step records its completion in RUN/pipeline.json with the settings it ran with. A rerun
 with the same settings skips the finished steps and picks up where an interrupted run stopped
@@ -15,7 +22,9 @@ so old and new outputs never mix.
 
 from __future__ import annotations
 
+import argparse
 import json
+import statistics
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -26,6 +35,7 @@ import pandas as pd
 from g2cl.config import TrainConfig
 from geotiles.cut import CutOptions, cut
 from geotiles.errors import InputError
+from geotiles.flight import FlightConfig, fly
 from geotiles.index import read_index
 from geotiles.neighbours import compute_neighbours
 from geotiles.outputs import atomic_file, write_text_atomic
@@ -75,6 +85,26 @@ PRESETS = {
     "quick": Preset(tile_px=128, altitudes_m=(80.0, 100.0), views_per_altitude=2, view_size=(192, 144),
                     epochs=6, batch_size=32, image_size=96),
 }
+
+# --flights: three legs one grid spacing apart, LEG_SPACINGS spacings long. The default's 4 (80 m
+# on the 20 m grid) is benchmarks/bench_track.py's banepa-xp survey; the sample's test blocks are
+# too small for it (no placement in 200 tries at 90 m), 3 spacings fit.
+LEG_SPACINGS = {"default": 4, "quick": 3}
+MAX_FLIGHTS = 100  # ~30 frames each: a few minutes of rendering and tracking on 2 cores
+
+
+def flight_config(preset: Preset, flights: int, leg_spacings: int) -> FlightConfig:
+    """The surveys of --flights: lawnmowers over the test split at the middle of the preset's
+    altitudes, with its camera (field of view, frame size, largest invalid share) and seed;
+    speed, frame interval, altitude noise, crab and tilt are geotiles.flight's defaults
+    (5 m/s every 2 s: frames 10 m apart)."""
+    return FlightConfig(pattern="lawnmower", flights=flights, legs=3,
+                        leg_length_m=leg_spacings * preset.spacing_m, leg_spacing_m=preset.spacing_m,
+                        altitude_m=float(statistics.median(preset.altitudes_m)),
+                        width_px=preset.view_size[0], height_px=preset.view_size[1],
+                        hfov_deg=preset.hfov_deg, max_invalid_fraction=preset.max_nodata,
+                        split="test", seed=preset.seed)
+
 
 def _settings(args, preset: Preset) -> dict:
     return {
@@ -164,11 +194,31 @@ def _run_steps(run: Run, args, preset: Preset) -> Path:
             run.finish("photos", **facts, seconds=round(time.perf_counter() - started, 1))
         photos = pd.read_csv(out / "photos.csv")
 
+    flights = None
+    if args.flights:  # additive: the frames are flown after training, never trained on
+        config = flight_config(preset, args.flights, LEG_SPACINGS["quick" if args.quick else "default"])
+        facts = json.loads(json.dumps({"ortho": str(Path(args.ortho or args.rasters[0]).resolve()),
+                                       "flight": asdict(config)}))
+        if not _done_with(run, "fly", facts):
+            fly_step(data, args, config)
+            run.finish("fly", **facts, seconds=round(time.perf_counter() - started, 1))
+        if not _done_with(run, "track-flights", facts):
+            track_flights_step(run, data, args)
+            run.finish("track-flights", **facts, seconds=round(time.perf_counter() - started, 1))
+        flights = json.loads((out / "eval-flights" / "metrics.json").read_text())["flights"]
+
     write_report(out, run, metrics, "Region run", photos)
     if registered is not None or (photos is not None and "fix_error_m" in photos):
         add_registration_report(out / "report.md", registered, photos)
+    if flights is not None:
+        add_flights_report(out / "report.md", flights)
     log(f"done in {time.perf_counter() - started:.0f} s: {out / 'report.md'}")
     return out / "report.md"
+
+
+def _done_with(run: Run, step: str, facts: dict) -> bool:
+    """Whether ``step`` finished with these ``facts`` (an optional step reruns when they change)."""
+    return {k: run.state["done"].get(step, {}).get(k) for k in facts} == facts
 
 
 def cut_options(preset: Preset, nodata: float | None) -> CutOptions:
@@ -262,6 +312,52 @@ def register_step(run: Run, data: Path, args) -> None:
              register=RegisterConfig())
 
 
+def fly_step(data: Path, args, config: FlightConfig) -> None:
+    """--flights: the surveys rendered from the orthophoto into RUN/data (replacing those of an
+    earlier --flights, which share the pattern and seed)."""
+    log(f"flying {config.flights} survey(s) over the test split")
+    fly(args.ortho or args.rasters[0], data, config, nodata=args.nodata, overwrite=True)
+
+
+def track_flights_step(run: Run, data: Path, args) -> None:
+    """The flights tracked by RUN/train's last checkpoint (g2cl evaluate: its `flights` block)
+    into RUN/eval-flights; its single-view metrics are RUN/eval's (the images are embedded
+    again for it)."""
+    from g2cl.checkpoint import load_encoder
+    from g2cl.evaluate import evaluate
+
+    log("tracking the flights")
+    device = device_name(args.device)
+    encoder, config = load_encoder(run.out / "train", device=device)
+    evaluate(encoder, read_index(data), run.out / "eval-flights", image_size=config.image_size,
+             temperature=config.tau, north_up=config.north_up, setting=config.setting,
+             device=device, overwrite=True, progress=not args.quiet and sys.stderr.isatty())
+
+
+def add_flights_report(report: Path, block: dict) -> None:
+    """Append the flights' errors per flight and estimate, and pooled, to report.md."""
+    def metres(value):
+        return "-" if value is None else f"{value:.1f}"
+
+    lines = ["", f"## Flights over the test split ({block['flights']} lawnmower survey(s), "
+             f"{block['frames']} frames, g2cl.track)", "",
+             f"Metres from the simulator's true position; {block['stage']}, no start prior, "
+             f"{block['rejected']} raw fixes rejected (`eval-flights/flights.csv`, one row per frame).",
+             "", "| flight | estimate | median | max | within 5 m | within 10 m | within 20 m | "
+             "worst after the 5th frame | time to the first within 10 m (s) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    rows = [*block["sequences"].items(), ("all flights", block["all"])]
+    for flight, by_estimate in rows:
+        for name, m in by_estimate.items():
+            lines.append(f"| {flight} | {name} | {m['median_m']:.1f} | {m['max_m']:.1f} | "
+                         f"{m['within_5m']:.1%} | {m['within_10m']:.1%} | {m['within_20m']:.1%} | "
+                         f"{metres(m['worst_after_5_m'])} | {metres(m['time_to_10m_s'])} |")
+    if block["left_out"]:
+        lines += ["", "Left out (frames outside the test split): " + ", ".join(block["left_out"])]
+    lines.append("")
+    write_text_atomic(report, report.read_text().rstrip("\n") + "\n" + "\n".join(lines))
+
+
 def add_registration_report(report: Path, metrics: dict | None, photos: pd.DataFrame | None) -> None:
     """Append the retrieval and registered estimates side by side to report.md."""
     lines = ["", "## Registration against the retrieved tiles (g2cl.register, SIFT, top 5)", ""]
@@ -290,6 +386,18 @@ def add_registration_report(report: Path, metrics: dict | None, photos: pd.DataF
 
 OVERRIDABLE = ("size_m", "spacing_m", "scales", "tile_px", "altitudes_m", "hfov_deg", "view_size",
                "epochs", "batch_size", "image_size", "max_nodata", "buffer_m", "test_fraction")
+
+
+def flight_count(text: str) -> int:
+    """An argparse type: a whole number of flights from 0 to MAX_FLIGHTS."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or not 0 <= value <= MAX_FLIGHTS:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of flights from 0 to "
+                                         f"{MAX_FLIGHTS}")
+    return value
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -326,6 +434,9 @@ def main(argv=None) -> int:
     parser.add_argument("--image-size", type=int, help="encoder input side, pixels")
     parser.add_argument("--register", action="store_true",
                         help="also register the test views (and photos) against their top-5 tiles")
+    parser.add_argument("--flights", type=flight_count, default=0,
+                        help=f"after training, fly this many lawnmower surveys (0 to {MAX_FLIGHTS}) "
+                        "over the test split and track them (RUN/eval-flights)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--overwrite", action="store_true", help="start again in an existing RUN")
     parser.add_argument("-q", "--quiet", action="store_true")

@@ -471,6 +471,15 @@ CASES = {
     "train_region/garbage raster": Case("pipelines/train_region.py",
                                         lambda w: [str(w / "inputs" / "garbage.tif"), "--out", str(w / "o"), "-q"],
                                         r"garbage\.tif", marks=(pytest.mark.slow,)),
+    "train_region/--flights -1": Case("pipelines/train_region.py",
+                                      lambda w: [str(w / "inputs" / "ortho.tif"), "--out", str(w / "o"),
+                                                 "--flights=-1", "-q"],
+                                      r"--flights: '-1' is not a whole number of flights from 0 to 100",
+                                      marks=(pytest.mark.slow,)),
+    "train_region/--flights 1000000": Case("pipelines/train_region.py",
+                                           lambda w: [str(w / "inputs" / "ortho.tif"), "--out", str(w / "o"),
+                                                      "--flights", "1000000", "-q"],
+                                           r"--flights: '1000000' is not a whole number", marks=(pytest.mark.slow,)),
 }
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from geotiles.index import read_index
 from tests.test_denseuav import make_tree
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,6 +55,26 @@ def test_train_region_quick_on_the_sample(tmp_path):
         assert (run / name).is_file(), name
     rerun = _run("train_region.py", *args)
     assert rerun.returncode == 0 and "cutting" not in rerun.stderr and "training" not in rerun.stderr
+
+    # --flights is additive: the finished steps are skipped, a survey is flown and tracked.
+    flown = _run("train_region.py", *args, "--flights", "1")
+    assert flown.returncode == 0, flown.stderr
+    assert "training" not in flown.stderr and "flying 1 survey" in flown.stderr
+    block = json.loads((run / "eval-flights" / "metrics.json").read_text())["flights"]
+    assert block["flights"] == 1 and block["left_out"] == [] and block["frames"] > 10
+    index = read_index(run / "data")
+    frames = index.uav().query("sequence_id == 'lawnmower-s0:000'")
+    splits = index.locations.set_index("location_id").loc[frames["location_id"], "split"]
+    assert len(frames) == block["frames"] and set(splits) == {"test"}
+    assert frames["altitude_m"].median() == pytest.approx(90.0, abs=3.0)  # the preset's 80-100 m
+    smoothed = block["sequences"]["lawnmower-s0:000"]["smoothed"]
+    report = (run / "report.md").read_text()
+    assert "## Flights over the test split" in report
+    assert (f"| lawnmower-s0:000 | smoothed | {smoothed['median_m']:.1f} | {smoothed['max_m']:.1f} | "
+            in report)
+    again = _run("train_region.py", *args, "--flights", "1")
+    assert again.returncode == 0 and "flying" not in again.stderr and "tracking" not in again.stderr
+    assert "## Flights over the test split" in (run / "report.md").read_text()
 
 
 def test_train_region_refuses_a_missing_raster(tmp_path):

@@ -2,6 +2,7 @@
 
 import json
 import math
+import shutil
 
 import geopandas as gpd
 import numpy as np
@@ -343,8 +344,6 @@ def flown_dataset(root):
     locations = read_index(data).locations
     update_index(data, locations=locations.assign(split="test"))
     before = data.with_name("before")  # the same index before any flight
-    import shutil
-
     shutil.copytree(data, before)
     fly(ortho, data, FlightConfig(pattern="random", flights=2, frames=7, speed_m_s=8.0,
                                   altitude_m=50.0, width_px=64, height_px=48))

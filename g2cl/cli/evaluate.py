@@ -191,7 +191,8 @@ def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, galle
             block = metrics["flights"]
             pooled = {name: block["all"][name] for name in ("raw", "filtered", "smoothed")}
             click.echo(
-                f"{block['flights']} flights, {block['frames']} frames tracked: within 10 m "
+                f"{block['flights']} flight(s), {block['frames']} frames tracked "
+                f"({len(block['left_out'])} leaving the query split left out): within 10 m "
                 + ", ".join(f"{name} {m['within_10m']:.1%}" for name, m in pooled.items())
                 + f"; smoothed median {pooled['smoothed']['median_m']:.1f} m, worst after the "
                   f"5th frame {_metres(pooled['smoothed']['worst_after_5_m'])}"

@@ -363,7 +363,8 @@ def test_flights_block_is_what_track_gives_and_flights_csv_recomputes_it(tmp_pat
     from g2cl.evaluate import evaluate
     from g2cl.evaluate_flights import recompute_flights
     from g2cl.sequences import index_sequences
-    from g2cl.track import TrackConfig, track_sequences
+    from g2cl.engines import load_engine
+    from g2cl.track import TrackConfig, index_map, track_sequences
 
     torch.set_num_threads(1)
     data, before = flown_dataset(tmp_path)
@@ -384,9 +385,11 @@ def test_flights_block_is_what_track_gives_and_flights_csv_recomputes_it(tmp_pat
     assert block["left_out"] == ["random-s0:001"] and block["flights"] == 1
     assert block["stage"].startswith("retrieval") and block["settings"]["temperature"] == TAU
     # An independent `g2cl track` run over the same flight with the same checkpoint.
-    _, expected = track_sequences(encoder, read_index(data),
-                                  index_sequences(read_index(data), ["random-s0:000"]),
-                                  TrackConfig(temperature=config.tau), image_size=32)
+    engine = load_engine(checkpoint, "torch", image_size=32)
+    flown = read_index(data)
+    _, expected = track_sequences(engine, index_map(engine, flown),
+                                  index_sequences(flown, ["random-s0:000"]),
+                                  TrackConfig(temperature=config.tau))
     assert list(block["sequences"]) == ["random-s0:000"]
     for name, values in expected["random-s0:000"].items():
         for key, value in values.items():

@@ -43,17 +43,20 @@ class OutputBusy(InputError):
     """Another process holds the output's lock."""
 
 
+def _umask() -> int:
+    umask = os.umask(0)  # the only way to read it is to set it
+    os.umask(umask)
+    return umask
+
+
 def file_mode() -> int:
     """The mode a plain ``open(path, 'w')`` would give: 0666 less the umask (mkstemp uses 0600)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
+    return 0o666 & ~_umask()
 
 
 def folder_mode() -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o777 & ~umask
+    """The mode of a plain ``mkdir`` (mkdtemp uses 0700)."""
+    return 0o777 & ~_umask()
 
 
 @contextmanager

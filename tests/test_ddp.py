@@ -23,7 +23,9 @@ from tests.test_data import make_dataset
 from tests.test_train import SPLITS, read_rows, tiny_config
 
 WORLD_SIZE = 2
-pytestmark = pytest.mark.slow
+# One xdist worker runs both tests (pytest --dist loadgroup): each picks a free port by probing,
+# and two probes at once in two workers can pick the same one.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ddp")]
 
 
 def free_port() -> int:

@@ -39,15 +39,17 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from g2cl.config import TrainConfig
+from g2cl.devices import resolve_device
+from geotiles.errors import InputError
+from geotiles.outputs import process_alive
+
+if __package__:  # imported as benchmarks.ablation (the tests)
+    from .regions import REGIONS, Region
+else:  # run as a script: its folder is the first on the path
+    from regions import REGIONS, Region
+
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "pipelines"))
-
-from regions import REGIONS, Region  # noqa: E402
-from runs import device_name  # noqa: E402
-
-from g2cl.config import TrainConfig  # noqa: E402
-from geotiles.errors import InputError  # noqa: E402
-from geotiles.outputs import process_alive  # noqa: E402
 
 RESULTS = HERE / "results"
 DEFAULT_WORK = HERE / "_work" / "ablation"
@@ -100,8 +102,7 @@ ALSO_ROWS = [Row("push-on-ablation-queries", "the same model, the ablation's que
 def prepare_region(region: Region, work: Path, progress: bool, push: bool = False) -> Path:
     """The region's dataset (tiles, views, neighbours, split) in WORK/REGION/prep/data, or with
     ``push`` its denser variant (``Region.push_preset``) in WORK/REGION/prep-push/data."""
-    from runs import Run
-    from train_region import PRESETS, prepare_data
+    from g2cl.pipeline import PRESETS, Run, prepare_data
 
     preset = dataclasses.replace(PRESETS["default"], **region.preset,
                                  **(region.push_preset if push else {}))
@@ -145,17 +146,17 @@ def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
     started = time.perf_counter()
     train(config, out / "train", overwrite=True, progress=progress)
     train_seconds = time.perf_counter() - started
-    encoder, _ = load_encoder(out / "train" / LAST, device=device_name(config.device))
+    encoder, _ = load_encoder(out / "train" / LAST, device=resolve_device(config.device))
     metrics = evaluate(encoder, read_index(data), out / "eval", image_size=config.image_size,
                        temperature=config.tau, north_up=config.north_up,
-                       device=device_name(config.device), overwrite=True, progress=progress)
+                       device=resolve_device(config.device), overwrite=True, progress=progress)
     result = {"config": settings, "train_seconds": round(train_seconds, 1),
               "eval_seconds": round(time.perf_counter() - started - train_seconds, 1),
               "metrics": {k: v for k, v in metrics.items() if k != "files"}}
     if also_on is not None:
         also = evaluate(encoder, read_index(also_on), out / "eval-also", image_size=config.image_size,
                         temperature=config.tau, north_up=config.north_up,
-                        device=device_name(config.device), overwrite=True, progress=progress)
+                        device=resolve_device(config.device), overwrite=True, progress=progress)
         result["also_on"] = str(also_on)
         result["metrics_also"] = {k: v for k, v in also.items() if k != "files"}
     temporary = out / "result.json.partial"
@@ -376,14 +377,14 @@ def main(argv=None) -> int:
                       f"(train {result['train_seconds']:.0f} s)", file=sys.stderr, flush=True)
                 frame = result_frame(work, region, catalogue, seeds, budget, data, args.device)
                 write_tables(frame, region, table_rows, budget, data, command, results / stem,
-                             device_name(args.device))
+                             resolve_device(args.device))
     frame = result_frame(work, region, catalogue, seeds, budget, data, args.device)
     print(write_tables(frame, region, table_rows, budget, data, command, results / stem,
-                       device_name(args.device)))
+                       resolve_device(args.device)))
     return 0
 
 
 if __name__ == "__main__":
-    from runs import exit_cleanly
+    from g2cl.pipeline.cli import exit_cleanly
 
     exit_cleanly(main)

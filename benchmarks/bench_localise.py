@@ -35,7 +35,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 PHOTOS = REPO.parent / "shared" / "data" / "brighton_uav"
 LATENT_DIM, NOISE_NORM, QUERY_NOISE_NORM = 32, 0.3, 0.5
 

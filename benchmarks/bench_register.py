@@ -32,14 +32,13 @@ import numpy as np
 import pandas as pd
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "pipelines"))
 
 from ablation import (  # noqa: E402
     ABLATION_BUDGET, DEFAULT_WORK, RESULTS, ROW_BY_NAME, _cpu_name, prepare_region, run_config,
     run_one,
 )
 from regions import REGIONS, SHARED_DATA, Region, satellite_version  # noqa: E402
-from runs import device_name  # noqa: E402
+from g2cl.devices import resolve_device  # noqa: E402
 
 BRIGHTON_PHOTOS = "brighton_uav"
 EXTRA_REGIONS = {
@@ -104,8 +103,8 @@ def measure_views(region: Region, work: Path, k: int, device: str, progress: boo
     """Simulated views of the test split: retrieval, then registration, in one run."""
     from g2cl.checkpoint import load_encoder
     from g2cl.data import embed_images
-    from g2cl.evaluate import (evaluate_features, gallery_tiles, query_views,
-                               register_evaluation, write_evaluation)
+    from g2cl.evaluate import evaluate_features, register_evaluation, write_evaluation
+    from g2cl.queries import gallery_tiles, query_views
     from g2cl.register import RegisterConfig
     from geotiles.geodesy import haversine_m
     from geotiles.index import read_index
@@ -277,7 +276,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     region = ALL_REGIONS[args.region]
     work = Path(args.work).resolve()
-    device = device_name(args.device)
+    device = resolve_device(args.device)
     progress = not args.quiet and sys.stderr.isatty()
     measure = measure_photos if region.name == "brighton" else measure_views
     result = measure(region, work, args.k, device, progress)
@@ -294,6 +293,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from runs import exit_cleanly
+    from g2cl.pipeline.cli import exit_cleanly
 
     exit_cleanly(main)

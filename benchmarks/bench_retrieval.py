@@ -16,15 +16,11 @@ from __future__ import annotations
 
 import argparse
 import resource
-import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from g2cl.retrieval import search  # noqa: E402
+from g2cl.retrieval import search
 
 
 def peak_rss_mb() -> float:

@@ -41,8 +41,6 @@ import pandas as pd
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-sys.path.insert(0, str(ROOT / "pipelines"))
-sys.path.insert(0, str(HERE))
 
 from regions import REGIONS  # noqa: E402
 
@@ -329,7 +327,7 @@ def bench_explore() -> None:
 
     from g2cl.checkpoint import load_encoder
     from g2cl.data import embed_images
-    from g2cl.evaluate import gallery_tiles
+    from g2cl.queries import gallery_tiles
     from g2cl.sequences import index_sequences
     from g2cl.track import location_similarities
     from geotiles.flight import fly

@@ -25,11 +25,10 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "pipelines"))
 
 from ablation import DEFAULT_WORK, RESULTS, prepare_region  # noqa: E402
 from regions import REGIONS  # noqa: E402
-from runs import device_name  # noqa: E402
+from g2cl.devices import resolve_device  # noqa: E402
 
 REFINE_KS = (1, 3, 5)
 
@@ -37,7 +36,7 @@ REFINE_KS = (1, 3, 5)
 def fine_gallery(region, work: Path, spacing: float, progress: bool) -> Path:
     """The region's satellite rasters cut with locations every ``spacing`` m (made once)."""
     from geotiles.cut import CutOptions, cut
-    from train_region import PRESETS
+    from g2cl.pipeline import PRESETS
 
     preset = dataclasses.replace(PRESETS["default"], **region.preset)
     out = work / region.name / f"fine-{spacing:g}m"
@@ -53,7 +52,7 @@ def fine_gallery(region, work: Path, spacing: float, progress: bool) -> Path:
 def main(argv=None) -> int:
     from g2cl.checkpoint import load_encoder
     from g2cl.data import embed_images
-    from g2cl.evaluate import gallery_tiles, query_views
+    from g2cl.queries import gallery_tiles, query_views
     from g2cl.localise import localise_features
     from g2cl.metrics import localisation_errors
     from geotiles.errors import InputError
@@ -70,7 +69,7 @@ def main(argv=None) -> int:
     region = REGIONS[args.region]
     work = Path(args.work).resolve()
     progress = not args.quiet and sys.stderr.isatty()
-    device = device_name(args.device)
+    device = resolve_device(args.device)
 
     checkpoint = work / region.name / "runs" / "push" / "seed0" / "train" / "last.pt"
     if not checkpoint.is_file():
@@ -122,6 +121,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from runs import exit_cleanly
+    from g2cl.pipeline.cli import exit_cleanly
 
     exit_cleanly(main)

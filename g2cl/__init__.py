@@ -24,6 +24,9 @@ __version__ = "0.1.0"
 # public name -> "module:attribute"; names differ from the submodules' (g2cl.localise is a module)
 PUBLIC = {
     "TrainConfig": "g2cl.config:TrainConfig",
+    "Selection": "g2cl.queries:Selection",
+    "RegionJob": "g2cl.pipeline:RegionJob",
+    "run_region": "g2cl.pipeline:run_region",
     "load_run": "g2cl.checkpoint:load_encoder",
     "load_engine": "g2cl.engines:load_engine",
     "build_gallery": "g2cl.gallery:build_gallery",

@@ -21,7 +21,6 @@ import torch
 from PIL import Image
 from torch import Tensor
 
-from geotiles.denseuav import select_setting
 from geotiles.errors import InputError
 from geotiles.index import Index, index_path
 from geotiles.outputs import free_disk_bytes, process_alive
@@ -30,6 +29,7 @@ from geotiles.split import TEST, TRAIN
 from .backbones import autocast_dtype
 from .config import TrainConfig
 from .model import Encoder
+from .queries import Selection, select_tiles
 
 RESAMPLE = Image.Resampling.BILINEAR
 
@@ -305,32 +305,11 @@ class PairTables:
         return len(self.query_images) > 0
 
 
-def selected_tiles(index: Index, config: TrainConfig):
-    """The tiles the config asks for: DenseUAV setting, satellite scales, UAV altitudes."""
-    tiles = index.tiles
-    source = index_path(index.root)
-    if config.setting is not None:
-        try:
-            tiles = select_setting(tiles, config.setting)
-        except InputError as exc:
-            raise InputError(source, exc.problem) from None
-    satellite = tiles["platform"] == "satellite"
-    if config.scales is not None:
-        keep = ~satellite | tiles["scale"].isin(list(config.scales)).fillna(False).astype(bool)
-        tiles = tiles[keep]
-        satellite = tiles["platform"] == "satellite"
-    if config.altitudes is not None:
-        close = np.isclose(tiles["altitude_m"].to_numpy(dtype=float)[:, None],
-                           np.asarray(config.altitudes, dtype=float)[None, :]).any(axis=1)
-        tiles = tiles[satellite.to_numpy() | close]
-    return tiles
-
-
 def pair_tables(index: Index, config: TrainConfig) -> PairTables:
     """Which images each location has, for training and validation; InputError when the index
     leaves nothing to train on."""
     source = index_path(index.root)
-    tiles = selected_tiles(index, config)
+    tiles = select_tiles(index, Selection.of(config))
     locations = index.locations
     row_of = {location_id: row for row, location_id in enumerate(locations["location_id"])}
     rows = tiles["location_id"].map(row_of)

@@ -18,6 +18,8 @@ import numpy as np
 
 from geotiles.errors import InputError
 
+from .queries import Selection
+
 ENGINES = ("torch", "onnx")
 
 
@@ -32,7 +34,7 @@ class Engine:
     embed_dim: int
     tau: float
     north_up: bool
-    setting: int | None
+    selection: Selection  # the tiles and views the model was trained and validated on
     runner: object  # the torch Encoder or a g2cl.onnx_export.OnnxEncoder
     device: str = "cpu"
 
@@ -85,7 +87,8 @@ def load_engine(model: str | os.PathLike, kind: str = "torch", *, device: str = 
                                     f"{image_size}; export again with --image-size {image_size}")
         return Engine("onnx", meta["checkpoint_sha256"], meta["backbone"], int(meta["image_size"]),
                       int(meta["embed_dim"]), float(meta["tau"]), bool(meta["north_up"]),
-                      meta["setting"], runner)
+                      Selection(meta["setting"], _tuple(meta["scales"]), _tuple(meta["altitudes"])),
+                      runner)
     if kind == "onnx":
         with tempfile.TemporaryDirectory(prefix="g2cl-onnx-") as folder:
             export_onnx(model, Path(folder) / "encoder.onnx", image_size=image_size)
@@ -97,4 +100,8 @@ def load_engine(model: str | os.PathLike, kind: str = "torch", *, device: str = 
     encoder, config = load_encoder(source, device=device)
     size = image_size or config.image_size or encoder.input_size
     return Engine("torch", file_sha256(source), config.backbone, int(size), int(encoder.embed_dim),
-                  float(config.tau), bool(config.north_up), config.setting, encoder, device)
+                  float(config.tau), bool(config.north_up), Selection.of(config), encoder, device)
+
+
+def _tuple(values):
+    return None if values is None else tuple(values)

@@ -28,7 +28,7 @@ Flights: when the index holds simulated flights over the query split, each is al
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 import json
 from pathlib import Path
 
@@ -38,9 +38,8 @@ import pandas as pd
 import pyogrio
 import torch
 
-from geotiles.denseuav import select_setting
 from geotiles.errors import InputError
-from geotiles.index import Index, index_path
+from geotiles.index import Index
 from geotiles.outputs import check_destination, staged_folder
 
 from .evaluate_flights import FLIGHTS_FILE, flights_block, flights_of_split, track_flights
@@ -53,107 +52,24 @@ from .export import (
     write_json,
     write_results_gpkg,
 )
-from .localise import CONFIDENCE_K, location_confidence
+from .estimates import CONFIDENCE_K, estimates
 from .metrics import (
     average_precision,
     localisation_errors,
     metrics_from_rankings,
     rankings_frame,
     recall_at_k,
-    refined_positions,
 )
+from .queries import QUERY_SPLIT, Selection, gallery_tiles, query_views, saved_tiles
 from .retrieval import positives_from_labels, search
 from .track import TrackConfig
 
 RANKING_DEPTH = 100
 REFINE_K = 5
-QUERY_SPLIT = "test"
 METRICS_FILE = "metrics.json"
 RESULTS_FILE = "results.gpkg"
 PLOT_FILES = ("errors_map.png", "error_cdf.png", "recall_at_k.png")
 _ID_COLUMNS = {"query_id": str, "tile_id": str, "location_id": str}
-
-
-def gallery_tiles(index: Index, *, setting: int | None = None, splits=None) -> gpd.GeoDataFrame:
-    """The satellite tiles that make the gallery, with each tile's centre filled in.
-
-    ``setting`` picks a DenseUAV Table 1 setting (:func:`geotiles.denseuav.select_setting`);
-    ``splits`` keeps only locations of those splits. Without either, every satellite tile is
-    kept, distractors included.
-    """
-    tiles = index.tiles
-    if setting is not None:
-        try:
-            tiles = select_setting(tiles, setting)
-        except InputError as exc:
-            raise InputError(index_path(index.root), exc.problem) from None
-    gallery = tiles[tiles["platform"] == "satellite"]
-    if splits:
-        in_splits = index.locations.loc[index.locations["split"].isin(list(splits)), "location_id"]
-        gallery = gallery[gallery["location_id"].isin(in_splits)]
-    if gallery.empty:
-        chosen = f" of split(s) {', '.join(splits)}" if splits else ""
-        raise InputError(index_path(index.root), f"no satellite tiles{chosen} to search")
-    return _with_centres(gallery, index).reset_index(drop=True)
-
-
-def saved_tiles(index: Index, saved_gallery) -> gpd.GeoDataFrame:
-    """The index's tiles of a saved gallery, in its row order, as :func:`gallery_tiles` gives."""
-    satellite = index.satellite()
-    position = pd.Series(np.arange(len(satellite)), index=satellite["tile_id"].to_numpy())
-    wanted = saved_gallery.tiles["tile_id"]
-    missing = ~wanted.isin(position.index)
-    if missing.any():
-        raise InputError(saved_gallery.folder, f"tile {wanted[missing].iloc[0]!r} is not a "
-                                               f"satellite tile of {index_path(index.root)}")
-    rows = satellite.iloc[position[wanted].to_numpy()]
-    return _with_centres(rows, index).reset_index(drop=True)
-
-
-def query_views(index: Index, split: str = QUERY_SPLIT) -> tuple[pd.DataFrame, str | None]:
-    """UAV views of the locations of ``split``, or of all locations when none has a split.
-
-    Returns ``(queries, split used or None)``. ``queries`` has ``query_id`` (the view's
-    tile_id), ``location_id``, ``lon``/``lat`` (the view's own centre: for a real photo its GPS
-    position, which lies off its location's centre), ``altitude_m`` and ``image``. The frames of
-    simulated flights (`geotiles fly`) are left out: they are judged as sequences (`g2cl track`,
-    the ``flights`` block of :func:`evaluate`), and adding a flight must not change an index's
-    retrieval metrics.
-    """
-    uav = index.uav()
-    uav = uav[uav["sequence_id"] == ""]
-    has_split = (index.locations["split"] != "").any()
-    if has_split:
-        in_split = index.locations.loc[index.locations["split"] == split, "location_id"]
-        uav = uav[uav["location_id"].isin(in_split)]
-    if uav.empty:
-        where = f" of split {split!r}" if has_split else ""
-        raise InputError(index_path(index.root), f"no UAV views{where} to use as queries")
-    uav = _with_centres(uav, index)
-    queries = pd.DataFrame({
-        "query_id": uav["tile_id"].to_numpy(),
-        "location_id": uav["location_id"].to_numpy(),
-        "lon": uav["lon"].to_numpy(np.float64),
-        "lat": uav["lat"].to_numpy(np.float64),
-        "altitude_m": uav["altitude_m"].to_numpy(np.float64),
-        "heading_deg": uav["heading_deg"].to_numpy(np.float64),
-        "image": uav["location"].to_numpy(),
-    })
-    return queries, (split if has_split else None)
-
-
-def _with_centres(tiles: gpd.GeoDataFrame, index: Index) -> gpd.GeoDataFrame:
-    """Tiles whose missing lon/lat (older indexes) are their location's centre."""
-    centres = index.locations.set_index("location_id")[["lon", "lat"]]
-    unknown = ~tiles["location_id"].isin(centres.index)
-    if unknown.any():
-        raise InputError(index_path(index.root), f"tile {tiles.loc[unknown, 'tile_id'].iloc[0]!r} "
-                         f"names location {tiles.loc[unknown, 'location_id'].iloc[0]!r}, which "
-                         "is not in the locations layer")
-    tiles = tiles.copy()
-    for axis in ("lon", "lat"):
-        tiles[axis] = tiles[axis].fillna(tiles["location_id"].map(centres[axis]))
-    return tiles
 
 
 @dataclass
@@ -249,29 +165,21 @@ def evaluate_features(
 
 def _predictions(queries, gallery, found, *, refine_k, temperature, confidence_k) -> pd.DataFrame:
     """One row per query: true position, the refined estimate and the top-1 image."""
-    shape = found.indices.shape
-    ranked = gallery[["tile_id", "location_id", "lon", "lat"]].iloc[found.indices.reshape(-1)]
-    ranked_lonlat = ranked[["lon", "lat"]].to_numpy(np.float64).reshape(*shape, 2)
-    ranked_location = ranked["location_id"].to_numpy().reshape(shape)
+    estimate = estimates(found, gallery, temperature=temperature, refine_k=refine_k,
+                         confidence_k=confidence_k)
     true_lonlat = queries[["lon", "lat"]].to_numpy(np.float64)
-    estimate = refined_positions(ranked_lonlat, found.scores, min(refine_k, shape[1]), temperature)
     return pd.DataFrame({
         "query_id": queries["query_id"],
         "location_id": queries["location_id"],
         "altitude_m": queries["altitude_m"],
         "true_lon": true_lonlat[:, 0],
         "true_lat": true_lonlat[:, 1],
-        "lon": estimate[:, 0],
-        "lat": estimate[:, 1],
-        "top1_tile_id": ranked["tile_id"].to_numpy().reshape(shape)[:, 0],
-        "top1_location_id": ranked_location[:, 0],
-        "top1_lon": ranked_lonlat[:, 0, 0],
-        "top1_lat": ranked_lonlat[:, 0, 1],
-        "error_m": localisation_errors(estimate, true_lonlat),
-        "top1_error_m": localisation_errors(ranked_lonlat[:, 0], true_lonlat),
+        **{column: estimate[column].to_numpy() for column in (
+            "lon", "lat", "top1_tile_id", "top1_location_id", "top1_lon", "top1_lat")},
+        "error_m": localisation_errors(estimate[["lon", "lat"]].to_numpy(), true_lonlat),
+        "top1_error_m": localisation_errors(estimate[["top1_lon", "top1_lat"]].to_numpy(), true_lonlat),
         "true_rank": queries["true_rank"],
-        "confidence": location_confidence(ranked_location, found.scores,
-                                          temperature=temperature, k=confidence_k),
+        "confidence": estimate["confidence"].to_numpy(),
     })
 
 
@@ -412,7 +320,7 @@ def evaluate(
     image_size: int,
     temperature: float,
     north_up: bool = True,
-    setting: int | None = None,
+    selection: Selection | None = None,
     gallery_splits=None,
     query_split: str = QUERY_SPLIT,
     depth: int = RANKING_DEPTH,
@@ -429,7 +337,9 @@ def evaluate(
 
     ``encoder``: a torch Encoder, or a :class:`g2cl.engines.Engine` (onnxruntime).
     ``north_up``: turn each UAV view north-up by its recorded heading, as the model was trained
-    (``TrainConfig.north_up``). ``register``: a :class:`g2cl.register.RegisterConfig` to also
+    (``TrainConfig.north_up``). ``selection`` (:class:`g2cl.queries.Selection`, from the
+    model's config: ``Selection.of(config)``) keeps the tiles and views the model was trained
+    and validated on. ``register``: a :class:`g2cl.register.RegisterConfig` to also
     register each query against its top-k tiles (``registered.csv``, the ``registered`` block).
     ``saved_gallery`` (a :class:`g2cl.gallery.Gallery` of this model and index) replaces the
     gallery's embedding: only the queries are embedded. Flights of the index over the query
@@ -442,7 +352,7 @@ def evaluate(
     from .engines import Engine
 
     out_dir = check_output(out_dir, overwrite, inputs=[index.root])
-    queries, used_split = query_views(index, query_split)
+    queries, used_split = query_views(index, query_split, selection)
 
     def embed(paths, headings=None):
         if isinstance(encoder, Engine):
@@ -456,7 +366,7 @@ def evaluate(
     if saved_gallery is not None:
         gallery, gallery_features = saved_tiles(index, saved_gallery), saved_gallery.embeddings
     else:
-        gallery = gallery_tiles(index, setting=setting, splits=gallery_splits)
+        gallery = gallery_tiles(index, selection, splits=gallery_splits)
         gallery_features = embed([index.image_path(p) for p in gallery["location"]])
     evaluation = evaluate_features(
         queries, query_features, gallery, gallery_features, index.locations,
@@ -479,7 +389,8 @@ def evaluate(
                        if used_split else
                        "the index has no split: every UAV view is a query"),
         "gallery": {
-            "setting": setting,
+            "setting": (selection or Selection()).setting,
+            "selection": asdict(selection or Selection()),
             "splits": list(gallery_splits) if gallery_splits else None,
             "scales": sorted(int(s) for s in gallery["scale"].dropna().unique()),
             "locations": len(gallery_locations),

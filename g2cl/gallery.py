@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -182,18 +182,20 @@ def _extent(tiles) -> list[float]:
     return [float(west), float(south), float(east), float(north)]
 
 
-def build_gallery(engine, index, out: str | os.PathLike, *, setting: int | None = None,
+def build_gallery(engine, index, out: str | os.PathLike, *, selection=None,
                   splits=None, float16: bool = False, faiss_kind: str | None = None,
                   batch_size: int = 64, overwrite: bool = False, inputs=(),
                   progress: bool = False) -> dict:
-    """Embed the satellite tiles of ``index`` (as :func:`g2cl.evaluate.gallery_tiles` picks
-    them) with ``engine`` and write the gallery folder ``out``; returns its gallery.json."""
-    from .evaluate import gallery_tiles
+    """Embed the satellite tiles of ``index`` (as :func:`g2cl.queries.gallery_tiles` picks
+    them; ``selection`` by default the engine's) with ``engine`` and write the gallery folder
+    ``out``; returns its gallery.json."""
+    from .queries import gallery_tiles
 
     check_destination(out, inputs, overwrite=overwrite)  # before minutes of embedding
     if faiss_kind is not None and faiss_kind not in FAISS_KINDS:
         raise InputError(None, f"faiss index {faiss_kind!r} is not one of {', '.join(FAISS_KINDS)}")
-    tiles = gallery_tiles(index, setting=setting, splits=splits)
+    selection = engine.selection if selection is None else selection
+    tiles = gallery_tiles(index, selection, splits=splits)
     features = engine.embed_files([index.image_path(p) for p in tiles["location"]],
                                   batch_size=batch_size, progress=progress)
     meta = {
@@ -204,7 +206,8 @@ def build_gallery(engine, index, out: str | os.PathLike, *, setting: int | None 
         "embed_dim": engine.embed_dim,
         "tau": engine.tau,
         "north_up": engine.north_up,
-        "setting": setting,
+        "setting": selection.setting,
+        "selection": asdict(selection),
         "engine": engine.kind,
         "count": len(tiles),
         "dtype": "float16" if float16 else "float32",

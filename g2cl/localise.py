@@ -1,18 +1,8 @@
 """Where a UAV image was taken: its estimated position, the best-matching locations, a confidence.
 
-The estimate is the centre of the best gallery image by default (``refine_k = 1``); with
-``refine_k`` > 1 it is the similarity-weighted mean of the centres of the ``refine_k`` best,
-softmax weights at the training temperature (:func:`g2cl.metrics.refined_positions`), which our
-evaluations found no better (see the README).
-
-Confidence is the probability of the top-1 location under a softmax, at the training
-temperature tau, over the best score of each *distinct* location among the ``confidence_k``
-best gallery images: ``1 / sum_j exp((s_j - s_1) / tau)``. It is 1 when one location clearly
-wins and 1/L when L locations tie. Scores are grouped by location first because a location has
-several gallery images (scales, epochs) that agree with each other; softmaxing over images
-would let a location's own images compete and cap the confidence of a certain match near
-1 / (images per location). tau is the scale the encoder was trained to separate scores at, so
-the probability means what the loss meant by it.
+The images are embedded and searched against the gallery of an index (:mod:`g2cl.queries`) or
+a saved gallery (:mod:`g2cl.gallery`); the estimate and its confidence are
+:func:`g2cl.estimates.estimates`' (the top-1 tile's centre by default).
 """
 
 from __future__ import annotations
@@ -27,48 +17,10 @@ from geotiles.errors import InputError
 from geotiles.geodesy import haversine_m
 from geotiles.photos import read_heading, read_pose
 
-from .metrics import localisation_errors, refined_positions
+from .estimates import CONFIDENCE_K, estimates
+from .metrics import localisation_errors
+from .queries import Selection, gallery_tiles
 from .retrieval import search
-
-CONFIDENCE_K = 10
-
-
-def first_of_location(ranked_location_ids) -> np.ndarray:
-    """(Q, R) mask: True where an image is the best-ranked image of its location in its row."""
-    ranked = np.asarray(ranked_location_ids)
-    earlier_same = ranked[:, :, None] == ranked[:, None, :]  # [q, i, j]: i and j share a location
-    earlier_same &= np.tri(ranked.shape[1], k=-1, dtype=bool)[None]  # keep only j < i
-    return ~earlier_same.any(axis=2)
-
-
-def location_confidence(ranked_location_ids, scores, *, temperature: float,
-                        k: int = CONFIDENCE_K) -> np.ndarray:
-    """Confidence (Q,) of each query's top-1 location; see the module notes for the definition."""
-    if temperature <= 0:
-        raise ValueError(f"temperature must be positive, not {temperature}")
-    ranked = np.asarray(ranked_location_ids)[:, :k]
-    scores = np.asarray(scores, dtype=np.float64)[:, :k]
-    distinct = first_of_location(ranked)
-    # Scores are sorted, so column 0 holds s_1 and every exponent is <= 0: no overflow.
-    terms = np.where(distinct, np.exp((scores - scores[:, :1]) / temperature), 0.0)
-    return 1.0 / terms.sum(axis=1)
-
-
-def top_locations(ranked_location_ids, scores, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The first ``k`` distinct locations of each row with their best score, (Q, k) each.
-
-    Rows with fewer than ``k`` distinct locations are padded with '' and NaN.
-    """
-    ranked = np.asarray(ranked_location_ids)
-    scores = np.asarray(scores, dtype=np.float64)
-    distinct = first_of_location(ranked)
-    ids = np.full((len(ranked), k), "", dtype=object)
-    best = np.full((len(ranked), k), np.nan)
-    for row in range(len(ranked)):
-        columns = np.flatnonzero(distinct[row])[:k]
-        ids[row, : len(columns)] = ranked[row, columns]
-        best[row, : len(columns)] = scores[row, columns]
-    return ids, best
 
 
 def localise_features(
@@ -98,25 +50,8 @@ def localise_ranked(found, gallery: pd.DataFrame, *, temperature: float, top_k: 
                     refine_k: int = 1, confidence_k: int = CONFIDENCE_K) -> pd.DataFrame:
     """:func:`localise_features` from a search already made (``found``: a
     :class:`g2cl.retrieval.SearchResult` of gallery rows), e.g. in a saved gallery."""
-    depth = found.indices.shape[1]  # a gallery smaller than asked for
-    ranked = gallery[["tile_id", "location_id", "lon", "lat"]].iloc[found.indices.reshape(-1)]
-    ranked_location = ranked["location_id"].to_numpy().reshape(found.indices.shape)
-    ranked_lonlat = ranked[["lon", "lat"]].to_numpy(np.float64).reshape(*found.indices.shape, 2)
-    estimate = refined_positions(ranked_lonlat, found.scores, min(refine_k, depth), temperature)
-    table = pd.DataFrame({
-        "lon": estimate[:, 0],
-        "lat": estimate[:, 1],
-        "top1_tile_id": ranked["tile_id"].to_numpy().reshape(found.indices.shape)[:, 0],
-        "top1_lon": ranked_lonlat[:, 0, 0],
-        "top1_lat": ranked_lonlat[:, 0, 1],
-        "confidence": location_confidence(ranked_location, found.scores,
-                                          temperature=temperature, k=confidence_k),
-    })
-    ids, best = top_locations(ranked_location, found.scores, top_k)
-    for column in range(top_k):
-        table[f"location_{column + 1}"] = ids[:, column]
-        table[f"score_{column + 1}"] = best[:, column]
-    return table
+    return estimates(found, gallery, temperature=temperature, refine_k=refine_k,
+                     confidence_k=confidence_k, top_k=top_k)
 
 
 # What a folder of frames holds; a GeoTIFF beside them is more likely the map than a frame.
@@ -234,7 +169,7 @@ def localise(
     north_up: bool = True,
     headings=None,
     unrotated: bool = False,
-    setting: int | None = None,
+    selection: Selection | None = None,
     gallery_splits=None,
     top_k: int = 5,
     refine_k: int = 1,
@@ -260,13 +195,12 @@ def localise(
     ``fix_source``: the registered position, else the retrieval estimate, said as such).
     """
     from .data import embed_images
-    from .evaluate import gallery_tiles
 
     image_paths = [Path(p) for p in image_paths]
     for path in image_paths:
         if not path.is_file():
             raise InputError(path, "no such image file")
-    gallery = gallery_tiles(index, setting=setting, splits=gallery_splits)
+    gallery = gallery_tiles(index, selection, splits=gallery_splits)
     poses = photo_poses(image_paths)
     used_headings = query_headings(image_paths, poses, headings, north_up=north_up,
                                    unrotated=unrotated)

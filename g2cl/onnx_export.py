@@ -34,6 +34,8 @@ OPSET = 17
 # Metadata keys whose values are JSON, parsed back by :func:`read_onnx_metadata`.
 METADATA_KEYS = ("checkpoint_sha256", "backbone", "image_size", "embed_dim", "tau", "north_up",
                  "setting", "mean", "std", "input")
+# Added later: an export without them selected no scales or altitudes.
+OPTIONAL_KEYS = ("scales", "altitudes")
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -89,6 +91,8 @@ def export_onnx(checkpoint: str | os.PathLike, out: str | os.PathLike, *,
         "tau": float(config.tau),
         "north_up": bool(config.north_up),
         "setting": config.setting,
+        "scales": None if config.scales is None else list(config.scales),
+        "altitudes": None if config.altitudes is None else list(config.altitudes),
         "mean": list(encoder.mean),
         "std": list(encoder.std),
         "input": "uint8 RGB NHWC (N, S, S, 3), resized as g2cl.data.resized_array; "
@@ -124,6 +128,7 @@ def read_onnx_metadata(path: str | os.PathLike) -> dict:
         model = onnx.load(os.fspath(path), load_external_data=False)
         props = {entry.key: entry.value for entry in model.metadata_props}
         metadata = {key: json.loads(props[key]) for key in METADATA_KEYS}
+        metadata.update({key: json.loads(props.get(key, "null")) for key in OPTIONAL_KEYS})
     except KeyError as exc:
         raise InputError(path, f"not a g2cl encoder export (metadata {exc} missing)") from None
     except Exception as exc:  # noqa: BLE001 - protobuf and onnx raise many types for damage

@@ -491,13 +491,13 @@ class TrackMap:
         return centres.loc[np.asarray(location_ids)].to_numpy(np.float64)
 
 
-def index_map(engine, index, *, setting=None, batch_size: int = 64,
+def index_map(engine, index, *, selection=None, batch_size: int = 64,
               progress: bool = False) -> TrackMap:
-    """The satellite tiles of ``index`` (:func:`g2cl.evaluate.gallery_tiles`), embedded now by
-    ``engine`` (:func:`g2cl.engines.load_engine`)."""
-    from .evaluate import gallery_tiles
+    """The satellite tiles of ``index`` (:func:`g2cl.queries.gallery_tiles`; ``selection`` by
+    default the engine's), embedded now by ``engine`` (:func:`g2cl.engines.load_engine`)."""
+    from .queries import gallery_tiles
 
-    tiles = gallery_tiles(index, setting=setting)
+    tiles = gallery_tiles(index, engine.selection if selection is None else selection)
     features = engine.embed_files([index.image_path(p) for p in tiles["location"]],
                                   batch_size=batch_size, progress=progress)
     return TrackMap(tiles, features, index)
@@ -507,7 +507,7 @@ def gallery_map(gallery, engine, index=None) -> TrackMap:
     """A saved gallery (:mod:`g2cl.gallery`) as the map: nothing is embedded. ``engine`` must
     be the gallery's model; ``index``, when given, must be the gallery's own (its tiles'
     images then serve registration and the plot)."""
-    from .evaluate import saved_tiles
+    from .queries import saved_tiles
 
     gallery.check_engine(engine)
     if index is not None:

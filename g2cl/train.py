@@ -68,6 +68,7 @@ from .data import (
     normalise,
     pair_tables,
 )
+from .devices import resolve_device
 from .losses import GEOGRAPHIC_PARTS, g2cl_loss
 from .metrics import recall_at_k, sdm_at_k
 from .model import Encoder
@@ -112,12 +113,8 @@ def start_processes(device_name: str) -> Ranks:
     """This process's rank and device; joins the process group when started by torchrun."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    if device_name == "auto":
-        device_name = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(device_name)
+    device = torch.device(resolve_device(device_name))
     if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise InputError(None, f"device {device_name!r} asked for, but CUDA is not available")
         if world_size > 1:
             device = torch.device("cuda", local_rank)
         torch.cuda.set_device(device)

@@ -47,7 +47,7 @@ from .index import index_path, make_tiles, read_index, update_index
 from .photos import nearest_locations
 from .raster import open_source
 from .limits import MAX_ALTITUDE_M, MAX_PLANNED_TILES, MAX_VIEW_PX
-from .outputs import holds_lock
+from .outputs import OutputExists, holds_lock
 from .simulate import _publish, fill_invalid, local_frame, render_views
 
 FLIGHT_DIR = "flights"
@@ -298,8 +298,8 @@ def fly(
     tiles = index.tiles
     previous_rows = tiles["location"].str.startswith(owned + "/")
     if (previous_rows.any() or target.exists()) and not overwrite:
-        raise InputError(target, "already holds flights of this pattern and seed over this "
-                         "orthophoto (use --overwrite to replace them)")
+        raise OutputExists(target, "already holds flights of this pattern and seed over this "
+                                   "orthophoto")
     staging = Path(tempfile.mkdtemp(prefix=f".{FLIGHT_DIR}-{stem}-{flight_set(config)}.",
                                     suffix=".partial", dir=index.root))
     try:

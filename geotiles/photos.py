@@ -30,7 +30,7 @@ from shapely.geometry import Polygon
 from .errors import InputError
 from .geodesy import haversine_m, unit_vectors
 from .index import IMAGE_ROOTS, index_path, make_tiles, read_index, update_index
-from .outputs import holds_lock
+from .outputs import OutputExists, holds_lock
 
 PHOTO_SUFFIXES = {".jpg", ".jpeg"}
 MIN_MAX_OFFSET_M = 50.0
@@ -408,10 +408,8 @@ def add_photos(
     clash = existing["tile_id"].isin(result.tiles["tile_id"])
     if clash.any() and not overwrite:
         names = ", ".join(existing.loc[clash, "tile_id"].head(3))
-        raise InputError(
-            index_path(dataset_dir),
-            f"already holds {int(clash.sum())} of these photos ({names} ...); use --overwrite",
-        )
+        raise OutputExists(index_path(dataset_dir),
+                           f"already holds {int(clash.sum())} of these photos ({names} ...)")
     tiles = pd.concat([existing[~clash], result.tiles], ignore_index=True)
     update_index(
         dataset_dir,

@@ -57,7 +57,7 @@ from .camera import (
 from .errors import InputError
 from .index import index_path, make_tiles, read_index, update_index
 from .limits import MAX_ALTITUDE_M, MAX_PLANNED_TILES, MAX_VIEW_PX, MAX_VIEWS_PER_ALTITUDE
-from .outputs import free_disk_bytes, holds_lock
+from .outputs import OutputExists, free_disk_bytes, holds_lock
 from .raster import RasterSource, open_source
 
 DEFAULT_SIZE = (512, 384)
@@ -474,7 +474,7 @@ def simulate(
     tiles = index.tiles
     previous_rows = (tiles["platform"] == "uav") & tiles["location"].str.startswith(f"{UAV_DIR}/{stem}/")
     if (previous_rows.any() or target.exists()) and not overwrite:
-        raise InputError(target, "already holds views of this orthophoto (use --overwrite to replace them)")
+        raise OutputExists(target, "already holds views of this orthophoto")
 
     locations = list(zip(index.locations["location_id"], index.locations["lon"], index.locations["lat"]))
     check_view_plan(config, len(locations), index.root, force=force)

@@ -6,57 +6,18 @@ ROOT is laid out as DenseUAV ships it (see geotiles/denseuav.py); no image is co
 satellite images of each location follow the paper's Table 1 setting; queries are the drone
 images of the test locations, the gallery the satellite images of all locations. Results:
 RUN/data/index.gpkg, RUN/train, RUN/eval (metrics.json, rankings.csv, results.gpkg, plots) and
-RUN/report.md. Reruns pick up where a run stopped (see runs.py).
+RUN/report.md. Reruns pick up where a run stopped. A thin command line over
+g2cl.pipeline.run_denseuav (g2cl/pipeline/denseuav.py).
 """
 
 from __future__ import annotations
 
 import sys
-import time
-from pathlib import Path
 
 from g2cl.backbones import DEFAULT_BACKBONE
 from g2cl.config import TrainConfig
-from geotiles.denseuav import import_denseuav
-from geotiles.neighbours import compute_neighbours
-import runs
-from runs import OneLineParser, Run, evaluate_step, exit_cleanly, log, train_step, write_report
-
-def run_pipeline(args) -> Path:
-    out = Path(args.out)
-    config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, image_size=args.image_size,
-                         backbone=args.backbone, weights=args.weights, device=args.device,
-                         setting=args.setting, seed=args.seed)
-    settings = {"root": str(Path(args.root).resolve()), "setting": args.setting, "k": args.k,
-                "train": {k: getattr(config, k) for k in ("epochs", "batch_size", "image_size", "backbone",
-                                                          "weights", "device", "seed")}}
-    with Run(out, settings, args.overwrite, [args.root], "pipelines/train_denseuav.py") as run:
-        return _run_steps(run, args, config)
-
-
-def _run_steps(run: Run, args, config: TrainConfig) -> Path:
-    out = run.out
-    progress = not args.quiet and sys.stderr.isatty()
-    data = out / "data"
-    started = time.perf_counter()
-    if not run.done("import"):
-        log("importing the DenseUAV tree")
-        imported = import_denseuav(args.root, data, setting=args.setting, overwrite=True)
-        run.finish("import", locations=len(imported.locations), images=len(imported.tiles))
-    if not run.done("neighbours"):
-        compute_neighbours(data, args.k)
-        run.finish("neighbours", k=args.k)
-    if not run.done("train"):
-        log("training")
-        train_step(run, TrainConfig(**{**vars(config), "index": str(data), "cache_dir": str(out / "cache")}),
-                   progress)
-        run.finish("train", seconds=round(time.perf_counter() - started, 1))
-    log("evaluating")
-    metrics = evaluate_step(run, data, args.device, progress)
-    run.finish("evaluate", seconds=round(time.perf_counter() - started, 1))
-    write_report(out, run, metrics, f"DenseUAV, setting {args.setting}")
-    log(f"done in {time.perf_counter() - started:.0f} s: {out / 'report.md'}")
-    return out / "report.md"
+from g2cl.pipeline import DenseUAVJob, run, run_denseuav
+from g2cl.pipeline.cli import OneLineParser, exit_cleanly
 
 
 def main(argv=None) -> int:
@@ -76,8 +37,12 @@ def main(argv=None) -> int:
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    runs.QUIET = args.quiet
-    run_pipeline(args)
+    run.QUIET = args.quiet
+    config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, image_size=args.image_size,
+                         backbone=args.backbone, weights=args.weights, device=args.device,
+                         setting=args.setting, seed=args.seed)
+    run_denseuav(DenseUAVJob(root=args.root, setting=args.setting, out=args.out, train=config, k=args.k,
+                             overwrite=args.overwrite, progress=not args.quiet and sys.stderr.isatty()))
     return 0
 
 

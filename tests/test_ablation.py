@@ -17,11 +17,9 @@ from pyproj import Transformer
 
 from tests.rasters import position_raster, write_raster
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
+from benchmarks import ablation, regions
 
-import ablation  # noqa: E402
-import regions  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_rows_cover_tables_2_to_4():

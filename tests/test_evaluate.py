@@ -18,13 +18,12 @@ from shapely.geometry import box
 from g2cl.cli import main
 from g2cl.evaluate import (
     evaluate_features,
-    gallery_tiles,
-    query_views,
     read_tables,
     recompute_metrics,
     write_evaluation,
 )
 from g2cl.metrics import metrics_from_rankings
+from g2cl.queries import gallery_tiles, query_views
 from geotiles.errors import InputError
 from geotiles.index import make_locations, make_tiles, read_index, write_index
 

@@ -10,13 +10,8 @@ from click.testing import CliRunner
 from pyproj import Geod
 
 from g2cl.cli import main
-from g2cl.localise import (
-    first_of_location,
-    photo_poses,
-    localise_features,
-    location_confidence,
-    top_locations,
-)
+from g2cl.estimates import first_of_location, location_confidence, top_locations
+from g2cl.localise import localise_features, photo_poses
 from tests.test_evaluate import RADIUS_M, checkpoint, write_dataset  # noqa: F401 (a fixture)
 from tests.test_photos import write_photo
 
@@ -88,7 +83,7 @@ def test_gps_positions_of_photos_and_of_images_without_gps(tmp_path):
 def test_cli_localise_images_and_a_gps_photo(tmp_path, checkpoint):  # noqa: F811
     from g2cl.checkpoint import load_encoder
     from g2cl.data import embed_images
-    from g2cl.evaluate import gallery_tiles
+    from g2cl.queries import gallery_tiles
     from geotiles.index import read_index
 
     torch.set_num_threads(1)

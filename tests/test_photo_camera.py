@@ -1,15 +1,11 @@
 """pipelines/train_region.py --photos: the simulated camera from the real photos' EXIF."""
 
 import math
-import sys
-from pathlib import Path
 
 import pytest
 
+from g2cl.pipeline.presets import photo_camera
 from tests.rasters import SHARED_DATA
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
-from train_region import photo_camera  # noqa: E402
 
 BRIGHTON = SHARED_DATA / "brighton_uav"
 

@@ -347,10 +347,7 @@ def test_cli_evaluate_register_names_a_missing_tile_and_writes_nothing(
 
 
 def test_region_report_shows_retrieval_and_registered_estimates_side_by_side(tmp_path):
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
-    from train_region import add_registration_report
+    from g2cl.pipeline.report import add_registration_report
 
     summary = {"mean_m": 2.0, "median_m": 1.5, "p90_m": 3.0,
                **{f"within_{m}m": m / 100 for m in (1, 2, 5, 10, 20, 50)}}

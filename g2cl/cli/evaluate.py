@@ -68,31 +68,21 @@ refine_k_option = click.option(
 )
 
 
-def resolve_device(device: str) -> str:
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device != "cpu" and not device.startswith("cuda"):
-        raise click.BadParameter(f"{device!r} is not auto, cpu, cuda or cuda:N",
-                                 param_hint="--device")
-    return device
-
-
 def load_model(checkpoint: Path, index_dir: Path, device: str, setting: int | None,
                image_size: int | None):
-    """(encoder, config, index, device, setting, image size), the checkpoint's defaults filled
-    in where an option was not given."""
+    """(encoder, config, index, device, selection, image size), the checkpoint's defaults
+    filled in where an option was not given (``setting``: --setting)."""
     from geotiles.index import read_index
 
     from ..checkpoint import load_encoder
+    from ..devices import resolve_device
+    from ..queries import Selection
 
     index = read_index(index_dir)  # the cheap check first
     device = resolve_device(device)
     encoder, config = load_encoder(checkpoint, device=device)
-    setting = config.setting if setting is None else setting
     image_size = image_size or config.image_size or encoder.input_size
-    return encoder, config, index, device, setting, image_size
+    return encoder, config, index, device, Selection.of(config, setting=setting), image_size
 
 
 @click.command(short_help="Recall@K, AP, SDM@K and localisation error of a checkpoint.")
@@ -137,6 +127,7 @@ def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, galle
     OUT/flights.csv and a `flights` block (raw, filtered and smoothed errors per flight).
     """
     from ..evaluate import check_output, evaluate as run_evaluation
+    from ..queries import Selection
 
     registration = register_config(register, register_k, matcher)
     if gallery_dir is not None and (setting is not None or gallery_splits):
@@ -154,19 +145,19 @@ def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, galle
         index = read_index(index_dir)
         encoder = load_engine(checkpoint, "onnx", image_size=image_size)
         sha256, tau, north_up = encoder.checkpoint_sha256, encoder.tau, encoder.north_up
-        setting = encoder.setting if setting is None else setting
+        selection = Selection.of(encoder.selection, setting=setting)
         image_size, device = encoder.image_size, "cpu"
     else:
         from ..onnx_export import checkpoint_file, file_sha256
 
-        encoder, config, index, device, setting, image_size = load_model(
+        encoder, config, index, device, selection, image_size = load_model(
             checkpoint, index_dir, device, setting, image_size)
         sha256, tau, north_up = file_sha256(checkpoint_file(checkpoint)), config.tau, config.north_up
     if saved is not None:
         saved.check_model(sha256)
     metrics = run_evaluation(
         encoder, index, out_dir, image_size=image_size, temperature=tau,
-        north_up=north_up, setting=setting, gallery_splits=gallery_splits, query_split=query_split, depth=depth,
+        north_up=north_up, selection=selection, gallery_splits=gallery_splits, query_split=query_split, depth=depth,
         refine_k=refine_k, batch_size=batch_size, device=device, overwrite=overwrite,
         progress=options.show_progress(quiet), register=registration, saved_gallery=saved,
     )

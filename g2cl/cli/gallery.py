@@ -8,13 +8,13 @@ import click
 
 from geotiles.cli import options
 
+from ..devices import resolve_device
 from .evaluate import (
     batch_size_option,
     device_option,
     gallery_split_option,
     image_size_option,
     index_option,
-    resolve_device,
     setting_option,
 )
 
@@ -62,12 +62,13 @@ def build(checkpoint, index_dir, out_dir, float16, faiss_kind, engine, setting, 
 
     from ..engines import load_engine
     from ..gallery import build_gallery
+    from ..queries import Selection
 
     inputs = [index_dir, checkpoint]
     check_destination(out_dir, inputs, overwrite=overwrite)  # before minutes of embedding
     index = read_index(index_dir)
     model = load_engine(checkpoint, engine, device=resolve_device(device), image_size=image_size)
-    meta = build_gallery(model, index, out_dir, setting=model.setting if setting is None else setting,
+    meta = build_gallery(model, index, out_dir, selection=Selection.of(model.selection, setting=setting),
                          splits=gallery_splits, float16=float16, faiss_kind=faiss_kind,
                          batch_size=batch_size, overwrite=overwrite, inputs=inputs,
                          progress=options.show_progress(quiet))

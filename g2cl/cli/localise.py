@@ -116,18 +116,18 @@ def localise(images, checkpoint, index_dir, gallery_dir, out_file, top_k, headin
 
 def _from_index(paths, checkpoint, index_dir, device, setting, image_size, headings, unrotated,
                 gallery_splits, top_k, refine_k, batch_size, quiet, registration):
-    from ..evaluate import gallery_tiles
     from ..localise import extent_warnings, localise as run_localise, photo_poses
+    from ..queries import gallery_tiles
     from .evaluate import load_model
 
-    encoder, config, index, device, setting, image_size = load_model(
+    encoder, config, index, device, selection, image_size = load_model(
         checkpoint, index_dir, device, setting, image_size)
-    tiles = gallery_tiles(index, setting=setting, splits=gallery_splits)
+    tiles = gallery_tiles(index, selection, splits=gallery_splits)
     warnings = extent_warnings(paths, photo_poses(paths), tiles.total_bounds,
                                tiles[["lon", "lat"]].to_numpy(float))
     return run_localise(
         encoder, index, paths, image_size=image_size, temperature=config.tau,
-        north_up=config.north_up, headings=headings, unrotated=unrotated, setting=setting,
+        north_up=config.north_up, headings=headings, unrotated=unrotated, selection=selection,
         gallery_splits=gallery_splits, top_k=top_k, refine_k=refine_k, batch_size=batch_size,
         device=device, progress=options.show_progress(quiet), register=registration,
     ), warnings
@@ -137,7 +137,7 @@ def _from_gallery(paths, checkpoint, gallery_dir, engine, device, image_size, he
                   unrotated, near, radius_m, exact, top_k, refine_k, batch_size, quiet):
     from ..gallery import read_gallery
     from ..localise import localise_in_gallery
-    from .evaluate import resolve_device
+    from ..devices import resolve_device
 
     gallery = read_gallery(gallery_dir)
     model = gallery.load_engine(checkpoint, engine, device=resolve_device(device),

@@ -8,6 +8,7 @@ import click
 
 from geotiles.cli import options
 
+from ..devices import resolve_device
 from .evaluate import (
     batch_size_option,
     device_option,
@@ -15,7 +16,6 @@ from .evaluate import (
     matcher_option,
     register_config,
     register_k_option,
-    resolve_device,
     setting_option,
 )
 from .gallery import engine_option, model_option
@@ -162,13 +162,14 @@ def _load_map(checkpoint, index_dir, gallery_dir, engine, device, setting, image
 
     from ..engines import load_engine
     from ..gallery import read_gallery
+    from ..queries import Selection
     from ..track import gallery_map, index_map
 
     index = None if index_dir is None else read_index(index_dir)  # the cheap checks first
     device = resolve_device(device)
     if gallery_dir is None:
         model = load_engine(checkpoint, engine, device=device, image_size=image_size)
-        return model, index_map(model, index, setting=model.setting if setting is None else setting,
+        return model, index_map(model, index, selection=Selection.of(model.selection, setting=setting),
                                 batch_size=batch_size, progress=options.show_progress(quiet))
     gallery = read_gallery(gallery_dir)
     if registration is not None and index is None:

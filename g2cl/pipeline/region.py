@@ -1,0 +1,167 @@
+"""The whole chain for one region: cut, simulate UAV views, neighbours, split, train, evaluate,
+and the optional steps after training (registration, real photos, flights).
+
+The satellite rasters are the epochs of the region; UAV views are rendered from the orthophoto
+(default: the first raster), so a finer or differently processed orthophoto gives a real
+cross-platform gap. Results: RUN/data (tiles, views, index.gpkg), RUN/train (checkpoints,
+metrics.csv), RUN/eval (metrics.json, rankings.csv, results.gpkg, plots) and RUN/report.md.
+
+The optional steps are additive: each leaves RUN/eval as it is. ``register``: the test views
+registered against their tiles (RUN/eval-registered); ``photos``: real photos localised
+(RUN/photos.csv), their camera shaping the simulated one; ``flights``: N lawnmower surveys
+flown over the test split after training and tracked (RUN/eval-flights).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import pandas as pd
+
+from g2cl.config import TrainConfig
+from g2cl.devices import resolve_device
+from geotiles.flight import fly
+
+from .presets import LEG_SPACINGS, OVERRIDABLE, PRESETS, Preset, check_preset, flight_config, photo_camera
+from .report import add_flights_report, add_registration_report, write_report
+from .run import Run, log
+from .steps import evaluate_step, photos_step, prepare_data, train_step
+
+
+@dataclass(frozen=True)
+class RegionJob:
+    """One region run: its inputs, its preset (with overrides) and its optional steps."""
+
+    rasters: tuple[str, ...]
+    out: str
+    ortho: str | None = None  # the orthophoto the UAV views are rendered from; None: rasters[0]
+    nodata: float | None = None
+    preset: str = "default"  # a key of PRESETS
+    overrides: dict = field(default_factory=dict)  # Preset fields (OVERRIDABLE)
+    photos: str | None = None
+    register: bool = False
+    flights: int = 0
+    device: str = "auto"
+    overwrite: bool = False
+    progress: bool = False
+
+    @property
+    def view_source(self) -> str:
+        return self.ortho or self.rasters[0]
+
+
+def job_preset(job: RegionJob) -> Preset:
+    """The preset a job runs with: the named one, the photos' camera, then the overrides."""
+    preset = PRESETS[job.preset]
+    if job.photos:  # the photos' camera unless the overrides say otherwise
+        camera = photo_camera(job.photos, preset.view_size[0])
+        preset = replace(preset, **camera)
+        log("simulated camera from the photos' EXIF: " + ", ".join(
+            f"{name} {value:.1f}" if name == "hfov_deg" else f"{name} {value[0]}x{value[1]}"
+            for name, value in camera.items()))
+    unknown = set(job.overrides) - set(OVERRIDABLE)
+    if unknown:
+        raise ValueError(f"not a preset setting a run may change: {', '.join(sorted(unknown))}")
+    preset = replace(preset, **{k: v for k, v in job.overrides.items() if v is not None})
+    check_preset(preset, job.nodata)
+    return preset
+
+
+def _settings(job: RegionJob, preset: Preset, device: str) -> dict:
+    return {
+        "rasters": [str(Path(r).resolve()) for r in job.rasters],
+        "ortho": str(Path(job.view_source).resolve()),
+        "nodata": job.nodata,
+        "preset": asdict(preset),
+        "device": job.device,
+    }
+
+
+def run_region(job: RegionJob) -> Path:
+    """Run (or pick up) the chain for ``job``; returns RUN/report.md."""
+    preset = job_preset(job)
+    device = resolve_device(job.device)
+    inputs = [*job.rasters, *([job.ortho] if job.ortho else []), *([job.photos] if job.photos else [])]
+    with Run(Path(job.out), _settings(job, preset, device), job.overwrite, inputs,
+             "pipelines/train_region.py") as run:
+        return _run_steps(run, job, preset, device)
+
+
+def _run_steps(run: Run, job: RegionJob, preset: Preset, device: str) -> Path:
+    out = run.out
+    progress = job.progress
+    started = time.perf_counter()
+
+    def seconds() -> float:
+        return round(time.perf_counter() - started, 1)
+
+    data = prepare_data(run, preset, job.rasters, job.view_source, job.nodata, progress)
+
+    if not run.done("train"):
+        log("training")
+        train_step(run, TrainConfig(index=str(data), epochs=preset.epochs, batch_size=preset.batch_size,
+                                    image_size=preset.image_size, lr=preset.lr, seed=preset.seed,
+                                    device=device, cache_dir=str(run.out / "cache")),
+                   progress)
+        run.finish("train", seconds=seconds())
+
+    if not run.done("evaluate"):
+        log("evaluating")
+        metrics = evaluate_step(run, data, device, progress)
+        run.finish("evaluate", seconds=seconds())
+    else:
+        metrics = json.loads((out / "eval" / "metrics.json").read_text())
+
+    registered = None
+    if job.register:  # additive, like the photos: registration never changes the retrieval
+        if not run.done("register"):
+            from g2cl.register import RegisterConfig
+
+            log("registering the test views against their retrieved tiles")
+            # RUN/eval, the retrieval evaluation, is left as it is (the images are embedded again)
+            evaluate_step(run, data, device, progress, into="eval-registered", register=RegisterConfig())
+            run.finish("register", seconds=seconds())
+        registered = json.loads((out / "eval-registered" / "metrics.json").read_text())
+
+    photos = None
+    # Photos never take part in training; only their camera (job_preset) shapes it, so they may
+    # come later when the overrides give the run's camera.
+    if job.photos:
+        facts = {"dir": str(Path(job.photos).resolve()), "register": bool(job.register)}
+        if not _done_with(run, "photos", facts):
+            log("localising the real photos")
+            photos_step(run, data, job.photos, device, job.register)
+            run.finish("photos", **facts, seconds=seconds())
+        photos = pd.read_csv(out / "photos.csv")
+
+    flights = None
+    if job.flights:  # additive: the frames are flown after training, never trained on
+        config = flight_config(preset, job.flights, LEG_SPACINGS[job.preset])
+        facts = json.loads(json.dumps({"ortho": str(Path(job.view_source).resolve()),
+                                       "flight": asdict(config)}))
+        if not _done_with(run, "fly", facts):
+            log(f"flying {config.flights} survey(s) over the test split")
+            # Replaces the flights of an earlier run's --flights, which share the pattern and seed.
+            fly(job.view_source, data, config, nodata=job.nodata, overwrite=True)
+            run.finish("fly", **facts, seconds=seconds())
+        if not _done_with(run, "track-flights", facts):
+            log("tracking the flights")
+            evaluate_step(run, data, device, progress, into="eval-flights")
+            run.finish("track-flights", **facts, seconds=seconds())
+        flights = json.loads((out / "eval-flights" / "metrics.json").read_text())["flights"]
+
+    write_report(out, run, metrics, "Region run", photos)
+    if registered is not None or (photos is not None and "fix_error_m" in photos):
+        add_registration_report(out / "report.md", registered, photos)
+    if flights is not None:
+        add_flights_report(out / "report.md", flights)
+    log(f"done in {time.perf_counter() - started:.0f} s: {out / 'report.md'}")
+    return out / "report.md"
+
+
+def _done_with(run: Run, step: str, facts: dict) -> bool:
+    """Whether ``step`` finished with these ``facts`` (an optional step reruns when they change)."""
+    return {k: run.state["done"].get(step, {}).get(k) for k in facts} == facts

@@ -129,7 +129,7 @@ def test_cli_rerun_refuses_then_replaces(site):
             "--size", "64x48", "--hfov", "60", "--altitude", "30", "--split", "test"]
     assert CliRunner().invoke(main, args).exit_code == 0
     again = CliRunner().invoke(main, args)
-    assert again.exit_code == 1 and "use --overwrite" in again.output
+    assert again.exit_code == 1 and "pass --overwrite" in again.output
     assert again.output.strip().count("\n") == 0
     assert CliRunner().invoke(main, args + ["--overwrite"]).exit_code == 0
     assert len(flight_rows(dataset)) == 3

@@ -23,6 +23,7 @@ from geotiles.appearance import (
 )
 from geotiles.cli import main
 from geotiles.errors import InputError
+from geotiles.outputs import OutputExists
 from geotiles.index import make_locations, make_tiles, read_index, write_index
 from geotiles.simulate import SimulateConfig, local_frame, local_ground_to_pixel, simulate
 
@@ -292,7 +293,7 @@ def test_rerun_refuses_or_replaces_without_duplicates(tmp_path):
     utm_ortho(tmp_path / "ortho.tif")
     out = make_dataset(tmp_path / "ds", [(X0 + 50.0, Y0 - 50.0)], satellite=True)
     simulate(tmp_path / "ortho.tif", out, SimulateConfig(**SMALL))
-    with pytest.raises(InputError, match="--overwrite"):
+    with pytest.raises(OutputExists, match="already holds views"):  # the CLI names --overwrite
         simulate(tmp_path / "ortho.tif", out, SimulateConfig(**SMALL))
     simulate(tmp_path / "ortho.tif", out, SimulateConfig(**{**SMALL, "altitudes_m": (30.0,)}), overwrite=True)
     index = read_index(out)

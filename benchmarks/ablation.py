@@ -42,7 +42,7 @@ import yaml
 from g2cl.config import TrainConfig
 from g2cl.devices import resolve_device
 from geotiles.errors import InputError
-from geotiles.outputs import process_alive
+from geotiles.outputs import atomic_file, process_alive, write_text_atomic
 
 if __package__:  # imported as benchmarks.ablation (the tests)
     from .regions import REGIONS, Region
@@ -159,9 +159,7 @@ def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
                         device=resolve_device(config.device), overwrite=True, progress=progress)
         result["also_on"] = str(also_on)
         result["metrics_also"] = {k: v for k, v in also.items() if k != "files"}
-    temporary = out / "result.json.partial"
-    temporary.write_text(json.dumps(result, indent=1))
-    os.replace(temporary, done_file)
+    write_text_atomic(done_file, json.dumps(result, indent=1))
     return result
 
 
@@ -301,12 +299,9 @@ def write_tables(frame: pd.DataFrame, region: Region, rows: list[Row], budget: d
     lines.append("")
     stem.parent.mkdir(parents=True, exist_ok=True)
     target = stem.with_suffix(".md")
-    temporary = target.with_name(target.name + ".partial")
-    temporary.write_text("\n".join(lines))
-    os.replace(temporary, target)
-    csv = stem.with_suffix(".csv")
-    frame.to_csv(csv.with_name(csv.name + ".partial"), index=False)
-    os.replace(csv.with_name(csv.name + ".partial"), csv)
+    write_text_atomic(target, "\n".join(lines))
+    with atomic_file(stem.with_suffix(".csv")) as temporary:
+        frame.to_csv(temporary, index=False)
     return target
 
 

@@ -39,6 +39,7 @@ from ablation import (  # noqa: E402
 )
 from regions import REGIONS, SHARED_DATA, Region, satellite_version  # noqa: E402
 from g2cl.devices import resolve_device  # noqa: E402
+from geotiles.outputs import write_text_atomic  # noqa: E402
 
 BRIGHTON_PHOTOS = "brighton_uav"
 EXTRA_REGIONS = {
@@ -81,12 +82,9 @@ def map_shift_m(region: Region) -> tuple[float, float] | None:
 
 def moved(lon, lat, shift):
     """Positions moved by (east, north) metres, in a transverse Mercator centred on them."""
-    from pyproj import Transformer
+    from geotiles.geodesy import to_local
 
-    from geotiles.grid import ground_crs
-
-    local = Transformer.from_crs("EPSG:4326", ground_crs(np.mean(lon), np.mean(lat)),
-                                 always_xy=True)
+    local = to_local(float(np.mean(lon)), float(np.mean(lat)))
     east, north = local.transform(lon, lat)
     return local.transform(np.asarray(east) + shift[0], np.asarray(north) + shift[1],
                            direction="INVERSE")
@@ -259,9 +257,7 @@ def write_markdown(result: dict, k: int, command: str, target: Path) -> Path:
                   for row in photos.itertuples(index=False)]
         lines.append("")
     target.parent.mkdir(parents=True, exist_ok=True)
-    temporary = target.with_name(target.name + ".partial")
-    temporary.write_text("\n".join(lines))
-    os.replace(temporary, target)
+    write_text_atomic(target, "\n".join(lines))
     return target
 
 

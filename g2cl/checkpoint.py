@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from geotiles.errors import InputError
+from geotiles.outputs import atomic_file
 
 from .config import TrainConfig, config_from_dict, config_to_dict, validate
 from .model import Encoder, build_encoder
@@ -94,13 +95,8 @@ def save_checkpoint(
         "rng_state": rng_state,
         "metrics": dict(metrics),
     }
-    tmp = path.with_name(f".{path.name}.partial")
-    try:
-        torch.save(content, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_file(path) as temporary:
+        torch.save(content, temporary)
     return path
 
 

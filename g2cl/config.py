@@ -18,6 +18,7 @@ import yaml
 
 from geotiles.errors import InputError
 from geotiles.limits import MAX_IMAGE_SIZE
+from geotiles.outputs import write_text_atomic
 
 from .backbones import BACKBONES, DEFAULT_BACKBONE
 from .losses import GEOGRAPHIC_PARTS, PARTS
@@ -215,10 +216,7 @@ def config_to_dict(config: TrainConfig) -> dict:
 
 def save_config(config: TrainConfig, path: str | os.PathLike) -> None:
     """Write the resolved config atomically."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_text(yaml.safe_dump(config_to_dict(config), sort_keys=False))
-    os.replace(tmp, path)
+    write_text_atomic(path, yaml.safe_dump(config_to_dict(config), sort_keys=False))
 
 
 def read_config(path: str | os.PathLike) -> TrainConfig:

@@ -19,7 +19,7 @@ import pandas as pd
 import pyogrio
 from shapely.geometry import LineString
 
-from geotiles.geodesy import EARTH_RADIUS_M
+from geotiles.geodesy import local_metres
 from geotiles.index import CRS
 from geotiles.outputs import file_mode
 
@@ -170,16 +170,6 @@ def _figure():
     return plt, *plt.subplots(figsize=(7, 5), dpi=120)
 
 
-def _local_metres(lonlat: np.ndarray, origin: tuple[float, float]) -> np.ndarray:
-    """East and north ground metres from ``origin``: an equirectangular view, good to well under
-    1 % across a region of a few kilometres, and readable where degrees need offset labels."""
-    metres_per_degree = np.radians(1.0) * EARTH_RADIUS_M
-    lon0, lat0 = origin
-    east = (lonlat[:, 0] - lon0) * metres_per_degree * np.cos(np.radians(lat0))
-    north = (lonlat[:, 1] - lat0) * metres_per_degree
-    return np.stack([east, north], axis=1)
-
-
 def plot_error_map(path, predictions: pd.DataFrame, gallery_lonlat: np.ndarray) -> None:
     """Lines from each true position to its estimate, coloured by error, over the gallery."""
     from matplotlib.collections import LineCollection
@@ -188,9 +178,9 @@ def plot_error_map(path, predictions: pd.DataFrame, gallery_lonlat: np.ndarray) 
     try:
         true = predictions[["true_lon", "true_lat"]].to_numpy(float)
         origin = tuple(np.mean(np.concatenate([true, gallery_lonlat]), axis=0))
-        gallery = _local_metres(gallery_lonlat, origin)
-        segments = np.stack([_local_metres(true, origin),
-                             _local_metres(predictions[["lon", "lat"]].to_numpy(float), origin)],
+        gallery = local_metres(gallery_lonlat, origin)
+        segments = np.stack([local_metres(true, origin),
+                             local_metres(predictions[["lon", "lat"]].to_numpy(float), origin)],
                             axis=1)
         axes.scatter(gallery[:, 0], gallery[:, 1], s=4, c="0.8", label="gallery tile centre")
         lines = LineCollection(segments, array=predictions["error_m"].to_numpy(float),

@@ -28,18 +28,15 @@ import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import cv2
 import numpy as np
 from PIL import Image
-from pyproj import Transformer
 
 from geotiles.camera import Camera, Pose, apply_homography, ground_to_image
 from geotiles.errors import InputError
-from geotiles.geodesy import haversine_m
-from geotiles.grid import ground_crs
+from geotiles.geodesy import haversine_m, to_local as local_transformer
 
 from .data import north_up
 
@@ -188,7 +185,7 @@ def tile_point_lonlat(corners_lonlat: np.ndarray, tile_size: tuple[int, int],
     centred on the tile: there, metres are ground metres and the north-up tile is an affine
     image of them."""
     corners_lonlat = np.asarray(corners_lonlat, np.float64)[:4]
-    to_local = _local_metres(*corners_lonlat.mean(axis=0))
+    to_local = local_transformer(*corners_lonlat.mean(axis=0))  # one per tile, cached
     east, north = to_local.transform(corners_lonlat[:, 0], corners_lonlat[:, 1])
     width, height = tile_size
     pixels = np.array([[0, 0, 1], [width, 0, 1], [width, height, 1], [0, height, 1]], np.float64)
@@ -196,13 +193,6 @@ def tile_point_lonlat(corners_lonlat: np.ndarray, tile_size: tuple[int, int],
     point_east, point_north = np.array([*point_px, 1.0]) @ affine
     lon, lat = to_local.transform(point_east, point_north, direction="INVERSE")
     return float(lon), float(lat)
-
-
-@lru_cache(maxsize=4096)
-def _local_metres(lon0: float, lat0: float) -> Transformer:
-    """WGS84 to the transverse Mercator centred on (lon0, lat0); one per gallery tile, made
-    once (building a transformer takes milliseconds, as long as a whole SIFT match)."""
-    return Transformer.from_crs("EPSG:4326", ground_crs(lon0, lat0), always_xy=True)
 
 
 @dataclass(frozen=True)

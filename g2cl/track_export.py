@@ -23,11 +23,12 @@ import pyogrio
 from PIL import Image
 from shapely.geometry import LineString
 
+from geotiles.geodesy import local_metres
 from geotiles.index import CRS
 
 from geotiles.outputs import check_destination, staged_folder
 
-from .export import _figure, _local_metres, write_csv, write_json
+from .export import _figure, write_csv, write_json
 
 TRACK_FILES = {"frames": "track.csv", "gpkg": "track.gpkg", "gpx": "track.gpx",
                "plot": "track.png", "metrics": "metrics.json"}
@@ -94,13 +95,13 @@ def plot_track(path, frames: pd.DataFrame, gallery: gpd.GeoDataFrame, root: Path
         everything = frames[columns].to_numpy(np.float64).reshape(-1, 2)
         everything = everything[np.isfinite(everything).all(axis=1)]
         origin = tuple(everything.mean(axis=0))
-        local = _local_metres(everything, origin)
+        local = local_metres(everything, origin)
         low, high = local.min(axis=0) - margin_m, local.max(axis=0) + margin_m
         scale, epoch = gallery["scale"].min(), sorted(gallery["epoch"].unique())[0]
         backdrop = gallery[(gallery["scale"] == scale) & (gallery["epoch"] == epoch)]
         for _, tile in backdrop.iterrows():
             west, south, east, north = tile.geometry.bounds
-            (x0, y0), (x1, y1) = _local_metres(np.array([[west, south], [east, north]]), origin)
+            (x0, y0), (x1, y1) = local_metres(np.array([[west, south], [east, north]]), origin)
             if x1 < low[0] or x0 > high[0] or y1 < low[1] or y0 > high[1]:
                 continue
             if root is None:  # a gallery alone holds no images: its footprints show the map
@@ -115,7 +116,7 @@ def plot_track(path, frames: pd.DataFrame, gallery: gpd.GeoDataFrame, root: Path
                 xy = rows[[f"{name}_lon", f"{name}_lat"]].to_numpy(np.float64)
                 if not np.isfinite(xy).all():
                     continue
-                xy = _local_metres(xy, origin)
+                xy = local_metres(xy, origin)
                 axes.plot(xy[:, 0], xy[:, 1], "-o", color=_COLOURS[name], markersize=2.5,
                           linewidth=1.2 if name != "true" else 2.0, label=name)
         handles, labels = axes.get_legend_handles_labels()

@@ -39,7 +39,7 @@ from tqdm import tqdm
 from geotiles.errors import InputError
 from geotiles.index import read_index
 from geotiles.neighbours import neighbour_tensors
-from geotiles.outputs import OutputExists, check_destination, owned_folder
+from geotiles.outputs import OutputExists, atomic_file, check_destination, owned_folder
 
 from .backbones import autocast_dtype
 from .checkpoint import (
@@ -190,12 +190,10 @@ def metric_columns(config: TrainConfig, has_validation: bool) -> list[str]:
 
 def write_metrics(path: Path, columns: list[str], rows: list[dict]) -> None:
     """The whole CSV rewritten atomically: a resumed run drops rows past its checkpoint."""
-    tmp = path.with_name(f".{path.name}.partial")
-    with open(tmp, "w", newline="") as stream:
+    with atomic_file(path) as temporary, open(temporary, "w", newline="") as stream:
         writer = csv.DictWriter(stream, fieldnames=columns, restval="")
         writer.writeheader()
         writer.writerows(rows)
-    os.replace(tmp, path)
 
 
 def read_metrics(path: Path, up_to_epoch: int) -> list[dict]:

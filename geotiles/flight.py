@@ -47,8 +47,8 @@ from .index import index_path, make_tiles, read_index, update_index
 from .photos import nearest_locations
 from .raster import open_source
 from .limits import MAX_ALTITUDE_M, MAX_PLANNED_TILES, MAX_VIEW_PX
-from .outputs import OutputExists, holds_lock
-from .simulate import _publish, fill_invalid, local_frame, render_views
+from .outputs import OutputExists, holds_lock, publish
+from .simulate import fill_invalid, local_frame, render_views
 
 FLIGHT_DIR = "flights"
 PATTERNS = ("lawnmower", "random")
@@ -330,7 +330,7 @@ def fly(
         all_tiles = new_tiles if kept.empty else pd.concat([kept, new_tiles], ignore_index=True)
         meta = {f"fly:{stem}:{flight_set(config)}": {"ortho": str(source.path.resolve()), "epoch": epoch,
                                 "nodata": nodata, **dataclasses.asdict(config)}}
-        _publish(staging, target, partial(update_index, directory, tiles=all_tiles, meta=meta))
+        publish(staging, target, then=partial(update_index, directory, tiles=all_tiles, meta=meta))
     finally:
         if staging.exists():
             shutil.rmtree(staging)

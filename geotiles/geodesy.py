@@ -1,12 +1,16 @@
 """Distances on a spherical Earth, shared by every tool that measures metres between positions.
 
 One sphere for the whole project, so that a neighbour distance, a localisation error and a
-simulated jitter are all in the same metres.
+simulated jitter are all in the same metres; and one local ground frame (:func:`local_crs`),
+metres east and north of a point, for the grid, the simulated cameras, registration and plots.
 """
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
+from pyproj import CRS, Transformer
 
 # IUGG mean Earth radius R1 = (2a + b) / 3 of the WGS84 ellipsoid: the sphere whose great-circle
 # distances are closest on average to the ellipsoid's (errors stay within about 0.5 %).
@@ -30,6 +34,28 @@ def haversine_m(lon1, lat1, lon2, lat2) -> np.ndarray:
     half_chord_sq = np.clip(half_chord_sq, 0.0, 1.0)
     central_angle = 2 * np.arctan2(np.sqrt(half_chord_sq), np.sqrt(1 - half_chord_sq))
     return EARTH_RADIUS_M * central_angle
+
+
+def local_crs(lon0: float, lat0: float) -> CRS:
+    """Metres east and north of (lon0, lat0) on the ground: a transverse Mercator on WGS84
+    centred there (scale 1 at the centre; its scale error is below 1e-6 within 9 km)."""
+    return CRS.from_proj4(
+        f"+proj=tmerc +lat_0={lat0:.9f} +lon_0={lon0:.9f} +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
+    )
+
+
+@lru_cache(maxsize=4096)
+def to_local(lon0: float, lat0: float) -> Transformer:
+    """lon/lat (WGS84, always x first) to :func:`local_crs` of (lon0, lat0); one per centre and
+    process, since building a transformer takes milliseconds."""
+    return Transformer.from_crs("EPSG:4326", local_crs(lon0, lat0), always_xy=True)
+
+
+def local_metres(lonlat, origin: tuple[float, float]) -> np.ndarray:
+    """(N, 2) metres east and north of ``origin`` (lon, lat) of the (N, 2) lon/lat points."""
+    lonlat = np.asarray(lonlat, dtype=np.float64).reshape(-1, 2)
+    east, north = to_local(float(origin[0]), float(origin[1])).transform(lonlat[:, 0], lonlat[:, 1])
+    return np.column_stack([east, north])
 
 
 def unit_vectors(lon, lat) -> np.ndarray:

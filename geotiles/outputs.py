@@ -278,6 +278,7 @@ def staged_folder(out: str | os.PathLike, command: str, inputs=(), *, overwrite:
     """
     out = check_destination(out, inputs, overwrite=overwrite)
     with locked(out):
+        recover(out)
         for stale in _stale_staging(out):  # left by an interrupted run: never resumed half-made
             shutil.rmtree(stale, ignore_errors=True)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -292,15 +293,44 @@ def staged_folder(out: str | os.PathLike, command: str, inputs=(), *, overwrite:
                 shutil.rmtree(staging, ignore_errors=True)
 
 
-def publish(staging: Path, out: Path) -> None:
-    """Swap a finished staging folder into place (the caller holds ``out``'s lock)."""
+def publish(staging: Path, out: Path, then=None) -> None:
+    """Swap a finished staging folder into place (the caller holds ``out``'s lock).
+
+    ``then`` (e.g. writing the index that names the new files) runs after the swap; if it fails,
+    the new folder goes back to ``staging`` and the old one back to ``out``, so the folder and
+    what describes it never disagree. The replaced folder is removed only at the end.
+    """
+    recover(out)
     old = None
     if out.exists():
         old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
         os.replace(out, old / out.name)
+    out.parent.mkdir(parents=True, exist_ok=True)
     os.replace(staging, out)
+    if then is not None:
+        try:
+            then()
+        except BaseException:
+            os.replace(out, staging)
+            if old is not None:
+                os.replace(old / out.name, out)
+                shutil.rmtree(old, ignore_errors=True)
+            raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def recover(out: Path) -> None:
+    """Put back a folder that a publish killed between its two renames had moved aside."""
+    if out.exists():
+        for old in out.parent.glob(f".{out.name}.*.old"):  # the swap had finished
+            shutil.rmtree(old, ignore_errors=True)
+        return
+    for old in sorted(out.parent.glob(f".{out.name}.*.old")):
+        if (old / out.name).exists():
+            os.replace(old / out.name, out)
+            shutil.rmtree(old, ignore_errors=True)
+            return
 
 
 @contextmanager

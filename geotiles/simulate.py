@@ -55,9 +55,10 @@ from .camera import (
     image_to_ground,
 )
 from .errors import InputError
+from .geodesy import local_crs
 from .index import index_path, make_tiles, read_index, update_index
 from .limits import MAX_ALTITUDE_M, MAX_PLANNED_TILES, MAX_VIEW_PX, MAX_VIEWS_PER_ALTITUDE
-from .outputs import OutputExists, free_disk_bytes, holds_lock
+from .outputs import OutputExists, free_disk_bytes, holds_lock, publish
 from .raster import RasterSource, open_source
 
 DEFAULT_SIZE = (512, 384)
@@ -166,8 +167,9 @@ def plan_view(config: SimulateConfig, location_id: str, altitude_m: float, k: in
 
 
 def local_frame(lon: float, lat: float) -> Proj:
-    """Azimuthal equidistant on WGS84 centred on the location: metres on the ground."""
-    return Proj(f"+proj=aeqd +lat_0={lat!r} +lon_0={lon!r} +datum=WGS84 +units=m +no_defs")
+    """The ground metres around the location (:func:`geotiles.geodesy.local_crs`) as a Proj,
+    which maps (east, north) arrays to lon/lat with ``inverse=True``."""
+    return Proj(local_crs(lon, lat))
 
 
 @lru_cache(maxsize=8)
@@ -423,27 +425,6 @@ def _check_location_ids(ids, where: Path) -> None:
             raise InputError(where, f"location_id {location_id!r} cannot be used in a file name")
 
 
-def _publish(staging: Path, target: Path, write_index) -> None:
-    """Swap the new views into place and write the index; on failure, restore the old views."""
-    previous = None
-    if target.exists():
-        previous = target.with_name(f".{target.name}.previous")
-        if previous.exists():
-            shutil.rmtree(previous)
-        os.replace(target, previous)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(staging, target)
-    try:
-        write_index()
-    except BaseException:
-        os.replace(target, staging)
-        if previous is not None:
-            os.replace(previous, target)
-        raise
-    if previous is not None:
-        shutil.rmtree(previous)
-
-
 @holds_lock("directory")
 def simulate(
     ortho: str | os.PathLike,
@@ -506,7 +487,7 @@ def simulate(
                 **dataclasses.asdict(config),
             }
         }
-        _publish(staging, target, partial(update_index, directory, tiles=all_tiles, meta=meta))
+        publish(staging, target, then=partial(update_index, directory, tiles=all_tiles, meta=meta))
     finally:
         if staging.exists():
             shutil.rmtree(staging)

@@ -292,9 +292,9 @@ def diagonal_crossing(corners_lonlat: np.ndarray) -> np.ndarray:
     """lon/lat where the diagonals of a quadrilateral cross, computed in local metres."""
     from pyproj import Transformer
 
-    from geotiles.grid import ground_crs
-
-    local = Transformer.from_crs("EPSG:4326", ground_crs(*corners_lonlat.mean(axis=0)),
+    # An azimuthal equidistant frame of its own, not the project's (a transverse Mercator).
+    lon0, lat0 = corners_lonlat.mean(axis=0)
+    local = Transformer.from_crs("EPSG:4326", f"+proj=aeqd +lat_0={lat0} +lon_0={lon0} +datum=WGS84 +units=m",
                                  always_xy=True)
     (a, b, c, d) = np.column_stack(local.transform(corners_lonlat[:, 0], corners_lonlat[:, 1]))
     # a + t (c - a) = b + u (d - b)

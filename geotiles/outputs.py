@@ -276,9 +276,10 @@ def staged_folder(out: str | os.PathLike, command: str, inputs=(), *, overwrite:
     manifest and replaces ``out`` (a replaced folder is removed only after the swap). On failure
     it is removed and ``out`` stays as it was.
     """
+    with locked(out):
+        recover(Path(os.path.abspath(out)))  # before the rules look at it
     out = check_destination(out, inputs, overwrite=overwrite)
     with locked(out):
-        recover(out)
         for stale in _stale_staging(out):  # left by an interrupted run: never resumed half-made
             shutil.rmtree(stale, ignore_errors=True)
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -246,6 +246,29 @@ def test_query_split_and_gallery_with_distractors(tmp_path):
         query_views(index, "val")
 
 
+def test_validation_and_evaluation_search_the_same_selection(tmp_path):
+    """A run trained on scale 50 and 80 m views is validated (best.pt) and evaluated on those."""
+    from g2cl.config import TrainConfig
+    from g2cl.data import pair_tables
+    from g2cl.queries import Selection
+    from pathlib import Path
+
+    data = write_dataset(tmp_path)
+    index = read_index(data)
+    config = TrainConfig(index=str(data), scales=(50,), altitudes=(80.0,))
+    selection = Selection.of(config)
+    queries, _ = query_views(index, selection=selection)
+    gallery = gallery_tiles(index, selection)
+    # By hand: one 80 m view at each test location, the scale-50 tile of every location.
+    assert sorted(queries["query_id"]) == ["uav_L0_80", "uav_L1_80"]
+    assert sorted(gallery["tile_id"]) == ["sat_L0_50", "sat_L1_50", "sat_L2_50"]
+    tables = pair_tables(index, config)
+    names = [Path(tables.images[i]).stem for i in tables.query_images]
+    assert sorted(names) == sorted(queries["query_id"])
+    assert sorted(Path(tables.images[i]).stem for i in tables.gallery_images) == sorted(gallery["tile_id"])
+    assert Selection.of(config, setting=None) == selection and Selection.of(config, scales=(100,)).scales == (100,)
+
+
 def test_without_split_every_uav_view_is_a_query(tmp_path):
     index = read_index(write_dataset(tmp_path, splits=("", "", "")))
     queries, split = query_views(index)

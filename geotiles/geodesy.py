@@ -2,7 +2,8 @@
 
 One sphere for the whole project, so that a neighbour distance, a localisation error and a
 simulated jitter are all in the same metres; and one local ground frame (:func:`local_crs`),
-metres east and north of a point, for the grid, the simulated cameras, registration and plots.
+metres east and north of a point, for the simulated cameras, registration and plots. (The
+location grid has a projection of its own for a whole region: :mod:`geotiles.grid`.)
 """
 
 from __future__ import annotations
@@ -37,11 +38,10 @@ def haversine_m(lon1, lat1, lon2, lat2) -> np.ndarray:
 
 
 def local_crs(lon0: float, lat0: float) -> CRS:
-    """Metres east and north of (lon0, lat0) on the ground: a transverse Mercator on WGS84
-    centred there (scale 1 at the centre; its scale error is below 1e-6 within 9 km)."""
-    return CRS.from_proj4(
-        f"+proj=tmerc +lat_0={lat0:.9f} +lon_0={lon0:.9f} +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
-    )
+    """Metres east and north of (lon0, lat0) on the ground: the azimuthal equidistant
+    projection on WGS84 centred there, whose distances and bearings from the centre are exact
+    (a camera's footprint around its nadir point, a tile around its centre)."""
+    return CRS.from_proj4(f"+proj=aeqd +lat_0={float(lat0)!r} +lon_0={float(lon0)!r} +datum=WGS84 +units=m +no_defs")
 
 
 @lru_cache(maxsize=4096)

@@ -16,7 +16,13 @@ import numpy as np
 from pyproj import CRS, Transformer
 from rasterio.warp import transform_bounds
 
-from .geodesy import local_crs
+
+def ground_crs(lon0: float, lat0: float) -> CRS:
+    """The grid's projection for a region centred on (lon0, lat0): conformal, so a grid that is
+    square on the ground stays square (see the module notes for its scale error)."""
+    return CRS.from_proj4(
+        f"+proj=tmerc +lat_0={lat0:.9f} +lon_0={lon0:.9f} +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
+    )
 
 
 @dataclass(frozen=True)
@@ -59,7 +65,7 @@ def region_crs(bounds_by_crs: list[tuple[object, tuple[float, float, float, floa
     east = max(b[2] for b in lonlat)
     south = min(b[1] for b in lonlat)
     north = max(b[3] for b in lonlat)
-    return local_crs((west + east) / 2, (south + north) / 2)
+    return ground_crs((west + east) / 2, (south + north) / 2)
 
 
 def to_ground(crs, bounds, ground: CRS) -> tuple[float, float, float, float]:

@@ -103,3 +103,54 @@ def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
         buffer, format="JPEG", quality=quality, subsampling="4:2:0", optimize=False
     )
     return buffer.getvalue()
+
+
+# --- effects of a satellite product (geotiles degrade): each pixel depends only on its own value,
+# except the blur, so the image can be processed block by block.
+
+# Rec. 601 luma weights: the grey that a desaturation pulls towards.
+LUMA_RGB = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def masked_blur(image: np.ndarray, sigma_px: float, valid: np.ndarray | None = None) -> np.ndarray:
+    """Gaussian blur of an (rows, cols, 3) image that averages valid pixels only.
+
+    A plain blur would bleed the black of empty areas into the valid edge; dividing by the
+    blurred mask (normalised convolution) keeps the edge's own colours. Where every pixel is
+    valid this is ``scipy.ndimage.gaussian_filter`` (truncated at 4 sigma).
+    """
+    if sigma_px <= 0.0:
+        return image
+    sigma = (sigma_px, sigma_px, 0.0)
+    if valid is None or valid.all():
+        return ndimage.gaussian_filter(image, sigma=sigma)
+    weight = valid.astype(np.float32)[..., None]
+    total = ndimage.gaussian_filter(image * weight, sigma=sigma)
+    share = ndimage.gaussian_filter(weight, sigma=sigma)
+    return np.where(share > 0, total / np.maximum(share, np.float32(1e-12)), image)
+
+
+def scale_saturation(image: np.ndarray, saturation: float) -> np.ndarray:
+    """Move each pixel away from (> 1) or towards (< 1) its grey (luma); 0 gives grey."""
+    luma = (image @ LUMA_RGB)[..., None]
+    return luma + np.float32(saturation) * (image - luma)
+
+
+def white_balance(image: np.ndarray, gains_rgb: tuple[float, float, float]) -> np.ndarray:
+    """Per-channel gains: (0.94, 0.98, 1.06) is a cooler balance than the source's."""
+    return image * np.asarray(gains_rgb, dtype=np.float32)
+
+
+def tone_curve(image: np.ndarray, gamma: float, black: float = 0.0, white: float = 1.0) -> np.ndarray:
+    """``black + (white - black) * x ** gamma`` on the clipped image: a gamma > 1 darkens the
+    mid-tones; a black level above 0 and a white level below 1 are the flat, lifted look of haze
+    and of a product stretched for the whole scene rather than for this area."""
+    clipped = np.clip(image, 0.0, 1.0)
+    curved = clipped if gamma == 1.0 else clipped ** np.float32(gamma)
+    return np.float32(black) + np.float32(white - black) * curved
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    """The uint8 RGB pixels of JPEG bytes (the counterpart of :func:`encode_jpeg`)."""
+    with Image.open(io.BytesIO(data)) as image:
+        return np.asarray(image.convert("RGB")).copy()

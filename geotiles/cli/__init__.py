@@ -22,6 +22,7 @@ COMMANDS = {
     "split": "geotiles.cli.split:split",
     "simulate": "geotiles.cli.simulate:simulate",
     "fly": "geotiles.cli.fly:fly",
+    "degrade": "geotiles.cli.degrade:degrade",
 }
 
 

@@ -1,0 +1,329 @@
+"""The "satellite version" of an orthophoto: coarser, in another CRS, differently processed.
+
+The mirror of :mod:`geotiles.simulate`: where simulate makes a drone's view of a map, degrade
+makes a satellite product of a drone mosaic, so that one orthophoto gives both platforms of a
+cross-platform benchmark. What changes, and why each is realistic (:class:`DegradeSettings`):
+
+- resolution and grid: area-averaged to ``gsd_m`` ground metres per pixel in another CRS
+  (by default the UTM zone of the centre), so the two platforms share no pixel grid;
+- optics and atmosphere: a Gaussian blur, then a flat, lifted tone curve (haze);
+- processing: less saturation, a cooler white balance, a gamma;
+- sensor and product: Gaussian noise and a JPEG round trip;
+- co-registration: the georeferencing shifted by ``shift_m`` (east, north) ground metres.
+
+The output is written block by block (``block_px`` a side, plus a margin that covers the blur
+and whole JPEG blocks), so memory stays bounded whatever the raster's size. Each block is the
+whole-raster result cut out (tests/test_degrade.py): the margin holds every pixel the blur and
+JPEG reach, JPEG blocks align with the raster's own 16-pixel grid, and the noise is a function
+of the pixel's position and the seed, not of the block order. Input is read through
+:mod:`geotiles.raster` (masks, alpha, nodata, ``--nodata``, 16-bit scaling); empty areas stay
+empty: written as 0 under a nodata tag of 0, valid pixels kept at 1 or more.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rasterio
+from pyproj import CRS, Transformer
+from pyproj.exceptions import CRSError
+from rasterio.transform import Affine
+from rasterio.warp import Resampling, calculate_default_transform, reproject, transform_bounds
+from rasterio.windows import Window, from_bounds
+from tqdm import tqdm
+
+from .appearance import (decode_jpeg, encode_jpeg, masked_blur, scale_saturation, to_uint8,
+                         tone_curve, white_balance)
+from .errors import InputError
+from .grid import ground_crs
+from .outputs import atomic_file, check_destination, locked
+from .raster import RasterSource, all_valid, open_source
+
+# Past this many pixels a side the GSD is a typo (1 mm over a city), not a plan.
+MAX_OUTPUT_SIDE_PX = 200_000
+# JPEG codes 16 x 16 pixel blocks (4:2:0 chroma): blocks and margins are multiples of it, so a
+# block's JPEG round trip codes the same pixel groups as one of the whole raster would.
+JPEG_BLOCK_PX = 16
+# The noise is drawn per cell of this fixed grid, each from its own seeded generator.
+NOISE_CELL_PX = 256
+# Below this many source pixels per output pixel the warper averages the source directly;
+# above, GDAL first reads the source decimated (average) to at most this factor.
+MAX_SOURCE_PER_OUTPUT_PX = 2
+# A read marker for "no valid source pixel": scaled samples are 0..255.
+_EMPTY = -1.0
+
+
+@dataclass(frozen=True)
+class DegradeSettings:
+    """How the satellite version differs from the orthophoto. The defaults are the look the
+    benchmarks' cross-platform regions were built with (benchmarks/regions.py), without a shift:
+
+    - ``gsd_m`` 0.5: ground metres per pixel (Pleiades Neo / WorldView class), converted to the
+      CRS's units at the raster's centre (in UTM within 0.04 % of the CRS metre).
+    - ``crs`` "utm": the UTM zone of the centre; or any CRS pyproj knows ("EPSG:3857").
+    - ``blur_sigma_px`` 0.8: optics and atmosphere, in output pixels.
+    - ``saturation`` 0.75, ``white_balance`` (0.94, 0.98, 1.06): a flatter, cooler product.
+    - ``gamma`` 1.15, ``black_level`` 0.08, ``white_level`` 0.93: darker mid-tones, lifted blacks
+      and lowered whites (haze, a scene-wide stretch).
+    - ``noise_sigma`` 3.0: Gaussian sensor noise on the 0..255 scale.
+    - ``jpeg_quality`` 50: a JPEG round trip (None: none), an archive product's artefacts.
+    - ``shift_m`` (0, 0): (east, north) ground metres the image is moved by against its true
+      place, a co-registration error; (1.2, -0.8) in the benchmarks.
+    - ``seed`` 0: the noise; the same seed gives the same bytes.
+    - ``block_px`` 512: output pixels a side processed at once (memory, not the result).
+    """
+
+    gsd_m: float = 0.5
+    crs: str = "utm"
+    blur_sigma_px: float = 0.8
+    saturation: float = 0.75
+    white_balance: tuple[float, float, float] = (0.94, 0.98, 1.06)
+    gamma: float = 1.15
+    black_level: float = 0.08
+    white_level: float = 0.93
+    noise_sigma: float = 3.0
+    jpeg_quality: int | None = 50
+    shift_m: tuple[float, float] = (0.0, 0.0)
+    seed: int = 0
+    block_px: int = 512
+
+    def __post_init__(self):
+        numbers = dict(gsd_m=self.gsd_m, blur_sigma_px=self.blur_sigma_px,
+                       saturation=self.saturation, gamma=self.gamma, black_level=self.black_level,
+                       white_level=self.white_level, noise_sigma=self.noise_sigma)
+        for name, value in {**numbers, "white_balance": self.white_balance,
+                            "shift_m": self.shift_m}.items():
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"{name} must be finite, got {value}")
+        if len(self.white_balance) != 3 or min(self.white_balance) <= 0:
+            raise ValueError(f"white_balance must be three positive gains, got {self.white_balance}")
+        if len(self.shift_m) != 2:
+            raise ValueError(f"shift_m must be (east, north) metres, got {self.shift_m}")
+        if self.gsd_m <= 0 or self.gamma <= 0:
+            raise ValueError(f"gsd_m and gamma must be positive, got {self.gsd_m} and {self.gamma}")
+        if min(self.blur_sigma_px, self.saturation, self.noise_sigma) < 0:
+            raise ValueError("blur_sigma_px, saturation and noise_sigma must not be negative")
+        if not 0 <= self.black_level < self.white_level <= 1:
+            raise ValueError(f"need 0 <= black_level < white_level <= 1, got "
+                             f"{self.black_level} and {self.white_level}")
+        if self.jpeg_quality is not None and not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must lie in 1..100 (or None), got {self.jpeg_quality}")
+        if self.block_px < JPEG_BLOCK_PX or self.block_px % JPEG_BLOCK_PX:
+            raise ValueError(f"block_px must be a multiple of {JPEG_BLOCK_PX}, got {self.block_px}")
+        if self.seed < 0:
+            raise ValueError(f"seed must not be negative, got {self.seed}")
+        target_crs(self.crs, 0.0, 0.0)  # fail now on a CRS pyproj does not know
+
+    def margin_px(self) -> int:
+        """Pixels read around a block so that its own pixels come out as in the whole raster:
+        the blur's reach (scipy truncates at 4 sigma) in whole JPEG blocks, and one JPEG block
+        more, because a decoder's chroma upsampling reads into the neighbouring block, whose
+        pixels must themselves be out of the blur's reach of the margin's edge."""
+        reach = int(4.0 * self.blur_sigma_px + 0.5)
+        whole_blocks = JPEG_BLOCK_PX * math.ceil(reach / JPEG_BLOCK_PX)
+        return whole_blocks + (JPEG_BLOCK_PX if self.jpeg_quality is not None else 0)
+
+
+@dataclass(frozen=True)
+class OutputGrid:
+    crs: CRS
+    transform: Affine  # where the pixels were sampled (the true place)
+    width: int
+    height: int
+    shift: tuple[float, float]  # (x, y) CRS units added to the written georeferencing
+
+    def written_transform(self) -> Affine:
+        return Affine.translation(*self.shift) @ self.transform
+
+
+@dataclass(frozen=True)
+class DegradeReport:
+    path: Path
+    crs: str
+    width: int
+    height: int
+    valid_fraction: float
+
+
+def target_crs(name: str, lon: float, lat: float) -> CRS:
+    """``name`` as a CRS; "utm" is the UTM zone (WGS84) of (lon, lat)."""
+    if name.lower() == "utm":
+        zone = min(60, int((lon + 180) // 6) + 1)
+        return CRS.from_epsg((32700 if lat < 0 else 32600) + zone)
+    try:
+        return CRS.from_user_input(name)
+    except CRSError as exc:
+        raise ValueError(f"crs {name!r} is not a CRS that PROJ knows ({exc})") from None
+
+
+def crs_units_per_metre(crs: CRS, lon: float, lat: float) -> tuple[float, float]:
+    """CRS units per ground metre east and north at (lon, lat): 1 / cos(lat) in EPSG:3857."""
+    to_crs = Transformer.from_crs(ground_crs(lon, lat), crs, always_xy=True)
+    xs, ys = to_crs.transform([-0.5, 0.5, 0.0, 0.0], [0.0, 0.0, -0.5, 0.5])
+    return math.hypot(xs[1] - xs[0], ys[1] - ys[0]), math.hypot(xs[3] - xs[2], ys[3] - ys[2])
+
+
+def shift_in_crs(crs: CRS, lon: float, lat: float, shift_m: tuple[float, float]) -> tuple[float, float]:
+    """The (east, north) ground-metre offset at (lon, lat) as an (x, y) offset in CRS units."""
+    to_crs = Transformer.from_crs(ground_crs(lon, lat), crs, always_xy=True)
+    xs, ys = to_crs.transform([0.0, shift_m[0]], [0.0, shift_m[1]])
+    return xs[1] - xs[0], ys[1] - ys[0]
+
+
+def output_grid(dataset, settings: DegradeSettings) -> OutputGrid:
+    """The pixel grid of the satellite version: it covers the orthophoto's bounds."""
+    west, south, east, north = transform_bounds(dataset.crs, "EPSG:4326", *dataset.bounds)
+    lon, lat = (west + east) / 2, (south + north) / 2
+    crs = target_crs(settings.crs, lon, lat)
+    per_east, per_north = crs_units_per_metre(crs, lon, lat)
+    transform, width, height = calculate_default_transform(
+        dataset.crs, crs, dataset.width, dataset.height, *dataset.bounds,
+        resolution=(settings.gsd_m * per_east, settings.gsd_m * per_north))
+    return OutputGrid(crs, transform, width, height, shift_in_crs(crs, lon, lat, settings.shift_m))
+
+
+def noise_field(seed: int, row0: int, col0: int, shape: tuple[int, int], sigma: float) -> np.ndarray:
+    """Gaussian noise (rows, cols, 3) for the output pixels from (row0, col0) on: each cell of a
+    fixed grid has its own generator seeded by (seed, cell), so a pixel's noise does not depend
+    on the block it was processed in."""
+    rows, cols = shape
+    out = np.empty((rows, cols, 3), np.float32)
+    for cell_row in range(row0 // NOISE_CELL_PX, (row0 + rows - 1) // NOISE_CELL_PX + 1):
+        for cell_col in range(col0 // NOISE_CELL_PX, (col0 + cols - 1) // NOISE_CELL_PX + 1):
+            rng = np.random.default_rng([seed, cell_row, cell_col])
+            cell = rng.normal(0.0, sigma, (NOISE_CELL_PX, NOISE_CELL_PX, 3)).astype(np.float32)
+            top, left = cell_row * NOISE_CELL_PX, cell_col * NOISE_CELL_PX
+            r0, r1 = max(row0, top), min(row0 + rows, top + NOISE_CELL_PX)
+            c0, c1 = max(col0, left), min(col0 + cols, left + NOISE_CELL_PX)
+            out[r0 - row0:r1 - row0, c0 - col0:c1 - col0] = cell[r0 - top:r1 - top, c0 - left:c1 - left]
+    return out
+
+
+def degrade_pixels(rgb: np.ndarray, valid: np.ndarray, settings: DegradeSettings,
+                   origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """The effects on resampled pixels: float RGB (rows, cols, 3) in 0..255 and their validity,
+    at output pixel ``origin`` (row, col), to uint8 with 0 exactly where ``valid`` is False.
+
+    ``origin`` places the noise; for the JPEG round trip to match the whole raster's it must be
+    a multiple of 16 (as the blocks of :func:`degrade` are)."""
+    image = masked_blur(rgb / np.float32(255.0), settings.blur_sigma_px, valid)
+    image = white_balance(scale_saturation(image, settings.saturation), settings.white_balance)
+    image = tone_curve(image, settings.gamma, settings.black_level, settings.white_level) * 255.0
+    if settings.noise_sigma > 0:
+        image = image + noise_field(settings.seed, *origin, valid.shape, settings.noise_sigma)
+    pixels = to_uint8(image / np.float32(255.0))
+    if settings.jpeg_quality is not None:
+        pixels = decode_jpeg(encode_jpeg(pixels, settings.jpeg_quality))
+    pixels = np.maximum(pixels, 1)  # 0 is the nodata value
+    pixels[~valid] = 0
+    return pixels
+
+
+def resample_block(dataset, source: RasterSource, grid: OutputGrid, window: Window, factor: int):
+    """The orthophoto averaged onto the output pixels of ``window``: float RGB (rows, cols, 3)
+    in 0..255 and the validity (more than half of the pixel's ground valid in the source)."""
+    rows, cols = int(window.height), int(window.width)
+    rgb = np.full((3, rows, cols), _EMPTY, np.float32)
+    coverage = np.zeros((rows, cols), np.float32)
+    dst_transform = grid.transform @ Affine.translation(window.col_off, window.row_off)
+    left, top = dst_transform @ (0, 0)
+    right, bottom = dst_transform @ (cols, rows)
+    bounds = transform_bounds(grid.crs, dataset.crs, min(left, right), min(top, bottom),
+                              max(left, right), max(top, bottom), densify_pts=21)
+    # A few source pixels more than the footprint: averaging needs every pixel under the edge.
+    read = from_bounds(*bounds, transform=dataset.transform)
+    pad = 2 * factor
+    col0 = max(0, math.floor(read.col_off) - pad)
+    row0 = max(0, math.floor(read.row_off) - pad)
+    col1 = min(dataset.width, math.ceil(read.col_off + read.width) + pad)
+    row1 = min(dataset.height, math.ceil(read.row_off + read.height) + pad)
+    if col1 <= col0 or row1 <= row0:
+        return np.moveaxis(rgb, 0, -1), coverage > 0.5
+    read = Window(col0, row0, col1 - col0, row1 - row0)
+    shape = (math.ceil(read.height / factor), math.ceil(read.width / factor))
+    samples = dataset.read(list(source.bands), window=read, out_shape=(len(source.bands), *shape),
+                           resampling=Resampling.average if factor > 1 else Resampling.nearest)
+    samples = source.scaling.apply(samples).astype(np.float32)
+    if samples.shape[0] == 1:
+        samples = np.repeat(samples, 3, axis=0)
+    if all_valid(dataset):
+        valid = np.ones(shape, np.float32)
+    else:  # averaged mask: a read pixel with any invalid source pixel under it is invalid
+        valid = (dataset.dataset_mask(window=read, out_shape=shape, resampling=Resampling.average)
+                 == 255).astype(np.float32)
+    samples[:, valid == 0] = _EMPTY
+    src_transform = dataset.window_transform(read) @ Affine.scale(read.width / shape[1],
+                                                                  read.height / shape[0])
+    warp = dict(src_transform=src_transform, src_crs=dataset.crs, dst_transform=dst_transform,
+                dst_crs=grid.crs, resampling=Resampling.average)
+    reproject(samples, rgb, src_nodata=_EMPTY, dst_nodata=_EMPTY, **warp)
+    reproject(valid, coverage, dst_nodata=0.0, **warp)
+    return np.moveaxis(rgb, 0, -1), coverage > 0.5
+
+
+def blocks(grid: OutputGrid, settings: DegradeSettings):
+    """(core window, window with margin) of each block, row by row; both start on the JPEG grid."""
+    margin = settings.margin_px()
+    size = settings.block_px
+    for row in range(0, grid.height, size):
+        for col in range(0, grid.width, size):
+            core = Window(col, row, min(size, grid.width - col), min(size, grid.height - row))
+            col0, row0 = max(0, col - margin), max(0, row - margin)
+            col1 = min(grid.width, col + size + margin)
+            row1 = min(grid.height, row + size + margin)
+            yield core, Window(col0, row0, col1 - col0, row1 - row0)
+
+
+def degrade(ortho: str | os.PathLike, out: str | os.PathLike,
+            settings: DegradeSettings = DegradeSettings(), *, nodata: float | None = None,
+            overwrite: bool = False, progress: bool = False) -> DegradeReport:
+    """Write the satellite version of ``ortho`` to ``out``: a tiled, deflate-compressed RGB
+    GeoTIFF, nodata 0, made under a temporary name and renamed when whole."""
+    source = open_source(ortho, nodata)
+    out = check_destination(out, [ortho], overwrite=overwrite, folder=False)
+    with locked(out), source.open() as dataset:
+        grid = output_grid(dataset, settings)
+        if max(grid.width, grid.height) > MAX_OUTPUT_SIDE_PX:
+            raise InputError(ortho, f"a GSD of {settings.gsd_m:g} m makes a {grid.width} x "
+                                    f"{grid.height} px output, past {MAX_OUTPUT_SIDE_PX:,} a side")
+        factor = max(1, int(min(dataset.width / grid.width, dataset.height / grid.height)
+                            // MAX_SOURCE_PER_OUTPUT_PX))
+        profile = dict(driver="GTiff", width=grid.width, height=grid.height, count=3,
+                       dtype="uint8", crs=grid.crs, transform=grid.written_transform(), nodata=0,
+                       tiled=True, blockxsize=256, blockysize=256, compress="deflate",
+                       predictor=2, photometric="RGB", interleave="pixel")
+        made = _missing_folders(out.parent)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        valid_count = 0
+        try:
+            with atomic_file(out) as temporary, rasterio.open(temporary, "w", **profile) as dst:
+                count = math.ceil(grid.width / settings.block_px) * math.ceil(grid.height / settings.block_px)
+                for core, outer in tqdm(blocks(grid, settings), total=count, unit="block",
+                                        disable=not progress):
+                    rgb, valid = resample_block(dataset, source, grid, outer, factor)
+                    pixels = degrade_pixels(rgb, valid, settings,
+                                            (int(outer.row_off), int(outer.col_off)))
+                    rows = slice(int(core.row_off - outer.row_off), int(core.row_off - outer.row_off + core.height))
+                    cols = slice(int(core.col_off - outer.col_off), int(core.col_off - outer.col_off + core.width))
+                    dst.write(np.moveaxis(pixels[rows, cols], -1, 0), window=core)
+                    valid_count += int(valid[rows, cols].sum())
+        except BaseException:
+            for folder in made:  # only the empty folders this run made
+                if folder.is_dir() and not any(folder.iterdir()):
+                    folder.rmdir()
+            raise
+    return DegradeReport(out, grid.crs.to_string(), grid.width, grid.height,
+                         valid_count / (grid.width * grid.height))
+
+
+def _missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and its ancestors that do not exist yet, deepest first."""
+    missing = []
+    while not folder.exists():
+        missing.append(folder)
+        folder = folder.parent
+    return missing

@@ -4,8 +4,9 @@ A region names its satellite epochs, the orthophoto the UAV views are rendered f
 tile and view geometry (a :class:`Preset` of ``pipelines/train_region.py``):
 
 - ``banepa-xp``, cross-platform: UAV views from the 13 cm Banepa orthophoto, satellite tiles from
-  a version of it made coarser and differently processed by :func:`satellite_version` (0.5 m in
-  UTM, other colours, softer, JPEG-compressed, shifted by a small co-registration error).
+  a version of it made coarser and differently processed by :func:`satellite_version`
+  (``geotiles degrade``: 0.5 m in UTM, other colours, softer, JPEG-compressed, shifted by a small
+  co-registration error).
 - ``naip-xt``, cross-time: UAV views from the 2020 NAIP image of the North Dakota tile, satellite
   tiles from four other years (2009, 2012, 2015, 2018; June to September).
 - ``zanzibar-xp``, made like ``banepa-xp`` from the Zanzibar A orthophoto: the region the pushed
@@ -16,16 +17,11 @@ Neither touches ``../shared/data/holdout``.
 
 from __future__ import annotations
 
-import io
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-import rasterio
-from PIL import Image, ImageFilter
-from rasterio.warp import Resampling, calculate_default_transform, reproject
-
+from geotiles.degrade import DegradeSettings, degrade
 from geotiles.errors import InputError
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -105,73 +101,11 @@ REGIONS = {
 def satellite_version(ortho: str | os.PathLike, target: str | os.PathLike, *, nodata: float | None,
                       gsd_m: float = 0.5, shift_m: tuple[float, float] = (1.2, -0.8),
                       jpeg_quality: int = 50, seed: int = 0) -> Path:
-    """A coarser, differently processed "satellite" raster of an orthophoto, written to ``target``.
+    """The "satellite" raster of a cross-platform region, written to ``target``.
 
-    What changes, and why each is realistic for a satellite product against a drone mosaic:
-
-    - resolution: area-averaged to ``gsd_m`` ground metres per pixel, reprojected into the UTM
-      zone of the centre (another CRS and grid than the source);
-    - optics and atmosphere: a Gaussian blur of 0.8 px, a haze that lifts the blacks and lowers
-      contrast, a cooler white balance, less saturation, a gamma of 1.15;
-    - sensor and product: Gaussian noise (sigma 3 of 255) and a JPEG round trip at
-      ``jpeg_quality``;
-    - co-registration: the georeferencing shifted by ``shift_m`` (east, north) metres.
-
-    Empty areas stay empty: they are written as 0 with a nodata tag of 0, and valid pixels are
-    kept at 1 or more. The file is written to a temporary name and renamed.
+    ``geotiles degrade`` with its default look (0.5 m in the UTM zone of the centre, blur 0.8
+    px, less saturation, a cooler white balance, gamma 1.15 with lifted blacks, noise 3 of 255,
+    JPEG 50) and a co-registration error of ``shift_m`` (east, north) metres.
     """
-    from pyproj import CRS
-
-    target = Path(target)
-    with rasterio.open(ortho) as src:
-        west, south, east, north = rasterio.warp.transform_bounds(src.crs, "EPSG:4326", *src.bounds)
-        lon, lat = (west + east) / 2, (south + north) / 2
-        utm = CRS.from_dict({"proj": "utm", "zone": int((lon + 180) // 6) + 1,
-                             "south": lat < 0, "datum": "WGS84"})
-        utm = CRS.from_epsg(utm.to_epsg()) if utm.to_epsg() else utm
-        transform, width, height = calculate_default_transform(
-            src.crs, utm, src.width, src.height, *src.bounds, resolution=gsd_m)
-        source = src.read(indexes=[1, 2, 3])
-        valid_source = np.ones(source.shape[1:], np.uint8)
-        if nodata is not None:
-            valid_source = (source != nodata).any(axis=0).astype(np.uint8)
-        pixels = np.zeros((3, height, width), np.float32)
-        for band in range(3):
-            reproject(source[band], pixels[band], src_transform=src.transform, src_crs=src.crs,
-                      src_nodata=nodata, dst_transform=transform, dst_crs=utm, dst_nodata=0,
-                      resampling=Resampling.average)
-        coverage = np.zeros((height, width), np.float32)
-        reproject(valid_source.astype(np.float32), coverage, src_transform=src.transform,
-                  src_crs=src.crs, dst_transform=transform, dst_crs=utm, dst_nodata=0,
-                  resampling=Resampling.average)
-    valid = coverage > 0.5
-
-    rgb = np.moveaxis(pixels, 0, -1)
-    blurred = Image.fromarray(np.clip(rgb, 0, 255).astype(np.uint8)).filter(ImageFilter.GaussianBlur(0.8))
-    x = np.asarray(blurred, np.float32) / 255.0
-    luma = x @ np.array([0.299, 0.587, 0.114], np.float32)
-    x = luma[..., None] + 0.75 * (x - luma[..., None])  # less saturated
-    x = x * np.array([0.94, 0.98, 1.06], np.float32)  # cooler white balance
-    x = 0.08 + 0.85 * np.clip(x, 0, 1) ** 1.15  # gamma, haze lifts the blacks
-    rng = np.random.default_rng(seed)
-    x = x * 255 + rng.normal(0, 3.0, x.shape).astype(np.float32)
-    buffer = io.BytesIO()
-    Image.fromarray(np.clip(x, 0, 255).astype(np.uint8)).save(buffer, "JPEG", quality=jpeg_quality)
-    out = np.asarray(Image.open(io.BytesIO(buffer.getvalue())).convert("RGB")).copy()
-    out = np.maximum(out, 1)
-    out[~valid] = 0
-
-    shifted = rasterio.Affine(transform.a, transform.b, transform.c + shift_m[0],
-                              transform.d, transform.e, transform.f + shift_m[1])
-    target.parent.mkdir(parents=True, exist_ok=True)
-    temporary = target.with_name(target.name + ".partial")
-    profile = dict(driver="GTiff", width=width, height=height, count=3, dtype="uint8", crs=utm,
-                   transform=shifted, nodata=0, tiled=True, blockxsize=256, blockysize=256,
-                   compress="deflate")
-    try:
-        with rasterio.open(temporary, "w", **profile) as dst:
-            dst.write(np.moveaxis(out, -1, 0))
-        os.replace(temporary, target)
-    finally:
-        temporary.unlink(missing_ok=True)
-    return target
+    settings = DegradeSettings(gsd_m=gsd_m, shift_m=shift_m, jpeg_quality=jpeg_quality, seed=seed)
+    return degrade(ortho, target, settings, nodata=nodata).path

@@ -13,9 +13,13 @@ cross-platform benchmark. What changes, and why each is realistic (:class:`Degra
 
 The output is written block by block (``block_px`` a side, plus a margin that covers the blur
 and whole JPEG blocks), so memory stays bounded whatever the raster's size. Each block is the
-whole-raster result cut out (tests/test_degrade.py): the margin holds every pixel the blur and
-JPEG reach, JPEG blocks align with the raster's own 16-pixel grid, and the noise is a function
-of the pixel's position and the seed, not of the block order. Input is read through
+whole-raster result cut out, up to float rounding (tests/test_degrade.py): the margin holds
+every pixel the blur and JPEG reach, JPEG blocks align with the raster's own 16-pixel grid, and
+the noise is a function of the pixel's position and the seed, not of the block order. GDAL's
+averaging of a block and of the whole raster differ by about 0.002 of a level, which flips the
+8-bit rounding of a few pixels in ten thousand; the JPEG round trip spreads such a flip over its
+16-pixel block, so another ``block_px`` changes a few per cent of the pixels by a few levels
+(same settings, same bytes). Input is read through
 :mod:`geotiles.raster` (masks, alpha, nodata, ``--nodata``, 16-bit scaling); empty areas stay
 empty: written as 0 under a nodata tag of 0, valid pixels kept at 1 or more.
 """
@@ -74,7 +78,8 @@ class DegradeSettings:
     - ``shift_m`` (0, 0): (east, north) ground metres the image is moved by against its true
       place, a co-registration error; (1.2, -0.8) in the benchmarks.
     - ``seed`` 0: the noise; the same seed gives the same bytes.
-    - ``block_px`` 512: output pixels a side processed at once (memory, not the result).
+    - ``block_px`` 256: output pixels a side processed at once (memory; the result only within
+      float rounding, see above).
     """
 
     gsd_m: float = 0.5
@@ -89,7 +94,7 @@ class DegradeSettings:
     jpeg_quality: int | None = 50
     shift_m: tuple[float, float] = (0.0, 0.0)
     seed: int = 0
-    block_px: int = 512
+    block_px: int = 256
 
     def __post_init__(self):
         numbers = dict(gsd_m=self.gsd_m, blur_sigma_px=self.blur_sigma_px,
@@ -285,39 +290,45 @@ def degrade(ortho: str | os.PathLike, out: str | os.PathLike,
     GeoTIFF, nodata 0, made under a temporary name and renamed when whole."""
     source = open_source(ortho, nodata)
     out = check_destination(out, [ortho], overwrite=overwrite, folder=False)
-    with locked(out), source.open() as dataset:
-        grid = output_grid(dataset, settings)
-        if max(grid.width, grid.height) > MAX_OUTPUT_SIDE_PX:
-            raise InputError(ortho, f"a GSD of {settings.gsd_m:g} m makes a {grid.width} x "
-                                    f"{grid.height} px output, past {MAX_OUTPUT_SIDE_PX:,} a side")
-        factor = max(1, int(min(dataset.width / grid.width, dataset.height / grid.height)
-                            // MAX_SOURCE_PER_OUTPUT_PX))
-        profile = dict(driver="GTiff", width=grid.width, height=grid.height, count=3,
-                       dtype="uint8", crs=grid.crs, transform=grid.written_transform(), nodata=0,
-                       tiled=True, blockxsize=256, blockysize=256, compress="deflate",
-                       predictor=2, photometric="RGB", interleave="pixel")
-        made = _missing_folders(out.parent)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        valid_count = 0
-        try:
-            with atomic_file(out) as temporary, rasterio.open(temporary, "w", **profile) as dst:
-                count = math.ceil(grid.width / settings.block_px) * math.ceil(grid.height / settings.block_px)
-                for core, outer in tqdm(blocks(grid, settings), total=count, unit="block",
-                                        disable=not progress):
-                    rgb, valid = resample_block(dataset, source, grid, outer, factor)
-                    pixels = degrade_pixels(rgb, valid, settings,
-                                            (int(outer.row_off), int(outer.col_off)))
-                    rows = slice(int(core.row_off - outer.row_off), int(core.row_off - outer.row_off + core.height))
-                    cols = slice(int(core.col_off - outer.col_off), int(core.col_off - outer.col_off + core.width))
-                    dst.write(np.moveaxis(pixels[rows, cols], -1, 0), window=core)
-                    valid_count += int(valid[rows, cols].sum())
-        except BaseException:
-            for folder in made:  # only the empty folders this run made
-                if folder.is_dir() and not any(folder.iterdir()):
-                    folder.rmdir()
-            raise
+    made = _missing_folders(out.parent)  # the lock file is the first thing made there
+    try:
+        with locked(out), source.open() as dataset:
+            grid = output_grid(dataset, settings)
+            if max(grid.width, grid.height) > MAX_OUTPUT_SIDE_PX:
+                raise InputError(ortho, f"a GSD of {settings.gsd_m:g} m makes a {grid.width} x "
+                                        f"{grid.height} px output, past {MAX_OUTPUT_SIDE_PX:,} a side")
+            with atomic_file(out) as temporary:
+                valid_count = _write(dataset, source, grid, settings, temporary, progress)
+    except BaseException:
+        for folder in made:  # only the folders this run made, once empty again
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
+        raise
     return DegradeReport(out, grid.crs.to_string(), grid.width, grid.height,
                          valid_count / (grid.width * grid.height))
+
+
+def _write(dataset, source: RasterSource, grid: OutputGrid, settings: DegradeSettings,
+           path: Path, progress: bool) -> int:
+    """Write the satellite version block by block to ``path``; the number of valid pixels."""
+    factor = max(1, int(min(dataset.width / grid.width, dataset.height / grid.height)
+                        // MAX_SOURCE_PER_OUTPUT_PX))
+    profile = dict(driver="GTiff", width=grid.width, height=grid.height, count=3, dtype="uint8",
+                   crs=grid.crs, transform=grid.written_transform(), nodata=0, tiled=True,
+                   blockxsize=256, blockysize=256, compress="deflate", predictor=2,
+                   photometric="RGB", interleave="pixel")
+    count = math.ceil(grid.width / settings.block_px) * math.ceil(grid.height / settings.block_px)
+    valid_count = 0
+    with rasterio.open(path, "w", **profile) as dst:
+        for core, outer in tqdm(blocks(grid, settings), total=count, unit="block",
+                                disable=not progress):
+            rgb, valid = resample_block(dataset, source, grid, outer, factor)
+            pixels = degrade_pixels(rgb, valid, settings, (int(outer.row_off), int(outer.col_off)))
+            row0, col0 = int(core.row_off - outer.row_off), int(core.col_off - outer.col_off)
+            inner = (slice(row0, row0 + int(core.height)), slice(col0, col0 + int(core.width)))
+            dst.write(np.moveaxis(pixels[inner], -1, 0), window=core)
+            valid_count += int(valid[inner].sum())
+    return valid_count
 
 
 def _missing_folders(folder: Path) -> list[Path]:

@@ -68,7 +68,8 @@ def test_satellite_version_is_coarser_in_utm_shifted_and_keeps_empty_areas(tmp_p
                                        shift_m=(1.5, -1.0))
     with rasterio.open(target) as sat:
         assert sat.crs.to_epsg() == 32645  # UTM zone 45N
-        assert sat.res == (0.5, 0.5) and sat.nodata == 0
+        # 0.5 ground metres: UTM's scale factor is within 0.04 % of 1
+        assert sat.res == pytest.approx((0.5, 0.5), rel=4e-4) and sat.nodata == 0
         pixels = sat.read()
         bounds, transform = sat.bounds, sat.transform
     assert not list(tmp_path.glob("*.partial"))

@@ -121,7 +121,7 @@ def test_empty_areas_stay_empty_alpha_and_tag(tmp_path):
         t = sat.transform
     sat_rows, sat_cols = np.mgrid[0:pixels.shape[1], 0:pixels.shape[2]]
     # each output pixel's centre in the source's pixel grid (same CRS, 2 source px per output px)
-    x, y = t * (sat_cols + 0.5, sat_rows + 0.5)
+    x, y = t @ (sat_cols + 0.5, sat_rows + 0.5)
     src_cols, src_rows = (x - origin[0]) / res, (origin[1] - y) / res
     inside = (src_cols > 1) & (src_cols < n - 1) & (src_rows > 1) & (src_rows < n - 1)
     hole = (src_cols < 60) | ((src_rows - 130) ** 2 + (src_cols - 130) ** 2 < 40 ** 2)

@@ -310,10 +310,12 @@ def check_output(out_dir: str | os.PathLike, overwrite: bool, inputs=()) -> Path
     return check_destination(out_dir, inputs, overwrite=overwrite)
 
 
-def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context: dict) -> dict:
+def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context: dict,
+                     image_path=None) -> dict:
     """Write every output into ``out_dir``; returns the metrics.json content.
 
-    ``context`` (how the sets were chosen) is added to metrics.json beside the metrics. All files
+    ``context`` (how the sets were chosen) is added to metrics.json beside the metrics;
+    ``image_path`` (``Index.image_path``) finds the tile images drawn under the error map. All files
     are written into a staging folder that replaces ``out_dir`` whole when they are complete
     (the caller has applied the ownership rules with :func:`check_output`).
     """
@@ -349,8 +351,7 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
             pyogrio.write_dataframe(registered_layer(evaluation.registered), results,
                                     layer="registered", driver="GPKG")
         error_map, error_cdf, recall_plot = PLOT_FILES
-        plot_error_map(stage(error_map), predictions,
-                       evaluation.gallery[["lon", "lat"]].to_numpy(np.float64))
+        plot_error_map(stage(error_map), predictions, evaluation.gallery, image_path)
         plot_error_cdf(stage(error_cdf), {
             "top-1 image centre": predictions["top1_error_m"].to_numpy(),
             f"refined (top-{evaluation.metrics['conventions']['refine_k']})":
@@ -493,7 +494,7 @@ def evaluate(
     }
     if saved_gallery is not None:
         context["gallery"]["folder"] = os.fspath(saved_gallery.folder)
-    return write_evaluation(evaluation, out_dir, context)
+    return write_evaluation(evaluation, out_dir, context, index.image_path)
 
 
 def register_evaluation(evaluation: Evaluation, index: Index, config, *, north_up: bool,

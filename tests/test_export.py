@@ -8,6 +8,7 @@ import pytest
 from PIL import Image
 from shapely.geometry import box
 
+from geotiles.geodesy import haversine_m
 from g2cl.export import (
     plot_error_cdf,
     plot_error_map,
@@ -79,12 +80,48 @@ def test_results_layers_refuse_an_incomplete_table():
 
 def test_plots_are_png_images(tmp_path):
     predictions = predictions_table()
-    plot_error_map(tmp_path / "map.png", predictions, np.array([[7.0, 45.0], [7.002, 45.0]]))
+    plot_error_map(tmp_path / "map.png", predictions, gallery_table())  # no images: outlines
     plot_error_cdf(tmp_path / "cdf.png", {"refined": predictions["error_m"].to_numpy()})
     plot_recall_curve(tmp_path / "recall.png", {1: 0.5, 5: 0.75, 10: 1.0})
     for name in ("map.png", "cdf.png", "recall.png"):
         with Image.open(tmp_path / name) as image:
             assert image.format == "PNG" and image.size[0] > 100
+
+
+def _share_near(pixels: np.ndarray, colour) -> np.ndarray:
+    return (np.abs(pixels.astype(int) - colour).max(axis=-1) < 40)
+
+
+def test_error_map_draws_the_tiles_under_the_top1_estimates(tmp_path):
+    # two 100 m tiles side by side (blue west, yellow east) and a larger scale in red on top
+    # of both, which the map must leave out: it shows the smallest scale
+    colours = {"west.jpg": (20, 40, 230), "east.jpg": (235, 220, 30), "big.jpg": (230, 20, 20)}
+    for name, colour in colours.items():
+        Image.new("RGB", (64, 64), colour).save(tmp_path / name, quality=95)
+    dlon, dlat = 100 / (111_195 * np.cos(np.radians(45))), 100 / 111_195
+    gallery = gpd.GeoDataFrame({
+        "tile_id": ["w", "e", "b"], "location_id": ["L1", "L2", "L1"], "scale": [0, 0, 1],
+        "epoch": ["2020"] * 3, "location": ["west.jpg", "east.jpg", "big.jpg"],
+    }, geometry=[box(7.0 - dlon, 45.0, 7.0, 45.0 + dlat), box(7.0, 45.0, 7.0 + dlon, 45.0 + dlat),
+                 box(7.0 - dlon, 45.0, 7.0 + dlon, 45.0 + dlat)], crs="EPSG:4326")
+    true_lon, true_lat = [7.0 - dlon / 2, 7.0 + dlon / 2], [45.0 + dlat / 4, 45.0 + 3 * dlat / 4]
+    top1_lon, top1_lat = [7.0 - dlon / 3, 7.0 + dlon / 4], [45.0 + dlat / 2] * 2
+    predictions = predictions_table().assign(
+        true_lon=true_lon, true_lat=true_lat, top1_lon=top1_lon, top1_lat=top1_lat,
+        top1_error_m=haversine_m(true_lon, true_lat, top1_lon, top1_lat))
+    plot_error_map(tmp_path / "map.png", predictions, gallery, image_path=tmp_path.joinpath)
+    plot_error_map(tmp_path / "bare.png", predictions, gallery)
+    with Image.open(tmp_path / "map.png") as image:
+        assert image.format == "PNG"
+        pixels = np.asarray(image.convert("RGB"))
+    west, east = _share_near(pixels, colours["west.jpg"]), _share_near(pixels, colours["east.jpg"])
+    # each tile fills most of its half of the plot area (a third of the figure or so)
+    assert west.mean() > 0.08 and east.mean() > 0.08
+    assert np.argwhere(west)[:, 1].mean() < np.argwhere(east)[:, 1].mean()  # west is west
+    assert _share_near(pixels, colours["big.jpg"]).mean() < 0.002  # the other scale is not drawn
+    with Image.open(tmp_path / "bare.png") as image:  # without images: no imagery, outlines
+        bare = np.asarray(image.convert("RGB"))
+    assert _share_near(bare, colours["west.jpg"]).mean() < 0.002
 
 
 def test_staged_outputs_appear_together_or_not_at_all(tmp_path):

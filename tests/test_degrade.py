@@ -222,3 +222,34 @@ def test_windowed_output_is_the_whole_raster_at_once(tmp_path):
     assert _digest(again) == _digest(tmp_path / "b.tif")
     other = degrade(ortho, tmp_path / "other.tif", DegradeSettings(block_px=32, seed=4), nodata=0).path
     assert _digest(other) != _digest(again)
+
+
+def _peak_bytes(ortho, out, settings) -> int:
+    import tracemalloc
+
+    tracemalloc.start()  # numpy reports its allocations to tracemalloc
+    try:
+        degrade(ortho, out, settings)
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+@pytest.mark.slow
+def test_memory_is_bounded_by_the_block_not_the_raster(tmp_path):
+    def pattern_raster(n):
+        rows, cols = np.indices((n, n))
+        pattern = (127 + 100 * np.sin(rows / 7.0) * np.cos(cols / 11.0)).astype(np.uint8)
+        return write_raster(tmp_path / f"{n}.tif", np.stack([pattern] * 3), "EPSG:32633",
+                            from_origin(500_000.0, 5_000_000.0, 0.125, 0.125), tiled=True,
+                            blockxsize=256, blockysize=256)
+
+    settings = DegradeSettings(crs="EPSG:32633", block_px=64)
+    degrade(pattern_raster(64), tmp_path / "first.tif", settings)  # one-time allocations
+    # 96 m and 192 m of ground at 0.125 m: both have whole blocks with margins inside
+    peaks = {n: _peak_bytes(pattern_raster(n), tmp_path / f"sat{n}.tif", settings)
+             for n in (768, 1536)}
+    # Four times the raster, the same peak (measured 8.0 and 8.1 MB; a whole-raster read would
+    # quadruple it), and well below the larger raster's samples as float RGB (28 MB).
+    assert peaks[1536] < 1.1 * peaks[768]
+    assert peaks[1536] < 0.5 * 3 * 1536 * 1536 * 4

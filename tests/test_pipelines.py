@@ -81,3 +81,43 @@ def test_train_region_refuses_a_missing_raster(tmp_path):
     result = _run("train_region.py", tmp_path / "nope.tif", "--out", tmp_path / "run")
     assert result.returncode == 1
     assert "nope.tif" in result.stderr and "no such file" in result.stderr
+
+
+def test_report_tables_the_metrics_settings_and_plots(tmp_path):
+    from g2cl.pipeline.report import write_report
+    from g2cl.pipeline.run import Run
+
+    def summary(median):
+        return {"mean_m": median + 4, "median_m": median, "p90_m": 3 * median, "within_5m": 0.25,
+                "within_10m": 0.5, "within_20m": 0.75, "within_50m": 1.0}
+
+    def block(queries, r1):
+        return {"queries": queries, "recall@1": r1, "recall@5": 0.9, "recall@10": 0.95, "ap": 0.5,
+                "sdm@1": 0.6, "sdm@3": 0.55, "sdm@5": 0.5, "sdm@10": 0.45,
+                "localisation": {"top1": summary(8.0), "refined_top5": summary(9.5)}}
+
+    metrics = {**block(40, 0.8125), "gallery_images": 300, "query_note": "test views",
+               "gallery": {"locations": 100, "distractor_locations": 80},
+               "by_altitude": {"80": block(20, 0.75), "100": block(20, 0.875)},
+               "by_scale": {"0": block(40, 0.7)},
+               "files": {"plots": ["errors_map.png", "error_cdf.png", "recall_at_k.png"]}}
+    settings = {"rasters": ["/data/a.tif", "/data/b.tif"], "nodata": None,
+                "preset": {"tile_px": 128, "altitudes_m": [80.0, 100.0]}}
+    with Run(tmp_path / "run", settings, overwrite=False) as run:
+        run.finish("train", seconds=12.5)
+        write_report(run.out, run, metrics, "Region run")
+    report = (tmp_path / "run" / "report.md").read_text()
+    lines = report.splitlines()
+    assert "| all | 40 | 81.2 % | 90.0 % | 95.0 % | 50.0 % | 60.0 % | 55.0 % | 50.0 % | 45.0 % |" in lines
+    assert "| altitude 100 m | 20 | 87.5 % |" in report and "| gallery scale 0 only | 40 | 70.0 % |" in report
+    estimates = [line for line in lines if line.startswith(("| top-1", "| similarity"))]
+    # the recommended estimate first: median, p90, mean, within 5 / 10 / 20 m
+    assert estimates[0] == "| top-1 tile centre (recommended) | 8.0 | 24.0 | 12.0 | 25.0 % | 50.0 % | 75.0 % |"
+    assert estimates[1].startswith("| similarity-weighted mean of the top-5 centres | 9.5 | 28.5 |")
+    assert "| top-1 tile centre, altitude 80 m | 8.0 |" in report
+    for plot in metrics["files"]["plots"]:
+        assert any(line.startswith("![") and line.endswith(f"](eval/{plot})") for line in lines)
+    assert "| preset.tile_px | 128 |" in lines and "| rasters | /data/a.tif, /data/b.tif |" in lines
+    assert "| preset.altitudes_m | 80.0, 100.0 |" in lines and "| nodata | - |" in lines
+    assert "| train | seconds 12.5 |" in lines
+    assert "```json" not in report and "{" not in report  # no JSON dump: it stays in metrics.json

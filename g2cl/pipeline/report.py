@@ -6,7 +6,6 @@ matter, the settings, and the plots.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pandas as pd
@@ -16,19 +15,108 @@ from geotiles.outputs import write_text_atomic
 from .run import Run
 
 
+RETRIEVAL_COLUMNS = (("Recall@1", "recall@1"), ("Recall@5", "recall@5"),
+                     ("Recall@10", "recall@10"), ("AP", "ap"), ("SDM@1", "sdm@1"),
+                     ("SDM@3", "sdm@3"), ("SDM@5", "sdm@5"), ("SDM@10", "sdm@10"))
+ERROR_COLUMNS = (("median", "median_m"), ("p90", "p90_m"), ("mean", "mean_m"))
+WITHIN_COLUMNS = (5, 10, 20)
+# The estimate a run recommends: the best tile's centre, `g2cl localise`'s default (refine_k 1),
+# which our evaluations found no worse than the similarity-weighted mean of the top 5.
+RECOMMENDED = "top1"
+PLOT_CAPTIONS = {
+    "errors_map.png": "True positions and top-1 estimates over the satellite tiles",
+    "error_cdf.png": "Share of queries within x metres, per estimate",
+    "recall_at_k.png": "Recall@K",
+}
+
+
+def _share(value) -> str:
+    return "-" if value is None else f"{100 * value:.1f} %"
+
+
+def _retrieval_row(name: str, metrics: dict) -> str:
+    cells = [_share(metrics.get(key)) for _, key in RETRIEVAL_COLUMNS]
+    return f"| {name} | {metrics['queries']} | " + " | ".join(cells) + " |"
+
+
+def _error_row(name: str, summary: dict) -> str:
+    cells = [f"{summary[key]:.1f}" for _, key in ERROR_COLUMNS]
+    cells += [_share(summary.get(f"within_{m}m")) for m in WITHIN_COLUMNS]
+    return f"| {name} | " + " | ".join(cells) + " |"
+
+
+def _estimate_name(key: str) -> str:
+    if key == "top1":
+        return "top-1 tile centre"
+    return f"similarity-weighted mean of the top-{key.removeprefix('refined_top')} centres"
+
+
+def _flat(settings: dict, prefix: str = "") -> list[tuple[str, str]]:
+    """(dotted name, value) of every setting, nested dictionaries spelled out."""
+    rows = []
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            rows += _flat(value, f"{prefix}{key}.")
+        elif isinstance(value, (list, tuple)):
+            rows.append((f"{prefix}{key}", ", ".join(map(str, value)) or "-"))
+        elif isinstance(value, float):
+            rows.append((f"{prefix}{key}", f"{value:.6g}"))
+        else:
+            rows.append((f"{prefix}{key}", "-" if value is None else str(value)))
+    return rows
+
+
+def _facts(facts: dict) -> str:
+    return "; ".join(f"{name} {value}" for name, value in _flat(facts)) or "-"
+
+
+def metrics_tables(metrics: dict) -> list[str]:
+    """Markdown of the retrieval and localisation metrics that matter, overall and per altitude
+    and gallery scale; the recommended estimate first."""
+    gallery = metrics.get("gallery", {})
+    lines = [f"{metrics['queries']} queries ({metrics.get('query_note', 'UAV views')}) against "
+             f"{metrics['gallery_images']} satellite images"
+             + (f" of {gallery['locations']} locations, {gallery['distractor_locations']} of them "
+                "distractors" if "locations" in gallery else "") + ".", "",
+             "### Retrieval", "",
+             "| subset | queries | " + " | ".join(name for name, _ in RETRIEVAL_COLUMNS) + " |",
+             "|---|" + "---|" * (len(RETRIEVAL_COLUMNS) + 1),
+             _retrieval_row("all", metrics)]
+    lines += [_retrieval_row(f"altitude {key} m" if key != "unknown" else "altitude unknown", part)
+              for key, part in metrics.get("by_altitude", {}).items()]
+    lines += [_retrieval_row(f"gallery scale {key} only", part)
+              for key, part in metrics.get("by_scale", {}).items()]
+    localisation = metrics["localisation"]
+    estimates = sorted(localisation, key=lambda key: key != RECOMMENDED)
+    lines += ["", "SDM@K as DenseUAV computes it (s = 5000, degrees); AP is University-1652's.", "",
+              "### Localisation error (metres, haversine)", "",
+              "| estimate | " + " | ".join(name for name, _ in ERROR_COLUMNS) + " | "
+              + " | ".join(f"within {m} m" for m in WITHIN_COLUMNS) + " |",
+              "|---|" + "---|" * (len(ERROR_COLUMNS) + len(WITHIN_COLUMNS))]
+    lines += [_error_row(_estimate_name(key) + (" (recommended)" if key == RECOMMENDED else ""),
+                         localisation[key]) for key in estimates]
+    by_altitude = metrics.get("by_altitude", {})
+    if len(by_altitude) > 1:
+        lines += [_error_row(f"{_estimate_name(RECOMMENDED)}, altitude {key} m",
+                             part["localisation"][RECOMMENDED]) for key, part in by_altitude.items()]
+    return lines
+
+
 def write_report(out: Path, run: Run, metrics: dict, title: str, photos: pd.DataFrame | None = None) -> None:
-    settings = run.state["settings"]
-    done = run.state["done"]
-    lines = [
-        f"# {title}", "",
-        "Settings: `" + json.dumps(settings) + "`", "",
-        "| step | facts |", "|---|---|",
-    ]
-    lines += [f"| {step} | {json.dumps(facts)} |" for step, facts in done.items()]
-    lines += ["", "## Retrieval and localisation (query = UAV views of the test split)", "",
-              "```json", json.dumps({k: v for k, v in metrics.items() if k != "files"}, indent=2), "```", "",
-              "Plots: " + ", ".join(f"![{p}](eval/{p})" for p in metrics.get("files", {}).get("plots", [])),
-              ""]
+    """RUN/report.md: the metrics as tables, the plots, the settings and the steps."""
+    lines = [f"# {title}", "", "## Retrieval and localisation", "", *metrics_tables(metrics), "",
+             "Every number, per altitude and scale, with the conventions: `eval/metrics.json`.", ""]
+    plots = metrics.get("files", {}).get("plots", [])
+    if plots:
+        lines += ["## Plots", ""]
+        for plot in plots:
+            caption = PLOT_CAPTIONS.get(plot, plot)
+            lines += [f"![{caption}](eval/{plot})", "", f"*{caption}* (`eval/{plot}`)", ""]
+    lines += ["## Settings", "", "| setting | value |", "|---|---|"]
+    lines += [f"| {name} | {value} |" for name, value in _flat(run.state["settings"])]
+    lines += ["", "## Steps", "", "| step | facts |", "|---|---|"]
+    lines += [f"| {step} | {_facts(facts)} |" for step, facts in run.state["done"].items()]
+    lines.append("")
     if photos is not None:
         errors = photos["error_m"]
         lines += ["## Real photos (EXIF GPS as truth)", "",

@@ -19,7 +19,7 @@ import pandas as pd
 import pyogrio
 from shapely.geometry import LineString
 
-from geotiles.geodesy import EARTH_RADIUS_M
+from geotiles.geodesy import local_metres
 from geotiles.index import CRS
 from geotiles.outputs import file_mode
 
@@ -170,16 +170,6 @@ def _figure():
     return plt, *plt.subplots(figsize=(7, 5), dpi=120)
 
 
-def _local_metres(lonlat: np.ndarray, origin: tuple[float, float]) -> np.ndarray:
-    """East and north ground metres from ``origin``: an equirectangular view, good to well under
-    1 % across a region of a few kilometres, and readable where degrees need offset labels."""
-    metres_per_degree = np.radians(1.0) * EARTH_RADIUS_M
-    lon0, lat0 = origin
-    east = (lonlat[:, 0] - lon0) * metres_per_degree * np.cos(np.radians(lat0))
-    north = (lonlat[:, 1] - lat0) * metres_per_degree
-    return np.stack([east, north], axis=1)
-
-
 # The error map's backdrop: this many pixels across, whatever the region's size (cheap to build).
 BACKDROP_PX = 1000
 
@@ -205,7 +195,7 @@ def plot_error_map(path, predictions: pd.DataFrame, gallery: gpd.GeoDataFrame,
         true, estimate = true[shown], estimate[shown]
         errors = predictions["top1_error_m"].to_numpy(float)[shown]
         origin = tuple(np.concatenate([true, estimate]).mean(axis=0))
-        segments = np.stack([_local_metres(true, origin), _local_metres(estimate, origin)], axis=1)
+        segments = np.stack([local_metres(true, origin), local_metres(estimate, origin)], axis=1)
         points = segments.reshape(-1, 2)
         low, high = points.min(axis=0) - margin_m, points.max(axis=0) + margin_m
         tiles = _backdrop_tiles(gallery, origin, low, high)
@@ -258,7 +248,7 @@ def _backdrop_tiles(gallery: gpd.GeoDataFrame, origin, low, high) -> pd.DataFram
     if "epoch" in tiles and len(tiles):
         tiles = tiles[tiles["epoch"] == sorted(tiles["epoch"].astype(str).unique())[0]]
     bounds = tiles.geometry.bounds.to_numpy(float)
-    corners = _local_metres(bounds[:, :2], origin), _local_metres(bounds[:, 2:], origin)
+    corners = local_metres(bounds[:, :2], origin), local_metres(bounds[:, 2:], origin)
     rects = np.concatenate(corners, axis=1)
     inside = ((rects[:, 2] > low[0]) & (rects[:, 0] < high[0])
               & (rects[:, 3] > low[1]) & (rects[:, 1] < high[1]))

@@ -43,7 +43,7 @@ from tqdm import tqdm
 from .appearance import (decode_jpeg, encode_jpeg, masked_blur, scale_saturation, to_uint8,
                          tone_curve, white_balance)
 from .errors import InputError
-from .grid import ground_crs
+from .geodesy import local_crs
 from .outputs import atomic_file, check_destination, locked
 from .raster import RasterSource, all_valid, open_source
 
@@ -167,14 +167,14 @@ def target_crs(name: str, lon: float, lat: float) -> CRS:
 
 def crs_units_per_metre(crs: CRS, lon: float, lat: float) -> tuple[float, float]:
     """CRS units per ground metre east and north at (lon, lat): 1 / cos(lat) in EPSG:3857."""
-    to_crs = Transformer.from_crs(ground_crs(lon, lat), crs, always_xy=True)
+    to_crs = Transformer.from_crs(local_crs(lon, lat), crs, always_xy=True)
     xs, ys = to_crs.transform([-0.5, 0.5, 0.0, 0.0], [0.0, 0.0, -0.5, 0.5])
     return math.hypot(xs[1] - xs[0], ys[1] - ys[0]), math.hypot(xs[3] - xs[2], ys[3] - ys[2])
 
 
 def shift_in_crs(crs: CRS, lon: float, lat: float, shift_m: tuple[float, float]) -> tuple[float, float]:
     """The (east, north) ground-metre offset at (lon, lat) as an (x, y) offset in CRS units."""
-    to_crs = Transformer.from_crs(ground_crs(lon, lat), crs, always_xy=True)
+    to_crs = Transformer.from_crs(local_crs(lon, lat), crs, always_xy=True)
     xs, ys = to_crs.transform([0.0, shift_m[0]], [0.0, shift_m[1]])
     return xs[1] - xs[0], ys[1] - ys[0]
 

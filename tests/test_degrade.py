@@ -114,7 +114,8 @@ def test_empty_areas_stay_empty_alpha_and_tag(tmp_path):
     alpha = np.where(empty, 0, 255).astype(np.uint8)
     ortho = write_raster(tmp_path / "alpha.tif", np.concatenate([rgb, alpha[None]]), crs,
                          from_origin(*origin, res, res),
-                         colorinterp=[ColorInterp.red, ColorInterp.green, ColorInterp.blue, ColorInterp.alpha])
+                         colorinterp=[ColorInterp.red, ColorInterp.green, ColorInterp.blue,
+                                      ColorInterp.alpha])
     target = degrade(ortho, tmp_path / "sat.tif", DegradeSettings(crs=crs, block_px=32)).path
     with rasterio.open(target) as sat:
         pixels = sat.read()
@@ -210,8 +211,8 @@ def test_windowed_output_is_the_whole_raster_at_once(tmp_path):
     blockwise, whole = _blockwise_and_whole(ortho, dataclasses.replace(without_jpeg, jpeg_quality=50),
                                             tmp_path / "b.tif")
     touched = np.zeros_like(flipped)
-    for row, col in np.argwhere(flipped):
-        touched[max(0, row // 16 * 16 - 1):row // 16 * 16 + 17, max(0, col // 16 * 16 - 1):col // 16 * 16 + 17] = True
+    for row, col in np.argwhere(flipped) // 16 * 16:  # the JPEG block of each flip
+        touched[max(0, row - 1):row + 17, max(0, col - 1):col + 17] = True
     differs = (blockwise != whole).any(axis=-1)
     assert not (differs & ~touched).any()
     assert differs.mean() < 0.05

@@ -44,9 +44,12 @@ def run_degrade(ortho: str, out: str, block_px: int) -> dict:
 
 
 def in_process(ortho: Path, out: Path, block_px: int) -> dict:
-    code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import bench_degrade as b; "
-            f"print(json.dumps(b.run_degrade({str(ortho)!r}, {str(out)!r}, {block_px})))")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    # A fresh process per run, so each peak RSS is its own; `python -c` finds this module in its
+    # working folder.
+    code = (f"import json; import bench_degrade as b; "
+            f"print(json.dumps(b.run_degrade({str(ortho.resolve())!r}, {str(out.resolve())!r}, {block_px})))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                            cwd=HERE)
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 

@@ -1,7 +1,8 @@
 """Evaluation of an encoder on a dataset index (paper 3.4 and 4.1.2, DenseUAV's protocol).
 
 Queries are the UAV views (simulated or real photos) of the query split; the gallery is every
-satellite tile of the index, distractor locations included. Every query is ranked against the
+satellite tile of the index, distractor locations included; both as :mod:`g2cl.queries` defines
+them, with the model's :class:`~g2cl.queries.Selection`. Every query is ranked against the
 gallery by cosine similarity in bounded memory (:func:`g2cl.retrieval.search`), and its top
 ``depth`` images are written to ``rankings.csv`` together with the tables every metric needs
 (``queries.csv``, ``gallery.csv``, ``locations.csv``), so :func:`recompute_metrics` rebuilds

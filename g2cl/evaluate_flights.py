@@ -1,6 +1,6 @@
 """Flights in an evaluation: the index's simulated flights, tracked on the evaluation's embeddings.
 
-`g2cl evaluate` ranks single views (:func:`g2cl.evaluate.query_views` leaves flight frames
+`g2cl evaluate` ranks single views (:func:`g2cl.queries.query_views` leaves flight frames
 out). When the index also holds flights (`geotiles fly`) whose every frame lies at a location of
 the query split (every flight when the index has no split), each is filtered and smoothed over
 the gallery's locations by :mod:`g2cl.track`, as `g2cl track` does by default: no start prior,

@@ -8,7 +8,7 @@ import click
 
 from geotiles.cli import options
 
-from .evaluate import image_size_option
+from .model_options import image_size_option
 
 
 @click.command(short_help="Export a trained encoder to ONNX (uint8 images in, unit vectors out).")

@@ -9,7 +9,7 @@ import click
 from geotiles.cli import options
 
 from ..devices import resolve_device
-from .evaluate import (
+from .model_options import (
     batch_size_option,
     device_option,
     gallery_split_option,

@@ -8,7 +8,7 @@ import click
 
 from geotiles.cli import options
 
-from .evaluate import (
+from .model_options import (
     batch_size_option,
     device_option,
     gallery_split_option,
@@ -118,7 +118,7 @@ def _from_index(paths, checkpoint, index_dir, device, setting, image_size, headi
                 gallery_splits, top_k, refine_k, batch_size, quiet, registration):
     from ..localise import extent_warnings, localise as run_localise, photo_poses
     from ..queries import gallery_tiles
-    from .evaluate import load_model
+    from .model_options import load_model
 
     encoder, config, index, device, selection, image_size = load_model(
         checkpoint, index_dir, device, setting, image_size)

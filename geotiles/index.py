@@ -9,7 +9,12 @@ Layers (all geometries in WGS84, EPSG:4326):
   for the frames of a flight, ``sequence_id``, ``frame`` (0, 1, ... in flight order) and
   ``time_s`` (seconds since the flight's first frame); '' / null for every other tile, and
   filled in so when an older index lacks them.
-- ``neighbours``: table; ``location_id``, ``rank`` (1..K), ``neighbour_id``, ``distance_m``.
+- ``neighbours``: ``location_id``, ``rank`` (1..K), ``neighbour_id``, ``distance_m``, one row per
+  neighbour. Stored as ``neighbour_sets``, one row per location (``location_id``,
+  ``neighbour_id_1..K``, ``distance_m_1..K``, null where a location has fewer), with
+  ``neighbours`` a view of it in the long form: GDAL, geopandas and QGIS read either. SQLite's
+  cost is per row, so K times fewer rows write about 5x faster (benchmarks/results/index.md).
+  Indexes written before read as they are (a plain ``neighbours`` table).
 - ``metadata``: table of ``key``/``value`` (JSON) pairs: how the dataset was made.
 
 Every write goes to a temporary file that replaces the index in one rename, so a reader never
@@ -21,12 +26,16 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sqlite3
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import geopandas as gpd
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyogrio
 
 from .errors import InputError
@@ -56,8 +65,7 @@ TILE_COLUMNS = {
     "time_s": float,
 }
 NEIGHBOUR_COLUMNS = {"location_id": str, "rank": int, "neighbour_id": str, "distance_m": float}
-SPATIAL_LAYERS = ("locations", "tiles")
-TABLE_LAYERS = ("neighbours", "metadata")
+NEIGHBOURS, NEIGHBOUR_SETS = "neighbours", "neighbour_sets"
 
 
 @dataclass
@@ -132,10 +140,160 @@ def _read_layer(path: Path, name: str, spatial: bool) -> pd.DataFrame:
     return pyogrio.read_dataframe(path, layer=name, read_geometry=spatial, use_arrow=True)
 
 
-def _write_all(path: Path, layers: dict[str, pd.DataFrame]) -> None:
+def _write_all(path: Path, layers: dict[str, pd.DataFrame], replace: bool = False) -> None:
     for name, frame in layers.items():
-        if frame is not None:
-            _write_layer(frame, path, name)
+        if frame is None:
+            continue
+        if name == NEIGHBOURS:
+            _write_neighbours(path, frame)
+        else:
+            _write_layer(frame, path, name, replace=replace)
+
+
+# --- the neighbour layer: one row per location on disk, one row per neighbour in memory ---------
+
+
+def neighbour_sets(location_ids, names, rows: np.ndarray, distance_m: np.ndarray) -> pa.Table:
+    """The stored form of neighbour sets: row i is location ``location_ids[i]``, whose rank
+    r + 1 neighbour is ``names[rows[i, r]]`` at ``distance_m[i, r]`` metres (null where
+    ``rows[i, r]`` is -1: fewer neighbours). Columns ``location_id``, ``neighbour_id_1..K``,
+    ``distance_m_1..K``."""
+    names = pa.array(names, pa.large_string())
+    columns = {"location_id": pa.array(location_ids, pa.large_string())}
+    k = rows.shape[1]
+    for r in range(k):
+        picked = np.ascontiguousarray(rows[:, r])
+        columns[f"neighbour_id_{r + 1}"] = names.take(pa.array(picked, mask=picked < 0))
+    for r in range(k):
+        picked = np.ascontiguousarray(rows[:, r])
+        columns[f"distance_m_{r + 1}"] = pa.array(np.ascontiguousarray(distance_m[:, r]),
+                                                  mask=picked < 0)
+    return pa.table(columns)
+
+
+def _neighbour_sets_of(table: pd.DataFrame) -> pa.Table:
+    """The stored form of a neighbour table (one row per neighbour): locations in order of
+    first appearance. A (location, rank) given twice is a ValueError."""
+    if table.empty:
+        raise ValueError("an empty neighbour table")
+    location = pa.array(table["location_id"].astype(str), pa.large_string())
+    neighbour = pa.array(table["neighbour_id"].astype(str), pa.large_string())
+    rank = table["rank"].to_numpy(dtype=np.int64)
+    distance = table["distance_m"].to_numpy(dtype=np.float64)
+    k = int(rank.max())
+    if rank.min() < 1:
+        raise ValueError(f"neighbour rank {rank.min()} (ranks start at 1)")
+    count = len(table) // k
+    firsts = location.take(pa.array(np.arange(count) * k))
+    # The layout of neighbour_table and read_index: K rows per location, ranks in order.
+    # Checking for it is cheap; factorising millions of strings is not.
+    canonical = (len(table) == count * k
+                 and np.array_equal(rank, np.tile(np.arange(1, k + 1), count))
+                 and pc.all(pc.equal(location, firsts.take(pa.array(np.repeat(np.arange(count),
+                                                                              k))))).as_py()
+                 and pc.count_distinct(firsts).as_py() == count)
+    if canonical:
+        return neighbour_sets(firsts, neighbour, np.arange(count * k).reshape(count, k),
+                              distance.reshape(count, k))
+    codes, uniques = pd.factorize(np.asarray(location))
+    cell = codes * k + rank - 1
+    repeats = np.bincount(cell, minlength=len(uniques) * k)
+    if repeats.max() > 1:
+        first = np.flatnonzero(repeats > 1)[0]
+        raise ValueError(f"location {uniques[first // k]!r} has neighbour rank "
+                         f"{first % k + 1} more than once")
+    rows = np.full(len(uniques) * k, -1)
+    rows[cell] = np.arange(len(table))
+    distance_m = np.full(len(uniques) * k, np.nan)
+    distance_m[cell] = distance
+    return neighbour_sets(uniques, neighbour, rows.reshape(-1, k), distance_m.reshape(-1, k))
+
+
+def _long_neighbours(sets: pa.Table) -> pd.DataFrame:
+    """The neighbour table of its stored form: location-major, ranks in order, nulls dropped."""
+    k = sum(name.startswith("neighbour_id_") for name in sets.column_names)
+    count = sets.num_rows
+    rank_major = pa.concat_arrays([sets[f"neighbour_id_{r}"].combine_chunks().cast(pa.large_string())
+                                   for r in range(1, k + 1)])
+    location_major = pa.array((np.arange(count)[:, None] + count * np.arange(k)).ravel())
+    neighbour = rank_major.take(location_major)
+    distance = np.column_stack([sets[f"distance_m_{r}"].to_numpy(zero_copy_only=False)
+                                for r in range(1, k + 1)]).ravel()
+    long = pa.table({
+        "location_id": sets["location_id"].combine_chunks().cast(pa.large_string())
+                       .take(pa.array(np.repeat(np.arange(count), k))),
+        "rank": np.tile(np.arange(1, k + 1, dtype=np.int64), count),
+        "neighbour_id": neighbour,
+        "distance_m": distance,
+    })
+    if neighbour.null_count:
+        long = long.filter(neighbour.is_valid())
+    return long.to_pandas()
+
+
+def _long_view_sql(k: int) -> str:
+    """The ``neighbours`` view: each location row crossed with ranks 1..K (location-major, as
+    SQLite runs a CROSS JOIN with its left table outermost), fid numbering the rows."""
+    ranks = " UNION ALL ".join(f"SELECT {r} AS rank" for r in range(1, k + 1))
+
+    def pick(column: str) -> str:
+        return "CASE r.rank " + " ".join(f"WHEN {r} THEN s.{column}_{r}"
+                                         for r in range(1, k + 1)) + " END"
+
+    return (f"CREATE VIEW {NEIGHBOURS} AS SELECT * FROM (SELECT (s.fid - 1) * {k} + r.rank AS fid, "
+            f"s.location_id AS location_id, CAST(r.rank AS INTEGER) AS rank, "
+            f"CAST({pick('neighbour_id')} AS TEXT) AS neighbour_id, "
+            f"CAST({pick('distance_m')} AS REAL) AS distance_m "
+            f"FROM {NEIGHBOUR_SETS} s CROSS JOIN ({ranks}) r) WHERE neighbour_id IS NOT NULL")
+
+
+def _drop_long_neighbours(connection: sqlite3.Connection) -> None:
+    """Remove the ``neighbours`` view, or the table of an index written before, with GDAL's
+    bookkeeping rows for it (its triggers go with the table)."""
+    kinds = dict(connection.execute("SELECT name, type FROM sqlite_master WHERE type IN "
+                                    "('table', 'view')").fetchall())
+    if NEIGHBOURS in kinds:
+        connection.execute(f"DROP {kinds[NEIGHBOURS].upper()} {NEIGHBOURS}")
+    for bookkeeping in ("gpkg_contents", "gpkg_ogr_contents", "gpkg_extensions",
+                        "gpkg_data_columns"):
+        if bookkeeping in kinds:
+            connection.execute(f"DELETE FROM {bookkeeping} WHERE lower(table_name) = ?",
+                               (NEIGHBOURS,))
+
+
+@contextmanager
+def _sql(path: Path):
+    """A GeoPackage as the SQLite file it is, for what GDAL has no call for (views), committed
+    and closed on leaving."""
+    connection = sqlite3.connect(path)
+    try:
+        with connection:
+            yield connection
+    finally:
+        connection.close()
+
+
+def _write_neighbours(path: Path, table: pd.DataFrame | pa.Table) -> None:
+    sets = table if isinstance(table, pa.Table) else _neighbour_sets_of(table)
+    with _sql(path) as connection:
+        _drop_long_neighbours(connection)
+    pyogrio.write_arrow(sets, path, layer=NEIGHBOUR_SETS, driver="GPKG",
+                        layer_options={"OVERWRITE": "YES"})
+    with _sql(path) as connection:
+        connection.execute(_long_view_sql(sets.num_columns // 2))
+        connection.execute("INSERT INTO gpkg_contents (table_name, data_type, identifier, "
+                           "description) VALUES (?, 'attributes', ?, ?)",
+                           (NEIGHBOURS, NEIGHBOURS, f"one row per neighbour: a view of "
+                                                    f"{NEIGHBOUR_SETS}"))
+
+
+def _read_neighbours(path: Path, names: set[str]) -> pd.DataFrame | None:
+    if NEIGHBOUR_SETS in names:
+        return _long_neighbours(pyogrio.read_arrow(path, layer=NEIGHBOUR_SETS,
+                                                   read_geometry=False)[1])
+    if NEIGHBOURS in names:
+        return _read_layer(path, NEIGHBOURS, spatial=False)
+    return None
 
 
 def _meta_frame(meta: dict) -> pd.DataFrame:
@@ -156,7 +314,7 @@ def write_index(
     layers = {
         "locations": _conform(locations, LOCATION_COLUMNS),
         "tiles": _conform(tiles, TILE_COLUMNS),
-        "neighbours": None if neighbours is None else _conform(neighbours, NEIGHBOUR_COLUMNS),
+        NEIGHBOURS: neighbours,
         "metadata": _meta_frame(meta),
     }
     target = index_path(directory)
@@ -171,10 +329,13 @@ def update_index(
     *,
     locations: gpd.GeoDataFrame | None = None,
     tiles: gpd.GeoDataFrame | None = None,
-    neighbours: pd.DataFrame | None = None,
+    neighbours: pd.DataFrame | pa.Table | None = None,
     meta: dict | None = None,
 ) -> Path:
     """Replace some layers of an existing index (and merge ``meta`` keys), atomically.
+
+    ``neighbours`` is the table of one row per neighbour, or its stored form from
+    :func:`neighbour_sets` (what ``geotiles neighbours`` passes: no conversion at all).
 
     The untouched layers are carried over by copying the file, not by reading and rewriting
     them, so adding neighbours to a million-tile index does not rewrite its tiles. The update
@@ -192,14 +353,12 @@ def _update_index(directory, locations, tiles, neighbours, meta) -> Path:
     layers = {
         "locations": None if locations is None else _conform(locations, LOCATION_COLUMNS),
         "tiles": None if tiles is None else _conform(tiles, TILE_COLUMNS),
-        "neighbours": None if neighbours is None else _conform(neighbours, NEIGHBOUR_COLUMNS),
+        NEIGHBOURS: neighbours,
         "metadata": _meta_frame(merged_meta),
     }
     with atomic_file(target) as tmp:
         shutil.copyfile(target, tmp)
-        for name, frame in layers.items():
-            if frame is not None:
-                _write_layer(frame, tmp, name, replace=True)
+        _write_all(tmp, layers, replace=True)
     return target
 
 
@@ -220,15 +379,15 @@ def read_index_meta(path: str | os.PathLike) -> dict:
     return {k: json.loads(v) for k, v in zip(rows["key"], rows["value"])}
 
 
-def read_locations(directory: str | os.PathLike) -> gpd.GeoDataFrame:
-    """Only the ``locations`` layer: what a command about places (neighbours) needs, without
-    reading every tile of a large index."""
+def read_locations(directory: str | os.PathLike) -> pd.DataFrame:
+    """Only the attributes of the ``locations`` layer (lon/lat are the positions): what a
+    command about places (neighbours) needs, without reading every tile or point geometry."""
     path = _existing_gpkg(directory)
     try:
-        frame = _read_layer(path, "locations", spatial=True)
+        frame = _read_layer(path, "locations", spatial=False)
     except Exception as exc:  # pyogrio raises its own DataSourceError subclasses
         raise InputError(path, f"not a readable GeoPackage ({exc})") from exc
-    return gpd.GeoDataFrame(_conform(frame, LOCATION_COLUMNS), geometry="geometry", crs=CRS)
+    return _conform(frame, LOCATION_COLUMNS)
 
 
 def read_index(directory: str | os.PathLike) -> Index:
@@ -243,9 +402,9 @@ def read_index(directory: str | os.PathLike) -> Index:
         raise InputError(path, f"index lacks the layer(s) {', '.join(sorted(missing))}")
     locations = _conform(_read_layer(path, "locations", spatial=True), LOCATION_COLUMNS)
     tiles = _conform(_read_layer(path, "tiles", spatial=True), TILE_COLUMNS)
-    neighbours = None
-    if "neighbours" in names:
-        neighbours = _conform(_read_layer(path, "neighbours", spatial=False), NEIGHBOUR_COLUMNS)
+    neighbours = _read_neighbours(path, names)
+    if neighbours is not None:
+        neighbours = _conform(neighbours, NEIGHBOUR_COLUMNS)
     meta = read_index_meta(path)
     return Index(
         root=path.parent.resolve(),

@@ -12,12 +12,16 @@ import os
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
-from .index import Index, index_path, read_locations, update_index
+from .index import Index, index_path, neighbour_sets, read_locations, update_index
 from .outputs import holds_lock
+
+# Points per block of the distance computation: temporaries of a few MB at k = 16.
+BLOCK = 16_384
 
 
 def _invalid_positions(lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
@@ -52,29 +56,34 @@ def nearest_neighbours(lon, lat, k: int, workers: int = -1) -> tuple[np.ndarray,
 
     vectors = unit_vectors(lon, lat)
     _, found = cKDTree(vectors).query(vectors, k=k + 1, workers=workers)
-    # The point itself is dropped by identity, not by position: among exact duplicates every
-    # chord is 0 and the tree may list a twin first, or (with more than k twins) leave the
-    # point out altogether, in which case the last result, also at distance 0, is the spare.
-    is_self = found == np.arange(count)[:, None]
-    is_self[~is_self.any(axis=1), k] = True
-    neighbour_index = found[~is_self].reshape(count, k).astype(np.int64)
+    # The point itself is dropped by identity, not by position. It is almost always first, but
+    # among exact duplicates every chord is 0 and the tree may list a twin first, or (with more
+    # than k twins) leave the point out altogether, in which case the last result, also at
+    # distance 0, is the spare.
+    neighbour_index = found[:, 1:].astype(np.int64)
+    twinned = np.flatnonzero(found[:, 0] != np.arange(count))
+    if twinned.size:
+        is_self = found[twinned] == twinned[:, None]
+        is_self[~is_self.any(axis=1), k] = True
+        neighbour_index[twinned] = found[twinned][~is_self].reshape(len(twinned), k)
 
-    distance_m = haversine_m(lon[:, None], lat[:, None], lon[neighbour_index], lat[neighbour_index])
+    # Reported distances are haversine, not the chord's angle, so they equal haversine_m to the
+    # last bit. Blocks of points keep the temporaries in cache (about twice as fast at 1M).
     # Chord and haversine can round differently for near-ties; ordering by the distance we
     # report keeps every row non-decreasing.
-    order = np.argsort(distance_m, axis=1, kind="stable")
-    return (np.take_along_axis(neighbour_index, order, axis=1),
-            np.take_along_axis(distance_m, order, axis=1))
+    distance_m = np.empty(neighbour_index.shape)
+    for start in range(0, count, BLOCK):
+        rows = slice(start, start + BLOCK)
+        block = neighbour_index[rows]
+        distance = haversine_m(lon[rows, None], lat[rows, None], lon[block], lat[block])
+        order = np.argsort(distance, axis=1, kind="stable")
+        neighbour_index[rows] = np.take_along_axis(block, order, axis=1)
+        distance_m[rows] = np.take_along_axis(distance, order, axis=1)
+    return neighbour_index, distance_m
 
 
-def neighbour_table(
-    locations: pd.DataFrame, k: int, source=None, workers: int = -1
-) -> pd.DataFrame:
-    """The ``neighbours`` layer for ``locations`` (columns location_id, lon, lat).
-
-    ``source`` names the index in errors. Too few locations is an error rather than a quietly
-    smaller k: the trainer sizes its tensors by k and should not get a different one than asked.
-    """
+def _checked_neighbours(locations: pd.DataFrame, k: int, source, workers: int):
+    """(location ids, neighbour rows (n, k), distances (n, k)) of validated locations."""
     ids = locations["location_id"].to_numpy()
     lon = locations["lon"].to_numpy(dtype=np.float64)
     lat = locations["lat"].to_numpy(dtype=np.float64)
@@ -86,24 +95,42 @@ def neighbour_table(
         first = invalid[0]
         raise InputError(source, f"location {ids[first]!r} has no valid position "
                                  f"(lon {lon[first]}, lat {lat[first]})")
+    names = pa.array(locations["location_id"].astype(str), pa.large_string())
+    return (names, *nearest_neighbours(lon, lat, k, workers=workers))
 
-    neighbour_index, distance_m = nearest_neighbours(lon, lat, k, workers=workers)
-    return pd.DataFrame({
-        "location_id": np.repeat(ids, k),
-        "rank": np.tile(np.arange(1, k + 1, dtype=np.int64), len(ids)),
-        "neighbour_id": ids[neighbour_index.ravel()],
+
+def neighbour_table(
+    locations: pd.DataFrame, k: int, source=None, workers: int = -1
+) -> pd.DataFrame:
+    """The ``neighbours`` layer for ``locations`` (columns location_id, lon, lat): one row per
+    neighbour (location_id, rank, neighbour_id, distance_m).
+
+    ``source`` names the index in errors. Too few locations is an error rather than a quietly
+    smaller k: the trainer sizes its tensors by k and should not get a different one than asked.
+    """
+    names, neighbour_index, distance_m = _checked_neighbours(locations, k, source, workers)
+    # Arrow gathers the ids without making millions of Python strings.
+    return pa.table({
+        "location_id": names.take(pa.array(np.repeat(np.arange(len(names)), k))),
+        "rank": np.tile(np.arange(1, k + 1, dtype=np.int64), len(names)),
+        "neighbour_id": names.take(pa.array(neighbour_index.ravel())),
         "distance_m": distance_m.ravel(),
-    })
+    }).to_pandas()
 
 
 @holds_lock("directory")
 def compute_neighbours(directory: str | os.PathLike, k: int, workers: int = -1) -> pd.DataFrame:
-    """Compute the neighbour sets of an index's locations and store them in that index."""
-    table = neighbour_table(read_locations(directory), k, source=index_path(directory),
-                            workers=workers)
-    update_index(directory, neighbours=table,
+    """Compute the neighbour sets of an index's locations and store them in that index.
+
+    Returns them as stored: one row per location, ``location_id``, ``neighbour_id_1..k``,
+    ``distance_m_1..k`` (``read_index`` gives the one-row-per-neighbour table).
+    """
+    names, neighbour_index, distance_m = _checked_neighbours(
+        read_locations(directory), k, index_path(directory), workers)
+    sets = neighbour_sets(names, names, neighbour_index, distance_m)
+    update_index(directory, neighbours=sets,
                  meta={"neighbours_k": k, "neighbours_earth_radius_m": EARTH_RADIUS_M})
-    return table
+    return sets.to_pandas()
 
 
 def neighbour_tensors(index: Index) -> tuple[np.ndarray, np.ndarray]:

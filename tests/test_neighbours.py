@@ -279,6 +279,13 @@ def test_neighbour_tensors_refuse_missing_stale_or_incomplete_tables(tmp_path):
 def test_neighbour_table_columns_survive_the_geopackage(tmp_path):
     locations = small_locations()
     write_small_index(tmp_path, locations)
-    table = compute_neighbours(tmp_path, 2)
+    sets = compute_neighbours(tmp_path, 2)
     stored = read_index(tmp_path).neighbours
+    table = neighbour_table(locations, 2)
     pd.testing.assert_frame_equal(stored.reset_index(drop=True), table, check_dtype=False)
+    # What compute_neighbours returns is the stored form: one row per location.
+    assert list(sets.columns) == ["location_id", "neighbour_id_1", "neighbour_id_2",
+                                  "distance_m_1", "distance_m_2"]
+    assert list(sets["neighbour_id_2"]) == list(table.loc[table["rank"] == 2, "neighbour_id"])
+    np.testing.assert_array_equal(sets["distance_m_1"],
+                                  table.loc[table["rank"] == 1, "distance_m"])

@@ -23,8 +23,8 @@ def neighbours(directory: Path, k: int, quiet: bool):
 
     from ..neighbours import compute_neighbours
 
-    table = compute_neighbours(directory, k)
+    sets = compute_neighbours(directory, k)
     if not quiet:
-        nearest = table.loc[table["rank"] == 1, "distance_m"].to_numpy()
+        nearest = sets["distance_m_1"].to_numpy()
         click.echo(f"{len(nearest)} locations, k={k}; nearest neighbour median "
                    f"{np.median(nearest):.2f} m, max {nearest.max():.2f} m")

@@ -1,105 +1,174 @@
-"""Index I/O at scale: write, read and update (neighbours) a synthetic index of N locations,
-through Arrow (what geotiles.index does) against pyogrio's row-by-row path, in the same run.
+"""Index I/O at scale: write, read and update (`geotiles neighbours`) a synthetic index of N
+locations, the current code against a previous commit's (the baseline) in the same run.
 
-    python benchmarks/bench_index.py --locations 100000 [--scales 3] [--k 16]
+    python benchmarks/bench_index.py --locations 1000000 [--scales 3] [--k 16] [--baseline REV]
+    python benchmarks/bench_index.py --locations 10000000 --chunked --no-baseline
 
-The index is what `geotiles cut` writes: N locations, N x scales footprint polygons, then a
-K-neighbour table from `geotiles neighbours`. The end-to-end row runs the `geotiles neighbours`
-command itself (read the locations, exact kNN, replace the layer) on the written index.
+The index is what `geotiles cut` writes: N locations on a 20 m grid, N x scales footprint
+polygons. `geotiles neighbours --k K` then runs as a command (a new process: imports, read the
+locations, exact kNN, replace the layer), once with this checkout and once with the files of
+``geotiles/`` at REV (default 3b46ea3, the last commit that stored one row per neighbour), each
+on its own copy of the same index; then each reads its index back with its own `read_index`.
+Wall and CPU seconds are given for each (CPU: the command's process, steadier on a shared
+machine). The stages of the current command are timed in this process afterwards.
+
+``--chunked`` writes the index in chunks of 1M locations straight through pyogrio (the
+in-memory GeoDataFrames of 30M tiles would not fit this machine) and reads only the locations
+back: the scale test at 10M.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import shutil
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyogrio
-from shapely import polygons
+import shapely
 
-from geotiles.index import (
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from geotiles.index import (  # noqa: E402
     INDEX_FILE,
     LOCATION_COLUMNS,
-    NEIGHBOUR_COLUMNS,
     TILE_COLUMNS,
     _conform,
     _meta_frame,
+    index_path,
     make_locations,
     make_tiles,
+    neighbour_sets,
     read_index,
+    read_locations,
     update_index,
     write_index,
 )
+from geotiles.neighbours import _checked_neighbours  # noqa: E402
+
+SPACING_DEG = 20 / 111_320  # ~20 m of latitude
+CHUNK = 1_000_000
 
 
-def synthetic_index(locations: int, scales: int, k: int, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    side = int(np.ceil(np.sqrt(locations)))
-    flat = np.arange(locations)
+def _ids(prefix: str, numbers: np.ndarray, width: int) -> pa.Array:
+    return pc.binary_join_element_wise(prefix, pc.utf8_lpad(pa.array(numbers).cast(pa.string()),
+                                                             width, "0"), "")
+
+
+def grid_chunk(start: int, stop: int, side: int, scales: int):
+    """Locations start..stop of a side x side 20 m grid near 10E 45N, and their tiles (ids
+    like `geotiles cut`'s, one footprint square per scale)."""
+    flat = np.arange(start, stop)
     row, col = np.divmod(flat, side)
-    spacing = 20 / 111_320  # ~20 m in degrees of latitude
-    lon, lat = 10 + col * spacing / np.cos(np.radians(45)), 45 - row * spacing
-    ids = np.array([f"r{r:05d}c{c:05d}" for r, c in zip(row, col)])
-    loc = make_locations(ids, lon, lat)
-    owner = np.repeat(flat, scales)
-    scale = np.tile(np.arange(scales), locations)
+    lon, lat = 10 + col * SPACING_DEG / np.cos(np.radians(45)), 45 - row * SPACING_DEG
+    ids = pc.binary_join_element_wise(_ids("r", row, 5), _ids("c", col, 5), "")
+    locations = pd.DataFrame({"location_id": ids.to_pandas(), "lon": lon, "lat": lat, "split": ""})
+    owner = np.repeat(np.arange(len(flat)), scales)
+    scale = np.tile(np.arange(scales), len(flat))
     half = (50 * 1.2 ** scale) / 111_320
-    x0, x1 = lon[owner] - half / np.cos(np.radians(45)), lon[owner] + half / np.cos(np.radians(45))
-    y0, y1 = lat[owner] - half, lat[owner] + half
-    ring = np.stack([np.stack(p, 1) for p in ((x0, y1), (x1, y1), (x1, y0), (x0, y0), (x0, y1))], 1)
-    tiles = make_tiles(pd.DataFrame({
-        "tile_id": [f"{ids[o]}_s{s}_2020" for o, s in zip(owner, scale)],
-        "location_id": ids[owner], "platform": "satellite", "scale": scale, "epoch": "2020",
-        "gsd_m": 0.5, "lon": lon[owner], "lat": lat[owner], "nodata_fraction": 0.0,
-        "location": [f"satellite/2020/s{s}/{ids[o]}.jpg" for o, s in zip(owner, scale)],
-    }), polygons(ring))
-    neighbours = pd.DataFrame({
-        "location_id": np.repeat(ids, k), "rank": np.tile(np.arange(1, k + 1), locations),
-        "neighbour_id": ids[rng.integers(0, locations, locations * k)],
-        "distance_m": rng.random(locations * k) * 100,
+    x, y = lon[owner], lat[owner]
+    wide = half / np.cos(np.radians(45))
+    owner_ids = ids.take(pa.array(owner))
+    suffix = pc.binary_join_element_wise("_s", pa.array(scale).cast(pa.string()), "")
+    tiles = pd.DataFrame({
+        "tile_id": pc.binary_join_element_wise(owner_ids, suffix, "_2020", "").to_pandas(),
+        "location_id": owner_ids.to_pandas(), "platform": "satellite", "scale": scale,
+        "epoch": "2020", "gsd_m": 0.5, "lon": x, "lat": y, "nodata_fraction": 0.0,
+        "location": pc.binary_join_element_wise(
+            "satellite/2020/s", pa.array(scale).cast(pa.string()), "/", owner_ids, ".jpg",
+            "").to_pandas(),
     })
-    return loc, tiles, neighbours
+    return locations, tiles, shapely.box(x - wide, y - half, x + wide, y + half)
 
 
-def row_by_row(folder: Path, loc, tiles, neighbours) -> dict[str, float]:
-    """The same three operations through pyogrio without Arrow (the previous code path)."""
-    path = folder / INDEX_FILE
-    times = {}
+def synthetic_index(locations: int, scales: int):
+    side = int(np.ceil(np.sqrt(locations)))
+    loc, tiles, footprints = grid_chunk(0, locations, side, scales)
+    return make_locations(loc.location_id, loc.lon, loc.lat), make_tiles(tiles, footprints)
+
+
+def write_chunked(folder: Path, locations: int, scales: int) -> None:
+    """The index written chunk by chunk through pyogrio's Arrow writer (append), the layers and
+    columns write_index would give."""
+    side = int(np.ceil(np.sqrt(locations)))
+    path = index_path(folder)
+    for start in range(0, locations, CHUNK):
+        loc, tiles, footprints = grid_chunk(start, min(locations, start + CHUNK), side, scales)
+        points = shapely.points(loc.lon.to_numpy(), loc.lat.to_numpy())
+        for name, frame, columns, geometry, kind in (
+                ("locations", loc, LOCATION_COLUMNS, points, "Point"),
+                ("tiles", tiles, TILE_COLUMNS, footprints, "Polygon")):
+            table = pa.Table.from_pandas(_conform(frame, columns), preserve_index=False)
+            table = table.append_column("geometry", pa.array(shapely.to_wkb(geometry)))
+            pyogrio.write_arrow(table, path, layer=name, driver="GPKG", append=start > 0,
+                                geometry_name="geometry", geometry_type=kind, crs="EPSG:4326")
+    pyogrio.write_dataframe(_meta_frame({}), path, layer="metadata", driver="GPKG")
+
+
+def baseline_checkout(revision: str, into: Path) -> Path:
+    """The files of geotiles/ at ``revision`` (a package the baseline processes import)."""
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", revision, "geotiles"],
+                             check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=BytesIO(archive)) as tar:
+        tar.extractall(into, filter="data")
+    return into
+
+
+READ_SCRIPT = ("import sys, time; from geotiles.index import read_index; t = time.perf_counter(); "
+               "i = read_index(sys.argv[1]); print(time.perf_counter() - t, len(i.neighbours))")
+
+
+def timed_process(command: list[str], code: Path) -> tuple[float, float, str]:
+    """(wall s, CPU s of the process, stdout) of a command importing geotiles from ``code``."""
+    environment = {**os.environ, "PYTHONPATH": str(code), "OMP_NUM_THREADS": "1"}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
-    for name, frame in (("locations", _conform(loc, LOCATION_COLUMNS)),
-                        ("tiles", _conform(tiles, TILE_COLUMNS)), ("metadata", _meta_frame({}))):
-        pyogrio.write_dataframe(frame, path, layer=name, driver="GPKG")
-    times["write"] = time.perf_counter() - started
-    started = time.perf_counter()
-    for name in ("locations", "tiles"):
-        pyogrio.read_dataframe(path, layer=name)
-    times["read"] = time.perf_counter() - started
-    started = time.perf_counter()
-    copy = folder / "copy.gpkg"
-    shutil.copyfile(path, copy)
-    pyogrio.write_dataframe(_conform(neighbours, NEIGHBOUR_COLUMNS), copy, layer="neighbours",
-                            driver="GPKG", layer_options={"OVERWRITE": "YES"})
-    times["update"] = time.perf_counter() - started
+    result = subprocess.run(command, check=True, capture_output=True, text=True, env=environment)
+    wall = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), result.stdout
+
+
+def cli_and_read(folder: Path, code: Path, k: int, read: bool) -> dict:
+    neighbours = timed_process([sys.executable, "-c", "from geotiles.cli import main; main()",
+                                "neighbours", str(folder), "--k", str(k)], code)
+    times = {"neighbours": neighbours[:2]}
+    if read:
+        times["read"] = timed_process([sys.executable, "-c", READ_SCRIPT, str(folder)], code)[:2]
     return times
 
 
-def arrow(folder: Path, loc, tiles, neighbours) -> dict[str, float]:
+def stages(folder: Path, k: int) -> dict[str, float]:
+    """The current `geotiles neighbours` stage by stage, in this process."""
     times = {}
     started = time.perf_counter()
-    write_index(folder, loc, tiles, {})
-    times["write"] = time.perf_counter() - started
+    locations = read_locations(folder)
+    times["read locations"] = time.perf_counter() - started
     started = time.perf_counter()
-    read_index(folder)
-    times["read"] = time.perf_counter() - started
+    names, rows, distance_m = _checked_neighbours(locations, k, folder, -1)
+    times["exact kNN (cKDTree, haversine)"] = time.perf_counter() - started
     started = time.perf_counter()
-    update_index(folder, neighbours=neighbours)
-    times["update"] = time.perf_counter() - started
+    sets = neighbour_sets(names, names, rows, distance_m)
+    times["stored form (Arrow)"] = time.perf_counter() - started
+    started = time.perf_counter()
+    shutil.copyfile(index_path(folder), folder / "copy.gpkg")
+    times["copy of the file (part of the update)"] = time.perf_counter() - started
+    (folder / "copy.gpkg").unlink()
+    started = time.perf_counter()
+    update_index(folder, neighbours=sets)
+    times["update_index (copy, write, rename)"] = time.perf_counter() - started
     return times
 
 
@@ -108,24 +177,63 @@ def main() -> None:
     parser.add_argument("--locations", type=int, default=100_000)
     parser.add_argument("--scales", type=int, default=3)
     parser.add_argument("--k", type=int, default=16)
+    parser.add_argument("--baseline", default="3b46ea3", help="git revision of the baseline")
+    parser.add_argument("--no-baseline", action="store_true")
+    parser.add_argument("--chunked", action="store_true", help="write in chunks, read locations only")
+    parser.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp)")
     args = parser.parse_args()
-    loc, tiles, neighbours = synthetic_index(args.locations, args.scales, args.k)
-    print(f"{args.locations:,} locations, {len(tiles):,} tiles, {len(neighbours):,} neighbour rows")
-    with tempfile.TemporaryDirectory() as work:
+    print(f"{args.locations:,} locations, {args.locations * args.scales:,} tiles, k={args.k}; "
+          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start")
+    with tempfile.TemporaryDirectory(dir=args.work) as work:
         work = Path(work)
-        (work / "old").mkdir()
-        (work / "new").mkdir()
-        old = row_by_row(work / "old", loc, tiles, neighbours)
-        new = arrow(work / "new", loc, tiles, neighbours)
-        print(f"{'operation':<10} {'row by row (s)':>15} {'arrow (s)':>10} {'speed-up':>9}")
-        for name in old:
-            print(f"{name:<10} {old[name]:>15.2f} {new[name]:>10.2f} {old[name] / new[name]:>8.2f}x")
-        started = time.perf_counter()
-        command = [sys.executable, "-c", "from geotiles.cli import main; main()", "neighbours",
-                   str(work / "new"), "--k", str(args.k)]
-        subprocess.run(command, check=True, capture_output=True)
-        print(f"end to end `geotiles neighbours --k {args.k}` (read, kNN, update): "
-              f"{time.perf_counter() - started:.1f} s")
+        new = work / "new"
+        new.mkdir()
+        started, cpu = time.perf_counter(), time.process_time()
+        if args.chunked:
+            write_chunked(new, args.locations, args.scales)
+        else:
+            locations, tiles = synthetic_index(args.locations, args.scales)
+            made = time.perf_counter() - started
+            print(f"made the synthetic index in memory: {made:.1f} s")
+            started, cpu = time.perf_counter(), time.process_time()
+            write_index(new, locations, tiles, {})
+            del locations, tiles
+        print(f"write ({'chunked appends' if args.chunked else 'write_index'}): "
+              f"{time.perf_counter() - started:.1f} s wall, {time.process_time() - cpu:.1f} s CPU; "
+              f"{index_path(new).stat().st_size / 1e9:.2f} GB")
+        if args.chunked:
+            started = time.perf_counter()
+            count = len(read_locations(new))
+            print(f"read_locations ({count:,}): {time.perf_counter() - started:.1f} s")
+        results = {}
+        if not args.no_baseline:
+            old = work / "old"
+            old.mkdir()
+            shutil.copyfile(index_path(new), index_path(old))
+            code = baseline_checkout(args.baseline, work / "baseline")
+            results["baseline"] = cli_and_read(old, code, args.k, read=not args.chunked)
+            shutil.rmtree(old)
+        results["current"] = cli_and_read(new, REPO, args.k, read=not args.chunked)
+        rows = [("geotiles neighbours (end to end, CLI)", "neighbours")]
+        if not args.chunked:
+            rows.append(("read_index (tiles, locations, neighbours)", "read"))
+        print(f"\n| operation | baseline {args.baseline}: wall / CPU s | now: wall / CPU s | "
+              "speed-up wall / CPU |\n|---|---:|---:|---:|")
+        for label, key in rows:
+            now = results["current"][key]
+            if "baseline" in results:
+                then = results["baseline"][key]
+                print(f"| {label} | {then[0]:.1f} / {then[1]:.1f} | {now[0]:.1f} / {now[1]:.1f} | "
+                      f"{then[0] / now[0]:.2f}x / {then[1] / now[1]:.2f}x |")
+            else:
+                print(f"| {label} | not run | {now[0]:.1f} / {now[1]:.1f} | |")
+        if not args.chunked:
+            print("\nStages of the current command (wall s, this process):")
+            for name, seconds in stages(new, args.k).items():
+                print(f"- {name}: {seconds:.1f}")
+        print(f"\npeak RSS of this process {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f} GB, "
+              f"of a child {resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1e6:.2f} GB; "
+              f"load average {os.getloadavg()[0]:.1f} at the end")
 
 
 if __name__ == "__main__":

@@ -160,14 +160,12 @@ def neighbour_sets(location_ids, names, rows: np.ndarray, distance_m: np.ndarray
     ``distance_m_1..K``."""
     names = pa.array(names, pa.large_string())
     columns = {"location_id": pa.array(location_ids, pa.large_string())}
-    k = rows.shape[1]
-    for r in range(k):
-        picked = np.ascontiguousarray(rows[:, r])
-        columns[f"neighbour_id_{r + 1}"] = names.take(pa.array(picked, mask=picked < 0))
-    for r in range(k):
-        picked = np.ascontiguousarray(rows[:, r])
-        columns[f"distance_m_{r + 1}"] = pa.array(np.ascontiguousarray(distance_m[:, r]),
-                                                  mask=picked < 0)
+    by_rank, distance_by_rank = rows.T.copy(), np.asarray(distance_m, dtype=np.float64).T.copy()
+    missing = by_rank < 0 if (by_rank < 0).any() else [None] * len(by_rank)
+    for r, (picked, mask) in enumerate(zip(by_rank, missing), start=1):
+        columns[f"neighbour_id_{r}"] = names.take(pa.array(picked, mask=mask))
+    for r, (distance, mask) in enumerate(zip(distance_by_rank, missing), start=1):
+        columns[f"distance_m_{r}"] = pa.array(distance, mask=mask)
     return pa.table(columns)
 
 

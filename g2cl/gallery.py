@@ -18,23 +18,25 @@ Search: exact by default, with :func:`g2cl.retrieval.search` (chunked, bounded m
 faiss index proposes ``FAISS_CANDIDATES`` candidates per query and they are re-scored exactly
 from the embeddings, so the scores are true cosines and only the candidate list is
 approximate. With a prior (``near`` and ``radius_m``) the search is exact over the tiles whose
-centre lies within the radius.
+centre lies within the radius, found through a lon/lat cell index of the tile centres
+(:mod:`g2cl.cells`, built on the first such query): a query reads only the rows of the cells
+near the prior, not every tile of the map.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from geotiles.errors import InputError
-from geotiles.geodesy import haversine_m
 from geotiles.outputs import check_destination, staged_folder
 
+from .cells import LonLatCells
 from .onnx_export import file_sha256
 from .retrieval import SearchResult, search
 
@@ -56,6 +58,13 @@ class Gallery:
     tiles: pd.DataFrame
     embeddings: np.ndarray  # (G, D) float32 or float16, in memory
     faiss_index: object | None = None
+    _cells: LonLatCells | None = field(default=None, repr=False)
+
+    def cells(self) -> LonLatCells:
+        """The cell index of the tile centres, built once (about 1 s per 10M tiles)."""
+        if self._cells is None:
+            self._cells = LonLatCells(self.tiles["lon"].to_numpy(), self.tiles["lat"].to_numpy())
+        return self._cells
 
     def extent(self) -> tuple[float, float, float, float]:
         return tuple(self.meta["extent"])
@@ -284,10 +293,9 @@ def read_gallery(folder: str | os.PathLike, checkpoint_sha256: str | None = None
 
 
 def within_radius(gallery: Gallery, near: tuple[float, float], radius_m: float) -> np.ndarray:
-    """Rows of the gallery whose tile centre lies within ``radius_m`` of ``near`` (lon, lat)."""
-    distance = haversine_m(gallery.tiles["lon"].to_numpy(), gallery.tiles["lat"].to_numpy(),
-                           near[0], near[1])
-    return np.flatnonzero(distance <= radius_m)
+    """Rows of the gallery whose tile centre lies within ``radius_m`` of ``near`` (lon, lat),
+    ascending."""
+    return gallery.cells().within(near[0], near[1], radius_m)
 
 
 def search_gallery(gallery: Gallery, queries: np.ndarray, k: int, *, near=None,

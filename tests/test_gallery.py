@@ -2,6 +2,7 @@
 exact search; a gallery of another model or a damaged one refused; fixes as GIS files."""
 
 import hashlib
+import itertools
 import json
 
 import numpy as np
@@ -215,3 +216,41 @@ def test_a_damaged_gallery_is_refused(tmp_path, checkpoint, one_thread):  # noqa
     (tmp_path / "g" / META).write_text("{not json")
     with pytest.raises(InputError, match="gallery.json: corrupt gallery metadata"):
         read_gallery(tmp_path / "g")
+
+
+def test_the_cell_prefilter_keeps_exactly_what_a_full_scan_keeps(tmp_path):
+    """Tile centres clustered at a mid latitude, across the antimeridian and around a pole;
+    radii from metres to thousands of km: the cells give the full scan's rows, and the search
+    its results."""
+    from g2cl.cells import LonLatCells
+    from geotiles.geodesy import haversine_m
+
+    rng = np.random.default_rng(7)
+    lon = np.concatenate([rng.uniform(10, 10.05, 3000), rng.uniform(179.97, 180.03, 1000),
+                          rng.uniform(-180, 180, 1000)])
+    lat = np.concatenate([rng.uniform(45, 45.03, 3000), rng.uniform(-0.02, 0.02, 1000),
+                          rng.uniform(89.9, 90, 1000)])
+    lon = (lon + 180) % 360 - 180
+    cells = LonLatCells(lon, lat)
+    centres = [(10.02, 45.01), (179.999, 0.0), (-179.99, 0.01), (0.0, 89.95), (10.0, 45.0)]
+    across = 0
+    for (x, y), radius in itertools.product(centres, [5.0, 50.0, 300.0, 2000.0, 8e6]):
+        x, y = x + rng.uniform(-1e-3, 1e-3), min(90.0, y + rng.uniform(-1e-3, 1e-3))
+        full = np.flatnonzero(haversine_m(lon, lat, x, y) <= radius)
+        np.testing.assert_array_equal(cells.within(x, y, radius), full)
+        if radius < 1e6:  # the box, not the whole grid: the point of the cells
+            assert len(cells.candidates(x, y, radius)) < len(lon)
+        if abs(x) > 170 and radius == 2000.0:
+            across += min((lon[full] > 0).sum(), (lon[full] < 0).sum())
+    assert across > 100  # the antimeridian cases did find tiles on both sides
+
+    tiles = pd.DataFrame({"tile_id": [f"t{i}" for i in range(len(lon))], "lon": lon, "lat": lat})
+    embeddings = rng.standard_normal((len(lon), 16)).astype(np.float32)
+    gallery = Gallery(tmp_path, {}, tiles, embeddings)
+    queries = rng.standard_normal((3, 16)).astype(np.float32)
+    near, radius = (10.02, 45.01), 800.0
+    found = search_gallery(gallery, queries, 5, near=near, radius_m=radius)
+    inside = np.flatnonzero(haversine_m(lon, lat, *near) <= radius)
+    expected = search(queries, embeddings[inside], 5)
+    np.testing.assert_array_equal(found.indices, inside[expected.indices])
+    np.testing.assert_array_equal(found.scores, expected.scores)

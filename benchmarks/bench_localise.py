@@ -20,6 +20,15 @@ the low intrinsic dimension of real embeddings) plus isotropic noise, normalised
 gallery vector plus noise of norm 0.5, normalised (cosine about 0.9 with its tile). Recall and
 speed of an approximate index depend on this model of the data: real galleries must be measured
 on their own (`g2cl gallery build --faiss` prints its Recall@1 when it builds).
+
+    python benchmarks/bench_localise.py --gallery-plan --tiles 10000000 --dim 128 \
+        --out benchmarks/results/gallery_plan_10m.md
+
+``--gallery-plan`` measures what docs/gallery-100m.md needs instead: the default encoder's
+throughput at batch --batch on --threads threads (torch and onnxruntime: images per second of
+one core), and the search with a prior radius in a synthetic gallery of --tiles tiles on a 20 m
+grid, the lon/lat cell index (g2cl.cells, what `--near/--radius` uses) against a haversine scan of
+every tile centre (what it did before), same queries, same run, results checked equal.
 """
 
 from __future__ import annotations
@@ -196,6 +205,105 @@ def search_stages(tiles: int, dim: int, queries: int, exact_queries: int, folder
     }
 
 
+def embed_throughput(size: int, batch: int, threads: int, folder: Path, rounds: int = 5):
+    """((images per wall s, per CPU s) of torch, the same of onnxruntime, embedding size)."""
+    import torch
+
+    from g2cl.data import embed_arrays
+    from g2cl.model import build_encoder
+
+    _, _, onnx_encoder, _ = embed_stages(size, 1, threads, folder)
+    torch.manual_seed(0)
+    encoder = build_encoder("mobilenet_v2", "random").eval()
+    images = np.random.default_rng(0).integers(0, 256, (batch, size, size, 3), dtype=np.uint8)
+    rates = []
+    for embed in (lambda: embed_arrays(encoder, images, batch_size=batch),
+                  lambda: onnx_encoder.embed(images)):
+        embed()
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(rounds):
+            embed()
+        # Per CPU second of this process: what one core does, whatever other jobs took.
+        rates.append((batch * rounds / (time.perf_counter() - wall),
+                      batch * rounds / (time.process_time() - cpu)))
+    return rates[0], rates[1], onnx_encoder.metadata["embed_dim"]
+
+
+def radius_stages(tiles: int, dim: int, queries: int, radius_m: float, folder: Path) -> dict:
+    """Latency of a prior-radius search: cells against a scan of every tile centre."""
+    import pandas as pd
+
+    from g2cl.gallery import Gallery, search_gallery
+    from g2cl.retrieval import search
+    from geotiles.geodesy import haversine_m
+
+    side = int(np.ceil(np.sqrt(tiles)))
+    row, col = np.divmod(np.arange(tiles), side)
+    spacing = 20 / 111_320
+    lon, lat = 10 + col * spacing / np.cos(np.radians(45)), 45 - row * spacing
+    gallery = Gallery(folder, {}, pd.DataFrame({"lon": lon, "lat": lat}),
+                      synthetic_gallery(tiles, dim))
+    started = time.perf_counter()
+    gallery.cells()
+    build_s = time.perf_counter() - started
+    probe = noisy_queries(gallery.embeddings, queries)
+    centres = np.random.default_rng(2).choice(tiles, queries, replace=False)
+    near = np.column_stack([lon[centres], lat[centres]])
+
+    def full_scan(q):  # the previous within_radius, then the same exact search
+        rows = np.flatnonzero(haversine_m(lon, lat, near[q, 0], near[q, 1]) <= radius_m)
+        found = search(probe[q:q + 1], gallery.embeddings[rows], 10)
+        return rows[found.indices], len(rows)
+
+    scan_times, cell_times, inside = [], [], []
+    for q in range(queries):
+        start = time.perf_counter()
+        expected, count = full_scan(q)
+        scan_times.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        found = search_gallery(gallery, probe[q:q + 1], 10, near=tuple(near[q]), radius_m=radius_m)
+        cell_times.append(time.perf_counter() - start)
+        if not np.array_equal(found.indices, expected):
+            raise SystemExit(f"query {q}: the cell search differs from the full scan")
+        inside.append(count)
+    return {"scan": scan_times, "cells": cell_times, "build_s": build_s,
+            "inside": float(np.median(inside)),
+            "cell_count": len(np.unique(gallery.cells().sorted_keys))}
+
+
+def gallery_plan(args) -> int:
+    with tempfile.TemporaryDirectory(prefix="bench-gallery-plan-") as temporary:
+        folder = Path(temporary)
+        torch_rate, onnx_rate, embed_dim = embed_throughput(args.size, args.batch, args.threads,
+                                                            folder)
+        radius = radius_stages(args.tiles, args.dim, args.radius_queries, args.radius, folder)
+    scan, cells = percentiles(radius["scan"]), percentiles(radius["cells"])
+    lines = [
+        "# Gallery plan: embedding throughput and the prior-radius search",
+        "",
+        f"`python benchmarks/bench_localise.py {' '.join(sys.argv[1:])}`; {os.cpu_count()} cores "
+        f"**shared with other jobs** (load average {os.getloadavg()[0]:.1f} at the end): timings "
+        "are noisy, ratios were measured in the same run.",
+        "",
+        f"- Embedding, default encoder (mobilenet_v2, {args.size} px, {embed_dim}-D), batch "
+        f"{args.batch}, {args.threads} thread(s), 5 batches: torch **{torch_rate[1]:.0f} images "
+        f"per CPU second** ({torch_rate[0]:.0f} per wall second), onnxruntime "
+        f"**{onnx_rate[1]:.0f} per CPU second** ({onnx_rate[0]:.0f} per wall second).",
+        f"- Prior radius {args.radius:g} m in {args.tiles:,} tiles x {args.dim}-D float16 on a 20 m "
+        f"grid (median {radius['inside']:.0f} tiles inside), top-10 exact, {args.radius_queries} "
+        f"queries: cells p50 **{cells[0]:.2f} ms** (p95 {cells[1]:.2f}) against a haversine scan of "
+        f"every centre p50 {scan[0]:.1f} ms (p95 {scan[1]:.1f}): **{scan[0] / cells[0]:.0f}x**; "
+        f"the same results for every query (checked). The cell index ({radius['cell_count']:,} "
+        f"cells of 0.01 degrees) took {radius['build_s']:.1f} s to build, once per loaded gallery.",
+        "",
+    ]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines))
+    print("\n".join(lines))
+    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f} GB")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tiles", type=int, default=1_000_000)
@@ -206,8 +314,16 @@ def main(argv=None) -> int:
     parser.add_argument("--exact-queries", type=int, default=5, help="exact single-query timings")
     parser.add_argument("--size", type=int, default=128, help="network input side")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "localise.md")
+    parser.add_argument("--gallery-plan", action="store_true",
+                        help="embedding throughput and the prior-radius search only")
+    parser.add_argument("--batch", type=int, default=64, help="--gallery-plan embedding batch")
+    parser.add_argument("--radius", type=float, default=500.0,
+                        help="--gallery-plan prior radius (m)")
+    parser.add_argument("--radius-queries", type=int, default=50)
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    if args.gallery_plan:
+        return gallery_plan(args)
     import faiss
 
     faiss.omp_set_num_threads(args.threads)

@@ -160,12 +160,14 @@ def neighbour_sets(location_ids, names, rows: np.ndarray, distance_m: np.ndarray
     ``distance_m_1..K``."""
     names = pa.array(names, pa.large_string())
     columns = {"location_id": pa.array(location_ids, pa.large_string())}
-    by_rank, distance_by_rank = rows.T.copy(), np.asarray(distance_m, dtype=np.float64).T.copy()
-    missing = by_rank < 0 if (by_rank < 0).any() else [None] * len(by_rank)
-    for r, (picked, mask) in enumerate(zip(by_rank, missing), start=1):
-        columns[f"neighbour_id_{r}"] = names.take(pa.array(picked, mask=mask))
-    for r, (distance, mask) in enumerate(zip(distance_by_rank, missing), start=1):
-        columns[f"distance_m_{r}"] = pa.array(distance, mask=mask)
+    # One rank's column at a time: a transposed copy of all of them would double the memory.
+    missing = [rows[:, r] < 0 for r in range(rows.shape[1])]
+    for r, mask in enumerate(missing):
+        columns[f"neighbour_id_{r + 1}"] = names.take(
+            pa.array(np.ascontiguousarray(rows[:, r]), mask=mask if mask.any() else None))
+    for r, mask in enumerate(missing):
+        columns[f"distance_m_{r + 1}"] = pa.array(
+            np.ascontiguousarray(distance_m[:, r], dtype=np.float64), mask=mask if mask.any() else None)
     return pa.table(columns)
 
 

@@ -213,22 +213,22 @@ def _long_neighbours(sets: pa.Table) -> pd.DataFrame:
     """The neighbour table of its stored form: location-major, ranks in order, nulls dropped."""
     k = sum(name.startswith("neighbour_id_") for name in sets.column_names)
     count = sets.num_rows
-    rank_major = pa.concat_arrays([sets[f"neighbour_id_{r}"].combine_chunks().cast(pa.large_string())
-                                   for r in range(1, k + 1)])
+    columns = [sets[f"neighbour_id_{r}"].combine_chunks() for r in range(1, k + 1)]
+    if sum(column.nbytes for column in columns) >= 2**31:  # past 32-bit string offsets
+        columns = [column.cast(pa.large_string()) for column in columns]
     location_major = pa.array((np.arange(count)[:, None] + count * np.arange(k)).ravel())
-    neighbour = rank_major.take(location_major)
-    distance = np.column_stack([sets[f"distance_m_{r}"].to_numpy(zero_copy_only=False)
-                                for r in range(1, k + 1)]).ravel()
-    long = pa.table({
-        "location_id": sets["location_id"].combine_chunks().cast(pa.large_string())
-                       .take(pa.array(np.repeat(np.arange(count), k))),
+    neighbour = pa.concat_arrays(columns).take(location_major)
+    long = pd.DataFrame({
+        "location_id": pd.Series(sets["location_id"].combine_chunks()
+                                 .take(pa.array(np.repeat(np.arange(count), k))), dtype=str),
         "rank": np.tile(np.arange(1, k + 1, dtype=np.int64), count),
-        "neighbour_id": neighbour,
-        "distance_m": distance,
+        "neighbour_id": pd.Series(neighbour, dtype=str),
+        "distance_m": np.column_stack([sets[f"distance_m_{r}"].to_numpy(zero_copy_only=False)
+                                       for r in range(1, k + 1)]).ravel(),
     })
     if neighbour.null_count:
-        long = long.filter(neighbour.is_valid())
-    return long.to_pandas()
+        long = long[neighbour.is_valid().to_numpy(zero_copy_only=False)].reset_index(drop=True)
+    return long
 
 
 def _long_view_sql(k: int) -> str:

@@ -12,14 +12,15 @@ on its own copy of the same index; then each reads its index back with its own `
 Wall and CPU seconds are given for each (CPU: the command's process, steadier on a shared
 machine). The stages of the current command are timed in this process afterwards.
 
-``--chunked`` writes the index in chunks of 1M locations straight through pyogrio (the
-in-memory GeoDataFrames of 30M tiles would not fit this machine) and reads only the locations
-back: the scale test at 10M.
+``--chunked`` streams the index to pyogrio in batches of 1M locations (the in-memory
+GeoDataFrames of 30M tiles would not fit this machine) and reads only the locations back: the
+scale test at 10M.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import resource
 import shutil
@@ -100,20 +101,29 @@ def synthetic_index(locations: int, scales: int):
 
 
 def write_chunked(folder: Path, locations: int, scales: int) -> None:
-    """The index written chunk by chunk through pyogrio's Arrow writer (append), the layers and
-    columns write_index would give."""
+    """The index written through pyogrio's Arrow writer from a stream of 1M-location batches
+    (one layer creation each, so GDAL builds the R-tree once at the end rather than row by row
+    as appends do), with the layers and columns write_index gives."""
     side = int(np.ceil(np.sqrt(locations)))
     path = index_path(folder)
-    for start in range(0, locations, CHUNK):
-        loc, tiles, footprints = grid_chunk(start, min(locations, start + CHUNK), side, scales)
-        points = shapely.points(loc.lon.to_numpy(), loc.lat.to_numpy())
-        for name, frame, columns, geometry, kind in (
-                ("locations", loc, LOCATION_COLUMNS, points, "Point"),
-                ("tiles", tiles, TILE_COLUMNS, footprints, "Polygon")):
-            table = pa.Table.from_pandas(_conform(frame, columns), preserve_index=False)
-            table = table.append_column("geometry", pa.array(shapely.to_wkb(geometry)))
-            pyogrio.write_arrow(table, path, layer=name, driver="GPKG", append=start > 0,
-                                geometry_name="geometry", geometry_type=kind, crs="EPSG:4326")
+
+    def batches(layer: str):
+        for start in range(0, locations, CHUNK):
+            loc, tiles, footprints = grid_chunk(start, min(locations, start + CHUNK), side, scales)
+            if layer == "locations":
+                frame = _conform(loc, LOCATION_COLUMNS)
+                geometry = shapely.points(loc.lon.to_numpy(), loc.lat.to_numpy())
+            else:
+                frame, geometry = _conform(tiles, TILE_COLUMNS), footprints
+            table = pa.Table.from_pandas(frame, preserve_index=False)
+            yield from table.append_column("geometry", pa.array(shapely.to_wkb(geometry))).to_batches()
+
+    for layer, kind in (("locations", "Point"), ("tiles", "Polygon")):
+        stream = batches(layer)
+        first = next(stream)
+        reader = pa.RecordBatchReader.from_batches(first.schema, itertools.chain([first], stream))
+        pyogrio.write_arrow(reader, path, layer=layer, driver="GPKG", geometry_name="geometry",
+                            geometry_type=kind, crs="EPSG:4326")
     pyogrio.write_dataframe(_meta_frame({}), path, layer="metadata", driver="GPKG")
 
 
@@ -198,7 +208,7 @@ def main() -> None:
             started, cpu = time.perf_counter(), time.process_time()
             write_index(new, locations, tiles, {})
             del locations, tiles
-        print(f"write ({'chunked appends' if args.chunked else 'write_index'}): "
+        print(f"write ({'streamed in 1M batches' if args.chunked else 'write_index'}): "
               f"{time.perf_counter() - started:.1f} s wall, {time.process_time() - cpu:.1f} s CPU; "
               f"{index_path(new).stat().st_size / 1e9:.2f} GB")
         if args.chunked:

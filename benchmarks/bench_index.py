@@ -43,7 +43,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from geotiles.index import (  # noqa: E402
-    INDEX_FILE,
     LOCATION_COLUMNS,
     TILE_COLUMNS,
     _conform,
@@ -52,7 +51,6 @@ from geotiles.index import (  # noqa: E402
     make_locations,
     make_tiles,
     neighbour_sets,
-    read_index,
     read_locations,
     update_index,
     write_index,
@@ -116,7 +114,8 @@ def write_chunked(folder: Path, locations: int, scales: int) -> None:
             else:
                 frame, geometry = _conform(tiles, TILE_COLUMNS), footprints
             table = pa.Table.from_pandas(frame, preserve_index=False)
-            yield from table.append_column("geometry", pa.array(shapely.to_wkb(geometry))).to_batches()
+            table = table.append_column("geometry", pa.array(shapely.to_wkb(geometry)))
+            yield from table.to_batches()
 
     for layer, kind in (("locations", "Point"), ("tiles", "Polygon")):
         stream = batches(layer)
@@ -148,7 +147,8 @@ def timed_process(command: list[str], code: Path) -> tuple[float, float, str]:
     result = subprocess.run(command, check=True, capture_output=True, text=True, env=environment)
     wall = time.perf_counter() - started
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), result.stdout
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, result.stdout
 
 
 def cli_and_read(folder: Path, code: Path, k: int, read: bool) -> dict:
@@ -189,7 +189,7 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=16)
     parser.add_argument("--baseline", default="3b46ea3", help="git revision of the baseline")
     parser.add_argument("--no-baseline", action="store_true")
-    parser.add_argument("--chunked", action="store_true", help="write in chunks, read locations only")
+    parser.add_argument("--chunked", action="store_true", help="stream the write, read locations only")
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp)")
     args = parser.parse_args()
     print(f"{args.locations:,} locations, {args.locations * args.scales:,} tiles, k={args.k}; "
@@ -241,7 +241,8 @@ def main() -> None:
             print("\nStages of the current command (wall s, this process):")
             for name, seconds in stages(new, args.k).items():
                 print(f"- {name}: {seconds:.1f}")
-        print(f"\npeak RSS of this process {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f} GB, "
+        own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+        print(f"\npeak RSS of this process {own:.2f} GB, "
               f"of a child {resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1e6:.2f} GB; "
               f"load average {os.getloadavg()[0]:.1f} at the end")
 

@@ -33,7 +33,8 @@ class LonLatCells:
         self.sorted_keys = keys[self.order]
 
     def _row(self, lat):
-        return np.clip(np.floor((np.asarray(lat) + 90) / self.cell_deg), 0, self.rows - 1).astype(np.int64)
+        row = np.floor((np.asarray(lat) + 90) / self.cell_deg)
+        return np.clip(row, 0, self.rows - 1).astype(np.int64)
 
     def _column(self, lon):
         wrapped = np.mod(np.asarray(lon, dtype=np.float64) + 180, 360)

@@ -162,12 +162,13 @@ def neighbour_sets(location_ids, names, rows: np.ndarray, distance_m: np.ndarray
     columns = {"location_id": pa.array(location_ids, pa.large_string())}
     # One rank's column at a time: a transposed copy of all of them would double the memory.
     missing = [rows[:, r] < 0 for r in range(rows.shape[1])]
+    missing = [mask if mask.any() else None for mask in missing]
     for r, mask in enumerate(missing):
         columns[f"neighbour_id_{r + 1}"] = names.take(
-            pa.array(np.ascontiguousarray(rows[:, r]), mask=mask if mask.any() else None))
+            pa.array(np.ascontiguousarray(rows[:, r]), mask=mask))
     for r, mask in enumerate(missing):
         columns[f"distance_m_{r + 1}"] = pa.array(
-            np.ascontiguousarray(distance_m[:, r], dtype=np.float64), mask=mask if mask.any() else None)
+            np.ascontiguousarray(distance_m[:, r], dtype=np.float64), mask=mask)
     return pa.table(columns)
 
 

@@ -22,7 +22,7 @@ import io
 import math
 import os
 import threading
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
@@ -118,6 +118,40 @@ class Plan:
                 cols = np.arange(c0, min(c0 + side, self.grid.cols))
                 blocks.append((rows[:, None] * self.grid.cols + cols[None, :]).ravel())
         return blocks
+
+
+@dataclass(frozen=True, eq=False)
+class WorkUnit:
+    """The tiles at positions [start, stop) of chunk number ``chunk`` (``flat``, its locations):
+    whole rows of it, cut as one task. A unit's tiles are the very bytes its whole chunk gives."""
+
+    chunk: int
+    flat: np.ndarray
+    start: int
+    stop: int
+
+    @property
+    def name(self) -> str:
+        return f"c{self.chunk}-{self.start}-{self.stop}"
+
+
+def work_units(plan: Plan, workers: int) -> list[WorkUnit]:
+    """The plan's chunks as tasks for ``workers`` parallel workers that take the next task when
+    they finish one: whole chunks, largest first, then the last ``workers`` chunks each split
+    into ``workers`` bands of whole rows, so that the workers finish close together (9 whole
+    chunks on 2 workers would cap the speed-up at 9 / 5 = 1.8). A band decodes only its rows
+    of its chunk's window, so splitting costs little: the overlap of one largest footprint."""
+    chunks = plan.chunks()
+    order = sorted(range(len(chunks)), key=lambda i: -len(chunks[i]))  # stable: neighbours stay near
+    units = []
+    for position, i in enumerate(order):
+        flat = chunks[i]
+        width = len(np.unique(flat % plan.grid.cols))
+        rows = len(flat) // width
+        parts = min(rows, workers) if workers > 1 and position >= len(order) - workers else 1
+        bounds = [round(rows * k / parts) * width for k in range(parts + 1)]
+        units.extend(WorkUnit(i, flat, a, b) for a, b in zip(bounds, bounds[1:]))
+    return units
 
 
 def _ground_resolution(source: RasterSource, ground) -> float:
@@ -254,25 +288,46 @@ def _decimate(samples, valid, outer: Window, window: Window, factor: int, source
         pick_rows = rows.start + ((np.arange(height) + 0.5) * window.height / height).astype(int)
         pick_cols = cols.start + ((np.arange(width) + 0.5) * window.width / width).astype(int)
         valid = valid[np.ix_(pick_rows, pick_cols)]
-    transform = dataset.window_transform(window) @ Affine.scale(window.width / width, window.height / height)
-    return _interleaved(bands, valid, source), transform
+    return _interleaved(bands, valid, source), _decimated_transform(dataset, window, height, width)
 
 
-def _scale_buffers(dataset, source: RasterSource, windows, times: StageTimes):
-    """(scale, interleaved buffer, its transform) for each scale with a window.
+def _decimated_transform(dataset, window: Window, height: int, width: int) -> Affine:
+    """The transform of ``window`` decimated to ``height`` x ``width`` pixels."""
+    return dataset.window_transform(window) @ Affine.scale(window.width / width, window.height / height)
+
+
+def _band_rows(window: Window, factor: int, needed: Window) -> tuple[int, int]:
+    """The rows [first, stop) of the decimated buffer of ``window`` that cover ``needed`` (the
+    window of a band's tiles), in whole decimation blocks of ``window``'s own lattice, so that
+    they hold the same values as the whole window decimated. A window that is not whole blocks
+    (no room to grow it) is decimated whole."""
+    height = -(-window.height // factor)
+    if window.height % factor or window.width % factor:
+        return 0, height
+    first = max(0, (needed.row_off - window.row_off) // factor)
+    stop = min(height, -(-(needed.row_off + needed.height - window.row_off) // factor))
+    return first, max(first, stop)
+
+
+def _scale_buffers(dataset, source: RasterSource, windows, times: StageTimes, needed=None):
+    """(scale, interleaved buffer, its transform, its filled rows) for each scale with a window.
 
     A file with overviews is read decimated by GDAL, once per scale, from the overview it picks
     (less to decode than full resolution). Any other file is decoded once over the union of the
     scales' windows, each grown to whole decimation blocks, and decimated in memory per scale:
     GDAL would decode the window again per scale once it outgrows its block cache, and its
     averaging costs more than the decoding.
+
+    ``needed``, per scale, the windows that a band of the chunk's tiles needs: then only the rows
+    of whole decimation blocks that cover them are decoded and decimated (the rest of the buffer
+    is zero), in the same lattice, so the band's tiles come out as the whole chunk's do.
     """
-    if dataset.overviews(source.bands[0]):
+    if dataset.overviews(source.bands[0]):  # GDAL's decimation depends on the window: read it whole
         for scale, planned in enumerate(windows):
             if planned is not None:
                 with times.stage("read"):
                     buffer, transform = _read_decimated(dataset, source, *planned)
-                yield scale, buffer, transform
+                yield scale, buffer, transform, (0, buffer.shape[0])
         return
     grown = {}
     for scale, planned in enumerate(windows):
@@ -280,18 +335,35 @@ def _scale_buffers(dataset, source: RasterSource, windows, times: StageTimes):
             window, factor = planned
             col0, col1 = _whole_blocks(window.col_off, window.col_off + window.width, factor, dataset.width)
             row0, row1 = _whole_blocks(window.row_off, window.row_off + window.height, factor, dataset.height)
-            grown[scale] = (Window(col0, row0, col1 - col0, row1 - row0), factor)
-    col0 = min(w.col_off for w, _ in grown.values())
-    row0 = min(w.row_off for w, _ in grown.values())
-    outer = Window(col0, row0, max(w.col_off + w.width for w, _ in grown.values()) - col0,
-                   max(w.row_off + w.height for w, _ in grown.values()) - row0)
-    with times.stage("read"):
-        samples = dataset.read(list(source.bands), window=outer)
-        valid = None if all_valid(dataset) else dataset.dataset_mask(window=outer)
-    for scale, (window, factor) in grown.items():
+            whole = Window(col0, row0, col1 - col0, row1 - row0)
+            rows = (0, -(-whole.height // factor))
+            if needed is not None:
+                band = needed[scale][0] if needed[scale] is not None else None
+                rows = _band_rows(whole, factor, band) if band is not None else (0, 0)
+            part = whole
+            if rows != (0, -(-whole.height // factor)):
+                part = Window(col0, row0 + rows[0] * factor, whole.width, (rows[1] - rows[0]) * factor)
+            grown[scale] = (whole, part, factor, rows)
+    parts = [part for _, part, _, _ in grown.values() if part.height > 0]
+    if parts:
+        col0 = min(w.col_off for w in parts)
+        row0 = min(w.row_off for w in parts)
+        outer = Window(col0, row0, max(w.col_off + w.width for w in parts) - col0,
+                       max(w.row_off + w.height for w in parts) - row0)
+        with times.stage("read"):
+            samples = dataset.read(list(source.bands), window=outer)
+            valid = None if all_valid(dataset) else dataset.dataset_mask(window=outer)
+    for scale, (whole, part, factor, rows) in grown.items():
         with times.stage("decimate"):
-            buffer, transform = _decimate(samples, valid, outer, window, factor, source, dataset)
-        yield scale, buffer, transform
+            if part is whole:
+                buffer, transform = _decimate(samples, valid, outer, whole, factor, source, dataset)
+            else:  # a band: its rows of the whole window's buffer, the rest zero (invalid)
+                shape = (-(-whole.height // factor), -(-whole.width // factor), len(source.bands) + 1)
+                buffer = np.zeros(shape, np.uint8)
+                if part.height > 0:
+                    buffer[rows[0]:rows[1]] = _decimate(samples, valid, outer, part, factor, source, dataset)[0]
+                transform = _decimated_transform(dataset, whole, shape[0], shape[1])
+        yield scale, buffer, transform, rows
 
 
 def tile_affines(ground_crs, src_crs, buffer_transform, xs, ys, footprint, tile_px):
@@ -417,6 +489,18 @@ def _keep_datasets_open_in_worker() -> None:
     _kept_open.datasets = (ExitStack(), {})
 
 
+def keep_datasets_open_for(key) -> None:
+    """In a long-lived worker thread (a Dask worker's), keep datasets open from one task of a
+    cut (``key``) to the next; a task of another cut closes them first, so a file replaced since
+    is opened afresh."""
+    if getattr(_kept_open, "key", None) != key:
+        kept = getattr(_kept_open, "datasets", None)
+        if kept is not None:
+            kept[0].close()
+        _keep_datasets_open_in_worker()
+        _kept_open.key = key
+
+
 def _dataset(source: RasterSource, closers: ExitStack):
     """The source opened, until ``closers`` closes, or longer within _keeping_datasets_open."""
     kept = getattr(_kept_open, "datasets", None)
@@ -428,13 +512,16 @@ def _dataset(source: RasterSource, closers: ExitStack):
     return datasets[source]
 
 
-def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path):
-    """Cut every tile of one chunk.
+def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path, start: int = 0, stop: int | None = None):
+    """Cut the tiles at positions [start, stop) of one chunk (``flat``, its locations): all of
+    them by default, or a band of whole rows (a WorkUnit).
 
     Returns (location, source, scale, nodata_fraction) of the tiles kept and the seconds spent
     per stage (read, decimate, resample, encode, write).
     """
     options, grid = plan.options, plan.grid
+    stop = len(flat) if stop is None else stop
+    band = (start, stop) != (0, len(flat))
     xs, ys = grid.xy(flat)
     ids = grid.location_ids(flat)
     n = options.tile_px
@@ -447,15 +534,20 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path):
             windows = _scale_windows(dataset, grid, source_plan, options, xs, ys)
             if not any(windows):
                 continue
-            for scale, buffer, transform in _scale_buffers(dataset, source, windows, times):
+            needed = _scale_windows(dataset, grid, source_plan, options, xs[start:stop], ys[start:stop]) if band else None
+            for scale, buffer, transform, rows in _scale_buffers(dataset, source, windows, times, needed):
                 footprint = options.footprint_m(scale)
                 with times.stage("resample"):
+                    # Fitted over the whole chunk, against the whole chunk's buffer, whatever
+                    # part of it is cut: the same numbers give the same bytes.
                     coeffs, residual = tile_affines(grid.crs, dataset.crs, transform, xs, ys, footprint, n)
-                    surely_valid = _surely_valid(buffer, coeffs, n)
+                    filled = coeffs.copy()
+                    filled[:, 5] -= rows[0]  # the same maps into the filled rows only
+                    surely_valid = _surely_valid(buffer[rows[0]:rows[1]], filled, n)
                 planar = None  # bands-first copy for GDAL's warper, made if a tile needs it
                 (staging / tile_path(source.epoch, scale, ids[0], options.image_format)).parent.mkdir(
                     parents=True, exist_ok=True)
-                for k in range(len(flat)):
+                for k in range(start, stop):
                     with times.stage("resample"):
                         if residual[k] <= AFFINE_TOLERANCE_PX:
                             tile = render_tile(buffer, coeffs[k], n)
@@ -482,13 +574,13 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path):
     return kept, dict(times.seconds)
 
 
-def _run_chunk(args):
-    plan, flat, staging = args
+def _run_unit(plan: Plan, unit: WorkUnit, staging: Path):
+    """Cut one work unit on one core: returns (locations done, tiles kept, seconds per stage)."""
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # one worker, one core: --workers is the parallelism
     try:
         with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):  # worker processes start with GDAL's default
-            kept, seconds = cut_chunk(plan, flat, staging)
+            kept, seconds = cut_chunk(plan, unit.flat, staging, unit.start, unit.stop)
     except Exception as exc:
         # GDAL's message, which names the file, lives in the exception chain, which pickling
         # to the parent process drops: word it here.
@@ -498,17 +590,25 @@ def _run_chunk(args):
         raise InputError(None, message) from None
     finally:
         cv2.setNumThreads(threads)
-    return len(flat), kept, seconds
+    return unit.stop - unit.start, kept, seconds
 
 
 def cut(rasters, out, options: CutOptions = CutOptions(), *, workers: int = 1,
         overwrite: bool = False, force: bool = False, progress: bool = False,
-        times: StageTimes | None = None) -> Path:
+        times: StageTimes | None = None, dask=None) -> Path:
     """Cut ``rasters`` (epochs of one area) into tiles under ``out`` with ``out/index.gpkg``.
+
+    ``dask``: run the work units on a Dask cluster instead of ``workers`` local processes: a
+    scheduler address, ``local`` or ``local:N``, or a ``distributed.Client`` (geotiles.cut_dask).
 
     ``force`` lets a plan past :data:`MAX_PLANNED_TILES` or the estimated free disk go ahead.
     ``times``, when given, collects the seconds spent per stage, summed over worker processes.
     """
+    if dask is not None:
+        from .cut_dask import cut_on_dask  # Dask is imported only for a cut that asks for it
+
+        return cut_on_dask(rasters, out, options, dask=dask, overwrite=overwrite, force=force,
+                           progress=progress, times=times)
     out = Path(out)
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):
         return _cut(list(rasters), out, options, workers, overwrite, force, progress,
@@ -556,24 +656,24 @@ def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool,
 
 
 def _execute(plan: Plan, staging: Path, workers: int, progress: bool, times: StageTimes):
-    chunks = plan.chunks()
-    tasks = [(plan, flat, staging) for flat in chunks]
+    units = work_units(plan, workers)
     kept: list[tuple[int, int, int, float]] = []
     bar = tqdm(total=plan.grid.size, unit="loc", desc="cut", disable=not progress)
     with bar:
         if workers == 1:
             with _keeping_datasets_open():
-                for done, rows, seconds in map(_run_chunk, tasks):
+                for unit in units:
+                    done, rows, seconds = _run_unit(plan, unit, staging)
                     kept.extend(rows)
                     times.add(seconds)
                     bar.update(done)
         else:
             context = get_context("spawn")
-            # Runs of neighbouring chunks go to one worker, so that the blocks they share are
-            # decoded once; four runs a worker keep the load balanced.
-            run = max(1, math.ceil(len(tasks) / (4 * workers)))
             with ProcessPoolExecutor(workers, mp_context=context, initializer=_keep_datasets_open_in_worker) as pool:
-                for done, rows, seconds in pool.map(_run_chunk, tasks, chunksize=run):
+                # One unit at a time, in order: a worker takes the next when it is done.
+                futures = [pool.submit(_run_unit, plan, unit, staging) for unit in units]
+                for future in as_completed(futures):
+                    done, rows, seconds = future.result()
                     kept.extend(rows)
                     times.add(seconds)
                     bar.update(done)

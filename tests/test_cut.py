@@ -249,8 +249,8 @@ def test_interrupted_run_leaves_nothing_that_looks_finished(tmp_path, monkeypatc
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 130, 1.0)
     original = cut_module.cut_chunk
 
-    def interrupted(plan, flat, staging):
-        original(plan, flat, staging)
+    def interrupted(*args):
+        original(*args)
         raise KeyboardInterrupt
 
     monkeypatch.setattr(cut_module, "cut_chunk", interrupted)

@@ -1,0 +1,227 @@
+"""`geotiles cut --dask`: the same cut, its work units run as the tasks of a Dask cluster.
+
+The plan's work units (:func:`geotiles.cut.work_units`, the one partition that ``--workers``
+uses too: the spatial chunks, the last ones split into bands of rows) become tasks. Each task
+cuts its tiles from windowed reads of the inputs into its own shard, a folder beside the output,
+``.OUT.shards/<plan digest>-<unit>/``: the tiles under their final relative paths and the unit's
+part of the index, its kept rows, in ``kept.npy``. A shard is built under a temporary name and
+renamed whole, so it is complete or absent. A task whose worker dies is run again elsewhere
+(Dask reschedules it), and one that fails is retried (``retries=``).
+
+When every shard is there, they are merged into a staged folder (their tiles hard-linked, the
+index written from their rows by the very function of a local cut), which replaces the output
+in one rename (:func:`geotiles.outputs.staged_folder`); the shards are then removed. So the
+output holds the same tables, the same tile bytes and the same ids as a local cut.
+
+A rerun after an interruption reuses the complete shards whose name carries the digest of its
+own plan (options, grid, inputs with their sizes and times, version); any other shard, of
+another plan or left half-made by a killed task, is removed first: shards of two plans never mix.
+All of it happens under the output's lock.
+
+Dask is imported only here, so a cut without ``--dask`` does not pay for it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from contextlib import contextmanager
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from . import __version__
+from .cut import (CutOptions, GDAL_CACHE_BYTES, Plan, WorkUnit, _run_unit, _write_cut_index,
+                  check_plan, keep_datasets_open_for, plan_cut, tile_path, work_units,
+                  write_world_files)
+from .errors import InputError
+from .outputs import check_destination, locked, staged_folder
+from .timing import StageTimes
+
+KEPT_FILE = "kept.npy"
+KEPT_DTYPE = np.dtype([("flat", "<i8"), ("source", "<i4"), ("scale", "<i4"), ("nodata", "<f8")])
+# A task that fails (not one whose worker died: Dask reruns those by itself) is tried this often more.
+RETRIES = 2
+CONNECT_TIMEOUT_S = 10
+
+
+def shard_folder(out: str | os.PathLike) -> Path:
+    out = Path(os.path.abspath(out))
+    return out.parent / f".{out.name}.shards"
+
+
+def plan_digest(plan: Plan) -> str:
+    """Names a plan: the same options, grid and inputs (down to their size and time) give the
+    same digest, so a rerun knows which shards it may reuse."""
+    inputs = []
+    for source_plan in plan.sources:
+        source = source_plan.source
+        try:
+            stat = os.stat(source.path)
+            stamp = [stat.st_size, stat.st_mtime_ns]
+        except OSError:  # a GDAL virtual path (/vsis3/...): named by the path alone
+            stamp = None
+        inputs.append([str(source.path), stamp, source.epoch, list(source.bands), source.nodata,
+                       [source.scaling.low, source.scaling.high], source_plan.ground_res_m])
+    grid = plan.grid
+    facts = [__version__, asdict(plan.options), grid.crs_wkt,
+             [grid.origin_x, grid.origin_y, grid.spacing, grid.rows, grid.cols], inputs]
+    return hashlib.sha256(json.dumps(facts, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def parse_dask(dask: str) -> int | str:
+    """``local`` (a worker per core), ``local:N``, or a scheduler address (kept as given)."""
+    if dask == "local":
+        return os.cpu_count() or 1
+    if dask.startswith("local:"):
+        count = dask.removeprefix("local:")
+        if not count.isdigit() or int(count) < 1:
+            raise InputError(dask, "--dask local:N needs a whole number of workers N >= 1")
+        return int(count)
+    return dask
+
+
+@contextmanager
+def dask_client(dask):
+    """A distributed Client for ``dask``: a Client (used as it is), ``local[:N]`` (a LocalCluster
+    of N one-thread worker processes, closed at the end) or a scheduler's address."""
+    from distributed import Client, LocalCluster
+
+    if isinstance(dask, Client):
+        yield dask
+        return
+    target = parse_dask(dask)
+    if isinstance(target, int):
+        with LocalCluster(n_workers=target, threads_per_worker=1, processes=True,
+                          dashboard_address=None) as cluster, Client(cluster) as client:
+            yield client
+        return
+    try:
+        client = Client(target, timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError, ValueError, TypeError) as exc:
+        raise InputError(dask, f"cannot reach this Dask scheduler ({' '.join(str(exc).split())})") from None
+    with client:
+        yield client
+
+
+def cut_shard(plan: Plan, unit: WorkUnit, shards: str, name: str, digest: str):
+    """One task: cut ``unit`` into the shard ``shards/name``, published by one rename.
+    Returns (locations done, seconds per stage)."""
+    final = Path(shards) / name
+    if final.is_dir():  # published by an earlier run of this task
+        return unit.stop - unit.start, {}
+    keep_datasets_open_for(digest)
+    # The writer's process id in the name: whoever looks can tell whose half-made shard it is.
+    temporary = Path(shards) / f".tmp-{os.getpid()}-{name}-{uuid.uuid4().hex[:8]}"
+    temporary.mkdir()
+    try:
+        done, kept, seconds = _run_unit(plan, unit, temporary)
+        np.save(temporary / KEPT_FILE, np.array(kept, dtype=KEPT_DTYPE))
+        try:
+            os.rename(temporary, final)
+        except OSError:
+            if not final.is_dir():
+                raise
+            # another run of this task published the same shard first: the same bytes
+    finally:
+        if temporary.exists():
+            shutil.rmtree(temporary, ignore_errors=True)
+    return done, seconds
+
+
+def _link(source: Path, target: Path) -> None:
+    """The shard's file into the staged output: a hard link, or a copy where links are refused."""
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copyfile(source, target)
+
+
+def merge_shards(plan: Plan, shard_paths: list[Path], staging: Path) -> list:
+    """Every shard's tiles into ``staging`` and their rows, sorted as a local cut sorts them."""
+    options = plan.options
+    kept = []
+    made = set()
+    for shard in shard_paths:
+        rows = np.load(shard / KEPT_FILE)
+        ids = plan.grid.location_ids(rows["flat"]) if len(rows) else []
+        for row, location_id in zip(rows.tolist(), ids):
+            relative = tile_path(plan.sources[row[1]].source.epoch, row[2], location_id, options.image_format)
+            target = staging / relative
+            if target.parent not in made:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                made.add(target.parent)
+            _link(shard / relative, target)
+            kept.append(tuple(row))
+    kept.sort()
+    return kept
+
+
+def cut_on_dask(rasters, out, options: CutOptions, *, dask, overwrite: bool = False,
+                force: bool = False, progress: bool = False, times: StageTimes | None = None) -> Path:
+    """:func:`geotiles.cut.cut` with its work units run on a Dask cluster (see the module)."""
+    import rasterio
+
+    times = times or StageTimes()
+    rasters = list(rasters)
+    out = check_destination(out, rasters, overwrite=overwrite)
+    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):
+        with times.stage("plan"):
+            plan = plan_cut(rasters, options)
+        check_plan(plan, out, force=force)
+        digest = plan_digest(plan)
+        shards = shard_folder(out)
+        with locked(out), dask_client(dask) as client:
+            workers = max(1, sum(client.nthreads().values()))
+            units = work_units(plan, workers)
+            names = [f"{digest}-{unit.name}" for unit in units]
+            _clear_other_shards(shards, set(names))
+            _run_tasks(client, plan, units, shards, names, digest, progress, times)
+            with staged_folder(out, "geotiles cut", rasters, overwrite=overwrite) as staging:
+                with times.stage("merge"):
+                    kept = merge_shards(plan, [shards / name for name in names], staging)
+                if not kept:
+                    raise InputError(
+                        plan.sources[0].source.path if len(plan.sources) == 1 else out,
+                        f"no tile has at most {options.max_nodata:g} of nodata; nothing to index",
+                    )
+                with times.stage("index"):
+                    _write_cut_index(plan, kept, staging)
+                    if options.world_files:
+                        write_world_files(plan, kept, staging)
+            shutil.rmtree(shards, ignore_errors=True)
+    from .index import INDEX_FILE
+
+    return out / INDEX_FILE
+
+
+def _clear_other_shards(shards: Path, names: set[str]) -> None:
+    """Leave only complete shards of this plan's units (the caller holds the output's lock)."""
+    shards.mkdir(parents=True, exist_ok=True)
+    for entry in shards.iterdir():
+        if entry.name not in names:
+            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+
+
+def _run_tasks(client, plan, units, shards: Path, names, digest, progress, times) -> None:
+    from distributed import as_completed
+
+    run = uuid.uuid4().hex[:8]  # task keys of their own: a long-lived cluster keeps old results
+    todo = [(unit, name) for unit, name in zip(units, names) if not (shards / name).is_dir()]
+    bar = tqdm(total=plan.grid.size, unit="loc", desc="cut (dask)", disable=not progress)
+    bar.update(sum(unit.stop - unit.start for unit in units) - sum(u.stop - u.start for u, _ in todo))
+    futures = [
+        client.submit(cut_shard, plan, unit, str(shards), name, digest, key=f"geotiles-cut-{name}-{run}",
+                      retries=RETRIES, pure=False)
+        for unit, name in todo
+    ]
+    with bar:
+        for future in as_completed(futures):
+            done, seconds = future.result()
+            times.add(seconds)
+            bar.update(done)

@@ -137,20 +137,20 @@ class WorkUnit:
 
 def work_units(plan: Plan, workers: int) -> list[WorkUnit]:
     """The plan's chunks as tasks for ``workers`` parallel workers that take the next task when
-    they finish one: whole chunks, largest first, then the last ``workers`` chunks each split
-    into ``workers`` bands of whole rows, so that the workers finish close together (9 whole
-    chunks on 2 workers would cap the speed-up at 9 / 5 = 1.8). A band decodes only its rows
-    of its chunk's window, so splitting costs little: the overlap of one largest footprint."""
+    they finish one: whole chunks, largest first, then the smallest ``workers`` chunks of at
+    least ``workers`` rows, each split into ``workers`` bands of whole rows, so that the workers
+    finish close together (9 whole chunks on 2 workers would cap the speed-up at 9 / 5 = 1.8).
+    A band decodes only its rows of its chunk's window: splitting costs the overlap of one
+    largest footprint."""
     chunks = plan.chunks()
+    widths = [len(np.unique(flat % plan.grid.cols)) for flat in chunks]
     order = sorted(range(len(chunks)), key=lambda i: -len(chunks[i]))  # stable: neighbours stay near
-    units = []
-    for position, i in enumerate(order):
-        flat = chunks[i]
-        width = len(np.unique(flat % plan.grid.cols))
-        rows = len(flat) // width
-        parts = min(rows, workers) if workers > 1 and position >= len(order) - workers else 1
-        bounds = [round(rows * k / parts) * width for k in range(parts + 1)]
-        units.extend(WorkUnit(i, flat, a, b) for a, b in zip(bounds, bounds[1:]))
+    split = [i for i in order if len(chunks[i]) // widths[i] >= workers][-workers:] if workers > 1 else []
+    units = [WorkUnit(i, chunks[i], 0, len(chunks[i])) for i in order if i not in split]
+    for i in split:
+        rows = len(chunks[i]) // widths[i]
+        bounds = [round(rows * k / workers) * widths[i] for k in range(workers + 1)]
+        units.extend(WorkUnit(i, chunks[i], a, b) for a, b in zip(bounds, bounds[1:]))
     return units
 
 

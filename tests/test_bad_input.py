@@ -239,6 +239,10 @@ CASES = {
                                                                         "--out", str(w / "o"), "--size", "60",
                                                                         "--workers", "2"],
                                                  r"corrupt_blocks\.tif", marks=(pytest.mark.slow,)),
+    "cut/--dask address no scheduler listens at": Case("geotiles", CUT("--out", "{w}/o", "--dask", "tcp://127.0.0.1:1"),
+                                                       r"tcp://127\.0\.0\.1:1: cannot reach this Dask scheduler",
+                                                       marks=(pytest.mark.slow,)),
+    "cut/--dask address malformed": Case("geotiles", CUT("--out", "{w}/o", "--dask", "local:zero"), r"local:zero: --dask local:N"),
     "cut/raster smaller than a tile": Case("geotiles", CUT("--out", "{w}/o", "--size", "1e6"), r"smaller than one"),
     # --- outputs that must never be replaced or cannot be written
     "cut/out is the input's folder": Case("geotiles", CUT("--out", "{w}/inputs"), r"holds the input"),

@@ -379,3 +379,29 @@ def test_world_files_open_each_tile_georeferenced(tmp_path):
             corners = [to_wgs84.transform(*(tile.transform @ c)) for c in ((0, 0), (48, 0), (48, 48), (0, 48))]
         assert centre == pytest.approx((row.lon, row.lat), abs=1e-9)
         assert np.asarray(corners) == pytest.approx(np.asarray(row.geometry.exterior.coords)[:4], abs=1e-9)
+
+
+def test_work_units_cover_every_location_once(tmp_path, monkeypatch):
+    """Whole chunks, largest first, then the last `workers` chunks in bands of whole rows."""
+    import geotiles.cut as cut_module
+
+    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 200, 1.0)
+    plan = cut_module.plan_cut([raster], TILE)
+    chunks = plan.chunks()
+    assert cut_module.work_units(plan, 1) and all(
+        u.start == 0 and u.stop == len(chunks[u.chunk]) for u in cut_module.work_units(plan, 1))
+    for workers in (2, 3):
+        units = cut_module.work_units(plan, workers)
+        covered = np.concatenate([u.flat[u.start:u.stop] for u in units])
+        assert sorted(covered) == list(range(plan.grid.size))
+        bands = units[-workers * workers:]
+        split = {u.chunk for u in bands}
+        assert len(split) == workers and all(u.stop - u.start < len(u.flat) for u in bands)
+        assert all(u.stop - u.start == len(u.flat) for u in units[:-workers * workers])
+        smallest_split = min(len(chunks[i]) for i in split)
+        assert all(len(u.flat) >= smallest_split for u in units[:-workers * workers]
+                   if len(u.flat) // len(np.unique(u.flat % plan.grid.cols)) >= workers)
+        for u in units:  # whole rows of the chunk
+            width = len(np.unique(u.flat % plan.grid.cols))
+            assert u.start % width == 0 and u.stop % width == 0

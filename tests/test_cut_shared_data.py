@@ -103,3 +103,47 @@ def test_massgis_uint16_holding_8_bit_values_is_taken_as_is(tmp_path):
     index = read_index(cut([SHARED_DATA / "massgis_1m" / "23429155_15.tif"], tmp_path / "out", options).parent)
     assert index.meta["inputs"][0]["scaling"] == [0.0, 255.0]
     assert len(index.tiles) > 10
+
+
+def test_a_band_of_a_chunk_gives_the_chunks_own_tiles(tmp_path, monkeypatch):
+    """A work unit of a few rows of a chunk decodes only its rows of the chunk's window; its
+    tiles are the bytes the whole chunk gives (Banepa: EPSG:3857, decimated by 5 and 6, black
+    areas as nodata), and so are its kept rows."""
+    import geotiles.cut as cut_module
+
+    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)
+    options = CutOptions(scales=2, size=100, spacing=25, tile_px=32, max_nodata=0.3, nodata=0)
+    plan = cut_module.plan_cut([SHARED_DATA / "oam" / "banepa_13cm.tif"], options)
+    chunks = plan.chunks()
+    compared = 0
+    for flat in chunks[::4]:
+        width = len(np.unique(flat % plan.grid.cols))
+        rows = len(flat) // width
+        whole, _ = cut_module.cut_chunk(plan, flat, tmp_path / "whole")
+        banded = []
+        for start, stop in [(0, width), (width, (rows // 2) * width), ((rows // 2) * width, len(flat))]:
+            if start < stop:
+                banded += cut_module.cut_chunk(plan, flat, tmp_path / "bands", start, stop)[0]
+        assert sorted(banded) == sorted(whole)
+        compared += len(whole)
+    files = sorted(p.relative_to(tmp_path / "whole") for p in (tmp_path / "whole").rglob("*.jpg"))
+    assert len(files) == compared > 100
+    for relative in files:
+        assert (tmp_path / "bands" / relative).read_bytes() == (tmp_path / "whole" / relative).read_bytes()
+
+
+@pytest.mark.slow
+def test_two_workers_give_the_bytes_and_tables_of_one(tmp_path, monkeypatch):
+    """--workers 2 runs the same chunks, the last two split into bands of rows: the same tables
+    and the same tile bytes as one worker, on a real raster with nodata."""
+    import geotiles.cut as cut_module
+    from tests.test_cut_dask import _same_dataset
+
+    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)
+    raster = SHARED_DATA / "massgis_1m" / "22978945_15.tif"
+    options = CutOptions(scales=2, size=100, spacing=25, tile_px=32)
+    units = cut_module.work_units(cut_module.plan_cut([raster], options), 2)
+    assert sum(unit.stop - unit.start < len(unit.flat) for unit in units) == 4  # two chunks, two bands each
+    cut([raster], tmp_path / "one", options)
+    cut([raster], tmp_path / "two", options, workers=2)
+    _same_dataset(tmp_path / "one", tmp_path / "two")

@@ -30,11 +30,15 @@ from . import options
               help="Write a world file and a .aux.xml (the CRS) beside each tile, so that GDAL "
                    "and QGIS open it georeferenced.")
 @options.workers
+@click.option("--dask", "dask", metavar="ADDRESS|local[:N]", default=None,
+              help="Run the chunks as tasks of a Dask cluster: a scheduler's address, or a local "
+                   "cluster of N worker processes (local: one per core). Every worker must be "
+                   "able to read the inputs and the output's folder.")
 @options.overwrite
 @options.force
 @options.quiet
 def cut(rasters, out, scales, spacing, size, scale_ratio, tile_px, nodata, max_nodata, image_format,
-        quality, world_files, workers, overwrite, force, quiet):
+        quality, world_files, workers, dask, overwrite, force, quiet):
     """Cut RASTERS (epochs of one area, any CRS) into north-up tiles around a shared grid.
 
     Writes images under OUT and OUT/index.gpkg with the layers `locations` and `tiles`. A plan
@@ -51,8 +55,10 @@ def cut(rasters, out, scales, spacing, size, scale_ratio, tile_px, nodata, max_n
         cut_options.check()
     except ValueError as exc:
         raise click.ClickException(str(exc)) from exc
+    if dask is not None and workers != 1:
+        raise click.ClickException("--workers and --dask exclude each other (a Dask cluster has its own workers)")
     path = run_cut(rasters, out, cut_options, workers=workers, overwrite=overwrite, force=force,
-                   progress=options.show_progress(quiet))
+                   progress=options.show_progress(quiet), dask=dask)
     index = read_index(path)
     if not quiet:
         click.echo(f"{path}: {len(index.locations)} locations, {len(index.tiles)} tiles", err=True)

@@ -1,12 +1,15 @@
 """Cutting speed and memory: geotiles' chunked cutter against its floor and a naive cutter, same run.
 
-    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1 2]
+    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1 2] [--dask local:2]
 
 Builds (once, under benchmarks/_work/) a PX x PX RGB GeoTIFF at 0.1 m, JPEG-compressed in 256 px
 blocks and without overviews, like an OpenAerialMap mosaic, from mirrored copies of the shipped
 Banepa sample. Then, each in its own process:
 - fast: `geotiles.cut.cut` over the whole raster, 3 scales, 20 m spacing (all other options at
   their defaults), once per --workers value, with the seconds per stage of the cut;
+- dask (with --dask): the same cut on a Dask cluster (`local:N`: a LocalCluster of N one-thread
+  worker processes, started and stopped inside the timed call), against the first fast run,
+  and the hours that 75 million tiles would take on one 16-core machine at its rate per core;
 - floor (in the process of the first fast run, right after it): decoding every block of the
   raster once, plus JPEG-encoding as many 256 px tiles as the cut wrote, once each (cycling
   through 256 of the tiles it wrote). No cutter can do less on one core;
@@ -71,18 +74,21 @@ def _cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
-def run_fast(raster: Path, out: Path, workers: int) -> dict:
-    from geotiles.cut import CutOptions, cut, plan_cut
+def run_fast(raster: Path, out: Path, workers: int, dask: str | None = None) -> dict:
+    from geotiles.cut import CutOptions, cut, plan_cut, work_units
     from geotiles.index import read_index
     from geotiles.timing import StageTimes
 
     options = CutOptions(scales=3, spacing=20)
     times = StageTimes()
     start, cpu = time.perf_counter(), _cpu_seconds()
-    cut([raster], out, options, workers=workers, overwrite=True, times=times)
+    cut([raster], out, options, workers=workers, overwrite=True, times=times, dask=dask)
     seconds, cpu = time.perf_counter() - start, _cpu_seconds() - cpu
+    plan = plan_cut([raster], options)
+    cores = int(dask.removeprefix("local:")) if dask else workers
     return {"tiles": len(read_index(out).tiles), "seconds": seconds, "cpu_seconds": cpu,
-            "stages": dict(times.seconds), "chunks": len(plan_cut([raster], options).chunks())}
+            "stages": dict(times.seconds), "chunks": len(plan.chunks()),
+            "units": len(work_units(plan, cores)), "cores": cores}
 
 
 def run_floor(raster: Path, tiles: list[np.ndarray], count: int) -> dict:
@@ -140,7 +146,7 @@ def run_naive(raster: Path, out: Path, count: int) -> dict:
     return {"tiles": count, "seconds": time.perf_counter() - start}
 
 
-def child(mode: str, raster: Path, workers: int, count: int, floor: bool) -> None:
+def child(mode: str, raster: Path, workers: int, count: int, floor: bool, dask: str | None) -> None:
     import rasterio
     from PIL import Image
 
@@ -148,9 +154,9 @@ def child(mode: str, raster: Path, workers: int, count: int, floor: bool) -> Non
 
     out = WORK / f"out_{mode}"
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):  # the same block cache for all
-        result = run_fast(raster, out, workers) if mode == "fast" else run_naive(raster, out, count)
+        result = run_fast(raster, out, workers, dask) if mode == "fast" else run_naive(raster, out, count)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    if mode == "fast" and workers > 1:
+    if mode == "fast" and (workers > 1 or dask):
         result["peak_rss_mb_children"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     if floor:
         written = sorted(out.rglob("*.jpg"))
@@ -161,13 +167,24 @@ def child(mode: str, raster: Path, workers: int, count: int, floor: bool) -> Non
     print(json.dumps(result))
 
 
-def _child(mode: str, args, workers: int, floor: bool = False) -> dict:
+def _child(mode: str, args, workers: int, floor: bool = False, dask: str | None = None) -> dict:
     command = [sys.executable, __file__, "--child", mode, "--px", str(args.px),
                "--naive-tiles", str(args.naive_tiles), "--workers", str(workers)]
     if floor:
         command.append("--floor")
+    if dask:
+        command += ["--dask", dask]
     output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
     return json.loads(output.strip().splitlines()[-1])
+
+
+def _speed_up(baseline_name: str, baseline: dict, run: dict) -> None:
+    # On idle cores no better than the cores times the CPU-time ratio: more processes do more
+    # work (their start, decoding the overlap of units that one process serves from its cache).
+    bound = run["cores"] / baseline["cores"] * baseline["cpu_seconds"] / run["cpu_seconds"]
+    print(f"  speed-up over {baseline_name}: {baseline['seconds'] / run['seconds']:.2f}x by wall time; "
+          f"at most {bound:.2f}x on idle cores ({run['cores']} / {baseline['cores']} cores x CPU-time ratio "
+          f"{baseline['cpu_seconds'] / run['cpu_seconds']:.2f})")
 
 
 def main() -> None:
@@ -175,14 +192,18 @@ def main() -> None:
     parser.add_argument("--px", type=int, default=20000, help="raster side in pixels (0.1 m each)")
     parser.add_argument("--naive-tiles", type=int, default=300)
     parser.add_argument("--workers", type=int, nargs="+", default=[1])
+    parser.add_argument("--dask", help="also cut on this Dask cluster: local:N (N worker processes)")
     parser.add_argument("--child", choices=["fast", "naive"])
     parser.add_argument("--floor", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     raster = build_raster(args.px)
     if args.child:
-        child(args.child, raster, args.workers[0], args.naive_tiles, args.floor)
+        child(args.child, raster, args.workers[0], args.naive_tiles, args.floor, args.dask)
         return
+    if args.dask and not args.dask.startswith("local:"):
+        parser.error("--dask takes local:N here (the projection needs the number of cores)")
     fast = {w: _child("fast", args, w, floor=i == 0) for i, w in enumerate(args.workers)}
+    dask = _child("fast", args, 1, dask=args.dask) if args.dask else None
     naive = _child("naive", args, 1)
     first = fast[args.workers[0]]
     floor = first["decode_seconds"] + first["encode_seconds"]
@@ -194,15 +215,20 @@ def main() -> None:
               + (f" (workers {run['peak_rss_mb_children']:.0f} MB each at most)" if workers > 1 else ""))
         print("  stages (s, summed over workers): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
               + (f"; outside them {run['seconds'] - sum(stages.values()):.1f}" if workers == 1 else ""))
-        print(f"  CPU time of all its processes {run['cpu_seconds']:.1f} s over {run['chunks']} chunks")
+        print(f"  CPU time of all its processes {run['cpu_seconds']:.1f} s over {run['chunks']} chunks "
+              f"in {run['units']} work units")
         if workers != args.workers[0]:
-            # On idle cores: no better than the CPU-time ratio times the most even share of
-            # whole chunks (9 chunks on 2 workers: 9 / 5 = 1.8).
-            balance = run["chunks"] / math.ceil(run["chunks"] / workers)
-            balance_first = first["chunks"] / math.ceil(first["chunks"] / args.workers[0])
-            bound = first["cpu_seconds"] / run["cpu_seconds"] * balance / balance_first
-            print(f"  speed-up over workers={args.workers[0]}: {first['seconds'] / run['seconds']:.2f}x by wall "
-                  f"time; bound on idle cores {bound:.2f}x (CPU-time ratio x chunk balance {balance:.2f})")
+            _speed_up(f"workers={args.workers[0]}", first, run)
+    if dask is not None:
+        print(f"dask ({args.dask}): {dask['tiles']} tiles in {dask['seconds']:.1f} s = "
+              f"{dask['tiles'] / dask['seconds']:.1f} tiles/s, cluster start and stop included; "
+              f"peak RSS {dask['peak_rss_mb']:.0f} MB (its processes {dask['peak_rss_mb_children']:.0f} MB at most)")
+        print("  stages (s, summed over workers): " + ", ".join(f"{k} {v:.1f}" for k, v in dask["stages"].items()))
+        print(f"  CPU time of all its processes {dask['cpu_seconds']:.1f} s in {dask['units']} work units")
+        _speed_up(f"one process (workers={args.workers[0]})", first, dask)
+        per_core = dask["tiles"] / dask["seconds"] / dask["cores"]
+        print(f"  projection, assuming the rate grows linearly with cores: 75,000,000 tiles on one "
+              f"16-core worker at {per_core:.0f} tiles/s per core = {75e6 / (16 * per_core) / 3600:.1f} h")
     print(f"floor: decode every block once {first['decode_seconds']:.1f} s + encode {first['tiles']} "
           f"tiles once {first['encode_seconds']:.1f} s = {floor:.1f} s")
     print(f"floor / cut (workers={args.workers[0]}): {floor / first['seconds']:.2f} by wall time; "

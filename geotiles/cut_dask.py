@@ -48,6 +48,15 @@ KEPT_DTYPE = np.dtype([("flat", "<i8"), ("source", "<i4"), ("scale", "<i4"), ("n
 # A task that fails (not one whose worker died: Dask reruns those by itself) is tried this often more.
 RETRIES = 2
 CONNECT_TIMEOUT_S = 10
+# The workers of `local:N`, as fast per core as a local process (same units: 1.5x the CPU time
+# without these, measured): no stack sampling every 10 ms, and no MALLOC_TRIM_THRESHOLD_ in
+# their environment, which also fixes glibc's mmap threshold at 128 kB, so that every tile-sized
+# buffer is mapped and faulted in afresh. Set them on the workers of a cluster of your own too.
+LOCAL_WORKER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.nanny.pre-spawn-environ": {
+        "OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+}
 
 
 def shard_folder(out: str | os.PathLike) -> Path:
@@ -90,6 +99,7 @@ def parse_dask(dask: str) -> int | str:
 def dask_client(dask):
     """A distributed Client for ``dask``: a Client (used as it is), ``local[:N]`` (a LocalCluster
     of N one-thread worker processes, closed at the end) or a scheduler's address."""
+    from dask import config as dask_config
     from distributed import Client, LocalCluster
 
     if isinstance(dask, Client):
@@ -97,8 +107,9 @@ def dask_client(dask):
         return
     target = parse_dask(dask)
     if isinstance(target, int):
-        with LocalCluster(n_workers=target, threads_per_worker=1, processes=True,
-                          dashboard_address=None) as cluster, Client(cluster) as client:
+        with dask_config.set(LOCAL_WORKER_CONFIG), LocalCluster(
+                n_workers=target, threads_per_worker=1, processes=True,
+                dashboard_address=None) as cluster, Client(cluster) as client:
             yield client
         return
     try:

@@ -405,3 +405,23 @@ def test_work_units_cover_every_location_once(tmp_path, monkeypatch):
         for u in units:  # whole rows of the chunk
             width = len(np.unique(u.flat % plan.grid.cols))
             assert u.start % width == 0 and u.stop % width == 0
+
+
+@pytest.mark.parametrize("tolerance", [0.05, -1.0], ids=["affine", "gdal-warper"])
+def test_bands_of_a_chunk_give_its_bytes(tmp_path, monkeypatch, tolerance):
+    """Bands of rows of a chunk (a raster decimated by 2 and 3, tiles over its edge kept) give
+    the whole chunk's tiles and rows, by the affine renderer and by GDAL's warper."""
+    import geotiles.cut as cut_module
+
+    monkeypatch.setattr(cut_module, "AFFINE_TOLERANCE_PX", tolerance)
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 160, 0.5)
+    options = CutOptions(**{**TILE.__dict__, "max_nodata": 0.3, "image_format": "jpg"})
+    plan = cut_module.plan_cut([raster], options)
+    (flat,) = plan.chunks()
+    width = len(np.unique(flat % plan.grid.cols))
+    whole, _ = cut_module.cut_chunk(plan, flat, tmp_path / "whole")
+    banded = []
+    for start, stop in [(0, 2 * width), (2 * width, 3 * width), (3 * width, len(flat))]:
+        banded += cut_module.cut_chunk(plan, flat, tmp_path / "bands", start, stop)[0]
+    assert sorted(banded) == sorted(whole) and any(row[3] > 0 for row in whole)
+    assert _tree_digest(tmp_path / "whole") == _tree_digest(tmp_path / "bands")

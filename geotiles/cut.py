@@ -11,6 +11,10 @@ full-resolution window of every tile separately; neighbouring tiles overlap many
 a 20 m spacing, so that work is repeated many times (see benchmarks/bench_cut.py, which also
 prints where the time goes, against the floor of decoding once and encoding once).
 
+Parallel runs (``--workers N``, and the tasks of ``--dask``, geotiles.cut_dask) share one
+partition of the chunks into work units (:func:`work_units`); a unit that is a band of rows of a
+chunk gives the very bytes the whole chunk gives, so the output never depends on the partition.
+
 Outputs are built in a staging directory unique to the run, beside the target, under the target's
 lock, and renamed into place at the end (geotiles.outputs), so an interrupted run never leaves a
 directory that looks finished and two runs to one target never share a staging folder.
@@ -521,6 +525,8 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path, start: int = 0, stop:
     """
     options, grid = plan.options, plan.grid
     stop = len(flat) if stop is None else stop
+    if start >= stop:
+        return [], {}
     band = (start, stop) != (0, len(flat))
     xs, ys = grid.xy(flat)
     ids = grid.location_ids(flat)

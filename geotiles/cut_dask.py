@@ -48,14 +48,19 @@ KEPT_DTYPE = np.dtype([("flat", "<i8"), ("source", "<i4"), ("scale", "<i4"), ("n
 # A task that fails (not one whose worker died: Dask reruns those by itself) is tried this often more.
 RETRIES = 2
 CONNECT_TIMEOUT_S = 10
-# The workers of `local:N`, as fast per core as a local process (same units: 1.5x the CPU time
-# without these, measured): no stack sampling every 10 ms, and no MALLOC_TRIM_THRESHOLD_ in
-# their environment, which also fixes glibc's mmap threshold at 128 kB, so that every tile-sized
-# buffer is mapped and faulted in afresh. Set them on the workers of a cluster of your own too.
+# The cluster of `local:N`, as close to local processes in CPU time as it goes: no stack
+# sampling every 10 ms; no MALLOC_TRIM_THRESHOLD_ in the workers' environment (it also pins
+# glibc's mmap threshold at 128 kB, so that every tile-sized buffer is mapped and faulted in
+# afresh: 5x the page faults, measured); event-loop and system checks every second or five,
+# not every 20 and 500 ms (idle, 0.07 -> 0.03 CPU seconds per second over the cluster,
+# measured). Worth setting on the workers of a cluster of your own too.
 LOCAL_WORKER_CONFIG = {
     "distributed.worker.profile.enabled": False,
     "distributed.nanny.pre-spawn-environ": {
         "OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.admin.system-monitor.gil.enabled": False,
 }
 
 

@@ -648,17 +648,22 @@ def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool,
     check_plan(plan, out, force=force)
     with staged_folder(out, "geotiles cut", rasters, overwrite=overwrite) as staging:
         kept = _execute(plan, staging, workers, progress, times)
-        if not kept:
-            raise InputError(
-                plan.sources[0].source.path if len(plan.sources) == 1 else out,
-                f"no tile has at most {options.max_nodata:g} of nodata; nothing to index",
-            )
-        with times.stage("index"):
-            _write_cut_index(plan, kept, staging)
-            if options.world_files:
-                write_world_files(plan, kept, staging)
+        finish_cut(plan, kept, staging, out, times)
     from .index import INDEX_FILE  # imported late, as in _write_cut_index
     return Path(os.path.abspath(out)) / INDEX_FILE
+
+
+def finish_cut(plan: Plan, kept, staging: Path, out: Path, times: StageTimes) -> None:
+    """The index (and world files) of the sorted ``kept`` rows of a cut into ``staging``."""
+    if not kept:
+        raise InputError(
+            plan.sources[0].source.path if len(plan.sources) == 1 else out,
+            f"no tile has at most {plan.options.max_nodata:g} of nodata; nothing to index",
+        )
+    with times.stage("index"):
+        _write_cut_index(plan, kept, staging)
+        if plan.options.world_files:
+            write_world_files(plan, kept, staging)
 
 
 def _execute(plan: Plan, staging: Path, workers: int, progress: bool, times: StageTimes):

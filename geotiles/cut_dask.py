@@ -36,9 +36,8 @@ import numpy as np
 from tqdm import tqdm
 
 from . import __version__
-from .cut import (CutOptions, GDAL_CACHE_BYTES, Plan, WorkUnit, _run_unit, _write_cut_index,
-                  check_plan, keep_datasets_open_for, plan_cut, tile_path, work_units,
-                  write_world_files)
+from .cut import (CutOptions, GDAL_CACHE_BYTES, Plan, WorkUnit, _run_unit, check_plan,
+                  finish_cut, keep_datasets_open_for, plan_cut, tile_path, work_units)
 from .errors import InputError
 from .outputs import check_destination, locked, staged_folder
 from .timing import StageTimes
@@ -201,15 +200,7 @@ def cut_on_dask(rasters, out, options: CutOptions, *, dask, overwrite: bool = Fa
             with staged_folder(out, "geotiles cut", rasters, overwrite=overwrite) as staging:
                 with times.stage("merge"):
                     kept = merge_shards(plan, [shards / name for name in names], staging)
-                if not kept:
-                    raise InputError(
-                        plan.sources[0].source.path if len(plan.sources) == 1 else out,
-                        f"no tile has at most {options.max_nodata:g} of nodata; nothing to index",
-                    )
-                with times.stage("index"):
-                    _write_cut_index(plan, kept, staging)
-                    if options.world_files:
-                        write_world_files(plan, kept, staging)
+                finish_cut(plan, kept, staging, out, times)
             shutil.rmtree(shards, ignore_errors=True)
     from .index import INDEX_FILE
 
@@ -220,8 +211,12 @@ def _clear_other_shards(shards: Path, names: set[str]) -> None:
     """Leave only complete shards of this plan's units (the caller holds the output's lock)."""
     shards.mkdir(parents=True, exist_ok=True)
     for entry in shards.iterdir():
-        if entry.name not in names:
-            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        if entry.name in names:
+            continue
+        if entry.is_dir():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
 
 
 def _run_tasks(client, plan, units, shards: Path, names, digest, progress, times) -> None:

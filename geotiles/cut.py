@@ -584,6 +584,7 @@ def _run_unit(plan: Plan, unit: WorkUnit, staging: Path):
     """Cut one work unit on one core: returns (locations done, tiles kept, seconds per stage)."""
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # one worker, one core: --workers is the parallelism
+    failure = None
     try:
         with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):  # worker processes start with GDAL's default
             kept, seconds = cut_chunk(plan, unit.flat, staging, unit.start, unit.stop)
@@ -593,9 +594,13 @@ def _run_unit(plan: Plan, unit: WorkUnit, staging: Path):
         message = describe_failure(exc)
         if message is None:
             raise
-        raise InputError(None, message) from None
+        failure = InputError(None, message)
     finally:
         cv2.setNumThreads(threads)
+    if failure is not None:
+        # Raised outside the handler, so without a chain: Dask pickles an exception's chain,
+        # and rasterio's errors do not unpickle (the client would get a bare Exception).
+        raise failure
     return unit.stop - unit.start, kept, seconds
 
 

@@ -196,7 +196,11 @@ def cut_on_dask(rasters, out, options: CutOptions, *, dask, overwrite: bool = Fa
             units = work_units(plan, workers)
             names = [f"{digest}-{unit.name}" for unit in units]
             _clear_other_shards(shards, set(names))
-            _run_tasks(client, plan, units, shards, names, digest, progress, times)
+            try:
+                _run_tasks(client, plan, units, shards, names, digest, progress, times)
+            except InputError:  # bad input, which a rerun of this plan would meet again
+                shutil.rmtree(shards, ignore_errors=True)
+                raise
             with staged_folder(out, "geotiles cut", rasters, overwrite=overwrite) as staging:
                 with times.stage("merge"):
                     kept = merge_shards(plan, [shards / name for name in names], staging)

@@ -243,6 +243,10 @@ CASES = {
                                                        r"tcp://127\.0\.0\.1:1: cannot reach this Dask scheduler",
                                                        marks=(pytest.mark.slow,)),
     "cut/--dask address malformed": Case("geotiles", CUT("--out", "{w}/o", "--dask", "local:zero"), r"local:zero: --dask local:N"),
+    "cut/corrupt raster blocks, --dask": Case("geotiles", lambda w: ["cut", str(w / "inputs" / "corrupt_blocks.tif"),
+                                                                    "--out", str(w / "o"), "--size", "60",
+                                                                    "--dask", "local:1"],
+                                              r"corrupt_blocks\.tif", marks=(pytest.mark.slow,)),
     "cut/raster smaller than a tile": Case("geotiles", CUT("--out", "{w}/o", "--size", "1e6"), r"smaller than one"),
     # --- outputs that must never be replaced or cannot be written
     "cut/out is the input's folder": Case("geotiles", CUT("--out", "{w}/inputs"), r"holds the input"),

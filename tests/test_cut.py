@@ -249,8 +249,8 @@ def test_interrupted_run_leaves_nothing_that_looks_finished(tmp_path, monkeypatc
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 130, 1.0)
     original = cut_module.cut_chunk
 
-    def interrupted(plan, flat, staging):
-        original(plan, flat, staging)
+    def interrupted(*args):
+        original(*args)
         raise KeyboardInterrupt
 
     monkeypatch.setattr(cut_module, "cut_chunk", interrupted)
@@ -379,3 +379,49 @@ def test_world_files_open_each_tile_georeferenced(tmp_path):
             corners = [to_wgs84.transform(*(tile.transform @ c)) for c in ((0, 0), (48, 0), (48, 48), (0, 48))]
         assert centre == pytest.approx((row.lon, row.lat), abs=1e-9)
         assert np.asarray(corners) == pytest.approx(np.asarray(row.geometry.exterior.coords)[:4], abs=1e-9)
+
+
+def test_work_units_cover_every_location_once(tmp_path, monkeypatch):
+    """Whole chunks, largest first, then the last `workers` chunks in bands of whole rows."""
+    import geotiles.cut as cut_module
+
+    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 200, 1.0)
+    plan = cut_module.plan_cut([raster], TILE)
+    chunks = plan.chunks()
+    assert cut_module.work_units(plan, 1) and all(
+        u.start == 0 and u.stop == len(chunks[u.chunk]) for u in cut_module.work_units(plan, 1))
+    for workers in (2, 3):
+        units = cut_module.work_units(plan, workers)
+        covered = np.concatenate([u.flat[u.start:u.stop] for u in units])
+        assert sorted(covered) == list(range(plan.grid.size))
+        bands = units[-workers * workers:]
+        split = {u.chunk for u in bands}
+        assert len(split) == workers and all(u.stop - u.start < len(u.flat) for u in bands)
+        assert all(u.stop - u.start == len(u.flat) for u in units[:-workers * workers])
+        smallest_split = min(len(chunks[i]) for i in split)
+        assert all(len(u.flat) >= smallest_split for u in units[:-workers * workers]
+                   if len(u.flat) // len(np.unique(u.flat % plan.grid.cols)) >= workers)
+        for u in units:  # whole rows of the chunk
+            width = len(np.unique(u.flat % plan.grid.cols))
+            assert u.start % width == 0 and u.stop % width == 0
+
+
+@pytest.mark.parametrize("tolerance", [0.05, -1.0], ids=["affine", "gdal-warper"])
+def test_bands_of_a_chunk_give_its_bytes(tmp_path, monkeypatch, tolerance):
+    """Bands of rows of a chunk (a raster decimated by 2 and 3, tiles over its edge kept) give
+    the whole chunk's tiles and rows, by the affine renderer and by GDAL's warper."""
+    import geotiles.cut as cut_module
+
+    monkeypatch.setattr(cut_module, "AFFINE_TOLERANCE_PX", tolerance)
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 160, 0.5)
+    options = CutOptions(**{**TILE.__dict__, "max_nodata": 0.3, "image_format": "jpg"})
+    plan = cut_module.plan_cut([raster], options)
+    (flat,) = plan.chunks()
+    width = len(np.unique(flat % plan.grid.cols))
+    whole, _ = cut_module.cut_chunk(plan, flat, tmp_path / "whole")
+    banded = []
+    for start, stop in [(0, 2 * width), (2 * width, 3 * width), (3 * width, len(flat))]:
+        banded += cut_module.cut_chunk(plan, flat, tmp_path / "bands", start, stop)[0]
+    assert sorted(banded) == sorted(whole) and any(row[3] > 0 for row in whole)
+    assert _tree_digest(tmp_path / "whole") == _tree_digest(tmp_path / "bands")

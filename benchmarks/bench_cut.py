@@ -75,13 +75,17 @@ def _cpu_seconds() -> float:
 
 def run_fast(raster: Path, out: Path, workers: int, dask: str | None = None) -> dict:
     from geotiles.cut import CutOptions, cut, plan_cut, work_units
+    from geotiles.cut_dask import cut_on_dask
     from geotiles.index import read_index
     from geotiles.timing import StageTimes
 
     options = CutOptions(scales=3, spacing=20)
     times = StageTimes()
     start, cpu = time.perf_counter(), _cpu_seconds()
-    cut([raster], out, options, workers=workers, overwrite=True, times=times, dask=dask)
+    if dask:
+        cut_on_dask([raster], out, options, dask=dask, overwrite=True, times=times)
+    else:
+        cut([raster], out, options, workers=workers, overwrite=True, times=times)
     seconds, cpu = time.perf_counter() - start, _cpu_seconds() - cpu
     plan = plan_cut([raster], options)
     cores = int(dask.removeprefix("local:")) if dask else workers

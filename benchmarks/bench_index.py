@@ -40,7 +40,6 @@ import pyogrio
 import shapely
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 from geotiles.index import (  # noqa: E402
     LOCATION_COLUMNS,

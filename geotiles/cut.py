@@ -606,20 +606,15 @@ def _run_unit(plan: Plan, unit: WorkUnit, staging: Path):
 
 def cut(rasters, out, options: CutOptions = CutOptions(), *, workers: int = 1,
         overwrite: bool = False, force: bool = False, progress: bool = False,
-        times: StageTimes | None = None, dask=None) -> Path:
+        times: StageTimes | None = None) -> Path:
     """Cut ``rasters`` (epochs of one area) into tiles under ``out`` with ``out/index.gpkg``.
 
-    ``dask``: run the work units on a Dask cluster instead of ``workers`` local processes: a
-    scheduler address, ``local`` or ``local:N``, or a ``distributed.Client`` (geotiles.cut_dask).
+    :func:`geotiles.cut_dask.cut_on_dask` runs the same work units on a Dask cluster instead of
+    ``workers`` local processes.
 
     ``force`` lets a plan past :data:`MAX_PLANNED_TILES` or the estimated free disk go ahead.
     ``times``, when given, collects the seconds spent per stage, summed over worker processes.
     """
-    if dask is not None:
-        from .cut_dask import cut_on_dask  # Dask is imported only for a cut that asks for it
-
-        return cut_on_dask(rasters, out, options, dask=dask, overwrite=overwrite, force=force,
-                           progress=progress, times=times)
     out = Path(out)
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):
         return _cut(list(rasters), out, options, workers, overwrite, force, progress,

@@ -11,7 +11,7 @@ import time
 import pytest
 
 from geotiles.cut import CutOptions, cut
-from geotiles.cut_dask import shard_folder
+from geotiles.cut_dask import cut_on_dask, shard_folder
 from geotiles.index import read_index
 from tests.rasters import SHARED_DATA, position_raster
 from tests.test_cut import _tree_digest
@@ -55,7 +55,7 @@ def test_interrupted_merge_leaves_no_output_and_a_rerun_reuses_only_its_own_plan
 
     monkeypatch.setattr(cut_dask, "_link", failing_link)
     with pytest.raises(OSError, match="No space left"):
-        cut([raster], out, TILE, dask=thread_client)
+        cut_on_dask([raster], out, TILE, dask=thread_client)
     assert not out.exists()
     assert not list(tmp_path.glob(".out.*.partial")) and not (tmp_path / ".out.lock").exists()
     shards = sorted(shard_folder(out).iterdir())
@@ -69,7 +69,7 @@ def test_interrupted_merge_leaves_no_output_and_a_rerun_reuses_only_its_own_plan
     monkeypatch.setattr(cut_dask, "merge_shards",
                         lambda plan, paths, staging: seen.update({p.name: p.stat().st_ino for p in paths})
                         or real_merge(plan, paths, staging))
-    cut([raster], out, TILE, dask=thread_client)
+    cut_on_dask([raster], out, TILE, dask=thread_client)
     assert seen == inodes
     assert not shard_folder(out).exists()
     cut([raster], tmp_path / "local", TILE)
@@ -81,13 +81,13 @@ def test_interrupted_merge_leaves_no_output_and_a_rerun_reuses_only_its_own_plan
     monkeypatch.setattr(cut_dask, "_link", failing_link)
     linked.clear()
     with pytest.raises(OSError):
-        cut([raster], out, TILE, dask=thread_client, overwrite=True)
+        cut_on_dask([raster], out, TILE, dask=thread_client, overwrite=True)
     assert _tree_digest(out) == before
     assert sorted(s.name for s in shard_folder(out).iterdir()) == sorted(inodes)
     monkeypatch.setattr(cut_dask, "_link", real_link)
     seen.clear()
     lower = CutOptions(**{**TILE.__dict__, "quality": 60})
-    cut([raster], out, lower, dask=thread_client, overwrite=True)
+    cut_on_dask([raster], out, lower, dask=thread_client, overwrite=True)
     assert len(seen) == len(inodes) and not set(seen) & set(inodes)  # every unit cut again
     cut([raster], tmp_path / "lower_local", lower)
     _same_dataset(out, tmp_path / "lower_local")
@@ -119,7 +119,7 @@ def test_local_cluster_with_a_worker_killed_mid_task_gives_the_local_cut(tmp_pat
 
     killer = threading.Thread(target=kill_a_writer, daemon=True)
     killer.start()
-    cut([raster], out, options, dask="local:2")
+    cut_on_dask([raster], out, options, dask="local:2")
     killer.join()
     assert killed, "no task was caught in progress"
     assert not shard_folder(out).exists()

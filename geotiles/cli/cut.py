@@ -57,8 +57,14 @@ def cut(rasters, out, scales, spacing, size, scale_ratio, tile_px, nodata, max_n
         raise click.ClickException(str(exc)) from exc
     if dask is not None and workers != 1:
         raise click.ClickException("--workers and --dask exclude each other (a Dask cluster has its own workers)")
-    path = run_cut(rasters, out, cut_options, workers=workers, overwrite=overwrite, force=force,
-                   progress=options.show_progress(quiet), dask=dask)
+    if dask is not None:
+        from ..cut_dask import cut_on_dask  # Dask is imported only for a cut that asks for it
+
+        path = cut_on_dask(rasters, out, cut_options, dask=dask, overwrite=overwrite, force=force,
+                           progress=options.show_progress(quiet))
+    else:
+        path = run_cut(rasters, out, cut_options, workers=workers, overwrite=overwrite, force=force,
+                       progress=options.show_progress(quiet))
     index = read_index(path)
     if not quiet:
         click.echo(f"{path}: {len(index.locations)} locations, {len(index.tiles)} tiles", err=True)

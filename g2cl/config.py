@@ -68,6 +68,12 @@ class TrainConfig:
     # augmentation (paper 3.1: "with a certain probability ... random flipping and color-jittering")
     augment_probability: float = 0.5  # chance that an image is augmented at all
     jitter: float = 0.2  # brightness, contrast and saturation factors drawn from [1-j, 1+j]
+    # Each side's own small similarity: a real UAV's view is off its tile by the compass error
+    # (a few degrees), the barometric altitude error (+-5 m at 80-100 m: +-6 % in scale) and a
+    # position offset; mirrors and quarter turns are drawn per pair (g2cl.data.augment).
+    augment_shift: float = 0.04  # largest shift, a share of the image side per axis
+    augment_turn_deg: float = 5.0
+    augment_scale: float = 0.06
 
     # validation, run, device
     val_every: int = 1  # epochs between validations (when the index has 'test' locations); 0: never
@@ -196,6 +202,10 @@ def validate(config: TrainConfig, world_size: int = 1, source=None) -> None:
         fail("label_smoothing must lie in [0, 1) and augment_probability in [0, 1]")
     if not 0 <= config.jitter < 1:
         fail(f"jitter must lie in [0, 1), not {config.jitter}")
+    if not (0 <= config.augment_shift <= 0.25 and 0 <= config.augment_turn_deg <= 45
+            and 0 <= config.augment_scale <= 0.5):
+        fail("augment_shift must lie in [0, 0.25], augment_turn_deg in [0, 45] and "
+             "augment_scale in [0, 0.5]")
     per_batch = config.pairs_per_location * world_size
     if config.batch_size % per_batch:
         fail(f"batch_size {config.batch_size} must be a multiple of pairs_per_location x "

@@ -61,6 +61,7 @@ from .config import (
 )
 from .data import (
     AUGMENT_DRAWS,
+    PAIR_DRAWS,
     PairTables,
     augment,
     build_image_cache,
@@ -430,15 +431,19 @@ def _run_epoch(trainer: Trainer, epoch: int, progress: bool) -> dict:
     return row
 
 
-def _batch_images(trainer: Trainer, view_ids: np.ndarray, draws: torch.Tensor) -> torch.Tensor:
+def _batch_images(trainer: Trainer, view_ids: np.ndarray, pair_draws: torch.Tensor,
+                  draws: torch.Tensor) -> torch.Tensor:
     """This rank's share of one side of a batch: decoded, augmented and normalised."""
     config, device = trainer.config, trainer.ranks.device
     pixels = torch.from_numpy(np.asarray(trainer.cache[view_ids[trainer.local_pairs]]))
     # Left channels-last after the permute: on a 2-core CPU MobileNetV2 trained about a fifth
     # faster from such a batch than from a contiguous NCHW copy.
     pixels = pixels.to(device, non_blocking=True).permute(0, 3, 1, 2)
-    augmented = augment(pixels, draws[trainer.local_pairs], probability=config.augment_probability,
-                        jitter=config.jitter)
+    local = trainer.local_pairs
+    augmented = augment(pixels, pair_draws[local], draws[local],
+                        probability=config.augment_probability, jitter=config.jitter,
+                        shift=config.augment_shift, turn_deg=config.augment_turn_deg,
+                        scale=config.augment_scale)
     return normalise(augmented, trainer.encoder.mean, trainer.encoder.std)
 
 
@@ -449,10 +454,13 @@ def _step(trainer: Trainer, batch_rows, pair_rng, augment_rng, epoch: int, step:
     satellite_ids, uav_ids, location_rows = draw_pairs(
         batch_rows, trainer.tables.satellite_of, trainer.tables.uav_of, config.pairs_per_location,
         pair_rng)
+    # One set of pair draws for both sides (mirror, quarter turns), one set per side of the rest.
+    pair_draws = torch.from_numpy(augment_rng.random((config.batch_size, PAIR_DRAWS),
+                                                     dtype=np.float32))
     draws = torch.from_numpy(augment_rng.random((2, config.batch_size, AUGMENT_DRAWS),
                                                 dtype=np.float32))
-    images = [_batch_images(trainer, satellite_ids, draws[0]),
-              _batch_images(trainer, uav_ids, draws[1])]
+    images = [_batch_images(trainer, satellite_ids, pair_draws, draws[0]),
+              _batch_images(trainer, uav_ids, pair_draws, draws[1])]
     location = torch.from_numpy(location_rows).to(device)
 
     autocast = (torch.autocast(device.type, dtype=trainer.amp_dtype)

@@ -17,6 +17,7 @@ from PIL import Image
 from g2cl.config import TrainConfig
 from g2cl.data import (
     AUGMENT_DRAWS,
+    PAIR_DRAWS,
     augment,
     build_image_cache,
     embed_images,
@@ -173,22 +174,28 @@ def uint8_images(count: int, px: int = 6) -> torch.Tensor:
                                                               dtype=np.uint8))
 
 
+def no_pair_change(count: int) -> torch.Tensor:
+    return torch.ones(count, PAIR_DRAWS)  # first draw 1 >= any probability: pair left as is
+
+
 def test_augment_with_probability_zero_only_scales_to_unit_range():
     images = uint8_images(3)
-    draws = torch.rand(3, AUGMENT_DRAWS, generator=torch.Generator().manual_seed(0))
-    result = augment(images, draws, probability=0.0, jitter=0.4)
+    generator = torch.Generator().manual_seed(0)
+    result = augment(images, torch.rand(3, PAIR_DRAWS, generator=generator),
+                     torch.rand(3, AUGMENT_DRAWS, generator=generator), probability=0.0,
+                     jitter=0.4, shift=0.1, turn_deg=10, scale=0.1)
     assert torch.allclose(result, images.float() / 255, rtol=0, atol=1e-6)
 
 
-def test_augment_flips_and_jitters_as_the_formulas_say():
+def test_augment_jitters_as_the_formulas_say():
     images = uint8_images(2)
-    # image 0: flipped left-right only, factors 1; image 1: brightness 1.2, contrast 0.8,
-    # saturation 1.1, no flips (draws 0.75, 0.25, 0.75 with jitter 0.4).
-    draws = torch.tensor([[0.0, 0.1, 0.9, 0.5, 0.5, 0.5],
-                          [0.0, 0.9, 0.9, 0.75, 0.25, 0.625]], dtype=torch.float64)
-    result = augment(images, draws, probability=0.5, jitter=0.4).double().numpy()
+    # image 0: augmented with factors 1 (no change); image 1: brightness 1.2, contrast 0.8,
+    # saturation 1.1 (draws 0.75, 0.25, 0.625 with jitter 0.4). No pair change, no similarity.
+    draws = torch.tensor([[0.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5],
+                          [0.0, 0.75, 0.25, 0.625, 0.5, 0.5, 0.5, 0.5]], dtype=torch.float64)
+    result = augment(images, no_pair_change(2), draws, probability=0.5, jitter=0.4).double().numpy()
     x = images.double().numpy() / 255
-    assert np.allclose(result[0], x[0][:, :, ::-1], atol=1e-6)
+    assert np.allclose(result[0], x[0], atol=1e-6)
 
     def luma(a):
         return 0.299 * a[0:1] + 0.587 * a[1:2] + 0.114 * a[2:3]
@@ -201,11 +208,70 @@ def test_augment_flips_and_jitters_as_the_formulas_say():
     assert np.allclose(result[1], expected, atol=1e-5)
 
 
-def test_augment_top_bottom_flip():
-    images = uint8_images(1)
-    draws = torch.tensor([[0.0, 0.9, 0.1, 0.5, 0.5, 0.5]])
-    result = augment(images, draws, probability=1.0, jitter=0.0)
-    assert torch.allclose(result[0], images[0].float().flip(-2) / 255)
+def test_pair_mirror_and_quarter_turns_follow_the_draws():
+    images = uint8_images(3)
+    x = images.float() / 255
+    pair = torch.tensor([[0.0, 0.1, 0.0],     # mirrored left-right, no turn
+                         [0.0, 0.9, 0.3],     # one quarter turn (counter-clockwise, rot90)
+                         [0.0, 0.1, 0.8]])    # mirrored, then three quarter turns
+    unchanged = torch.full((3, AUGMENT_DRAWS), 0.5)
+    unchanged[:, 0] = 1.0
+    result = augment(images, pair, unchanged, probability=0.5, jitter=0.4)
+    assert torch.allclose(result[0], x[0].flip(-1))
+    assert torch.allclose(result[1], x[1].rot90(1, dims=(-2, -1)))
+    assert torch.allclose(result[2], x[2].flip(-1).rot90(3, dims=(-2, -1)))
+
+
+def bright_corner_pair(px: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
+    """A satellite tile and a UAV view of one place, dark but for a bright top-left corner;
+    the view a little brighter and noisier, as another sensor would see it."""
+    rng = np.random.default_rng(7)
+    tile = np.full((3, px, px), 40, np.uint8)
+    tile[:, : px // 4, : px // 4] = 230
+    view = np.clip(tile.astype(int) + 15 + rng.integers(-10, 11, tile.shape), 0, 255)
+    return torch.from_numpy(tile[None]), torch.from_numpy(view.astype(np.uint8)[None])
+
+
+def bright_quadrant(image: torch.Tensor) -> tuple[int, int]:
+    grey = image.mean(dim=0)
+    half = grey.shape[-1] // 2
+    quadrants = grey.reshape(2, half, 2, half).mean(dim=(1, 3))
+    return divmod(int(quadrants.argmax()), 2)
+
+
+def test_pair_geometry_keeps_both_sides_alike():
+    """Over many draws (all 8 mirrors and turns, each side with its own small similarity and
+    colour) the bright corner lies in the same quadrant of the tile and of the view."""
+    tile, view = bright_corner_pair()
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(64):
+        pair = torch.from_numpy(rng.random((1, PAIR_DRAWS), dtype=np.float32))
+        sides = [augment(image, pair, torch.from_numpy(rng.random((1, AUGMENT_DRAWS),
+                                                                  dtype=np.float32)),
+                         probability=1.0, jitter=0.2, shift=0.04, turn_deg=5.0, scale=0.06)[0]
+                 for image in (tile, view)]
+        corner = bright_quadrant(sides[0])
+        assert bright_quadrant(sides[1]) == corner
+        seen.add(corner)
+    assert seen == {(0, 0), (0, 1), (1, 0), (1, 1)}  # the pair draws did move the corner
+
+
+def test_small_similarity_shifts_by_the_drawn_share_of_the_side():
+    # A vertical bright bar at column 8 of 32; a shift draw of 1.0 with shift 0.125 moves the
+    # content left by 0.125 x 32 = 4 pixels (affine_grid samples the input at x + 2 s).
+    image = torch.zeros(1, 3, 32, 32, dtype=torch.uint8)
+    image[..., 8] = 255
+    draws = torch.tensor([[0.0, 0.5, 0.5, 0.5, 1.0, 0.5, 0.5, 0.5]])
+    moved = augment(image, no_pair_change(1), draws, probability=1.0, jitter=0.0, shift=0.125)
+    assert int(moved[0, 0].mean(dim=0).argmax()) == 4
+    turned = augment(image, no_pair_change(1), torch.tensor([[0.0, 0.5, 0.5, 0.5, 0.5, 0.5, 1.0,
+                                                              0.5]]),
+                     probability=1.0, jitter=0.0, turn_deg=5.0)
+    # Turned 5 degrees about the centre: the bar's column changes by about tan(5 deg) x 15.5 px
+    # between the top and the bottom row.
+    top, bottom = int(turned[0, 0, 0].argmax()), int(turned[0, 0, -1].argmax())
+    assert abs(top - bottom) in (2, 3)
 
 
 # --- pair tables --------------------------------------------------------------------------------

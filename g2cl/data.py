@@ -339,6 +339,7 @@ class PairTables:
 
     images: list[Path]
     headings: np.ndarray  # per image, the bearing that turns it north-up; NaN: none
+    image_epoch: np.ndarray  # per image, a code of its epoch (acquisition date); 0 when unknown
     satellite_of: list[np.ndarray]
     uav_of: list[np.ndarray]
     train_rows: np.ndarray
@@ -400,6 +401,8 @@ def pair_tables(index: Index, config: TrainConfig) -> PairTables:
     headings = np.where(satellite, np.nan, tiles["heading_deg"].to_numpy(np.float64))[wanted]
     if not config.north_up:
         headings[:] = np.nan
+    epoch_names = tiles["epoch"].fillna("").astype(str).to_numpy()[wanted]
+    image_epoch = np.unique(epoch_names, return_inverse=True)[1].ravel().astype(np.int64)
     image_rows = tile_rows[wanted]
     image_is_satellite = satellite[wanted]
     satellite_of = _group(np.flatnonzero(image_is_satellite), image_rows, len(locations))
@@ -415,6 +418,7 @@ def pair_tables(index: Index, config: TrainConfig) -> PairTables:
     return PairTables(
         images=images,
         headings=headings,
+        image_epoch=image_epoch,
         satellite_of=satellite_of,
         uav_of=uav_of,
         train_rows=train_rows,

@@ -70,19 +70,44 @@ def cluster_batches(train_rows: np.ndarray, neighbour_index: np.ndarray, *,
 
 def draw_pairs(batch_rows: np.ndarray, satellite_of: Sequence[np.ndarray],
                uav_of: Sequence[np.ndarray], pairs_per_location: int,
-               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               rng: np.random.Generator, image_epoch: np.ndarray | None = None,
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(satellite image, UAV image, location row) of V pairs per location, location by location.
 
     The V pairs of a location use V different satellite tiles and V different UAV views where it
     has that many (a drawn subset of paper 3.1's every-tile-with-every-view product), so that the
     same-location positives L_GS and L_GU mine are other scales, epochs and altitudes rather
     than copies; a location with fewer repeats some.
+
+    With ``image_epoch`` (an epoch code per image) the satellite tiles of a location are drawn
+    epoch first: V distinct epochs where it has that many (each epoch equally likely whatever
+    its number of scales), then a tile of each. So the satellite positive that L_GS mines is a
+    tile of another date every time the location has one: cross-time change is learnt as a
+    positive, not left to chance (with 4 epochs x 2 scales a uniform draw of 2 tiles shares the
+    epoch 1 time in 7).
     """
     count = pairs_per_location
     satellite, uav = [], []
     for row in batch_rows:
         tiles, views = satellite_of[row], uav_of[row]
-        satellite.append(rng.choice(tiles, size=count, replace=len(tiles) < count))
+        if image_epoch is None:
+            satellite.append(rng.choice(tiles, size=count, replace=len(tiles) < count))
+        else:
+            satellite.append(_epoch_first(tiles, image_epoch[tiles], count, rng))
         uav.append(rng.choice(views, size=count, replace=len(views) < count))
     return (np.concatenate(satellite), np.concatenate(uav),
             np.repeat(np.asarray(batch_rows, dtype=np.int64), count))
+
+
+def _epoch_first(tiles: np.ndarray, epochs: np.ndarray, count: int,
+                 rng: np.random.Generator) -> np.ndarray:
+    """``count`` of ``tiles``: distinct epochs in a random order (cycled when there are fewer),
+    within an epoch a tile not taken yet where one is left."""
+    distinct = np.unique(epochs)
+    order = np.resize(rng.permutation(distinct), count)
+    taken: list[int] = []
+    for epoch in order:
+        members = tiles[epochs == epoch]
+        fresh = members[~np.isin(members, taken)]
+        taken.append(int(rng.choice(fresh if len(fresh) else members)))
+    return np.asarray(taken, dtype=tiles.dtype)

@@ -453,7 +453,7 @@ def _step(trainer: Trainer, batch_rows, pair_rng, augment_rng, epoch: int, step:
     # Every rank draws the whole global batch, so all agree on it; each keeps its share.
     satellite_ids, uav_ids, location_rows = draw_pairs(
         batch_rows, trainer.tables.satellite_of, trainer.tables.uav_of, config.pairs_per_location,
-        pair_rng)
+        pair_rng, image_epoch=trainer.tables.image_epoch)
     # One set of pair draws for both sides (mirror, quarter turns), one set per side of the rest.
     pair_draws = torch.from_numpy(augment_rng.random((config.batch_size, PAIR_DRAWS),
                                                      dtype=np.float32))

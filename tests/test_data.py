@@ -27,6 +27,7 @@ from g2cl.data import (
     resized_array,
 )
 from g2cl.model import build_encoder
+from g2cl.sampler import draw_pairs
 from geotiles.errors import InputError
 from geotiles.index import make_locations, make_tiles, read_index, write_index
 from geotiles.neighbours import compute_neighbours
@@ -47,12 +48,12 @@ def location_pattern(rng: np.random.Generator, size: int) -> np.ndarray:
 
 def make_dataset(directory: Path, *, rows: int = 4, columns: int = 5, image_px: int = 40,
                  splits: dict[int, str] | None = None, neighbours_k: int = 4,
-                 seed: int = 0) -> Path:
+                 seed: int = 0, epochs: tuple[str, ...] = ("2020",)) -> Path:
     """A tiny index on a grid of locations: per location one JPEG per satellite scale and per
     UAV altitude (the UAV views noisy copies of the location's picture), then its neighbours.
 
     ``splits`` maps location numbers to 'test' / 'buffer'; the rest are 'train'. None leaves
-    the index unsplit.
+    the index unsplit. Each of ``epochs`` gets its own satellite tiles (a darker copy per epoch).
     """
     rng = np.random.default_rng(seed)
     directory.mkdir(parents=True, exist_ok=True)
@@ -66,15 +67,18 @@ def make_dataset(directory: Path, *, rows: int = 4, columns: int = 5, image_px: 
         lat.append(y)
         split.append("" if splits is None else splits.get(number, "train"))
         picture = location_pattern(rng, image_px)
-        views = [("satellite", scale, np.nan, picture) for scale in SCALES]
+        views = [("satellite", scale, np.nan, epoch, (picture * (1 - 0.2 * order)).astype(np.uint8))
+                 for order, epoch in enumerate(epochs) for scale in SCALES]
         for altitude in ALTITUDES:
             noise = rng.integers(-25, 26, picture.shape)
-            views.append(("uav", None, altitude, np.clip(picture + noise, 0, 255).astype(np.uint8)))
-        for platform, scale, altitude, pixels in views:
-            name = f"{location_id}_{platform}_{scale or int(altitude)}.jpg"
+            views.append(("uav", None, altitude, epochs[0],
+                          np.clip(picture + noise, 0, 255).astype(np.uint8)))
+        for platform, scale, altitude, epoch, pixels in views:
+            suffix = "" if epoch == epochs[0] else f"_{epoch}"
+            name = f"{location_id}_{platform}_{scale or int(altitude)}{suffix}.jpg"
             Image.fromarray(pixels).save(directory / name, quality=95)
             records.append({"tile_id": name[:-4], "location_id": location_id, "platform": platform,
-                            "scale": scale, "epoch": "2020", "altitude_m": altitude,
+                            "scale": scale, "epoch": epoch, "altitude_m": altitude,
                             "lon": x, "lat": y, "location": name})
             footprints.append(shapely.box(x - 1e-4, y - 1e-4, x + 1e-4, y + 1e-4))
     locations = make_locations(ids, lon, lat, split)
@@ -319,6 +323,31 @@ def test_pair_tables_apply_the_denseuav_setting(tmp_path):
     with pytest.raises(InputError, match="three scales") as raised:
         pair_tables(index, TrainConfig(index=str(tmp_path / "d"), setting=1))
     assert "index.gpkg" in str(raised.value)
+
+
+def test_cross_epoch_pairs_draw_both_epochs_and_never_mix_locations(tmp_path):
+    make_dataset(tmp_path / "d", epochs=("2018", "2020"))
+    index = read_index(tmp_path / "d")
+    tables = pair_tables(index, TrainConfig(index=str(tmp_path / "d")))
+    location_of_image = np.empty(len(tables.images), dtype=np.int64)
+    for row in range(len(tables.satellite_of)):
+        location_of_image[tables.satellite_of[row]] = row
+        location_of_image[tables.uav_of[row]] = row
+    # The first epoch's files carry no date suffix (see make_dataset).
+    epoch_of_file = {f"{i}": ("2020" if "_2020" in i.name else "2018") for i in tables.images}
+    rng = np.random.default_rng(3)
+    epochs_seen = {row: set() for row in tables.train_rows}
+    for _ in range(20):
+        batch = rng.choice(tables.train_rows, size=8, replace=False)
+        satellite, uav, rows = draw_pairs(batch, tables.satellite_of, tables.uav_of, 2, rng,
+                                          image_epoch=tables.image_epoch)
+        assert np.array_equal(location_of_image[satellite], rows)  # a pair is one location
+        assert np.array_equal(location_of_image[uav], rows)
+        for first, second, row in zip(satellite[::2], satellite[1::2], rows[::2]):
+            dates = {epoch_of_file[str(tables.images[i])] for i in (first, second)}
+            assert dates == {"2018", "2020"}  # the two tiles of a location: both epochs
+            epochs_seen[row] |= dates
+    assert all(seen == {"2018", "2020"} for seen in epochs_seen.values() if seen)
 
 
 # --- embedding ----------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from .backbones import BACKBONES, DEFAULT_BACKBONE
 from .losses import GEOGRAPHIC_PARTS, PARTS
 
 CONFIG_FILE = "config.yaml"
+APPEARANCE_SIDES = ("off", "satellite", "uav", "both")
 
 
 @dataclass
@@ -74,6 +75,13 @@ class TrainConfig:
     augment_shift: float = 0.04  # largest shift, a share of the image side per axis
     augment_turn_deg: float = 5.0
     augment_scale: float = 0.06
+    # Sensor-gap randomisation (geotiles.appearance.SensorGapRanges at this strength: per-channel
+    # gamma and gains, blur, resampling, haze, contrast, shadow, noise, JPEG, colour transfer) on
+    # the images of one side: "satellite" | "uav" | "both" | "off". The satellite side by default:
+    # the product is what differs from region to region, the views come from one simulator.
+    appearance: str = "satellite"
+    appearance_strength: float = 1.0
+    appearance_probability: float = 0.5  # chance per image
 
     # validation, run, device
     val_every: int = 1  # epochs between validations (when the index has 'test' locations); 0: never
@@ -206,6 +214,10 @@ def validate(config: TrainConfig, world_size: int = 1, source=None) -> None:
             and 0 <= config.augment_scale <= 0.5):
         fail("augment_shift must lie in [0, 0.25], augment_turn_deg in [0, 45] and "
              "augment_scale in [0, 0.5]")
+    if config.appearance not in APPEARANCE_SIDES:
+        fail(f"appearance must be one of {', '.join(APPEARANCE_SIDES)}, not {config.appearance!r}")
+    if not 0 <= config.appearance_strength <= 2 or not 0 <= config.appearance_probability <= 1:
+        fail("appearance_strength must lie in [0, 2] and appearance_probability in [0, 1]")
     per_batch = config.pairs_per_location * world_size
     if config.batch_size % per_batch:
         fail(f"batch_size {config.batch_size} must be a multiple of pairs_per_location x "

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from PIL import Image
 from torch import Tensor
 
+from geotiles.appearance import SensorGapRanges, apply_sensor_gap, draw_sensor_gap, to_uint8
 from geotiles.denseuav import select_setting
 from geotiles.errors import InputError
 from geotiles.index import Index, index_path
@@ -317,6 +318,31 @@ def _colour_jitter(x: Tensor, factors: Tensor) -> Tensor:
          + grey.mean(dim=(2, 3), keepdim=True)).clamp(0.0, 1.0)
     grey = _luma(x)
     return ((x - grey) * saturation + grey).clamp(0.0, 1.0)
+
+
+def randomise_appearance(pixels: np.ndarray, seeds: np.ndarray, *, probability: float,
+                         strength: float, group: int = 1) -> np.ndarray:
+    """A copy of uint8 (N, S, S, 3) images, each given with chance ``probability`` its own
+    sensor gap (geotiles.appearance, ranges at ``strength``).
+
+    Rows come in consecutive groups of ``group`` images of one location (a batch's V pairs);
+    colour transfer takes its reference from the image's group, i.e. another epoch's tile of
+    the same ground when the pairs were drawn epoch first. ``seeds`` (N,): one per image, drawn
+    by the caller, from which everything about that image is drawn; a group never straddles two
+    DDP ranks, so a run is the same on any device and split over ranks (numpy on the CPU,
+    before the images go to the device)."""
+    ranges = SensorGapRanges().scaled(strength)
+    out = np.array(pixels, dtype=np.uint8, copy=True)
+    for row, seed in enumerate(seeds):
+        rng = np.random.default_rng(int(seed))
+        if rng.random() >= probability:
+            continue
+        gap = draw_sensor_gap(rng, ranges)
+        first = row - row % group
+        reference = pixels[first + int(rng.integers(group))].astype(np.float32) / 255.0
+        image = pixels[row].astype(np.float32) / 255.0
+        out[row] = to_uint8(apply_sensor_gap(image, gap, rng, reference))
+    return out
 
 
 def _luma(x: Tensor) -> Tensor:

@@ -68,6 +68,7 @@ from .data import (
     embed_arrays,
     normalise,
     pair_tables,
+    randomise_appearance,
 )
 from .losses import GEOGRAPHIC_PARTS, g2cl_loss
 from .metrics import recall_at_k, sdm_at_k
@@ -432,14 +433,20 @@ def _run_epoch(trainer: Trainer, epoch: int, progress: bool) -> dict:
 
 
 def _batch_images(trainer: Trainer, view_ids: np.ndarray, pair_draws: torch.Tensor,
-                  draws: torch.Tensor) -> torch.Tensor:
+                  draws: torch.Tensor, appearance_seeds: np.ndarray | None) -> torch.Tensor:
     """This rank's share of one side of a batch: decoded, augmented and normalised."""
     config, device = trainer.config, trainer.ranks.device
-    pixels = torch.from_numpy(np.asarray(trainer.cache[view_ids[trainer.local_pairs]]))
+    local = trainer.local_pairs
+    pixels = np.asarray(trainer.cache[view_ids[local]])
+    if appearance_seeds is not None:
+        pixels = randomise_appearance(pixels, appearance_seeds[local],
+                                      probability=config.appearance_probability,
+                                      strength=config.appearance_strength,
+                                      group=config.pairs_per_location)
+    pixels = torch.from_numpy(pixels)
     # Left channels-last after the permute: on a 2-core CPU MobileNetV2 trained about a fifth
     # faster from such a batch than from a contiguous NCHW copy.
     pixels = pixels.to(device, non_blocking=True).permute(0, 3, 1, 2)
-    local = trainer.local_pairs
     augmented = augment(pixels, pair_draws[local], draws[local],
                         probability=config.augment_probability, jitter=config.jitter,
                         shift=config.augment_shift, turn_deg=config.augment_turn_deg,
@@ -459,8 +466,11 @@ def _step(trainer: Trainer, batch_rows, pair_rng, augment_rng, epoch: int, step:
                                                      dtype=np.float32))
     draws = torch.from_numpy(augment_rng.random((2, config.batch_size, AUGMENT_DRAWS),
                                                 dtype=np.float32))
-    images = [_batch_images(trainer, satellite_ids, pair_draws, draws[0]),
-              _batch_images(trainer, uav_ids, pair_draws, draws[1])]
+    seeds = augment_rng.integers(0, 2**63 - 1, size=(2, config.batch_size))
+    sides = {"satellite": (0,), "uav": (1,), "both": (0, 1), "off": ()}[config.appearance]
+    images = [_batch_images(trainer, ids, pair_draws, draws[side],
+                            seeds[side] if side in sides else None)
+              for side, ids in enumerate((satellite_ids, uav_ids))]
     location = torch.from_numpy(location_rows).to(device)
 
     autocast = (torch.autocast(device.type, dtype=trainer.amp_dtype)

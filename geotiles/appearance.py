@@ -103,3 +103,192 @@ def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
         buffer, format="JPEG", quality=quality, subsampling="4:2:0", optimize=False
     )
     return buffer.getvalue()
+
+
+# --- sensor gaps: broader randomisation for training (g2cl draws one per image) ----------------
+#
+# A satellite product differs from a drone mosaic by more than a camera's look: its own colour
+# processing per channel, a resolution and resampling chain, product JPEG, atmosphere, sensor
+# noise, and shadows of another time of day. Training that sees only one such gap learns that
+# one; drawing a new one per image teaches the encoder to ignore the whole family. Each effect
+# is a plain function of a float RGB image in [0, 1] so that it can be checked on its own.
+
+
+def channel_gamma(image: np.ndarray, gammas) -> np.ndarray:
+    """Per-channel tone curve x ** gamma (gamma > 1 darkens the mid-tones of that channel)."""
+    return np.clip(image, 0.0, 1.0) ** np.asarray(gammas, dtype=np.float32)
+
+
+def white_balance(image: np.ndarray, gains) -> np.ndarray:
+    """Per-channel gains, clipped to [0, 1]."""
+    return np.clip(image * np.asarray(gains, dtype=np.float32), 0.0, 1.0)
+
+
+def gaussian_blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
+    if sigma_px <= 0.0:
+        return image
+    return ndimage.gaussian_filter(image, sigma=(sigma_px, sigma_px, 0.0), mode="reflect")
+
+
+def resample(image: np.ndarray, factor: float) -> np.ndarray:
+    """Down to ``factor`` (< 1) of the size with an area average, then back up bilinearly: the
+    detail a coarser product never had, with the softness of its upsampling."""
+    if factor >= 1.0:
+        return image
+    rows, cols = image.shape[:2]
+    small = (max(1, round(cols * factor)), max(1, round(rows * factor)))
+    pixels = Image.fromarray(to_uint8(image))
+    coarse = pixels.resize(small, Image.Resampling.BOX).resize((cols, rows), Image.Resampling.BILINEAR)
+    return np.asarray(coarse, dtype=np.float32) / 255.0
+
+
+def jpeg_round_trip(image: np.ndarray, quality: int) -> np.ndarray:
+    """The image after JPEG encoding at ``quality`` and decoding (blocks, ringing, chroma loss)."""
+    with Image.open(io.BytesIO(encode_jpeg(image, quality))) as decoded:
+        return np.asarray(decoded.convert("RGB"), dtype=np.float32) / 255.0
+
+
+def add_haze(image: np.ndarray, amount: float) -> np.ndarray:
+    """Blend ``amount`` of the airlight in (lifts the blacks, lowers the contrast)."""
+    return image * np.float32(1.0 - amount) + AIRLIGHT_RGB * np.float32(amount)
+
+
+def add_noise(image: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """Independent Gaussian noise of standard deviation ``sigma`` (in [0, 1] units) per sample."""
+    if sigma <= 0.0:
+        return image
+    return np.clip(image + rng.normal(0.0, sigma, image.shape).astype(np.float32), 0.0, 1.0)
+
+
+def scale_contrast(image: np.ndarray, factor: float) -> np.ndarray:
+    """Contrast about the image's mean level."""
+    pivot = image.mean()
+    return np.clip((image - pivot) * np.float32(factor) + pivot, 0.0, 1.0)
+
+
+def cast_shadow(image: np.ndarray, strength: float, angle_deg: float, offset: float) -> np.ndarray:
+    """Darken the half of the image beyond a straight edge by ``strength`` (0: none, 1: black):
+    the edge runs across the image at ``angle_deg``, ``offset`` (-1..1) of the half-diagonal
+    from the centre, softened over a twentieth of the side, as a cloud or building shadow."""
+    rows, cols = image.shape[:2]
+    y, x = np.mgrid[0:rows, 0:cols].astype(np.float32)
+    y, x = (y - (rows - 1) / 2) / max(rows, cols), (x - (cols - 1) / 2) / max(rows, cols)
+    angle = np.deg2rad(angle_deg)
+    signed = x * np.cos(angle) + y * np.sin(angle) - offset * 0.5 * np.sqrt(2.0)
+    inside = 1.0 / (1.0 + np.exp(-signed / 0.05 * 4.0))  # 0 .. 1 across the soft edge
+    return image * (1.0 - np.float32(strength) * inside[..., None])
+
+
+def colour_transfer(image: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Per-channel mean and standard deviation of ``reference`` given to ``image`` (Reinhard's
+    transfer, in RGB): another epoch's or sensor's colours on this image's ground."""
+    mean, std = image.mean(axis=(0, 1)), image.std(axis=(0, 1))
+    target_mean, target_std = reference.mean(axis=(0, 1)), reference.std(axis=(0, 1))
+    scale = np.where(std > 1e-6, target_std / np.maximum(std, 1e-6), 1.0)
+    return np.clip((image - mean) * scale + target_mean, 0.0, 1.0).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class SensorGap:
+    """One draw of every effect; the neutral values leave an image as it is."""
+
+    gammas: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    gains: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    blur_sigma_px: float = 0.0
+    resample_factor: float = 1.0
+    haze: float = 0.0
+    contrast: float = 1.0
+    shadow_strength: float = 0.0
+    shadow_angle_deg: float = 0.0
+    shadow_offset: float = 0.0
+    noise_sigma: float = 0.0
+    jpeg_quality: int = 100  # 100: no JPEG round trip
+    transfer: bool = False  # take the colours of a reference image first
+
+
+@dataclass(frozen=True)
+class SensorGapRanges:
+    """How far each effect goes, and how often, at strength 1. Chosen from what separates
+    products, not from any benchmark's degradation:
+
+    - gamma 0.75..1.35 per channel and gains 0.85..1.15 per channel: the spread of colour
+      processing between satellite products, seasons and drone cameras;
+    - blur sigma 0..1.5 px and resampling to 0.4..1 of the size (half the time): from a sharp
+      mosaic to a product 2.5 times coarser;
+    - haze 0..0.25, contrast 0.7..1.3;
+    - a shadow edge darkening one side by 0..0.5, a third of the time;
+    - noise sigma 0..0.03 (8 of 255);
+    - JPEG quality 30..95, half the time; colour transfer from another image, a quarter.
+    """
+
+    gamma: tuple[float, float] = (0.75, 1.35)
+    gain: tuple[float, float] = (0.85, 1.15)
+    blur_sigma_px: tuple[float, float] = (0.0, 1.5)
+    resample_factor: tuple[float, float] = (0.4, 1.0)
+    resample_chance: float = 0.5
+    haze: tuple[float, float] = (0.0, 0.25)
+    contrast: tuple[float, float] = (0.7, 1.3)
+    shadow_strength: tuple[float, float] = (0.0, 0.5)
+    shadow_chance: float = 1 / 3
+    noise_sigma: tuple[float, float] = (0.0, 0.03)
+    jpeg_quality: tuple[int, int] = (30, 95)
+    jpeg_chance: float = 0.5
+    transfer_chance: float = 0.25
+
+    def scaled(self, strength: float) -> SensorGapRanges:
+        """Every range's distance from neutral times ``strength`` (0: nothing changes)."""
+        def around(bounds, neutral):
+            return tuple(neutral + strength * (b - neutral) for b in bounds)
+
+        return SensorGapRanges(
+            gamma=around(self.gamma, 1.0), gain=around(self.gain, 1.0),
+            blur_sigma_px=around(self.blur_sigma_px, 0.0),
+            resample_factor=around(self.resample_factor, 1.0), resample_chance=self.resample_chance,
+            haze=around(self.haze, 0.0), contrast=around(self.contrast, 1.0),
+            shadow_strength=around(self.shadow_strength, 0.0), shadow_chance=self.shadow_chance,
+            noise_sigma=around(self.noise_sigma, 0.0),
+            jpeg_quality=tuple(int(round(q)) for q in around(self.jpeg_quality, 100)),
+            jpeg_chance=self.jpeg_chance if strength > 0 else 0.0,
+            transfer_chance=self.transfer_chance if strength > 0 else 0.0)
+
+
+def draw_sensor_gap(rng: np.random.Generator, ranges: SensorGapRanges) -> SensorGap:
+    """One gap, drawn in a fixed order (a seeded generator always gives the same)."""
+    gammas = tuple(float(g) for g in rng.uniform(*ranges.gamma, size=3))
+    gains = tuple(float(g) for g in rng.uniform(*ranges.gain, size=3))
+    blur = float(rng.uniform(*ranges.blur_sigma_px))
+    factor = float(rng.uniform(*ranges.resample_factor))
+    factor = factor if rng.random() < ranges.resample_chance else 1.0
+    haze = float(rng.uniform(*ranges.haze))
+    contrast = float(rng.uniform(*ranges.contrast))
+    shadow = float(rng.uniform(*ranges.shadow_strength))
+    shadow = shadow if rng.random() < ranges.shadow_chance else 0.0
+    angle, offset = float(rng.uniform(0.0, 360.0)), float(rng.uniform(-0.8, 0.8))
+    noise = float(rng.uniform(*ranges.noise_sigma))
+    quality = int(rng.integers(ranges.jpeg_quality[0], ranges.jpeg_quality[1] + 1))
+    quality = quality if rng.random() < ranges.jpeg_chance else 100
+    transfer = bool(rng.random() < ranges.transfer_chance)
+    return SensorGap(gammas, gains, blur, factor, haze, contrast, shadow, angle, offset, noise,
+                     quality, transfer)
+
+
+def apply_sensor_gap(image: np.ndarray, gap: SensorGap, rng: np.random.Generator,
+                     reference: np.ndarray | None = None) -> np.ndarray:
+    """A new float image in [0, 1]: colour transfer (when drawn and a ``reference`` is given),
+    then in the order light meets them: shadow (ground), haze (atmosphere), blur and resampling
+    (optics, product resolution), gains and gamma (sensor and colour processing), contrast, noise
+    (sensor), JPEG (product); ``rng`` draws the noise."""
+    out = image.astype(np.float32)
+    if gap.transfer and reference is not None:
+        out = colour_transfer(out, reference.astype(np.float32))
+    if gap.shadow_strength > 0.0:
+        out = cast_shadow(out, gap.shadow_strength, gap.shadow_angle_deg, gap.shadow_offset)
+    out = add_haze(out, gap.haze)
+    out = gaussian_blur(out, gap.blur_sigma_px)
+    out = resample(out, gap.resample_factor)
+    out = channel_gamma(white_balance(out, gap.gains), gap.gammas)
+    out = scale_contrast(out, gap.contrast)
+    out = add_noise(out, gap.noise_sigma, rng)
+    if gap.jpeg_quality < 100:
+        out = jpeg_round_trip(out, gap.jpeg_quality)
+    return np.clip(out, 0.0, 1.0).astype(np.float32)

@@ -1,0 +1,131 @@
+"""The sensor-gap effects of geotiles.appearance, each on a tiny image whose statistics can be
+worked out by hand, and their use in training (g2cl.data.randomise_appearance)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from geotiles.appearance import (
+    AIRLIGHT_RGB,
+    SensorGap,
+    SensorGapRanges,
+    add_haze,
+    add_noise,
+    apply_sensor_gap,
+    cast_shadow,
+    channel_gamma,
+    colour_transfer,
+    draw_sensor_gap,
+    gaussian_blur,
+    jpeg_round_trip,
+    resample,
+    scale_contrast,
+    white_balance,
+)
+
+
+def constant(value, px: int = 16) -> np.ndarray:
+    return np.broadcast_to(np.asarray(value, np.float32), (px, px, 3)).copy()
+
+
+def checkerboard(px: int = 16) -> np.ndarray:
+    board = (np.add.outer(np.arange(px), np.arange(px)) % 2).astype(np.float32)
+    return np.repeat(board[..., None], 3, axis=2)
+
+
+def test_channel_gamma_and_white_balance_act_per_channel():
+    assert np.allclose(channel_gamma(constant(0.25), (1.0, 2.0, 0.5))[0, 0], [0.25, 0.0625, 0.5])
+    balanced = white_balance(constant([0.4, 0.6, 0.4]), (2.0, 2.0, 0.5))
+    assert np.allclose(balanced[0, 0], [0.8, 1.0, 0.2])  # 1.2 clipped to 1
+
+
+def test_blur_keeps_the_mean_and_smooths_a_checkerboard():
+    board = checkerboard()
+    blurred = gaussian_blur(board, 1.0)
+    assert blurred.mean() == pytest.approx(0.5, abs=1e-3)
+    assert blurred.std() < 0.1 * board.std()
+    assert gaussian_blur(board, 0.0) is board
+
+
+def test_resampling_to_half_averages_each_two_by_two_cell():
+    # Each 2 x 2 cell of a one-pixel checkerboard averages to 0.5: the coarse product has no
+    # trace of it; a constant stays as it is.
+    coarse = resample(checkerboard(), 0.5)
+    assert np.allclose(coarse, 128 / 255, atol=1 / 255)
+    assert np.allclose(resample(constant(0.4), 0.5), 0.4, atol=1 / 255)
+    assert np.array_equal(resample(checkerboard(), 1.0), checkerboard())
+
+
+def test_jpeg_loses_more_at_low_quality():
+    noisy = np.random.default_rng(0).random((32, 32, 3)).astype(np.float32)
+    errors = [np.abs(jpeg_round_trip(noisy, q) - noisy).mean() for q in (95, 30)]
+    assert errors[0] < errors[1]
+    assert np.allclose(jpeg_round_trip(constant(0.5), 30), 0.5, atol=2 / 255)
+
+
+def test_haze_blends_towards_the_airlight():
+    assert np.allclose(add_haze(constant(0.0), 0.2)[0, 0], 0.2 * AIRLIGHT_RGB)
+    assert np.allclose(add_haze(constant(0.5), 1.0)[0, 0], AIRLIGHT_RGB)
+
+
+def test_noise_has_the_asked_standard_deviation():
+    image = constant(0.5, px=64)
+    noisy = add_noise(image, 0.02, np.random.default_rng(1))
+    assert (noisy - image).std() == pytest.approx(0.02, rel=0.05)
+    assert abs((noisy - image).mean()) < 0.002
+
+
+def test_contrast_keeps_the_mean_and_scales_the_spread():
+    image = 0.25 + 0.5 * checkerboard()  # 0.25 / 0.75, mean 0.5, std 0.25
+    flatter = scale_contrast(image, 0.6)
+    assert flatter.mean() == pytest.approx(0.5, abs=1e-6)
+    assert flatter.std() == pytest.approx(0.15, abs=1e-6)
+
+
+def test_shadow_darkens_the_far_side_of_its_edge():
+    # Edge through the centre, normal pointing to +x (angle 0): the right side darkened by
+    # half, the left side untouched, far from the soft edge.
+    shaded = cast_shadow(constant(0.8, px=40), 0.5, 0.0, 0.0)
+    assert np.allclose(shaded[:, :10], 0.8, atol=1e-3)
+    assert np.allclose(shaded[:, -10:], 0.4, atol=1e-3)
+
+
+def test_colour_transfer_takes_the_reference_statistics():
+    rng = np.random.default_rng(2)
+    image = (0.2 + 0.3 * rng.random((24, 24, 3))).astype(np.float32)
+    reference = (0.5 + 0.1 * rng.random((24, 24, 3))).astype(np.float32)
+    moved = colour_transfer(image, reference)
+    assert np.allclose(moved.mean(axis=(0, 1)), reference.mean(axis=(0, 1)), atol=1e-5)
+    assert np.allclose(moved.std(axis=(0, 1)), reference.std(axis=(0, 1)), atol=1e-5)
+
+
+def test_a_neutral_gap_and_strength_zero_change_nothing():
+    image = np.random.default_rng(3).random((16, 16, 3)).astype(np.float32)
+    assert np.allclose(apply_sensor_gap(image, SensorGap(), np.random.default_rng(0)), image,
+                       atol=1e-6)
+    drawn = draw_sensor_gap(np.random.default_rng(4), SensorGapRanges().scaled(0.0))
+    expected = dataclasses.replace(SensorGap(), shadow_angle_deg=drawn.shadow_angle_deg,
+                                   shadow_offset=drawn.shadow_offset)
+    assert drawn == expected
+
+
+def test_training_randomisation_is_seeded_per_image_and_honours_its_probability():
+    from g2cl.data import randomise_appearance
+
+    pixels = np.random.default_rng(5).integers(0, 256, (6, 24, 24, 3), dtype=np.uint8)
+    seeds = np.arange(6) * 1000 + 7
+    assert np.array_equal(randomise_appearance(pixels, seeds, probability=0.0, strength=1.0),
+                          pixels)
+    changed = randomise_appearance(pixels, seeds, probability=1.0, strength=1.0, group=2)
+    assert all(not np.array_equal(changed[i], pixels[i]) for i in range(6))
+    # Groups of 2 images never straddle a DDP rank's share: the second rank's 4 images come out
+    # as they do in the whole batch.
+    share = randomise_appearance(pixels[2:], seeds[2:], probability=1.0, strength=1.0, group=2)
+    assert np.array_equal(share, changed[2:])
+    assert np.array_equal(
+        randomise_appearance(pixels, seeds + 1, probability=1.0, strength=1.0, group=2)[0:1],
+        randomise_appearance(pixels[:2], seeds[:2] + 1, probability=1.0, strength=1.0,
+                             group=2)[0:1])

@@ -27,7 +27,7 @@ from geotiles.denseuav import select_setting
 from geotiles.errors import InputError
 from geotiles.index import Index, index_path
 from geotiles.outputs import free_disk_bytes, process_alive
-from geotiles.split import TEST, TRAIN
+from geotiles.split import TEST, TRAIN, VAL
 
 from .backbones import autocast_dtype
 from .config import TrainConfig
@@ -360,7 +360,9 @@ class PairTables:
     ``images``: absolute paths, the row order of the cache. ``satellite_of[row]`` and
     ``uav_of[row]``: positions in ``images`` of that location's tiles (empty arrays when it has
     none). ``train_rows``: locations with both kinds, split 'train' (or all, when unsplit).
-    Validation: UAV views of 'test' locations against every satellite tile of every location.
+    Validation: UAV views of the 'val' locations against every satellite tile of every location;
+    an index split before validation blocks existed (no 'val') validates on 'test' as before,
+    ``validates_on`` says which.
     """
 
     images: list[Path]
@@ -374,6 +376,7 @@ class PairTables:
     gallery_images: np.ndarray
     gallery_rows: np.ndarray
     lonlat: np.ndarray  # (L, 2) location centres
+    validates_on: str = VAL
 
     @property
     def has_validation(self) -> bool:
@@ -415,14 +418,16 @@ def pair_tables(index: Index, config: TrainConfig) -> PairTables:
     split = locations["split"].to_numpy()
     unsplit = not (split != "").any()
     is_train = np.ones(len(locations), bool) if unsplit else split == TRAIN
-    is_test = np.zeros(len(locations), bool) if unsplit else split == TEST
+    validates_on = VAL if (split == VAL).any() else TEST
+    is_query = np.zeros(len(locations), bool) if unsplit else split == validates_on
 
     tile_rows = rows.to_numpy(dtype=np.int64)
     platform = tiles["platform"].to_numpy()
     satellite = platform == "satellite"
     # The cache holds every satellite tile (the gallery) and the UAV views that are trained on
-    # or queried; the views of buffer locations are never read.
-    wanted = satellite | (platform == "uav") & (is_train | is_test)[tile_rows]
+    # or validated on; the views of buffer locations (and of test, when validating on val) are
+    # never read.
+    wanted = satellite | (platform == "uav") & (is_train | is_query)[tile_rows]
     images = [index.image_path(p) for p in tiles["location"].to_numpy()[wanted]]
     headings = np.where(satellite, np.nan, tiles["heading_deg"].to_numpy(np.float64))[wanted]
     if not config.north_up:
@@ -439,7 +444,7 @@ def pair_tables(index: Index, config: TrainConfig) -> PairTables:
     if len(train_rows) == 0:
         raise InputError(source, "no training location has both a satellite tile and a UAV view "
                                  "(after the setting, scale and altitude filters)")
-    query_images = np.flatnonzero(~image_is_satellite & is_test[image_rows])
+    query_images = np.flatnonzero(~image_is_satellite & is_query[image_rows])
     gallery_images = np.flatnonzero(image_is_satellite)
     return PairTables(
         images=images,
@@ -453,6 +458,7 @@ def pair_tables(index: Index, config: TrainConfig) -> PairTables:
         gallery_images=gallery_images,
         gallery_rows=image_rows[gallery_images],
         lonlat=locations[["lon", "lat"]].to_numpy(dtype=np.float64),
+        validates_on=validates_on,
     )
 
 

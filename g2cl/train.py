@@ -167,8 +167,9 @@ def warmup_cosine(total_steps: int, warmup_steps: int):
 
 def validation_metrics(encoder, tables: PairTables, cache: np.ndarray,
                        device: torch.device, progress: bool = False) -> dict[str, float]:
-    """Recall@1, Recall@5 and SDM@1 of the test locations' UAV views against every satellite
-    tile of every location (distractors included), as DenseUAV's protocol ranks them."""
+    """Recall@1, Recall@5 and SDM@1 of the validation UAV views (``tables.validates_on``)
+    against every satellite tile of every location (distractors included), as DenseUAV's
+    protocol ranks them."""
     queries = embed_arrays(encoder, cache, indices=tables.query_images,
                            batch_size=VALIDATION_BATCH, device=device, progress=progress)
     gallery = embed_arrays(encoder, cache, indices=tables.gallery_images,

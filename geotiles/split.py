@@ -5,6 +5,11 @@ of training images in the test set. Here whole square blocks go to test, and eve
 whose centre lies within the buffer distance of a test location's centre is set aside as 'buffer':
 neither trained on nor used as a query (it may still serve as a gallery distractor).
 
+With a validation fraction, further blocks of what would be training ground become 'val': the
+queries that pick a checkpoint and stop training early, so that model selection never looks at
+a test view. They are carved after the test blocks (the test split is the same with or without
+them), and the buffer keeps them apart from test and from train alike.
+
 Whether footprints still overlap depends on their size, so the split measures the overlap that
 remains between test and training footprints (the union of each location's tile footprints) and
 says which buffer would leave none: two footprints cannot meet when their centres are farther
@@ -25,7 +30,7 @@ from .errors import InputError
 from .index import index_path, read_index, update_index
 from .outputs import holds_lock
 
-TRAIN, TEST, BUFFER = "train", "test", "buffer"
+TRAIN, TEST, BUFFER, VAL = "train", "test", "buffer", "val"
 BLOCKS_ALONG_LONGEST_SIDE = 5
 # Footprints that merely touch share slivers of rounding error, not ground.
 OVERLAP_TOLERANCE_M2 = 1e-6
@@ -44,6 +49,8 @@ class SplitReport:
     overlap_area_m2: float  # test footprint area also covered by training footprints
     overlap_share: float  # that area over the whole test footprint area
     buffer_for_no_overlap_m: float
+    val: int = 0
+    val_fraction: float = 0.0  # achieved share of all locations in val
 
 
 def location_footprints(locations: gpd.GeoDataFrame, tiles: gpd.GeoDataFrame, crs) -> np.ndarray:
@@ -59,19 +66,37 @@ def location_footprints(locations: gpd.GeoDataFrame, tiles: gpd.GeoDataFrame, cr
     )
 
 
+def _block_of(xy: np.ndarray, block_m: float) -> np.ndarray:
+    cells = np.floor((xy - xy.min(axis=0)) / block_m).astype(np.int64)
+    return np.unique(cells, axis=0, return_inverse=True)[1].ravel()
+
+
 def _choose_test_blocks(xy: np.ndarray, block_m: float, test_fraction: float, seed: int):
     """Boolean test mask: a seeded random set of blocks whose size is closest to the fraction."""
-    cells = np.floor((xy - xy.min(axis=0)) / block_m).astype(np.int64)
-    blocks, block_of = np.unique(cells, axis=0, return_inverse=True)
-    block_of = block_of.ravel()
-    if len(blocks) < 2:
+    block_of = _block_of(xy, block_m)
+    if block_of.max() < 1:
         raise InputError(
             None, f"all locations fall in one {block_m:g} m block: use a smaller --block"
         )
-    order = np.random.default_rng(seed).permutation(len(blocks))
-    cumulative = np.cumsum(np.bincount(block_of, minlength=len(blocks))[order])[:-1]
-    taken = int(np.argmin(np.abs(cumulative - test_fraction * len(xy)))) + 1
-    return np.isin(block_of, order[:taken])
+    return _take_blocks(block_of, np.ones(len(xy), bool), test_fraction * len(xy),
+                        np.random.default_rng(seed), keep_one_out=True)
+
+
+def _take_blocks(block_of: np.ndarray, eligible: np.ndarray, wanted: float,
+                 rng: np.random.Generator, keep_one_out: bool) -> np.ndarray:
+    """Mask of the eligible locations of a seeded random run of blocks whose count of eligible
+    locations is closest to ``wanted`` (at least one block; with ``keep_one_out`` never all, so
+    none when there is only one)."""
+    counts = np.bincount(block_of[eligible], minlength=block_of.max() + 1)
+    blocks = np.flatnonzero(counts)
+    order = blocks[rng.permutation(len(blocks))]
+    cumulative = np.cumsum(counts[order])
+    if keep_one_out:
+        cumulative = cumulative[:-1]
+    if len(cumulative) == 0:  # one block, which must stay out
+        return np.zeros(len(block_of), bool)
+    taken = int(np.argmin(np.abs(cumulative - wanted))) + 1
+    return eligible & np.isin(block_of, order[:taken])
 
 
 def assign_split(
@@ -82,14 +107,22 @@ def assign_split(
     buffer_m: float,
     seed: int = 0,
     block_m: float | None = None,
+    val_fraction: float = 0.0,
 ) -> tuple[np.ndarray, SplitReport]:
-    """Split labels ('train' / 'test' / 'buffer') in the order of ``locations``, and a report.
+    """Split labels ('train' / 'test' / 'buffer', and 'val' with a ``val_fraction``) in the
+    order of ``locations``, and a report.
 
     ``block_m`` defaults to a fifth of the longest side of the locations' extent, but no less
     than the buffer: a buffer wider than the blocks would swallow the blocks around each test one.
+    Validation blocks are drawn among the locations that are at least the buffer away from test
+    (with a generator of its own, so the test blocks do not change); training locations within
+    the buffer of a validation location go to 'buffer' too.
     """
     if not 0 < test_fraction < 1:
         raise InputError(None, f"the test fraction must lie between 0 and 1, not {test_fraction}")
+    if not 0 <= val_fraction < 1 - test_fraction:
+        raise InputError(None, f"the validation fraction must lie in [0, {1 - test_fraction:g}) "
+                               f"beside a test fraction of {test_fraction:g}, not {val_fraction}")
     if buffer_m < 0:
         raise InputError(None, f"the buffer must not be negative ({buffer_m} m)")
     crs = locations.estimate_utm_crs()
@@ -102,6 +135,20 @@ def assign_split(
     gap = cKDTree(xy[is_test]).query(xy[~is_test])[0]
     labels = np.full(len(xy), TEST, dtype=object)
     labels[~is_test] = np.where(gap < buffer_m, BUFFER, TRAIN)
+    if val_fraction > 0 and (labels == TRAIN).any():
+        is_val = _take_blocks(_block_of(xy, block_m), labels == TRAIN, val_fraction * len(xy),
+                              np.random.default_rng([seed, 1]), keep_one_out=True)
+        labels[is_val] = VAL
+        if is_val.any():
+            training = labels == TRAIN
+            near_val = cKDTree(xy[is_val]).query(xy[training])[0] < buffer_m
+            labels[np.flatnonzero(training)[near_val]] = BUFFER
+        if not is_val.any() or not (labels == TRAIN).any():
+            raise InputError(
+                None,
+                f"the region is too small for validation blocks beside {block_m:g} m test "
+                f"blocks and a {buffer_m:g} m buffer: no {'validation' if not is_val.any() else 'training'}"
+                " location is left; use a smaller buffer or no validation fraction")
     if not (labels == TRAIN).any():
         raise InputError(
             None,
@@ -129,6 +176,8 @@ def assign_split(
         overlap_area_m2=float(overlap),
         overlap_share=float(overlap / test_union.area) if test_union.area > 0 else 0.0,
         buffer_for_no_overlap_m=float(2 * radius.max()),
+        val=int((labels == VAL).sum()),
+        val_fraction=float((labels == VAL).mean()),
     )
     return labels, report
 
@@ -142,6 +191,7 @@ def split_dataset(
     seed: int = 0,
     block_m: float | None = None,
     overwrite: bool = False,
+    val_fraction: float = 0.0,
 ) -> SplitReport:
     """Assign ``locations.split`` of the index in ``directory`` and record the report in meta."""
     index = read_index(directory)
@@ -153,6 +203,7 @@ def split_dataset(
         labels, report = assign_split(
             index.locations, index.tiles,
             test_fraction=test_fraction, buffer_m=buffer_m, seed=seed, block_m=block_m,
+            val_fraction=val_fraction,
         )
     except InputError as exc:
         raise InputError(index_path(directory), exc.problem) from exc

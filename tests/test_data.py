@@ -371,3 +371,13 @@ def test_resized_array_of_an_open_jpeg_matches_loading_it(tmp_path):
     with Image.open(tmp_path / "p.jpg") as image:
         opened = resized_array(image, 16)
     assert np.array_equal(opened, load_resized(tmp_path / "p.jpg", 16))
+
+
+def test_pair_tables_validate_on_val_and_never_read_test_views(tmp_path):
+    make_dataset(tmp_path / "d", splits={0: "test", 1: "test", 2: "buffer", 3: "val"})
+    tables = pair_tables(read_index(tmp_path / "d"), TrainConfig(index=str(tmp_path / "d")))
+    assert tables.validates_on == "val"
+    assert sorted(tables.query_rows) == [3, 3]
+    assert list(tables.train_rows) == list(range(4, 20))
+    assert not any(tables.images[i].name.startswith(("L000_uav", "L001_uav"))
+                   for i in range(len(tables.images)))

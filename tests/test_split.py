@@ -11,6 +11,7 @@ import shapely
 from click.testing import CliRunner
 
 from geotiles.cli import main
+from geotiles.errors import InputError
 from geotiles.geodesy import haversine_m
 from geotiles.index import make_locations, make_tiles, read_index, write_index
 from geotiles.photos import ground_rectangle
@@ -154,3 +155,38 @@ def test_default_blocks_are_a_fifth_of_the_region_but_not_narrower_than_the_buff
     assert 280 / 5 <= report.block_m <= 280 / 5 * 1.03
     _, report = assign_split(locations, tiles, test_fraction=0.3, buffer_m=100)
     assert report.block_m == 100
+
+
+def nearest_haversine(locations, labels, label, other):
+    """Distance from each ``label`` location to its nearest ``other`` location, brute force."""
+    targets = locations[labels == other]
+    return np.array([haversine_m(x, y, targets.lon.to_numpy(), targets.lat.to_numpy()).min()
+                     for x, y in zip(locations[labels == label].lon,
+                                     locations[labels == label].lat)])
+
+
+def test_validation_blocks_keep_the_buffer_from_test_and_from_train():
+    locations, tiles = grid(n=20)
+    plain, _ = assign_split(locations, tiles, test_fraction=0.25, buffer_m=45.0, seed=2)
+    labels, report = assign_split(locations, tiles, test_fraction=0.25, buffer_m=45.0, seed=2,
+                                  val_fraction=0.15)
+    assert set(labels) == {"train", "test", "buffer", "val"}
+    assert report.val == (labels == "val").sum() > 0
+    assert report.train == (labels == "train").sum() > 0
+    assert np.array_equal(labels == "test", plain == "test")  # the test split is unchanged
+    # Planar UTM distances decide the split; haversine agrees with them to well under a metre.
+    tolerance = 0.05
+    assert nearest_haversine(locations, labels, "val", "test").min() >= 45.0 - tolerance
+    assert nearest_haversine(locations, labels, "val", "train").min() >= 45.0 - tolerance
+    assert nearest_haversine(locations, labels, "train", "test").min() >= 45.0 - tolerance
+    # Only locations within the buffer of test or val were set aside.
+    near = np.minimum(nearest_haversine(locations, labels, "buffer", "test"),
+                      nearest_haversine(locations, labels, "buffer", "val"))
+    assert near.max() < 45.0 + tolerance
+
+
+def test_validation_that_leaves_no_training_location_is_a_clear_error():
+    locations, tiles = grid(n=6)
+    with pytest.raises(InputError, match="too small for validation blocks"):
+        assign_split(locations, tiles, test_fraction=0.3, buffer_m=50.0, seed=0,
+                     val_fraction=0.3)

@@ -23,19 +23,25 @@ from . import options
     help="Side of the square blocks in metres [default: a fifth of the region's longest "
     "side, at least the buffer].",
 )
+@click.option(
+    "--val-fraction", type=options.finite(0, 1, max_open=True), default=0.0, show_default=True,
+    help="Share of all locations to put in 'val' blocks, apart from test and train by the "
+    "buffer: the queries g2cl train validates on (best.pt), never the test views.",
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="Which blocks go to test.")
 @options.overwrite
-def split(directory, test_fraction, buffer_m, block_m, seed, overwrite):
-    """Write locations.split ('train' / 'test' / 'buffer') into the index in DIRECTORY."""
+def split(directory, test_fraction, buffer_m, block_m, val_fraction, seed, overwrite):
+    """Write locations.split ('train' / 'test' / 'buffer' / 'val') into the index in DIRECTORY."""
     from ..split import split_dataset
 
     report = split_dataset(
         directory, test_fraction=test_fraction, buffer_m=buffer_m, seed=seed, block_m=block_m,
-        overwrite=overwrite,
+        overwrite=overwrite, val_fraction=val_fraction,
     )
     click.echo(
         f"{report.train} train, {report.test} test ({report.test_fraction:.1%}), "
-        f"{report.buffer} buffer; {report.block_m:.1f} m blocks, {report.buffer_m:g} m buffer"
+        + (f"{report.val} val, " if report.val else "")
+        + f"{report.buffer} buffer; {report.block_m:.1f} m blocks, {report.buffer_m:g} m buffer"
     )
     if report.overlap_pairs:
         click.echo(

@@ -144,6 +144,7 @@ def run_pipeline(args) -> Path:
             for name, value in camera.items()))
     overrides = {name: getattr(args, name) for name in OVERRIDABLE if getattr(args, name) is not None}
     preset = replace(preset, **overrides)
+    preset = fit_preset_to_region(preset, args.ortho or args.rasters[0], args.nodata, overrides)
     check_preset(preset, args.nodata)
     out = Path(args.out)
     inputs = [*args.rasters, *([args.ortho] if args.ortho else []), *([args.photos] if args.photos else [])]
@@ -161,11 +162,13 @@ def _run_steps(run: Run, args, preset: Preset) -> Path:
 
     if not run.done("train"):
         log("training")
-        train_step(run, TrainConfig(index=str(data), epochs=preset.epochs, batch_size=preset.batch_size,
+        batch_size, epochs, fitted = fit_training_to_split(data, preset, args)
+        train_step(run, TrainConfig(index=str(data), epochs=epochs, batch_size=batch_size,
                                     image_size=preset.image_size, lr=preset.lr, seed=preset.seed,
                                     device=args.device, cache_dir=str(run.out / "cache")),
                    progress)
-        run.finish("train", seconds=round(time.perf_counter() - started, 1))
+        run.finish("train", batch_size=batch_size, epochs=epochs, fitted=fitted,
+                   seconds=round(time.perf_counter() - started, 1))
 
     if not run.done("evaluate"):
         log("evaluating")
@@ -208,12 +211,91 @@ def _run_steps(run: Run, args, preset: Preset) -> Path:
         flights = json.loads((out / "eval-flights" / "metrics.json").read_text())["flights"]
 
     write_report(out, run, metrics, "Region run", photos)
+    add_sizing_report(out / "report.md", run)
     if registered is not None or (photos is not None and "fix_error_m" in photos):
         add_registration_report(out / "report.md", registered, photos)
     if flights is not None:
         add_flights_report(out / "report.md", flights)
     log(f"done in {time.perf_counter() - started:.0f} s: {out / 'report.md'}")
     return out / "report.md"
+
+
+# --- settings fitted to the region's size (g2cl.sizing) --------------------------------------
+
+GEOMETRY_OPTIONS = ("size_m", "spacing_m", "altitudes_m", "buffer_m")
+TRAINING_OPTIONS = ("batch_size", "epochs")
+
+
+def ortho_ground_size(ortho, nodata: float | None) -> tuple[float, float]:
+    """Width and height in ground metres of the orthophoto's valid pixels' bounds."""
+    from geotiles.grid import region_crs, to_ground
+    from geotiles.raster import open_source, valid_pixel_bounds
+
+    source = open_source(ortho, nodata)
+    with source.open() as dataset:
+        crs = dataset.crs
+    bounds = valid_pixel_bounds(source)
+    if bounds is None:
+        raise InputError(ortho, "has no valid pixel")
+    left, bottom, right, top = to_ground(crs, bounds, region_crs([(crs, bounds)]))
+    return right - left, top - bottom
+
+
+def fit_preset_to_region(preset: Preset, ortho, nodata: float | None, given: dict) -> Preset:
+    """The preset with its ground geometry scaled to the orthophoto's size
+    (g2cl.sizing.fit_geometry), unless a geometry option was given; logs the choice."""
+    from g2cl.sizing import Camera, Geometry, fit_geometry, with_geometry
+
+    if any(name in given for name in GEOMETRY_OPTIONS):
+        return preset
+    width, height = ortho_ground_size(ortho, nodata)
+    geometry = Geometry(preset.size_m, preset.spacing_m, tuple(preset.altitudes_m),
+                        preset.jitter_m, preset.buffer_m)
+    camera = Camera(preset.hfov_deg, preset.view_size[1] / preset.view_size[0],
+                    CutOptions().scale_ratio ** (preset.scales - 1))
+    fit = fit_geometry(width, height, geometry, camera, source=ortho)
+    log(fit.describe(width, height))
+    return with_geometry(preset, fit.geometry) if fit.factor != 1.0 else preset
+
+
+def fit_training_to_split(data: Path, preset: Preset, args) -> tuple[int, int, str]:
+    """(batch size, epochs, why) for the training locations the split left
+    (g2cl.sizing.fit_training); options given on the command line are kept."""
+    from g2cl.sizing import fit_training
+
+    index = read_index(data)
+    tiles = index.tiles
+    with_both = set(tiles.loc[tiles["platform"] == "satellite", "location_id"]) & set(
+        tiles.loc[tiles["platform"] == "uav", "location_id"])
+    train = index.locations[index.locations["split"] == "train"]
+    count = int(train["location_id"].isin(with_both).sum())
+    advice = (f"use a larger orthophoto, a smaller --buffer (now {preset.buffer_m:g} m) or a "
+              f"smaller --test-fraction (now {preset.test_fraction:g})")
+    fit = fit_training(count, preset.batch_size, TrainConfig().pairs_per_location, preset.epochs,
+                       source=data, advice=advice)
+    given = [f"{option} {value} as given" for option, value in
+             (("--batch-size", args.batch_size), ("--epochs", args.epochs)) if value is not None]
+    if given:
+        fit = replace(fit, batch_size=args.batch_size or fit.batch_size,
+                      epochs=args.epochs or fit.epochs)
+    why = "; ".join([f"{count} training locations, {fit.steps_per_epoch} steps per epoch", *given]
+                    ) if given else fit.describe(count, preset.batch_size, preset.epochs)
+    log(why)
+    return fit.batch_size, fit.epochs, why
+
+
+def add_sizing_report(report: Path, run: Run) -> None:
+    """Append how the geometry, the batch and the epochs were chosen to report.md."""
+    preset = run.state["settings"]["preset"]
+    train = run.state["done"].get("train", {})
+    lines = ["", "## Settings fitted to the region (g2cl.sizing)", "",
+             f"- geometry: tiles {preset['size_m']:.1f} m every {preset['spacing_m']:.1f} m, views "
+             f"from {', '.join(f'{a:g}' for a in preset['altitudes_m'])} m, buffer "
+             f"{preset['buffer_m']:.1f} m (the preset's scaled to the orthophoto when no geometry "
+             "option is given)",
+             f"- training: {train.get('fitted', 'not recorded (a run from before sizing)')}; "
+             f"batch {train.get('batch_size', '?')} pairs, {train.get('epochs', '?')} epochs", ""]
+    write_text_atomic(report, report.read_text().rstrip("\n") + "\n" + "\n".join(lines))
 
 
 def _done_with(run: Run, step: str, facts: dict) -> bool:

@@ -104,8 +104,11 @@ REGIONS = {
 
 def satellite_version(ortho: str | os.PathLike, target: str | os.PathLike, *, nodata: float | None,
                       gsd_m: float = 0.5, shift_m: tuple[float, float] = (1.2, -0.8),
-                      jpeg_quality: int = 50, seed: int = 0) -> Path:
+                      jpeg_quality: int = 50, seed: int = 0, process=None) -> Path:
     """A coarser, differently processed "satellite" raster of an orthophoto, written to ``target``.
+
+    ``process(rgb, rng) -> uint8 RGB`` replaces the processing below (after the reprojection,
+    before the shift) with another: benchmarks/robust.py makes a gap nobody tuned on with it.
 
     What changes, and why each is realistic for a satellite product against a drone mosaic:
 
@@ -147,24 +150,40 @@ def satellite_version(ortho: str | os.PathLike, target: str | os.PathLike, *, no
     valid = coverage > 0.5
 
     rgb = np.moveaxis(pixels, 0, -1)
+    out = (_product_look if process is None else process)(rgb, np.random.default_rng(seed),
+                                                          jpeg_quality)
+    out = np.maximum(out, 1)
+    out[~valid] = 0
+    return _write_shifted(out, target, utm, transform, shift_m)
+
+
+def _product_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int) -> np.ndarray:
+    """The processing of :func:`satellite_version`'s docstring, on float RGB in 0..255."""
     blurred = Image.fromarray(np.clip(rgb, 0, 255).astype(np.uint8)).filter(ImageFilter.GaussianBlur(0.8))
     x = np.asarray(blurred, np.float32) / 255.0
     luma = x @ np.array([0.299, 0.587, 0.114], np.float32)
     x = luma[..., None] + 0.75 * (x - luma[..., None])  # less saturated
     x = x * np.array([0.94, 0.98, 1.06], np.float32)  # cooler white balance
     x = 0.08 + 0.85 * np.clip(x, 0, 1) ** 1.15  # gamma, haze lifts the blacks
-    rng = np.random.default_rng(seed)
     x = x * 255 + rng.normal(0, 3.0, x.shape).astype(np.float32)
-    buffer = io.BytesIO()
-    Image.fromarray(np.clip(x, 0, 255).astype(np.uint8)).save(buffer, "JPEG", quality=jpeg_quality)
-    out = np.asarray(Image.open(io.BytesIO(buffer.getvalue())).convert("RGB")).copy()
-    out = np.maximum(out, 1)
-    out[~valid] = 0
+    return jpeg_round_trip(x, jpeg_quality)
 
+
+def jpeg_round_trip(x: np.ndarray, quality: int) -> np.ndarray:
+    """uint8 RGB after a JPEG round trip of float RGB in 0..255."""
+    buffer = io.BytesIO()
+    Image.fromarray(np.clip(x, 0, 255).astype(np.uint8)).save(buffer, "JPEG", quality=quality)
+    return np.asarray(Image.open(io.BytesIO(buffer.getvalue())).convert("RGB")).copy()
+
+
+def _write_shifted(out: np.ndarray, target: Path, utm, transform, shift_m) -> Path:
+    """``out`` written to ``target`` (temporary name, then renamed) with its georeferencing
+    shifted by ``shift_m`` (east, north) metres."""
     shifted = rasterio.Affine(transform.a, transform.b, transform.c + shift_m[0],
                               transform.d, transform.e, transform.f + shift_m[1])
     target.parent.mkdir(parents=True, exist_ok=True)
     temporary = target.with_name(target.name + ".partial")
+    height, width = out.shape[:2]
     profile = dict(driver="GTiff", width=width, height=height, count=3, dtype="uint8", crs=utm,
                    transform=shifted, nodata=0, tiled=True, blockxsize=256, blockysize=256,
                    compress="deflate")

@@ -1,0 +1,377 @@
+"""Issue 13: today's recipe against the robust recipe, on gaps neither was tuned on.
+
+    python benchmarks/robust.py --baseline-code DIR                  # every study, seeds 0 1 2
+    python benchmarks/robust.py --baseline-code DIR --studies naip --seeds 0
+    python benchmarks/robust.py --table-only
+
+DIR is a checkout of commit 3b46ea3 (the last commit before issue 13: per-side flips, uniform
+tile draws, no sensor-gap randomisation): ``git worktree add DIR 3b46ea3``; its runs are made by
+that code (its own benchmarks/ablation.py ``run_one``, in a subprocess), so "today" is exactly
+what was pushed, not an imitation. Its shared data must be at DIR/../shared/data, as in a
+workplace checkout (a symlink does).
+
+Studies (each region prepared once with the region pipeline's own steps, as ablation.py does):
+
+- ``naip``: naip-xt (views from NAIP 2020, tiles from 2009/2012/2015/2018) at the region
+  pipeline's default budget (12 epochs, batch 64, 128 px, lr 3e-4), L_P + L_G.
+- ``gap``: banepa-ux, drone views from the 13 cm Banepa orthophoto against a satellite version
+  made by :func:`unseen_look` (0.7 m, channel cross-talk, warm cast, S-curve, sharpening, noise
+  on luminance, JPEG 40): operations neither recipe's augmentation has, and other settings than
+  regions.satellite_version's; and banepa-ss, the same region with views and tiles from the
+  same orthophoto, the same-source reference. Default pipeline budget.
+- ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
+  the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
+- ``select``: which checkpoint to evaluate: naip-xt with 'val' blocks (geotiles split
+  --val-fraction 0.1), robust recipe validated every epoch; best.pt (by val) and last.pt are
+  both evaluated on the test views.
+
+What each recipe was tuned on: today's on zanzibar-xp (benchmarks/ablation.py PUSH_BUDGET's
+note); the robust recipe's ranges (geotiles.appearance.SensorGapRanges, TrainConfig's
+augment_*) were set from what separates products and UAV poses, before any run here, and
+were not changed after. Neither saw banepa-ux's look, and naip-xt's test locations are seen
+only here. Results: benchmarks/results/robust.md and .csv, rewritten after every run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "pipelines"))
+sys.path.insert(0, str(HERE))
+
+from ablation import (ABLATION_BUDGET, Row, _record, _settings, claim, prepare_region,  # noqa: E402
+                      release, run_one)
+from regions import REGIONS, SHARED_DATA, Region, jpeg_round_trip, satellite_version  # noqa: E402
+
+RESULTS = HERE / "results"
+DEFAULT_WORK = HERE / "_work" / "robust"
+BASELINE_COMMIT = "3b46ea3"
+# The region pipeline's default training budget (pipelines/train_region.py Preset).
+PIPELINE_BUDGET = dict(epochs=12, batch_size=64, image_size=128, lr=3e-4, warmup_epochs=1.0,
+                       val_every=0)
+ALL_PARTS = ("P", "GS", "GU", "GC")
+
+
+def unseen_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int) -> np.ndarray:
+    """A satellite product look that no augmentation here draws (float RGB 0..255 -> uint8):
+    channel cross-talk (a colour matrix, not per-channel gains), a warm cast, an S-shaped tone
+    curve, an unsharp mask (sharpening halos), noise on luminance only, then JPEG."""
+    from PIL import Image, ImageFilter
+
+    x = np.clip(rgb, 0, 255) / 255.0
+    mix = np.array([[0.82, 0.15, 0.03], [0.08, 0.80, 0.12], [0.02, 0.22, 0.76]], np.float32)
+    x = np.clip(x @ mix.T * np.array([1.10, 1.0, 0.86], np.float32), 0, 1)
+    x = x + 0.6 * (x * x * (3 - 2 * x) - x)  # towards smoothstep: an S-curve
+    sharpened = Image.fromarray((np.clip(x, 0, 1) * 255).astype(np.uint8)).filter(
+        ImageFilter.UnsharpMask(radius=2, percent=90, threshold=2))
+    x = np.asarray(sharpened, np.float32)
+    x = x + rng.normal(0, 5.0, x.shape[:2]).astype(np.float32)[..., None]
+    return jpeg_round_trip(x, jpeg_quality)
+
+
+@dataclass(frozen=True)
+class Study:
+    name: str
+    region: Region
+    budget: dict
+    rows: tuple[tuple[str, str, dict], ...]  # (row, label, TrainConfig overrides)
+    recipes: tuple[str, ...] = ("today", "robust")
+    val_fraction: float = 0.0
+
+
+def regions(work: Path) -> dict[str, Region]:
+    """naip-xt as the ablation has it, and the two Banepa regions of the gap study."""
+    unseen = work / "banepa-ux" / "inputs" / "banepa_unseen_70cm.tif"
+    return {
+        "naip-xt": REGIONS["naip-xt"],
+        # Region.inputs joins an absolute path to the shared data folder as that path.
+        "banepa-ux": replace(REGIONS["banepa-xp"], name="banepa-ux",
+                             kind="cross-platform, unseen look: 13 cm UAV orthophoto against a "
+                                  "0.7 m satellite version no recipe was tuned on",
+                             satellite=(str(unseen),), preset=dict(tile_px=128)),
+        "banepa-ss": replace(REGIONS["banepa-xp"], name="banepa-ss",
+                             kind="same source: views and tiles from the 13 cm orthophoto",
+                             satellite=(REGIONS["banepa-xp"].ortho,), preset={}),
+    }
+
+
+def make_unseen_raster(work: Path) -> None:
+    target = work / "banepa-ux" / "inputs" / "banepa_unseen_70cm.tif"
+    if not target.is_file():
+        satellite_version(SHARED_DATA / REGIONS["banepa-xp"].ortho, target, nodata=0.0,
+                          gsd_m=0.7, shift_m=(-1.5, 1.0), jpeg_quality=40, seed=13,
+                          process=unseen_look)
+
+
+def studies(work: Path) -> dict[str, list[Study]]:
+    found = regions(work)
+    full = (("8", "L_P + L_G", {"parts": ALL_PARTS}),)
+    ablation = {**ABLATION_BUDGET, **REGIONS["naip-xt"].budget}
+    return {
+        "naip": [Study("naip", found["naip-xt"], PIPELINE_BUDGET, full)],
+        "gap": [Study("gap", found["banepa-ux"], PIPELINE_BUDGET, full),
+                Study("gap", found["banepa-ss"], PIPELINE_BUDGET, full)],
+        "ablation": [Study("ablation", found["naip-xt"], ablation,
+                           (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
+                           recipes=("robust",))],
+        "select": [Study("select", found["naip-xt"], {**PIPELINE_BUDGET, "val_every": 1}, full,
+                         recipes=("robust",), val_fraction=0.1)],
+    }
+
+
+def run_folder(work: Path, study: Study, recipe: str, row: str, seed: int) -> Path:
+    # naip's today rows are where ablation.py --rows 8 --set epochs=12 --set image_size=128
+    # of the baseline code puts them (runs/8), so a study begun that way is picked up.
+    name = row if (recipe, study.name) in (("today", "naip"), ("today", "gap")) else \
+        f"{study.name}-{recipe}-{row}"
+    return work / study.region.name / "runs" / name / f"seed{seed}"
+
+
+def prepared(work: Path, study: Study, progress: bool) -> Path:
+    """The study's dataset; with a validation fraction, a copy of it re-split with 'val'."""
+    from geotiles.split import split_dataset
+
+    if study.region.name == "banepa-ux":
+        make_unseen_raster(work)
+    data = prepare_region(study.region, work, progress)
+    if not study.val_fraction:
+        return data
+    target = work / study.region.name / f"prep-val{study.val_fraction:g}" / "data"
+    if not (target / "index.gpkg").is_file():
+        staging = target.with_name("data.partial")
+        shutil.rmtree(staging, ignore_errors=True)
+        shutil.copytree(data, staging)
+        preset = json.loads((data.parent / "pipeline.json").read_text())["settings"]["preset"]
+        split_dataset(staging, test_fraction=preset["test_fraction"], buffer_m=preset["buffer_m"],
+                      seed=preset["seed"], overwrite=True, val_fraction=study.val_fraction)
+        os.replace(staging, target)
+    return target
+
+
+def config_for(data: Path, study: Study, overrides: dict, seed: int, cache: Path):
+    from g2cl.config import TrainConfig
+
+    return TrainConfig(index=str(data), seed=seed, device="cpu", cache_dir=str(cache),
+                       **{**study.budget, **overrides})
+
+
+def run_today(code: Path, data: Path, out: Path, config) -> dict:
+    """One run by the baseline code, in a subprocess (its TrainConfig has none of the new
+    fields; the ones it has are passed as they are)."""
+    from g2cl.config import TrainConfig
+
+    fields = {k: v for k, v in _settings(config).items()
+              if k in TrainConfig.__dataclass_fields__ and k not in NEW_FIELDS}
+    program = (
+        "import json, sys; from pathlib import Path\n"
+        f"sys.path[:0] = [{str(code / 'benchmarks')!r}, {str(code / 'pipelines')!r}]\n"
+        "from ablation import run_one\n"
+        "from g2cl.config import TrainConfig\n"
+        f"fields = json.loads({json.dumps(json.dumps(fields))})\n"
+        "fields = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}\n"
+        f"run_one(Path({str(data)!r}), Path({str(out)!r}), TrainConfig(**fields), False)\n")
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    subprocess.run([sys.executable, "-c", program], env=env, check=True, cwd=code)
+    return json.loads((out / "result.json").read_text())
+
+
+# Fields issue 13 added to TrainConfig: the baseline code has none of them.
+NEW_FIELDS = ("augment_shift", "augment_turn_deg", "augment_scale", "appearance",
+              "appearance_strength", "appearance_probability")
+
+
+def finished(out: Path, config, recipe: str) -> dict | None:
+    path = out / "result.json"
+    if not path.is_file():
+        return None
+    result = json.loads(path.read_text())
+    expected = _settings(config)
+    stored = result["config"]
+    # Where the data and cache lie is the run folder's region (work folders move); the rest
+    # must match.
+    keys = [k for k in expected if (recipe == "robust" or k not in NEW_FIELDS)
+            and k not in ("index", "cache_dir", "device")]
+    same = all(stored.get(k) == expected[k] for k in keys)
+    return result if same else None
+
+
+def evaluate_best(out: Path, data: Path, config) -> dict:
+    """best.pt (chosen on the val views) evaluated on the test views into out/eval-best."""
+    from g2cl.checkpoint import load_encoder
+    from g2cl.evaluate import evaluate
+    from g2cl.train import BEST
+    from geotiles.index import read_index
+
+    done = out / "eval-best" / "metrics.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    encoder, _ = load_encoder(out / "train" / BEST, device="cpu")
+    return evaluate(encoder, read_index(data), out / "eval-best", image_size=config.image_size,
+                    temperature=config.tau, north_up=config.north_up, device="cpu",
+                    overwrite=True)
+
+
+def run_study(study: Study, work: Path, seeds, code: Path | None, progress: bool) -> None:
+    data = prepared(work, study, progress)
+    cache = work / study.region.name / "cache"
+    for seed in seeds:
+        for recipe in study.recipes:
+            for row, _, overrides in study.rows:
+                config = config_for(data, study, overrides, seed, cache)
+                out = run_folder(work, study, recipe, row, seed)
+                if finished(out, config, recipe) is not None:
+                    continue
+                if recipe == "today" and code is None:
+                    print(f"[robust] {study.region.name} today row {row} seed {seed}: needs "
+                          "--baseline-code", file=sys.stderr, flush=True)
+                    continue
+                if not claim(out):
+                    continue
+                try:
+                    if recipe == "today":
+                        if out.exists():
+                            shutil.rmtree(out)
+                        result = run_today(code, data, out, config)
+                    else:
+                        result = run_one(data, out, config, progress)
+                    if study.name == "select":
+                        evaluate_best(out, data, config)
+                finally:
+                    release(out)
+                m = result["metrics"]
+                print(f"[robust] {study.name} {study.region.name} {recipe} row {row} seed {seed}: "
+                      f"R@1 {m['recall@1']:.3f} (train {result['train_seconds']:.0f} s)",
+                      file=sys.stderr, flush=True)
+                write_table(work)
+
+
+def collect(work: Path):
+    import pandas as pd
+
+    records = []
+    for name, group in studies(work).items():
+        for study in group:
+            data_root = work / study.region.name / "prep" / "data"
+            for recipe in study.recipes:
+                for row, label, overrides in study.rows:
+                    for seed_dir in sorted((run_folder(work, study, recipe, row, 0).parent).glob("seed*")):
+                        if not seed_dir.is_dir():
+                            continue
+                        seed = int(seed_dir.name[4:])
+                        data = data_root if not study.val_fraction else \
+                            work / study.region.name / f"prep-val{study.val_fraction:g}" / "data"
+                        config = config_for(data, study, overrides, seed, work / study.region.name / "cache")
+                        result = finished(seed_dir, config, recipe)
+                        if result is None:
+                            continue
+                        base = {"study": name, "region": study.region.name, "recipe": recipe}
+                        checkpoints = [("last", result["metrics"])]
+                        best = seed_dir / "eval-best" / "metrics.json"
+                        if best.is_file():
+                            checkpoints.append(("best", json.loads(best.read_text())))
+                        for checkpoint, metrics in checkpoints:
+                            record = _record(Row(row, label), seed, metrics, result)
+                            records.append({**base, "checkpoint": checkpoint, **record})
+    return pd.DataFrame.from_records(records)
+
+
+def _mean_sd(values) -> str:
+    values = np.asarray(values, np.float64) * 100
+    if len(values) == 1:
+        return f"{values[0]:.1f}"
+    return f"{values.mean():.1f} ± {values.std(ddof=1):.1f}"
+
+
+def write_table(work: Path, results: Path = RESULTS) -> Path:
+    frame = collect(work)
+    lines = ["# Robustness (issue 13): today's recipe against the robust one", "",
+             "Command: `python benchmarks/robust.py --baseline-code DIR` (DIR: a checkout of "
+             f"{BASELINE_COMMIT}). See the script's docstring for what each recipe was tuned on.",
+             "", "- **today**: commit 3b46ea3 as pushed (flips drawn per side, tiles drawn "
+             "uniformly, colour jitter only).",
+             "- **robust**: this branch's defaults (mirror and quarter turns per pair, each side "
+             "its own small shift/turn/scale, epoch-first tile draws, sensor-gap randomisation "
+             "of the satellite side).", "",
+             "Every run: MobileNetV2, ImageNet weights, CPU, 2 cores shared with other jobs "
+             "(seconds are slowed by them; results are not). Mean ± sample standard deviation "
+             "over seeds; Δ is paired by seed.", ""]
+    if frame.empty:
+        lines.append("No finished run yet.")
+    else:
+        lines += ["| study | region | recipe | row | checkpoint | seeds | R@1 % | SDM@1 % | "
+                  "R@5 % | median error m | train s (median) |", "|" + "---|" * 11]
+        keys = ["study", "region", "recipe", "row", "checkpoint"]
+        for key, part in frame.groupby(keys, sort=False):
+            lines.append("| " + " | ".join(map(str, key)) + f" | {len(part)} | "
+                         f"{_mean_sd(part['recall@1'])} | {_mean_sd(part['sdm@1'])} | "
+                         f"{_mean_sd(part['recall@5'])} | {part['median_error_m'].mean():.1f} | "
+                         f"{part['train_seconds'].median():.0f} |")
+        lines += ["", "Paired differences of R@1 (points):", ""]
+        last = frame[frame["checkpoint"] == "last"]
+        for region in last["region"].unique():
+            here = last[(last["region"] == region) & (last["row"] == "8")]
+            pivot = here.pivot_table(index="seed", columns="recipe", values="recall@1")
+            if {"today", "robust"} <= set(pivot.columns):
+                both = pivot.dropna()
+                if len(both):
+                    lines.append(f"- {region}, robust − today: "
+                                 f"{_mean_sd(both['robust'] - both['today'])} ({len(both)} seed(s))")
+        ablation = last[last["study"] == "ablation"].pivot_table(index="seed", columns="row",
+                                                                  values="recall@1")
+        if {"1", "8"} <= set(ablation.columns) and len(ablation.dropna()):
+            both = ablation.dropna()
+            lines.append(f"- ablation (robust recipe, naip-xt), row 8 − row 1: "
+                         f"{_mean_sd(both['8'] - both['1'])} ({len(both)} seed(s))")
+        select = frame[frame["study"] == "select"].pivot_table(index="seed", columns="checkpoint",
+                                                              values="recall@1")
+        if {"best", "last"} <= set(select.columns) and len(select.dropna()):
+            both = select.dropna()
+            lines.append(f"- select (naip-xt with val blocks), best.pt by val − last.pt: "
+                         f"{_mean_sd(both['best'] - both['last'])} ({len(both)} seed(s))")
+    lines.append("")
+    results.mkdir(parents=True, exist_ok=True)
+    target = results / "robust.md"
+    temporary = target.with_name(target.name + ".partial")
+    temporary.write_text("\n".join(lines))
+    os.replace(temporary, target)
+    if not frame.empty:
+        frame.to_csv(results / "robust.csv.partial", index=False)
+        os.replace(results / "robust.csv.partial", results / "robust.csv")
+    return target
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--studies", default="naip,gap,ablation,select")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--baseline-code", help=f"a checkout of {BASELINE_COMMIT} for 'today'")
+    parser.add_argument("--work", default=str(DEFAULT_WORK))
+    parser.add_argument("--table-only", action="store_true")
+    parser.add_argument("-q", "--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    work = Path(args.work).resolve()
+    code = Path(args.baseline_code).resolve() if args.baseline_code else None
+    progress = not args.quiet and sys.stderr.isatty()
+    catalogue = studies(work)
+    if not args.table_only:
+        for name in args.studies.split(","):
+            for study in catalogue[name]:
+                run_study(study, work, [int(s) for s in args.seeds.split(",")], code, progress)
+    print(write_table(work))
+    return 0
+
+
+if __name__ == "__main__":
+    from runs import exit_cleanly
+
+    exit_cleanly(main)

@@ -120,6 +120,7 @@ def world(tmp_path_factory) -> Path:
     inputs = root / "inputs"
     inputs.mkdir()
     position_raster(inputs / "ortho.tif", "EPSG:32633", LON0, LAT0, extent_m=300, res_m=1.0)
+    position_raster(inputs / "tiny.tif", "EPSG:32633", LON0, LAT0, extent_m=40, res_m=1.0)
     (inputs / "garbage.tif").write_bytes(os.urandom(2048))
     (inputs / "empty.tif").write_bytes(b"")
     write_raster(inputs / "plain.tif", np.zeros((3, 64, 64), np.uint8), None,
@@ -278,6 +279,10 @@ CASES = {
                                                       str(w / "user_folder")], r"no index here"),
     "split/test fraction nan": Case("geotiles", lambda w: ["split", str(w / "ds"), "--test-fraction", "nan",
                                                             "--buffer", "20"], r"not a finite"),
+    "split/val fraction past what test leaves": Case("geotiles", lambda w: ["split", str(w / "ds"), "--test-fraction",
+                                                                          "0.5", "--buffer", "20", "--val-fraction",
+                                                                          "0.6"],
+                                                     r"validation fraction must lie in \[0, 0\.5\)"),
     "neighbours/no index": Case("geotiles", lambda w: ["neighbours", str(w / "inputs"), "--k", "4"], r"no index here"),
     "info/garbage index": Case("geotiles", lambda w: ["info", str(w / "inputs" / "garbage.tif")], r"garbage\.tif"),
     # --- photos
@@ -317,6 +322,9 @@ CASES = {
                                                    "--set", "lr=nan", *G2], r"lr must be a finite"),
     "train/--set tau=inf": Case("g2cl", lambda w: ["train", "--index", str(w / "small"), "--out", str(w / "o"),
                                                     "--set", "tau=inf", *G2], r"tau must be a finite"),
+    "train/--set appearance=sky": Case("g2cl", lambda w: ["train", "--index", str(w / "small"), "--out", str(w / "o"),
+                                                           "--set", "appearance=sky", *G2],
+                                       r"appearance must be one of off, satellite, uav, both"),
     "train/unknown backbone": Case("g2cl", lambda w: ["train", "--index", str(w / "small"), "--out", str(w / "o"),
                                                        "--backbone", "nope", *G2], r"backbone 'nope'"),
     "train/missing index": Case("g2cl", lambda w: ["train", "--index", str(w / "nope"), "--out", str(w / "o"), *G2],
@@ -480,6 +488,10 @@ CASES = {
                                         lambda w: [str(w / "inputs" / "ortho.tif"), "--out", str(w / "o"),
                                                    "--tile-px", "100000", "-q"],
                                         r"bad setting: tile_px", marks=(pytest.mark.slow,)),
+    "train_region/orthophoto too small": Case("pipelines/train_region.py",
+                                              lambda w: [str(w / "inputs" / "tiny.tif"), "--out", str(w / "o"), "-q"],
+                                              r"tiny\.tif: the region is 40 x 40 m of valid ground: .* would do",
+                                              marks=(pytest.mark.slow,)),
     "train_region/garbage raster": Case("pipelines/train_region.py",
                                         lambda w: [str(w / "inputs" / "garbage.tif"), "--out", str(w / "o"), "-q"],
                                         r"garbage\.tif", marks=(pytest.mark.slow,)),

@@ -141,9 +141,17 @@ def prepared(work: Path, study: Study, progress: bool) -> Path:
     """The study's dataset; with a validation fraction, a copy of it re-split with 'val'."""
     from geotiles.split import split_dataset
 
-    if study.region.name == "banepa-ux":
-        make_unseen_raster(work)
-    data = prepare_region(study.region, work, progress)
+    prep = work / study.region.name / "prep"
+    state = prep / "pipeline.json"
+    steps = set(json.loads(state.read_text())["done"]) if state.is_file() else set()
+    if {"cut", "simulate", "neighbours", "split"} <= steps:
+        # Prepared once (by this script or ablation.py, from whichever checkout): reused as it
+        # is, wherever the shared data folder was reached from then.
+        data = prep / "data"
+    else:
+        if study.region.name == "banepa-ux":
+            make_unseen_raster(work)
+        data = prepare_region(study.region, work, progress)
     if not study.val_fraction:
         return data
     target = work / study.region.name / f"prep-val{study.val_fraction:g}" / "data"

@@ -45,13 +45,17 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "pipelines"))
-sys.path.insert(0, str(HERE))
+from geotiles.appearance import decode_jpeg, encode_jpeg
+from geotiles.outputs import atomic_file, write_text_atomic
 
-from ablation import (ABLATION_BUDGET, Row, _record, _settings, claim, prepare_region,  # noqa: E402
-                      release, run_one)
-from regions import REGIONS, SHARED_DATA, Region, jpeg_round_trip, satellite_version  # noqa: E402
+if __package__:  # imported as benchmarks.robust
+    from .ablation import ABLATION_BUDGET, Row, _record, _settings, claim, prepare_region, release, run_one
+    from .regions import REGIONS, SHARED_DATA, Region
+else:  # run as a script: its folder is the first on the path
+    from ablation import ABLATION_BUDGET, Row, _record, _settings, claim, prepare_region, release, run_one
+    from regions import REGIONS, SHARED_DATA, Region
+
+HERE = Path(__file__).resolve().parent
 
 RESULTS = HERE / "results"
 DEFAULT_WORK = HERE / "_work" / "robust"
@@ -63,12 +67,12 @@ ALL_PARTS = ("P", "GS", "GU", "GC")
 
 
 def unseen_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int) -> np.ndarray:
-    """A satellite product look that no augmentation here draws (float RGB 0..255 -> uint8):
+    """A satellite product look that no augmentation here draws (uint8 RGB -> uint8 RGB):
     channel cross-talk (a colour matrix, not per-channel gains), a warm cast, an S-shaped tone
     curve, an unsharp mask (sharpening halos), noise on luminance only, then JPEG."""
     from PIL import Image, ImageFilter
 
-    x = np.clip(rgb, 0, 255) / 255.0
+    x = rgb.astype(np.float32) / 255.0
     mix = np.array([[0.82, 0.15, 0.03], [0.08, 0.80, 0.12], [0.02, 0.22, 0.76]], np.float32)
     x = np.clip(x @ mix.T * np.array([1.10, 1.0, 0.86], np.float32), 0, 1)
     x = x + 0.6 * (x * x * (3 - 2 * x) - x)  # towards smoothstep: an S-curve
@@ -76,7 +80,7 @@ def unseen_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int) ->
         ImageFilter.UnsharpMask(radius=2, percent=90, threshold=2))
     x = np.asarray(sharpened, np.float32)
     x = x + rng.normal(0, 5.0, x.shape[:2]).astype(np.float32)[..., None]
-    return jpeg_round_trip(x, jpeg_quality)
+    return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
 
 
 @dataclass(frozen=True)
@@ -105,12 +109,35 @@ def regions(work: Path) -> dict[str, Region]:
     }
 
 
-def make_unseen_raster(work: Path) -> None:
+UNSEEN_GSD_M, UNSEEN_SHIFT_M, UNSEEN_JPEG, UNSEEN_SEED = 0.7, (-1.5, 1.0), 40, 13
+
+
+def make_unseen_raster(work: Path) -> Path:
+    """banepa-ux's satellite raster: the orthophoto area-averaged to 0.7 m in UTM and shifted by
+    ``geotiles degrade`` with every effect off, then :func:`unseen_look` on the whole image."""
+    import rasterio
+
+    from geotiles.degrade import DegradeSettings, degrade
+
     target = work / "banepa-ux" / "inputs" / "banepa_unseen_70cm.tif"
-    if not target.is_file():
-        satellite_version(SHARED_DATA / REGIONS["banepa-xp"].ortho, target, nodata=0.0,
-                          gsd_m=0.7, shift_m=(-1.5, 1.0), jpeg_quality=40, seed=13,
-                          process=unseen_look)
+    if target.is_file():
+        return target
+    plain = target.with_name("banepa_plain_70cm.tif")
+    if not plain.is_file():
+        neutral = DegradeSettings(gsd_m=UNSEEN_GSD_M, blur_sigma_px=0.0, saturation=1.0,
+                                  white_balance=(1.0, 1.0, 1.0), gamma=1.0, black_level=0.0,
+                                  white_level=1.0, noise_sigma=0.0, jpeg_quality=None,
+                                  shift_m=UNSEEN_SHIFT_M)
+        degrade(SHARED_DATA / REGIONS["banepa-xp"].ortho, plain, neutral, nodata=0.0)
+    with rasterio.open(plain) as source:
+        profile, pixels = source.profile, np.moveaxis(source.read(), 0, -1)
+    valid = (pixels != 0).any(axis=2)
+    out = unseen_look(pixels, np.random.default_rng(UNSEEN_SEED), UNSEEN_JPEG)
+    out = np.maximum(out, 1)
+    out[~valid] = 0
+    with atomic_file(target) as temporary, rasterio.open(temporary, "w", **profile) as dst:
+        dst.write(np.moveaxis(out, -1, 0))
+    return target
 
 
 def studies(work: Path) -> dict[str, list[Study]]:
@@ -349,12 +376,10 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     lines.append("")
     results.mkdir(parents=True, exist_ok=True)
     target = results / "robust.md"
-    temporary = target.with_name(target.name + ".partial")
-    temporary.write_text("\n".join(lines))
-    os.replace(temporary, target)
+    write_text_atomic(target, "\n".join(lines))
     if not frame.empty:
-        frame.to_csv(results / "robust.csv.partial", index=False)
-        os.replace(results / "robust.csv.partial", results / "robust.csv")
+        with atomic_file(results / "robust.csv") as temporary:
+            frame.to_csv(temporary, index=False)
     return target
 
 
@@ -380,6 +405,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from runs import exit_cleanly
+    from g2cl.pipeline.cli import exit_cleanly
 
     exit_cleanly(main)

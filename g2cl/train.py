@@ -39,7 +39,7 @@ from tqdm import tqdm
 from geotiles.errors import InputError
 from geotiles.index import read_index
 from geotiles.neighbours import neighbour_tensors
-from geotiles.outputs import OutputExists, check_destination, owned_folder
+from geotiles.outputs import OutputExists, atomic_file, check_destination, owned_folder
 
 from .backbones import autocast_dtype
 from .checkpoint import (
@@ -70,6 +70,7 @@ from .data import (
     pair_tables,
     randomise_appearance,
 )
+from .devices import resolve_device
 from .losses import GEOGRAPHIC_PARTS, g2cl_loss
 from .metrics import recall_at_k, sdm_at_k
 from .model import Encoder
@@ -114,12 +115,8 @@ def start_processes(device_name: str) -> Ranks:
     """This process's rank and device; joins the process group when started by torchrun."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    if device_name == "auto":
-        device_name = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(device_name)
+    device = torch.device(resolve_device(device_name))
     if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise InputError(None, f"device {device_name!r} asked for, but CUDA is not available")
         if world_size > 1:
             device = torch.device("cuda", local_rank)
         torch.cuda.set_device(device)
@@ -196,12 +193,10 @@ def metric_columns(config: TrainConfig, has_validation: bool) -> list[str]:
 
 def write_metrics(path: Path, columns: list[str], rows: list[dict]) -> None:
     """The whole CSV rewritten atomically: a resumed run drops rows past its checkpoint."""
-    tmp = path.with_name(f".{path.name}.partial")
-    with open(tmp, "w", newline="") as stream:
+    with atomic_file(path) as temporary, open(temporary, "w", newline="") as stream:
         writer = csv.DictWriter(stream, fieldnames=columns, restval="")
         writer.writeheader()
         writer.writerows(rows)
-    os.replace(tmp, path)
 
 
 def read_metrics(path: Path, up_to_epoch: int) -> list[dict]:

@@ -105,6 +105,57 @@ def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
     return buffer.getvalue()
 
 
+# --- effects of a satellite product (geotiles degrade): each pixel depends only on its own value,
+# except the blur, so the image can be processed block by block.
+
+# Rec. 601 luma weights: the grey that a desaturation pulls towards.
+LUMA_RGB = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def masked_blur(image: np.ndarray, sigma_px: float, valid: np.ndarray | None = None) -> np.ndarray:
+    """Gaussian blur of an (rows, cols, 3) image that averages valid pixels only.
+
+    A plain blur would bleed the black of empty areas into the valid edge; dividing by the
+    blurred mask (normalised convolution) keeps the edge's own colours. Where every pixel is
+    valid this is ``scipy.ndimage.gaussian_filter`` (truncated at 4 sigma).
+    """
+    if sigma_px <= 0.0:
+        return image
+    sigma = (sigma_px, sigma_px, 0.0)
+    if valid is None or valid.all():
+        return ndimage.gaussian_filter(image, sigma=sigma)
+    weight = valid.astype(np.float32)[..., None]
+    total = ndimage.gaussian_filter(image * weight, sigma=sigma)
+    share = ndimage.gaussian_filter(weight, sigma=sigma)
+    return np.where(share > 0, total / np.maximum(share, np.float32(1e-12)), image)
+
+
+def scale_saturation(image: np.ndarray, saturation: float) -> np.ndarray:
+    """Move each pixel away from (> 1) or towards (< 1) its grey (luma); 0 gives grey."""
+    luma = (image @ LUMA_RGB)[..., None]
+    return luma + np.float32(saturation) * (image - luma)
+
+
+def white_balance(image: np.ndarray, gains_rgb: tuple[float, float, float]) -> np.ndarray:
+    """Per-channel gains: (0.94, 0.98, 1.06) is a cooler balance than the source's."""
+    return image * np.asarray(gains_rgb, dtype=np.float32)
+
+
+def tone_curve(image: np.ndarray, gamma: float, black: float = 0.0, white: float = 1.0) -> np.ndarray:
+    """``black + (white - black) * x ** gamma`` on the clipped image: a gamma > 1 darkens the
+    mid-tones; a black level above 0 and a white level below 1 are the flat, lifted look of haze
+    and of a product stretched for the whole scene rather than for this area."""
+    clipped = np.clip(image, 0.0, 1.0)
+    curved = clipped if gamma == 1.0 else clipped ** np.float32(gamma)
+    return np.float32(black) + np.float32(white - black) * curved
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    """The uint8 RGB pixels of JPEG bytes (the counterpart of :func:`encode_jpeg`)."""
+    with Image.open(io.BytesIO(data)) as image:
+        return np.asarray(image.convert("RGB")).copy()
+
+
 # --- sensor gaps: broader randomisation for training (g2cl draws one per image) ----------------
 #
 # A satellite product differs from a drone mosaic by more than a camera's look: its own colour
@@ -115,19 +166,9 @@ def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
 
 
 def channel_gamma(image: np.ndarray, gammas) -> np.ndarray:
-    """Per-channel tone curve x ** gamma (gamma > 1 darkens the mid-tones of that channel)."""
+    """Per-channel tone curve x ** gamma on the clipped image (gamma > 1 darkens the mid-tones of
+    that channel)."""
     return np.clip(image, 0.0, 1.0) ** np.asarray(gammas, dtype=np.float32)
-
-
-def white_balance(image: np.ndarray, gains) -> np.ndarray:
-    """Per-channel gains, clipped to [0, 1]."""
-    return np.clip(image * np.asarray(gains, dtype=np.float32), 0.0, 1.0)
-
-
-def gaussian_blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
-    if sigma_px <= 0.0:
-        return image
-    return ndimage.gaussian_filter(image, sigma=(sigma_px, sigma_px, 0.0), mode="reflect")
 
 
 def resample(image: np.ndarray, factor: float) -> np.ndarray:
@@ -144,8 +185,7 @@ def resample(image: np.ndarray, factor: float) -> np.ndarray:
 
 def jpeg_round_trip(image: np.ndarray, quality: int) -> np.ndarray:
     """The image after JPEG encoding at ``quality`` and decoding (blocks, ringing, chroma loss)."""
-    with Image.open(io.BytesIO(encode_jpeg(image, quality))) as decoded:
-        return np.asarray(decoded.convert("RGB"), dtype=np.float32) / 255.0
+    return decode_jpeg(encode_jpeg(image, quality)).astype(np.float32) / 255.0
 
 
 def add_haze(image: np.ndarray, amount: float) -> np.ndarray:
@@ -284,7 +324,7 @@ def apply_sensor_gap(image: np.ndarray, gap: SensorGap, rng: np.random.Generator
     if gap.shadow_strength > 0.0:
         out = cast_shadow(out, gap.shadow_strength, gap.shadow_angle_deg, gap.shadow_offset)
     out = add_haze(out, gap.haze)
-    out = gaussian_blur(out, gap.blur_sigma_px)
+    out = masked_blur(out, gap.blur_sigma_px)
     out = resample(out, gap.resample_factor)
     out = channel_gamma(white_balance(out, gap.gains), gap.gammas)
     out = scale_contrast(out, gap.contrast)

@@ -17,8 +17,9 @@ from pyproj import CRS, Transformer
 from rasterio.warp import transform_bounds
 
 
-
 def ground_crs(lon0: float, lat0: float) -> CRS:
+    """The grid's projection for a region centred on (lon0, lat0): conformal, so a grid that is
+    square on the ground stays square (see the module notes for its scale error)."""
     return CRS.from_proj4(
         f"+proj=tmerc +lat_0={lat0:.9f} +lon_0={lon0:.9f} +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
     )

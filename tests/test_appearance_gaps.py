@@ -19,7 +19,7 @@ from geotiles.appearance import (
     channel_gamma,
     colour_transfer,
     draw_sensor_gap,
-    gaussian_blur,
+    masked_blur,
     jpeg_round_trip,
     resample,
     scale_contrast,
@@ -39,15 +39,16 @@ def checkerboard(px: int = 16) -> np.ndarray:
 def test_channel_gamma_and_white_balance_act_per_channel():
     assert np.allclose(channel_gamma(constant(0.25), (1.0, 2.0, 0.5))[0, 0], [0.25, 0.0625, 0.5])
     balanced = white_balance(constant([0.4, 0.6, 0.4]), (2.0, 2.0, 0.5))
-    assert np.allclose(balanced[0, 0], [0.8, 1.0, 0.2])  # 1.2 clipped to 1
+    assert np.allclose(balanced[0, 0], [0.8, 1.2, 0.2])
+    assert np.allclose(channel_gamma(balanced, (1.0, 1.0, 1.0))[0, 0], [0.8, 1.0, 0.2])  # clipped
 
 
 def test_blur_keeps_the_mean_and_smooths_a_checkerboard():
     board = checkerboard()
-    blurred = gaussian_blur(board, 1.0)
+    blurred = masked_blur(board, 1.0)
     assert blurred.mean() == pytest.approx(0.5, abs=1e-3)
     assert blurred.std() < 0.1 * board.std()
-    assert gaussian_blur(board, 0.0) is board
+    assert masked_blur(board, 0.0) is board
 
 
 def test_resampling_to_half_averages_each_two_by_two_cell():

@@ -18,13 +18,12 @@ from shapely.geometry import box
 from g2cl.cli import main
 from g2cl.evaluate import (
     evaluate_features,
-    gallery_tiles,
-    query_views,
     read_tables,
     recompute_metrics,
     write_evaluation,
 )
 from g2cl.metrics import metrics_from_rankings
+from g2cl.queries import gallery_tiles, query_views
 from geotiles.errors import InputError
 from geotiles.index import make_locations, make_tiles, read_index, write_index
 
@@ -245,6 +244,29 @@ def test_query_split_and_gallery_with_distractors(tmp_path):
         gallery_tiles(index, splits=["buffer"])
     with pytest.raises(InputError, match="no UAV views of split 'val'"):
         query_views(index, "val")
+
+
+def test_validation_and_evaluation_search_the_same_selection(tmp_path):
+    """A run trained on scale 50 and 80 m views is validated (best.pt) and evaluated on those."""
+    from g2cl.config import TrainConfig
+    from g2cl.data import pair_tables
+    from g2cl.queries import Selection
+    from pathlib import Path
+
+    data = write_dataset(tmp_path)
+    index = read_index(data)
+    config = TrainConfig(index=str(data), scales=(50,), altitudes=(80.0,))
+    selection = Selection.of(config)
+    queries, _ = query_views(index, selection=selection)
+    gallery = gallery_tiles(index, selection)
+    # By hand: one 80 m view at each test location, the scale-50 tile of every location.
+    assert sorted(queries["query_id"]) == ["uav_L0_80", "uav_L1_80"]
+    assert sorted(gallery["tile_id"]) == ["sat_L0_50", "sat_L1_50", "sat_L2_50"]
+    tables = pair_tables(index, config)
+    names = [Path(tables.images[i]).stem for i in tables.query_images]
+    assert sorted(names) == sorted(queries["query_id"])
+    assert sorted(Path(tables.images[i]).stem for i in tables.gallery_images) == sorted(gallery["tile_id"])
+    assert Selection.of(config, setting=None) == selection and Selection.of(config, scales=(100,)).scales == (100,)
 
 
 def test_without_split_every_uav_view_is_a_query(tmp_path):

@@ -129,7 +129,7 @@ def test_cli_rerun_refuses_then_replaces(site):
             "--size", "64x48", "--hfov", "60", "--altitude", "30", "--split", "test"]
     assert CliRunner().invoke(main, args).exit_code == 0
     again = CliRunner().invoke(main, args)
-    assert again.exit_code == 1 and "use --overwrite" in again.output
+    assert again.exit_code == 1 and "pass --overwrite" in again.output
     assert again.output.strip().count("\n") == 0
     assert CliRunner().invoke(main, args + ["--overwrite"]).exit_code == 0
     assert len(flight_rows(dataset)) == 3
@@ -150,7 +150,7 @@ def test_an_index_without_flight_columns_still_reads(tmp_path):
 
 def test_flight_frames_are_not_single_view_queries(site):
     """`g2cl evaluate` judges single views; a flight over the test split must not change it."""
-    from g2cl.evaluate import query_views
+    from g2cl.queries import query_views
     from geotiles.simulate import SimulateConfig, simulate
 
     ortho, dataset = site

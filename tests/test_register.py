@@ -292,9 +292,9 @@ def diagonal_crossing(corners_lonlat: np.ndarray) -> np.ndarray:
     """lon/lat where the diagonals of a quadrilateral cross, computed in local metres."""
     from pyproj import Transformer
 
-    from geotiles.grid import ground_crs
-
-    local = Transformer.from_crs("EPSG:4326", ground_crs(*corners_lonlat.mean(axis=0)),
+    # An azimuthal equidistant frame of its own, not the project's (a transverse Mercator).
+    lon0, lat0 = corners_lonlat.mean(axis=0)
+    local = Transformer.from_crs("EPSG:4326", f"+proj=aeqd +lat_0={lat0} +lon_0={lon0} +datum=WGS84 +units=m",
                                  always_xy=True)
     (a, b, c, d) = np.column_stack(local.transform(corners_lonlat[:, 0], corners_lonlat[:, 1]))
     # a + t (c - a) = b + u (d - b)
@@ -347,10 +347,7 @@ def test_cli_evaluate_register_names_a_missing_tile_and_writes_nothing(
 
 
 def test_region_report_shows_retrieval_and_registered_estimates_side_by_side(tmp_path):
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
-    from train_region import add_registration_report
+    from g2cl.pipeline.report import add_registration_report
 
     summary = {"mean_m": 2.0, "median_m": 1.5, "p90_m": 3.0,
                **{f"within_{m}m": m / 100 for m in (1, 2, 5, 10, 20, 50)}}

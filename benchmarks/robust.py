@@ -22,8 +22,8 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``select``: which checkpoint to evaluate: naip-xt with 'val' blocks (geotiles split
-  --val-fraction 0.1), robust recipe validated every epoch; best.pt (by val) and last.pt are
-  both evaluated on the test views.
+  --val-fraction 0.1), robust recipe at the ablation's budget validated every epoch; best.pt
+  (by val) and last.pt are both evaluated on the test views.
 
 What each recipe was tuned on: today's on zanzibar-xp (benchmarks/ablation.py PUSH_BUDGET's
 note); the robust recipe's ranges (geotiles.appearance.SensorGapRanges, TrainConfig's
@@ -151,7 +151,8 @@ def studies(work: Path) -> dict[str, list[Study]]:
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
-        "select": [Study("select", found["naip-xt"], {**PIPELINE_BUDGET, "val_every": 1}, full,
+        # At the ablation's budget: the pipeline's did not fit the CPU time left.
+        "select": [Study("select", found["naip-xt"], {**ablation, "val_every": 1}, full,
                          recipes=("robust",), val_fraction=0.1)],
     }
 

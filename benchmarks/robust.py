@@ -321,6 +321,25 @@ def collect(work: Path):
     return pd.DataFrame.from_records(records)
 
 
+NOTES = """## What each recipe was tuned on, what it is tested on
+
+- today: tuned on zanzibar-xp (benchmarks/ablation.py, PUSH_BUDGET's note) and banepa-xp's
+  look; the region pipeline's defaults. Tested here on naip-xt's and banepa-ux's test views.
+- robust: the augmentation ranges (TrainConfig.augment_*, geotiles.appearance.SensorGapRanges)
+  and the satellite side were fixed before any run of this study and not changed after; no
+  setting was chosen on naip-xt, banepa-ux or banepa-ss.
+- banepa-ux's look (robust.unseen_look: channel cross-talk, warm cast, S-curve, unsharp mask,
+  luminance noise, JPEG 40, 0.7 m) has operations neither recipe draws. The raster measured
+  here was made before the merge of geotiles degrade (regions.satellite_version with this look,
+  commit 66108ab); the script now makes it on a neutral `geotiles degrade` of the same GSD and
+  shift, the same look at the same mean level (102.8 vs 102.8 of 255) but not the same bytes
+  (mean absolute difference 10.9 of 255, mostly the noise: its grid moved by 1-2 cm and grew by
+  one row and column).
+- Each (region, seed) pair of recipes trains on the same data and split; today's runs are made
+  by commit 3b46ea3's own code, the robust runs by this branch (before and after the merge of
+  main the training code is the same)."""
+
+
 def _mean_sd(values) -> str:
     values = np.asarray(values, np.float64) * 100
     if len(values) == 1:
@@ -374,7 +393,7 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
             both = select.dropna()
             lines.append(f"- select (naip-xt with val blocks), best.pt by val − last.pt: "
                          f"{_mean_sd(both['best'] - both['last'])} ({len(both)} seed(s))")
-    lines.append("")
+    lines += ["", NOTES, ""]
     results.mkdir(parents=True, exist_ok=True)
     target = results / "robust.md"
     write_text_atomic(target, "\n".join(lines))

@@ -373,13 +373,12 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
                          f"{part['train_seconds'].median():.0f} |")
         lines += ["", "Paired differences of R@1 (points):", ""]
         last = frame[frame["checkpoint"] == "last"]
-        for region in last["region"].unique():
-            here = last[(last["region"] == region) & (last["row"] == "8")]
+        for (study, region), here in last[last["row"] == "8"].groupby(["study", "region"], sort=False):
             pivot = here.pivot_table(index="seed", columns="recipe", values="recall@1")
             if {"today", "robust"} <= set(pivot.columns):
                 both = pivot.dropna()
                 if len(both):
-                    lines.append(f"- {region}, robust − today: "
+                    lines.append(f"- {study}, {region}, robust − today: "
                                  f"{_mean_sd(both['robust'] - both['today'])} ({len(both)} seed(s))")
         ablation = last[last["study"] == "ablation"].pivot_table(index="seed", columns="row",
                                                                   values="recall@1")

@@ -61,12 +61,14 @@ from .config import (
 )
 from .data import (
     AUGMENT_DRAWS,
+    PAIR_DRAWS,
     PairTables,
     augment,
     build_image_cache,
     embed_arrays,
     normalise,
     pair_tables,
+    randomise_appearance,
 )
 from .devices import resolve_device
 from .losses import GEOGRAPHIC_PARTS, g2cl_loss
@@ -162,8 +164,9 @@ def warmup_cosine(total_steps: int, warmup_steps: int):
 
 def validation_metrics(encoder, tables: PairTables, cache: np.ndarray,
                        device: torch.device, progress: bool = False) -> dict[str, float]:
-    """Recall@1, Recall@5 and SDM@1 of the test locations' UAV views against every satellite
-    tile of every location (distractors included), as DenseUAV's protocol ranks them."""
+    """Recall@1, Recall@5 and SDM@1 of the validation UAV views (``tables.validates_on``)
+    against every satellite tile of every location (distractors included), as DenseUAV's
+    protocol ranks them."""
     queries = embed_arrays(encoder, cache, indices=tables.query_images,
                            batch_size=VALIDATION_BATCH, device=device, progress=progress)
     gallery = embed_arrays(encoder, cache, indices=tables.gallery_images,
@@ -425,15 +428,25 @@ def _run_epoch(trainer: Trainer, epoch: int, progress: bool) -> dict:
     return row
 
 
-def _batch_images(trainer: Trainer, view_ids: np.ndarray, draws: torch.Tensor) -> torch.Tensor:
+def _batch_images(trainer: Trainer, view_ids: np.ndarray, pair_draws: torch.Tensor,
+                  draws: torch.Tensor, appearance_seeds: np.ndarray | None) -> torch.Tensor:
     """This rank's share of one side of a batch: decoded, augmented and normalised."""
     config, device = trainer.config, trainer.ranks.device
-    pixels = torch.from_numpy(np.asarray(trainer.cache[view_ids[trainer.local_pairs]]))
+    local = trainer.local_pairs
+    pixels = np.asarray(trainer.cache[view_ids[local]])
+    if appearance_seeds is not None:
+        pixels = randomise_appearance(pixels, appearance_seeds[local],
+                                      probability=config.appearance_probability,
+                                      strength=config.appearance_strength,
+                                      group=config.pairs_per_location)
+    pixels = torch.from_numpy(pixels)
     # Left channels-last after the permute: on a 2-core CPU MobileNetV2 trained about a fifth
     # faster from such a batch than from a contiguous NCHW copy.
     pixels = pixels.to(device, non_blocking=True).permute(0, 3, 1, 2)
-    augmented = augment(pixels, draws[trainer.local_pairs], probability=config.augment_probability,
-                        jitter=config.jitter)
+    augmented = augment(pixels, pair_draws[local], draws[local],
+                        probability=config.augment_probability, jitter=config.jitter,
+                        shift=config.augment_shift, turn_deg=config.augment_turn_deg,
+                        scale=config.augment_scale)
     return normalise(augmented, trainer.encoder.mean, trainer.encoder.std)
 
 
@@ -443,11 +456,17 @@ def _step(trainer: Trainer, batch_rows, pair_rng, augment_rng, epoch: int, step:
     # Every rank draws the whole global batch, so all agree on it; each keeps its share.
     satellite_ids, uav_ids, location_rows = draw_pairs(
         batch_rows, trainer.tables.satellite_of, trainer.tables.uav_of, config.pairs_per_location,
-        pair_rng)
+        pair_rng, image_epoch=trainer.tables.image_epoch)
+    # One set of pair draws for both sides (mirror, quarter turns), one set per side of the rest.
+    pair_draws = torch.from_numpy(augment_rng.random((config.batch_size, PAIR_DRAWS),
+                                                     dtype=np.float32))
     draws = torch.from_numpy(augment_rng.random((2, config.batch_size, AUGMENT_DRAWS),
                                                 dtype=np.float32))
-    images = [_batch_images(trainer, satellite_ids, draws[0]),
-              _batch_images(trainer, uav_ids, draws[1])]
+    seeds = augment_rng.integers(0, 2**63 - 1, size=(2, config.batch_size))
+    sides = {"satellite": (0,), "uav": (1,), "both": (0, 1), "off": ()}[config.appearance]
+    images = [_batch_images(trainer, ids, pair_draws, draws[side],
+                            seeds[side] if side in sides else None)
+              for side, ids in enumerate((satellite_ids, uav_ids))]
     location = torch.from_numpy(location_rows).to(device)
 
     autocast = (torch.autocast(device.type, dtype=trainer.amp_dtype)

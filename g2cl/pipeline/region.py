@@ -25,6 +25,7 @@ from g2cl.config import TrainConfig
 from g2cl.devices import resolve_device
 from geotiles.flight import fly
 
+from .fitting import add_sizing_report, fit_preset_to_region, fit_training_to_split
 from .presets import LEG_SPACINGS, OVERRIDABLE, PRESETS, Preset, check_preset, flight_config, photo_camera
 from .report import add_flights_report, add_registration_report, write_report
 from .run import Run, log
@@ -66,6 +67,7 @@ def job_preset(job: RegionJob) -> Preset:
     if unknown:
         raise ValueError(f"not a preset setting a run may change: {', '.join(sorted(unknown))}")
     preset = replace(preset, **{k: v for k, v in job.overrides.items() if v is not None})
+    preset = fit_preset_to_region(preset, job.view_source, job.nodata, job.overrides)
     check_preset(preset, job.nodata)
     return preset
 
@@ -102,11 +104,12 @@ def _run_steps(run: Run, job: RegionJob, preset: Preset, device: str) -> Path:
 
     if not run.done("train"):
         log("training")
-        train_step(run, TrainConfig(index=str(data), epochs=preset.epochs, batch_size=preset.batch_size,
+        batch_size, epochs, fitted = fit_training_to_split(data, preset, job.overrides)
+        train_step(run, TrainConfig(index=str(data), epochs=epochs, batch_size=batch_size,
                                     image_size=preset.image_size, lr=preset.lr, seed=preset.seed,
                                     device=device, cache_dir=str(run.out / "cache")),
                    progress)
-        run.finish("train", seconds=seconds())
+        run.finish("train", batch_size=batch_size, epochs=epochs, fitted=fitted, seconds=seconds())
 
     if not run.done("evaluate"):
         log("evaluating")
@@ -154,6 +157,7 @@ def _run_steps(run: Run, job: RegionJob, preset: Preset, device: str) -> Path:
         flights = json.loads((out / "eval-flights" / "metrics.json").read_text())["flights"]
 
     write_report(out, run, metrics, "Region run", photos)
+    add_sizing_report(out / "report.md", run)
     if registered is not None or (photos is not None and "fix_error_m" in photos):
         add_registration_report(out / "report.md", registered, photos)
     if flights is not None:

@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .index import index_path, read_index, update_index
-from .outputs import holds_lock
+from .outputs import OutputExists, holds_lock
 
 TRAIN, TEST, BUFFER, VAL = "train", "test", "buffer", "val"
 BLOCKS_ALONG_LONGEST_SIDE = 5
@@ -198,7 +198,7 @@ def split_dataset(
     if index.locations.empty:
         raise InputError(index_path(directory), "the index has no locations to split")
     if (index.locations["split"] != "").any() and not overwrite:
-        raise InputError(index_path(directory), "locations already have a split; use --overwrite")
+        raise OutputExists(index_path(directory), "locations already have a split")
     try:
         labels, report = assign_split(
             index.locations, index.tiles,

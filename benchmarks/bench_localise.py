@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from geotiles.outputs import write_text_atomic
+
 REPO = Path(__file__).resolve().parents[1]
 PHOTOS = REPO.parent / "shared" / "data" / "brighton_uav"
 LATENT_DIM, NOISE_NORM, QUERY_NOISE_NORM = 32, 0.3, 0.5
@@ -296,8 +298,13 @@ def gallery_plan(args) -> int:
         f"cells of 0.01 degrees) took {radius['build_s']:.1f} s to build, once per loaded gallery.",
         "",
     ]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
+    return _write_results(args.out, lines)
+
+
+def _write_results(out: Path, lines: list[str]) -> int:
+    """The results file (written whole) and the same lines on stdout, with the peak memory."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out, "\n".join(lines))
     print("\n".join(lines))
     print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f} GB")
     return 0
@@ -384,11 +391,7 @@ def main(argv=None) -> int:
         f"built the faiss index in {search_result['build_s']:.0f} s.",
         "",
     ]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
-    print("\n".join(lines))
-    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f} GB")
-    return 0
+    return _write_results(args.out, lines)
 
 
 if __name__ == "__main__":

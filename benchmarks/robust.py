@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from geotiles.appearance import decode_jpeg, encode_jpeg
+from geotiles.errors import InputError
 from geotiles.outputs import atomic_file, write_text_atomic
 
 if __package__:  # imported as benchmarks.robust
@@ -340,6 +341,17 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   main the training code is the same)."""
 
 
+def _paired(pivot, first: str, second: str, label: str) -> list[str]:
+    """One line: the seed-paired difference first - second of a seed x column table, or none
+    when no seed has both."""
+    if not {first, second} <= set(pivot.columns):
+        return []
+    both = pivot[[first, second]].dropna()
+    if not len(both):
+        return []
+    return [f"- {label}: {_mean_sd(both[first] - both[second])} ({len(both)} seed(s))"]
+
+
 def _mean_sd(values) -> str:
     values = np.asarray(values, np.float64) * 100
     if len(values) == 1:
@@ -349,6 +361,8 @@ def _mean_sd(values) -> str:
 
 def write_table(work: Path, results: Path = RESULTS) -> Path:
     frame = collect(work)
+    if frame.empty:  # a wrong --work must not replace the published table with an empty one
+        raise InputError(work, "holds no finished run to tabulate")
     lines = ["# Robustness (issue 13): today's recipe against the robust one", "",
              "Command: `python benchmarks/robust.py --baseline-code DIR` (DIR: a checkout of "
              f"{BASELINE_COMMIT}). See the script's docstring for what each recipe was tuned on.",
@@ -375,23 +389,13 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
         last = frame[frame["checkpoint"] == "last"]
         for (study, region), here in last[last["row"] == "8"].groupby(["study", "region"], sort=False):
             pivot = here.pivot_table(index="seed", columns="recipe", values="recall@1")
-            if {"today", "robust"} <= set(pivot.columns):
-                both = pivot.dropna()
-                if len(both):
-                    lines.append(f"- {study}, {region}, robust − today: "
-                                 f"{_mean_sd(both['robust'] - both['today'])} ({len(both)} seed(s))")
+            lines += _paired(pivot, "robust", "today", f"{study}, {region}, robust − today")
         ablation = last[last["study"] == "ablation"].pivot_table(index="seed", columns="row",
                                                                   values="recall@1")
-        if {"1", "8"} <= set(ablation.columns) and len(ablation.dropna()):
-            both = ablation.dropna()
-            lines.append(f"- ablation (robust recipe, naip-xt), row 8 − row 1: "
-                         f"{_mean_sd(both['8'] - both['1'])} ({len(both)} seed(s))")
+        lines += _paired(ablation, "8", "1", "ablation (robust recipe, naip-xt), row 8 − row 1")
         select = frame[frame["study"] == "select"].pivot_table(index="seed", columns="checkpoint",
                                                               values="recall@1")
-        if {"best", "last"} <= set(select.columns) and len(select.dropna()):
-            both = select.dropna()
-            lines.append(f"- select (naip-xt with val blocks), best.pt by val − last.pt: "
-                         f"{_mean_sd(both['best'] - both['last'])} ({len(both)} seed(s))")
+        lines += _paired(select, "best", "last", "select (naip-xt with val blocks), best.pt by val − last.pt")
     lines += ["", NOTES, ""]
     results.mkdir(parents=True, exist_ok=True)
     target = results / "robust.md"

@@ -3,6 +3,7 @@
 import json
 import math
 import shutil
+from pathlib import Path
 
 import geopandas as gpd
 import numpy as np
@@ -251,7 +252,6 @@ def test_validation_and_evaluation_search_the_same_selection(tmp_path):
     from g2cl.config import TrainConfig
     from g2cl.data import pair_tables
     from g2cl.queries import Selection
-    from pathlib import Path
 
     data = write_dataset(tmp_path)
     index = read_index(data)

@@ -28,10 +28,16 @@ WORLD_SIZE = 2
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ddp")]
 
 
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+def free_ports(count: int = 1) -> list[int]:
+    """Distinct free ports: the probes are held open together, so none is handed out twice."""
+    probes = [socket.socket() for _ in range(count)]
+    try:
+        for probe in probes:
+            probe.bind(("127.0.0.1", 0))
+        return [probe.getsockname()[1] for probe in probes]
+    finally:
+        for probe in probes:
+            probe.close()
 
 
 def linear_batch():
@@ -56,9 +62,9 @@ def batch_loss(encoder, satellite, uav, location, neighbour_index, neighbour_dis
                      alpha=3.0)["total"]
 
 
-def _worker(rank: int, port: int, dataset: str, out: str, results: str) -> None:
+def _worker(rank: int, ports: list[int], dataset: str, out: str, results: str) -> None:
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(WORLD_SIZE),
-                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(ports[0]))
     torch.set_num_threads(1)
 
     # 1. The gradient through the gathered features, averaged over ranks as DDP averages it,
@@ -78,7 +84,10 @@ def _worker(rank: int, port: int, dataset: str, out: str, results: str) -> None:
                          for a, b in zip(encoder.parameters(), single.parameters()))
     dist.destroy_process_group()
 
-    # 2. The real trainer on two processes, counting who writes.
+    # 2. The real trainer on two processes, counting who writes. A process group of its own on
+    #    another port: a rank that re-joined the first port could reach rank 0's old store while
+    #    it closes ("Connection reset by peer").
+    os.environ["MASTER_PORT"] = str(ports[1])
     writes = {"checkpoints": 0, "metrics": 0}
     real_save, real_write = trainer.save_checkpoint, trainer.write_metrics
 
@@ -103,7 +112,7 @@ def test_two_processes_train_in_step_and_only_rank_0_writes(tmp_path):
     dataset = make_dataset(tmp_path / "data", splits=SPLITS)
     results = tmp_path / "results"
     results.mkdir()
-    mp.spawn(_worker, args=(free_port(), str(dataset), str(tmp_path / "run"), str(results)),
+    mp.spawn(_worker, args=(free_ports(2), str(dataset), str(tmp_path / "run"), str(results)),
              nprocs=WORLD_SIZE, join=True)
     reports = [json.loads((results / f"rank{r}.json").read_text()) for r in range(WORLD_SIZE)]
 
@@ -128,7 +137,7 @@ def test_torchrun_runs_the_command_on_two_processes(tmp_path):
     g2cl = Path(sys.executable).with_name("g2cl")
     if not torchrun.exists() or not g2cl.exists():
         pytest.skip("torchrun or the g2cl script is not installed next to this Python")
-    command = [str(torchrun), "--nproc_per_node", "2", "--master_port", str(free_port()),
+    command = [str(torchrun), "--nproc_per_node", "2", "--master_port", str(free_ports()[0]),
                str(g2cl), "train", "--index", str(dataset), "--out", str(tmp_path / "run"),
                "--epochs", "1", "--batch-size", "8", "--image-size", "32", "--device", "cpu",
                "--weights", "random", "--workers", "1", "--set", "cluster_size=4", "-q"]

@@ -26,6 +26,7 @@ import io
 import math
 import os
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
@@ -47,6 +48,7 @@ from shapely.geometry import Polygon
 from tqdm import tqdm
 
 from . import __version__
+from .buffers import release, reused
 from .errors import InputError, describe_failure
 from .grid import LocationGrid, grid_over, region_crs, to_ground
 from .limits import MAX_PLANNED_TILES, MAX_SCALES, MAX_TILE_PX
@@ -254,12 +256,19 @@ def _scale_windows(dataset, grid, source_plan: SourcePlan, options: CutOptions, 
     return windows
 
 
-def _interleaved(bands, valid: np.ndarray | None, source: RasterSource) -> np.ndarray:
-    """Rows x cols x (colour bands + a 0/255 validity band), uint8, from raw sample planes.
+def _interleaved(bands, valid: np.ndarray | None, source: RasterSource, key=None) -> np.ndarray:
+    """Rows x cols x (colour bands + a 0/255 validity band), uint8, from raw sample planes; with
+    a ``key``, in memory kept under it (geotiles.buffers).
 
     OpenCV interleaves ten times faster than numpy's dstack."""
-    mask = np.full(bands[0].shape, 255, np.uint8) if valid is None else np.where(valid > 0, 255, 0).astype(np.uint8)
-    return cv2.merge([*(source.scaling.apply(band) for band in bands), mask])
+    shape = bands[0].shape
+    if valid is None:
+        mask = np.full(shape, 255, np.uint8) if key is None else reused((key, "mask"), shape, np.uint8)
+        mask.fill(255)
+    else:
+        mask = np.where(valid > 0, 255, 0).astype(np.uint8)
+    out = None if key is None else reused((key, "interleaved"), (*shape, len(bands) + 1), np.uint8)
+    return cv2.merge([*(source.scaling.apply(band) for band in bands), mask], dst=out)
 
 
 def _read_decimated(dataset, source: RasterSource, window: Window, factor: int):
@@ -277,22 +286,25 @@ def _read_decimated(dataset, source: RasterSource, window: Window, factor: int):
     return _interleaved(data, valid, source), transform
 
 
-def _decimate(samples, valid, outer: Window, window: Window, factor: int, source: RasterSource, dataset):
+def _decimate(samples, valid, outer: Window, window: Window, factor: int, source: RasterSource, dataset,
+              key=None):
     """The part ``window`` of a full-resolution read over ``outer``, box-averaged by ``factor``
     as GDAL's average resampling does (validity: nearest, as GDAL's mask decimation), as an
-    interleaved buffer with its transform."""
+    interleaved buffer with its transform; with a ``key``, in memory kept under it."""
     rows = slice(window.row_off - outer.row_off, window.row_off - outer.row_off + window.height)
     cols = slice(window.col_off - outer.col_off, window.col_off - outer.col_off + window.width)
     height, width = -(-window.height // factor), -(-window.width // factor)
     bands = [
-        band[rows, cols] if factor == 1 else cv2.resize(band[rows, cols], (width, height), interpolation=cv2.INTER_AREA)
-        for band in samples
+        band[rows, cols] if factor == 1 else cv2.resize(
+            band[rows, cols], (width, height), interpolation=cv2.INTER_AREA,
+            dst=None if key is None else reused((key, "band", i), (height, width), band.dtype))
+        for i, band in enumerate(samples)
     ]
     if valid is not None:  # the source pixel under each output pixel's centre
         pick_rows = rows.start + ((np.arange(height) + 0.5) * window.height / height).astype(int)
         pick_cols = cols.start + ((np.arange(width) + 0.5) * window.width / width).astype(int)
         valid = valid[np.ix_(pick_rows, pick_cols)]
-    return _interleaved(bands, valid, source), _decimated_transform(dataset, window, height, width)
+    return _interleaved(bands, valid, source, key), _decimated_transform(dataset, window, height, width)
 
 
 def _decimated_transform(dataset, window: Window, height: int, width: int) -> Affine:
@@ -355,17 +367,20 @@ def _scale_buffers(dataset, source: RasterSource, windows, times: StageTimes, ne
         outer = Window(col0, row0, max(w.col_off + w.width for w in parts) - col0,
                        max(w.row_off + w.height for w in parts) - row0)
         with times.stage("read"):
-            samples = dataset.read(list(source.bands), window=outer)
+            # into kept memory: fresh arrays of this size cost their page faults every chunk
+            samples = dataset.read(list(source.bands), window=outer, out=reused(
+                "samples", (len(source.bands), outer.height, outer.width), dataset.dtypes[source.bands[0] - 1]))
             valid = None if all_valid(dataset) else dataset.dataset_mask(window=outer)
     for scale, (whole, part, factor, rows) in grown.items():
         with times.stage("decimate"):
             if part is whole:
-                buffer, transform = _decimate(samples, valid, outer, whole, factor, source, dataset)
+                buffer, transform = _decimate(samples, valid, outer, whole, factor, source, dataset, key=scale)
             else:  # a band: its rows of the whole window's buffer, the rest zero (invalid)
                 shape = (-(-whole.height // factor), -(-whole.width // factor), len(source.bands) + 1)
-                buffer = np.zeros(shape, np.uint8)
+                buffer = reused((scale, "band buffer"), shape, np.uint8)
+                buffer.fill(0)
                 if part.height > 0:
-                    buffer[rows[0]:rows[1]] = _decimate(samples, valid, outer, part, factor, source, dataset)[0]
+                    buffer[rows[0]:rows[1]] = _decimate(samples, valid, outer, part, factor, source, dataset, key=scale)[0]
                 transform = _decimated_transform(dataset, whole, shape[0], shape[1])
         yield scale, buffer, transform, rows
 
@@ -409,17 +424,24 @@ def warp_tile(stack, src_transform, src_crs, ground_crs, x, y, footprint, tile_p
     return out
 
 
-def render_tile(buffer: np.ndarray, coeffs, tile_px: int) -> np.ndarray:
-    """Bilinear affine resampling of an interleaved uint8 buffer (outside it: 0, so invalid).
+def opencv_matrices(coeffs: np.ndarray) -> np.ndarray:
+    """Per tile, the 2 x 3 matrix that OpenCV's inverse-map warp takes for PIL-order ``coeffs``.
 
     OpenCV samples with pixel centres at whole coordinates, the fit with centres at +0.5 on both
-    sides, hence the half-pixel terms. Its fixed-point bilinear places samples to 1/32 pixel and
-    rounds once to uint8.
+    sides, hence the half-pixel terms."""
+    a, b, c, d, e, f = coeffs.T
+    return np.stack([np.stack([a, b, c + (a + b) / 2 - 0.5], axis=1),
+                     np.stack([d, e, f + (d + e) / 2 - 0.5], axis=1)], axis=1)
+
+
+def render_tile(buffer: np.ndarray, matrix: np.ndarray, tile_px: int, out: np.ndarray | None = None) -> np.ndarray:
+    """Bilinear affine resampling of an interleaved uint8 buffer (outside it: 0, so invalid),
+    by one of :func:`opencv_matrices`, into ``out`` if given.
+
+    OpenCV's fixed-point bilinear places samples to 1/32 pixel and rounds once to uint8.
     """
-    a, b, c, d, e, f = coeffs
-    matrix = np.array([[a, b, c + (a + b) / 2 - 0.5], [d, e, f + (d + e) / 2 - 0.5]])
     return cv2.warpAffine(
-        buffer, matrix, (tile_px, tile_px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        buffer, matrix, (tile_px, tile_px), dst=out, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
         borderMode=cv2.BORDER_CONSTANT, borderValue=0,
     ).reshape(tile_px, tile_px, buffer.shape[2])
 
@@ -439,6 +461,18 @@ def _surely_valid(buffer: np.ndarray, coeffs: np.ndarray, tile_px: int) -> np.nd
     return (col.min(axis=1) >= 1) & (col.max(axis=1) <= width - 2) & (row.min(axis=1) >= 1) & (row.max(axis=1) <= height - 2)
 
 
+def _write_file(path: str, data: bytes) -> None:
+    """``data`` as the whole of a new file (as Path.write_bytes, without its per-call overhead,
+    which is a tenth of a tile's write)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
+
+
 def _colour(tile: np.ndarray) -> np.ndarray:
     """The colour bands of a tile with its validity band last, contiguous (rows x cols x bands).
 
@@ -450,6 +484,21 @@ def _colour(tile: np.ndarray) -> np.ndarray:
     return cv2.extractChannel(tile, 0)[..., None]
 
 
+def _jpeg(bgr_or_grey: np.ndarray, quality: int) -> bytes:
+    ok, encoded = cv2.imencode(".jpg", bgr_or_grey, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("OpenCV could not encode a tile as JPEG")
+    return encoded.tobytes()
+
+
+def encode_tile(tile: np.ndarray, image_format: str, quality: int) -> bytes:
+    """A rendered tile (its colour bands, then its validity band) as image file bytes, as
+    :func:`encode_image` of its colour bands."""
+    if image_format == "jpg" and tile.shape[2] == 4:
+        return _jpeg(cv2.cvtColor(tile, cv2.COLOR_RGBA2BGR), quality)  # one copy: reorder, drop
+    return encode_image(_colour(tile), image_format, quality)
+
+
 def encode_image(pixels: np.ndarray, image_format: str, quality: int) -> bytes:
     """Rows x cols x bands uint8 to image file bytes; deterministic bytes for the same pixels.
 
@@ -457,11 +506,7 @@ def encode_image(pixels: np.ndarray, image_format: str, quality: int) -> bytes:
     Pillow writes (checked on 579 tiles), in three quarters of the time.
     """
     if image_format == "jpg":
-        bgr = cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR) if pixels.shape[2] == 3 else pixels
-        ok, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
-        if not ok:
-            raise RuntimeError("OpenCV could not encode a tile as JPEG")
-        return encoded.tobytes()
+        return _jpeg(cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR) if pixels.shape[2] == 3 else pixels, quality)
     image = Image.fromarray(pixels[..., 0] if pixels.shape[2] == 1 else pixels)
     encoded = io.BytesIO()
     image.save(encoded, "PNG")
@@ -487,6 +532,7 @@ def _keeping_datasets_open():
             yield
         finally:
             del _kept_open.datasets
+            release()
 
 
 def _keep_datasets_open_in_worker() -> None:
@@ -501,6 +547,7 @@ def keep_datasets_open_for(key) -> None:
         kept = getattr(_kept_open, "datasets", None)
         if kept is not None:
             kept[0].close()
+        release()  # and its working arrays: another cut may want other sizes
         _keep_datasets_open_in_worker()
         _kept_open.key = key
 
@@ -532,8 +579,11 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path, start: int = 0, stop:
     ids = grid.location_ids(flat)
     n = options.tile_px
     times = StageTimes()
+    clock = time.perf_counter
     kept = []
     with ExitStack() as closers:
+        if getattr(_kept_open, "datasets", None) is None:
+            closers.callback(release)  # a lone chunk keeps no working arrays after it
         for source_index, source_plan in enumerate(plan.sources):
             source = source_plan.source
             dataset = _dataset(source, closers)
@@ -547,36 +597,45 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path, start: int = 0, stop:
                     # Fitted over the whole chunk, against the whole chunk's buffer, whatever
                     # part of it is cut: the same numbers give the same bytes.
                     coeffs, residual = tile_affines(grid.crs, dataset.crs, transform, xs, ys, footprint, n)
+                    matrices = opencv_matrices(coeffs)
+                    affine = residual <= AFFINE_TOLERANCE_PX
                     filled = coeffs.copy()
                     filled[:, 5] -= rows[0]  # the same maps into the filled rows only
-                    surely_valid = _surely_valid(buffer[rows[0]:rows[1]], filled, n)
+                    checked = ~(_surely_valid(buffer[rows[0]:rows[1]], filled, n) & affine)
+                    rendered = reused("tile", (n, n, buffer.shape[2]), np.uint8)
                 planar = None  # bands-first copy for GDAL's warper, made if a tile needs it
-                (staging / tile_path(source.epoch, scale, ids[0], options.image_format)).parent.mkdir(
-                    parents=True, exist_ok=True)
+                folder = staging / tile_path(source.epoch, scale, ids[0], options.image_format)
+                folder.parent.mkdir(parents=True, exist_ok=True)
+                folder = str(staging)
+                # Per-tile stages are summed by hand: a context manager per stage and tile costs
+                # a few percent of the cut.
+                resample = encode = write = 0.0
                 for k in range(start, stop):
-                    with times.stage("resample"):
-                        if residual[k] <= AFFINE_TOLERANCE_PX:
-                            tile = render_tile(buffer, coeffs[k], n)
-                        else:
-                            if planar is None:
-                                planar = np.ascontiguousarray(np.moveaxis(buffer, -1, 0))
-                            tile = np.moveaxis(warp_tile(planar, transform, dataset.crs, grid.crs,
-                                                         xs[k], ys[k], footprint, n), 0, -1)
-                        if surely_valid[k] and residual[k] <= AFFINE_TOLERANCE_PX:
-                            invalid = 0.0
-                        else:
-                            invalid = 1.0 - cv2.mean(tile)[tile.shape[2] - 1] / 255.0
-                        if invalid > options.max_nodata + 1e-6:
-                            continue
-                        pixels = _colour(tile)
-                        if invalid > 1e-6:
-                            pixels = np.where(tile[..., -1:] >= 128, pixels, 0).astype(np.uint8)
-                    with times.stage("encode"):
-                        encoded = encode_image(pixels, options.image_format, options.quality)
-                    relative = tile_path(source.epoch, scale, ids[k], options.image_format)
-                    with times.stage("write"):
-                        (staging / relative).write_bytes(encoded)
+                    began = clock()
+                    if affine[k]:
+                        tile = render_tile(buffer, matrices[k], n, rendered)
+                    else:
+                        if planar is None:
+                            planar = np.ascontiguousarray(np.moveaxis(buffer, -1, 0))
+                        tile = np.moveaxis(warp_tile(planar, transform, dataset.crs, grid.crs,
+                                                     xs[k], ys[k], footprint, n), 0, -1)
+                    invalid = 1.0 - cv2.mean(tile)[tile.shape[2] - 1] / 255.0 if checked[k] else 0.0
+                    if invalid > options.max_nodata + 1e-6:
+                        resample += clock() - began
+                        continue
+                    if invalid > 1e-6:  # invalid pixels are black
+                        tile = np.where(tile[..., -1:] >= 128, tile, 0).astype(np.uint8)
+                    rendered_at = clock()
+                    encoded = encode_tile(tile, options.image_format, options.quality)
+                    encoded_at = clock()
+                    _write_file(os.path.join(folder, tile_path(source.epoch, scale, ids[k], options.image_format)),
+                                encoded)
+                    written_at = clock()
+                    resample += rendered_at - began
+                    encode += encoded_at - rendered_at
+                    write += written_at - encoded_at
                     kept.append((int(flat[k]), source_index, scale, round(invalid, 6)))
+                times.add({"resample": resample, "encode": encode, "write": write})
     return kept, dict(times.seconds)
 
 

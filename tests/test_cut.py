@@ -425,3 +425,60 @@ def test_bands_of_a_chunk_give_its_bytes(tmp_path, monkeypatch, tolerance):
         banded += cut_module.cut_chunk(plan, flat, tmp_path / "bands", start, stop)[0]
     assert sorted(banded) == sorted(whole) and any(row[3] > 0 for row in whole)
     assert _tree_digest(tmp_path / "whole") == _tree_digest(tmp_path / "bands")
+
+
+def test_kept_working_arrays_carry_nothing_from_chunk_to_chunk(tmp_path, monkeypatch):
+    """The cutter's kept arrays (geotiles.buffers) are reused uninitialised: a cut whose every
+    kept array comes full of noise gives the same bytes, for whole chunks and bands of one,
+    over nodata edges, and two chunks in a row reuse the memory."""
+    import geotiles.buffers as buffers
+    import geotiles.cut as cut_module
+
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 160, 0.5)
+    options = CutOptions(**{**TILE.__dict__, "max_nodata": 0.3, "image_format": "jpg"})
+    plan = cut_module.plan_cut([raster], options)
+    (flat,) = plan.chunks()
+    width = len(np.unique(flat % plan.grid.cols))
+    parts = [(0, len(flat)), (0, 2 * width), (2 * width, len(flat))]
+
+    def run(folder):
+        rows = []
+        with cut_module._keeping_datasets_open():
+            for start, stop in parts:
+                rows += cut_module.cut_chunk(plan, flat, tmp_path / folder / f"{start}-{stop}", start, stop)[0]
+        return rows
+
+    kept = buffers.reused
+    handed = []
+
+    def remembered(key, shape, dtype):
+        handed.append(kept(key, shape, dtype))
+        return handed[-1]
+
+    monkeypatch.setattr(cut_module, "reused", remembered)
+    clean = run("kept")
+    assert any(a is not b and np.shares_memory(a, b) for a in handed for b in handed)  # reuse happened
+    noise = np.random.default_rng(0)
+
+    def noisy(key, shape, dtype):
+        return noise.integers(0, 256, size=shape).astype(dtype)
+
+    monkeypatch.setattr(cut_module, "reused", noisy)
+    assert run("noisy") == clean and any(row[3] > 0 for row in clean)
+    assert _tree_digest(tmp_path / "kept") == _tree_digest(tmp_path / "noisy")
+
+
+def test_kept_arrays_grow_and_are_reused():
+    from geotiles.buffers import release, reused
+
+    release()
+    small = reused("k", (2, 3), np.uint16)
+    assert small.shape == (2, 3) and small.dtype == np.uint16 and small.flags.c_contiguous
+    small[:] = 7
+    again = reused("k", (3, 2), np.uint16)
+    assert np.shares_memory(small, again) and (again == 7).all()  # contents are not cleared
+    bigger = reused("k", (100, 100), np.float32)
+    assert bigger.shape == (100, 100) and not np.shares_memory(small, bigger)
+    assert not np.shares_memory(reused("other", (2, 3), np.uint16), reused("k", (2, 3), np.uint16))
+    release()
+    assert not np.shares_memory(reused("k", (2, 3), np.uint16), bigger)

@@ -1,6 +1,6 @@
 """Cutting speed and memory: geotiles' chunked cutter against its floor and a naive cutter, same run.
 
-    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1 2] [--dask local:2]
+    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1 2] [--dask local:2] [--repeat 3]
 
 Builds (once, under benchmarks/_work/) a PX x PX RGB GeoTIFF at 0.1 m, JPEG-compressed in 256 px
 blocks and without overviews, like an OpenAerialMap mosaic, from mirrored copies of the shipped
@@ -73,6 +73,12 @@ def _cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
+def _page_faults() -> int:
+    """Minor page faults of this process and its finished children: on a virtual machine whose
+    host backs memory lazily each costs microseconds to tens of them (geotiles.buffers)."""
+    return sum(resource.getrusage(who).ru_minflt for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+
+
 def run_fast(raster: Path, out: Path, workers: int, dask: str | None = None) -> dict:
     from geotiles.cut import CutOptions, cut, plan_cut, work_units
     from geotiles.cut_dask import cut_on_dask
@@ -81,15 +87,15 @@ def run_fast(raster: Path, out: Path, workers: int, dask: str | None = None) -> 
 
     options = CutOptions(scales=3, spacing=20)
     times = StageTimes()
-    start, cpu = time.perf_counter(), _cpu_seconds()
+    start, cpu, faults = time.perf_counter(), _cpu_seconds(), _page_faults()
     if dask:
         cut_on_dask([raster], out, options, dask=dask, overwrite=True, times=times)
     else:
         cut([raster], out, options, workers=workers, overwrite=True, times=times)
-    seconds, cpu = time.perf_counter() - start, _cpu_seconds() - cpu
+    seconds, cpu, faults = time.perf_counter() - start, _cpu_seconds() - cpu, _page_faults() - faults
     plan = plan_cut([raster], options)
     cores = int(dask.removeprefix("local:")) if dask else workers
-    return {"tiles": len(read_index(out).tiles), "seconds": seconds, "cpu_seconds": cpu,
+    return {"tiles": len(read_index(out).tiles), "seconds": seconds, "cpu_seconds": cpu, "page_faults": faults,
             "stages": dict(times.seconds), "chunks": len(plan.chunks()),
             "units": len(work_units(plan, cores)), "cores": cores}
 
@@ -104,7 +110,7 @@ def run_floor(raster: Path, tiles: list[np.ndarray], count: int) -> dict:
     from geotiles.cut import CutOptions, encode_image
 
     cv2.setNumThreads(1)  # as the cut's workers
-    start, cpu = time.perf_counter(), time.process_time()
+    start, cpu, faults = time.perf_counter(), time.process_time(), _page_faults()
     with rasterio.open(raster) as dataset:
         for _, window in dataset.block_windows(1):
             dataset.read(window=window)
@@ -113,7 +119,8 @@ def run_floor(raster: Path, tiles: list[np.ndarray], count: int) -> dict:
     for i in range(count):
         encode_image(tiles[i % len(tiles)], "jpg", CutOptions().quality)
     encode, encode_cpu = time.perf_counter() - start, time.process_time() - cpu
-    return {"decode_seconds": decode, "encode_seconds": encode, "floor_cpu_seconds": decode_cpu + encode_cpu}
+    return {"decode_seconds": decode, "encode_seconds": encode, "floor_cpu_seconds": decode_cpu + encode_cpu,
+            "floor_page_faults": _page_faults() - faults}
 
 
 def run_naive(raster: Path, out: Path, count: int) -> dict:
@@ -190,12 +197,35 @@ def _speed_up(baseline_name: str, baseline: dict, run: dict) -> None:
           f"{baseline['cpu_seconds'] / run['cpu_seconds']:.2f})")
 
 
+def _floor_lines(workers: int, run: dict) -> None:
+    floor = run["decode_seconds"] + run["encode_seconds"]
+    print(f"floor: decode every block once {run['decode_seconds']:.1f} s + encode {run['tiles']} "
+          f"tiles once {run['encode_seconds']:.1f} s = {floor:.1f} s; {run['floor_page_faults']:,} page faults")
+    print(f"floor / cut (workers={workers}): {floor / run['seconds']:.2f} by wall time; "
+          f"{run['floor_cpu_seconds']:.1f} / {run['cpu_seconds']:.1f} = "
+          f"{run['floor_cpu_seconds'] / run['cpu_seconds']:.2f} by CPU time (steadier on shared cores)")
+
+
+def _medians(workers: list[int], repeats: list[dict]) -> None:
+    first = workers[0]
+    ratios = [r[first]["floor_cpu_seconds"] / r[first]["cpu_seconds"] for r in repeats]
+    walls = [(r[first]["decode_seconds"] + r[first]["encode_seconds"]) / r[first]["seconds"] for r in repeats]
+    print(f"median over {len(repeats)} repeats: floor / cut (workers={first}) {np.median(walls):.2f} by wall "
+          f"time, {np.median(ratios):.2f} by CPU time")
+    for w in workers[1:]:
+        speed = [r[first]["seconds"] / r[w]["seconds"] for r in repeats]
+        print(f"median over {len(repeats)} repeats: workers={w} over workers={first} "
+              f"{np.median(speed):.2f}x by wall time (each: {', '.join(f'{x:.2f}' for x in speed)})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--px", type=int, default=20000, help="raster side in pixels (0.1 m each)")
     parser.add_argument("--naive-tiles", type=int, default=300)
     parser.add_argument("--workers", type=int, nargs="+", default=[1])
     parser.add_argument("--dask", help="also cut on this Dask cluster: local:N (N worker processes)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="time each --workers cut this many times, alternating (unsteady machines)")
     parser.add_argument("--child", choices=["fast", "naive"])
     parser.add_argument("--floor", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -205,23 +235,32 @@ def main() -> None:
         return
     if args.dask and not args.dask.startswith("local:"):
         parser.error("--dask takes local:N here (the projection needs the number of cores)")
-    fast = {w: _child("fast", args, w, floor=i == 0) for i, w in enumerate(args.workers)}
+    # Repeats alternate between the --workers values, so that a slow spell of the machine falls
+    # on both sides; each repeat of the first value measures the floor in its own process.
+    repeats = [{w: _child("fast", args, w, floor=i == 0) for i, w in enumerate(args.workers)}
+               for _ in range(args.repeat)]
     dask = _child("fast", args, 1, dask=args.dask) if args.dask else None
     naive = _child("naive", args, 1)
-    first = fast[args.workers[0]]
-    floor = first["decode_seconds"] + first["encode_seconds"]
     print(f"raster: {args.px} x {args.px} RGB, 0.1 m, JPEG in 256 px blocks, no overviews")
-    for workers, run in fast.items():
-        stages = run["stages"]
-        print(f"fast (workers={workers}): {run['tiles']} tiles in {run['seconds']:.1f} s = "
-              f"{run['tiles'] / run['seconds']:.1f} tiles/s, peak RSS {run['peak_rss_mb']:.0f} MB"
-              + (f" (workers {run['peak_rss_mb_children']:.0f} MB each at most)" if workers > 1 else ""))
-        print("  stages (s, summed over workers): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
-              + (f"; outside them {run['seconds'] - sum(stages.values()):.1f}" if workers == 1 else ""))
-        print(f"  CPU time of all its processes {run['cpu_seconds']:.1f} s over {run['chunks']} chunks "
-              f"in {run['units']} work units")
-        if workers != args.workers[0]:
-            _speed_up(f"workers={args.workers[0]}", first, run)
+    for repeat, fast in enumerate(repeats):
+        if args.repeat > 1:
+            print(f"repeat {repeat + 1} of {args.repeat}:")
+        first = fast[args.workers[0]]
+        for workers, run in fast.items():
+            stages = run["stages"]
+            print(f"fast (workers={workers}): {run['tiles']} tiles in {run['seconds']:.1f} s = "
+                  f"{run['tiles'] / run['seconds']:.1f} tiles/s, peak RSS {run['peak_rss_mb']:.0f} MB"
+                  + (f" (workers {run['peak_rss_mb_children']:.0f} MB each at most)" if workers > 1 else ""))
+            print("  stages (s, summed over workers): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+                  + (f"; outside them {run['seconds'] - sum(stages.values()):.1f}" if workers == 1 else ""))
+            print(f"  CPU time of all its processes {run['cpu_seconds']:.1f} s over {run['chunks']} chunks "
+                  f"in {run['units']} work units; {run['page_faults']:,} page faults")
+            if workers != args.workers[0]:
+                _speed_up(f"workers={args.workers[0]}", first, run)
+        _floor_lines(args.workers[0], first)
+    if args.repeat > 1:
+        _medians(args.workers, repeats)
+    first = repeats[0][args.workers[0]]
     if dask is not None:
         print(f"dask ({args.dask}): {dask['tiles']} tiles in {dask['seconds']:.1f} s = "
               f"{dask['tiles'] / dask['seconds']:.1f} tiles/s, cluster start and stop included; "
@@ -232,11 +271,6 @@ def main() -> None:
         per_core = dask["tiles"] / dask["seconds"] / dask["cores"]
         print(f"  projection, assuming the rate grows linearly with cores: 75,000,000 tiles on one "
               f"16-core worker at {per_core:.0f} tiles/s per core = {75e6 / (16 * per_core) / 3600:.1f} h")
-    print(f"floor: decode every block once {first['decode_seconds']:.1f} s + encode {first['tiles']} "
-          f"tiles once {first['encode_seconds']:.1f} s = {floor:.1f} s")
-    print(f"floor / cut (workers={args.workers[0]}): {floor / first['seconds']:.2f} by wall time; "
-          f"{first['floor_cpu_seconds']:.1f} / {first['cpu_seconds']:.1f} = "
-          f"{first['floor_cpu_seconds'] / first['cpu_seconds']:.2f} by CPU time (steadier on shared cores)")
     naive_rate = naive["tiles"] / naive["seconds"]
     print(f"naive: {naive['tiles']} tiles in {naive['seconds']:.1f} s = {naive_rate:.1f} tiles/s, "
           f"peak RSS {naive['peak_rss_mb']:.0f} MB")

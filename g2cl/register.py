@@ -29,6 +29,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -39,6 +40,9 @@ from geotiles.errors import InputError
 from geotiles.geodesy import haversine_m, to_local as local_transformer
 
 from .data import north_up
+
+if TYPE_CHECKING:  # for annotations; the functions that use pandas import it themselves
+    import pandas as pd
 
 MATCHERS = ("sift",)
 # Anything smaller than this (after turning north-up and resizing) has too few SIFT octaves to
@@ -487,7 +491,7 @@ REGISTERED_WITHIN_M = (1, 2, 5, 10, 20, 50)
 RERANKED_RECALL_KS = (1, 5)
 
 
-def uav_views(index, view_ids) -> "pd.DataFrame":
+def uav_views(index, view_ids) -> pd.DataFrame:
     """:data:`VIEW_COLUMNS` of UAV views of the index by tile_id, image paths made absolute."""
     import pandas as pd
 
@@ -500,7 +504,7 @@ def uav_views(index, view_ids) -> "pd.DataFrame":
     return table
 
 
-def photo_views(image_paths, headings) -> "pd.DataFrame":
+def photo_views(image_paths, headings) -> pd.DataFrame:
     """:data:`VIEW_COLUMNS` of image files: height above ground and GSD from their EXIF and
     DJI XMP where they have them (NaN otherwise), ``headings`` as given, nadir assumed."""
     import pandas as pd
@@ -523,7 +527,7 @@ def photo_views(image_paths, headings) -> "pd.DataFrame":
 
 
 def registered_table(queries, gallery, ranked_rows: np.ndarray, registrations,
-                     recall_depth: int) -> "pd.DataFrame":
+                     recall_depth: int) -> pd.DataFrame:
     """One row per query of registered.csv: truth, the estimate and where it came from
     (``source``: 'registered', or 'retrieval top-1' when nothing registered), the fit, the
     re-ranked locations (the first ``recall_depth``) and the stage timings.

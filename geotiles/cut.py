@@ -542,7 +542,8 @@ def _keep_datasets_open_in_worker() -> None:
 def keep_datasets_open_for(key) -> None:
     """In a long-lived worker thread (a Dask worker's), keep datasets open from one task of a
     cut (``key``) to the next; a task of another cut closes them first, so a file replaced since
-    is opened afresh."""
+    is opened afresh. The thread's working arrays (geotiles.buffers, a few hundred MB, as much
+    as the GDAL block cache) are kept alike, until a task of another cut or the worker's end."""
     if getattr(_kept_open, "key", None) != key:
         kept = getattr(_kept_open, "datasets", None)
         if kept is not None:

@@ -19,6 +19,10 @@ Layers (all geometries in WGS84, EPSG:4326):
 
 Every write goes to a temporary file that replaces the index in one rename, so a reader never
 sees half an index and an interrupted command leaves the previous index intact.
+
+An index of at least :data:`PARQUET_MIN_ROWS` locations and tiles also gets a GeoParquet copy
+of ``locations``, ``tiles`` and ``neighbour_sets`` in ``index.parquet/``, which readers use
+where it matches the GeoPackage (:mod:`geotiles.index_parquet`).
 """
 
 from __future__ import annotations
@@ -39,6 +43,8 @@ import pyarrow.compute as pc
 import pyogrio
 
 from .errors import InputError
+from .index_parquet import (COPY_KEY, arrow_layer, matching_copies, read_copy, remove_stale,
+                            staged_copies)
 from .outputs import atomic_file, locked
 
 INDEX_FILE = "index.gpkg"
@@ -66,6 +72,10 @@ TILE_COLUMNS = {
 }
 NEIGHBOUR_COLUMNS = {"location_id": str, "rank": int, "neighbour_id": str, "distance_m": float}
 NEIGHBOURS, NEIGHBOUR_SETS = "neighbours", "neighbour_sets"
+# Locations + tiles from which write_index adds the Parquet copy by default. Below it the copy
+# would cost more than it saves: a read from the GeoPackage takes well under a second, and the
+# tests' and the sample's indexes (thousands of rows) stay as they were.
+PARQUET_MIN_ROWS = 100_000
 
 
 @dataclass
@@ -73,7 +83,7 @@ class Index:
     """An index read into memory. ``root`` is the directory that image paths are relative to."""
 
     root: Path
-    locations: gpd.GeoDataFrame
+    locations: gpd.GeoDataFrame  # plain DataFrames when read with geometry=False
     tiles: gpd.GeoDataFrame
     neighbours: pd.DataFrame | None = None
     meta: dict = field(default_factory=dict)
@@ -140,14 +150,25 @@ def _read_layer(path: Path, name: str, spatial: bool) -> pd.DataFrame:
     return pyogrio.read_dataframe(path, layer=name, read_geometry=spatial, use_arrow=True)
 
 
-def _write_all(path: Path, layers: dict[str, pd.DataFrame], replace: bool = False) -> None:
+def _write_all(path: Path, layers: dict[str, pd.DataFrame], replace: bool = False) -> dict:
+    """Write the given layers; returns them by stored name, as written (neighbours in their
+    stored form), for the Parquet copy."""
+    written = {}
     for name, frame in layers.items():
         if frame is None:
             continue
         if name == NEIGHBOURS:
-            _write_neighbours(path, frame)
+            written[NEIGHBOUR_SETS] = _write_neighbours(path, frame)
         else:
             _write_layer(frame, path, name, replace=replace)
+            written[name] = frame
+    return written
+
+
+def _write_meta(path: Path, meta: dict, copies: dict[str, str], replace: bool) -> None:
+    """The ``metadata`` layer, last: with the digests of the layers that have a copy."""
+    _write_layer(_meta_frame({**meta, COPY_KEY: copies} if copies else meta), path, "metadata",
+                 replace=replace)
 
 
 # --- the neighbour layer: one row per location on disk, one row per neighbour in memory ---------
@@ -211,24 +232,30 @@ def _neighbour_sets_of(table: pd.DataFrame) -> pa.Table:
 
 
 def _long_neighbours(sets: pa.Table) -> pd.DataFrame:
-    """The neighbour table of its stored form: location-major, ranks in order, nulls dropped."""
+    """The neighbour table of its stored form: location-major, ranks in order, nulls dropped.
+
+    Each distinct id becomes one Python string, which the K rows naming it share: the
+    neighbour ids are dictionary-encoded in Arrow and their codes gathered in numpy, so 16M
+    rows cost about 1M string conversions rather than 32M."""
     k = sum(name.startswith("neighbour_id_") for name in sets.column_names)
     count = sets.num_rows
     columns = [sets[f"neighbour_id_{r}"].combine_chunks() for r in range(1, k + 1)]
     if sum(column.nbytes for column in columns) >= 2**31:  # past 32-bit string offsets
         columns = [column.cast(pa.large_string()) for column in columns]
-    location_major = pa.array((np.arange(count)[:, None] + count * np.arange(k)).ravel())
-    neighbour = pa.concat_arrays(columns).take(location_major)
+    encoded = pa.concat_arrays(columns).dictionary_encode()  # rank-major
+    codes = encoded.indices.fill_null(0).to_numpy().reshape(k, count).T.ravel()
+    valid = encoded.indices.is_valid().to_numpy(zero_copy_only=False).reshape(k, count).T.ravel()
+    names = encoded.dictionary.to_numpy(zero_copy_only=False)
+    location_ids = sets["location_id"].to_numpy()
     long = pd.DataFrame({
-        "location_id": pd.Series(sets["location_id"].combine_chunks()
-                                 .take(pa.array(np.repeat(np.arange(count), k))), dtype=str),
+        "location_id": np.repeat(location_ids, k),
         "rank": np.tile(np.arange(1, k + 1, dtype=np.int64), count),
-        "neighbour_id": pd.Series(neighbour, dtype=str),
+        "neighbour_id": names[codes] if len(names) else np.full(count * k, "", dtype=object),
         "distance_m": np.column_stack([sets[f"distance_m_{r}"].to_numpy(zero_copy_only=False)
                                        for r in range(1, k + 1)]).ravel(),
     })
-    if neighbour.null_count:
-        long = long[neighbour.is_valid().to_numpy(zero_copy_only=False)].reset_index(drop=True)
+    if not valid.all():
+        long = long[valid].reset_index(drop=True)
     return long
 
 
@@ -274,7 +301,7 @@ def _sql(path: Path):
         connection.close()
 
 
-def _write_neighbours(path: Path, table: pd.DataFrame | pa.Table) -> None:
+def _write_neighbours(path: Path, table: pd.DataFrame | pa.Table) -> pa.Table:
     sets = table if isinstance(table, pa.Table) else _neighbour_sets_of(table)
     with _sql(path) as connection:
         _drop_long_neighbours(connection)
@@ -286,9 +313,12 @@ def _write_neighbours(path: Path, table: pd.DataFrame | pa.Table) -> None:
                            "description) VALUES (?, 'attributes', ?, ?)",
                            (NEIGHBOURS, NEIGHBOURS, f"one row per neighbour: a view of "
                                                     f"{NEIGHBOUR_SETS}"))
+    return sets
 
 
-def _read_neighbours(path: Path, names: set[str]) -> pd.DataFrame | None:
+def _read_neighbours(path: Path, names: set[str], copies: dict) -> pd.DataFrame | None:
+    if NEIGHBOUR_SETS in copies:
+        return _long_neighbours(read_copy(path, NEIGHBOUR_SETS, geometry=False))
     if NEIGHBOUR_SETS in names:
         return _long_neighbours(pyogrio.read_arrow(path, layer=NEIGHBOUR_SETS,
                                                    read_geometry=False)[1])
@@ -309,19 +339,27 @@ def write_index(
     tiles: gpd.GeoDataFrame,
     meta: dict,
     neighbours: pd.DataFrame | None = None,
+    parquet: bool | None = None,
 ) -> Path:
-    """Write a complete new index into ``directory`` atomically."""
+    """Write a complete new index into ``directory`` atomically, with the Parquet copy when
+    ``parquet`` (default: from :data:`PARQUET_MIN_ROWS` locations and tiles on); an older
+    copy there is removed."""
     directory = Path(directory)
     layers = {
         "locations": _conform(locations, LOCATION_COLUMNS),
         "tiles": _conform(tiles, TILE_COLUMNS),
         NEIGHBOURS: neighbours,
-        "metadata": _meta_frame(meta),
     }
+    if parquet is None:
+        parquet = len(locations) + len(tiles) >= PARQUET_MIN_ROWS
     target = index_path(directory)
-    with atomic_file(target) as tmp:
+    with atomic_file(target) as tmp, staged_copies(target, CRS) as copies:
         tmp.unlink()  # GDAL creates the GeoPackage itself
-        _write_all(tmp, layers)
+        written = _write_all(tmp, layers)
+        for name, frame in written.items() if parquet else ():
+            copies.add(tmp, name, arrow_layer(frame))
+        _write_meta(tmp, meta, copies.digests, replace=False)
+    remove_stale(target, copies.digests)
     return target
 
 
@@ -332,6 +370,7 @@ def update_index(
     tiles: gpd.GeoDataFrame | None = None,
     neighbours: pd.DataFrame | pa.Table | None = None,
     meta: dict | None = None,
+    parquet: bool | None = None,
 ) -> Path:
     """Replace some layers of an existing index (and merge ``meta`` keys), atomically.
 
@@ -342,24 +381,38 @@ def update_index(
     them, so adding neighbours to a million-tile index does not rewrite its tiles. The update
     holds the dataset's lock; a caller that read the index to compute the update should hold
     it from before that read (``with locked(directory):``), so no concurrent update is lost.
+
+    The Parquet copy of each replaced layer is written when ``parquet`` (default: when the
+    index has a copy, or the replaced layers have :data:`PARQUET_MIN_ROWS` rows); the copies
+    of untouched layers that match the index are kept, any others removed.
     """
     with locked(directory):
-        return _update_index(directory, locations, tiles, neighbours, meta)
+        return _update_index(directory, locations, tiles, neighbours, meta, parquet)
 
 
-def _update_index(directory, locations, tiles, neighbours, meta) -> Path:
+def _update_index(directory, locations, tiles, neighbours, meta, parquet) -> Path:
     target = index_path(directory)
-    merged_meta = read_index_meta(target)
+    merged_meta = _stored_meta(target)
+    recorded = merged_meta.pop(COPY_KEY, {})
     merged_meta.update(meta or {})
+    carried = matching_copies(target, recorded)
     layers = {
         "locations": None if locations is None else _conform(locations, LOCATION_COLUMNS),
         "tiles": None if tiles is None else _conform(tiles, TILE_COLUMNS),
         NEIGHBOURS: neighbours,
-        "metadata": _meta_frame(merged_meta),
     }
-    with atomic_file(target) as tmp:
+    if parquet is None:
+        parquet = bool(recorded) or sum(
+            len(frame) for frame in layers.values() if frame is not None) >= PARQUET_MIN_ROWS
+    with atomic_file(target) as tmp, staged_copies(target, CRS) as copies:
         shutil.copyfile(target, tmp)
-        _write_all(tmp, layers, replace=True)
+        written = _write_all(tmp, layers, replace=True)
+        for name, frame in written.items() if parquet else ():
+            copies.add(tmp, name, arrow_layer(frame))
+        kept = ({name: digest for name, digest in carried.items() if name not in written}
+                | copies.digests) if parquet else {}
+        _write_meta(tmp, merged_meta, kept, replace=True)
+    remove_stale(target, kept)
     return target
 
 
@@ -373,11 +426,17 @@ def _existing_gpkg(directory: str | os.PathLike) -> Path:
     return path
 
 
-def read_index_meta(path: str | os.PathLike) -> dict:
-    """Only the ``metadata`` layer of an index (a directory or its .gpkg)."""
-    path = _existing_gpkg(path)
+def _stored_meta(path: Path) -> dict:
+    """The ``metadata`` layer as stored, with the digests of the Parquet copies."""
     rows = _read_layer(path, "metadata", spatial=False)
     return {k: json.loads(v) for k, v in zip(rows["key"], rows["value"])}
+
+
+def read_index_meta(path: str | os.PathLike) -> dict:
+    """Only the ``metadata`` layer of an index (a directory or its .gpkg)."""
+    meta = _stored_meta(_existing_gpkg(path))
+    meta.pop(COPY_KEY, None)  # bookkeeping of this module, not how the dataset was made
+    return meta
 
 
 def read_locations(directory: str | os.PathLike) -> pd.DataFrame:
@@ -385,14 +444,30 @@ def read_locations(directory: str | os.PathLike) -> pd.DataFrame:
     command about places (neighbours) needs, without reading every tile or point geometry."""
     path = _existing_gpkg(directory)
     try:
-        frame = _read_layer(path, "locations", spatial=False)
+        copies = matching_copies(path, _stored_meta(path).get(COPY_KEY, {}))
+        frame = _layer(path, "locations", False, copies)
     except Exception as exc:  # pyogrio raises its own DataSourceError subclasses
         raise InputError(path, f"not a readable GeoPackage ({exc})") from exc
     return _conform(frame, LOCATION_COLUMNS)
 
 
-def read_index(directory: str | os.PathLike) -> Index:
-    """Read ``directory/index.gpkg`` (or a .gpkg path) into an :class:`Index`."""
+def _layer(path: Path, name: str, geometry: bool, copies: dict) -> pd.DataFrame:
+    """A layer from its Parquet copy where that matches the GeoPackage, else from the GeoPackage."""
+    if name in copies:
+        return read_copy(path, name, geometry)
+    return _read_layer(path, name, spatial=geometry)
+
+
+def read_index(directory: str | os.PathLike, *, geometry: bool = True,
+               neighbours: bool = True) -> Index:
+    """Read ``directory/index.gpkg`` (or a .gpkg path) into an :class:`Index`.
+
+    ``geometry=False`` skips the footprints and points (``locations`` and ``tiles`` are then
+    plain DataFrames; lon/lat are still there): for readers of ids, positions and paths, which
+    at millions of tiles would otherwise spend most of the read decoding polygons.
+    ``neighbours=False`` leaves ``Index.neighbours`` None. Layers come from the Parquet copy
+    where it matches the GeoPackage (:mod:`geotiles.index_parquet`); the frames are the same.
+    """
     path = _existing_gpkg(directory)
     try:
         names = {row[0] for row in pyogrio.list_layers(path)}
@@ -401,16 +476,15 @@ def read_index(directory: str | os.PathLike) -> Index:
     missing = {"locations", "tiles", "metadata"} - names
     if missing:
         raise InputError(path, f"index lacks the layer(s) {', '.join(sorted(missing))}")
-    locations = _conform(_read_layer(path, "locations", spatial=True), LOCATION_COLUMNS)
-    tiles = _conform(_read_layer(path, "tiles", spatial=True), TILE_COLUMNS)
-    neighbours = _read_neighbours(path, names)
-    if neighbours is not None:
-        neighbours = _conform(neighbours, NEIGHBOUR_COLUMNS)
-    meta = read_index_meta(path)
-    return Index(
-        root=path.parent.resolve(),
-        locations=gpd.GeoDataFrame(locations, geometry="geometry", crs=CRS),
-        tiles=gpd.GeoDataFrame(tiles, geometry="geometry", crs=CRS),
-        neighbours=neighbours,
-        meta=meta,
-    )
+    meta = _stored_meta(path)
+    copies = matching_copies(path, meta.pop(COPY_KEY, {}))
+    locations = _conform(_layer(path, "locations", geometry, copies), LOCATION_COLUMNS)
+    tiles = _conform(_layer(path, "tiles", geometry, copies), TILE_COLUMNS)
+    table = _read_neighbours(path, names, copies) if neighbours else None
+    if table is not None:
+        table = _conform(table, NEIGHBOUR_COLUMNS)
+    if geometry:
+        locations = gpd.GeoDataFrame(locations, geometry="geometry", crs=CRS)
+        tiles = gpd.GeoDataFrame(tiles, geometry="geometry", crs=CRS)
+    return Index(root=path.parent.resolve(), locations=locations, tiles=tiles,
+                 neighbours=table, meta=meta)

@@ -1,20 +1,22 @@
 """Index I/O at scale: write, read and update (`geotiles neighbours`) a synthetic index of N
-locations, the current code against a previous commit's (the baseline) in the same run.
+locations, through the GeoPackage alone and with its Parquet copy, in the same run.
 
     python benchmarks/bench_index.py --locations 1000000 [--scales 3] [--k 16] [--baseline REV]
     python benchmarks/bench_index.py --locations 10000000 --chunked --no-baseline
 
 The index is what `geotiles cut` writes: N locations on a 20 m grid, N x scales footprint
-polygons. `geotiles neighbours --k K` then runs as a command (a new process: imports, read the
-locations, exact kNN, replace the layer), once with this checkout and once with the files of
-``geotiles/`` at REV (default 3b46ea3, the last commit that stored one row per neighbour), each
-on its own copy of the same index; then each reads its index back with its own `read_index`.
-Wall and CPU seconds are given for each (CPU: the command's process, steadier on a shared
-machine). The stages of the current command are timed in this process afterwards.
+polygons. It is written twice, with ``write_index(..., parquet=False)`` and ``parquet=True``.
+`geotiles neighbours --k K` then runs as a command (a new process: imports, read the locations,
+exact kNN, replace the layer) on each, and each is read back with `read_index`, with and
+without geometry, each read in a process of its own. With a baseline (default 3b46ea3, the
+last commit that stored one row per neighbour), the files of ``geotiles/`` at REV run the
+command and the read on a third copy. Wall and CPU seconds are given for each (CPU: the
+process's, steadier on a shared machine) and its peak RSS (polled every 0.2 s). A watchdog
+stops a process when the machine's available memory falls below ``--memory-floor-gb``.
 
-``--chunked`` streams the index to pyogrio in batches of 1M locations (the in-memory
-GeoDataFrames of 30M tiles would not fit this machine) and reads only the locations back: the
-scale test at 10M.
+``--chunked`` streams the index to pyogrio (and its copy to Parquet) in batches of 1M locations
+(the in-memory GeoDataFrames of 30M tiles would not fit this machine), once, with the copy:
+the scale test at 10M.
 """
 
 from __future__ import annotations
@@ -22,13 +24,13 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
-import resource
 import shutil
 import subprocess
 import sys
 import tarfile
 import tempfile
 import time
+from dataclasses import dataclass
 from io import BytesIO
 from pathlib import Path
 
@@ -42,10 +44,11 @@ import shapely
 REPO = Path(__file__).resolve().parents[1]
 
 from geotiles.index import (  # noqa: E402
+    CRS,
     LOCATION_COLUMNS,
     TILE_COLUMNS,
     _conform,
-    _meta_frame,
+    _write_meta,
     index_path,
     make_locations,
     make_tiles,
@@ -54,6 +57,7 @@ from geotiles.index import (  # noqa: E402
     update_index,
     write_index,
 )
+from geotiles.index_parquet import copy_folder, staged_copies  # noqa: E402
 from geotiles.neighbours import _checked_neighbours  # noqa: E402
 
 SPACING_DEG = 20 / 111_320  # ~20 m of latitude
@@ -97,10 +101,11 @@ def synthetic_index(locations: int, scales: int):
     return make_locations(loc.location_id, loc.lon, loc.lat), make_tiles(tiles, footprints)
 
 
-def write_chunked(folder: Path, locations: int, scales: int) -> None:
+def write_chunked(folder: Path, locations: int, scales: int) -> dict[str, float]:
     """The index written through pyogrio's Arrow writer from a stream of 1M-location batches
     (one layer creation each, so GDAL builds the R-tree once at the end rather than row by row
-    as appends do), with the layers and columns write_index gives."""
+    as appends do), with the layers and columns write_index gives; then its Parquet copy from
+    a second pass over the same batches. Returns the wall seconds of each part."""
     side = int(np.ceil(np.sqrt(locations)))
     path = index_path(folder)
 
@@ -116,13 +121,23 @@ def write_chunked(folder: Path, locations: int, scales: int) -> None:
             table = table.append_column("geometry", pa.array(shapely.to_wkb(geometry)))
             yield from table.to_batches()
 
+    times = {}
+    started = time.perf_counter()
     for layer, kind in (("locations", "Point"), ("tiles", "Polygon")):
         stream = batches(layer)
         first = next(stream)
         reader = pa.RecordBatchReader.from_batches(first.schema, itertools.chain([first], stream))
         pyogrio.write_arrow(reader, path, layer=layer, driver="GPKG", geometry_name="geometry",
-                            geometry_type=kind, crs="EPSG:4326")
-    pyogrio.write_dataframe(_meta_frame({}), path, layer="metadata", driver="GPKG")
+                            geometry_type=kind, crs=CRS)
+    times["GeoPackage layers (streamed)"] = time.perf_counter() - started
+    started = time.perf_counter()
+    with staged_copies(path, CRS) as copies:
+        for layer in ("locations", "tiles"):
+            copies.add(path, layer, batches(layer))
+    times["Parquet copy (streamed; includes making the batches again)"] = (
+        time.perf_counter() - started)
+    _write_meta(path, {}, copies.digests, replace=False)
+    return times
 
 
 def baseline_checkout(revision: str, into: Path) -> Path:
@@ -134,29 +149,81 @@ def baseline_checkout(revision: str, into: Path) -> Path:
     return into
 
 
+# The baseline's read_index takes no options.
 READ_SCRIPT = ("import sys, time; from geotiles.index import read_index; t = time.perf_counter(); "
-               "i = read_index(sys.argv[1]); print(time.perf_counter() - t, len(i.neighbours))")
+               "i = read_index(sys.argv[1]{options}); print(time.perf_counter() - t, len(i.tiles))")
 
 
-def timed_process(command: list[str], code: Path) -> tuple[float, float, str]:
-    """(wall s, CPU s of the process, stdout) of a command importing geotiles from ``code``."""
+def read_command(folder: Path, geometry: bool | None) -> list[str]:
+    options = "" if geometry is None else f", geometry={geometry}"
+    return [sys.executable, "-c", READ_SCRIPT.format(options=options), str(folder)]
+
+
+def available_gb() -> float:
+    with open("/proc/meminfo") as meminfo:
+        fields = dict(line.split(":", 1) for line in meminfo)
+    return int(fields["MemAvailable"].split()[0]) / 1e6
+
+
+def rss_gb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/status") as status:
+            for line in status:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1e6
+    except OSError:
+        pass
+    return 0.0
+
+
+@dataclass
+class Run:
+    wall: float
+    cpu: float
+    peak_gb: float
+    stopped: bool  # by the memory watchdog
+    output: str
+
+    def cell(self) -> str:
+        if self.stopped:
+            return f"stopped by the watchdog after {self.wall:.0f} s (RSS {self.peak_gb:.1f} GB)"
+        return f"{self.wall:.1f} / {self.cpu:.1f} / {self.peak_gb:.1f}"
+
+    def inner(self) -> str:
+        """The read's own seconds, as the read script prints them (imports left out)."""
+        return "" if self.stopped else f" ({float(self.output.split()[0]):.1f})"
+
+
+def timed_process(command: list[str], code: Path, floor_gb: float) -> Run:
+    """A command importing geotiles from ``code``: wall s, CPU s, peak RSS; killed when the
+    machine's available memory falls below ``floor_gb`` (other users' jobs share it)."""
     environment = {**os.environ, "PYTHONPATH": str(code), "OMP_NUM_THREADS": "1"}
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    before = os.times()
     started = time.perf_counter()
-    result = subprocess.run(command, check=True, capture_output=True, text=True, env=environment)
-    wall = time.perf_counter() - started
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return wall, cpu, result.stdout
+    with tempfile.TemporaryFile("w+") as output:
+        process = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT,
+                                   text=True, env=environment)
+        peak, stopped = 0.0, False
+        while process.poll() is None:
+            peak = max(peak, rss_gb(process.pid))
+            if available_gb() < floor_gb:
+                process.kill()
+                stopped = True
+            time.sleep(0.2)
+        wall = time.perf_counter() - started
+        after = os.times()
+        output.seek(0)
+        text = output.read()
+        if process.returncode and not stopped:
+            raise RuntimeError(f"{command[:4]} failed:\n{text[-3000:]}")
+    cpu = (after.children_user - before.children_user) + (after.children_system
+                                                          - before.children_system)
+    return Run(wall, cpu, peak, stopped, text)
 
 
-def cli_and_read(folder: Path, code: Path, k: int, read: bool) -> dict:
-    neighbours = timed_process([sys.executable, "-c", "from geotiles.cli import main; main()",
-                                "neighbours", str(folder), "--k", str(k)], code)
-    times = {"neighbours": neighbours[:2]}
-    if read:
-        times["read"] = timed_process([sys.executable, "-c", READ_SCRIPT, str(folder)], code)[:2]
-    return times
+def neighbours_command(folder: Path, k: int) -> list[str]:
+    return [sys.executable, "-c", "from geotiles.cli import main; main()", "neighbours",
+            str(folder), "--k", str(k)]
 
 
 def stages(folder: Path, k: int) -> dict[str, float]:
@@ -181,6 +248,11 @@ def stages(folder: Path, k: int) -> dict[str, float]:
     return times
 
 
+def folder_gb(path: Path) -> float:
+    files = [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
+    return sum(p.stat().st_size for p in files) / 1e9
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--locations", type=int, default=100_000)
@@ -188,62 +260,84 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=16)
     parser.add_argument("--baseline", default="3b46ea3", help="git revision of the baseline")
     parser.add_argument("--no-baseline", action="store_true")
-    parser.add_argument("--chunked", action="store_true", help="stream the write, read locations only")
+    parser.add_argument("--chunked", action="store_true",
+                        help="stream the write (with the Parquet copy); the 10M scale test")
+    parser.add_argument("--reads", default="parquet-bare,gpkg-bare,parquet,gpkg",
+                        help="reads to time, in order: (parquet|gpkg)[-bare]; bare: no geometry")
+    parser.add_argument("--memory-floor-gb", type=float, default=2.0)
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp)")
     args = parser.parse_args()
     print(f"{args.locations:,} locations, {args.locations * args.scales:,} tiles, k={args.k}; "
-          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start")
+          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start, "
+          f"{available_gb():.1f} GB available")
+    floor = args.memory_floor_gb
     with tempfile.TemporaryDirectory(dir=args.work) as work:
         work = Path(work)
-        new = work / "new"
-        new.mkdir()
-        started, cpu = time.perf_counter(), time.process_time()
+        folders = {"gpkg": work / "plain", "parquet": work / "copy"}
+        writes = {}
         if args.chunked:
-            write_chunked(new, args.locations, args.scales)
+            del folders["gpkg"]
+            folders["parquet"].mkdir()
+            for name, seconds in write_chunked(folders["parquet"], args.locations,
+                                               args.scales).items():
+                print(f"write, {name}: {seconds:.1f} s")
         else:
-            locations, tiles = synthetic_index(args.locations, args.scales)
-            made = time.perf_counter() - started
-            print(f"made the synthetic index in memory: {made:.1f} s")
-            started, cpu = time.perf_counter(), time.process_time()
-            write_index(new, locations, tiles, {})
-            del locations, tiles
-        print(f"write ({'streamed in 1M batches' if args.chunked else 'write_index'}): "
-              f"{time.perf_counter() - started:.1f} s wall, {time.process_time() - cpu:.1f} s CPU; "
-              f"{index_path(new).stat().st_size / 1e9:.2f} GB")
-        if args.chunked:
             started = time.perf_counter()
-            count = len(read_locations(new))
-            print(f"read_locations ({count:,}): {time.perf_counter() - started:.1f} s")
-        results = {}
+            locations, tiles = synthetic_index(args.locations, args.scales)
+            print(f"made the synthetic index in memory: {time.perf_counter() - started:.1f} s")
+            for kind, folder in folders.items():
+                folder.mkdir()
+                started, cpu = time.perf_counter(), time.process_time()
+                write_index(folder, locations, tiles, {}, parquet=kind == "parquet")
+                writes[kind] = (time.perf_counter() - started, time.process_time() - cpu)
+            del locations, tiles
+        for kind, folder in folders.items():
+            copy = copy_folder(index_path(folder))
+            print(f"{kind}: index.gpkg {folder_gb(index_path(folder)):.2f} GB"
+                  + (f", index.parquet/ {folder_gb(copy):.2f} GB" if copy.exists() else ""))
         if not args.no_baseline:
             old = work / "old"
             old.mkdir()
-            shutil.copyfile(index_path(new), index_path(old))
+            shutil.copyfile(index_path(folders["gpkg"]), index_path(old))
             code = baseline_checkout(args.baseline, work / "baseline")
-            results["baseline"] = cli_and_read(old, code, args.k, read=not args.chunked)
+            baseline = {"neighbours": timed_process(neighbours_command(old, args.k), code, floor),
+                        "read": timed_process(read_command(old, None), code, floor)}
             shutil.rmtree(old)
-        results["current"] = cli_and_read(new, REPO, args.k, read=not args.chunked)
-        rows = [("geotiles neighbours (end to end, CLI)", "neighbours")]
+        updates = {kind: timed_process(neighbours_command(folder, args.k), REPO, floor)
+                   for kind, folder in folders.items()}
+        reads = {}
+        for read in args.reads.split(","):
+            kind = read.split("-")[0]
+            if kind in folders:
+                reads[read] = timed_process(read_command(folders[kind], not read.endswith("bare")),
+                                            REPO, floor)
+        print("\nwall s / CPU s / peak RSS GB of each process, and (the read's own s); "
+              "writes: in this process, wall / CPU s\n")
+        columns = [kind for kind in ("gpkg", "parquet") if kind in folders]
+        titles = {"gpkg": "GeoPackage only", "parquet": "with the Parquet copy"}
+        print("| operation | " + " | ".join(titles[c] for c in columns) + " |")
+        print("|---|" + "---:|" * len(columns))
+        if writes:
+            print("| write_index | " + " | ".join(f"{writes[c][0]:.1f} / {writes[c][1]:.1f}"
+                                                  for c in columns) + " |")
+        print(f"| geotiles neighbours --k {args.k} (CLI, end to end) | "
+              + " | ".join(updates[c].cell() for c in columns) + " |")
+        for label, suffix in (("read_index (everything)", ""),
+                              ("read_index(geometry=False)", "-bare")):
+            if any(c + suffix in reads for c in columns):
+                print(f"| {label} | " + " | ".join(
+                    reads[c + suffix].cell() + reads[c + suffix].inner()
+                    if c + suffix in reads else "not run" for c in columns) + " |")
+        if not args.no_baseline:
+            print(f"\nbaseline {args.baseline} (GeoPackage, one row per neighbour): neighbours "
+                  f"{baseline['neighbours'].cell()}, read_index {baseline['read'].cell()}"
+                  f"{baseline['read'].inner()}")
         if not args.chunked:
-            rows.append(("read_index (tiles, locations, neighbours)", "read"))
-        print(f"\n| operation | baseline {args.baseline}: wall / CPU s | now: wall / CPU s | "
-              "speed-up wall / CPU |\n|---|---:|---:|---:|")
-        for label, key in rows:
-            now = results["current"][key]
-            if "baseline" in results:
-                then = results["baseline"][key]
-                print(f"| {label} | {then[0]:.1f} / {then[1]:.1f} | {now[0]:.1f} / {now[1]:.1f} | "
-                      f"{then[0] / now[0]:.2f}x / {then[1] / now[1]:.2f}x |")
-            else:
-                print(f"| {label} | not run | {now[0]:.1f} / {now[1]:.1f} | |")
-        if not args.chunked:
-            print("\nStages of the current command (wall s, this process):")
-            for name, seconds in stages(new, args.k).items():
+            print("\nStages of the current command on the index with the copy (wall s, this "
+                  "process):")
+            for name, seconds in stages(folders["parquet"], args.k).items():
                 print(f"- {name}: {seconds:.1f}")
-        own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
-        print(f"\npeak RSS of this process {own:.2f} GB, "
-              f"of a child {resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1e6:.2f} GB; "
-              f"load average {os.getloadavg()[0]:.1f} at the end")
+        print(f"\nload average {os.getloadavg()[0]:.1f} at the end")
 
 
 if __name__ == "__main__":

@@ -383,8 +383,8 @@ def update_index(
     it from before that read (``with locked(directory):``), so no concurrent update is lost.
 
     The Parquet copy of each replaced layer is written when ``parquet`` (default: when the
-    index has a copy, or the replaced layers have :data:`PARQUET_MIN_ROWS` rows); the copies
-    of untouched layers that match the index are kept, any others removed.
+    index has a copy, which ``write_index`` decides); the copies of untouched layers that
+    match the index are kept, any others removed.
     """
     with locked(directory):
         return _update_index(directory, locations, tiles, neighbours, meta, parquet)
@@ -402,8 +402,7 @@ def _update_index(directory, locations, tiles, neighbours, meta, parquet) -> Pat
         NEIGHBOURS: neighbours,
     }
     if parquet is None:
-        parquet = bool(recorded) or sum(
-            len(frame) for frame in layers.values() if frame is not None) >= PARQUET_MIN_ROWS
+        parquet = bool(recorded)
     with atomic_file(target) as tmp, staged_copies(target, CRS) as copies:
         shutil.copyfile(target, tmp)
         written = _write_all(tmp, layers, replace=True)

@@ -154,8 +154,14 @@ READ_SCRIPT = ("import sys, time; from geotiles.index import read_index; t = tim
                "i = read_index(sys.argv[1]{options}); print(time.perf_counter() - t, len(i.tiles))")
 
 
-def read_command(folder: Path, geometry: bool | None) -> list[str]:
-    options = "" if geometry is None else f", geometry={geometry}"
+READS = {"": "read_index (everything)", "-bare": "read_index(geometry=False)",
+         "-bare-nonb": "read_index(geometry=False, neighbours=False)"}
+
+
+def read_command(folder: Path, variant: str | None) -> list[str]:
+    """The read of a process of its own: ``variant`` is a key of READS (None: the baseline's)."""
+    options = "" if variant is None else (f", geometry={'bare' not in variant}, "
+                                          f"neighbours={'nonb' not in variant}")
     return [sys.executable, "-c", READ_SCRIPT.format(options=options), str(folder)]
 
 
@@ -263,7 +269,8 @@ def main() -> None:
     parser.add_argument("--chunked", action="store_true",
                         help="stream the write (with the Parquet copy); the 10M scale test")
     parser.add_argument("--reads", default="parquet-bare,gpkg-bare,parquet,gpkg",
-                        help="reads to time, in order: (parquet|gpkg)[-bare]; bare: no geometry")
+                        help="reads to time, in order: (parquet|gpkg)[-bare[-nonb]]; bare: "
+                             "no geometry, nonb: no neighbours")
     parser.add_argument("--memory-floor-gb", type=float, default=2.0)
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp)")
     args = parser.parse_args()
@@ -307,9 +314,9 @@ def main() -> None:
                    for kind, folder in folders.items()}
         reads = {}
         for read in args.reads.split(","):
-            kind = read.split("-")[0]
+            kind, _, variant = read.partition("-")
             if kind in folders:
-                reads[read] = timed_process(read_command(folders[kind], not read.endswith("bare")),
+                reads[read] = timed_process(read_command(folders[kind], variant and "-" + variant),
                                             REPO, floor)
         print("\nwall s / CPU s / peak RSS GB of each process, and (the read's own s); "
               "writes: in this process, wall / CPU s\n")
@@ -322,8 +329,7 @@ def main() -> None:
                                                   for c in columns) + " |")
         print(f"| geotiles neighbours --k {args.k} (CLI, end to end) | "
               + " | ".join(updates[c].cell() for c in columns) + " |")
-        for label, suffix in (("read_index (everything)", ""),
-                              ("read_index(geometry=False)", "-bare")):
+        for suffix, label in READS.items():
             if any(c + suffix in reads for c in columns):
                 print(f"| {label} | " + " | ".join(
                     reads[c + suffix].cell() + reads[c + suffix].inner()

@@ -111,8 +111,10 @@ def index_path(directory: str | os.PathLike) -> Path:
 
 
 def _conform(frame: pd.DataFrame, columns: dict) -> pd.DataFrame:
-    """Add missing optional columns, order and type them, so every writer yields one schema."""
-    frame = frame.copy()
+    """Add missing optional columns, order and type them, so every writer yields one schema.
+    The caller's frame is left as it was: pandas 3 copies a column on write (copy-on-write),
+    so no deep copy of millions of rows is needed to protect it."""
+    frame = frame.copy(deep=False)
     for name, kind in columns.items():
         if name not in frame.columns:
             frame[name] = pd.NA if kind == "Int64" else (np.nan if kind is float else "")
@@ -233,29 +235,24 @@ def _neighbour_sets_of(table: pd.DataFrame) -> pa.Table:
 
 def _long_neighbours(sets: pa.Table) -> pd.DataFrame:
     """The neighbour table of its stored form: location-major, ranks in order, nulls dropped.
-
-    Each distinct id becomes one Python string, which the K rows naming it share: the
-    neighbour ids are dictionary-encoded in Arrow and their codes gathered in numpy, so 16M
-    rows cost about 1M string conversions rather than 32M."""
+    The ids stay in Arrow (pandas' ``str`` columns are Arrow arrays): no Python strings."""
     k = sum(name.startswith("neighbour_id_") for name in sets.column_names)
     count = sets.num_rows
     columns = [sets[f"neighbour_id_{r}"].combine_chunks() for r in range(1, k + 1)]
     if sum(column.nbytes for column in columns) >= 2**31:  # past 32-bit string offsets
         columns = [column.cast(pa.large_string()) for column in columns]
-    encoded = pa.concat_arrays(columns).dictionary_encode()  # rank-major
-    codes = encoded.indices.fill_null(0).to_numpy().reshape(k, count).T.ravel()
-    valid = encoded.indices.is_valid().to_numpy(zero_copy_only=False).reshape(k, count).T.ravel()
-    names = encoded.dictionary.to_numpy(zero_copy_only=False)
-    location_ids = sets["location_id"].to_numpy()
+    location_major = pa.array((np.arange(count)[:, None] + count * np.arange(k)).ravel())
+    neighbour = pa.concat_arrays(columns).take(location_major)
     long = pd.DataFrame({
-        "location_id": np.repeat(location_ids, k),
+        "location_id": pd.Series(sets["location_id"].combine_chunks()
+                                 .take(pa.array(np.repeat(np.arange(count), k))), dtype=str),
         "rank": np.tile(np.arange(1, k + 1, dtype=np.int64), count),
-        "neighbour_id": names[codes] if len(names) else np.full(count * k, "", dtype=object),
-        "distance_m": np.column_stack([sets[f"distance_m_{r}"].to_numpy(zero_copy_only=False)
+        "neighbour_id": pd.Series(neighbour, dtype=str),
+        "distance_m": np.column_stack([sets[f"distance_m_{r}"].to_numpy()
                                        for r in range(1, k + 1)]).ravel(),
-    })
-    if not valid.all():
-        long = long[valid].reset_index(drop=True)
+    }, copy=False)
+    if neighbour.null_count:
+        long = long[neighbour.is_valid().to_numpy(zero_copy_only=False)].reset_index(drop=True)
     return long
 
 

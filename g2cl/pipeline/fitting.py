@@ -55,7 +55,7 @@ def fit_training_to_split(data: Path, preset: Preset, given: dict) -> tuple[int,
     (g2cl.sizing.fit_training); a batch size or epochs given as options are kept."""
     from dataclasses import replace
 
-    index = read_index(data)
+    index = read_index(data, geometry=False, neighbours=False)  # counts only
     tiles = index.tiles
     with_both = set(tiles.loc[tiles["platform"] == "satellite", "location_id"]) & set(
         tiles.loc[tiles["platform"] == "uav", "location_id"])

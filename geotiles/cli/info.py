@@ -64,4 +64,5 @@ def info(directory: Path):
     """Summarise DIRECTORY/index.gpkg: locations, tiles, splits, neighbours, bounds, metadata."""
     from ..index import read_index
 
-    click.echo("\n".join(describe_index(read_index(directory))))
+    # A summary of counts and positions: no footprint is decoded.
+    click.echo("\n".join(describe_index(read_index(directory, geometry=False))))

@@ -152,11 +152,14 @@ def staged_copies(gpkg: Path, crs: str):
 
 
 def remove_stale(gpkg: Path, kept: dict[str, str]) -> None:
-    """Delete the copies of layers not in ``kept`` (called once the GeoPackage is in place)."""
+    """Delete the copies of layers not in ``kept``, and the temporary files of interrupted
+    writes (called once the GeoPackage is in place, under the writers' lock)."""
     folder = copy_folder(gpkg)
     for layer in LAYERS:
         if layer not in kept:
             copy_path(gpkg, layer).unlink(missing_ok=True)
+    for leftover in folder.glob(".*.partial.parquet"):
+        leftover.unlink()
     if folder.is_dir() and not any(folder.iterdir()):
         folder.rmdir()
 

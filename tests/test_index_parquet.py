@@ -193,7 +193,10 @@ def test_a_crash_between_the_copy_and_the_geopackage_leaves_a_consistent_index(t
     assert sorted(p.name for p in (tmp_path / "index.parquet").iterdir()) == [
         f"{name}.parquet" for name in sorted(LAYERS)]  # no temporary file left
 
+    killed = tmp_path / "index.parquet" / ".tiles.x1y2.partial.parquet"  # a writer killed -9
+    killed.write_bytes(b"half a file")
     update_index(tmp_path, neighbours=changed)  # the next update puts it right
+    assert not killed.exists()
     assert set(matching_copies(gpkg, _stored_meta(gpkg)["parquet_copy"])) == LAYERS
     after = read_index(tmp_path).neighbours
     np.testing.assert_allclose(after["distance_m"], before.neighbours["distance_m"] + 1)

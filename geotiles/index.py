@@ -47,12 +47,12 @@ from .index_parquet import (COPY_KEY, arrow_layer, matching_copies, read_copy, r
                             staged_copies)
 from .outputs import atomic_file, locked
 
-# Arrow's default allocator (mimalloc) made the same read of a 1M-location index take 34 s
-# instead of 3.8 s on this project's virtual machines (it returns memory to the system and
-# takes it back, and each fresh page is costly there; benchmarks/results/index.md). The system
-# allocator does not, and costs little elsewhere. A choice made in the environment
-# (ARROW_DEFAULT_MEMORY_POOL) is kept. pandas 3 keeps its strings in Arrow, so this is every
-# string column's allocator, not only the index's.
+# With Arrow's default allocator (mimalloc), the same read of a 1M-location index's neighbours
+# took 34 s instead of 3.8 s with the system allocator, on this project's virtual machines, and
+# an Arrow gather swung from 0.2 to 6 s between runs while the system allocator's stayed at
+# 0.25 s (benchmarks/results/index.md; why was not measured). A choice made in the environment
+# (ARROW_DEFAULT_MEMORY_POOL) is kept. pandas 3 keeps its strings in Arrow, so this is the
+# allocator of every string column of the process, not only the index's.
 if "ARROW_DEFAULT_MEMORY_POOL" not in os.environ:
     pa.set_memory_pool(pa.system_memory_pool())
 

@@ -104,8 +104,8 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     """The checkpoint's content, with its config as a :class:`TrainConfig` under "config".
 
     A run directory means its ``last.pt``: the model at the end of the planned schedule.
-    ``best.pt`` is chosen on the validation queries, which are the test split's when the index
-    has one, so a number reported from it would be tuned on the test set; name the file to use it.
+    ``best.pt`` (only in runs on an index with 'val' locations) is chosen on the 'val' views;
+    name the file to use it. (Runs made before issue 13 chose it on the test views.)
     """
     path = Path(path)
     if path.is_dir():

@@ -26,7 +26,7 @@ from geotiles.appearance import SensorGapRanges, apply_sensor_gap, draw_sensor_g
 from geotiles.errors import InputError
 from geotiles.index import Index, index_path
 from geotiles.outputs import free_disk_bytes, process_alive
-from geotiles.split import TEST, TRAIN, VAL
+from geotiles.split import TRAIN, VAL
 
 from .backbones import autocast_dtype
 from .config import TrainConfig
@@ -360,9 +360,9 @@ class PairTables:
     ``images``: absolute paths, the row order of the cache. ``satellite_of[row]`` and
     ``uav_of[row]``: positions in ``images`` of that location's tiles (empty arrays when it has
     none). ``train_rows``: locations with both kinds, split 'train' (or all, when unsplit).
-    Validation: UAV views of the 'val' locations against every satellite tile of every location;
-    an index split before validation blocks existed (no 'val') validates on 'test' as before,
-    ``validates_on`` says which.
+    Validation: UAV views of the 'val' locations against every satellite tile of every location.
+    An index with no 'val' has no validation queries: its test views are never read in training,
+    so nothing a run picks (best.pt) is picked on them.
     """
 
     images: list[Path]
@@ -376,7 +376,6 @@ class PairTables:
     gallery_images: np.ndarray
     gallery_rows: np.ndarray
     lonlat: np.ndarray  # (L, 2) location centres
-    validates_on: str = VAL
 
     @property
     def has_validation(self) -> bool:
@@ -397,15 +396,13 @@ def pair_tables(index: Index, config: TrainConfig) -> PairTables:
     split = locations["split"].to_numpy()
     unsplit = not (split != "").any()
     is_train = np.ones(len(locations), bool) if unsplit else split == TRAIN
-    validates_on = VAL if (split == VAL).any() else TEST
-    is_query = np.zeros(len(locations), bool) if unsplit else split == validates_on
+    is_query = split == VAL
 
     tile_rows = rows.to_numpy(dtype=np.int64)
     platform = tiles["platform"].to_numpy()
     satellite = platform == "satellite"
     # The cache holds every satellite tile (the gallery) and the UAV views that are trained on
-    # or validated on; the views of buffer locations (and of test, when validating on val) are
-    # never read.
+    # or validated on; the views of buffer and test locations are never read.
     wanted = satellite | (platform == "uav") & (is_train | is_query)[tile_rows]
     images = [index.image_path(p) for p in tiles["location"].to_numpy()[wanted]]
     headings = np.where(satellite, np.nan, tiles["heading_deg"].to_numpy(np.float64))[wanted]
@@ -437,7 +434,6 @@ def pair_tables(index: Index, config: TrainConfig) -> PairTables:
         gallery_images=gallery_images,
         gallery_rows=image_rows[gallery_images],
         lonlat=locations[["lon", "lat"]].to_numpy(dtype=np.float64),
-        validates_on=validates_on,
     )
 
 

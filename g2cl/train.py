@@ -290,7 +290,7 @@ class Trainer:
     amp_dtype: torch.dtype | None
     locations_per_batch: int
     local_pairs: slice  # this rank's share of a global batch
-    validating: bool  # the run validates (the index has queries and val_every > 0)
+    validating: bool  # the run validates (the index has 'val' queries and val_every > 0)
     columns: list[str]
 
 
@@ -506,16 +506,19 @@ def _step(trainer: Trainer, batch_rows, pair_rng, augment_rng, epoch: int, step:
 
 
 def _end_epoch(trainer: Trainer, state: Progress, row: dict, *, final: bool, progress: bool) -> None:
-    """Rank 0 validates when due, keeps the best score, and writes last.pt (best.pt when it
-    improved) and metrics.csv."""
+    """Rank 0 validates when due, keeps the best score, and writes last.pt (best.pt when the
+    validation score improved) and metrics.csv.
+
+    Only 'val' views score a checkpoint. Without them there is no best.pt at all: a fallback on
+    the training loss would name a file "best" that no held-out view chose, and the test views
+    are never read (g2cl.data.pair_tables)."""
     config, ranks, epoch = trainer.config, trainer.ranks, row["epoch"]
     validating = trainer.validating and (epoch % config.val_every == 0 or final)
     if ranks.is_main:
         if validating:
             row.update(validation_metrics(trainer.encoder, trainer.tables, trainer.cache,
                                           ranks.device, progress))
-        score = ((row["val_recall_1"], row["val_sdm_1"]) if validating
-                 else (-row["loss_total"],) if not trainer.validating else None)
+        score = (row["val_recall_1"], row["val_sdm_1"]) if validating else None
         improved = score is not None and (state.best_score is None
                                           or tuple(score) > tuple(state.best_score))
         if improved:

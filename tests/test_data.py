@@ -286,16 +286,17 @@ def test_pair_tables_of_a_split_index(tmp_path):
     index = read_index(tmp_path / "d")
     tables = pair_tables(index, TrainConfig(index=str(tmp_path / "d")))
     assert list(tables.train_rows) == list(range(3, 20))
-    # Cached: 40 satellite tiles + UAV views of 17 train and 2 test locations (buffer's skipped).
-    assert len(tables.images) == 40 + 2 * 19
+    # Cached: 40 satellite tiles + UAV views of the 17 train locations. No 'val': no validation
+    # queries, and the views of test (and buffer) are never read.
+    assert len(tables.images) == 40 + 2 * 17
     assert len(tables.gallery_images) == 40 and set(tables.gallery_rows) == set(range(20))
-    assert sorted(tables.query_rows) == [0, 0, 1, 1]
-    for row in (0, 5):
+    assert not tables.has_validation and len(tables.query_rows) == 0
+    for row in (0, 5):  # a test location's tiles are in the gallery
         names = {tables.images[i].name for i in tables.satellite_of[row]}
         assert names == {f"L{row:03d}_satellite_{s}.jpg" for s in SCALES}
-        names = {tables.images[i].name for i in tables.uav_of[row]}
-        assert names == {f"L{row:03d}_uav_{int(a)}.jpg" for a in ALTITUDES}
-    assert len(tables.uav_of[2]) == 0
+    names = {tables.images[i].name for i in tables.uav_of[5]}
+    assert names == {f"L005_uav_{int(a)}.jpg" for a in ALTITUDES}
+    assert all(len(tables.uav_of[row]) == 0 for row in (0, 1, 2))
     assert np.allclose(tables.lonlat[7], [10.0 + 2 * GRID_STEP_DEG, 45.0 + GRID_STEP_DEG])
 
 
@@ -376,7 +377,6 @@ def test_resized_array_of_an_open_jpeg_matches_loading_it(tmp_path):
 def test_pair_tables_validate_on_val_and_never_read_test_views(tmp_path):
     make_dataset(tmp_path / "d", splits={0: "test", 1: "test", 2: "buffer", 3: "val"})
     tables = pair_tables(read_index(tmp_path / "d"), TrainConfig(index=str(tmp_path / "d")))
-    assert tables.validates_on == "val"
     assert sorted(tables.query_rows) == [3, 3]
     assert list(tables.train_rows) == list(range(4, 20))
     assert not any(tables.images[i].name.startswith(("L000_uav", "L001_uav"))

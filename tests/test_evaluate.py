@@ -248,18 +248,19 @@ def test_query_split_and_gallery_with_distractors(tmp_path):
 
 
 def test_validation_and_evaluation_search_the_same_selection(tmp_path):
-    """A run trained on scale 50 and 80 m views is validated (best.pt) and evaluated on those."""
+    """A run trained on scale 50 and 80 m views is validated (best.pt, on 'val') and evaluated
+    on those."""
     from g2cl.config import TrainConfig
     from g2cl.data import pair_tables
     from g2cl.queries import Selection
 
-    data = write_dataset(tmp_path)
+    data = write_dataset(tmp_path, splits=("val", "val", "train"))
     index = read_index(data)
     config = TrainConfig(index=str(data), scales=(50,), altitudes=(80.0,))
     selection = Selection.of(config)
-    queries, _ = query_views(index, selection=selection)
+    queries, _ = query_views(index, "val", selection=selection)
     gallery = gallery_tiles(index, selection)
-    # By hand: one 80 m view at each test location, the scale-50 tile of every location.
+    # By hand: one 80 m view at each val location, the scale-50 tile of every location.
     assert sorted(queries["query_id"]) == ["uav_L0_80", "uav_L1_80"]
     assert sorted(gallery["tile_id"]) == ["sat_L0_50", "sat_L1_50", "sat_L2_50"]
     tables = pair_tables(index, config)

@@ -51,8 +51,10 @@ def test_train_region_quick_on_the_sample(tmp_path):
     run = tmp_path / "run"
     metrics = json.loads((run / "eval" / "metrics.json").read_text())
     assert metrics["queries"] > 20 and 0 <= metrics["recall@1"] <= 1
-    for name in ("report.md", "eval/results.gpkg", "eval/rankings.csv", "train/best.pt"):
+    for name in ("report.md", "eval/results.gpkg", "eval/rankings.csv", "train/last.pt"):
         assert (run / name).is_file(), name
+    # The split has no 'val' blocks: nothing is picked on the test views, so no best.pt.
+    assert not (run / "train" / "best.pt").exists()
     rerun = _run("train_region.py", *args)
     assert rerun.returncode == 0 and "cutting" not in rerun.stderr and "training" not in rerun.stderr
 

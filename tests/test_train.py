@@ -21,7 +21,7 @@ from g2cl.train import NonFiniteLoss, resume_config, train
 from geotiles.errors import InputError
 from tests.test_data import make_dataset
 
-SPLITS = {0: "test", 1: "test", 2: "buffer"}
+SPLITS = {0: "test", 1: "test", 2: "buffer", 3: "val", 4: "val"}
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -102,7 +102,21 @@ def test_a_run_writes_config_metrics_and_checkpoints(tmp_path, dataset):
     assert float(rows[2]["lr"]) == pytest.approx(0.0, abs=1e-12)  # the cosine ends at 0
     last = load_checkpoint(run / "last.pt")
     assert last["epoch"] == 2 and last["config"] == config
-    assert result.best_epoch == load_checkpoint(run / "best.pt")["epoch"]
+    # best.pt: the trained epoch with the best validation (Recall@1, then SDM@1) on 'val' views.
+    scores = {int(r["epoch"]): (float(r["val_recall_1"]), float(r["val_sdm_1"])) for r in rows[1:]}
+    best = max(scores, key=lambda epoch: (scores[epoch], -epoch))
+    assert result.best_epoch == best == load_checkpoint(run / "best.pt")["epoch"]
+
+
+def test_without_val_locations_nothing_is_validated_and_no_best_checkpoint(tmp_path):
+    # Only 'test' held out: training must not score, pick or stop on the test views.
+    data = make_dataset(tmp_path / "grid", splits={0: "test", 1: "test", 2: "buffer"})
+    result = train(tiny_config(data), tmp_path / "run")
+    rows = read_rows(tmp_path / "run" / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == [1, 2]  # no epoch-0 validation either
+    assert not any(name.startswith("val_") for name in rows[0])
+    assert result.best_epoch is None and not (tmp_path / "run" / "best.pt").exists()
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["metrics"]["best_epoch"] is None
 
 
 def test_a_run_directory_means_its_last_checkpoint_not_the_one_picked_on_test_views(tmp_path, dataset):

@@ -1,6 +1,6 @@
 """Training learns: on real imagery (the embedded Banepa sample: tiles cut from it, UAV views
-simulated from it), a short G2CL training lowers the loss and lifts validation Recall@1 well
-above the ImageNet encoder's, in every seed tried, by more than the spread between seeds."""
+simulated from it), a short G2CL training lowers the loss and lifts test Recall@1 well above
+the ImageNet encoder's, in every seed tried, by more than the spread between seeds."""
 
 from __future__ import annotations
 
@@ -8,15 +8,19 @@ from pathlib import Path
 
 import pytest
 
+from g2cl.checkpoint import encoder_from_config
 from g2cl.config import TrainConfig
-from g2cl.train import train
+from g2cl.evaluate import evaluate
+from g2cl.train import seed_everything, train
+from geotiles.index import read_index
 from geotiles.cut import CutOptions, cut
 from geotiles.neighbours import compute_neighbours
 from geotiles.simulate import SimulateConfig, simulate
 from geotiles.split import split_dataset
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample" / "banepa_sample.tif"
-# The budget of the README's quick run. Measured once with it, seeds 0 and 1: validation
+# The budget of the README's quick run. Measured once with it, seeds 0 and 1 (when training still
+# validated on the test views, which it no longer reads): test
 # Recall@1 0.411 untrained -> 0.611 and 0.657 after 6 epochs (the seeds end 0.05 apart; at 64 px
 # and 4 epochs training did not beat the untrained encoder), the epoch loss 5.05 -> 2.98 and
 # 3.31. The test asks for half the smaller gain, twice the seed spread.
@@ -42,9 +46,17 @@ def sample_dataset(tmp_path_factory):
 def test_training_lowers_the_loss_and_lifts_recall(sample_dataset, tmp_path, seed):
     config = TrainConfig(index=str(sample_dataset), epochs=EPOCHS, batch_size=32,
                          image_size=IMAGE_PX, lr=3e-4, seed=seed, device="cpu", workers=1)
-    history = train(config, tmp_path / "run").history
-    untrained, trained = history[0], history[-1]
+    seed_everything(seed)  # the untrained encoder as train() builds it
+    untrained = encoder_from_config(config).eval()
+    result = train(config, tmp_path / "run")
+    history = result.history
+    trained = history[-1]
     assert trained["epoch"] == EPOCHS
-    assert trained["val_recall_1"] >= untrained["val_recall_1"] + MIN_GAIN
-    first_loss = history[1]["loss_total"]
+
+    def test_recall(encoder, name) -> float:
+        return evaluate(encoder.eval(), read_index(sample_dataset), tmp_path / name,
+                        image_size=IMAGE_PX, temperature=config.tau, device="cpu")["recall@1"]
+
+    assert test_recall(result.encoder, "after") >= test_recall(untrained, "before") + MIN_GAIN
+    first_loss = history[0]["loss_total"]
     assert trained["loss_total"] < 0.8 * first_loss

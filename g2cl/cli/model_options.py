@@ -15,8 +15,8 @@ device_option = click.option(
 )
 checkpoint_option = click.option(
     "--checkpoint", required=True, type=click.Path(path_type=Path),
-    help="Checkpoint file, or a run directory (its last.pt; best.pt, picked on the test "
-         "split's views, must be named).",
+    help="Checkpoint file, or a run directory (its last.pt; best.pt, picked on the 'val' "
+         "views, must be named).",
 )
 index_option = click.option(
     "--index", "index_dir", required=True, type=click.Path(path_type=Path),

@@ -51,11 +51,13 @@ def _settings(pairs: tuple[str, ...]) -> dict[str, str]:
 @options.quiet
 def train(index, out, config_file, resume, epochs, batch_size, lr, backbone, weights, image_size,
           seed, device, workers, settings, stop_after, overwrite, quiet):
-    """Train a G2CL encoder on the 'train' locations of INDEX, validating on its 'test' ones.
+    """Train a G2CL encoder on the 'train' locations of INDEX, validating on its 'val' ones.
 
     Writes the resolved config to OUT/config.yaml, one row per epoch to OUT/metrics.csv
-    (epoch 0 = the untrained encoder), and OUT/last.pt and OUT/best.pt (best validation
-    Recall@1). Under `torchrun --nproc_per_node N` it trains on N processes.
+    (epoch 0 = the untrained encoder), OUT/last.pt and, when INDEX has 'val' locations
+    (`geotiles split --val-fraction`), OUT/best.pt (best validation Recall@1). Without 'val'
+    nothing is validated: test views are never read in training. Under `torchrun
+    --nproc_per_node N` it trains on N processes.
     """
     from ..config import resolve_config
     from ..train import NonFiniteLoss, resume_config

@@ -2,6 +2,7 @@
 
     python benchmarks/robust.py --baseline-code DIR                  # every study, seeds 0 1 2
     python benchmarks/robust.py --baseline-code DIR --studies naip --seeds 0
+    python benchmarks/robust.py --studies gap --regions banepa-ss --seeds 0   # one region of a study
     python benchmarks/robust.py --table-only
 
 DIR is a checkout of commit 3b46ea3 (the last commit before issue 13: per-side flips, uniform
@@ -19,6 +20,17 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   on luminance, JPEG 40): operations neither recipe's augmentation has, and other settings than
   regions.satellite_version's; and banepa-ss, the same region with views and tiles from the
   same orthophoto, the same-source reference. Default pipeline budget.
+- ``gap2``: banepa-hx, a harsher unseen look (:func:`harsh_look`), against the same banepa-ss
+  reference. Its settings were fixed, and written here, before any run of it, and are not to be
+  changed after seeing a result: the orthophoto area-averaged to 1.0 m in UTM (``geotiles
+  degrade`` with every effect off) and shifted by (+2.0 m east, -1.5 m north), about two pixels;
+  then on the whole image, in this order: seasonal desaturation (saturation 0.55, towards luma);
+  channel cross-talk by the matrix HARSH_MIX (stronger than unseen_look's); a cool-green cast
+  (gains 0.84, 1.04, 1.20); haze 0.35 towards a blue-grey airlight (0.72, 0.76, 0.82); an
+  optics blur of sigma 1.2 px (valid pixels only); noise of sigma 6/255 drawn per channel
+  (colour noise); JPEG quality 20 (4:2:0); random seed 14. Beyond what the robust recipe draws
+  (SensorGapRanges: haze <= 0.25, gains 0.85..1.15, JPEG >= 30, no cross-talk, no desaturation)
+  and beyond today's banepa-xp look (0.5 m, saturation, JPEG 50). Default pipeline budget.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``select``: which checkpoint to evaluate: naip-xt with 'val' blocks (geotiles split
@@ -59,7 +71,9 @@ else:  # run as a script: its folder is the first on the path
 HERE = Path(__file__).resolve().parent
 
 RESULTS = HERE / "results"
-DEFAULT_WORK = HERE / "_work" / "robust"
+# The first work folder (benchmarks/_work/robust) is gone; its runs live on as the published
+# rows of results/robust.csv, which write_table keeps.
+DEFAULT_WORK = HERE / "_work" / "robust2"
 BASELINE_COMMIT = "3b46ea3"
 # The region pipeline's default training budget (pipelines/train_region.py Preset).
 PIPELINE_BUDGET = dict(epochs=12, batch_size=64, image_size=128, lr=3e-4, warmup_epochs=1.0,
@@ -84,6 +98,28 @@ def unseen_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int) ->
     return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
 
 
+# gap2's look, fixed before any run of it (see the module docstring); never tuned on a result.
+HARSH_MIX = np.array([[0.70, 0.20, 0.10], [0.15, 0.70, 0.15], [0.05, 0.25, 0.70]], np.float32)
+HARSH_SATURATION, HARSH_GAINS, HARSH_HAZE = 0.55, (0.84, 1.04, 1.20), 0.35
+HARSH_AIRLIGHT = np.array([0.72, 0.76, 0.82], np.float32)
+HARSH_BLUR_PX, HARSH_NOISE = 1.2, 6.0
+
+
+def harsh_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
+               valid: np.ndarray | None = None) -> np.ndarray:
+    """gap2's satellite look (uint8 RGB -> uint8 RGB): seasonal desaturation, strong channel
+    cross-talk, a cool-green cast, heavy haze, an optics blur (over ``valid`` pixels only, so
+    that empty areas do not bleed in), colour noise per channel, then JPEG."""
+    from geotiles.appearance import masked_blur, scale_saturation, white_balance
+
+    x = scale_saturation(rgb.astype(np.float32) / 255.0, HARSH_SATURATION)
+    x = white_balance(np.clip(x, 0, 1) @ HARSH_MIX.T, HARSH_GAINS)
+    x = np.clip(x, 0, 1) * np.float32(1 - HARSH_HAZE) + HARSH_AIRLIGHT * np.float32(HARSH_HAZE)
+    x = masked_blur(x, HARSH_BLUR_PX, valid) * 255.0
+    x = x + rng.normal(0, HARSH_NOISE, x.shape).astype(np.float32)
+    return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
+
+
 @dataclass(frozen=True)
 class Study:
     name: str
@@ -94,9 +130,33 @@ class Study:
     val_fraction: float = 0.0
 
 
+@dataclass(frozen=True)
+class Look:
+    """A derived satellite raster of Banepa: a neutral ``geotiles degrade`` to ``gsd_m`` shifted
+    by ``shift_m`` (east, north), then ``look`` on the whole image."""
+
+    region: str
+    file: str
+    gsd_m: float
+    shift_m: tuple[float, float]
+    jpeg: int
+    seed: int
+    look: object  # (rgb, rng, jpeg_quality, valid) -> rgb
+
+    def path(self, work: Path) -> Path:
+        return work / self.region / "inputs" / self.file
+
+
+LOOKS = {
+    "banepa-ux": Look("banepa-ux", "banepa_unseen_70cm.tif", 0.7, (-1.5, 1.0), 40, 13,
+                      lambda rgb, rng, quality, valid: unseen_look(rgb, rng, quality)),
+    "banepa-hx": Look("banepa-hx", "banepa_harsh_100cm.tif", 1.0, (2.0, -1.5), 20, 14, harsh_look),
+}
+
+
 def regions(work: Path) -> dict[str, Region]:
-    """naip-xt as the ablation has it, and the two Banepa regions of the gap study."""
-    unseen = work / "banepa-ux" / "inputs" / "banepa_unseen_70cm.tif"
+    """naip-xt as the ablation has it, and the Banepa regions of the gap studies."""
+    unseen = LOOKS["banepa-ux"].path(work)
     return {
         "naip-xt": REGIONS["naip-xt"],
         # Region.inputs joins an absolute path to the shared data folder as that path.
@@ -104,36 +164,39 @@ def regions(work: Path) -> dict[str, Region]:
                              kind="cross-platform, unseen look: 13 cm UAV orthophoto against a "
                                   "0.7 m satellite version no recipe was tuned on",
                              satellite=(str(unseen),), preset=dict(tile_px=128)),
+        "banepa-hx": replace(REGIONS["banepa-xp"], name="banepa-hx",
+                             kind="cross-platform, harsh unseen look: 13 cm UAV orthophoto "
+                                  "against a hazy, desaturated 1.0 m satellite version, JPEG 20",
+                             satellite=(str(LOOKS["banepa-hx"].path(work)),),
+                             preset=dict(tile_px=128)),
         "banepa-ss": replace(REGIONS["banepa-xp"], name="banepa-ss",
                              kind="same source: views and tiles from the 13 cm orthophoto",
                              satellite=(REGIONS["banepa-xp"].ortho,), preset={}),
     }
 
 
-UNSEEN_GSD_M, UNSEEN_SHIFT_M, UNSEEN_JPEG, UNSEEN_SEED = 0.7, (-1.5, 1.0), 40, 13
-
-
-def make_unseen_raster(work: Path) -> Path:
-    """banepa-ux's satellite raster: the orthophoto area-averaged to 0.7 m in UTM and shifted by
-    ``geotiles degrade`` with every effect off, then :func:`unseen_look` on the whole image."""
+def make_look_raster(work: Path, look: Look) -> Path:
+    """A region's derived satellite raster: the orthophoto area-averaged to the look's GSD in
+    UTM and shifted by ``geotiles degrade`` with every effect off, then the look on the whole
+    image (empty areas stay 0, valid pixels at least 1)."""
     import rasterio
 
     from geotiles.degrade import DegradeSettings, degrade
 
-    target = work / "banepa-ux" / "inputs" / "banepa_unseen_70cm.tif"
+    target = look.path(work)
     if target.is_file():
         return target
-    plain = target.with_name("banepa_plain_70cm.tif")
+    plain = target.with_name(f"plain_{look.file}")
     if not plain.is_file():
-        neutral = DegradeSettings(gsd_m=UNSEEN_GSD_M, blur_sigma_px=0.0, saturation=1.0,
+        neutral = DegradeSettings(gsd_m=look.gsd_m, blur_sigma_px=0.0, saturation=1.0,
                                   white_balance=(1.0, 1.0, 1.0), gamma=1.0, black_level=0.0,
                                   white_level=1.0, noise_sigma=0.0, jpeg_quality=None,
-                                  shift_m=UNSEEN_SHIFT_M)
+                                  shift_m=look.shift_m)
         degrade(SHARED_DATA / REGIONS["banepa-xp"].ortho, plain, neutral, nodata=0.0)
     with rasterio.open(plain) as source:
         profile, pixels = source.profile, np.moveaxis(source.read(), 0, -1)
     valid = (pixels != 0).any(axis=2)
-    out = unseen_look(pixels, np.random.default_rng(UNSEEN_SEED), UNSEEN_JPEG)
+    out = look.look(pixels, np.random.default_rng(look.seed), look.jpeg, valid)
     out = np.maximum(out, 1)
     out[~valid] = 0
     with atomic_file(target) as temporary, rasterio.open(temporary, "w", **profile) as dst:
@@ -149,6 +212,8 @@ def studies(work: Path) -> dict[str, list[Study]]:
         "naip": [Study("naip", found["naip-xt"], PIPELINE_BUDGET, full)],
         "gap": [Study("gap", found["banepa-ux"], PIPELINE_BUDGET, full),
                 Study("gap", found["banepa-ss"], PIPELINE_BUDGET, full)],
+        # banepa-ss, gap's same-source reference, is gap2's too.
+        "gap2": [Study("gap2", found["banepa-hx"], PIPELINE_BUDGET, full)],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
@@ -178,8 +243,8 @@ def prepared(work: Path, study: Study, progress: bool) -> Path:
         # is, wherever the shared data folder was reached from then.
         data = prep / "data"
     else:
-        if study.region.name == "banepa-ux":
-            make_unseen_raster(work)
+        if study.region.name in LOOKS:
+            make_look_raster(work, LOOKS[study.region.name])
         data = prepare_region(study.region, work, progress)
     if not study.val_fraction:
         return data
@@ -336,9 +401,18 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   shift, the same look at the same mean level (102.8 vs 102.8 of 255) but not the same bytes
   (mean absolute difference 10.9 of 255, mostly the noise: its grid moved by 1-2 cm and grew by
   one row and column).
+- banepa-hx's look (robust.harsh_look, the gap2 study: 1.0 m, shifted about two pixels,
+  saturation 0.55, strong cross-talk, cool-green cast, haze 0.35, blur 1.2 px, colour noise
+  6/255, JPEG 20) was fixed before any run of it and not changed after. It goes beyond the
+  robust recipe's ranges (haze <= 0.25, gains 0.85..1.15, JPEG >= 30) and has operations
+  neither recipe draws (cross-talk, desaturation).
+- Work folders: the rows of the first one (benchmarks/_work/robust, since deleted) are kept
+  from robust.csv; the later runs come from benchmarks/_work/robust2. banepa-ss was prepared
+  again there by the same steps (the same 280 queries and 1,026 tiles).
 - Each (region, seed) pair of recipes trains on the same data and split; today's runs are made
   by commit 3b46ea3's own code, the robust runs by this branch (before and after the merge of
-  main the training code is the same)."""
+  main the training code is the same; the later change that an index without 'val' is not
+  validated leaves these runs alike, as they never validate: val_every 0)."""
 
 
 def _paired(pivot, first: str, second: str, label: str) -> list[str]:
@@ -359,10 +433,32 @@ def _mean_sd(values) -> str:
     return f"{values.mean():.1f} ± {values.std(ddof=1):.1f}"
 
 
+KEY = ["study", "region", "recipe", "checkpoint", "row", "seed"]
+
+
+def merged(published: Path, new):
+    """The rows of the published CSV with the work folder's runs: work folders come and go
+    (the first one is gone), the published rows stay. A run of the same key (study, region,
+    recipe, checkpoint, row, seed) in the work folder replaces the published row."""
+    import pandas as pd
+
+    if not published.is_file():
+        return new
+    old = pd.read_csv(published, dtype={"row": str})
+    frame = pd.concat([old, new], ignore_index=True).drop_duplicates(KEY, keep="last")
+    order = {name: rank for rank, name in enumerate(STUDY_ORDER)}
+    # Stable: the published order, then new rows, grouped by study as the catalogue lists them.
+    return frame.sort_values("study", key=lambda c: c.map(order).fillna(len(order)),
+                             kind="stable").reset_index(drop=True)
+
+
+STUDY_ORDER = ("naip", "gap", "gap2", "ablation", "select")
+
+
 def write_table(work: Path, results: Path = RESULTS) -> Path:
-    frame = collect(work)
-    if frame.empty:  # a wrong --work must not replace the published table with an empty one
-        raise InputError(work, "holds no finished run to tabulate")
+    frame = merged(results / "robust.csv", collect(work))
+    if frame.empty:  # a wrong --work must not publish an empty table
+        raise InputError(work, "holds no finished run to tabulate, and nothing is published")
     lines = ["# Robustness (issue 13): today's recipe against the robust one", "",
              "Command: `python benchmarks/robust.py --baseline-code DIR` (DIR: a checkout of "
              f"{BASELINE_COMMIT}). See the script's docstring for what each recipe was tuned on.",
@@ -374,42 +470,46 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
              "Every run: MobileNetV2, ImageNet weights, CPU, 2 cores shared with other jobs "
              "(seconds are slowed by them; results are not). Mean ± sample standard deviation "
              "over seeds; Δ is paired by seed.", ""]
-    if frame.empty:
-        lines.append("No finished run yet.")
-    else:
-        lines += ["| study | region | recipe | row | checkpoint | seeds | R@1 % | SDM@1 % | "
-                  "R@5 % | median error m | train s (median) |", "|" + "---|" * 11]
-        keys = ["study", "region", "recipe", "row", "checkpoint"]
-        for key, part in frame.groupby(keys, sort=False):
-            lines.append("| " + " | ".join(map(str, key)) + f" | {len(part)} | "
-                         f"{_mean_sd(part['recall@1'])} | {_mean_sd(part['sdm@1'])} | "
-                         f"{_mean_sd(part['recall@5'])} | {part['median_error_m'].mean():.1f} | "
-                         f"{part['train_seconds'].median():.0f} |")
-        lines += ["", "Paired differences of R@1 (points):", ""]
-        last = frame[frame["checkpoint"] == "last"]
-        for (study, region), here in last[last["row"] == "8"].groupby(["study", "region"], sort=False):
-            pivot = here.pivot_table(index="seed", columns="recipe", values="recall@1")
-            lines += _paired(pivot, "robust", "today", f"{study}, {region}, robust − today")
-        ablation = last[last["study"] == "ablation"].pivot_table(index="seed", columns="row",
-                                                                  values="recall@1")
-        lines += _paired(ablation, "8", "1", "ablation (robust recipe, naip-xt), row 8 − row 1")
-        select = frame[frame["study"] == "select"].pivot_table(index="seed", columns="checkpoint",
+    lines += ["| study | region | recipe | row | checkpoint | seeds | R@1 % | SDM@1 % | "
+              "R@5 % | median error m | train s (median) |", "|" + "---|" * 11]
+    keys = ["study", "region", "recipe", "row", "checkpoint"]
+    for key, part in frame.groupby(keys, sort=False):
+        lines.append("| " + " | ".join(map(str, key)) + f" | {len(part)} | "
+                     f"{_mean_sd(part['recall@1'])} | {_mean_sd(part['sdm@1'])} | "
+                     f"{_mean_sd(part['recall@5'])} | {part['median_error_m'].mean():.1f} | "
+                     f"{part['train_seconds'].median():.0f} |")
+    lines += ["", "Paired differences of R@1 (points):", ""]
+    last = frame[frame["checkpoint"] == "last"]
+    for (study, region), here in last[last["row"] == "8"].groupby(["study", "region"], sort=False):
+        pivot = here.pivot_table(index="seed", columns="recipe", values="recall@1")
+        lines += _paired(pivot, "robust", "today", f"{study}, {region}, robust − today")
+    ablation = last[last["study"] == "ablation"].pivot_table(index="seed", columns="row",
                                                               values="recall@1")
-        lines += _paired(select, "best", "last", "select (naip-xt with val blocks), best.pt by val − last.pt")
+    lines += _paired(ablation, "8", "1", "ablation (robust recipe, naip-xt), row 8 − row 1")
+    select = frame[frame["study"] == "select"].pivot_table(index="seed", columns="checkpoint",
+                                                          values="recall@1")
+    lines += _paired(select, "best", "last", "select (naip-xt with val blocks), best.pt by val − last.pt")
+    lines += ["", "Same-source result minus the unseen gap's, R@1 points, paired by seed (the "
+              "goal: within 10):", ""]
+    banepa = last[last["study"].isin(["gap", "gap2"]) & (last["row"] == "8")]
+    for recipe, here in banepa.groupby("recipe", sort=False):
+        pivot = here.pivot_table(index="seed", columns="region", values="recall@1")
+        for unseen in LOOKS:
+            lines += _paired(pivot, "banepa-ss", unseen, f"{recipe}: banepa-ss − {unseen}")
     lines += ["", NOTES, ""]
     results.mkdir(parents=True, exist_ok=True)
     target = results / "robust.md"
     write_text_atomic(target, "\n".join(lines))
-    if not frame.empty:
-        with atomic_file(results / "robust.csv") as temporary:
-            frame.to_csv(temporary, index=False)
+    with atomic_file(results / "robust.csv") as temporary:
+        frame.to_csv(temporary, index=False)
     return target
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--studies", default="naip,gap,ablation,select")
+    parser.add_argument("--studies", default="naip,gap,gap2,ablation,select")
     parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--regions", help="only these regions of the studies (comma-separated)")
     parser.add_argument("--baseline-code", help=f"a checkout of {BASELINE_COMMIT} for 'today'")
     parser.add_argument("--work", default=str(DEFAULT_WORK))
     parser.add_argument("--table-only", action="store_true")
@@ -422,6 +522,8 @@ def main(argv=None) -> int:
     if not args.table_only:
         for name in args.studies.split(","):
             for study in catalogue[name]:
+                if args.regions and study.region.name not in args.regions.split(","):
+                    continue
                 run_study(study, work, [int(s) for s in args.seeds.split(",")], code, progress)
     print(write_table(work))
     return 0

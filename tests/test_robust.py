@@ -1,0 +1,74 @@
+"""benchmarks/robust.py's table: published rows survive a new work folder, new runs join them."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+
+from benchmarks import ablation, robust
+from geotiles.errors import InputError
+
+
+def _metrics(recall: float) -> dict:
+    return {"recall@1": recall, "recall@5": 0.9, "ap": 0.5,
+            **{f"sdm@{k}": recall for k in (1, 3, 5, 10)},
+            "localisation": {"top1": {"median_m": 4.0}, "refined_k5": {"median_m": 9.0}},
+            "queries": 280, "gallery_images": 1026}
+
+
+def _finish(work, study_name: str, region: str, recipe: str, seed: int, recall: float) -> None:
+    """A finished run as run_study leaves it: result.json with the run's own config."""
+    study = next(s for s in robust.studies(work)[study_name] if s.region.name == region)
+    row, _, overrides = study.rows[0]
+    data = work / region / "prep" / "data"
+    config = robust.config_for(data, study, overrides, seed, work / region / "cache")
+    out = robust.run_folder(work, study, recipe, row, seed)
+    out.mkdir(parents=True)
+    (out / "result.json").write_text(json.dumps({
+        "config": ablation._settings(config), "metrics": _metrics(recall),
+        "train_seconds": 600.0, "eval_seconds": 30.0}))
+
+
+def _published(results, rows) -> None:
+    """A published robust.csv of (study, region, recipe, seed, recall@1) rows."""
+    records = [{"study": s, "region": r, "recipe": c, "checkpoint": "last", "row": "8",
+                "loss": "L_P + L_G", "seed": seed, "recall@1": recall, "recall@5": 0.9, "ap": 0.5,
+                "sdm@1": recall, "sdm@3": recall, "sdm@5": recall, "sdm@10": recall,
+                "median_error_m": 4.0, "refined_median_error_m": 9.0, "train_seconds": 500.0,
+                "eval_seconds": 20.0, "queries": 280, "gallery_images": 1026}
+               for s, r, c, seed, recall in rows]
+    results.mkdir()
+    pd.DataFrame.from_records(records).to_csv(results / "robust.csv", index=False)
+
+
+def test_a_new_work_folder_keeps_the_published_rows_and_adds_its_runs(tmp_path):
+    results, work = tmp_path / "results", tmp_path / "work"
+    _published(results, [("naip", "naip-xt", "today", 0, 0.60),
+                         ("gap", "banepa-ss", "today", 0, 0.90)])
+    _finish(work, "gap2", "banepa-hx", "today", 0, 0.55)
+    _finish(work, "naip", "naip-xt", "today", 0, 0.65)  # the same key as a published row
+
+    markdown = robust.write_table(work, results).read_text()
+    table = pd.read_csv(results / "robust.csv", dtype={"row": str})
+    found = {(r.study, r.region, r.recipe, r.seed): r["recall@1"] for _, r in table.iterrows()}
+    assert found == {("naip", "naip-xt", "today", 0): 0.65,  # replaced by the work folder's run
+                     ("gap", "banepa-ss", "today", 0): 0.90,  # kept from the published table
+                     ("gap2", "banepa-hx", "today", 0): 0.55}
+    assert list(table["study"]) == ["naip", "gap", "gap2"]  # the catalogue's order
+    assert "| gap | banepa-ss | today | 8 | last | 1 | 90.0 |" in markdown
+    assert "| gap2 | banepa-hx | today | 8 | last | 1 | 55.0 |" in markdown
+    # 90.0 - 55.0, the published same-source row against the new run of the same seed.
+    assert "- today: banepa-ss − banepa-hx: 35.0 (1 seed(s))" in markdown
+
+    # A work folder with nothing finished republishes the published rows unchanged.
+    before = (results / "robust.csv").read_text()
+    robust.write_table(tmp_path / "empty", results)
+    assert (results / "robust.csv").read_text() == before
+
+
+def test_nothing_published_and_nothing_finished_is_refused(tmp_path):
+    with pytest.raises(InputError, match="no finished run"):
+        robust.write_table(tmp_path / "empty", tmp_path / "results")
+    assert not (tmp_path / "results" / "robust.md").exists()

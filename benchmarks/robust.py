@@ -52,6 +52,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -323,11 +324,16 @@ def evaluate_best(out: Path, data: Path, config) -> dict:
                     overwrite=True)
 
 
-def run_study(study: Study, work: Path, seeds, code: Path | None, progress: bool) -> None:
+def run_study(study: Study, work: Path, seeds, code: Path | None, progress: bool,
+              recipes=None, start_until: float | None = None) -> None:
+    """Every (seed, recipe, row) of the study not yet finished; ``recipes`` keeps only those,
+    and no run is started after the Unix time ``start_until`` (a time-boxed session)."""
     data = prepared(work, study, progress)
     cache = work / study.region.name / "cache"
     for seed in seeds:
         for recipe in study.recipes:
+            if recipes is not None and recipe not in recipes:
+                continue
             for row, _, overrides in study.rows:
                 config = config_for(data, study, overrides, seed, cache)
                 out = run_folder(work, study, recipe, row, seed)
@@ -336,6 +342,10 @@ def run_study(study: Study, work: Path, seeds, code: Path | None, progress: bool
                 if recipe == "today" and code is None:
                     print(f"[robust] {study.region.name} today row {row} seed {seed}: needs "
                           "--baseline-code", file=sys.stderr, flush=True)
+                    continue
+                if start_until is not None and time.time() >= start_until:
+                    print(f"[robust] {study.region.name} {recipe} row {row} seed {seed}: not "
+                          "started, past --start-until", file=sys.stderr, flush=True)
                     continue
                 if not claim(out):
                     continue
@@ -505,11 +515,23 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     return target
 
 
+def _today_at(clock: str) -> float:
+    """The Unix time of HH:MM UTC today."""
+    from datetime import datetime, timezone
+
+    hours, minutes = (int(part) for part in clock.split(":"))
+    return datetime.now(timezone.utc).replace(hour=hours, minute=minutes, second=0,
+                                              microsecond=0).timestamp()
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--studies", default="naip,gap,gap2,ablation,select")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--regions", help="only these regions of the studies (comma-separated)")
+    parser.add_argument("--recipes", help="only these recipes (comma-separated: today, robust)")
+    parser.add_argument("--start-until", metavar="HH:MM",
+                        help="start no run after this time of day (UTC); runs begun go on")
     parser.add_argument("--baseline-code", help=f"a checkout of {BASELINE_COMMIT} for 'today'")
     parser.add_argument("--work", default=str(DEFAULT_WORK))
     parser.add_argument("--table-only", action="store_true")
@@ -518,13 +540,16 @@ def main(argv=None) -> int:
     work = Path(args.work).resolve()
     code = Path(args.baseline_code).resolve() if args.baseline_code else None
     progress = not args.quiet and sys.stderr.isatty()
+    recipes = args.recipes.split(",") if args.recipes else None
+    start_until = _today_at(args.start_until) if args.start_until else None
     catalogue = studies(work)
     if not args.table_only:
         for name in args.studies.split(","):
             for study in catalogue[name]:
                 if args.regions and study.region.name not in args.regions.split(","):
                     continue
-                run_study(study, work, [int(s) for s in args.seeds.split(",")], code, progress)
+                run_study(study, work, [int(s) for s in args.seeds.split(",")], code, progress,
+                          recipes, start_until)
     print(write_table(work))
     return 0
 

@@ -85,7 +85,7 @@ class TrainConfig:
     appearance_probability: float = 0.5  # chance per image
 
     # validation, run, device
-    val_every: int = 1  # epochs between validations (when the index has 'test' locations); 0: never
+    val_every: int = 1  # epochs between validations (when the index has 'val' locations); 0: never
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
 

@@ -400,10 +400,11 @@ def collect(work: Path):
 NOTES = """## What each recipe was tuned on, what it is tested on
 
 - today: tuned on zanzibar-xp (benchmarks/ablation.py, PUSH_BUDGET's note) and banepa-xp's
-  look; the region pipeline's defaults. Tested here on naip-xt's and banepa-ux's test views.
+  look; the region pipeline's defaults. Tested here on naip-xt's, banepa-ux's, banepa-hx's
+  and banepa-ss's test views.
 - robust: the augmentation ranges (TrainConfig.augment_*, geotiles.appearance.SensorGapRanges)
   and the satellite side were fixed before any run of this study and not changed after; no
-  setting was chosen on naip-xt, banepa-ux or banepa-ss.
+  setting was chosen on naip-xt, banepa-ux, banepa-hx or banepa-ss.
 - banepa-ux's look (robust.unseen_look: channel cross-talk, warm cast, S-curve, unsharp mask,
   luminance noise, JPEG 40, 0.7 m) has operations neither recipe draws. The raster measured
   here was made before the merge of geotiles degrade (regions.satellite_version with this look,

@@ -416,7 +416,9 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   saturation 0.55, strong cross-talk, cool-green cast, haze 0.35, blur 1.2 px, colour noise
   6/255, JPEG 20) was fixed before any run of it and not changed after. It goes beyond the
   robust recipe's ranges (haze <= 0.25, gains 0.85..1.15, JPEG >= 30) and has operations
-  neither recipe draws (cross-talk, desaturation).
+  neither recipe draws (cross-talk, desaturation). On it the goal (within 10 points of the
+  same-source banepa-ss) is missed by far with either recipe (measured 2026-12-15, 3 seeds
+  each); the robust recipe's gain over today's is real there but small against the gap.
 - Work folders: the rows of the first one (benchmarks/_work/robust, since deleted) are kept
   from robust.csv; the later runs come from benchmarks/_work/robust2. banepa-ss was prepared
   again there by the same steps (the same 280 queries and 1,026 tiles).

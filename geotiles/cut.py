@@ -605,11 +605,11 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path, start: int = 0, stop:
                     checked = ~(_surely_valid(buffer[rows[0]:rows[1]], filled, n) & affine)
                     rendered = reused("tile", (n, n, buffer.shape[2]), np.uint8)
                 planar = None  # bands-first copy for GDAL's warper, made if a tile needs it
-                folder = staging / tile_path(source.epoch, scale, ids[0], options.image_format)
-                folder.parent.mkdir(parents=True, exist_ok=True)
-                folder = str(staging)
-                # Per-tile stages are summed by hand: a context manager per stage and tile costs
-                # a few percent of the cut.
+                (staging / tile_path(source.epoch, scale, ids[0], options.image_format)).parent.mkdir(
+                    parents=True, exist_ok=True)
+                root = str(staging)
+                # Per-tile stages are summed by hand: three context managers per tile cost about
+                # 1 % of the cut (cProfile of one chunk).
                 resample = encode = write = 0.0
                 for k in range(start, stop):
                     began = clock()
@@ -629,7 +629,7 @@ def cut_chunk(plan: Plan, flat: np.ndarray, staging: Path, start: int = 0, stop:
                     rendered_at = clock()
                     encoded = encode_tile(tile, options.image_format, options.quality)
                     encoded_at = clock()
-                    _write_file(os.path.join(folder, tile_path(source.epoch, scale, ids[k], options.image_format)),
+                    _write_file(os.path.join(root, tile_path(source.epoch, scale, ids[k], options.image_format)),
                                 encoded)
                     written_at = clock()
                     resample += rendered_at - began

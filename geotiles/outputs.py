@@ -345,9 +345,11 @@ def owned_folder(out: str | os.PathLike, command: str, inputs=(), *, overwrite: 
     checkpoint to resume from): a failed start leaves nothing behind.
     """
     out = Path(os.path.abspath(out))
-    if not keep:
-        out = check_destination(out, inputs, overwrite=overwrite)
     with locked(out):
+        # The rules are checked under the lock: a run holding it may have made the folder and
+        # not yet its manifest, and a second run must be told the folder is in use, not ownerless.
+        if not keep:
+            out = check_destination(out, inputs, overwrite=overwrite)
         existed = out.exists()
         if existed and not keep and any(out.iterdir()):
             for child in out.iterdir():

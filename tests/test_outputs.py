@@ -50,3 +50,30 @@ def test_publish_replaces_and_removes_the_old_folder(tmp_path):
     publish(_folder(tmp_path / "staging", "new"), out)
     assert (out / "f.txt").read_text() == "new"
     assert sorted(os.listdir(tmp_path)) == ["views"]
+
+
+def test_a_folder_made_under_another_runs_lock_is_in_use_not_ownerless(tmp_path):
+    """Another process holds the lock and has made the folder, with the manifest's temporary
+    file in it but not yet the manifest: a second owner is told the folder is in use (not that
+    it has no manifest)."""
+    import subprocess
+    import sys
+
+    from geotiles.outputs import OutputBusy, owned_folder
+
+    out = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from pathlib import Path; "
+         "from geotiles.outputs import locked\n"
+         f"out = Path({str(out)!r})\n"
+         "with locked(out):\n out.mkdir(); (out / '.manifest.partial').write_text('')\n"
+         " print('ready', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "ready"
+        with pytest.raises(OutputBusy, match="is in use"):
+            with owned_folder(out, "train", overwrite=True):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()

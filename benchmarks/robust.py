@@ -121,6 +121,41 @@ def harsh_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
 
 
+# gap3's look, fixed on 2026-12-20 before any run of it (see the module docstring): a mosaic of
+# acquisitions, each strip with its own colour, then a flat, over-sharpened product.
+MOSAIC_STRIP_M, MOSAIC_GAIN = 400.0, (0.85, 1.15)
+MOSAIC_GAMMA, MOSAIC_GAINS = 1.6, (1.15, 0.90, 0.95)
+MOSAIC_MIX = np.array([[0.75, 0.10, 0.15], [0.10, 0.78, 0.12], [0.12, 0.10, 0.78]], np.float32)
+MOSAIC_CONTRAST, MOSAIC_BLUR_PX = 0.7, 0.8
+MOSAIC_NOISE_LUMA, MOSAIC_NOISE_COLOUR = 4.0, 3.0
+
+
+def mosaic_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
+                valid: np.ndarray | None = None, gsd_m: float = 1.2) -> np.ndarray:
+    """gap3's satellite look (uint8 RGB -> uint8 RGB): vertical strips MOSAIC_STRIP_M wide, each
+    with its own per-channel gains (uniform in MOSAIC_GAIN), as a mosaic of acquisitions; a
+    gamma of 1.6; a warm-magenta cast; channel cross-talk (another pattern than the other
+    looks'); contrast 0.7 about the mean; an optics blur, then an over-sharpening unsharp mask;
+    noise on luminance and per channel; then JPEG."""
+    from PIL import Image, ImageFilter
+
+    from geotiles.appearance import masked_blur, scale_contrast, tone_curve, white_balance
+
+    x = rgb.astype(np.float32) / 255.0
+    width = max(1, int(round(MOSAIC_STRIP_M / gsd_m)))
+    for start in range(0, x.shape[1], width):
+        x[:, start:start + width] *= rng.uniform(*MOSAIC_GAIN, size=3).astype(np.float32)
+    x = white_balance(tone_curve(x, MOSAIC_GAMMA), MOSAIC_GAINS)
+    x = scale_contrast(np.clip(x, 0, 1) @ MOSAIC_MIX.T, MOSAIC_CONTRAST)
+    x = masked_blur(np.clip(x, 0, 1), MOSAIC_BLUR_PX, valid)
+    sharpened = Image.fromarray((np.clip(x, 0, 1) * 255).astype(np.uint8)).filter(
+        ImageFilter.UnsharpMask(radius=2, percent=120, threshold=1))
+    x = np.asarray(sharpened, np.float32)
+    x = x + rng.normal(0, MOSAIC_NOISE_LUMA, x.shape[:2]).astype(np.float32)[..., None]
+    x = x + rng.normal(0, MOSAIC_NOISE_COLOUR, x.shape).astype(np.float32)
+    return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
+
+
 @dataclass(frozen=True)
 class Study:
     name: str
@@ -152,6 +187,7 @@ LOOKS = {
     "banepa-ux": Look("banepa-ux", "banepa_unseen_70cm.tif", 0.7, (-1.5, 1.0), 40, 13,
                       lambda rgb, rng, quality, valid: unseen_look(rgb, rng, quality)),
     "banepa-hx": Look("banepa-hx", "banepa_harsh_100cm.tif", 1.0, (2.0, -1.5), 20, 14, harsh_look),
+    "banepa-mx": Look("banepa-mx", "banepa_mosaic_120cm.tif", 1.2, (-2.5, 1.0), 25, 15, mosaic_look),
 }
 
 
@@ -169,6 +205,12 @@ def regions(work: Path) -> dict[str, Region]:
                              kind="cross-platform, harsh unseen look: 13 cm UAV orthophoto "
                                   "against a hazy, desaturated 1.0 m satellite version, JPEG 20",
                              satellite=(str(LOOKS["banepa-hx"].path(work)),),
+                             preset=dict(tile_px=128)),
+        "banepa-mx": replace(REGIONS["banepa-xp"], name="banepa-mx",
+                             kind="cross-platform, third unseen look: 13 cm UAV orthophoto "
+                                  "against a 1.2 m mosaic of strips of other colours, flat and "
+                                  "over-sharpened, JPEG 25",
+                             satellite=(str(LOOKS["banepa-mx"].path(work)),),
                              preset=dict(tile_px=128)),
         "banepa-ss": replace(REGIONS["banepa-xp"], name="banepa-ss",
                              kind="same source: views and tiles from the 13 cm orthophoto",
@@ -208,13 +250,16 @@ def make_look_raster(work: Path, look: Look) -> Path:
 def studies(work: Path) -> dict[str, list[Study]]:
     found = regions(work)
     full = (("8", "L_P + L_G", {"parts": ALL_PARTS}),)
+    every = tuple(RECIPE_SETTINGS)
     ablation = {**ABLATION_BUDGET, **REGIONS["naip-xt"].budget}
     return {
         "naip": [Study("naip", found["naip-xt"], PIPELINE_BUDGET, full)],
-        "gap": [Study("gap", found["banepa-ux"], PIPELINE_BUDGET, full),
-                Study("gap", found["banepa-ss"], PIPELINE_BUDGET, full)],
-        # banepa-ss, gap's same-source reference, is gap2's too.
-        "gap2": [Study("gap2", found["banepa-hx"], PIPELINE_BUDGET, full)],
+        "gap": [Study("gap", found["banepa-ux"], PIPELINE_BUDGET, full, recipes=every),
+                Study("gap", found["banepa-ss"], PIPELINE_BUDGET, full, recipes=every)],
+        # banepa-ss, gap's same-source reference, is gap2's and gap3's too.
+        "gap2": [Study("gap2", found["banepa-hx"], PIPELINE_BUDGET, full, recipes=every)],
+        "gap3": [Study("gap3", found["banepa-mx"], PIPELINE_BUDGET, full,
+                       recipes=("robust", "standardised"))],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
@@ -290,7 +335,14 @@ def run_today(code: Path, data: Path, out: Path, config) -> dict:
 
 # Fields issue 13 added to TrainConfig: the baseline code has none of them.
 NEW_FIELDS = ("augment_shift", "augment_turn_deg", "augment_scale", "appearance",
-              "appearance_strength", "appearance_probability")
+              "appearance_strength", "appearance_probability", "photometric")
+# Each recipe's settings over the study's: "robust" is the issue-13 recipe as first measured
+# (images fed as they are), "standardised" the same with each image standardised per channel
+# inside the encoder (g2cl.model.standardise).
+RECIPE_SETTINGS = {"today": {}, "robust": {"photometric": "none"},
+                   "standardised": {"photometric": "channel"}}
+# Runs recorded before the photometric setting fed their images as they were.
+OLDER_DEFAULTS = {"photometric": "none"}
 
 
 def finished(out: Path, config, recipe: str) -> dict | None:
@@ -302,9 +354,9 @@ def finished(out: Path, config, recipe: str) -> dict | None:
     stored = result["config"]
     # Where the data and cache lie is the run folder's region (work folders move); the rest
     # must match.
-    keys = [k for k in expected if (recipe == "robust" or k not in NEW_FIELDS)
+    keys = [k for k in expected if (recipe != "today" or k not in NEW_FIELDS)
             and k not in ("index", "cache_dir", "device")]
-    same = all(stored.get(k) == expected[k] for k in keys)
+    same = all(stored.get(k, OLDER_DEFAULTS.get(k)) == expected[k] for k in keys)
     return result if same else None
 
 
@@ -335,7 +387,8 @@ def run_study(study: Study, work: Path, seeds, code: Path | None, progress: bool
             if recipes is not None and recipe not in recipes:
                 continue
             for row, _, overrides in study.rows:
-                config = config_for(data, study, overrides, seed, cache)
+                config = config_for(data, study, {**overrides, **RECIPE_SETTINGS[recipe]}, seed,
+                                    cache)
                 out = run_folder(work, study, recipe, row, seed)
                 if finished(out, config, recipe) is not None:
                     continue
@@ -382,7 +435,8 @@ def collect(work: Path):
                         seed = int(seed_dir.name[4:])
                         data = data_root if not study.val_fraction else \
                             work / study.region.name / f"prep-val{study.val_fraction:g}" / "data"
-                        config = config_for(data, study, overrides, seed, work / study.region.name / "cache")
+                        config = config_for(data, study, {**overrides, **RECIPE_SETTINGS[recipe]},
+                                            seed, work / study.region.name / "cache")
                         result = finished(seed_dir, config, recipe)
                         if result is None:
                             continue

@@ -128,7 +128,8 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
                                f"{CHECKPOINT_FORMAT}")
     if not isinstance(content["config"], dict):
         raise InputError(path, "not a g2cl training checkpoint (its config is not a mapping)")
-    content["config"] = config_from_dict(content["config"], source=path)
+    # Checkpoints older than the photometric setting fed their backbone the images as they were.
+    content["config"] = config_from_dict({"photometric": "none", **content["config"]}, source=path)
     validate(content["config"], source=path)  # an unknown backbone, say, named inside the file
     content["path"] = path
     return content
@@ -136,7 +137,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
 
 def encoder_from_config(config: TrainConfig, weights: str | None = None) -> Encoder:
     return build_encoder(config.backbone, config.weights if weights is None else weights,
-                         config.embed_dim)
+                         config.embed_dim, config.photometric)
 
 
 def load_encoder(path: str | os.PathLike, device: str | torch.device = "cpu"

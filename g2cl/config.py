@@ -22,6 +22,7 @@ from geotiles.outputs import write_text_atomic
 
 from .backbones import BACKBONES, DEFAULT_BACKBONE
 from .losses import GEOGRAPHIC_PARTS, PARTS
+from .model import PHOTOMETRIC
 
 CONFIG_FILE = "config.yaml"
 APPEARANCE_SIDES = ("off", "satellite", "uav", "both")
@@ -45,6 +46,9 @@ class TrainConfig:
     backbone: str = DEFAULT_BACKBONE  # the paper uses convnext_tiny; this one trains on a CPU
     weights: str = "imagenet"  # "imagenet", "random" or a weights file
     embed_dim: int | None = None  # None keeps the backbone's pooled feature size
+    # What the encoder does to each image before its backbone (g2cl.model.PHOTOMETRIC): "none", or
+    # "channel", each image standardised per channel, blind to gains, offsets and haze.
+    photometric: str = "none"
 
     # batches
     batch_size: int = 128  # pairs in a global batch (all ranks together)
@@ -215,6 +219,8 @@ def validate(config: TrainConfig, world_size: int = 1, source=None) -> None:
             and 0 <= config.augment_scale <= 0.5):
         fail("augment_shift must lie in [0, 0.25], augment_turn_deg in [0, 45] and "
              "augment_scale in [0, 0.5]")
+    if config.photometric not in PHOTOMETRIC:
+        fail(f"photometric must be one of {', '.join(PHOTOMETRIC)}, not {config.photometric!r}")
     if config.appearance not in APPEARANCE_SIDES:
         fail(f"appearance must be one of {', '.join(APPEARANCE_SIDES)}, not {config.appearance!r}")
     if not 0 <= config.appearance_strength <= 2 or not 0 <= config.appearance_probability <= 1:

@@ -16,12 +16,42 @@ from torch import Tensor, nn
 
 from .backbones import DEFAULT_BACKBONE, backbone_spec, create_backbone
 
+# What the encoder does to each image before its backbone (TrainConfig.photometric):
+# "none": nothing; "channel": each image's every channel brought to mean 0 and variance 1 over its
+# own pixels. The latter makes the embedding blind to any per-channel gain and offset (a colour
+# cast, white balance, exposure, contrast, additive haze): a map product's look that training never
+# saw then cannot move the embedding through those, only through what is left (blur, mixing of
+# channels, noise, compression).
+PHOTOMETRIC = ("none", "channel")
+# Added to each channel's variance (in units of the backbone's normalised input, where a
+# channel's spread over ImageNet is 1): a flat image (an empty tile) stays finite.
+_VARIANCE_FLOOR = 1e-4
+
+
+def standardise(images: Tensor, photometric: str) -> Tensor:
+    """``images`` (B, C, H, W) as the encoder's backbone sees them under ``photometric``."""
+    if photometric == "none":
+        return images
+    if photometric != "channel":
+        raise ValueError(f"unknown photometric {photometric!r}; choose one of {', '.join(PHOTOMETRIC)}")
+    x = images.float()
+    mean = x.mean(dim=(2, 3), keepdim=True)
+    variance = (x - mean).square().mean(dim=(2, 3), keepdim=True)
+    return (x - mean) * torch.rsqrt(variance + _VARIANCE_FLOOR)
+
 
 class Encoder(nn.Module):
-    """images (B, 3, H, W), normalised with `mean` and `std` -> unit-norm embeddings (B, embed_dim)."""
+    """images (B, 3, H, W), normalised with `mean` and `std` -> unit-norm embeddings (B, embed_dim).
 
-    def __init__(self, backbone_name: str, backbone: nn.Module, embed_dim: int | None):
+    With ``photometric="channel"`` each image is first standardised per channel
+    (:func:`standardise`), so the mean/std normalisation before it no longer matters."""
+
+    def __init__(self, backbone_name: str, backbone: nn.Module, embed_dim: int | None,
+                 photometric: str = "none"):
         super().__init__()
+        if photometric not in PHOTOMETRIC:
+            raise ValueError(f"unknown photometric {photometric!r}; choose one of {', '.join(PHOTOMETRIC)}")
+        self.photometric = photometric
         spec = backbone_spec(backbone_name)
         self.backbone_name = backbone_name
         self.backbone = backbone
@@ -32,7 +62,7 @@ class Encoder(nn.Module):
         self.input_size = spec.input_size
 
     def forward(self, images: Tensor) -> Tensor:
-        features = self.backbone(images)
+        features = self.backbone(standardise(images, self.photometric))
         if self.projection is not None:
             features = self.projection(features)
         # Normalised in fp32: bf16 keeps only ~3 significant digits, and the contrastive loss
@@ -59,6 +89,7 @@ def build_encoder(
     backbone: str = DEFAULT_BACKBONE,
     weights: str | Path = "imagenet",
     embed_dim: int | None = None,
+    photometric: str = "none",
 ) -> Encoder:
     """The encoder for `backbone` with its ImageNet weights, the weights of a local file, or none.
 
@@ -66,10 +97,11 @@ def build_encoder(
     file (timm, torchvision or Facebook layout, detected), or "random". None is refused rather than
     read as random, so that untrained weights are always asked for by name.
     embed_dim: size of a linear projection after pooling; None keeps the backbone's feature size.
+    photometric: what is done to each image before the backbone (:data:`PHOTOMETRIC`).
     """
     if weights is None:
         raise ValueError('weights is None: pass "imagenet", a weights file, or "random" explicitly')
     if embed_dim is not None and embed_dim < 1:
         raise ValueError(f"embed_dim must be a positive integer or None, got {embed_dim}")
-    return Encoder(backbone, create_backbone(backbone, weights), embed_dim)
+    return Encoder(backbone, create_backbone(backbone, weights), embed_dim, photometric)
 

@@ -29,13 +29,15 @@ from torch import nn
 from geotiles.errors import InputError
 from geotiles.outputs import atomic_file
 
+from .model import standardise
+
 INPUT_NAME, OUTPUT_NAME = "images", "embeddings"
 OPSET = 17
 # Metadata keys whose values are JSON, parsed back by :func:`read_onnx_metadata`.
 METADATA_KEYS = ("checkpoint_sha256", "backbone", "image_size", "embed_dim", "tau", "north_up",
                  "setting", "mean", "std", "input")
 # Added later: an export without them selected no scales or altitudes.
-OPTIONAL_KEYS = ("scales", "altitudes")
+OPTIONAL_KEYS = ("scales", "altitudes", "photometric")
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -67,7 +69,8 @@ class UInt8Encoder(nn.Module):
 
     def forward(self, images):
         x = images.permute(0, 3, 1, 2).to(torch.float32)
-        features = self.encoder.backbone(x * self.scale - self.offset)
+        features = self.encoder.backbone(standardise(x * self.scale - self.offset,
+                                                     self.encoder.photometric))
         if self.encoder.projection is not None:
             features = self.encoder.projection(features)
         return F.normalize(features, dim=1)
@@ -95,8 +98,9 @@ def export_onnx(checkpoint: str | os.PathLike, out: str | os.PathLike, *,
         "altitudes": None if config.altitudes is None else list(config.altitudes),
         "mean": list(encoder.mean),
         "std": list(encoder.std),
+        "photometric": encoder.photometric,
         "input": "uint8 RGB NHWC (N, S, S, 3), resized as g2cl.data.resized_array; "
-                 "normalisation (x / 255 - mean) / std inside the graph",
+                 "normalisation (x / 255 - mean) / std, then g2cl.model.standardise, inside the graph",
     }
     wrapper = UInt8Encoder(encoder).eval()
     example = torch.zeros((1, size, size, 3), dtype=torch.uint8)

@@ -31,6 +31,22 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   (colour noise); JPEG quality 20 (4:2:0); random seed 14. Beyond what the robust recipe draws
   (SensorGapRanges: haze <= 0.25, gains 0.85..1.15, JPEG >= 30, no cross-talk, no desaturation)
   and beyond today's banepa-xp look (0.5 m, saturation, JPEG 50). Default pipeline budget.
+- ``gap3``: banepa-mx, a third unseen look (:func:`mosaic_look`), fixed on 2026-12-20 before
+  any run of it, after the standardised recipe was conceived (on what banepa-hx's failure
+  suggested: its cast, haze and gains are per-channel affine changes) and before any setting
+  of it was chosen: the orthophoto area-averaged to 1.2 m and shifted by (-2.5 m east, +1.0 m
+  north); vertical strips 400 m wide, each with its own per-channel gains uniform in 0.85..1.15
+  (a mosaic of acquisitions); gamma 1.6; a warm-magenta cast (gains 1.15, 0.90, 0.95); channel
+  cross-talk by MOSAIC_MIX (another pattern than the other looks'); contrast 0.7 about the
+  mean; an optics blur of sigma 0.8 px, then an unsharp mask (radius 2, 120 %); noise of
+  4/255 on luminance and 3/255 per channel; JPEG 25; random seed 15. Its gamma and JPEG go
+  past the robust recipe's ranges (gamma <= 1.35, JPEG >= 30) and it has operations neither
+  recipe draws (strips, cross-talk, sharpening). Default pipeline budget.
+- Recipes: ``today`` (the baseline code), ``robust`` (this code, images fed as they are) and
+  ``standardised`` (robust, and each image standardised per channel inside the encoder:
+  TrainConfig.photometric = "channel", g2cl.model.standardise). The standardised recipe has no
+  setting to tune; it was tried first on banepa-hx (seed 0), so banepa-hx is not unseen for it:
+  banepa-mx is its unseen gap.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``select``: which checkpoint to evaluate: naip-xt with 'val' blocks (geotiles split

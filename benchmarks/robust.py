@@ -46,7 +46,14 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   ``standardised`` (robust, and each image standardised per channel inside the encoder:
   TrainConfig.photometric = "channel", g2cl.model.standardise). The standardised recipe has no
   setting to tune; it was tried first on banepa-hx (seed 0), so banepa-hx is not unseen for it:
-  banepa-mx is its unseen gap.
+  banepa-mx is its unseen gap. ``long64``: the robust recipe on 64 px images for 96 epochs, the
+  region pipeline's default budget since 2026-12-20. It was chosen on banepa-hx, seed 0 (so
+  banepa-hx is not unseen for it either; banepa-mx is), by these runs, in this order (R@1 %):
+  robust 128 px 12 epochs 22.1 (the published run); standardised 128/12 20.7; robust 64/12 15.9;
+  standardised 64/12 16.3; robust 64/48 46.7 (its training loss was still falling at 12 epochs,
+  and at 48); banepa-ss robust 64/48 93.6 (as 128/12); robust 64/96 52.2. 96 epochs were kept
+  over 48 by a rule set before the 96-epoch run: only if at least 5 points better. The
+  standardisation gave nothing there and is not in it.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``select``: which checkpoint to evaluate: naip-xt with 'val' blocks (geotiles split
@@ -269,13 +276,14 @@ def studies(work: Path) -> dict[str, list[Study]]:
     every = tuple(RECIPE_SETTINGS)
     ablation = {**ABLATION_BUDGET, **REGIONS["naip-xt"].budget}
     return {
-        "naip": [Study("naip", found["naip-xt"], PIPELINE_BUDGET, full)],
+        "naip": [Study("naip", found["naip-xt"], PIPELINE_BUDGET, full,
+                       recipes=("today", "robust", "long64"))],
         "gap": [Study("gap", found["banepa-ux"], PIPELINE_BUDGET, full, recipes=every),
                 Study("gap", found["banepa-ss"], PIPELINE_BUDGET, full, recipes=every)],
         # banepa-ss, gap's same-source reference, is gap2's and gap3's too.
         "gap2": [Study("gap2", found["banepa-hx"], PIPELINE_BUDGET, full, recipes=every)],
         "gap3": [Study("gap3", found["banepa-mx"], PIPELINE_BUDGET, full,
-                       recipes=("robust", "standardised"))],
+                       recipes=("robust", "long64"))],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
@@ -356,7 +364,11 @@ NEW_FIELDS = ("augment_shift", "augment_turn_deg", "augment_scale", "appearance"
 # (images fed as they are), "standardised" the same with each image standardised per channel
 # inside the encoder (g2cl.model.standardise).
 RECIPE_SETTINGS = {"today": {}, "robust": {"photometric": "none"},
-                   "standardised": {"photometric": "channel"}}
+                   "standardised": {"photometric": "channel"},
+                   # The region pipeline's default since 2026-12-20: the robust recipe on 64 px
+                   # images for 8 times the epochs (1.26 times the CPU time of 128 px for 12 on
+                   # Banepa). Chosen on banepa-hx, seed 0 (see the module docstring).
+                   "long64": {"photometric": "none", "image_size": 64, "epochs": 96}}
 # Runs recorded before the photometric setting fed their images as they were.
 OLDER_DEFAULTS = {"photometric": "none"}
 

@@ -38,8 +38,8 @@ def test_a_region_as_large_as_banepa_keeps_the_preset():
     fit = fit_geometry(745, 541, PRESET, CAMERA)
     assert fit.factor == 1.0 and fit.geometry == PRESET
     assert fit.locations == hand_count(745, 541, 1.0) == 28 * 18
-    training = fit_training(259, 64, 2, 12)
-    assert (training.batch_size, training.epochs, training.steps_per_epoch) == (64, 12, 8)
+    training = fit_training(259, 64, 2, 96)
+    assert (training.batch_size, training.epochs, training.steps_per_epoch) == (64, 96, 8)
 
 
 @pytest.mark.parametrize("width, height", [(150, 150), (230, 250)])
@@ -61,11 +61,14 @@ def test_a_region_too_small_even_for_low_views_says_what_would_do():
 
 
 def test_batches_and_epochs_follow_the_training_locations():
-    # 16 locations: batches of 4 locations (8 pairs), 4 steps; 96 steps need 24 epochs.
-    assert fit_training(16, 64, 2, 12) == type(fit_training(16, 64, 2, 12))(8, 24, 4)
-    # 6 locations: one batch of 4 an epoch; 96 epochs capped at 4 x 12.
-    six = fit_training(6, 64, 2, 12)
-    assert (six.batch_size, six.epochs, six.steps_per_epoch) == (8, 48, 1)
+    # 16 locations: batches of 4 locations (8 pairs), 4 steps; 768 steps need 192 epochs.
+    assert fit_training(16, 64, 2, 96) == type(fit_training(16, 64, 2, 96))(8, 192, 4)
+    # 6 locations: one batch of 4 an epoch; 768 epochs capped at 4 x 96.
+    six = fit_training(6, 64, 2, 96)
+    assert (six.batch_size, six.epochs, six.steps_per_epoch) == (8, 384, 1)
+    # The quick preset (6 epochs) on 72 locations: 4 steps of 16, 192 epochs capped at 24.
+    quick = fit_training(72, 32, 2, 6)
+    assert (quick.batch_size, quick.epochs, quick.steps_per_epoch) == (32, 24, 4)
     with pytest.raises(InputError, match="leaves 3 training location.*at least 4: use more"):
         fit_training(3, 64, 2, 12, advice="use more")
 

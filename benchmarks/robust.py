@@ -501,6 +501,12 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   neither recipe draws (cross-talk, desaturation). On it the goal (within 10 points of the
   same-source banepa-ss) is missed by far with either recipe (measured 2026-12-15, 3 seeds
   each); the robust recipe's gain over today's is real there but small against the gap.
+- banepa-mx's look (robust.mosaic_look, the gap3 study: 1.2 m, strips of other colours,
+  gamma 1.6, a warm-magenta cast, cross-talk, contrast 0.7, blur then over-sharpening, noise,
+  JPEG 25) was fixed on 2026-12-20 before any run of it, and no setting of any recipe was
+  chosen on it: it is the unseen gap of the long64 recipe, which was chosen on banepa-hx
+  (seed 0; the runs are listed in the module docstring). banepa-hx is therefore not unseen
+  for long64 (nor for standardised).
 - Work folders: the rows of the first one (benchmarks/_work/robust, since deleted) are kept
   from robust.csv; the later runs come from benchmarks/_work/robust2. banepa-ss was prepared
   again there by the same steps (the same 280 queries and 1,026 tiles).
@@ -561,7 +567,11 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
              "uniformly, colour jitter only).",
              "- **robust**: this branch's defaults (mirror and quarter turns per pair, each side "
              "its own small shift/turn/scale, epoch-first tile draws, sensor-gap randomisation "
-             "of the satellite side).", "",
+             "of the satellite side), images fed as they are, 128 px for 12 epochs.",
+             "- **standardised**: robust, each image standardised per channel inside the encoder "
+             "(photometric = channel).",
+             "- **long64**: robust on 64 px images for 96 epochs, the region pipeline's default "
+             "since 2026-12-20.", "",
              "Every run: MobileNetV2, ImageNet weights, CPU, 2 cores shared with other jobs "
              "(seconds are slowed by them; results are not). Mean ± sample standard deviation "
              "over seeds; Δ is paired by seed.", ""]
@@ -578,6 +588,8 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     for (study, region), here in last[last["row"] == "8"].groupby(["study", "region"], sort=False):
         pivot = here.pivot_table(index="seed", columns="recipe", values="recall@1")
         lines += _paired(pivot, "robust", "today", f"{study}, {region}, robust − today")
+        lines += _paired(pivot, "long64", "robust", f"{study}, {region}, long64 − robust")
+        lines += _paired(pivot, "standardised", "robust", f"{study}, {region}, standardised − robust")
     ablation = last[last["study"] == "ablation"].pivot_table(index="seed", columns="row",
                                                               values="recall@1")
     lines += _paired(ablation, "8", "1", "ablation (robust recipe, naip-xt), row 8 − row 1")
@@ -586,7 +598,7 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     lines += _paired(select, "best", "last", "select (naip-xt with val blocks), best.pt by val − last.pt")
     lines += ["", "Same-source result minus the unseen gap's, R@1 points, paired by seed (the "
               "goal: within 10):", ""]
-    banepa = last[last["study"].isin(["gap", "gap2"]) & (last["row"] == "8")]
+    banepa = last[last["study"].isin(["gap", "gap2", "gap3"]) & (last["row"] == "8")]
     for recipe, here in banepa.groupby("recipe", sort=False):
         pivot = here.pivot_table(index="seed", columns="region", values="recall@1")
         for unseen in LOOKS:

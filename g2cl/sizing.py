@@ -30,10 +30,10 @@ MIN_LOCATIONS = 25
 # InfoNCE needs negatives: a batch of fewer than 4 locations has at most 3 per anchor.
 MIN_BATCH_LOCATIONS = 4
 STEPS_PER_EPOCH_WANTED = 4  # several optimiser steps per pass, so an epoch is not one update
-# The default preset trains Banepa (259 locations) for 96 epochs of 8 steps: 768 steps.
+# The default preset trains Banepa (259 locations) for 12 epochs of 8 steps: about 100 steps.
 # A smaller region gets more epochs up to that many steps, but at most 4 times the preset's:
 # more would only memorise its few locations.
-MIN_STEPS = 768
+MIN_STEPS = 96
 MAX_EPOCH_FACTOR = 4
 
 

@@ -160,7 +160,7 @@ def work_units(plan: Plan, workers: int) -> list[WorkUnit]:
     return units
 
 
-def _ground_resolution(source: RasterSource, ground) -> float:
+def ground_resolution(source: RasterSource, ground) -> float:
     """Geometric mean of a centre pixel's sides in ground metres (EPSG:3857 is not metres)."""
     with source.open() as dataset:
         cx, cy = dataset.width / 2, dataset.height / 2
@@ -210,7 +210,7 @@ def plan_cut(rasters: list[str | os.PathLike], options: CutOptions) -> Plan:
             )
         ground_bounds.append(gb)
     grid = grid_over(ground, ground_bounds, options.spacing, smallest)
-    plans = tuple(SourcePlan(s, _ground_resolution(s, ground)) for s in sources)
+    plans = tuple(SourcePlan(s, ground_resolution(s, ground)) for s in sources)
     return Plan(options, grid, plans)
 
 

@@ -38,8 +38,8 @@ def test_a_region_as_large_as_banepa_keeps_the_preset():
     fit = fit_geometry(745, 541, PRESET, CAMERA)
     assert fit.factor == 1.0 and fit.geometry == PRESET
     assert fit.locations == hand_count(745, 541, 1.0) == 28 * 18
-    training = fit_training(259, 64, 2, 96)
-    assert (training.batch_size, training.epochs, training.steps_per_epoch) == (64, 96, 8)
+    training = fit_training(259, 64, 2, 12)
+    assert (training.batch_size, training.epochs, training.steps_per_epoch) == (64, 12, 8)
 
 
 @pytest.mark.parametrize("width, height", [(150, 150), (230, 250)])
@@ -61,14 +61,11 @@ def test_a_region_too_small_even_for_low_views_says_what_would_do():
 
 
 def test_batches_and_epochs_follow_the_training_locations():
-    # 16 locations: batches of 4 locations (8 pairs), 4 steps; 768 steps need 192 epochs.
-    assert fit_training(16, 64, 2, 96) == type(fit_training(16, 64, 2, 96))(8, 192, 4)
-    # 6 locations: one batch of 4 an epoch; 768 epochs capped at 4 x 96.
-    six = fit_training(6, 64, 2, 96)
-    assert (six.batch_size, six.epochs, six.steps_per_epoch) == (8, 384, 1)
-    # The quick preset (6 epochs) on 72 locations: 4 steps of 16, 192 epochs capped at 24.
-    quick = fit_training(72, 32, 2, 6)
-    assert (quick.batch_size, quick.epochs, quick.steps_per_epoch) == (32, 24, 4)
+    # 16 locations: batches of 4 locations (8 pairs), 4 steps; 96 steps need 24 epochs.
+    assert fit_training(16, 64, 2, 12) == type(fit_training(16, 64, 2, 12))(8, 24, 4)
+    # 6 locations: one batch of 4 an epoch; 96 epochs capped at 4 x 12.
+    six = fit_training(6, 64, 2, 12)
+    assert (six.batch_size, six.epochs, six.steps_per_epoch) == (8, 48, 1)
     with pytest.raises(InputError, match="leaves 3 training location.*at least 4: use more"):
         fit_training(3, 64, 2, 12, advice="use more")
 
@@ -104,3 +101,50 @@ def test_the_default_pipeline_completes_on_a_small_orthophoto(tmp_path, width, h
     assert metrics["queries"] > 0
     report = (run / "report.md").read_text()
     assert "## Settings fitted to the region" in report and f"batch {train['batch_size']} pairs" in report
+    assert "budget: --image-size given and --epochs given, not fitted" in report
+
+
+def decimated(target: Path, step: int) -> Path:
+    """The sample orthophoto with every ``step``-th pixel: the same ground, ``step`` times coarser."""
+    from rasterio.transform import Affine
+
+    with rasterio.open(SAMPLE) as source:
+        pixels = source.read()[:, ::step, ::step]
+        profile = {**source.profile, "width": pixels.shape[2], "height": pixels.shape[1],
+                   "transform": source.transform @ Affine.scale(step)}
+        profile.pop("blockxsize", None), profile.pop("blockysize", None), profile.pop("tiled", None)
+        with rasterio.open(target, "w", **profile) as out:
+            out.write(pixels)
+    return target
+
+
+def test_the_budget_follows_the_maps_resolution_against_the_views(tmp_path):
+    from pyproj import Transformer
+
+    from g2cl.pipeline.fitting import fit_budget_to_map, raster_gsd_m
+    from g2cl.pipeline.presets import PRESETS
+
+    # EPSG:3857 stretches both axes by 1 / cos(latitude): a pixel is res * cos(lat) on the ground,
+    # to within the sphere's difference from the ellipsoid (a few tenths of a percent).
+    with rasterio.open(SAMPLE) as source:
+        x, y = source.transform @ (source.width / 2, source.height / 2)
+        res = source.res[0]
+    lat = Transformer.from_crs("EPSG:3857", "EPSG:4326", always_xy=True).transform(x, y)[1]
+    sample_gsd = res * math.cos(math.radians(lat))
+    assert raster_gsd_m(SAMPLE, None) == pytest.approx(sample_gsd, rel=5e-3)
+
+    preset = PRESETS["default"]  # 62 m tiles at 128 px: the encoder's pixel is 0.484 m
+    same, why = fit_budget_to_map(preset, [SAMPLE], SAMPLE, None, {})
+    assert same == preset and "1.00 times coarser" in why and "under 1.5" in why
+
+    coarse = decimated(tmp_path / "coarse.tif", 4)  # 1.06 m pixels against 0.26 m views
+    gap = 4 * raster_gsd_m(SAMPLE, None) / max(raster_gsd_m(SAMPLE, None), 62 / 128)
+    assert gap > 1.5
+    fitted, why = fit_budget_to_map(preset, [SAMPLE, coarse], SAMPLE, None, {})
+    assert (fitted.image_size, fitted.epochs) == (64, 8 * preset.epochs)
+    assert f"{gap:.2f} times coarser" in why and "64 px images for 96 epochs" in why
+    # A map only a little coarser than the encoder's pixel keeps the preset (2 x 0.26 m < 0.48 m).
+    slightly = decimated(tmp_path / "slightly.tif", 2)
+    assert fit_budget_to_map(preset, [slightly], SAMPLE, None, {})[0] == preset
+    kept, why = fit_budget_to_map(preset, [coarse], SAMPLE, None, {"epochs": 5})
+    assert kept == preset and "--epochs given" in why

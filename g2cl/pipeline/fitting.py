@@ -1,9 +1,11 @@
 """A region run's settings fitted to its size (g2cl.sizing): the ground geometry to the
-orthophoto before cutting, the batch and the epochs to the training locations the split left,
-and the section of report.md that says what was chosen and why."""
+orthophoto before cutting, the training budget to the map's resolution against the views', the
+batch and the epochs to the training locations the split left, and the section of report.md
+that says what was chosen and why."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from g2cl.config import TrainConfig
@@ -50,11 +52,74 @@ def fit_preset_to_region(preset: Preset, ortho, nodata: float | None, given: dic
     return with_geometry(preset, fit.geometry) if fit.factor != 1.0 else preset
 
 
+# The budget for a map much coarser than the views (benchmarks/robust.py, "long64"): a 1.0-1.2 m
+# hazy satellite product against 13 cm drone views reached Recall@1 16-22 % at the preset's
+# 128 px / 12 epochs, its training loss still falling, and 52-60 % at 64 px / 96 epochs (about
+# 1.26 times the CPU time on Banepa); where both sides are alike (views and tiles from one
+# source, or NAIP against NAIP) the preset's budget is as good or better (naip-xt 71 % against
+# 64 % at 64 px: MobileNetV2's last feature map is 2 x 2 there).
+COARSE_MAP_GAP = 1.5  # the map's effective pixel over the views', at the encoder's input
+COARSE_IMAGE_SIZE = 64
+COARSE_EPOCH_FACTOR = 8
+
+
+def raster_gsd_m(path, nodata: float | None) -> float:
+    """A raster's pixel size in ground metres at its centre (geometric mean of its sides)."""
+    from pyproj import Transformer
+
+    from geotiles.cut import ground_resolution
+    from geotiles.grid import ground_crs
+    from geotiles.raster import open_source
+
+    source = open_source(path, nodata)
+    with source.open() as dataset:
+        x, y = dataset.transform @ (dataset.width / 2, dataset.height / 2)
+        lon, lat = Transformer.from_crs(dataset.crs, "EPSG:4326", always_xy=True).transform(x, y)
+    return ground_resolution(source, ground_crs(lon, lat))
+
+
+def resolution_gap(preset: Preset, rasters, ortho, nodata: float | None) -> tuple[float, str]:
+    """How much coarser the map's tiles reach the encoder than the views: each side's effective
+    pixel is the larger of its source's pixel and the encoder's (the smallest tile's ground side
+    over the image size; the views' north-up crop has about that side); the gap is the
+    coarsest raster's over the views'. Returns (gap, a sentence with the numbers)."""
+    encoder_px = preset.size_m / preset.image_size
+    view_gsd = raster_gsd_m(ortho, nodata)
+    map_gsd = max(raster_gsd_m(path, nodata) for path in rasters)
+    gap = max(map_gsd, encoder_px) / max(view_gsd, encoder_px)
+    return gap, (f"map pixel {map_gsd:.2f} m, view source pixel {view_gsd:.2f} m, encoder pixel "
+                 f"{encoder_px:.2f} m ({preset.size_m:g} m tiles at {preset.image_size} px): "
+                 f"the map reaches the encoder {gap:.2f} times coarser than the views")
+
+
+def fit_budget_to_map(preset: Preset, rasters, ortho, nodata: float | None,
+                      given: dict) -> tuple[Preset, str]:
+    """The preset with COARSE_IMAGE_SIZE px images for COARSE_EPOCH_FACTOR times its epochs when
+    the map is at least COARSE_MAP_GAP times coarser than the views at the encoder
+    (:func:`resolution_gap`), unless --image-size or --epochs was given; and why, logged."""
+    kept = [f"--{name.replace('_', '-')} given" for name in ("image_size", "epochs")
+            if given.get(name) is not None]
+    if kept:
+        why = f"budget: {' and '.join(kept)}, not fitted to the map's resolution"
+    else:
+        gap, numbers = resolution_gap(preset, rasters, ortho, nodata)
+        if gap >= COARSE_MAP_GAP:
+            fitted = replace(preset, image_size=COARSE_IMAGE_SIZE,
+                             epochs=preset.epochs * COARSE_EPOCH_FACTOR)
+            why = (f"budget: {numbers}, at least {COARSE_MAP_GAP:g}: {fitted.image_size} px "
+                   f"images for {fitted.epochs} epochs instead of {preset.image_size} px for "
+                   f"{preset.epochs}")
+            log(why)
+            return fitted, why
+        why = (f"budget: {numbers}, under {COARSE_MAP_GAP:g}: the preset's {preset.image_size} px "
+               f"for {preset.epochs} epochs")
+    log(why)
+    return preset, why
+
+
 def fit_training_to_split(data: Path, preset: Preset, given: dict) -> tuple[int, int, str]:
     """(batch size, epochs, why) for the training locations the split left
     (g2cl.sizing.fit_training); a batch size or epochs given as options are kept."""
-    from dataclasses import replace
-
     index = read_index(data, geometry=False, neighbours=False)  # counts only
     tiles = index.tiles
     with_both = set(tiles.loc[tiles["platform"] == "satellite", "location_id"]) & set(
@@ -86,6 +151,8 @@ def add_sizing_report(report: Path, run: Run) -> None:
              f"from {', '.join(f'{a:g}' for a in preset['altitudes_m'])} m, buffer "
              f"{preset['buffer_m']:.1f} m (the preset's scaled to the orthophoto when no geometry "
              "option is given)",
+             f"- {run.state['settings'].get('budget', 'budget: not recorded (a run from before it was fitted)')}"
+             f"; images {preset['image_size']} px",
              f"- training: {train.get('fitted', 'not recorded (a run from before sizing)')}; "
              f"batch {train.get('batch_size', '?')} pairs, {train.get('epochs', '?')} epochs", ""]
     write_text_atomic(report, report.read_text().rstrip("\n") + "\n" + "\n".join(lines))

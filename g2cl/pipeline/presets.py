@@ -38,19 +38,15 @@ class Preset:
     neighbours_k: int = 8
     test_fraction: float = 0.3
     buffer_m: float = 40.0
-    # 64 px images for 96 epochs: on Banepa 1.26 times the CPU time of 128 px for 12 epochs, the
-    # same Recall@1 where views and tiles share a source, and 52% instead of 16-22% against a
-    # hazy 1 m satellite version (benchmarks/robust.py, "long64"): the old budget stopped while
-    # the training loss was still falling (about 100 optimiser steps).
-    epochs: int = 96
+    epochs: int = 12
     batch_size: int = 64
-    image_size: int = 64
+    image_size: int = 128
     lr: float = 3e-4
     seed: int = 0
 
 
 PRESETS = {
-    # Banepa 13 cm (~540 locations) on 2 CPU cores in about 10 minutes.
+    # Banepa 13 cm (~540 locations) on 2 CPU cores in about 15 minutes.
     "default": Preset(),
     # The embedded sample in a few minutes.
     "quick": Preset(tile_px=128, altitudes_m=(80.0, 100.0), views_per_altitude=2, view_size=(192, 144),

@@ -25,7 +25,7 @@ from g2cl.config import TrainConfig
 from g2cl.devices import resolve_device
 from geotiles.flight import fly
 
-from .fitting import add_sizing_report, fit_preset_to_region, fit_training_to_split
+from .fitting import add_sizing_report, fit_budget_to_map, fit_preset_to_region, fit_training_to_split
 from .presets import LEG_SPACINGS, OVERRIDABLE, PRESETS, Preset, check_preset, flight_config, photo_camera
 from .report import add_flights_report, add_registration_report, write_report
 from .run import Run, log
@@ -54,8 +54,10 @@ class RegionJob:
         return self.ortho or self.rasters[0]
 
 
-def job_preset(job: RegionJob) -> Preset:
-    """The preset a job runs with: the named one, the photos' camera, then the overrides."""
+def job_preset(job: RegionJob) -> tuple[Preset, str]:
+    """The preset a job runs with: the named one, the photos' camera, then the overrides, the
+    geometry fitted to the orthophoto's size and the budget to the map's resolution; and the
+    sentence saying how the budget was chosen."""
     preset = PRESETS[job.preset]
     if job.photos:  # the photos' camera unless the overrides say otherwise
         camera = photo_camera(job.photos, preset.view_size[0])
@@ -68,12 +70,15 @@ def job_preset(job: RegionJob) -> Preset:
         raise ValueError(f"not a preset setting a run may change: {', '.join(sorted(unknown))}")
     preset = replace(preset, **{k: v for k, v in job.overrides.items() if v is not None})
     preset = fit_preset_to_region(preset, job.view_source, job.nodata, job.overrides)
+    preset, budget = fit_budget_to_map(preset, job.rasters, job.view_source, job.nodata,
+                                       job.overrides)
     check_preset(preset, job.nodata)
-    return preset
+    return preset, budget
 
 
-def _settings(job: RegionJob, preset: Preset, device: str) -> dict:
+def _settings(job: RegionJob, preset: Preset, budget: str, device: str) -> dict:
     return {
+        "budget": budget,
         "rasters": [str(Path(r).resolve()) for r in job.rasters],
         "ortho": str(Path(job.view_source).resolve()),
         "nodata": job.nodata,
@@ -84,10 +89,10 @@ def _settings(job: RegionJob, preset: Preset, device: str) -> dict:
 
 def run_region(job: RegionJob) -> Path:
     """Run (or pick up) the chain for ``job``; returns RUN/report.md."""
-    preset = job_preset(job)
+    preset, budget = job_preset(job)
     device = resolve_device(job.device)
     inputs = [*job.rasters, *([job.ortho] if job.ortho else []), *([job.photos] if job.photos else [])]
-    with Run(Path(job.out), _settings(job, preset, device), job.overwrite, inputs,
+    with Run(Path(job.out), _settings(job, preset, budget, device), job.overwrite, inputs,
              "pipelines/train_region.py") as run:
         return _run_steps(run, job, preset, device)
 

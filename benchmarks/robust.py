@@ -47,13 +47,20 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   TrainConfig.photometric = "channel", g2cl.model.standardise). The standardised recipe has no
   setting to tune; it was tried first on banepa-hx (seed 0), so banepa-hx is not unseen for it:
   banepa-mx is its unseen gap. ``long64``: the robust recipe on 64 px images for 96 epochs, the
-  region pipeline's default budget since 2026-12-20. It was chosen on banepa-hx, seed 0 (so
+  region pipeline's budget for a coarse map since 2026-12-20. It was chosen on banepa-hx, seed 0 (so
   banepa-hx is not unseen for it either; banepa-mx is), by these runs, in this order (R@1 %):
   robust 128 px 12 epochs 22.1 (the published run); standardised 128/12 20.7; robust 64/12 15.9;
   standardised 64/12 16.3; robust 64/48 46.7 (its training loss was still falling at 12 epochs,
   and at 48); banepa-ss robust 64/48 93.6 (as 128/12); robust 64/96 52.2. 96 epochs were kept
   over 48 by a rule set before the 96-epoch run: only if at least 5 points better. The
-  standardisation gave nothing there and is not in it.
+  standardisation gave nothing there and is not in it. It was first made the pipeline's default
+  for every region; naip-xt then fell from 69.9 to 64.2 (seed 0) and banepa-ss from 93.6 to
+  91.3 ± 0.2, so the preset's 128 px / 12 epochs stayed and the pipeline takes long64 only where
+  the map reaches the encoder at least 1.5 times coarser than the views (g2cl.pipeline.fitting;
+  PIPELINE_PICKS below). That threshold was set after the runs on banepa-hx, banepa-ss,
+  naip-xt and banepa-mx, between the gaps where 64 px did not help (1.00) and where it did
+  (2.06, 2.48); banepa-ux (1.45) falls under it. banepa-mx's long64 result was known when the
+  rule was written, though no setting was chosen on it.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``select``: which checkpoint to evaluate: naip-xt with 'val' blocks (geotiles split
@@ -365,9 +372,9 @@ NEW_FIELDS = ("augment_shift", "augment_turn_deg", "augment_scale", "appearance"
 # inside the encoder (g2cl.model.standardise).
 RECIPE_SETTINGS = {"today": {}, "robust": {"photometric": "none"},
                    "standardised": {"photometric": "channel"},
-                   # The region pipeline's default since 2026-12-20: the robust recipe on 64 px
-                   # images for 8 times the epochs (1.26 times the CPU time of 128 px for 12 on
-                   # Banepa). Chosen on banepa-hx, seed 0 (see the module docstring).
+                   # The robust recipe on 64 px images for 8 times the epochs (1.26 times the
+                   # CPU time of 128 px for 12 on Banepa), the region pipeline's budget for a
+                   # coarse map. Chosen on banepa-hx, seed 0 (see the module docstring).
                    "long64": {"photometric": "none", "image_size": 64, "epochs": 96}}
 # Runs recorded before the photometric setting fed their images as they were.
 OLDER_DEFAULTS = {"photometric": "none"}
@@ -556,6 +563,14 @@ def merged(published: Path, new):
 STUDY_ORDER = ("naip", "gap", "gap2", "ablation", "select")
 
 
+# The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting:
+# long64 where the map reaches the encoder at least 1.5 times coarser than the views). The gaps,
+# from resolution_gap on these rasters: banepa-hx 2.06, banepa-mx 2.48, banepa-ux 1.45,
+# banepa-ss and naip-xt 1.00.
+PIPELINE_PICKS = {"banepa-hx": "long64", "banepa-mx": "long64", "banepa-ux": "robust",
+                  "banepa-ss": "robust", "naip-xt": "robust"}
+
+
 def write_table(work: Path, results: Path = RESULTS) -> Path:
     frame = merged(results / "robust.csv", collect(work))
     if frame.empty:  # a wrong --work must not publish an empty table
@@ -570,8 +585,9 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
              "of the satellite side), images fed as they are, 128 px for 12 epochs.",
              "- **standardised**: robust, each image standardised per channel inside the encoder "
              "(photometric = channel).",
-             "- **long64**: robust on 64 px images for 96 epochs, the region pipeline's default "
-             "since 2026-12-20.", "",
+             "- **long64**: robust on 64 px images for 96 epochs: the region pipeline's budget "
+             "since 2026-12-20 where the map reaches the encoder at least 1.5 times coarser than "
+             "the views (g2cl.pipeline.fitting); elsewhere it keeps robust's.", "",
              "Every run: MobileNetV2, ImageNet weights, CPU, 2 cores shared with other jobs "
              "(seconds are slowed by them; results are not). Mean ± sample standard deviation "
              "over seeds; Δ is paired by seed.", ""]
@@ -603,6 +619,13 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
         pivot = here.pivot_table(index="seed", columns="region", values="recall@1")
         for unseen in LOOKS:
             lines += _paired(pivot, "banepa-ss", unseen, f"{recipe}: banepa-ss − {unseen}")
+    picked = banepa[[PIPELINE_PICKS.get(region) == recipe
+                     for region, recipe in zip(banepa["region"], banepa["recipe"])]]
+    pivot = picked.pivot_table(index="seed", columns="region", values="recall@1")
+    for unseen in LOOKS:
+        lines += _paired(pivot, "banepa-ss", unseen,
+                         f"the region pipeline's pick ({PIPELINE_PICKS['banepa-ss']} / "
+                         f"{PIPELINE_PICKS[unseen]}): banepa-ss − {unseen}")
     lines += ["", NOTES, ""]
     results.mkdir(parents=True, exist_ok=True)
     target = results / "robust.md"

@@ -290,7 +290,7 @@ def studies(work: Path) -> dict[str, list[Study]]:
         # banepa-ss, gap's same-source reference, is gap2's and gap3's too.
         "gap2": [Study("gap2", found["banepa-hx"], PIPELINE_BUDGET, full, recipes=every)],
         "gap3": [Study("gap3", found["banepa-mx"], PIPELINE_BUDGET, full,
-                       recipes=("robust", "long64"))],
+                       recipes=("today", "robust", "long64"))],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],

@@ -372,9 +372,9 @@ NEW_FIELDS = ("augment_shift", "augment_turn_deg", "augment_scale", "appearance"
 # inside the encoder (g2cl.model.standardise).
 RECIPE_SETTINGS = {"today": {}, "robust": {"photometric": "none"},
                    "standardised": {"photometric": "channel"},
-                   # The robust recipe on 64 px images for 8 times the epochs (1.26 times the
-                   # CPU time of 128 px for 12 on Banepa), the region pipeline's budget for a
-                   # coarse map. Chosen on banepa-hx, seed 0 (see the module docstring).
+                   # The robust recipe on 64 px images for 8 times the epochs (about twice the
+                   # training time of 128 px for 12 on Banepa), the region pipeline's budget for
+                   # a coarse map. Chosen on banepa-hx, seed 0 (see the module docstring).
                    "long64": {"photometric": "none", "image_size": 64, "epochs": 96}}
 # Runs recorded before the photometric setting fed their images as they were.
 OLDER_DEFAULTS = {"photometric": "none"}

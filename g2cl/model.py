@@ -28,12 +28,16 @@ PHOTOMETRIC = ("none", "channel")
 _VARIANCE_FLOOR = 1e-4
 
 
+def _check_photometric(photometric: str) -> None:
+    if photometric not in PHOTOMETRIC:
+        raise ValueError(f"unknown photometric {photometric!r}; choose one of {', '.join(PHOTOMETRIC)}")
+
+
 def standardise(images: Tensor, photometric: str) -> Tensor:
     """``images`` (B, C, H, W) as the encoder's backbone sees them under ``photometric``."""
+    _check_photometric(photometric)
     if photometric == "none":
         return images
-    if photometric != "channel":
-        raise ValueError(f"unknown photometric {photometric!r}; choose one of {', '.join(PHOTOMETRIC)}")
     x = images.float()
     mean = x.mean(dim=(2, 3), keepdim=True)
     variance = (x - mean).square().mean(dim=(2, 3), keepdim=True)
@@ -49,8 +53,7 @@ class Encoder(nn.Module):
     def __init__(self, backbone_name: str, backbone: nn.Module, embed_dim: int | None,
                  photometric: str = "none"):
         super().__init__()
-        if photometric not in PHOTOMETRIC:
-            raise ValueError(f"unknown photometric {photometric!r}; choose one of {', '.join(PHOTOMETRIC)}")
+        _check_photometric(photometric)
         self.photometric = photometric
         spec = backbone_spec(backbone_name)
         self.backbone_name = backbone_name

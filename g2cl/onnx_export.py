@@ -23,13 +23,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from geotiles.errors import InputError
 from geotiles.outputs import atomic_file
-
-from .model import standardise
 
 INPUT_NAME, OUTPUT_NAME = "images", "embeddings"
 OPSET = 17
@@ -69,11 +66,7 @@ class UInt8Encoder(nn.Module):
 
     def forward(self, images):
         x = images.permute(0, 3, 1, 2).to(torch.float32)
-        features = self.encoder.backbone(standardise(x * self.scale - self.offset,
-                                                     self.encoder.photometric))
-        if self.encoder.projection is not None:
-            features = self.encoder.projection(features)
-        return F.normalize(features, dim=1)
+        return self.encoder(x * self.scale - self.offset)  # standardise, backbone, projection, L2
 
 
 def export_onnx(checkpoint: str | os.PathLike, out: str | os.PathLike, *,

@@ -112,7 +112,8 @@ def decimated(target: Path, step: int) -> Path:
         pixels = source.read()[:, ::step, ::step]
         profile = {**source.profile, "width": pixels.shape[2], "height": pixels.shape[1],
                    "transform": source.transform @ Affine.scale(step)}
-        profile.pop("blockxsize", None), profile.pop("blockysize", None), profile.pop("tiled", None)
+        for key in ("blockxsize", "blockysize", "tiled"):  # the decimated size fits no block
+            profile.pop(key, None)
         with rasterio.open(target, "w", **profile) as out:
             out.write(pixels)
     return target
@@ -121,7 +122,7 @@ def decimated(target: Path, step: int) -> Path:
 def test_the_budget_follows_the_maps_resolution_against_the_views(tmp_path):
     from pyproj import Transformer
 
-    from g2cl.pipeline.fitting import fit_budget_to_map, raster_gsd_m
+    from g2cl.pipeline.fitting import fit_budget_to_map, raster_gsd_m, resolution_gap
     from g2cl.pipeline.presets import PRESETS
 
     # EPSG:3857 stretches both axes by 1 / cos(latitude): a pixel is res * cos(lat) on the ground,
@@ -138,8 +139,8 @@ def test_the_budget_follows_the_maps_resolution_against_the_views(tmp_path):
     assert same == preset and "1.00 times coarser" in why and "under 1.5" in why
 
     coarse = decimated(tmp_path / "coarse.tif", 4)  # 1.06 m pixels against 0.26 m views
-    gap = 4 * raster_gsd_m(SAMPLE, None) / max(raster_gsd_m(SAMPLE, None), 62 / 128)
-    assert gap > 1.5
+    gap = resolution_gap(preset, [SAMPLE, coarse], SAMPLE, None)[0]
+    assert gap == pytest.approx(4 * sample_gsd / max(sample_gsd, 62 / 128), rel=5e-3) and gap > 1.5
     fitted, why = fit_budget_to_map(preset, [SAMPLE, coarse], SAMPLE, None, {})
     assert (fitted.image_size, fitted.epochs) == (64, 8 * preset.epochs)
     assert f"{gap:.2f} times coarser" in why and "64 px images for 96 epochs" in why

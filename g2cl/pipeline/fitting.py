@@ -55,7 +55,8 @@ def fit_preset_to_region(preset: Preset, ortho, nodata: float | None, given: dic
 # The budget for a map much coarser than the views (benchmarks/robust.py, "long64"): a 1.0-1.2 m
 # hazy satellite product against 13 cm drone views reached Recall@1 16-22 % at the preset's
 # 128 px / 12 epochs, its training loss still falling, and 47-60 % at 64 px / 96 epochs (about
-# 1.26 times the CPU time on Banepa); where both sides are alike (views and tiles from one
+# twice the training time on Banepa: 300-345 s against 135-170 s on 2 idle cores); where both
+# sides are alike (views and tiles from one
 # source, or NAIP against NAIP) the preset's budget is as good or better (naip-xt 71 % against
 # 64 % at 64 px: MobileNetV2's last feature map is 2 x 2 there).
 COARSE_MAP_GAP = 1.5  # the map's effective pixel over the views', at the encoder's input

@@ -21,8 +21,9 @@ Every write goes to a temporary file that replaces the index in one rename, so a
 sees half an index and an interrupted command leaves the previous index intact.
 
 An index of at least :data:`PARQUET_MIN_ROWS` locations and tiles also gets a GeoParquet copy
-of ``locations``, ``tiles`` and ``neighbour_sets`` in ``index.parquet/``, which readers use
-where it matches the GeoPackage (:mod:`geotiles.index_parquet`).
+of ``locations`` and ``tiles`` in ``index.parquet/``, which readers use where it matches the
+GeoPackage (:mod:`geotiles.index_parquet`). ``neighbour_sets`` has none: a copy cost an update
+more (3.5 s at 1M) than it saved a read (0.9 s), and the update is the command a user waits on.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ import pyarrow.compute as pc
 import pyogrio
 
 from .errors import InputError
-from .index_parquet import (COPY_KEY, arrow_layer, matching_copies, read_copy, remove_stale,
+from .index_parquet import (COPIED, COPY_KEY, arrow_layer, matching_copies, read_copy, remove_stale,
                             staged_copies)
 from .outputs import atomic_file, locked
 
@@ -185,13 +186,25 @@ def _write_meta(path: Path, meta: dict, copies: dict[str, str], replace: bool) -
 # --- the neighbour layer: one row per location on disk, one row per neighbour in memory ---------
 
 
+def large_strings(values) -> pa.Array:
+    """Ids as one Arrow large_string array. Arrow data is cast, not converted: ``pa.array`` of
+    a chunked array goes through Python objects (0.6 s for 1M ids, against 0.02 s)."""
+    if isinstance(values, pd.Series):
+        values = pa.array(values.astype(str))  # pandas' str columns hand over their Arrow data
+    if isinstance(values, pa.ChunkedArray):
+        values = values.combine_chunks()
+    if isinstance(values, pa.Array):
+        return values.cast(pa.large_string())
+    return pa.array(values, pa.large_string())
+
+
 def neighbour_sets(location_ids, names, rows: np.ndarray, distance_m: np.ndarray) -> pa.Table:
     """The stored form of neighbour sets: row i is location ``location_ids[i]``, whose rank
     r + 1 neighbour is ``names[rows[i, r]]`` at ``distance_m[i, r]`` metres (null where
     ``rows[i, r]`` is -1: fewer neighbours). Columns ``location_id``, ``neighbour_id_1..K``,
     ``distance_m_1..K``."""
-    names = pa.array(names, pa.large_string())
-    columns = {"location_id": pa.array(location_ids, pa.large_string())}
+    names = large_strings(names)
+    columns = {"location_id": large_strings(location_ids)}
     # One rank's column at a time: a transposed copy of all of them would double the memory.
     missing = [rows[:, r] < 0 for r in range(rows.shape[1])]
     missing = [mask if mask.any() else None for mask in missing]
@@ -295,11 +308,30 @@ def _drop_long_neighbours(connection: sqlite3.Connection) -> None:
                                (NEIGHBOURS,))
 
 
+UNSYNCED_OPTION = "OGR_SQLITE_SYNCHRONOUS"  # GDAL's setting of SQLite's PRAGMA synchronous
+
+
+@contextmanager
+def _unsynced():
+    """GDAL's SQLite skips its fsyncs while an index is written. Every write here goes to a
+    temporary file that is renamed into place only once whole and deleted on any failure, so a
+    sync protects nothing; and after an update's copy of the index, the first sync flushed the
+    whole copy to disk (3-4 s of a 1M-location `geotiles neighbours`; benchmarks/results/
+    index.md)."""
+    before = pyogrio.get_gdal_config_option(UNSYNCED_OPTION)
+    pyogrio.set_gdal_config_options({UNSYNCED_OPTION: "OFF"})
+    try:
+        yield
+    finally:
+        pyogrio.set_gdal_config_options({UNSYNCED_OPTION: before})
+
+
 @contextmanager
 def _sql(path: Path):
     """A GeoPackage as the SQLite file it is, for what GDAL has no call for (views), committed
-    and closed on leaving."""
+    and closed on leaving. Only ever a temporary file (see :func:`_unsynced`): no syncs."""
     connection = sqlite3.connect(path)
+    connection.execute("PRAGMA synchronous = OFF")
     try:
         with connection:
             yield connection
@@ -359,11 +391,12 @@ def write_index(
     if parquet is None:
         parquet = len(locations) + len(tiles) >= PARQUET_MIN_ROWS
     target = index_path(directory)
-    with atomic_file(target) as tmp, staged_copies(target, CRS) as copies:
+    with atomic_file(target) as tmp, staged_copies(target, CRS) as copies, _unsynced():
         tmp.unlink()  # GDAL creates the GeoPackage itself
         written = _write_all(tmp, layers)
-        for name, frame in written.items() if parquet else ():
-            copies.add(tmp, name, arrow_layer(frame))
+        for name in (COPIED if parquet else ()):
+            if name in written:
+                copies.add(tmp, name, arrow_layer(written[name]))
         _write_meta(tmp, meta, copies.digests, replace=False)
     remove_stale(target, copies.digests)
     return target
@@ -409,11 +442,12 @@ def _update_index(directory, locations, tiles, neighbours, meta, parquet) -> Pat
     }
     if parquet is None:
         parquet = bool(recorded)
-    with atomic_file(target) as tmp, staged_copies(target, CRS) as copies:
+    with atomic_file(target) as tmp, staged_copies(target, CRS) as copies, _unsynced():
         shutil.copyfile(target, tmp)
         written = _write_all(tmp, layers, replace=True)
-        for name, frame in written.items() if parquet else ():
-            copies.add(tmp, name, arrow_layer(frame))
+        for name in (COPIED if parquet else ()):
+            if name in written:
+                copies.add(tmp, name, arrow_layer(written[name]))
         kept = ({name: digest for name, digest in carried.items() if name not in written}
                 | copies.digests) if parquet else {}
         _write_meta(tmp, merged_meta, kept, replace=True)

@@ -3,7 +3,8 @@
 ``DIR/index.gpkg`` stays the file of record: QGIS and GDAL's GTI driver open it, and every tool
 can do without the copy. ``DIR/index.parquet/`` holds ``locations.parquet`` and ``tiles.parquet``
 (GeoParquet 1.0: WKB ``geometry`` and the ``geo`` metadata with the CRS, so
-``geopandas.read_parquet`` reads them) and ``neighbour_sets.parquet`` (plain Parquet). Why:
+``geopandas.read_parquet`` reads them); indexes written before 2026-12-21 may also hold
+``neighbour_sets.parquet`` (plain Parquet), which is read while it matches. Why:
 reading a GeoPackage costs SQLite and GDAL a row-by-row decode, and its columns cannot be read
 apart from its rows; Parquet reads a column of 30M values in one go (benchmarks/results/index.md).
 
@@ -46,7 +47,11 @@ from .outputs import atomic_file
 # Metadata key of the GeoPackage: {layer: digest} of the layers that have a copy.
 COPY_KEY = "parquet_copy"
 STAMP = b"geotiles_stamp"  # footer key of a copy: JSON {"digest", "last_change"}
-LAYERS = ("locations", "tiles", "neighbour_sets")
+LAYERS = ("locations", "tiles", "neighbour_sets")  # layers that may have a copy (older indexes)
+# Layers that writers copy now. neighbour_sets is read from the GeoPackage: its copy saved a read
+# 0.9 s and cost an update 3.5 s at 1M locations (benchmarks/results/index.md). A copy an older
+# index holds is still read while it matches, and removed by the next update.
+COPIED = ("locations", "tiles")
 GEOMETRY = "geometry"
 
 

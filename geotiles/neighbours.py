@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
-from .index import Index, index_path, neighbour_sets, read_locations, update_index
+from .index import Index, index_path, large_strings, neighbour_sets, read_locations, update_index
 from .outputs import holds_lock
 
 # Points per block of the distance computation: temporaries of a few MB at k = 16.
@@ -95,7 +95,7 @@ def _checked_neighbours(locations: pd.DataFrame, k: int, source, workers: int):
         first = invalid[0]
         raise InputError(source, f"location {ids[first]!r} has no valid position "
                                  f"(lon {lon[first]}, lat {lat[first]})")
-    names = pa.array(locations["location_id"].astype(str), pa.large_string())
+    names = large_strings(locations["location_id"])
     return (names, *nearest_neighbours(lon, lat, k, workers=workers))
 
 

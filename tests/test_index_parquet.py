@@ -19,7 +19,7 @@ from geotiles.index import (_stored_meta, make_locations, make_tiles, read_index
                             write_index)
 from geotiles.index_parquet import copy_folder, matching_copies
 
-LAYERS = {"locations", "tiles", "neighbour_sets"}
+LAYERS = {"locations", "tiles"}  # the layers copied (neighbour_sets is not)
 
 
 def _layers(count=12, seed=0):
@@ -114,9 +114,41 @@ def test_the_copy_reads_as_the_geopackage_and_is_valid_geoparquet(tmp_path, monk
         frame = gpd.read_parquet(copy_folder(gpkg) / f"{name}.parquet")
         assert frame.crs == "EPSG:4326"
         assert frame.geometry.geom_equals_exact(getattr(plain, name).geometry, 0).all()
-    stored = pyogrio.read_dataframe(gpkg, layer="neighbour_sets")
-    pd.testing.assert_frame_equal(pd.read_parquet(copy_folder(gpkg) / "neighbour_sets.parquet"),
-                                  stored, check_dtype=False)
+    assert not (copy_folder(gpkg) / "neighbour_sets.parquet").exists()
+
+
+def test_an_older_indexs_neighbour_copy_is_read_then_dropped_by_the_next_update(tmp_path,
+                                                                                monkeypatch):
+    """Indexes written before 2026-12-21 copied neighbour_sets too; they read as they are."""
+    import geotiles.index_parquet as parquet_module
+
+    locations, tiles, neighbours = _layers()
+    _folders(tmp_path, "old", "plain")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(index_module, "COPIED", parquet_module.LAYERS)  # the older writer
+        write_index(tmp_path / "old", locations, tiles, {}, neighbours=neighbours, parquet=True)
+    gpkg = tmp_path / "old" / "index.gpkg"
+    copy = copy_folder(gpkg) / "neighbour_sets.parquet"
+    assert set(matching_copies(gpkg, _stored_meta(gpkg)["parquet_copy"])) == LAYERS | {
+        "neighbour_sets"}
+    pd.testing.assert_frame_equal(pd.read_parquet(copy),
+                                  pyogrio.read_dataframe(gpkg, layer="neighbour_sets"),
+                                  check_dtype=False)
+    write_index(tmp_path / "plain", locations, tiles, {}, neighbours=neighbours)
+    read_from_copy = []
+    real = index_module.read_copy
+    monkeypatch.setattr(index_module, "read_copy",
+                        lambda path, layer, geometry: read_from_copy.append(layer)
+                        or real(path, layer, geometry))
+    _assert_same(read_index(tmp_path / "old"), read_index(tmp_path / "plain"))
+    assert "neighbour_sets" in read_from_copy
+
+    changed = neighbours.assign(distance_m=neighbours["distance_m"] + 1)
+    update_index(tmp_path / "old", neighbours=changed)
+    assert not copy.exists()
+    assert set(matching_copies(gpkg, _stored_meta(gpkg)["parquet_copy"])) == LAYERS
+    np.testing.assert_allclose(read_index(tmp_path / "old").neighbours["distance_m"],
+                               read_index(tmp_path / "plain").neighbours["distance_m"] + 1)
 
 
 def test_an_update_keeps_the_copies_of_untouched_layers(tmp_path, monkeypatch):
@@ -181,13 +213,13 @@ def test_a_crash_between_the_copy_and_the_geopackage_leaves_a_consistent_index(t
             raise KeyboardInterrupt  # the process stops after the copies' renames
         replace(source, target)
 
-    changed = neighbours.assign(distance_m=neighbours["distance_m"] + 1)
+    changed = locations.assign(split="train")
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(os, "replace", dies_before_the_geopackage)
         with pytest.raises(KeyboardInterrupt):
-            update_index(tmp_path, neighbours=changed)
-    # The new neighbour copy is in place beside the old GeoPackage: it does not match.
-    assert set(matching_copies(gpkg, _stored_meta(gpkg)["parquet_copy"])) == {"locations", "tiles"}
+            update_index(tmp_path, locations=changed)
+    # The new locations copy is in place beside the old GeoPackage: it does not match.
+    assert set(matching_copies(gpkg, _stored_meta(gpkg)["parquet_copy"])) == {"tiles"}
     _assert_same(read_index(tmp_path), before)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["index.gpkg", "index.parquet"]
     assert sorted(p.name for p in (tmp_path / "index.parquet").iterdir()) == [
@@ -195,8 +227,33 @@ def test_a_crash_between_the_copy_and_the_geopackage_leaves_a_consistent_index(t
 
     killed = tmp_path / "index.parquet" / ".tiles.x1y2.partial.parquet"  # a writer killed -9
     killed.write_bytes(b"half a file")
-    update_index(tmp_path, neighbours=changed)  # the next update puts it right
+    update_index(tmp_path, locations=changed)  # the next update puts it right
     assert not killed.exists()
     assert set(matching_copies(gpkg, _stored_meta(gpkg)["parquet_copy"])) == LAYERS
-    after = read_index(tmp_path).neighbours
-    np.testing.assert_allclose(after["distance_m"], before.neighbours["distance_m"] + 1)
+    assert (read_index(tmp_path).locations["split"] == "train").all()
+
+
+def test_index_writes_skip_syncs_and_leave_the_setting_as_it_was(tmp_path, monkeypatch):
+    """The writes into the temporary file run with SQLite's syncs off; the caller's GDAL
+    setting is back afterwards, also after a failed write."""
+    locations, tiles, neighbours = _layers()
+    seen = []
+    real = pyogrio.write_arrow
+
+    def spy(*args, **kwargs):
+        seen.append(pyogrio.get_gdal_config_option(index_module.UNSYNCED_OPTION))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pyogrio, "write_arrow", spy)
+    pyogrio.set_gdal_config_options({index_module.UNSYNCED_OPTION: "FULL"})
+    try:
+        write_index(tmp_path, locations, tiles, {}, parquet=True)
+        update_index(tmp_path, neighbours=neighbours)
+        assert seen == [False]  # the neighbour sets went through write_arrow, syncs off
+        assert pyogrio.get_gdal_config_option(index_module.UNSYNCED_OPTION) == "FULL"
+        with pytest.raises(ValueError):
+            update_index(tmp_path, neighbours=neighbours.iloc[:0])  # an empty table
+        assert pyogrio.get_gdal_config_option(index_module.UNSYNCED_OPTION) == "FULL"
+    finally:
+        pyogrio.set_gdal_config_options({index_module.UNSYNCED_OPTION: None})
+    assert len(read_index(tmp_path).neighbours) == len(neighbours)

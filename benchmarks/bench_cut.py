@@ -212,9 +212,10 @@ def _medians(workers: list[int], repeats: list[dict]) -> None:
     walls = [(r[first]["decode_seconds"] + r[first]["encode_seconds"]) / r[first]["seconds"] for r in repeats]
     print(f"median over {len(repeats)} repeats: floor / cut (workers={first}) {np.median(walls):.2f} by wall "
           f"time, {np.median(ratios):.2f} by CPU time")
-    for w in workers[1:]:
+    for w in [*workers[1:], *(["dask"] if "dask" in repeats[0] else [])]:
         speed = [r[first]["seconds"] / r[w]["seconds"] for r in repeats]
-        print(f"median over {len(repeats)} repeats: workers={w} over workers={first} "
+        name = "dask" if w == "dask" else f"workers={w}"
+        print(f"median over {len(repeats)} repeats: {name} over workers={first} "
               f"{np.median(speed):.2f}x by wall time (each: {', '.join(f'{x:.2f}' for x in speed)})")
 
 
@@ -225,7 +226,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1])
     parser.add_argument("--dask", help="also cut on this Dask cluster: local:N (N worker processes)")
     parser.add_argument("--repeat", type=int, default=1,
-                        help="time each --workers cut this many times, alternating (unsteady machines)")
+                        help="time each --workers cut and the --dask cut this many times, alternating "
+                             "(unsteady machines)")
     parser.add_argument("--child", choices=["fast", "naive"])
     parser.add_argument("--floor", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -237,16 +239,20 @@ def main() -> None:
         parser.error("--dask takes local:N here (the projection needs the number of cores)")
     # Repeats alternate between the --workers values, so that a slow spell of the machine falls
     # on both sides; each repeat of the first value measures the floor in its own process.
-    repeats = [{w: _child("fast", args, w, floor=i == 0) for i, w in enumerate(args.workers)}
-               for _ in range(args.repeat)]
-    dask = _child("fast", args, 1, dask=args.dask) if args.dask else None
+    # The Dask cut is part of each repeat too, and is compared with that repeat's one process.
+    repeats = []
+    for _ in range(args.repeat):
+        repeat = {w: _child("fast", args, w, floor=i == 0) for i, w in enumerate(args.workers)}
+        if args.dask:
+            repeat["dask"] = _child("fast", args, 1, dask=args.dask)
+        repeats.append(repeat)
     naive = _child("naive", args, 1)
     print(f"raster: {args.px} x {args.px} RGB, 0.1 m, JPEG in 256 px blocks, no overviews")
     for repeat, fast in enumerate(repeats):
         if args.repeat > 1:
             print(f"repeat {repeat + 1} of {args.repeat}:")
         first = fast[args.workers[0]]
-        for workers, run in fast.items():
+        for workers, run in ((w, r) for w, r in fast.items() if w != "dask"):
             stages = run["stages"]
             print(f"fast (workers={workers}): {run['tiles']} tiles in {run['seconds']:.1f} s = "
                   f"{run['tiles'] / run['seconds']:.1f} tiles/s, peak RSS {run['peak_rss_mb']:.0f} MB"
@@ -258,23 +264,28 @@ def main() -> None:
             if workers != args.workers[0]:
                 _speed_up(f"workers={args.workers[0]}", first, run)
         _floor_lines(args.workers[0], first)
+        if "dask" in fast:
+            _dask_lines(args.dask, args.workers[0], first, fast["dask"])
     if args.repeat > 1:
         _medians(args.workers, repeats)
     first = repeats[0][args.workers[0]]
-    if dask is not None:
-        print(f"dask ({args.dask}): {dask['tiles']} tiles in {dask['seconds']:.1f} s = "
-              f"{dask['tiles'] / dask['seconds']:.1f} tiles/s, cluster start and stop included; "
-              f"peak RSS {dask['peak_rss_mb']:.0f} MB (its processes {dask['peak_rss_mb_children']:.0f} MB at most)")
-        print("  stages (s, summed over workers): " + ", ".join(f"{k} {v:.1f}" for k, v in dask["stages"].items()))
-        print(f"  CPU time of all its processes {dask['cpu_seconds']:.1f} s in {dask['units']} work units")
-        _speed_up(f"one process (workers={args.workers[0]})", first, dask)
-        per_core = dask["tiles"] / dask["seconds"] / dask["cores"]
-        print(f"  projection, assuming the rate grows linearly with cores: 75,000,000 tiles on one "
-              f"16-core worker at {per_core:.0f} tiles/s per core = {75e6 / (16 * per_core) / 3600:.1f} h")
     naive_rate = naive["tiles"] / naive["seconds"]
     print(f"naive: {naive['tiles']} tiles in {naive['seconds']:.1f} s = {naive_rate:.1f} tiles/s, "
           f"peak RSS {naive['peak_rss_mb']:.0f} MB")
     print(f"ratio fast/naive: {first['tiles'] / first['seconds'] / naive_rate:.2f}x")
+
+
+def _dask_lines(address: str, workers: int, first: dict, dask: dict) -> None:
+    """The Dask cut of one repeat, against that repeat's one-process cut ``first``."""
+    print(f"dask ({address}): {dask['tiles']} tiles in {dask['seconds']:.1f} s = "
+          f"{dask['tiles'] / dask['seconds']:.1f} tiles/s, cluster start and stop included; "
+          f"peak RSS {dask['peak_rss_mb']:.0f} MB (its processes {dask['peak_rss_mb_children']:.0f} MB at most)")
+    print("  stages (s, summed over workers): " + ", ".join(f"{k} {v:.1f}" for k, v in dask["stages"].items()))
+    print(f"  CPU time of all its processes {dask['cpu_seconds']:.1f} s in {dask['units']} work units")
+    _speed_up(f"one process (workers={workers})", first, dask)
+    per_core = dask["tiles"] / dask["seconds"] / dask["cores"]
+    print(f"  projection, assuming the rate grows linearly with cores: 75,000,000 tiles on one "
+          f"16-core worker at {per_core:.0f} tiles/s per core = {75e6 / (16 * per_core) / 3600:.1f} h")
 
 
 if __name__ == "__main__":

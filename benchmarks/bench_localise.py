@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import os
 import resource
+import shutil
 import sys
 import tempfile
 import time
@@ -137,11 +138,14 @@ def embed_stages(size: int, frames: int, threads: int, folder: Path):
     return torch_times, onnx_times, onnx_encoder, float(abs(a @ b - 1))
 
 
-def synthetic_gallery(count: int, dim: int, seed: int = 0) -> np.ndarray:
-    """(count, dim) float16 unit vectors, made in chunks (float32 only one chunk at a time)."""
+def synthetic_gallery(count: int, dim: int, seed: int = 0, path: Path | None = None) -> np.ndarray:
+    """(count, dim) float16 unit vectors, made in chunks (float32 only one chunk at a time);
+    with ``path``, in a memory-mapped .npy file there (a gallery larger than memory, as a
+    gallery at that size is read: the search and the re-scoring read pages, not the whole)."""
     rng = np.random.default_rng(seed)
     basis = np.linalg.qr(rng.standard_normal((dim, LATENT_DIM)))[0].T.astype(np.float32)
-    out = np.empty((count, dim), np.float16)
+    out = (np.empty((count, dim), np.float16) if path is None
+           else np.lib.format.open_memmap(path, "w+", np.float16, (count, dim)))
     for start in range(0, count, 50_000):
         rows = min(50_000, count - start)
         latent = rng.standard_normal((rows, LATENT_DIM), dtype=np.float32)
@@ -162,7 +166,8 @@ def noisy_queries(gallery: np.ndarray, count: int, seed: int = 1) -> np.ndarray:
     return queries / np.linalg.norm(queries, axis=1, keepdims=True)
 
 
-def search_stages(tiles: int, dim: int, queries: int, exact_queries: int, folder: Path) -> dict:
+def search_stages(tiles: int, dim: int, queries: int, exact_queries: int, folder: Path,
+                  memmap: Path | None = None) -> dict:
     import faiss
 
     from g2cl.gallery import FAISS_CANDIDATES, build_faiss, faiss_candidates, rescore
@@ -170,7 +175,7 @@ def search_stages(tiles: int, dim: int, queries: int, exact_queries: int, folder
 
     before = rss_bytes()
     started = time.perf_counter()
-    gallery = synthetic_gallery(tiles, dim)
+    gallery = synthetic_gallery(tiles, dim, path=None if memmap is None else memmap / "gallery.npy")
     made_s = time.perf_counter() - started
     loaded = rss_bytes() - before
     probe = noisy_queries(gallery, queries)
@@ -326,6 +331,9 @@ def main(argv=None) -> int:
     parser.add_argument("--radius", type=float, default=500.0,
                         help="--gallery-plan prior radius (m)")
     parser.add_argument("--radius-queries", type=int, default=50)
+    parser.add_argument("--memmap", type=Path, default=None, metavar="DIR",
+                        help="keep the synthetic gallery in a memory-mapped file in DIR (deleted "
+                             "after): for galleries larger than memory, e.g. 10M x 1280-D")
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     if args.gallery_plan:
@@ -343,16 +351,27 @@ def main(argv=None) -> int:
         stages = frame_stages(photo, heading, args.size, args.frames)
         torch_times, onnx_times, onnx_encoder, parity = embed_stages(args.size, args.frames,
                                                                      args.threads, folder)
-        search_result = search_stages(args.tiles, args.dim, args.queries, args.exact_queries, folder)
-        # The whole frame: a real photo to a fix, every stage in one call (no registration);
-        # only when the synthetic gallery has the encoder's dimension.
-        gallery, index = search_result.pop("gallery"), search_result.pop("index")
+        mapped = None
+        if args.memmap is not None:
+            args.memmap.mkdir(parents=True, exist_ok=True)
+            mapped = Path(tempfile.mkdtemp(prefix="bench-localise-", dir=args.memmap))
+        try:
+            search_result = search_stages(args.tiles, args.dim, args.queries, args.exact_queries,
+                                          folder, mapped)
+            # The whole frame: a real photo to a fix, every stage in one call (no
+            # registration); only when the synthetic gallery has the encoder's dimension.
+            gallery, index = search_result.pop("gallery"), search_result.pop("index")
 
-        def frame():
-            vector = onnx_encoder.embed(load_resized(photo, args.size, heading)[None])
-            return rescore(vector, gallery, faiss_candidates(index, vector, FAISS_CANDIDATES), 10)
+            def frame():
+                vector = onnx_encoder.embed(load_resized(photo, args.size, heading)[None])
+                return rescore(vector, gallery, faiss_candidates(index, vector, FAISS_CANDIDATES),
+                               10)
 
-        whole = timed(frame, args.frames) if args.dim == onnx_encoder.metadata["embed_dim"] else []
+            whole = (timed(frame, args.frames)
+                     if args.dim == onnx_encoder.metadata["embed_dim"] else [])
+        finally:
+            if mapped is not None:
+                shutil.rmtree(mapped, ignore_errors=True)
 
     rows = [("decode (DJI 4000x2250 JPEG, draft)", stages["decode"]),
             ("north-up turn + resize", stages["north-up"]),

@@ -381,8 +381,9 @@ def write_index(
 ) -> Path:
     """Write a complete new index into ``directory`` atomically, with the Parquet copy when
     ``parquet`` (default: from :data:`PARQUET_MIN_ROWS` locations and tiles on); an older
-    copy there is removed."""
+    copy there is removed. ``directory`` is made if it does not exist."""
     directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
     layers = {
         "locations": _conform(locations, LOCATION_COLUMNS),
         "tiles": _conform(tiles, TILE_COLUMNS),

@@ -37,6 +37,11 @@ def test_round_trip_keeps_types_and_extra_columns(tmp_path):
     assert index.neighbours is None
 
 
+def test_write_index_makes_its_folder(tmp_path):
+    _index(tmp_path / "new" / "dataset")
+    assert list(read_index(tmp_path / "new" / "dataset").locations.location_id) == ["a", "b"]
+
+
 def test_update_replaces_only_the_given_layers(tmp_path):
     _index(tmp_path)
     neighbours = pd.DataFrame({"location_id": ["a", "b"], "rank": [1, 1], "neighbour_id": ["b", "a"],

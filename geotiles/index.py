@@ -177,6 +177,13 @@ def _write_all(path: Path, layers: dict[str, pd.DataFrame], replace: bool = Fals
     return written
 
 
+def _copy_layers(copies, written_gpkg: Path, written: dict) -> None:
+    """The Parquet copies of the written layers that get one (:data:`COPIED`)."""
+    for name in COPIED:
+        if name in written:
+            copies.add(written_gpkg, name, arrow_layer(written[name]))
+
+
 def _write_meta(path: Path, meta: dict, copies: dict[str, str], replace: bool) -> None:
     """The ``metadata`` layer, last: with the digests of the layers that have a copy."""
     _write_layer(_meta_frame({**meta, COPY_KEY: copies} if copies else meta), path, "metadata",
@@ -395,9 +402,8 @@ def write_index(
     with atomic_file(target) as tmp, staged_copies(target, CRS) as copies, _unsynced():
         tmp.unlink()  # GDAL creates the GeoPackage itself
         written = _write_all(tmp, layers)
-        for name in (COPIED if parquet else ()):
-            if name in written:
-                copies.add(tmp, name, arrow_layer(written[name]))
+        if parquet:
+            _copy_layers(copies, tmp, written)
         _write_meta(tmp, meta, copies.digests, replace=False)
     remove_stale(target, copies.digests)
     return target
@@ -446,9 +452,8 @@ def _update_index(directory, locations, tiles, neighbours, meta, parquet) -> Pat
     with atomic_file(target) as tmp, staged_copies(target, CRS) as copies, _unsynced():
         shutil.copyfile(target, tmp)
         written = _write_all(tmp, layers, replace=True)
-        for name in (COPIED if parquet else ()):
-            if name in written:
-                copies.add(tmp, name, arrow_layer(written[name]))
+        if parquet:
+            _copy_layers(copies, tmp, written)
         kept = ({name: digest for name, digest in carried.items() if name not in written}
                 | copies.digests) if parquet else {}
         _write_meta(tmp, merged_meta, kept, replace=True)

@@ -63,6 +63,14 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   rule was written, though no setting was chosen on it.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
+- ``parts`` (2026-12-21): which parts of the robust recipe earn their place. The robust recipe
+  against itself with one part changed: ``no-appearance`` (no sensor-gap randomisation:
+  appearance = off), ``no-pose`` (no per-side shift, turn and scale: the pair-consistent
+  mirrors and quarter turns stay) and ``both-sides`` (the randomisation on the views as well as
+  the tiles). On banepa-ux at the pipeline's budget (a cross-platform gap) and naip-xt at the
+  ablation's budget (cross-time), robust rerun beside them the same day, paired by seed. No
+  setting is chosen here: the variants and regions were fixed before the first run. The
+  epoch-first tile draws have no switch and are not taken out.
 - ``select``: which checkpoint to evaluate: naip-xt with 'val' blocks (geotiles split
   --val-fraction 0.1), robust recipe at the ablation's budget validated every epoch; best.pt
   (by val) and last.pt are both evaluated on the test views.
@@ -294,6 +302,10 @@ def studies(work: Path) -> dict[str, list[Study]]:
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
+        # Which parts of the robust recipe earn their place: each taken out (or the
+        # randomisation on both sides), paired by seed with robust run the same day.
+        "parts": [Study("parts", found["banepa-ux"], PIPELINE_BUDGET, full, recipes=PARTS_RECIPES),
+                  Study("parts", found["naip-xt"], ablation, full, recipes=PARTS_RECIPES)],
         # At the ablation's budget: the pipeline's did not fit the CPU time left.
         "select": [Study("select", found["naip-xt"], {**ablation, "val_every": 1}, full,
                          recipes=("robust",), val_fraction=0.1)],
@@ -375,7 +387,13 @@ RECIPE_SETTINGS = {"today": {}, "robust": {"photometric": "none"},
                    # The robust recipe on 64 px images for 8 times the epochs (about twice the
                    # training time of 128 px for 12 on Banepa), the region pipeline's budget for
                    # a coarse map. Chosen on banepa-hx, seed 0 (see the module docstring).
-                   "long64": {"photometric": "none", "image_size": 64, "epochs": 96}}
+                   "long64": {"photometric": "none", "image_size": 64, "epochs": 96},
+                   # The parts study: the robust recipe with one part taken out or changed.
+                   "no-appearance": {"photometric": "none", "appearance": "off"},
+                   "no-pose": {"photometric": "none", "augment_shift": 0.0,
+                               "augment_turn_deg": 0.0, "augment_scale": 0.0},
+                   "both-sides": {"photometric": "none", "appearance": "both"}}
+PARTS_RECIPES = ("robust", "no-appearance", "no-pose", "both-sides")
 # Runs recorded before the photometric setting fed their images as they were.
 OLDER_DEFAULTS = {"photometric": "none"}
 
@@ -560,7 +578,7 @@ def merged(published: Path, new):
                              kind="stable").reset_index(drop=True)
 
 
-STUDY_ORDER = ("naip", "gap", "gap2", "ablation", "select")
+STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "ablation", "parts", "select")
 
 
 # The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting:
@@ -606,6 +624,8 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
         lines += _paired(pivot, "robust", "today", f"{study}, {region}, robust − today")
         lines += _paired(pivot, "long64", "robust", f"{study}, {region}, long64 − robust")
         lines += _paired(pivot, "standardised", "robust", f"{study}, {region}, standardised − robust")
+        for variant in PARTS_RECIPES[1:]:
+            lines += _paired(pivot, variant, "robust", f"{study}, {region}, {variant} − robust")
     ablation = last[last["study"] == "ablation"].pivot_table(index="seed", columns="row",
                                                               values="recall@1")
     lines += _paired(ablation, "8", "1", "ablation (robust recipe, naip-xt), row 8 − row 1")

@@ -22,9 +22,11 @@ directory that looks finished and two runs to one target never share a staging f
 
 from __future__ import annotations
 
+import importlib
 import io
 import math
 import os
+import sys
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -44,7 +46,7 @@ from rasterio.transform import Affine
 from rasterio.transform import from_origin
 from rasterio.warp import reproject, transform_bounds
 from rasterio.windows import Window, from_bounds
-from shapely.geometry import Polygon
+import shapely
 from tqdm import tqdm
 
 from . import __version__
@@ -726,6 +728,14 @@ def finish_cut(plan: Plan, kept, staging: Path, out: Path, times: StageTimes) ->
             write_world_files(plan, kept, staging)
 
 
+def import_index_meanwhile() -> None:
+    """Import the index writer (geopandas and pandas, about 0.9 s) in a thread, for a process
+    that waits while others cut: the index stage then does not wait for the import."""
+    name = f"{__package__}.index"
+    if name not in sys.modules:
+        threading.Thread(target=importlib.import_module, args=(name,), daemon=True).start()
+
+
 def _execute(plan: Plan, staging: Path, workers: int, progress: bool, times: StageTimes):
     units = work_units(plan, workers)
     kept: list[tuple[int, int, int, float]] = []
@@ -743,6 +753,7 @@ def _execute(plan: Plan, staging: Path, workers: int, progress: bool, times: Sta
             with ProcessPoolExecutor(workers, mp_context=context, initializer=_keep_datasets_open_in_worker) as pool:
                 # One unit at a time, in order: a worker takes the next when it is done.
                 futures = [pool.submit(_run_unit, plan, unit, staging) for unit in units]
+                import_index_meanwhile()
                 for future in as_completed(futures):
                     done, rows, seconds = future.result()
                     kept.extend(rows)
@@ -782,6 +793,8 @@ def write_world_files(plan: Plan, kept, staging: Path) -> None:
 def _write_cut_index(plan: Plan, kept, staging: Path) -> None:
     # Imported here: the worker processes, which import this module, need none of geopandas
     # (0.5 s and 150 MB each).
+    import pandas as pd
+
     from .index import make_locations, make_tiles, write_index
 
     options, grid = plan.options, plan.grid
@@ -791,27 +804,27 @@ def _write_cut_index(plan: Plan, kept, staging: Path) -> None:
     x, y = grid.xy(flat)
     ids = grid.location_ids(flat)
     lon, lat = grid.lonlat(x, y)
-    half = np.array([options.footprint_m(s) / 2 for s in scale])
+    half = np.array([options.footprint_m(s) / 2 for s in range(options.scales)])[scale]
     corner_x = np.stack([x - half, x + half, x + half, x - half], axis=1)
     corner_y = np.stack([y + half, y + half, y - half, y - half], axis=1)
     corner_lon, corner_lat = grid.lonlat(corner_x, corner_y)
     epochs = [plan.sources[i].source.epoch for i in source_index]
-    records = [
-        {
-            "tile_id": f"{ids[i]}_s{scale[i]}_{epochs[i]}",
-            "location_id": ids[i],
-            "platform": "satellite",
-            "scale": int(scale[i]),
-            "epoch": epochs[i],
-            "gsd_m": 2 * half[i] / options.tile_px,
-            "lon": lon[i],
-            "lat": lat[i],
-            "nodata_fraction": kept[i][3],
-            "location": tile_path(epochs[i], int(scale[i]), ids[i], options.image_format),
-        }
-        for i in range(len(kept))
-    ]
-    footprints = [Polygon(zip(corner_lon[i], corner_lat[i])) for i in range(len(kept))]
+    scales = scale.tolist()
+    # Column by column, footprints in one call: a dict and a Polygon per tile took 1.2 s of
+    # the 2 s that indexing 26,543 tiles did.
+    frame = pd.DataFrame({
+        "tile_id": [f"{i}_s{s}_{e}" for i, s, e in zip(ids, scales, epochs)],
+        "location_id": ids,
+        "platform": "satellite",
+        "scale": scales,
+        "epoch": epochs,
+        "gsd_m": 2 * half / options.tile_px,
+        "lon": lon,
+        "lat": lat,
+        "nodata_fraction": [k[3] for k in kept],
+        "location": [tile_path(e, s, i, options.image_format) for i, s, e in zip(ids, scales, epochs)],
+    })
+    footprints = shapely.polygons(np.stack([corner_lon, corner_lat], axis=-1))
     unique_flat, first = np.unique(flat, return_index=True)
     locations = make_locations([ids[i] for i in first], lon[first], lat[first])
     meta = {
@@ -827,4 +840,4 @@ def _write_cut_index(plan: Plan, kept, staging: Path) -> None:
             for p in plan.sources
         ],
     }
-    write_index(staging, locations, make_tiles(records, footprints), meta)
+    write_index(staging, locations, make_tiles(frame, footprints), meta)

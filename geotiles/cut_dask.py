@@ -8,10 +8,12 @@ part of the index, its kept rows, in ``kept.npy``. A shard is built under a temp
 renamed whole, so it is complete or absent. A task whose worker dies is run again elsewhere
 (Dask reschedules it), and one that fails is retried (``retries=``).
 
-When every shard is there, they are merged into a staged folder (their tiles hard-linked, the
-index written from their rows by the very function of a local cut), which replaces the output
-in one rename (:func:`geotiles.outputs.staged_folder`); the shards are then removed. So the
-output holds the same tables, the same tile bytes and the same ids as a local cut.
+Each complete shard is merged into a staged folder as soon as its task ends, while the others
+run (its tiles hard-linked; the shard itself stays as it is until the end). When every shard is
+in, the index is written from their rows by the very function of a local cut, and the staged
+folder replaces the output in one rename (:func:`geotiles.outputs.staged_folder`); the shards
+are then removed. So the output holds the same tables, the same tile bytes and the same ids as
+a local cut, and a run stopped at any point leaves complete shards for a rerun to reuse.
 
 A rerun after an interruption reuses the complete shards whose name carries the digest of its
 own plan (options, grid, inputs with their sizes and times, version); any other shard, of
@@ -27,6 +29,7 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 import uuid
 from contextlib import contextmanager
 from dataclasses import asdict
@@ -37,7 +40,8 @@ from tqdm import tqdm
 
 from . import __version__
 from .cut import (CutOptions, GDAL_CACHE_BYTES, Plan, WorkUnit, _run_unit, check_plan,
-                  finish_cut, keep_datasets_open_for, plan_cut, tile_path, work_units)
+                  finish_cut, import_index_meanwhile, keep_datasets_open_for, plan_cut, tile_path,
+                  work_units)
 from .errors import InputError
 from .outputs import check_destination, locked, staged_folder
 from .timing import StageTimes
@@ -149,7 +153,7 @@ def cut_shard(plan: Plan, unit: WorkUnit, shards: str, name: str, digest: str):
     return done, seconds
 
 
-def _link(source: Path, target: Path) -> None:
+def _link(source: str, target: str) -> None:
     """The shard's file into the staged output: a hard link, or a copy where links are refused."""
     try:
         os.link(source, target)
@@ -157,24 +161,21 @@ def _link(source: Path, target: Path) -> None:
         shutil.copyfile(source, target)
 
 
-def merge_shards(plan: Plan, shard_paths: list[Path], staging: Path) -> list:
-    """Every shard's tiles into ``staging`` and their rows, sorted as a local cut sorts them."""
+def merge_shard(plan: Plan, shard: Path, staging: Path, made: set) -> list:
+    """One complete shard's tiles into ``staging`` (``made``: the folders made there so far);
+    returns its index rows. Paths as strings: pathlib's joins doubled the time of 26,543 links."""
     options = plan.options
-    kept = []
-    made = set()
-    for shard in shard_paths:
-        rows = np.load(shard / KEPT_FILE)
-        ids = plan.grid.location_ids(rows["flat"]) if len(rows) else []
-        for row, location_id in zip(rows.tolist(), ids):
-            relative = tile_path(plan.sources[row[1]].source.epoch, row[2], location_id, options.image_format)
-            target = staging / relative
-            if target.parent not in made:
-                target.parent.mkdir(parents=True, exist_ok=True)
-                made.add(target.parent)
-            _link(shard / relative, target)
-            kept.append(tuple(row))
-    kept.sort()
-    return kept
+    rows = np.load(shard / KEPT_FILE).tolist()
+    ids = plan.grid.location_ids(np.array([row[0] for row in rows], np.int64)) if rows else []
+    source, target = f"{shard}{os.sep}", f"{staging}{os.sep}"
+    for row, location_id in zip(rows, ids):
+        relative = tile_path(plan.sources[row[1]].source.epoch, row[2], location_id, options.image_format)
+        folder = os.path.dirname(relative)
+        if folder not in made:
+            os.makedirs(target + folder, exist_ok=True)
+            made.add(folder)
+        _link(source + relative, target + relative)
+    return [tuple(row) for row in rows]
 
 
 def cut_on_dask(rasters, out, options: CutOptions, *, dask, overwrite: bool = False,
@@ -191,21 +192,31 @@ def cut_on_dask(rasters, out, options: CutOptions, *, dask, overwrite: bool = Fa
         check_plan(plan, out, force=force)
         digest = plan_digest(plan)
         shards = shard_folder(out)
-        with locked(out), dask_client(dask) as client:
-            workers = max(1, sum(client.nthreads().values()))
-            units = work_units(plan, workers)
-            names = [f"{digest}-{unit.name}" for unit in units]
-            _clear_other_shards(shards, set(names))
-            try:
-                _run_tasks(client, plan, units, shards, names, digest, progress, times)
-            except InputError:  # bad input, which a rerun of this plan would meet again
-                shutil.rmtree(shards, ignore_errors=True)
-                raise
-            with staged_folder(out, "geotiles cut", rasters, overwrite=overwrite) as staging:
-                with times.stage("merge"):
-                    kept = merge_shards(plan, [shards / name for name in names], staging)
-                finish_cut(plan, kept, staging, out, times)
-            shutil.rmtree(shards, ignore_errors=True)
+        with locked(out):
+            with dask_client(dask) as client:
+                workers = max(1, sum(client.nthreads().values()))
+                units = work_units(plan, workers)
+                names = [f"{digest}-{unit.name}" for unit in units]
+                _clear_other_shards(shards, set(names))
+                import_index_meanwhile()
+                with staged_folder(out, "geotiles cut", rasters, overwrite=overwrite) as staging:
+                    kept, made = [], set()
+
+                    def merge(shard: Path) -> None:  # while the other tasks run
+                        with times.stage("merge"):
+                            kept.extend(merge_shard(plan, shard, staging, made))
+
+                    try:
+                        _run_tasks(client, plan, units, shards, names, digest, progress, times, merge)
+                    except InputError:  # bad input, which a rerun of this plan would meet again
+                        shutil.rmtree(shards, ignore_errors=True)
+                        raise
+                    kept.sort()
+                    finish_cut(plan, kept, staging, out, times)
+                # The shards go while the cluster closes (0.3-0.4 s each at 26,543 tiles).
+                cleanup = threading.Thread(target=shutil.rmtree, args=(shards,), kwargs={"ignore_errors": True})
+                cleanup.start()
+            cleanup.join()
     from .index import INDEX_FILE
 
     return out / INDEX_FILE
@@ -223,20 +234,35 @@ def _clear_other_shards(shards: Path, names: set[str]) -> None:
             entry.unlink()
 
 
-def _run_tasks(client, plan, units, shards: Path, names, digest, progress, times) -> None:
+def _run_tasks(client, plan, units, shards: Path, names, digest, progress, times, merge) -> None:
+    """Run the units not yet in a complete shard; ``merge`` each complete shard, the ones found
+    first, then each as its task ends. If a merge fails, the tasks still running are waited for
+    (their shards stay complete for a rerun) before its error is raised."""
     from distributed import as_completed
 
     run = uuid.uuid4().hex[:8]  # task keys of their own: a long-lived cluster keeps old results
     todo = [(unit, name) for unit, name in zip(units, names) if not (shards / name).is_dir()]
-    bar = tqdm(total=plan.grid.size, unit="loc", desc="cut (dask)", disable=not progress)
-    bar.update(sum(unit.stop - unit.start for unit in units) - sum(u.stop - u.start for u, _ in todo))
-    futures = [
+    futures = {
         client.submit(cut_shard, plan, unit, str(shards), name, digest, key=f"geotiles-cut-{name}-{run}",
-                      retries=RETRIES, pure=False)
+                      retries=RETRIES, pure=False): name
         for unit, name in todo
-    ]
+    }
+    bar = tqdm(total=plan.grid.size, unit="loc", desc="cut (dask)", disable=not progress)
+    failure = None
     with bar:
+        waiting = {name for _, name in todo}
+        for unit, name in zip(units, names):
+            if name not in waiting:
+                bar.update(unit.stop - unit.start)
+                merge(shards / name)
         for future in as_completed(futures):
             done, seconds = future.result()
             times.add(seconds)
             bar.update(done)
+            if failure is None:
+                try:
+                    merge(shards / futures[future])
+                except Exception as exc:  # noqa: BLE001 - raised below, once no task writes
+                    failure = exc
+    if failure is not None:
+        raise failure

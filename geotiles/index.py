@@ -146,7 +146,9 @@ def make_locations(location_ids, lon, lat, split=None) -> gpd.GeoDataFrame:
 
 def make_tiles(records: list[dict] | pd.DataFrame, geometry) -> gpd.GeoDataFrame:
     frame = _conform(pd.DataFrame(records), TILE_COLUMNS)
-    return gpd.GeoDataFrame(frame, geometry=list(geometry), crs=CRS)
+    if not isinstance(geometry, (np.ndarray, gpd.GeoSeries)):
+        geometry = list(geometry)
+    return gpd.GeoDataFrame(frame, geometry=geometry, crs=CRS)
 
 
 # Layers go through Arrow (pyarrow): 2.5-3.5x faster than row by row for a 100,000-location

@@ -65,10 +65,10 @@ def test_interrupted_merge_leaves_no_output_and_a_rerun_reuses_only_its_own_plan
     # A rerun of the same plan cuts nothing again: it merges the very shard folders it finds.
     monkeypatch.setattr(cut_dask, "_link", real_link)
     seen = {}
-    real_merge = cut_dask.merge_shards
-    monkeypatch.setattr(cut_dask, "merge_shards",
-                        lambda plan, paths, staging: seen.update({p.name: p.stat().st_ino for p in paths})
-                        or real_merge(plan, paths, staging))
+    real_merge = cut_dask.merge_shard
+    monkeypatch.setattr(cut_dask, "merge_shard",
+                        lambda plan, path, staging, made: seen.update({path.name: path.stat().st_ino})
+                        or real_merge(plan, path, staging, made))
     cut_on_dask([raster], out, TILE, dask=thread_client)
     assert seen == inodes
     assert not shard_folder(out).exists()

@@ -268,7 +268,8 @@ def _naming_resume(out: Path):
     try:
         yield
     except OutputExists:
-        raise OutputExists(out, "already holds a run; continue it with --resume") from None
+        raise OutputExists(out, "already holds a run; continue it with --resume "
+                                "(resume=True from Python)") from None
 
 
 @dataclass

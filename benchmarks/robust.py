@@ -532,6 +532,11 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   chosen on it: it is the unseen gap of the long64 recipe, which was chosen on banepa-hx
   (seed 0; the runs are listed in the module docstring). banepa-hx is therefore not unseen
   for long64 (nor for standardised).
+- parts (2026-12-21): the variants (no-appearance, no-pose, both-sides) and the two regions
+  were fixed before the first run; nothing was chosen on them and no default changed after.
+  banepa-ux was prepared again in a new work folder by the same steps, so its robust row here is
+  a new run of the same recipe (88.0 ± 2.6 against the gap study's 87.9 ± 1.6). Only the two
+  milder gaps were run (the harsh looks' long64 runs take 5-6 minutes each, which did not fit).
 - Work folders: the rows of the first one (benchmarks/_work/robust, since deleted) are kept
   from robust.csv; the later runs come from benchmarks/_work/robust2. banepa-ss was prepared
   again there by the same steps (the same 280 queries and 1,026 tiles).

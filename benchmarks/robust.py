@@ -70,7 +70,9 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   the tiles). On banepa-ux at the pipeline's budget (a cross-platform gap) and naip-xt at the
   ablation's budget (cross-time), robust rerun beside them the same day, paired by seed. No
   setting is chosen here: the variants and regions were fixed before the first run. The
-  epoch-first tile draws have no switch and are not taken out.
+  epoch-first tile draws have no switch and are not taken out. Added after those runs, in the
+  time left: banepa-mx (the coarse unseen map) at the budget the pipeline gives it (64 px, 96
+  epochs: long64), seed 0 only.
 - ``select``: which checkpoint to evaluate: naip-xt with 'val' blocks (geotiles split
   --val-fraction 0.1), robust recipe at the ablation's budget validated every epoch; best.pt
   (by val) and last.pt are both evaluated on the test views.
@@ -305,7 +307,11 @@ def studies(work: Path) -> dict[str, list[Study]]:
         # Which parts of the robust recipe earn their place: each taken out (or the
         # randomisation on both sides), paired by seed with robust run the same day.
         "parts": [Study("parts", found["banepa-ux"], PIPELINE_BUDGET, full, recipes=PARTS_RECIPES),
-                  Study("parts", found["naip-xt"], ablation, full, recipes=PARTS_RECIPES)],
+                  Study("parts", found["naip-xt"], ablation, full, recipes=PARTS_RECIPES),
+                  # The coarse unseen map at the budget the pipeline gives it (long64's).
+                  Study("parts", found["banepa-mx"],
+                        {**PIPELINE_BUDGET, **{k: RECIPE_SETTINGS["long64"][k] for k in ("image_size", "epochs")}},
+                        full, recipes=PARTS_RECIPES)],
         # At the ablation's budget: the pipeline's did not fit the CPU time left.
         "select": [Study("select", found["naip-xt"], {**ablation, "val_every": 1}, full,
                          recipes=("robust",), val_fraction=0.1)],
@@ -536,7 +542,8 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   were fixed before the first run; nothing was chosen on them and no default changed after.
   banepa-ux was prepared again in a new work folder by the same steps, so its robust row here is
   a new run of the same recipe (88.0 ± 2.6 against the gap study's 87.9 ± 1.6). Only the two
-  milder gaps were run (the harsh looks' long64 runs take 5-6 minutes each, which did not fit).
+  milder gaps were run with 3 seeds; banepa-mx, added after them, has seed 0 only (its runs
+  took 12 minutes each), so its differences are single runs, not paired means.
 - Work folders: the rows of the first one (benchmarks/_work/robust, since deleted) are kept
   from robust.csv; the later runs come from benchmarks/_work/robust2. banepa-ss was prepared
   again there by the same steps (the same 280 queries and 1,026 tiles).

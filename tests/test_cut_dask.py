@@ -126,3 +126,33 @@ def test_local_cluster_with_a_worker_killed_mid_task_gives_the_local_cut(tmp_pat
     cut([raster], tmp_path / "local", options)
     _same_dataset(out, tmp_path / "local")
     assert len(read_index(out).tiles) > 2000
+
+
+def test_a_failed_merge_waits_for_the_tasks_still_running(tmp_path, monkeypatch, thread_client):
+    """The first shard's merge fails while the other tasks still run: the error is raised only
+    once they have published their shards, so every shard is complete for a rerun."""
+    import geotiles.cut as cut_module
+    import geotiles.cut_dask as cut_dask
+
+    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)
+    raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 200, 1.0)
+    out = tmp_path / "out"
+    real_shard = cut_dask.cut_shard
+    units = cut_module.work_units(cut_module.plan_cut([raster], TILE), 2)
+    first = units[0].name
+
+    def slow_after_the_first(plan, unit, shards, name, digest):  # pickled: no shared state
+        if unit.name != first:
+            time.sleep(1.0)  # still running when the first shard's merge fails
+        return real_shard(plan, unit, shards, name, digest)
+
+    def failing_link(source, target):
+        raise OSError(28, "No space left on device", str(target))
+
+    monkeypatch.setattr(cut_dask, "cut_shard", slow_after_the_first)
+    monkeypatch.setattr(cut_dask, "_link", failing_link)
+    with pytest.raises(OSError, match="No space left"):
+        cut_on_dask([raster], out, TILE, dask=thread_client)
+    shards = sorted(shard_folder(out).iterdir())
+    assert len(units) > 2 and len(shards) == len(units)
+    assert all(not s.name.startswith(".") for s in shards)

@@ -268,6 +268,8 @@ def main() -> None:
             _dask_lines(args.dask, args.workers[0], first, fast["dask"])
     if args.repeat > 1:
         _medians(args.workers, repeats)
+    if not naive["tiles"]:  # --naive-tiles 0: no naive cut to compare with
+        return
     first = repeats[0][args.workers[0]]
     naive_rate = naive["tiles"] / naive["seconds"]
     print(f"naive: {naive['tiles']} tiles in {naive['seconds']:.1f} s = {naive_rate:.1f} tiles/s, "

@@ -42,6 +42,16 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   4/255 on luminance and 3/255 per channel; JPEG 25; random seed 15. Its gamma and JPEG go
   past the robust recipe's ranges (gamma <= 1.35, JPEG >= 30) and it has operations neither
   recipe draws (strips, cross-talk, sharpening). Default pipeline budget.
+- ``gap4``: banepa-px, a fourth unseen look (:func:`pansharp_look`), fixed on 2026-12-21 and
+  committed before any run of it, together with the wide64 recipe that it tests: the
+  orthophoto area-averaged to 1.0 m and shifted by (+1.0 m east, +2.5 m north); an
+  illumination gradient across the scene (gain 0.85 to 1.15 towards a bearing of 30 degrees);
+  another sensor's bands, as a hue turned 20 degrees about the grey axis; saturation 1.4;
+  gamma 0.8; pan-sharpening (the colour, the difference from luma, area-averaged over 4 x 4
+  pixels, i.e. 4 m, and spread back bilinearly; the luminance sharp); noise of 2/255 on
+  luminance; JPEG 30; random seed 16. Neither recipe draws a hue turn, a colour resolution of
+  its own, a saturation above 1 or a gradient across the scene. Run with long64 (the pipeline's
+  pick: a 1.0 m map), wide64 and today's recipe, paired by seed.
 - Recipes: ``today`` (the baseline code), ``robust`` (this code, images fed as they are) and
   ``standardised`` (robust, and each image standardised per channel inside the encoder:
   TrainConfig.photometric = "channel", g2cl.model.standardise). The standardised recipe has no
@@ -61,6 +71,12 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   naip-xt and banepa-mx, between the gaps where 64 px did not help (1.00) and where it did
   (2.06, 2.48); banepa-ux (1.45) falls under it. banepa-mx's long64 result was known when the
   rule was written, though no setting was chosen on it.
+  ``wide64`` (2026-12-21): long64 with the sensor-gap randomisation at 1.5 times its reach
+  (appearance_strength 1.5: gamma 0.63..1.53, gains 0.78..1.23, JPEG 15..97, haze <= 0.38,
+  blur <= 2.25 px, resampling down to 0.1) on 80 % of the satellite images instead of 50 %.
+  Set before any run of it from what the failing coarse looks go past (banepa-hx and banepa-mx:
+  gamma 1.6, JPEG 20-25, haze 0.35) and from the parts study (without the randomisation,
+  banepa-mx loses 15 points): so banepa-hx and banepa-mx are not unseen for it; banepa-px is.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``parts`` (2026-12-21): which parts of the robust recipe earn their place. The robust recipe
@@ -196,6 +212,55 @@ def mosaic_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
 
 
+# gap4's look, fixed on 2026-12-21 before any run of it (see the module docstring): the
+# pan-sharpened product of another sensor, its colour four times coarser than its luminance.
+PANSHARP_GRADIENT, PANSHARP_GRADIENT_BEARING_DEG = (0.85, 1.15), 30.0
+PANSHARP_HUE_DEG, PANSHARP_SATURATION, PANSHARP_GAMMA = 20.0, 1.4, 0.8
+PANSHARP_CHROMA_FACTOR, PANSHARP_NOISE_LUMA = 4, 2.0
+
+
+def hue_rotation(degrees: float) -> np.ndarray:
+    """The RGB matrix that turns every colour by ``degrees`` about the grey axis (greys stay)."""
+    theta = np.deg2rad(degrees)
+    cross = np.array([[0, -1, 1], [1, 0, -1], [-1, 1, 0]], np.float64) / np.sqrt(3.0)
+    matrix = np.cos(theta) * np.eye(3) + np.sin(theta) * cross + (1 - np.cos(theta)) / 3.0
+    return matrix.astype(np.float32)
+
+
+def pansharp_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
+                  valid: np.ndarray | None = None) -> np.ndarray:
+    """gap4's satellite look (uint8 RGB -> uint8 RGB): an illumination gradient across the
+    scene (gain 0.85 to 1.15 towards a bearing of 30 degrees); another sensor's bands, as a hue
+    turned by 20 degrees about the grey axis; a vivid product (saturation 1.4) with lifted
+    mid-tones (gamma 0.8); pan-sharpening, its colour (the difference from luma) area-averaged
+    over 4 x 4 pixels and spread back bilinearly while the luminance stays sharp; noise on
+    luminance; then JPEG."""
+    from PIL import Image
+
+    from geotiles.appearance import LUMA_RGB, scale_saturation, tone_curve
+
+    x = rgb.astype(np.float32) / 255.0
+    rows, cols = x.shape[:2]
+    bearing = np.deg2rad(PANSHARP_GRADIENT_BEARING_DEG)
+    along = (np.arange(cols, dtype=np.float32)[None, :] * np.sin(bearing)
+             - np.arange(rows, dtype=np.float32)[:, None] * np.cos(bearing))
+    along = (along - along.min()) / max(float(along.max() - along.min()), 1e-6)
+    low, high = PANSHARP_GRADIENT
+    x = x * (low + (high - low) * along)[..., None]
+    x = np.clip(x, 0, 1) @ hue_rotation(PANSHARP_HUE_DEG).T
+    x = tone_curve(scale_saturation(np.clip(x, 0, 1), PANSHARP_SATURATION), PANSHARP_GAMMA)
+    luma = x @ LUMA_RGB
+    small = (max(1, cols // PANSHARP_CHROMA_FACTOR), max(1, rows // PANSHARP_CHROMA_FACTOR))
+    chroma = np.stack([
+        np.asarray(Image.fromarray(np.ascontiguousarray(x[..., band] - luma, np.float32))
+                   .resize(small, Image.Resampling.BOX)
+                   .resize((cols, rows), Image.Resampling.BILINEAR), np.float32)
+        for band in range(3)], axis=-1)
+    x = (luma[..., None] + chroma) * 255.0
+    x = x + rng.normal(0, PANSHARP_NOISE_LUMA, x.shape[:2]).astype(np.float32)[..., None]
+    return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
+
+
 @dataclass(frozen=True)
 class Study:
     name: str
@@ -228,6 +293,7 @@ LOOKS = {
                       lambda rgb, rng, quality, valid: unseen_look(rgb, rng, quality)),
     "banepa-hx": Look("banepa-hx", "banepa_harsh_100cm.tif", 1.0, (2.0, -1.5), 20, 14, harsh_look),
     "banepa-mx": Look("banepa-mx", "banepa_mosaic_120cm.tif", 1.2, (-2.5, 1.0), 25, 15, mosaic_look),
+    "banepa-px": Look("banepa-px", "banepa_pansharp_100cm.tif", 1.0, (1.0, 2.5), 30, 16, pansharp_look),
 }
 
 
@@ -251,6 +317,12 @@ def regions(work: Path) -> dict[str, Region]:
                                   "against a 1.2 m mosaic of strips of other colours, flat and "
                                   "over-sharpened, JPEG 25",
                              satellite=(str(LOOKS["banepa-mx"].path(work)),),
+                             preset=dict(tile_px=128)),
+        "banepa-px": replace(REGIONS["banepa-xp"], name="banepa-px",
+                             kind="cross-platform, fourth unseen look: 13 cm UAV orthophoto "
+                                  "against a 1.0 m pan-sharpened product of other bands, its "
+                                  "colour 4 m, under an illumination gradient, JPEG 30",
+                             satellite=(str(LOOKS["banepa-px"].path(work)),),
                              preset=dict(tile_px=128)),
         "banepa-ss": replace(REGIONS["banepa-xp"], name="banepa-ss",
                              kind="same source: views and tiles from the 13 cm orthophoto",
@@ -300,7 +372,9 @@ def studies(work: Path) -> dict[str, list[Study]]:
         # banepa-ss, gap's same-source reference, is gap2's and gap3's too.
         "gap2": [Study("gap2", found["banepa-hx"], PIPELINE_BUDGET, full, recipes=every)],
         "gap3": [Study("gap3", found["banepa-mx"], PIPELINE_BUDGET, full,
-                       recipes=("today", "robust", "long64"))],
+                       recipes=("today", "robust", "long64", "wide64"))],
+        "gap4": [Study("gap4", found["banepa-px"], PIPELINE_BUDGET, full,
+                       recipes=("long64", "wide64", "today"))],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
@@ -394,6 +468,13 @@ RECIPE_SETTINGS = {"today": {}, "robust": {"photometric": "none"},
                    # training time of 128 px for 12 on Banepa), the region pipeline's budget for
                    # a coarse map. Chosen on banepa-hx, seed 0 (see the module docstring).
                    "long64": {"photometric": "none", "image_size": 64, "epochs": 96},
+                   # long64 with the sensor-gap randomisation wider and more often: the ranges
+                   # at 1.5 times their reach (gamma 0.63..1.53, JPEG 15..97, haze <= 0.38, ...)
+                   # on 80 % of the tiles, not 50 %. Set on 2026-12-21 from what banepa-hx and
+                   # banepa-mx go past (gamma 1.6, JPEG 20-25, haze 0.35) and from the parts
+                   # study (the randomisation worth 15 points on banepa-mx); tested on banepa-px.
+                   "wide64": {"photometric": "none", "image_size": 64, "epochs": 96,
+                              "appearance_strength": 1.5, "appearance_probability": 0.8},
                    # The parts study: the robust recipe with one part taken out or changed.
                    "no-appearance": {"photometric": "none", "appearance": "off"},
                    "no-pose": {"photometric": "none", "augment_shift": 0.0,
@@ -590,14 +671,15 @@ def merged(published: Path, new):
                              kind="stable").reset_index(drop=True)
 
 
-STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "ablation", "parts", "select")
+STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "ablation", "parts", "select")
 
 
 # The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting:
 # long64 where the map reaches the encoder at least 1.5 times coarser than the views). The gaps,
 # from resolution_gap on these rasters: banepa-hx 2.06, banepa-mx 2.48, banepa-ux 1.45,
 # banepa-ss and naip-xt 1.00.
-PIPELINE_PICKS = {"banepa-hx": "long64", "banepa-mx": "long64", "banepa-ux": "robust",
+PIPELINE_PICKS = {"banepa-hx": "long64", "banepa-mx": "long64", "banepa-px": "long64",
+                  "banepa-ux": "robust",
                   "banepa-ss": "robust", "naip-xt": "robust"}
 
 
@@ -636,6 +718,8 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
         lines += _paired(pivot, "robust", "today", f"{study}, {region}, robust − today")
         lines += _paired(pivot, "long64", "robust", f"{study}, {region}, long64 − robust")
         lines += _paired(pivot, "standardised", "robust", f"{study}, {region}, standardised − robust")
+        lines += _paired(pivot, "wide64", "long64", f"{study}, {region}, wide64 − long64")
+        lines += _paired(pivot, "long64", "today", f"{study}, {region}, long64 − today")
         for variant in PARTS_RECIPES[1:]:
             lines += _paired(pivot, variant, "robust", f"{study}, {region}, {variant} − robust")
     ablation = last[last["study"] == "ablation"].pivot_table(index="seed", columns="row",
@@ -646,7 +730,7 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     lines += _paired(select, "best", "last", "select (naip-xt with val blocks), best.pt by val − last.pt")
     lines += ["", "Same-source result minus the unseen gap's, R@1 points, paired by seed (the "
               "goal: within 10):", ""]
-    banepa = last[last["study"].isin(["gap", "gap2", "gap3"]) & (last["row"] == "8")]
+    banepa = last[last["study"].isin(["gap", "gap2", "gap3", "gap4"]) & (last["row"] == "8")]
     for recipe, here in banepa.groupby("recipe", sort=False):
         pivot = here.pivot_table(index="seed", columns="region", values="recall@1")
         for unseen in LOOKS:

@@ -72,3 +72,34 @@ def test_nothing_published_and_nothing_finished_is_refused(tmp_path):
     with pytest.raises(InputError, match="no finished run"):
         robust.write_table(tmp_path / "empty", tmp_path / "results")
     assert not (tmp_path / "results" / "robust.md").exists()
+
+
+def test_the_hue_turn_keeps_greys_and_turns_red_to_green_at_120_degrees():
+    import numpy as np
+
+    turn = robust.hue_rotation(20.0)
+    assert np.allclose(turn @ np.full(3, 0.4), 0.4, atol=1e-6)  # a grey stays grey
+    assert np.allclose(turn @ turn.T, np.eye(3), atol=1e-6)  # a rotation: lengths kept
+    # A third of a turn about the grey axis takes each primary to the next one.
+    assert np.allclose(robust.hue_rotation(120.0) @ np.array([1.0, 0.0, 0.0]), [0.0, 1.0, 0.0], atol=1e-6)
+    assert np.allclose(robust.hue_rotation(120.0) @ np.array([0.0, 1.0, 0.0]), [0.0, 0.0, 1.0], atol=1e-6)
+
+
+def test_the_pansharp_look_keeps_luminance_detail_and_coarsens_colour():
+    import numpy as np
+
+    # Left half grey stripes one pixel wide (luminance detail), right half red and green
+    # columns two pixels wide (colour detail that JPEG's 4:2:0 chroma keeps, a 4 m colour not).
+    rgb = np.zeros((32, 64, 3), np.uint8)
+    rgb[:, 0:32:2] = 200
+    rgb[:, 1:32:2] = 60
+    columns = np.arange(32, 64)
+    rgb[:, columns[columns % 4 < 2]] = (180, 60, 60)
+    rgb[:, columns[columns % 4 >= 2]] = (60, 120, 60)
+    out = robust.pansharp_look(rgb, np.random.default_rng(0), 95).astype(np.float32)
+    luma = out @ np.array([0.299, 0.587, 0.114], np.float32)
+    # The grey stripes survive as luminance steps; the colour columns do not survive as colour.
+    assert np.abs(np.diff(luma[8:24, 4:28], axis=1)).mean() > 40
+    chroma = out - luma[..., None]
+    assert np.abs(np.diff(chroma[8:24, 40:60], axis=1)).mean() < 0.25 * np.abs(
+        np.diff((rgb.astype(np.float32) - (rgb @ np.array([0.299, 0.587, 0.114]))[..., None])[8:24, 40:60], axis=1)).mean()

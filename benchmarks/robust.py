@@ -77,6 +77,9 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   Set before any run of it from what the failing coarse looks go past (banepa-hx and banepa-mx:
   gamma 1.6, JPEG 20-25, haze 0.35) and from the parts study (without the randomisation,
   banepa-mx loses 15 points): so banepa-hx and banepa-mx are not unseen for it; banepa-px is.
+  The rule for adopting it, written after banepa-px seed 0 (long64 75.6, wide64 81.7) and
+  before seeds 1 and 2: the pipeline's coarse-map budget becomes wide64 if, over seeds 0-2 on
+  banepa-px, its paired gain over long64 is at least 2 points on the mean and no seed is worse.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``parts`` (2026-12-21): which parts of the robust recipe earn their place. The robust recipe

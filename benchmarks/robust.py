@@ -622,6 +622,17 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   chosen on it: it is the unseen gap of the long64 recipe, which was chosen on banepa-hx
   (seed 0; the runs are listed in the module docstring). banepa-hx is therefore not unseen
   for long64 (nor for standardised).
+- banepa-px's look (robust.pansharp_look, the gap4 study: 1.0 m, an illumination gradient, a
+  hue turned 20 degrees, saturation 1.4, gamma 0.8, colour at 4 m under sharp luminance,
+  JPEG 30) and the wide64 recipe (long64 with the randomisation at strength 1.5 on 80 % of the
+  satellite tiles) were fixed and committed together on 2026-12-21 (2e28411) before any run of
+  either. wide64 was set from banepa-hx's and banepa-mx's looks and the parts study, so only
+  banepa-px is unseen for it. The rule for adopting it (a paired gain of at least 2 points on
+  the mean over seeds 0-2, no seed worse) was committed after banepa-px seed 0 and before seeds
+  1 and 2 (8ddb10a); it held (+6.1, +7.2, +5.3), and wide64 is the region pipeline's budget
+  for a coarse map since. Today's recipe on banepa-px falls 33.4 points below same-source, the
+  size of the gap the issue described (38). wide64 on banepa-mx was run afterwards, seed 0
+  only; banepa-hx was not rerun with it.
 - parts (2026-12-21): the variants (no-appearance, no-pose, both-sides) and the two regions
   were fixed before the first run; nothing was chosen on them and no default changed after.
   banepa-ux was prepared again in a new work folder by the same steps, so its robust row here is
@@ -677,13 +688,12 @@ def merged(published: Path, new):
 STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "ablation", "parts", "select")
 
 
-# The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting:
-# long64 where the map reaches the encoder at least 1.5 times coarser than the views). The gaps,
-# from resolution_gap on these rasters: banepa-hx 2.06, banepa-mx 2.48, banepa-ux 1.45,
-# banepa-ss and naip-xt 1.00.
-PIPELINE_PICKS = {"banepa-hx": "long64", "banepa-mx": "long64", "banepa-px": "long64",
-                  "banepa-ux": "robust",
-                  "banepa-ss": "robust", "naip-xt": "robust"}
+# The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting: wide64,
+# long64 until 2026-12-21, where the map reaches the encoder at least 1.5 times coarser than the
+# views). The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
+# banepa-mx 2.48, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
+PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
+                  "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}
 
 
 def write_table(work: Path, results: Path = RESULTS) -> Path:
@@ -702,7 +712,10 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
              "(photometric = channel).",
              "- **long64**: robust on 64 px images for 96 epochs: the region pipeline's budget "
              "since 2026-12-20 where the map reaches the encoder at least 1.5 times coarser than "
-             "the views (g2cl.pipeline.fitting); elsewhere it keeps robust's.", "",
+             "the views (g2cl.pipeline.fitting) until 2026-12-21; elsewhere it keeps robust's.",
+             "- **wide64**: long64 with the sensor-gap randomisation at 1.5 times its reach on 80 % "
+             "of the satellite tiles (50 % at strength 1 before): the coarse-map budget since "
+             "2026-12-21.", "",
              "Every run: MobileNetV2, ImageNet weights, CPU, 2 cores shared with other jobs "
              "(seconds are slowed by them; results are not). Mean ± sample standard deviation "
              "over seeds; Δ is paired by seed.", ""]

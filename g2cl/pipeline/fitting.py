@@ -62,6 +62,13 @@ def fit_preset_to_region(preset: Preset, ortho, nodata: float | None, given: dic
 COARSE_MAP_GAP = 1.5  # the map's effective pixel over the views', at the encoder's input
 COARSE_IMAGE_SIZE = 64
 COARSE_EPOCH_FACTOR = 8
+# ... and the sensor-gap randomisation wider and more often there ("wide64"): its ranges at 1.5
+# times their reach on 80 % of the satellite tiles. Set from what banepa-hx and banepa-mx go
+# past, tested on a pan-sharpened look nobody tuned on (banepa-px, 1.0 m): Recall@1 81.7 %
+# against 75.5 % with the randomisation at strength 1 on half the tiles, paired +6.2 +- 1.0
+# points over 3 seeds (benchmarks/results/robust.md, gap4).
+COARSE_APPEARANCE_STRENGTH = 1.5
+COARSE_APPEARANCE_PROBABILITY = 0.8
 
 
 def raster_gsd_m(path, nodata: float | None) -> float:
@@ -95,7 +102,8 @@ def resolution_gap(preset: Preset, rasters, ortho, nodata: float | None) -> tupl
 
 def fit_budget_to_map(preset: Preset, rasters, ortho, nodata: float | None,
                       given: dict) -> tuple[Preset, str]:
-    """The preset with COARSE_IMAGE_SIZE px images for COARSE_EPOCH_FACTOR times its epochs when
+    """The preset with COARSE_IMAGE_SIZE px images for COARSE_EPOCH_FACTOR times its epochs, and
+    the randomisation at COARSE_APPEARANCE_STRENGTH on COARSE_APPEARANCE_PROBABILITY of the tiles, when
     the map is at least COARSE_MAP_GAP times coarser than the views at the encoder
     (:func:`resolution_gap`), unless --image-size or --epochs was given; and why, logged."""
     kept = [f"--{name.replace('_', '-')} given" for name in ("image_size", "epochs")
@@ -106,10 +114,14 @@ def fit_budget_to_map(preset: Preset, rasters, ortho, nodata: float | None,
         gap, numbers = resolution_gap(preset, rasters, ortho, nodata)
         if gap >= COARSE_MAP_GAP:
             fitted = replace(preset, image_size=COARSE_IMAGE_SIZE,
-                             epochs=preset.epochs * COARSE_EPOCH_FACTOR)
+                             epochs=preset.epochs * COARSE_EPOCH_FACTOR,
+                             appearance_strength=COARSE_APPEARANCE_STRENGTH,
+                             appearance_probability=COARSE_APPEARANCE_PROBABILITY)
             why = (f"budget: {numbers}, at least {COARSE_MAP_GAP:g}: {fitted.image_size} px "
-                   f"images for {fitted.epochs} epochs instead of {preset.image_size} px for "
-                   f"{preset.epochs}")
+                   f"images for {fitted.epochs} epochs, the sensor-gap randomisation at strength "
+                   f"{fitted.appearance_strength:g} on {fitted.appearance_probability:.0%} of the "
+                   f"tiles, instead of {preset.image_size} px for {preset.epochs} (strength "
+                   f"{preset.appearance_strength:g}, {preset.appearance_probability:.0%})")
             log(why)
             return fitted, why
         why = (f"budget: {numbers}, under {COARSE_MAP_GAP:g}: the preset's {preset.image_size} px "

@@ -6,6 +6,7 @@ from __future__ import annotations
 import statistics
 from dataclasses import dataclass
 
+from g2cl.config import TrainConfig
 from geotiles.cut import CutOptions
 from geotiles.errors import InputError
 from geotiles.flight import FlightConfig
@@ -43,6 +44,10 @@ class Preset:
     image_size: int = 128
     lr: float = 3e-4
     seed: int = 0
+    # The sensor-gap randomisation of the satellite tiles, TrainConfig's unless the map is coarse
+    # (g2cl.pipeline.fitting.fit_budget_to_map widens it there).
+    appearance_strength: float = TrainConfig.appearance_strength
+    appearance_probability: float = TrainConfig.appearance_probability
 
 
 PRESETS = {

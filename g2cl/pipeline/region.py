@@ -87,6 +87,16 @@ def _settings(job: RegionJob, preset: Preset, budget: str, device: str) -> dict:
     }
 
 
+def training_config(preset: Preset, data: Path, epochs: int, batch_size: int, device: str,
+                    cache: Path) -> TrainConfig:
+    """What the region's training runs with: the fitted preset's budget and randomisation."""
+    return TrainConfig(index=str(data), epochs=epochs, batch_size=batch_size,
+                       image_size=preset.image_size, lr=preset.lr, seed=preset.seed,
+                       appearance_strength=preset.appearance_strength,
+                       appearance_probability=preset.appearance_probability,
+                       device=device, cache_dir=str(cache))
+
+
 def run_region(job: RegionJob) -> Path:
     """Run (or pick up) the chain for ``job``; returns RUN/report.md."""
     preset, budget = job_preset(job)
@@ -110,9 +120,7 @@ def _run_steps(run: Run, job: RegionJob, preset: Preset, device: str) -> Path:
     if not run.done("train"):
         log("training")
         batch_size, epochs, fitted = fit_training_to_split(data, preset, job.overrides)
-        train_step(run, TrainConfig(index=str(data), epochs=epochs, batch_size=batch_size,
-                                    image_size=preset.image_size, lr=preset.lr, seed=preset.seed,
-                                    device=device, cache_dir=str(run.out / "cache")),
+        train_step(run, training_config(preset, data, epochs, batch_size, device, run.out / "cache"),
                    progress)
         run.finish("train", batch_size=batch_size, epochs=epochs, fitted=fitted, seconds=seconds())
 

@@ -302,31 +302,24 @@ LOOKS = {
 
 def regions(work: Path) -> dict[str, Region]:
     """naip-xt as the ablation has it, and the Banepa regions of the gap studies."""
-    unseen = LOOKS["banepa-ux"].path(work)
+
+    def look(name: str, kind: str) -> Region:  # the orthophoto's views against a derived map
+        # Region.inputs joins an absolute path to the shared data folder as that path.
+        return replace(REGIONS["banepa-xp"], name=name, kind=kind,
+                       satellite=(str(LOOKS[name].path(work)),), preset=dict(tile_px=128))
+
     return {
         "naip-xt": REGIONS["naip-xt"],
-        # Region.inputs joins an absolute path to the shared data folder as that path.
-        "banepa-ux": replace(REGIONS["banepa-xp"], name="banepa-ux",
-                             kind="cross-platform, unseen look: 13 cm UAV orthophoto against a "
-                                  "0.7 m satellite version no recipe was tuned on",
-                             satellite=(str(unseen),), preset=dict(tile_px=128)),
-        "banepa-hx": replace(REGIONS["banepa-xp"], name="banepa-hx",
-                             kind="cross-platform, harsh unseen look: 13 cm UAV orthophoto "
-                                  "against a hazy, desaturated 1.0 m satellite version, JPEG 20",
-                             satellite=(str(LOOKS["banepa-hx"].path(work)),),
-                             preset=dict(tile_px=128)),
-        "banepa-mx": replace(REGIONS["banepa-xp"], name="banepa-mx",
-                             kind="cross-platform, third unseen look: 13 cm UAV orthophoto "
-                                  "against a 1.2 m mosaic of strips of other colours, flat and "
-                                  "over-sharpened, JPEG 25",
-                             satellite=(str(LOOKS["banepa-mx"].path(work)),),
-                             preset=dict(tile_px=128)),
-        "banepa-px": replace(REGIONS["banepa-xp"], name="banepa-px",
-                             kind="cross-platform, fourth unseen look: 13 cm UAV orthophoto "
-                                  "against a 1.0 m pan-sharpened product of other bands, its "
-                                  "colour 4 m, under an illumination gradient, JPEG 30",
-                             satellite=(str(LOOKS["banepa-px"].path(work)),),
-                             preset=dict(tile_px=128)),
+        "banepa-ux": look("banepa-ux", "cross-platform, unseen look: 13 cm UAV orthophoto against "
+                                       "a 0.7 m satellite version no recipe was tuned on"),
+        "banepa-hx": look("banepa-hx", "cross-platform, harsh unseen look: 13 cm UAV orthophoto "
+                                       "against a hazy, desaturated 1.0 m satellite version, JPEG 20"),
+        "banepa-mx": look("banepa-mx", "cross-platform, third unseen look: 13 cm UAV orthophoto "
+                                       "against a 1.2 m mosaic of strips of other colours, flat "
+                                       "and over-sharpened, JPEG 25"),
+        "banepa-px": look("banepa-px", "cross-platform, fourth unseen look: 13 cm UAV orthophoto "
+                                       "against a 1.0 m pan-sharpened product of other bands, its "
+                                       "colour 4 m, under an illumination gradient, JPEG 30"),
         "banepa-ss": replace(REGIONS["banepa-xp"], name="banepa-ss",
                              kind="same source: views and tiles from the 13 cm orthophoto",
                              satellite=(REGIONS["banepa-xp"].ortho,), preset={}),

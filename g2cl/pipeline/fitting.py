@@ -65,7 +65,7 @@ COARSE_EPOCH_FACTOR = 8
 # ... and the sensor-gap randomisation wider and more often there ("wide64"): its ranges at 1.5
 # times their reach on 80 % of the satellite tiles. Set from what banepa-hx and banepa-mx go
 # past, tested on a pan-sharpened look nobody tuned on (banepa-px, 1.0 m): Recall@1 81.7 %
-# against 75.5 % with the randomisation at strength 1 on half the tiles, paired +6.2 +- 1.0
+# against 75.5 % with the randomisation at strength 1 on half the tiles, paired +6.2 +- 0.9
 # points over 3 seeds (benchmarks/results/robust.md, gap4).
 COARSE_APPEARANCE_STRENGTH = 1.5
 COARSE_APPEARANCE_PROBABILITY = 0.8

@@ -624,8 +624,8 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   the mean over seeds 0-2, no seed worse) was committed after banepa-px seed 0 and before seeds
   1 and 2 (8ddb10a); it held (+6.1, +7.2, +5.3), and wide64 is the region pipeline's budget
   for a coarse map since. Today's recipe on banepa-px falls 33.4 points below same-source, the
-  size of the gap the issue described (38). wide64 on banepa-mx was run afterwards, seed 0
-  only; banepa-hx was not rerun with it.
+  size of the gap the issue described (38). wide64 on banepa-mx was run afterwards (3 seeds);
+  banepa-hx was not rerun with it.
 - parts (2026-12-21): the variants (no-appearance, no-pose, both-sides) and the two regions
   were fixed before the first run; nothing was chosen on them and no default changed after.
   banepa-ux was prepared again in a new work folder by the same steps, so its robust row here is

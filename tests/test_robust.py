@@ -96,10 +96,14 @@ def test_the_pansharp_look_keeps_luminance_detail_and_coarsens_colour():
     columns = np.arange(32, 64)
     rgb[:, columns[columns % 4 < 2]] = (180, 60, 60)
     rgb[:, columns[columns % 4 >= 2]] = (60, 120, 60)
-    out = robust.pansharp_look(rgb, np.random.default_rng(0), 95).astype(np.float32)
-    luma = out @ np.array([0.299, 0.587, 0.114], np.float32)
+    weights = np.array([0.299, 0.587, 0.114], np.float32)  # Rec. 601 luma
+
+    def colour_steps(image):  # mean step of colour (the difference from luma) between columns
+        image = image.astype(np.float32)
+        chroma = image - (image @ weights)[..., None]
+        return np.abs(np.diff(chroma[8:24, 40:60], axis=1)).mean()
+
+    out = robust.pansharp_look(rgb, np.random.default_rng(0), 95)
     # The grey stripes survive as luminance steps; the colour columns do not survive as colour.
-    assert np.abs(np.diff(luma[8:24, 4:28], axis=1)).mean() > 40
-    chroma = out - luma[..., None]
-    assert np.abs(np.diff(chroma[8:24, 40:60], axis=1)).mean() < 0.25 * np.abs(
-        np.diff((rgb.astype(np.float32) - (rgb @ np.array([0.299, 0.587, 0.114]))[..., None])[8:24, 40:60], axis=1)).mean()
+    assert np.abs(np.diff((out @ weights)[8:24, 4:28], axis=1)).mean() > 40
+    assert colour_steps(out) < 0.25 * colour_steps(rgb)

@@ -80,6 +80,24 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   The rule for adopting it, written after banepa-px seed 0 (long64 75.6, wide64 81.7) and
   before seeds 1 and 2: the pipeline's coarse-map budget becomes wide64 if, over seeds 0-2 on
   banepa-px, its paired gain over long64 is at least 2 points on the mean and no seed is worse.
+- ``gap5``: banepa-sx, a fifth unseen look (:func:`seasonal_look`), fixed on 2026-12-21 and
+  committed before any run of it, together with the colour64 recipe that it tests: the
+  orthophoto area-averaged to 0.9 m and shifted by (-1.0 m east, -2.0 m north); another season,
+  its vegetation dry (each pixel in proportion to its green excess over 0.06, up to 80 %,
+  towards the straw colour of its own luma, 0.62 : 0.55 : 0.38); a low sun (gamma 1.2, contrast 1.15); scattered cloud
+  (shadows darkening by up to 40 % and thin cloud veiling other ground by up to 35 % towards
+  white, each a smooth random field of 90 m cells); an optics blur of 0.7 px; colour noise of
+  3/255; JPEG 35; random seed 17. No recipe draws a change that depends on what the ground is
+  (vegetation), or one that varies across the tile as cloud does. Its resolution gap (0.9 m
+  against the views' 0.48 m at the encoder: 1.86) gives it wide64 in the region pipeline. Run
+  with wide64, colour64 and today's recipe, paired by seed.
+  ``colour64``: wide64 with another sensor's bands and colour processing on half of the
+  randomised tiles (appearance_colour 0.5: each band leaking up to 6 % into each other one, a
+  hue turn within 12 degrees, saturation 0.7..1.3, all at strength 1.5 as wide64 has it). The
+  rule for adopting it, written with it before any run: the pipeline's coarse-map budget takes
+  appearance_colour 0.5 if, over seeds 0-2 on banepa-sx, colour64's paired gain over wide64 is
+  at least 2 points of Recall@1 on the mean and no seed is worse. Issue 13's goal is then
+  judged on banepa-sx with the recipe that rule gives.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``parts`` (2026-12-21): which parts of the robust recipe earn their place. The robust recipe
@@ -117,7 +135,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geotiles.appearance import decode_jpeg, encode_jpeg
+from geotiles.appearance import decode_jpeg, encode_jpeg, hue_rotation
 from geotiles.errors import InputError
 from geotiles.outputs import atomic_file, write_text_atomic
 
@@ -222,14 +240,6 @@ PANSHARP_HUE_DEG, PANSHARP_SATURATION, PANSHARP_GAMMA = 20.0, 1.4, 0.8
 PANSHARP_CHROMA_FACTOR, PANSHARP_NOISE_LUMA = 4, 2.0
 
 
-def hue_rotation(degrees: float) -> np.ndarray:
-    """The RGB matrix that turns every colour by ``degrees`` about the grey axis (greys stay)."""
-    theta = np.deg2rad(degrees)
-    cross = np.array([[0, -1, 1], [1, 0, -1], [-1, 1, 0]], np.float64) / np.sqrt(3.0)
-    matrix = np.cos(theta) * np.eye(3) + np.sin(theta) * cross + (1 - np.cos(theta)) / 3.0
-    return matrix.astype(np.float32)
-
-
 def pansharp_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
                   valid: np.ndarray | None = None) -> np.ndarray:
     """gap4's satellite look (uint8 RGB -> uint8 RGB): an illumination gradient across the
@@ -261,6 +271,54 @@ def pansharp_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
         for band in range(3)], axis=-1)
     x = (luma[..., None] + chroma) * 255.0
     x = x + rng.normal(0, PANSHARP_NOISE_LUMA, x.shape[:2]).astype(np.float32)[..., None]
+    return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
+
+
+# gap5's look, fixed on 2026-12-21 before any run of it (see the module docstring): a product
+# of another season under scattered cloud, its vegetation dry and its sun low.
+SEASON_STRAW, SEASON_GREEN_SPAN, SEASON_DRY_SHARE = (0.62, 0.55, 0.38), 0.06, 0.8
+SEASON_GAMMA, SEASON_CONTRAST, SEASON_CLOUD_CELL_M = 1.2, 1.15, 90.0
+SEASON_SHADOW, SEASON_THIN_CLOUD = 0.4, 0.35
+SEASON_CLOUD_RGB = np.array([0.92, 0.93, 0.95], np.float32)
+SEASON_BLUR_PX, SEASON_NOISE = 0.7, 3.0
+
+
+def cloud_field(rng: np.random.Generator, rows: int, cols: int, cell_px: float) -> np.ndarray:
+    """A smooth random cover in [0, 1] (rows, cols): unit noise on a grid of ``cell_px`` cells,
+    spread bicubically, where it stands above 0.8 (about a fifth of the ground, in blobs a few
+    cells wide), ramping to full over another 0.6."""
+    from PIL import Image
+
+    grid = rng.normal(size=(int(rows / cell_px) + 2, int(cols / cell_px) + 2)).astype(np.float32)
+    field = np.asarray(Image.fromarray(grid).resize((cols, rows), Image.Resampling.BICUBIC),
+                       np.float32)
+    return np.clip((field - 0.8) / 0.6, 0.0, 1.0)
+
+
+def seasonal_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
+                  valid: np.ndarray | None = None, gsd_m: float = 0.9) -> np.ndarray:
+    """gap5's satellite look (uint8 RGB -> uint8 RGB): another season, its vegetation dry (each
+    pixel in proportion to its green excess, up to 80 %, towards the straw colour of its own
+    luma, 0.62 : 0.55 : 0.38; the rest untouched); a low sun (gamma 1.2, contrast 1.15); scattered
+    cloud (shadows darkening by up to 40 %, and thin cloud veiling other places by up to 35 %
+    towards white, each a smooth random field with cells of 90 m); an optics blur of 0.7 px;
+    colour noise of 3/255; then JPEG."""
+    from geotiles.appearance import LUMA_RGB, masked_blur, scale_contrast, tone_curve
+
+    x = rgb.astype(np.float32) / 255.0
+    rows, cols = x.shape[:2]
+    green = x[..., 1] - 0.5 * (x[..., 0] + x[..., 2])
+    dry = SEASON_DRY_SHARE * np.clip(green / SEASON_GREEN_SPAN, 0.0, 1.0)[..., None]
+    straw = np.asarray(SEASON_STRAW, np.float32)
+    x = x * (1 - dry) + (x @ LUMA_RGB)[..., None] * (straw / (straw @ LUMA_RGB)) * dry
+    x = scale_contrast(tone_curve(np.clip(x, 0, 1), SEASON_GAMMA), SEASON_CONTRAST)
+    cell = SEASON_CLOUD_CELL_M / gsd_m
+    shadow = cloud_field(rng, rows, cols, cell)[..., None]
+    veil = cloud_field(rng, rows, cols, cell)[..., None]
+    x = np.clip(x, 0, 1) * (1 - SEASON_SHADOW * shadow)
+    x = x * (1 - SEASON_THIN_CLOUD * veil) + SEASON_CLOUD_RGB * (SEASON_THIN_CLOUD * veil)
+    x = masked_blur(x, SEASON_BLUR_PX, valid) * 255.0
+    x = x + rng.normal(0, SEASON_NOISE, x.shape).astype(np.float32)
     return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
 
 
@@ -297,6 +355,7 @@ LOOKS = {
     "banepa-hx": Look("banepa-hx", "banepa_harsh_100cm.tif", 1.0, (2.0, -1.5), 20, 14, harsh_look),
     "banepa-mx": Look("banepa-mx", "banepa_mosaic_120cm.tif", 1.2, (-2.5, 1.0), 25, 15, mosaic_look),
     "banepa-px": Look("banepa-px", "banepa_pansharp_100cm.tif", 1.0, (1.0, 2.5), 30, 16, pansharp_look),
+    "banepa-sx": Look("banepa-sx", "banepa_season_90cm.tif", 0.9, (-1.0, -2.0), 35, 17, seasonal_look),
 }
 
 
@@ -320,6 +379,9 @@ def regions(work: Path) -> dict[str, Region]:
         "banepa-px": look("banepa-px", "cross-platform, fourth unseen look: 13 cm UAV orthophoto "
                                        "against a 1.0 m pan-sharpened product of other bands, its "
                                        "colour 4 m, under an illumination gradient, JPEG 30"),
+        "banepa-sx": look("banepa-sx", "cross-platform and cross-season, fifth unseen look: 13 cm "
+                                       "UAV orthophoto against a 0.9 m product of a dry season "
+                                       "under scattered cloud, JPEG 35"),
         "banepa-ss": replace(REGIONS["banepa-xp"], name="banepa-ss",
                              kind="same source: views and tiles from the 13 cm orthophoto",
                              satellite=(REGIONS["banepa-xp"].ortho,), preset={}),
@@ -371,6 +433,8 @@ def studies(work: Path) -> dict[str, list[Study]]:
                        recipes=("today", "robust", "long64", "wide64"))],
         "gap4": [Study("gap4", found["banepa-px"], PIPELINE_BUDGET, full,
                        recipes=("long64", "wide64", "today"))],
+        "gap5": [Study("gap5", found["banepa-sx"], PIPELINE_BUDGET, full,
+                       recipes=("wide64", "colour64", "today"))],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
@@ -454,7 +518,8 @@ def run_today(code: Path, data: Path, out: Path, config) -> dict:
 
 # Fields issue 13 added to TrainConfig: the baseline code has none of them.
 NEW_FIELDS = ("augment_shift", "augment_turn_deg", "augment_scale", "appearance",
-              "appearance_strength", "appearance_probability", "photometric")
+              "appearance_strength", "appearance_probability", "photometric",
+              "appearance_colour")
 # Each recipe's settings over the study's: "robust" is the issue-13 recipe as first measured
 # (images fed as they are), "standardised" the same with each image standardised per channel
 # inside the encoder (g2cl.model.standardise).
@@ -471,6 +536,15 @@ RECIPE_SETTINGS = {"today": {}, "robust": {"photometric": "none"},
                    # study (the randomisation worth 15 points on banepa-mx); tested on banepa-px.
                    "wide64": {"photometric": "none", "image_size": 64, "epochs": 96,
                               "appearance_strength": 1.5, "appearance_probability": 0.8},
+                   # wide64 with another sensor's bands and colour processing on half of the
+                   # randomised tiles (appearance_colour 0.5: band cross-talk, hue turn,
+                   # saturation; at strength 1.5 up to 9 %, 18 degrees and 0.55..1.45). Set on
+                   # 2026-12-21 from what no recipe drew before (banepa-ux's, -hx's, -mx's
+                   # cross-talk, banepa-hx's desaturation, banepa-px's hue turn and saturation);
+                   # tested on banepa-sx.
+                   "colour64": {"photometric": "none", "image_size": 64, "epochs": 96,
+                                "appearance_strength": 1.5, "appearance_probability": 0.8,
+                                "appearance_colour": 0.5},
                    # The parts study: the robust recipe with one part taken out or changed.
                    "no-appearance": {"photometric": "none", "appearance": "off"},
                    "no-pose": {"photometric": "none", "augment_shift": 0.0,
@@ -478,7 +552,7 @@ RECIPE_SETTINGS = {"today": {}, "robust": {"photometric": "none"},
                    "both-sides": {"photometric": "none", "appearance": "both"}}
 PARTS_RECIPES = ("robust", "no-appearance", "no-pose", "both-sides")
 # Runs recorded before the photometric setting fed their images as they were.
-OLDER_DEFAULTS = {"photometric": "none"}
+OLDER_DEFAULTS = {"photometric": "none", "appearance_colour": 0.0}
 
 
 def finished(out: Path, config, recipe: str) -> dict | None:
@@ -678,7 +752,7 @@ def merged(published: Path, new):
                              kind="stable").reset_index(drop=True)
 
 
-STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "ablation", "parts", "select")
+STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "ablation", "parts", "select")
 
 
 # The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting: wide64,
@@ -686,6 +760,7 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "ablation", "parts", "sele
 # views). The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
 # banepa-mx 2.48, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
 PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
+                  "banepa-sx": "wide64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}
 
 
@@ -739,7 +814,7 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     lines += _paired(select, "best", "last", "select (naip-xt with val blocks), best.pt by val − last.pt")
     lines += ["", "Same-source result minus the unseen gap's, R@1 points, paired by seed (the "
               "goal: within 10):", ""]
-    banepa = last[last["study"].isin(["gap", "gap2", "gap3", "gap4"]) & (last["row"] == "8")]
+    banepa = last[last["study"].isin(["gap", "gap2", "gap3", "gap4", "gap5"]) & (last["row"] == "8")]
     for recipe, here in banepa.groupby("recipe", sort=False):
         pivot = here.pivot_table(index="seed", columns="region", values="recall@1")
         for unseen in LOOKS:

@@ -87,6 +87,9 @@ class TrainConfig:
     appearance: str = "satellite"
     appearance_strength: float = 1.0
     appearance_probability: float = 0.5  # chance per image
+    # Chance that a randomised image also gets another sensor's bands and colour processing
+    # (band cross-talk, a hue turn, saturation: SensorGapRanges.colour_chance); 0: never.
+    appearance_colour: float = 0.0
 
     # validation, run, device
     val_every: int = 1  # epochs between validations (when the index has 'val' locations); 0: never
@@ -223,8 +226,10 @@ def validate(config: TrainConfig, world_size: int = 1, source=None) -> None:
         fail(f"photometric must be one of {', '.join(PHOTOMETRIC)}, not {config.photometric!r}")
     if config.appearance not in APPEARANCE_SIDES:
         fail(f"appearance must be one of {', '.join(APPEARANCE_SIDES)}, not {config.appearance!r}")
-    if not 0 <= config.appearance_strength <= 2 or not 0 <= config.appearance_probability <= 1:
-        fail("appearance_strength must lie in [0, 2] and appearance_probability in [0, 1]")
+    if (not 0 <= config.appearance_strength <= 2 or not 0 <= config.appearance_probability <= 1
+            or not 0 <= config.appearance_colour <= 1):
+        fail("appearance_strength must lie in [0, 2], appearance_probability and "
+             "appearance_colour in [0, 1]")
     per_batch = config.pairs_per_location * world_size
     if config.batch_size % per_batch:
         fail(f"batch_size {config.batch_size} must be a multiple of pairs_per_location x "

@@ -321,9 +321,10 @@ def _colour_jitter(x: Tensor, factors: Tensor) -> Tensor:
 
 
 def randomise_appearance(pixels: np.ndarray, seeds: np.ndarray, *, probability: float,
-                         strength: float, group: int = 1) -> np.ndarray:
+                         strength: float, group: int = 1, colour: float = 0.0) -> np.ndarray:
     """A copy of uint8 (N, S, S, 3) images, each given with chance ``probability`` its own
-    sensor gap (geotiles.appearance, ranges at ``strength``).
+    sensor gap (geotiles.appearance, ranges at ``strength``; with chance ``colour`` within it,
+    another sensor's bands and colour processing).
 
     Rows come in consecutive groups of ``group`` images of one location (a batch's V pairs);
     colour transfer takes its reference from the image's group, i.e. another epoch's tile of
@@ -331,7 +332,7 @@ def randomise_appearance(pixels: np.ndarray, seeds: np.ndarray, *, probability: 
     by the caller, from which everything about that image is drawn; a group never straddles two
     DDP ranks, so a run is the same on any device and split over ranks (numpy on the CPU,
     before the images go to the device)."""
-    ranges = SensorGapRanges().scaled(strength)
+    ranges = SensorGapRanges(colour_chance=colour).scaled(strength)
     out = np.array(pixels, dtype=np.uint8, copy=True)
     for row, seed in enumerate(seeds):
         rng = np.random.default_rng(int(seed))

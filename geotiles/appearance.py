@@ -171,6 +171,24 @@ def channel_gamma(image: np.ndarray, gammas) -> np.ndarray:
     return np.clip(image, 0.0, 1.0) ** np.asarray(gammas, dtype=np.float32)
 
 
+def hue_rotation(degrees: float) -> np.ndarray:
+    """The RGB matrix that turns every colour by ``degrees`` about the grey axis (greys stay):
+    applied as ``image @ hue_rotation(d).T``."""
+    theta = np.deg2rad(degrees)
+    cross = np.array([[0, -1, 1], [1, 0, -1], [-1, 1, 0]], np.float64) / np.sqrt(3.0)
+    matrix = np.cos(theta) * np.eye(3) + np.sin(theta) * cross + (1 - np.cos(theta)) / 3.0
+    return matrix.astype(np.float32)
+
+
+def crosstalk_matrix(leaks) -> np.ndarray:
+    """The RGB matrix of bands that leak into each other: ``leaks`` are the six off-diagonal
+    shares (R<-G, R<-B, G<-R, G<-B, B<-R, B<-G); each row sums to 1, so greys stay grey."""
+    matrix = np.zeros((3, 3), np.float32)
+    matrix[~np.eye(3, dtype=bool)] = np.asarray(leaks, np.float32)
+    matrix[np.eye(3, dtype=bool)] = 1.0 - matrix.sum(axis=1)
+    return matrix
+
+
 def resample(image: np.ndarray, factor: float) -> np.ndarray:
     """Down to ``factor`` (< 1) of the size with an area average, then back up bilinearly: the
     detail a coarser product never had, with the softness of its upsampling."""
@@ -244,6 +262,10 @@ class SensorGap:
     noise_sigma: float = 0.0
     jpeg_quality: int = 100  # 100: no JPEG round trip
     transfer: bool = False  # take the colours of a reference image first
+    # Another sensor's bands and colour processing (drawn only where SensorGapRanges asks):
+    crosstalk: tuple[float, ...] = (0.0,) * 6  # crosstalk_matrix's off-diagonal shares
+    hue_deg: float = 0.0
+    saturation: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -258,7 +280,10 @@ class SensorGapRanges:
     - haze 0..0.25, contrast 0.7..1.3;
     - a shadow edge darkening one side by 0..0.5, a third of the time;
     - noise sigma 0..0.03 (8 of 255);
-    - JPEG quality 30..95, half the time; colour transfer from another image, a quarter.
+    - JPEG quality 30..95, half the time; colour transfer from another image, a quarter;
+    - with chance ``colour_chance`` (0 unless asked: g2cl's ``appearance_colour``), another
+      sensor's bands and colour processing: each band leaking 0..6 % into each other one, the
+      hue turned by -12..12 degrees, saturation 0.7..1.3.
     """
 
     gamma: tuple[float, float] = (0.75, 1.35)
@@ -274,6 +299,10 @@ class SensorGapRanges:
     jpeg_quality: tuple[int, int] = (30, 95)
     jpeg_chance: float = 0.5
     transfer_chance: float = 0.25
+    crosstalk: tuple[float, float] = (0.0, 0.06)
+    hue_deg: tuple[float, float] = (-12.0, 12.0)
+    saturation: tuple[float, float] = (0.7, 1.3)
+    colour_chance: float = 0.0
 
     def scaled(self, strength: float) -> SensorGapRanges:
         """Every range's distance from neutral times ``strength`` (0: nothing changes)."""
@@ -289,11 +318,16 @@ class SensorGapRanges:
             noise_sigma=around(self.noise_sigma, 0.0),
             jpeg_quality=tuple(int(round(q)) for q in around(self.jpeg_quality, 100)),
             jpeg_chance=self.jpeg_chance if strength > 0 else 0.0,
-            transfer_chance=self.transfer_chance if strength > 0 else 0.0)
+            transfer_chance=self.transfer_chance if strength > 0 else 0.0,
+            crosstalk=around(self.crosstalk, 0.0), hue_deg=around(self.hue_deg, 0.0),
+            saturation=around(self.saturation, 1.0),
+            colour_chance=self.colour_chance if strength > 0 else 0.0)
 
 
 def draw_sensor_gap(rng: np.random.Generator, ranges: SensorGapRanges) -> SensorGap:
-    """One gap, drawn in a fixed order (a seeded generator always gives the same)."""
+    """One gap, drawn in a fixed order (a seeded generator always gives the same; the colour
+    draws come last, and only when ``colour_chance`` > 0, so that ranges without them draw what
+    they always drew)."""
     gammas = tuple(float(g) for g in rng.uniform(*ranges.gamma, size=3))
     gains = tuple(float(g) for g in rng.uniform(*ranges.gain, size=3))
     blur = float(rng.uniform(*ranges.blur_sigma_px))
@@ -308,16 +342,22 @@ def draw_sensor_gap(rng: np.random.Generator, ranges: SensorGapRanges) -> Sensor
     quality = int(rng.integers(ranges.jpeg_quality[0], ranges.jpeg_quality[1] + 1))
     quality = quality if rng.random() < ranges.jpeg_chance else 100
     transfer = bool(rng.random() < ranges.transfer_chance)
+    colour = {}
+    if ranges.colour_chance > 0 and rng.random() < ranges.colour_chance:
+        colour = dict(crosstalk=tuple(float(c) for c in rng.uniform(*ranges.crosstalk, size=6)),
+                      hue_deg=float(rng.uniform(*ranges.hue_deg)),
+                      saturation=float(rng.uniform(*ranges.saturation)))
     return SensorGap(gammas, gains, blur, factor, haze, contrast, shadow, angle, offset, noise,
-                     quality, transfer)
+                     quality, transfer, **colour)
 
 
 def apply_sensor_gap(image: np.ndarray, gap: SensorGap, rng: np.random.Generator,
                      reference: np.ndarray | None = None) -> np.ndarray:
     """A new float image in [0, 1]: colour transfer (when drawn and a ``reference`` is given),
     then in the order light meets them: shadow (ground), haze (atmosphere), blur and resampling
-    (optics, product resolution), gains and gamma (sensor and colour processing), contrast, noise
-    (sensor), JPEG (product); ``rng`` draws the noise."""
+    (optics, product resolution), band cross-talk and hue (the sensor's bands), gains, gamma and
+    saturation (colour processing), contrast, noise (sensor), JPEG (product); ``rng`` draws the
+    noise."""
     out = image.astype(np.float32)
     if gap.transfer and reference is not None:
         out = colour_transfer(out, reference.astype(np.float32))
@@ -326,7 +366,12 @@ def apply_sensor_gap(image: np.ndarray, gap: SensorGap, rng: np.random.Generator
     out = add_haze(out, gap.haze)
     out = masked_blur(out, gap.blur_sigma_px)
     out = resample(out, gap.resample_factor)
+    if any(gap.crosstalk) or gap.hue_deg:
+        bands = hue_rotation(gap.hue_deg) @ crosstalk_matrix(gap.crosstalk)
+        out = np.clip(out @ bands.T, 0.0, 1.0)
     out = channel_gamma(white_balance(out, gap.gains), gap.gammas)
+    if gap.saturation != 1.0:
+        out = np.clip(scale_saturation(out, gap.saturation), 0.0, 1.0)
     out = scale_contrast(out, gap.contrast)
     out = add_noise(out, gap.noise_sigma, rng)
     if gap.jpeg_quality < 100:

@@ -18,10 +18,13 @@ from geotiles.appearance import (
     cast_shadow,
     channel_gamma,
     colour_transfer,
+    crosstalk_matrix,
     draw_sensor_gap,
+    hue_rotation,
     masked_blur,
     jpeg_round_trip,
     resample,
+    scale_saturation,
     scale_contrast,
     white_balance,
 )
@@ -101,6 +104,51 @@ def test_colour_transfer_takes_the_reference_statistics():
     moved = colour_transfer(image, reference)
     assert np.allclose(moved.mean(axis=(0, 1)), reference.mean(axis=(0, 1)), atol=1e-5)
     assert np.allclose(moved.std(axis=(0, 1)), reference.std(axis=(0, 1)), atol=1e-5)
+
+
+def test_the_hue_turn_keeps_greys_and_turns_red_to_green_at_120_degrees():
+    turn = hue_rotation(20.0)
+    assert np.allclose(turn @ np.full(3, 0.4), 0.4, atol=1e-6)  # a grey stays grey
+    assert np.allclose(turn @ turn.T, np.eye(3), atol=1e-6)  # a rotation: lengths kept
+    # A third of a turn about the grey axis takes each primary to the next one.
+    assert np.allclose(hue_rotation(120.0) @ np.array([1.0, 0.0, 0.0]), [0.0, 1.0, 0.0], atol=1e-6)
+    assert np.allclose(hue_rotation(120.0) @ np.array([0.0, 1.0, 0.0]), [0.0, 0.0, 1.0], atol=1e-6)
+
+
+def test_cross_talk_leaks_bands_into_each_other_and_keeps_greys():
+    matrix = crosstalk_matrix((0.1, 0.0, 0.0, 0.05, 0.0, 0.2))  # R<-G, G<-B, B<-G
+    assert np.allclose(matrix.sum(axis=1), 1.0)
+    assert np.allclose(matrix @ np.full(3, 0.3), 0.3)
+    # Pure green leaks 10 % into red and 20 % into blue; pure red stays red.
+    assert np.allclose(matrix @ np.array([0.0, 1.0, 0.0]), [0.1, 0.95, 0.2])
+    assert np.allclose(matrix @ np.array([1.0, 0.0, 0.0]), [0.9, 0.0, 0.0])
+
+
+def test_the_colour_draws_come_only_when_asked_and_leave_the_rest_as_drawn_before():
+    plain = [draw_sensor_gap(np.random.default_rng(s), SensorGapRanges().scaled(1.5))
+             for s in range(40)]
+    assert all(g.hue_deg == 0.0 and g.saturation == 1.0 and not any(g.crosstalk) for g in plain)
+    asked = [draw_sensor_gap(np.random.default_rng(s),
+                             SensorGapRanges(colour_chance=0.5).scaled(1.5)) for s in range(40)]
+    coloured = [g for g in asked if g.hue_deg != 0.0]
+    assert 8 <= len(coloured) <= 32  # about half of 40
+    # At strength 1.5: hue within 18 degrees, saturation 0.55..1.45, leaks up to 9 %.
+    assert all(abs(g.hue_deg) <= 18.0 and 0.55 <= g.saturation <= 1.45
+               and max(g.crosstalk) <= 0.09 for g in coloured)
+    # The colour draws come after everything else: the other effects are the plain draws.
+    neutral = dict(crosstalk=(0.0,) * 6, hue_deg=0.0, saturation=1.0)
+    assert all(dataclasses.replace(a, **neutral) == p for a, p in zip(asked, plain))
+
+
+def test_a_colour_gap_turns_hues_and_saturation_but_keeps_greys_grey():
+    gap = SensorGap(crosstalk=(0.05,) * 6, hue_deg=15.0, saturation=1.3)
+    grey = constant(0.45)
+    assert np.allclose(apply_sensor_gap(grey, gap, np.random.default_rng(0)), grey, atol=1e-5)
+    red = constant((0.7, 0.2, 0.2))
+    expected = np.clip(scale_saturation(
+        np.clip(red @ (hue_rotation(15.0) @ crosstalk_matrix((0.05,) * 6)).T, 0, 1), 1.3), 0, 1)
+    assert np.allclose(apply_sensor_gap(red, gap, np.random.default_rng(0)), expected, atol=1e-6)
+    assert not np.allclose(expected, red, atol=0.02)
 
 
 def test_a_neutral_gap_and_strength_zero_change_nothing():

@@ -74,15 +74,35 @@ def test_nothing_published_and_nothing_finished_is_refused(tmp_path):
     assert not (tmp_path / "results" / "robust.md").exists()
 
 
-def test_the_hue_turn_keeps_greys_and_turns_red_to_green_at_120_degrees():
+def test_the_seasonal_look_dries_vegetation_and_leaves_grey_ground_grey():
     import numpy as np
 
-    turn = robust.hue_rotation(20.0)
-    assert np.allclose(turn @ np.full(3, 0.4), 0.4, atol=1e-6)  # a grey stays grey
-    assert np.allclose(turn @ turn.T, np.eye(3), atol=1e-6)  # a rotation: lengths kept
-    # A third of a turn about the grey axis takes each primary to the next one.
-    assert np.allclose(robust.hue_rotation(120.0) @ np.array([1.0, 0.0, 0.0]), [0.0, 1.0, 0.0], atol=1e-6)
-    assert np.allclose(robust.hue_rotation(120.0) @ np.array([0.0, 1.0, 0.0]), [0.0, 0.0, 1.0], atol=1e-6)
+    # Left half vegetation (green excess 0.2), right half grey; no valid mask.
+    rgb = np.zeros((96, 96, 3), np.uint8)
+    rgb[:, :48] = (60, 130, 50)
+    rgb[:, 48:] = (110, 110, 110)
+    out = robust.seasonal_look(rgb, np.random.default_rng(0), 95).astype(np.float32)
+
+    def green_excess(pixels):
+        return float(np.mean(pixels[..., 1] - 0.5 * (pixels[..., 0] + pixels[..., 2])))
+
+    # 80 % of the way to straw of the same luma (0.62 : 0.55 : 0.38, its green excess
+    # slightly negative): green excess 75 -> under 15 before the tone curve; the grey side has
+    # no green excess to lose and stays within noise of grey.
+    assert green_excess(out[8:-8, 8:40]) < 0.3 * green_excess(rgb[:, :48].astype(np.float32))
+    grey = out[8:-8, 56:-8]
+    assert abs(green_excess(grey)) < 2.0
+    assert np.abs(grey.mean(axis=(0, 1)) - grey.mean()).max() < 4.0
+
+
+def test_cloud_fields_are_smooth_partial_covers():
+    import numpy as np
+
+    field = robust.cloud_field(np.random.default_rng(3), 400, 500, cell_px=50)
+    assert field.shape == (400, 500) and field.min() >= 0.0 and field.max() <= 1.0
+    covered = float((field > 0).mean())
+    assert 0.05 < covered < 0.45  # where unit noise stands above 0.8, about a fifth
+    assert np.abs(np.diff(field, axis=1)).max() < 0.35  # no edges (a hard one steps by 1)
 
 
 def test_the_pansharp_look_keeps_luminance_detail_and_coarsens_colour():

@@ -97,7 +97,9 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   rule for adopting it, written with it before any run: the pipeline's coarse-map budget takes
   appearance_colour 0.5 if, over seeds 0-2 on banepa-sx, colour64's paired gain over wide64 is
   at least 2 points of Recall@1 on the mean and no seed is worse. Issue 13's goal is then
-  judged on banepa-sx with the recipe that rule gives.
+  judged on banepa-sx with the recipe that rule gives. Measured: +1.5 ± 3.3 points (seeds
+  +1.5, +4.7, -1.8), not adopted; the pick stays wide64 (60.6 ± 1.0, 33.0 ± 0.7 below
+  banepa-ss; today's recipe 37.7 ± 2.0).
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``parts`` (2026-12-21): which parts of the robust recipe earn their place. The robust recipe
@@ -700,6 +702,18 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   for a coarse map since. Today's recipe on banepa-px falls 33.4 points below same-source, the
   size of the gap the issue described (38). wide64 on banepa-mx was run afterwards (3 seeds);
   banepa-hx was not rerun with it.
+- banepa-sx's look (robust.seasonal_look, the gap5 study: 0.9 m, a dry season, a low sun,
+  scattered cloud shadows and thin cloud, blur 0.7 px, colour noise 3/255, JPEG 35) and the
+  colour64 recipe (wide64 with band cross-talk, a hue turn and saturation on half of the
+  randomised tiles) were fixed and committed together on 2026-12-21 (783a37d), with the rule
+  for adopting colour64 (a paired gain over wide64 of at least 2 points on the mean over seeds
+  0-2, no seed worse), before any run of either. colour64's colour changes were set from what
+  the earlier looks had and no recipe drew (cross-talk, desaturation, banepa-px's hue turn and
+  saturation), so those looks are not unseen for it; banepa-sx is unseen for wide64 and for
+  colour64. Measured (3 seeds): colour64 over wide64 +1.5, +4.7, -1.8 (mean +1.5 ± 3.3): the
+  rule is not met (under 2 on the mean, seed 2 worse), so the pipeline keeps wide64 and
+  appearance_colour stays 0 by default. banepa-sx is a harsher gap than the issue's: today's
+  recipe falls 52.4 ± 4.1 points below same-source there (38 in the issue), wide64 33.0 ± 0.7.
 - parts (2026-12-21): the variants (no-appearance, no-pose, both-sides) and the two regions
   were fixed before the first run; nothing was chosen on them and no default changed after.
   banepa-ux was prepared again in a new work folder by the same steps, so its robust row here is
@@ -783,7 +797,10 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
              "the views (g2cl.pipeline.fitting) until 2026-12-21; elsewhere it keeps robust's.",
              "- **wide64**: long64 with the sensor-gap randomisation at 1.5 times its reach on 80 % "
              "of the satellite tiles (50 % at strength 1 before): the coarse-map budget since "
-             "2026-12-21.", "",
+             "2026-12-21.",
+             "- **colour64**: wide64 with another sensor's bands and colour processing (band "
+             "cross-talk, a hue turn, saturation) on half of the randomised tiles "
+             "(appearance_colour 0.5).", "",
              "Every run: MobileNetV2, ImageNet weights, CPU, 2 cores shared with other jobs "
              "(seconds are slowed by them; results are not). Mean ± sample standard deviation "
              "over seeds; Δ is paired by seed.", ""]
@@ -803,6 +820,8 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
         lines += _paired(pivot, "long64", "robust", f"{study}, {region}, long64 − robust")
         lines += _paired(pivot, "standardised", "robust", f"{study}, {region}, standardised − robust")
         lines += _paired(pivot, "wide64", "long64", f"{study}, {region}, wide64 − long64")
+        lines += _paired(pivot, "colour64", "wide64", f"{study}, {region}, colour64 − wide64")
+        lines += _paired(pivot, "wide64", "today", f"{study}, {region}, wide64 − today")
         lines += _paired(pivot, "long64", "today", f"{study}, {region}, long64 − today")
         for variant in PARTS_RECIPES[1:]:
             lines += _paired(pivot, variant, "robust", f"{study}, {region}, {variant} − robust")

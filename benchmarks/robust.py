@@ -88,7 +88,7 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   (shadows darkening by up to 40 % and thin cloud veiling other ground by up to 35 % towards
   white, each a smooth random field of 90 m cells); an optics blur of 0.7 px; colour noise of
   3/255; JPEG 35; random seed 17. No recipe draws a change that depends on what the ground is
-  (vegetation), or one that varies across the tile as cloud does. Its resolution gap (0.9 m
+  (vegetation), or one in patches across the tile as cloud makes. Its resolution gap (0.9 m
   against the views' 0.48 m at the encoder: 1.86) gives it wide64 in the region pipeline. Run
   with wide64, colour64 and today's recipe, paired by seed.
   ``colour64``: wide64 with another sensor's bands and colour processing on half of the

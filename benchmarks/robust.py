@@ -51,7 +51,10 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   pixels, i.e. 4 m, and spread back bilinearly; the luminance sharp); noise of 2/255 on
   luminance; JPEG 30; random seed 16. Neither recipe draws a hue turn, a colour resolution of
   its own, a saturation above 1 or a gradient across the scene. Run with long64 (the pipeline's
-  pick: a 1.0 m map), wide64 and today's recipe, paired by seed.
+  pick: a 1.0 m map), wide64 and today's recipe, paired by seed. Added on the evening of
+  2026-12-21, seed 0 only (the time left): wide64's two changes one at a time,
+  ``wide64-ranges`` (strength 1.5 on half the tiles) and ``wide64-often`` (strength 1 on 80 %),
+  against long64; no setting is chosen on them.
 - Recipes: ``today`` (the baseline code), ``robust`` (this code, images fed as they are) and
   ``standardised`` (robust, and each image standardised per channel inside the encoder:
   TrainConfig.photometric = "channel", g2cl.model.standardise). The standardised recipe has no
@@ -434,7 +437,7 @@ def studies(work: Path) -> dict[str, list[Study]]:
         "gap3": [Study("gap3", found["banepa-mx"], PIPELINE_BUDGET, full,
                        recipes=("today", "robust", "long64", "wide64"))],
         "gap4": [Study("gap4", found["banepa-px"], PIPELINE_BUDGET, full,
-                       recipes=("long64", "wide64", "today"))],
+                       recipes=("long64", "wide64", "today", "wide64-ranges", "wide64-often"))],
         "gap5": [Study("gap5", found["banepa-sx"], PIPELINE_BUDGET, full,
                        recipes=("wide64", "colour64", "today"))],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
@@ -547,6 +550,13 @@ RECIPE_SETTINGS = {"today": {}, "robust": {"photometric": "none"},
                    "colour64": {"photometric": "none", "image_size": 64, "epochs": 96,
                                 "appearance_strength": 1.5, "appearance_probability": 0.8,
                                 "appearance_colour": 0.5},
+                   # Which of wide64's two changes does the work (2026-12-21, evening; seed 0 on
+                   # banepa-px, no setting chosen on it): the wider ranges alone, on half the
+                   # tiles as long64 has it, and the 80 % alone, at long64's strength 1.
+                   "wide64-ranges": {"photometric": "none", "image_size": 64, "epochs": 96,
+                                     "appearance_strength": 1.5},
+                   "wide64-often": {"photometric": "none", "image_size": 64, "epochs": 96,
+                                    "appearance_probability": 0.8},
                    # The parts study: the robust recipe with one part taken out or changed.
                    "no-appearance": {"photometric": "none", "appearance": "off"},
                    "no-pose": {"photometric": "none", "augment_shift": 0.0,
@@ -821,6 +831,8 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
         lines += _paired(pivot, "standardised", "robust", f"{study}, {region}, standardised − robust")
         lines += _paired(pivot, "wide64", "long64", f"{study}, {region}, wide64 − long64")
         lines += _paired(pivot, "colour64", "wide64", f"{study}, {region}, colour64 − wide64")
+        for half in ("wide64-ranges", "wide64-often"):
+            lines += _paired(pivot, half, "long64", f"{study}, {region}, {half} − long64")
         lines += _paired(pivot, "wide64", "today", f"{study}, {region}, wide64 − today")
         lines += _paired(pivot, "long64", "today", f"{study}, {region}, long64 − today")
         for variant in PARTS_RECIPES[1:]:

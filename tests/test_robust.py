@@ -74,22 +74,24 @@ def test_nothing_published_and_nothing_finished_is_refused(tmp_path):
     assert not (tmp_path / "results" / "robust.md").exists()
 
 
-def test_the_seasonal_look_dries_vegetation_and_leaves_grey_ground_grey():
+def test_the_seasonal_look_dries_vegetation_and_leaves_grey_ground_grey(monkeypatch):
     import numpy as np
 
-    # Left half vegetation (green excess 0.2), right half grey; no valid mask.
+    # Left half vegetation (green excess 75 of 255), right half grey; no valid mask.
     rgb = np.zeros((96, 96, 3), np.uint8)
     rgb[:, :48] = (60, 130, 50)
     rgb[:, 48:] = (110, 110, 110)
     out = robust.seasonal_look(rgb, np.random.default_rng(0), 95).astype(np.float32)
+    monkeypatch.setattr(robust, "SEASON_DRY_SHARE", 0.0)  # the same look, clouds and noise, not dried
+    wet = robust.seasonal_look(rgb, np.random.default_rng(0), 95).astype(np.float32)
 
     def green_excess(pixels):
         return float(np.mean(pixels[..., 1] - 0.5 * (pixels[..., 0] + pixels[..., 2])))
 
-    # 80 % of the way to straw of the same luma (0.62 : 0.55 : 0.38, its green excess
-    # slightly negative): green excess 75 -> under 15 before the tone curve; the grey side has
-    # no green excess to lose and stays within noise of grey.
-    assert green_excess(out[8:-8, 8:40]) < 0.3 * green_excess(rgb[:, :48].astype(np.float32))
+    # 80 % of the way to straw of the same luma (0.62 : 0.55 : 0.38 scaled to luma 0.39: green
+    # excess 9 of 255): 0.2 x 75 + 0.8 x 9 = 22, 0.30 of the undried 75, by hand.
+    assert green_excess(out[8:-8, 8:40]) < 0.4 * green_excess(wet[8:-8, 8:40])
+    # The grey side has no green excess to lose and stays within noise of grey.
     grey = out[8:-8, 56:-8]
     assert abs(green_excess(grey)) < 2.0
     assert np.abs(grey.mean(axis=(0, 1)) - grey.mean()).max() < 4.0

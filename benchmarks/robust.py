@@ -528,40 +528,36 @@ NEW_FIELDS = ("augment_shift", "augment_turn_deg", "augment_scale", "appearance"
 # Each recipe's settings over the study's: "robust" is the issue-13 recipe as first measured
 # (images fed as they are), "standardised" the same with each image standardised per channel
 # inside the encoder (g2cl.model.standardise).
-RECIPE_SETTINGS = {"today": {}, "robust": {"photometric": "none"},
+ROBUST = {"photometric": "none"}
+# The robust recipe on 64 px images for 8 times the epochs (about twice the training time of
+# 128 px for 12 on Banepa), the region pipeline's budget for a coarse map. Chosen on banepa-hx,
+# seed 0 (see the module docstring).
+LONG64 = {**ROBUST, "image_size": 64, "epochs": 96}
+# long64 with the sensor-gap randomisation wider and more often: the ranges at 1.5 times their
+# reach (gamma 0.63..1.53, JPEG 15..97, haze <= 0.38, ...) on 80 % of the tiles, not 50 %. Set
+# on 2026-12-21 from what banepa-hx and banepa-mx go past (gamma 1.6, JPEG 20-25, haze 0.35) and
+# from the parts study (the randomisation worth 15 points on banepa-mx); tested on banepa-px.
+WIDER, OFTENER = {"appearance_strength": 1.5}, {"appearance_probability": 0.8}
+WIDE64 = {**LONG64, **WIDER, **OFTENER}
+RECIPE_SETTINGS = {"today": {}, "robust": ROBUST,
                    "standardised": {"photometric": "channel"},
-                   # The robust recipe on 64 px images for 8 times the epochs (about twice the
-                   # training time of 128 px for 12 on Banepa), the region pipeline's budget for
-                   # a coarse map. Chosen on banepa-hx, seed 0 (see the module docstring).
-                   "long64": {"photometric": "none", "image_size": 64, "epochs": 96},
-                   # long64 with the sensor-gap randomisation wider and more often: the ranges
-                   # at 1.5 times their reach (gamma 0.63..1.53, JPEG 15..97, haze <= 0.38, ...)
-                   # on 80 % of the tiles, not 50 %. Set on 2026-12-21 from what banepa-hx and
-                   # banepa-mx go past (gamma 1.6, JPEG 20-25, haze 0.35) and from the parts
-                   # study (the randomisation worth 15 points on banepa-mx); tested on banepa-px.
-                   "wide64": {"photometric": "none", "image_size": 64, "epochs": 96,
-                              "appearance_strength": 1.5, "appearance_probability": 0.8},
+                   "long64": LONG64, "wide64": WIDE64,
                    # wide64 with another sensor's bands and colour processing on half of the
                    # randomised tiles (appearance_colour 0.5: band cross-talk, hue turn,
                    # saturation; at strength 1.5 up to 9 %, 18 degrees and 0.55..1.45). Set on
                    # 2026-12-21 from what no recipe drew before (banepa-ux's, -hx's, -mx's
                    # cross-talk, banepa-hx's desaturation, banepa-px's hue turn and saturation);
                    # tested on banepa-sx.
-                   "colour64": {"photometric": "none", "image_size": 64, "epochs": 96,
-                                "appearance_strength": 1.5, "appearance_probability": 0.8,
-                                "appearance_colour": 0.5},
+                   "colour64": {**WIDE64, "appearance_colour": 0.5},
                    # Which of wide64's two changes does the work (2026-12-21, evening; seed 0 on
                    # banepa-px, no setting chosen on it): the wider ranges alone, on half the
                    # tiles as long64 has it, and the 80 % alone, at long64's strength 1.
-                   "wide64-ranges": {"photometric": "none", "image_size": 64, "epochs": 96,
-                                     "appearance_strength": 1.5},
-                   "wide64-often": {"photometric": "none", "image_size": 64, "epochs": 96,
-                                    "appearance_probability": 0.8},
+                   "wide64-ranges": {**LONG64, **WIDER}, "wide64-often": {**LONG64, **OFTENER},
                    # The parts study: the robust recipe with one part taken out or changed.
-                   "no-appearance": {"photometric": "none", "appearance": "off"},
-                   "no-pose": {"photometric": "none", "augment_shift": 0.0,
-                               "augment_turn_deg": 0.0, "augment_scale": 0.0},
-                   "both-sides": {"photometric": "none", "appearance": "both"}}
+                   "no-appearance": {**ROBUST, "appearance": "off"},
+                   "no-pose": {**ROBUST, "augment_shift": 0.0, "augment_turn_deg": 0.0,
+                               "augment_scale": 0.0},
+                   "both-sides": {**ROBUST, "appearance": "both"}}
 PARTS_RECIPES = ("robust", "no-appearance", "no-pose", "both-sides")
 # Runs recorded before the photometric setting fed their images as they were.
 OLDER_DEFAULTS = {"photometric": "none", "appearance_colour": 0.0}
@@ -782,7 +778,7 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "ablation", "parts
 # The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting: wide64,
 # long64 until 2026-12-21, where the map reaches the encoder at least 1.5 times coarser than the
 # views). The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
-# banepa-mx 2.48, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
+# banepa-mx 2.48, banepa-sx 1.86, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
 PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
                   "banepa-sx": "wide64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}

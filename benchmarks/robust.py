@@ -103,6 +103,28 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   judged on banepa-sx with the recipe that rule gives. Measured: +1.5 ± 3.3 points (seeds
   +1.5, +4.7, -1.8), not adopted; the pick stays wide64 (60.6 ± 1.0, 33.0 ± 0.7 below
   banepa-ss; today's recipe 37.7 ± 2.0).
+- ``gap6``: banepa-wx, a sixth unseen look (:func:`wet_look`), fixed on 2026-12-21 and
+  committed before any run of it, together with the mix64 recipe that it tests: the orthophoto
+  area-averaged to 1.1 m and shifted by (+1.5 m east, -1.0 m north); the wet season, its
+  vegetation lush (each pixel in proportion to its green excess over 0.06, up to 60 %, towards
+  itself darkened to 0.75 and saturated 1.4); valley haze towards a blue-grey airlight (0.70,
+  0.76, 0.86), from 0.08 to 0.40 across the scene as a smooth random field of 250 m cells;
+  another sensor's balance (gains 0.93, 1.00, 1.10) and gamma 0.9; a pushbroom's smear (blur
+  sigma 1.3 px along x, 0.4 px along y); noise of 3/255 on luminance; JPEG 30; random seed 18.
+  No recipe draws a blur longer one way than the other; wide64 draws neither a change that
+  depends on the ground nor one that varies across the tile (beyond a straight shadow edge);
+  mix64 draws both kinds, but not this look's. Run with wide64 (the pipeline's pick: a 1.1 m
+  map), mix64 and today's recipe, paired by seed.
+  ``mix64``: wide64 with a second sensor gap over part of half the randomised tiles
+  (appearance_mix 0.5: in smooth patches of 0.15..0.6 of the side, or, a third of the time,
+  where the ground has a colour along a random opponent-colour direction; covering 0.2..0.8 of
+  the tile). Set from what banepa-sx (cloud, dry vegetation), banepa-mx (strips) and banepa-px
+  (a gradient) vary across a tile, which no recipe drew, so those looks are not unseen for it.
+  The rule for adopting it, written with it before any run: the pipeline's coarse-map budget
+  takes appearance_mix 0.5 if, over seeds 0-2 on banepa-wx, mix64's paired gain over wide64 is
+  at least 2 points of Recall@1 on the mean and no seed is worse. Issue 13's goal is then
+  judged on banepa-wx with the recipe that rule gives. mix64 on banepa-sx (gap5), where wide64's
+  runs exist, is a check on a look it was set from, not a test.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``parts`` (2026-12-21): which parts of the robust recipe earn their place. The robust recipe
@@ -337,6 +359,51 @@ class Study:
     val_fraction: float = 0.0
 
 
+# gap6's look, fixed on 2026-12-21 before any run of it (see the module docstring): a product
+# of the wet season from a pushbroom sensor, under valley haze that thickens and thins.
+WET_DEEPEN, WET_GREEN_SPAN, WET_DARKEN, WET_SATURATION = 0.6, 0.06, 0.75, 1.4
+WET_HAZE, WET_HAZE_CELL_M = (0.08, 0.40), 250.0
+WET_AIRLIGHT = np.array([0.70, 0.76, 0.86], np.float32)
+WET_GAINS, WET_GAMMA = (0.93, 1.00, 1.10), 0.9
+WET_BLUR_PX, WET_NOISE_LUMA = (1.3, 0.4), 3.0  # (across rows, i.e. along x; along columns)
+
+
+def wet_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
+             valid: np.ndarray | None = None, gsd_m: float = 1.1) -> np.ndarray:
+    """gap6's satellite look (uint8 RGB -> uint8 RGB): the wet season, its vegetation lush (each
+    pixel in proportion to its green excess over 0.06, up to 60 %, towards itself darkened to
+    0.75 and saturated 1.4); valley haze towards a blue-grey airlight (0.70, 0.76, 0.86), from
+    0.08 to 0.40 across the scene as a smooth random field of 250 m cells; another sensor's
+    balance (gains 0.93, 1.00, 1.10) and gamma 0.9; a pushbroom's smear (blur sigma 1.3 px
+    along x, 0.4 px along y); noise of 3/255 on luminance; then JPEG."""
+    from PIL import Image
+    from scipy import ndimage
+
+    from geotiles.appearance import scale_saturation, tone_curve, white_balance
+
+    x = rgb.astype(np.float32) / 255.0
+    rows, cols = x.shape[:2]
+    green = x[..., 1] - 0.5 * (x[..., 0] + x[..., 2])
+    lush = WET_DEEPEN * np.clip(green / WET_GREEN_SPAN, 0.0, 1.0)[..., None]
+    deep = np.clip(scale_saturation(x * np.float32(WET_DARKEN), WET_SATURATION), 0, 1)
+    x = x * (1 - lush) + deep * lush
+    cell = WET_HAZE_CELL_M / gsd_m
+    grid = rng.normal(size=(int(rows / cell) + 2, int(cols / cell) + 2)).astype(np.float32)
+    relief = np.asarray(Image.fromarray(grid).resize((cols, rows), Image.Resampling.BICUBIC), np.float32)
+    low, high = WET_HAZE
+    spread = max(float(relief.max() - relief.min()), 1e-6)
+    haze = (low + (high - low) * (relief - relief.min()) / spread)[..., None]
+    x = x * (1 - haze) + WET_AIRLIGHT * haze
+    x = tone_curve(white_balance(np.clip(x, 0, 1), WET_GAINS), WET_GAMMA)
+    weights = np.ones((rows, cols), np.float32) if valid is None else valid.astype(np.float32)
+    sigma = (WET_BLUR_PX[1], WET_BLUR_PX[0], 0)
+    blurred = ndimage.gaussian_filter(x * weights[..., None], sigma)
+    norm = ndimage.gaussian_filter(weights, sigma[:2])[..., None]
+    x = np.where(norm > 1e-6, blurred / np.maximum(norm, 1e-6), x) * 255.0
+    x = x + rng.normal(0, WET_NOISE_LUMA, x.shape[:2]).astype(np.float32)[..., None]
+    return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
+
+
 @dataclass(frozen=True)
 class Look:
     """A derived satellite raster of Banepa: a neutral ``geotiles degrade`` to ``gsd_m`` shifted
@@ -361,6 +428,7 @@ LOOKS = {
     "banepa-mx": Look("banepa-mx", "banepa_mosaic_120cm.tif", 1.2, (-2.5, 1.0), 25, 15, mosaic_look),
     "banepa-px": Look("banepa-px", "banepa_pansharp_100cm.tif", 1.0, (1.0, 2.5), 30, 16, pansharp_look),
     "banepa-sx": Look("banepa-sx", "banepa_season_90cm.tif", 0.9, (-1.0, -2.0), 35, 17, seasonal_look),
+    "banepa-wx": Look("banepa-wx", "banepa_wet_110cm.tif", 1.1, (1.5, -1.0), 30, 18, wet_look),
 }
 
 
@@ -387,6 +455,9 @@ def regions(work: Path) -> dict[str, Region]:
         "banepa-sx": look("banepa-sx", "cross-platform and cross-season, fifth unseen look: 13 cm "
                                        "UAV orthophoto against a 0.9 m product of a dry season "
                                        "under scattered cloud, JPEG 35"),
+        "banepa-wx": look("banepa-wx", "cross-platform and cross-season, sixth unseen look: 13 cm "
+                                       "UAV orthophoto against a 1.1 m pushbroom product of the "
+                                       "wet season under uneven valley haze, JPEG 30"),
         "banepa-ss": replace(REGIONS["banepa-xp"], name="banepa-ss",
                              kind="same source: views and tiles from the 13 cm orthophoto",
                              satellite=(REGIONS["banepa-xp"].ortho,), preset={}),
@@ -439,7 +510,9 @@ def studies(work: Path) -> dict[str, list[Study]]:
         "gap4": [Study("gap4", found["banepa-px"], PIPELINE_BUDGET, full,
                        recipes=("long64", "wide64", "today", "wide64-ranges", "wide64-often"))],
         "gap5": [Study("gap5", found["banepa-sx"], PIPELINE_BUDGET, full,
-                       recipes=("wide64", "colour64", "today"))],
+                       recipes=("wide64", "colour64", "today", "mix64"))],
+        "gap6": [Study("gap6", found["banepa-wx"], PIPELINE_BUDGET, full,
+                       recipes=("wide64", "mix64", "today"))],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
@@ -524,7 +597,7 @@ def run_today(code: Path, data: Path, out: Path, config) -> dict:
 # Fields issue 13 added to TrainConfig: the baseline code has none of them.
 NEW_FIELDS = ("augment_shift", "augment_turn_deg", "augment_scale", "appearance",
               "appearance_strength", "appearance_probability", "photometric",
-              "appearance_colour")
+              "appearance_colour", "appearance_mix")
 # Each recipe's settings over the study's: "robust" is the issue-13 recipe as first measured
 # (images fed as they are), "standardised" the same with each image standardised per channel
 # inside the encoder (g2cl.model.standardise).
@@ -549,6 +622,12 @@ RECIPE_SETTINGS = {"today": {}, "robust": ROBUST,
                    # cross-talk, banepa-hx's desaturation, banepa-px's hue turn and saturation);
                    # tested on banepa-sx.
                    "colour64": {**WIDE64, "appearance_colour": 0.5},
+                   # wide64 with a second gap over part of half the randomised tiles
+                   # (appearance_mix 0.5: in smooth patches, or where the ground has a colour).
+                   # Set on 2026-12-21 from banepa-sx's, banepa-mx's and banepa-px's changes that
+                   # vary across a tile (cloud, vegetation, strips, a gradient), which no recipe
+                   # drew; tested on banepa-wx.
+                   "mix64": {**WIDE64, "appearance_mix": 0.5},
                    # Which of wide64's two changes does the work (2026-12-21, evening; seed 0 on
                    # banepa-px, no setting chosen on it): the wider ranges alone, on half the
                    # tiles as long64 has it, and the 80 % alone, at long64's strength 1.
@@ -560,7 +639,7 @@ RECIPE_SETTINGS = {"today": {}, "robust": ROBUST,
                    "both-sides": {**ROBUST, "appearance": "both"}}
 PARTS_RECIPES = ("robust", "no-appearance", "no-pose", "both-sides")
 # Runs recorded before the photometric setting fed their images as they were.
-OLDER_DEFAULTS = {"photometric": "none", "appearance_colour": 0.0}
+OLDER_DEFAULTS = {"photometric": "none", "appearance_colour": 0.0, "appearance_mix": 0.0}
 
 
 def finished(out: Path, config, recipe: str) -> dict | None:
@@ -720,6 +799,14 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   rule is not met (under 2 on the mean, seed 2 worse), so the pipeline keeps wide64 and
   appearance_colour stays 0 by default. banepa-sx is a harsher gap than the issue's: today's
   recipe falls 52.4 ± 4.1 points below same-source there (38 in the issue), wide64 33.0 ± 0.7.
+- banepa-wx's look (robust.wet_look, the gap6 study: 1.1 m, the wet season's lush vegetation,
+  valley haze from 0.08 to 0.40 in 250 m cells, gains 0.93 : 1.00 : 1.10, gamma 0.9, a
+  pushbroom's smear of 1.3 px along x and 0.4 px along y, luminance noise 3/255, JPEG 30) and
+  the mix64 recipe (wide64 with a second gap over part of half the randomised tiles) were fixed
+  and committed together on 2026-12-21, with the rule for adopting mix64 (a paired gain over
+  wide64 of at least 2 points on the mean over seeds 0-2, no seed worse), before any run of
+  either. mix64 was set from banepa-sx's, banepa-mx's and banepa-px's changes across a tile, so
+  those are not unseen for it; banepa-wx is unseen for wide64 and mix64.
 - parts (2026-12-21): the variants (no-appearance, no-pose, both-sides) and the two regions
   were fixed before the first run; nothing was chosen on them and no default changed after.
   banepa-ux was prepared again in a new work folder by the same steps, so its robust row here is
@@ -772,7 +859,7 @@ def merged(published: Path, new):
                              kind="stable").reset_index(drop=True)
 
 
-STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "ablation", "parts", "select")
+STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "ablation", "parts", "select")
 
 
 # The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting: wide64,
@@ -780,7 +867,7 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "ablation", "parts
 # views). The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
 # banepa-mx 2.48, banepa-sx 1.86, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
 PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
-                  "banepa-sx": "wide64",
+                  "banepa-sx": "wide64", "banepa-wx": "wide64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}
 
 
@@ -806,7 +893,9 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
              "2026-12-21.",
              "- **colour64**: wide64 with another sensor's bands and colour processing (band "
              "cross-talk, a hue turn, saturation) on half of the randomised tiles "
-             "(appearance_colour 0.5).", "",
+             "(appearance_colour 0.5).",
+             "- **mix64**: wide64 with a second sensor gap over part of half the randomised tiles, "
+             "in smooth patches or where the ground has a colour (appearance_mix 0.5).", "",
              "Every run: MobileNetV2, ImageNet weights, CPU, 2 cores shared with other jobs "
              "(seconds are slowed by them; results are not). Mean ± sample standard deviation "
              "over seeds; Δ is paired by seed.", ""]
@@ -827,6 +916,7 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
         lines += _paired(pivot, "standardised", "robust", f"{study}, {region}, standardised − robust")
         lines += _paired(pivot, "wide64", "long64", f"{study}, {region}, wide64 − long64")
         lines += _paired(pivot, "colour64", "wide64", f"{study}, {region}, colour64 − wide64")
+        lines += _paired(pivot, "mix64", "wide64", f"{study}, {region}, mix64 − wide64")
         for half in ("wide64-ranges", "wide64-often"):
             lines += _paired(pivot, half, "long64", f"{study}, {region}, {half} − long64")
         lines += _paired(pivot, "wide64", "today", f"{study}, {region}, wide64 − today")
@@ -841,7 +931,7 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     lines += _paired(select, "best", "last", "select (naip-xt with val blocks), best.pt by val − last.pt")
     lines += ["", "Same-source result minus the unseen gap's, R@1 points, paired by seed (the "
               "goal: within 10):", ""]
-    banepa = last[last["study"].isin(["gap", "gap2", "gap3", "gap4", "gap5"]) & (last["row"] == "8")]
+    banepa = last[last["study"].isin(["gap", "gap2", "gap3", "gap4", "gap5", "gap6"]) & (last["row"] == "8")]
     for recipe, here in banepa.groupby("recipe", sort=False):
         pivot = here.pivot_table(index="seed", columns="region", values="recall@1")
         for unseen in LOOKS:

@@ -90,6 +90,9 @@ class TrainConfig:
     # Chance that a randomised image also gets another sensor's bands and colour processing
     # (band cross-talk, a hue turn, saturation: SensorGapRanges.colour_chance); 0: never.
     appearance_colour: float = 0.0
+    # Chance that a randomised image also gets a second gap over part of it, in smooth patches
+    # or where the ground has a colour (SensorGapRanges.mix_chance); 0: never.
+    appearance_mix: float = 0.0
 
     # validation, run, device
     val_every: int = 1  # epochs between validations (when the index has 'val' locations); 0: never
@@ -227,9 +230,9 @@ def validate(config: TrainConfig, world_size: int = 1, source=None) -> None:
     if config.appearance not in APPEARANCE_SIDES:
         fail(f"appearance must be one of {', '.join(APPEARANCE_SIDES)}, not {config.appearance!r}")
     if (not 0 <= config.appearance_strength <= 2 or not 0 <= config.appearance_probability <= 1
-            or not 0 <= config.appearance_colour <= 1):
-        fail("appearance_strength must lie in [0, 2], appearance_probability and "
-             "appearance_colour in [0, 1]")
+            or not 0 <= config.appearance_colour <= 1 or not 0 <= config.appearance_mix <= 1):
+        fail("appearance_strength must lie in [0, 2], appearance_probability, "
+             "appearance_colour and appearance_mix in [0, 1]")
     per_batch = config.pairs_per_location * world_size
     if config.batch_size % per_batch:
         fail(f"batch_size {config.batch_size} must be a multiple of pairs_per_location x "

@@ -321,10 +321,12 @@ def _colour_jitter(x: Tensor, factors: Tensor) -> Tensor:
 
 
 def randomise_appearance(pixels: np.ndarray, seeds: np.ndarray, *, probability: float,
-                         strength: float, group: int = 1, colour: float = 0.0) -> np.ndarray:
+                         strength: float, group: int = 1, colour: float = 0.0,
+                         mix: float = 0.0) -> np.ndarray:
     """A copy of uint8 (N, S, S, 3) images, each given with chance ``probability`` its own
     sensor gap (geotiles.appearance, ranges at ``strength``; with chance ``colour`` within it,
-    another sensor's bands and colour processing).
+    another sensor's bands and colour processing; with chance ``mix``, a second gap over part of
+    the image).
 
     Rows come in consecutive groups of ``group`` images of one location (a batch's V pairs);
     colour transfer takes its reference from the image's group, i.e. another epoch's tile of
@@ -332,7 +334,7 @@ def randomise_appearance(pixels: np.ndarray, seeds: np.ndarray, *, probability: 
     by the caller, from which everything about that image is drawn; a group never straddles two
     DDP ranks, so a run is the same on any device and split over ranks (numpy on the CPU,
     before the images go to the device)."""
-    ranges = SensorGapRanges(colour_chance=colour).scaled(strength)
+    ranges = SensorGapRanges(colour_chance=colour, mix_chance=mix).scaled(strength)
     out = np.array(pixels, dtype=np.uint8, copy=True)
     for row, seed in enumerate(seeds):
         rng = np.random.default_rng(int(seed))

@@ -440,6 +440,7 @@ def _batch_images(trainer: Trainer, view_ids: np.ndarray, pair_draws: torch.Tens
                                       probability=config.appearance_probability,
                                       strength=config.appearance_strength,
                                       colour=config.appearance_colour,
+                                      mix=config.appearance_mix,
                                       group=config.pairs_per_location)
     pixels = torch.from_numpy(pixels)
     # Left channels-last after the permute: on a 2-core CPU MobileNetV2 trained about a fifth

@@ -12,7 +12,7 @@ Images are float RGB arrays in [0, 1] with shape (rows, cols, 3).
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from PIL import Image
@@ -266,6 +266,12 @@ class SensorGap:
     crosstalk: tuple[float, ...] = (0.0,) * 6  # crosstalk_matrix's off-diagonal shares
     hue_deg: float = 0.0
     saturation: float = 1.0
+    # A second gap over part of the image (drawn only where SensorGapRanges asks): its light and
+    # colour (not its noise or JPEG, which stay the product's) where ``mix_mask`` says.
+    second: SensorGap | None = None
+    mix_cell: float = 0.0  # > 0: patches of this share of the side; 0: keyed to ground colour
+    mix_hue_deg: float = 0.0  # ground colour: the direction in the opponent-colour plane
+    mix_cover: float = 0.5  # the share of the image the second gap covers, about
 
 
 @dataclass(frozen=True)
@@ -283,7 +289,13 @@ class SensorGapRanges:
     - JPEG quality 30..95, half the time; colour transfer from another image, a quarter;
     - with chance ``colour_chance`` (0 unless asked: g2cl's ``appearance_colour``), another
       sensor's bands and colour processing: each band leaking 0..6 % into each other one, the
-      hue turned by -12..12 degrees, saturation 0.7..1.3.
+      hue turned by -12..12 degrees, saturation 0.7..1.3;
+    - with chance ``mix_chance`` (0 unless asked: g2cl's ``appearance_mix``), a change that is
+      not the same across the image: a second gap, drawn from the same ranges, over part of it
+      (``mix_mask``): in smooth patches of 0.15..0.6 of the side (cloud shadow and veil, a
+      mosaic's seams, uneven light), or, a third of the time, where the ground has a colour (a
+      random direction in the opponent-colour plane: vegetation in another season, wet soil,
+      roofs of another sensor's rendering); covering 0.2..0.8 of the image.
     """
 
     gamma: tuple[float, float] = (0.75, 1.35)
@@ -303,6 +315,10 @@ class SensorGapRanges:
     hue_deg: tuple[float, float] = (-12.0, 12.0)
     saturation: tuple[float, float] = (0.7, 1.3)
     colour_chance: float = 0.0
+    mix_chance: float = 0.0
+    mix_cell: tuple[float, float] = (0.15, 0.6)
+    mix_cover: tuple[float, float] = (0.2, 0.8)
+    mix_keyed_chance: float = 1 / 3
 
     def scaled(self, strength: float) -> SensorGapRanges:
         """Every range's distance from neutral times ``strength`` (0: nothing changes)."""
@@ -321,13 +337,15 @@ class SensorGapRanges:
             transfer_chance=self.transfer_chance if strength > 0 else 0.0,
             crosstalk=around(self.crosstalk, 0.0), hue_deg=around(self.hue_deg, 0.0),
             saturation=around(self.saturation, 1.0),
-            colour_chance=self.colour_chance if strength > 0 else 0.0)
+            colour_chance=self.colour_chance if strength > 0 else 0.0,
+            mix_chance=self.mix_chance if strength > 0 else 0.0, mix_cell=self.mix_cell,
+            mix_cover=self.mix_cover, mix_keyed_chance=self.mix_keyed_chance)
 
 
 def draw_sensor_gap(rng: np.random.Generator, ranges: SensorGapRanges) -> SensorGap:
     """One gap, drawn in a fixed order (a seeded generator always gives the same; the colour
-    draws come last, and only when ``colour_chance`` > 0, so that ranges without them draw what
-    they always drew)."""
+    draws, then the mix's, come last, and only when their chance is > 0, so that ranges without
+    them draw what they always drew)."""
     gammas = tuple(float(g) for g in rng.uniform(*ranges.gamma, size=3))
     gains = tuple(float(g) for g in rng.uniform(*ranges.gain, size=3))
     blur = float(rng.uniform(*ranges.blur_sigma_px))
@@ -347,8 +365,46 @@ def draw_sensor_gap(rng: np.random.Generator, ranges: SensorGapRanges) -> Sensor
         colour = dict(crosstalk=tuple(float(c) for c in rng.uniform(*ranges.crosstalk, size=6)),
                       hue_deg=float(rng.uniform(*ranges.hue_deg)),
                       saturation=float(rng.uniform(*ranges.saturation)))
+    mix = {}
+    if ranges.mix_chance > 0 and rng.random() < ranges.mix_chance:
+        keyed = bool(rng.random() < ranges.mix_keyed_chance)
+        mix = dict(mix_cell=0.0 if keyed else float(rng.uniform(*ranges.mix_cell)),
+                   mix_hue_deg=float(rng.uniform(0.0, 360.0)),
+                   mix_cover=float(rng.uniform(*ranges.mix_cover)),
+                   second=draw_sensor_gap(rng, replace(ranges, mix_chance=0.0)))
     return SensorGap(gammas, gains, blur, factor, haze, contrast, shadow, angle, offset, noise,
-                     quality, transfer, **colour)
+                     quality, transfer, **colour, **mix)
+
+
+def smooth_field(rng: np.random.Generator, rows: int, cols: int, cell_px: float) -> np.ndarray:
+    """Smooth random relief (rows, cols), about zero-mean and unit-spread: unit Gaussian noise on
+    a grid of ``cell_px`` cells, spread bicubically."""
+    cells = (max(1, int(rows / cell_px)) + 2, max(1, int(cols / cell_px)) + 2)
+    grid = rng.normal(size=cells).astype(np.float32)
+    # The grid's outer cells lie beyond the image: the field has no edge of its own there.
+    big = Image.fromarray(grid).resize((int(round(cells[1] * cell_px)), int(round(cells[0] * cell_px))),
+                                       Image.Resampling.BICUBIC)
+    field = np.asarray(big, np.float32)
+    top, left = (field.shape[0] - rows) // 2, (field.shape[1] - cols) // 2
+    return field[top:top + rows, left:left + cols]
+
+
+def mix_mask(image: np.ndarray, gap: SensorGap, rng: np.random.Generator) -> np.ndarray:
+    """Where ``gap.second`` applies, in [0, 1] (rows, cols, 1): about ``gap.mix_cover`` of the
+    pixels past a soft edge. Patches (``mix_cell`` > 0): a smooth random field of cells that
+    share of the side. Keyed to ground colour (``mix_cell`` 0): the pixels' opponent colour
+    (red - green, yellow - blue) along the direction ``mix_hue_deg``, lightly smoothed."""
+    rows, cols = image.shape[:2]
+    if gap.mix_cell > 0:
+        key = smooth_field(rng, rows, cols, gap.mix_cell * max(rows, cols))
+    else:
+        red_green = image[..., 0] - image[..., 1]
+        yellow_blue = 0.5 * (image[..., 0] + image[..., 1]) - image[..., 2]
+        angle = np.deg2rad(gap.mix_hue_deg)
+        key = masked_blur((np.cos(angle) * red_green + np.sin(angle) * yellow_blue)[..., None], 1.0)[..., 0]
+    level = np.quantile(key, 1.0 - gap.mix_cover)
+    spread = max(float(key.std()), 1e-6)
+    return np.clip((key - level) / spread + 0.5, 0.0, 1.0).astype(np.float32)[..., None]
 
 
 def apply_sensor_gap(image: np.ndarray, gap: SensorGap, rng: np.random.Generator,
@@ -356,9 +412,22 @@ def apply_sensor_gap(image: np.ndarray, gap: SensorGap, rng: np.random.Generator
     """A new float image in [0, 1]: colour transfer (when drawn and a ``reference`` is given),
     then in the order light meets them: shadow (ground), haze (atmosphere), blur and resampling
     (optics, product resolution), band cross-talk and hue (the sensor's bands), gains, gamma and
-    saturation (colour processing), contrast, noise (sensor), JPEG (product); ``rng`` draws the
-    noise."""
-    out = image.astype(np.float32)
+    saturation (colour processing), contrast; where a second gap is drawn, its own such changes
+    blended in over its mask (:func:`mix_mask`); then noise (sensor) and JPEG (product). ``rng``
+    draws the noise and the mask's patches."""
+    out = _light_and_colour(image.astype(np.float32), gap, reference)
+    if gap.second is not None:
+        mask = mix_mask(image.astype(np.float32), gap, rng)
+        other = _light_and_colour(image.astype(np.float32), gap.second, reference)
+        out = out * (1.0 - mask) + other * mask
+    out = add_noise(out, gap.noise_sigma, rng)
+    if gap.jpeg_quality < 100:
+        out = jpeg_round_trip(out, gap.jpeg_quality)
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def _light_and_colour(out: np.ndarray, gap: SensorGap, reference: np.ndarray | None) -> np.ndarray:
+    """apply_sensor_gap's changes before the sensor's noise and the product's JPEG."""
     if gap.transfer and reference is not None:
         out = colour_transfer(out, reference.astype(np.float32))
     if gap.shadow_strength > 0.0:
@@ -372,8 +441,4 @@ def apply_sensor_gap(image: np.ndarray, gap: SensorGap, rng: np.random.Generator
     out = channel_gamma(white_balance(out, gap.gains), gap.gammas)
     if gap.saturation != 1.0:
         out = np.clip(scale_saturation(out, gap.saturation), 0.0, 1.0)
-    out = scale_contrast(out, gap.contrast)
-    out = add_noise(out, gap.noise_sigma, rng)
-    if gap.jpeg_quality < 100:
-        out = jpeg_round_trip(out, gap.jpeg_quality)
-    return np.clip(out, 0.0, 1.0).astype(np.float32)
+    return scale_contrast(out, gap.contrast)

@@ -22,6 +22,7 @@ from geotiles.appearance import (
     draw_sensor_gap,
     hue_rotation,
     masked_blur,
+    mix_mask,
     jpeg_round_trip,
     resample,
     scale_saturation,
@@ -178,3 +179,81 @@ def test_training_randomisation_is_seeded_per_image_and_honours_its_probability(
         randomise_appearance(pixels, seeds + 1, probability=1.0, strength=1.0, group=2)[0:1],
         randomise_appearance(pixels[:2], seeds[:2] + 1, probability=1.0, strength=1.0,
                              group=2)[0:1])
+
+
+# --- a second gap over part of the image (appearance_mix) ----------------------------------------
+
+
+def test_the_mix_draws_come_only_when_asked_and_leave_the_rest_as_drawn_before():
+    coloured = SensorGapRanges(colour_chance=0.5).scaled(1.5)
+    before = [draw_sensor_gap(np.random.default_rng(s), coloured) for s in range(60)]
+    assert all(g.second is None for g in before)
+    asked = [draw_sensor_gap(np.random.default_rng(s), dataclasses.replace(coloured, mix_chance=0.5))
+             for s in range(60)]
+    mixed = [g for g in asked if g.second is not None]
+    assert 15 <= len(mixed) <= 45  # about half of 60
+    # The mix draws come after everything else, the colour draws included.
+    neutral = dict(second=None, mix_cell=0.0, mix_hue_deg=0.0, mix_cover=0.5)
+    assert all(dataclasses.replace(a, **neutral) == b for a, b in zip(asked, before))
+    # Patches of 0.15..0.6 of the side, or (about a third) keyed to ground colour; covering
+    # 0.2..0.8; the second gap has no second of its own.
+    keyed = [g for g in mixed if g.mix_cell == 0.0]
+    assert 2 <= len(keyed) <= len(mixed) - 2
+    assert all(0.15 <= g.mix_cell <= 0.6 for g in mixed if g not in keyed)
+    assert all(0.2 <= g.mix_cover <= 0.8 and g.second.second is None for g in mixed)
+    assert SensorGapRanges(mix_chance=0.5).scaled(0.0).mix_chance == 0.0
+
+
+def test_patches_of_a_second_gap_cover_their_share_in_smooth_blobs_and_change_only_there():
+    image = np.random.default_rng(8).uniform(0.2, 0.8, (96, 96, 3)).astype(np.float32)
+    darker = SensorGap(gains=(0.5, 0.5, 0.5))
+    gap = SensorGap(second=darker, mix_cell=0.3, mix_cover=0.4)
+    mask = mix_mask(image, gap, np.random.default_rng(7))[..., 0]
+    assert abs(mask.mean() - 0.4) < 0.05
+    # Smooth: neighbouring pixels differ little; patches, not speckle: mostly 0 or 1.
+    assert np.abs(np.diff(mask, axis=0)).max() < 0.35 and np.abs(np.diff(mask, axis=1)).max() < 0.35
+    assert ((mask < 0.01) | (mask > 0.99)).mean() > 0.4
+    out = apply_sensor_gap(image, gap, np.random.default_rng(7))  # the same draws: the same mask
+    untouched, covered = mask == 0.0, mask == 1.0
+    assert np.allclose(out[untouched], image[untouched], atol=1e-6)
+    assert np.allclose(out[covered], 0.5 * image[covered], atol=1e-6)
+
+
+def test_a_colour_keyed_second_gap_follows_the_ground_colour():
+    # Vegetation on the left half, red roofs on the right.
+    image = constant((0.2, 0.5, 0.2), px=32)
+    image[:, 16:] = (0.6, 0.3, 0.25)
+    darker = SensorGap(gains=(0.5, 0.5, 0.5))
+    towards_red = apply_sensor_gap(image, SensorGap(second=darker, mix_hue_deg=0.0, mix_cover=0.5),
+                                   np.random.default_rng(0))
+    # The key is red - green: the roofs take the second gap, the vegetation keeps the first
+    # (away from the seam, which the key's light smoothing softens).
+    assert np.allclose(towards_red[:, :13], image[:, :13], atol=1e-6)
+    assert np.allclose(towards_red[:, 19:], 0.5 * image[:, 19:], atol=1e-6)
+    # Turned half a circle, the key picks the vegetation instead.
+    towards_green = apply_sensor_gap(image, SensorGap(second=darker, mix_hue_deg=180.0, mix_cover=0.5),
+                                     np.random.default_rng(0))
+    assert np.allclose(towards_green[:, :13], 0.5 * image[:, :13], atol=1e-6)
+    assert np.allclose(towards_green[:, 19:], image[:, 19:], atol=1e-6)
+
+
+def test_a_mixed_gap_keeps_one_noise_and_one_jpeg_for_the_whole_product():
+    image = constant(0.5, px=32)
+    second = SensorGap(noise_sigma=0.2, jpeg_quality=10)  # its noise and JPEG are not applied
+    gap = SensorGap(second=second, mix_cell=0.3, mix_cover=0.5)
+    assert np.allclose(apply_sensor_gap(image, gap, np.random.default_rng(1)), image, atol=1e-6)
+
+
+def test_training_randomisation_with_a_mix_is_seeded_and_checked_in_the_config():
+    from g2cl.config import TrainConfig, validate
+    from g2cl.data import randomise_appearance
+    from geotiles.errors import InputError
+
+    pixels = np.random.default_rng(5).integers(0, 256, (8, 24, 24, 3), dtype=np.uint8)
+    seeds = np.arange(8) * 1000 + 7
+    first = randomise_appearance(pixels, seeds, probability=1.0, strength=1.5, mix=1.0)
+    assert np.array_equal(first, randomise_appearance(pixels, seeds, probability=1.0, strength=1.5, mix=1.0))
+    plain = randomise_appearance(pixels, seeds, probability=1.0, strength=1.5)
+    assert not np.array_equal(first, plain)
+    with pytest.raises(InputError, match="appearance_mix"):
+        validate(TrainConfig(index="x", appearance_mix=1.5))

@@ -129,3 +129,34 @@ def test_the_pansharp_look_keeps_luminance_detail_and_coarsens_colour():
     # The grey stripes survive as luminance steps; the colour columns do not survive as colour.
     assert np.abs(np.diff((out @ weights)[8:24, 4:28], axis=1)).mean() > 40
     assert colour_steps(out) < 0.25 * colour_steps(rgb)
+
+
+def test_the_wet_look_deepens_vegetation_hazes_unevenly_and_smears_along_x(monkeypatch):
+    import numpy as np
+
+    # Left half vegetation (green excess 75 of 255), right half grey.
+    rgb = np.zeros((96, 96, 3), np.uint8)
+    rgb[:, :48] = (60, 130, 50)
+    rgb[:, 48:] = (110, 110, 110)
+    out = robust.wet_look(rgb, np.random.default_rng(0), 95, gsd_m=1.1).astype(np.float32)
+    monkeypatch.setattr(robust, "WET_DEEPEN", 0.0)  # the same haze and noise, vegetation as it was
+    dry = robust.wet_look(rgb, np.random.default_rng(0), 95, gsd_m=1.1).astype(np.float32)
+    # The grey side has no green excess: untouched by the season (JPEG aside).
+    assert np.abs(out[8:-8, 56:-8] - dry[8:-8, 56:-8]).mean() < 1.0
+    # The vegetation darker (60 % of the way to 0.75 of itself) and greener (saturation 1.4).
+    lush, plain = out[8:-8, 8:40].mean(axis=(0, 1)), dry[8:-8, 8:40].mean(axis=(0, 1))
+    assert lush.mean() < plain.mean() - 5
+    assert lush[1] - 0.5 * (lush[0] + lush[2]) > plain[1] - 0.5 * (plain[0] + plain[2])
+    # Haze varies across the scene: the grey side's brightness is not one level.
+    rows = dry[8:-8, 56:-8].mean(axis=(1, 2))
+    cols = dry[8:-8, 56:-8].mean(axis=(0, 2))
+    assert max(rows.max() - rows.min(), cols.max() - cols.min()) > 3.0
+    # The smear: a vertical edge (across x) spreads wider than a horizontal one (across y).
+    step = np.zeros((64, 64, 3), np.uint8)
+    step[:, 32:] = 200
+    across_x = robust.wet_look(step, np.random.default_rng(1), 100).astype(np.float32)
+    across_y = robust.wet_look(np.ascontiguousarray(step.transpose(1, 0, 2)), np.random.default_rng(1),
+                               100).astype(np.float32)
+    ramp_x = across_x[20:44, 28:36].mean(axis=(0, 2))
+    ramp_y = across_y[28:36, 20:44].mean(axis=(1, 2))
+    assert np.abs(np.diff(ramp_x)).max() < 0.8 * np.abs(np.diff(ramp_y)).max()

@@ -865,7 +865,7 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "ablation"
 # The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting: wide64,
 # long64 until 2026-12-21, where the map reaches the encoder at least 1.5 times coarser than the
 # views). The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
-# banepa-mx 2.48, banepa-sx 1.86, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
+# banepa-mx 2.48, banepa-wx 2.27, banepa-sx 1.86, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
 PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
                   "banepa-sx": "wide64", "banepa-wx": "wide64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}

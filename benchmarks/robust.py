@@ -125,6 +125,10 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   at least 2 points of Recall@1 on the mean and no seed is worse. Issue 13's goal is then
   judged on banepa-wx with the recipe that rule gives. mix64 on banepa-sx (gap5), where wide64's
   runs exist, is a check on a look it was set from, not a test.
+- ``floor`` (2026-12-21, after gap6's first seed): banepa-rx, the orthophoto area-averaged to
+  banepa-wx's 1.1 m and shifted as it is, with no other change: how much of a coarse map's
+  distance from same-source is its resolution alone, which no appearance randomisation can give
+  back. Run with wide64, the pipeline's pick there (the same 2.27 gap); nothing is chosen on it.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``parts`` (2026-12-21): which parts of the robust recipe earn their place. The robust recipe
@@ -429,6 +433,9 @@ LOOKS = {
     "banepa-px": Look("banepa-px", "banepa_pansharp_100cm.tif", 1.0, (1.0, 2.5), 30, 16, pansharp_look),
     "banepa-sx": Look("banepa-sx", "banepa_season_90cm.tif", 0.9, (-1.0, -2.0), 35, 17, seasonal_look),
     "banepa-wx": Look("banepa-wx", "banepa_wet_110cm.tif", 1.1, (1.5, -1.0), 30, 18, wet_look),
+    # banepa-wx's resolution and shift with no look at all: what the coarser map alone costs.
+    "banepa-rx": Look("banepa-rx", "banepa_plain_110cm.tif", 1.1, (1.5, -1.0), 100, 0,
+                      lambda rgb, rng, quality, valid: rgb),
 }
 
 
@@ -458,6 +465,9 @@ def regions(work: Path) -> dict[str, Region]:
         "banepa-wx": look("banepa-wx", "cross-platform and cross-season, sixth unseen look: 13 cm "
                                        "UAV orthophoto against a 1.1 m pushbroom product of the "
                                        "wet season under uneven valley haze, JPEG 30"),
+        "banepa-rx": look("banepa-rx", "cross-platform, resolution only: 13 cm UAV orthophoto "
+                                       "against itself area-averaged to 1.1 m and shifted as "
+                                       "banepa-wx is, with no other change"),
         "banepa-ss": replace(REGIONS["banepa-xp"], name="banepa-ss",
                              kind="same source: views and tiles from the 13 cm orthophoto",
                              satellite=(REGIONS["banepa-xp"].ortho,), preset={}),
@@ -525,6 +535,8 @@ def studies(work: Path) -> dict[str, list[Study]]:
                         {**PIPELINE_BUDGET, **{k: RECIPE_SETTINGS["long64"][k] for k in ("image_size", "epochs")}},
                         full, recipes=PARTS_RECIPES)],
         # At the ablation's budget: the pipeline's did not fit the CPU time left.
+        # banepa-wx's resolution gap alone, at the budget the pipeline gives it (wide64).
+        "floor": [Study("floor", found["banepa-rx"], PIPELINE_BUDGET, full, recipes=("wide64",))],
         "select": [Study("select", found["naip-xt"], {**ablation, "val_every": 1}, full,
                          recipes=("robust",), val_fraction=0.1)],
     }
@@ -859,7 +871,8 @@ def merged(published: Path, new):
                              kind="stable").reset_index(drop=True)
 
 
-STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "ablation", "parts", "select")
+STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "floor", "ablation", "parts",
+               "select")
 
 
 # The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting: wide64,
@@ -867,7 +880,7 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "ablation"
 # views). The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
 # banepa-mx 2.48, banepa-wx 2.27, banepa-sx 1.86, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
 PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
-                  "banepa-sx": "wide64", "banepa-wx": "wide64",
+                  "banepa-sx": "wide64", "banepa-wx": "wide64", "banepa-rx": "wide64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}
 
 
@@ -931,7 +944,8 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     lines += _paired(select, "best", "last", "select (naip-xt with val blocks), best.pt by val − last.pt")
     lines += ["", "Same-source result minus the unseen gap's, R@1 points, paired by seed (the "
               "goal: within 10):", ""]
-    banepa = last[last["study"].isin(["gap", "gap2", "gap3", "gap4", "gap5", "gap6"]) & (last["row"] == "8")]
+    banepa = last[last["study"].isin(["gap", "gap2", "gap3", "gap4", "gap5", "gap6", "floor"])
+                  & (last["row"] == "8")]
     for recipe, here in banepa.groupby("recipe", sort=False):
         pivot = here.pivot_table(index="seed", columns="region", values="recall@1")
         for unseen in LOOKS:

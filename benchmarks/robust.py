@@ -966,13 +966,19 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     return target
 
 
-def _today_at(clock: str) -> float:
-    """The Unix time of HH:MM UTC today."""
-    from datetime import datetime, timezone
+def _clock_time(clock: str, now: float | None = None) -> float:
+    """The Unix time of HH:MM UTC nearest to ``now`` (within 12 hours either way): 00:20 asked
+    at 23:30 is the coming midnight's, not the past one's; 23:00 asked at 23:30 is past."""
+    from datetime import datetime, timedelta, timezone
 
     hours, minutes = (int(part) for part in clock.split(":"))
-    return datetime.now(timezone.utc).replace(hour=hours, minute=minutes, second=0,
-                                              microsecond=0).timestamp()
+    moment = datetime.fromtimestamp(time.time() if now is None else now, timezone.utc)
+    at = moment.replace(hour=hours, minute=minutes, second=0, microsecond=0)
+    if at - moment > timedelta(hours=12):
+        at -= timedelta(days=1)
+    elif moment - at >= timedelta(hours=12):
+        at += timedelta(days=1)
+    return at.timestamp()
 
 
 def main(argv=None) -> int:
@@ -992,7 +998,7 @@ def main(argv=None) -> int:
     code = Path(args.baseline_code).resolve() if args.baseline_code else None
     progress = not args.quiet and sys.stderr.isatty()
     recipes = args.recipes.split(",") if args.recipes else None
-    start_until = _today_at(args.start_until) if args.start_until else None
+    start_until = _clock_time(args.start_until) if args.start_until else None
     catalogue = studies(work)
     if not args.table_only:
         for name in args.studies.split(","):

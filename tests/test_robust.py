@@ -160,3 +160,18 @@ def test_the_wet_look_deepens_vegetation_hazes_unevenly_and_smears_along_x(monke
     ramp_x = across_x[20:44, 28:36].mean(axis=(0, 2))
     ramp_y = across_y[28:36, 20:44].mean(axis=(1, 2))
     assert np.abs(np.diff(ramp_x)).max() < 0.8 * np.abs(np.diff(ramp_y)).max()
+
+
+def test_start_until_is_the_clock_time_nearest_now_across_midnight():
+    from datetime import datetime, timezone
+
+    def at(text):
+        return datetime.fromisoformat(text).replace(tzinfo=timezone.utc).timestamp()
+
+    now = at("2026-12-21T23:30:00")
+    assert robust._clock_time("00:20", now) == at("2026-12-22T00:20:00")  # the coming midnight's
+    assert robust._clock_time("23:00", now) == at("2026-12-21T23:00:00")  # already past
+    assert robust._clock_time("23:45", now) == at("2026-12-21T23:45:00")
+    morning = at("2026-12-22T00:10:00")
+    assert robust._clock_time("23:50", morning) == at("2026-12-21T23:50:00")  # last night's: past
+    assert robust._clock_time("00:40", morning) == at("2026-12-22T00:40:00")

@@ -124,7 +124,10 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   takes appearance_mix 0.5 if, over seeds 0-2 on banepa-wx, mix64's paired gain over wide64 is
   at least 2 points of Recall@1 on the mean and no seed is worse. Issue 13's goal is then
   judged on banepa-wx with the recipe that rule gives. mix64 on banepa-sx (gap5), where wide64's
-  runs exist, is a check on a look it was set from, not a test.
+  runs exist, is a check on a look it was set from, not a test. Measured (3 seeds): mix64 over
+  wide64 -1.8, +6.6, +14.9 (mean +6.6 ± 8.4): the mean passes, but seed 0 is worse, so the rule
+  is not met and the pipeline keeps wide64 (74.0 ± 5.3, 19.6 ± 5.3 below banepa-ss; today's
+  recipe 31.1 ± 3.5, 59.0 ± 6.0 below).
 - ``floor`` (2026-12-21, after gap6's first seed): banepa-rx, the orthophoto area-averaged to
   banepa-wx's 1.1 m and shifted as it is, with no other change: how much of a coarse map's
   distance from same-source is its resolution alone, which no appearance randomisation can give
@@ -818,7 +821,12 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   and committed together on 2026-12-21, with the rule for adopting mix64 (a paired gain over
   wide64 of at least 2 points on the mean over seeds 0-2, no seed worse), before any run of
   either. mix64 was set from banepa-sx's, banepa-mx's and banepa-px's changes across a tile, so
-  those are not unseen for it; banepa-wx is unseen for wide64 and mix64.
+  those are not unseen for it; banepa-wx is unseen for wide64 and mix64. Measured (3 seeds):
+  mix64 over wide64 -1.8, +6.6, +14.9 (mean +6.6 ± 8.4). The mean passes the rule's 2 points but
+  seed 0 is worse, so the rule is not met: the pipeline keeps wide64 and appearance_mix stays 0
+  by default. wide64's seeds spread widely here (77.0, 77.0, 67.9); mix64's less (75.2, 83.6,
+  82.8). banepa-wx is a harsher gap than the issue's: today's recipe falls 59.0 ± 6.0 points
+  below same-source, wide64 19.6 ± 5.3.
 - parts (2026-12-21): the variants (no-appearance, no-pose, both-sides) and the two regions
   were fixed before the first run; nothing was chosen on them and no default changed after.
   banepa-ux was prepared again in a new work folder by the same steps, so its robust row here is

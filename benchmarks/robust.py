@@ -132,6 +132,7 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   banepa-wx's 1.1 m and shifted as it is, with no other change: how much of a coarse map's
   distance from same-source is its resolution alone, which no appearance randomisation can give
   back. Run with wide64, the pipeline's pick there (the same 2.27 gap); nothing is chosen on it.
+  Measured (3 seeds): 92.1 ± 0.9, 1.5 ± 0.8 below banepa-ss, against banepa-wx's 19.6 ± 5.3.
 - ``ablation``: naip-xt's ablation rows 1 (L_P) and 8 (L_P + L_G) with the robust recipe, at
   the ablation's budget (benchmarks/results/ablation_naip-xt.md has today's).
 - ``parts`` (2026-12-21): which parts of the robust recipe earn their place. The robust recipe
@@ -826,7 +827,8 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   seed 0 is worse, so the rule is not met: the pipeline keeps wide64 and appearance_mix stays 0
   by default. wide64's seeds spread widely here (77.0, 77.0, 67.9); mix64's less (75.2, 83.6,
   82.8). banepa-wx is a harsher gap than the issue's: today's recipe falls 59.0 ± 6.0 points
-  below same-source, wide64 19.6 ± 5.3.
+  below same-source, wide64 19.6 ± 5.3. The floor study's banepa-rx (banepa-wx's resolution and
+  shift, no look) is 1.5 ± 0.8 below with wide64: nearly all of banepa-wx's distance is its look.
 - parts (2026-12-21): the variants (no-appearance, no-pose, both-sides) and the two regions
   were fixed before the first run; nothing was chosen on them and no default changed after.
   banepa-ux was prepared again in a new work folder by the same steps, so its robust row here is

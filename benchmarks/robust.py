@@ -826,7 +826,8 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   mix64 over wide64 -1.8, +6.6, +14.9 (mean +6.6 ± 8.4). The mean passes the rule's 2 points but
   seed 0 is worse, so the rule is not met: the pipeline keeps wide64 and appearance_mix stays 0
   by default. wide64's seeds spread widely here (77.0, 77.0, 67.9); mix64's less (75.2, 83.6,
-  82.8). banepa-wx is a harsher gap than the issue's: today's recipe falls 59.0 ± 6.0 points
+  82.8). On banepa-sx, a look mix64 was set from (so a check, not a test), it gave +7.3, +13.1
+  and +13.2 over wide64 (71.8 ± 3.2 against 60.6 ± 1.0). banepa-wx is a harsher gap than the issue's: today's recipe falls 59.0 ± 6.0 points
   below same-source, wide64 19.6 ± 5.3. The floor study's banepa-rx (banepa-wx's resolution and
   shift, no look) is 1.5 ± 0.8 below with wide64: nearly all of banepa-wx's distance is its look.
 - parts (2026-12-21): the variants (no-appearance, no-pose, both-sides) and the two regions

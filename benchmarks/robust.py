@@ -318,16 +318,19 @@ SEASON_CLOUD_RGB = np.array([0.92, 0.93, 0.95], np.float32)
 SEASON_BLUR_PX, SEASON_NOISE = 0.7, 3.0
 
 
-def cloud_field(rng: np.random.Generator, rows: int, cols: int, cell_px: float) -> np.ndarray:
-    """A smooth random cover in [0, 1] (rows, cols): unit noise on a grid of ``cell_px`` cells,
-    spread bicubically, where it stands above 0.8 (about a fifth of the ground, in blobs a few
-    cells wide), ramping to full over another 0.6."""
+def relief(rng: np.random.Generator, rows: int, cols: int, cell_px: float) -> np.ndarray:
+    """Smooth random relief (rows, cols): unit noise on a grid of ``cell_px`` cells, spread
+    bicubically over the image (the looks' clouds and haze)."""
     from PIL import Image
 
     grid = rng.normal(size=(int(rows / cell_px) + 2, int(cols / cell_px) + 2)).astype(np.float32)
-    field = np.asarray(Image.fromarray(grid).resize((cols, rows), Image.Resampling.BICUBIC),
-                       np.float32)
-    return np.clip((field - 0.8) / 0.6, 0.0, 1.0)
+    return np.asarray(Image.fromarray(grid).resize((cols, rows), Image.Resampling.BICUBIC), np.float32)
+
+
+def cloud_field(rng: np.random.Generator, rows: int, cols: int, cell_px: float) -> np.ndarray:
+    """A smooth random cover in [0, 1] (rows, cols): :func:`relief` where it stands above 0.8
+    (about a fifth of the ground, in blobs a few cells wide), ramping to full over another 0.6."""
+    return np.clip((relief(rng, rows, cols, cell_px) - 0.8) / 0.6, 0.0, 1.0)
 
 
 def seasonal_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
@@ -384,7 +387,6 @@ def wet_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     0.08 to 0.40 across the scene as a smooth random field of 250 m cells; another sensor's
     balance (gains 0.93, 1.00, 1.10) and gamma 0.9; a pushbroom's smear (blur sigma 1.3 px
     along x, 0.4 px along y); noise of 3/255 on luminance; then JPEG."""
-    from PIL import Image
     from scipy import ndimage
 
     from geotiles.appearance import scale_saturation, tone_curve, white_balance
@@ -395,12 +397,10 @@ def wet_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     lush = WET_DEEPEN * np.clip(green / WET_GREEN_SPAN, 0.0, 1.0)[..., None]
     deep = np.clip(scale_saturation(x * np.float32(WET_DARKEN), WET_SATURATION), 0, 1)
     x = x * (1 - lush) + deep * lush
-    cell = WET_HAZE_CELL_M / gsd_m
-    grid = rng.normal(size=(int(rows / cell) + 2, int(cols / cell) + 2)).astype(np.float32)
-    relief = np.asarray(Image.fromarray(grid).resize((cols, rows), Image.Resampling.BICUBIC), np.float32)
+    field = relief(rng, rows, cols, WET_HAZE_CELL_M / gsd_m)
     low, high = WET_HAZE
-    spread = max(float(relief.max() - relief.min()), 1e-6)
-    haze = (low + (high - low) * (relief - relief.min()) / spread)[..., None]
+    spread = max(float(field.max() - field.min()), 1e-6)
+    haze = (low + (high - low) * (field - field.min()) / spread)[..., None]
     x = x * (1 - haze) + WET_AIRLIGHT * haze
     x = tone_curve(white_balance(np.clip(x, 0, 1), WET_GAINS), WET_GAMMA)
     weights = np.ones((rows, cols), np.float32) if valid is None else valid.astype(np.float32)

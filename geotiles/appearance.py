@@ -415,11 +415,11 @@ def apply_sensor_gap(image: np.ndarray, gap: SensorGap, rng: np.random.Generator
     saturation (colour processing), contrast; where a second gap is drawn, its own such changes
     blended in over its mask (:func:`mix_mask`); then noise (sensor) and JPEG (product). ``rng``
     draws the noise and the mask's patches."""
-    out = _light_and_colour(image.astype(np.float32), gap, reference)
+    image = image.astype(np.float32)  # the changes make new arrays: both gaps may share it
+    out = _light_and_colour(image, gap, reference)
     if gap.second is not None:
-        mask = mix_mask(image.astype(np.float32), gap, rng)
-        other = _light_and_colour(image.astype(np.float32), gap.second, reference)
-        out = out * (1.0 - mask) + other * mask
+        mask = mix_mask(image, gap, rng)
+        out = out * (1.0 - mask) + _light_and_colour(image, gap.second, reference) * mask
     out = add_noise(out, gap.noise_sigma, rng)
     if gap.jpeg_quality < 100:
         out = jpeg_round_trip(out, gap.jpeg_quality)

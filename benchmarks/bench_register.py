@@ -114,10 +114,10 @@ def measure_views(region: Region, work: Path, k: int, device: str, progress: boo
     gallery = gallery_tiles(index)
     embed = dict(image_size=config.image_size, device=device, progress=progress)
     gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
-                                    **embed)
+                                    view="satellite", **embed)
     started = time.perf_counter()
     query_features = embed_images(encoder, [index.image_path(p) for p in queries["image"]],
-                                  headings=queries["heading_deg"].to_numpy(), **embed)
+                                  headings=queries["heading_deg"].to_numpy(), view="uav", **embed)
     embedded = time.perf_counter()
     evaluation = evaluate_features(queries, query_features, gallery, gallery_features,
                                    index.locations, temperature=config.tau, device=device)

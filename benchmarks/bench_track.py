@@ -349,14 +349,15 @@ def bench_explore() -> None:
     gallery = gallery_tiles(index)
     embed = dict(image_size=train_config.image_size)
     gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
-                                    **embed)
+                                    view="satellite", **embed)
     # The dataset copy also holds the benchmark's flights: keep only the exploratory ones.
     mine = tuple(f"{spec['pattern']}-s{spec['seed']}:" for spec in EXPLORE_FLIGHTS)
     frames = index.uav()
     ids = sorted(i for i in frames["sequence_id"].unique() if i.startswith(mine))
     flights = []
     for sequence in index_sequences(index, ids):
-        features = embed_images(encoder, sequence.images, headings=sequence.heading_deg, **embed)
+        features = embed_images(encoder, sequence.images, headings=sequence.heading_deg,
+                                  view="uav", **embed)
         ids, similarities = location_similarities(features, gallery_features,
                                                   gallery["location_id"])
         flights.append((sequence, similarities))

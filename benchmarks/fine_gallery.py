@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     truth = queries[["lon", "lat"]].to_numpy(np.float64)
     embed = dict(image_size=config.image_size, device=device, progress=progress)
     query_features = embed_images(encoder, [index.image_path(p) for p in queries["image"]],
-                                  headings=queries["heading_deg"].to_numpy(), **embed)
+                                  headings=queries["heading_deg"].to_numpy(), view="uav", **embed)
 
     lines = [f"# Localisation against a finer gallery on `{region.name}`", "",
              f"Model: `{checkpoint.relative_to(work)}` (the pushed recipe). Queries: the "
@@ -98,7 +98,7 @@ def main(argv=None) -> int:
         started = time.perf_counter()
         gallery = gallery_tiles(gallery_index)
         features = embed_images(encoder, [gallery_index.image_path(p) for p in gallery["location"]],
-                                **embed)
+                                view="satellite", **embed)
         for k in REFINE_KS:
             table = localise_features(query_features, features, gallery, temperature=config.tau,
                                       refine_k=k, device=device)

@@ -128,6 +128,20 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   wide64 -1.8, +6.6, +14.9 (mean +6.6 ± 8.4): the mean passes, but seed 0 is worse, so the rule
   is not met and the pipeline keeps wide64 (74.0 ± 5.3, 19.6 ± 5.3 below banepa-ss; today's
   recipe 31.1 ± 3.5, 59.0 ± 6.0 below).
+- ``perview64`` (2026-12-22): wide64 with per-view batch norm (TrainConfig.batch_norm =
+  "per-view", g2cl.model.keep_statistics_per_view): every weight still shared by the two views,
+  the scale and shift of each batch norm too, but each view normalised by its own statistics,
+  in training (its half of the batch) and after it (its own running statistics: the map's for
+  tiles, the photos' for views). A look's overall colour, contrast, haze and sharpness move the
+  channel statistics of every layer; this takes them out at every layer, where the standardised
+  recipe took them out of the input only. It has no setting, and it was set from no look: it
+  came from reading how the encoder meets two products in one batch, after the gap6 runs and
+  before any run of it. So banepa-wx and banepa-sx are both unseen for it. The rule for adopting
+  it, written with it before any run: the pipeline's coarse-map budget takes batch_norm
+  "per-view" if, over seeds 0-2 on each of banepa-wx (gap6) and banepa-sx (gap5), its paired
+  gain over wide64 is at least 2 points of Recall@1 on the mean, and at most one of the six
+  seeds is worse. Issue 13's goal is then judged on banepa-wx with the recipe that rule gives.
+  (ONNX export refuses a per-view model for now, with that reason: adoption would need it.)
 - ``floor`` (2026-12-21, after gap6's first seed): banepa-rx, the orthophoto area-averaged to
   banepa-wx's 1.1 m and shifted as it is, with no other change: how much of a coarse map's
   distance from same-source is its resolution alone, which no appearance randomisation can give
@@ -524,9 +538,9 @@ def studies(work: Path) -> dict[str, list[Study]]:
         "gap4": [Study("gap4", found["banepa-px"], PIPELINE_BUDGET, full,
                        recipes=("long64", "wide64", "today", "wide64-ranges", "wide64-often"))],
         "gap5": [Study("gap5", found["banepa-sx"], PIPELINE_BUDGET, full,
-                       recipes=("wide64", "colour64", "today", "mix64"))],
+                       recipes=("wide64", "colour64", "today", "mix64", "perview64"))],
         "gap6": [Study("gap6", found["banepa-wx"], PIPELINE_BUDGET, full,
-                       recipes=("wide64", "mix64", "today"))],
+                       recipes=("wide64", "mix64", "today", "perview64"))],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
@@ -613,7 +627,7 @@ def run_today(code: Path, data: Path, out: Path, config) -> dict:
 # Fields issue 13 added to TrainConfig: the baseline code has none of them.
 NEW_FIELDS = ("augment_shift", "augment_turn_deg", "augment_scale", "appearance",
               "appearance_strength", "appearance_probability", "photometric",
-              "appearance_colour", "appearance_mix")
+              "appearance_colour", "appearance_mix", "batch_norm")
 # Each recipe's settings over the study's: "robust" is the issue-13 recipe as first measured
 # (images fed as they are), "standardised" the same with each image standardised per channel
 # inside the encoder (g2cl.model.standardise).
@@ -644,6 +658,10 @@ RECIPE_SETTINGS = {"today": {}, "robust": ROBUST,
                    # vary across a tile (cloud, vegetation, strips, a gradient), which no recipe
                    # drew; tested on banepa-wx.
                    "mix64": {**WIDE64, "appearance_mix": 0.5},
+                   # wide64 with each view normalised by its own batch-norm statistics (every
+                   # weight shared). Set from no look (2026-12-22); tested on banepa-wx and
+                   # banepa-sx.
+                   "perview64": {**WIDE64, "batch_norm": "per-view"},
                    # Which of wide64's two changes does the work (2026-12-21, evening; seed 0 on
                    # banepa-px, no setting chosen on it): the wider ranges alone, on half the
                    # tiles as long64 has it, and the 80 % alone, at long64's strength 1.
@@ -655,7 +673,8 @@ RECIPE_SETTINGS = {"today": {}, "robust": ROBUST,
                    "both-sides": {**ROBUST, "appearance": "both"}}
 PARTS_RECIPES = ("robust", "no-appearance", "no-pose", "both-sides")
 # Runs recorded before the photometric setting fed their images as they were.
-OLDER_DEFAULTS = {"photometric": "none", "appearance_colour": 0.0, "appearance_mix": 0.0}
+OLDER_DEFAULTS = {"photometric": "none", "appearance_colour": 0.0, "appearance_mix": 0.0,
+                  "batch_norm": "shared"}
 
 
 def finished(out: Path, config, recipe: str) -> dict | None:
@@ -919,7 +938,9 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
              "cross-talk, a hue turn, saturation) on half of the randomised tiles "
              "(appearance_colour 0.5).",
              "- **mix64**: wide64 with a second sensor gap over part of half the randomised tiles, "
-             "in smooth patches or where the ground has a colour (appearance_mix 0.5).", "",
+             "in smooth patches or where the ground has a colour (appearance_mix 0.5).",
+             "- **perview64**: wide64 with each view normalised by its own batch-norm statistics, "
+             "in training and after it; every weight shared (batch_norm per-view).", "",
              "Every run: MobileNetV2, ImageNet weights, CPU, 2 cores shared with other jobs "
              "(seconds are slowed by them; results are not). Mean ± sample standard deviation "
              "over seeds; Δ is paired by seed.", ""]
@@ -941,6 +962,7 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
         lines += _paired(pivot, "wide64", "long64", f"{study}, {region}, wide64 − long64")
         lines += _paired(pivot, "colour64", "wide64", f"{study}, {region}, colour64 − wide64")
         lines += _paired(pivot, "mix64", "wide64", f"{study}, {region}, mix64 − wide64")
+        lines += _paired(pivot, "perview64", "wide64", f"{study}, {region}, perview64 − wide64")
         for half in ("wide64-ranges", "wide64-often"):
             lines += _paired(pivot, half, "long64", f"{study}, {region}, {half} − long64")
         lines += _paired(pivot, "wide64", "today", f"{study}, {region}, wide64 − today")

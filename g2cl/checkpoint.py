@@ -137,7 +137,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
 
 def encoder_from_config(config: TrainConfig, weights: str | None = None) -> Encoder:
     return build_encoder(config.backbone, config.weights if weights is None else weights,
-                         config.embed_dim, config.photometric)
+                         config.embed_dim, config.photometric, config.batch_norm)
 
 
 def load_encoder(path: str | os.PathLike, device: str | torch.device = "cpu"

@@ -22,7 +22,7 @@ from geotiles.outputs import write_text_atomic
 
 from .backbones import BACKBONES, DEFAULT_BACKBONE
 from .losses import GEOGRAPHIC_PARTS, PARTS
-from .model import PHOTOMETRIC
+from .model import BATCH_NORM, PHOTOMETRIC
 
 CONFIG_FILE = "config.yaml"
 APPEARANCE_SIDES = ("off", "satellite", "uav", "both")
@@ -49,6 +49,10 @@ class TrainConfig:
     # What the encoder does to each image before its backbone (g2cl.model.PHOTOMETRIC): "none", or
     # "channel", each image standardised per channel, blind to gains, offsets and haze.
     photometric: str = "none"
+    # The backbone's batch-norm statistics (g2cl.model.BATCH_NORM): "shared" by both views, or
+    # "per-view", each view normalised by its own (every weight still shared). A per-view model
+    # is told which view it embeds: galleries and tiles "satellite", photos and frames "uav".
+    batch_norm: str = "shared"
 
     # batches
     batch_size: int = 128  # pairs in a global batch (all ranks together)
@@ -227,6 +231,8 @@ def validate(config: TrainConfig, world_size: int = 1, source=None) -> None:
              "augment_scale in [0, 0.5]")
     if config.photometric not in PHOTOMETRIC:
         fail(f"photometric must be one of {', '.join(PHOTOMETRIC)}, not {config.photometric!r}")
+    if config.batch_norm not in BATCH_NORM:
+        fail(f"batch_norm must be one of {', '.join(BATCH_NORM)}, not {config.batch_norm!r}")
     if config.appearance not in APPEARANCE_SIDES:
         fail(f"appearance must be one of {', '.join(APPEARANCE_SIDES)}, not {config.appearance!r}")
     if (not 0 <= config.appearance_strength <= 2 or not 0 <= config.appearance_probability <= 1

@@ -112,8 +112,9 @@ def _device_autocast(device: torch.device, encoder: Encoder):
 @torch.no_grad()
 def embed_arrays(encoder: Encoder, images: np.ndarray, *, batch_size: int = 64,
                  device: str | torch.device = "cpu", indices: np.ndarray | None = None,
-                 progress: bool = False) -> Tensor:
-    """Embeddings (N, D) float32 on the CPU of uint8 (M, S, S, 3) images (``indices`` of them)."""
+                 progress: bool = False, view: str | None = None) -> Tensor:
+    """Embeddings (N, D) float32 on the CPU of uint8 (M, S, S, 3) images (``indices`` of them),
+    all of one ``view`` (g2cl.model.VIEWS; needed by an encoder with per-view batch norm)."""
     from tqdm import tqdm
 
     device = torch.device(device)
@@ -127,7 +128,7 @@ def embed_arrays(encoder: Encoder, images: np.ndarray, *, batch_size: int = 64,
             batch = torch.from_numpy(np.ascontiguousarray(images[order[start:start + batch_size]]))
             batch = normalise(batch.to(device).permute(0, 3, 1, 2), encoder.mean, encoder.std)
             with _device_autocast(device, encoder):
-                chunks.append(encoder(batch).float().cpu())
+                chunks.append(encoder(batch, view=view).float().cpu())
     finally:
         encoder.train(was_training)
     if not chunks:
@@ -138,10 +139,11 @@ def embed_arrays(encoder: Encoder, images: np.ndarray, *, batch_size: int = 64,
 @torch.no_grad()
 def embed_images(encoder: Encoder, paths: Sequence[str | os.PathLike], *, image_size: int | None,
                  headings: Sequence[float] | None = None, batch_size: int = 64,
-                 device: str | torch.device = "cpu", progress: bool = False) -> Tensor:
+                 device: str | torch.device = "cpu", progress: bool = False,
+                 view: str | None = None) -> Tensor:
     """Embeddings (N, D) float32 on the CPU of image files, in eval mode; decoding the next
     batch (in a thread) overlaps the encoder's work on this one. ``headings``: per image, the
-    bearing to turn it north-up by (NaN: as it is)."""
+    bearing to turn it north-up by (NaN: as it is). ``view``: as :func:`embed_arrays`."""
     from tqdm import tqdm
 
     size = image_size or encoder.input_size
@@ -161,7 +163,8 @@ def embed_images(encoder: Encoder, paths: Sequence[str | os.PathLike], *, image_
             arrays = pending.result()
             if number + 1 < len(batches):
                 pending = pool.submit(decode, batches[number + 1])
-            chunks.append(embed_arrays(encoder, arrays, batch_size=batch_size, device=device))
+            chunks.append(embed_arrays(encoder, arrays, batch_size=batch_size, device=device,
+                                       view=view))
     return torch.cat(chunks)
 
 

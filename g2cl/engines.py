@@ -39,15 +39,17 @@ class Engine:
     device: str = "cpu"
 
     def embed_files(self, paths, *, headings=None, batch_size: int = 64,
-                    progress: bool = False) -> np.ndarray:
+                    progress: bool = False, view: str | None = None) -> np.ndarray:
         """(N, D) float32 embeddings of image files, each decoded and resized exactly as in
-        training (:func:`g2cl.data.load_resized`), turned north-up by its heading (NaN: as is)."""
+        training (:func:`g2cl.data.load_resized`), turned north-up by its heading (NaN: as is).
+        ``view``: what the files are, "satellite" (tiles) or "uav" (photos, frames); a model
+        with per-view batch norm needs it, the others embed both alike (exports are of those)."""
         if self.kind == "torch":
             from .data import embed_images
 
             return embed_images(self.runner, paths, image_size=self.image_size, headings=headings,
                                 batch_size=batch_size, device=self.device,
-                                progress=progress).numpy()
+                                progress=progress, view=view).numpy()
         from tqdm import tqdm
 
         from .data import load_resized

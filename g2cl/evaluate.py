@@ -356,20 +356,20 @@ def evaluate(
     out_dir = check_output(out_dir, overwrite, inputs=[index.root])
     queries, used_split = query_views(index, query_split, selection)
 
-    def embed(paths, headings=None):
+    def embed(paths, view, headings=None):
         if isinstance(encoder, Engine):
             return encoder.embed_files(paths, headings=headings, batch_size=batch_size,
-                                       progress=progress)
+                                       progress=progress, view=view)
         return embed_images(encoder, paths, image_size=image_size, headings=headings,
-                            batch_size=batch_size, device=device, progress=progress)
+                            batch_size=batch_size, device=device, progress=progress, view=view)
 
     headings = queries["heading_deg"].to_numpy() if north_up else None
-    query_features = embed([index.image_path(p) for p in queries["image"]], headings)
+    query_features = embed([index.image_path(p) for p in queries["image"]], "uav", headings)
     if saved_gallery is not None:
         gallery, gallery_features = saved_tiles(index, saved_gallery), saved_gallery.embeddings
     else:
         gallery = gallery_tiles(index, selection, splits=gallery_splits)
-        gallery_features = embed([index.image_path(p) for p in gallery["location"]])
+        gallery_features = embed([index.image_path(p) for p in gallery["location"]], "satellite")
     evaluation = evaluate_features(
         queries, query_features, gallery, gallery_features, index.locations,
         temperature=temperature, depth=depth, refine_k=refine_k, device=device,
@@ -379,7 +379,8 @@ def evaluate(
     sequences, left_out = flights_of_split(index, used_split)
     if sequences:
         track = track or TrackConfig(temperature=temperature)
-        frame_features = [embed(s.images, s.heading_deg if north_up else None) for s in sequences]
+        frame_features = [embed(s.images, "uav", s.heading_deg if north_up else None)
+                          for s in sequences]
         evaluation.flights = track_flights(sequences, frame_features, gallery, gallery_features,
                                            index, track)
         evaluation.metrics["flights"] = flights_block(evaluation.flights, track, left_out)

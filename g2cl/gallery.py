@@ -206,7 +206,7 @@ def build_gallery(engine, index, out: str | os.PathLike, *, selection=None,
     selection = engine.selection if selection is None else selection
     tiles = gallery_tiles(index, selection, splits=splits)
     features = engine.embed_files([index.image_path(p) for p in tiles["location"]],
-                                  batch_size=batch_size, progress=progress)
+                                  batch_size=batch_size, progress=progress, view="satellite")
     meta = {
         "format": GALLERY_FORMAT,
         "checkpoint_sha256": engine.checkpoint_sha256,

@@ -206,8 +206,8 @@ def localise(
                                    unrotated=unrotated)
     embed = dict(image_size=image_size, batch_size=batch_size, device=device, progress=progress)
     gallery_features = embed_images(
-        encoder, [index.image_path(p) for p in gallery["location"]], **embed)
-    query_features = embed_images(encoder, image_paths, headings=used_headings, **embed)
+        encoder, [index.image_path(p) for p in gallery["location"]], view="satellite", **embed)
+    query_features = embed_images(encoder, image_paths, headings=used_headings, view="uav", **embed)
     table = localise_features(
         query_features, gallery_features, gallery, temperature=temperature, top_k=top_k,
         refine_k=refine_k, confidence_k=confidence_k, device=device,
@@ -280,7 +280,7 @@ def localise_in_gallery(
     warnings = extent_warnings(image_paths, poses, gallery.extent(),
                                gallery.tiles[["lon", "lat"]].to_numpy(np.float64))
     features = engine.embed_files(image_paths, headings=used_headings, batch_size=batch_size,
-                                  progress=progress)
+                                  progress=progress, view="uav")
     found = search_gallery(gallery, features, max(top_k, refine_k, confidence_k), near=near,
                            radius_m=radius_m, use_faiss=use_faiss)
     table = localise_ranked(found, gallery.tiles, temperature=engine.tau, top_k=top_k,

@@ -78,6 +78,10 @@ def export_onnx(checkpoint: str | os.PathLike, out: str | os.PathLike, *,
 
     source = checkpoint_file(checkpoint)
     encoder, config = load_encoder(source, device="cpu")
+    if config.batch_norm != "shared":
+        raise InputError(source, f"keeps batch-norm statistics per view (batch_norm "
+                                 f"{config.batch_norm!r}); ONNX export takes models whose views "
+                                 "share them: use --engine torch")
     size = image_size or config.image_size or encoder.input_size
     metadata = {
         "checkpoint_sha256": file_sha256(source),

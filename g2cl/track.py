@@ -499,7 +499,7 @@ def index_map(engine, index, *, selection=None, batch_size: int = 64,
 
     tiles = gallery_tiles(index, engine.selection if selection is None else selection)
     features = engine.embed_files([index.image_path(p) for p in tiles["location"]],
-                                  batch_size=batch_size, progress=progress)
+                                  batch_size=batch_size, progress=progress, view="satellite")
     return TrackMap(tiles, features, index)
 
 
@@ -550,7 +550,7 @@ def track_sequences(engine, track_map: TrackMap, sequences, config: TrackConfig 
     for sequence in sequences:
         headings = sequence.heading_deg if engine.north_up else None
         features = engine.embed_files(sequence.images, headings=headings,
-                                      batch_size=batch_size, progress=progress)
+                                      batch_size=batch_size, progress=progress, view="uav")
         ids, similarities = location_similarities(features, track_map.features,
                                                   track_map.tiles["location_id"])
         if grid is None:  # one grid for all sequences: its transition kernels are shared

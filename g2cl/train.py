@@ -167,9 +167,9 @@ def validation_metrics(encoder, tables: PairTables, cache: np.ndarray,
     """Recall@1, Recall@5 and SDM@1 of the validation UAV views (``tables.validates_on``)
     against every satellite tile of every location (distractors included), as DenseUAV's
     protocol ranks them."""
-    queries = embed_arrays(encoder, cache, indices=tables.query_images,
+    queries = embed_arrays(encoder, cache, indices=tables.query_images, view="uav",
                            batch_size=VALIDATION_BATCH, device=device, progress=progress)
-    gallery = embed_arrays(encoder, cache, indices=tables.gallery_images,
+    gallery = embed_arrays(encoder, cache, indices=tables.gallery_images, view="satellite",
                            batch_size=VALIDATION_BATCH, device=device, progress=progress)
     depth = min(5, len(tables.gallery_images))
     found = search(queries, gallery, k=depth, device=device)
@@ -475,7 +475,8 @@ def _step(trainer: Trainer, batch_rows, pair_rng, augment_rng, epoch: int, step:
     autocast = (torch.autocast(device.type, dtype=trainer.amp_dtype)
                 if trainer.amp_dtype is not None else nullcontext())
     with autocast:
-        embeddings = trainer.model(torch.cat(images))  # both views in one pass, as forward_pair
+        # Both views in one pass, as forward_pair (split: for per-view batch norm).
+        embeddings = trainer.model(torch.cat(images), split=len(images[0]))
     local_count = len(images[0])
     satellite = gathered(embeddings[:local_count], ranks)
     uav = gathered(embeddings[local_count:], ranks)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +61,8 @@ class Engine:
                           leave=False):
             rows = range(start, min(start + batch_size, len(paths)))
             chunks.append(self.runner.embed(np.stack(
-                [load_resized(paths[row], self.image_size, headings[row]) for row in rows])))
+                [load_resized(paths[row], self.image_size, headings[row]) for row in rows]),
+                view=view))
         return np.concatenate(chunks)
 
 
@@ -92,10 +93,21 @@ def load_engine(model: str | os.PathLike, kind: str = "torch", *, device: str = 
                       Selection(meta["setting"], _tuple(meta["scales"]), _tuple(meta["altitudes"])),
                       runner)
     if kind == "onnx":
+        from .checkpoint import load_checkpoint
+        from .model import VIEWS
+
+        per_view = load_checkpoint(checkpoint_file(model))["config"].batch_norm == "per-view"
         with tempfile.TemporaryDirectory(prefix="g2cl-onnx-") as folder:
-            export_onnx(model, Path(folder) / "encoder.onnx", image_size=image_size)
-            # The session holds the model in memory, so the file may go with the folder.
-            return load_engine(Path(folder) / "encoder.onnx", "onnx", threads=threads)
+            # The sessions hold the models in memory, so the files may go with the folder.
+            if not per_view:
+                export_onnx(model, Path(folder) / "encoder.onnx", image_size=image_size)
+                return load_engine(Path(folder) / "encoder.onnx", "onnx", threads=threads)
+            engines = {}
+            for view in VIEWS:  # one graph per view
+                export_onnx(model, Path(folder) / f"{view}.onnx", image_size=image_size, view=view)
+                engines[view] = load_engine(Path(folder) / f"{view}.onnx", "onnx", threads=threads)
+            return replace(engines["uav"],
+                           runner=ViewRunners({view: e.runner for view, e in engines.items()}))
     from .checkpoint import load_encoder
 
     source = checkpoint_file(model)
@@ -103,6 +115,19 @@ def load_engine(model: str | os.PathLike, kind: str = "torch", *, device: str = 
     size = image_size or config.image_size or encoder.input_size
     return Engine("torch", file_sha256(source), config.backbone, int(size), int(encoder.embed_dim),
                   float(config.tau), bool(config.north_up), Selection.of(config), encoder, device)
+
+
+class ViewRunners:
+    """The ONNX graphs of a per-view model, one per view, behind one ``embed``."""
+
+    def __init__(self, runners: dict):
+        self.runners = runners
+
+    def embed(self, images: np.ndarray, view: str | None = None) -> np.ndarray:
+        if view not in self.runners:
+            raise InputError(None, "this model normalises tiles and photos apart (per-view batch "
+                                   f"norm): embed with view one of {', '.join(self.runners)}")
+        return self.runners[view].embed(images, view=view)
 
 
 def _tuple(values):

@@ -34,7 +34,9 @@ OPSET = 17
 METADATA_KEYS = ("checkpoint_sha256", "backbone", "image_size", "embed_dim", "tau", "north_up",
                  "setting", "mean", "std", "input")
 # Added later: an export without them selected no scales or altitudes.
-OPTIONAL_KEYS = ("scales", "altitudes", "photometric")
+# "view": the one view a per-view model was exported for (g2cl.model.VIEWS); null where the
+# views share their batch-norm statistics and the graph embeds both alike.
+OPTIONAL_KEYS = ("scales", "altitudes", "photometric", "view")
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -55,9 +57,10 @@ def checkpoint_file(path: str | os.PathLike) -> Path:
 class UInt8Encoder(nn.Module):
     """uint8 (N, S, S, 3) RGB -> unit-norm float32 embeddings, the preprocessing in the graph."""
 
-    def __init__(self, encoder):
+    def __init__(self, encoder, view: str | None = None):
         super().__init__()
         self.encoder = encoder
+        self.view = view
         mean = torch.tensor(encoder.mean, dtype=torch.float32).view(1, 3, 1, 1)
         std = torch.tensor(encoder.std, dtype=torch.float32).view(1, 3, 1, 1)
         # (x / 255 - mean) / std as one multiply-add: x * (1 / (255 std)) - mean / std.
@@ -66,22 +69,31 @@ class UInt8Encoder(nn.Module):
 
     def forward(self, images):
         x = images.permute(0, 3, 1, 2).to(torch.float32)
-        return self.encoder(x * self.scale - self.offset)  # standardise, backbone, projection, L2
+        # standardise, backbone (its batch norms at the view's statistics), projection, L2
+        return self.encoder(x * self.scale - self.offset, view=self.view)
 
 
 def export_onnx(checkpoint: str | os.PathLike, out: str | os.PathLike, *,
-                image_size: int | None = None) -> dict:
-    """Write the encoder of ``checkpoint`` to ``out`` (atomically); returns the metadata written."""
+                image_size: int | None = None, view: str | None = None) -> dict:
+    """Write the encoder of ``checkpoint`` to ``out`` (atomically); returns the metadata written.
+
+    ``view``: for a model with per-view batch norm, the view the graph embeds ("uav" for a UAV's
+    photos, "satellite" for map tiles), one graph per view; a shared model embeds both alike and
+    needs none."""
     import onnx
 
     from .checkpoint import load_encoder
+    from .model import VIEWS
 
     source = checkpoint_file(checkpoint)
     encoder, config = load_encoder(source, device="cpu")
-    if config.batch_norm != "shared":
-        raise InputError(source, f"keeps batch-norm statistics per view (batch_norm "
-                                 f"{config.batch_norm!r}); ONNX export takes models whose views "
-                                 "share them: use --engine torch")
+    if view is not None and view not in VIEWS:
+        raise InputError(None, f"view {view!r} is not one of {', '.join(VIEWS)}")
+    if config.batch_norm == "shared":
+        view = None  # one graph serves both views
+    elif view is None:
+        raise InputError(source, "keeps batch-norm statistics per view: export one view at a "
+                                 "time, 'uav' for photos or 'satellite' for map tiles (--view)")
     size = image_size or config.image_size or encoder.input_size
     metadata = {
         "checkpoint_sha256": file_sha256(source),
@@ -96,10 +108,11 @@ def export_onnx(checkpoint: str | os.PathLike, out: str | os.PathLike, *,
         "mean": list(encoder.mean),
         "std": list(encoder.std),
         "photometric": encoder.photometric,
+        "view": view,
         "input": "uint8 RGB NHWC (N, S, S, 3), resized as g2cl.data.resized_array; "
                  "normalisation (x / 255 - mean) / std, then g2cl.model.standardise, inside the graph",
     }
-    wrapper = UInt8Encoder(encoder).eval()
+    wrapper = UInt8Encoder(encoder, view).eval()
     example = torch.zeros((1, size, size, 3), dtype=torch.uint8)
     out = Path(out)
     with atomic_file(out) as temporary:
@@ -160,7 +173,12 @@ class OnnxEncoder:
     def image_size(self) -> int:
         return int(self.metadata["image_size"])
 
-    def embed(self, images: np.ndarray) -> np.ndarray:
-        """(N, D) float32 embeddings of uint8 (N, S, S, 3) images."""
+    def embed(self, images: np.ndarray, view: str | None = None) -> np.ndarray:
+        """(N, D) float32 embeddings of uint8 (N, S, S, 3) images, of ``view`` where the caller
+        knows it: an export of one view (a per-view model's) refuses the other."""
+        exported = self.metadata.get("view")
+        if exported is not None and view is not None and view != exported:
+            raise InputError(self.path, f"embeds {exported} images only (one view of a per-view "
+                                        f"model); export the {view} view for these")
         images = np.ascontiguousarray(images, dtype=np.uint8)
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: images})[0]

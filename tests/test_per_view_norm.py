@@ -129,10 +129,16 @@ def test_the_setting_is_checked():
 
 
 @pytest.mark.slow
-def test_training_saves_and_reloads_both_views_statistics(tmp_path):
-    """A per-view run trains (its step splits the batch), its checkpoint reloads with both views'
-    statistics apart, and an ONNX export of it is refused with a reason rather than made wrong."""
-    from g2cl.onnx_export import export_onnx
+def test_training_saves_and_reloads_both_views_statistics_and_exports_each_view(tmp_path):
+    """A per-view run trains (its step splits the batch) and its checkpoint reloads with both
+    views' statistics apart. ONNX: one graph per view, each equal to torch on its view; an export
+    without a view, or a graph asked for the other view, is refused with the reason."""
+    import numpy as np
+    from click.testing import CliRunner
+
+    from g2cl.cli import main
+    from g2cl.engines import load_engine
+    from g2cl.onnx_export import OnnxEncoder, export_onnx
     from g2cl.train import train
 
     data = make_dataset(tmp_path / "grid", splits={0: "test", 1: "test", 2: "buffer", 3: "val"})
@@ -148,10 +154,35 @@ def test_training_saves_and_reloads_both_views_statistics(tmp_path):
     as_uav = embed_images(encoder, paths, image_size=32, view="uav")
     as_satellite = embed_images(encoder, paths, image_size=32, view="satellite")
     assert not torch.allclose(as_uav, as_satellite, atol=1e-4)
-    with pytest.raises(InputError, match="per view"):
+
+    with pytest.raises(InputError, match="export one view at a time"):
         export_onnx(tmp_path / "run", tmp_path / "encoder.onnx")
     assert not (tmp_path / "encoder.onnx").exists()
-    # A checkpoint of the setting's default is unchanged by it: no statistics per view.
+    result = CliRunner().invoke(main, ["export", str(tmp_path / "run"), "--view", "uav",
+                                       "--out", str(tmp_path / "uav.onnx")])
+    assert result.exit_code == 0 and "uav view" in result.output, result.output
+    tiles = sample_tiles(4, 32)
+
+    def agree(got, expected):
+        expected = expected.numpy()
+        cosine = (got * expected).sum(axis=1) / np.linalg.norm(expected, axis=1)
+        assert cosine.min() >= 0.9999, cosine
+
+    uav_graph = OnnxEncoder(tmp_path / "uav.onnx", threads=1)
+    assert uav_graph.metadata["view"] == "uav"
+    agree(uav_graph.embed(tiles, view="uav"), embed_arrays(encoder, tiles, view="uav"))
+    with pytest.raises(InputError, match="embeds uav images only"):
+        uav_graph.embed(tiles, view="satellite")
+    # A checkpoint run under onnxruntime: both graphs behind one engine.
+    engine = load_engine(tmp_path / "run", "onnx", threads=1)
+    for view in ("uav", "satellite"):
+        agree(engine.embed_files(paths, view=view),
+              embed_images(encoder, paths, image_size=32, view=view))
+    with pytest.raises(InputError, match="normalises tiles and photos apart"):
+        engine.embed_files(paths)
+
+    # The setting's default is unchanged by it: no statistics per view, one graph for both.
     shared = dataclasses.replace(config, batch_norm="shared")
     train(shared, tmp_path / "shared")
     assert not any(k.endswith("_uav") for k in load_encoder(tmp_path / "shared")[0].state_dict())
+    assert export_onnx(tmp_path / "shared", tmp_path / "shared.onnx", view="uav")["view"] is None

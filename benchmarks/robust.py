@@ -142,6 +142,21 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   gain over wide64 is at least 2 points of Recall@1 on the mean, and at most one of the six
   seeds is worse. Issue 13's goal is then judged on banepa-wx with the recipe that rule gives.
   (ONNX export refuses a per-view model for now, with that reason: adoption would need it.)
+- ``gap7``: banepa-ax, a seventh unseen look (:func:`archive_look`), fixed on 2026-12-22 and
+  committed before any run of it, after perview64's banepa-wx runs and before its banepa-sx
+  runs had ended: the orthophoto area-averaged to 0.8 m and shifted by (-2.0 m east, -0.5 m
+  north); an archive mosaic of square film frames 300 m wide, each vignetted (gain 1 at its
+  centre to 0.75 at its corners) and with its own exposure (0.9..1.1) and colour temperature
+  (red and blue gains 1 + t and 1 - t, |t| <= 0.05); faded film (saturation 0.7, a sepia tint
+  of 15 %), a hard print (contrast 1.25), an optics blur of 0.6 px, film grain (luminance noise
+  clumped by a 1 px blur, 5/255), JPEG 35; random seed 19. Its resolution gap (0.8 m: 1.65)
+  gives it the coarse-map budget. No recipe draws vignetting, a sepia tint or clumped grain.
+  It is unseen for every recipe. The recipes it tests, and the rule, fixed with it: the
+  pipeline's pick P is perview64 if perview64's rule (above) is met, wide64 otherwise; against
+  P runs P with mix64's second gap (mixpv64 over perview64, or mix64 over wide64), and today's
+  recipe. The coarse-map budget takes appearance_mix 0.5 if, over seeds 0-2 on banepa-ax, its
+  paired gain over P is at least 2 points of Recall@1 on the mean and no seed is worse. Issue
+  13's goal is then judged on banepa-ax with the recipe these rules give.
 - ``floor`` (2026-12-21, after gap6's first seed): banepa-rx, the orthophoto area-averaged to
   banepa-wx's 1.1 m and shifted as it is, with no other change: how much of a coarse map's
   distance from same-source is its resolution alone, which no appearance randomisation can give
@@ -426,6 +441,55 @@ def wet_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
 
 
+# gap7's look, fixed on 2026-12-22 before any run of it (see the module docstring): an archive
+# aerial mosaic of film frames, each vignetted and exposed on its own, scanned with film grain.
+ARCHIVE_FRAME_M, ARCHIVE_VIGNETTE = 300.0, 0.25
+ARCHIVE_EXPOSURE, ARCHIVE_TILT = (0.9, 1.1), 0.05
+ARCHIVE_SATURATION, ARCHIVE_SEPIA, ARCHIVE_SEPIA_RGB = 0.7, 0.15, (1.07, 1.0, 0.85)
+ARCHIVE_CONTRAST, ARCHIVE_GRAIN, ARCHIVE_GRAIN_PX, ARCHIVE_BLUR_PX = 1.25, 5.0, 1.0, 0.6
+
+
+def archive_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
+                 valid: np.ndarray | None = None, gsd_m: float = 0.8) -> np.ndarray:
+    """gap7's satellite look (uint8 RGB -> uint8 RGB): an archive mosaic of square film frames
+    300 m wide (the grid at a random offset), each vignetted (gain falling from 1 at its centre
+    to 0.75 at its corners, with the squared distance) and with its own exposure (a gain uniform
+    in 0.9..1.1) and colour temperature (red and blue gains 1 + t and 1 - t, t uniform within
+    0.05); then faded film (saturation 0.7, a sepia tint of 15 % towards luma coloured 1.07 :
+    1.00 : 0.85), a hard print (contrast 1.25), an optics blur of 0.6 px, film grain (luminance
+    noise clumped by a 1 px blur, 5/255 after it), and JPEG."""
+    from scipy import ndimage
+
+    from geotiles.appearance import LUMA_RGB, masked_blur, scale_contrast, scale_saturation
+
+    x = rgb.astype(np.float32) / 255.0
+    rows, cols = x.shape[:2]
+    frame = ARCHIVE_FRAME_M / gsd_m
+    offset = rng.uniform(0, frame, size=2)
+    gain = np.ones((rows, cols, 3), np.float32)
+    row_frame = np.floor((np.arange(rows) + offset[0]) / frame).astype(int)
+    col_frame = np.floor((np.arange(cols) + offset[1]) / frame).astype(int)
+    u = 2 * ((np.arange(rows) + offset[0]) / frame - row_frame) - 1  # -1..1 across a frame
+    v = 2 * ((np.arange(cols) + offset[1]) / frame - col_frame) - 1
+    vignette = 1 - ARCHIVE_VIGNETTE * (u[:, None] ** 2 + v[None, :] ** 2) / 2
+    gain *= vignette[..., None].astype(np.float32)
+    for r in np.unique(row_frame):
+        for c in np.unique(col_frame):
+            exposure, tilt = rng.uniform(*ARCHIVE_EXPOSURE), rng.uniform(-ARCHIVE_TILT, ARCHIVE_TILT)
+            cell = np.ix_(row_frame == r, col_frame == c)
+            gain[cell] *= np.float32(exposure) * np.array([1 + tilt, 1.0, 1 - tilt], np.float32)
+    x = np.clip(x * gain, 0, 1)
+    x = scale_saturation(x, ARCHIVE_SATURATION)
+    x = x * (1 - ARCHIVE_SEPIA) + (x @ LUMA_RGB)[..., None] * np.asarray(
+        ARCHIVE_SEPIA_RGB, np.float32) * ARCHIVE_SEPIA
+    x = scale_contrast(np.clip(x, 0, 1), ARCHIVE_CONTRAST)
+    x = masked_blur(x, ARCHIVE_BLUR_PX, valid) * 255.0
+    grain = ndimage.gaussian_filter(rng.normal(size=(rows, cols)).astype(np.float32), ARCHIVE_GRAIN_PX)
+    grain *= np.float32(ARCHIVE_GRAIN / max(float(grain.std()), 1e-6))
+    x = x + grain[..., None]
+    return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
+
+
 @dataclass(frozen=True)
 class Look:
     """A derived satellite raster of Banepa: a neutral ``geotiles degrade`` to ``gsd_m`` shifted
@@ -451,6 +515,7 @@ LOOKS = {
     "banepa-px": Look("banepa-px", "banepa_pansharp_100cm.tif", 1.0, (1.0, 2.5), 30, 16, pansharp_look),
     "banepa-sx": Look("banepa-sx", "banepa_season_90cm.tif", 0.9, (-1.0, -2.0), 35, 17, seasonal_look),
     "banepa-wx": Look("banepa-wx", "banepa_wet_110cm.tif", 1.1, (1.5, -1.0), 30, 18, wet_look),
+    "banepa-ax": Look("banepa-ax", "banepa_archive_80cm.tif", 0.8, (-2.0, -0.5), 35, 19, archive_look),
     # banepa-wx's resolution and shift with no look at all: what the coarser map alone costs.
     "banepa-rx": Look("banepa-rx", "banepa_plain_110cm.tif", 1.1, (1.5, -1.0), 100, 0,
                       lambda rgb, rng, quality, valid: rgb),
@@ -483,6 +548,9 @@ def regions(work: Path) -> dict[str, Region]:
         "banepa-wx": look("banepa-wx", "cross-platform and cross-season, sixth unseen look: 13 cm "
                                        "UAV orthophoto against a 1.1 m pushbroom product of the "
                                        "wet season under uneven valley haze, JPEG 30"),
+        "banepa-ax": look("banepa-ax", "cross-platform and cross-time, seventh unseen look: 13 cm "
+                                       "UAV orthophoto against a 0.8 m archive mosaic of "
+                                       "vignetted film frames, faded and grainy, JPEG 35"),
         "banepa-rx": look("banepa-rx", "cross-platform, resolution only: 13 cm UAV orthophoto "
                                        "against itself area-averaged to 1.1 m and shifted as "
                                        "banepa-wx is, with no other change"),
@@ -541,6 +609,8 @@ def studies(work: Path) -> dict[str, list[Study]]:
                        recipes=("wide64", "colour64", "today", "mix64", "perview64"))],
         "gap6": [Study("gap6", found["banepa-wx"], PIPELINE_BUDGET, full,
                        recipes=("wide64", "mix64", "today", "perview64"))],
+        "gap7": [Study("gap7", found["banepa-ax"], PIPELINE_BUDGET, full,
+                       recipes=("perview64", "mixpv64", "wide64", "mix64", "today"))],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
@@ -662,6 +732,8 @@ RECIPE_SETTINGS = {"today": {}, "robust": ROBUST,
                    # weight shared). Set from no look (2026-12-22); tested on banepa-wx and
                    # banepa-sx.
                    "perview64": {**WIDE64, "batch_norm": "per-view"},
+                   # Both: perview64 with mix64's second gap (2026-12-22; tested on banepa-ax).
+                   "mixpv64": {**WIDE64, "appearance_mix": 0.5, "batch_norm": "per-view"},
                    # Which of wide64's two changes does the work (2026-12-21, evening; seed 0 on
                    # banepa-px, no setting chosen on it): the wider ranges alone, on half the
                    # tiles as long64 has it, and the 80 % alone, at long64's strength 1.
@@ -901,7 +973,7 @@ def merged(published: Path, new):
                              kind="stable").reset_index(drop=True)
 
 
-STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "floor", "ablation", "parts",
+STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "gap7", "floor", "ablation", "parts",
                "select")
 
 
@@ -911,6 +983,7 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "floor", "
 # banepa-mx 2.48, banepa-wx 2.27, banepa-sx 1.86, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
 PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
                   "banepa-sx": "wide64", "banepa-wx": "wide64", "banepa-rx": "wide64",
+                  "banepa-ax": "wide64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}
 
 
@@ -963,6 +1036,7 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
         lines += _paired(pivot, "colour64", "wide64", f"{study}, {region}, colour64 − wide64")
         lines += _paired(pivot, "mix64", "wide64", f"{study}, {region}, mix64 − wide64")
         lines += _paired(pivot, "perview64", "wide64", f"{study}, {region}, perview64 − wide64")
+        lines += _paired(pivot, "mixpv64", "perview64", f"{study}, {region}, mixpv64 − perview64")
         for half in ("wide64-ranges", "wide64-often"):
             lines += _paired(pivot, half, "long64", f"{study}, {region}, {half} − long64")
         lines += _paired(pivot, "wide64", "today", f"{study}, {region}, wide64 − today")

@@ -162,6 +162,36 @@ def test_the_wet_look_deepens_vegetation_hazes_unevenly_and_smears_along_x(monke
     assert np.abs(np.diff(ramp_x)).max() < 0.8 * np.abs(np.diff(ramp_y)).max()
 
 
+
+def test_the_archive_look_vignettes_each_frame_fades_colour_and_clumps_its_grain(monkeypatch):
+    import numpy as np
+
+    # A flat, coloured scene four frames wide (the frame is 300 m: 375 px at 0.8 m).
+    rgb = np.zeros((750, 750, 3), np.uint8)
+    rgb[:] = (150, 110, 70)
+    monkeypatch.setattr(robust, "ARCHIVE_GRAIN", 0.0)
+    monkeypatch.setattr(robust, "ARCHIVE_CONTRAST", 1.0)  # on a flat scene: none either way
+    out = robust.archive_look(rgb, np.random.default_rng(0), 100).astype(np.float32)
+    luma = out @ np.array([0.299, 0.587, 0.114], np.float32)
+    # Vignetting: each frame darker towards its edges than at its centre. Walk one row: the
+    # brightest points are frame centres, the darkest the seams, about 12.5 % apart (one axis).
+    profile = luma[10]
+    assert profile.max() / profile.min() > 1.08
+    # Frames differ in exposure or temperature: the same place in two frames is not alike.
+    seam = np.argmax(np.abs(np.diff(profile)))
+    left, right = out[10, max(seam - 3, 0)], out[10, min(seam + 4, 749)]
+    assert np.abs(left - right).max() > 2.0
+    # Faded colour: the red-blue spread (80 of 255 in the source) shrinks by more than 20 %.
+    spread = out[..., 0] - out[..., 2]
+    assert spread.mean() < 0.8 * 80
+    # Grain: noise clumped over neighbouring pixels, not independent per pixel.
+    monkeypatch.setattr(robust, "ARCHIVE_GRAIN", 5.0)
+    grainy = robust.archive_look(rgb, np.random.default_rng(0), 100).astype(np.float32)
+    noise = (grainy - out).mean(axis=2)[100:300, 100:300]
+    assert 3.0 < noise.std() < 7.0
+    neighbours = np.corrcoef(noise[:, :-1].ravel(), noise[:, 1:].ravel())[0, 1]
+    assert neighbours > 0.5
+
 def test_start_until_is_the_clock_time_nearest_now_across_midnight():
     from datetime import datetime, timezone
 

@@ -141,7 +141,10 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   "per-view" if, over seeds 0-2 on each of banepa-wx (gap6) and banepa-sx (gap5), its paired
   gain over wide64 is at least 2 points of Recall@1 on the mean, and at most one of the six
   seeds is worse. Issue 13's goal is then judged on banepa-wx with the recipe that rule gives.
-  (ONNX export refuses a per-view model for now, with that reason: adoption would need it.)
+  Measured (3 seeds, 2026-12-22): over wide64 +5.8, +2.6, +12.8 on banepa-wx (81.0 ± 1.6
+  against 74.0 ± 5.3) and +7.7, +4.4, +5.1 on banepa-sx (66.3 ± 2.4 against 60.6 ± 1.0): every
+  seed better, so the rule is met and the pipeline's coarse-map budget keeps the statistics per
+  view (g2cl.pipeline.fitting.COARSE_BATCH_NORM). ONNX export makes one graph per view.
 - ``gap7``: banepa-ax, a seventh unseen look (:func:`archive_look`), fixed on 2026-12-22 and
   committed before any run of it, after perview64's banepa-wx runs and before its banepa-sx
   runs had ended: the orthophoto area-averaged to 0.8 m and shifted by (-2.0 m east, -0.5 m
@@ -977,13 +980,14 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "gap7", "f
                "select")
 
 
-# The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting: wide64,
-# long64 until 2026-12-21, where the map reaches the encoder at least 1.5 times coarser than the
-# views). The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
+# The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting:
+# perview64 since 2026-12-22, wide64 before, long64 until 2026-12-21, where the map reaches the
+# encoder at least 1.5 times coarser than the views). Where perview64 was not run (banepa-hx,
+# -mx, -px, -rx) the earlier pick's rows stand, under their own name. The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
 # banepa-mx 2.48, banepa-wx 2.27, banepa-sx 1.86, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
 PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
-                  "banepa-sx": "wide64", "banepa-wx": "wide64", "banepa-rx": "wide64",
-                  "banepa-ax": "wide64",
+                  "banepa-sx": "perview64", "banepa-wx": "perview64", "banepa-rx": "wide64",
+                  "banepa-ax": "perview64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}
 
 
@@ -1051,7 +1055,8 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     lines += _paired(select, "best", "last", "select (naip-xt with val blocks), best.pt by val − last.pt")
     lines += ["", "Same-source result minus the unseen gap's, R@1 points, paired by seed (the "
               "goal: within 10):", ""]
-    banepa = last[last["study"].isin(["gap", "gap2", "gap3", "gap4", "gap5", "gap6", "floor"])
+    banepa = last[last["study"].isin(["gap", "gap2", "gap3", "gap4", "gap5", "gap6", "gap7",
+                                       "floor"])
                   & (last["row"] == "8")]
     for recipe, here in banepa.groupby("recipe", sort=False):
         pivot = here.pivot_table(index="seed", columns="region", values="recall@1")

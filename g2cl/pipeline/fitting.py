@@ -69,6 +69,11 @@ COARSE_EPOCH_FACTOR = 8
 # points over 3 seeds (benchmarks/results/robust.md, gap4).
 COARSE_APPEARANCE_STRENGTH = 1.5
 COARSE_APPEARANCE_PROBABILITY = 0.8
+# ... and each view normalised by its own batch-norm statistics there ("perview64": every weight
+# still shared). Set from no look; tested on two looks nobody tuned on, paired by seed against
+# wide64 (benchmarks/results/robust.md, gap6 and gap5): Recall@1 +5.8, +2.6 and +12.8 points on
+# banepa-wx (81.0 % against 74.0 %), +7.7, +4.4 and +5.1 on banepa-sx (66.3 % against 60.6 %).
+COARSE_BATCH_NORM = "per-view"
 
 
 def raster_gsd_m(path, nodata: float | None) -> float:
@@ -116,12 +121,15 @@ def fit_budget_to_map(preset: Preset, rasters, ortho, nodata: float | None,
             fitted = replace(preset, image_size=COARSE_IMAGE_SIZE,
                              epochs=preset.epochs * COARSE_EPOCH_FACTOR,
                              appearance_strength=COARSE_APPEARANCE_STRENGTH,
-                             appearance_probability=COARSE_APPEARANCE_PROBABILITY)
+                             appearance_probability=COARSE_APPEARANCE_PROBABILITY,
+                             batch_norm=COARSE_BATCH_NORM)
             why = (f"budget: {numbers}, at least {COARSE_MAP_GAP:g}: {fitted.image_size} px "
                    f"images for {fitted.epochs} epochs, the sensor-gap randomisation at strength "
                    f"{fitted.appearance_strength:g} on {fitted.appearance_probability:.0%} of the "
-                   f"tiles, instead of {preset.image_size} px for {preset.epochs} (strength "
-                   f"{preset.appearance_strength:g}, {preset.appearance_probability:.0%})")
+                   f"tiles, each view normalised by its own batch-norm statistics, instead of "
+                   f"{preset.image_size} px for {preset.epochs} (strength "
+                   f"{preset.appearance_strength:g}, {preset.appearance_probability:.0%}, "
+                   f"statistics {preset.batch_norm})")
             log(why)
             return fitted, why
         why = (f"budget: {numbers}, under {COARSE_MAP_GAP:g}: the preset's {preset.image_size} px "

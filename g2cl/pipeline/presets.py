@@ -48,6 +48,9 @@ class Preset:
     # (g2cl.pipeline.fitting.fit_budget_to_map widens it there).
     appearance_strength: float = TrainConfig.appearance_strength
     appearance_probability: float = TrainConfig.appearance_probability
+    # Whether the two views share the backbone's batch-norm statistics (TrainConfig.batch_norm):
+    # shared unless the map is coarse (fit_budget_to_map keeps them per view there).
+    batch_norm: str = TrainConfig.batch_norm
 
 
 PRESETS = {

@@ -181,6 +181,31 @@ def test_training_saves_and_reloads_both_views_statistics_and_exports_each_view(
     with pytest.raises(InputError, match="normalises tiles and photos apart"):
         engine.embed_files(paths)
 
+    # The deployable path: a saved gallery holds the tiles as the satellite view embeds them,
+    # and photos localised in it match photos localised against the index directly.
+    from g2cl.gallery import build_gallery, read_gallery
+    from g2cl.localise import localise, localise_in_gallery
+    from g2cl.queries import gallery_tiles
+    from geotiles.index import read_index
+
+    index = read_index(data)
+    torch_engine = load_engine(tmp_path / "run")
+    build_gallery(torch_engine, index, tmp_path / "gallery")
+    gallery = read_gallery(tmp_path / "gallery", torch_engine.checkpoint_sha256)
+    tiles = gallery_tiles(index, torch_engine.selection)
+    assert list(tiles["tile_id"]) == list(gallery.tiles["tile_id"])
+    tile_paths = [index.image_path(p) for p in tiles["location"]]
+    np.testing.assert_allclose(gallery.embeddings, embed_images(
+        encoder, tile_paths, image_size=32, view="satellite").numpy(), atol=1e-5)
+    assert not np.allclose(gallery.embeddings, embed_images(
+        encoder, tile_paths, image_size=32, view="uav").numpy(), atol=1e-4)
+    saved, _ = localise_in_gallery(torch_engine, gallery, paths, use_faiss=False,
+                                   unrotated=True)
+    direct = localise(encoder, index, paths, image_size=32, temperature=loaded.tau,
+                      unrotated=True)
+    np.testing.assert_allclose(saved[["lon", "lat"]].to_numpy(float),
+                               direct[["lon", "lat"]].to_numpy(float), atol=1e-9)
+
     # The setting's default is unchanged by it: no statistics per view, one graph for both.
     shared = dataclasses.replace(config, batch_norm="shared")
     train(shared, tmp_path / "shared")

@@ -141,7 +141,7 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   "per-view" if, over seeds 0-2 on each of banepa-wx (gap6) and banepa-sx (gap5), its paired
   gain over wide64 is at least 2 points of Recall@1 on the mean, and at most one of the six
   seeds is worse. Issue 13's goal is then judged on banepa-wx with the recipe that rule gives.
-  Measured (3 seeds, 2026-12-22): over wide64 +5.8, +2.6, +12.8 on banepa-wx (81.0 ± 1.6
+  Measured (3 seeds, 2026-12-22): over wide64 +5.8, +2.6, +12.8 on banepa-wx (81.0 ± 1.7
   against 74.0 ± 5.3) and +7.7, +4.4, +5.1 on banepa-sx (66.3 ± 2.4 against 60.6 ± 1.0): every
   seed better, so the rule is met and the pipeline's coarse-map budget keeps the statistics per
   view (g2cl.pipeline.fitting.COARSE_BATCH_NORM). ONNX export makes one graph per view.

@@ -159,7 +159,11 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   P runs P with mix64's second gap (mixpv64 over perview64, or mix64 over wide64), and today's
   recipe. The coarse-map budget takes appearance_mix 0.5 if, over seeds 0-2 on banepa-ax, its
   paired gain over P is at least 2 points of Recall@1 on the mean and no seed is worse. Issue
-  13's goal is then judged on banepa-ax with the recipe these rules give.
+  13's goal is then judged on banepa-ax with the recipe these rules give. Measured (3 seeds,
+  2026-12-22): P is perview64 (its rule was met), 83.3 ± 1.5; mixpv64 88.4 ± 0.6, over it +4.8,
+  +4.5, +6.3: the rule is met and the coarse-map budget takes appearance_mix 0.5
+  (g2cl.pipeline.fitting.COARSE_APPEARANCE_MIX). mixpv64 is 5.1 ± 0.6 points below
+  same-source banepa-ss (paired by seed), today's recipe 61.0 ± 2.3, 29.1 ± 0.7 below.
 - ``floor`` (2026-12-21, after gap6's first seed): banepa-rx, the orthophoto area-averaged to
   banepa-wx's 1.1 m and shifted as it is, with no other change: how much of a coarse map's
   distance from same-source is its resolution alone, which no appearance randomisation can give
@@ -981,13 +985,14 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "gap7", "f
 
 
 # The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting:
-# perview64 since 2026-12-22, wide64 before, long64 until 2026-12-21, where the map reaches the
-# encoder at least 1.5 times coarser than the views). Where perview64 was not run (banepa-hx,
-# -mx, -px, -rx) the earlier pick's rows stand, under their own name. The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
+# mixpv64 since the afternoon of 2026-12-22, perview64 that morning, wide64 before, long64 until
+# 2026-12-21, where the map reaches the encoder at least 1.5 times coarser than the views). Where
+# the newer picks were not run (mixpv64 on banepa-sx and -wx; neither on banepa-hx, -mx, -px,
+# -rx) the earlier pick's rows stand, under their own name. The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
 # banepa-mx 2.48, banepa-wx 2.27, banepa-sx 1.86, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
 PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
                   "banepa-sx": "perview64", "banepa-wx": "perview64", "banepa-rx": "wide64",
-                  "banepa-ax": "perview64",
+                  "banepa-ax": "mixpv64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}
 
 

@@ -147,15 +147,17 @@ def test_the_budget_follows_the_maps_resolution_against_the_views(tmp_path):
     assert f"{gap:.2f} times coarser" in why and "64 px images for 96 epochs" in why
     assert "strength 1.5 on 80% of the tiles" in why
     assert fitted.batch_norm == "per-view" and "its own batch-norm statistics" in why
+    assert fitted.appearance_mix == 0.5 and "50% of those with a second gap" in why
     # What the region's training then runs with: the fitted budget and randomisation.
     from g2cl.pipeline.region import training_config
 
     config = training_config(fitted, tmp_path, 96, 64, "cpu", tmp_path / "cache")
     assert (config.image_size, config.epochs, config.appearance_strength,
-            config.appearance_probability, config.batch_norm) == (64, 96, 1.5, 0.8, "per-view")
+            config.appearance_probability, config.batch_norm,
+            config.appearance_mix) == (64, 96, 1.5, 0.8, "per-view", 0.5)
     plain = training_config(same, tmp_path, 12, 64, "cpu", tmp_path / "cache")
     assert (plain.appearance_strength, plain.appearance_probability,
-            plain.batch_norm) == (1.0, 0.5, "shared")
+            plain.batch_norm, plain.appearance_mix) == (1.0, 0.5, "shared", 0.0)
     # A map only a little coarser than the encoder's pixel keeps the preset (2 x 0.26 m < 0.48 m).
     slightly = decimated(tmp_path / "slightly.tif", 2)
     assert fit_budget_to_map(preset, [slightly], SAMPLE, None, {})[0] == preset

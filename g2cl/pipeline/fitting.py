@@ -74,6 +74,12 @@ COARSE_APPEARANCE_PROBABILITY = 0.8
 # wide64 (benchmarks/results/robust.md, gap6 and gap5): Recall@1 +5.8, +2.6 and +12.8 points on
 # banepa-wx (81.0 % against 74.0 %), +7.7, +4.4 and +5.1 on banepa-sx (66.3 % against 60.6 %).
 COARSE_BATCH_NORM = "per-view"
+# ... and a second sensor gap over part of half the randomised tiles there ("mixpv64": in
+# smooth patches, or where the ground has a colour). Set from banepa-sx's, -mx's and -px's
+# changes across a tile; tested on a look nobody tuned on, paired by seed against perview64
+# (benchmarks/results/robust.md, gap7): banepa-ax +4.8, +4.5 and +6.3 points of Recall@1
+# (88.4 % against 83.3 %; same-source 93.6 %).
+COARSE_APPEARANCE_MIX = 0.5
 
 
 def raster_gsd_m(path, nodata: float | None) -> float:
@@ -122,11 +128,13 @@ def fit_budget_to_map(preset: Preset, rasters, ortho, nodata: float | None,
                              epochs=preset.epochs * COARSE_EPOCH_FACTOR,
                              appearance_strength=COARSE_APPEARANCE_STRENGTH,
                              appearance_probability=COARSE_APPEARANCE_PROBABILITY,
-                             batch_norm=COARSE_BATCH_NORM)
+                             batch_norm=COARSE_BATCH_NORM,
+                             appearance_mix=COARSE_APPEARANCE_MIX)
             why = (f"budget: {numbers}, at least {COARSE_MAP_GAP:g}: {fitted.image_size} px "
                    f"images for {fitted.epochs} epochs, the sensor-gap randomisation at strength "
                    f"{fitted.appearance_strength:g} on {fitted.appearance_probability:.0%} of the "
-                   f"tiles, each view normalised by its own batch-norm statistics, instead of "
+                   f"tiles ({fitted.appearance_mix:.0%} of those with a second gap over part of "
+                   f"the tile), each view normalised by its own batch-norm statistics, instead of "
                    f"{preset.image_size} px for {preset.epochs} (strength "
                    f"{preset.appearance_strength:g}, {preset.appearance_probability:.0%}, "
                    f"statistics {preset.batch_norm})")

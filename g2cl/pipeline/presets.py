@@ -51,6 +51,9 @@ class Preset:
     # Whether the two views share the backbone's batch-norm statistics (TrainConfig.batch_norm):
     # shared unless the map is coarse (fit_budget_to_map keeps them per view there).
     batch_norm: str = TrainConfig.batch_norm
+    # The share of randomised tiles given a second sensor gap over part of them
+    # (TrainConfig.appearance_mix): none unless the map is coarse.
+    appearance_mix: float = TrainConfig.appearance_mix
 
 
 PRESETS = {

@@ -94,7 +94,8 @@ def training_config(preset: Preset, data: Path, epochs: int, batch_size: int, de
                        image_size=preset.image_size, lr=preset.lr, seed=preset.seed,
                        appearance_strength=preset.appearance_strength,
                        appearance_probability=preset.appearance_probability,
-                       batch_norm=preset.batch_norm, device=device, cache_dir=str(cache))
+                       batch_norm=preset.batch_norm, appearance_mix=preset.appearance_mix,
+                       device=device, cache_dir=str(cache))
 
 
 def run_region(job: RegionJob) -> Path:

@@ -928,6 +928,18 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   and +13.2 over wide64 (71.8 ± 3.2 against 60.6 ± 1.0). banepa-wx is a harsher gap than the issue's: today's recipe falls 59.0 ± 6.0 points
   below same-source, wide64 19.6 ± 5.3. The floor study's banepa-rx (banepa-wx's resolution and
   shift, no look) is 1.5 ± 0.8 below with wide64: nearly all of banepa-wx's distance is its look.
+- perview64 (wide64 with each view normalised by its own batch-norm statistics; no setting, set
+  from no look) was committed with its rule on 2026-12-22 before any run: a paired gain over
+  wide64 of at least 2 points on the mean over seeds 0-2 on each of banepa-wx and banepa-sx, at
+  most one of the six seeds worse. Every seed gained (banepa-wx +5.8, +2.6, +12.8; banepa-sx
+  +7.7, +4.4, +5.1), so the coarse-map budget took it.
+- banepa-ax's look (robust.archive_look, the gap7 study: 0.8 m, an archive mosaic of vignetted
+  film frames with their own exposure and colour temperature, faded, contrast 1.25, clumped
+  grain, JPEG 35) and mixpv64 (perview64 with appearance_mix 0.5) were committed together with
+  the rule (a paired gain over the pick of at least 2 points on the mean over seeds 0-2, no seed
+  worse) before any run on banepa-ax; banepa-ax is unseen for every recipe. mixpv64 over
+  perview64: +4.8, +4.5, +6.3, so the coarse-map budget took appearance_mix 0.5. mixpv64 is
+  5.1 ± 0.6 below same-source there, today's recipe 29.1 ± 0.7.
 - parts (2026-12-21): the variants (no-appearance, no-pose, both-sides) and the two regions
   were fixed before the first run; nothing was chosen on them and no default changed after.
   banepa-ux was prepared again in a new work folder by the same steps, so its robust row here is

@@ -114,7 +114,8 @@ def resolution_gap(preset: Preset, rasters, ortho, nodata: float | None) -> tupl
 def fit_budget_to_map(preset: Preset, rasters, ortho, nodata: float | None,
                       given: dict) -> tuple[Preset, str]:
     """The preset with COARSE_IMAGE_SIZE px images for COARSE_EPOCH_FACTOR times its epochs, and
-    the randomisation at COARSE_APPEARANCE_STRENGTH on COARSE_APPEARANCE_PROBABILITY of the tiles, when
+    the randomisation at COARSE_APPEARANCE_STRENGTH on COARSE_APPEARANCE_PROBABILITY of the tiles
+    (COARSE_APPEARANCE_MIX of those with a second gap) and COARSE_BATCH_NORM statistics, when
     the map is at least COARSE_MAP_GAP times coarser than the views at the encoder
     (:func:`resolution_gap`), unless --image-size or --epochs was given; and why, logged."""
     kept = [f"--{name.replace('_', '-')} given" for name in ("image_size", "epochs")

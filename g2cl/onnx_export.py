@@ -85,10 +85,10 @@ def export_onnx(checkpoint: str | os.PathLike, out: str | os.PathLike, *,
     from .checkpoint import load_encoder
     from .model import VIEWS
 
+    if view is not None and view not in VIEWS:  # before loading and tracing
+        raise InputError(None, f"view {view!r} is not one of {', '.join(VIEWS)}")
     source = checkpoint_file(checkpoint)
     encoder, config = load_encoder(source, device="cpu")
-    if view is not None and view not in VIEWS:
-        raise InputError(None, f"view {view!r} is not one of {', '.join(VIEWS)}")
     if config.batch_norm == "shared":
         view = None  # one graph serves both views
     elif view is None:

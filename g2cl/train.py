@@ -474,10 +474,10 @@ def _step(trainer: Trainer, batch_rows, pair_rng, augment_rng, epoch: int, step:
 
     autocast = (torch.autocast(device.type, dtype=trainer.amp_dtype)
                 if trainer.amp_dtype is not None else nullcontext())
+    local_count = len(images[0])
     with autocast:
         # Both views in one pass, as forward_pair (split: for per-view batch norm).
-        embeddings = trainer.model(torch.cat(images), split=len(images[0]))
-    local_count = len(images[0])
+        embeddings = trainer.model(torch.cat(images), split=local_count)
     satellite = gathered(embeddings[:local_count], ranks)
     uav = gathered(embeddings[local_count:], ranks)
     losses = g2cl_loss(

@@ -164,6 +164,22 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   +4.5, +6.3: the rule is met and the coarse-map budget takes appearance_mix 0.5
   (g2cl.pipeline.fitting.COARSE_APPEARANCE_MIX). mixpv64 is 5.1 ± 0.6 points below
   same-source banepa-ss (paired by seed), today's recipe 61.0 ± 2.3, 29.1 ± 0.7 below.
+- ``gap8``: banepa-ox, an eighth unseen look (:func:`ortho_look`), fixed on 2026-12-22 and
+  committed with its rule before any run of it, after every recipe here was set: the
+  orthophoto area-averaged to 0.9 m and shifted by (+0.5 m east, +2.0 m north); orthorectified
+  on a coarse terrain model (the ground displaced by a smooth random field of 200 m cells, a
+  standard deviation of 1.5 m on each axis, resampled bilinearly); pre-monsoon dust (gains
+  1.12, 1.08, 0.80, then haze 0.20 towards a dust airlight 0.80 : 0.72 : 0.60); over-exposed
+  (gain 1.3, clipped, so bright roofs burn out); lifted blacks (0.06); posterised to 32 levels
+  per channel; JPEG 40; random seed 20. No recipe draws a displacement that varies across a
+  tile, clipping on purpose, lifted blacks or posterisation. Its resolution gap (0.9 m: 1.86)
+  gives it the coarse-map budget, which is mixpv64 now. It is unseen for every recipe, and no
+  setting is chosen on it. It is run with mixpv64 and today's recipe, 3 seeds. The rule, fixed
+  with it: issue 13's goal (within 10 points of same-source) is met on an unseen look if
+  mixpv64's mean Recall@1 over seeds 0-2 on banepa-ox is within 10 points of banepa-ss's
+  (robust, the pipeline's pick there), paired by seed. mixpv64 is also run on banepa-px, -wx and
+  -sx (gap4, gap6, gap5): looks that earlier recipes were set or adopted on, so checks of where
+  the pipeline now stands, not tests; nothing is chosen on them.
 - ``floor`` (2026-12-21, after gap6's first seed): banepa-rx, the orthophoto area-averaged to
   banepa-wx's 1.1 m and shifted as it is, with no other change: how much of a coarse map's
   distance from same-source is its resolution alone, which no appearance randomisation can give
@@ -497,6 +513,45 @@ def archive_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
 
 
+# gap8's look, fixed on 2026-12-22 before any run of it (see the module docstring): a dusty
+# pre-monsoon product, orthorectified on a coarse terrain model, over-exposed and posterised.
+ORTHO_WARP_M, ORTHO_WARP_CELL_M = 1.5, 200.0
+DUST_GAINS, DUST_HAZE, DUST_AIRLIGHT = (1.12, 1.08, 0.80), 0.20, (0.80, 0.72, 0.60)
+ORTHO_EXPOSURE, ORTHO_BLACK, ORTHO_LEVELS = 1.3, 0.06, 32
+
+
+def ortho_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
+               valid: np.ndarray | None = None, gsd_m: float = 0.9) -> np.ndarray:
+    """gap8's satellite look (uint8 RGB -> uint8 RGB): orthorectified on a coarse terrain
+    model, so the ground is displaced by a smooth random field (each axis its own
+    :func:`relief` of 200 m cells, scaled to a standard deviation of 1.5 m, sampled
+    bilinearly); pre-monsoon dust (gains 1.12 : 1.08 : 0.80, then haze 0.20 towards a dust
+    airlight 0.80 : 0.72 : 0.60); over-exposed (gain 1.3, clipped: bright roofs burn out);
+    lifted blacks (0.06); posterised to 32 levels per channel; then JPEG."""
+    from scipy import ndimage
+
+    from geotiles.appearance import white_balance
+
+    x = rgb.astype(np.float32) / 255.0
+    rows, cols = x.shape[:2]
+    cell = ORTHO_WARP_CELL_M / gsd_m
+    shifts = []
+    for _ in range(2):
+        field = relief(rng, rows, cols, cell)
+        shifts.append(field * np.float32(ORTHO_WARP_M / gsd_m / max(float(field.std()), 1e-6)))
+    grid_r, grid_c = np.meshgrid(np.arange(rows, dtype=np.float32),
+                                 np.arange(cols, dtype=np.float32), indexing="ij")
+    where = [grid_r + shifts[0], grid_c + shifts[1]]
+    x = np.stack([ndimage.map_coordinates(x[..., band], where, order=1, mode="nearest")
+                  for band in range(3)], axis=-1)
+    x = white_balance(x, DUST_GAINS)
+    x = np.clip(x, 0, 1) * np.float32(1 - DUST_HAZE) + np.asarray(DUST_AIRLIGHT, np.float32) * np.float32(DUST_HAZE)
+    x = np.clip(x * np.float32(ORTHO_EXPOSURE), 0, 1)
+    x = ORTHO_BLACK + (1 - ORTHO_BLACK) * x
+    x = np.rint(np.round(x * (ORTHO_LEVELS - 1)) / (ORTHO_LEVELS - 1) * 255.0)
+    return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
+
+
 @dataclass(frozen=True)
 class Look:
     """A derived satellite raster of Banepa: a neutral ``geotiles degrade`` to ``gsd_m`` shifted
@@ -523,6 +578,7 @@ LOOKS = {
     "banepa-sx": Look("banepa-sx", "banepa_season_90cm.tif", 0.9, (-1.0, -2.0), 35, 17, seasonal_look),
     "banepa-wx": Look("banepa-wx", "banepa_wet_110cm.tif", 1.1, (1.5, -1.0), 30, 18, wet_look),
     "banepa-ax": Look("banepa-ax", "banepa_archive_80cm.tif", 0.8, (-2.0, -0.5), 35, 19, archive_look),
+    "banepa-ox": Look("banepa-ox", "banepa_dusty_90cm.tif", 0.9, (0.5, 2.0), 40, 20, ortho_look),
     # banepa-wx's resolution and shift with no look at all: what the coarser map alone costs.
     "banepa-rx": Look("banepa-rx", "banepa_plain_110cm.tif", 1.1, (1.5, -1.0), 100, 0,
                       lambda rgb, rng, quality, valid: rgb),
@@ -558,6 +614,9 @@ def regions(work: Path) -> dict[str, Region]:
         "banepa-ax": look("banepa-ax", "cross-platform and cross-time, seventh unseen look: 13 cm "
                                        "UAV orthophoto against a 0.8 m archive mosaic of "
                                        "vignetted film frames, faded and grainy, JPEG 35"),
+        "banepa-ox": look("banepa-ox", "cross-platform and cross-season, eighth unseen look: 13 cm "
+                                       "UAV orthophoto against a 0.9 m dusty product on a coarse "
+                                       "terrain model, over-exposed and posterised, JPEG 40"),
         "banepa-rx": look("banepa-rx", "cross-platform, resolution only: 13 cm UAV orthophoto "
                                        "against itself area-averaged to 1.1 m and shifted as "
                                        "banepa-wx is, with no other change"),
@@ -611,13 +670,16 @@ def studies(work: Path) -> dict[str, list[Study]]:
         "gap3": [Study("gap3", found["banepa-mx"], PIPELINE_BUDGET, full,
                        recipes=("today", "robust", "long64", "wide64"))],
         "gap4": [Study("gap4", found["banepa-px"], PIPELINE_BUDGET, full,
-                       recipes=("long64", "wide64", "today", "wide64-ranges", "wide64-often"))],
+                       recipes=("long64", "wide64", "today", "wide64-ranges", "wide64-often",
+                                "mixpv64"))],
         "gap5": [Study("gap5", found["banepa-sx"], PIPELINE_BUDGET, full,
-                       recipes=("wide64", "colour64", "today", "mix64", "perview64"))],
+                       recipes=("wide64", "colour64", "today", "mix64", "perview64", "mixpv64"))],
         "gap6": [Study("gap6", found["banepa-wx"], PIPELINE_BUDGET, full,
-                       recipes=("wide64", "mix64", "today", "perview64"))],
+                       recipes=("wide64", "mix64", "today", "perview64", "mixpv64"))],
         "gap7": [Study("gap7", found["banepa-ax"], PIPELINE_BUDGET, full,
                        recipes=("perview64", "mixpv64", "wide64", "mix64", "today"))],
+        "gap8": [Study("gap8", found["banepa-ox"], PIPELINE_BUDGET, full,
+                       recipes=("mixpv64", "today"))],
         "ablation": [Study("ablation", found["naip-xt"], ablation,
                            (("1", "L_P", {"parts": ("P",)}), ("8", "L_P + L_G", {"parts": ALL_PARTS})),
                            recipes=("robust",))],
@@ -992,7 +1054,8 @@ def merged(published: Path, new):
                              kind="stable").reset_index(drop=True)
 
 
-STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "gap7", "floor", "ablation", "parts",
+STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "gap7", "gap8", "floor",
+               "ablation", "parts",
                "select")
 
 
@@ -1004,7 +1067,7 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "gap7", "f
 # banepa-mx 2.48, banepa-wx 2.27, banepa-sx 1.86, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
 PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
                   "banepa-sx": "perview64", "banepa-wx": "perview64", "banepa-rx": "wide64",
-                  "banepa-ax": "mixpv64",
+                  "banepa-ax": "mixpv64", "banepa-ox": "mixpv64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}
 
 
@@ -1058,6 +1121,8 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
         lines += _paired(pivot, "mix64", "wide64", f"{study}, {region}, mix64 − wide64")
         lines += _paired(pivot, "perview64", "wide64", f"{study}, {region}, perview64 − wide64")
         lines += _paired(pivot, "mixpv64", "perview64", f"{study}, {region}, mixpv64 − perview64")
+        lines += _paired(pivot, "mixpv64", "wide64", f"{study}, {region}, mixpv64 − wide64")
+        lines += _paired(pivot, "mixpv64", "today", f"{study}, {region}, mixpv64 − today")
         for half in ("wide64-ranges", "wide64-often"):
             lines += _paired(pivot, half, "long64", f"{study}, {region}, {half} − long64")
         lines += _paired(pivot, "wide64", "today", f"{study}, {region}, wide64 − today")
@@ -1073,7 +1138,7 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
     lines += ["", "Same-source result minus the unseen gap's, R@1 points, paired by seed (the "
               "goal: within 10):", ""]
     banepa = last[last["study"].isin(["gap", "gap2", "gap3", "gap4", "gap5", "gap6", "gap7",
-                                       "floor"])
+                                       "gap8", "floor"])
                   & (last["row"] == "8")]
     for recipe, here in banepa.groupby("recipe", sort=False):
         pivot = here.pivot_table(index="seed", columns="region", values="recall@1")

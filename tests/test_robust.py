@@ -192,6 +192,47 @@ def test_the_archive_look_vignettes_each_frame_fades_colour_and_clumps_its_grain
     neighbours = np.corrcoef(noise[:, :-1].ravel(), noise[:, 1:].ravel())[0, 1]
     assert neighbours > 0.5
 
+
+def test_the_ortho_look_displaces_the_ground_smoothly_burns_highlights_and_posterises(monkeypatch):
+    import numpy as np
+
+    # Ramps (red along columns, green along rows, 1 level per pixel): with the colour changes
+    # off, each output pixel's value is where its ground came from, so the displacement reads off.
+    size = 240
+    ramp = np.zeros((size, size, 3), np.uint8)
+    ramp[..., 0] = np.arange(size)[None, :]
+    ramp[..., 1] = np.arange(size)[:, None]
+    changes = (("DUST_GAINS", (1.0, 1.0, 1.0)), ("DUST_HAZE", 0.0), ("ORTHO_EXPOSURE", 1.0),
+               ("ORTHO_BLACK", 0.0), ("ORTHO_LEVELS", 256))
+    looks = {name: getattr(robust, name) for name, _ in changes}
+    for name, value in changes:
+        monkeypatch.setattr(robust, name, value)
+    monkeypatch.setattr(robust, "decode_jpeg", lambda data: data)  # the values before JPEG
+    monkeypatch.setattr(robust, "encode_jpeg", lambda rgb, quality: rgb)
+    out = robust.ortho_look(ramp, np.random.default_rng(0), 100).astype(np.float32)
+    inner = np.s_[20:-20, 20:-20]  # away from the clamped edges
+    moved_c = (out[..., 0] - ramp[..., 0])[inner]
+    moved_r = (out[..., 1] - ramp[..., 1])[inner]
+    for moved in (moved_c, moved_r):
+        # 1.5 m at 0.9 m is 1.67 px of standard deviation (a 240 px scene holds few 222 px
+        # cells, so its own spread varies), and smooth: neighbours move together.
+        assert 0.6 < moved.std() < 3.5
+        assert np.corrcoef(moved[:, :-1].ravel(), moved[:, 1:].ravel())[0, 1] > 0.9
+    assert np.corrcoef(moved_c.ravel(), moved_r.ravel())[0, 1] ** 2 < 0.5  # each axis its own
+    for name, value in looks.items():
+        monkeypatch.setattr(robust, name, value)
+    # Bright roofs burn out, dark ground is lifted, and the levels are posterised to 32.
+    scene = np.zeros((64, 128, 3), np.uint8)
+    scene[:, :64] = (215, 215, 215)
+    scene[:, 64:] = (0, 0, 0)
+    plain = robust.ortho_look(scene, np.random.default_rng(0), 100)
+    assert (plain[8:-8, 8:56, :2] == 255).all()  # red and green clip; blue's dust gain is 0.8
+    assert (plain[8:-8, 72:-8] >= 0.06 * 255).all()  # no black left
+    levels = np.unique(plain)
+    assert len(levels) <= 32
+    assert set(levels) <= set(np.rint(np.arange(32) * 255 / 31).astype(np.uint8))
+
+
 def test_start_until_is_the_clock_time_nearest_now_across_midnight():
     from datetime import datetime, timezone
 

@@ -180,6 +180,9 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   (robust, the pipeline's pick there), paired by seed. mixpv64 is also run on banepa-px, -wx and
   -sx (gap4, gap6, gap5): looks that earlier recipes were set or adopted on, so checks of where
   the pipeline now stands, not tests; nothing is chosen on them.
+  Measured (3 seeds, 2026-12-22): mixpv64 86.9 ± 1.0 (85.7, 87.5, 87.5), 6.7 ± 1.4 points below
+  banepa-ss paired by seed (8.2, 5.7, 6.1): the rule is met. Today's recipe 65.6 ± 2.0, 24.5 ±
+  2.5 below; mixpv64 over it +21.3 ± 1.1. R@5 96.9 against 88.5, median error 3.7 against 4.5 m.
 - ``floor`` (2026-12-21, after gap6's first seed): banepa-rx, the orthophoto area-averaged to
   banepa-wx's 1.1 m and shifted as it is, with no other change: how much of a coarse map's
   distance from same-source is its resolution alone, which no appearance randomisation can give
@@ -1002,6 +1005,14 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   worse) before any run on banepa-ax; banepa-ax is unseen for every recipe. mixpv64 over
   perview64: +4.8, +4.5, +6.3, so the coarse-map budget took appearance_mix 0.5. mixpv64 is
   5.1 ± 0.6 below same-source there, today's recipe 29.1 ± 0.7.
+- banepa-ox's look (robust.ortho_look, the gap8 study: 0.9 m, the ground displaced by a smooth
+  random field of 1.5 m standard deviation as a coarse terrain model gives, pre-monsoon dust
+  and haze, over-exposure with clipping, lifted blacks, 32 levels per channel, JPEG 40) was
+  committed with its rule (240486b) after every recipe and the pipeline's coarse-map budget were
+  set, and before any run on it; it is unseen by every recipe and nothing is chosen on it. The
+  rule: issue 13's goal is met on an unseen look if mixpv64 (the coarse-map budget) is within 10
+  points of banepa-ss on the mean over seeds 0-2, paired. It is: 6.7 ± 1.4 below (86.9 ± 1.0);
+  today's recipe 24.5 ± 2.5 below (65.6 ± 2.0).
 - parts (2026-12-21): the variants (no-appearance, no-pose, both-sides) and the two regions
   were fixed before the first run; nothing was chosen on them and no default changed after.
   banepa-ux was prepared again in a new work folder by the same steps, so its robust row here is

@@ -1,6 +1,6 @@
 """Cutting speed and memory: geotiles' chunked cutter against its floor and a naive cutter, same run.
 
-    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1 2] [--dask local:2] [--repeat 3]
+    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1 2] [--dask local:2 [--running]] [--repeat 3]
 
 Builds (once, under benchmarks/_work/) a PX x PX RGB GeoTIFF at 0.1 m, JPEG-compressed in 256 px
 blocks and without overviews, like an OpenAerialMap mosaic, from mirrored copies of the shipped
@@ -10,6 +10,8 @@ Banepa sample. Then, each in its own process:
 - dask (with --dask): the same cut on a Dask cluster (`local:N`: a LocalCluster of N one-thread
   worker processes, started and stopped inside the timed call), against the first fast run,
   and the hours that 75 million tiles would take on one 16-core machine at its rate per core;
+  with --running, also on a LocalCluster started before the timed call, as a cluster of one's
+  own meets the cut (``--dask ADDRESS``), its workers' CPU time read from them;
 - floor (in the process of the first fast run, right after it): decoding every block of the
   raster once, plus JPEG-encoding as many 256 px tiles as the cut wrote, once each (cycling
   through 256 of the tiles it wrote). No cutter can do less on one core;
@@ -79,20 +81,36 @@ def _page_faults() -> int:
     return sum(resource.getrusage(who).ru_minflt for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
 
 
-def run_fast(raster: Path, out: Path, workers: int, dask: str | None = None) -> dict:
+def run_fast(raster: Path, out: Path, workers: int, dask: str | None = None,
+             running: bool = False) -> dict:
+    """One cut; with ``dask``, on that cluster, started inside the timed call, or with
+    ``running``, started before it (as a cluster of one's own is: the cut then meets it as
+    ``--dask ADDRESS`` would), its workers' CPU time read from them."""
     from geotiles.cut import CutOptions, cut, plan_cut, work_units
-    from geotiles.cut_dask import cut_on_dask
+    from geotiles.cut_dask import cut_on_dask, dask_client
     from geotiles.index import read_index
     from geotiles.timing import StageTimes
 
     options = CutOptions(scales=3, spacing=20)
     times = StageTimes()
-    start, cpu, faults = time.perf_counter(), _cpu_seconds(), _page_faults()
-    if dask:
-        cut_on_dask([raster], out, options, dask=dask, overwrite=True, times=times)
+    if running:
+        with dask_client(dask) as client:
+            client.wait_for_workers(int(dask.removeprefix("local:")))
+            before = client.run(time.process_time)
+            start, cpu, faults = time.perf_counter(), _cpu_seconds(), _page_faults()
+            cut_on_dask([raster], out, options, dask=client, overwrite=True, times=times)
+            seconds, cpu = time.perf_counter() - start, _cpu_seconds() - cpu
+            after = client.run(time.process_time)
+            # The workers' page faults are not counted here: only this process's.
+            faults = _page_faults() - faults
+        cpu += sum(after[worker] - before[worker] for worker in after)
     else:
-        cut([raster], out, options, workers=workers, overwrite=True, times=times)
-    seconds, cpu, faults = time.perf_counter() - start, _cpu_seconds() - cpu, _page_faults() - faults
+        start, cpu, faults = time.perf_counter(), _cpu_seconds(), _page_faults()
+        if dask:
+            cut_on_dask([raster], out, options, dask=dask, overwrite=True, times=times)
+        else:
+            cut([raster], out, options, workers=workers, overwrite=True, times=times)
+        seconds, cpu, faults = time.perf_counter() - start, _cpu_seconds() - cpu, _page_faults() - faults
     plan = plan_cut([raster], options)
     cores = int(dask.removeprefix("local:")) if dask else workers
     return {"tiles": len(read_index(out).tiles), "seconds": seconds, "cpu_seconds": cpu, "page_faults": faults,
@@ -156,7 +174,8 @@ def run_naive(raster: Path, out: Path, count: int) -> dict:
     return {"tiles": count, "seconds": time.perf_counter() - start}
 
 
-def child(mode: str, raster: Path, workers: int, count: int, floor: bool, dask: str | None) -> None:
+def child(mode: str, raster: Path, workers: int, count: int, floor: bool, dask: str | None,
+          running: bool = False) -> None:
     import rasterio
     from PIL import Image
 
@@ -164,7 +183,8 @@ def child(mode: str, raster: Path, workers: int, count: int, floor: bool, dask: 
 
     out = WORK / f"out_{mode}"
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):  # the same block cache for all
-        result = run_fast(raster, out, workers, dask) if mode == "fast" else run_naive(raster, out, count)
+        result = run_fast(raster, out, workers, dask, running) if mode == "fast" else \
+            run_naive(raster, out, count)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if mode == "fast" and (workers > 1 or dask):
         result["peak_rss_mb_children"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
@@ -177,15 +197,22 @@ def child(mode: str, raster: Path, workers: int, count: int, floor: bool, dask: 
     print(json.dumps(result))
 
 
-def _child(mode: str, args, workers: int, floor: bool = False, dask: str | None = None) -> dict:
+def _child(mode: str, args, workers: int, floor: bool = False, dask: str | None = None,
+           running: bool = False) -> dict:
     command = [sys.executable, __file__, "--child", mode, "--px", str(args.px),
                "--naive-tiles", str(args.naive_tiles), "--workers", str(workers)]
     if floor:
         command.append("--floor")
     if dask:
         command += ["--dask", dask]
+    if running:
+        command.append("--running")
     output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
     return json.loads(output.strip().splitlines()[-1])
+
+
+# The Dask cuts of a repeat: the cluster started inside the timed call, and (--running) before it.
+DASK_RUNS = ("dask", "dask, running")
 
 
 def _speed_up(baseline_name: str, baseline: dict, run: dict) -> None:
@@ -212,9 +239,9 @@ def _medians(workers: list[int], repeats: list[dict]) -> None:
     walls = [(r[first]["decode_seconds"] + r[first]["encode_seconds"]) / r[first]["seconds"] for r in repeats]
     print(f"median over {len(repeats)} repeats: floor / cut (workers={first}) {np.median(walls):.2f} by wall "
           f"time, {np.median(ratios):.2f} by CPU time")
-    for w in [*workers[1:], *(["dask"] if "dask" in repeats[0] else [])]:
+    for w in [*workers[1:], *(key for key in DASK_RUNS if key in repeats[0])]:
         speed = [r[first]["seconds"] / r[w]["seconds"] for r in repeats]
-        name = "dask" if w == "dask" else f"workers={w}"
+        name = w if w in DASK_RUNS else f"workers={w}"
         print(f"median over {len(repeats)} repeats: {name} over workers={first} "
               f"{np.median(speed):.2f}x by wall time (each: {', '.join(f'{x:.2f}' for x in speed)})")
 
@@ -228,12 +255,14 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=1,
                         help="time each --workers cut and the --dask cut this many times, alternating "
                              "(unsteady machines)")
+    parser.add_argument("--running", action="store_true",
+                        help="also time the --dask cut on a cluster started before it (as an address is)")
     parser.add_argument("--child", choices=["fast", "naive"])
     parser.add_argument("--floor", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     raster = build_raster(args.px)
     if args.child:
-        child(args.child, raster, args.workers[0], args.naive_tiles, args.floor, args.dask)
+        child(args.child, raster, args.workers[0], args.naive_tiles, args.floor, args.dask, args.running)
         return
     if args.dask and not args.dask.startswith("local:"):
         parser.error("--dask takes local:N here (the projection needs the number of cores)")
@@ -245,6 +274,8 @@ def main() -> None:
         repeat = {w: _child("fast", args, w, floor=i == 0) for i, w in enumerate(args.workers)}
         if args.dask:
             repeat["dask"] = _child("fast", args, 1, dask=args.dask)
+        if args.dask and args.running:
+            repeat["dask, running"] = _child("fast", args, 1, dask=args.dask, running=True)
         repeats.append(repeat)
     naive = _child("naive", args, 1)
     print(f"raster: {args.px} x {args.px} RGB, 0.1 m, JPEG in 256 px blocks, no overviews")
@@ -252,7 +283,7 @@ def main() -> None:
         if args.repeat > 1:
             print(f"repeat {repeat + 1} of {args.repeat}:")
         first = fast[args.workers[0]]
-        for workers, run in ((w, r) for w, r in fast.items() if w != "dask"):
+        for workers, run in ((w, r) for w, r in fast.items() if w not in DASK_RUNS):
             stages = run["stages"]
             print(f"fast (workers={workers}): {run['tiles']} tiles in {run['seconds']:.1f} s = "
                   f"{run['tiles'] / run['seconds']:.1f} tiles/s, peak RSS {run['peak_rss_mb']:.0f} MB"
@@ -264,8 +295,9 @@ def main() -> None:
             if workers != args.workers[0]:
                 _speed_up(f"workers={args.workers[0]}", first, run)
         _floor_lines(args.workers[0], first)
-        if "dask" in fast:
-            _dask_lines(args.dask, args.workers[0], first, fast["dask"])
+        for key in DASK_RUNS:
+            if key in fast:
+                _dask_lines(args.dask, args.workers[0], first, fast[key], running=key != "dask")
     if args.repeat > 1:
         _medians(args.workers, repeats)
     if not naive["tiles"]:  # --naive-tiles 0: no naive cut to compare with
@@ -277,10 +309,11 @@ def main() -> None:
     print(f"ratio fast/naive: {first['tiles'] / first['seconds'] / naive_rate:.2f}x")
 
 
-def _dask_lines(address: str, workers: int, first: dict, dask: dict) -> None:
+def _dask_lines(address: str, workers: int, first: dict, dask: dict, running: bool = False) -> None:
     """The Dask cut of one repeat, against that repeat's one-process cut ``first``."""
+    started = "the cluster started before the cut" if running else "cluster start and stop included"
     print(f"dask ({address}): {dask['tiles']} tiles in {dask['seconds']:.1f} s = "
-          f"{dask['tiles'] / dask['seconds']:.1f} tiles/s, cluster start and stop included; "
+          f"{dask['tiles'] / dask['seconds']:.1f} tiles/s, {started}; "
           f"peak RSS {dask['peak_rss_mb']:.0f} MB (its processes {dask['peak_rss_mb_children']:.0f} MB at most)")
     print("  stages (s, summed over workers): " + ", ".join(f"{k} {v:.1f}" for k, v in dask["stages"].items()))
     print(f"  CPU time of all its processes {dask['cpu_seconds']:.1f} s in {dask['units']} work units")

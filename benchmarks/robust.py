@@ -1073,10 +1073,11 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "gap7", "g
 # The recipe the region pipeline's budget rule gives each region (g2cl.pipeline.fitting:
 # mixpv64 since the afternoon of 2026-12-22, perview64 that morning, wide64 before, long64 until
 # 2026-12-21, where the map reaches the encoder at least 1.5 times coarser than the views). Where
-# the newer picks were not run (mixpv64 on banepa-sx and -wx; neither on banepa-hx, -mx, -px,
-# -rx) the earlier pick's rows stand, under their own name. The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
-# banepa-mx 2.48, banepa-wx 2.27, banepa-sx 1.86, banepa-ux 1.45, banepa-ss and naip-xt 1.00.
-PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "wide64",
+# the newer picks were not run (on banepa-hx, -mx and -rx) the earlier pick's rows stand, under
+# their own name. The gaps, from resolution_gap on these rasters: banepa-hx and banepa-px 2.06,
+# banepa-mx 2.48, banepa-wx 2.27, banepa-sx and banepa-ox 1.86, banepa-ax 1.65, banepa-ux 1.45,
+# banepa-ss and naip-xt 1.00.
+PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "mixpv64",
                   "banepa-sx": "perview64", "banepa-wx": "perview64", "banepa-rx": "wide64",
                   "banepa-ax": "mixpv64", "banepa-ox": "mixpv64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}

@@ -183,6 +183,9 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   Measured (3 seeds, 2026-12-22): mixpv64 86.9 ± 1.0 (85.7, 87.5, 87.5), 6.7 ± 1.4 points below
   banepa-ss paired by seed (8.2, 5.7, 6.1): the rule is met. Today's recipe 65.6 ± 2.0, 24.5 ±
   2.5 below; mixpv64 over it +21.3 ± 1.1. R@5 96.9 against 88.5, median error 3.7 against 4.5 m.
+  The checks (3 seeds each, below banepa-ss paired by seed): banepa-px 86.3 ± 1.4, 7.3 ± 1.4
+  below (wide64 11.9); banepa-wx 82.4 ± 2.4, 11.2 ± 2.2 below (perview64 12.5); banepa-sx
+  73.2 ± 3.7, 20.3 ± 3.8 below (perview64 27.3). Nothing was chosen on them.
 - ``floor`` (2026-12-21, after gap6's first seed): banepa-rx, the orthophoto area-averaged to
   banepa-wx's 1.1 m and shifted as it is, with no other change: how much of a coarse map's
   distance from same-source is its resolution alone, which no appearance randomisation can give
@@ -1078,7 +1081,7 @@ STUDY_ORDER = ("naip", "gap", "gap2", "gap3", "gap4", "gap5", "gap6", "gap7", "g
 # banepa-mx 2.48, banepa-wx 2.27, banepa-sx and banepa-ox 1.86, banepa-ax 1.65, banepa-ux 1.45,
 # banepa-ss and naip-xt 1.00.
 PIPELINE_PICKS = {"banepa-hx": "wide64", "banepa-mx": "wide64", "banepa-px": "mixpv64",
-                  "banepa-sx": "perview64", "banepa-wx": "perview64", "banepa-rx": "wide64",
+                  "banepa-sx": "mixpv64", "banepa-wx": "mixpv64", "banepa-rx": "wide64",
                   "banepa-ax": "mixpv64", "banepa-ox": "mixpv64",
                   "banepa-ux": "robust", "banepa-ss": "robust", "naip-xt": "robust"}
 

@@ -78,7 +78,8 @@ COARSE_BATCH_NORM = "per-view"
 # smooth patches, or where the ground has a colour). Set from banepa-sx's, -mx's and -px's
 # changes across a tile; tested on a look nobody tuned on, paired by seed against perview64
 # (benchmarks/results/robust.md, gap7): banepa-ax +4.8, +4.5 and +6.3 points of Recall@1
-# (88.4 % against 83.3 %; same-source 93.6 %).
+# (88.4 % against 83.3 %; same-source 93.6 %). The whole coarse budget, judged afterwards on an
+# eighth look unseen by every recipe (gap8, banepa-ox): 86.9 %, 6.7 points below same-source.
 COARSE_APPEARANCE_MIX = 0.5
 
 

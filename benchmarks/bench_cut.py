@@ -260,12 +260,14 @@ def main() -> None:
     parser.add_argument("--child", choices=["fast", "naive"])
     parser.add_argument("--floor", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.running and not args.dask:
+        parser.error("--running times the --dask cut on a cluster started before it: give --dask local:N")
+    if args.dask and not args.dask.startswith("local:"):
+        parser.error("--dask takes local:N here (the projection needs the number of cores)")
     raster = build_raster(args.px)
     if args.child:
         child(args.child, raster, args.workers[0], args.naive_tiles, args.floor, args.dask, args.running)
         return
-    if args.dask and not args.dask.startswith("local:"):
-        parser.error("--dask takes local:N here (the projection needs the number of cores)")
     # Repeats alternate between the --workers values, so that a slow spell of the machine falls
     # on both sides; each repeat of the first value measures the floor in its own process.
     # The Dask cut is part of each repeat too, and is compared with that repeat's one process.

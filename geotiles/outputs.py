@@ -176,6 +176,7 @@ def check_destination(out: str | os.PathLike, inputs=(), *, overwrite: bool = Fa
         if folder and not any(out.iterdir()):
             check_writable_place(out)
             return out
+        _refuse_if_busy(out)  # a job writing it now: say so, not what its half-made state lacks
         if not overwrite:
             raise OutputExists(out, "already exists")
         if folder and read_manifest(out) is None:
@@ -187,6 +188,26 @@ def check_destination(out: str | os.PathLike, inputs=(), *, overwrite: bool = Fa
 
 
 # --- locks --------------------------------------------------------------------------------------
+
+
+def _refuse_if_busy(target: Path) -> None:
+    """OutputBusy when another process holds ``target``'s lock now (a probe: taken and let go
+    at once; a lock file left by a killed process is not held, and stays as it is)."""
+    from filelock import Timeout
+
+    lock_file = lock_path(target)
+    if not lock_file.exists():
+        return
+    probe = _file_lock(lock_file)
+    if probe.is_locked:  # held by this process (a re-entrant caller): not busy for it
+        return
+    try:
+        probe.acquire()
+    except Timeout:
+        raise OutputBusy(target, f"is in use by {_holder(lock_file)}; wait for it to finish") from None
+    except OSError:  # a lock we cannot open (read-only place): the later checks decide
+        return
+    probe.release()
 
 
 def lock_path(target: str | os.PathLike) -> Path:
@@ -211,6 +232,14 @@ def _holder(lock_file: Path) -> str:
         return "another process"
 
 
+def _file_lock(lock_file: Path):
+    """The process's one lock object for ``lock_file`` (a singleton: the same arguments give the
+    same object, so a holder's own probe sees it held by itself)."""
+    from filelock import FileLock
+
+    return FileLock(lock_file, timeout=0, is_singleton=True, on_acquired=_holder_note)
+
+
 @contextmanager
 def locked(target: str | os.PathLike):
     """Hold the lock of an output folder or dataset for the block; fail at once when it is held.
@@ -218,13 +247,13 @@ def locked(target: str | os.PathLike):
     Re-entrant within a process: a function that holds a dataset's lock may call another that
     takes it again (an update inside a read-modify-replace).
     """
-    from filelock import FileLock, Timeout
+    from filelock import Timeout
 
     target = Path(os.path.abspath(target))
     check_writable_place(target)
     lock_file = lock_path(target)
     lock_file.parent.mkdir(parents=True, exist_ok=True)
-    lock = FileLock(lock_file, timeout=0, is_singleton=True, on_acquired=_holder_note)
+    lock = _file_lock(lock_file)
     try:
         lock.acquire()
     except Timeout:

@@ -94,3 +94,31 @@ def test_a_second_process_cannot_update_a_held_index(tmp_path):
     assert process.returncode == 1
     assert "is in use by process" in err and str(os.getpid()) in err
     assert (dataset / "index.gpkg").read_bytes() == before
+
+
+def test_a_half_made_output_held_by_another_process_is_named_busy_not_ownerless(tmp_path):
+    # A job that holds the lock has made its folder and not yet its manifest. A second job's
+    # early check must say it is in use, not that it was "not made by this version".
+    from geotiles.outputs import OutputBusy, check_destination
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.csv").write_text("epoch\n")
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from geotiles.outputs import locked\n"
+         f"with locked({str(out)!r}):\n    print('held', flush=True); time.sleep(60)"],
+        env=ENV, text=True, stdout=subprocess.PIPE)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(OutputBusy, match=f"is in use by process {holder.pid}"):
+            check_destination(out, overwrite=True)
+    finally:
+        holder.kill()
+        holder.wait()
+    # Nobody holds it now (a killed holder's lock is let go): the ownership rule speaks again.
+    with pytest.raises(Exception, match="has no manifest"):
+        check_destination(out, overwrite=True)
+    # Its own holder is not refused by its own lock.
+    with locked(out):
+        with pytest.raises(Exception, match="has no manifest"):
+            check_destination(out, overwrite=True)

@@ -551,7 +551,8 @@ def ortho_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     x = np.stack([ndimage.map_coordinates(x[..., band], where, order=1, mode="nearest")
                   for band in range(3)], axis=-1)
     x = white_balance(x, DUST_GAINS)
-    x = np.clip(x, 0, 1) * np.float32(1 - DUST_HAZE) + np.asarray(DUST_AIRLIGHT, np.float32) * np.float32(DUST_HAZE)
+    airlight = np.asarray(DUST_AIRLIGHT, np.float32)
+    x = np.clip(x, 0, 1) * np.float32(1 - DUST_HAZE) + airlight * np.float32(DUST_HAZE)
     x = np.clip(x * np.float32(ORTHO_EXPOSURE), 0, 1)
     x = ORTHO_BLACK + (1 - ORTHO_BLACK) * x
     x = np.rint(np.round(x * (ORTHO_LEVELS - 1)) / (ORTHO_LEVELS - 1) * 255.0)

@@ -191,23 +191,12 @@ def check_destination(out: str | os.PathLike, inputs=(), *, overwrite: bool = Fa
 
 
 def _refuse_if_busy(target: Path) -> None:
-    """OutputBusy when another process holds ``target``'s lock now (a probe: taken and let go
-    at once; a lock file left by a killed process is not held, and stays as it is)."""
-    from filelock import Timeout
-
-    lock_file = lock_path(target)
-    if not lock_file.exists():
-        return
-    probe = _file_lock(lock_file)
-    if probe.is_locked:  # held by this process (a re-entrant caller): not busy for it
-        return
-    try:
-        probe.acquire()
-    except Timeout:
-        raise OutputBusy(target, f"is in use by {_holder(lock_file)}; wait for it to finish") from None
-    except OSError:  # a lock we cannot open (read-only place): the later checks decide
-        return
-    probe.release()
+    """OutputBusy when another process holds ``target``'s lock now: the lock taken and let go at
+    once (a lock file left by a killed process is not held; this process's own hold is
+    re-entrant)."""
+    if lock_path(target).exists():
+        with locked(target):
+            pass
 
 
 def lock_path(target: str | os.PathLike) -> Path:
@@ -232,14 +221,6 @@ def _holder(lock_file: Path) -> str:
         return "another process"
 
 
-def _file_lock(lock_file: Path):
-    """The process's one lock object for ``lock_file`` (a singleton: the same arguments give the
-    same object, so a holder's own probe sees it held by itself)."""
-    from filelock import FileLock
-
-    return FileLock(lock_file, timeout=0, is_singleton=True, on_acquired=_holder_note)
-
-
 @contextmanager
 def locked(target: str | os.PathLike):
     """Hold the lock of an output folder or dataset for the block; fail at once when it is held.
@@ -247,13 +228,13 @@ def locked(target: str | os.PathLike):
     Re-entrant within a process: a function that holds a dataset's lock may call another that
     takes it again (an update inside a read-modify-replace).
     """
-    from filelock import Timeout
+    from filelock import FileLock, Timeout
 
     target = Path(os.path.abspath(target))
     check_writable_place(target)
     lock_file = lock_path(target)
     lock_file.parent.mkdir(parents=True, exist_ok=True)
-    lock = _file_lock(lock_file)
+    lock = FileLock(lock_file, timeout=0, is_singleton=True, on_acquired=_holder_note)
     try:
         lock.acquire()
     except Timeout:

@@ -29,10 +29,18 @@ def start(module: str, *args: str) -> subprocess.Popen:
 
 
 def pause_holding_lock(path: Path, process: subprocess.Popen, seconds: float = 120) -> None:
-    """Stop ``process`` (SIGSTOP) as soon as ``path``, its lock, exists: it is then mid-job
-    holding the lock, however fast the job, until :func:`resume`."""
+    """Stop ``process`` (SIGSTOP) as soon as ``path``, its lock, holds the holder's note (the
+    file is made a moment before the note is written in it): it is then mid-job holding the
+    lock, however fast the job, until :func:`resume`."""
     deadline = time.monotonic() + seconds
-    while not path.exists():
+
+    def noted() -> bool:
+        try:
+            return path.stat().st_size > 0
+        except FileNotFoundError:
+            return False
+
+    while not noted():
         assert process.poll() is None, f"the first writer ended early: {process.communicate()}"
         assert time.monotonic() < deadline, "the first writer never took its lock"
         time.sleep(0.005)

@@ -1,6 +1,7 @@
 """Cutting speed and memory: geotiles' chunked cutter against its floor and a naive cutter, same run.
 
-    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1 2] [--dask local:2 [--running]] [--repeat 3]
+    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1 2] [--dask local:2 [--running]]
+                                   [--ceiling] [--repeat 3]
 
 Builds (once, under benchmarks/_work/) a PX x PX RGB GeoTIFF at 0.1 m, JPEG-compressed in 256 px
 blocks and without overviews, like an OpenAerialMap mosaic, from mirrored copies of the shipped
@@ -12,6 +13,10 @@ Banepa sample. Then, each in its own process:
   and the hours that 75 million tiles would take on one 16-core machine at its rate per core;
   with --running, also on a LocalCluster started before the timed call, as a cluster of one's
   own meets the cut (``--dask ADDRESS``), its workers' CPU time read from them;
+- ceiling (with --ceiling): N copies of the one-process cut (N: the --dask cores, else the largest
+  --workers value), started at once, each over the whole raster into its own folder. N times one
+  process's time over the slowest copy's is what these cores gave this code just then, with no
+  partition, no coordination and no start of anything: no parallel cut of it can beat that;
 - floor (in the process of the first fast run, right after it): decoding every block of the
   raster once, plus JPEG-encoding as many 256 px tiles as the cut wrote, once each (cycling
   through 256 of the tiles it wrote). No cutter can do less on one core;
@@ -175,13 +180,13 @@ def run_naive(raster: Path, out: Path, count: int) -> dict:
 
 
 def child(mode: str, raster: Path, workers: int, count: int, floor: bool, dask: str | None,
-          running: bool = False) -> None:
+          running: bool = False, copy: int = 0) -> None:
     import rasterio
     from PIL import Image
 
     from geotiles.cut import GDAL_CACHE_BYTES
 
-    out = WORK / f"out_{mode}"
+    out = WORK / f"out_{mode}" if not copy else WORK / f"out_{mode}_copy{copy}"
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):  # the same block cache for all
         result = run_fast(raster, out, workers, dask, running) if mode == "fast" else \
             run_naive(raster, out, count)
@@ -197,8 +202,8 @@ def child(mode: str, raster: Path, workers: int, count: int, floor: bool, dask: 
     print(json.dumps(result))
 
 
-def _child(mode: str, args, workers: int, floor: bool = False, dask: str | None = None,
-           running: bool = False) -> dict:
+def _command(mode: str, args, workers: int, floor: bool = False, dask: str | None = None,
+             running: bool = False, copy: int = 0) -> list[str]:
     command = [sys.executable, __file__, "--child", mode, "--px", str(args.px),
                "--naive-tiles", str(args.naive_tiles), "--workers", str(workers)]
     if floor:
@@ -207,12 +212,46 @@ def _child(mode: str, args, workers: int, floor: bool = False, dask: str | None 
         command += ["--dask", dask]
     if running:
         command.append("--running")
-    output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
-    return json.loads(output.strip().splitlines()[-1])
+    if copy:
+        command += ["--copy", str(copy)]
+    return command
+
+
+def _result(stdout: str) -> dict:
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+def _child(mode: str, args, workers: int, floor: bool = False, dask: str | None = None,
+           running: bool = False) -> dict:
+    command = _command(mode, args, workers, floor, dask, running)
+    return _result(subprocess.run(command, check=True, capture_output=True, text=True).stdout)
+
+
+def _copies_at_once(args, count: int) -> dict:
+    """``count`` one-process cuts of the whole raster, started together, each into its own folder."""
+    processes = [subprocess.Popen(_command("fast", args, 1, copy=k + 1), stdout=subprocess.PIPE, text=True)
+                 for k in range(count)]
+    outputs = [process.communicate()[0] for process in processes]
+    for process in processes:
+        if process.returncode:
+            raise subprocess.CalledProcessError(process.returncode, process.args)
+    copies = [_result(output) for output in outputs]
+    stages: dict[str, float] = {}
+    for copy in copies:
+        for stage, seconds in copy["stages"].items():
+            stages[stage] = stages.get(stage, 0.0) + seconds
+    return {"copies": copies, "seconds": max(c["seconds"] for c in copies), "stages": stages,
+            "cpu_seconds": sum(c["cpu_seconds"] for c in copies), "tiles": sum(c["tiles"] for c in copies)}
+
+
+def _ceiling(first: dict, ceiling: dict) -> float:
+    """What the cores gave: copies x one process's time / the slowest copy's."""
+    return len(ceiling["copies"]) * first["seconds"] / ceiling["seconds"]
 
 
 # The Dask cuts of a repeat: the cluster started inside the timed call, and (--running) before it.
 DASK_RUNS = ("dask", "dask, running")
+CEILING = "ceiling"
 
 
 def _speed_up(baseline_name: str, baseline: dict, run: dict) -> None:
@@ -244,6 +283,14 @@ def _medians(workers: list[int], repeats: list[dict]) -> None:
         name = w if w in DASK_RUNS else f"workers={w}"
         print(f"median over {len(repeats)} repeats: {name} over workers={first} "
               f"{np.median(speed):.2f}x by wall time (each: {', '.join(f'{x:.2f}' for x in speed)})")
+        if CEILING in repeats[0]:
+            share = [r[first]["seconds"] / r[w]["seconds"] / _ceiling(r[first], r[CEILING]) for r in repeats]
+            print(f"  of the same repeat's ceiling: median {np.median(share):.0%} "
+                  f"(each: {', '.join(f'{x:.0%}' for x in share)})")
+    if CEILING in repeats[0]:
+        ceilings = [_ceiling(r[first], r[CEILING]) for r in repeats]
+        print(f"median over {len(repeats)} repeats: ceiling {np.median(ceilings):.2f}x "
+              f"(each: {', '.join(f'{x:.2f}' for x in ceilings)})")
 
 
 def main() -> None:
@@ -257,16 +304,25 @@ def main() -> None:
                              "(unsteady machines)")
     parser.add_argument("--running", action="store_true",
                         help="also time the --dask cut on a cluster started before it (as an address is)")
+    parser.add_argument("--ceiling", action="store_true",
+                        help="also time as many one-process cuts at once as the parallel cuts have cores")
     parser.add_argument("--child", choices=["fast", "naive"])
+    parser.add_argument("--copy", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--floor", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.running and not args.dask:
         parser.error("--running times the --dask cut on a cluster started before it: give --dask local:N")
     if args.dask and not args.dask.startswith("local:"):
         parser.error("--dask takes local:N here (the projection needs the number of cores)")
+    if args.ceiling and args.workers[0] != 1:
+        parser.error("--ceiling compares with one process: give --workers 1 first")
+    cores = int(args.dask.removeprefix("local:")) if args.dask else max(args.workers)
+    if args.ceiling and cores < 2:
+        parser.error("--ceiling needs a parallel cut to bound: --dask local:N or more --workers")
     raster = build_raster(args.px)
     if args.child:
-        child(args.child, raster, args.workers[0], args.naive_tiles, args.floor, args.dask, args.running)
+        child(args.child, raster, args.workers[0], args.naive_tiles, args.floor, args.dask, args.running,
+              args.copy)
         return
     # Repeats alternate between the --workers values, so that a slow spell of the machine falls
     # on both sides; each repeat of the first value measures the floor in its own process.
@@ -278,6 +334,8 @@ def main() -> None:
             repeat["dask"] = _child("fast", args, 1, dask=args.dask)
         if args.dask and args.running:
             repeat["dask, running"] = _child("fast", args, 1, dask=args.dask, running=True)
+        if args.ceiling:
+            repeat[CEILING] = _copies_at_once(args, cores)
         repeats.append(repeat)
     naive = _child("naive", args, 1)
     print(f"raster: {args.px} x {args.px} RGB, 0.1 m, JPEG in 256 px blocks, no overviews")
@@ -285,7 +343,7 @@ def main() -> None:
         if args.repeat > 1:
             print(f"repeat {repeat + 1} of {args.repeat}:")
         first = fast[args.workers[0]]
-        for workers, run in ((w, r) for w, r in fast.items() if w not in DASK_RUNS):
+        for workers, run in ((w, r) for w, r in fast.items() if w not in (*DASK_RUNS, CEILING)):
             stages = run["stages"]
             print(f"fast (workers={workers}): {run['tiles']} tiles in {run['seconds']:.1f} s = "
                   f"{run['tiles'] / run['seconds']:.1f} tiles/s, peak RSS {run['peak_rss_mb']:.0f} MB"
@@ -300,6 +358,8 @@ def main() -> None:
         for key in DASK_RUNS:
             if key in fast:
                 _dask_lines(args.dask, args.workers[0], first, fast[key], running=key != "dask")
+        if CEILING in fast:
+            _ceiling_lines(first, fast)
     if args.repeat > 1:
         _medians(args.workers, repeats)
     if not naive["tiles"]:  # --naive-tiles 0: no naive cut to compare with
@@ -323,6 +383,20 @@ def _dask_lines(address: str, workers: int, first: dict, dask: dict, running: bo
     per_core = dask["tiles"] / dask["seconds"] / dask["cores"]
     print(f"  projection, assuming the rate grows linearly with cores: 75,000,000 tiles on one "
           f"16-core worker at {per_core:.0f} tiles/s per core = {75e6 / (16 * per_core) / 3600:.1f} h")
+
+
+def _ceiling_lines(first: dict, fast: dict) -> None:
+    ceiling = fast[CEILING]
+    count = len(ceiling["copies"])
+    print(f"ceiling: {count} one-process cuts of the whole raster at once took "
+          + ", ".join(f"{c['seconds']:.1f} s" for c in ceiling["copies"])
+          + f" ({ceiling['cpu_seconds']:.1f} s of CPU): these cores gave {_ceiling(first, ceiling):.2f}x "
+          f"one process's rate just then")
+    print("  stages (s, summed over copies): " + ", ".join(f"{k} {v:.1f}" for k, v in ceiling["stages"].items()))
+    for key in (k for k in fast if k not in (CEILING, 1)):
+        speed = first["seconds"] / fast[key]["seconds"]
+        name = key if key in DASK_RUNS else f"workers={key}"
+        print(f"  {name}: {speed:.2f}x, {speed / _ceiling(first, ceiling):.0%} of the ceiling")
 
 
 if __name__ == "__main__":

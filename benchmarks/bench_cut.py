@@ -241,7 +241,7 @@ def _copies_at_once(args, count: int) -> dict:
         for stage, seconds in copy["stages"].items():
             stages[stage] = stages.get(stage, 0.0) + seconds
     return {"copies": copies, "seconds": max(c["seconds"] for c in copies), "stages": stages,
-            "cpu_seconds": sum(c["cpu_seconds"] for c in copies), "tiles": sum(c["tiles"] for c in copies)}
+            "cpu_seconds": sum(c["cpu_seconds"] for c in copies)}
 
 
 def _ceiling(first: dict, ceiling: dict) -> float:

@@ -39,8 +39,8 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from g2cl.config import TrainConfig
-from g2cl.devices import resolve_device
+from g2cl.train.config import TrainConfig
+from g2cl.model.devices import resolve_device
 from geotiles.errors import InputError
 from geotiles.outputs import atomic_file, process_alive, write_text_atomic
 
@@ -130,9 +130,10 @@ def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
 
     ``also_on``: a second dataset to evaluate the same model on (into ``out/eval-also``), e.g. the
     ablation's own queries for the pushed recipe trained on denser data."""
-    from g2cl.checkpoint import load_encoder
-    from g2cl.evaluate import evaluate
-    from g2cl.train import LAST, train
+    from g2cl.deploy.engines import load_engine
+    from g2cl.evaluation.evaluate import evaluate
+    from g2cl.train.state import LAST
+    from g2cl.train.trainer import train
     from geotiles.index import read_index
 
     settings = _settings(config)
@@ -146,17 +147,14 @@ def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
     started = time.perf_counter()
     train(config, out / "train", overwrite=True, progress=progress)
     train_seconds = time.perf_counter() - started
-    encoder, _ = load_encoder(out / "train" / LAST, device=resolve_device(config.device))
-    metrics = evaluate(encoder, read_index(data), out / "eval", image_size=config.image_size,
-                       temperature=config.tau, north_up=config.north_up,
-                       device=resolve_device(config.device), overwrite=True, progress=progress)
+    engine = load_engine(out / "train" / LAST, device=resolve_device(config.device))
+    metrics = evaluate(engine, read_index(data), out / "eval", overwrite=True, progress=progress)
     result = {"config": settings, "train_seconds": round(train_seconds, 1),
               "eval_seconds": round(time.perf_counter() - started - train_seconds, 1),
               "metrics": {k: v for k, v in metrics.items() if k != "files"}}
     if also_on is not None:
-        also = evaluate(encoder, read_index(also_on), out / "eval-also", image_size=config.image_size,
-                        temperature=config.tau, north_up=config.north_up,
-                        device=resolve_device(config.device), overwrite=True, progress=progress)
+        also = evaluate(engine, read_index(also_on), out / "eval-also", overwrite=True,
+                        progress=progress)
         result["also_on"] = str(also_on)
         result["metrics_also"] = {k: v for k, v in also.items() if k != "files"}
     write_text_atomic(done_file, json.dumps(result, indent=1))

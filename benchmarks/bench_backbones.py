@@ -20,8 +20,8 @@ from contextlib import nullcontext
 import torch
 import torch.nn.functional as F
 
-from g2cl.backbones import BACKBONES, cpu_supports_bf16
-from g2cl.model import build_encoder
+from g2cl.model.backbones import BACKBONES, cpu_supports_bf16
+from g2cl.model.encoder import build_encoder
 
 
 def train_step(encoder, optimiser, satellite, uav, bf16: bool) -> None:

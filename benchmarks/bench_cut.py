@@ -92,11 +92,11 @@ def run_fast(raster: Path, out: Path, workers: int, dask: str | None = None,
     ``running``, started before it (as a cluster of one's own is: the cut then meets it as
     ``--dask ADDRESS`` would), its workers' CPU time read from them."""
     from geotiles.cut import CutOptions, cut, plan_cut, work_units
-    from geotiles.cut_dask import cut_on_dask, dask_client
+    from geotiles.cut.dask import cut_on_dask, dask_client
     from geotiles.index import read_index
     from geotiles.timing import StageTimes
 
-    options = CutOptions(scales=3, spacing=20)
+    options = CutOptions(scales=3, spacing_m=20)
     times = StageTimes()
     if running:
         with dask_client(dask) as client:
@@ -151,9 +151,10 @@ def run_naive(raster: Path, out: Path, count: int) -> dict:
     from rasterio.warp import transform_bounds
     from rasterio.windows import Window, from_bounds
 
-    from geotiles.cut import CutOptions, _pixel_window, encode_image, plan_cut, warp_tile
+    from geotiles.cut import CutOptions, encode_image, plan_cut, warp_tile
+    from geotiles.cut.read import _pixel_window
 
-    options = CutOptions(scales=3, spacing=20)
+    options = CutOptions(scales=3, spacing_m=20)
     plan = plan_cut([raster], options)
     rng = np.random.default_rng(0)
     picks = rng.choice(plan.grid.size * options.scales, size=count, replace=False)

@@ -6,7 +6,7 @@
    process: blocks of 256 output pixels (the default) and one block holding the whole raster
    (what the former in-file version of benchmarks/regions.py did). Seconds, peak RSS and the
    peak of numpy's arrays (tracemalloc), and the ratios.
-2. `g2cl.export.plot_error_map` for 300 queries over the tiles of a `geotiles cut` of that
+2. `g2cl.evaluation.plots.plot_error_map` for 300 queries over the tiles of a `geotiles cut` of that
    raster (62 m tiles of 128 px, 20 m spacing): with the tile imagery and with outlines only.
 Writes benchmarks/results/degrade.md.
 """
@@ -57,14 +57,14 @@ def error_map_seconds(satellite: Path) -> dict:
     import numpy as np
     import pandas as pd
 
-    from g2cl.export import plot_error_map
+    from g2cl.evaluation.plots import plot_error_map
     from geotiles.cut import CutOptions, cut
     from geotiles.geodesy import haversine_m
     from geotiles.index import read_index
 
     data = WORK / "tiles"
     if not data.is_dir():
-        cut([satellite], data, CutOptions(size=62, tile_px=128, spacing=20, nodata=0))
+        cut([satellite], data, CutOptions(size_m=62, tile_px=128, spacing_m=20, nodata=0))
     index = read_index(data)
     locations = index.locations
     rng = np.random.default_rng(0)

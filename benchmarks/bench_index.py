@@ -47,8 +47,6 @@ from geotiles.index import (  # noqa: E402
     CRS,
     LOCATION_COLUMNS,
     TILE_COLUMNS,
-    _conform,
-    _write_meta,
     index_path,
     make_locations,
     make_tiles,
@@ -57,6 +55,8 @@ from geotiles.index import (  # noqa: E402
     update_index,
     write_index,
 )
+from geotiles.index.schema import _conform  # noqa: E402
+from geotiles.index.write import _write_meta  # noqa: E402
 from geotiles.index_parquet import copy_folder, staged_copies  # noqa: E402
 from geotiles.neighbours import _checked_neighbours  # noqa: E402
 

@@ -5,12 +5,12 @@
 Stages, each timed per frame (p50 / p95 over --frames frames, after a warm-up):
 
 - decode: a real DJI photo (4000 x 2250, ../shared/data/brighton_uav; else a JPEG of the
-  embedded sample scaled to that size), opened with PIL's draft mode as g2cl.data does;
+  embedded sample scaled to that size), opened with PIL's draft mode as g2cl.model.images does;
 - north-up: the turn by the photo's heading, the crop and the resize to the network's side;
 - embed: the default encoder (mobilenet_v2, 128 px, 1280-D, untrained weights: the speed does
   not depend on them) at batch 1, torch against onnxruntime, the same thread count;
 - search: a synthetic gallery of --tiles unit vectors at the default encoder's 1280 dimensions,
-  stored float16 as `g2cl gallery build --float16` stores it; exact (g2cl.retrieval.search)
+  stored float16 as `g2cl gallery build --float16` stores it; exact (g2cl.search.retrieval.search)
   against faiss IVF-PQ with exact re-scoring of its 100 candidates (g2cl.gallery), with
   Recall@1 against exact on --queries queries;
 - whole frame: decode + north-up + onnxruntime embed + faiss search, timed end to end.
@@ -96,7 +96,7 @@ def a_photo(folder: Path) -> tuple[Path, float]:
 def frame_stages(photo: Path, heading: float, size: int, frames: int) -> dict:
     from PIL import Image
 
-    from g2cl.data import RESAMPLE, north_up
+    from g2cl.model.images import RESAMPLE, north_up
 
     def decode():
         with Image.open(photo) as image:
@@ -115,11 +115,12 @@ def embed_stages(size: int, frames: int, threads: int, folder: Path):
     """(torch times, onnxruntime times, the onnx encoder, max |cosine - 1| between them)."""
     import torch
 
-    from g2cl.checkpoint import capture_rng_state, save_checkpoint
-    from g2cl.config import TrainConfig
-    from g2cl.data import embed_arrays
-    from g2cl.model import build_encoder
-    from g2cl.onnx_export import OnnxEncoder, export_onnx
+    from g2cl.train.checkpoints import capture_rng_state, save_checkpoint
+    from g2cl.train.config import TrainConfig
+    from g2cl.model.embed import embed_arrays
+    from g2cl.model.encoder import build_encoder
+    from g2cl.deploy.export import export_onnx
+    from g2cl.deploy.onnx import OnnxEncoder
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -170,8 +171,8 @@ def search_stages(tiles: int, dim: int, queries: int, exact_queries: int, folder
                   memmap: Path | None = None) -> dict:
     import faiss
 
-    from g2cl.gallery import FAISS_CANDIDATES, build_faiss, faiss_candidates, rescore
-    from g2cl.retrieval import search
+    from g2cl.search.approximate import FAISS_CANDIDATES, build_faiss, faiss_candidates, rescore
+    from g2cl.search.retrieval import search
 
     before = rss_bytes()
     started = time.perf_counter()
@@ -215,8 +216,8 @@ def embed_throughput(size: int, batch: int, threads: int, folder: Path, rounds: 
     """((images per wall s, per CPU s) of torch, the same of onnxruntime, embedding size)."""
     import torch
 
-    from g2cl.data import embed_arrays
-    from g2cl.model import build_encoder
+    from g2cl.model.embed import embed_arrays
+    from g2cl.model.encoder import build_encoder
 
     _, _, onnx_encoder, _ = embed_stages(size, 1, threads, folder)
     torch.manual_seed(0)
@@ -239,16 +240,17 @@ def radius_stages(tiles: int, dim: int, queries: int, radius_m: float, folder: P
     """Latency of a prior-radius search: cells against a scan of every tile centre."""
     import pandas as pd
 
-    from g2cl.gallery import Gallery, search_gallery
-    from g2cl.retrieval import search
+    from g2cl.model.card import ModelCard
+    from g2cl.search.map import SearchMap
+    from g2cl.search.retrieval import search
     from geotiles.geodesy import haversine_m
 
     side = int(np.ceil(np.sqrt(tiles)))
     row, col = np.divmod(np.arange(tiles), side)
     spacing = 20 / 111_320
     lon, lat = 10 + col * spacing / np.cos(np.radians(45)), 45 - row * spacing
-    gallery = Gallery(folder, {}, pd.DataFrame({"lon": lon, "lat": lat}),
-                      synthetic_gallery(tiles, dim))
+    card = ModelCard(backbone="mobilenet_v2", embed_dim=dim, image_size=128, tau=0.1)
+    gallery = SearchMap(pd.DataFrame({"lon": lon, "lat": lat}), synthetic_gallery(tiles, dim), card)
     started = time.perf_counter()
     gallery.cells()
     build_s = time.perf_counter() - started
@@ -267,7 +269,7 @@ def radius_stages(tiles: int, dim: int, queries: int, radius_m: float, folder: P
         expected, count = full_scan(q)
         scan_times.append(time.perf_counter() - start)
         start = time.perf_counter()
-        found = search_gallery(gallery, probe[q:q + 1], 10, near=tuple(near[q]), radius_m=radius_m)
+        found = gallery.search(probe[q:q + 1], 10, near=tuple(near[q]), radius_m=radius_m)
         cell_times.append(time.perf_counter() - start)
         if not np.array_equal(found.indices, expected):
             raise SystemExit(f"query {q}: the cell search differs from the full scan")
@@ -342,8 +344,8 @@ def main(argv=None) -> int:
 
     faiss.omp_set_num_threads(args.threads)
 
-    from g2cl.data import load_resized
-    from g2cl.gallery import FAISS_CANDIDATES, faiss_candidates, rescore
+    from g2cl.model.images import load_resized
+    from g2cl.search.approximate import FAISS_CANDIDATES, faiss_candidates, rescore
 
     with tempfile.TemporaryDirectory(prefix="bench-localise-") as temporary:
         folder = Path(temporary)

@@ -15,7 +15,7 @@ against the map's own frame where the map is shifted by design (banepa-xp's sate
 query per stage. Written to ``benchmarks/results/register_REGION.md``.
 
 Nothing here reads ``../shared/data/holdout``. The registration settings are
-``g2cl.register.RegisterConfig``'s defaults, set before any of these runs.
+``g2cl.position.register.RegisterConfig``'s defaults, set before any of these runs.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from ablation import (  # noqa: E402
     run_one,
 )
 from regions import REGIONS, SHARED_DATA, Region, satellite_version  # noqa: E402
-from g2cl.devices import resolve_device  # noqa: E402
+from g2cl.model.devices import resolve_device
 from geotiles.outputs import write_text_atomic  # noqa: E402
 
 BRIGHTON_PHOTOS = "brighton_uav"
@@ -91,38 +91,39 @@ def moved(lon, lat, shift):
 
 
 def error_row(name: str, against: str, errors) -> dict:
-    errors = np.asarray(errors, np.float64)
-    return {"estimate": name, "against": against, "median_m": np.median(errors),
-            "p90_m": np.percentile(errors, 90),
-            **{f"within_{m}m": np.mean(errors < m) for m in WITHIN}}
+    from g2cl.search.positions import error_summary
+
+    return {"estimate": name, "against": against, **error_summary(errors, WITHIN)}
 
 
 def measure_views(region: Region, work: Path, k: int, device: str, progress: bool) -> dict:
     """Simulated views of the test split: retrieval, then registration, in one run."""
-    from g2cl.checkpoint import load_encoder
-    from g2cl.data import embed_images
-    from g2cl.evaluate import evaluate_features, register_evaluation, write_evaluation
-    from g2cl.queries import gallery_tiles, query_views
-    from g2cl.register import RegisterConfig
+    from g2cl.deploy.engines import load_engine
+    from g2cl.evaluation.evaluate import evaluate_features
+    from g2cl.evaluation.files import write_evaluation
+    from g2cl.evaluation.registered import register_evaluation
+    from g2cl.position.settings import RegisterConfig
+    from g2cl.search.map import SearchMap
+    from g2cl.search.queries import query_views
     from geotiles.geodesy import haversine_m
     from geotiles.index import read_index
 
     data, checkpoint = trained_model(region, work, device, progress)
-    encoder, config = load_encoder(checkpoint, device=device)
+    engine = load_engine(checkpoint, device=device)
     index = read_index(data)
     queries, _ = query_views(index)
-    gallery = gallery_tiles(index)
-    embed = dict(image_size=config.image_size, device=device, progress=progress)
-    gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
-                                    view="satellite", **embed)
+    search_map = SearchMap.from_index(engine, index, progress=progress)
+    gallery = search_map.tiles
     started = time.perf_counter()
-    query_features = embed_images(encoder, [index.image_path(p) for p in queries["image"]],
-                                  headings=queries["heading_deg"].to_numpy(), view="uav", **embed)
+    query_features = engine.embed_files([index.image_path(p) for p in queries["image"]],
+                                        headings=queries["heading_deg"].to_numpy(), view="uav",
+                                        progress=progress)
     embedded = time.perf_counter()
-    evaluation = evaluate_features(queries, query_features, gallery, gallery_features,
-                                   index.locations, temperature=config.tau, device=device)
+    evaluation = evaluate_features(queries, query_features, gallery, search_map.embeddings,
+                                   index.locations, temperature=engine.card.temperature,
+                                   device=device)
     searched = time.perf_counter()
-    register_evaluation(evaluation, index, RegisterConfig(k=k), north_up=config.north_up,
+    register_evaluation(evaluation, index, RegisterConfig(k=k), north_up=engine.card.north_up,
                         progress=progress)
     registered_at = time.perf_counter()
     out = work / region.name / f"register-k{k}"
@@ -164,27 +165,30 @@ def measure_views(region: Region, work: Path, k: int, device: str, progress: boo
 
 def measure_photos(region: Region, work: Path, k: int, device: str, progress: bool) -> dict:
     """The real photos, localised (top-1 tile centre) and registered in one run."""
-    from g2cl.checkpoint import load_encoder
-    from g2cl.localise import localise
-    from g2cl.register import RegisterConfig
-    from geotiles.index import read_index
+    from g2cl.deploy.engines import load_engine
+    from g2cl.position.localise import localise
+    from g2cl.position.settings import RegisterConfig
+    from g2cl.search.map import SearchMap
     from geotiles.geodesy import haversine_m
+    from geotiles.index import read_index
     from geotiles.photos import find_photos, read_pose
 
     data, checkpoint = trained_model(region, work, device, progress)
-    encoder, config = load_encoder(checkpoint, device=device)
+    engine = load_engine(checkpoint, device=device)
     photos = find_photos(SHARED_DATA / BRIGHTON_PHOTOS)
-    common = dict(image_size=config.image_size, temperature=config.tau, north_up=config.north_up,
-                  refine_k=1, device=device)
+
+    def localised(register=None):  # the gallery embedded at every call, as `--index` does
+        search_map = SearchMap.from_index(engine, read_index(data))
+        return localise(engine, search_map, photos, refine_k=1, register=register)[0]
+
     started = time.perf_counter()
-    retrieval = localise(encoder, read_index(data), photos, **common)
+    retrieval = localised()
     retrieved = time.perf_counter()
-    table = localise(encoder, read_index(data), photos, register=RegisterConfig(k=k), **common)
+    table = localised(RegisterConfig(k=k))
     registered_at = time.perf_counter()
     # Diagnostic, chosen after seeing the photos: DJI_0024-0029's XMP yaw is ~180 deg off their
     # content, which the heading check rightly refuses; without it, what would register?
-    unchecked = localise(encoder, read_index(data), photos,
-                         register=RegisterConfig(k=k, max_rotation_deg=180.0), **common)
+    unchecked = localised(RegisterConfig(k=k, max_rotation_deg=180.0))
     index = read_index(data)
     gallery = index.satellite()
     poses = [read_pose(p) for p in photos]
@@ -225,7 +229,7 @@ def write_markdown(result: dict, k: int, command: str, target: Path) -> Path:
     lines = [f"# Registration on `{region.name}`", "", f"Region: {region.kind}.", "",
              f"Command: `{command}`", "",
              f"Model: the ablation's row-8 budget (`{json.dumps({**ABLATION_BUDGET, **region.budget})}`,"
-             " L_P + L_G, seed 0, last checkpoint). Registration: `g2cl.register.RegisterConfig()`"
+             " L_P + L_G, seed 0, last checkpoint). Registration: `g2cl.position.register.RegisterConfig()`"
              f" defaults (SIFT, ratio 0.8, mutual, RANSAC similarity, set before these runs), k = {k}.",
              "", f"Queries: {result['queries']}"
              + (f", gallery {result['gallery']} tiles." if result["gallery"] else "."), ""]

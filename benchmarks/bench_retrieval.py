@@ -20,7 +20,7 @@ import time
 
 import torch
 
-from g2cl.retrieval import search
+from g2cl.search.retrieval import search
 
 
 def peak_rss_mb() -> float:

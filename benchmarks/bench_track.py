@@ -20,7 +20,7 @@
 
 Every region and Brighton run twice on the same frames: retrieval only, and with registration
 (``g2cl track --register``: SIFT against the top 5 tiles, ``g2cl.register`` defaults; registered
-positions enter as fixes of ``g2cl.track.REGISTERED_SIGMA_M``). Results:
+positions enter as fixes of ``g2cl.position.track.REGISTERED_SIGMA_M``). Results:
 ``benchmarks/results/track_*.md``, per-frame tables ``track_*.csv`` (``*_register.csv`` with
 registration).
 """
@@ -44,13 +44,7 @@ ROOT = HERE.parent
 
 from regions import REGIONS  # noqa: E402
 
-from g2cl.track import (  # noqa: E402
-    ForwardFilter,
-    StateGrid,
-    TrackConfig,
-    retrieval_likelihood,
-    track,
-)
+from g2cl.position.hmm import StateGrid, TrackConfig, retrieval_likelihood, track
 from geotiles.flight import FlightConfig  # noqa: E402
 
 WORK = HERE / "_work" / "track"
@@ -87,7 +81,8 @@ def region_model(name: str) -> tuple[Path, Path]:
     """(dataset, checkpoint) of a region: the ablation's data and a row-8 model, cached."""
     from ablation import ABLATION_BUDGET, ROW_BY_NAME, prepare_region, run_config
 
-    from g2cl.train import LAST, train
+    from g2cl.train.state import LAST
+    from g2cl.train.trainer import train
 
     region = REGIONS[name]
     data = prepare_region(region, WORK, progress=False)
@@ -119,20 +114,21 @@ def run_tracking(checkpoint: Path, data: Path, sequences_of, config: TrackConfig
     """(frames table, metrics, seconds of embedding (+ registration) + filtering, config)."""
     import torch
 
-    from g2cl.engines import load_engine
-    from g2cl.track import index_map, track_sequences
+    from g2cl.deploy.engines import load_engine
+    from g2cl.position.track import track_sequences
+    from g2cl.search.map import SearchMap
     from geotiles.index import read_index
 
     torch.set_num_threads(1)
     engine = load_engine(checkpoint)
     index = read_index(data)
     sequences = sequences_of(index)
-    config = dataclasses.replace(config, temperature=engine.tau)
+    config = config.for_model(engine.card)
     started = time.perf_counter()
-    frames, metrics = track_sequences(engine, index_map(engine, index), sequences, config,
-                                      register=register)
+    frames, metrics = track_sequences(engine, SearchMap.from_index(engine, index), sequences,
+                                      config, register=register)
     seconds = time.perf_counter() - started
-    return frames, metrics, seconds, config
+    return frames, metrics["sequences"], seconds, config
 
 
 def filter_ms_per_frame(frames: pd.DataFrame, data: Path, config: TrackConfig) -> float:
@@ -158,8 +154,8 @@ def filter_ms_per_frame(frames: pd.DataFrame, data: Path, config: TrackConfig) -
 
 
 def metrics_rows(metrics: dict) -> list[str]:
-    lines = ["| sequence | estimate | median m | mean m | max m | ≤5 m | ≤10 m | ≤20 m | "
-             f"worst after frame {AFTER} m | time to ≤10 m s |", "|" + "---|" * 10]
+    lines = ["| sequence | estimate | median m | mean m | max m | <5 m | <10 m | <20 m | "
+             f"worst after frame {AFTER} m | time to <10 m s |", "|" + "---|" * 10]
     for sequence_id, by_estimate in metrics.items():
         for name, m in by_estimate.items():
             worst = m[f"worst_after_{AFTER}_m"]
@@ -176,22 +172,22 @@ def pooled(frames: pd.DataFrame) -> dict:
     """Every frame of every sequence with truth together, per estimate."""
     from geotiles.geodesy import haversine_m
 
+    from g2cl.search.positions import error_summary, position_errors
+
     known = frames.dropna(subset=["true_lon", "true_lat"])
     later = (known["frame"] >= AFTER).to_numpy()
     out = {}
     for name in ("raw", "filtered", "smoothed"):
-        errors = haversine_m(known[f"{name}_lon"], known[f"{name}_lat"], known["true_lon"],
-                             known["true_lat"])
-        out[name] = {"median_m": float(np.median(errors)), "mean_m": float(errors.mean()),
-                     "max_m": float(errors.max()),
-                     **{f"within_{m}m": float(np.mean(errors <= m)) for m in (5, 10, 20)},
+        errors = position_errors(known[[f"{name}_lon", f"{name}_lat"]].to_numpy(np.float64),
+                                 known[["true_lon", "true_lat"]].to_numpy(np.float64))
+        out[name] = {**error_summary(errors),
                      f"worst_after_{AFTER}_m": float(errors[later].max()),
                      "frames_beyond_20m_after_5": int((errors[later] > 20).sum())}
     return out
 
 
 def pooled_rows(summary: dict) -> list[str]:
-    lines = ["| estimate | median m | mean m | max m | ≤5 m | ≤10 m | ≤20 m | "
+    lines = ["| estimate | median m | mean m | max m | <5 m | <10 m | <20 m | "
              f"worst after frame {AFTER} m | frames > 20 m after frame {AFTER} |", "|" + "---|" * 9]
     for name, m in summary.items():
         lines.append(f"| {name} | {m['median_m']:.1f} | {m['mean_m']:.1f} | {m['max_m']:.1f} | "
@@ -239,9 +235,9 @@ def registration_lines(frames: pd.DataFrame, seconds: float, plain_seconds: floa
 
 
 def bench_region(name: str) -> None:
-    from g2cl.register import RegisterConfig
-    from g2cl.sequences import index_sequences
-    from g2cl.track import REGISTERED_SIGMA_M
+    from g2cl.position.register import RegisterConfig
+    from g2cl.position.sequences import index_sequences
+    from g2cl.position.track import REGISTERED_SIGMA_M
     from geotiles.geodesy import haversine_m
 
     data, checkpoint = region_model(name)
@@ -273,7 +269,7 @@ def bench_region(name: str) -> None:
         "spacings were chosen on five exploratory banepa-xp flights (seeds 0 and 1) over the "
         "same test blocks, not on these flights; the others were set before any run (other "
         "temperatures, floors and speeds tried there were no better and were not kept).",
-        f"With registration: `g2cl.register.RegisterConfig()` defaults (SIFT, k = 5, set before "
+        f"With registration: `g2cl.position.register.RegisterConfig()` defaults (SIFT, k = 5, set before "
         f"any run), registered fixes of sigma {REGISTERED_SIGMA_M} m (from the errors in "
         "`register_*.md`, not tuned on these flights), fix-weighted estimates (`g2cl/track.py`). "
         "Their agreement rule was settled on these flights: a first rule (within one spacing "
@@ -325,11 +321,10 @@ def bench_explore() -> None:
 
     import torch
 
-    from g2cl.checkpoint import load_encoder
-    from g2cl.data import embed_images
-    from g2cl.queries import gallery_tiles
-    from g2cl.sequences import index_sequences
-    from g2cl.track import location_similarities
+    from g2cl.deploy.engines import load_engine
+    from g2cl.position.hmm import location_similarities
+    from g2cl.position.sequences import index_sequences
+    from g2cl.search.map import SearchMap
     from geotiles.flight import fly
     from geotiles.geodesy import haversine_m
     from geotiles.index import read_index
@@ -344,20 +339,17 @@ def bench_explore() -> None:
         for spec in EXPLORE_FLIGHTS:
             fly(ortho, explore / "data", FlightConfig(**spec), nodata=REGIONS["banepa-xp"].nodata)
         (explore / "done").write_text("")
-    encoder, train_config = load_encoder(checkpoint)
+    engine = load_engine(checkpoint)
     index = read_index(explore / "data")
-    gallery = gallery_tiles(index)
-    embed = dict(image_size=train_config.image_size)
-    gallery_features = embed_images(encoder, [index.image_path(p) for p in gallery["location"]],
-                                    view="satellite", **embed)
+    search_map = SearchMap.from_index(engine, index)
+    gallery, gallery_features = search_map.tiles, search_map.embeddings
     # The dataset copy also holds the benchmark's flights: keep only the exploratory ones.
     mine = tuple(f"{spec['pattern']}-s{spec['seed']}:" for spec in EXPLORE_FLIGHTS)
     frames = index.uav()
     ids = sorted(i for i in frames["sequence_id"].unique() if i.startswith(mine))
     flights = []
     for sequence in index_sequences(index, ids):
-        features = embed_images(encoder, sequence.images, headings=sequence.heading_deg,
-                                  view="uav", **embed)
+        features = engine.embed_files(sequence.images, headings=sequence.heading_deg, view="uav")
         ids, similarities = location_similarities(features, gallery_features,
                                                   gallery["location_id"])
         flights.append((sequence, similarities))
@@ -372,7 +364,7 @@ def bench_explore() -> None:
              "| median m | smoothed: worst after frame 5 m | frames > 20 m | median m |",
              "|" + "---|" * 7]
     for change in EXPLORE_SETTINGS:
-        config = dataclasses.replace(TrackConfig(temperature=train_config.tau), **change)
+        config = dataclasses.replace(TrackConfig().for_model(engine.card), **change)
         cells = []
         for name in ("filtered", "smoothed"):
             errors = []
@@ -395,8 +387,8 @@ def bench_explore_register() -> None:
     """The registered variant on the exploratory flights (seeds 0-3): the fix-weighted
     estimate's agreement rule was settled on the benchmark's own flights (seeds 100, 101), so
     these are its check on flights it was not settled on."""
-    from g2cl.register import RegisterConfig
-    from g2cl.sequences import index_sequences
+    from g2cl.position.register import RegisterConfig
+    from g2cl.position.sequences import index_sequences
 
     _, checkpoint = region_model("banepa-xp")
     explore = WORK / "banepa-xp" / "explore"
@@ -439,8 +431,8 @@ def brighton_run() -> tuple[Path, Path]:
 
 
 def bench_brighton() -> None:
-    from g2cl.register import RegisterConfig
-    from g2cl.sequences import photo_sequence
+    from g2cl.position.register import RegisterConfig
+    from g2cl.position.sequences import photo_sequence
     from geotiles.geodesy import haversine_m
     from geotiles.index import read_index
     from geotiles.photos import nearest_locations
@@ -510,7 +502,7 @@ def bench_speed() -> None:
     east, north = (a.ravel() for a in np.meshgrid(np.arange(side) * spacing, np.arange(side) * spacing))
     lat = 27.6 + north / 111_195.0
     lon = 85.5 + east / (111_195.0 * np.cos(np.radians(27.6)))
-    config = TrackConfig()
+    config = TrackConfig(temperature=0.1)  # G2CL's tau; the emissions here are random
     started = time.perf_counter()
     grid = StateGrid(lon, lat, spacing_m=spacing)
     kernel, _ = grid.kernel(config.max_speed_m_s * 1.0 + spacing * np.sqrt(2))

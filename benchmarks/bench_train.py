@@ -26,10 +26,10 @@ import time
 
 import torch
 
-from g2cl.config import TrainConfig
-from g2cl.data import normalise
-from g2cl.model import build_encoder
-from g2cl.train import train
+from g2cl.train.config import TrainConfig
+from g2cl.model.embed import normalise
+from g2cl.model.encoder import build_encoder
+from g2cl.train.trainer import train
 
 
 def bare_pairs_per_second(config: TrainConfig, image_size: int, steps: int) -> float:

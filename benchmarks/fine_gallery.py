@@ -28,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 
 from ablation import DEFAULT_WORK, RESULTS, prepare_region  # noqa: E402
 from regions import REGIONS  # noqa: E402
-from g2cl.devices import resolve_device  # noqa: E402
+from g2cl.model.devices import resolve_device
 
 REFINE_KS = (1, 3, 5)
 
@@ -42,19 +42,19 @@ def fine_gallery(region, work: Path, spacing: float, progress: bool) -> Path:
     out = work / region.name / f"fine-{spacing:g}m"
     if not (out / "index.gpkg").is_file():
         rasters, _ = region.inputs(work / region.name / "inputs")
-        options = CutOptions(scales=preset.scales, spacing=spacing, size=preset.size_m,
+        options = CutOptions(scales=preset.scales, spacing_m=spacing, size_m=preset.size_m,
                              tile_px=preset.tile_px, nodata=region.nodata,
-                             max_nodata=preset.max_nodata)
+                             max_invalid=preset.max_nodata)
         cut(rasters, out, options, overwrite=True, progress=progress)
     return out
 
 
 def main(argv=None) -> int:
-    from g2cl.checkpoint import load_encoder
-    from g2cl.data import embed_images
-    from g2cl.queries import gallery_tiles, query_views
-    from g2cl.localise import localise_features
-    from g2cl.metrics import localisation_errors
+    from g2cl.deploy.engines import load_engine
+    from g2cl.position.localise import localise_features
+    from g2cl.search.map import SearchMap
+    from g2cl.search.positions import error_summary, position_errors
+    from g2cl.search.queries import query_views
     from geotiles.errors import InputError
     from geotiles.index import read_index
 
@@ -75,14 +75,14 @@ def main(argv=None) -> int:
     if not checkpoint.is_file():
         raise InputError(checkpoint, "missing: run `benchmarks/ablation.py --region "
                                      f"{region.name} --push` first")
-    encoder, config = load_encoder(checkpoint, device=device)
+    engine = load_engine(checkpoint, device=device)
     data = prepare_region(region, work, progress)
     index = read_index(data)
     queries, _ = query_views(index)
     truth = queries[["lon", "lat"]].to_numpy(np.float64)
-    embed = dict(image_size=config.image_size, device=device, progress=progress)
-    query_features = embed_images(encoder, [index.image_path(p) for p in queries["image"]],
-                                  headings=queries["heading_deg"].to_numpy(), view="uav", **embed)
+    query_features = engine.embed_files([index.image_path(p) for p in queries["image"]],
+                                        headings=queries["heading_deg"].to_numpy(), view="uav",
+                                        progress=progress)
 
     lines = [f"# Localisation against a finer gallery on `{region.name}`", "",
              f"Model: `{checkpoint.relative_to(work)}` (the pushed recipe). Queries: the "
@@ -90,23 +90,24 @@ def main(argv=None) -> int:
              "(up to 5 m off their grid point).", "",
              f"Command: `python benchmarks/fine_gallery.py --region {region.name} "
              f"--spacing {args.spacing:g}`", "",
-             "| gallery | tiles | estimate | median m | p90 m | within 5 m | within 10 m |",
+             "| gallery | tiles | estimate | median m | p90 m | <5 m | <10 m |",
              "|---|---|---|---|---|---|---|"]
     for name, gallery_index in (("training grid, 20 m", index),
                                 (f"fine, {args.spacing:g} m",
                                  read_index(fine_gallery(region, work, args.spacing, progress)))):
         started = time.perf_counter()
-        gallery = gallery_tiles(gallery_index)
-        features = embed_images(encoder, [gallery_index.image_path(p) for p in gallery["location"]],
-                                view="satellite", **embed)
+        search_map = SearchMap.from_index(engine, gallery_index, progress=progress)
+        gallery = search_map.tiles
         for k in REFINE_KS:
-            table = localise_features(query_features, features, gallery, temperature=config.tau,
-                                      refine_k=k, device=device)
-            errors = localisation_errors(table[["lon", "lat"]].to_numpy(np.float64), truth)
+            table = localise_features(query_features, search_map.embeddings, gallery,
+                                      temperature=engine.card.temperature, refine_k=k,
+                                      device=device)
+            summary = error_summary(position_errors(table[["lon", "lat"]].to_numpy(np.float64),
+                                                    truth))
             estimate = "top-1 centre" if k == 1 else f"top-{k} weighted"
-            lines.append(f"| {name} | {len(gallery)} | {estimate} | {np.median(errors):.2f} | "
-                         f"{np.percentile(errors, 90):.2f} | {(errors <= 5).mean():.1%} | "
-                         f"{(errors <= 10).mean():.1%} |")
+            lines.append(f"| {name} | {len(gallery)} | {estimate} | {summary['median_m']:.2f} | "
+                         f"{summary['p90_m']:.2f} | {summary['within_5m']:.1%} | "
+                         f"{summary['within_10m']:.1%} |")
             print(lines[-1], file=sys.stderr, flush=True)
         print(f"[fine_gallery] {name}: {time.perf_counter() - started:.0f} s", file=sys.stderr)
     lines.append("")

@@ -57,7 +57,7 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   against long64; no setting is chosen on them.
 - Recipes: ``today`` (the baseline code), ``robust`` (this code, images fed as they are) and
   ``standardised`` (robust, and each image standardised per channel inside the encoder:
-  TrainConfig.photometric = "channel", g2cl.model.standardise). The standardised recipe has no
+  TrainConfig.photometric = "channel", g2cl.model.encoder.standardise). The standardised recipe has no
   setting to tune; it was tried first on banepa-hx (seed 0), so banepa-hx is not unseen for it:
   banepa-mx is its unseen gap. ``long64``: the robust recipe on 64 px images for 96 epochs, the
   region pipeline's budget for a coarse map since 2026-12-20. It was chosen on banepa-hx, seed 0 (so
@@ -129,7 +129,7 @@ Studies (each region prepared once with the region pipeline's own steps, as abla
   is not met and the pipeline keeps wide64 (74.0 ± 5.3, 19.6 ± 5.3 below banepa-ss; today's
   recipe 31.1 ± 3.5, 59.0 ± 6.0 below).
 - ``perview64`` (2026-12-22): wide64 with per-view batch norm (TrainConfig.batch_norm =
-  "per-view", g2cl.model.keep_statistics_per_view): every weight still shared by the two views,
+  "per-view", g2cl.model.encoder.keep_statistics_per_view): every weight still shared by the two views,
   the scale and shift of each batch norm too, but each view normalised by its own statistics,
   in training (its half of the batch) and after it (its own running statistics: the map's for
   tiles, the photos' for views). A look's overall colour, contrast, haze and sharpness move the
@@ -228,7 +228,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geotiles.appearance import decode_jpeg, encode_jpeg, hue_rotation
+from geotiles.image_effects import decode_jpeg, encode_jpeg, hue_rotation
 from geotiles.errors import InputError
 from geotiles.outputs import atomic_file, write_text_atomic
 
@@ -281,7 +281,7 @@ def harsh_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     """gap2's satellite look (uint8 RGB -> uint8 RGB): seasonal desaturation, strong channel
     cross-talk, a cool-green cast, heavy haze, an optics blur (over ``valid`` pixels only, so
     that empty areas do not bleed in), colour noise per channel, then JPEG."""
-    from geotiles.appearance import masked_blur, scale_saturation, white_balance
+    from geotiles.image_effects import masked_blur, scale_saturation, white_balance
 
     x = scale_saturation(rgb.astype(np.float32) / 255.0, HARSH_SATURATION)
     x = white_balance(np.clip(x, 0, 1) @ HARSH_MIX.T, HARSH_GAINS)
@@ -309,7 +309,7 @@ def mosaic_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     noise on luminance and per channel; then JPEG."""
     from PIL import Image, ImageFilter
 
-    from geotiles.appearance import masked_blur, scale_contrast, tone_curve, white_balance
+    from geotiles.image_effects import masked_blur, scale_contrast, tone_curve, white_balance
 
     x = rgb.astype(np.float32) / 255.0
     width = max(1, int(round(MOSAIC_STRIP_M / gsd_m)))
@@ -343,7 +343,7 @@ def pansharp_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     luminance; then JPEG."""
     from PIL import Image
 
-    from geotiles.appearance import LUMA_RGB, scale_saturation, tone_curve
+    from geotiles.image_effects import LUMA_RGB, scale_saturation, tone_curve
 
     x = rgb.astype(np.float32) / 255.0
     rows, cols = x.shape[:2]
@@ -399,7 +399,7 @@ def seasonal_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     cloud (shadows darkening by up to 40 %, and thin cloud veiling other places by up to 35 %
     towards white, each a smooth random field with cells of 90 m); an optics blur of 0.7 px;
     colour noise of 3/255; then JPEG."""
-    from geotiles.appearance import LUMA_RGB, masked_blur, scale_contrast, tone_curve
+    from geotiles.image_effects import LUMA_RGB, masked_blur, scale_contrast, tone_curve
 
     x = rgb.astype(np.float32) / 255.0
     rows, cols = x.shape[:2]
@@ -447,7 +447,7 @@ def wet_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     along x, 0.4 px along y); noise of 3/255 on luminance; then JPEG."""
     from scipy import ndimage
 
-    from geotiles.appearance import scale_saturation, tone_curve, white_balance
+    from geotiles.image_effects import scale_saturation, tone_curve, white_balance
 
     x = rgb.astype(np.float32) / 255.0
     rows, cols = x.shape[:2]
@@ -489,7 +489,7 @@ def archive_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     noise clumped by a 1 px blur, 5/255 after it), and JPEG."""
     from scipy import ndimage
 
-    from geotiles.appearance import LUMA_RGB, masked_blur, scale_contrast, scale_saturation
+    from geotiles.image_effects import LUMA_RGB, masked_blur, scale_contrast, scale_saturation
 
     x = rgb.astype(np.float32) / 255.0
     rows, cols = x.shape[:2]
@@ -536,7 +536,7 @@ def ortho_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     lifted blacks (0.06); posterised to 32 levels per channel; then JPEG."""
     from scipy import ndimage
 
-    from geotiles.appearance import white_balance
+    from geotiles.image_effects import white_balance
 
     x = rgb.astype(np.float32) / 255.0
     rows, cols = x.shape[:2]
@@ -744,7 +744,7 @@ def prepared(work: Path, study: Study, progress: bool) -> Path:
 
 
 def config_for(data: Path, study: Study, overrides: dict, seed: int, cache: Path):
-    from g2cl.config import TrainConfig
+    from g2cl.train.config import TrainConfig
 
     return TrainConfig(index=str(data), seed=seed, device="cpu", cache_dir=str(cache),
                        **{**study.budget, **overrides})
@@ -753,7 +753,7 @@ def config_for(data: Path, study: Study, overrides: dict, seed: int, cache: Path
 def run_today(code: Path, data: Path, out: Path, config) -> dict:
     """One run by the baseline code, in a subprocess (its TrainConfig has none of the new
     fields; the ones it has are passed as they are)."""
-    from g2cl.config import TrainConfig
+    from g2cl.train.config import TrainConfig
 
     fields = {k: v for k, v in _settings(config).items()
               if k in TrainConfig.__dataclass_fields__ and k not in NEW_FIELDS}
@@ -761,7 +761,7 @@ def run_today(code: Path, data: Path, out: Path, config) -> dict:
         "import json, sys; from pathlib import Path\n"
         f"sys.path[:0] = [{str(code / 'benchmarks')!r}, {str(code / 'pipelines')!r}]\n"
         "from ablation import run_one\n"
-        "from g2cl.config import TrainConfig\n"
+        "from g2cl.train.config import TrainConfig\n"
         f"fields = json.loads({json.dumps(json.dumps(fields))})\n"
         "fields = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}\n"
         f"run_one(Path({str(data)!r}), Path({str(out)!r}), TrainConfig(**fields), False)\n")
@@ -776,7 +776,7 @@ NEW_FIELDS = ("augment_shift", "augment_turn_deg", "augment_scale", "appearance"
               "appearance_colour", "appearance_mix", "batch_norm")
 # Each recipe's settings over the study's: "robust" is the issue-13 recipe as first measured
 # (images fed as they are), "standardised" the same with each image standardised per channel
-# inside the encoder (g2cl.model.standardise).
+# inside the encoder (g2cl.model.encoder.standardise).
 ROBUST = {"photometric": "none"}
 # The robust recipe on 64 px images for 8 times the epochs (about twice the training time of
 # 128 px for 12 on Banepa), the region pipeline's budget for a coarse map. Chosen on banepa-hx,
@@ -842,18 +842,16 @@ def finished(out: Path, config, recipe: str) -> dict | None:
 
 def evaluate_best(out: Path, data: Path, config) -> dict:
     """best.pt (chosen on the val views) evaluated on the test views into out/eval-best."""
-    from g2cl.checkpoint import load_encoder
-    from g2cl.evaluate import evaluate
-    from g2cl.train import BEST
+    from g2cl.deploy.engines import load_engine
+    from g2cl.evaluation.evaluate import evaluate
+    from g2cl.train.state import BEST
     from geotiles.index import read_index
 
     done = out / "eval-best" / "metrics.json"
     if done.is_file():
         return json.loads(done.read_text())
-    encoder, _ = load_encoder(out / "train" / BEST, device="cpu")
-    return evaluate(encoder, read_index(data), out / "eval-best", image_size=config.image_size,
-                    temperature=config.tau, north_up=config.north_up, device="cpu",
-                    overwrite=True)
+    return evaluate(load_engine(out / "train" / BEST, device="cpu"), read_index(data),
+                    out / "eval-best", overwrite=True)
 
 
 def run_study(study: Study, work: Path, seeds, code: Path | None, progress: bool,

@@ -1,18 +1,21 @@
 """g2cl: Geographic-information-guided contrastive learning for UAV self-positioning.
 
 The names a notebook needs, imported on first use (so ``import g2cl`` and ``g2cl --help`` stay
-light; torch loads with the first of them)::
+light; torch loads with a torch model, never with an ONNX one)::
 
     import g2cl
-    encoder, config = g2cl.load_run("runs/banepa")                  # a run folder or a .pt
-    table = g2cl.localise_images(encoder, index, photos, image_size=config.image_size,
-                                 temperature=config.tau)
-    engine = g2cl.load_engine("runs/banepa", "onnx")               # or an exported .onnx
-    g2cl.build_gallery(engine, index, "galleries/banepa")
-    table, warnings = g2cl.localise_in_gallery(engine, g2cl.read_gallery("galleries/banepa"), photos)
+    from geotiles.index import read_index
 
-``index`` is :func:`geotiles.index.read_index` of a dataset folder. ``notebooks/quickstart.ipynb``
-walks through the whole chain.
+    engine = g2cl.load_engine("runs/sample")          # a run folder, a .pt or an exported .onnx
+    index = read_index("runs/sample/data")
+    search_map = g2cl.SearchMap.from_index(engine, index)    # the model's own gallery tiles
+    table, warnings = g2cl.localise(engine, search_map, ["photo.jpg"])
+    g2cl.build_gallery(engine, index, "galleries/sample")    # the map embedded once, then:
+    search_map = g2cl.SearchMap.from_gallery(g2cl.read_gallery("galleries/sample"), engine)
+
+The engine carries the model's card (:class:`ModelCard`: image size, temperature, north-up,
+batch-norm mode, the tiles it was trained on), so no call passes them by hand.
+``notebooks/quickstart.ipynb`` walks through the whole chain.
 """
 
 from __future__ import annotations
@@ -21,24 +24,29 @@ import importlib
 
 __version__ = "0.1.0"
 
-# public name -> "module:attribute"; names differ from the submodules' (g2cl.localise is a module)
+# public name -> "module:attribute"
 PUBLIC = {
-    "TrainConfig": "g2cl.config:TrainConfig",
-    "Selection": "g2cl.queries:Selection",
+    "TrainConfig": "g2cl.train.config:TrainConfig",
+    "Selection": "g2cl.model.card:Selection",
+    "ModelCard": "g2cl.model.card:ModelCard",
     "RegionJob": "g2cl.pipeline:RegionJob",
     "run_region": "g2cl.pipeline:run_region",
-    "load_run": "g2cl.checkpoint:load_encoder",
-    "load_engine": "g2cl.engines:load_engine",
-    "build_gallery": "g2cl.gallery:build_gallery",
-    "read_gallery": "g2cl.gallery:read_gallery",
-    "localise_images": "g2cl.localise:localise",
-    "localise_in_gallery": "g2cl.localise:localise_in_gallery",
-    "RegisterConfig": "g2cl.register:RegisterConfig",
-    "TrackConfig": "g2cl.track:TrackConfig",
-    "track_sequences": "g2cl.track:track_sequences",
-    "index_sequences": "g2cl.sequences:index_sequences",
-    "photo_sequence": "g2cl.sequences:photo_sequence",
-    "csv_sequence": "g2cl.sequences:csv_sequence",
+    "load_model": "g2cl.model.checkpoint:load_model",
+    "load_engine": "g2cl.deploy.engines:load_engine",
+    "Engine": "g2cl.deploy.engines:Engine",
+    "SearchMap": "g2cl.search.map:SearchMap",
+    "build_gallery": "g2cl.search.gallery:build_gallery",
+    "read_gallery": "g2cl.search.gallery:read_gallery",
+    "evaluate": "g2cl.evaluation.evaluate:evaluate",
+    "localise": "g2cl.position.localise:localise",
+    "RegisterConfig": "g2cl.position.settings:RegisterConfig",
+    "TrackConfig": "g2cl.position.settings:TrackConfig",
+    "track_sequences": "g2cl.position.track:track_sequences",
+    "index_sequences": "g2cl.position.sequences:index_sequences",
+    "photo_sequence": "g2cl.position.sequences:photo_sequence",
+    "csv_sequence": "g2cl.position.sequences:csv_sequence",
+    "write_fixes": "g2cl.deploy.fixes:write_fixes",
+    "write_track": "g2cl.deploy.track_files:write_track",
 }
 __all__ = sorted(PUBLIC)
 

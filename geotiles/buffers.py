@@ -10,13 +10,15 @@ the 9 chunk windows of the cut benchmark's raster took 13-17 s of CPU into fresh
 from __future__ import annotations
 
 import threading
+from collections.abc import Hashable
 
 import numpy as np
+from numpy.typing import DTypeLike
 
 _local = threading.local()
 
 
-def reused(key, shape: tuple[int, ...], dtype) -> np.ndarray:
+def reused(key: Hashable, shape: tuple[int, ...], dtype: DTypeLike) -> np.ndarray:
     """An uninitialised C-contiguous array of ``shape`` and ``dtype`` in memory that this thread
     keeps under ``key`` (grown when too small, never shrunk), until :func:`release`.
 

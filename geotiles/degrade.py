@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,17 +36,18 @@ import numpy as np
 import rasterio
 from pyproj import CRS, Transformer
 from pyproj.exceptions import CRSError
+from rasterio.io import DatasetReader
 from rasterio.transform import Affine
 from rasterio.warp import Resampling, calculate_default_transform, reproject, transform_bounds
 from rasterio.windows import Window, from_bounds
 from tqdm import tqdm
 
-from .appearance import (decode_jpeg, encode_jpeg, masked_blur, scale_saturation, to_uint8,
-                         tone_curve, white_balance)
 from .errors import InputError
 from .geodesy import local_crs
+from .image_effects import decode_jpeg, encode_jpeg, masked_blur, scale_saturation, to_uint8, tone_curve, white_balance
 from .outputs import atomic_file, check_destination, locked
 from .raster import RasterSource, all_valid, open_source
+from .settings import check_settings, setting
 
 # Past this many pixels a side the GSD is a typo (1 mm over a city), not a plan.
 MAX_OUTPUT_SIDE_PX = 200_000
@@ -82,45 +84,39 @@ class DegradeSettings:
       float rounding, see above).
     """
 
-    gsd_m: float = 0.5
-    crs: str = "utm"
-    blur_sigma_px: float = 0.8
-    saturation: float = 0.75
-    white_balance: tuple[float, float, float] = (0.94, 0.98, 1.06)
-    gamma: float = 1.15
-    black_level: float = 0.08
-    white_level: float = 0.93
-    noise_sigma: float = 3.0
-    jpeg_quality: int | None = 50
-    shift_m: tuple[float, float] = (0.0, 0.0)
-    seed: int = 0
-    block_px: int = 256
+    gsd_m: float = setting(0.5, "Ground metres per output pixel (converted to the CRS's units "
+                                "at the centre).", unit="m", low=0, low_open=True, flag="--gsd")
+    crs: str = setting("utm", "Output CRS: 'utm' (the zone of the centre) or any CRS PROJ knows, "
+                              "e.g. EPSG:3857.")
+    blur_sigma_px: float = setting(0.8, "Gaussian blur sigma (optics, atmosphere); 0: none.",
+                                   unit="px", low=0, flag="--blur")
+    saturation: float = setting(0.75, "Colour saturation factor (1: unchanged, 0: grey).", low=0)
+    white_balance: tuple[float, float, float] = setting(
+        (0.94, 0.98, 1.06), "Gains R,G,B (this default: cooler).", low=0, low_open=True, count=3)
+    gamma: float = setting(1.15, "Tone-curve exponent (> 1 darkens the mid-tones).", low=0,
+                           low_open=True)
+    black_level: float = setting(0.08, "Output black level (lifted blacks: haze).", low=0, high=1,
+                                 option=False)
+    white_level: float = setting(0.93, "Output white level (lowered whites: haze).", low=0,
+                                 high=1, option=False)
+    noise_sigma: float = setting(3.0, "Gaussian noise sigma on the 0..255 scale; 0: none.", low=0,
+                                 flag="--noise")
+    jpeg_quality: int | None = setting(50, "Quality of a JPEG round trip of the pixels (None: "
+                                           "none).", low=1, high=100, option=False)
+    shift_m: tuple[float, float] = setting(
+        (0.0, 0.0), "EAST,NORTH ground metres the image is moved by against its true place (a "
+        "co-registration error).", unit="m", count=2, flag="--shift")
+    seed: int = setting(0, "Seed of the noise: the same seed gives the same bytes.", low=0)
+    block_px: int = setting(256, "Output pixels a side processed at once.", unit="px",
+                            low=JPEG_BLOCK_PX, option=False)
 
-    def __post_init__(self):
-        numbers = dict(gsd_m=self.gsd_m, blur_sigma_px=self.blur_sigma_px,
-                       saturation=self.saturation, gamma=self.gamma, black_level=self.black_level,
-                       white_level=self.white_level, noise_sigma=self.noise_sigma)
-        for name, value in {**numbers, "white_balance": self.white_balance,
-                            "shift_m": self.shift_m}.items():
-            if not np.all(np.isfinite(value)):
-                raise ValueError(f"{name} must be finite, got {value}")
-        if len(self.white_balance) != 3 or min(self.white_balance) <= 0:
-            raise ValueError(f"white_balance must be three positive gains, got {self.white_balance}")
-        if len(self.shift_m) != 2:
-            raise ValueError(f"shift_m must be (east, north) metres, got {self.shift_m}")
-        if self.gsd_m <= 0 or self.gamma <= 0:
-            raise ValueError(f"gsd_m and gamma must be positive, got {self.gsd_m} and {self.gamma}")
-        if min(self.blur_sigma_px, self.saturation, self.noise_sigma) < 0:
-            raise ValueError("blur_sigma_px, saturation and noise_sigma must not be negative")
-        if not 0 <= self.black_level < self.white_level <= 1:
-            raise ValueError(f"need 0 <= black_level < white_level <= 1, got "
-                             f"{self.black_level} and {self.white_level}")
-        if self.jpeg_quality is not None and not 1 <= self.jpeg_quality <= 100:
-            raise ValueError(f"jpeg_quality must lie in 1..100 (or None), got {self.jpeg_quality}")
-        if self.block_px < JPEG_BLOCK_PX or self.block_px % JPEG_BLOCK_PX:
-            raise ValueError(f"block_px must be a multiple of {JPEG_BLOCK_PX}, got {self.block_px}")
-        if self.seed < 0:
-            raise ValueError(f"seed must not be negative, got {self.seed}")
+    def __post_init__(self) -> None:
+        check_settings(self)
+        if not self.black_level < self.white_level:
+            raise InputError(None, f"black_level must be below white_level, not {self.black_level:g} "
+                                   f"and {self.white_level:g}")
+        if self.block_px % JPEG_BLOCK_PX:
+            raise InputError(None, f"block_px must be a multiple of {JPEG_BLOCK_PX}, not {self.block_px}")
         target_crs(self.crs, 0.0, 0.0)  # fail now on a CRS pyproj does not know
 
     def margin_px(self) -> int:
@@ -162,7 +158,7 @@ def target_crs(name: str, lon: float, lat: float) -> CRS:
     try:
         return CRS.from_user_input(name)
     except CRSError as exc:
-        raise ValueError(f"crs {name!r} is not a CRS that PROJ knows ({exc})") from None
+        raise InputError(None, f"crs {name!r} is not a CRS that PROJ knows ({exc})") from None
 
 
 def crs_units_per_metre(crs: CRS, lon: float, lat: float) -> tuple[float, float]:
@@ -179,7 +175,7 @@ def shift_in_crs(crs: CRS, lon: float, lat: float, shift_m: tuple[float, float])
     return xs[1] - xs[0], ys[1] - ys[0]
 
 
-def output_grid(dataset, settings: DegradeSettings) -> OutputGrid:
+def output_grid(dataset: DatasetReader, settings: DegradeSettings) -> OutputGrid:
     """The pixel grid of the satellite version: it covers the orthophoto's bounds."""
     west, south, east, north = transform_bounds(dataset.crs, "EPSG:4326", *dataset.bounds)
     lon, lat = (west + east) / 2, (south + north) / 2
@@ -228,7 +224,8 @@ def degrade_pixels(rgb: np.ndarray, valid: np.ndarray, settings: DegradeSettings
     return pixels
 
 
-def resample_block(dataset, source: RasterSource, grid: OutputGrid, window: Window, factor: int):
+def resample_block(dataset: DatasetReader, source: RasterSource, grid: OutputGrid, window: Window,
+                   factor: int) -> tuple[np.ndarray, np.ndarray]:
     """The orthophoto averaged onto the output pixels of ``window``: float RGB (rows, cols, 3)
     in 0..255 and the validity (more than half of the pixel's ground valid in the source)."""
     rows, cols = int(window.height), int(window.width)
@@ -270,7 +267,7 @@ def resample_block(dataset, source: RasterSource, grid: OutputGrid, window: Wind
     return np.moveaxis(rgb, 0, -1), coverage > 0.5
 
 
-def blocks(grid: OutputGrid, settings: DegradeSettings):
+def blocks(grid: OutputGrid, settings: DegradeSettings) -> Iterator[tuple[Window, Window]]:
     """(core window, window with margin) of each block, row by row; both start on the JPEG grid."""
     margin = settings.margin_px()
     size = settings.block_px

@@ -28,7 +28,7 @@ import geopandas as gpd
 from .errors import InputError
 from .index import IMAGE_ROOTS, make_locations, make_tiles, write_index
 from .outputs import check_destination, staged_folder
-from .photos import ground_rectangle
+from .photo_pose import ground_rectangle
 
 HEIGHTS = (80, 90, 100)
 EPOCH_LABELS = {"": "2022", "_old": "2020"}  # satellite file suffix -> epoch

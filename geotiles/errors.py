@@ -6,16 +6,44 @@ import os
 
 
 class InputError(Exception):
-    """Bad input: names the offending file (or item) and says what is wrong with it."""
+    """Bad input: names the offending file (or item) and says what is wrong with it.
 
-    def __init__(self, path: str | os.PathLike | None, problem: str):
+    A problem may name the caller's arguments as ``{name}`` placeholders, with ``arguments``
+    giving the Python words for each (``{"force": "force=True"}``): the message then reads in
+    Python's words, and a command line re-words it in its own with :meth:`worded` (its flags),
+    so neither a Python caller is told of flags nor a user of Python arguments.
+    """
+
+    def __init__(self, path: str | os.PathLike | None, problem: str, *,
+                 arguments: dict[str, str] | None = None):
         self.path = None if path is None else os.fspath(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}" if self.path else problem)
+        self.arguments = dict(arguments or {})
+        self.template = problem
+        self.problem = problem.format(**self.arguments) if self.arguments else problem
+        super().__init__(f"{self.path}: {self.problem}" if self.path else self.problem)
+
+    def worded(self, words: dict[str, str]) -> InputError:
+        """The same error with its arguments named as ``words`` names them (e.g. a command's
+        flags: ``{"force": "--force"}``); arguments ``words`` lacks keep their Python words."""
+        if not self.arguments:
+            return self
+        reworded = {name: words.get(name, python) for name, python in self.arguments.items()}
+        return _rebuild(type(self), self.path, self.template.format(**reworded), {})
 
     def __reduce__(self):
         # Raised in worker processes (cut, simulate --workers N): it must survive pickling.
-        return type(self), (self.path, self.problem)
+        return _rebuild, (type(self), self.path, self.template, self.arguments)
+
+
+def _rebuild(kind: type, path, template: str, arguments: dict) -> InputError:
+    error = kind.__new__(kind)
+    InputError.__init__(error, path, template, arguments=arguments)
+    return error
+
+
+def literal(text: str) -> str:
+    """``text`` safe inside a problem that has ``{name}`` placeholders (braces doubled)."""
+    return str(text).replace("{", "{{").replace("}", "}}")
 
 
 def describe_failure(exc: BaseException) -> str | None:

@@ -11,7 +11,7 @@ frame), sampled every ``frame_interval_s`` at ``speed_m_s``:
 
 The camera's heading is the course over ground plus a crab angle drawn once per flight in
 ``+-max_crab_deg`` (a steady cross-wind); the altitude is ``altitude_m`` plus Gaussian noise of
-``altitude_noise_m`` per frame. Each frame is rendered by :func:`geotiles.simulate.render_views`
+``altitude_noise_m`` per frame. Each frame is rendered by :func:`geotiles.render.render_views`
 from a local frame centred on the camera, so frames far apart keep the renderer's affine exact.
 
 A frame joins the index as a UAV view of its nearest location, with ``sequence_id``, ``frame``,
@@ -25,30 +25,30 @@ whatever the other flights are.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import shutil
-import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from numpy.typing import ArrayLike
+from pyproj import Proj
 from scipy.spatial import cKDTree
-from shapely.geometry import Polygon
 
-from .appearance import AppearanceRanges, apply_appearance, draw_appearance, encode_jpeg
-from .camera import DEFAULT_HFOV_DEG, Camera, Pose, gsd_at_centre
+from .appearance import AppearanceRanges, appearance_setting, draw_appearance
+from .camera import DEFAULT_HFOV_DEG, Camera, Pose
 from .errors import InputError
 from .geodesy import EARTH_RADIUS_M, unit_vectors
-from .index import index_path, make_tiles, read_index, update_index
-from .photos import nearest_locations
-from .raster import open_source
+from .index import index_path, read_index, update_index, with_tiles_replaced
 from .limits import MAX_ALTITUDE_M, MAX_PLANNED_TILES, MAX_VIEW_PX
-from .outputs import OutputExists, holds_lock, publish
-from .simulate import fill_invalid, local_frame, render_views
+from .outputs import OutputExists, holds_lock, staged_subtree
+from .photos import nearest_locations
+from .raster import RasterSource, open_source
+from .render import local_frame, ortho_meta, render_views, save_view, view_record
+from .settings import check_settings, setting
 
 FLIGHT_DIR = "flights"
 PATTERNS = ("lawnmower", "random")
@@ -56,56 +56,55 @@ PATTERNS = ("lawnmower", "random")
 
 @dataclass(frozen=True)
 class FlightConfig:
-    """How flights are drawn (see the module notes). Defaults: a small multirotor survey."""
+    """How flights are drawn (see the module notes). Defaults: a small multirotor survey.
+    Out-of-range values are an :class:`InputError` on construction."""
 
-    pattern: str = "lawnmower"
-    flights: int = 1
-    legs: int = 3
-    leg_length_m: float = 100.0
-    leg_spacing_m: float = 25.0
-    leg_direction_deg: float | None = None
-    frames: int = 30  # random paths only; a survey has as many frames as its length needs
-    turn_sigma_deg: float = 10.0
-    speed_m_s: float = 5.0
-    frame_interval_s: float = 2.0
-    altitude_m: float = 90.0
-    altitude_noise_m: float = 2.0
-    max_crab_deg: float = 5.0
-    max_tilt_deg: float = 3.0
-    width_px: int = 256
-    height_px: int = 192
-    hfov_deg: float = DEFAULT_HFOV_DEG
-    max_invalid_fraction: float = 0.01
-    split: str | None = None
-    max_tries: int = 200
-    seed: int = 0
-    appearance: AppearanceRanges = field(default_factory=AppearanceRanges)
+    pattern: str = setting("lawnmower", "A back-and-forth survey or a smooth random path.",
+                           choices=PATTERNS)
+    flights: int = setting(1, "Flights to draw.", low=1)
+    legs: int = setting(3, "Lawnmower: parallel legs.", low=1)
+    leg_length_m: float = setting(100.0, "Lawnmower: length of a leg.", unit="m", low=0,
+                                  low_open=True, flag="--leg-length")
+    leg_spacing_m: float = setting(25.0, "Lawnmower: distance between legs.", unit="m", low=0,
+                                   flag="--leg-spacing")
+    leg_direction_deg: float | None = setting(
+        None, "Lawnmower: compass bearing of the first leg [default: random per flight].",
+        unit="deg", flag="--leg-direction")
+    # Random paths only; a survey has as many frames as its length needs.
+    frames: int = setting(30, "Random path: frames per flight.", low=2)
+    turn_sigma_deg: float = setting(10.0, "Random path: course random walk, per square-root "
+                                          "second.", unit="deg", low=0, flag="--turn-sigma")
+    speed_m_s: float = setting(5.0, "Ground speed.", unit="m/s", low=0, low_open=True,
+                               flag="--speed")
+    frame_interval_s: float = setting(2.0, "Time between frames.", unit="s", low=0,
+                                      low_open=True, flag="--interval")
+    altitude_m: float = setting(90.0, "Height above ground.", unit="m", low=0, low_open=True,
+                                high=MAX_ALTITUDE_M, flag="--altitude")
+    altitude_noise_m: float = setting(2.0, "Standard deviation of the height, per frame.",
+                                      unit="m", low=0, flag="--altitude-noise")
+    max_crab_deg: float = setting(5.0, "Largest crab angle (heading minus course), one per "
+                                       "flight.", unit="deg", low=0, flag="--max-crab")
+    max_tilt_deg: float = setting(3.0, "Largest random off-nadir tilt.", unit="deg", low=0,
+                                  flag="--max-tilt")
+    width_px: int = setting(256, "Frame width.", unit="px", low=8, high=MAX_VIEW_PX, option=False)
+    height_px: int = setting(192, "Frame height.", unit="px", low=8, high=MAX_VIEW_PX,
+                             option=False)
+    hfov_deg: float = setting(DEFAULT_HFOV_DEG, "Horizontal field of view.", unit="deg", low=0,
+                              high=180, low_open=True, high_open=True, flag="--hfov")
+    max_invalid: float = setting(0.01, "Redraw a flight whose frame has more of this share off "
+                                       "the orthophoto or on nodata.", low=0, high=1,
+                                 high_open=True)
+    split: str | None = setting(None, "Keep every frame over locations of this split (e.g. test).")
+    max_tries: int = setting(200, "Placements drawn per flight before it is given up.", low=1,
+                             option=False)
+    seed: int = setting(0, "Seed of the random draws.", low=0)
+    appearance: AppearanceRanges = appearance_setting("frame")
 
-    def __post_init__(self):
-        numbers = [v for v in dataclasses.astuple(self) if isinstance(v, float)]
-        if not all(math.isfinite(v) for v in numbers):
-            raise ValueError("every length, speed, angle and interval must be a finite number")
-        if not (8 <= self.width_px <= MAX_VIEW_PX and 8 <= self.height_px <= MAX_VIEW_PX):
-            raise ValueError(f"a frame is 8 to {MAX_VIEW_PX} pixels a side, got "
-                             f"{self.width_px}x{self.height_px}")
-        if self.flights * max(self.frames, 1) > MAX_PLANNED_TILES or self.altitude_m > MAX_ALTITUDE_M:
-            raise ValueError(f"at most {MAX_PLANNED_TILES:,} frames and {MAX_ALTITUDE_M:g} m altitude")
-        if self.pattern not in PATTERNS:
-            raise ValueError(f"pattern must be one of {', '.join(PATTERNS)}, not {self.pattern!r}")
-        positive = dict(flights=self.flights, legs=self.legs, leg_length_m=self.leg_length_m,
-                        speed_m_s=self.speed_m_s, frame_interval_s=self.frame_interval_s,
-                        altitude_m=self.altitude_m, max_tries=self.max_tries)
-        for name, value in positive.items():
-            if not value > 0:
-                raise ValueError(f"{name} must be positive, not {value}")
-        if self.frames < 2:
-            raise ValueError(f"a flight needs at least 2 frames, not {self.frames}")
-        if min(self.leg_spacing_m, self.altitude_noise_m, self.max_crab_deg, self.max_tilt_deg,
-               self.turn_sigma_deg) < 0:
-            raise ValueError("spacing, noise, crab, tilt and turn must be >= 0")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, not {self.seed}")
-        Camera(self.width_px, self.height_px, self.hfov_deg)
+    def __post_init__(self) -> None:
+        check_settings(self)
+        if self.flights * self.frames > MAX_PLANNED_TILES:
+            raise InputError(None, f"flights x frames must be at most {MAX_PLANNED_TILES:,}, not "
+                                   f"{self.flights} x {self.frames}")
 
     def camera(self) -> Camera:
         return Camera(self.width_px, self.height_px, self.hfov_deg)
@@ -121,6 +120,10 @@ class Trajectory:
     heading_deg: np.ndarray
     altitude_m: np.ndarray
     time_s: np.ndarray
+
+
+# A drawn placement: the trajectory, each frame's lon and lat, each frame's nearest location row.
+Placement = tuple[Trajectory, np.ndarray, np.ndarray, np.ndarray]
 
 
 @dataclass
@@ -186,7 +189,7 @@ def draw_trajectory(config: FlightConfig, rng: np.random.Generator) -> Trajector
                       np.arange(len(points)) * config.frame_interval_s)
 
 
-def grid_spacing_m(lon, lat) -> float:
+def grid_spacing_m(lon: ArrayLike, lat: ArrayLike) -> float:
     """Median distance from a location to its nearest other one: the grid's spacing."""
     if len(lon) < 2:
         raise ValueError("a grid spacing needs at least two locations")
@@ -195,8 +198,8 @@ def grid_spacing_m(lon, lat) -> float:
     return float(np.median(2 * EARTH_RADIUS_M * np.arcsin(chord[:, 1] / 2)))
 
 
-def draw_placement(config: FlightConfig, rng: np.random.Generator, locations,
-                   allowed: np.ndarray, spacing_m: float):
+def draw_placement(config: FlightConfig, rng: np.random.Generator, locations: pd.DataFrame,
+                   allowed: np.ndarray, spacing_m: float) -> Placement | None:
     """One draw of a flight's trajectory and start location: (trajectory, frame lon, frame lat,
     nearest location rows), or None when a frame is farther than one spacing from a location
     or nearest to one outside ``allowed``."""
@@ -219,8 +222,9 @@ def frame_path(stem: str, sequence_id: str, frame: int) -> str:
     return f"{FLIGHT_DIR}/{stem}/{sequence_id.replace(':', '/')}/f{frame:04d}.jpg"
 
 
-def render_flight(source, config: FlightConfig, flight: int, placed, locations, stem: str,
-                  epoch: str, staging: Path) -> list[dict] | None:
+def render_flight(source: RasterSource, config: FlightConfig, flight: int, placed: Placement,
+                  locations: pd.DataFrame, stem: str, epoch: str,
+                  staging: Path) -> list[dict] | None:
     """Render and save every frame of a placed flight; None when a frame falls off the
     orthophoto or on too much nodata (the caller then draws another placement)."""
     trajectory, lon, lat, nearest = placed
@@ -234,50 +238,43 @@ def render_flight(source, config: FlightConfig, flight: int, placed, locations, 
                     tilt_deg=float(rng.uniform(0.0, config.max_tilt_deg)),
                     tilt_azimuth_deg=float(rng.uniform(0.0, 360.0)))
         appearance = draw_appearance(rng, config.appearance)
-        frame = local_frame(float(lon[k]), float(lat[k]))
+        frame: Proj = local_frame(float(lon[k]), float(lat[k]))
         (view,) = render_views(source, camera, frame, [pose])
-        if view is None or view.invalid_fraction > config.max_invalid_fraction:
+        if view is None or view.invalid_fraction > config.max_invalid:
             shutil.rmtree(staging / f"{flight:03d}", ignore_errors=True)
             return None
-        image = apply_appearance(fill_invalid(view.image, view.inside), appearance)
         relative = frame_path(stem, sequence_id, k)
-        target = staging / Path(relative).relative_to(Path(FLIGHT_DIR) / stem / flight_set(config))
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_bytes(encode_jpeg(image, appearance.jpeg_quality))
-        corner_lon, corner_lat = frame(view.corners_m[:, 0], view.corners_m[:, 1], inverse=True)
-        records.append({
-            "tile_id": relative.removesuffix(".jpg"),
-            "location_id": locations["location_id"].iloc[nearest[k]],
-            "platform": "uav",
-            "scale": pd.NA,
-            "epoch": epoch,
-            "altitude_m": pose.altitude_m,
-            "heading_deg": pose.heading_deg,
-            "gsd_m": gsd_at_centre(camera, pose),
-            "lon": float(lon[k]),
-            "lat": float(lat[k]),
-            "nodata_fraction": round(view.invalid_fraction, 6),
-            "location": relative,
-            "sequence_id": sequence_id,
-            "frame": k,
-            "time_s": float(trajectory.time_s[k]),
-            "tilt_deg": pose.tilt_deg,
-            "tilt_azimuth_deg": pose.tilt_azimuth_deg,
-            "geometry": Polygon(np.column_stack([corner_lon, corner_lat])),
-        })
+        save_view(view, appearance,
+                  staging / Path(relative).relative_to(Path(FLIGHT_DIR) / stem / flight_set(config)))
+        records.append(view_record(relative, locations["location_id"].iloc[nearest[k]], epoch, camera,
+                                   pose, view, frame, (lon[k], lat[k]), sequence_id=sequence_id,
+                                   frame=k, time_s=float(trajectory.time_s[k])))
     return records
 
 
+def _draw_flight(source: RasterSource, config: FlightConfig, flight: int, locations: pd.DataFrame,
+                 allowed: np.ndarray, spacing_m: float, stem: str, epoch: str,
+                 staging: Path) -> list[dict]:
+    """The rendered frames of flight number ``flight``: placements drawn until one keeps every
+    frame over valid imagery, within one grid spacing of an ``allowed`` location."""
+    rng = np.random.default_rng([config.seed, flight])
+    for _ in range(config.max_tries):
+        placed = draw_placement(config, rng, locations, allowed, spacing_m)
+        if placed is not None:
+            rendered = render_flight(source, config, flight, placed, locations, stem, epoch, staging)
+            if rendered is not None:
+                return rendered
+    where = f" inside split {config.split!r}" if config.split else ""
+    raise InputError(source.path, f"no placement of flight {flight}{where} keeps every "
+                     f"frame over valid imagery within one grid spacing "
+                     f"({spacing_m:.1f} m) of a location after {config.max_tries} "
+                     "tries: make the flight smaller")
+
+
 @holds_lock("directory")
-def fly(
-    ortho: str | os.PathLike,
-    directory: str | os.PathLike,
-    config: FlightConfig = FlightConfig(),
-    *,
-    nodata: float | None = None,
-    epoch: str | None = None,
-    overwrite: bool = False,
-) -> FlightReport:
+def fly(ortho: str | os.PathLike, directory: str | os.PathLike, config: FlightConfig = FlightConfig(),
+        *, nodata: float | None = None, epoch: str | None = None,
+        overwrite: bool = False) -> FlightReport:
     """Render ``config.flights`` flights over the dataset in ``directory`` from ``ortho`` and
     index their frames, as ``directory/flights/<ortho stem>/<pattern>-s<seed>/<flight>/f<frame>.jpg``
     with sequence ids ``<pattern>-s<seed>:<flight>``.
@@ -294,44 +291,20 @@ def fly(
     source = open_source(ortho, nodata)
     stem, epoch = source.path.stem, epoch or source.epoch
     owned = f"{FLIGHT_DIR}/{stem}/{flight_set(config)}"
-    target = index.root / owned
-    tiles = index.tiles
-    previous_rows = tiles["location"].str.startswith(owned + "/")
-    if (previous_rows.any() or target.exists()) and not overwrite:
-        raise OutputExists(target, "already holds flights of this pattern and seed over this "
-                                   "orthophoto")
-    staging = Path(tempfile.mkdtemp(prefix=f".{FLIGHT_DIR}-{stem}-{flight_set(config)}.",
-                                    suffix=".partial", dir=index.root))
-    try:
-        allowed = np.ones(len(locations), bool)
-        if config.split is not None:
-            allowed = (locations["split"] == config.split).to_numpy()
+    previous_rows = index.tiles["location"].str.startswith(owned + "/")
+    if (previous_rows.any() or (index.root / owned).exists()) and not overwrite:
+        raise OutputExists(index.root / owned, "already holds flights of this pattern and seed "
+                                               "over this orthophoto")
+    allowed = np.ones(len(locations), bool)
+    if config.split is not None:
+        allowed = (locations["split"] == config.split).to_numpy()
+    with staged_subtree(index.root, owned) as staged:
         records = []
         for flight in range(config.flights):
-            rng = np.random.default_rng([config.seed, flight])
-            rendered = None
-            for _ in range(config.max_tries):
-                placed = draw_placement(config, rng, locations, allowed, spacing)
-                if placed is not None:
-                    rendered = render_flight(source, config, flight, placed, locations, stem,
-                                             epoch, staging)
-                if rendered is not None:
-                    break
-            if rendered is None:
-                where = f" inside split {config.split!r}" if config.split else ""
-                raise InputError(source.path, f"no placement of flight {flight}{where} keeps every "
-                                 f"frame over valid imagery within one grid spacing "
-                                 f"({spacing:.1f} m) of a location after {config.max_tries} "
-                                 "tries: make the flight smaller")
-            records += rendered
-        new_tiles = make_tiles([{k: v for k, v in r.items() if k != "geometry"} for r in records],
-                               [r["geometry"] for r in records])
-        kept = tiles[~previous_rows]
-        all_tiles = new_tiles if kept.empty else pd.concat([kept, new_tiles], ignore_index=True)
-        meta = {f"fly:{stem}:{flight_set(config)}": {"ortho": str(source.path.resolve()), "epoch": epoch,
-                                "nodata": nodata, **dataclasses.asdict(config)}}
-        publish(staging, target, then=partial(update_index, directory, tiles=all_tiles, meta=meta))
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging)
-    return FlightReport(config.flights, len(records), target)
+            records += _draw_flight(source, config, flight, locations, allowed, spacing, stem, epoch,
+                                    staged.folder)
+        staged.then(partial(update_index, directory,
+                            tiles=with_tiles_replaced(index.tiles, previous_rows, records),
+                            meta={f"fly:{stem}:{flight_set(config)}": ortho_meta(source, epoch, nodata,
+                                                                                 config)}))
+    return FlightReport(config.flights, len(records), index.root / owned)

@@ -11,6 +11,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pyproj import CRS, Transformer
 
 # IUGG mean Earth radius R1 = (2a + b) / 3 of the WGS84 ellipsoid: the sphere whose great-circle
@@ -18,7 +19,7 @@ from pyproj import CRS, Transformer
 EARTH_RADIUS_M = 6_371_008.8
 
 
-def haversine_m(lon1, lat1, lon2, lat2) -> np.ndarray:
+def haversine_m(lon1: ArrayLike, lat1: ArrayLike, lon2: ArrayLike, lat2: ArrayLike) -> np.ndarray:
     """Great-circle distance in metres between (lon1, lat1) and (lon2, lat2), in degrees.
 
     Broadcasts like numpy. The atan2 form keeps full relative precision for points centimetres
@@ -51,14 +52,14 @@ def to_local(lon0: float, lat0: float) -> Transformer:
     return Transformer.from_crs("EPSG:4326", local_crs(lon0, lat0), always_xy=True)
 
 
-def local_metres(lonlat, origin: tuple[float, float]) -> np.ndarray:
+def local_metres(lonlat: ArrayLike, origin: tuple[float, float]) -> np.ndarray:
     """(N, 2) metres east and north of ``origin`` (lon, lat) of the (N, 2) lon/lat points."""
     lonlat = np.asarray(lonlat, dtype=np.float64).reshape(-1, 2)
     east, north = to_local(float(origin[0]), float(origin[1])).transform(lonlat[:, 0], lonlat[:, 1])
     return np.column_stack([east, north])
 
 
-def unit_vectors(lon, lat) -> np.ndarray:
+def unit_vectors(lon: ArrayLike, lat: ArrayLike) -> np.ndarray:
     """Points on the unit sphere (N, 3) for lon/lat in degrees.
 
     Euclidean (chord) distance between these vectors is 2 sin(angle / 2), which increases

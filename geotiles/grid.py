@@ -14,6 +14,7 @@ from functools import cached_property
 
 import numpy as np
 from pyproj import CRS, Transformer
+from rasterio.crs import CRS as RasterioCRS
 from rasterio.warp import transform_bounds
 
 
@@ -68,7 +69,8 @@ def region_crs(bounds_by_crs: list[tuple[object, tuple[float, float, float, floa
     return ground_crs((west + east) / 2, (south + north) / 2)
 
 
-def to_ground(crs, bounds, ground: CRS) -> tuple[float, float, float, float]:
+def to_ground(crs: CRS | RasterioCRS, bounds: tuple[float, float, float, float],
+              ground: CRS) -> tuple[float, float, float, float]:
     return transform_bounds(crs, ground, *bounds, densify_pts=21)
 
 

@@ -31,7 +31,7 @@ import hashlib
 import itertools
 import json
 import sqlite3
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
@@ -42,7 +42,7 @@ import pyarrow.parquet as pq
 import shapely
 from pyproj import CRS as ProjCRS
 
-from .outputs import atomic_file
+from .outputs import atomic_file, atomic_leftovers
 
 # Metadata key of the GeoPackage: {layer: digest} of the layers that have a copy.
 COPY_KEY = "parquet_copy"
@@ -140,7 +140,7 @@ class StagedCopies:
         self.gpkg, self.crs, self._stack = Path(gpkg), crs, stack
         self.digests: dict[str, str] = {}
 
-    def add(self, written_gpkg: Path, layer: str, batches) -> None:
+    def add(self, written_gpkg: Path, layer: str, batches: Iterable[pa.RecordBatch] | pa.Table) -> None:
         """Copy ``layer`` of ``written_gpkg`` (the temporary GeoPackage, already holding it)."""
         copy_folder(self.gpkg).mkdir(exist_ok=True)
         temporary = self._stack.enter_context(atomic_file(copy_path(self.gpkg, layer)))
@@ -149,7 +149,7 @@ class StagedCopies:
 
 
 @contextmanager
-def staged_copies(gpkg: Path, crs: str):
+def staged_copies(gpkg: Path, crs: str) -> Iterator[StagedCopies]:
     """Copies renamed into place on leaving without an error, removed otherwise. Entered
     inside the GeoPackage's own ``atomic_file``, so the copies are in place before it."""
     with ExitStack() as stack:
@@ -163,8 +163,8 @@ def remove_stale(gpkg: Path, kept: dict[str, str]) -> None:
     for layer in LAYERS:
         if layer not in kept:
             copy_path(gpkg, layer).unlink(missing_ok=True)
-    for leftover in folder.glob(".*.partial.parquet"):
-        leftover.unlink()
+        for leftover in atomic_leftovers(copy_path(gpkg, layer)):
+            leftover.unlink(missing_ok=True)
     if folder.is_dir() and not any(folder.iterdir()):
         folder.rmdir()
 

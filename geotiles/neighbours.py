@@ -13,6 +13,7 @@ import os
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+from numpy.typing import ArrayLike
 from scipy.spatial import cKDTree
 
 from .errors import InputError
@@ -34,7 +35,7 @@ def _check_unique_ids(ids: pd.Index, source) -> None:
         raise InputError(source, f"location_id {ids[duplicated][0]!r} occurs more than once")
 
 
-def nearest_neighbours(lon, lat, k: int, workers: int = -1) -> tuple[np.ndarray, np.ndarray]:
+def nearest_neighbours(lon: ArrayLike, lat: ArrayLike, k: int, workers: int = -1) -> tuple[np.ndarray, np.ndarray]:
     """The k nearest other points of every point, by great-circle distance.
 
     Returns ``(neighbour_index (n, k) int64, distance_m (n, k) float64)``, each row sorted by
@@ -100,7 +101,7 @@ def _checked_neighbours(locations: pd.DataFrame, k: int, source, workers: int):
 
 
 def neighbour_table(
-    locations: pd.DataFrame, k: int, source=None, workers: int = -1
+    locations: pd.DataFrame, k: int, source: str | os.PathLike | None = None, workers: int = -1
 ) -> pd.DataFrame:
     """The ``neighbours`` layer for ``locations`` (columns location_id, lon, lat): one row per
     neighbour (location_id, rank, neighbour_id, distance_m).

@@ -5,31 +5,41 @@ at a time, and files and folders that appear whole or not at all.
   (:data:`MANIFEST`) naming that command. ``--overwrite`` replaces only a folder with a manifest,
   and never one that is, or holds, an input of the command.
 - **Locks.** One lock per output folder or dataset, a hidden file beside it
-  (``.NAME.lock``, :func:`locked`). A second writer fails at once with a message that names the
-  holder (its command, process and start time) instead of waiting or mixing outputs. The lock
-  is held for a whole read-modify-replace of an index, so concurrent updates never lose one.
+  (``.NAME.lock``, :func:`locked`, from :mod:`geotiles.locks`). A second writer fails at once
+  with a message that names the holder (its command, process and start time) instead of
+  waiting or mixing outputs. The lock is held for a whole read-modify-replace of an index, so
+  concurrent updates never lose one.
 - **Atomic files and staged folders.** A file is written under a unique temporary name and
-  renamed into place (:func:`atomic_file`); a folder is built in a staging folder unique to the
-  run and swapped into place when complete (:func:`staged_folder`). Stale staging folders of
-  interrupted runs are cleared by the next run, under the lock.
+  renamed into place (:func:`atomic_file`), several files together by :func:`staged_files`; a
+  folder is built in a staging folder unique to the run and swapped into place when complete
+  (:func:`staged_folder`), and so is a new subtree of a dataset together with the index update
+  that names its files (:func:`staged_subtree`). Stale staging folders of interrupted runs are
+  cleared by the next run, under the lock.
 """
 
 from __future__ import annotations
 
-import datetime
-import functools
-import inspect
+import glob
 import json
 import os
 import shutil
-import socket
-import sys
 import tempfile
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from . import __version__
 from .errors import InputError, describe_failure
+from .locks import OutputBusy, check_writable_place, holds_lock, lock_path, locked
+
+__all__ = [  # the locks are part of these rules: geotiles.locks holds them, here they are named
+    "MANIFEST", "TOOL", "OutputBusy", "OutputExists", "StagedSubtree", "atomic_file",
+    "atomic_leftovers", "check_destination", "check_writable_place", "failure_message",
+    "file_mode", "folder_mode", "free_disk_bytes", "holds_lock", "lock_path", "locked",
+    "owned_folder", "process_alive", "publish", "read_manifest", "recover", "staged_files",
+    "staged_folder", "staged_subtree", "write_manifest", "write_text_atomic",
+]
 
 MANIFEST = ".geotiles-g2cl.json"
 TOOL = "geotiles-g2cl"
@@ -37,10 +47,6 @@ TOOL = "geotiles-g2cl"
 
 class OutputExists(InputError):
     """The output is already there and ``overwrite`` was not asked for. The CLI names its flag."""
-
-
-class OutputBusy(InputError):
-    """Another process holds the output's lock."""
 
 
 def _umask() -> int:
@@ -60,7 +66,7 @@ def folder_mode() -> int:
 
 
 @contextmanager
-def atomic_file(path: str | os.PathLike):
+def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a unique temporary path beside ``path``; on success it replaces ``path`` in one rename.
 
     On any failure (an exception, Ctrl-C) the temporary file is removed and ``path`` is untouched.
@@ -81,9 +87,49 @@ def atomic_file(path: str | os.PathLike):
             temporary.unlink()
 
 
+def atomic_leftovers(path: str | os.PathLike) -> list[Path]:
+    """The temporary files that :func:`atomic_file` of ``path`` left behind, its writer killed
+    before it could remove them (a caller holding the lock of their folder may delete them)."""
+    path = Path(path)
+    pattern = f"{glob.escape('.' + path.stem)}.*.partial{glob.escape(path.suffix)}"
+    return sorted(path.parent.glob(pattern))
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     with atomic_file(path) as temporary:
         temporary.write_text(text)
+
+
+@contextmanager
+def staged_files(directory: str | os.PathLike) -> Iterator[Callable[[str], Path]]:
+    """Yield ``stage(name) -> Path``: a temporary path in ``directory`` for the output ``name``.
+
+    On a clean exit the staged files are renamed to their names in the order they were staged
+    (so the file that marks a complete run, staged last, appears last); on an exception they
+    are deleted and no target is touched.
+    """
+    directory = Path(directory)
+    staged: list[tuple[Path, Path]] = []
+
+    def stage(name: str) -> Path:
+        target = directory / name
+        fd, temporary = tempfile.mkstemp(prefix=f".{target.stem}-",
+                                         suffix=f".partial{target.suffix}", dir=directory)
+        os.close(fd)
+        # Some writers (GDAL's GeoPackage driver) refuse to open an existing empty file.
+        os.unlink(temporary)
+        staged.append((Path(temporary), target))
+        return Path(temporary)
+
+    try:
+        yield stage
+        for temporary, target in staged:
+            os.chmod(temporary, file_mode())  # mkstemp's 0600 is not what the user expects
+            os.replace(temporary, target)
+    finally:
+        for temporary, _ in staged:
+            if temporary.exists():
+                temporary.unlink()
 
 
 def process_alive(pid: int) -> bool:
@@ -128,7 +174,7 @@ def read_manifest(folder: str | os.PathLike) -> dict | None:
     return content if isinstance(content, dict) and content.get("tool") == TOOL else None
 
 
-def write_manifest(folder: str | os.PathLike, command: str, **facts) -> None:
+def write_manifest(folder: str | os.PathLike, command: str, **facts: Any) -> None:
     # No time stamp: a rerun with the same arguments makes the same bytes.
     content = {"tool": TOOL, "made_by": command, "version": __version__, **facts}
     write_text_atomic(Path(folder) / MANIFEST, json.dumps(content, indent=2, sort_keys=True) + "\n")
@@ -138,22 +184,7 @@ def _is_within(path: Path, folder: Path) -> bool:
     return path == folder or folder in path.parents
 
 
-def check_writable_place(out: Path) -> None:
-    """Refuse an output whose nearest existing ancestor is a file or cannot be written."""
-    ancestor = out.parent
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise InputError(out, f"cannot be made: {ancestor} is a file, not a folder")
-    try:  # a real probe: permissions, read-only mounts and /proc all answer it truthfully
-        with tempfile.TemporaryFile(dir=ancestor):
-            pass
-    except OSError as exc:
-        raise InputError(out, f"cannot be written: {ancestor} refuses new files "
-                              f"({exc.strerror or exc})") from None
-
-
-def check_destination(out: str | os.PathLike, inputs=(), *, overwrite: bool = False,
+def check_destination(out: str | os.PathLike, inputs: Iterable[str | os.PathLike] = (), *, overwrite: bool = False,
                       folder: bool = True) -> Path:
     """The absolute ``out`` after the ownership rules; raises before anything is written.
 
@@ -199,74 +230,6 @@ def _refuse_if_busy(target: Path) -> None:
             pass
 
 
-def lock_path(target: str | os.PathLike) -> Path:
-    target = Path(os.path.abspath(target))
-    return target.parent / f".{target.name}.lock"
-
-
-def _holder_note(fd: int) -> None:
-    note = {"pid": os.getpid(), "host": socket.gethostname(),
-            "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])[:300],
-            "since": datetime.datetime.now().isoformat(timespec="seconds")}
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, json.dumps(note).encode(), 0)
-
-
-def _holder(lock_file: Path) -> str:
-    try:
-        note = json.loads(lock_file.read_text())
-        return (f"process {note['pid']} on {note['host']} ({note['command']}), "
-                f"running since {note['since']}")
-    except (OSError, ValueError, KeyError, TypeError):
-        return "another process"
-
-
-@contextmanager
-def locked(target: str | os.PathLike):
-    """Hold the lock of an output folder or dataset for the block; fail at once when it is held.
-
-    Re-entrant within a process: a function that holds a dataset's lock may call another that
-    takes it again (an update inside a read-modify-replace).
-    """
-    from filelock import FileLock, Timeout
-
-    target = Path(os.path.abspath(target))
-    check_writable_place(target)
-    lock_file = lock_path(target)
-    lock_file.parent.mkdir(parents=True, exist_ok=True)
-    lock = FileLock(lock_file, timeout=0, is_singleton=True, on_acquired=_holder_note)
-    try:
-        lock.acquire()
-    except Timeout:
-        raise OutputBusy(target, f"is in use by {_holder(lock_file)}; wait for it to finish") from None
-    try:
-        yield
-    finally:
-        if lock.lock_counter == 1:
-            # Unlinked while still held, so nothing is left behind and no later process can
-            # lock the old file (filelock retries when it finds its lock file unlinked).
-            lock_file.unlink(missing_ok=True)
-        lock.release()
-
-
-def holds_lock(argument: str):
-    """Decorate a function that reads, changes and replaces a dataset: it runs holding the lock
-    of the folder given as its parameter ``argument``, so no concurrent update is lost."""
-
-    def decorate(function):
-        signature = inspect.signature(function)
-
-        @functools.wraps(function)
-        def wrapper(*args, **kwargs):
-            folder = signature.bind(*args, **kwargs).arguments[argument]
-            with locked(folder):
-                return function(*args, **kwargs)
-
-        return wrapper
-
-    return decorate
-
-
 # --- staged folders -----------------------------------------------------------------------------
 
 
@@ -277,8 +240,8 @@ def _stale_staging(out: Path) -> list[Path]:
 
 
 @contextmanager
-def staged_folder(out: str | os.PathLike, command: str, inputs=(), *, overwrite: bool = False,
-                  **facts):
+def staged_folder(out: str | os.PathLike, command: str, inputs: Iterable[str | os.PathLike] = (), *,
+                  overwrite: bool = False, **facts: Any) -> Iterator[Path]:
     """Build a folder in a staging folder unique to this run; publish it whole when the block ends.
 
     Checks the ownership rules first and holds ``out``'s lock throughout, so a concurrent run
@@ -304,7 +267,7 @@ def staged_folder(out: str | os.PathLike, command: str, inputs=(), *, overwrite:
                 shutil.rmtree(staging, ignore_errors=True)
 
 
-def publish(staging: Path, out: Path, then=None) -> None:
+def publish(staging: Path, out: Path, then: Callable[[], object] | None = None) -> None:
     """Swap a finished staging folder into place (the caller holds ``out``'s lock).
 
     ``then`` (e.g. writing the index that names the new files) runs after the swap; if it fails,
@@ -331,6 +294,48 @@ def publish(staging: Path, out: Path, then=None) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+class StagedSubtree:
+    """A new subtree of a dataset while :func:`staged_subtree` builds it: the block fills
+    ``folder``, which replaces ``target`` when the block ends."""
+
+    def __init__(self, folder: Path, target: Path):
+        self.folder = folder
+        self.target = target
+        self.update: Callable[[], object] | None = None
+
+    def then(self, update: Callable[[], object]) -> None:
+        """Run ``update`` (the index update that names the subtree's files) right after the
+        subtree is in place; if it fails, the swap is undone, so the two never disagree."""
+        self.update = update
+
+
+@contextmanager
+def staged_subtree(root: str | os.PathLike, relative: str) -> Iterator[StagedSubtree]:
+    """Build the subtree ``root/relative`` of the dataset in ``root`` in a staging folder beside
+    its index, unique to the run; publish it whole when the block ends.
+
+    Holds the dataset's lock throughout (a caller that holds it keeps it). The staging folders
+    of this subtree that a killed run left are removed first. On success the staging folder
+    replaces ``root/relative`` (a replaced subtree is removed only after the swap, see
+    :func:`publish`) and then runs the update given to :meth:`StagedSubtree.then`; on failure it
+    is removed, and the subtree and the index stay as they were.
+    """
+    root = Path(os.path.abspath(root))
+    prefix = "." + relative.replace("/", "-") + "."
+    with locked(root):
+        for stale in root.glob(f"{glob.escape(prefix)}*.partial"):
+            shutil.rmtree(stale, ignore_errors=True)
+        staging = Path(tempfile.mkdtemp(prefix=prefix, suffix=".partial", dir=root))
+        os.chmod(staging, folder_mode())
+        try:
+            staged = StagedSubtree(staging, root / relative)
+            yield staged
+            publish(staging, staged.target, then=staged.update)
+        finally:
+            if staging.exists():
+                shutil.rmtree(staging, ignore_errors=True)
+
+
 def recover(out: Path) -> None:
     """Put back a folder that a publish killed between its two renames had moved aside."""
     if out.exists():
@@ -345,8 +350,9 @@ def recover(out: Path) -> None:
 
 
 @contextmanager
-def owned_folder(out: str | os.PathLike, command: str, inputs=(), *, overwrite: bool = False,
-                 keep: bool = False, worth_keeping=None, **facts):
+def owned_folder(out: str | os.PathLike, command: str, inputs: Iterable[str | os.PathLike] = (), *,
+                 overwrite: bool = False, keep: bool = False,
+                 worth_keeping: Callable[[Path], bool] | None = None, **facts: Any) -> Iterator[Path]:
     """A folder written in place (a training run, a pipeline run), with its manifest and lock.
 
     ``keep``: the existing folder is continued (a resume), not checked or replaced.

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import re
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime
@@ -19,6 +20,7 @@ import numpy as np
 import rasterio
 from rasterio.enums import ColorInterp, MaskFlags, Resampling
 from rasterio.errors import RasterioIOError
+from rasterio.io import DatasetReader
 from rasterio.transform import Affine
 
 from .errors import InputError
@@ -72,7 +74,7 @@ class RasterSource:
     scaling: SampleScaling
 
     @contextmanager
-    def open(self):
+    def open(self) -> Iterator[DatasetReader]:
         """Open the file, or a VRT over it that declares the ``--nodata`` override."""
         if self.nodata is None:
             with rasterio.open(self.path) as dataset:
@@ -167,7 +169,7 @@ def open_source(path: str | os.PathLike, nodata: float | None = None) -> RasterS
     return RasterSource(path, source.epoch, bands, nodata, scaling)
 
 
-def all_valid(dataset) -> bool:
+def all_valid(dataset: DatasetReader) -> bool:
     """True when no band has a nodata value, alpha or mask: GDAL then calls every pixel valid."""
     return all(list(flags) == [MaskFlags.all_valid] for flags in dataset.mask_flag_enums)
 

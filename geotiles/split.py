@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 import geopandas as gpd
 import numpy as np
 import shapely
+from pyproj import CRS
 from scipy.spatial import cKDTree
 
 from .errors import InputError
@@ -53,7 +54,7 @@ class SplitReport:
     val_fraction: float = 0.0  # achieved share of all locations in val
 
 
-def location_footprints(locations: gpd.GeoDataFrame, tiles: gpd.GeoDataFrame, crs) -> np.ndarray:
+def location_footprints(locations: gpd.GeoDataFrame, tiles: gpd.GeoDataFrame, crs: CRS) -> np.ndarray:
     """Each location's ground footprint in ``crs``: the union of its tiles, else its centre."""
     projected = tiles[tiles.geometry.notna()].to_crs(crs)
     unions = projected.geometry.groupby(projected["location_id"].to_numpy()).agg(
@@ -99,6 +100,61 @@ def _take_blocks(block_of: np.ndarray, eligible: np.ndarray, wanted: float,
     return eligible & np.isin(block_of, order[:taken])
 
 
+def _check_shares(test_fraction: float, val_fraction: float, buffer_m: float) -> None:
+    if not 0 < test_fraction < 1:
+        raise InputError(None, f"the test fraction must lie between 0 and 1, not {test_fraction}")
+    if not 0 <= val_fraction < 1 - test_fraction:
+        raise InputError(None, f"the validation fraction must lie in [0, {1 - test_fraction:g}) "
+                               f"beside a test fraction of {test_fraction:g}, not {val_fraction}")
+    if buffer_m < 0:
+        raise InputError(None, f"the buffer must not be negative ({buffer_m} m)")
+
+
+def _carve_validation(labels: np.ndarray, xy: np.ndarray, block_m: float, buffer_m: float,
+                      val_fraction: float, seed: int) -> None:
+    """Turn blocks of the training locations of ``labels`` into 'val', and the training
+    locations within the buffer of them into 'buffer' (in place)."""
+    is_val = _take_blocks(_block_of(xy, block_m), labels == TRAIN, val_fraction * len(xy),
+                          np.random.default_rng([seed, 1]), keep_one_out=True)
+    labels[is_val] = VAL
+    if is_val.any():
+        training = labels == TRAIN
+        near_val = cKDTree(xy[is_val]).query(xy[training])[0] < buffer_m
+        labels[np.flatnonzero(training)[near_val]] = BUFFER
+    if not is_val.any() or not (labels == TRAIN).any():
+        raise InputError(
+            None,
+            f"the region is too small for validation blocks beside {block_m:g} m test "
+            f"blocks and a {buffer_m:g} m buffer: no {'validation' if not is_val.any() else 'training'}"
+            " location is left; use a smaller buffer or no validation fraction")
+
+
+def _report(labels: np.ndarray, is_test: np.ndarray, centres, footprints: np.ndarray,
+            block_m: float, buffer_m: float, seed: int) -> SplitReport:
+    """The split's counts, and the overlap left between test and training footprints."""
+    test_prints, train_prints = footprints[labels == TEST], footprints[labels == TRAIN]
+    test_index, train_index = shapely.STRtree(train_prints).query(test_prints, "intersects")
+    shared = shapely.area(shapely.intersection(test_prints[test_index], train_prints[train_index]))
+    test_union = shapely.union_all(test_prints)
+    overlap = shapely.intersection(test_union, shapely.union_all(train_prints)).area
+    radius = shapely.hausdorff_distance(np.asarray(centres), footprints)
+    return SplitReport(
+        test_fraction=float(is_test.mean()),
+        block_m=float(block_m),
+        buffer_m=float(buffer_m),
+        seed=int(seed),
+        train=int((labels == TRAIN).sum()),
+        test=int((labels == TEST).sum()),
+        buffer=int((labels == BUFFER).sum()),
+        overlap_pairs=int((shared > OVERLAP_TOLERANCE_M2).sum()),
+        overlap_area_m2=float(overlap),
+        overlap_share=float(overlap / test_union.area) if test_union.area > 0 else 0.0,
+        buffer_for_no_overlap_m=float(2 * radius.max()),
+        val=int((labels == VAL).sum()),
+        val_fraction=float((labels == VAL).mean()),
+    )
+
+
 def assign_split(
     locations: gpd.GeoDataFrame,
     tiles: gpd.GeoDataFrame,
@@ -118,13 +174,7 @@ def assign_split(
     (with a generator of its own, so the test blocks do not change); training locations within
     the buffer of a validation location go to 'buffer' too.
     """
-    if not 0 < test_fraction < 1:
-        raise InputError(None, f"the test fraction must lie between 0 and 1, not {test_fraction}")
-    if not 0 <= val_fraction < 1 - test_fraction:
-        raise InputError(None, f"the validation fraction must lie in [0, {1 - test_fraction:g}) "
-                               f"beside a test fraction of {test_fraction:g}, not {val_fraction}")
-    if buffer_m < 0:
-        raise InputError(None, f"the buffer must not be negative ({buffer_m} m)")
+    _check_shares(test_fraction, val_fraction, buffer_m)
     crs = locations.estimate_utm_crs()
     centres = locations.to_crs(crs).geometry
     xy = np.column_stack([centres.x, centres.y])
@@ -136,19 +186,7 @@ def assign_split(
     labels = np.full(len(xy), TEST, dtype=object)
     labels[~is_test] = np.where(gap < buffer_m, BUFFER, TRAIN)
     if val_fraction > 0 and (labels == TRAIN).any():
-        is_val = _take_blocks(_block_of(xy, block_m), labels == TRAIN, val_fraction * len(xy),
-                              np.random.default_rng([seed, 1]), keep_one_out=True)
-        labels[is_val] = VAL
-        if is_val.any():
-            training = labels == TRAIN
-            near_val = cKDTree(xy[is_val]).query(xy[training])[0] < buffer_m
-            labels[np.flatnonzero(training)[near_val]] = BUFFER
-        if not is_val.any() or not (labels == TRAIN).any():
-            raise InputError(
-                None,
-                f"the region is too small for validation blocks beside {block_m:g} m test "
-                f"blocks and a {buffer_m:g} m buffer: no {'validation' if not is_val.any() else 'training'}"
-                " location is left; use a smaller buffer or no validation fraction")
+        _carve_validation(labels, xy, block_m, buffer_m, val_fraction, seed)
     if not (labels == TRAIN).any():
         raise InputError(
             None,
@@ -156,30 +194,8 @@ def assign_split(
             f"blocks: no training location is left; the largest buffer that leaves one is "
             f"{gap.max():.1f} m",
         )
-
     footprints = location_footprints(locations, tiles, crs)
-    test_prints, train_prints = footprints[labels == TEST], footprints[labels == TRAIN]
-    test_index, train_index = shapely.STRtree(train_prints).query(test_prints, "intersects")
-    shared = shapely.area(shapely.intersection(test_prints[test_index], train_prints[train_index]))
-    test_union = shapely.union_all(test_prints)
-    overlap = shapely.intersection(test_union, shapely.union_all(train_prints)).area
-    radius = shapely.hausdorff_distance(np.asarray(centres), footprints)
-    report = SplitReport(
-        test_fraction=float(is_test.mean()),
-        block_m=float(block_m),
-        buffer_m=float(buffer_m),
-        seed=int(seed),
-        train=int((labels == TRAIN).sum()),
-        test=int((labels == TEST).sum()),
-        buffer=int((labels == BUFFER).sum()),
-        overlap_pairs=int((shared > OVERLAP_TOLERANCE_M2).sum()),
-        overlap_area_m2=float(overlap),
-        overlap_share=float(overlap / test_union.area) if test_union.area > 0 else 0.0,
-        buffer_for_no_overlap_m=float(2 * radius.max()),
-        val=int((labels == VAL).sum()),
-        val_fraction=float((labels == VAL).mean()),
-    )
-    return labels, report
+    return labels, _report(labels, is_test, centres, footprints, block_m, buffer_m, seed)
 
 
 @holds_lock("directory")

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import sys
 
-from g2cl.backbones import DEFAULT_BACKBONE
-from g2cl.config import TrainConfig
+from g2cl.model.backbones import DEFAULT_BACKBONE
+from g2cl.train.config import TrainConfig
 from g2cl.pipeline import DenseUAVJob, run, run_denseuav
 from g2cl.pipeline.cli import OneLineParser, exit_cleanly
 

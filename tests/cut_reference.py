@@ -16,7 +16,8 @@ from rasterio.transform import Affine
 from rasterio.warp import transform_bounds
 from rasterio.windows import Window, from_bounds
 
-from geotiles.cut import AFFINE_TOLERANCE_PX, _pixel_window, tile_affines, warp_tile
+from geotiles.cut.read import _pixel_window
+from geotiles.cut.warp import AFFINE_TOLERANCE_PX, tile_affines, warp_tile
 
 
 def _read_buffer(dataset, source, window, factor):
@@ -65,7 +66,7 @@ def reference_tiles(plan, flat):
                         tile = warp_tile(stack, transform, dataset.crs, grid.crs, xs[k], ys[k], footprint, n)
                     mask, pixels = tile[-1], tile[:-1]
                     invalid = 1.0 - float(mask.mean()) / 255.0
-                    if invalid > options.max_nodata + 1e-6:
+                    if invalid > options.max_invalid + 1e-6:
                         continue
                     if invalid > 1e-6:
                         pixels = np.where(mask >= 128, pixels, 0).astype(np.uint8)

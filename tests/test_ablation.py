@@ -15,9 +15,8 @@ import pytest
 import rasterio
 from pyproj import Transformer
 
-from tests.rasters import position_raster, write_raster
-
 from benchmarks import ablation, regions
+from tests.rasters import position_raster, write_raster
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,7 +30,7 @@ def test_rows_cover_tables_2_to_4():
     alphas = {ablation.ROW_BY_NAME[f"alpha{a}"].overrides["alpha"] for a in (1, 2, 4, 5)}
     assert alphas == {1.0, 2.0, 4.0, 5.0}
     # alpha 3 is row 8 under the default alpha
-    from g2cl.config import TrainConfig
+    from g2cl.train.config import TrainConfig
     assert "alpha" not in ablation.ROW_BY_NAME["8"].overrides and TrainConfig().alpha == 3.0
 
 

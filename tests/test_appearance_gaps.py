@@ -1,5 +1,5 @@
-"""The sensor-gap effects of geotiles.appearance, each on a tiny image whose statistics can be
-worked out by hand, and their use in training (g2cl.data.randomise_appearance)."""
+"""The sensor-gap effects of geotiles.sensor_gap, each on a tiny image whose statistics can be
+worked out by hand, and their use in training (g2cl.train.augment.randomise_appearance)."""
 
 from __future__ import annotations
 
@@ -8,26 +8,28 @@ import dataclasses
 import numpy as np
 import pytest
 
-from geotiles.appearance import (
+from geotiles.image_effects import (
     AIRLIGHT_RGB,
-    SensorGap,
-    SensorGapRanges,
     add_haze,
     add_noise,
-    apply_sensor_gap,
     cast_shadow,
     channel_gamma,
     colour_transfer,
     crosstalk_matrix,
-    draw_sensor_gap,
     hue_rotation,
-    masked_blur,
-    mix_mask,
     jpeg_round_trip,
+    masked_blur,
     resample,
-    scale_saturation,
     scale_contrast,
+    scale_saturation,
     white_balance,
+)
+from geotiles.sensor_gap import (
+    SensorGap,
+    SensorGapRanges,
+    apply_sensor_gap,
+    draw_sensor_gap,
+    mix_mask,
 )
 
 
@@ -163,7 +165,7 @@ def test_a_neutral_gap_and_strength_zero_change_nothing():
 
 
 def test_training_randomisation_is_seeded_per_image_and_honours_its_probability():
-    from g2cl.data import randomise_appearance
+    from g2cl.train.augment import randomise_appearance
 
     pixels = np.random.default_rng(5).integers(0, 256, (6, 24, 24, 3), dtype=np.uint8)
     seeds = np.arange(6) * 1000 + 7
@@ -245,8 +247,8 @@ def test_a_mixed_gap_keeps_one_noise_and_one_jpeg_for_the_whole_product():
 
 
 def test_training_randomisation_with_a_mix_is_seeded_and_checked_in_the_config():
-    from g2cl.config import TrainConfig, validate
-    from g2cl.data import randomise_appearance
+    from g2cl.train.augment import randomise_appearance
+    from g2cl.train.config import TrainConfig
     from geotiles.errors import InputError
 
     pixels = np.random.default_rng(5).integers(0, 256, (8, 24, 24, 3), dtype=np.uint8)
@@ -256,4 +258,4 @@ def test_training_randomisation_with_a_mix_is_seeded_and_checked_in_the_config()
     plain = randomise_appearance(pixels, seeds, probability=1.0, strength=1.5)
     assert not np.array_equal(first, plain)
     with pytest.raises(InputError, match="appearance_mix"):
-        validate(TrainConfig(index="x", appearance_mix=1.5))
+        TrainConfig(index="x", appearance_mix=1.5)

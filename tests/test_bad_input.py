@@ -87,9 +87,9 @@ def _bomb_photo(path: Path) -> Path:
 
 
 def _checkpoints(folder: Path) -> dict[str, Path]:
-    from g2cl.checkpoint import capture_rng_state, save_checkpoint
-    from g2cl.config import TrainConfig
-    from g2cl.model import build_encoder
+    from g2cl.model.encoder import build_encoder
+    from g2cl.train.checkpoints import capture_rng_state, save_checkpoint
+    from g2cl.train.config import TrainConfig
 
     torch.manual_seed(0)
     encoder = build_encoder("mobilenet_v2", "random")
@@ -128,7 +128,7 @@ def world(tmp_path_factory) -> Path:
     _corrupt_blocks(inputs / "corrupt_blocks.tif")
     (inputs / "a_file").write_text("not a folder\n")
 
-    cut([inputs / "ortho.tif"], root / "ds", CutOptions(scales=1, spacing=20, size=60, tile_px=32))
+    cut([inputs / "ortho.tif"], root / "ds", CutOptions(scales=1, spacing_m=20, size_m=60, tile_px=32))
 
     user = root / "user_folder"  # a folder of the user's: --overwrite must never take it
     user.mkdir()
@@ -182,8 +182,8 @@ def _galleries(root: Path, dataset: Path, models: Path) -> None:
     """A gallery of good.pt, one of another model, and a copy of the first with damaged data."""
     import shutil
 
-    from g2cl.engines import load_engine
-    from g2cl.gallery import EMBEDDINGS, build_gallery
+    from g2cl.deploy.engines import load_engine
+    from g2cl.search.gallery import EMBEDDINGS, build_gallery
 
     index = read_index(dataset)
     build_gallery(load_engine(models / "good.pt"), index, root / "galleries" / "good")
@@ -273,7 +273,7 @@ CASES = {
                                          r"8 to 4096 pixels"),
     "simulate/altitudes nan": Case("geotiles", lambda w: ["simulate", str(w / "inputs" / "ortho.tif"), "--out",
                                                            str(w / "ds"), "--altitudes", "80,nan"],
-                                    r"altitudes must be positive"),
+                                    r"--altitudes.*not a finite number"),
     "simulate/heading inf": Case("geotiles", lambda w: ["simulate", str(w / "inputs" / "ortho.tif"), "--out",
                                                          str(w / "ds"), "--heading", "inf"], r"not a finite"),
     "simulate/views past the disk": Case("geotiles", lambda w: ["simulate", str(w / "inputs" / "ortho.tif"), "--out",
@@ -300,9 +300,9 @@ CASES = {
                                                              str(w / "sat.tif")], r"plain\.tif: the raster has no"),
     "degrade/levels reversed": Case("geotiles", lambda w: ["degrade", str(w / "inputs" / "ortho.tif"), "--out",
                                                            str(w / "sat.tif"), "--levels", "0.9,0.1"],
-                                    r"black_level < white_level"),
+                                    r"black_level must be below white_level"),
     "degrade/shift nan": Case("geotiles", lambda w: ["degrade", str(w / "inputs" / "ortho.tif"), "--out",
-                                                     str(w / "sat.tif"), "--shift", "1,nan"], r"--shift.*EAST,NORTH"),
+                                                     str(w / "sat.tif"), "--shift", "1,nan"], r"--shift.*not a finite number"),
     "degrade/unknown CRS": Case("geotiles", lambda w: ["degrade", str(w / "inputs" / "ortho.tif"), "--out",
                                                        str(w / "sat.tif"), "--crs", "EPSG:99999"], r"not a CRS"),
     "degrade/GSD of a micrometre": Case("geotiles", lambda w: ["degrade", str(w / "inputs" / "ortho.tif"), "--out",
@@ -357,7 +357,7 @@ CASES = {
                                                            "--set", "appearance=sky", *G2],
                                        r"appearance must be one of off, satellite, uav, both"),
     "train/unknown backbone": Case("g2cl", lambda w: ["train", "--index", str(w / "small"), "--out", str(w / "o"),
-                                                       "--backbone", "nope", *G2], r"backbone 'nope'"),
+                                                       "--backbone", "nope", *G2], r"'--backbone': 'nope' is not one of 'convnext_tiny'"),
     "train/missing index": Case("g2cl", lambda w: ["train", "--index", str(w / "nope"), "--out", str(w / "o"), *G2],
                                 r"no index here"),
     "train/out a user's folder, --overwrite": Case("g2cl", lambda w: ["train", "--index", str(w / "small"), "--out",

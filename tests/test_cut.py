@@ -7,14 +7,13 @@ import math
 
 import numpy as np
 import pytest
-import shapely
 import rasterio
+import shapely
 from PIL import Image
 from pyproj import Geod, Transformer
 from rasterio.enums import ColorInterp
 from rasterio.transform import from_origin
 from shapely.geometry import box
-
 
 from geotiles.cut import CutOptions, cut
 from geotiles.errors import InputError
@@ -22,7 +21,7 @@ from geotiles.index import read_index
 from tests.rasters import position_raster, write_raster
 
 GEOD = Geod(ellps="WGS84")
-TILE = CutOptions(scales=2, spacing=20, size=40, scale_ratio=1.5, tile_px=33, image_format="png")
+TILE = CutOptions(scales=2, spacing_m=20, size_m=40, scale_ratio=1.5, tile_px=33, image_format="png")
 
 
 def _pixel_lonlat(footprint, i, j, n):
@@ -143,8 +142,8 @@ def test_nodata_tiles_are_skipped_and_partial_ones_recorded(tmp_path):
     for row in strict.tiles.itertuples():
         x, _ = to_utm.transform(row.lon, row.lat)
         assert x - TILE.footprint_m(row.scale) / 2 >= west_edge - 0.5 * 0.02 * TILE.footprint_m(row.scale)
-        assert row.nodata_fraction <= TILE.max_nodata
-    loose = read_index(cut([tagged], tmp_path / "loose", CutOptions(**{**TILE.__dict__, "max_nodata": 0.5})).parent)
+        assert row.nodata_fraction <= TILE.max_invalid
+    loose = read_index(cut([tagged], tmp_path / "loose", CutOptions(**{**TILE.__dict__, "max_invalid": 0.5})).parent)
     partial = loose.tiles[loose.tiles.nodata_fraction > 0.05]
     assert len(partial) > 0 and len(loose.tiles) > len(strict.tiles)
     with rasterio.open(tagged) as src:
@@ -253,14 +252,14 @@ def test_interrupted_run_leaves_nothing_that_looks_finished(tmp_path, monkeypatc
         original(*args)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cut_module, "cut_chunk", interrupted)
+    monkeypatch.setattr(cut_module.run, "cut_chunk", interrupted)
     with pytest.raises(KeyboardInterrupt):
         cut([raster], tmp_path / "out", TILE)
     assert not (tmp_path / "out").exists()
     assert not (tmp_path / ".out.partial").exists()
 
     # A staging directory left by a run that was killed outright is cleared by the next run.
-    monkeypatch.setattr(cut_module, "cut_chunk", original)
+    monkeypatch.setattr(cut_module.run, "cut_chunk", original)
     stale = tmp_path / ".out.partial" / "satellite" / "stale.png"
     stale.parent.mkdir(parents=True)
     stale.write_bytes(b"half")
@@ -273,7 +272,7 @@ def test_interrupted_run_leaves_nothing_that_looks_finished(tmp_path, monkeypatc
 def test_two_workers_give_the_same_dataset(tmp_path, monkeypatch):
     import geotiles.cut as cut_module
 
-    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)  # several chunks on a tiny raster
+    monkeypatch.setattr(cut_module.plan, "CHUNK_BUFFER_PX", 100)  # several chunks on a tiny raster
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 200, 1.0)
     cut([raster], tmp_path / "one", TILE)
     cut([raster], tmp_path / "two", TILE, workers=2)
@@ -289,7 +288,7 @@ def test_gdal_fallback_agrees_with_the_affine_path(tmp_path, monkeypatch):
 
     raster = position_raster(tmp_path / "r.tif", "EPSG:3857", 15.0, 60.0, 130, 1.0, ground_units=2.0)
     affine = read_index(cut([raster], tmp_path / "affine", TILE).parent)
-    monkeypatch.setattr(cut_module, "AFFINE_TOLERANCE_PX", -1.0)
+    monkeypatch.setattr(cut_module.warp, "AFFINE_TOLERANCE_PX", -1.0)
     gdal = read_index(cut([raster], tmp_path / "gdal", TILE).parent)
     _check_positions(gdal, raster)
     assert list(affine.tiles.tile_id) == list(gdal.tiles.tile_id)
@@ -319,7 +318,7 @@ def test_fine_rasters_get_smaller_chunks(tmp_path, monkeypatch):
     """A chunk's full-resolution window stays within CHUNK_SOURCE_PX pixels a side."""
     import geotiles.cut as cut_module
 
-    monkeypatch.setattr(cut_module, "CHUNK_SOURCE_PX", 400)
+    monkeypatch.setattr(cut_module.plan, "CHUNK_SOURCE_PX", 400)
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 200, 0.25)
     plan = cut_module.plan_cut([raster], TILE)
     largest = TILE.footprint_m(TILE.scales - 1)
@@ -337,10 +336,10 @@ def test_validity_shortcut_changes_no_byte(tmp_path, monkeypatch):
     import geotiles.cut as cut_module
 
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 130, 1.0)
-    options = CutOptions(**{**TILE.__dict__, "max_nodata": 0.3})  # keeps tiles that overhang the edge
+    options = CutOptions(**{**TILE.__dict__, "max_invalid": 0.3})  # keeps tiles that overhang the edge
     index = read_index(cut([raster], tmp_path / "fast", options).parent)
     assert (index.tiles.nodata_fraction > 0).any() and (index.tiles.nodata_fraction == 0).any()
-    monkeypatch.setattr(cut_module, "_surely_valid", lambda buffer, coeffs, n: np.zeros(len(coeffs), bool))
+    monkeypatch.setattr(cut_module.warp, "_surely_valid", lambda buffer, coeffs, n: np.zeros(len(coeffs), bool))
     cut([raster], tmp_path / "averaged", options)
     assert _tree_digest(tmp_path / "fast") == _tree_digest(tmp_path / "averaged")
     averaged = read_index(tmp_path / "averaged")
@@ -368,7 +367,7 @@ def test_world_files_open_each_tile_georeferenced(tmp_path):
     from pyproj import Transformer
 
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 160, 0.5)
-    options = CutOptions(scales=2, spacing=20, size=60, tile_px=48, world_files=True)
+    options = CutOptions(scales=2, spacing_m=20, size_m=60, tile_px=48, world_files=True)
     cut([raster], tmp_path / "out", options)
     index = read_index(tmp_path / "out")
     for row in index.tiles.sample(6, random_state=0).itertuples():
@@ -385,7 +384,7 @@ def test_work_units_cover_every_location_once(tmp_path, monkeypatch):
     """Whole chunks, largest first, then the last `workers` chunks in bands of whole rows."""
     import geotiles.cut as cut_module
 
-    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)
+    monkeypatch.setattr(cut_module.plan, "CHUNK_BUFFER_PX", 100)
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 200, 1.0)
     plan = cut_module.plan_cut([raster], TILE)
     chunks = plan.chunks()
@@ -413,9 +412,9 @@ def test_bands_of_a_chunk_give_its_bytes(tmp_path, monkeypatch, tolerance):
     the whole chunk's tiles and rows, by the affine renderer and by GDAL's warper."""
     import geotiles.cut as cut_module
 
-    monkeypatch.setattr(cut_module, "AFFINE_TOLERANCE_PX", tolerance)
+    monkeypatch.setattr(cut_module.warp, "AFFINE_TOLERANCE_PX", tolerance)
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 160, 0.5)
-    options = CutOptions(**{**TILE.__dict__, "max_nodata": 0.3, "image_format": "jpg"})
+    options = CutOptions(**{**TILE.__dict__, "max_invalid": 0.3, "image_format": "jpg"})
     plan = cut_module.plan_cut([raster], options)
     (flat,) = plan.chunks()
     width = len(np.unique(flat % plan.grid.cols))
@@ -435,7 +434,7 @@ def test_kept_working_arrays_carry_nothing_from_chunk_to_chunk(tmp_path, monkeyp
     import geotiles.cut as cut_module
 
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 160, 0.5)
-    options = CutOptions(**{**TILE.__dict__, "max_nodata": 0.3, "image_format": "jpg"})
+    options = CutOptions(**{**TILE.__dict__, "max_invalid": 0.3, "image_format": "jpg"})
     plan = cut_module.plan_cut([raster], options)
     (flat,) = plan.chunks()
     width = len(np.unique(flat % plan.grid.cols))
@@ -443,7 +442,7 @@ def test_kept_working_arrays_carry_nothing_from_chunk_to_chunk(tmp_path, monkeyp
 
     def run(folder):
         rows = []
-        with cut_module._keeping_datasets_open():
+        with cut_module.read.keeping_datasets_open():
             for start, stop in parts:
                 rows += cut_module.cut_chunk(plan, flat, tmp_path / folder / f"{start}-{stop}", start, stop)[0]
         return rows
@@ -455,7 +454,9 @@ def test_kept_working_arrays_carry_nothing_from_chunk_to_chunk(tmp_path, monkeyp
         handed.append(kept(key, shape, dtype))
         return handed[-1]
 
-    monkeypatch.setattr(cut_module, "reused", remembered)
+    keepers = (cut_module.read, cut_module.warp)  # the cut's modules that keep arrays
+    for module in keepers:
+        monkeypatch.setattr(module, "reused", remembered)
     clean = run("kept")
     assert any(a is not b and np.shares_memory(a, b) for a in handed for b in handed)  # reuse happened
     noise = np.random.default_rng(0)
@@ -463,7 +464,8 @@ def test_kept_working_arrays_carry_nothing_from_chunk_to_chunk(tmp_path, monkeyp
     def noisy(key, shape, dtype):
         return noise.integers(0, 256, size=shape).astype(dtype)
 
-    monkeypatch.setattr(cut_module, "reused", noisy)
+    for module in keepers:
+        monkeypatch.setattr(module, "reused", noisy)
     assert run("noisy") == clean and any(row[3] > 0 for row in clean)
     assert _tree_digest(tmp_path / "kept") == _tree_digest(tmp_path / "noisy")
 

@@ -11,12 +11,12 @@ import time
 import pytest
 
 from geotiles.cut import CutOptions, cut
-from geotiles.cut_dask import cut_on_dask, shard_folder
+from geotiles.cut.dask import cut_on_dask, shard_folder
 from geotiles.index import read_index
 from tests.rasters import SHARED_DATA, position_raster
 from tests.test_cut import _tree_digest
 
-TILE = CutOptions(scales=2, spacing=20, size=40, scale_ratio=1.5, tile_px=33, image_format="jpg")
+TILE = CutOptions(scales=2, spacing_m=20, size_m=40, scale_ratio=1.5, tile_px=33, image_format="jpg")
 
 
 def _same_dataset(a, b) -> None:
@@ -39,9 +39,9 @@ def thread_client():
 def test_interrupted_merge_leaves_no_output_and_a_rerun_reuses_only_its_own_plans_shards(
         tmp_path, monkeypatch, thread_client):
     import geotiles.cut as cut_module
-    import geotiles.cut_dask as cut_dask
+    import geotiles.cut.dask as cut_dask
 
-    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)  # several chunks on a tiny raster
+    monkeypatch.setattr(cut_module.plan, "CHUNK_BUFFER_PX", 100)  # several chunks on a tiny raster
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 200, 1.0)
     out = tmp_path / "out"
     linked = []
@@ -101,9 +101,9 @@ def test_local_cluster_with_a_worker_killed_mid_task_gives_the_local_cut(tmp_pat
     Its task runs again and the output is the local cut's: same tables, same tile bytes."""
     import geotiles.cut as cut_module
 
-    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)  # 30 chunks of the 1.2 x 0.9 km tile
+    monkeypatch.setattr(cut_module.plan, "CHUNK_BUFFER_PX", 100)  # 30 chunks of the 1.2 x 0.9 km tile
     raster = SHARED_DATA / "massgis_1m" / "22978945_15.tif"  # nodata=255 areas: the validity path
-    options = CutOptions(scales=2, size=100, spacing=25, tile_px=32)
+    options = CutOptions(scales=2, size_m=100, spacing_m=25, tile_px=32)
     out = tmp_path / "dask"
     killed = []
 
@@ -132,9 +132,9 @@ def test_a_failed_merge_waits_for_the_tasks_still_running(tmp_path, monkeypatch,
     """The first shard's merge fails while the other tasks still run: the error is raised only
     once they have published their shards, so every shard is complete for a rerun."""
     import geotiles.cut as cut_module
-    import geotiles.cut_dask as cut_dask
+    import geotiles.cut.dask as cut_dask
 
-    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)
+    monkeypatch.setattr(cut_module.plan, "CHUNK_BUFFER_PX", 100)
     raster = position_raster(tmp_path / "r.tif", "EPSG:32633", 15.0, 47.0, 200, 1.0)
     out = tmp_path / "out"
     real_shard = cut_dask.cut_shard

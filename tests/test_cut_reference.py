@@ -67,13 +67,13 @@ def _without_overviews(tmp_path):
 CASES = {
     # EPSG:3857 at 27.6 N, 0.132 m, decimated by 3 and 4; the black gaps are nodata.
     "banepa-3857": (lambda tmp: SHARED_DATA / "oam" / "banepa_13cm.tif",
-                    CutOptions(scales=2, size=60, spacing=40, tile_px=128, nodata=0, image_format="png"), 3),
+                    CutOptions(scales=2, size_m=60, spacing_m=40, tile_px=128, nodata=0, image_format="png"), 3),
     # UTM 14N, 5 m, nodata tag, decimated by 1 and 2 (from the file's overview).
     "naip-utm": (lambda tmp: NAIP,
-                 CutOptions(scales=2, size=200, scale_ratio=2, spacing=100, tile_px=32, image_format="png"), 7),
+                 CutOptions(scales=2, size_m=200, scale_ratio=2, spacing_m=100, tile_px=32, image_format="png"), 7),
     # The same UTM raster without overviews: decimated in memory.
     "naip-utm-no-overviews": (_without_overviews,
-                              CutOptions(scales=2, size=200, scale_ratio=2, spacing=100, tile_px=32,
+                              CutOptions(scales=2, size_m=200, scale_ratio=2, spacing_m=100, tile_px=32,
                                          image_format="png"), 7),
 }
 

@@ -24,7 +24,7 @@ GEOD = Geod(ellps="WGS84")
 @pytest.mark.slow
 def test_banepa_footprints_are_their_size_on_the_ground(tmp_path):
     """EPSG:3857 at 27.6 N: a 60 m tile spans 60 / cos(27.6) = 67.7 projected units."""
-    options = CutOptions(scales=2, size=60, spacing=40, tile_px=48, nodata=0)
+    options = CutOptions(scales=2, size_m=60, spacing_m=40, tile_px=48, nodata=0)
     index = read_index(cut([SHARED_DATA / "oam" / "banepa_13cm.tif"], tmp_path / "out", options).parent)
     assert len(index.tiles) > 50
     for row in index.tiles.itertuples():
@@ -41,7 +41,7 @@ def test_banepa_footprints_are_their_size_on_the_ground(tmp_path):
 def test_naip_years_share_locations_and_align(tmp_path):
     years = [SHARED_DATA / "naip_5m" / "m_4709963_se_14_1_20090818.tif",
              SHARED_DATA / "naip_5m" / "m_4709963_se_14_1_20100629.tif"]
-    options = CutOptions(scales=1, size=400, spacing=200, tile_px=64, image_format="png")
+    options = CutOptions(scales=1, size_m=400, spacing_m=200, tile_px=64, image_format="png")
     index = read_index(cut(years, tmp_path / "out", options).parent)
     tiles = index.tiles
     assert set(tiles.epoch) == {"2009-08-18", "2010-06-29"}
@@ -85,13 +85,13 @@ def test_massgis_nodata_areas_are_skipped(tmp_path):
         crs = src.crs
     with rasterio.open(painted, "w", **profile) as dst:
         dst.write(data)
-    options = CutOptions(scales=1, size=100, spacing=50, tile_px=32)
+    options = CutOptions(scales=1, size_m=100, spacing_m=50, tile_px=32)
     index = read_index(cut([painted], tmp_path / "out", options).parent)
     to_crs = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
     for row in index.tiles.itertuples():
         footprint = shapely.transform(row.geometry, to_crs.transform, interleaved=False)
         overlap = footprint.intersection(block).area / footprint.area
-        assert overlap <= options.max_nodata + 0.02
+        assert overlap <= options.max_invalid + 0.02
     assert len(index.tiles) > 100
     # Had the block not been skipped, about (300/50)^2 = 36 locations would cover it.
     total_grid = index.meta["grid"]["rows"] * index.meta["grid"]["cols"]
@@ -99,7 +99,7 @@ def test_massgis_nodata_areas_are_skipped(tmp_path):
 
 
 def test_massgis_uint16_holding_8_bit_values_is_taken_as_is(tmp_path):
-    options = CutOptions(scales=1, size=200, spacing=200, tile_px=32)
+    options = CutOptions(scales=1, size_m=200, spacing_m=200, tile_px=32)
     index = read_index(cut([SHARED_DATA / "massgis_1m" / "23429155_15.tif"], tmp_path / "out", options).parent)
     assert index.meta["inputs"][0]["scaling"] == [0.0, 255.0]
     assert len(index.tiles) > 10
@@ -111,8 +111,8 @@ def test_a_band_of_a_chunk_gives_the_chunks_own_tiles(tmp_path, monkeypatch):
     areas as nodata), and so are its kept rows."""
     import geotiles.cut as cut_module
 
-    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)
-    options = CutOptions(scales=2, size=100, spacing=25, tile_px=32, max_nodata=0.3, nodata=0)
+    monkeypatch.setattr(cut_module.plan, "CHUNK_BUFFER_PX", 100)
+    options = CutOptions(scales=2, size_m=100, spacing_m=25, tile_px=32, max_invalid=0.3, nodata=0)
     plan = cut_module.plan_cut([SHARED_DATA / "oam" / "banepa_13cm.tif"], options)
     chunks = plan.chunks()
     compared = 0
@@ -139,9 +139,9 @@ def test_two_workers_give_the_bytes_and_tables_of_one(tmp_path, monkeypatch):
     import geotiles.cut as cut_module
     from tests.test_cut_dask import _same_dataset
 
-    monkeypatch.setattr(cut_module, "CHUNK_BUFFER_PX", 100)
+    monkeypatch.setattr(cut_module.plan, "CHUNK_BUFFER_PX", 100)
     raster = SHARED_DATA / "massgis_1m" / "22978945_15.tif"
-    options = CutOptions(scales=2, size=100, spacing=25, tile_px=32)
+    options = CutOptions(scales=2, size_m=100, spacing_m=25, tile_px=32)
     units = cut_module.work_units(cut_module.plan_cut([raster], options), 2)
     assert sum(unit.stop - unit.start < len(unit.flat) for unit in units) == 4  # two chunks, two bands each
     cut([raster], tmp_path / "one", options)

@@ -14,20 +14,14 @@ import shapely
 import torch
 from PIL import Image
 
-from g2cl.config import TrainConfig
-from g2cl.data import (
-    AUGMENT_DRAWS,
-    PAIR_DRAWS,
-    augment,
-    build_image_cache,
-    embed_images,
-    eval_transform,
-    load_resized,
-    pair_tables,
-    resized_array,
-)
-from g2cl.model import build_encoder
-from g2cl.sampler import draw_pairs
+from g2cl.model.embed import embed_images, normalise
+from g2cl.model.encoder import build_encoder
+from g2cl.model.images import load_resized, resized_array
+from g2cl.train.augment import AUGMENT_DRAWS, PAIR_DRAWS, augment
+from g2cl.train.cache import build_image_cache
+from g2cl.train.config import TrainConfig
+from g2cl.train.pairs import pair_tables
+from g2cl.train.sampler import draw_pairs
 from geotiles.errors import InputError
 from geotiles.index import make_locations, make_tiles, read_index, write_index
 from geotiles.neighbours import compute_neighbours
@@ -115,13 +109,20 @@ def test_unreadable_image_is_an_input_error_naming_it(tmp_path):
         load_resized(tmp_path / "bad.jpg", 16)
 
 
-def test_eval_transform_normalises_with_the_encoders_statistics():
+def _as_fed(encoder, image: Image.Image, size: int) -> torch.Tensor:
+    """(3, S, S): the image resized as training resizes it and normalised with the encoder's
+    statistics."""
+    pixels = torch.from_numpy(resized_array(image, size)).permute(2, 0, 1)
+    return normalise(pixels[None], encoder.mean, encoder.std)[0]
+
+
+def test_resized_images_are_normalised_with_the_encoders_statistics():
     encoder = build_encoder("mobilenet_v2", "random")
     pixels = np.random.default_rng(2).integers(0, 256, (20, 20, 3), dtype=np.uint8)
     image = Image.fromarray(pixels)
     resized = np.asarray(image.resize((32, 32), Image.Resampling.BILINEAR)) / 255.0
     expected = (resized - np.array(encoder.mean)) / np.array(encoder.std)
-    result = eval_transform(encoder, 32)(image)
+    result = _as_fed(encoder, image, 32)
     assert result.shape == (3, 32, 32)
     assert np.allclose(result.numpy(), expected.transpose(2, 0, 1), atol=1e-6)
 
@@ -358,9 +359,8 @@ def test_embed_images_equals_the_encoder_on_transformed_images(tmp_path):
     paths = write_images(tmp_path, 5)
     torch.manual_seed(0)
     encoder = build_encoder("mobilenet_v2", "random", embed_dim=8).eval()
-    transform = eval_transform(encoder, 32)
     with torch.no_grad():
-        expected = encoder(torch.stack([transform(Image.open(p)) for p in paths]))
+        expected = encoder(torch.stack([_as_fed(encoder, Image.open(p), 32) for p in paths]))
     result = embed_images(encoder, paths, image_size=32, batch_size=2)
     assert result.shape == (5, 8)
     assert torch.allclose(result, expected, atol=1e-5)

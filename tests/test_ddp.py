@@ -16,9 +16,10 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 import torch.nn.functional as F
 
-import g2cl.train as trainer
-from g2cl.checkpoint import load_checkpoint
-from g2cl.losses import g2cl_loss
+import g2cl.train.processes as processes
+import g2cl.train.trainer as trainer
+from g2cl.train.checkpoints import load_checkpoint
+from g2cl.train.losses import g2cl_loss
 from tests.test_data import make_dataset
 from tests.test_train import SPLITS, read_rows, tiny_config
 
@@ -69,11 +70,11 @@ def _worker(rank: int, ports: list[int], dataset: str, out: str, results: str) -
 
     # 1. The gradient through the gathered features, averaged over ranks as DDP averages it,
     #    equals the gradient of the same loss on the whole batch in one process.
-    ranks = trainer.start_processes("cpu")
+    ranks = processes.start_processes("cpu")
     encoder, satellite, uav, location, neighbour_index, neighbour_distance = linear_batch()
     share = slice(rank * 4, (rank + 1) * 4)
     loss = batch_loss(encoder, satellite[share], uav[share], location, neighbour_index,
-                      neighbour_distance, lambda f: trainer.gathered(f, ranks))
+                      neighbour_distance, lambda f: processes.gathered(f, ranks))
     loss.backward()
     for parameter in encoder.parameters():
         dist.all_reduce(parameter.grad)

@@ -20,8 +20,13 @@ from rasterio.windows import Window
 from scipy import ndimage
 
 from geotiles.cli import main
-from geotiles.degrade import (DegradeSettings, degrade, degrade_pixels, output_grid,
-                              resample_block)
+from geotiles.degrade import (
+    DegradeSettings,
+    degrade,
+    degrade_pixels,
+    output_grid,
+    resample_block,
+)
 from tests.rasters import position_raster, write_raster
 
 # Every effect off: what remains is the area-average resampling.

@@ -17,14 +17,10 @@ from pyproj import Geod
 from shapely.geometry import box
 
 from g2cl.cli import main
-from g2cl.evaluate import (
-    evaluate_features,
-    read_tables,
-    recompute_metrics,
-    write_evaluation,
-)
-from g2cl.metrics import metrics_from_rankings
-from g2cl.queries import gallery_tiles, query_views
+from g2cl.evaluation.evaluate import evaluate_features
+from g2cl.evaluation.files import read_tables, recompute_metrics, write_evaluation
+from g2cl.search.metrics import metrics_from_rankings
+from g2cl.search.queries import gallery_tiles, query_views
 from geotiles.errors import InputError
 from geotiles.index import make_locations, make_tiles, read_index, write_index
 
@@ -250,9 +246,9 @@ def test_query_split_and_gallery_with_distractors(tmp_path):
 def test_validation_and_evaluation_search_the_same_selection(tmp_path):
     """A run trained on scale 50 and 80 m views is validated (best.pt, on 'val') and evaluated
     on those."""
-    from g2cl.config import TrainConfig
-    from g2cl.data import pair_tables
-    from g2cl.queries import Selection
+    from g2cl.model.card import Selection
+    from g2cl.train.config import TrainConfig
+    from g2cl.train.pairs import pair_tables
 
     data = write_dataset(tmp_path, splits=("val", "val", "train"))
     index = read_index(data)
@@ -278,9 +274,9 @@ def test_without_split_every_uav_view_is_a_query(tmp_path):
 
 @pytest.fixture
 def checkpoint(tmp_path):
-    from g2cl.checkpoint import capture_rng_state, save_checkpoint
-    from g2cl.config import TrainConfig
-    from g2cl.model import build_encoder
+    from g2cl.model.encoder import build_encoder
+    from g2cl.train.checkpoints import capture_rng_state, save_checkpoint
+    from g2cl.train.config import TrainConfig
 
     torch.manual_seed(0)
     encoder = build_encoder("mobilenet_v2", "random")
@@ -294,8 +290,8 @@ def checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_cli_evaluate_end_to_end(tmp_path, checkpoint):
-    from g2cl.checkpoint import load_encoder
-    from g2cl.data import embed_images
+    from g2cl.model.checkpoint import load_model
+    from g2cl.model.embed import embed_images
 
     torch.set_num_threads(1)
     dataset = write_dataset(tmp_path / "data")
@@ -309,7 +305,7 @@ def test_cli_evaluate_end_to_end(tmp_path, checkpoint):
     assert metrics["gallery"]["distractor_locations"] == 1 and metrics["query_split"] == "test"
 
     # Independent truth: the dense query x gallery cosine matrix of the same embeddings.
-    encoder, _ = load_encoder(checkpoint)
+    encoder, _ = load_model(checkpoint)
     index = read_index(dataset)
     queries, _ = query_views(index)
     gallery = gallery_tiles(index)
@@ -362,7 +358,7 @@ def flown_dataset(root):
 
     ortho = write_raster(root / "ortho.tif", scene(0), UTM, from_origin(X0, Y0, 0.3, 0.3))
     data = root / "data"
-    cut([ortho], data, CutOptions(scales=1, spacing=25.0, size=50.0, tile_px=32))
+    cut([ortho], data, CutOptions(scales=1, spacing_m=25.0, size_m=50.0, tile_px=32))
     simulate(ortho, data, SimulateConfig(altitudes_m=(50.0,), width_px=64, height_px=48))
     locations = read_index(data).locations
     update_index(data, locations=locations.assign(split="test"))
@@ -382,18 +378,17 @@ def flown_dataset(root):
 
 @pytest.mark.slow
 def test_flights_block_is_what_track_gives_and_flights_csv_recomputes_it(tmp_path, checkpoint):
-    from g2cl.checkpoint import load_encoder
-    from g2cl.evaluate import evaluate
-    from g2cl.evaluate_flights import recompute_flights
-    from g2cl.sequences import index_sequences
-    from g2cl.engines import load_engine
-    from g2cl.track import TrackConfig, index_map, track_sequences
+    from g2cl.deploy.engines import load_engine
+    from g2cl.evaluation.evaluate import evaluate
+    from g2cl.evaluation.flights import recompute_flights
+    from g2cl.position.sequences import index_sequences
+    from g2cl.position.track import track_sequences
+    from g2cl.search.map import SearchMap
 
     torch.set_num_threads(1)
     data, before = flown_dataset(tmp_path)
-    encoder, config = load_encoder(checkpoint)
-    plain = evaluate(encoder, read_index(before), tmp_path / "plain", image_size=32,
-                     temperature=config.tau)
+    engine = load_engine(checkpoint)
+    plain = evaluate(engine, read_index(before), tmp_path / "plain")
     assert "flights" not in plain and "flights" not in plain["files"]
     out = tmp_path / "eval"
     result = CliRunner().invoke(main, ["evaluate", "--checkpoint", str(checkpoint), "--index",
@@ -408,13 +403,12 @@ def test_flights_block_is_what_track_gives_and_flights_csv_recomputes_it(tmp_pat
     assert block["left_out"] == ["random-s0:001"] and block["flights"] == 1
     assert block["stage"].startswith("retrieval") and block["settings"]["temperature"] == TAU
     # An independent `g2cl track` run over the same flight with the same checkpoint.
-    engine = load_engine(checkpoint, "torch", image_size=32)
     flown = read_index(data)
-    _, expected = track_sequences(engine, index_map(engine, flown),
-                                  index_sequences(flown, ["random-s0:000"]),
-                                  TrackConfig(temperature=config.tau))
+    _, expected = track_sequences(engine, SearchMap.from_index(engine, flown),
+                                  index_sequences(flown, ["random-s0:000"]))
     assert list(block["sequences"]) == ["random-s0:000"]
-    for name, values in expected["random-s0:000"].items():
+    assert block["settings"] == expected["settings"]
+    for name, values in expected["sequences"]["random-s0:000"].items():
         for key, value in values.items():
             assert block["sequences"]["random-s0:000"][name][key] == pytest.approx(value), key
 

@@ -8,15 +8,10 @@ import pytest
 from PIL import Image
 from shapely.geometry import box
 
+from g2cl.evaluation.plots import plot_error_cdf, plot_error_map, plot_recall_curve
+from g2cl.evaluation.results import results_layers, write_results_gpkg
 from geotiles.geodesy import haversine_m
-from g2cl.export import (
-    plot_error_cdf,
-    plot_error_map,
-    plot_recall_curve,
-    results_layers,
-    staged_outputs,
-    write_results_gpkg,
-)
+from geotiles.outputs import staged_files
 
 
 def predictions_table():
@@ -124,16 +119,16 @@ def test_error_map_draws_the_tiles_under_the_top1_estimates(tmp_path):
     assert _share_near(bare, colours["west.jpg"]).mean() < 0.002
 
 
-def test_staged_outputs_appear_together_or_not_at_all(tmp_path):
+def test_staged_files_appear_together_or_not_at_all(tmp_path):
     (tmp_path / "a.txt").write_text("old")
     with pytest.raises(RuntimeError):
-        with staged_outputs(tmp_path) as stage:
+        with staged_files(tmp_path) as stage:
             stage("a.txt").write_text("new")
             stage("b.txt").write_text("new")
             raise RuntimeError("interrupted")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]  # no partial file left
     assert (tmp_path / "a.txt").read_text() == "old"
-    with staged_outputs(tmp_path) as stage:
+    with staged_files(tmp_path) as stage:
         stage("a.txt").write_text("new")
         stage("b.txt").write_text("new")
         assert not (tmp_path / "b.txt").exists()  # nothing is in place before the end
@@ -146,7 +141,7 @@ def test_results_gpkg_carries_a_qgis_style_for_each_layer(tmp_path):
     layer's geometry (points, lines, polygons)."""
     import xml.etree.ElementTree as ElementTree
 
-    from g2cl.export import write_layer_styles, LAYER_STYLES
+    from g2cl.evaluation.results import LAYER_STYLES, write_layer_styles
 
     path = tmp_path / "r.gpkg"
     points = gpd.GeoDataFrame({"a": [1]}, geometry=gpd.points_from_xy([0.0], [0.0]), crs="EPSG:4326")

@@ -11,8 +11,11 @@ from PIL import Image
 from rasterio.windows import Window
 
 from g2cl.cli import main
-from g2cl.data import embed_arrays, resized_array
-from tests.test_evaluate import checkpoint  # noqa: F401 (a fixture: random mobilenet_v2, 32 px)
+from g2cl.model.embed import embed_arrays
+from g2cl.model.images import resized_array
+from tests.test_evaluate import (
+    checkpoint,  # noqa: F401 (a fixture: random mobilenet_v2, 32 px)
+)
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample" / "banepa_sample.tif"
 
@@ -31,21 +34,22 @@ def sample_tiles(count: int, size: int) -> np.ndarray:
 
 @pytest.mark.slow
 def test_export_matches_torch_on_real_tiles(tmp_path, checkpoint, one_thread):  # noqa: F811
-    from g2cl.checkpoint import load_encoder
-    from g2cl.onnx_export import OnnxEncoder
+    from g2cl.deploy.onnx import OnnxEncoder
+    from g2cl.model.checkpoint import load_model
 
     out = tmp_path / "encoder.onnx"
     result = CliRunner().invoke(main, ["export", str(checkpoint), "--out", str(out)])
     assert result.exit_code == 0, result.output
     onnx_encoder = OnnxEncoder(out, threads=1)
-    meta = onnx_encoder.metadata
-    assert meta["checkpoint_sha256"] == hashlib.sha256(checkpoint.read_bytes()).hexdigest()
-    assert (meta["backbone"], meta["image_size"], meta["embed_dim"]) == ("mobilenet_v2", 32, 1280)
+    meta, card = onnx_encoder.metadata, onnx_encoder.card
+    assert card.checkpoint_sha256 == hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    assert (card.backbone, card.image_size, card.embed_dim) == ("mobilenet_v2", 32, 1280)
     assert meta["mean"] == [0.485, 0.456, 0.406] and meta["std"] == [0.229, 0.224, 0.225]
+    assert card == load_model(checkpoint)[1]  # the export's card is the checkpoint's
 
     tiles = sample_tiles(5, 32)
     assert tiles.std() > 10  # real texture, not a flat crop
-    encoder, _ = load_encoder(checkpoint)
+    encoder, _ = load_model(checkpoint)
     expected = embed_arrays(encoder, tiles).numpy()
     got = onnx_encoder.embed(tiles)  # a batch of 5 through a graph traced at batch 1
     assert got.shape == (5, 1280) and got.dtype == np.float32
@@ -59,8 +63,8 @@ def test_export_matches_torch_on_real_tiles(tmp_path, checkpoint, one_thread):  
 
 
 def test_onnx_metadata_of_a_foreign_file_is_refused(tmp_path):
+    from g2cl.deploy.onnx import read_onnx_metadata
     from geotiles.errors import InputError
-    from g2cl.onnx_export import read_onnx_metadata
 
     junk = tmp_path / "junk.onnx"
     junk.write_bytes(b"\x08\x07garbage" * 50)

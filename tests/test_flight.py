@@ -150,7 +150,7 @@ def test_an_index_without_flight_columns_still_reads(tmp_path):
 
 def test_flight_frames_are_not_single_view_queries(site):
     """`g2cl evaluate` judges single views; a flight over the test split must not change it."""
-    from g2cl.queries import query_views
+    from g2cl.search.queries import query_views
     from geotiles.simulate import SimulateConfig, simulate
 
     ortho, dataset = site

@@ -14,17 +14,11 @@ from click.testing import CliRunner
 from pyproj import Geod
 
 from g2cl.cli import main
-from g2cl.gallery import (
-    EMBEDDINGS,
-    META,
-    Gallery,
-    build_faiss,
-    read_gallery,
-    recall_at_1,
-    rescore,
-    search_gallery,
-)
-from g2cl.retrieval import search
+from g2cl.model.card import ModelCard
+from g2cl.search.approximate import build_faiss, recall_at_1, rescore
+from g2cl.search.gallery import EMBEDDINGS, META, read_gallery
+from g2cl.search.map import SearchMap
+from g2cl.search.retrieval import search
 from geotiles.errors import InputError
 from tests.test_evaluate import checkpoint, write_dataset  # noqa: F401 (a fixture)
 from tests.test_photos import write_photo
@@ -47,8 +41,10 @@ def test_gallery_then_localise_ranks_as_evaluate(tmp_path, checkpoint, one_threa
                     "--out", str(gallery), "-q"])
     assert built.output == ""
     meta = json.loads((gallery / META).read_text())
-    assert meta["checkpoint_sha256"] == hashlib.sha256(checkpoint.read_bytes()).hexdigest()
-    assert meta["count"] == 6 and meta["image_size"] == 32
+    card = meta["model_card"]
+    assert card["checkpoint_sha256"] == hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    assert meta["count"] == 6 and card["image_size"] == 32
+    assert meta["model"] == str(checkpoint.resolve())
     invoke(["evaluate", "--checkpoint", str(checkpoint), "--index", str(dataset), "--out",
             str(tmp_path / "eval"), "-q"])
     rankings = pd.read_csv(tmp_path / "eval" / "rankings.csv")
@@ -105,8 +101,12 @@ def test_gallery_then_localise_ranks_as_evaluate(tmp_path, checkpoint, one_threa
 @pytest.mark.slow
 def test_gallery_refuses_another_model_and_warns_of_far_photos(tmp_path, checkpoint,  # noqa: F811
                                                                 one_thread):
-    from g2cl.checkpoint import capture_rng_state, load_checkpoint, save_checkpoint
-    from g2cl.model import build_encoder
+    from g2cl.model.encoder import build_encoder
+    from g2cl.train.checkpoints import (
+        capture_rng_state,
+        load_checkpoint,
+        save_checkpoint,
+    )
 
     dataset = write_dataset(tmp_path / "data")
     gallery = tmp_path / "gallery"
@@ -147,7 +147,10 @@ def test_gallery_refuses_another_model_and_warns_of_far_photos(tmp_path, checkpo
         np.degrees(2 * np.arctan(43.27 * 0.8 / 2 / 20)))  # write_photo's 35 mm focal length: 20
 
 
-def synthetic_gallery(tmp_path, count=400, dim=16, seed=0) -> Gallery:
+CARD = ModelCard(backbone="mobilenet_v2", embed_dim=16, image_size=32, tau=0.1)
+
+
+def synthetic_map(count=400, dim=16, seed=0) -> SearchMap:
     """Tiles on a meridian 10 m apart, random unit embeddings."""
     rng = np.random.default_rng(seed)
     lat = 45.0 + np.arange(count) * 10 / 111_132
@@ -156,17 +159,17 @@ def synthetic_gallery(tmp_path, count=400, dim=16, seed=0) -> Gallery:
                           "lon": np.full(count, 7.0), "lat": lat})
     embeddings = rng.standard_normal((count, dim)).astype(np.float32)
     embeddings /= np.linalg.norm(embeddings, axis=1, keepdims=True)
-    return Gallery(tmp_path, {"extent": [7.0, lat[0], 7.0, lat[-1]]}, tiles, embeddings)
+    return SearchMap(tiles, embeddings, CARD)
 
 
 def test_the_prior_radius_excludes_what_lies_outside(tmp_path):
-    gallery = synthetic_gallery(tmp_path)
+    gallery = synthetic_map()
     near, radius = (7.0, gallery.tiles["lat"].iloc[100]), 205.0
     # Each query is the embedding of a tile outside the radius: unrestricted, it finds that tile.
     outside = np.array([10, 300, 399])
     queries = gallery.embeddings[outside] + 0.01
-    assert search_gallery(gallery, queries, 1).indices[:, 0].tolist() == outside.tolist()
-    found = search_gallery(gallery, queries, 5, near=near, radius_m=radius)
+    assert gallery.search(queries, 1).indices[:, 0].tolist() == outside.tolist()
+    found = gallery.search(queries, 5, near=near, radius_m=radius)
     distance = WGS84.inv(np.full(400, 7.0), np.full(400, near[1]), gallery.tiles["lon"],
                          gallery.tiles["lat"])[2]
     inside = np.flatnonzero(distance <= radius)
@@ -177,7 +180,7 @@ def test_the_prior_radius_excludes_what_lies_outside(tmp_path):
     best = inside[np.argsort(-(unit @ gallery.embeddings[inside].T), axis=1)[:, :5]]
     np.testing.assert_array_equal(found.indices, best)
     with pytest.raises(InputError, match="no gallery tile within 1 m"):
-        search_gallery(gallery, queries, 5, near=(8.0, 45.0), radius_m=1.0)
+        gallery.search(queries, 5, near=(8.0, 45.0), radius_m=1.0)
 
 
 @pytest.mark.parametrize("kind", ["hnsw", "ivfpq"])
@@ -200,14 +203,15 @@ def test_faiss_candidates_rescored_against_exact(kind):
 
 
 def test_a_damaged_gallery_is_refused(tmp_path, checkpoint, one_thread):  # noqa: F811
-    from g2cl.engines import load_engine
-    from g2cl.gallery import build_gallery
+    from g2cl.deploy.engines import load_engine
+    from g2cl.search.gallery import build_gallery
     from geotiles.index import read_index
 
     dataset = write_dataset(tmp_path / "data")
     engine = load_engine(checkpoint)
     build_gallery(engine, read_index(dataset), tmp_path / "g")
-    assert read_gallery(tmp_path / "g", engine.checkpoint_sha256).embeddings.shape == (6, 1280)
+    saved = read_gallery(tmp_path / "g")
+    assert saved.embeddings.shape == (6, 1280) and saved.card == engine.card
     raw = bytearray((tmp_path / "g" / EMBEDDINGS).read_bytes())
     raw[-7] ^= 0xFF
     (tmp_path / "g" / EMBEDDINGS).write_bytes(bytes(raw))
@@ -218,11 +222,11 @@ def test_a_damaged_gallery_is_refused(tmp_path, checkpoint, one_thread):  # noqa
         read_gallery(tmp_path / "g")
 
 
-def test_the_cell_prefilter_keeps_exactly_what_a_full_scan_keeps(tmp_path):
+def test_the_cell_prefilter_keeps_exactly_what_a_full_scan_keeps():
     """Tile centres clustered at a mid latitude, across the antimeridian and around a pole;
     radii from metres to thousands of km: the cells give the full scan's rows, and the search
     its results."""
-    from g2cl.cells import LonLatCells
+    from g2cl.search.cells import LonLatCells
     from geotiles.geodesy import haversine_m
 
     rng = np.random.default_rng(7)
@@ -246,10 +250,10 @@ def test_the_cell_prefilter_keeps_exactly_what_a_full_scan_keeps(tmp_path):
 
     tiles = pd.DataFrame({"tile_id": [f"t{i}" for i in range(len(lon))], "lon": lon, "lat": lat})
     embeddings = rng.standard_normal((len(lon), 16)).astype(np.float32)
-    gallery = Gallery(tmp_path, {}, tiles, embeddings)
+    gallery = SearchMap(tiles, embeddings, CARD)
     queries = rng.standard_normal((3, 16)).astype(np.float32)
     near, radius = (10.02, 45.01), 800.0
-    found = search_gallery(gallery, queries, 5, near=near, radius_m=radius)
+    found = gallery.search(queries, 5, near=near, radius_m=radius)
     inside = np.flatnonzero(haversine_m(lon, lat, *near) <= radius)
     expected = search(queries, embeddings[inside], 5)
     np.testing.assert_array_equal(found.indices, inside[expected.indices])

@@ -10,7 +10,13 @@ import pytest
 from shapely.geometry import box
 
 from geotiles.errors import InputError
-from geotiles.index import make_locations, make_tiles, read_index, update_index, write_index
+from geotiles.index import (
+    make_locations,
+    make_tiles,
+    read_index,
+    update_index,
+    write_index,
+)
 
 
 def _index(directory):

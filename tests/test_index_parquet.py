@@ -15,8 +15,14 @@ from geopandas.testing import assert_geodataframe_equal
 from shapely.geometry import Point, box
 
 import geotiles.index as index_module
-from geotiles.index import (_stored_meta, make_locations, make_tiles, read_index, update_index,
-                            write_index)
+from geotiles.index import (
+    make_locations,
+    make_tiles,
+    read_index,
+    update_index,
+    write_index,
+)
+from geotiles.index.read import _stored_meta
 from geotiles.index_parquet import copy_folder, matching_copies
 
 LAYERS = {"locations", "tiles"}  # the layers copied (neighbour_sets is not)
@@ -71,13 +77,13 @@ def _assert_same(one, two):
 def _spy_gpkg_reads(monkeypatch):
     """The layers that read_index takes from the GeoPackage rather than from the copy."""
     read = []
-    real = index_module._read_layer
+    real = index_module.read._read_layer
 
     def spy(path, name, spatial):
         read.append(name)
         return real(path, name, spatial)
 
-    monkeypatch.setattr(index_module, "_read_layer", spy)
+    monkeypatch.setattr(index_module.read, "_read_layer", spy)
     return read
 
 
@@ -125,7 +131,7 @@ def test_an_older_indexs_neighbour_copy_is_read_then_dropped_by_the_next_update(
     locations, tiles, neighbours = _layers()
     _folders(tmp_path, "old", "plain")
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(index_module, "COPIED", parquet_module.LAYERS)  # the older writer
+        patch.setattr(index_module.write, "COPIED", parquet_module.LAYERS)  # the older writer
         write_index(tmp_path / "old", locations, tiles, {}, neighbours=neighbours, parquet=True)
     gpkg = tmp_path / "old" / "index.gpkg"
     copy = copy_folder(gpkg) / "neighbour_sets.parquet"
@@ -136,8 +142,8 @@ def test_an_older_indexs_neighbour_copy_is_read_then_dropped_by_the_next_update(
                                   check_dtype=False)
     write_index(tmp_path / "plain", locations, tiles, {}, neighbours=neighbours)
     read_from_copy = []
-    real = index_module.read_copy
-    monkeypatch.setattr(index_module, "read_copy",
+    real = index_module.read.read_copy
+    monkeypatch.setattr(index_module.read, "read_copy",
                         lambda path, layer, geometry: read_from_copy.append(layer)
                         or real(path, layer, geometry))
     _assert_same(read_index(tmp_path / "old"), read_index(tmp_path / "plain"))

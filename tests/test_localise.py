@@ -10,9 +10,14 @@ from click.testing import CliRunner
 from pyproj import Geod
 
 from g2cl.cli import main
-from g2cl.estimates import first_of_location, location_confidence, top_locations
-from g2cl.localise import localise_features, photo_poses
-from tests.test_evaluate import RADIUS_M, checkpoint, write_dataset  # noqa: F401 (a fixture)
+from g2cl.position.localise import localise_features
+from g2cl.position.photos import photo_poses
+from g2cl.search.positions import first_of_location, location_confidence, top_locations
+from tests.test_evaluate import (  # noqa: F401 (a fixture)
+    RADIUS_M,
+    checkpoint,
+    write_dataset,
+)
 from tests.test_photos import write_photo
 
 
@@ -81,9 +86,9 @@ def test_gps_positions_of_photos_and_of_images_without_gps(tmp_path):
 
 @pytest.mark.slow
 def test_cli_localise_images_and_a_gps_photo(tmp_path, checkpoint):  # noqa: F811
-    from g2cl.checkpoint import load_encoder
-    from g2cl.data import embed_images
-    from g2cl.queries import gallery_tiles
+    from g2cl.model.checkpoint import load_model
+    from g2cl.model.embed import embed_images
+    from g2cl.search.queries import gallery_tiles
     from geotiles.index import read_index
 
     torch.set_num_threads(1)
@@ -103,7 +108,7 @@ def test_cli_localise_images_and_a_gps_photo(tmp_path, checkpoint):  # noqa: F81
 
     # Independent truth: with --refine-k 1 the estimate is the centre of the tile of highest
     # dense cosine similarity.
-    encoder, _ = load_encoder(checkpoint)
+    encoder, _ = load_model(checkpoint)
     gallery = gallery_tiles(read_index(dataset))
     g = embed_images(encoder, [dataset / p for p in gallery["location"]], image_size=32)
     q = embed_images(encoder, [view, photo], image_size=32)

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from g2cl.losses import (
+from g2cl.train.losses import (
     adaptive_weight,
     batch_hard_triplet,
     g2cl_loss,
@@ -14,7 +14,7 @@ from g2cl.losses import (
     info_nce,
     triplet_margin,
 )
-from g2cl.mining import batch_hard, pairwise_distances
+from g2cl.train.mining import batch_hard, pairwise_distances
 
 torch.set_num_threads(1)
 

@@ -6,20 +6,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from geotiles.errors import InputError
-from g2cl.metrics import (
+from g2cl.search.metrics import (
     DENSEUAV_EARTH_RADIUS_M,
     average_precision,
-    error_summary,
     first_hit_positions,
-    localisation_errors,
     metrics_from_rankings,
     rankings_frame,
     recall_at_k,
-    refined_positions,
     sdm_at_k,
 )
-from g2cl.retrieval import positives_from_labels, search
+from g2cl.search.positions import error_summary, position_errors, refined_positions
+from g2cl.search.retrieval import positives_from_labels, search
+from geotiles.errors import InputError
 
 MEAN_RADIUS_M = 6_371_008.8
 # 2**-13 degrees: exact in float32 next to 120 (step 2**-17) and 30 (step 2**-19), so the
@@ -99,11 +97,11 @@ def test_sdm_rounds_coordinates_to_float32_as_denseuav_does():
         math.exp(-5000 * 1e-4), rel=1e-9)
 
 
-def test_localisation_errors_use_the_stated_radius():
+def test_position_errors_use_the_stated_radius():
     # One degree of latitude is R * pi / 180.
-    errors = localisation_errors([[10.0, 1.0]], [[10.0, 0.0]])
+    errors = position_errors([[10.0, 1.0]], [[10.0, 0.0]])
     assert errors[0] == pytest.approx(MEAN_RADIUS_M * math.pi / 180, rel=1e-12)
-    denseuav = localisation_errors([[10.0, 1.0]], [[10.0, 0.0]],
+    denseuav = position_errors([[10.0, 1.0]], [[10.0, 0.0]],
                                    earth_radius_m=DENSEUAV_EARTH_RADIUS_M)
     assert denseuav[0] == pytest.approx(111_319.4908, abs=1e-3)
 
@@ -112,7 +110,7 @@ def test_error_summary_by_hand():
     summary = error_summary([1.0, 4.0, 5.0, 12.0, 60.0])
     # mean 82 / 5; median 5; p90 at 0.9 * 4 = 3.6 between 12 and 60: 12 + 0.6 * 48 = 40.8.
     # MA@m counts errors strictly below m: 5 m -> {1, 4}, 10 m -> {1, 4, 5}, 20 and 50 m -> 4 of 5.
-    assert summary == pytest.approx({"mean_m": 16.4, "median_m": 5.0, "p90_m": 40.8,
+    assert summary == pytest.approx({"mean_m": 16.4, "median_m": 5.0, "p90_m": 40.8, "max_m": 60.0,
                                      "within_5m": 0.4, "within_10m": 0.6,
                                      "within_20m": 0.8, "within_50m": 0.8})
 
@@ -180,7 +178,7 @@ def test_metrics_from_rankings_by_hand():
     half_step = math.sin(math.radians(STEP) / 2)
     miss = 2 * MEAN_RADIUS_M * math.asin(math.cos(math.radians(30)) * half_step)
     top1 = metrics["localisation"]["top1"]
-    assert top1 == pytest.approx({"mean_m": miss / 2, "median_m": miss / 2, "p90_m": 0.9 * miss,
+    assert top1 == pytest.approx({"mean_m": miss / 2, "median_m": miss / 2, "p90_m": 0.9 * miss, "max_m": miss,
                                   "within_5m": 0.5, "within_10m": 0.5,
                                   "within_20m": 1.0, "within_50m": 1.0})
     assert metrics["localisation"]["refined_top1"] == pytest.approx(top1)

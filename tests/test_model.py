@@ -21,8 +21,8 @@ import torchvision
 from PIL import Image
 from safetensors.torch import save_file
 
-from g2cl import backbones
-from g2cl.backbones import (
+from g2cl.model import backbones
+from g2cl.model.backbones import (
     BACKBONES,
     autocast_dtype,
     cpu_supports_bf16,
@@ -30,7 +30,7 @@ from g2cl.backbones import (
     imagenet_weights_file,
     timm_state_dict,
 )
-from g2cl.model import build_encoder
+from g2cl.model.encoder import build_encoder
 from geotiles.errors import InputError
 
 BRIGHTON = Path(__file__).resolve().parents[2] / "shared" / "data" / "brighton_uav"

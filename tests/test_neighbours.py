@@ -12,7 +12,13 @@ from shapely.geometry import box
 
 from geotiles.errors import InputError
 from geotiles.geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
-from geotiles.index import make_locations, make_tiles, read_index, update_index, write_index
+from geotiles.index import (
+    make_locations,
+    make_tiles,
+    read_index,
+    update_index,
+    write_index,
+)
 from geotiles.neighbours import (
     compute_neighbours,
     nearest_neighbours,

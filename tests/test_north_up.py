@@ -7,7 +7,7 @@ import rasterio
 from PIL import Image
 from rasterio.transform import from_origin
 
-from g2cl.data import north_up, resized_array
+from g2cl.model.images import north_up, resized_array
 from geotiles.appearance import AppearanceRanges
 from geotiles.index import make_locations, make_tiles, read_index, write_index
 from geotiles.simulate import SimulateConfig, simulate

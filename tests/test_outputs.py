@@ -77,3 +77,103 @@ def test_a_folder_made_under_another_runs_lock_is_in_use_not_ownerless(tmp_path)
     finally:
         holder.kill()
         holder.wait()
+
+
+def _tree(root):
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+def test_a_staged_subtree_appears_whole_with_its_index_update(tmp_path):
+    from geotiles.outputs import staged_subtree
+
+    dataset = _folder(tmp_path / "ds", "index")
+    updated = []
+    with staged_subtree(dataset, "uav/ortho") as staged:
+        assert staged.folder.parent == dataset and staged.folder.name.startswith(".uav-ortho.")
+        assert staged.folder.name.endswith(".partial") and staged.target == dataset / "uav" / "ortho"
+        (staged.folder / "h80").mkdir()
+        (staged.folder / "h80" / "a.jpg").write_text("view")
+        staged.then(lambda: updated.append(sorted(os.listdir(dataset / "uav" / "ortho"))))
+        assert not (dataset / "uav").exists()  # nothing is in place before the end
+    assert updated == [["h80"]]  # the update ran once the subtree was in place
+    assert _tree(dataset) == ["f.txt", "uav", "uav/ortho", "uav/ortho/h80", "uav/ortho/h80/a.jpg"]
+
+
+def test_a_failed_staged_subtree_leaves_no_staging_folder_and_no_half_subtree(tmp_path):
+    from geotiles.outputs import staged_subtree
+
+    dataset = _folder(tmp_path / "ds", "index")
+    with pytest.raises(RuntimeError, match="renderer died"):
+        with staged_subtree(dataset, "flights/ortho/random-s0") as staged:
+            (staged.folder / "000").mkdir()
+            (staged.folder / "000" / "f0000.jpg").write_text("half")
+            staged.then(lambda: pytest.fail("no index update after a failure"))
+            raise RuntimeError("renderer died")
+    assert _tree(dataset) == ["f.txt"]
+    assert sorted(os.listdir(tmp_path)) == ["ds"]  # nor its lock
+
+    # An index update that fails after the swap puts the earlier subtree back.
+    with staged_subtree(dataset, "uav/ortho") as staged:
+        (staged.folder / "old.jpg").write_text("old")
+
+    def failing_update():
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        with staged_subtree(dataset, "uav/ortho") as staged:
+            (staged.folder / "new.jpg").write_text("new")
+            staged.then(failing_update)
+    assert _tree(dataset) == ["f.txt", "uav", "uav/ortho", "uav/ortho/old.jpg"]
+
+
+def test_a_staged_subtree_clears_the_partials_a_killed_run_left(tmp_path):
+    from geotiles.outputs import staged_subtree
+
+    dataset = _folder(tmp_path / "ds", "index")
+    stale = _folder(dataset / ".uav-ortho.k1ll3d.partial" / "h80", "half")
+    other = _folder(dataset / ".uav-other.x.partial", "another subtree's")
+    with staged_subtree(dataset, "uav/ortho") as staged:
+        assert not stale.exists() and staged.folder.exists()
+        (staged.folder / "a.jpg").write_text("view")
+    assert not (dataset / ".uav-ortho.k1ll3d.partial").exists() and other.exists()
+    assert (dataset / "uav" / "ortho" / "a.jpg").read_text() == "view"
+
+
+def test_staged_files_appear_together_or_not_at_all(tmp_path):
+    from geotiles.outputs import staged_files
+
+    (tmp_path / "a.txt").write_text("old")
+    with pytest.raises(RuntimeError):
+        with staged_files(tmp_path) as stage:
+            stage("a.txt").write_text("new")
+            stage("b.txt").write_text("new")
+            raise RuntimeError("interrupted")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]  # no partial file left
+    assert (tmp_path / "a.txt").read_text() == "old"
+    with staged_files(tmp_path) as stage:
+        first, second = stage("a.txt"), stage("b.txt")
+        assert not first.exists()  # a writer may create the file itself (GDAL insists on it)
+        first.write_text("new")
+        second.write_text("new")
+        assert not (tmp_path / "b.txt").exists()  # nothing is in place before the end
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt"]
+    assert (tmp_path / "a.txt").read_text() == "new"
+    assert (tmp_path / "b.txt").stat().st_mode & 0o777 == 0o666 & ~_umask()
+
+
+def _umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_the_leftovers_of_an_atomic_file_are_found_and_only_they(tmp_path):
+    from geotiles.outputs import atomic_file, atomic_leftovers
+
+    target = tmp_path / "tiles.parquet"
+    with atomic_file(target) as temporary:
+        temporary.write_text("x")
+        assert atomic_leftovers(target) == [temporary]
+    (tmp_path / ".tiles.k1ll3d.partial.parquet").write_text("killed")
+    (tmp_path / ".locations.k1ll3d.partial.parquet").write_text("another file's")
+    assert atomic_leftovers(target) == [tmp_path / ".tiles.k1ll3d.partial.parquet"]

@@ -9,10 +9,10 @@ import pytest
 import torch
 from torch import nn
 
-from g2cl.checkpoint import load_encoder
-from g2cl.config import TrainConfig, validate
-from g2cl.data import embed_arrays, embed_images
-from g2cl.model import build_encoder, keep_statistics_per_view
+from g2cl.model.checkpoint import load_model
+from g2cl.model.embed import embed_arrays, embed_images
+from g2cl.model.encoder import build_encoder, keep_statistics_per_view
+from g2cl.train.config import TrainConfig
 from geotiles.errors import InputError
 from tests.test_data import make_dataset
 from tests.test_export_onnx import sample_tiles
@@ -123,7 +123,7 @@ def test_an_encoder_with_per_view_batch_norm_embeds_each_view_by_its_own_statist
 
 def test_the_setting_is_checked():
     with pytest.raises(InputError, match="batch_norm must be one of shared, per-view"):
-        validate(TrainConfig(batch_norm="per-domain"))
+        TrainConfig(batch_norm="per-domain")
     with pytest.raises(ValueError, match="unknown batch_norm"):
         build_encoder("mobilenet_v2", "random", batch_norm="per-domain")
 
@@ -137,17 +137,18 @@ def test_training_saves_and_reloads_both_views_statistics_and_exports_each_view(
     from click.testing import CliRunner
 
     from g2cl.cli import main
-    from g2cl.engines import load_engine
-    from g2cl.onnx_export import OnnxEncoder, export_onnx
-    from g2cl.train import train
+    from g2cl.deploy.engines import load_engine
+    from g2cl.deploy.export import export_onnx
+    from g2cl.deploy.onnx import OnnxEncoder
+    from g2cl.train.trainer import train
 
     data = make_dataset(tmp_path / "grid", splits={0: "test", 1: "test", 2: "buffer", 3: "val"})
     config = TrainConfig(index=str(data), backbone="mobilenet_v2", weights="random",
                          image_size=32, batch_size=8, epochs=1, cluster_size=4, device="cpu",
                          warmup_epochs=0.5, lr=1e-3, workers=1, batch_norm="per-view")
     train(config, tmp_path / "run")
-    encoder, loaded = load_encoder(tmp_path / "run")
-    assert loaded.batch_norm == "per-view" and encoder.batch_norm == "per-view"
+    encoder, card = load_model(tmp_path / "run")
+    assert card.batch_norm == "per-view" and card.per_view and encoder.batch_norm == "per-view"
     norms = [m for m in encoder.modules() if hasattr(m, "running_mean_uav")]
     assert norms and any(not torch.allclose(m.running_mean, m.running_mean_uav) for m in norms)
     paths = sorted(data.glob("L00*_uav_80.jpg"))[:3]
@@ -183,31 +184,33 @@ def test_training_saves_and_reloads_both_views_statistics_and_exports_each_view(
 
     # The deployable path: a saved gallery holds the tiles as the satellite view embeds them,
     # and photos localised in it match photos localised against the index directly.
-    from g2cl.gallery import build_gallery, read_gallery
-    from g2cl.localise import localise, localise_in_gallery
-    from g2cl.queries import gallery_tiles
+    from g2cl.position.localise import localise
+    from g2cl.search.gallery import build_gallery, read_gallery
+    from g2cl.search.map import SearchMap
+    from g2cl.search.queries import gallery_tiles
     from geotiles.index import read_index
 
     index = read_index(data)
     torch_engine = load_engine(tmp_path / "run")
     build_gallery(torch_engine, index, tmp_path / "gallery")
-    gallery = read_gallery(tmp_path / "gallery", torch_engine.checkpoint_sha256)
-    tiles = gallery_tiles(index, torch_engine.selection)
+    gallery = read_gallery(tmp_path / "gallery")
+    assert gallery.card == torch_engine.card
+    tiles = gallery_tiles(index, torch_engine.card.selection)
     assert list(tiles["tile_id"]) == list(gallery.tiles["tile_id"])
     tile_paths = [index.image_path(p) for p in tiles["location"]]
     np.testing.assert_allclose(gallery.embeddings, embed_images(
         encoder, tile_paths, image_size=32, view="satellite").numpy(), atol=1e-5)
     assert not np.allclose(gallery.embeddings, embed_images(
         encoder, tile_paths, image_size=32, view="uav").numpy(), atol=1e-4)
-    saved, _ = localise_in_gallery(torch_engine, gallery, paths, use_faiss=False,
-                                   unrotated=True)
-    direct = localise(encoder, index, paths, image_size=32, temperature=loaded.tau,
-                      unrotated=True)
+    saved, _ = localise(torch_engine, SearchMap.from_gallery(gallery, torch_engine), paths,
+                        use_faiss=False, unrotated=True)
+    direct, _ = localise(torch_engine, SearchMap.from_index(torch_engine, index), paths,
+                         unrotated=True)
     np.testing.assert_allclose(saved[["lon", "lat"]].to_numpy(float),
                                direct[["lon", "lat"]].to_numpy(float), atol=1e-9)
 
     # The setting's default is unchanged by it: no statistics per view, one graph for both.
     shared = dataclasses.replace(config, batch_norm="shared")
     train(shared, tmp_path / "shared")
-    assert not any(k.endswith("_uav") for k in load_encoder(tmp_path / "shared")[0].state_dict())
+    assert not any(k.endswith("_uav") for k in load_model(tmp_path / "shared")[0].state_dict())
     assert export_onnx(tmp_path / "shared", tmp_path / "shared.onnx", view="uav")["view"] is None

@@ -5,8 +5,8 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from g2cl.data import embed_arrays, normalise
-from g2cl.model import build_encoder, standardise
+from g2cl.model.embed import embed_arrays, normalise
+from g2cl.model.encoder import build_encoder, standardise
 from tests.test_export_onnx import sample_tiles
 
 
@@ -53,10 +53,15 @@ def test_channel_standardisation_is_blind_to_gains_offsets_and_haze():
 def test_channel_checkpoint_round_trip_and_onnx_parity(tmp_path, one_thread):
     """A "channel" checkpoint loads as "channel", its ONNX export standardises inside the graph
     (equal to torch), and a checkpoint saved before the setting existed loads as "none"."""
-    from g2cl.checkpoint import capture_rng_state, load_checkpoint, load_encoder, save_checkpoint
     from g2cl.cli import main
-    from g2cl.config import TrainConfig
-    from g2cl.onnx_export import OnnxEncoder
+    from g2cl.deploy.onnx import OnnxEncoder
+    from g2cl.model.checkpoint import load_model
+    from g2cl.train.checkpoints import (
+        capture_rng_state,
+        load_checkpoint,
+        save_checkpoint,
+    )
+    from g2cl.train.config import TrainConfig
 
     torch.manual_seed(0)
     encoder = build_encoder("mobilenet_v2", "random", photometric="channel")
@@ -67,14 +72,14 @@ def test_channel_checkpoint_round_trip_and_onnx_parity(tmp_path, one_thread):
     path = save_checkpoint(tmp_path / "model.pt", model=encoder, optimizer=optimizer,
                            scheduler=scheduler, epoch=1, config=config,
                            rng_state=capture_rng_state(), metrics={})
-    loaded, loaded_config = load_encoder(path)
-    assert loaded.photometric == "channel" and loaded_config.photometric == "channel"
+    loaded, card = load_model(path)
+    assert loaded.photometric == "channel" and card.photometric == "channel"
 
     out = tmp_path / "encoder.onnx"
     result = CliRunner().invoke(main, ["export", str(path), "--out", str(out)])
     assert result.exit_code == 0, result.output
     onnx_encoder = OnnxEncoder(out, threads=1)
-    assert onnx_encoder.metadata["photometric"] == "channel"
+    assert onnx_encoder.card.photometric == "channel"
     tiles = sample_tiles(5, 32)
     expected = embed_arrays(loaded, tiles).numpy()
     got = onnx_encoder.embed(tiles)
@@ -84,8 +89,10 @@ def test_channel_checkpoint_round_trip_and_onnx_parity(tmp_path, one_thread):
     assert not np.allclose(unstandardised, expected, atol=1e-3)  # the setting changes the result
 
     content = torch.load(path, weights_only=True)
-    del content["config"]["photometric"]  # as a checkpoint written before the setting
+    # As a checkpoint written before the setting (and before the card).
+    del content["config"]["photometric"], content["model_card"]
     older = tmp_path / "older.pt"
     torch.save(content, older)
     assert load_checkpoint(older)["config"].photometric == "none"
-    assert load_encoder(older)[0].photometric == "none"
+    assert load_model(older)[0].photometric == "none"
+    assert load_model(older)[1].photometric == "none"

@@ -12,14 +12,16 @@ import g2cl
 
 
 def test_every_public_name_is_the_library_function():
-    from g2cl.checkpoint import load_encoder
-    from g2cl.gallery import build_gallery
-    from g2cl.localise import localise, localise_in_gallery
-    from g2cl.track import track_sequences
+    from g2cl.deploy.engines import load_engine
+    from g2cl.model.card import ModelCard
+    from g2cl.position.localise import localise
+    from g2cl.position.track import track_sequences
+    from g2cl.search.gallery import build_gallery
+    from g2cl.search.map import SearchMap
 
-    assert g2cl.load_run is load_encoder and g2cl.build_gallery is build_gallery
-    assert g2cl.localise_images is localise and g2cl.localise_in_gallery is localise_in_gallery
-    assert g2cl.track_sequences is track_sequences
+    assert g2cl.load_engine is load_engine and g2cl.build_gallery is build_gallery
+    assert g2cl.localise is localise and g2cl.SearchMap is SearchMap
+    assert g2cl.track_sequences is track_sequences and g2cl.ModelCard is ModelCard
     for name in g2cl.__all__:
         assert callable(getattr(g2cl, name)), name
 

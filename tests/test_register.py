@@ -20,15 +20,12 @@ from rasterio.transform import from_origin
 from scipy import ndimage
 
 from g2cl.cli import main
-from g2cl.register import (
-    RegisterConfig,
+from g2cl.evaluation.registered import registered_metrics, registered_table
+from g2cl.position.register import RegisterConfig, register_view, reranked_order
+from g2cl.position.views import (
     TileCache,
     footprint_corners,
     register_queries,
-    register_view,
-    registered_metrics,
-    registered_table,
-    reranked_order,
     uav_views,
 )
 from geotiles.cut import CutOptions, cut
@@ -37,7 +34,9 @@ from geotiles.geodesy import haversine_m
 from geotiles.index import read_index
 from geotiles.simulate import SimulateConfig, simulate
 from tests.rasters import SHARED_DATA, write_raster
-from tests.test_evaluate import checkpoint  # noqa: F401  (an untrained MobileNetV2 at 32 px)
+from tests.test_evaluate import (
+    checkpoint,  # noqa: F401  (an untrained MobileNetV2 at 32 px)
+)
 
 UTM = "EPSG:32632"  # around 9 E, 45 N
 X0, Y0 = 500_000.0, 4_985_000.0
@@ -70,7 +69,7 @@ def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("register")
     ortho = write_raster(root / "ortho.tif", scene(0), UTM, from_origin(X0, Y0, 0.3, 0.3))
     data = root / "data"
-    cut([ortho], data, CutOptions(scales=1, spacing=50.0, size=50.0, tile_px=160))
+    cut([ortho], data, CutOptions(scales=1, spacing_m=50.0, size_m=50.0, tile_px=160))
     simulate(ortho, data, SimulateConfig(altitudes_m=(50.0,), width_px=256, height_px=192,
                                          hfov_deg=72.0, jitter_m=6.0, max_tilt_deg=3.0, seed=1))
     return data
@@ -205,7 +204,7 @@ def test_bad_inputs_are_named(dataset, tmp_path):
     with pytest.raises(InputError, match="tiny.jpg: view of 22x22 px is too small"):
         register_queries(views, TileCache(index, index.satellite().reset_index(drop=True),
                                           RegisterConfig(k=1)), np.array([[0]]))
-    with pytest.raises(InputError, match="unknown matcher 'lightglue'"):
+    with pytest.raises(InputError, match="matcher must be one of sift, not 'lightglue'"):
         RegisterConfig(matcher="lightglue")
     gallery = index.satellite().reset_index(drop=True)
     no_footprint = gallery.copy()
@@ -223,7 +222,7 @@ def test_cli_refuses_an_unknown_matcher_in_one_line(tmp_path):
                                        "--index", str(tmp_path), "--out", str(tmp_path / "e"),
                                        "--register", "--matcher", "lightglue"])
     assert result.exit_code == 1
-    assert result.output.strip().count("\n") == 0 and "unknown matcher" in result.output
+    assert result.output.strip().count("\n") == 0 and "'lightglue' is not 'sift'" in result.output
     assert not (tmp_path / "e").exists()
 
 
@@ -238,7 +237,7 @@ def test_brighton_photo_registers_near_its_gps_position(tmp_path):
     photo = BRIGHTON / "DJI_0030.JPG"
     data = tmp_path / "brighton"
     cut([BRIGHTON / "brighton_pointcloud_rgb_0p1m.tif"], data,
-        CutOptions(scales=1, spacing=10.0, size=28.0, tile_px=128, max_nodata=0.3))
+        CutOptions(scales=1, spacing_m=10.0, size_m=28.0, tile_px=128, max_invalid=0.3))
     index = read_index(data)
     gallery = index.satellite().reset_index(drop=True)
     pose = read_pose(photo)

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from g2cl.retrieval import _decode_keys, _score_keys, positives_from_labels, search
+from g2cl.search.retrieval import positives_from_labels, search
+from g2cl.search.retrieval_torch import _decode_keys, _score_keys
 
 torch.set_num_threads(1)
 

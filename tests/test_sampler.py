@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from g2cl.sampler import cluster_batches, draw_pairs, epoch_rng, location_clusters
+from g2cl.train.sampler import cluster_batches, draw_pairs, epoch_rng, location_clusters
 
 SIDE = 12  # a 12 x 12 grid of locations
 K = 8

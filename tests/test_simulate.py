@@ -14,18 +14,22 @@ from rasterio.transform import from_origin
 from shapely.geometry import box
 
 from geotiles.appearance import (
-    AIRLIGHT_RGB,
     Appearance,
     AppearanceRanges,
     apply_appearance,
     draw_appearance,
-    encode_jpeg,
 )
 from geotiles.cli import main
 from geotiles.errors import InputError
-from geotiles.outputs import OutputExists
+from geotiles.image_effects import AIRLIGHT_RGB, encode_jpeg
 from geotiles.index import make_locations, make_tiles, read_index, write_index
-from geotiles.simulate import SimulateConfig, local_frame, local_ground_to_pixel, simulate
+from geotiles.outputs import OutputExists
+from geotiles.simulate import (
+    SimulateConfig,
+    local_frame,
+    local_ground_to_pixel,
+    simulate,
+)
 
 GEOD = Geod(ellps="WGS84")
 UTM = "EPSG:32633"
@@ -253,7 +257,7 @@ def test_nodata_and_edges_are_skipped_or_filled_never_black(tmp_path, invalid_by
     ]
     out = make_dataset(tmp_path / "ds", centres)
     config = SimulateConfig(altitudes_m=(20.0,), width_px=128, height_px=96, hfov_deg=60.0,
-                            heading_deg=0.0, max_tilt_deg=0.0, max_invalid_fraction=0.2,
+                            heading_deg=0.0, max_tilt_deg=0.0, max_invalid=0.2,
                             appearance=NEUTRAL)
     report = simulate(tmp_path / "ortho.tif", out, config)
     assert (report.views_written, report.locations_uncovered) == (2, 2)
@@ -378,7 +382,7 @@ def test_real_orthophoto_views_stay_on_its_valid_pixels(tmp_path):
     xs = np.linspace(bounds.left + 12, bounds.right - 12, 8)
     ys = np.linspace(bounds.bottom + 12, bounds.top - 12, 8)
     out = make_dataset(tmp_path / "ds", [(x, y) for x in xs for y in ys], crs=crs)
-    config = SimulateConfig(altitudes_m=(15.0,), width_px=128, height_px=96, max_invalid_fraction=0.05)
+    config = SimulateConfig(altitudes_m=(15.0,), width_px=128, height_px=96, max_invalid=0.05)
     report = simulate(BRIGHTON, out, config)
     assert report.views_written >= 5 and report.locations_uncovered >= 5
     to_raster_crs = Transformer.from_crs("EPSG:4326", crs, always_xy=True).transform

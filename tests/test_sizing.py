@@ -13,7 +13,13 @@ import pytest
 import rasterio
 from rasterio.windows import Window
 
-from g2cl.sizing import Camera, Geometry, fit_geometry, fit_training, grid_locations
+from g2cl.pipeline.sizing import (
+    Camera,
+    Geometry,
+    fit_geometry,
+    fit_training,
+    grid_locations,
+)
 from geotiles.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -18,8 +18,7 @@ from click.testing import CliRunner
 from pyproj import Geod
 
 from g2cl.cli import main
-from g2cl.sequences import csv_sequence, photo_sequence
-from g2cl.track import (
+from g2cl.position.hmm import (
     ForwardFilter,
     StateGrid,
     TrackConfig,
@@ -29,6 +28,7 @@ from g2cl.track import (
     start_prior,
     track,
 )
+from g2cl.position.sequences import csv_sequence, photo_sequence
 from geotiles.errors import InputError
 from geotiles.geodesy import EARTH_RADIUS_M, haversine_m
 from geotiles.index import read_index
@@ -137,7 +137,7 @@ def test_a_far_wrong_fix_is_rejected_and_does_not_move_the_track():
     similarities[np.arange(8), truth] = 0.8
     wrong = int(np.flatnonzero((north == 220) & (east == 220))[0])  # 280 m away, far corner
     similarities[5, wrong] = 0.95  # frame 5's retrieval is confidently wrong
-    config = TrackConfig(max_speed_m_s=10.0)
+    config = TrackConfig(max_speed_m_s=10.0, temperature=0.1)
     likelihoods = retrieval_likelihood(similarities, config.temperature, config.floor)
     result = track(grid, likelihoods, np.arange(8) * 4.0, config,
                    raw=similarities.argmax(axis=1))
@@ -154,7 +154,7 @@ def test_the_speed_bound_holds_and_widens_with_the_gap(falloff):
     grid, east, north = square_grid(n=15)
     start = int(np.flatnonzero((east == 0) & (north == 0))[0])
     far = int(np.flatnonzero((east == 280) & (north == 280))[0])
-    config = TrackConfig(max_speed_m_s=10.0, start_sigma_m=1.0, falloff=falloff)
+    config = TrackConfig(max_speed_m_s=10.0, temperature=0.1, start_sigma_m=1.0, falloff=falloff)
     prior = start_prior(grid, grid.lon[start], grid.lat[start], config)
     assert prior[start] == 1.0  # the 3-sigma cut leaves the start alone
     pulling_away = np.full(len(grid), 1e-6)
@@ -177,7 +177,7 @@ def test_the_speed_bound_holds_and_widens_with_the_gap(falloff):
 
 def test_long_gaps_are_split_into_steps_that_still_reach_the_bound():
     grid, _, _ = square_grid(n=4)
-    config = TrackConfig(max_speed_m_s=10.0, max_row_states=10)
+    config = TrackConfig(max_speed_m_s=10.0, temperature=0.1, max_row_states=10)
     steps = grid.transition_steps(100.0, config)
     assert len(steps) > 1
     one_radius = 1000.0 / len(steps) + 20.0 * math.sqrt(2)
@@ -240,7 +240,7 @@ def test_a_far_wrong_registered_fix_is_rejected_by_the_speed_bound():
     fixes = np.array([(*GEOD.fwd(grid.lon[s], grid.lat[s], 90.0, 3.0)[:2], 2.0) for s in truth])
     corner = int(np.flatnonzero((north == 220) & (east == 220))[0])  # 280 m away
     fixes[5, :2] = grid.lon[corner], grid.lat[corner]
-    config = TrackConfig(max_speed_m_s=10.0)
+    config = TrackConfig(max_speed_m_s=10.0, temperature=0.1)
     result = track(grid, retrieval_likelihood(similarities, config.temperature, config.floor),
                    np.arange(8) * 4.0, config, fixes=fixes)
     assert result.fix_used.tolist() == [True] * 5 + [False] + [True] * 2
@@ -327,7 +327,7 @@ def test_cli_register_k_below_one_fails_in_one_line_and_leaves_nothing(tmp_path)
                                        "--out", str(out), "--register", "--register-k", "0"])
     assert result.exit_code == 1
     assert result.output.strip().count("\n") == 0
-    assert "--register-k must be at least 1" in result.output
+    assert "'--register-k': 0 is not in the range x>=1" in result.output
     assert not out.exists()
 
 
@@ -396,7 +396,6 @@ def test_cli_tracks_the_flights_of_an_index_with_registration(tmp_path, checkpoi
     """`geotiles cut`, `split`, `fly`, then `g2cl track --register` on the index's own flights:
     the registration columns, and registered fixes that land where the simulator put the UAV."""
     import torch
-
     from rasterio.transform import from_origin
 
     from geotiles.cli import main as geotiles_main
@@ -468,8 +467,8 @@ def test_cli_track_with_a_gallery_gives_the_index_track(tmp_path, checkpoint):  
     embeds the map at every call; under onnxruntime the same within float tolerance."""
     import torch
 
-    from g2cl.checkpoint import load_encoder
-    from g2cl.data import embed_images
+    from g2cl.model.checkpoint import load_model
+    from g2cl.model.embed import embed_images
 
     torch.set_num_threads(1)
     dataset = write_dataset(tmp_path / "data")
@@ -497,7 +496,7 @@ def test_cli_track_with_a_gallery_gives_the_index_track(tmp_path, checkpoint):  
     assert (metrics["gallery"], metrics["index"], metrics["engine"]) == (str(gallery), None, "torch")
     assert onnx_metrics["engine"] == "onnx"
     # Independent truth for the raw fixes: the frames' best location by brute-force cosine.
-    encoder, _ = load_encoder(checkpoint)
+    encoder, _ = load_model(checkpoint)
     features = embed_images(encoder, [dataset / name for name in names], image_size=32,
                             headings=np.zeros(3)).numpy()  # the CSV's headings
     saved = np.load(gallery / "embeddings.npy")

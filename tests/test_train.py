@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import math
 
 import pytest
@@ -12,12 +13,14 @@ import torch
 import yaml
 from click.testing import CliRunner
 
-import g2cl.train as trainer
-from g2cl.checkpoint import load_checkpoint, load_encoder
+import g2cl.train.steps as steps
 from g2cl.cli import main
-from g2cl.config import TrainConfig, read_config, resolve_config
-from g2cl.data import embed_images
-from g2cl.train import NonFiniteLoss, resume_config, train
+from g2cl.model.checkpoint import load_model
+from g2cl.model.embed import embed_images
+from g2cl.train.checkpoints import load_checkpoint
+from g2cl.train.config import TrainConfig, read_config, resolve_config
+from g2cl.train.state import NonFiniteLoss
+from g2cl.train.trainer import resume_config, train
 from geotiles.errors import InputError
 from tests.test_data import make_dataset
 
@@ -129,18 +132,24 @@ def test_a_run_directory_means_its_last_checkpoint_not_the_one_picked_on_test_vi
     assert load_checkpoint(tmp_path / "run" / "best.pt")["epoch"] == 1
 
 
-def test_load_encoder_rebuilds_the_trained_weights(tmp_path, dataset):
+def test_load_model_rebuilds_the_trained_weights_and_their_card(tmp_path, dataset):
     train(tiny_config(dataset, epochs=1), tmp_path / "run")
-    encoder, config = load_encoder(tmp_path / "run" / "last.pt")
-    saved = load_checkpoint(tmp_path / "run" / "last.pt")["model"]
+    encoder, card = load_model(tmp_path / "run" / "last.pt")
+    content = load_checkpoint(tmp_path / "run" / "last.pt")
+    saved = content["model"]
+    config = content["config"]
+    assert (card.backbone, card.embed_dim, card.image_size, card.tau, card.north_up) == (
+        config.backbone, 1280, config.image_size, config.tau, config.north_up)
+    assert card.checkpoint_sha256 == hashlib.sha256(
+        (tmp_path / "run" / "last.pt").read_bytes()).hexdigest()
     assert not encoder.training
     for name, tensor in encoder.state_dict().items():
         assert torch.equal(tensor, saved[name]), name
     # The same file embeds identically when loaded twice (nothing random in evaluation).
     paths = sorted(dataset.glob("L00*_uav_80.jpg"))[:3]
-    again, _ = load_encoder(tmp_path / "run")
-    assert torch.equal(embed_images(encoder, paths, image_size=config.image_size),
-                       embed_images(again, paths, image_size=config.image_size))
+    again, _ = load_model(tmp_path / "run")
+    assert torch.equal(embed_images(encoder, paths, image_size=card.image_size),
+                       embed_images(again, paths, image_size=card.image_size))
 
 
 def test_two_epochs_equal_one_plus_resume_plus_one(tmp_path, dataset):
@@ -168,14 +177,14 @@ def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, da
     config = tiny_config(dataset, epochs=3)
     train(config, tmp_path / "run", stop_after=1)
     good = (tmp_path / "run" / "last.pt").read_bytes()
-    real_loss = trainer.g2cl_loss
+    real_loss = steps.g2cl_loss
 
     def diverging(*args, **kwargs):
         losses = real_loss(*args, **kwargs)
         losses["total"] = losses["total"] * float("nan")
         return losses
 
-    monkeypatch.setattr(trainer, "g2cl_loss", diverging)
+    monkeypatch.setattr(steps, "g2cl_loss", diverging)
     with pytest.raises(NonFiniteLoss, match=r"loss is nan at epoch 2, step 1.*keeps epoch 1"):
         train(resume_config(tmp_path / "run"), tmp_path / "run", resume=True)
     assert (tmp_path / "run" / "last.pt").read_bytes() == good
@@ -183,14 +192,14 @@ def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, da
 
 
 def test_a_batch_larger_than_the_training_set_is_an_input_error(tmp_path, dataset):
-    with pytest.raises(InputError, match="lower --batch-size"):
+    with pytest.raises(InputError, match="lower batch_size"):
         train(tiny_config(dataset, batch_size=64), tmp_path / "run")
     assert not (tmp_path / "run").exists()  # refused before anything was written
 
 
 def test_an_existing_run_is_not_overwritten_by_accident(tmp_path, dataset):
     train(tiny_config(dataset, epochs=1), tmp_path / "run")
-    with pytest.raises(InputError, match="--resume"):
+    with pytest.raises(InputError, match="continue it with resume=True"):
         train(tiny_config(dataset, epochs=1), tmp_path / "run")
 
 

@@ -8,12 +8,14 @@ from pathlib import Path
 
 import pytest
 
-from g2cl.checkpoint import encoder_from_config
-from g2cl.config import TrainConfig
-from g2cl.evaluate import evaluate
-from g2cl.train import seed_everything, train
-from geotiles.index import read_index
+from g2cl.deploy.engines import Engine
+from g2cl.evaluation.evaluate import evaluate
+from g2cl.train.checkpoints import encoder_from_config, model_card
+from g2cl.train.config import TrainConfig
+from g2cl.train.processes import seed_everything
+from g2cl.train.trainer import train
 from geotiles.cut import CutOptions, cut
+from geotiles.index import read_index
 from geotiles.neighbours import compute_neighbours
 from geotiles.simulate import SimulateConfig, simulate
 from geotiles.split import split_dataset
@@ -32,10 +34,10 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 @pytest.fixture(scope="module")
 def sample_dataset(tmp_path_factory):
     data = tmp_path_factory.mktemp("sample") / "data"
-    cut([SAMPLE], data, CutOptions(scales=2, spacing=20, size=62, tile_px=96, max_nodata=0.01))
+    cut([SAMPLE], data, CutOptions(scales=2, spacing_m=20, size_m=62, tile_px=96, max_invalid=0.01))
     simulate(SAMPLE, data, SimulateConfig(altitudes_m=(80.0, 100.0), views_per_altitude=2,
                                           width_px=192, height_px=144, hfov_deg=72.0, jitter_m=5.0,
-                                          max_invalid_fraction=0.01, seed=0))
+                                          max_invalid=0.01, seed=0))
     compute_neighbours(data, 8)
     split_dataset(data, test_fraction=0.3, buffer_m=40.0, seed=0)
     return data
@@ -54,8 +56,8 @@ def test_training_lowers_the_loss_and_lifts_recall(sample_dataset, tmp_path, see
     assert trained["epoch"] == EPOCHS
 
     def test_recall(encoder, name) -> float:
-        return evaluate(encoder.eval(), read_index(sample_dataset), tmp_path / name,
-                        image_size=IMAGE_PX, temperature=config.tau, device="cpu")["recall@1"]
+        engine = Engine.from_encoder(encoder.eval(), model_card(config, encoder))
+        return evaluate(engine, read_index(sample_dataset), tmp_path / name)["recall@1"]
 
     assert test_recall(result.encoder, "after") >= test_recall(untrained, "before") + MIN_GAIN
     first_loss = history[0]["loss_total"]

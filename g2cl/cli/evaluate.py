@@ -1,4 +1,4 @@
-"""`g2cl evaluate`: retrieval and localisation metrics of a checkpoint on a dataset index."""
+"""`g2cl evaluate`: retrieval and localisation metrics of a model on a dataset index."""
 
 from __future__ import annotations
 
@@ -10,32 +10,31 @@ from geotiles.cli import options
 
 from .model_options import (
     batch_size_option,
-    checkpoint_option,
     device_option,
+    engine_option,
     gallery_split_option,
     image_size_option,
     index_option,
-    load_model,
-    matcher_option,
+    model_option,
+    open_engine,
     refine_k_option,
     register_config,
-    register_k_option,
-    register_option,
+    register_options,
+    selection_of,
     setting_option,
 )
 
 
-@click.command(short_help="Recall@K, AP, SDM@K and localisation error of a checkpoint.")
-@checkpoint_option
-@index_option
+@click.command(cls=options.Command,
+               short_help="Recall@K, AP, SDM@K and localisation error of a model.")
+@model_option()
+@index_option()
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Directory for metrics.json, rankings.csv, results.gpkg and plots.")
 @click.option("--gallery", "gallery_dir", type=click.Path(path_type=Path), default=None,
-              help="A gallery of this checkpoint and index (g2cl gallery build): only the "
+              help="A gallery of this model and index (g2cl gallery build): only the "
                    "queries are embedded.")
-@click.option("--engine", type=click.Choice(["torch", "onnx"]), default="torch", show_default=True,
-              help="Run the encoder with torch or onnxruntime (--checkpoint may then be an "
-                   "exported .onnx; a checkpoint is exported on the fly).")
+@engine_option
 @setting_option
 @gallery_split_option
 @click.option("--query-split", default="test", show_default=True,
@@ -43,17 +42,15 @@ from .model_options import (
 @click.option("--depth", type=click.IntRange(min=10), default=100, show_default=True,
               help="Ranks kept per query in rankings.csv.")
 @refine_k_option
-@register_option
-@register_k_option
-@matcher_option
+@register_options
 @image_size_option
 @batch_size_option
 @device_option
 @options.overwrite
 @options.quiet
-def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, gallery_splits,
-             query_split, depth, refine_k, register, register_k, matcher, image_size, batch_size,
-             device, overwrite, quiet):
+def evaluate(model, index_dir, out_dir, gallery_dir, engine, setting, gallery_splits,
+             query_split, depth, refine_k, register, matcher, k, image_size, batch_size, device,
+             overwrite, quiet):
     """Rank every query UAV view of --index against all its satellite tiles and score it.
 
     Writes OUT/metrics.json (with per-altitude and per-scale breakdowns), OUT/rankings.csv
@@ -66,80 +63,64 @@ def evaluate(checkpoint, index_dir, out_dir, gallery_dir, engine, setting, galle
     prior, retrieval only, the training temperature) on the same embeddings, into
     OUT/flights.csv and a `flights` block (raw, filtered and smoothed errors per flight).
     """
-    from ..evaluate import check_output, evaluate as run_evaluation
-    from ..queries import Selection
+    from ..evaluation.files import check_output
 
-    registration = register_config(register, register_k, matcher)
     if gallery_dir is not None and (setting is not None or gallery_splits):
         raise click.UsageError("a gallery's tiles were chosen when it was built: --setting and "
                                "--gallery-split go without --gallery")
-    check_output(out_dir, overwrite, inputs=[index_dir, checkpoint])  # before minutes of embedding
-    saved = None if gallery_dir is None else _saved_gallery(gallery_dir, index_dir)
-    if saved is not None:
-        image_size = saved.meta["image_size"]
-    if engine == "onnx":
-        from geotiles.index import read_index
-
-        from ..engines import load_engine
-
-        index = read_index(index_dir)
-        encoder = load_engine(checkpoint, "onnx", image_size=image_size)
-        sha256, tau, north_up = encoder.checkpoint_sha256, encoder.tau, encoder.north_up
-        selection = Selection.of(encoder.selection, setting=setting)
-        image_size, device = encoder.image_size, "cpu"
-    else:
-        from ..onnx_export import checkpoint_file, file_sha256
-
-        encoder, config, index, device, selection, image_size = load_model(
-            checkpoint, index_dir, device, setting, image_size)
-        sha256, tau, north_up = file_sha256(checkpoint_file(checkpoint)), config.tau, config.north_up
-    if saved is not None:
-        saved.check_model(sha256)
-    metrics = run_evaluation(
-        encoder, index, out_dir, image_size=image_size, temperature=tau,
-        north_up=north_up, selection=selection, gallery_splits=gallery_splits, query_split=query_split, depth=depth,
-        refine_k=refine_k, batch_size=batch_size, device=device, overwrite=overwrite,
-        progress=options.show_progress(quiet), register=registration, saved_gallery=saved,
-    )
+    registration = register_config(register, matcher, k)
+    check_output(out_dir, overwrite, inputs=[index_dir, model])  # before minutes of embedding
+    metrics = _run(model, index_dir, out_dir, gallery_dir, engine, setting, gallery_splits,
+                   query_split, depth, refine_k, registration, image_size, batch_size, device,
+                   overwrite, quiet)
     if not quiet:
-        top1 = metrics["localisation"]["top1"]
-        refined = metrics["localisation"][f"refined_top{metrics['conventions']['refine_k']}"]
-        click.echo(
-            f"{metrics['queries']} queries, {metrics['gallery_images']} gallery images: "
-            f"R@1 {metrics['recall@1']:.4f}  AP {metrics['ap']:.4f}  SDM@1 {metrics['sdm@1']:.4f}; "
-            f"median error top-1 {top1['median_m']:.1f} m, refined {refined['median_m']:.1f} m "
-            f"-> {out_dir}"
-        )
-        if registration is not None:
-            block = metrics["registered"]
-            click.echo(
-                f"registered {block['registration_rate']:.1%} of the queries against their top "
-                f"{block['k']}: median error {block['localisation']['median_m']:.2f} m "
-                f"(unregistered ones keep the retrieval top-1), re-ranked R@1 "
-                f"{block['reranked_recall@1']:.4f}"
-            )
-        if "flights" in metrics:
-            block = metrics["flights"]
-            pooled = {name: block["all"][name] for name in ("raw", "filtered", "smoothed")}
-            click.echo(
-                f"{block['flights']} flight(s), {block['frames']} frames tracked "
-                f"({len(block['left_out'])} leaving the query split left out): within 10 m "
-                + ", ".join(f"{name} {m['within_10m']:.1%}" for name, m in pooled.items())
-                + f"; smoothed median {pooled['smoothed']['median_m']:.1f} m, worst after the "
-                  f"5th frame {_metres(pooled['smoothed']['worst_after_5_m'])}"
-            )
+        for line in _summary(metrics, out_dir):
+            click.echo(line)
 
 
-def _metres(value) -> str:
-    return "-" if value is None else f"{value:.1f} m"
-
-
-def _saved_gallery(gallery_dir: Path, index_dir: Path):
-    """The gallery, checked, and refused unless it was made from this index."""
+def _run(model, index_dir, out_dir, gallery_dir, engine, setting, gallery_splits, query_split,
+         depth, refine_k, registration, image_size, batch_size, device, overwrite, quiet):
     from geotiles.index import read_index
 
-    from ..gallery import read_gallery
+    from ..evaluation.evaluate import evaluate as run_evaluation
+    from ..search.gallery import read_gallery
 
-    saved = read_gallery(gallery_dir)
-    saved.check_index(read_index(index_dir))
-    return saved
+    index = read_index(index_dir)
+    gallery = None
+    if gallery_dir is not None:
+        gallery = read_gallery(gallery_dir)
+        gallery.check_index(index)
+        image_size = gallery.card.image_size
+    model = open_engine(model, engine, device, image_size)
+    return run_evaluation(
+        model, index, out_dir, gallery=gallery,
+        selection=None if gallery is not None else selection_of(model.card, setting),
+        gallery_splits=gallery_splits, query_split=query_split, depth=depth, refine_k=refine_k,
+        batch_size=batch_size, overwrite=overwrite, progress=options.show_progress(quiet),
+        register=registration)
+
+
+def _summary(metrics: dict, out_dir: Path) -> list[str]:
+    top1 = metrics["localisation"]["top1"]
+    refined = metrics["localisation"][f"refined_top{metrics['conventions']['refine_k']}"]
+    lines = [f"{metrics['queries']} queries, {metrics['gallery_images']} gallery images: "
+             f"R@1 {metrics['recall@1']:.4f}  AP {metrics['ap']:.4f}  SDM@1 {metrics['sdm@1']:.4f}; "
+             f"median error top-1 {top1['median_m']:.1f} m, refined {refined['median_m']:.1f} m "
+             f"-> {out_dir}"]
+    if "registered" in metrics:
+        block = metrics["registered"]
+        lines.append(f"registered {block['registration_rate']:.1%} of the queries against their "
+                     f"top {block['k']}: median error {block['localisation']['median_m']:.2f} m "
+                     f"(unregistered ones keep the retrieval top-1), re-ranked R@1 "
+                     f"{block['reranked_recall@1']:.4f}")
+    if "flights" in metrics:
+        block = metrics["flights"]
+        pooled = {name: block["all"][name] for name in ("raw", "filtered", "smoothed")}
+        worst = pooled["smoothed"]["worst_after_5_m"]
+        lines.append(
+            f"{block['flights']} flight(s), {block['frames']} frames tracked "
+            f"({len(block['left_out'])} leaving the query split left out): within 10 m "
+            + ", ".join(f"{name} {m['within_10m']:.1%}" for name, m in pooled.items())
+            + f"; smoothed median {pooled['smoothed']['median_m']:.1f} m, worst after the 5th "
+              f"frame {'-' if worst is None else f'{worst:.1f} m'}")
+    return lines

@@ -1,4 +1,4 @@
-"""`g2cl export`: a checkpoint's encoder as an ONNX file for onnxruntime."""
+"""`g2cl export`: a model's encoder as an ONNX file for onnxruntime."""
 
 from __future__ import annotations
 
@@ -8,11 +8,12 @@ import click
 
 from geotiles.cli import options
 
-from .model_options import image_size_option
+from .model_options import image_size_option, model_path
 
 
-@click.command(short_help="Export a trained encoder to ONNX (uint8 images in, unit vectors out).")
-@click.argument("checkpoint", type=click.Path(path_type=Path))
+@click.command(cls=options.Command,
+               short_help="Export a trained encoder to ONNX (uint8 images in, unit vectors out).")
+@click.argument("model", type=click.Path(path_type=Path), metavar="MODEL")
 @click.option("--out", "out_file", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="The .onnx file to write.")
 @image_size_option
@@ -21,24 +22,28 @@ from .model_options import image_size_option
                    "graph embeds, 'uav' for photos, 'satellite' for map tiles. Others embed both.")
 @options.overwrite
 @options.quiet
-def export(checkpoint, out_file, image_size, view, overwrite, quiet):
-    """Export the encoder of CHECKPOINT (a file, or a run directory: its last.pt).
+def export(model, out_file, image_size, view, overwrite, quiet):
+    """Export the encoder of MODEL: a checkpoint, a training run folder (its last.pt) or a
+    pipeline run folder (its train/last.pt).
 
     The graph takes uint8 RGB images (N, S, S, 3), S the training image size, with any batch
-    size N, normalises them inside and returns L2-normalised embeddings. Its metadata records
-    the checkpoint's sha256, the backbone, S, the temperature and whether it was trained north-up.
+    size N, normalises them inside and returns L2-normalised embeddings. Its metadata holds the
+    model's card: the checkpoint's sha256, the backbone, S, the temperature, whether it was
+    trained north-up and the tiles it was trained on.
     """
     from geotiles.errors import InputError
     from geotiles.outputs import check_destination
 
-    from ..onnx_export import export_onnx
-
     if out_file.suffix.lower() != ".onnx":
         raise InputError(out_file, "give the output a .onnx name")
-    out_file = check_destination(out_file, [checkpoint], overwrite=overwrite, folder=False)
+    model = model_path(model)
+    out_file = check_destination(out_file, [model], overwrite=overwrite, folder=False)
     out_file.parent.mkdir(parents=True, exist_ok=True)
-    meta = export_onnx(checkpoint, out_file, image_size=image_size, view=view)
+    from ..deploy.export import export_onnx
+
+    meta = export_onnx(model, out_file, image_size=image_size, view=view)
     if not quiet:
-        click.echo(f"{meta['backbone']} at {meta['image_size']} px, {meta['embed_dim']}-D, "
-                   f"checkpoint sha256 {meta['checkpoint_sha256'][:12]}..."
+        card = meta["model_card"]
+        click.echo(f"{card['backbone']} at {card['image_size']} px, {card['embed_dim']}-D, "
+                   f"checkpoint sha256 {card['checkpoint_sha256'][:12]}..."
                    f"{'' if meta['view'] is None else ', ' + meta['view'] + ' view'} -> {out_file}")

@@ -8,23 +8,17 @@ import click
 
 from geotiles.cli import options
 
-from ..devices import resolve_device
 from .model_options import (
     batch_size_option,
     device_option,
+    engine_option,
     gallery_split_option,
     image_size_option,
     index_option,
+    model_option,
+    open_engine,
+    selection_of,
     setting_option,
-)
-
-model_option = click.option(
-    "--checkpoint", required=True, type=click.Path(path_type=Path),
-    help="Checkpoint file, run directory (its last.pt) or an encoder exported with g2cl export.",
-)
-engine_option = click.option(
-    "--engine", type=click.Choice(["torch", "onnx"]), default="torch", show_default=True,
-    help="Run the encoder with torch or onnxruntime (a checkpoint is exported on the fly).",
 )
 
 
@@ -33,9 +27,10 @@ def gallery():
     """Galleries: the satellite tiles of a dataset embedded once, for localise --gallery."""
 
 
-@gallery.command(short_help="Embed a dataset's satellite tiles into a gallery folder.")
-@model_option
-@index_option
+@gallery.command(cls=options.Command,
+                 short_help="Embed a dataset's satellite tiles into a gallery folder.")
+@model_option()
+@index_option()
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="The gallery folder to write.")
 @click.option("--float16", is_flag=True, help="Store the embeddings in float16 (half the size).")
@@ -50,31 +45,32 @@ def gallery():
 @device_option
 @options.overwrite
 @options.quiet
-def build(checkpoint, index_dir, out_dir, float16, faiss_kind, engine, setting, gallery_splits,
+def build(model, index_dir, out_dir, float16, faiss_kind, engine, setting, gallery_splits,
           image_size, batch_size, device, overwrite, quiet):
-    """Embed every satellite tile of --index with --checkpoint's encoder into --out.
+    """Embed every satellite tile of --index with the encoder of --checkpoint into --out.
 
-    The gallery holds the embeddings, each tile's lon/lat, footprint, scale and epoch, the
-    checkpoint's sha256 (it is refused with another model) and, with --faiss, a faiss index.
+    The gallery holds the embeddings, each tile's lon/lat, footprint, scale and epoch, and the
+    model's card (with the checkpoint's sha256: it is refused with another model) and where the
+    model's file is, so localise --gallery finds it; with --faiss, also a faiss index.
     """
-    from geotiles.index import read_index
     from geotiles.outputs import check_destination
 
-    from ..engines import load_engine
-    from ..gallery import build_gallery
-    from ..queries import Selection
-
-    inputs = [index_dir, checkpoint]
+    inputs = [index_dir, model]
     check_destination(out_dir, inputs, overwrite=overwrite)  # before minutes of embedding
+    from geotiles.index import read_index
+
+    from ..search.gallery import build_gallery
+
     index = read_index(index_dir)
-    model = load_engine(checkpoint, engine, device=resolve_device(device), image_size=image_size)
-    meta = build_gallery(model, index, out_dir, selection=Selection.of(model.selection, setting=setting),
+    engine = open_engine(model, engine, device, image_size)
+    meta = build_gallery(engine, index, out_dir, selection=selection_of(engine.card, setting),
                          splits=gallery_splits, float16=float16, faiss_kind=faiss_kind,
                          batch_size=batch_size, overwrite=overwrite, inputs=inputs,
                          progress=options.show_progress(quiet))
     if not quiet:
-        line = (f"{meta['count']} tiles, {meta['embed_dim']}-D {meta['dtype']}, "
-                f"{meta['image_size']} px, {meta['engine']}")
+        card = meta["model_card"]
+        line = (f"{meta['count']} tiles, {card['embed_dim']}-D {meta['dtype']}, "
+                f"{card['image_size']} px, {meta['engine']}")
         if meta["faiss"]:
             line += (f"; faiss {meta['faiss']['kind']}: Recall@1 vs exact "
                      f"{meta['faiss']['recall@1_vs_exact']:.4f} on "

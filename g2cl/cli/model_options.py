@@ -1,5 +1,6 @@
-"""The options and the model loading that g2cl's model commands share (evaluate, localise,
-gallery, track, export)."""
+"""The options g2cl's model commands share (evaluate, localise, gallery, track, export), and the
+checks they make before anything heavy is imported: a wrong path or value fails at once, not
+after seconds of loading torch."""
 
 from __future__ import annotations
 
@@ -7,25 +8,33 @@ from pathlib import Path
 
 import click
 
+from geotiles.cli.settings import setting_options
 from geotiles.limits import MAX_IMAGE_SIZE
 
+from ..position.settings import RegisterConfig
+
+MODEL_HELP = ("The model: a checkpoint, a training run folder (its last.pt), a pipeline run "
+              "folder (its train/last.pt) or an exported .onnx (run by onnxruntime, no torch).")
+
+
+def model_option(required: bool = True, extra: str = ""):
+    return click.option("--checkpoint", "model", required=required,
+                        type=click.Path(path_type=Path), help=MODEL_HELP + extra)
+
+
+engine_option = click.option(
+    "--engine", type=click.Choice(["torch", "onnx"]), default=None,
+    help="Run a checkpoint under onnxruntime (exported on the fly) [default: the model file "
+         "says: onnxruntime for an .onnx, torch otherwise].",
+)
 device_option = click.option(
     "--device", default="auto", show_default=True,
     help="auto (a GPU when there is one), cpu, cuda or cuda:N.",
 )
-checkpoint_option = click.option(
-    "--checkpoint", required=True, type=click.Path(path_type=Path),
-    help="Checkpoint file, or a run directory (its last.pt; best.pt, picked on the 'val' "
-         "views, must be named).",
-)
-index_option = click.option(
-    "--index", "index_dir", required=True, type=click.Path(path_type=Path),
-    help="Dataset directory (or its index.gpkg).",
-)
 setting_option = click.option(
     "--setting", type=click.IntRange(1, 6), default=None,
     help="DenseUAV Table 1 setting that picks the gallery's satellite tiles "
-         "[default: the checkpoint's training setting; every tile when it had none].",
+         "[default: the model's training setting; every tile when it had none].",
 )
 gallery_split_option = click.option(
     "--gallery-split", "gallery_splits", multiple=True,
@@ -33,53 +42,58 @@ gallery_split_option = click.option(
 )
 image_size_option = click.option(
     "--image-size", type=click.IntRange(16, MAX_IMAGE_SIZE), default=None,
-    help=f"Square side fed to the encoder, 16 to {MAX_IMAGE_SIZE} [default: the training size].",
+    help=f"Square side fed to the encoder, 16 to {MAX_IMAGE_SIZE} [default: the model's].",
 )
 batch_size_option = click.option(
     "--batch-size", type=click.IntRange(min=1), default=64, show_default=True,
     help="Images per forward pass.",
 )
-register_option = click.option(
-    "--register", is_flag=True,
-    help="Also register each view against its top --register-k tiles by local features and "
-         "re-rank them by verified inliers (g2cl.register).",
-)
-register_k_option = click.option(
-    "--register-k", type=int, default=5, show_default=True,
-    help="Retrieved tiles each view is registered against.",
-)
-matcher_option = click.option(
-    "--matcher", default="sift", show_default=True,
-    help="Local features for --register: sift (LightGlue is not implemented).",
-)
-
-
-def register_config(register: bool, register_k: int, matcher: str):
-    """The registration settings, or None without --register; checked before any work."""
-    from ..register import RegisterConfig
-
-    config = RegisterConfig(matcher=matcher, k=register_k)  # refuses unknown matchers
-    return config if register else None
-
-
 refine_k_option = click.option(
     "--refine-k", type=click.IntRange(min=1), default=5, show_default=True,
     help="The estimate is the similarity-weighted mean of this many best tile centres.",
 )
 
 
-def load_model(checkpoint: Path, index_dir: Path, device: str, setting: int | None,
-               image_size: int | None):
-    """(encoder, config, index, device, selection, image size), the checkpoint's defaults
-    filled in where an option was not given (``setting``: --setting)."""
-    from geotiles.index import read_index
+def index_option(required: bool = True, help: str = "Dataset directory (or its index.gpkg)."):
+    return click.option("--index", "index_dir", required=required,
+                        type=click.Path(path_type=Path), help=help)
 
-    from ..checkpoint import load_encoder
-    from ..devices import resolve_device
-    from ..queries import Selection
 
-    index = read_index(index_dir)  # the cheap check first
-    device = resolve_device(device)
-    encoder, config = load_encoder(checkpoint, device=device)
-    image_size = image_size or config.image_size or encoder.input_size
-    return encoder, config, index, device, Selection.of(config, setting=setting), image_size
+def register_options(command):
+    """--register and the registration settings (:class:`RegisterConfig`'s matcher and k)."""
+    command = setting_options(RegisterConfig, ["matcher", "k"])(command)
+    return click.option(
+        "--register", is_flag=True,
+        help="Also register each view against its top --register-k tiles by local features "
+             "and re-rank them by verified inliers (g2cl.position.register).")(command)
+
+
+def register_config(register: bool, matcher: str, k: int) -> RegisterConfig | None:
+    """The registration settings, or None without --register."""
+    return RegisterConfig(matcher=matcher, k=k) if register else None
+
+
+def model_path(model: Path | None) -> Path | None:
+    """The model file a --checkpoint names (:func:`g2cl.model.checkpoint.model_file`),
+    resolved before anything heavy is imported."""
+    from ..model.checkpoint import model_file
+
+    return None if model is None else model_file(model)
+
+
+def open_engine(model: Path, engine: str | None, device: str, image_size: int | None = None):
+    """The engine of ``model`` (:func:`g2cl.deploy.engines.load_engine`) on ``device``."""
+    from ..deploy.engines import load_engine
+
+    if engine == "onnx" or (engine is None and model.suffix.lower() == ".onnx"):
+        return load_engine(model, engine, image_size=image_size)
+    from ..model.devices import resolve_device
+
+    return load_engine(model, engine, device=resolve_device(device), image_size=image_size)
+
+
+def selection_of(card, setting: int | None):
+    """The model's selection with --setting where given."""
+    from ..model.card import Selection
+
+    return Selection.of(card, setting=setting)

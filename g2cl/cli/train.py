@@ -1,4 +1,6 @@
-"""`g2cl train`: options into a TrainConfig, then the library trainer."""
+"""`g2cl train`: options into a TrainConfig, then the library trainer. Every setting's option is
+generated from its field (:class:`g2cl.train.config.TrainConfig`): the field's help, range and
+default are the option's."""
 
 from __future__ import annotations
 
@@ -7,7 +9,9 @@ from pathlib import Path
 import click
 
 from geotiles.cli import options
-from geotiles.limits import MAX_IMAGE_SIZE
+from geotiles.cli.settings import pop_settings, setting_options
+
+from ..train.config import TrainConfig
 
 
 def _settings(pairs: tuple[str, ...]) -> dict[str, str]:
@@ -20,7 +24,7 @@ def _settings(pairs: tuple[str, ...]) -> dict[str, str]:
     return settings
 
 
-@click.command()
+@click.command(cls=options.Command)
 @click.option("--index", type=click.Path(path_type=Path),
               help="Dataset directory (index.gpkg with neighbours and a split).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path),
@@ -29,43 +33,28 @@ def _settings(pairs: tuple[str, ...]) -> dict[str, str]:
               help="YAML file of TrainConfig settings (command-line options override it).")
 @click.option("--resume", type=click.Path(file_okay=False, path_type=Path),
               help="Continue the run saved in this directory up to --epochs in total.")
-@click.option("--epochs", type=click.IntRange(min=1), help="Epochs in total [config: 50].")
-@click.option("--batch-size", type=click.IntRange(min=1),
-              help="Pairs per global batch [config: 128].")
-@click.option("--lr", type=options.finite(min=0, min_open=True),
-              help="Peak learning rate of AdamW [config: 1e-4].")
-@click.option("--backbone", help="Encoder backbone [config: mobilenet_v2].")
-@click.option("--weights", help='"imagenet", "random" or a weights file [config: imagenet].')
-@click.option("--image-size", type=click.IntRange(16, MAX_IMAGE_SIZE),
-              help=f"Square input side in pixels, 16 to {MAX_IMAGE_SIZE} [config: the backbone's].")
-@click.option("--seed", type=int, help="Random seed [config: 0].")
-@click.option("--device", help="auto, cpu, cuda or cuda:N [config: auto].")
-@click.option("--workers", type=click.IntRange(min=0), help="Image-decoding threads [config: 2].")
-@click.option("--set", "settings", multiple=True, metavar="NAME=VALUE",
-              help="Any other TrainConfig setting, e.g. --set parts=P,GS --set setting=5; "
-                   "repeatable.")
 @click.option("--stop-after", type=click.IntRange(min=1),
               help="End this invocation after that epoch, keeping the schedule of --epochs "
                    "(continue later with --resume).")
+@setting_options(TrainConfig, unset=True)
+@click.option("--set", "pairs", multiple=True, metavar="NAME=VALUE",
+              help="A TrainConfig setting by name, e.g. --set parts=P,GS; repeatable.")
 @options.overwrite
 @options.quiet
-def train(index, out, config_file, resume, epochs, batch_size, lr, backbone, weights, image_size,
-          seed, device, workers, settings, stop_after, overwrite, quiet):
+def train(index, out, config_file, resume, stop_after, pairs, overwrite, quiet, **settings):
     """Train a G2CL encoder on the 'train' locations of INDEX, validating on its 'val' ones.
 
     Writes the resolved config to OUT/config.yaml, one row per epoch to OUT/metrics.csv
     (epoch 0 = the untrained encoder), OUT/last.pt and, when INDEX has 'val' locations
     (`geotiles split --val-fraction`), OUT/best.pt (best validation Recall@1). Without 'val'
     nothing is validated: test views are never read in training. Under `torchrun
-    --nproc_per_node N` it trains on N processes.
+    --nproc_per_node N` it trains on N processes. A setting's default is the --config file's,
+    else TrainConfig's.
     """
-    from ..config import resolve_config
-    from ..train import NonFiniteLoss, resume_config
-    from ..train import train as run_training
+    from ..train.config import resolve_config
+    from ..train.trainer import resume_config
 
-    overrides = {"index": index, "epochs": epochs, "batch_size": batch_size, "lr": lr,
-                 "backbone": backbone, "weights": weights, "image_size": image_size,
-                 "seed": seed, "device": device, "workers": workers, **_settings(settings)}
+    overrides = {"index": index, **pop_settings(TrainConfig, settings), **_settings(pairs)}
     if resume is not None:
         if out is not None and out.resolve() != resume.resolve():
             raise click.UsageError("--resume RUN continues in RUN; leave out --out or make it RUN")
@@ -79,8 +68,16 @@ def train(index, out, config_file, resume, epochs, batch_size, lr, backbone, wei
         if index is None and config_file is None or out is None:
             raise click.UsageError("give --index DIR (or a --config naming it) and --out RUN")
         config = resolve_config(config_file, overrides)
+    _run(config, out, resume is not None, stop_after, overwrite, quiet)
+
+
+def _run(config: TrainConfig, out: Path, resume: bool, stop_after, overwrite: bool,
+         quiet: bool) -> None:
+    from ..train.state import NonFiniteLoss
+    from ..train.trainer import train as run_training
+
     try:
-        result = run_training(config, out, resume=resume is not None, overwrite=overwrite,
+        result = run_training(config, out, resume=resume, overwrite=overwrite,
                               stop_after=stop_after, progress=options.show_progress(quiet))
     except NonFiniteLoss as exc:
         raise click.ClickException(str(exc)) from exc

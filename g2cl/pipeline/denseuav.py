@@ -13,11 +13,11 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from g2cl.config import TrainConfig
-from g2cl.devices import resolve_device
 from geotiles.denseuav import import_denseuav
 from geotiles.neighbours import compute_neighbours
 
+from ..model.devices import resolve_device
+from ..train.config import TrainConfig
 from .report import write_report
 from .run import Run, log
 from .steps import evaluate_step, train_step

@@ -8,15 +8,15 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from g2cl.config import TrainConfig
-from g2cl.sizing import Camera, Geometry, fit_geometry, fit_training, with_geometry
 from geotiles.cut import CutOptions
 from geotiles.errors import InputError
 from geotiles.index import read_index
 from geotiles.outputs import write_text_atomic
 
+from ..train.config import TrainConfig
 from .presets import Preset
 from .run import Run, log
+from .sizing import Camera, Geometry, fit_geometry, fit_training, with_geometry
 
 # Options that fix the geometry (then it is not fitted) and the training size.
 GEOMETRY_OPTIONS = ("size_m", "spacing_m", "altitudes_m", "buffer_m")
@@ -39,7 +39,7 @@ def ortho_ground_size(ortho, nodata: float | None) -> tuple[float, float]:
 
 def fit_preset_to_region(preset: Preset, ortho, nodata: float | None, given: dict) -> Preset:
     """The preset with its ground geometry scaled to the orthophoto's size
-    (g2cl.sizing.fit_geometry), unless a geometry option was given; logs the choice."""
+    (g2cl.pipeline.sizing.fit_geometry), unless a geometry option was given; logs the choice."""
     if any(given.get(name) is not None for name in GEOMETRY_OPTIONS):
         return preset
     width, height = ortho_ground_size(ortho, nodata)
@@ -150,7 +150,7 @@ def fit_budget_to_map(preset: Preset, rasters, ortho, nodata: float | None,
 
 def fit_training_to_split(data: Path, preset: Preset, given: dict) -> tuple[int, int, str]:
     """(batch size, epochs, why) for the training locations the split left
-    (g2cl.sizing.fit_training); a batch size or epochs given as options are kept."""
+    (g2cl.pipeline.sizing.fit_training); a batch size or epochs given as options are kept."""
     index = read_index(data, geometry=False, neighbours=False)  # counts only
     tiles = index.tiles
     with_both = set(tiles.loc[tiles["platform"] == "satellite", "location_id"]) & set(

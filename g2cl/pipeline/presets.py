@@ -6,11 +6,12 @@ from __future__ import annotations
 import statistics
 from dataclasses import dataclass
 
-from g2cl.config import TrainConfig
 from geotiles.cut import CutOptions
 from geotiles.errors import InputError
 from geotiles.flight import FlightConfig
 from geotiles.simulate import SimulateConfig
+
+from ..train.config import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -80,22 +81,20 @@ def flight_config(preset: Preset, flights: int, leg_spacings: int) -> FlightConf
                         leg_length_m=leg_spacings * preset.spacing_m, leg_spacing_m=preset.spacing_m,
                         altitude_m=float(statistics.median(preset.altitudes_m)),
                         width_px=preset.view_size[0], height_px=preset.view_size[1],
-                        hfov_deg=preset.hfov_deg, max_invalid_fraction=preset.max_nodata,
+                        hfov_deg=preset.hfov_deg, max_invalid=preset.max_nodata,
                         split="test", seed=preset.seed)
 
 
 def cut_options(preset: Preset, nodata: float | None) -> CutOptions:
-    options = CutOptions(scales=preset.scales, spacing=preset.spacing_m, size=preset.size_m,
-                         tile_px=preset.tile_px, nodata=nodata, max_nodata=preset.max_nodata)
-    options.check()
-    return options
+    return CutOptions(scales=preset.scales, spacing_m=preset.spacing_m, size_m=preset.size_m,
+                      tile_px=preset.tile_px, nodata=nodata, max_invalid=preset.max_nodata)
 
 
 def simulate_config(preset: Preset) -> SimulateConfig:
     return SimulateConfig(altitudes_m=preset.altitudes_m, views_per_altitude=preset.views_per_altitude,
                           width_px=preset.view_size[0], height_px=preset.view_size[1],
                           hfov_deg=preset.hfov_deg, jitter_m=preset.jitter_m,
-                          max_invalid_fraction=preset.max_nodata, seed=preset.seed)
+                          max_invalid=preset.max_nodata, seed=preset.seed)
 
 
 def check_preset(preset: Preset, nodata: float | None) -> None:
@@ -103,8 +102,8 @@ def check_preset(preset: Preset, nodata: float | None) -> None:
     try:
         cut_options(preset, nodata)
         simulate_config(preset)
-    except ValueError as exc:
-        raise InputError(None, f"bad setting: {exc}") from None
+    except InputError as exc:
+        raise InputError(None, f"bad setting: {exc.problem}") from None
     if not 0 < preset.test_fraction < 1 or not preset.buffer_m >= 0:
         raise InputError(None, "bad setting: --test-fraction lies in (0, 1) and --buffer is >= 0")
 

@@ -21,12 +21,25 @@ from pathlib import Path
 
 import pandas as pd
 
-from g2cl.config import TrainConfig
-from g2cl.devices import resolve_device
 from geotiles.flight import fly
 
-from .fitting import add_sizing_report, fit_budget_to_map, fit_preset_to_region, fit_training_to_split
-from .presets import LEG_SPACINGS, OVERRIDABLE, PRESETS, Preset, check_preset, flight_config, photo_camera
+from ..model.devices import resolve_device
+from ..train.config import TrainConfig
+from .fitting import (
+    add_sizing_report,
+    fit_budget_to_map,
+    fit_preset_to_region,
+    fit_training_to_split,
+)
+from .presets import (
+    LEG_SPACINGS,
+    OVERRIDABLE,
+    PRESETS,
+    Preset,
+    check_preset,
+    flight_config,
+    photo_camera,
+)
 from .report import add_flights_report, add_registration_report, write_report
 from .run import Run, log
 from .steps import evaluate_step, photos_step, prepare_data, train_step
@@ -135,7 +148,7 @@ def _run_steps(run: Run, job: RegionJob, preset: Preset, device: str) -> Path:
     registered = None
     if job.register:  # additive, like the photos: registration never changes the retrieval
         if not run.done("register"):
-            from g2cl.register import RegisterConfig
+            from ..position.settings import RegisterConfig
 
             log("registering the test views against their retrieved tiles")
             # RUN/eval, the retrieval evaluation, is left as it is (the images are embedded again)

@@ -12,8 +12,8 @@ import pandas as pd
 
 from geotiles.outputs import write_text_atomic
 
+from ..search.positions import within
 from .run import Run
-
 
 RETRIEVAL_COLUMNS = (("Recall@1", "recall@1"), ("Recall@5", "recall@5"),
                      ("Recall@10", "recall@10"), ("AP", "ap"), ("SDM@1", "sdm@1"),
@@ -121,7 +121,7 @@ def write_report(out: Path, run: Run, metrics: dict, title: str, photos: pd.Data
         errors = photos["error_m"]
         lines += ["## Real photos (EXIF GPS as truth)", "",
                   f"{len(photos)} photos: median error {errors.median():.1f} m, mean {errors.mean():.1f} m, "
-                  f"within 10 m: {(errors < 10).mean():.0%}.", "",
+                  f"within 10 m: {within(errors, 10):.0%}.", "",
                   "| photo | error (m) | confidence |", "|---|---|---|"]
         lines += [f"| {Path(r.image).name} | {r.error_m:.1f} | {r.confidence:.2f} |" for r in photos.itertuples()]
         lines.append("")

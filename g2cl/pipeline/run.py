@@ -14,7 +14,14 @@ import sys
 from contextlib import ExitStack
 from pathlib import Path
 
-from geotiles.outputs import OutputExists, check_destination, locked, read_manifest, write_manifest, write_text_atomic
+from geotiles.outputs import (
+    OutputExists,
+    check_destination,
+    locked,
+    read_manifest,
+    write_manifest,
+    write_text_atomic,
+)
 
 STATE_FILE = "pipeline.json"
 

@@ -19,8 +19,6 @@ from geotiles.outputs import atomic_file
 from geotiles.simulate import simulate
 from geotiles.split import split_dataset
 
-from g2cl.queries import Selection
-
 from .presets import Preset, cut_options, simulate_config
 from .run import Run, log
 
@@ -62,44 +60,45 @@ def _jsonable(report) -> dict:
 
 def train_step(run: Run, config, progress: bool) -> None:
     """Train into RUN/train, resuming an interrupted training of this run."""
-    from g2cl.train import train
+    from ..train.trainer import train
 
     resume = (run.out / "train" / "last.pt").is_file()
     train(config, run.out / "train", resume=resume, overwrite=not resume, progress=progress)
 
 
-def _model(run: Run, device: str):
-    """RUN/train's last checkpoint (never one picked on the test views) and its config."""
-    from g2cl.checkpoint import load_encoder
+def _engine(run: Run, device: str):
+    """RUN/train's last checkpoint (never one picked on the test views) as a torch engine."""
+    from ..deploy.engines import load_engine
 
-    return load_encoder(run.out / "train", device=device)
+    return load_engine(run.out / "train", device=device)
 
 
 def evaluate_step(run: Run, data: Path, device: str, progress: bool, *, into: str = "eval",
                   register=None) -> dict:
     """Evaluate RUN/train's last checkpoint on the index in ``data`` into RUN/``into``.
 
-    ``register`` (a :class:`g2cl.register.RegisterConfig`) also registers the test views against
-    their retrieved tiles. The index's flights, if any, are tracked too (:mod:`g2cl.evaluate`).
+    ``register`` (a :class:`g2cl.position.register.RegisterConfig`) also registers the test
+    views against their retrieved tiles. The index's flights, if any, are tracked too
+    (:mod:`g2cl.evaluation.evaluate`).
     """
-    from g2cl.evaluate import evaluate
+    from ..evaluation.evaluate import evaluate
 
-    encoder, config = _model(run, device)
-    return evaluate(encoder, read_index(data), run.out / into, image_size=config.image_size,
-                    temperature=config.tau, north_up=config.north_up, selection=Selection.of(config),
-                    device=device, overwrite=True, progress=progress, register=register)
+    return evaluate(_engine(run, device), read_index(data), run.out / into, overwrite=True,
+                    progress=progress, register=register)
 
 
 def photos_step(run: Run, data: Path, photo_dir, device: str, register: bool) -> None:
     """Real drone photos (EXIF GPS = truth) localised against the satellite tiles into
     RUN/photos.csv."""
-    from g2cl.localise import localise
-    from g2cl.register import RegisterConfig
     from geotiles.photos import find_photos
 
-    encoder, config = _model(run, device)
-    table = localise(encoder, read_index(data), find_photos(photo_dir), image_size=config.image_size,
-                     temperature=config.tau, north_up=config.north_up, device=device,
-                     selection=Selection.of(config), register=RegisterConfig() if register else None)
+    from ..position.localise import localise
+    from ..position.settings import RegisterConfig
+    from ..search.map import SearchMap
+
+    engine = _engine(run, device)
+    search_map = SearchMap.from_index(engine, read_index(data))
+    table, _ = localise(engine, search_map, find_photos(photo_dir),
+                        register=RegisterConfig() if register else None)
     with atomic_file(run.out / "photos.csv") as temporary:
         table.to_csv(temporary, index=False)

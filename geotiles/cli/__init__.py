@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import importlib
 import signal
+from typing import Any
 
 import click
-
 
 # command name -> "module:attribute"; each module defines one click command.
 COMMANDS = {
@@ -29,21 +29,21 @@ COMMANDS = {
 class LazyGroup(click.Group):
     """Loads a command's module on demand and turns InputError into a one-line error (exit 1)."""
 
-    def __init__(self, *args, commands_spec: dict[str, str], **kwargs):
+    def __init__(self, *args: Any, commands_spec: dict[str, str], **kwargs: Any):
         super().__init__(*args, **kwargs)
         self.commands_spec = commands_spec
 
-    def list_commands(self, ctx):
+    def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted(self.commands_spec)
 
-    def get_command(self, ctx, name):
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
         spec = self.commands_spec.get(name)
         if spec is None:
             return None
         module, attribute = spec.split(":")
         return getattr(importlib.import_module(module), attribute)
 
-    def invoke(self, ctx):
+    def invoke(self, ctx: click.Context) -> Any:
         # SIGTERM (a scheduler, `kill`) unwinds like Ctrl-C, so temporary files are removed.
         if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
             signal.signal(signal.SIGTERM, _interrupt)
@@ -72,5 +72,5 @@ def _interrupt(signum, frame):
 
 @click.group(cls=LazyGroup, commands_spec=COMMANDS)
 @click.version_option(package_name="geotiles-g2cl")
-def main():
+def main() -> None:
     """Cut georeferenced rasters into multi-scale tiles and index them for UAV self-positioning."""

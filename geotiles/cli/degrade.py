@@ -4,77 +4,57 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import click
 
+from ..degrade import DegradeSettings
 from . import options
+from .settings import pop_settings, setting_options
 
 
-def _numbers(count: int, what: str):
-    """Callback of an option given as ``count`` comma-separated finite numbers."""
-
-    def parse(ctx, param, value):
-        try:
-            numbers = tuple(float(part) for part in value.split(","))
-        except ValueError:
-            numbers = ()
-        if len(numbers) != count or not all(math.isfinite(n) for n in numbers):
-            raise click.BadParameter(f"{value!r} is not {what}", param=param)
-        return numbers
-
-    return parse
+def _levels(ctx, param, value):
+    """Callback of ``--levels BLACK,WHITE``: two finite numbers."""
+    try:
+        numbers = tuple(float(part) for part in value.split(","))
+    except ValueError:
+        numbers = ()
+    if len(numbers) != 2 or not all(math.isfinite(n) for n in numbers):
+        raise click.BadParameter(f"{value!r} is not BLACK,WHITE output levels in 0..1", param=param)
+    return numbers
 
 
 @click.command(short_help="Make a coarser, differently processed 'satellite' raster of an orthophoto.")
 @click.argument("ortho", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Output GeoTIFF (tiled, deflate, RGB, nodata 0).")
-@click.option("--gsd", type=options.finite(min=0, min_open=True), default=0.5, show_default=True,
-              help="Ground metres per output pixel (converted to the CRS's units at the centre).")
-@click.option("--crs", default="utm", show_default=True,
-              help="Output CRS: 'utm' (the zone of the centre) or any CRS PROJ knows, e.g. EPSG:3857.")
-@click.option("--blur", type=options.finite(min=0), default=0.8, show_default=True,
-              help="Gaussian blur sigma in output pixels (optics, atmosphere); 0: none.")
-@click.option("--saturation", type=options.finite(min=0), default=0.75, show_default=True,
-              help="Colour saturation factor (1: unchanged, 0: grey).")
-@click.option("--white-balance", default="0.94,0.98,1.06", show_default=True,
-              callback=_numbers(3, "three gains R,G,B"), help="Gains R,G,B (this default: cooler).")
-@click.option("--gamma", type=options.finite(min=0, min_open=True), default=1.15, show_default=True,
-              help="Tone-curve exponent (> 1 darkens the mid-tones).")
-@click.option("--levels", default="0.08,0.93", show_default=True,
-              callback=_numbers(2, "BLACK,WHITE output levels in 0..1"),
+@setting_options(DegradeSettings, ["gsd_m", "crs", "blur_sigma_px", "saturation", "white_balance",
+                                   "gamma"])
+@click.option("--levels", default=f"{DegradeSettings.black_level:g},{DegradeSettings.white_level:g}",
+              show_default=True, callback=_levels,
               help="Output BLACK,WHITE levels in 0..1: lifted blacks and lowered whites (haze).")
-@click.option("--noise", type=options.finite(min=0), default=3.0, show_default=True,
-              help="Gaussian noise sigma on the 0..255 scale; 0: none.")
-@click.option("--jpeg-quality", type=click.IntRange(0, 100), default=50, show_default=True,
+@setting_options(DegradeSettings, ["noise_sigma"])
+@click.option("--jpeg-quality", type=click.IntRange(0, 100), default=DegradeSettings.jpeg_quality,
+              show_default=True,
               help="Quality of a JPEG round trip of the pixels (the output stays lossless); 0: none.")
-@click.option("--shift", default="0,0", show_default=True, callback=_numbers(2, "EAST,NORTH metres"),
-              help="EAST,NORTH ground metres the image is moved by against its true place "
-                   "(a co-registration error).")
+@setting_options(DegradeSettings, ["shift_m"])
 @click.option("--nodata", type=options.finite(), default=None,
               help="Sample value that marks empty areas in a file with no nodata tag (e.g. 0).")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
-              help="Seed of the noise: the same seed gives the same bytes.")
+@setting_options(DegradeSettings, ["seed"])
 @options.overwrite
 @options.quiet
-def degrade(ortho, out, gsd, crs, blur, saturation, white_balance, gamma, levels, noise,
-            jpeg_quality, shift, nodata, seed, overwrite, quiet):
+def degrade(ortho: Path, out: Path, levels: tuple[float, float], jpeg_quality: int, nodata: float | None,
+            overwrite: bool, quiet: bool, **settings: Any) -> None:
     """Write a satellite version of ORTHO to OUT: resampled (area average) to --gsd in --crs,
     blurred, recoloured, noisy, JPEG round-tripped and shifted by --shift.
 
     Processed block by block (bounded memory); empty areas of ORTHO (nodata, alpha, masks)
     stay empty in OUT. 16-bit input is scaled to 8 bits as `geotiles cut` does.
     """
-    from ..degrade import DegradeSettings, degrade as run_degrade
+    from ..degrade import degrade as run_degrade
 
-    try:
-        settings = DegradeSettings(
-            gsd_m=gsd, crs=crs, blur_sigma_px=blur, saturation=saturation,
-            white_balance=white_balance, gamma=gamma, black_level=levels[0],
-            white_level=levels[1], noise_sigma=noise, jpeg_quality=jpeg_quality or None,
-            shift_m=shift, seed=seed)
-    except ValueError as exc:
-        raise click.ClickException(str(exc)) from exc
+    settings = DegradeSettings(**pop_settings(DegradeSettings, settings), black_level=levels[0],
+                               white_level=levels[1], jpeg_quality=jpeg_quality or None)
     report = run_degrade(ortho, out, settings, nodata=nodata, overwrite=overwrite,
                          progress=options.show_progress(quiet))
     if not quiet:

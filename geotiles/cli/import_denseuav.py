@@ -21,7 +21,7 @@ from . import options
 )
 @click.option("--skip-bad", is_flag=True, help="Skip and list faulty lines and locations.")
 @options.overwrite
-def import_denseuav(root, out_dir, setting, skip_bad, overwrite):
+def import_denseuav(root: str, out_dir: str, setting: int | None, skip_bad: bool, overwrite: bool) -> None:
     """Read the DenseUAV tree at ROOT into an index in --out; image paths point into ROOT."""
     from ..denseuav import import_denseuav as run_import
 

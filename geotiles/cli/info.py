@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 import pandas as pd
+
+if TYPE_CHECKING:
+    from ..index import Index
 
 
 def _counts(series: pd.Series) -> str:
@@ -34,7 +38,7 @@ def _tile_groups(tiles: pd.DataFrame) -> list[str]:
     return lines
 
 
-def describe_index(index) -> list[str]:
+def describe_index(index: Index) -> list[str]:
     """The summary lines of an :class:`geotiles.index.Index`."""
     locations = index.locations
     lines = [f"index: {index.root}", f"locations: {len(locations)}"]
@@ -60,7 +64,7 @@ def describe_index(index) -> list[str]:
 
 @click.command()
 @click.argument("directory", type=click.Path(file_okay=False, path_type=Path))
-def info(directory: Path):
+def info(directory: Path) -> None:
     """Summarise DIRECTORY/index.gpkg: locations, tiles, splits, neighbours, bounds, metadata."""
     from ..index import read_index
 

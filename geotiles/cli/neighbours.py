@@ -14,7 +14,7 @@ from . import options
 @click.option("-k", "--k", "k", type=click.IntRange(min=1), required=True,
               help="Neighbours per location.")
 @options.quiet
-def neighbours(directory: Path, k: int, quiet: bool):
+def neighbours(directory: Path, k: int, quiet: bool) -> None:
     """Exact haversine k-nearest-neighbour sets of the locations of DIRECTORY/index.gpkg.
 
     Replaces the index's `neighbours` layer and records k in its metadata.

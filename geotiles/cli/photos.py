@@ -20,7 +20,7 @@ from . import options
 )
 @click.option("--skip-bad", is_flag=True, help="Skip and list faulty photos instead of stopping.")
 @options.overwrite
-def photos(photo_dir, dataset_dir, max_offset, skip_bad, overwrite):
+def photos(photo_dir: str, dataset_dir: str, max_offset: float | None, skip_bad: bool, overwrite: bool) -> None:
     """Add every JPEG in PHOTO_DIR to the index of --out, attached to its nearest location.
 
     Photos are not copied: the index stores their path relative to the dataset directory.

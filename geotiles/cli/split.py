@@ -30,7 +30,8 @@ from . import options
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Which blocks go to test.")
 @options.overwrite
-def split(directory, test_fraction, buffer_m, block_m, val_fraction, seed, overwrite):
+def split(directory: str, test_fraction: float, buffer_m: float, block_m: float | None, val_fraction: float,
+          seed: int, overwrite: bool) -> None:
     """Write locations.split ('train' / 'test' / 'buffer' / 'val') into the index in DIRECTORY."""
     from ..split import split_dataset
 

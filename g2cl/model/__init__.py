@@ -1,0 +1,2 @@
+"""The model: backbones, the Siamese encoder, its card, images as it sees them, embedding,
+checkpoint files and devices."""

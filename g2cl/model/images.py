@@ -1,0 +1,67 @@
+"""Images as the encoder sees them: decoded, turned north-up by a heading and squeezed to a
+square, identically in training, evaluation and on board (PIL and numpy only, no torch)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from PIL import Image
+
+from geotiles.errors import InputError
+
+RESAMPLE = Image.Resampling.BILINEAR
+
+
+def resized_array(image: Image.Image, size: int, heading_deg: float | None = None) -> np.ndarray:
+    """(size, size, 3) uint8 RGB: the image squeezed to a square, as paper 3.1's uniform size.
+
+    With a ``heading_deg`` (the compass bearing of the image's top edge, which a UAV knows from
+    its magnetometer even when GPS is jammed) the view is first turned north-up and cut to the
+    central square that every heading keeps (side = short side / sqrt 2), so that it has the
+    orientation of the north-up satellite tiles; see :func:`north_up`.
+
+    A JPEG that is not decoded yet is decoded at the smallest 1/2^n scale still at least
+    ``size`` wide (PIL's draft mode), several times faster than a full decode for large photos;
+    training and evaluation both come through here, so they see identical pixels.
+    """
+    if image.format in ("JPEG", "MPO"):  # DJI cameras write MPO: a JPEG plus a preview
+        image.draft("RGB", (size, size) if heading_deg is None else (2 * size, 2 * size))
+    image = image.convert("RGB")
+    if heading_deg is not None and np.isfinite(heading_deg):
+        image = north_up(image, heading_deg)
+    return np.array(image.resize((size, size), RESAMPLE), dtype=np.uint8)
+
+
+def north_up(image: Image.Image, heading_deg: float) -> Image.Image:
+    """The view turned so that north is up, cropped to a square no heading leaves corners in.
+
+    The image's top edge faces ``heading_deg`` (clockwise from north), so north lies
+    ``heading_deg`` counter-clockwise from it: turning the picture clockwise by that much puts
+    north up. The largest square inside a W x H frame turned by any angle has side
+    min(W, H) / sqrt(2); a fixed side keeps the ground size of the crop the same for all headings.
+    """
+    side = min(image.size) / np.sqrt(2.0)
+    turned = image.rotate(-heading_deg, resample=RESAMPLE, expand=False)
+    cx, cy = image.size[0] / 2, image.size[1] / 2
+    return turned.crop((round(cx - side / 2), round(cy - side / 2), round(cx + side / 2), round(cy + side / 2)))
+
+
+def load_resized(path: str | os.PathLike, size: int, heading_deg: float | None = None) -> np.ndarray:
+    try:
+        with Image.open(path) as image:
+            return resized_array(image, size, heading_deg)
+    except Image.DecompressionBombError as exc:
+        raise InputError(path, f"its header claims a huge image ({exc})".split(", could be")[0]
+                         ) from None
+    except (OSError, ValueError, SyntaxError) as exc:  # UnidentifiedImageError is an OSError
+        raise InputError(path, f"cannot be read as an image ({exc})") from None
+
+
+def _headings(headings, count: int) -> np.ndarray:
+    if headings is None:
+        return np.full(count, np.nan)
+    headings = np.asarray(headings, dtype=np.float64)
+    if headings.shape != (count,):
+        raise ValueError(f"{len(headings)} headings for {count} images")
+    return headings

@@ -1,0 +1,116 @@
+"""Where a UAV image was taken: its estimated position, the best-matching locations, a confidence.
+
+The images are embedded by an engine (:mod:`g2cl.deploy.engines`) and searched in a map
+(:class:`g2cl.search.map.SearchMap`: the tiles of an index embedded now, or a saved gallery);
+the estimate and its confidence are :func:`g2cl.search.positions.estimates`' (the top-1 tile's
+centre by default). With a registration config each image is also registered against its
+retrieved tiles (:mod:`g2cl.position.register`), and the fix says which stage gave it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from geotiles.errors import InputError
+
+from ..search.map import SearchMap
+from ..search.positions import CONFIDENCE_K, estimates, position_errors
+from ..search.retrieval import search
+from .photos import extent_warnings, photo_poses, query_headings, with_photo_columns
+
+
+def localise_features(query_features, gallery_features, gallery: pd.DataFrame, *,
+                      temperature: float, top_k: int = 5, refine_k: int = 1,
+                      confidence_k: int = CONFIDENCE_K, device=None) -> pd.DataFrame:
+    """Position, top locations and confidence of each query from its features (no images, no
+    engine); ``temperature`` is the confidence's (:mod:`g2cl.search.positions`).
+
+    ``gallery``: ``tile_id, location_id, lon, lat`` of each row of ``gallery_features``.
+    Returns one row per query: ``lon, lat`` (the estimate), ``top1_tile_id``, ``top1_lon``,
+    ``top1_lat``, ``confidence`` and ``location_1, score_1 ... location_{top_k}, score_{top_k}``.
+    """
+    found = search(query_features, gallery_features, max(top_k, refine_k, confidence_k),
+                   device=device)
+    return estimates(found, gallery, temperature=temperature, refine_k=refine_k,
+                     confidence_k=confidence_k, top_k=top_k)
+
+
+def localise(engine, search_map: SearchMap, image_paths, *, headings=None,
+             unrotated: bool = False, near: tuple[float, float] | None = None,
+             radius_m: float | None = None, use_faiss: bool = True, top_k: int = 5,
+             refine_k: int = 1, confidence_k: int = CONFIDENCE_K, batch_size: int = 64,
+             progress: bool = False, register=None) -> tuple[pd.DataFrame, list[str]]:
+    """Localise each image in ``search_map`` with ``engine`` (which must be the map's model),
+    as :func:`localise_features` describes; the estimate is the top-1 tile's centre by default
+    (``refine_k`` 1). ``near`` (lon, lat) with ``radius_m`` searches only the tiles within that
+    radius (a last fix, an INS estimate).
+
+    Returns (table, warnings). The table has ``image`` first and, for photos with EXIF GPS
+    (real drone photos), ``gps_lon``, ``gps_lat`` and ``error_m``: the haversine distance from
+    the GPS position to the estimate. A model trained north-up turns each image north-up by its
+    heading (:func:`g2cl.position.photos.query_headings`: ``headings`` per image, else its DJI
+    XMP yaw; ``unrotated`` says images with neither are north-up already); ``heading_deg`` says
+    which was used. The warnings: one line per photo whose EXIF GPS lies outside the map.
+
+    ``register`` (a :class:`g2cl.position.register.RegisterConfig`): also register each image
+    against its top-k tiles (the map needs its index, whose tile images are matched); adds the
+    ``registered_*`` columns and the fix (``fix_lon``, ``fix_lat``, ``fix_source``: the
+    registered position, else the retrieval estimate, said as such).
+    """
+    search_map.check_engine(engine)
+    if register is not None and search_map.index is None:
+        raise InputError(search_map.where, "registration reads the tiles' images, which a "
+                                           "gallery does not hold: give the map its index")
+    image_paths = [Path(p) for p in image_paths]
+    for path in image_paths:
+        if not path.is_file():
+            raise InputError(path, "no such image file")
+    poses = photo_poses(image_paths)
+    used_headings = query_headings(image_paths, poses, headings, north_up=engine.card.north_up,
+                                   unrotated=unrotated)
+    warnings = extent_warnings(image_paths, poses, search_map.extent(),
+                               search_map.tiles[["lon", "lat"]].to_numpy(np.float64))
+    features = engine.embed_files(image_paths, headings=used_headings, batch_size=batch_size,
+                                  progress=progress, view="uav")
+    found = search_map.search(features, max(top_k, refine_k, confidence_k), near=near,
+                              radius_m=radius_m, use_faiss=use_faiss, device=engine.device)
+    table = estimates(found, search_map.tiles, temperature=engine.card.temperature,
+                      refine_k=refine_k, confidence_k=confidence_k, top_k=top_k)
+    table = with_photo_columns(table, image_paths, poses, used_headings)
+    if register is not None:
+        ranked = search_map.search(features, register.k, near=near, radius_m=radius_m,
+                                   use_faiss=False, device=engine.device).indices
+        _register(table, image_paths, used_headings, ranked, search_map, register, poses[:, :2],
+                  progress=progress)
+    return table, warnings
+
+
+def _register(table, image_paths, headings, ranked, search_map: SearchMap, config, gps, *,
+              progress) -> None:
+    """The registration columns of :func:`localise`'s table, filled in place."""
+    from .views import TileCache, photo_views, register_queries
+
+    gallery = search_map.tiles
+    registered = register_queries(photo_views(image_paths, headings),
+                                  TileCache(search_map.index, gallery, config), ranked,
+                                  progress=progress)
+    ok = registered["registered"].to_numpy(bool)
+    winner = registered["tile_row"].to_numpy()
+    table["registered"] = ok
+    table["registered_lon"], table["registered_lat"] = registered["lon"], registered["lat"]
+    table["registered_tile_id"] = np.where(ok, gallery["tile_id"].to_numpy()[winner], "")
+    for column in ("heading_correction_deg", "scale", "inliers", "inlier_share", "failure"):
+        table[f"registered_{column}"] = registered[column].to_numpy()
+    table["registered_altitude_m"] = registered["altitude_m"].to_numpy()
+    table["fix_lon"] = np.where(ok, registered["lon"], table["lon"])
+    table["fix_lat"] = np.where(ok, registered["lat"], table["lat"])
+    table["fix_source"] = np.where(ok, "registered", "retrieval")
+    table["stage"] = table["fix_source"]
+    known = np.isfinite(gps).all(axis=1)
+    table["fix_error_m"] = np.nan
+    if known.any():
+        table.loc[known, "fix_error_m"] = position_errors(
+            table.loc[known, ["fix_lon", "fix_lat"]].to_numpy(), gps[known])

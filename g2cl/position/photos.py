@@ -1,0 +1,101 @@
+"""The query images of a localisation: the files named, their EXIF/XMP pose and the heading that
+turns each north-up."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pandas as pd
+
+from geotiles.errors import InputError
+from geotiles.geodesy import haversine_m
+from geotiles.photo_pose import read_heading, read_pose
+
+from ..search.positions import position_errors
+
+# Columns of photo_poses.
+POSE_COLUMNS = ("gps_lon", "gps_lat", "heading_deg", "altitude_m", "hfov_deg")
+
+
+def photo_poses(image_paths) -> np.ndarray:
+    """(N, 5) per image, as POSE_COLUMNS: lon, lat, heading, height above ground and horizontal
+    field of view from its EXIF GPS and DJI XMP, NaN where absent.
+
+    A simulated view or a screenshot has no GPS and is still localised; only its error is
+    unknown. The heading (the camera's yaw, which a UAV knows from its compass without GPS, so
+    it is read from photos without GPS too) turns the photo north-up for a model trained that
+    way.
+    """
+    poses = np.full((len(image_paths), len(POSE_COLUMNS)), np.nan)
+    for row, path in enumerate(image_paths):
+        try:
+            pose = read_pose(path)
+        except InputError:  # no GPS (a GPS-denied frame) or not a JPEG: the heading may remain
+            try:
+                heading = read_heading(path)
+            except InputError:
+                heading = None
+            poses[row, 2] = np.nan if heading is None else heading
+            continue
+        fov = pose.horizontal_fov_deg()
+        poses[row] = (pose.lon, pose.lat, np.nan if pose.heading_deg is None else pose.heading_deg,
+                      np.nan if pose.height_above_ground_m is None else pose.height_above_ground_m,
+                      np.nan if fov is None else fov)
+    return poses
+
+
+def query_headings(image_paths, poses: np.ndarray, headings=None, *, north_up: bool,
+                   unrotated: bool = False) -> np.ndarray:
+    """The bearing each image is turned north-up by: ``headings`` (per image, NaN for none)
+    where given, else its DJI XMP yaw. For a model trained north-up an image with neither is
+    an error, unless ``unrotated`` says such images are north-up already (used as they are)."""
+    if not north_up:
+        return np.full(len(image_paths), np.nan)
+    used = poses[:, 2].copy()
+    if headings is not None:
+        given = np.asarray(headings, dtype=np.float64)
+        used = np.where(np.isfinite(given), given, used)
+    missing = np.flatnonzero(~np.isfinite(used))
+    if len(missing) and not unrotated:
+        raise InputError(image_paths[missing[0]], "no usable heading (no DJI XMP yaw) and the "
+                         "model was trained north-up; give it with {headings}, or pass "
+                         "{unrotated} if the image is north-up already",
+                         arguments={"headings": "headings=...", "unrotated": "unrotated=True"})
+    return used
+
+
+def with_photo_columns(table: pd.DataFrame, image_paths, poses: np.ndarray,
+                       used_headings: np.ndarray) -> pd.DataFrame:
+    """``image`` first; then the heading used, the EXIF pose and, with GPS, the error."""
+    table.insert(0, "image", [os.fspath(p) for p in image_paths])
+    table["stage"] = "retrieval"
+    gps = poses[:, :2]
+    table["heading_deg"] = used_headings
+    table["gps_lon"], table["gps_lat"] = gps[:, 0], gps[:, 1]
+    table["altitude_m"], table["hfov_deg"] = poses[:, 3], poses[:, 4]
+    known = np.isfinite(gps).all(axis=1)
+    table["error_m"] = np.nan
+    if known.any():
+        table.loc[known, "error_m"] = position_errors(
+            table.loc[known, ["lon", "lat"]].to_numpy(), gps[known])
+    return table
+
+
+def outside_extent(poses: np.ndarray, extent) -> np.ndarray:
+    """Rows whose EXIF GPS lies outside the (west, south, east, north) extent of the gallery."""
+    west, south, east, north = extent
+    lon, lat = poses[:, 0], poses[:, 1]
+    known = np.isfinite(lon) & np.isfinite(lat)
+    return np.flatnonzero(known & ~((lon >= west) & (lon <= east) & (lat >= south) & (lat <= north)))
+
+
+def extent_warnings(image_paths, poses: np.ndarray, extent, tile_lonlat: np.ndarray) -> list[str]:
+    """One line per photo whose EXIF GPS lies outside the gallery: probably the wrong map."""
+    lines = []
+    for row in outside_extent(poses, extent):
+        nearest = haversine_m(tile_lonlat[:, 0], tile_lonlat[:, 1], poses[row, 0], poses[row, 1]).min()
+        away = f"{nearest / 1000:.1f} km" if nearest >= 1000 else f"{nearest:.0f} m"
+        lines.append(f"{image_paths[row]}: its EXIF GPS {poses[row, 0]:.6f},{poses[row, 1]:.6f} "
+                     f"lies outside the gallery's extent, {away} from its nearest tile")
+    return lines

@@ -1,0 +1,216 @@
+"""Registration: a north-up UAV view matched to its retrieved gallery tiles by local features,
+which turns "the top-1 tile" into a position finer than the gallery's grid.
+
+Per (view, tile): SIFT features (OpenCV) on both, nearest neighbours kept when they pass the
+ratio test and are mutual, and a 4-DOF similarity (rotation, uniform scale, translation) fitted
+with RANSAC (``cv2.estimateAffinePartial2D``; OpenCV's USAC flags are refused by this estimator).
+A fit is *plausible* only with enough inliers, a scale within the altitude prior, a rotation
+within the heading uncertainty (for a view turned north-up by its compass) and inliers spread
+over the view rather than packed in a corner. The plausible tile with the most inliers wins; the
+view's position pixel goes through the similarity into that tile and through the tile's
+footprint (pixel corners to ground corners, an affine fitted in local metres around the tile)
+to lon/lat. When no tile gives a plausible fit the query is *not registered*, and the retrieval
+estimate stands: callers say so, they never pass it off as registered.
+
+Pixel coordinates are continuous, origin at the top-left corner of the top-left pixel (as in
+:mod:`geotiles.camera`); OpenCV's keypoints count from pixel centres and are shifted by half a
+pixel on the way in. Angles: ``rotation_deg`` of a fit is clockwise on screen (x right, y down)
+from view to tile, which for a north-up view is how far its heading was short: the corrected
+heading is the used heading plus the rotation.
+
+The functions below :func:`register_view` take plain arrays; :func:`register_queries` is the
+glue that reads images and footprints from an index for ``g2cl evaluate`` and ``g2cl localise``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from geotiles.errors import InputError
+from geotiles.geodesy import haversine_m
+from geotiles.geodesy import to_local as local_transformer
+
+if TYPE_CHECKING:  # for annotations; the functions that use pandas import it themselves
+    pass
+from .features import Features, hull_share, mutual_ratio_matches, sift_features
+from .settings import RegisterConfig
+
+# Anything smaller than this (after turning north-up and resizing) has too few SIFT octaves to
+# give a trustworthy fit.
+MIN_VIEW_PX = 32
+
+
+@dataclass(frozen=True)
+class TileMatch:
+    """The fit of one view against one tile; ``failure`` is '' for a plausible fit."""
+
+    matches: int
+    inliers: int
+    scale: float  # tile pixels per view pixel
+    rotation_deg: float  # clockwise on screen, view to tile
+    spread: float
+    matrix: np.ndarray | None  # 2x3, view pixel -> tile pixel
+    failure: str
+
+    @property
+    def plausible(self) -> bool:
+        return not self.failure
+
+    @property
+    def verified_inliers(self) -> int:
+        """The inliers that count for re-ranking: none for an implausible fit."""
+        return self.inliers if self.plausible else 0
+
+
+def match_tile(view: Features, view_size: tuple[int, int], tile: Features, *,
+               expected_scale: float | None, check_rotation: bool,
+               config: RegisterConfig) -> TileMatch:
+    """Fit and judge the similarity taking ``view`` onto ``tile``.
+
+    ``view_size``: (width, height) of the view; ``expected_scale``: tile pixels per view pixel
+    that the altitude prior predicts (None: no prior, any scale from 1/8 to 8 is accepted);
+    ``check_rotation``: whether the view was turned north-up by a known heading.
+    """
+    pairs = mutual_ratio_matches(view.descriptors, tile.descriptors, config.ratio)
+    if len(pairs) < max(3, config.min_inliers):
+        return TileMatch(len(pairs), 0, math.nan, math.nan, 0.0, None,
+                         f"{len(pairs)} matches, fewer than {config.min_inliers}")
+    source, target = view.points[pairs[:, 0]], tile.points[pairs[:, 1]]
+    matrix, mask = cv2.estimateAffinePartial2D(
+        source, target, method=cv2.RANSAC, ransacReprojThreshold=config.ransac_px,
+        maxIters=5000, confidence=0.999, refineIters=10)
+    if matrix is None:
+        return TileMatch(len(pairs), 0, math.nan, math.nan, 0.0, None, "no similarity fits")
+    inliers = mask.ravel().astype(bool)
+    scale = float(math.hypot(matrix[0, 0], matrix[1, 0]))
+    rotation = float(math.degrees(math.atan2(matrix[1, 0], matrix[0, 0])))
+    spread = hull_share(source[inliers], *view_size)
+    low, high = (1 / 8, 8.0) if expected_scale is None else (
+        expected_scale * (1 - config.scale_tolerance), expected_scale * (1 + config.scale_tolerance))
+    failure = ""
+    if inliers.sum() < config.min_inliers:
+        failure = f"{int(inliers.sum())} inliers, fewer than {config.min_inliers}"
+    elif not low <= scale <= high:
+        failure = f"scale {scale:.3f} outside the altitude prior [{low:.3f}, {high:.3f}]"
+    elif check_rotation and abs(rotation) > config.max_rotation_deg:
+        failure = f"rotation {rotation:.1f} deg beyond the heading uncertainty"
+    elif spread < config.min_spread:
+        failure = f"inliers cover {spread:.1%} of the view, packed in one place"
+    return TileMatch(len(pairs), int(inliers.sum()), scale, rotation, spread, matrix, failure)
+
+
+def tile_point_lonlat(corners_lonlat: np.ndarray, tile_size: tuple[int, int],
+                      point_px: np.ndarray) -> tuple[float, float]:
+    """lon/lat of a tile pixel, from the tile's footprint corners (top-left, top-right,
+    bottom-right, bottom-left, as ``geotiles cut`` writes them), in a transverse Mercator
+    centred on the tile: there, metres are ground metres and the north-up tile is an affine
+    image of them."""
+    corners_lonlat = np.asarray(corners_lonlat, np.float64)[:4]
+    to_local = local_transformer(*corners_lonlat.mean(axis=0))  # one per tile, cached
+    east, north = to_local.transform(corners_lonlat[:, 0], corners_lonlat[:, 1])
+    width, height = tile_size
+    pixels = np.array([[0, 0, 1], [width, 0, 1], [width, height, 1], [0, height, 1]], np.float64)
+    affine, *_ = np.linalg.lstsq(pixels, np.column_stack([east, north]), rcond=None)
+    point_east, point_north = np.array([*point_px, 1.0]) @ affine
+    lon, lat = to_local.transform(point_east, point_north, direction="INVERSE")
+    return float(lon), float(lat)
+
+
+@dataclass(frozen=True)
+class Registration:
+    """The outcome for one view. Without a plausible fit ``registered`` is False, ``tile`` is
+    -1, the position and pose fields are NaN and ``failure`` says why the best tile failed."""
+
+    registered: bool
+    tile: int  # position of the winning tile in the list given
+    lon: float
+    lat: float
+    heading_correction_deg: float
+    scale: float
+    altitude_m: float
+    inliers: int
+    matches: int
+    inlier_share: float
+    failure: str
+    verified_inliers: tuple[int, ...]  # per tile given
+    reranked: tuple[int, ...]  # the tiles given, re-ranked (see :func:`reranked_order`)
+
+
+def register_view(view: np.ndarray, point_px, tiles: list[np.ndarray], tile_corners_lonlat,
+                  *, expected_scales=None, check_rotation: bool = True,
+                  focal_px: float | None = None, tile_features: list[Features] | None = None,
+                  config: RegisterConfig = RegisterConfig(),
+                  view_features: Features | None = None) -> Registration:
+    """Register a north-up ``view`` (H x W x 3 uint8) against ``tiles`` (north-up images) and
+    place its pixel ``point_px`` (e.g. the camera's nadir) on the ground.
+
+    ``tile_corners_lonlat``: per tile, its footprint corners (see :func:`tile_point_lonlat`);
+    ``expected_scales``: per tile, the tile pixels per view pixel the altitude prior predicts
+    (None entries or None: no prior); ``focal_px``: the view's focal length in its own pixels,
+    which turns the fitted scale into an altitude (nadir view over flat ground).
+    ``tile_features`` / ``view_features``: precomputed features (a gallery's may be cached).
+    """
+    height, width = view.shape[:2]
+    if min(width, height) < MIN_VIEW_PX:
+        raise InputError(None, f"view of {width}x{height} px is too small to register "
+                               f"(at least {MIN_VIEW_PX} px a side)")
+    if view_features is None:
+        view_features = sift_features(view, config.max_features)
+    if tile_features is None:
+        tile_features = [sift_features(tile, config.max_features) for tile in tiles]
+    if expected_scales is None:
+        expected_scales = [None] * len(tiles)
+    fits = [match_tile(view_features, (width, height), features, expected_scale=expected,
+                       check_rotation=check_rotation, config=config)
+            for features, expected in zip(tile_features, expected_scales)]
+    verified = tuple(fit.verified_inliers for fit in fits)
+    if not fits:
+        return Registration(False, -1, math.nan, math.nan, math.nan, math.nan, math.nan, 0, 0,
+                            math.nan, "no tiles", verified, ())
+    if max(verified) == 0:
+        best = max(fits, key=lambda fit: (fit.inliers, fit.matches))
+        return Registration(False, -1, math.nan, math.nan, math.nan, math.nan, math.nan,
+                            best.inliers, best.matches, math.nan, best.failure, verified,
+                            tuple(range(len(fits))))
+    point = np.array([*np.asarray(point_px, np.float64), 1.0])
+    fixes = [tile_point_lonlat(np.asarray(corners), (tile.shape[1], tile.shape[0]),
+                               fit.matrix @ point) if fit.plausible else (math.nan, math.nan)
+             for fit, tile, corners in zip(fits, tiles, tile_corners_lonlat)]
+    winner = int(np.argmax(verified))  # first of the best: retrieval order breaks ties
+    fit = fits[winner]
+    lon, lat = fixes[winner]
+    agrees = haversine_m(*np.array(fixes).T, lon, lat) <= config.agree_m
+    centres = np.array([np.asarray(corners)[:4].mean(axis=0) for corners in tile_corners_lonlat])
+    from_centre = np.where(agrees, haversine_m(centres[:, 0], centres[:, 1], lon, lat), np.inf)
+    order = reranked_order(np.where(agrees, verified[winner], verified), from_centre)
+    tile_width = tiles[winner].shape[1]
+    altitude = math.nan
+    if focal_px:
+        ground_per_tile_px = _tile_gsd(np.asarray(tile_corners_lonlat[winner]), tile_width)
+        altitude = fit.scale * ground_per_tile_px * focal_px
+    return Registration(True, winner, lon, lat, fit.rotation_deg, fit.scale, altitude,
+                        fit.inliers, fit.matches, fit.inliers / fit.matches, "", verified,
+                        tuple(int(i) for i in order))
+
+
+def _tile_gsd(corners_lonlat: np.ndarray, tile_width: int) -> float:
+    """Ground metres per tile pixel along the top edge."""
+    (lon0, lat0), (lon1, lat1) = corners_lonlat[0], corners_lonlat[1]
+    return float(haversine_m(lon0, lat0, lon1, lat1)) / tile_width
+
+
+def reranked_order(verified_inliers, from_centre_m) -> np.ndarray:
+    """Tiles (given in retrieval order) re-ranked by verified inliers, most first.
+
+    Tiles that place the view where the winner does (within ``RegisterConfig.agree_m``) all
+    verify that one position: the inliers between them only say how much of the view each
+    covers (a neighbour's larger tile may cover more), so they tie at the winner's count and
+    the one whose centre is nearest the position comes first (``from_centre_m``, inf for the
+    other tiles). Remaining ties keep the retrieval order.
+    """
+    return np.lexsort((np.asarray(from_centre_m, np.float64), -np.asarray(verified_inliers)))

@@ -1,0 +1,99 @@
+"""The settings of registration and tracking, with their help, units and ranges
+(:mod:`geotiles.settings`): the one source of their defaults, their checks and the options of
+``g2cl localise``, ``evaluate`` and ``track``. Plain Python, so a command checks its options
+before anything heavy is imported."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from geotiles.settings import check_settings, setting
+
+MATCHERS = ("sift",)
+# A multirotor survey drone cruises at 5-15 m/s (DJI Phantom / Mavic class tops out near 16-20):
+# 15 m/s lets any plausible survey through and still rules out jumps of a few hundred metres
+# between frames seconds apart.
+DEFAULT_MAX_SPEED_M_S = 15.0
+# Registered fixes' sigma: their measured errors (benchmarks/results/register_*.md) are 1.45 m
+# median, 1.57 m p90 against the truth on banepa-xp (its map's designed 1.44 m shift; 0.10 m
+# against the map's own frame) and 1.3-2.0 m against the EXIF GPS for the 6 Brighton photos
+# that register: 2 m covers all of them at one sigma.
+REGISTERED_SIGMA_M = 2.0
+
+
+@dataclass(frozen=True)
+class RegisterConfig:
+    """Settings of the registration; the defaults were set before any measurement (not tuned on
+    the benchmark regions), from the geometry of the problem:
+
+    - ``ratio`` 0.8: Lowe's ratio test value.
+    - ``ransac_px`` 3: tile pixels; a few pixels of residual leave room for small tilts and the
+      blur of a coarser map.
+    - ``min_inliers`` 12: six times the two points that fix a similarity, so that a chance
+      alignment of a few wrong mutual matches cannot pass.
+    - ``scale_tolerance`` 0.25: the altitude prior (barometer or plan) may be 25 % off.
+    - ``max_rotation_deg`` 10: a compass is good to a few degrees.
+    - ``min_spread`` 0.03: the inliers' convex hull covers at least 3 % of the view.
+    - ``agree_m`` 2: fits that place the view this close verify the same position
+      (:func:`reranked_order`); added after the first banepa-xp run, where the larger tile of
+      a neighbouring location often won on inliers.
+    """
+
+    matcher: str = setting("sift", "Local features for registration (LightGlue is not "
+                           "implemented).", choices=MATCHERS)
+    k: int = setting(5, "Retrieved tiles each view is registered against.", low=1,
+                     flag="--register-k")
+    ratio: float = setting(0.8, "Lowe's ratio test.", low=0, high=1, low_open=True, option=False)
+    max_features: int = setting(4000, "SIFT features per image.", low=2, option=False)
+    ransac_px: float = setting(3.0, "RANSAC residual.", unit="tile px", low=0, low_open=True,
+                               option=False)
+    min_inliers: int = setting(12, "Fewest inliers of a plausible fit.", low=2, option=False)
+    scale_tolerance: float = setting(0.25, "How far the fitted scale may be from the altitude "
+                                     "prior's.", low=0, high=1, high_open=True, option=False)
+    max_rotation_deg: float = setting(10.0, "Largest rotation of a view turned north-up by its "
+                                      "compass.", unit="deg", low=0, high=180, option=False)
+    min_spread: float = setting(0.03, "Smallest share of the view the inliers' hull covers.",
+                                low=0, high=1, option=False)
+    agree_m: float = setting(2.0, "Fits this close verify the same position.", unit="m", low=0,
+                             option=False)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """The filter's settings (module notes); a temperature of None is the model's own (its
+    card's), set by :meth:`for_model`."""
+
+    max_speed_m_s: float = setting(
+        DEFAULT_MAX_SPEED_M_S, "Fastest ground speed the transition allows (a multirotor "
+        "survey's cruise).", unit="m/s", low=0, low_open=True, flag="--max-speed")
+    temperature: float | None = setting(
+        None, "Softmax temperature of the retrieval emission [default: the model's training "
+        "tau, its scores' own scale].", low=0, low_open=True)
+    floor: float = setting(1e-3, "Uniform share mixed into every frame's emission.", low=0,
+                           high=1, high_open=True, option=False)
+    gate: float = setting(1e-3, "A fix in the least likely share of the prediction is "
+                          "rejected.", low=0, high=1, high_open=True, option=False)
+    confidence_radius_m: float = setting(10.0, "Confidence = posterior mass within this radius.",
+                                         unit="m", low=0, flag="--confidence-radius")
+    estimate_spacings: float = setting(1.5, "Radius of the estimate's neighbourhood: the 8 "
+                                       "neighbours of a square grid, not the next ring.",
+                                       unit="grid spacings", low=0, option=False)
+    start_sigma_m: float = setting(20.0, "Spread of the start prior.", unit="m", low=0,
+                                   low_open=True, option=False)
+    max_row_states: int = setting(2000, "Largest transition row; longer gaps are split into "
+                                  "steps.", low=1, option=False)
+    falloff: float | None = setting(0.5, "Gaussian fall-off of the transition, a share of its "
+                                    "radius (None: uniform).", low=0, low_open=True, option=False)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+
+    def for_model(self, card) -> TrackConfig:
+        """These settings with the temperature of the model of ``card`` where none is set."""
+        if self.temperature is not None:
+            return self
+        return dataclasses.replace(self, temperature=card.temperature)

@@ -1,0 +1,227 @@
+"""Tracking flights: each frame retrieved (and registered), then filtered and smoothed over the
+map's locations by the HMM of :mod:`g2cl.position.hmm`; per-sequence errors where the truth is known."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+import pandas as pd
+
+from geotiles.errors import InputError
+
+from ..search.map import SearchMap
+from ..search.positions import WITHIN_RULE, error_summary, position_errors
+from .hmm import (
+    StateGrid,
+    TrackResult,
+    location_similarities,
+    retrieval_likelihood,
+    start_prior,
+    track,
+)
+from .sequences import Sequence
+from .settings import REGISTERED_SIGMA_M, TrackConfig
+
+ESTIMATES = ("raw", "filtered", "smoothed")
+AFTER_FRAMES = 5  # "no frame beyond 20 m after the 5th"
+NEAR_M = 10.0
+
+
+
+def sequence_table(grid: StateGrid, result: TrackResult, time_s) -> pd.DataFrame:
+    """One row per frame: raw, filtered and smoothed lon/lat, confidences, whether the raw fix
+    was rejected, whether a position fix entered the filter (``fix_used``) and whether each
+    estimate is fix-weighted (``filtered_on_fix``, ``smoothed_on_fix``)."""
+    table = pd.DataFrame({"time_s": np.asarray(time_s, dtype=np.float64)})
+    table["raw_lon"], table["raw_lat"] = grid.lon[result.raw], grid.lat[result.raw]
+    for name in ("filtered", "smoothed"):
+        table[f"{name}_lon"], table[f"{name}_lat"] = getattr(result, name).T
+    table["filtered_confidence"] = result.filtered_confidence
+    table["smoothed_confidence"] = result.smoothed_confidence
+    table["rejected"] = result.rejected
+    table["fix_used"] = result.fix_used
+    table["filtered_on_fix"] = result.filtered_on_fix
+    table["smoothed_on_fix"] = result.smoothed_on_fix
+    return table
+
+
+def flight_metrics(table: pd.DataFrame, *, after_frames: int = AFTER_FRAMES,
+                   near_m: float = NEAR_M) -> dict[str, dict[str, float]]:
+    """Errors of one sequence against its truth (``true_lon``/``true_lat``), for each estimate.
+
+    Per estimate: :func:`g2cl.search.positions.error_summary` of the per-frame errors, the
+    worst error after the first ``after_frames`` frames, and the time from the first frame to
+    the first frame within ``near_m`` (None when none is).
+    """
+    true = table[["true_lon", "true_lat"]].to_numpy(np.float64)
+    metrics = {}
+    for name in ESTIMATES:
+        errors = position_errors(table[[f"{name}_lon", f"{name}_lat"]].to_numpy(np.float64), true)
+        near = np.flatnonzero(errors < near_m)
+        later = errors[after_frames:]
+        metrics[name] = {
+            **error_summary(errors),
+            f"worst_after_{after_frames}_m": float(later.max()) if len(later) else None,
+            f"time_to_{near_m:g}m_s": (float(table["time_s"].iloc[near[0]] - table["time_s"].iloc[0])
+                                       if len(near) else None),
+        }
+    return metrics
+
+
+def register_sequence(sequence: Sequence, search_map: SearchMap, tiles, features: np.ndarray, *,
+                      north_up: bool, sigma_m: float, device: str = "cpu",
+                      progress: bool = False) -> tuple[np.ndarray, pd.DataFrame]:
+    """Register each frame of ``sequence`` against its top-k tiles of ``search_map`` (exact
+    search; ``tiles`` a :class:`g2cl.position.views.TileCache`, whose config gives k).
+
+    Returns (fixes (F, 3): lon, lat, ``sigma_m`` of the registered frames, NaN rows for the
+    others; per frame ``registered``, ``registered_lon``/``_lat``, ``registered_inliers``,
+    ``registered_inlier_share``, ``registered_tile_id``, ``registered_failure`` and
+    ``registration_ms``, the registration's own time: view, features, match)."""
+    from .views import TIMING_COLUMNS, photo_views, register_queries, uav_views
+
+    if sequence.source == "index":  # simulated frames: the index knows their GSD and tilt
+        views = uav_views(search_map.index, sequence.frame_ids)
+    else:
+        views = photo_views(sequence.images, sequence.heading_deg)
+    if not north_up:
+        views["heading_deg"] = np.nan
+    ranked = search_map.search(features, tiles.config.k, use_faiss=False, device=device).indices
+    found = register_queries(views, tiles, ranked, progress=progress)
+    ok = found["registered"].to_numpy(bool)
+    table = pd.DataFrame({
+        "registered": ok,
+        "registered_lon": found["lon"].to_numpy(np.float64),
+        "registered_lat": found["lat"].to_numpy(np.float64),
+        "registered_inliers": found["inliers"].to_numpy(),
+        "registered_inlier_share": found["inlier_share"].to_numpy(np.float64),
+        "registered_tile_id": np.where(ok, tiles.gallery["tile_id"].to_numpy()[
+            found["tile_row"].to_numpy()], ""),
+        "registered_failure": found["failure"].to_numpy(),
+        "registration_ms": found[list(TIMING_COLUMNS)].sum(axis=1).to_numpy(),
+    })
+    fixes = np.full((len(table), 3), np.nan)
+    fixes[ok] = np.column_stack([table["registered_lon"], table["registered_lat"],
+                                 np.full(len(table), sigma_m)])[ok]
+    return fixes, table
+
+
+def track_sequences(engine, search_map: SearchMap, sequences, config: TrackConfig | None = None,
+                    *, start: tuple[float, float] | None = None, register=None,
+                    register_sigma_m: float = REGISTERED_SIGMA_M, batch_size: int = 64,
+                    progress: bool = False) -> tuple[pd.DataFrame, dict]:
+    """Retrieve every frame of ``sequences`` (:mod:`g2cl.position.sequences`), embedded by
+    ``engine`` (:func:`g2cl.deploy.engines.load_engine`; north-up when its model was trained so),
+    against the tiles of ``search_map`` (:class:`g2cl.search.map.SearchMap`), then filter and
+    smooth each sequence over the map's locations.
+
+    ``config``: the filter's settings (default: :class:`TrackConfig`'s; a temperature of None
+    is the model's). ``start``: (lon, lat) of the first frame of every sequence, else no prior.
+    ``register``: a :class:`g2cl.position.register.RegisterConfig` to register every frame
+    against its top-k tiles and feed the registered positions to the filter as fixes of
+    ``register_sigma_m`` (:func:`register_sequence`; the map needs its index); without it, a
+    sequence's own ``fixes`` are used, if any.
+
+    Returns (frames, metrics): one row per frame (``sequence_id``, ``frame``, ``frame_id``,
+    ``image``, the :func:`sequence_table` columns, ``source``, ``true_lon``/``true_lat``, NaN
+    without truth, and with ``register`` the registration's columns) and the content of
+    ``g2cl track``'s metrics.json (:func:`track_metrics`).
+    """
+    search_map.check_engine(engine)
+    config = (config or TrackConfig()).for_model(engine.card)
+    tiles = None
+    if register is not None:
+        from .views import TileCache
+
+        if search_map.index is None:
+            raise InputError(search_map.where, "registration reads the tiles' images, which a "
+                                               "gallery does not hold: give the map its index")
+        tiles = TileCache(search_map.index, search_map.tiles, register)
+    tables, grid = [], None
+    for sequence in sequences:
+        headings = sequence.heading_deg if engine.card.north_up else None
+        features = engine.embed_files(sequence.images, headings=headings,
+                                      batch_size=batch_size, progress=progress, view="uav")
+        ids, similarities = location_similarities(features, search_map.embeddings,
+                                                  search_map.tiles["location_id"])
+        if grid is None:  # one grid for all sequences: its transition kernels are shared
+            centres = search_map.state_centres(ids)
+            grid = StateGrid(centres[:, 0], centres[:, 1])
+        fixes, registration = sequence.fixes, None
+        if tiles is not None:
+            fixes, registration = register_sequence(
+                sequence, search_map, tiles, features, north_up=engine.card.north_up,
+                sigma_m=register_sigma_m, device=engine.device, progress=progress)
+        result = track(grid, retrieval_likelihood(similarities, config.temperature, config.floor),
+                       sequence.time_s, config,
+                       prior=None if start is None else start_prior(grid, *start, config),
+                       raw=similarities.argmax(axis=1), fixes=fixes)
+        tables.append(_frames_table(sequence, grid, result, ids, registration,
+                                    "registered" if tiles is not None else "given fix"))
+    frames = pd.concat(tables, ignore_index=True)
+    return frames, track_metrics(frames, sequences, config, engine, search_map, start=start,
+                                 register=register, register_sigma_m=register_sigma_m)
+
+
+def _frames_table(sequence: Sequence, grid: StateGrid, result, ids: np.ndarray, registration,
+                  fix_source: str) -> pd.DataFrame:
+    """One sequence's rows of the frames table (:func:`track_sequences`)."""
+    table = sequence_table(grid, result, sequence.time_s)
+    table.insert(0, "sequence_id", sequence.sequence_id)
+    table.insert(1, "frame", np.arange(len(table)))
+    table.insert(2, "frame_id", sequence.frame_ids)
+    table.insert(3, "image", [os.fspath(p) for p in sequence.images])
+    table["source"] = np.where(result.fix_used, fix_source, "retrieval")
+    table["raw_location_id"] = ids[result.raw]
+    table["heading_deg"], table["altitude_m"] = sequence.heading_deg, sequence.altitude_m
+    table["true_lon"], table["true_lat"] = sequence.true_lonlat.T
+    if registration is not None:
+        table = pd.concat([table, registration], axis=1)
+        table["fix_rejected"] = table["registered"] & ~table["fix_used"]
+    return table
+
+
+def track_metrics(frames: pd.DataFrame, sequences, config: TrackConfig, engine,
+                  search_map: SearchMap, *, start=None, register=None,
+                  register_sigma_m: float = REGISTERED_SIGMA_M) -> dict:
+    """The content of ``g2cl track``'s metrics.json: :func:`flight_metrics` per sequence with
+    truth, the frames and rejected raw fixes, the filter's settings, the start prior, the stage
+    and (with ``register``) :func:`registration_summary`, and what the track was made from."""
+    with_truth = {s.sequence_id for s in sequences if s.has_truth()}
+    per_sequence = {sequence_id: flight_metrics(rows.reset_index(drop=True))
+                    for sequence_id, rows in frames.groupby("sequence_id", sort=False)
+                    if sequence_id in with_truth}
+    gallery = search_map.gallery
+    return {
+        "sequences": per_sequence,
+        "frames": len(frames),
+        "rejected": int(frames["rejected"].sum()),
+        "settings": dataclasses.asdict(config),
+        "start": None if start is None else list(start),
+        "stage": ("retrieval (registration not used)" if register is None else
+                  "retrieval + registered fixes"),
+        "registration": None if register is None else registration_summary(
+            frames, register, register_sigma_m),
+        "within_rule": WITHIN_RULE,
+        "model": None if engine.source is None else os.fspath(engine.source),
+        "engine": engine.kind,
+        "index": None if search_map.index is None else os.fspath(search_map.index.root),
+        "gallery": None if gallery is None else os.fspath(gallery.folder),
+    }
+
+
+def registration_summary(frames: pd.DataFrame, config, sigma_m: float) -> dict:
+    """The `registration` block of a registered track: how many frames registered, how many of
+    those fixes the filter used or rejected, and the registration's time."""
+    return {
+        "matcher": config.matcher,
+        "k": config.k,
+        "sigma_m": sigma_m,
+        "frames_registered": int(frames["registered"].sum()),
+        "registration_rate": float(frames["registered"].mean()),
+        "fixes_used": int(frames["fix_used"].sum()),
+        "fixes_rejected": int(frames["fix_rejected"].sum()),
+        "median_ms_per_frame": float(frames["registration_ms"].median()),
+    }

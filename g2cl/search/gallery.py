@@ -1,0 +1,200 @@
+"""A gallery: the map embedded once, saved with its tile metadata and, optionally, a faiss index.
+
+Folder layout (built in a staging folder and published whole, :func:`geotiles.outputs.staged_folder`):
+
+- ``embeddings.npy``: (G, D) float32, or float16 with ``float16`` (half the size; search
+  scores them in float32, and rankings move only where two tiles' scores lie within float16's
+  rounding, about 1e-3 of each other);
+- ``tiles.csv``: per row of the embeddings ``tile_id, location_id, lon, lat, scale, epoch,
+  footprint_wkt`` (the footprint polygon in WGS84);
+- ``faiss.index`` (optional): an approximate index for galleries of millions, IVF-PQ or HNSW
+  on the inner product of the unit vectors (:mod:`g2cl.search.approximate`);
+- ``gallery.json``: the card of the model that embedded it (:mod:`g2cl.model.card`; with the
+  checkpoint's sha256, so a gallery is refused with any other model) and where that model's
+  file was, the tiles it holds (the selection and splits), the sha256 of the data files (a
+  damaged file is refused), the lon/lat extent of the footprints and, with faiss, its
+  parameters and the Recall@1 against exact search measured when it was built.
+
+A gallery is searched as a :class:`g2cl.search.map.SearchMap` (``SearchMap.from_gallery``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from geotiles.errors import InputError
+from geotiles.outputs import check_destination, staged_folder
+
+from ..model.card import CARD_KEY, ModelCard, Selection
+from ..model.checkpoint import file_sha256
+from .approximate import (
+    FAISS_CANDIDATES,
+    FAISS_KINDS,
+    RECALL_NOISE_NORM,
+    build_faiss,
+    recall_at_1,
+)
+from .map import SearchMap, check_same_model
+
+GALLERY_FORMAT = 2
+READABLE_FORMATS = (1, 2)  # format 1 kept the card's fields at the top level of gallery.json
+EMBEDDINGS, TILES, META, FAISS_FILE = "embeddings.npy", "tiles.csv", "gallery.json", "faiss.index"
+TILE_COLUMNS = ("tile_id", "location_id", "lon", "lat", "scale", "epoch", "footprint_wkt")
+
+
+@dataclass
+class Gallery:
+    """A gallery folder read back: its metadata, the model's card, the tiles, the embeddings
+    (float32 or float16, in memory) and the faiss index, if it has one."""
+
+    folder: Path
+    meta: dict
+    card: ModelCard
+    tiles: pd.DataFrame
+    embeddings: np.ndarray
+    faiss_index: object | None = None
+
+    @property
+    def model(self) -> Path | None:
+        """Where the model that embedded the gallery was when it was built (None: not known)."""
+        return None if self.meta.get("model") is None else Path(self.meta["model"])
+
+    def extent(self) -> tuple[float, float, float, float]:
+        return tuple(self.meta["extent"])
+
+    def check_engine(self, engine) -> None:
+        """Refuse an engine (:class:`g2cl.deploy.engines.Engine`) of another model or image size."""
+        check_same_model(self.folder, self.card, engine.card)
+
+    def check_index(self, index) -> None:
+        """Refuse an index other than the one the gallery was built from: its tiles' images
+        (registration, plots) and flights must be those of the gallery's tiles."""
+        if self.meta["index"] != str(Path(index.root).resolve()):
+            raise InputError(self.folder, f"was built from the index {self.meta['index']}, not "
+                                          f"{index.root}")
+
+
+def tile_table(tiles) -> pd.DataFrame:
+    """The per-tile metadata a gallery keeps, footprints as WKT."""
+    table = pd.DataFrame({column: tiles[column].to_numpy() for column in TILE_COLUMNS[:-1]})
+    table["footprint_wkt"] = tiles.geometry.to_wkt().to_numpy()
+    return table
+
+
+def _extent(tiles) -> list[float]:
+    west, south, east, north = tiles.geometry.total_bounds
+    return [float(west), float(south), float(east), float(north)]
+
+
+def build_gallery(engine, index, out: str | os.PathLike, *, selection: Selection | None = None,
+                  splits=None, float16: bool = False, faiss_kind: str | None = None,
+                  batch_size: int = 64, overwrite: bool = False, inputs=(),
+                  progress: bool = False) -> dict:
+    """Embed the satellite tiles of ``index`` (as :func:`g2cl.search.queries.gallery_tiles`
+    picks them; ``selection`` by default the model's, from its card) with ``engine`` and write
+    the gallery folder ``out``; returns its gallery.json."""
+    check_destination(out, inputs, overwrite=overwrite)  # before minutes of embedding
+    if faiss_kind is not None and faiss_kind not in FAISS_KINDS:
+        raise InputError(None, f"faiss index {faiss_kind!r} is not one of {', '.join(FAISS_KINDS)}")
+    selection = engine.card.selection if selection is None else selection
+    embedded = SearchMap.from_index(engine, index, selection=selection, splits=splits,
+                                    batch_size=batch_size, progress=progress)
+    features = embedded.embeddings
+    meta = {
+        "format": GALLERY_FORMAT,
+        CARD_KEY: engine.card.to_dict(),
+        "model": None if engine.source is None else os.fspath(Path(engine.source).resolve()),
+        "engine": engine.kind,
+        "selection": selection.to_dict(),
+        "splits": list(splits) if splits else None,
+        "count": len(embedded.tiles),
+        "dtype": "float16" if float16 else "float32",
+        "extent": _extent(embedded.tiles),
+        "index": os.fspath(Path(index.root).resolve()),
+        "faiss": None,
+    }
+    faiss_index = None
+    if faiss_kind is not None:
+        faiss_index = build_faiss(features, faiss_kind)
+        recall, queries = recall_at_1(faiss_index, features)
+        meta["faiss"] = {"kind": faiss_kind, "candidates": FAISS_CANDIDATES,
+                         "recall@1_vs_exact": recall, "recall_queries": queries,
+                         "recall_noise_norm": RECALL_NOISE_NORM}
+    with staged_folder(out, "g2cl gallery build", inputs, overwrite=overwrite) as staging:
+        np.save(staging / EMBEDDINGS, features.astype(np.float16 if float16 else np.float32))
+        tile_table(embedded.tiles).to_csv(staging / TILES, index=False)
+        if faiss_index is not None:
+            import faiss
+
+            faiss.write_index(faiss_index, os.fspath(staging / FAISS_FILE))
+        meta["sha256"] = {name: file_sha256(staging / name) for name in
+                          (EMBEDDINGS, TILES, *([FAISS_FILE] if faiss_index is not None else []))}
+        (staging / META).write_text(json.dumps(meta, indent=2) + "\n")
+    return meta
+
+
+def _read_meta(folder: Path) -> tuple[dict, ModelCard]:
+    """gallery.json and the card in it (format 1: the card's fields at its top level)."""
+    meta_path = folder / META
+    if not meta_path.is_file():
+        raise InputError(folder, f"not a gallery (no {META}); make one with g2cl gallery build")
+    try:
+        meta = json.loads(meta_path.read_text())
+        if not isinstance(meta, dict) or meta.get("format") not in READABLE_FORMATS:
+            raise ValueError(f"format {meta.get('format') if isinstance(meta, dict) else '?'}, "
+                             f"this version reads {', '.join(map(str, READABLE_FORMATS))}")
+        if not isinstance(meta["sha256"], dict):
+            raise ValueError("its sha256 entry is not a mapping of file names to digests")
+        int(meta["count"])
+        card_values = meta[CARD_KEY] if CARD_KEY in meta else {
+            **{key: meta[key] for key in ("checkpoint_sha256", "backbone", "image_size",
+                                          "embed_dim", "tau", "north_up")},
+            "selection": meta.get("selection")}
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(meta_path, f"corrupt gallery metadata ({exc})") from None
+    return meta, ModelCard.from_dict(card_values, meta_path)
+
+
+def read_gallery(folder: str | os.PathLike) -> Gallery:
+    """A gallery folder, checked: every file's sha256, shapes and finite values. Every fault
+    is an InputError naming the file."""
+    folder = Path(folder)
+    meta, card = _read_meta(folder)
+    count, dim = int(meta["count"]), card.embed_dim
+    for name, digest in meta["sha256"].items():
+        path = folder / name
+        if not path.is_file():
+            raise InputError(path, "gallery file missing")
+        if file_sha256(path) != digest:
+            raise InputError(path, "gallery file is damaged (its sha256 differs from the one "
+                                   "recorded when the gallery was built)")
+    try:
+        embeddings = np.load(folder / EMBEDDINGS, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise InputError(folder / EMBEDDINGS, f"corrupt gallery embeddings ({exc})") from None
+    if embeddings.shape != (count, dim) or embeddings.dtype not in (np.float16, np.float32):
+        raise InputError(folder / EMBEDDINGS, f"holds {embeddings.dtype} {embeddings.shape}, "
+                                              f"the gallery says float ({count}, {dim})")
+    for start in range(0, count, 65536):
+        if not np.isfinite(embeddings[start:start + 65536]).all():
+            raise InputError(folder / EMBEDDINGS, "holds NaN or infinite values")
+    tiles = pd.read_csv(folder / TILES, dtype={"tile_id": str, "location_id": str, "epoch": str},
+                        keep_default_na=False, na_values={"lon": [""], "lat": [""], "scale": [""]})
+    if list(tiles.columns) != list(TILE_COLUMNS) or len(tiles) != count:
+        raise InputError(folder / TILES, f"expected {count} rows of {', '.join(TILE_COLUMNS)}")
+    faiss_index = None
+    if meta.get("faiss"):
+        import faiss
+
+        try:
+            faiss_index = faiss.read_index(os.fspath(folder / FAISS_FILE))
+        except RuntimeError as exc:
+            raise InputError(folder / FAISS_FILE, f"unreadable faiss index "
+                                                  f"({str(exc).splitlines()[0][:120]})") from None
+    return Gallery(folder, meta, card, tiles, embeddings, faiss_index)

@@ -1,0 +1,127 @@
+"""Training checkpoints: everything a run needs to continue exactly, and its model's card.
+
+The file's layout and its safe reading are :mod:`g2cl.model.checkpoint`'s; here a checkpoint is
+written (atomically, with the card of the model being trained) and read back with its config as
+a :class:`~g2cl.train.config.TrainConfig`, for a resume.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from geotiles.outputs import atomic_file
+
+from ..model.card import CARD_KEY, ModelCard
+from ..model.checkpoint import CHECKPOINT_FORMAT, read_checkpoint
+from ..model.encoder import Encoder, build_encoder
+from .config import TrainConfig, config_from_dict, config_to_dict
+
+
+def unwrapped(model: nn.Module) -> nn.Module:
+    """The encoder inside a DistributedDataParallel wrapper (or the model itself)."""
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+
+
+def capture_rng_state() -> dict:
+    """The global RNG states of torch (CPU and every CUDA device), numpy and Python."""
+    kind, keys, position, has_gauss, cached_gaussian = np.random.get_state()
+    python_version, python_state, python_gauss = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "position": int(position),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached_gaussian),
+        },
+        "python": {"version": python_version, "state": list(python_state), "gauss": python_gauss},
+    }
+
+
+def restore_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    numpy_state = state["numpy"]
+    np.random.set_state((
+        numpy_state["kind"],
+        numpy_state["keys"].numpy().astype(np.uint32),
+        numpy_state["position"],
+        numpy_state["has_gauss"],
+        numpy_state["cached_gaussian"],
+    ))
+    python_state = state["python"]
+    random.setstate((python_state["version"], tuple(python_state["state"]), python_state["gauss"]))
+
+
+def save_checkpoint(
+    path: str | os.PathLike,
+    *,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler,
+    epoch: int,
+    config: TrainConfig,
+    rng_state: dict,
+    metrics: dict,
+    scaler: torch.amp.GradScaler | None = None,
+) -> Path:
+    """Write a checkpoint atomically: a reader sees the previous file or the new one, never half.
+
+    ``epoch`` is the number of epochs completed. ``scaler`` is the fp16 GradScaler, if any.
+    """
+    path = Path(path)
+    encoder = unwrapped(model)
+    content = {
+        "format": CHECKPOINT_FORMAT,
+        "model": encoder.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "scaler": None if scaler is None else scaler.state_dict(),
+        "epoch": int(epoch),
+        "config": config_to_dict(config),
+        CARD_KEY: model_card(config, encoder).to_dict(),
+        "rng_state": rng_state,
+        "metrics": dict(metrics),
+    }
+    with atomic_file(path) as temporary:
+        torch.save(content, temporary)
+    return path
+
+
+def model_card(config: TrainConfig, encoder: Encoder) -> ModelCard:
+    """The card of ``encoder`` trained with ``config`` (no file hash: the checkpoint holding it
+    cannot hold its own)."""
+    return ModelCard.from_settings(config, embed_dim=encoder.embed_dim,
+                                   image_size=config.image_size or encoder.input_size)
+
+
+def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
+    """The checkpoint's content (:func:`g2cl.model.checkpoint.read_checkpoint`), its config as a
+    checked :class:`TrainConfig` under "config" (a resume continues with it).
+
+    A run directory means its ``last.pt``: the model at the end of the planned schedule.
+    ``best.pt`` (only in runs on an index with 'val' locations) is chosen on the 'val' views;
+    name the file to use it.
+    """
+    content = read_checkpoint(path, device=device)
+    source = content["path"]
+    # Checkpoints older than the photometric setting fed their backbone the images as they were.
+    # Checked as it is built: an unknown backbone, say, named inside the file.
+    content["config"] = config_from_dict({"photometric": "none", **content["config"]},
+                                         source=source)
+    return content
+
+
+def encoder_from_config(config: TrainConfig, weights: str | None = None) -> Encoder:
+    """The encoder ``config`` trains: its backbone with ``weights`` (default: the config's)."""
+    return build_encoder(config.backbone, config.weights if weights is None else weights,
+                         config.embed_dim, config.photometric, config.batch_norm)

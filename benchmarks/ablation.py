@@ -39,8 +39,8 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from g2cl.train.config import TrainConfig
 from g2cl.model.devices import resolve_device
+from g2cl.train.config import TrainConfig
 from geotiles.errors import InputError
 from geotiles.outputs import atomic_file, process_alive, write_text_atomic
 

@@ -11,7 +11,7 @@ Stages, each timed per frame (p50 / p95 over --frames frames, after a warm-up):
   not depend on them) at batch 1, torch against onnxruntime, the same thread count;
 - search: a synthetic gallery of --tiles unit vectors at the default encoder's 1280 dimensions,
   stored float16 as `g2cl gallery build --float16` stores it; exact (g2cl.search.retrieval.search)
-  against faiss IVF-PQ with exact re-scoring of its 100 candidates (g2cl.gallery), with
+  against faiss IVF-PQ with exact re-scoring of its 100 candidates (g2cl.search.gallery), with
   Recall@1 against exact on --queries queries;
 - whole frame: decode + north-up + onnxruntime embed + faiss search, timed end to end.
 
@@ -27,7 +27,7 @@ on their own (`g2cl gallery build --faiss` prints its Recall@1 when it builds).
 ``--gallery-plan`` measures what docs/gallery-100m.md needs instead: the default encoder's
 throughput at batch --batch on --threads threads (torch and onnxruntime: images per second of
 one core), and the search with a prior radius in a synthetic gallery of --tiles tiles on a 20 m
-grid, the lon/lat cell index (g2cl.cells, what `--near/--radius` uses) against a haversine scan of
+grid, the lon/lat cell index (g2cl.search.cells, what `--near/--radius` uses) against a haversine scan of
 every tile centre (what it did before), same queries, same run, results checked equal.
 """
 
@@ -115,12 +115,12 @@ def embed_stages(size: int, frames: int, threads: int, folder: Path):
     """(torch times, onnxruntime times, the onnx encoder, max |cosine - 1| between them)."""
     import torch
 
-    from g2cl.train.checkpoints import capture_rng_state, save_checkpoint
-    from g2cl.train.config import TrainConfig
-    from g2cl.model.embed import embed_arrays
-    from g2cl.model.encoder import build_encoder
     from g2cl.deploy.export import export_onnx
     from g2cl.deploy.onnx import OnnxEncoder
+    from g2cl.model.embed import embed_arrays
+    from g2cl.model.encoder import build_encoder
+    from g2cl.train.checkpoints import capture_rng_state, save_checkpoint
+    from g2cl.train.config import TrainConfig
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)

@@ -34,11 +34,18 @@ import pandas as pd
 HERE = Path(__file__).resolve().parent
 
 from ablation import (  # noqa: E402
-    ABLATION_BUDGET, DEFAULT_WORK, RESULTS, ROW_BY_NAME, _cpu_name, prepare_region, run_config,
+    ABLATION_BUDGET,
+    DEFAULT_WORK,
+    RESULTS,
+    ROW_BY_NAME,
+    _cpu_name,
+    prepare_region,
+    run_config,
     run_one,
 )
 from regions import REGIONS, SHARED_DATA, Region, satellite_version  # noqa: E402
-from g2cl.model.devices import resolve_device
+
+from g2cl.model.devices import resolve_device  # noqa: E402
 from geotiles.outputs import write_text_atomic  # noqa: E402
 
 BRIGHTON_PHOTOS = "brighton_uav"
@@ -55,7 +62,7 @@ EXTRA_REGIONS = {
         ortho="brighton_uav/brighton_pointcloud_rgb_0p1m.tif",
         satellite=("brighton_uav/brighton_pointcloud_rgb_0p1m.tif",), nodata=None,
         preset=dict(size_m=28.0, spacing_m=5.0, tile_px=128, altitudes_m=(35.0, 40.0, 45.0),
-                    hfov_deg=81.0, view_size=(256, 144), max_nodata=0.3, buffer_m=10.0,
+                    hfov_deg=81.0, view_size=(256, 144), max_invalid=0.3, buffer_m=10.0,
                     test_fraction=0.2),
         budget=dict(epochs=20, batch_size=16, image_size=128)),
 }

@@ -19,7 +19,7 @@
   square of the size, the cost of a dense matrix-vector product).
 
 Every region and Brighton run twice on the same frames: retrieval only, and with registration
-(``g2cl track --register``: SIFT against the top 5 tiles, ``g2cl.register`` defaults; registered
+(``g2cl track --register``: SIFT against the top 5 tiles, ``g2cl.position.register`` defaults; registered
 positions enter as fixes of ``g2cl.position.track.REGISTERED_SIGMA_M``). Results:
 ``benchmarks/results/track_*.md``, per-frame tables ``track_*.csv`` (``*_register.csv`` with
 registration).
@@ -44,7 +44,8 @@ ROOT = HERE.parent
 
 from regions import REGIONS  # noqa: E402
 
-from g2cl.position.hmm import StateGrid, TrackConfig, retrieval_likelihood, track
+from g2cl.position.hmm import ForwardFilter, StateGrid, retrieval_likelihood, track  # noqa: E402
+from g2cl.position.settings import TrackConfig  # noqa: E402
 from geotiles.flight import FlightConfig  # noqa: E402
 
 WORK = HERE / "_work" / "track"
@@ -170,7 +171,6 @@ def metrics_rows(metrics: dict) -> list[str]:
 
 def pooled(frames: pd.DataFrame) -> dict:
     """Every frame of every sequence with truth together, per estimate."""
-    from geotiles.geodesy import haversine_m
 
     from g2cl.search.positions import error_summary, position_errors
 
@@ -502,7 +502,7 @@ def bench_speed() -> None:
     east, north = (a.ravel() for a in np.meshgrid(np.arange(side) * spacing, np.arange(side) * spacing))
     lat = 27.6 + north / 111_195.0
     lon = 85.5 + east / (111_195.0 * np.cos(np.radians(27.6)))
-    config = TrackConfig(temperature=0.1)  # G2CL's tau; the emissions here are random
+    config = TrackConfig(temperature=0.1)  # G2CL's training value; the emissions are random
     started = time.perf_counter()
     grid = StateGrid(lon, lat, spacing_m=spacing)
     kernel, _ = grid.kernel(config.max_speed_m_s * 1.0 + spacing * np.sqrt(2))

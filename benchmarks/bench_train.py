@@ -26,9 +26,9 @@ import time
 
 import torch
 
-from g2cl.train.config import TrainConfig
 from g2cl.model.embed import normalise
 from g2cl.model.encoder import build_encoder
+from g2cl.train.config import TrainConfig
 from g2cl.train.trainer import train
 
 

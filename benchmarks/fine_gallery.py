@@ -28,15 +28,16 @@ HERE = Path(__file__).resolve().parent
 
 from ablation import DEFAULT_WORK, RESULTS, prepare_region  # noqa: E402
 from regions import REGIONS  # noqa: E402
-from g2cl.model.devices import resolve_device
+
+from g2cl.model.devices import resolve_device  # noqa: E402
 
 REFINE_KS = (1, 3, 5)
 
 
 def fine_gallery(region, work: Path, spacing: float, progress: bool) -> Path:
     """The region's satellite rasters cut with locations every ``spacing`` m (made once)."""
-    from geotiles.cut import CutOptions, cut
     from g2cl.pipeline import PRESETS
+    from geotiles.cut import CutOptions, cut
 
     preset = dataclasses.replace(PRESETS["default"], **region.preset)
     out = work / region.name / f"fine-{spacing:g}m"
@@ -44,7 +45,7 @@ def fine_gallery(region, work: Path, spacing: float, progress: bool) -> Path:
         rasters, _ = region.inputs(work / region.name / "inputs")
         options = CutOptions(scales=preset.scales, spacing_m=spacing, size_m=preset.size_m,
                              tile_px=preset.tile_px, nodata=region.nodata,
-                             max_invalid=preset.max_nodata)
+                             max_invalid=preset.max_invalid)
         cut(rasters, out, options, overwrite=True, progress=progress)
     return out
 

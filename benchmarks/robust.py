@@ -224,12 +224,13 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, replace
+from datetime import UTC
 from pathlib import Path
 
 import numpy as np
 
-from geotiles.image_effects import decode_jpeg, encode_jpeg, hue_rotation
 from geotiles.errors import InputError
+from geotiles.image_effects import decode_jpeg, encode_jpeg, hue_rotation
 from geotiles.outputs import atomic_file, write_text_atomic
 
 if __package__:  # imported as benchmarks.robust
@@ -992,7 +993,8 @@ NOTES = """## What each recipe was tuned on, what it is tested on
   seed 0 is worse, so the rule is not met: the pipeline keeps wide64 and appearance_mix stays 0
   by default. wide64's seeds spread widely here (77.0, 77.0, 67.9); mix64's less (75.2, 83.6,
   82.8). On banepa-sx, a look mix64 was set from (so a check, not a test), it gave +7.3, +13.1
-  and +13.2 over wide64 (71.8 ± 3.2 against 60.6 ± 1.0). banepa-wx is a harsher gap than the issue's: today's recipe falls 59.0 ± 6.0 points
+  and +13.2 over wide64 (71.8 ± 3.2 against 60.6 ± 1.0). banepa-wx is a harsher gap than the
+  issue's: today's recipe falls 59.0 ± 6.0 points
   below same-source, wide64 19.6 ± 5.3. The floor study's banepa-rx (banepa-wx's resolution and
   shift, no look) is 1.5 ± 0.8 below with wide64: nearly all of banepa-wx's distance is its look.
 - perview64 (wide64 with each view normalised by its own batch-norm statistics; no setting, set
@@ -1177,10 +1179,10 @@ def write_table(work: Path, results: Path = RESULTS) -> Path:
 def _clock_time(clock: str, now: float | None = None) -> float:
     """The Unix time of HH:MM UTC nearest to ``now`` (within 12 hours either way): 00:20 asked
     at 23:30 is the coming midnight's, not the past one's; 23:00 asked at 23:30 is past."""
-    from datetime import datetime, timedelta, timezone
+    from datetime import datetime, timedelta
 
     hours, minutes = (int(part) for part in clock.split(":"))
-    moment = datetime.fromtimestamp(time.time() if now is None else now, timezone.utc)
+    moment = datetime.fromtimestamp(time.time() if now is None else now, UTC)
     at = moment.replace(hour=hours, minute=minutes, second=0, microsecond=0)
     if at - moment > timedelta(hours=12):
         at -= timedelta(days=1)

@@ -212,8 +212,9 @@ def check_destination(out: str | os.PathLike, inputs: Iterable[str | os.PathLike
             raise OutputExists(out, "already exists")
         if folder and read_manifest(out) is None:
             raise InputError(out, f"has no manifest ({MANIFEST}): it was not made by this "
-                                  "version of geotiles/g2cl, so --overwrite will not replace it; "
-                                  "remove it yourself or choose another output")
+                                  "version of geotiles/g2cl, so {overwrite} will not replace it; "
+                                  "remove it yourself or choose another output",
+                             arguments={"overwrite": "overwrite=True"})
     check_writable_place(out)
     return out
 

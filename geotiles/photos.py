@@ -24,8 +24,8 @@ from .index import IMAGE_ROOTS, index_path, make_tiles, read_index, update_index
 from .outputs import OutputExists, holds_lock
 from .photo_pose import (  # noqa: F401 - the pose's names lived here first
     EQUIVALENT_FRAME_WIDTH_MM,
-    PhotoPose,
     PHOTO_SUFFIXES,
+    PhotoPose,
     check_decodes,
     find_photos,
     ground_rectangle,

@@ -184,11 +184,13 @@ def check_view_plan(config: SimulateConfig, locations: int, root: Path, *, force
     if force:
         return
     if views > MAX_PLANNED_TILES:
-        raise InputError(root, f"{summary}: more than {MAX_PLANNED_TILES:,}; pass --force if you mean it")
+        raise InputError(root, f"{summary}: more than {MAX_PLANNED_TILES:,}; pass {{force}} if you "
+                               "mean it", arguments={"force": "force=True"})
     free = free_disk_bytes(root)
     if needed > free:
         raise InputError(root, f"{summary}, and {free / 1e9:.1f} GB are free there; "
-                               "lower --view-px or pass --force")
+                               "lower {size} or pass {force}",
+                         arguments={"size": "width_px and height_px", "force": "force=True"})
 
 
 def _check_location_ids(ids, where: Path) -> None:

@@ -77,8 +77,8 @@ def _choose_test_blocks(xy: np.ndarray, block_m: float, test_fraction: float, se
     block_of = _block_of(xy, block_m)
     if block_of.max() < 1:
         raise InputError(
-            None, f"all locations fall in one {block_m:g} m block: use a smaller --block"
-        )
+            None, f"all locations fall in one {block_m:g} m block: use a smaller {{block_m}}",
+            arguments={"block_m": "block_m"})
     return _take_blocks(block_of, np.ones(len(xy), bool), test_fraction * len(xy),
                         np.random.default_rng(seed), keep_one_out=True)
 

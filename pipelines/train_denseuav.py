@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import sys
 
-from g2cl.model.backbones import DEFAULT_BACKBONE
-from g2cl.train.config import TrainConfig
 from g2cl.pipeline import DenseUAVJob, run, run_denseuav
 from g2cl.pipeline.cli import OneLineParser, exit_cleanly
+from g2cl.train.config import TrainConfig
+
+# The training settings this script offers (the rest: TrainConfig's defaults).
+TRAIN_OPTIONS = ("epochs", "batch_size", "image_size", "backbone", "weights", "seed", "device")
 
 
 def main(argv=None) -> int:
@@ -27,22 +29,17 @@ def main(argv=None) -> int:
                         help="satellite images per location as in the paper's Table 1")
     parser.add_argument("--out", required=True, help="run directory")
     parser.add_argument("--k", type=int, default=8, help="neighbours per location for the geographic loss")
-    parser.add_argument("--epochs", type=int, default=TrainConfig.epochs)
-    parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
-    parser.add_argument("--image-size", type=int, default=None, help="default: the backbone's")
-    parser.add_argument("--backbone", default=DEFAULT_BACKBONE)
-    parser.add_argument("--weights", default="imagenet", help='"imagenet", "random" or a weights file')
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--device", default="auto")
+    parser.add_settings(TrainConfig, TRAIN_OPTIONS)
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     run.QUIET = args.quiet
-    config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, image_size=args.image_size,
-                         backbone=args.backbone, weights=args.weights, device=args.device,
-                         setting=args.setting, seed=args.seed)
-    run_denseuav(DenseUAVJob(root=args.root, setting=args.setting, out=args.out, train=config, k=args.k,
-                             overwrite=args.overwrite, progress=not args.quiet and sys.stderr.isatty()))
+    with parser.worded():
+        config = TrainConfig(setting=args.setting, **{name: getattr(args, name) for name in
+                                                      TRAIN_OPTIONS if getattr(args, name) is not None})
+        run_denseuav(DenseUAVJob(root=args.root, setting=args.setting, out=args.out, train=config,
+                                 k=args.k, overwrite=args.overwrite,
+                                 progress=not args.quiet and sys.stderr.isatty()))
     return 0
 
 

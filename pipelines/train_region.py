@@ -22,7 +22,7 @@ import sys
 
 from g2cl.pipeline import RegionJob, run, run_region
 from g2cl.pipeline.cli import OneLineParser, exit_cleanly, finite_float
-from g2cl.pipeline.presets import MAX_FLIGHTS, OVERRIDABLE
+from g2cl.pipeline.presets import MAX_FLIGHTS, OVERRIDABLE, Preset
 
 
 def flight_count(text: str) -> int:
@@ -35,10 +35,6 @@ def flight_count(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of flights from 0 to "
                                          f"{MAX_FLIGHTS}")
     return value
-
-
-def _floats(text: str) -> tuple[float, ...]:
-    return tuple(finite_float(v) for v in text.split(","))
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -55,21 +51,9 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="the small preset (embedded sample, minutes)")
     parser.add_argument("--photos", help="a folder of real drone photos with EXIF GPS to localise after training; "
                         "the simulated camera (field of view, aspect) is taken from their EXIF")
-    parser.add_argument("--size", dest="size_m", type=finite_float, help="ground footprint of the smallest tile, m")
-    parser.add_argument("--spacing", dest="spacing_m", type=finite_float, help="distance between locations, m")
-    parser.add_argument("--scales", type=int, help="tile scales")
-    parser.add_argument("--tile-px", type=int, help="satellite tile side, pixels")
-    parser.add_argument("--altitudes", dest="altitudes_m", type=_floats, help="UAV altitudes, e.g. 80,90,100")
-    parser.add_argument("--hfov", dest="hfov_deg", type=finite_float, help="UAV camera horizontal field of view, degrees")
+    parser.add_settings(Preset, [name for name in OVERRIDABLE if name != "view_size"])
     parser.add_argument("--view-px", "--view-size", dest="view_size", type=_size,
                         help="simulated view size in pixels WxH, e.g. 256x144")
-    parser.add_argument("--max-nodata", type=finite_float, help="largest invalid share of a kept tile or view")
-    parser.add_argument("--test-fraction", type=finite_float, help="share of locations in test blocks")
-    parser.add_argument("--buffer", dest="buffer_m", type=finite_float,
-                        help="metres around test locations left out of training")
-    parser.add_argument("--epochs", type=int, help="training epochs")
-    parser.add_argument("--batch-size", type=int, help="pairs per training batch")
-    parser.add_argument("--image-size", type=int, help="encoder input side, pixels")
     parser.add_argument("--register", action="store_true",
                         help="also register the test views (and photos) against their top-5 tiles")
     parser.add_argument("--flights", type=flight_count, default=0,
@@ -81,11 +65,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     run.QUIET = args.quiet
     overrides = {name: getattr(args, name) for name in OVERRIDABLE if getattr(args, name) is not None}
-    run_region(RegionJob(rasters=tuple(args.rasters), out=args.out, ortho=args.ortho, nodata=args.nodata,
-                         preset="quick" if args.quick else "default", overrides=overrides,
-                         photos=args.photos, register=args.register, flights=args.flights,
-                         device=args.device, overwrite=args.overwrite,
-                         progress=not args.quiet and sys.stderr.isatty()))
+    with parser.worded():
+        run_region(RegionJob(rasters=tuple(args.rasters), out=args.out, ortho=args.ortho,
+                             nodata=args.nodata, preset="quick" if args.quick else "default",
+                             overrides=overrides, photos=args.photos, register=args.register,
+                             flights=args.flights, device=args.device, overwrite=args.overwrite,
+                             progress=not args.quiet and sys.stderr.isatty()))
     return 0
 
 

@@ -15,9 +15,9 @@ import re
 import struct
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
@@ -243,7 +243,7 @@ CASES = {
     "cut/--dask address no scheduler listens at": Case("geotiles", CUT("--out", "{w}/o", "--dask", "tcp://127.0.0.1:1"),
                                                        r"tcp://127\.0\.0\.1:1: cannot reach this Dask scheduler",
                                                        marks=(pytest.mark.slow,)),
-    "cut/--dask address malformed": Case("geotiles", CUT("--out", "{w}/o", "--dask", "local:zero"), r"local:zero: --dask local:N"),
+    "cut/--dask address malformed": Case("geotiles", CUT("--out", "{w}/o", "--dask", "local:zero"), r"local:zero: a local cluster is local:N"),
     "cut/corrupt raster blocks, --dask": Case("geotiles", lambda w: ["cut", str(w / "inputs" / "corrupt_blocks.tif"),
                                                                     "--out", str(w / "o"), "--size", "60",
                                                                     "--dask", "local:1"],
@@ -518,7 +518,7 @@ CASES = {
     "train_region/tile px 100000": Case("pipelines/train_region.py",
                                         lambda w: [str(w / "inputs" / "ortho.tif"), "--out", str(w / "o"),
                                                    "--tile-px", "100000", "-q"],
-                                        r"bad setting: tile_px", marks=(pytest.mark.slow,)),
+                                        r"--tile-px: .100000. is not 8 to 4096", marks=(pytest.mark.slow,)),
     "train_region/orthophoto too small": Case("pipelines/train_region.py",
                                               lambda w: [str(w / "inputs" / "tiny.tif"), "--out", str(w / "o"), "-q"],
                                               r"tiny\.tif: the region is 40 x 40 m of valid ground: .* would do",

@@ -159,7 +159,7 @@ def test_rankings_reproduce_metrics_json(evaluation, tmp_path):
     # Through the project's recomputation ...
     recomputed = recompute_metrics(tmp_path, refine_k=2)
     assert {key: on_disk[key] for key in recomputed} == json.loads(json.dumps(recomputed))
-    # ... and straight from the CSVs with g2cl.metrics, for the whole set and one scale.
+    # ... and straight from the CSVs with g2cl.search.metrics, for the whole set and one scale.
     tables = read_tables(tmp_path)
     queries = tables["queries"][["query_id", "location_id", "lon", "lat", "ap"]]
     direct = metrics_from_rankings(tables["rankings"], queries, tables["gallery"],
@@ -210,7 +210,7 @@ def write_dataset(directory, splits=("test", "test", "train")):
     lon = 7.0 + np.arange(3) * 20 / 77_000
     lat = np.full(3, 45.0)
     rows, footprints = [], []
-    for number, (location, x) in enumerate(zip(ids, lon)):
+    for location, x in zip(ids, lon):
         pattern = rng.integers(0, 256, (8, 8, 3))
         views = [("sat", 50, None), ("sat", 100, None), ("uav", None, 80.0)]
         if location == "L0":

@@ -43,12 +43,12 @@ def test_train_denseuav_on_a_generated_tree(tmp_path):
 
 
 @pytest.mark.slow
-def test_train_region_quick_on_the_sample(tmp_path):
-    args = [SAMPLE, "--quick", "--out", tmp_path / "run", "--epochs", "1", "--image-size", "32",
-            "--device", "cpu"]
+def test_train_region_quick_on_the_sample(tmp_path, monkeypatch):
+    args = [SAMPLE, "--quick", "--out", tmp_path / "runs" / "sample", "--epochs", "1",
+            "--image-size", "32", "--device", "cpu"]
     result = _run("train_region.py", *args)
     assert result.returncode == 0, result.stderr
-    run = tmp_path / "run"
+    run = tmp_path / "runs" / "sample"
     metrics = json.loads((run / "eval" / "metrics.json").read_text())
     assert metrics["queries"] > 20 and 0 <= metrics["recall@1"] <= 1
     for name in ("report.md", "eval/results.gpkg", "eval/rankings.csv", "train/last.pt"):
@@ -77,6 +77,39 @@ def test_train_region_quick_on_the_sample(tmp_path):
     again = _run("train_region.py", *args, "--flights", "1")
     assert again.returncode == 0 and "flying" not in again.stderr and "tracking" not in again.stderr
     assert "## Flights over the test split" in (run / "report.md").read_text()
+
+    # The README's Python example runs as it stands in the folder the README's first command
+    # leaves (runs/sample), twice (a rerun replaces its own gallery).
+    monkeypatch.chdir(tmp_path)
+    example = readme_example()
+    for _ in range(2):
+        scope = {}
+        exec(compile(example, "README.md", "exec"), scope)
+        assert len(scope["table"]) == 3 and scope["warnings"] == []
+        assert scope["search_map"].card.selection == scope["engine"].card.selection
+        assert scope["saved"].gallery.card == scope["engine"].card
+    # The run folder is a model for every model command.
+    exported = _g2cl("export", "runs/sample", "--out", "sample.onnx")
+    assert exported.exit_code == 0, exported.output
+    evaluated = _g2cl("evaluate", "--checkpoint", "runs/sample", "--index", "runs/sample/data",
+                      "--out", "eval-again", "--device", "cpu", "-q")
+    assert evaluated.exit_code == 0, evaluated.output
+    assert json.loads(Path("eval-again/metrics.json").read_text())["recall@1"] == metrics["recall@1"]
+
+
+def readme_example() -> str:
+    """The README's Python example: the first python block after its api-example marker."""
+    text = (ROOT / "README.md").read_text()
+    block = text.split("<!-- api-example -->", 1)[1].split("```python", 1)[1]
+    return block.split("```", 1)[0]
+
+
+def _g2cl(*args):
+    from click.testing import CliRunner
+
+    from g2cl.cli import main
+
+    return CliRunner().invoke(main, list(args))
 
 
 def test_train_region_refuses_a_missing_raster(tmp_path):

@@ -34,4 +34,4 @@ def test_importing_the_package_is_light():
 
 def test_an_unknown_name_is_an_attribute_error():
     with pytest.raises(AttributeError, match="no_such_thing"):
-        g2cl.no_such_thing
+        _ = g2cl.no_such_thing

@@ -258,7 +258,7 @@ def test_brighton_photo_registers_near_its_gps_position(tmp_path):
 
 @pytest.mark.slow
 def test_cli_evaluate_register_adds_its_block_and_leaves_retrieval_alone(
-        dataset, tmp_path, checkpoint, one_thread):
+        dataset, tmp_path, checkpoint, one_thread):  # noqa: F811 (the fixture)
     import pyogrio
 
     base = ["evaluate", "--checkpoint", str(checkpoint), "--index", str(dataset),
@@ -303,7 +303,7 @@ def diagonal_crossing(corners_lonlat: np.ndarray) -> np.ndarray:
 
 @pytest.mark.slow
 def test_cli_localise_register_places_images_without_heading_or_altitude(
-        dataset, tmp_path, checkpoint, one_thread):
+        dataset, tmp_path, checkpoint, one_thread):  # noqa: F811 (the fixture)
     """Plain JPEGs with no EXIF: no compass, no altitude prior; SIFT's rotation and scale
     invariance must still place them."""
     index = read_index(dataset)
@@ -329,7 +329,7 @@ def test_cli_localise_register_places_images_without_heading_or_altitude(
 
 
 def test_cli_evaluate_register_names_a_missing_tile_and_writes_nothing(
-        dataset, tmp_path, checkpoint, one_thread):
+        dataset, tmp_path, checkpoint, one_thread):  # noqa: F811 (the fixture)
     import shutil
 
     copy = tmp_path / "data"
@@ -367,7 +367,7 @@ def test_region_report_shows_retrieval_and_registered_estimates_side_by_side(tmp
     assert "| DJI_1.JPG | 9.7 | 1.3 | registered |" in text
 
 
-def test_cli_evaluate_register_refuses_tiles_without_footprints(dataset, tmp_path, checkpoint,
+def test_cli_evaluate_register_refuses_tiles_without_footprints(dataset, tmp_path, checkpoint,  # noqa: F811
                                                                  one_thread):
     import shutil
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from datetime import UTC
 
 import pandas as pd
 import pytest
@@ -234,10 +235,10 @@ def test_the_ortho_look_displaces_the_ground_smoothly_burns_highlights_and_poste
 
 
 def test_start_until_is_the_clock_time_nearest_now_across_midnight():
-    from datetime import datetime, timezone
+    from datetime import datetime
 
     def at(text):
-        return datetime.fromisoformat(text).replace(tzinfo=timezone.utc).timestamp()
+        return datetime.fromisoformat(text).replace(tzinfo=UTC).timestamp()
 
     now = at("2026-12-21T23:30:00")
     assert robust._clock_time("00:20", now) == at("2026-12-22T00:20:00")  # the coming midnight's

@@ -1,4 +1,4 @@
-"""Settings fitted to a region's size (g2cl.sizing), against geometry worked out by hand, and
+"""Settings fitted to a region's size (g2cl.pipeline.sizing), against geometry worked out by hand, and
 the region pipeline on 150 x 150 m and 230 x 250 m windows of the embedded sample orthophoto."""
 
 from __future__ import annotations

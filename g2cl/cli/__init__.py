@@ -19,5 +19,5 @@ COMMANDS = {
 
 @click.group(cls=LazyGroup, commands_spec=COMMANDS)
 @click.version_option(package_name="geotiles-g2cl")
-def main():
+def main() -> None:
     """Train and evaluate G2CL encoders for UAV self-positioning on geotiles datasets."""

@@ -8,49 +8,30 @@ import click
 
 from geotiles.cli import options
 
-from .model_options import (
-    batch_size_option,
-    device_option,
-    engine_option,
-    gallery_split_option,
-    image_size_option,
-    index_option,
-    model_option,
-    open_engine,
-    refine_k_option,
-    register_config,
-    register_options,
-    selection_of,
-    setting_option,
-)
+from . import model_options as opts
 
 
 @click.command(cls=options.Command,
                short_help="Recall@K, AP, SDM@K and localisation error of a model.")
-@model_option()
-@index_option()
+@opts.model_index_options
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Directory for metrics.json, rankings.csv, results.gpkg and plots.")
 @click.option("--gallery", "gallery_dir", type=click.Path(path_type=Path), default=None,
               help="A gallery of this model and index (g2cl gallery build): only the "
                    "queries are embedded.")
-@engine_option
-@setting_option
-@gallery_split_option
+@opts.tiles_options
 @click.option("--query-split", default="test", show_default=True,
               help="Split whose UAV views are the queries (all views when the index has none).")
 @click.option("--depth", type=click.IntRange(min=10), default=100, show_default=True,
               help="Ranks kept per query in rankings.csv.")
-@refine_k_option
-@register_options
-@image_size_option
-@batch_size_option
-@device_option
-@options.overwrite
-@options.quiet
-def evaluate(model, index_dir, out_dir, gallery_dir, engine, setting, gallery_splits,
-             query_split, depth, refine_k, register, matcher, k, image_size, batch_size, device,
-             overwrite, quiet):
+@opts.refine_k_option
+@opts.register_options
+@opts.run_options
+def evaluate(model: Path, index_dir: Path, out_dir: Path, gallery_dir: Path | None,
+             engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
+             query_split: str, depth: int, refine_k: int, register: bool, matcher: str, k: int,
+             image_size: int | None, batch_size: int, device: str, overwrite: bool,
+             quiet: bool) -> None:
     """Rank every query UAV view of --index against all its satellite tiles and score it.
 
     Writes OUT/metrics.json (with per-altitude and per-scale breakdowns), OUT/rankings.csv
@@ -68,7 +49,7 @@ def evaluate(model, index_dir, out_dir, gallery_dir, engine, setting, gallery_sp
     if gallery_dir is not None and (setting is not None or gallery_splits):
         raise click.UsageError("a gallery's tiles were chosen when it was built: --setting and "
                                "--gallery-split go without --gallery")
-    registration = register_config(register, matcher, k)
+    registration = opts.register_config(register, matcher, k)
     check_output(out_dir, overwrite, inputs=[index_dir, model])  # before minutes of embedding
     metrics = _run(model, index_dir, out_dir, gallery_dir, engine, setting, gallery_splits,
                    query_split, depth, refine_k, registration, image_size, batch_size, device,
@@ -91,10 +72,10 @@ def _run(model, index_dir, out_dir, gallery_dir, engine, setting, gallery_splits
         gallery = read_gallery(gallery_dir)
         gallery.check_index(index)
         image_size = gallery.card.image_size
-    model = open_engine(model, engine, device, image_size)
+    model = opts.open_engine(model, engine, device, image_size)
     return run_evaluation(
         model, index, out_dir, gallery=gallery,
-        selection=None if gallery is not None else selection_of(model.card, setting),
+        selection=None if gallery is not None else opts.selection_of(model.card, setting),
         gallery_splits=gallery_splits, query_split=query_split, depth=depth, refine_k=refine_k,
         batch_size=batch_size, overwrite=overwrite, progress=options.show_progress(quiet),
         register=registration)

@@ -22,7 +22,8 @@ from .model_options import image_size_option, model_path
                    "graph embeds, 'uav' for photos, 'satellite' for map tiles. Others embed both.")
 @options.overwrite
 @options.quiet
-def export(model, out_file, image_size, view, overwrite, quiet):
+def export(model: Path, out_file: Path, image_size: int | None, view: str | None,
+           overwrite: bool, quiet: bool) -> None:
     """Export the encoder of MODEL: a checkpoint, a training run folder (its last.pt) or a
     pipeline run folder (its train/last.pt).
 

@@ -8,45 +8,29 @@ import click
 
 from geotiles.cli import options
 
-from .model_options import (
-    batch_size_option,
-    device_option,
-    engine_option,
-    gallery_split_option,
-    image_size_option,
-    index_option,
-    model_option,
-    open_engine,
-    selection_of,
-    setting_option,
-)
+from . import model_options as opts
 
 
 @click.group(short_help="Build a gallery: the map embedded once.")
-def gallery():
+def gallery() -> None:
     """Galleries: the satellite tiles of a dataset embedded once, for localise --gallery."""
 
 
 @gallery.command(cls=options.Command,
                  short_help="Embed a dataset's satellite tiles into a gallery folder.")
-@model_option()
-@index_option()
+@opts.model_index_options
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="The gallery folder to write.")
 @click.option("--float16", is_flag=True, help="Store the embeddings in float16 (half the size).")
 @click.option("--faiss", "faiss_kind", type=click.Choice(["ivfpq", "hnsw"]), default=None,
               help="Also build an approximate faiss index (for galleries of millions of tiles); "
                    "its Recall@1 against exact search is measured and printed.")
-@engine_option
-@setting_option
-@gallery_split_option
-@image_size_option
-@batch_size_option
-@device_option
-@options.overwrite
-@options.quiet
-def build(model, index_dir, out_dir, float16, faiss_kind, engine, setting, gallery_splits,
-          image_size, batch_size, device, overwrite, quiet):
+@opts.tiles_options
+@opts.run_options
+def build(model: Path, index_dir: Path, out_dir: Path, float16: bool, faiss_kind: str | None,
+          engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
+          image_size: int | None, batch_size: int, device: str, overwrite: bool,
+          quiet: bool) -> None:
     """Embed every satellite tile of --index with the encoder of --checkpoint into --out.
 
     The gallery holds the embeddings, each tile's lon/lat, footprint, scale and epoch, and the
@@ -62,8 +46,8 @@ def build(model, index_dir, out_dir, float16, faiss_kind, engine, setting, galle
     from ..search.gallery import build_gallery
 
     index = read_index(index_dir)
-    engine = open_engine(model, engine, device, image_size)
-    meta = build_gallery(engine, index, out_dir, selection=selection_of(engine.card, setting),
+    engine = opts.open_engine(model, engine, device, image_size)
+    meta = build_gallery(engine, index, out_dir, selection=opts.selection_of(engine.card, setting),
                          splits=gallery_splits, float16=float16, faiss_kind=faiss_kind,
                          batch_size=batch_size, overwrite=overwrite, inputs=inputs,
                          progress=options.show_progress(quiet))

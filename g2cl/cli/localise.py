@@ -9,25 +9,14 @@ import click
 
 from geotiles.cli import options
 
+from . import model_options as opts
 from .maps import open_map
-from .model_options import (
-    batch_size_option,
-    device_option,
-    engine_option,
-    gallery_split_option,
-    image_size_option,
-    index_option,
-    model_option,
-    register_config,
-    register_options,
-    setting_option,
-)
 
 
 @click.command(cls=options.Command, short_help="Estimate where UAV images were taken.")
 @click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path))
-@model_option(required=False, extra=" [default, with --gallery: the model that built it]")
-@index_option(required=False, help="Dataset directory whose satellite tiles are embedded at "
+@opts.model_option(required=False, extra=" [default, with --gallery: the model that built it]")
+@opts.index_option(required=False, help="Dataset directory whose satellite tiles are embedded at "
                                     "every call (with --gallery: its index, whose tile images "
                                     "--register matches).")
 @click.option("--gallery", "gallery_dir", type=click.Path(path_type=Path), default=None,
@@ -50,18 +39,16 @@ from .model_options import (
 @click.option("--refine-k", type=click.IntRange(min=1), default=1, show_default=True,
               help="The estimate is the similarity-weighted mean of this many best tile centres "
                    "(1: the best tile's centre, the better estimate in our evaluations).")
-@register_options
-@engine_option
-@setting_option
-@gallery_split_option
-@image_size_option
-@batch_size_option
-@device_option
-@options.overwrite
-@options.quiet
-def localise(images, model, index_dir, gallery_dir, out_file, top_k, headings, unrotated, near,
-             radius_m, exact, refine_k, register, matcher, k, engine, setting, gallery_splits,
-             image_size, batch_size, device, overwrite, quiet):
+@opts.register_options
+@opts.tiles_options
+@opts.run_options
+def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | None,
+             gallery_dir: Path | None, out_file: Path, top_k: int, headings: float | None,
+             unrotated: bool, near: tuple[float, float] | None, radius_m: float | None,
+             exact: bool, refine_k: int, register: bool, matcher: str, k: int,
+             engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
+             image_size: int | None, batch_size: int, device: str, overwrite: bool,
+             quiet: bool) -> None:
     """Localise each IMAGE (a file, or a folder of images) against --gallery or --index.
 
     For every image: the estimated lon/lat (the best tile's centre), the --top-k best
@@ -80,7 +67,7 @@ def localise(images, model, index_dir, gallery_dir, out_file, top_k, headings, u
     _check_choices(index_dir, gallery_dir, model, near, radius_m, register, setting,
                    gallery_splits)
     paths = image_files(images)  # the cheap checks first: no model is loaded for a typo
-    registration = register_config(register, matcher, k)
+    registration = opts.register_config(register, matcher, k)
     check_destination(out_file, [p for p in (*images, index_dir, gallery_dir, model) if p],
                       overwrite=overwrite, folder=False)
     from ..deploy.fixes import check_fix_suffix, write_fixes

@@ -3,11 +3,20 @@ gallery (with its index where the tiles' images are needed), and the engine that
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import TYPE_CHECKING
+
 from .model_options import open_engine, selection_of
 
+if TYPE_CHECKING:
+    from ..deploy.engines import Engine
+    from ..search.map import SearchMap
 
-def open_map(model, index_dir, gallery_dir, engine: str | None, device: str, setting,
-             gallery_splits, image_size, batch_size: int, quiet: bool, register: bool = False):
+
+def open_map(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
+             engine: str | None, device: str, setting: int | None,
+             gallery_splits: tuple[str, ...], image_size: int | None, batch_size: int,
+             quiet: bool, register: bool = False) -> tuple[Engine, SearchMap]:
     """(engine, :class:`g2cl.search.map.SearchMap`). With a gallery and no model, the model
     the gallery names (where it was when the gallery was built). ``register``: the map must
     hold the tiles' images, which a gallery needs its index for."""

@@ -5,19 +5,29 @@ after seconds of loading torch."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
+from geotiles.cli import options
 from geotiles.cli.settings import setting_options
 from geotiles.limits import MAX_IMAGE_SIZE
 
 from ..position.settings import RegisterConfig
 
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from click.decorators import FC
+
+    from ..deploy.engines import Engine
+    from ..model.card import ModelCard, Selection
+
 MODEL_HELP = ("The model: a checkpoint, a training run folder (its last.pt), a pipeline run "
               "folder (its train/last.pt) or an exported .onnx (run by onnxruntime, no torch).")
 
 
-def model_option(required: bool = True, extra: str = ""):
+def model_option(required: bool = True, extra: str = "") -> Callable[[FC], FC]:
     return click.option("--checkpoint", "model", required=required,
                         type=click.Path(path_type=Path), help=MODEL_HELP + extra)
 
@@ -54,12 +64,13 @@ refine_k_option = click.option(
 )
 
 
-def index_option(required: bool = True, help: str = "Dataset directory (or its index.gpkg)."):
+def index_option(required: bool = True,
+                 help: str = "Dataset directory (or its index.gpkg).") -> Callable[[FC], FC]:
     return click.option("--index", "index_dir", required=required,
                         type=click.Path(path_type=Path), help=help)
 
 
-def register_options(command):
+def register_options(command: FC) -> FC:
     """--register and the registration settings (:class:`RegisterConfig`'s matcher and k)."""
     command = setting_options(RegisterConfig, ["matcher", "k"])(command)
     return click.option(
@@ -81,7 +92,8 @@ def model_path(model: Path | None) -> Path | None:
     return None if model is None else model_file(model)
 
 
-def open_engine(model: Path, engine: str | None, device: str, image_size: int | None = None):
+def open_engine(model: Path, engine: str | None, device: str,
+                image_size: int | None = None) -> Engine:
     """The engine of ``model`` (:func:`g2cl.deploy.engines.load_engine`) on ``device``."""
     from ..deploy.engines import load_engine
 
@@ -92,8 +104,27 @@ def open_engine(model: Path, engine: str | None, device: str, image_size: int | 
     return load_engine(model, engine, device=resolve_device(device), image_size=image_size)
 
 
-def selection_of(card, setting: int | None):
+def selection_of(card: ModelCard, setting: int | None) -> Selection:
     """The model's selection with --setting where given."""
     from ..model.card import Selection
 
     return Selection.of(card, setting=setting)
+
+
+def _stacked(*decorators):
+    def decorate(command):
+        for decorator in reversed(decorators):
+            command = decorator(command)
+        return command
+
+    return decorate
+
+
+# How a model command runs (--engine, --image-size, --batch-size, --device) and what it may
+# replace and print (--overwrite, --quiet).
+run_options = _stacked(engine_option, image_size_option, batch_size_option, device_option,
+                       options.overwrite, options.quiet)
+# The model and the dataset: --checkpoint, --index.
+model_index_options = _stacked(model_option(), index_option())
+# The gallery's tiles of an index: --setting, --gallery-split.
+tiles_options = _stacked(setting_option, gallery_split_option)

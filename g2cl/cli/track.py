@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -10,28 +11,17 @@ from geotiles.cli import options
 from geotiles.cli.settings import pop_settings, setting_options
 
 from ..position.settings import REGISTERED_SIGMA_M, TrackConfig
+from . import model_options as opts
 from .maps import open_map
-from .model_options import (
-    batch_size_option,
-    device_option,
-    engine_option,
-    image_size_option,
-    index_option,
-    model_option,
-    register_config,
-    register_options,
-    setting_option,
-)
 
 
 @click.command(cls=options.Command, short_help="Position a whole flight: filtered and smoothed tracks.")
-@model_option(required=False, extra=" [default, with --gallery: the model that built it]")
-@index_option(required=False, help="Dataset directory: its satellite tiles are embedded at every "
+@opts.model_option(required=False, extra=" [default, with --gallery: the model that built it]")
+@opts.index_option(required=False, help="Dataset directory: its satellite tiles are embedded at every "
                                     "call (unless --gallery), its simulated flights tracked.")
 @click.option("--gallery", "gallery_dir", type=click.Path(path_type=Path), default=None,
               help="A gallery from g2cl gallery build: only the frames are embedded. With "
                    "--index, the gallery's own index (its flights, its tiles' images).")
-@engine_option
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Folder for track.csv, track.gpkg, track.gpx, track.png and metrics.json.")
 @click.option("--sequence", "sequence_ids", multiple=True,
@@ -46,20 +36,19 @@ from .model_options import (
 @click.option("--start", callback=options.lonlat, default=None,
               help="LON,LAT of the first frame [default: no prior, anywhere on the grid].")
 @setting_options(TrackConfig)
-@register_options
+@opts.register_options
 @click.option("--register-sigma", type=options.finite(min=0, min_open=True),
               default=REGISTERED_SIGMA_M, show_default=True,
               help="Sigma in metres of a registered fix in the filter (the registration errors "
                    "measured in benchmarks/results/register_*.md).")
-@setting_option
-@image_size_option
-@batch_size_option
-@device_option
-@options.overwrite
-@options.quiet
-def track(model, index_dir, gallery_dir, engine, out_dir, sequence_ids, photo_dir, interval,
-          frames_csv, start, register, matcher, k, register_sigma, setting, image_size,
-          batch_size, device, overwrite, quiet, **settings):
+@opts.setting_option
+@opts.run_options
+def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
+          engine: str | None, out_dir: Path, sequence_ids: tuple[str, ...],
+          photo_dir: Path | None, interval: float | None, frames_csv: Path | None,
+          start: tuple[float, float] | None, register: bool, matcher: str, k: int,
+          register_sigma: float, setting: int | None, image_size: int | None, batch_size: int,
+          device: str, overwrite: bool, quiet: bool, **settings: Any) -> None:
     """Filter (online) and smooth (after the flight) the positions of a flight's frames.
 
     Each frame is retrieved against the satellite tiles of --index, or of --gallery (the map
@@ -82,7 +71,7 @@ def track(model, index_dir, gallery_dir, engine, out_dir, sequence_ids, photo_di
     _check_choices(index_dir, gallery_dir, model, photo_dir, frames_csv, sequence_ids,
                    interval, setting, register)
     config = TrackConfig(**pop_settings(TrackConfig, settings))
-    registration = register_config(register, matcher, k)
+    registration = opts.register_config(register, matcher, k)
     sequences = _frames_from_files(photo_dir, frames_csv, interval)  # before the model loads
     inputs = [p for p in (index_dir, gallery_dir, model, photo_dir, frames_csv) if p is not None]
     check_destination(out_dir, inputs, overwrite=overwrite)

@@ -5,6 +5,7 @@ default are the option's."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -41,7 +42,9 @@ def _settings(pairs: tuple[str, ...]) -> dict[str, str]:
               help="A TrainConfig setting by name, e.g. --set parts=P,GS; repeatable.")
 @options.overwrite
 @options.quiet
-def train(index, out, config_file, resume, stop_after, pairs, overwrite, quiet, **settings):
+def train(index: Path | None, out: Path | None, config_file: Path | None, resume: Path | None,
+          stop_after: int | None, pairs: tuple[str, ...], overwrite: bool, quiet: bool,
+          **settings: Any) -> None:
     """Train a G2CL encoder on the 'train' locations of INDEX, validating on its 'val' ones.
 
     Writes the resolved config to OUT/config.yaml, one row per epoch to OUT/metrics.csv

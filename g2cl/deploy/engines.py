@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,6 +24,11 @@ from geotiles.errors import InputError
 
 from ..model.card import VIEWS, ModelCard
 from ..model.checkpoint import is_onnx, model_file
+
+if TYPE_CHECKING:  # torch loads with a checkpoint, never with an ONNX model
+    from numpy.typing import ArrayLike
+
+    from ..model.encoder import Encoder
 
 ENGINES = ("torch", "onnx")
 
@@ -39,12 +46,13 @@ class Engine:
     source: Path | None = None
 
     @classmethod
-    def from_encoder(cls, encoder, card: ModelCard, device: str = "cpu") -> Engine:
+    def from_encoder(cls, encoder: Encoder, card: ModelCard, device: str = "cpu") -> Engine:
         """An engine of a torch encoder held in memory (a notebook, a test), with its card."""
         return cls("torch", card, encoder, device)
 
-    def embed_files(self, paths, *, headings=None, batch_size: int = 64,
-                    progress: bool = False, view: str | None = None) -> np.ndarray:
+    def embed_files(self, paths: Iterable[str | os.PathLike], *, headings: ArrayLike | None = None,
+                    batch_size: int = 64, progress: bool = False,
+                    view: str | None = None) -> np.ndarray:
         """(N, D) float32 embeddings of image files, each decoded and resized exactly as in
         training (:func:`g2cl.model.images.load_resized`), turned north-up by its heading (NaN:
         as is). ``view``: what the files are, "satellite" (tiles) or "uav" (photos, frames); a

@@ -11,6 +11,7 @@ import json
 import os
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
@@ -22,13 +23,16 @@ from ..model.card import CARD_KEY, VIEWS
 from ..model.checkpoint import load_model
 from .onnx import INPUT_NAME, OUTPUT_NAME
 
+if TYPE_CHECKING:
+    from ..model.encoder import Encoder
+
 OPSET = 17
 
 
 class UInt8Encoder(nn.Module):
     """uint8 (N, S, S, 3) RGB -> unit-norm float32 embeddings, the preprocessing in the graph."""
 
-    def __init__(self, encoder, view: str | None = None):
+    def __init__(self, encoder: Encoder, view: str | None = None):
         super().__init__()
         self.encoder = encoder
         self.view = view

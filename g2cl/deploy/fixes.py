@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-
 from typing import TYPE_CHECKING
 
 import pandas as pd
@@ -27,11 +26,7 @@ if TYPE_CHECKING:  # GIS formats only: a CSV of fixes needs neither geopandas no
 
 WGS84 = "EPSG:4326"  # geotiles.index.CRS, named here to keep the index reader unloaded
 FIX_SUFFIXES = (".csv", ".geojson", ".gpx", ".gpkg")
-
-
 FIXES_LAYER = "fixes"
-
-
 GPX_COLUMNS = ("confidence", "stage", "top1_tile_id", "location_1", "score_1", "heading_deg",
                "gps_lon", "gps_lat", "error_m")
 

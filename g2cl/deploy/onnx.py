@@ -34,7 +34,7 @@ FORMER_KEYS = ("checkpoint_sha256", "backbone", "image_size", "embed_dim", "tau"
 FORMER_OPTIONAL = ("scales", "altitudes", "photometric")
 
 
-def parse_metadata(props: dict[str, str], path) -> dict:
+def parse_metadata(props: dict[str, str], path: str | os.PathLike | None) -> dict:
     """The g2cl metadata of an export from its string properties: ``card`` (a
     :class:`ModelCard`) and :data:`EXTRA_KEYS`; InputError naming ``path`` otherwise."""
     try:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import geopandas as gpd
 import numpy as np
@@ -30,13 +31,12 @@ from geotiles.outputs import staged_folder
 from ..evaluation.plots import new_figure
 from ..evaluation.tables import write_csv, write_json
 
+if TYPE_CHECKING:
+    from ..search.map import SearchMap
+
 TRACK_FILES = {"frames": "track.csv", "gpkg": "track.gpkg", "gpx": "track.gpx",
                "plot": "track.png", "metrics": "metrics.json"}
-
-
 ESTIMATES = ("raw", "filtered", "smoothed", "true")
-
-
 _COLOURS = {"raw": "tab:red", "filtered": "tab:orange", "smoothed": "tab:blue", "true": "white"}
 
 
@@ -68,8 +68,8 @@ def write_gpx(frames: pd.DataFrame, path: str | os.PathLike) -> None:
     pyogrio.write_dataframe(points, path, layer="track_points", driver="GPX")
 
 
-def plot_track(path, frames: pd.DataFrame, gallery: gpd.GeoDataFrame, root: Path | None,
-               margin_m: float = 30.0) -> None:
+def plot_track(path: str | os.PathLike, frames: pd.DataFrame, gallery: gpd.GeoDataFrame,
+               root: Path | None, margin_m: float = 30.0) -> None:
     """The estimates of every sequence over the satellite tiles (one scale and epoch) near them:
     their images under ``root``, or their outlines without one (a gallery alone)."""
     plt, figure, axes = new_figure()
@@ -94,7 +94,7 @@ def plot_track(path, frames: pd.DataFrame, gallery: gpd.GeoDataFrame, root: Path
             with Image.open(root / tile["location"]) as image:
                 axes.imshow(np.asarray(image.convert("RGB")), extent=(x0, x1, y0, y1),
                             interpolation="bilinear")
-        for sequence_id, rows in frames.groupby("sequence_id", sort=False):
+        for _, rows in frames.groupby("sequence_id", sort=False):
             for name in ESTIMATES:
                 xy = rows[[f"{name}_lon", f"{name}_lat"]].to_numpy(np.float64)
                 if not np.isfinite(xy).all():
@@ -118,7 +118,7 @@ def plot_track(path, frames: pd.DataFrame, gallery: gpd.GeoDataFrame, root: Path
 
 
 def write_track(out_dir: str | os.PathLike, frames: pd.DataFrame, metrics: dict,
-                search_map) -> dict:
+                search_map: SearchMap) -> dict:
     """Write every output (module notes) of a track over ``search_map`` (the frames and
     metrics of :func:`g2cl.position.track.track_sequences`) into ``out_dir``, metrics.json
     last; returns its content."""

@@ -29,7 +29,9 @@ Flights: when the index holds simulated flights over the query split, each is al
 from __future__ import annotations
 
 import os
+from collections.abc import Collection
 from dataclasses import asdict
+from typing import TYPE_CHECKING
 
 import geopandas as gpd
 import numpy as np
@@ -37,7 +39,7 @@ import pandas as pd
 
 from geotiles.index import Index
 
-from ..model.card import Selection
+from ..model.card import ModelCard, Selection
 from ..position.settings import TrackConfig
 from ..search.map import SearchMap
 from ..search.metrics import average_precision, rankings_frame
@@ -48,6 +50,13 @@ from .files import check_output, write_evaluation
 from .flights import flights_block, flights_of_split, track_flights
 from .registered import register_evaluation
 from .summary import RANKING_DEPTH, REFINE_K, Evaluation, scale_key, summarise
+
+if TYPE_CHECKING:
+    import torch
+
+    from ..model.protocols import Embedder
+    from ..position.settings import RegisterConfig
+    from ..search.gallery import Gallery
 
 
 def _rank(query_features, gallery_features, query_locations, gallery: pd.DataFrame, depth,
@@ -65,22 +74,22 @@ def _rank(query_features, gallery_features, query_locations, gallery: pd.DataFra
 
 def evaluate_features(
     queries: pd.DataFrame,
-    query_features,
+    query_features: np.ndarray | torch.Tensor,
     gallery: gpd.GeoDataFrame,
-    gallery_features,
+    gallery_features: np.ndarray | torch.Tensor,
     locations: pd.DataFrame,
     *,
     temperature: float,
     depth: int = RANKING_DEPTH,
     refine_k: int = REFINE_K,
     confidence_k: int = CONFIDENCE_K,
-    device=None,
+    device: str | torch.device | None = None,
 ) -> Evaluation:
     """Rank, score and localise every query from its features (no images, no encoder).
 
     ``queries`` as :func:`query_views` makes it, ``gallery`` as :func:`gallery_tiles` makes
     it, both in the row order of their features; ``locations``: ``location_id, lon, lat``.
-    ``temperature`` is the softmax temperature of the confidence (see :mod:`g2cl.localise`).
+    ``temperature`` is the softmax temperature of the confidence (see :mod:`g2cl.position.localise`).
     """
     queries = queries.reset_index(drop=True).copy()
     gallery = gallery.reset_index(drop=True)
@@ -132,11 +141,13 @@ def _predictions(queries, gallery, found, *, refine_k, temperature, confidence_k
     })
 
 
-def evaluate(engine, index: Index, out_dir: str | os.PathLike, *, gallery=None,
-             selection: Selection | None = None, gallery_splits=None,
+def evaluate(engine: Embedder, index: Index, out_dir: str | os.PathLike, *,
+             gallery: Gallery | None = None, selection: Selection | None = None,
+             gallery_splits: Collection[str] | None = None,
              query_split: str = QUERY_SPLIT, depth: int = RANKING_DEPTH,
              refine_k: int = REFINE_K, batch_size: int = 64, overwrite: bool = False,
-             progress: bool = False, register=None, track: TrackConfig | None = None) -> dict:
+             progress: bool = False, register: RegisterConfig | None = None,
+             track: TrackConfig | None = None) -> dict:
     """Embed the query and gallery images of ``index`` with ``engine``
     (:func:`g2cl.deploy.engines.load_engine`), evaluate, write ``out_dir``.
 
@@ -186,8 +197,9 @@ def evaluate(engine, index: Index, out_dir: str | os.PathLike, *, gallery=None,
     return write_evaluation(evaluation, out_dir, context, index.image_path)
 
 
-def evaluation_context(card, queries: pd.DataFrame, gallery: pd.DataFrame,
-                       used_split: str | None, selection: Selection, gallery_splits,
+def evaluation_context(card: ModelCard, queries: pd.DataFrame, gallery: pd.DataFrame,
+                       used_split: str | None, selection: Selection,
+                       gallery_splits: Collection[str] | None,
                        refine_k: int) -> dict:
     """What metrics.json records beside the metrics: how the queries and the gallery were
     chosen, the estimate, the confidence and the model's image size."""

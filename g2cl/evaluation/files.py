@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import pandas as pd
@@ -16,29 +17,24 @@ from ..search.metrics import recall_at_k
 from .flights import FLIGHTS_FILE
 from .plots import plot_error_cdf, plot_error_map, plot_recall_curve
 from .results import results_layers, write_results_gpkg
-from .tables import write_csv, write_json
 from .summary import REFINE_K, Evaluation, summarise
+from .tables import write_csv, write_json
 
 METRICS_FILE = "metrics.json"
-
-
 RESULTS_FILE = "results.gpkg"
-
-
 PLOT_FILES = ("errors_map.png", "error_cdf.png", "recall_at_k.png")
-
-
 _ID_COLUMNS = {"query_id": str, "tile_id": str, "location_id": str}
 
 
-def check_output(out_dir: str | os.PathLike, overwrite: bool, inputs=()) -> Path:
+def check_output(out_dir: str | os.PathLike, overwrite: bool,
+                 inputs: Iterable[str | os.PathLike] = ()) -> Path:
     """The output directory after the ownership rules (:mod:`geotiles.outputs`); makes nothing:
     the evaluation is built in a staging folder and appears whole, or not at all."""
     return check_destination(out_dir, inputs, overwrite=overwrite)
 
 
 def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context: dict,
-                     image_path=None) -> dict:
+                     image_path: Callable[[str], Path] | None = None) -> dict:
     """Write every output into ``out_dir``; returns the metrics.json content.
 
     ``context`` (how the sets were chosen) is added to metrics.json beside the metrics;

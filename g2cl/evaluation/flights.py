@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Collection
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -39,6 +41,9 @@ from ..position.track import (
 )
 from ..search.map import SearchMap
 from ..search.positions import WITHIN_RULE, error_summary, position_errors
+
+if TYPE_CHECKING:
+    from ..model.protocols import Embedder
 
 FLIGHTS_FILE = "flights.csv"
 WORST_KEY = f"worst_after_{AFTER_FRAMES}_m"
@@ -62,7 +67,8 @@ def flights_of_split(index: Index, split: str | None) -> tuple[list[Sequence], l
     return (index_sequences(index, kept) if kept else []), left_out
 
 
-def track_flights(engine, search_map: SearchMap, sequences, config: TrackConfig, *,
+def track_flights(engine: Embedder, search_map: SearchMap, sequences: Collection[Sequence],
+                  config: TrackConfig, *,
                   batch_size: int = 64, progress: bool = False) -> pd.DataFrame:
     """flights.csv: one row per frame of every flight, tracked over ``search_map``
     (:func:`g2cl.position.track.track_sequences`), with each estimate's error."""

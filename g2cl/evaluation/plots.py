@@ -2,14 +2,24 @@
 
 from __future__ import annotations
 
+import os
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
+
 import geopandas as gpd
 import numpy as np
 import pandas as pd
 
 from geotiles.geodesy import local_metres
 
+if TYPE_CHECKING:  # matplotlib loads only where a plot is drawn
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
-def new_figure():
+
+def new_figure() -> tuple[ModuleType, Figure, Axes]:
     # Imported here: matplotlib is slow to import and only the plotting commands need it, and
     # the Agg backend works without a display (CI, servers).
     import matplotlib
@@ -24,8 +34,8 @@ def new_figure():
 BACKDROP_PX = 1000
 
 
-def plot_error_map(path, predictions: pd.DataFrame, gallery: gpd.GeoDataFrame,
-                   image_path=None, margin_m: float = 30.0) -> None:
+def plot_error_map(path: str | os.PathLike, predictions: pd.DataFrame, gallery: gpd.GeoDataFrame,
+                   image_path: Callable[[str], Path] | None = None, margin_m: float = 30.0) -> None:
     """Each query's true position and its top-1 estimate (the best tile's centre: what
     `g2cl localise` gives by default, the better estimate in our evaluations), joined by a line
     coloured by the error, over the satellite imagery, with a scale bar in metres.
@@ -135,7 +145,8 @@ def _tile_mosaic(tiles: pd.DataFrame, image_path, low, high) -> np.ndarray | Non
     return canvas if canvas[..., 3].any() else None
 
 
-def plot_error_cdf(path, errors_m: dict[str, np.ndarray], marks_m=(5, 10, 20, 50)) -> None:
+def plot_error_cdf(path: str | os.PathLike, errors_m: dict[str, np.ndarray],
+                   marks_m: Iterable[float] = (5, 10, 20, 50)) -> None:
     """Share of queries localised within x metres, one curve per estimate."""
     plt, figure, axes = new_figure()
     try:
@@ -156,7 +167,7 @@ def plot_error_cdf(path, errors_m: dict[str, np.ndarray], marks_m=(5, 10, 20, 50
         plt.close(figure)
 
 
-def plot_recall_curve(path, recall: dict[int, float]) -> None:
+def plot_recall_curve(path: str | os.PathLike, recall: dict[int, float]) -> None:
     plt, figure, axes = new_figure()
     try:
         ks = sorted(recall)

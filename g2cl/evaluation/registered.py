@@ -8,7 +8,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:  # for annotations; the functions that use pandas import it themselves
+    import geopandas as gpd
     import pandas as pd
+
+    from ..position.settings import RegisterConfig
 import pandas as pd
 
 from geotiles.index import Index
@@ -17,16 +20,12 @@ from ..position.views import TIMING_COLUMNS
 from .summary import Evaluation
 
 REGISTERED_FILE = "registered.csv"
-
-
 REGISTERED_WITHIN_M = (1, 2, 5, 10, 20, 50)
-
-
 RERANKED_RECALL_KS = (1, 5)
 
 
-def registered_table(queries, gallery, ranked_rows: np.ndarray, registrations,
-                     recall_depth: int) -> pd.DataFrame:
+def registered_table(queries: pd.DataFrame, gallery: pd.DataFrame, ranked_rows: np.ndarray,
+                     registrations: pd.DataFrame, recall_depth: int) -> pd.DataFrame:
     """One row per query of registered.csv: truth, the estimate and where it came from
     (``source``: 'registered', or 'retrieval top-1' when nothing registered), the fit, the
     re-ranked locations (the first ``recall_depth``) and the stage timings.
@@ -80,7 +79,7 @@ def _reranked(head: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return np.concatenate([np.asarray(head), rows[len(head):]])
 
 
-def registered_metrics(table, *, k: int, matcher: str) -> dict:
+def registered_metrics(table: pd.DataFrame, *, k: int, matcher: str) -> dict:
     """The `registered` block of metrics.json from registered.csv's table alone."""
     from ..search.positions import error_summary
 
@@ -107,7 +106,7 @@ def registered_metrics(table, *, k: int, matcher: str) -> dict:
     return block
 
 
-def registered_layer(table):
+def registered_layer(table: pd.DataFrame) -> gpd.GeoDataFrame:
     """results.gpkg's `registered` layer: each query's final estimate as a point, with the
     source that gave it."""
     import geopandas as gpd
@@ -121,8 +120,8 @@ def registered_layer(table):
                             geometry=gpd.points_from_xy(table["lon"], table["lat"]), crs=CRS)
 
 
-def register_evaluation(evaluation: Evaluation, index: Index, config, *, north_up: bool,
-                        progress: bool) -> None:
+def register_evaluation(evaluation: Evaluation, index: Index, config: RegisterConfig, *,
+                        north_up: bool, progress: bool) -> None:
     """Register every query against its top-k tiles: ``evaluation.registered`` and the
     ``registered`` block of its metrics (the retrieval metrics stay as they are)."""
     from ..position.views import TileCache, register_queries, uav_views

@@ -17,8 +17,6 @@ from shapely.geometry import LineString
 from geotiles.index import CRS
 
 RESULT_LAYERS = ("queries", "predictions", "errors", "gallery")
-
-
 # Columns of the predictions table that :func:`results_layers` turns into layers.
 PREDICTION_COLUMNS = (
     "query_id", "location_id", "altitude_m", "true_lon", "true_lat", "lon", "lat",
@@ -76,8 +74,6 @@ LAYER_STYLES = {
     "errors": ("line", "227,26,28,180", 0.4),  # truth -> estimate
     "gallery": ("fill", "120,120,120,255", 0.2),  # tile footprints, outline only
 }
-
-
 _SYMBOL_LAYER = {"marker": "SimpleMarker", "line": "SimpleLine", "fill": "SimpleFill"}
 
 

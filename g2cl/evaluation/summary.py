@@ -11,8 +11,6 @@ import pandas as pd
 from ..search.metrics import metrics_from_rankings
 
 RANKING_DEPTH = 100
-
-
 REFINE_K = 5
 
 
@@ -31,7 +29,7 @@ class Evaluation:
     flights: pd.DataFrame | None = None  # flights.csv, when the index holds flights to track
 
 
-def scale_key(scale) -> str:
+def scale_key(scale: float) -> str:
     return str(int(scale))
 
 
@@ -43,8 +41,9 @@ def _numeric_first(key: str):
     return (0, int(key)) if key != "unknown" else (1, 0)
 
 
-def summarise(rankings, queries, gallery, locations, scale_rankings, *, refine_k=REFINE_K,
-              refine_temperature=None) -> dict:
+def summarise(rankings: pd.DataFrame, queries: pd.DataFrame, gallery: pd.DataFrame,
+              locations: pd.DataFrame, scale_rankings: dict[str, pd.DataFrame], *,
+              refine_k: int = REFINE_K, refine_temperature: float | None = None) -> dict:
     """All metrics, with the per-altitude and per-scale breakdowns, from the written tables.
 
     The one function that both :func:`evaluate_features` and :func:`recompute_metrics` call,

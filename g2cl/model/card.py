@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 from geotiles.errors import InputError
 
@@ -38,7 +40,8 @@ class Selection:
     altitudes: tuple[float, ...] | None = None  # UAV altitudes in metres
 
     @classmethod
-    def of(cls, config, **changes) -> Selection:
+    def of(cls, config: object,
+           **changes: int | tuple[int, ...] | tuple[float, ...] | None) -> Selection:
         """The selection of a training config (or a card's), with ``changes`` (a command's
         ``setting``) where they are not None."""
         source = getattr(config, "selection", config)
@@ -52,7 +55,7 @@ class Selection:
                 "altitudes": None if self.altitudes is None else list(self.altitudes)}
 
     @classmethod
-    def from_dict(cls, values, source=None) -> Selection:
+    def from_dict(cls, values: object, source: str | os.PathLike | None = None) -> Selection:
         if values is None:
             return cls()
         if not isinstance(values, dict):
@@ -74,6 +77,16 @@ def _numbers(values, kind, name: str, source):
         raise InputError(source, f"model card: selection {name} must be a list of numbers, "
                                  f"not {values!r}")
     return tuple(kind(v) for v in values)
+
+
+class CardSettings(Protocol):
+    """What :meth:`ModelCard.from_settings` reads of a training run's settings (a
+    :class:`g2cl.train.config.TrainConfig`, or the settings a checkpoint's config rebuilds):
+    these, and ``batch_norm``, ``photometric`` and the selection's fields where it has them."""
+
+    backbone: str
+    tau: float
+    north_up: bool
 
 
 @dataclass(frozen=True)
@@ -111,7 +124,7 @@ class ModelCard:
         """Whether tiles and photos are embedded with their own batch-norm statistics."""
         return self.batch_norm == "per-view"
 
-    def check(self, source=None) -> None:
+    def check(self, source: str | os.PathLike | None = None) -> None:
         """Refuse a card no model could have: one :class:`InputError` naming the field."""
         problems = []
         if not isinstance(self.backbone, str) or not self.backbone:
@@ -137,7 +150,7 @@ class ModelCard:
         if problems:
             raise InputError(source, f"model card: {problems[0]}")
 
-    def replace(self, **changes) -> ModelCard:
+    def replace(self, **changes: Any) -> ModelCard:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
@@ -147,7 +160,7 @@ class ModelCard:
         return values
 
     @classmethod
-    def from_dict(cls, values, source=None) -> ModelCard:
+    def from_dict(cls, values: object, source: str | os.PathLike | None = None) -> ModelCard:
         """A card read back from JSON (a checkpoint, an export, a gallery), checked; every fault
         is one :class:`InputError` naming ``source``."""
         if not isinstance(values, dict):
@@ -165,7 +178,7 @@ class ModelCard:
             raise InputError(source, exc.problem) from None
 
     @classmethod
-    def from_settings(cls, settings, *, embed_dim: int, image_size: int,
+    def from_settings(cls, settings: CardSettings, *, embed_dim: int, image_size: int,
                       checkpoint_sha256: str | None = None) -> ModelCard:
         """The card of a model trained with ``settings`` (a :class:`g2cl.train.config.TrainConfig`
         or anything with its fields), whose network came out ``embed_dim`` wide and was fed

@@ -16,11 +16,18 @@ import hashlib
 import os
 from pathlib import Path
 from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 from geotiles.errors import InputError
 
 from .backbones import BACKBONES, load_failure
 from .card import BATCH_NORM, CARD_KEY, PHOTOMETRIC, ModelCard
+
+if TYPE_CHECKING:  # torch loads with a checkpoint, never with a card or an ONNX model
+    import torch
+    from torch import nn
+
+    from .encoder import Encoder
 
 CHECKPOINT_FORMAT = 1
 REQUIRED_KEYS = ("format", "model", "optimizer", "scheduler", "epoch", "config", "rng_state")
@@ -60,7 +67,7 @@ def is_onnx(path: str | os.PathLike) -> bool:
     return Path(path).suffix.lower() == ONNX_SUFFIX
 
 
-def read_checkpoint(path: str | os.PathLike, device="cpu") -> dict:
+def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
     """The raw content of a checkpoint file (``path``: as :func:`model_file` resolves it),
     checked for the keys and the format this version reads; ``content["path"]`` is the file."""
     import torch
@@ -84,7 +91,7 @@ def read_checkpoint(path: str | os.PathLike, device="cpu") -> dict:
     return content
 
 
-def architecture(config: dict, source) -> SimpleNamespace:
+def architecture(config: dict, source: str | os.PathLike | None) -> SimpleNamespace:
     """The settings that rebuild a checkpoint's network (backbone, projection size, photometric
     and batch-norm modes) and its card's (tau, north-up, image size, the selection), checked.
     Checkpoints older than the photometric setting fed their backbone the images as they were."""
@@ -124,7 +131,8 @@ def checkpoint_card(content: dict, embed_dim: int, input_size: int,
                                    checkpoint_sha256=sha256)
 
 
-def load_model(path: str | os.PathLike, device="cpu"):
+def load_model(path: str | os.PathLike,
+               device: str | torch.device = "cpu") -> tuple[Encoder, ModelCard]:
     """(encoder, card) of the checkpoint that ``path`` names (:func:`model_file`): the trained
     encoder in eval mode on ``device``, and its :class:`~g2cl.model.card.ModelCard` with the
     file's sha256."""
@@ -141,7 +149,7 @@ def load_model(path: str | os.PathLike, device="cpu"):
     return encoder.to(device).eval(), card
 
 
-def check_weights_fit(model, state: dict, path: Path, backbone: str) -> None:
+def check_weights_fit(model: nn.Module, state: dict, path: Path, backbone: str) -> None:
     """One line saying how a state dict fails to fit ``model`` (torch lists every key)."""
     import torch
 

@@ -1,10 +1,12 @@
-"""A region run's settings fitted to its size (g2cl.sizing): the ground geometry to the
+"""A region run's settings fitted to its size (g2cl.pipeline.sizing): the ground geometry to the
 orthophoto before cutting, the training budget to the map's resolution against the views', the
 batch and the epochs to the training locations the split left, and the section of report.md
 that says what was chosen and why."""
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterable
 from dataclasses import replace
 from pathlib import Path
 
@@ -22,7 +24,7 @@ from .sizing import Camera, Geometry, fit_geometry, fit_training, with_geometry
 GEOMETRY_OPTIONS = ("size_m", "spacing_m", "altitudes_m", "buffer_m")
 
 
-def ortho_ground_size(ortho, nodata: float | None) -> tuple[float, float]:
+def ortho_ground_size(ortho: str | os.PathLike, nodata: float | None) -> tuple[float, float]:
     """Width and height in ground metres of the orthophoto's valid pixels' bounds."""
     from geotiles.grid import region_crs, to_ground
     from geotiles.raster import open_source, valid_pixel_bounds
@@ -37,7 +39,8 @@ def ortho_ground_size(ortho, nodata: float | None) -> tuple[float, float]:
     return right - left, top - bottom
 
 
-def fit_preset_to_region(preset: Preset, ortho, nodata: float | None, given: dict) -> Preset:
+def fit_preset_to_region(preset: Preset, ortho: str | os.PathLike, nodata: float | None,
+                         given: dict) -> Preset:
     """The preset with its ground geometry scaled to the orthophoto's size
     (g2cl.pipeline.sizing.fit_geometry), unless a geometry option was given; logs the choice."""
     if any(given.get(name) is not None for name in GEOMETRY_OPTIONS):
@@ -83,7 +86,7 @@ COARSE_BATCH_NORM = "per-view"
 COARSE_APPEARANCE_MIX = 0.5
 
 
-def raster_gsd_m(path, nodata: float | None) -> float:
+def raster_gsd_m(path: str | os.PathLike, nodata: float | None) -> float:
     """A raster's pixel size in ground metres at its centre (geometric mean of its sides)."""
     from pyproj import Transformer
 
@@ -98,7 +101,8 @@ def raster_gsd_m(path, nodata: float | None) -> float:
     return ground_resolution(source, ground_crs(lon, lat))
 
 
-def resolution_gap(preset: Preset, rasters, ortho, nodata: float | None) -> tuple[float, str]:
+def resolution_gap(preset: Preset, rasters: Iterable[str | os.PathLike], ortho: str | os.PathLike,
+                   nodata: float | None) -> tuple[float, str]:
     """How much coarser the map's tiles reach the encoder than the views: each side's effective
     pixel is the larger of its source's pixel and the encoder's (the smallest tile's ground side
     over the image size; the views' north-up crop has about that side); the gap is the
@@ -112,7 +116,8 @@ def resolution_gap(preset: Preset, rasters, ortho, nodata: float | None) -> tupl
                  f"the map reaches the encoder {gap:.2f} times coarser than the views")
 
 
-def fit_budget_to_map(preset: Preset, rasters, ortho, nodata: float | None,
+def fit_budget_to_map(preset: Preset, rasters: Iterable[str | os.PathLike],
+                      ortho: str | os.PathLike, nodata: float | None,
                       given: dict) -> tuple[Preset, str]:
     """The preset with COARSE_IMAGE_SIZE px images for COARSE_EPOCH_FACTOR times its epochs, and
     the randomisation at COARSE_APPEARANCE_STRENGTH on COARSE_APPEARANCE_PROBABILITY of the tiles
@@ -157,10 +162,11 @@ def fit_training_to_split(data: Path, preset: Preset, given: dict) -> tuple[int,
         tiles.loc[tiles["platform"] == "uav", "location_id"])
     train = index.locations[index.locations["split"] == "train"]
     count = int(train["location_id"].isin(with_both).sum())
-    advice = (f"use a larger orthophoto, a smaller --buffer (now {preset.buffer_m:g} m) or a "
-              f"smaller --test-fraction (now {preset.test_fraction:g})")
+    advice = (f"use a larger orthophoto, a smaller {{buffer_m}} (now {preset.buffer_m:g} m) or a "
+              f"smaller {{test_fraction}} (now {preset.test_fraction:g})")
     fit = fit_training(count, preset.batch_size, TrainConfig().pairs_per_location, preset.epochs,
-                       source=data, advice=advice)
+                       source=data, advice=advice,
+                       arguments={"buffer_m": "buffer_m", "test_fraction": "test_fraction"})
     batch_size, epochs = given.get("batch_size"), given.get("epochs")
     kept = [f"--{name} {value} as given" for name, value in
             (("batch-size", batch_size), ("epochs", epochs)) if value is not None]
@@ -177,7 +183,7 @@ def add_sizing_report(report: Path, run: Run) -> None:
     """Append how the geometry, the batch and the epochs were chosen to report.md."""
     preset = run.state["settings"]["preset"]
     train = run.state["done"].get("train", {})
-    lines = ["", "## Settings fitted to the region (g2cl.sizing)", "",
+    lines = ["", "## Settings fitted to the region (g2cl.pipeline.sizing)", "",
              f"- geometry: tiles {preset['size_m']:.1f} m every {preset['spacing_m']:.1f} m, views "
              f"from {', '.join(f'{a:g}' for a in preset['altitudes_m'])} m, buffer "
              f"{preset['buffer_m']:.1f} m (the preset's scaled to the orthophoto when no geometry "

@@ -1,22 +1,35 @@
-"""The settings of a region run: the presets, the camera taken from real photos, the survey of
-``--flights``, and the check that refuses what cannot work before anything is made."""
+"""The settings of a region run: the presets (each field with its help, unit and range, the
+source of the pipeline's options), the camera taken from real photos, the survey of
+``--flights``, and the cut and simulation settings a preset makes."""
 
 from __future__ import annotations
 
+import os
 import statistics
 from dataclasses import dataclass
 
 from geotiles.cut import CutOptions
 from geotiles.errors import InputError
 from geotiles.flight import FlightConfig
+from geotiles.limits import (
+    MAX_ALTITUDE_M,
+    MAX_IMAGE_SIZE,
+    MAX_SCALES,
+    MAX_TILE_PX,
+    MAX_VIEW_PX,
+    MAX_VIEWS_PER_ALTITUDE,
+)
+from geotiles.settings import check_settings, setting, specs
 from geotiles.simulate import SimulateConfig
 
+from ..model.card import BATCH_NORM
 from ..train.config import TrainConfig
 
 
 @dataclass(frozen=True)
 class Preset:
     """Everything the chain needs besides the inputs; `--quick` and the default are two of them.
+    Constructing one checks every field (:func:`geotiles.settings.check_settings`).
 
     Geometry: a nadir view from altitude A with a 72 deg horizontal field of view on a 4:3 frame
     is 1.45 A x 1.09 A on the ground; turned north-up it keeps the central square of side
@@ -24,37 +37,58 @@ class Preset:
     scales match.
     """
 
-    size_m: float = 62.0
-    spacing_m: float = 20.0
-    scales: int = 2
-    tile_px: int = 160
-    altitudes_m: tuple[float, ...] = (80.0, 90.0, 100.0)
-    views_per_altitude: int = 1
-    view_size: tuple[int, int] = (256, 192)
-    hfov_deg: float = 72.0
+    size_m: float = setting(62.0, "Ground footprint of the smallest tile.", unit="m", low=0,
+                            low_open=True, flag="--size")
+    spacing_m: float = setting(20.0, "Distance between locations.", unit="m", low=0,
+                               low_open=True, flag="--spacing")
+    scales: int = setting(2, "Tile scales.", low=1, high=MAX_SCALES)
+    tile_px: int = setting(160, "Satellite tile side.", unit="px", low=8, high=MAX_TILE_PX)
+    altitudes_m: tuple[float, ...] = setting((80.0, 90.0, 100.0), "UAV altitudes, e.g. 80,90,100.",
+                                             unit="m", low=0, low_open=True, high=MAX_ALTITUDE_M,
+                                             flag="--altitudes")
+    views_per_altitude: int = setting(1, "Simulated views of each location at each altitude.",
+                                      low=1, high=MAX_VIEWS_PER_ALTITUDE, option=False)
+    view_size: tuple[int, ...] = setting((256, 192), "Simulated view size, width and height.",
+                                         unit="px", low=8, high=MAX_VIEW_PX, option=False)
+    hfov_deg: float = setting(72.0, "UAV camera horizontal field of view.", unit="deg", low=0,
+                              high=180, low_open=True, high_open=True, flag="--hfov")
     # A UAV is never exactly above a grid point: views are taken up to 5 m off it, so the error
     # in metres measures the position, not the distance between grid points.
-    jitter_m: float = 5.0
-    # Largest invalid share of a kept tile or view (point-cloud orthophotos have holes).
-    max_nodata: float = 0.01
-    neighbours_k: int = 8
-    test_fraction: float = 0.3
-    buffer_m: float = 40.0
-    epochs: int = 12
-    batch_size: int = 64
-    image_size: int = 128
-    lr: float = 3e-4
-    seed: int = 0
+    jitter_m: float = setting(5.0, "Largest offset of a view from its location.", unit="m",
+                              low=0, option=False)
+    # Point-cloud orthophotos have holes.
+    max_invalid: float = setting(0.01, "Largest share of a kept tile or view that is off the "
+                                 "data.", low=0, high=1, aliases=("--max-nodata",))
+    neighbours_k: int = setting(8, "Neighbours per location for the geographic loss.", low=1,
+                                option=False)
+    test_fraction: float = setting(0.3, "Share of locations in test blocks.", low=0, high=1,
+                                   low_open=True, high_open=True)
+    buffer_m: float = setting(40.0, "Metres around test locations left out of training.",
+                              unit="m", low=0, flag="--buffer")
+    epochs: int = setting(12, "Training epochs.", low=1)
+    batch_size: int = setting(64, "Pairs per training batch.", low=1)
+    image_size: int = setting(128, "Encoder input side.", unit="px", low=16, high=MAX_IMAGE_SIZE)
+    lr: float = setting(3e-4, "Peak learning rate.", low=0, low_open=True, option=False)
+    seed: int = setting(0, "Random seed of the views, the split and the training.", option=False)
     # The sensor-gap randomisation of the satellite tiles, TrainConfig's unless the map is coarse
     # (g2cl.pipeline.fitting.fit_budget_to_map widens it there).
-    appearance_strength: float = TrainConfig.appearance_strength
-    appearance_probability: float = TrainConfig.appearance_probability
+    appearance_strength: float = setting(TrainConfig.appearance_strength, "Strength of the "
+                                         "sensor-gap randomisation.", low=0, high=2, option=False)
+    appearance_probability: float = setting(TrainConfig.appearance_probability, "Its chance per "
+                                            "tile.", low=0, high=1, option=False)
     # Whether the two views share the backbone's batch-norm statistics (TrainConfig.batch_norm):
     # shared unless the map is coarse (fit_budget_to_map keeps them per view there).
-    batch_norm: str = TrainConfig.batch_norm
+    batch_norm: str = setting(TrainConfig.batch_norm, "Batch-norm statistics of the two views.",
+                              choices=BATCH_NORM, option=False)
     # The share of randomised tiles given a second sensor gap over part of them
     # (TrainConfig.appearance_mix): none unless the map is coarse.
-    appearance_mix: float = TrainConfig.appearance_mix
+    appearance_mix: float = setting(TrainConfig.appearance_mix, "Share of randomised tiles with "
+                                    "a second gap.", low=0, high=1, option=False)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+        if len(self.view_size) != 2:
+            raise InputError(None, f"view_size must be (width, height), not {self.view_size}")
 
 
 PRESETS = {
@@ -64,7 +98,6 @@ PRESETS = {
     "quick": Preset(tile_px=128, altitudes_m=(80.0, 100.0), views_per_altitude=2, view_size=(192, 144),
                     epochs=6, batch_size=32, image_size=96),
 }
-
 # --flights: three legs one grid spacing apart, LEG_SPACINGS spacings long. The default's 4 (80 m
 # on the 20 m grid) is benchmarks/bench_track.py's banepa-xp survey; the sample's test blocks are
 # too small for it (no placement in 200 tries at 90 m), 3 spacings fit.
@@ -81,34 +114,23 @@ def flight_config(preset: Preset, flights: int, leg_spacings: int) -> FlightConf
                         leg_length_m=leg_spacings * preset.spacing_m, leg_spacing_m=preset.spacing_m,
                         altitude_m=float(statistics.median(preset.altitudes_m)),
                         width_px=preset.view_size[0], height_px=preset.view_size[1],
-                        hfov_deg=preset.hfov_deg, max_invalid=preset.max_nodata,
+                        hfov_deg=preset.hfov_deg, max_invalid=preset.max_invalid,
                         split="test", seed=preset.seed)
 
 
 def cut_options(preset: Preset, nodata: float | None) -> CutOptions:
     return CutOptions(scales=preset.scales, spacing_m=preset.spacing_m, size_m=preset.size_m,
-                      tile_px=preset.tile_px, nodata=nodata, max_invalid=preset.max_nodata)
+                      tile_px=preset.tile_px, nodata=nodata, max_invalid=preset.max_invalid)
 
 
 def simulate_config(preset: Preset) -> SimulateConfig:
     return SimulateConfig(altitudes_m=preset.altitudes_m, views_per_altitude=preset.views_per_altitude,
                           width_px=preset.view_size[0], height_px=preset.view_size[1],
                           hfov_deg=preset.hfov_deg, jitter_m=preset.jitter_m,
-                          max_invalid=preset.max_nodata, seed=preset.seed)
+                          max_invalid=preset.max_invalid, seed=preset.seed)
 
 
-def check_preset(preset: Preset, nodata: float | None) -> None:
-    """Refuse settings that cannot work before any folder is made."""
-    try:
-        cut_options(preset, nodata)
-        simulate_config(preset)
-    except InputError as exc:
-        raise InputError(None, f"bad setting: {exc.problem}") from None
-    if not 0 < preset.test_fraction < 1 or not preset.buffer_m >= 0:
-        raise InputError(None, "bad setting: --test-fraction lies in (0, 1) and --buffer is >= 0")
-
-
-def photo_camera(photo_dir, view_width_px: int) -> dict:
+def photo_camera(photo_dir: str | os.PathLike, view_width_px: int) -> dict:
     """The simulated camera that matches the real photos: ``hfov_deg`` from their 35 mm
     equivalent focal length and ``view_size`` of ``view_width_px`` with their aspect (medians
     over the photos; {} for what no photo says), so that training views look like the photos."""
@@ -126,8 +148,7 @@ def photo_camera(photo_dir, view_width_px: int) -> dict:
     return camera
 
 
-# The Preset fields a region run's options may set.
-OVERRIDABLE = ("size_m", "spacing_m", "scales", "tile_px", "altitudes_m", "hfov_deg", "view_size",
-               "epochs", "batch_size", "image_size", "max_nodata", "buffer_m", "test_fraction")
+# The Preset fields a region run's options may set (view_size through --view-px WxH).
+OVERRIDABLE = (*(name for name, spec in specs(Preset).items() if spec.option), "view_size")
 
 

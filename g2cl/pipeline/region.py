@@ -36,9 +36,10 @@ from .presets import (
     OVERRIDABLE,
     PRESETS,
     Preset,
-    check_preset,
+    cut_options,
     flight_config,
     photo_camera,
+    simulate_config,
 )
 from .report import add_flights_report, add_registration_report, write_report
 from .run import Run, log
@@ -85,7 +86,8 @@ def job_preset(job: RegionJob) -> tuple[Preset, str]:
     preset = fit_preset_to_region(preset, job.view_source, job.nodata, job.overrides)
     preset, budget = fit_budget_to_map(preset, job.rasters, job.view_source, job.nodata,
                                        job.overrides)
-    check_preset(preset, job.nodata)
+    cut_options(preset, job.nodata)  # refuses a cut that cannot work, before any folder is made
+    simulate_config(preset)
     return preset, budget
 
 
@@ -123,66 +125,27 @@ def run_region(job: RegionJob) -> Path:
 
 def _run_steps(run: Run, job: RegionJob, preset: Preset, device: str) -> Path:
     out = run.out
-    progress = job.progress
     started = time.perf_counter()
 
     def seconds() -> float:
         return round(time.perf_counter() - started, 1)
 
-    data = prepare_data(run, preset, job.rasters, job.view_source, job.nodata, progress)
-
+    data = prepare_data(run, preset, job.rasters, job.view_source, job.nodata, job.progress)
     if not run.done("train"):
         log("training")
         batch_size, epochs, fitted = fit_training_to_split(data, preset, job.overrides)
         train_step(run, training_config(preset, data, epochs, batch_size, device, run.out / "cache"),
-                   progress)
+                   job.progress)
         run.finish("train", batch_size=batch_size, epochs=epochs, fitted=fitted, seconds=seconds())
-
     if not run.done("evaluate"):
         log("evaluating")
-        metrics = evaluate_step(run, data, device, progress)
+        metrics = evaluate_step(run, data, device, job.progress)
         run.finish("evaluate", seconds=seconds())
     else:
         metrics = json.loads((out / "eval" / "metrics.json").read_text())
-
-    registered = None
-    if job.register:  # additive, like the photos: registration never changes the retrieval
-        if not run.done("register"):
-            from ..position.settings import RegisterConfig
-
-            log("registering the test views against their retrieved tiles")
-            # RUN/eval, the retrieval evaluation, is left as it is (the images are embedded again)
-            evaluate_step(run, data, device, progress, into="eval-registered", register=RegisterConfig())
-            run.finish("register", seconds=seconds())
-        registered = json.loads((out / "eval-registered" / "metrics.json").read_text())
-
-    photos = None
-    # Photos never take part in training; only their camera (job_preset) shapes it, so they may
-    # come later when the overrides give the run's camera.
-    if job.photos:
-        facts = {"dir": str(Path(job.photos).resolve()), "register": bool(job.register)}
-        if not _done_with(run, "photos", facts):
-            log("localising the real photos")
-            photos_step(run, data, job.photos, device, job.register)
-            run.finish("photos", **facts, seconds=seconds())
-        photos = pd.read_csv(out / "photos.csv")
-
-    flights = None
-    if job.flights:  # additive: the frames are flown after training, never trained on
-        config = flight_config(preset, job.flights, LEG_SPACINGS[job.preset])
-        facts = json.loads(json.dumps({"ortho": str(Path(job.view_source).resolve()),
-                                       "flight": asdict(config)}))
-        if not _done_with(run, "fly", facts):
-            log(f"flying {config.flights} survey(s) over the test split")
-            # Replaces the flights of an earlier run's --flights, which share the pattern and seed.
-            fly(job.view_source, data, config, nodata=job.nodata, overwrite=True)
-            run.finish("fly", **facts, seconds=seconds())
-        if not _done_with(run, "track-flights", facts):
-            log("tracking the flights")
-            evaluate_step(run, data, device, progress, into="eval-flights")
-            run.finish("track-flights", **facts, seconds=seconds())
-        flights = json.loads((out / "eval-flights" / "metrics.json").read_text())["flights"]
-
+    registered = _registered(run, job, data, device, seconds) if job.register else None
+    photos = _photos(run, job, data, device, seconds) if job.photos else None
+    flights = _flights(run, job, preset, data, device, seconds) if job.flights else None
     write_report(out, run, metrics, "Region run", photos)
     add_sizing_report(out / "report.md", run)
     if registered is not None or (photos is not None and "fix_error_m" in photos):
@@ -191,6 +154,51 @@ def _run_steps(run: Run, job: RegionJob, preset: Preset, device: str) -> Path:
         add_flights_report(out / "report.md", flights)
     log(f"done in {time.perf_counter() - started:.0f} s: {out / 'report.md'}")
     return out / "report.md"
+
+
+def _registered(run: Run, job: RegionJob, data: Path, device: str, seconds) -> dict:
+    """The test views registered against their retrieved tiles (RUN/eval-registered): additive,
+    like the photos, registration never changes the retrieval, and RUN/eval is left as it is
+    (the images are embedded again)."""
+    if not run.done("register"):
+        from ..position.settings import RegisterConfig
+
+        log("registering the test views against their retrieved tiles")
+        evaluate_step(run, data, device, job.progress, into="eval-registered",
+                      register=RegisterConfig())
+        run.finish("register", seconds=seconds())
+    return json.loads((run.out / "eval-registered" / "metrics.json").read_text())
+
+
+def _photos(run: Run, job: RegionJob, data: Path, device: str, seconds) -> pd.DataFrame:
+    """The real photos localised (RUN/photos.csv). Photos never take part in training; only
+    their camera (job_preset) shapes it, so they may come later when the overrides give the
+    run's camera."""
+    facts = {"dir": str(Path(job.photos).resolve()), "register": bool(job.register)}
+    if not _done_with(run, "photos", facts):
+        log("localising the real photos")
+        photos_step(run, data, job.photos, device, job.register)
+        run.finish("photos", **facts, seconds=seconds())
+    return pd.read_csv(run.out / "photos.csv")
+
+
+def _flights(run: Run, job: RegionJob, preset: Preset, data: Path, device: str,
+             seconds) -> dict:
+    """Lawnmower surveys flown over the test split after training (never trained on) and
+    tracked (RUN/eval-flights); returns their ``flights`` block."""
+    config = flight_config(preset, job.flights, LEG_SPACINGS[job.preset])
+    facts = json.loads(json.dumps({"ortho": str(Path(job.view_source).resolve()),
+                                   "flight": asdict(config)}))
+    if not _done_with(run, "fly", facts):
+        log(f"flying {config.flights} survey(s) over the test split")
+        # Replaces the flights of an earlier run's --flights, which share the pattern and seed.
+        fly(job.view_source, data, config, nodata=job.nodata, overwrite=True)
+        run.finish("fly", **facts, seconds=seconds())
+    if not _done_with(run, "track-flights", facts):
+        log("tracking the flights")
+        evaluate_step(run, data, device, job.progress, into="eval-flights")
+        run.finish("track-flights", **facts, seconds=seconds())
+    return json.loads((run.out / "eval-flights" / "metrics.json").read_text())["flights"]
 
 
 def _done_with(run: Run, step: str, facts: dict) -> bool:

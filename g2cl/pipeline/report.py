@@ -134,7 +134,7 @@ def add_flights_report(report: Path, block: dict) -> None:
         return "-" if value is None else f"{value:.1f}"
 
     lines = ["", f"## Flights over the test split ({block['flights']} lawnmower survey(s), "
-             f"{block['frames']} frames, g2cl.track)", "",
+             f"{block['frames']} frames, g2cl.position.track)", "",
              f"Metres from the simulator's true position; {block['stage']}, no start prior, "
              f"{block['rejected']} raw fixes rejected (`eval-flights/flights.csv`, one row per frame).",
              "", "| flight | estimate | median | max | within 5 m | within 10 m | within 20 m | "
@@ -154,7 +154,7 @@ def add_flights_report(report: Path, block: dict) -> None:
 
 def add_registration_report(report: Path, metrics: dict | None, photos: pd.DataFrame | None) -> None:
     """Append the retrieval and registered estimates side by side to report.md."""
-    lines = ["", "## Registration against the retrieved tiles (g2cl.register, SIFT, top 5)", ""]
+    lines = ["", "## Registration against the retrieved tiles (g2cl.position.register, SIFT, top 5)", ""]
     if metrics is not None:
         block = metrics["registered"]
         retrieval, fixed = block["retrieval_top1_localisation"], block["localisation"]

@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import sys
+from collections.abc import Iterable
 from contextlib import ExitStack
 from pathlib import Path
 
@@ -34,7 +35,8 @@ class Run:
     (geotiles.outputs) that holds none of the ``inputs``.
     """
 
-    def __init__(self, out: Path, settings: dict, overwrite: bool, inputs=(),
+    def __init__(self, out: Path, settings: dict, overwrite: bool,
+                 inputs: Iterable[str | os.PathLike] = (),
                  command: str = "pipeline"):
         settings = json.loads(json.dumps(settings))  # as stored: tuples become lists
         self.out = out = Path(os.path.abspath(out))
@@ -79,7 +81,7 @@ class Run:
     def done(self, step: str) -> bool:
         return step in self.state["done"]
 
-    def finish(self, step: str, **facts) -> None:
+    def finish(self, step: str, **facts: object) -> None:
         self.state["done"][step] = facts
         self._save()
 

@@ -18,34 +18,27 @@ locations for a contrastive batch.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 from geotiles.errors import InputError
+
+if TYPE_CHECKING:
+    from .presets import Preset
 
 # A grid of about 10 x 10 locations: after a 30% test split and its buffer, some 40 training
 # locations remain, enough for batches of 16 locations and several steps an epoch.
 WANTED_LOCATIONS = 100
-
-
 MIN_FACTOR = 0.25  # 20 m above ground for an 80 m preset: lower, a UAV sees too little
-
-
 MIN_LOCATIONS = 25
-
-
 # InfoNCE needs negatives: a batch of fewer than 4 locations has at most 3 per anchor.
 MIN_BATCH_LOCATIONS = 4
-
-
 STEPS_PER_EPOCH_WANTED = 4  # several optimiser steps per pass, so an epoch is not one update
-
-
 # The default preset trains Banepa (259 locations) for 12 epochs of 8 steps: about 100 steps.
 # A smaller region gets more epochs up to that many steps, but at most 4 times the preset's:
 # more would only memorise its few locations.
 MIN_STEPS = 96
-
-
 MAX_EPOCH_FACTOR = 4
 
 
@@ -109,7 +102,7 @@ class RegionFit:
 
 
 def fit_geometry(width_m: float, height_m: float, geometry: Geometry, camera: Camera, *,
-                 source=None) -> RegionFit:
+                 source: str | os.PathLike | None = None) -> RegionFit:
     """The largest factor <= 1 (in steps of 0.01) at which the region holds WANTED_LOCATIONS;
     at MIN_FACTOR, what it holds if that is at least MIN_LOCATIONS; else InputError."""
     for step in range(100, round(MIN_FACTOR * 100) - 1, -1):
@@ -146,16 +139,17 @@ class TrainingFit:
 
 
 def fit_training(train_locations: int, batch_size: int, pairs_per_location: int, epochs: int,
-                 *, source=None, advice: str = "") -> TrainingFit:
+                 *, source: str | os.PathLike | None = None, advice: str = "",
+                 arguments: dict | None = None) -> TrainingFit:
     """Batch size and epochs for ``train_locations``: batches of at most the preset's size and
     small enough for STEPS_PER_EPOCH_WANTED steps (at least MIN_BATCH_LOCATIONS locations each);
     epochs raised towards MIN_STEPS optimiser steps, at most MAX_EPOCH_FACTOR times the
     preset's. InputError when not even one batch of MIN_BATCH_LOCATIONS fits; ``advice`` says
-    what would help (the pipeline knows its options)."""
+    what would help, naming ``arguments`` as :class:`InputError` placeholders."""
     if train_locations < MIN_BATCH_LOCATIONS:
         raise InputError(source, f"the split leaves {train_locations} training location(s); a "
                                  f"contrastive batch needs at least {MIN_BATCH_LOCATIONS}"
-                                 + (f": {advice}" if advice else ""))
+                                 + (f": {advice}" if advice else ""), arguments=arguments)
     preset_locations = max(1, batch_size // pairs_per_location)
     per_batch = min(preset_locations,
                     max(MIN_BATCH_LOCATIONS, train_locations // STEPS_PER_EPOCH_WANTED))
@@ -166,7 +160,7 @@ def fit_training(train_locations: int, batch_size: int, pairs_per_location: int,
                        steps_per_epoch=steps)
 
 
-def with_geometry(preset, geometry: Geometry):
+def with_geometry(preset: Preset, geometry: Geometry) -> Preset:
     """A copy of a dataclass preset with the geometry's fields."""
     return replace(preset, size_m=geometry.size_m, spacing_m=geometry.spacing_m,
                    altitudes_m=geometry.altitudes_m, jitter_m=geometry.jitter_m,

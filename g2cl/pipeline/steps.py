@@ -8,9 +8,12 @@ steps are due.
 from __future__ import annotations
 
 import json
+import os
 import time
+from collections.abc import Iterable
 from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from geotiles.cut import cut
 from geotiles.index import read_index
@@ -22,9 +25,13 @@ from geotiles.split import split_dataset
 from .presets import Preset, cut_options, simulate_config
 from .run import Run, log
 
+if TYPE_CHECKING:
+    from ..position.settings import RegisterConfig
+    from ..train.config import TrainConfig
 
-def prepare_data(run: Run, preset: Preset, rasters, ortho, nodata: float | None,
-                 progress: bool) -> Path:
+
+def prepare_data(run: Run, preset: Preset, rasters: Iterable[str | os.PathLike],
+                 ortho: str | os.PathLike, nodata: float | None, progress: bool) -> Path:
     """Cut, simulate, neighbours and split into RUN/data, skipping the steps already done."""
     data = run.out / "data"
     started = time.perf_counter()
@@ -58,7 +65,7 @@ def _jsonable(report) -> dict:
     return json.loads(json.dumps(raw, default=str))
 
 
-def train_step(run: Run, config, progress: bool) -> None:
+def train_step(run: Run, config: TrainConfig, progress: bool) -> None:
     """Train into RUN/train, resuming an interrupted training of this run."""
     from ..train.trainer import train
 
@@ -74,7 +81,7 @@ def _engine(run: Run, device: str):
 
 
 def evaluate_step(run: Run, data: Path, device: str, progress: bool, *, into: str = "eval",
-                  register=None) -> dict:
+                  register: RegisterConfig | None = None) -> dict:
     """Evaluate RUN/train's last checkpoint on the index in ``data`` into RUN/``into``.
 
     ``register`` (a :class:`g2cl.position.register.RegisterConfig`) also registers the test
@@ -87,7 +94,8 @@ def evaluate_step(run: Run, data: Path, device: str, progress: bool, *, into: st
                     progress=progress, register=register)
 
 
-def photos_step(run: Run, data: Path, photo_dir, device: str, register: bool) -> None:
+def photos_step(run: Run, data: Path, photo_dir: str | os.PathLike, device: str,
+                register: bool) -> None:
     """Real drone photos (EXIF GPS = truth) localised against the satellite tiles into
     RUN/photos.csv."""
     from geotiles.photos import find_photos

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -67,6 +68,9 @@ from geotiles.geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
 
 from .settings import TrackConfig
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
 
 def _chord(metres: float) -> float:
     """Unit-sphere chord of a great-circle distance: the kd-tree's radius for it."""
@@ -76,7 +80,7 @@ def _chord(metres: float) -> float:
 class StateGrid:
     """The states: locations (lon, lat in degrees) and their exact haversine neighbourhoods."""
 
-    def __init__(self, lon, lat, spacing_m: float | None = None):
+    def __init__(self, lon: ArrayLike, lat: ArrayLike, spacing_m: float | None = None):
         self.lon = np.asarray(lon, dtype=np.float64)
         self.lat = np.asarray(lat, dtype=np.float64)
         if self.lon.shape != self.lat.shape or self.lon.ndim != 1 or len(self.lon) < 2:
@@ -123,7 +127,8 @@ class StateGrid:
             self._kernels[key] = (matrix, matrix.T.tocsr())
         return self._kernels[key]
 
-    def transition_steps(self, dt_s: float, config: TrackConfig):
+    def transition_steps(self, dt_s: float,
+                         config: TrackConfig) -> list[tuple[sparse.csr_matrix, sparse.csr_matrix]]:
         """The (K, K^T) kernels that carry a posterior over ``dt_s`` seconds, in order."""
         slack = self.spacing_m * math.sqrt(2.0)
         reach = config.max_speed_m_s * dt_s
@@ -132,7 +137,7 @@ class StateGrid:
         return [self.kernel(reach / steps + slack, config.falloff)] * steps
 
 
-def retrieval_likelihood(similarities, temperature: float, floor: float) -> np.ndarray:
+def retrieval_likelihood(similarities: ArrayLike, temperature: float, floor: float) -> np.ndarray:
     """(F, N) emission of each frame at each state from (F, N) similarities: softmax at the
     temperature, mixed with a uniform share ``floor``; each row sums to 1."""
     scores = np.asarray(similarities, dtype=np.float64)
@@ -194,7 +199,7 @@ class ForwardFilter:
         return predicted
 
     def update(self, likelihood: np.ndarray, time_s: float, raw_fix: int | None = None,
-               fix=None) -> FrameUpdate:
+               fix: tuple[float, float, float] | np.ndarray | None = None) -> FrameUpdate:
         """The frame at ``time_s``: its retrieval ``likelihood`` (N,), its top-1 state
         ``raw_fix`` and an optional position ``fix`` (lon, lat, sigma_m) (module notes).
 
@@ -233,7 +238,7 @@ class ForwardFilter:
         return outside_credible(predicted, np.union1d(near, [anchor]), self.config.gate)
 
 
-def smooth(alphas: np.ndarray, likelihoods: np.ndarray, time_s, grid: StateGrid,
+def smooth(alphas: np.ndarray, likelihoods: np.ndarray, time_s: np.ndarray, grid: StateGrid,
            config: TrackConfig) -> np.ndarray:
     """(F, N) smoothed marginals from the filtered ``alphas`` (forward-backward)."""
     gammas = np.empty_like(alphas)
@@ -270,7 +275,8 @@ class TrackResult:
 
 
 def estimate(grid: StateGrid, marginal: np.ndarray, config: TrackConfig,
-             fix=None) -> tuple[np.ndarray, float, bool]:
+             fix: tuple[float, float, float] | np.ndarray | None = None
+             ) -> tuple[np.ndarray, float, bool]:
     """(lon, lat) estimate of one marginal, its confidence, and whether it is fix-weighted:
     ``fix`` (lon, lat, sigma_m), an accepted position fix of the frame, or None (module notes)."""
     best = int(np.argmax(marginal))
@@ -302,8 +308,9 @@ def start_prior(grid: StateGrid, lon: float, lat: float, config: TrackConfig) ->
     return prior / prior.sum()
 
 
-def track(grid: StateGrid, likelihoods, time_s, config: TrackConfig = TrackConfig(), *,
-          prior: np.ndarray | None = None, raw=None, fixes=None) -> TrackResult:
+def track(grid: StateGrid, likelihoods: ArrayLike, time_s: ArrayLike,
+          config: TrackConfig = TrackConfig(), *, prior: np.ndarray | None = None,
+          raw: ArrayLike | None = None, fixes: ArrayLike | None = None) -> TrackResult:
     """Filter and smooth one sequence: ``likelihoods`` (F, N) of each frame at each state,
     ``time_s`` (F,) strictly increasing, ``raw`` (F,) the top-1 state of each frame (default:
     the most likely state of its emission), ``fixes`` (F, 3) position fixes (lon, lat,
@@ -345,7 +352,8 @@ def track(grid: StateGrid, likelihoods, time_s, config: TrackConfig = TrackConfi
     )
 
 
-def location_similarities(frame_features, gallery_features, gallery_location_ids):
+def location_similarities(frame_features: ArrayLike, gallery_features: ArrayLike,
+                          gallery_location_ids: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """(states' location ids, (F, N) best cosine similarity of each frame to each location's
     gallery tiles). Features are L2-normalised rows, so the dot product is the cosine."""
     codes, ids = pd.factorize(pd.Series(np.asarray(gallery_location_ids)), sort=True)

@@ -3,6 +3,8 @@ missing file fails at once, not after seconds of loading a model."""
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterable
 from pathlib import Path
 
 from geotiles.errors import InputError
@@ -11,7 +13,7 @@ from geotiles.errors import InputError
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 
 
-def image_files(arguments) -> list[Path]:
+def image_files(arguments: Iterable[str | os.PathLike]) -> list[Path]:
     """The images named on a command line: files as given, folders as their images (sorted)."""
     images = []
     for argument in map(Path, arguments):

@@ -9,7 +9,10 @@ retrieved tiles (:mod:`g2cl.position.register`), and the fix says which stage ga
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -21,10 +24,19 @@ from ..search.positions import CONFIDENCE_K, estimates, position_errors
 from ..search.retrieval import search
 from .photos import extent_warnings, photo_poses, query_headings, with_photo_columns
 
+if TYPE_CHECKING:
+    import torch
+    from numpy.typing import ArrayLike
 
-def localise_features(query_features, gallery_features, gallery: pd.DataFrame, *,
+    from ..model.protocols import Embedder
+    from .settings import RegisterConfig
+
+
+def localise_features(query_features: np.ndarray | torch.Tensor,
+                      gallery_features: np.ndarray | torch.Tensor, gallery: pd.DataFrame, *,
                       temperature: float, top_k: int = 5, refine_k: int = 1,
-                      confidence_k: int = CONFIDENCE_K, device=None) -> pd.DataFrame:
+                      confidence_k: int = CONFIDENCE_K,
+                      device: str | torch.device | None = None) -> pd.DataFrame:
     """Position, top locations and confidence of each query from its features (no images, no
     engine); ``temperature`` is the confidence's (:mod:`g2cl.search.positions`).
 
@@ -38,11 +50,13 @@ def localise_features(query_features, gallery_features, gallery: pd.DataFrame, *
                      confidence_k=confidence_k, top_k=top_k)
 
 
-def localise(engine, search_map: SearchMap, image_paths, *, headings=None,
+def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str | os.PathLike], *,
+             headings: ArrayLike | None = None,
              unrotated: bool = False, near: tuple[float, float] | None = None,
              radius_m: float | None = None, use_faiss: bool = True, top_k: int = 5,
              refine_k: int = 1, confidence_k: int = CONFIDENCE_K, batch_size: int = 64,
-             progress: bool = False, register=None) -> tuple[pd.DataFrame, list[str]]:
+             progress: bool = False,
+             register: RegisterConfig | None = None) -> tuple[pd.DataFrame, list[str]]:
     """Localise each image in ``search_map`` with ``engine`` (which must be the map's model),
     as :func:`localise_features` describes; the estimate is the top-1 tile's centre by default
     (``refine_k`` 1). ``near`` (lon, lat) with ``radius_m`` searches only the tiles within that

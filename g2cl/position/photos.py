@@ -4,6 +4,8 @@ turns each north-up."""
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -14,11 +16,14 @@ from geotiles.photo_pose import read_heading, read_pose
 
 from ..search.positions import position_errors
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
 # Columns of photo_poses.
 POSE_COLUMNS = ("gps_lon", "gps_lat", "heading_deg", "altitude_m", "hfov_deg")
 
 
-def photo_poses(image_paths) -> np.ndarray:
+def photo_poses(image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
     """(N, 5) per image, as POSE_COLUMNS: lon, lat, heading, height above ground and horizontal
     field of view from its EXIF GPS and DJI XMP, NaN where absent.
 
@@ -45,7 +50,8 @@ def photo_poses(image_paths) -> np.ndarray:
     return poses
 
 
-def query_headings(image_paths, poses: np.ndarray, headings=None, *, north_up: bool,
+def query_headings(image_paths: Sequence[str | os.PathLike], poses: np.ndarray,
+                   headings: ArrayLike | None = None, *, north_up: bool,
                    unrotated: bool = False) -> np.ndarray:
     """The bearing each image is turned north-up by: ``headings`` (per image, NaN for none)
     where given, else its DJI XMP yaw. For a model trained north-up an image with neither is
@@ -65,7 +71,7 @@ def query_headings(image_paths, poses: np.ndarray, headings=None, *, north_up: b
     return used
 
 
-def with_photo_columns(table: pd.DataFrame, image_paths, poses: np.ndarray,
+def with_photo_columns(table: pd.DataFrame, image_paths: Iterable[str | os.PathLike], poses: np.ndarray,
                        used_headings: np.ndarray) -> pd.DataFrame:
     """``image`` first; then the heading used, the EXIF pose and, with GPS, the error."""
     table.insert(0, "image", [os.fspath(p) for p in image_paths])
@@ -82,7 +88,7 @@ def with_photo_columns(table: pd.DataFrame, image_paths, poses: np.ndarray,
     return table
 
 
-def outside_extent(poses: np.ndarray, extent) -> np.ndarray:
+def outside_extent(poses: np.ndarray, extent: tuple[float, float, float, float]) -> np.ndarray:
     """Rows whose EXIF GPS lies outside the (west, south, east, north) extent of the gallery."""
     west, south, east, north = extent
     lon, lat = poses[:, 0], poses[:, 1]
@@ -90,7 +96,8 @@ def outside_extent(poses: np.ndarray, extent) -> np.ndarray:
     return np.flatnonzero(known & ~((lon >= west) & (lon <= east) & (lat >= south) & (lat <= north)))
 
 
-def extent_warnings(image_paths, poses: np.ndarray, extent, tile_lonlat: np.ndarray) -> list[str]:
+def extent_warnings(image_paths: Sequence[str | os.PathLike], poses: np.ndarray,
+                    extent: tuple[float, float, float, float], tile_lonlat: np.ndarray) -> list[str]:
     """One line per photo whose EXIF GPS lies outside the gallery: probably the wrong map."""
     lines = []
     for row in outside_extent(poses, extent):

@@ -36,7 +36,9 @@ from geotiles.geodesy import haversine_m
 from geotiles.geodesy import to_local as local_transformer
 
 if TYPE_CHECKING:  # for annotations; the functions that use pandas import it themselves
-    pass
+    from collections.abc import Sequence
+
+    from numpy.typing import ArrayLike
 from .features import Features, hull_share, mutual_ratio_matches, sift_features
 from .settings import RegisterConfig
 
@@ -141,8 +143,9 @@ class Registration:
     reranked: tuple[int, ...]  # the tiles given, re-ranked (see :func:`reranked_order`)
 
 
-def register_view(view: np.ndarray, point_px, tiles: list[np.ndarray], tile_corners_lonlat,
-                  *, expected_scales=None, check_rotation: bool = True,
+def register_view(view: np.ndarray, point_px: ArrayLike, tiles: list[np.ndarray],
+                  tile_corners_lonlat: Sequence[ArrayLike], *,
+                  expected_scales: Sequence[float | None] | None = None, check_rotation: bool = True,
                   focal_px: float | None = None, tile_features: list[Features] | None = None,
                   config: RegisterConfig = RegisterConfig(),
                   view_features: Features | None = None) -> Registration:
@@ -204,7 +207,7 @@ def _tile_gsd(corners_lonlat: np.ndarray, tile_width: int) -> float:
     return float(haversine_m(lon0, lat0, lon1, lat1)) / tile_width
 
 
-def reranked_order(verified_inliers, from_centre_m) -> np.ndarray:
+def reranked_order(verified_inliers: ArrayLike, from_centre_m: ArrayLike) -> np.ndarray:
     """Tiles (given in retrieval order) re-ranked by verified inliers, most first.
 
     Tiles that place the view where the winner does (within ``RegisterConfig.agree_m``) all

@@ -14,6 +14,7 @@ Every reader checks what the filter needs: two frames or more, times that increa
 from __future__ import annotations
 
 import os
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,8 +26,6 @@ from geotiles.index import Index, index_path
 from geotiles.photo_pose import find_photos, read_pose
 
 CSV_COLUMNS = ("path", "time_s")
-
-
 CSV_OPTIONAL = ("heading_deg", "altitude_m")
 
 
@@ -52,7 +51,7 @@ class Sequence:
         return bool(np.isfinite(self.true_lonlat).all())
 
 
-def checked(sequence: Sequence, source) -> Sequence:
+def checked(sequence: Sequence, source: str | os.PathLike | None) -> Sequence:
     """``sequence`` when the filter can run on it; an :class:`InputError` naming ``source``."""
     if len(sequence.images) < 2:
         raise InputError(source, f"sequence {sequence.sequence_id!r} has {len(sequence.images)} "
@@ -72,7 +71,7 @@ def checked(sequence: Sequence, source) -> Sequence:
     return sequence
 
 
-def index_sequences(index: Index, sequence_ids=None) -> list[Sequence]:
+def index_sequences(index: Index, sequence_ids: Collection[str] | None = None) -> list[Sequence]:
     """The simulated flights of an index (all, or those of ``sequence_ids``), by id."""
     frames = index.uav()
     frames = frames[frames["sequence_id"] != ""]

@@ -7,8 +7,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from geotiles.settings import check_settings, setting
+
+if TYPE_CHECKING:
+    from ..model.card import ModelCard
 
 MATCHERS = ("sift",)
 # A multirotor survey drone cruises at 5-15 m/s (DJI Phantom / Mavic class tops out near 16-20):
@@ -92,7 +96,7 @@ class TrackConfig:
     def __post_init__(self) -> None:
         check_settings(self)
 
-    def for_model(self, card) -> TrackConfig:
+    def for_model(self, card: ModelCard) -> TrackConfig:
         """These settings with the temperature of the model of ``card`` where none is set."""
         if self.temperature is not None:
             return self

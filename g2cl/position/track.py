@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Collection
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -24,13 +26,20 @@ from .hmm import (
 from .sequences import Sequence
 from .settings import REGISTERED_SIGMA_M, TrackConfig
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from ..model.protocols import Embedder
+    from .settings import RegisterConfig
+    from .views import TileCache
+
 ESTIMATES = ("raw", "filtered", "smoothed")
 AFTER_FRAMES = 5  # "no frame beyond 20 m after the 5th"
 NEAR_M = 10.0
 
 
 
-def sequence_table(grid: StateGrid, result: TrackResult, time_s) -> pd.DataFrame:
+def sequence_table(grid: StateGrid, result: TrackResult, time_s: ArrayLike) -> pd.DataFrame:
     """One row per frame: raw, filtered and smoothed lon/lat, confidences, whether the raw fix
     was rejected, whether a position fix entered the filter (``fix_used``) and whether each
     estimate is fix-weighted (``filtered_on_fix``, ``smoothed_on_fix``)."""
@@ -48,7 +57,7 @@ def sequence_table(grid: StateGrid, result: TrackResult, time_s) -> pd.DataFrame
 
 
 def flight_metrics(table: pd.DataFrame, *, after_frames: int = AFTER_FRAMES,
-                   near_m: float = NEAR_M) -> dict[str, dict[str, float]]:
+                   near_m: float = NEAR_M) -> dict[str, dict[str, float | None]]:
     """Errors of one sequence against its truth (``true_lon``/``true_lat``), for each estimate.
 
     Per estimate: :func:`g2cl.search.positions.error_summary` of the per-frame errors, the
@@ -70,7 +79,8 @@ def flight_metrics(table: pd.DataFrame, *, after_frames: int = AFTER_FRAMES,
     return metrics
 
 
-def register_sequence(sequence: Sequence, search_map: SearchMap, tiles, features: np.ndarray, *,
+def register_sequence(sequence: Sequence, search_map: SearchMap, tiles: TileCache,
+                      features: np.ndarray, *,
                       north_up: bool, sigma_m: float, device: str = "cpu",
                       progress: bool = False) -> tuple[np.ndarray, pd.DataFrame]:
     """Register each frame of ``sequence`` against its top-k tiles of ``search_map`` (exact
@@ -108,8 +118,9 @@ def register_sequence(sequence: Sequence, search_map: SearchMap, tiles, features
     return fixes, table
 
 
-def track_sequences(engine, search_map: SearchMap, sequences, config: TrackConfig | None = None,
-                    *, start: tuple[float, float] | None = None, register=None,
+def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collection[Sequence],
+                    config: TrackConfig | None = None, *, start: tuple[float, float] | None = None,
+                    register: RegisterConfig | None = None,
                     register_sigma_m: float = REGISTERED_SIGMA_M, batch_size: int = 64,
                     progress: bool = False) -> tuple[pd.DataFrame, dict]:
     """Retrieve every frame of ``sequences`` (:mod:`g2cl.position.sequences`), embedded by
@@ -183,8 +194,10 @@ def _frames_table(sequence: Sequence, grid: StateGrid, result, ids: np.ndarray, 
     return table
 
 
-def track_metrics(frames: pd.DataFrame, sequences, config: TrackConfig, engine,
-                  search_map: SearchMap, *, start=None, register=None,
+def track_metrics(frames: pd.DataFrame, sequences: Collection[Sequence], config: TrackConfig,
+                  engine: Embedder, search_map: SearchMap, *,
+                  start: tuple[float, float] | None = None,
+                  register: RegisterConfig | None = None,
                   register_sigma_m: float = REGISTERED_SIGMA_M) -> dict:
     """The content of ``g2cl track``'s metrics.json: :func:`flight_metrics` per sequence with
     truth, the frames and rejected raw fixes, the filter's settings, the start prior, the stage
@@ -212,7 +225,7 @@ def track_metrics(frames: pd.DataFrame, sequences, config: TrackConfig, engine,
     }
 
 
-def registration_summary(frames: pd.DataFrame, config, sigma_m: float) -> dict:
+def registration_summary(frames: pd.DataFrame, config: RegisterConfig, sigma_m: float) -> dict:
     """The `registration` block of a registered track: how many frames registered, how many of
     those fixes the filter used or rejected, and the registration's time."""
     return {

@@ -20,7 +20,14 @@ from geotiles.errors import InputError
 from ..model.images import north_up
 
 if TYPE_CHECKING:  # for annotations; the functions that use pandas import it themselves
+    import os
+    from collections.abc import Iterable
+
+    import geopandas as gpd
     import pandas as pd
+    from shapely.geometry.base import BaseGeometry
+
+    from geotiles.index import Index
 from .features import Features, sift_features
 from .register import _tile_gsd, register_view
 from .settings import RegisterConfig
@@ -45,7 +52,7 @@ def nadir_pixel(width: int, height: int, *, focal_px: float, altitude_m: float,
     return apply_homography(ground_to_image(Camera(width, height, hfov), pose), np.zeros((1, 2)))[0]
 
 
-def prepare_view(path, *, heading_deg: float, altitude_m: float, gsd_m: float,
+def prepare_view(path: str | os.PathLike, *, heading_deg: float, altitude_m: float, gsd_m: float,
                  tilt_deg: float = 0.0, tilt_azimuth_deg: float = 0.0,
                  working_gsd_m: float | None = None) -> PreparedView:
     """Read a UAV image, turn it north-up by its heading (the crop of
@@ -101,7 +108,8 @@ def prepare_view(path, *, heading_deg: float, altitude_m: float, gsd_m: float,
     return PreparedView(pixels, point, gsd_m / factor, focal * factor, turned)
 
 
-def footprint_corners(geometry, tile_id: str, where) -> np.ndarray:
+def footprint_corners(geometry: BaseGeometry | None, tile_id: str,
+                      where: str | os.PathLike | None) -> np.ndarray:
     """The four corners of a tile's footprint polygon, refusing tiles that have none."""
     if geometry is None or geometry.is_empty or geometry.geom_type != "Polygon":
         raise InputError(where, f"tile {tile_id!r} has no footprint polygon: registration "
@@ -117,7 +125,8 @@ class TileCache:
     map's local features are a property of the map, as its embeddings are. The ``size`` most
     recently used tiles are kept (a few hundred kB each), so a large gallery stays bounded."""
 
-    def __init__(self, index, gallery, config: RegisterConfig, size: int = 2048):
+    def __init__(self, index: Index, gallery: gpd.GeoDataFrame, config: RegisterConfig,
+                 size: int = 2048):
         from geotiles.index import index_path
 
         self.index, self.gallery, self.config, self.size = index, gallery, config, size
@@ -150,12 +159,11 @@ class TileCache:
 
 
 VIEW_COLUMNS = ("image", "heading_deg", "altitude_m", "gsd_m", "tilt_deg", "tilt_azimuth_deg")
-
-
 TIMING_COLUMNS = ("ms_view", "ms_view_features", "ms_tile_features", "ms_match")
 
 
-def register_queries(views, tiles: TileCache, ranked: np.ndarray, *, progress: bool = False):
+def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, *,
+                     progress: bool = False) -> pd.DataFrame:
     """Register each view against the first ``config.k`` gallery rows of its ranking.
 
     ``views``: a table with :data:`VIEW_COLUMNS` (``image`` a path; NaN where unknown: no
@@ -215,7 +223,7 @@ def _number(value) -> float:
         return math.nan
 
 
-def uav_views(index, view_ids) -> pd.DataFrame:
+def uav_views(index: Index, view_ids: Iterable[str]) -> pd.DataFrame:
     """:data:`VIEW_COLUMNS` of UAV views of the index by tile_id, image paths made absolute."""
     import pandas as pd
 
@@ -228,7 +236,7 @@ def uav_views(index, view_ids) -> pd.DataFrame:
     return table
 
 
-def photo_views(image_paths, headings) -> pd.DataFrame:
+def photo_views(image_paths: Iterable[str | os.PathLike], headings: Iterable[float]) -> pd.DataFrame:
     """:data:`VIEW_COLUMNS` of image files: height above ground and GSD from their EXIF and
     DJI XMP where they have them (NaN otherwise), ``headings`` as given, nadir assumed."""
     import pandas as pd

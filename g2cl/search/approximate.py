@@ -3,27 +3,26 @@ are re-scored exactly; its Recall@1 against exact search is measured when it is 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from geotiles.errors import InputError
 
 from .retrieval import SearchResult, search
 
+if TYPE_CHECKING:  # faiss loads only where a gallery has an index
+    import faiss
+
 FAISS_KINDS = ("ivfpq", "hnsw")
-
-
 FAISS_CANDIDATES = 100
-
-
 RECALL_QUERIES = 1000
-
-
 # Noise added to gallery vectors to make the recall queries: a norm of 0.5 puts the true tile at
 # a cosine of about 0.9, the range where a trained encoder's UAV views meet their tiles.
 RECALL_NOISE_NORM = 0.5
 
 
-def build_faiss(features: np.ndarray, kind: str, *, seed: int = 0):
+def build_faiss(features: np.ndarray, kind: str, *, seed: int = 0) -> faiss.Index:
     """An approximate inner-product index of the unit rows of ``features`` (float32)."""
     import faiss
 
@@ -54,7 +53,7 @@ def build_faiss(features: np.ndarray, kind: str, *, seed: int = 0):
     return index
 
 
-def faiss_candidates(index, queries: np.ndarray, depth: int) -> np.ndarray:
+def faiss_candidates(index: faiss.Index, queries: np.ndarray, depth: int) -> np.ndarray:
     """(Q, depth) gallery rows proposed by faiss, -1 where it found fewer."""
     _, rows = index.search(np.ascontiguousarray(queries, dtype=np.float32), depth)
     return rows
@@ -75,7 +74,7 @@ def rescore(queries: np.ndarray, embeddings: np.ndarray, candidates: np.ndarray,
     return SearchResult(top_rows.astype(np.int64), np.take_along_axis(scores, order, axis=1))
 
 
-def recall_at_1(index, features: np.ndarray, *, queries: int = RECALL_QUERIES,
+def recall_at_1(index: faiss.Index, features: np.ndarray, *, queries: int = RECALL_QUERIES,
                 seed: int = 0) -> tuple[float, int]:
     """Recall@1 of the faiss index (after exact re-scoring) against exact search, on
     ``queries`` gallery vectors with noise of norm RECALL_NOISE_NORM: (recall, query count)."""

@@ -10,21 +10,24 @@ is exactly the rows a full haversine scan would keep, in ascending order.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from geotiles.geodesy import EARTH_RADIUS_M, haversine_m
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
 # About 1.1 km of latitude: a prior radius of a few hundred metres to a few km spans a handful of
 # cells, and a 10M-tile gallery has a few hundred thousand cells at most.
 CELL_DEG = 0.01
-
-
 # Relative widening of the box, far above the rounding of the trigonometry that sizes it.
 MARGIN = 1e-9
 
 
 class LonLatCells:
-    def __init__(self, lon, lat, cell_deg: float = CELL_DEG):
+    def __init__(self, lon: ArrayLike, lat: ArrayLike, cell_deg: float = CELL_DEG):
         self.lon = np.asarray(lon, dtype=np.float64)
         self.lat = np.asarray(lat, dtype=np.float64)
         self.cell_deg = cell_deg

@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -42,6 +44,14 @@ from .approximate import (
 )
 from .map import SearchMap, check_same_model
 
+if TYPE_CHECKING:  # geopandas, faiss and the index reader load only where they are needed
+    import faiss
+    import geopandas as gpd
+
+    from geotiles.index import Index
+
+    from ..model.protocols import Embedder
+
 GALLERY_FORMAT = 2
 READABLE_FORMATS = (1, 2)  # format 1 kept the card's fields at the top level of gallery.json
 EMBEDDINGS, TILES, META, FAISS_FILE = "embeddings.npy", "tiles.csv", "gallery.json", "faiss.index"
@@ -58,7 +68,7 @@ class Gallery:
     card: ModelCard
     tiles: pd.DataFrame
     embeddings: np.ndarray
-    faiss_index: object | None = None
+    faiss_index: faiss.Index | None = None
 
     @property
     def model(self) -> Path | None:
@@ -68,11 +78,11 @@ class Gallery:
     def extent(self) -> tuple[float, float, float, float]:
         return tuple(self.meta["extent"])
 
-    def check_engine(self, engine) -> None:
+    def check_engine(self, engine: Embedder) -> None:
         """Refuse an engine (:class:`g2cl.deploy.engines.Engine`) of another model or image size."""
         check_same_model(self.folder, self.card, engine.card)
 
-    def check_index(self, index) -> None:
+    def check_index(self, index: Index) -> None:
         """Refuse an index other than the one the gallery was built from: its tiles' images
         (registration, plots) and flights must be those of the gallery's tiles."""
         if self.meta["index"] != str(Path(index.root).resolve()):
@@ -80,7 +90,7 @@ class Gallery:
                                           f"{index.root}")
 
 
-def tile_table(tiles) -> pd.DataFrame:
+def tile_table(tiles: gpd.GeoDataFrame) -> pd.DataFrame:
     """The per-tile metadata a gallery keeps, footprints as WKT."""
     table = pd.DataFrame({column: tiles[column].to_numpy() for column in TILE_COLUMNS[:-1]})
     table["footprint_wkt"] = tiles.geometry.to_wkt().to_numpy()
@@ -92,9 +102,10 @@ def _extent(tiles) -> list[float]:
     return [float(west), float(south), float(east), float(north)]
 
 
-def build_gallery(engine, index, out: str | os.PathLike, *, selection: Selection | None = None,
-                  splits=None, float16: bool = False, faiss_kind: str | None = None,
-                  batch_size: int = 64, overwrite: bool = False, inputs=(),
+def build_gallery(engine: Embedder, index: Index, out: str | os.PathLike, *,
+                  selection: Selection | None = None, splits: Collection[str] | None = None,
+                  float16: bool = False, faiss_kind: str | None = None, batch_size: int = 64,
+                  overwrite: bool = False, inputs: Iterable[str | os.PathLike] = (),
                   progress: bool = False) -> dict:
     """Embed the satellite tiles of ``index`` (as :func:`g2cl.search.queries.gallery_tiles`
     picks them; ``selection`` by default the model's, from its card) with ``engine`` and write

@@ -28,9 +28,17 @@ from .cells import LonLatCells
 from .retrieval import SearchResult, search
 
 if TYPE_CHECKING:  # geopandas and the index reader load only where footprints are needed
+    import os
+    from collections.abc import Collection
+
     import geopandas as gpd
+    import torch
+    from numpy.typing import ArrayLike
 
     from geotiles.index import Index
+
+    from ..model.protocols import Embedder
+    from .queries import SavedGallery
 
 
 @dataclass
@@ -47,12 +55,13 @@ class SearchMap:
     embeddings: np.ndarray
     card: ModelCard
     index: Index | None = None
-    gallery: object | None = None
+    gallery: SavedGallery | None = None
     _cells: LonLatCells | None = field(default=None, repr=False)
 
     @classmethod
-    def from_index(cls, engine, index: Index, *, selection: Selection | None = None,
-                   splits=None, batch_size: int = 64, progress: bool = False) -> SearchMap:
+    def from_index(cls, engine: Embedder, index: Index, *, selection: Selection | None = None,
+                   splits: Collection[str] | None = None, batch_size: int = 64,
+                   progress: bool = False) -> SearchMap:
         """The satellite tiles of ``index`` (:func:`g2cl.search.queries.gallery_tiles`:
         ``selection`` by default the model's, from its card; ``splits`` keeps only the locations
         of those splits), embedded now by ``engine`` (:func:`g2cl.deploy.engines.load_engine`)."""
@@ -66,7 +75,8 @@ class SearchMap:
         return cls(tiles, embeddings, engine.card, index)
 
     @classmethod
-    def from_gallery(cls, gallery, engine=None, index: Index | None = None) -> SearchMap:
+    def from_gallery(cls, gallery: SavedGallery, engine: Embedder | None = None,
+                     index: Index | None = None) -> SearchMap:
         """A saved gallery (:func:`g2cl.search.gallery.read_gallery`) as the map: nothing is
         embedded. ``engine``, when given, must be the gallery's model; ``index``, when given,
         must be the gallery's own (its tiles' images then serve registration and plots)."""
@@ -96,7 +106,7 @@ class SearchMap:
             return self.gallery.folder
         return None if self.index is None else Path(self.index.root)
 
-    def check_engine(self, engine) -> None:
+    def check_engine(self, engine: Embedder) -> None:
         """Refuse queries embedded by another model than the map's."""
         check_same_model(self.where, self.card, engine.card)
 
@@ -116,9 +126,9 @@ class SearchMap:
         """Rows whose tile centre lies within ``radius_m`` of ``near`` (lon, lat), ascending."""
         return self.cells().within(near[0], near[1], radius_m)
 
-    def search(self, queries, k: int, *, near: tuple[float, float] | None = None,
-               radius_m: float | None = None, use_faiss: bool = True,
-               device=None) -> SearchResult:
+    def search(self, queries: np.ndarray | torch.Tensor, k: int, *,
+               near: tuple[float, float] | None = None, radius_m: float | None = None,
+               use_faiss: bool = True, device: str | torch.device | None = None) -> SearchResult:
         """Top-``k`` rows of each query (see the module notes for exact, faiss and prior)."""
         if near is not None:
             rows = self.within_radius(near, radius_m)
@@ -135,14 +145,15 @@ class SearchMap:
                            faiss_candidates(faiss_index, queries, depth), min(k, depth))
         return search(queries, self.embeddings, k, device=device)
 
-    def state_centres(self, location_ids) -> np.ndarray:
+    def state_centres(self, location_ids: ArrayLike) -> np.ndarray:
         """(N, 2) lon/lat of each location: the median of its tiles' centres, which is the
         location's own centre wherever its tiles are centred on it (`geotiles cut` tiles)."""
         centres = self.tiles.groupby("location_id")[["lon", "lat"]].median()
         return centres.loc[np.asarray(location_ids)].to_numpy(np.float64)
 
 
-def check_same_model(where, embedded: ModelCard, running: ModelCard) -> None:
+def check_same_model(where: str | os.PathLike | None, embedded: ModelCard,
+                     running: ModelCard) -> None:
     """Refuse to search embeddings of one model (``embedded``) with another's queries."""
     if embedded.checkpoint_sha256 != running.checkpoint_sha256:
         def short(card):

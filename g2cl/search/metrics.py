@@ -28,7 +28,9 @@ Conventions, each chosen to match the published evaluation code:
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -43,22 +45,17 @@ from .positions import (
     refined_positions,
 )
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
 SDM_SCALE = 5000.0
-
-
 DENSEUAV_EARTH_RADIUS_M = 6_378_137.0
-
-
 RECALL_KS = (1, 5, 10)
-
-
 SDM_KS = (1, 3, 5, 10)
-
-
 RANKING_COLUMNS = ("query_id", "rank", "tile_id", "location_id", "score")
 
 
-def first_hit_positions(ranked_location_ids, query_location_ids) -> np.ndarray:
+def first_hit_positions(ranked_location_ids: ArrayLike, query_location_ids: ArrayLike) -> np.ndarray:
     """0-based position of the first gallery image of the query's own location, -1 if none.
 
     ``ranked_location_ids`` (Q, R): the location id of each query's retrieved images in rank
@@ -72,7 +69,8 @@ def first_hit_positions(ranked_location_ids, query_location_ids) -> np.ndarray:
     return np.where(hits.any(axis=1), hits.argmax(axis=1), -1)
 
 
-def recall_at_k(ranked_location_ids, query_location_ids, ks=RECALL_KS) -> dict[int, float]:
+def recall_at_k(ranked_location_ids: ArrayLike, query_location_ids: ArrayLike,
+                ks: Sequence[int] = RECALL_KS) -> dict[int, float]:
     """Recall@K for each K in ``ks``: the share of queries with a correct image in the top K."""
     first_hit = first_hit_positions(ranked_location_ids, query_location_ids)
     depth = np.asarray(ranked_location_ids).shape[1]
@@ -80,7 +78,7 @@ def recall_at_k(ranked_location_ids, query_location_ids, ks=RECALL_KS) -> dict[i
     return {k: float(np.mean((first_hit >= 0) & (first_hit < k))) for k in ks}
 
 
-def average_precision(positive_positions) -> np.ndarray:
+def average_precision(positive_positions: ArrayLike) -> np.ndarray:
     """University-1652 AP of each query from its positives' 0-based positions (Q, P).
 
     Rows may be padded with -1 and need not be sorted; a row with no positive has AP 0.
@@ -101,12 +99,12 @@ def average_precision(positive_positions) -> np.ndarray:
 
 
 def sdm_at_k(
-    ranked_lonlat,
-    query_lonlat,
-    ks=SDM_KS,
+    ranked_lonlat: ArrayLike,
+    query_lonlat: ArrayLike,
+    ks: Sequence[int] = SDM_KS,
     *,
     scale: float = SDM_SCALE,
-    coordinate_dtype=np.float32,
+    coordinate_dtype: type[np.floating] = np.float32,
 ) -> dict[int, float]:
     """DenseUAV's SDM@K averaged over queries, for each K in ``ks``.
 
@@ -133,7 +131,8 @@ def sdm_at_k(
 
 
 def rankings_frame(
-    query_ids, indices, scores, gallery_tile_ids, gallery_location_ids
+    query_ids: ArrayLike, indices: ArrayLike, scores: ArrayLike, gallery_tile_ids: ArrayLike,
+    gallery_location_ids: ArrayLike
 ) -> pd.DataFrame:
     """The rankings table (one row per query and rank, ranks from 1) from a search's top-K."""
     indices = np.asarray(indices)
@@ -148,17 +147,11 @@ def rankings_frame(
     })
 
 
-def metrics_from_rankings(
-    rankings: pd.DataFrame,
-    queries: pd.DataFrame,
-    gallery: pd.DataFrame,
-    locations: pd.DataFrame,
-    *,
-    refine_k: int = 5,
-    refine_temperature: float | None = None,
-    earth_radius_m: float = EARTH_RADIUS_M,
-    source: str | os.PathLike | None = None,
-) -> dict:
+def metrics_from_rankings(rankings: pd.DataFrame, queries: pd.DataFrame, gallery: pd.DataFrame,
+                          locations: pd.DataFrame, *, refine_k: int = 5,
+                          refine_temperature: float | None = None,
+                          earth_radius_m: float = EARTH_RADIUS_M,
+                          source: str | os.PathLike | None = None) -> dict:
     """Every metric of a retrieval run from its rankings table and the coordinate tables.
 
     - ``rankings``: columns ``query_id, rank, tile_id, location_id, score``, ranks 1..R for every
@@ -177,13 +170,57 @@ def metrics_from_rankings(
 
     Localisation: ``top1`` is the top-1 image's centre; ``refined_top{refine_k}`` the
     similarity-weighted mean of the top ``refine_k`` centres (:func:`refined_positions`, softmax
-    weights at ``refine_temperature`` when given); both
-    against the query's own lon/lat. Ids are compared as given, so read a rankings CSV with
-    ``dtype={"query_id": str, "tile_id": str, "location_id": str}`` when the tables hold strings.
+    weights at ``refine_temperature`` when given); both against the query's own lon/lat. Ids are
+    compared as given: read a rankings CSV with ``dtype={"query_id": str, "tile_id": str,
+    "location_id": str}`` when the tables hold strings.
     ``source`` names the rankings file in errors. Raises :class:`InputError` when a table lacks a
     column, repeats an id, or disagrees with another (a query, tile or location one of them
     lacks, a query of the queries table without rankings, a tile filed under another location).
     """
+    joined = _joined(rankings, queries, gallery, locations, source)
+    depth = joined.tile_lonlat.shape[1]
+    recall_ks = [k for k in RECALL_KS if k <= depth]
+    sdm_ks = [k for k in SDM_KS if k <= depth]
+    refine_k = min(refine_k, depth)
+    ap, ap_source = _ap(joined.queries, joined.gallery, joined.ranked_location,
+                        joined.query_location)
+    true_lonlat = joined.queries[["lon", "lat"]].to_numpy(dtype=np.float64)
+    top1 = position_errors(joined.tile_lonlat[:, 0], true_lonlat, earth_radius_m=earth_radius_m)
+    refined = position_errors(
+        refined_positions(joined.tile_lonlat, joined.scores, refine_k, refine_temperature),
+        true_lonlat, earth_radius_m=earth_radius_m)
+    metrics = {"queries": len(joined.queries), "gallery_images": len(joined.gallery),
+               "ranking_depth": depth}
+    metrics.update({f"recall@{k}": v for k, v in recall_at_k(
+        joined.ranked_location, joined.query_location, recall_ks).items()})
+    metrics.update({"ap": ap, "ap_source": ap_source})
+    metrics.update({f"sdm@{k}": v for k, v in sdm_at_k(
+        joined.ranked_location_lonlat, joined.query_location_lonlat, sdm_ks).items()})
+    metrics["localisation"] = {"top1": error_summary(top1),
+                               f"refined_top{refine_k}": error_summary(refined)}
+    metrics["conventions"] = {"earth_radius_m": earth_radius_m, "sdm_scale": SDM_SCALE,
+                              "sdm_coordinate_dtype": "float32", "refine_k": refine_k,
+                              "refine_temperature": refine_temperature}
+    return metrics
+
+
+@dataclass
+class _Joined:
+    """The tables of :func:`metrics_from_rankings` checked against each other and joined: per
+    query (in the rankings' order) its row, its location, and per rank the tile's and the
+    location's lon/lat."""
+
+    queries: pd.DataFrame
+    gallery: pd.DataFrame
+    scores: np.ndarray
+    ranked_location: np.ndarray
+    query_location: np.ndarray
+    tile_lonlat: np.ndarray
+    ranked_location_lonlat: np.ndarray
+    query_location_lonlat: np.ndarray
+
+
+def _joined(rankings, queries, gallery, locations, source) -> _Joined:
     ranked = _ranked(rankings, source)
     gallery = _by_id(gallery, "tile_id", ("location_id", "lon", "lat"), "gallery", source)
     locations = _by_id(locations, "location_id", ("lon", "lat"), "locations", source)
@@ -195,8 +232,6 @@ def metrics_from_rankings(
         raise InputError(source, f"query {queries.index[unranked][0]!r} has no rankings")
     _require_known(tile_ids.reshape(-1), gallery.index, "tile_id", "gallery", source)
     queries = queries.loc[query_ids]
-    depth = tile_ids.shape[1]
-
     ranked_gallery = gallery.loc[tile_ids.reshape(-1)]
     ranked_location = ranked_gallery["location_id"].to_numpy().reshape(tile_ids.shape)
     disagree = ranked_location != ranked.location_ids
@@ -209,34 +244,13 @@ def metrics_from_rankings(
     _require_known(query_location, locations.index, "location_id", "locations", source)
     _require_known(ranked_location.reshape(-1), locations.index, "location_id", "locations",
                    source)
-
     location_lonlat = locations[["lon", "lat"]].astype(np.float64)
-    ranked_location_lonlat = location_lonlat.loc[ranked_location.reshape(-1)].to_numpy()
-    ranked_location_lonlat = ranked_location_lonlat.reshape(*tile_ids.shape, 2)
-    query_location_lonlat = location_lonlat.loc[query_location].to_numpy()
-    tile_lonlat = ranked_gallery[["lon", "lat"]].to_numpy(np.float64).reshape(*tile_ids.shape, 2)
-    true_lonlat = queries[["lon", "lat"]].to_numpy(dtype=np.float64)
-
-    recall_ks = [k for k in RECALL_KS if k <= depth]
-    sdm_ks = [k for k in SDM_KS if k <= depth]
-    refine_k = min(refine_k, depth)
-    ap, ap_source = _ap(queries, gallery, ranked_location, query_location)
-    top1 = position_errors(tile_lonlat[:, 0], true_lonlat, earth_radius_m=earth_radius_m)
-    refined = position_errors(
-        refined_positions(tile_lonlat, ranked.scores, refine_k, refine_temperature),
-        true_lonlat, earth_radius_m=earth_radius_m)
-    metrics = {"queries": len(query_ids), "gallery_images": len(gallery), "ranking_depth": depth}
-    metrics.update({f"recall@{k}": v for k, v in
-                    recall_at_k(ranked_location, query_location, recall_ks).items()})
-    metrics.update({"ap": ap, "ap_source": ap_source})
-    metrics.update({f"sdm@{k}": v for k, v in
-                    sdm_at_k(ranked_location_lonlat, query_location_lonlat, sdm_ks).items()})
-    metrics["localisation"] = {"top1": error_summary(top1),
-                               f"refined_top{refine_k}": error_summary(refined)}
-    metrics["conventions"] = {"earth_radius_m": earth_radius_m, "sdm_scale": SDM_SCALE,
-                              "sdm_coordinate_dtype": "float32", "refine_k": refine_k,
-                              "refine_temperature": refine_temperature}
-    return metrics
+    shape = (*tile_ids.shape, 2)
+    return _Joined(
+        queries, gallery, ranked.scores, ranked_location, query_location,
+        ranked_gallery[["lon", "lat"]].to_numpy(np.float64).reshape(shape),
+        location_lonlat.loc[ranked_location.reshape(-1)].to_numpy().reshape(shape),
+        location_lonlat.loc[query_location].to_numpy())
 
 
 def _by_id(frame: pd.DataFrame, key: str, columns, name: str, source) -> pd.DataFrame:

@@ -28,15 +28,23 @@ the probability means what the loss meant by it.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import TYPE_CHECKING
+
 import numpy as np
 import pandas as pd
 
 from geotiles.geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from .topk import SearchResult
+
 CONFIDENCE_K = 10
 
 
-def first_of_location(ranked_location_ids) -> np.ndarray:
+def first_of_location(ranked_location_ids: ArrayLike) -> np.ndarray:
     """(Q, R) mask: True where an image is the best-ranked image of its location in its row."""
     ranked = np.asarray(ranked_location_ids)
     earlier_same = ranked[:, :, None] == ranked[:, None, :]  # [q, i, j]: i and j share a location
@@ -44,7 +52,7 @@ def first_of_location(ranked_location_ids) -> np.ndarray:
     return ~earlier_same.any(axis=2)
 
 
-def location_confidence(ranked_location_ids, scores, *, temperature: float,
+def location_confidence(ranked_location_ids: ArrayLike, scores: ArrayLike, *, temperature: float,
                         k: int = CONFIDENCE_K) -> np.ndarray:
     """Confidence (Q,) of each query's top-1 location; see the module notes for the definition."""
     if temperature <= 0:
@@ -57,7 +65,8 @@ def location_confidence(ranked_location_ids, scores, *, temperature: float,
     return 1.0 / terms.sum(axis=1)
 
 
-def top_locations(ranked_location_ids, scores, k: int) -> tuple[np.ndarray, np.ndarray]:
+def top_locations(ranked_location_ids: ArrayLike, scores: ArrayLike,
+                  k: int) -> tuple[np.ndarray, np.ndarray]:
     """The first ``k`` distinct locations of each row with their best score, (Q, k) each.
 
     Rows with fewer than ``k`` distinct locations are padded with '' and NaN.
@@ -74,7 +83,7 @@ def top_locations(ranked_location_ids, scores, k: int) -> tuple[np.ndarray, np.n
     return ids, best
 
 
-def estimates(found, gallery: pd.DataFrame, *, temperature: float, refine_k: int = 1,
+def estimates(found: SearchResult, gallery: pd.DataFrame, *, temperature: float, refine_k: int = 1,
               confidence_k: int = CONFIDENCE_K, top_k: int = 0) -> pd.DataFrame:
     """One row per query of a search (``found``: a :class:`g2cl.search.retrieval.SearchResult` of
     gallery rows; ``gallery``: ``tile_id, location_id, lon, lat`` of each row).
@@ -111,7 +120,8 @@ WITHIN_M = (5, 10, 20, 50)
 WITHIN_RULE = "an error is within X m when it is strictly below X (DenseUAV's MA@X)"
 
 
-def refined_positions(ranked_lonlat, scores, k: int, temperature: float | None = None) -> np.ndarray:
+def refined_positions(ranked_lonlat: ArrayLike, scores: ArrayLike, k: int,
+                      temperature: float | None = None) -> np.ndarray:
     """Similarity-weighted mean (Q, 2) of the [lon, lat] of each query's top-``k`` images.
 
     With a ``temperature`` the weights are the softmax exp((s_i - s_1) / temperature) of the
@@ -146,7 +156,7 @@ def refined_positions(ranked_lonlat, scores, k: int, temperature: float | None =
 
 
 def position_errors(
-    predicted_lonlat, true_lonlat, *, earth_radius_m: float = EARTH_RADIUS_M
+    predicted_lonlat: ArrayLike, true_lonlat: ArrayLike, *, earth_radius_m: float = EARTH_RADIUS_M
 ) -> np.ndarray:
     """Haversine distance in metres (Q,) between predicted and true [lon, lat] positions."""
     predicted = np.asarray(predicted_lonlat, dtype=np.float64)
@@ -155,12 +165,12 @@ def position_errors(
     return metres * (earth_radius_m / EARTH_RADIUS_M)
 
 
-def within(errors_m, metres: float) -> float:
+def within(errors_m: ArrayLike, metres: float) -> float:
     """The share of errors within ``metres``: strictly below it (the module's one rule)."""
     return float(np.mean(np.asarray(errors_m, dtype=np.float64) < metres))
 
 
-def error_summary(errors_m, within_m=WITHIN_M) -> dict[str, float]:
+def error_summary(errors_m: ArrayLike, within_m: Iterable[float] = WITHIN_M) -> dict[str, float]:
     """Mean, median, 90th percentile (numpy's linear interpolation) and maximum in metres, and
     the share :func:`within` each distance of ``within_m`` (``within_5m`` ...)."""
     errors = np.asarray(errors_m, dtype=np.float64)

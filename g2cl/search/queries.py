@@ -13,6 +13,9 @@ and ``gallery build`` share, so a model is judged on the tiles and views it was 
 
 from __future__ import annotations
 
+from collections.abc import Collection
+from typing import TYPE_CHECKING, Protocol
+
 import geopandas as gpd
 import numpy as np
 import pandas as pd
@@ -21,9 +24,33 @@ from geotiles.denseuav import select_setting
 from geotiles.errors import InputError
 from geotiles.index import Index, index_path
 
-from ..model.card import Selection
+from ..model.card import ModelCard, Selection
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    import faiss
+
+    from ..model.protocols import Embedder
 
 QUERY_SPLIT = "test"
+
+
+class SavedGallery(Protocol):
+    """A saved gallery read back (:class:`g2cl.search.gallery.Gallery`, whose module imports the
+    map's and so this one): what :func:`saved_tiles` and :class:`g2cl.search.map.SearchMap` use."""
+
+    folder: Path
+    card: ModelCard
+    tiles: pd.DataFrame
+    embeddings: np.ndarray
+    faiss_index: faiss.Index | None
+
+    def extent(self) -> tuple[float, float, float, float]: ...
+
+    def check_engine(self, engine: Embedder) -> None: ...
+
+    def check_index(self, index: Index) -> None: ...
 
 
 def select_tiles(index: Index, selection: Selection | None = None) -> gpd.GeoDataFrame:
@@ -49,7 +76,7 @@ def select_tiles(index: Index, selection: Selection | None = None) -> gpd.GeoDat
 
 
 def gallery_tiles(index: Index, selection: Selection | None = None, *,
-                  splits=None) -> gpd.GeoDataFrame:
+                  splits: Collection[str] | None = None) -> gpd.GeoDataFrame:
     """The satellite tiles that make the gallery, with each tile's centre filled in.
 
     ``splits`` keeps only locations of those splits; without it every selected satellite tile
@@ -66,8 +93,8 @@ def gallery_tiles(index: Index, selection: Selection | None = None, *,
     return with_centres(gallery, index).reset_index(drop=True)
 
 
-def saved_tiles(index: Index, saved_gallery) -> gpd.GeoDataFrame:
-    """The index's tiles of a saved gallery (:mod:`g2cl.gallery`), in its row order, as
+def saved_tiles(index: Index, saved_gallery: SavedGallery) -> gpd.GeoDataFrame:
+    """The index's tiles of a saved gallery (:mod:`g2cl.search.gallery`), in its row order, as
     :func:`gallery_tiles` gives them."""
     satellite = index.satellite()
     position = pd.Series(np.arange(len(satellite)), index=satellite["tile_id"].to_numpy())

@@ -25,23 +25,28 @@ with one score per pair the top-K list and the positions cannot disagree.
 from __future__ import annotations
 
 import sys
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .topk import SearchResult, check_search, positives_from_labels
+from .topk import SearchResult, check_features, check_search, positives_from_labels
+
+if TYPE_CHECKING:  # torch loads only where the torch backend runs
+    import torch
+    from numpy.typing import ArrayLike
 
 __all__ = ["SearchResult", "positives_from_labels", "search"]
 
 
 def search(
-    query_features,
-    gallery_features,
+    query_features: np.ndarray | torch.Tensor,
+    gallery_features: np.ndarray | torch.Tensor,
     k: int = 100,
     *,
-    positives=None,
+    positives: ArrayLike | None = None,
     query_chunk: int = 2048,
     gallery_chunk: int = 32768,
-    device=None,
+    device: str | torch.device | None = None,
     backend: str | None = None,
 ) -> SearchResult:
     """Top-``k`` gallery items of every query by cosine similarity, exact, in bounded memory.
@@ -83,10 +88,7 @@ def search(
 
 def _as_array(features, name: str) -> np.ndarray:
     array = np.asarray(features)
-    if array.ndim != 2:
-        raise ValueError(f"{name} must be a 2-D (items, dimensions) array, not {array.shape}")
-    if not np.issubdtype(array.dtype, np.floating):
-        raise ValueError(f"{name} must hold floating-point features, not {array.dtype}")
+    check_features(name, array.shape, np.issubdtype(array.dtype, np.floating), array.dtype)
     return array
 
 

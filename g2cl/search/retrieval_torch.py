@@ -4,24 +4,23 @@ positions of each query's positives for AP. See :mod:`g2cl.search.retrieval` for
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 
-from .topk import SearchResult, check_search
+from .topk import SearchResult, check_features, check_search
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 _LOW_32 = 0xFFFFFFFF
-
-
 _MAGNITUDE_BITS = 0x7FFFFFFF
 
 
 def _as_tensor(features, name: str) -> torch.Tensor:
     tensor = torch.as_tensor(features)
-    if tensor.ndim != 2:
-        raise ValueError(f"{name} must be a 2-D (items, dimensions) array, "
-                         f"not {tuple(tensor.shape)}")
-    if not tensor.is_floating_point():
-        raise ValueError(f"{name} must hold floating-point features, not {tensor.dtype}")
+    check_features(name, tuple(tensor.shape), tensor.is_floating_point(), tensor.dtype)
     return tensor
 
 
@@ -58,16 +57,11 @@ def _normalised(features: torch.Tensor, name: str, rows, device) -> torch.Tensor
     return features / norms.clamp_min(1e-12)
 
 
-def search_torch(
-    query_features,
-    gallery_features,
-    k: int = 100,
-    *,
-    positives=None,
-    query_chunk: int = 2048,
-    gallery_chunk: int = 32768,
-    device: str | torch.device | None = None,
-) -> SearchResult:
+def search_torch(query_features: np.ndarray | torch.Tensor,
+                 gallery_features: np.ndarray | torch.Tensor, k: int = 100, *,
+                 positives: ArrayLike | None = None, query_chunk: int = 2048,
+                 gallery_chunk: int = 32768,
+                 device: str | torch.device | None = None) -> SearchResult:
     """:func:`g2cl.search.retrieval.search` on torch: ``device`` (default: the gallery's) runs
     the products, a gallery held on the CPU moving to it one chunk at a time."""
     queries = _as_tensor(query_features, "query_features")

@@ -5,8 +5,13 @@ makes before any work."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # the numpy backend runs without torch
+    import torch
+    from numpy.typing import ArrayLike
 
 
 @dataclass
@@ -25,7 +30,7 @@ class SearchResult:
     positive_positions: np.ndarray | None = None
 
 
-def positives_from_labels(query_labels, gallery_labels) -> np.ndarray:
+def positives_from_labels(query_labels: ArrayLike, gallery_labels: ArrayLike) -> np.ndarray:
     """Gallery indices sharing each query's label, as a (Q, P) int64 array padded with -1.
 
     P is the largest number of gallery items of any one label among the queries; each row lists
@@ -47,7 +52,17 @@ def positives_from_labels(query_labels, gallery_labels) -> np.ndarray:
     return np.where(column < row_counts[:, None], grouped[take], -1).astype(np.int64)
 
 
-def check_search(query_shape, gallery_shape, k: int, query_chunk: int, gallery_chunk: int) -> None:
+def check_features(name: str, shape: tuple[int, ...], floating: bool,
+                   dtype: np.dtype | torch.dtype) -> None:
+    """Refuse features that are not a 2-D (items, dimensions) array of floats."""
+    if len(shape) != 2:
+        raise ValueError(f"{name} must be a 2-D (items, dimensions) array, not {tuple(shape)}")
+    if not floating:
+        raise ValueError(f"{name} must hold floating-point features, not {dtype}")
+
+
+def check_search(query_shape: tuple[int, ...], gallery_shape: tuple[int, ...], k: int,
+                 query_chunk: int, gallery_chunk: int) -> None:
     """The checks both backends make before any work."""
     if k < 1:
         raise ValueError(f"k must be at least 1, not {k}")

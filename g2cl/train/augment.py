@@ -11,8 +11,6 @@ from geotiles.image_effects import to_uint8
 from geotiles.sensor_gap import SensorGapRanges, apply_sensor_gap, draw_sensor_gap
 
 PAIR_DRAWS = 3  # per pair: turn the pair?, mirror it?, how many quarter turns
-
-
 AUGMENT_DRAWS = 8  # per image: augment?, three colour factors, shift x, shift y, turn, scale
 
 

@@ -67,7 +67,7 @@ def save_checkpoint(
     *,
     model: nn.Module,
     optimizer: torch.optim.Optimizer,
-    scheduler,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
     epoch: int,
     config: TrainConfig,
     rng_state: dict,

@@ -137,7 +137,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         self.check()
 
-    def check(self, source=None) -> None:
+    def check(self, source: str | os.PathLike | None = None) -> None:
         """The ranges of the fields, then the rules between them; InputError naming ``source``."""
         settings.check_settings(self, source)
         if not self.parts:
@@ -148,7 +148,8 @@ class TrainConfig:
                                      f"{self.device!r}")
 
 
-def check_world_size(config: TrainConfig, world_size: int, source=None) -> None:
+def check_world_size(config: TrainConfig, world_size: int,
+                      source: str | os.PathLike | None = None) -> None:
     """Refuse a batch that ``world_size`` processes cannot split: every location must bring its
     V pairs to one process."""
     per_batch = config.pairs_per_location * world_size
@@ -199,7 +200,8 @@ def _coerce(name: str, value, source):
         raise InputError(source, f"{name}: {value!r} is not a valid {kind}") from None
 
 
-def config_from_dict(values: dict, base: TrainConfig | None = None, source=None) -> TrainConfig:
+def config_from_dict(values: dict, base: TrainConfig | None = None,
+                     source: str | os.PathLike | None = None) -> TrainConfig:
     """``base`` (default: the defaults) with ``values`` applied; unknown keys are errors."""
     known = _field_types()
     unknown = sorted(set(values) - set(known))

@@ -69,14 +69,8 @@ def _cross_entropy_over(logits: Tensor, candidate: Tensor, label_smoothing: floa
     return -((1.0 - label_smoothing) * pair_term + label_smoothing * uniform_term).mean()
 
 
-def adaptive_weight(
-    anchor_location: Tensor,
-    negative_location: Tensor,
-    neighbour_index: Tensor,
-    neighbour_distance_m: Tensor,
-    *,
-    alpha: float = 3.0,
-) -> tuple[Tensor, Tensor]:
+def adaptive_weight(anchor_location: Tensor, negative_location: Tensor, neighbour_index: Tensor,
+                    neighbour_distance_m: Tensor, *, alpha: float = 3.0) -> tuple[Tensor, Tensor]:
     """phi of eqs. (6)-(7) for each (anchor, hardest negative), and whether it is a neighbour.
 
     Implemented as printed: phi = alpha when the negative's location is outside the anchor's
@@ -107,14 +101,9 @@ def adaptive_weight(
     return phi, in_neighbours
 
 
-def geographic_soft_margin(
-    features: Tensor,
-    location: Tensor,
-    neighbour_index: Tensor,
-    neighbour_distance_m: Tensor,
-    *,
-    alpha: float = 3.0,
-) -> tuple[Tensor, Tensor]:
+def geographic_soft_margin(features: Tensor, location: Tensor, neighbour_index: Tensor,
+                           neighbour_distance_m: Tensor, *,
+                           alpha: float = 3.0) -> tuple[Tensor, Tensor]:
     """One part of L_G (eq. 4, 8 or 9): mean of log(1 + exp(phi (d+ - d-))) over the anchors.
 
     Every row of ``features`` is an anchor and the batch's other rows are its candidates: pass

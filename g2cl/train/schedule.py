@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 
-def warmup_cosine(total_steps: int, warmup_steps: int):
+def warmup_cosine(total_steps: int, warmup_steps: int) -> Callable[[int], float]:
     """Multiplier of the base learning rate at a step: linear warm-up, then cosine to 0.
 
     The horizon is the configured number of epochs, so an interrupted run resumes on the same

@@ -1,9 +1,11 @@
 """The G2CL trainer, readable top to bottom: data, model, optimiser, the epoch loop, checkpoints.
 
 In parts: :func:`_prepare` (data, the decoded-image cache, model, optimiser, schedule),
-:func:`_start` (resume or epoch 0), then per epoch :func:`_run_epoch` over :func:`_step` (one
-batch: pairs, augmentation, forward, loss, backward) and :func:`_end_epoch` (validation,
-checkpoints, metrics.csv). Pairs and batches are drawn in g2cl.sampler, images in g2cl.data.
+:func:`_start` (resume or epoch 0), then per epoch :func:`g2cl.train.steps._run_epoch` over its
+steps (one batch: pairs, augmentation, forward, loss, backward) and :func:`_end_epoch`
+(validation, checkpoints, metrics.csv). Pairs and batches are drawn in :mod:`g2cl.train.sampler`,
+the images come from :mod:`g2cl.train.cache` and :mod:`g2cl.train.augment`, the state of a run
+is :mod:`g2cl.train.state`.
 
 One process, or several under ``torchrun`` (detected from RANK / WORLD_SIZE / LOCAL_RANK): every
 rank draws the same global batch of clustered locations, embeds its own contiguous share of the

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from ..model.embed import embed_arrays
+from ..model.encoder import Encoder
 from ..search.metrics import recall_at_k, sdm_at_k
 from ..search.retrieval import search
 from .pairs import PairTables
@@ -15,7 +16,7 @@ from .pairs import PairTables
 VALIDATION_BATCH = 64
 
 
-def validation_metrics(encoder, tables: PairTables, cache: np.ndarray,
+def validation_metrics(encoder: Encoder, tables: PairTables, cache: np.ndarray,
                        device: torch.device, progress: bool = False) -> dict[str, float]:
     """Recall@1, Recall@5 and SDM@1 of the validation UAV views (``tables.validates_on``)
     against every satellite tile of every location (distractors included), as DenseUAV's

@@ -58,8 +58,13 @@ class LazyGroup(click.Group):
         except (click.ClickException, click.exceptions.Exit, click.exceptions.Abort):
             raise
         except Exception as exc:
+            from ..errors import InputError
             from ..outputs import failure_message
+            from .options import flag_words
 
+            command = self.get_command(ctx, ctx.invoked_subcommand or "")
+            if isinstance(exc, InputError) and isinstance(command, click.Command):
+                exc = exc.worded(flag_words(command))  # the library's arguments, as flags
             message = failure_message(exc)
             if message is None:
                 raise

@@ -105,7 +105,7 @@ def parse_dask(dask: str) -> int | str:
     if dask.startswith("local:"):
         count = dask.removeprefix("local:")
         if not count.isdigit() or int(count) < 1:
-            raise InputError(dask, "--dask local:N needs a whole number of workers N >= 1")
+            raise InputError(dask, "a local cluster is local:N, N a whole number of workers >= 1")
         return int(count)
     return dask
 

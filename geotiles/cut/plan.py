@@ -189,9 +189,12 @@ def check_plan(plan: Plan, out: Path, *, force: bool = False) -> None:
     if force:
         return
     if tiles > MAX_PLANNED_TILES:
-        raise InputError(out, f"{summary}: more than {MAX_PLANNED_TILES:,} tiles; raise --spacing "
-                              "or lower --scales, or pass --force if you mean it")
+        raise InputError(out, f"{summary}: more than {MAX_PLANNED_TILES:,} tiles; raise "
+                              "{spacing_m} or lower {scales}, or pass {force} if you mean it",
+                         arguments={"spacing_m": "spacing_m", "scales": "scales",
+                                    "force": "force=True"})
     free = free_disk_bytes(out)
     if needed > free:
         raise InputError(out, f"{summary}, and {free / 1e9:.1f} GB are free there; "
-                              "free space, lower --tile-px, or pass --force")
+                              "free space, lower {tile_px}, or pass {force}",
+                         arguments={"tile_px": "tile_px", "force": "force=True"})

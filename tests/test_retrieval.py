@@ -123,3 +123,30 @@ def test_bad_inputs_are_reported():
         search(np.ones((2, 3), np.float32), np.ones((5, 4), np.float32))
     with pytest.raises(ValueError, match="gallery indices"):
         search(np.ones((2, 4), np.float32), np.ones((5, 4), np.float32), positives=[[5], [0]])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_numpy_backend_ranks_as_torch_and_as_brute_force_on_exact_ties(seed):
+    """Scores that are exact in float32 (one-hot queries against scaled one-hot tiles): many
+    ties, which both backends break by the lower gallery index, in any chunking."""
+    rng = np.random.default_rng(seed)
+    dim, count = 6, int(rng.integers(1, 300))
+    gallery = (np.eye(dim, dtype=np.float32)[rng.integers(0, dim, count)]
+               * rng.choice([1.0, 2.0, 4.0], (count, 1)).astype(np.float32))
+    queries = np.eye(dim, dtype=np.float32)[rng.integers(0, dim, int(rng.integers(1, 40)))]
+    k = int(rng.integers(1, 20))
+    scores = queries @ (gallery / np.linalg.norm(gallery, axis=1, keepdims=True)).T
+    expected = np.lexsort((np.broadcast_to(np.arange(count), scores.shape), -scores), axis=1)
+    for backend in ("numpy", "torch"):
+        found = search(queries, gallery, k, backend=backend, query_chunk=int(rng.integers(1, 30)),
+                       gallery_chunk=int(rng.integers(1, 90)))
+        np.testing.assert_array_equal(found.indices, expected[:, :min(k, count)])
+
+
+def test_the_numpy_backend_refuses_what_torch_refuses():
+    with pytest.raises(ValueError, match="row 1 holds NaN"):
+        search(np.ones((2, 3)), np.array([[1.0, 0, 0], [np.nan, 0, 0]]), 1, backend="numpy")
+    with pytest.raises(ValueError, match="2-D"):
+        search(np.ones(3), np.ones((2, 3)), 1, backend="numpy")
+    with pytest.raises(ValueError, match="positions of positives"):
+        search(np.ones((1, 3)), np.ones((2, 3)), 1, backend="numpy", positives=np.zeros((1, 1)))

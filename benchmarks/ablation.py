@@ -1,9 +1,9 @@
 """The paper's ablation (Tables 2-4) on real regions, under one fixed budget for every row.
 
-    python benchmarks/ablation.py --region banepa-xp                 # every row, seeds 0 1 2
-    python benchmarks/ablation.py --region naip-xt --rows 1,8        # some rows
-    python benchmarks/ablation.py --region banepa-xp --push          # the full method, 30 min budget
-    python benchmarks/ablation.py --region banepa-xp --table-only    # rewrite the tables
+    python -m benchmarks.ablation --region banepa-xp                 # every row, seeds 0 1 2
+    python -m benchmarks.ablation --region naip-xt --rows 1,8        # some rows
+    python -m benchmarks.ablation --region banepa-xp --push          # the full method, 30 min budget
+    python -m benchmarks.ablation --region banepa-xp --table-only    # rewrite the tables
 
 Rows: Table 2's eight combinations of L_GS, L_GU, L_GC on top of L_P (``1`` .. ``8``),
 Table 4's L_P + triplet and L_P + hard-mined triplet (``triplet``, ``hard-triplet``) and the
@@ -28,10 +28,8 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import shutil
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,10 +42,8 @@ from g2cl.train.config import TrainConfig
 from geotiles.errors import InputError
 from geotiles.outputs import atomic_file, process_alive, write_text_atomic
 
-if __package__:  # imported as benchmarks.ablation (the tests)
-    from .regions import REGIONS, Region
-else:  # run as a script: its folder is the first on the path
-    from regions import REGIONS, Region
+from .measure import machine, stopwatch
+from .regions import REGIONS, Region
 
 HERE = Path(__file__).resolve().parent
 
@@ -144,13 +140,13 @@ def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
             return result
     if out.exists():
         shutil.rmtree(out)  # unfinished or other settings: start clean, never mix
-    started = time.perf_counter()
-    train(config, out / "train", overwrite=True, progress=progress)
-    train_seconds = time.perf_counter() - started
-    engine = load_engine(out / "train" / LAST, device=resolve_device(config.device))
-    metrics = evaluate(engine, read_index(data), out / "eval", overwrite=True, progress=progress)
-    result = {"config": settings, "train_seconds": round(train_seconds, 1),
-              "eval_seconds": round(time.perf_counter() - started - train_seconds, 1),
+    with stopwatch() as training:
+        train(config, out / "train", overwrite=True, progress=progress)
+    with stopwatch() as evaluation:
+        engine = load_engine(out / "train" / LAST, device=resolve_device(config.device))
+        metrics = evaluate(engine, read_index(data), out / "eval", overwrite=True, progress=progress)
+    result = {"config": settings, "train_seconds": round(training.wall_s, 1),
+              "eval_seconds": round(evaluation.wall_s, 1),
               "metrics": {k: v for k, v in metrics.items() if k != "files"}}
     if also_on is not None:
         also = evaluate(engine, read_index(also_on), out / "eval-also", overwrite=True,
@@ -259,16 +255,6 @@ def markdown_table(frame: pd.DataFrame, rows: list[Row], baseline: str | None = 
     return lines
 
 
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def write_tables(frame: pd.DataFrame, region: Region, rows: list[Row], budget: dict, data: Path,
                  command: str, stem: Path, device: str = "cpu") -> Path:
     from geotiles.index import read_index
@@ -285,7 +271,7 @@ def write_tables(frame: pd.DataFrame, region: Region, rows: list[Row], budget: d
              "Budget, the same for every row: `" + json.dumps(budget) + "` (MobileNetV2, "
              "ImageNet weights, AdamW, warm-up then cosine; the last checkpoint is evaluated).", "",
              f"Command: `{command}`", "",
-             f"Compute: {_cpu_name()}, {os.cpu_count()} cores, torch device {device}; "
+             f"Compute: {machine().header()}, torch device {device}; "
              + (f"training {frame['train_seconds'].median():.0f} s and evaluation "
                 f"{frame['eval_seconds'].median():.0f} s per run (median; the machine was at "
                 "times shared with other jobs, which slows a run but does not change its "
@@ -303,6 +289,16 @@ def write_tables(frame: pd.DataFrame, region: Region, rows: list[Row], budget: d
     return target
 
 
+def add_run_options(parser: argparse.ArgumentParser, work_help: str | None = None,
+                    results_help: str | None = None) -> None:
+    """The options of the commands that train in the ablation's work folder: --work, --results,
+    --device, -q."""
+    parser.add_argument("--work", default=str(DEFAULT_WORK), help=work_help)
+    parser.add_argument("--results", default=str(RESULTS), help=results_help)
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("-q", "--quiet", action="store_true")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--region", required=True, choices=sorted(REGIONS))
@@ -310,14 +306,12 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", help="comma-separated seeds [default: 0,1,2; with --push: 0, "
                                          "one 20-minute run]")
     parser.add_argument("--push", action="store_true", help="the pushed full-method recipe instead")
-    parser.add_argument("--work", default=str(DEFAULT_WORK), help="where data and runs are kept")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="change a budget field for every row, e.g. --set epochs=20 (a "
                              "different study: its runs and table are kept apart only by settings)")
-    parser.add_argument("--results", default=str(RESULTS), help="where the tables are written")
-    parser.add_argument("--device", default="auto")
+    add_run_options(parser, work_help="where data and runs are kept",
+                    results_help="where the tables are written")
     parser.add_argument("--table-only", action="store_true", help="only rewrite the tables")
-    parser.add_argument("-q", "--quiet", action="store_true")
     args = parser.parse_args(argv)
 
     region = REGIONS[args.region]
@@ -345,7 +339,7 @@ def main(argv=None) -> int:
     data = prepare_region(region, work, progress, push=args.push)
     also_on = prepare_region(region, work, progress) if args.push else None
     stem = f"{'push' if args.push else 'ablation'}_{region.name}"
-    command = " ".join(["python benchmarks/ablation.py --region", region.name]
+    command = " ".join(["python -m benchmarks.ablation --region", region.name]
                        + (["--push"] if args.push else []) + [f"--set {o}" for o in args.overrides])
     results = Path(args.results)
     cache = work / region.name / "cache"

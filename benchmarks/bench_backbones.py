@@ -6,15 +6,13 @@ neighbour's load on a shared machine slows them all alike; the median over round
 per second of wall time and per second of this process's CPU time (the latter barely moves when
 other people's jobs take cores away, so it is the number to compare on a shared machine).
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_backbones.py --sizes 128 160
+    OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.bench_backbones --sizes 128 160
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
-import statistics
-import time
 from contextlib import nullcontext
 
 import torch
@@ -22,6 +20,8 @@ import torch.nn.functional as F
 
 from g2cl.model.backbones import BACKBONES, cpu_supports_bf16
 from g2cl.model.encoder import build_encoder
+
+from .measure import machine, median, stopwatch
 
 
 def train_step(encoder, optimiser, satellite, uav, bf16: bool) -> None:
@@ -71,28 +71,24 @@ def main() -> None:
         for candidate in candidates:
             backbone, size, bf16, channels_last = candidate
             satellite, uav = batch(size, channels_last), batch(size, channels_last)
-            start_wall, start_cpu = time.perf_counter(), time.process_time()
-            for _ in range(args.steps):
-                train_step(*encoders[backbone, channels_last], satellite, uav, bf16)
+            with stopwatch() as timing:
+                for _ in range(args.steps):
+                    train_step(*encoders[backbone, channels_last], satellite, uav, bf16)
             images = 2 * args.batch * args.steps
-            timings[candidate].append(
-                (
-                    images / (time.perf_counter() - start_wall),
-                    images / (time.process_time() - start_cpu),
-                )
-            )
+            timings[candidate].append((images / timing.wall_s, images / timing.cpu_s))
 
+    print(machine().header())
     print(f"threads={torch.get_num_threads()} pairs/step={args.batch} rounds={args.rounds}")
     print(
         f"{'backbone':<20}{'size':>6}{'bf16':>6}{'NHWC':>6}"
         f"{'img/s wall':>12}{'img/CPU-s':>11}{'(min-max)':>14}"
     )
     for (backbone, size, bf16, channels_last), rates in timings.items():
-        wall = statistics.median(rate for rate, _ in rates)
+        wall = median([rate for rate, _ in rates])
         cpu = [rate for _, rate in rates]
         print(
             f"{backbone:<20}{size:>6}{'yes' if bf16 else 'no':>6}{'yes' if channels_last else 'no':>6}"
-            f"{wall:>12.1f}{statistics.median(cpu):>11.1f}{f'({min(cpu):.1f}-{max(cpu):.1f})':>14}"
+            f"{wall:>12.1f}{median(cpu):>11.1f}{f'({min(cpu):.1f}-{max(cpu):.1f})':>14}"
         )
 
 

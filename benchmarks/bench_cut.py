@@ -1,6 +1,6 @@
 """Cutting speed and memory: geotiles' chunked cutter against its floor and a naive cutter, same run.
 
-    python benchmarks/bench_cut.py [--px 20000] [--naive-tiles 300] [--workers 1 2] [--dask local:2 [--running]]
+    python -m benchmarks.bench_cut [--px 20000] [--naive-tiles 300] [--workers 1 2] [--dask local:2 [--running]]
                                    [--ceiling] [--repeat 3]
 
 Builds (once, under benchmarks/_work/) a PX x PX RGB GeoTIFF at 0.1 m, JPEG-compressed in 256 px
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import shutil
 import subprocess
 import sys
@@ -39,9 +38,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .measure import machine, median, peak_rss_mb, ratio, stopwatch
+from .regions import REPO, SAMPLE
+
 HERE = Path(__file__).resolve().parent
 WORK = HERE / "_work"
-SAMPLE = HERE.parent / "sample" / "banepa_sample.tif"
 
 
 def build_raster(px: int) -> Path:
@@ -74,18 +75,6 @@ def build_raster(px: int) -> Path:
     return path
 
 
-def _cpu_seconds() -> float:
-    """CPU time of this process and of its finished children (worker processes)."""
-    own, children = (resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
-
-
-def _page_faults() -> int:
-    """Minor page faults of this process and its finished children: on a virtual machine whose
-    host backs memory lazily each costs microseconds to tens of them (geotiles.buffers)."""
-    return sum(resource.getrusage(who).ru_minflt for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
-
-
 def run_fast(raster: Path, out: Path, workers: int, dask: str | None = None,
              running: bool = False) -> dict:
     """One cut; with ``dask``, on that cluster, started inside the timed call, or with
@@ -101,24 +90,24 @@ def run_fast(raster: Path, out: Path, workers: int, dask: str | None = None,
     if running:
         with dask_client(dask) as client:
             client.wait_for_workers(int(dask.removeprefix("local:")))
+            # The workers' CPU time is read from them; their page faults are not counted, only
+            # this process's.
             before = client.run(time.process_time)
-            start, cpu, faults = time.perf_counter(), _cpu_seconds(), _page_faults()
-            cut_on_dask([raster], out, options, dask=client, overwrite=True, times=times)
-            seconds, cpu = time.perf_counter() - start, _cpu_seconds() - cpu
+            with stopwatch(children=True) as timing:
+                cut_on_dask([raster], out, options, dask=client, overwrite=True, times=times)
             after = client.run(time.process_time)
-            # The workers' page faults are not counted here: only this process's.
-            faults = _page_faults() - faults
-        cpu += sum(after[worker] - before[worker] for worker in after)
+        cpu = timing.cpu_s + sum(after[worker] - before[worker] for worker in after)
     else:
-        start, cpu, faults = time.perf_counter(), _cpu_seconds(), _page_faults()
-        if dask:
-            cut_on_dask([raster], out, options, dask=dask, overwrite=True, times=times)
-        else:
-            cut([raster], out, options, workers=workers, overwrite=True, times=times)
-        seconds, cpu, faults = time.perf_counter() - start, _cpu_seconds() - cpu, _page_faults() - faults
+        with stopwatch(children=True) as timing:
+            if dask:
+                cut_on_dask([raster], out, options, dask=dask, overwrite=True, times=times)
+            else:
+                cut([raster], out, options, workers=workers, overwrite=True, times=times)
+        cpu = timing.cpu_s
     plan = plan_cut([raster], options)
     cores = int(dask.removeprefix("local:")) if dask else workers
-    return {"tiles": len(read_index(out).tiles), "seconds": seconds, "cpu_seconds": cpu, "page_faults": faults,
+    return {"tiles": len(read_index(out).tiles), "seconds": timing.wall_s, "cpu_seconds": cpu,
+            "page_faults": timing.page_faults,
             "stages": dict(times.seconds), "chunks": len(plan.chunks()),
             "units": len(work_units(plan, cores)), "cores": cores}
 
@@ -133,17 +122,15 @@ def run_floor(raster: Path, tiles: list[np.ndarray], count: int) -> dict:
     from geotiles.cut import CutOptions, encode_image
 
     cv2.setNumThreads(1)  # as the cut's workers
-    start, cpu, faults = time.perf_counter(), time.process_time(), _page_faults()
-    with rasterio.open(raster) as dataset:
-        for _, window in dataset.block_windows(1):
-            dataset.read(window=window)
-    decode, decode_cpu = time.perf_counter() - start, time.process_time() - cpu
-    start, cpu = time.perf_counter(), time.process_time()
-    for i in range(count):
-        encode_image(tiles[i % len(tiles)], "jpg", CutOptions().quality)
-    encode, encode_cpu = time.perf_counter() - start, time.process_time() - cpu
-    return {"decode_seconds": decode, "encode_seconds": encode, "floor_cpu_seconds": decode_cpu + encode_cpu,
-            "floor_page_faults": _page_faults() - faults}
+    with stopwatch(children=True) as floor:
+        with stopwatch() as decode, rasterio.open(raster) as dataset:
+            for _, window in dataset.block_windows(1):
+                dataset.read(window=window)
+        with stopwatch() as encode:
+            for i in range(count):
+                encode_image(tiles[i % len(tiles)], "jpg", CutOptions().quality)
+    return {"decode_seconds": decode.wall_s, "encode_seconds": encode.wall_s,
+            "floor_cpu_seconds": decode.cpu_s + encode.cpu_s, "floor_page_faults": floor.page_faults}
 
 
 def run_naive(raster: Path, out: Path, count: int) -> dict:
@@ -160,8 +147,7 @@ def run_naive(raster: Path, out: Path, count: int) -> dict:
     picks = rng.choice(plan.grid.size * options.scales, size=count, replace=False)
     source = plan.sources[0].source
     out.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    with source.open() as dataset:
+    with stopwatch() as timing, source.open() as dataset:
         full = Window(0, 0, dataset.width, dataset.height)
         for pick in picks:
             flat, scale = divmod(int(pick), options.scales)
@@ -177,7 +163,7 @@ def run_naive(raster: Path, out: Path, count: int) -> dict:
                              x[0], y[0], options.footprint_m(scale), options.tile_px)
             pixels = np.clip(np.rint(tile[:-1]), 0, 255).astype(np.uint8)
             (out / f"{pick}.jpg").write_bytes(encode_image(np.moveaxis(pixels, 0, -1), "jpg", options.quality))
-    return {"tiles": count, "seconds": time.perf_counter() - start}
+    return {"tiles": count, "seconds": timing.wall_s}
 
 
 def child(mode: str, raster: Path, workers: int, count: int, floor: bool, dask: str | None,
@@ -191,9 +177,9 @@ def child(mode: str, raster: Path, workers: int, count: int, floor: bool, dask: 
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):  # the same block cache for all
         result = run_fast(raster, out, workers, dask, running) if mode == "fast" else \
             run_naive(raster, out, count)
-    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result["peak_rss_mb"] = peak_rss_mb()
     if mode == "fast" and (workers > 1 or dask):
-        result["peak_rss_mb_children"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        result["peak_rss_mb_children"] = peak_rss_mb(children=True)
     if floor:
         written = sorted(out.rglob("*.jpg"))
         sample = [np.asarray(Image.open(path)) for path in written[:: max(1, len(written) // 256)]]
@@ -205,7 +191,7 @@ def child(mode: str, raster: Path, workers: int, count: int, floor: bool, dask: 
 
 def _command(mode: str, args, workers: int, floor: bool = False, dask: str | None = None,
              running: bool = False, copy: int = 0) -> list[str]:
-    command = [sys.executable, __file__, "--child", mode, "--px", str(args.px),
+    command = [sys.executable, "-m", "benchmarks.bench_cut", "--child", mode, "--px", str(args.px),
                "--naive-tiles", str(args.naive_tiles), "--workers", str(workers)]
     if floor:
         command.append("--floor")
@@ -225,13 +211,13 @@ def _result(stdout: str) -> dict:
 def _child(mode: str, args, workers: int, floor: bool = False, dask: str | None = None,
            running: bool = False) -> dict:
     command = _command(mode, args, workers, floor, dask, running)
-    return _result(subprocess.run(command, check=True, capture_output=True, text=True).stdout)
+    return _result(subprocess.run(command, check=True, capture_output=True, text=True, cwd=REPO).stdout)
 
 
 def _copies_at_once(args, count: int) -> dict:
     """``count`` one-process cuts of the whole raster, started together, each into its own folder."""
-    processes = [subprocess.Popen(_command("fast", args, 1, copy=k + 1), stdout=subprocess.PIPE, text=True)
-                 for k in range(count)]
+    processes = [subprocess.Popen(_command("fast", args, 1, copy=k + 1), stdout=subprocess.PIPE, text=True,
+                                  cwd=REPO) for k in range(count)]
     outputs = [process.communicate()[0] for process in processes]
     for process in processes:
         if process.returncode:
@@ -259,7 +245,7 @@ def _speed_up(baseline_name: str, baseline: dict, run: dict) -> None:
     # On idle cores no better than the cores times the CPU-time ratio: more processes do more
     # work (their start, decoding the overlap of units that one process serves from its cache).
     bound = run["cores"] / baseline["cores"] * baseline["cpu_seconds"] / run["cpu_seconds"]
-    print(f"  speed-up over {baseline_name}: {baseline['seconds'] / run['seconds']:.2f}x by wall time; "
+    print(f"  speed-up over {baseline_name}: {ratio(baseline['seconds'], run['seconds']):.2f}x by wall time; "
           f"at most {bound:.2f}x on idle cores ({run['cores']} / {baseline['cores']} cores x CPU-time ratio "
           f"{baseline['cpu_seconds'] / run['cpu_seconds']:.2f})")
 
@@ -268,29 +254,29 @@ def _floor_lines(workers: int, run: dict) -> None:
     floor = run["decode_seconds"] + run["encode_seconds"]
     print(f"floor: decode every block once {run['decode_seconds']:.1f} s + encode {run['tiles']} "
           f"tiles once {run['encode_seconds']:.1f} s = {floor:.1f} s; {run['floor_page_faults']:,} page faults")
-    print(f"floor / cut (workers={workers}): {floor / run['seconds']:.2f} by wall time; "
+    print(f"floor / cut (workers={workers}): {ratio(floor, run['seconds']):.2f} by wall time; "
           f"{run['floor_cpu_seconds']:.1f} / {run['cpu_seconds']:.1f} = "
-          f"{run['floor_cpu_seconds'] / run['cpu_seconds']:.2f} by CPU time (steadier on shared cores)")
+          f"{ratio(run['floor_cpu_seconds'], run['cpu_seconds']):.2f} by CPU time (steadier on shared cores)")
 
 
 def _medians(workers: list[int], repeats: list[dict]) -> None:
     first = workers[0]
     ratios = [r[first]["floor_cpu_seconds"] / r[first]["cpu_seconds"] for r in repeats]
     walls = [(r[first]["decode_seconds"] + r[first]["encode_seconds"]) / r[first]["seconds"] for r in repeats]
-    print(f"median over {len(repeats)} repeats: floor / cut (workers={first}) {np.median(walls):.2f} by wall "
-          f"time, {np.median(ratios):.2f} by CPU time")
+    print(f"median over {len(repeats)} repeats: floor / cut (workers={first}) {median(walls):.2f} by wall "
+          f"time, {median(ratios):.2f} by CPU time")
     for w in [*workers[1:], *(key for key in DASK_RUNS if key in repeats[0])]:
         speed = [r[first]["seconds"] / r[w]["seconds"] for r in repeats]
         name = w if w in DASK_RUNS else f"workers={w}"
         print(f"median over {len(repeats)} repeats: {name} over workers={first} "
-              f"{np.median(speed):.2f}x by wall time (each: {', '.join(f'{x:.2f}' for x in speed)})")
+              f"{median(speed):.2f}x by wall time (each: {', '.join(f'{x:.2f}' for x in speed)})")
         if CEILING in repeats[0]:
             share = [r[first]["seconds"] / r[w]["seconds"] / _ceiling(r[first], r[CEILING]) for r in repeats]
-            print(f"  of the same repeat's ceiling: median {np.median(share):.0%} "
+            print(f"  of the same repeat's ceiling: median {median(share):.0%} "
                   f"(each: {', '.join(f'{x:.0%}' for x in share)})")
     if CEILING in repeats[0]:
         ceilings = [_ceiling(r[first], r[CEILING]) for r in repeats]
-        print(f"median over {len(repeats)} repeats: ceiling {np.median(ceilings):.2f}x "
+        print(f"median over {len(repeats)} repeats: ceiling {median(ceilings):.2f}x "
               f"(each: {', '.join(f'{x:.2f}' for x in ceilings)})")
 
 
@@ -339,6 +325,7 @@ def main() -> None:
             repeat[CEILING] = _copies_at_once(args, cores)
         repeats.append(repeat)
     naive = _child("naive", args, 1)
+    print(machine().header())
     print(f"raster: {args.px} x {args.px} RGB, 0.1 m, JPEG in 256 px blocks, no overviews")
     for repeat, fast in enumerate(repeats):
         if args.repeat > 1:
@@ -369,7 +356,7 @@ def main() -> None:
     naive_rate = naive["tiles"] / naive["seconds"]
     print(f"naive: {naive['tiles']} tiles in {naive['seconds']:.1f} s = {naive_rate:.1f} tiles/s, "
           f"peak RSS {naive['peak_rss_mb']:.0f} MB")
-    print(f"ratio fast/naive: {first['tiles'] / first['seconds'] / naive_rate:.2f}x")
+    print(f"ratio fast/naive: {ratio(first['tiles'] / first['seconds'], naive_rate):.2f}x")
 
 
 def _dask_lines(address: str, workers: int, first: dict, dask: dict, running: bool = False) -> None:

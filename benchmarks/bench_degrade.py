@@ -1,6 +1,6 @@
 """`geotiles degrade` block by block against the whole raster at once, and the error map's cost.
 
-    python benchmarks/bench_degrade.py [--ortho ../shared/data/oam/banepa_13cm.tif]
+    python -m benchmarks.bench_degrade [--ortho ../shared/data/oam/banepa_13cm.tif]
 
 1. The satellite version of the orthophoto (the benchmarks' banepa-xp settings), each in its own
    process: blocks of 256 output pixels (the default) and one block holding the whole raster
@@ -17,39 +17,39 @@ import argparse
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from .measure import machine, peak_rss_mb, ratio, stopwatch
+from .regions import REGIONS, REPO, SATELLITE_SHIFT_M, SHARED_DATA
 
 HERE = Path(__file__).resolve().parent
 WORK = HERE / "_work" / "degrade"
-DEFAULT_ORTHO = HERE.parents[1] / "shared" / "data" / "oam" / "banepa_13cm.tif"
+DEFAULT_ORTHO = SHARED_DATA / REGIONS["banepa-xp"].ortho
 
 
 def run_degrade(ortho: str, out: str, block_px: int) -> dict:
     """In this process: one degrade, its seconds and memory peaks."""
-    import resource
     import tracemalloc
 
     from geotiles.degrade import DegradeSettings, degrade
 
-    settings = DegradeSettings(shift_m=(1.2, -0.8), block_px=block_px)
+    settings = DegradeSettings(shift_m=SATELLITE_SHIFT_M, block_px=block_px)
     tracemalloc.start()
-    start = time.perf_counter()
-    report = degrade(ortho, out, settings, nodata=0.0, overwrite=True)
-    seconds = time.perf_counter() - start
+    with stopwatch() as timing:
+        report = degrade(ortho, out, settings, nodata=0.0, overwrite=True)
     arrays = tracemalloc.get_traced_memory()[1]
-    return {"block_px": block_px, "seconds": seconds, "arrays_mb": arrays / 2**20,
-            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    return {"block_px": block_px, "seconds": timing.wall_s, "arrays_mb": arrays / 2**20,
+            "rss_mb": peak_rss_mb(),
             "size": f"{report.width} x {report.height}"}
 
 
 def in_process(ortho: Path, out: Path, block_px: int) -> dict:
-    # A fresh process per run, so each peak RSS is its own; `python -c` finds this module in its
-    # working folder.
-    code = (f"import json; import bench_degrade as b; "
-            f"print(json.dumps(b.run_degrade({str(ortho.resolve())!r}, {str(out.resolve())!r}, {block_px})))")
+    # A fresh process per run, so each peak RSS is its own; `python -c` finds the benchmarks
+    # package in its working folder, the repository.
+    code = (f"import json; from benchmarks.bench_degrade import run_degrade; "
+            f"print(json.dumps(run_degrade({str(ortho.resolve())!r}, {str(out.resolve())!r}, {block_px})))")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                            cwd=HERE)
+                            cwd=REPO)
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
@@ -80,9 +80,9 @@ def error_map_seconds(satellite: Path) -> dict:
     plot_error_map(WORK / "warm.png", predictions, gallery)  # matplotlib's import, once
     times = {}
     for name, image_path in (("imagery", index.image_path), ("outlines", None)):
-        start = time.perf_counter()
-        plot_error_map(WORK / f"errors_map_{name}.png", predictions, gallery, image_path)
-        times[name] = time.perf_counter() - start
+        with stopwatch() as timing:
+            plot_error_map(WORK / f"errors_map_{name}.png", predictions, gallery, image_path)
+        times[name] = timing.wall_s
     return {**times, "tiles": len(gallery), "queries": len(predictions)}
 
 
@@ -98,8 +98,8 @@ def main(argv=None) -> int:
     lines = [
         "# geotiles degrade: blocks against the whole raster; the error map",
         "",
-        f"`python benchmarks/bench_degrade.py --ortho {args.ortho.name}` on 2 CPU cores shared "
-        "with other jobs (timings are noisy; the memory figures are not).",
+        f"`python -m benchmarks.bench_degrade --ortho {args.ortho.name}` on {machine().header()} "
+        "(timings are noisy when other jobs share the cores; the memory figures are not).",
         "",
         f"Satellite version of {args.ortho.name} (banepa-xp settings, output {blocks['size']} px):",
         "",
@@ -108,12 +108,13 @@ def main(argv=None) -> int:
         *(f"| {name} | {r['seconds']:.1f} | {r['rss_mb']:.0f} | {r['arrays_mb']:.1f} |"
           for name, r in (("blocks of 256 px", blocks), ("one block, the whole raster", whole))),
         "",
-        f"Whole / blocks: seconds {whole['seconds'] / blocks['seconds']:.2f}, peak RSS "
-        f"{whole['rss_mb'] / blocks['rss_mb']:.2f}, arrays {whole['arrays_mb'] / blocks['arrays_mb']:.1f}.",
+        f"Whole / blocks: seconds {ratio(whole['seconds'], blocks['seconds']):.2f}, peak RSS "
+        f"{ratio(whole['rss_mb'], blocks['rss_mb']):.2f}, arrays "
+        f"{ratio(whole['arrays_mb'], blocks['arrays_mb']):.1f}.",
         "",
         f"Error map, {plots['queries']} queries, gallery of {plots['tiles']} tiles (matplotlib "
         f"imported before): with imagery {plots['imagery']:.2f} s, outlines only "
-        f"{plots['outlines']:.2f} s (imagery / outlines {plots['imagery'] / plots['outlines']:.2f}).",
+        f"{plots['outlines']:.2f} s (imagery / outlines {ratio(plots['imagery'], plots['outlines']):.2f}).",
         "",
     ]
     text = "\n".join(lines)

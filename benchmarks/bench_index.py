@@ -1,8 +1,8 @@
 """Index I/O at scale: write, read and update (`geotiles neighbours`) a synthetic index of N
 locations, through the GeoPackage alone and with its Parquet copy, in the same run.
 
-    python benchmarks/bench_index.py --locations 1000000 [--scales 3] [--k 16] [--baseline REV]
-    python benchmarks/bench_index.py --locations 10000000 --chunked --no-baseline
+    python -m benchmarks.bench_index --locations 1000000 [--scales 3] [--k 16] [--baseline REV]
+    python -m benchmarks.bench_index --locations 10000000 --chunked --no-baseline
 
 The index is what `geotiles cut` writes: N locations on a 20 m grid, N x scales footprint
 polygons. It is written twice, with ``write_index(..., parquet=False)`` and ``parquet=True``.
@@ -10,7 +10,8 @@ polygons. It is written twice, with ``write_index(..., parquet=False)`` and ``pa
 exact kNN, replace the layer) on each, and each is read back with `read_index`, with and
 without geometry, each read in a process of its own. With a baseline (default 3b46ea3, the
 last commit that stored one row per neighbour), the files of ``geotiles/`` at REV run the
-command and the read on a third copy. Wall and CPU seconds are given for each (CPU: the
+command and the read on a third copy (each process started in its code's folder, which
+``python -c`` puts first on the path). Wall and CPU seconds are given for each (CPU: the
 process's, steadier on a shared machine) and its peak RSS (polled every 0.2 s). A watchdog
 stops a process when the machine's available memory falls below ``--memory-floor-gb``.
 
@@ -41,9 +42,7 @@ import pyarrow.compute as pc
 import pyogrio
 import shapely
 
-REPO = Path(__file__).resolve().parents[1]
-
-from geotiles.index import (  # noqa: E402
+from geotiles.index import (
     CRS,
     LOCATION_COLUMNS,
     TILE_COLUMNS,
@@ -55,10 +54,14 @@ from geotiles.index import (  # noqa: E402
     update_index,
     write_index,
 )
-from geotiles.index.schema import _conform  # noqa: E402
-from geotiles.index.write import _write_meta  # noqa: E402
-from geotiles.index_parquet import copy_folder, staged_copies  # noqa: E402
-from geotiles.neighbours import _checked_neighbours  # noqa: E402
+from geotiles.index.schema import _conform
+from geotiles.index.write import _write_meta
+from geotiles.index_parquet import copy_folder, staged_copies
+from geotiles.neighbours import _checked_neighbours
+from geotiles.timing import StageTimes
+
+from .measure import available_memory_gb, load_average, rss_bytes, stopwatch
+from .regions import REPO
 
 SPACING_DEG = 20 / 111_320  # ~20 m of latitude
 CHUNK = 1_000_000
@@ -121,23 +124,20 @@ def write_chunked(folder: Path, locations: int, scales: int) -> dict[str, float]
             table = table.append_column("geometry", pa.array(shapely.to_wkb(geometry)))
             yield from table.to_batches()
 
-    times = {}
-    started = time.perf_counter()
-    for layer, kind in (("locations", "Point"), ("tiles", "Polygon")):
-        stream = batches(layer)
-        first = next(stream)
-        reader = pa.RecordBatchReader.from_batches(first.schema, itertools.chain([first], stream))
-        pyogrio.write_arrow(reader, path, layer=layer, driver="GPKG", geometry_name="geometry",
-                            geometry_type=kind, crs=CRS)
-    times["GeoPackage layers (streamed)"] = time.perf_counter() - started
-    started = time.perf_counter()
-    with staged_copies(path, CRS) as copies:
+    times = StageTimes()
+    with times.stage("GeoPackage layers (streamed)"):
+        for layer, kind in (("locations", "Point"), ("tiles", "Polygon")):
+            stream = batches(layer)
+            first = next(stream)
+            reader = pa.RecordBatchReader.from_batches(first.schema, itertools.chain([first], stream))
+            pyogrio.write_arrow(reader, path, layer=layer, driver="GPKG", geometry_name="geometry",
+                                geometry_type=kind, crs=CRS)
+    with times.stage("Parquet copy (streamed; includes making the batches again)"), \
+            staged_copies(path, CRS) as copies:
         for layer in ("locations", "tiles"):
             copies.add(path, layer, batches(layer))
-    times["Parquet copy (streamed; includes making the batches again)"] = (
-        time.perf_counter() - started)
     _write_meta(path, {}, copies.digests, replace=False)
-    return times
+    return dict(times.seconds)
 
 
 def baseline_checkout(revision: str, into: Path) -> Path:
@@ -149,9 +149,11 @@ def baseline_checkout(revision: str, into: Path) -> Path:
     return into
 
 
-# The baseline's read_index takes no options.
-READ_SCRIPT = ("import sys, time; from geotiles.index import read_index; t = time.perf_counter(); "
-               "i = read_index(sys.argv[1]{options}); print(time.perf_counter() - t, len(i.tiles))")
+# The baseline's read_index takes no options. The read is timed by this checkout's
+# benchmarks.measure (on the path after the code's own folder).
+READ_SCRIPT = ("import sys; from geotiles.index import read_index; from benchmarks.measure import stopwatch\n"
+               "with stopwatch() as timing: i = read_index(sys.argv[1]{options})\n"
+               "print(timing.wall_s, len(i.tiles))")
 
 
 READS = {"": "read_index (everything)", "-bare": "read_index(geometry=False)",
@@ -163,23 +165,6 @@ def read_command(folder: Path, variant: str | None) -> list[str]:
     options = "" if variant is None else (f", geometry={'bare' not in variant}, "
                                           f"neighbours={'nonb' not in variant}")
     return [sys.executable, "-c", READ_SCRIPT.format(options=options), str(folder)]
-
-
-def available_gb() -> float:
-    with open("/proc/meminfo") as meminfo:
-        fields = dict(line.split(":", 1) for line in meminfo)
-    return int(fields["MemAvailable"].split()[0]) / 1e6
-
-
-def rss_gb(pid: int) -> float:
-    try:
-        with open(f"/proc/{pid}/status") as status:
-            for line in status:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1e6
-    except OSError:
-        pass
-    return 0.0
 
 
 @dataclass
@@ -201,30 +186,26 @@ class Run:
 
 
 def timed_process(command: list[str], code: Path, floor_gb: float) -> Run:
-    """A command importing geotiles from ``code``: wall s, CPU s, peak RSS; killed when the
-    machine's available memory falls below ``floor_gb`` (other users' jobs share it)."""
-    environment = {**os.environ, "PYTHONPATH": str(code), "OMP_NUM_THREADS": "1"}
-    before = os.times()
-    started = time.perf_counter()
-    with tempfile.TemporaryFile("w+") as output:
+    """A command importing geotiles from ``code`` (started in that folder, so that ``python -c``
+    finds that code first): wall s, CPU s, peak RSS; killed when the machine's available memory
+    falls below ``floor_gb`` (other users' jobs share it)."""
+    path = os.pathsep.join(dict.fromkeys([str(code), str(REPO)]))  # REPO: benchmarks.measure
+    environment = {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
+    with tempfile.TemporaryFile("w+") as output, stopwatch(own=False, children=True) as timing:
         process = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT,
-                                   text=True, env=environment)
+                                   text=True, env=environment, cwd=code)
         peak, stopped = 0.0, False
         while process.poll() is None:
-            peak = max(peak, rss_gb(process.pid))
-            if available_gb() < floor_gb:
+            peak = max(peak, rss_bytes(process.pid) / 1e9)
+            if available_memory_gb() < floor_gb:
                 process.kill()
                 stopped = True
             time.sleep(0.2)
-        wall = time.perf_counter() - started
-        after = os.times()
         output.seek(0)
         text = output.read()
-        if process.returncode and not stopped:
-            raise RuntimeError(f"{command[:4]} failed:\n{text[-3000:]}")
-    cpu = (after.children_user - before.children_user) + (after.children_system
-                                                          - before.children_system)
-    return Run(wall, cpu, peak, stopped, text)
+    if process.returncode and not stopped:
+        raise RuntimeError(f"{command[:4]} failed:\n{text[-3000:]}")
+    return Run(timing.wall_s, timing.cpu_s, peak, stopped, text)
 
 
 def neighbours_command(folder: Path, k: int) -> list[str]:
@@ -234,24 +215,19 @@ def neighbours_command(folder: Path, k: int) -> list[str]:
 
 def stages(folder: Path, k: int) -> dict[str, float]:
     """The current `geotiles neighbours` stage by stage, in this process."""
-    times = {}
-    started = time.perf_counter()
-    locations = read_locations(folder)
-    times["read locations"] = time.perf_counter() - started
-    started = time.perf_counter()
-    names, rows, distance_m = _checked_neighbours(locations, k, folder, -1)
-    times["exact kNN (cKDTree, haversine)"] = time.perf_counter() - started
-    started = time.perf_counter()
-    sets = neighbour_sets(names, names, rows, distance_m)
-    times["stored form (Arrow)"] = time.perf_counter() - started
-    started = time.perf_counter()
-    shutil.copyfile(index_path(folder), folder / "copy.gpkg")
-    times["copy of the file (part of the update)"] = time.perf_counter() - started
+    times = StageTimes()
+    with times.stage("read locations"):
+        locations = read_locations(folder)
+    with times.stage("exact kNN (cKDTree, haversine)"):
+        names, rows, distance_m = _checked_neighbours(locations, k, folder, -1)
+    with times.stage("stored form (Arrow)"):
+        sets = neighbour_sets(names, names, rows, distance_m)
+    with times.stage("copy of the file (part of the update)"):
+        shutil.copyfile(index_path(folder), folder / "copy.gpkg")
     (folder / "copy.gpkg").unlink()
-    started = time.perf_counter()
-    update_index(folder, neighbours=sets)
-    times["update_index (copy, write, rename)"] = time.perf_counter() - started
-    return times
+    with times.stage("update_index (copy, write, rename)"):
+        update_index(folder, neighbours=sets)
+    return dict(times.seconds)
 
 
 def folder_gb(path: Path) -> float:
@@ -275,8 +251,8 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp)")
     args = parser.parse_args()
     print(f"{args.locations:,} locations, {args.locations * args.scales:,} tiles, k={args.k}; "
-          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start, "
-          f"{available_gb():.1f} GB available")
+          f"{os.cpu_count()} cores, load average {load_average():.1f} at the start, "
+          f"{available_memory_gb():.1f} GB available")
     floor = args.memory_floor_gb
     with tempfile.TemporaryDirectory(dir=args.work) as work:
         work = Path(work)
@@ -289,14 +265,14 @@ def main() -> None:
                                                args.scales).items():
                 print(f"write, {name}: {seconds:.1f} s")
         else:
-            started = time.perf_counter()
-            locations, tiles = synthetic_index(args.locations, args.scales)
-            print(f"made the synthetic index in memory: {time.perf_counter() - started:.1f} s")
+            with stopwatch() as making:
+                locations, tiles = synthetic_index(args.locations, args.scales)
+            print(f"made the synthetic index in memory: {making.wall_s:.1f} s")
             for kind, folder in folders.items():
                 folder.mkdir()
-                started, cpu = time.perf_counter(), time.process_time()
-                write_index(folder, locations, tiles, {}, parquet=kind == "parquet")
-                writes[kind] = (time.perf_counter() - started, time.process_time() - cpu)
+                with stopwatch() as writing:
+                    write_index(folder, locations, tiles, {}, parquet=kind == "parquet")
+                writes[kind] = (writing.wall_s, writing.cpu_s)
             del locations, tiles
         for kind, folder in folders.items():
             copy = copy_folder(index_path(folder))
@@ -343,7 +319,7 @@ def main() -> None:
                   "process):")
             for name, seconds in stages(folders["parquet"], args.k).items():
                 print(f"- {name}: {seconds:.1f}")
-        print(f"\nload average {os.getloadavg()[0]:.1f} at the end")
+        print(f"\nload average {load_average():.1f} at the end")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Per-frame latency of localisation, stage by stage, and search in synthetic galleries of millions.
 
-    python benchmarks/bench_localise.py [--tiles 1000000] [--threads 1] [--out benchmarks/results/localise.md]
+    python -m benchmarks.bench_localise [--tiles 1000000] [--threads 1] [--out benchmarks/results/localise.md]
 
 Stages, each timed per frame (p50 / p95 over --frames frames, after a warm-up):
 
@@ -21,7 +21,7 @@ gallery vector plus noise of norm 0.5, normalised (cosine about 0.9 with its til
 speed of an approximate index depend on this model of the data: real galleries must be measured
 on their own (`g2cl gallery build --faiss` prints its Recall@1 when it builds).
 
-    python benchmarks/bench_localise.py --gallery-plan --tiles 10000000 --dim 128 \
+    python -m benchmarks.bench_localise --gallery-plan --tiles 10000000 --dim 128 \
         --out benchmarks/results/gallery_plan_10m.md
 
 ``--gallery-plan`` measures what docs/gallery-100m.md needs instead: the default encoder's
@@ -35,44 +35,25 @@ from __future__ import annotations
 
 import argparse
 import os
-import resource
 import shutil
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from geotiles.outputs import write_text_atomic
 
-REPO = Path(__file__).resolve().parents[1]
-PHOTOS = REPO.parent / "shared" / "data" / "brighton_uav"
+from .measure import load_average, peak_rss_mb, ratio, repeat_seconds, rss_bytes, stopwatch
+from .regions import REGIONS, REPO, SAMPLE, SHARED_DATA
+
+PHOTOS = SHARED_DATA / REGIONS["brighton"].photos
 LATENT_DIM, NOISE_NORM, QUERY_NOISE_NORM = 32, 0.3, 0.5
 
 
 def percentiles(seconds) -> tuple[float, float]:
     ms = np.asarray(seconds) * 1000
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
-
-
-def timed(function, repeats: int, warmup: int = 2):
-    for _ in range(warmup):
-        function()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return times
-
-
-def rss_bytes() -> int:
-    with open("/proc/self/status") as status:
-        for line in status:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    return 0
 
 
 def a_photo(folder: Path) -> tuple[Path, float]:
@@ -86,7 +67,7 @@ def a_photo(folder: Path) -> tuple[Path, float]:
         return path, read_pose(path).heading_deg
     import rasterio
 
-    with rasterio.open(REPO / "sample" / "banepa_sample.tif") as dataset:
+    with rasterio.open(SAMPLE) as dataset:
         pixels = np.moveaxis(dataset.read([1, 2, 3]), 0, -1)
     path = folder / "frame.jpg"
     Image.fromarray(pixels).resize((4000, 2250)).save(path, quality=90)
@@ -105,9 +86,10 @@ def frame_stages(photo: Path, heading: float, size: int, frames: int) -> dict:
 
     decoded = decode()
     return {
-        "decode": timed(decode, frames),
-        "north-up": timed(lambda: np.array(north_up(decoded, heading).resize((size, size), RESAMPLE)),
-                          frames),
+        "decode": repeat_seconds(decode, frames, warmup=2),
+        "north-up": repeat_seconds(
+            lambda: np.array(north_up(decoded, heading).resize((size, size), RESAMPLE)), frames,
+            warmup=2),
     }
 
 
@@ -133,8 +115,8 @@ def embed_stages(size: int, frames: int, threads: int, folder: Path):
     export_onnx(folder / "model.pt", folder / "model.onnx")
     onnx_encoder = OnnxEncoder(folder / "model.onnx", threads=threads)
     image = np.random.default_rng(0).integers(0, 256, (1, size, size, 3), dtype=np.uint8)
-    torch_times = timed(lambda: embed_arrays(encoder, image, batch_size=1), frames, warmup=5)
-    onnx_times = timed(lambda: onnx_encoder.embed(image), frames, warmup=5)
+    torch_times = repeat_seconds(lambda: embed_arrays(encoder, image, batch_size=1), frames, warmup=5)
+    onnx_times = repeat_seconds(lambda: onnx_encoder.embed(image), frames, warmup=5)
     a, b = embed_arrays(encoder, image).numpy()[0], onnx_encoder.embed(image)[0]
     return torch_times, onnx_times, onnx_encoder, float(abs(a @ b - 1))
 
@@ -175,34 +157,32 @@ def search_stages(tiles: int, dim: int, queries: int, exact_queries: int, folder
     from g2cl.search.retrieval import search
 
     before = rss_bytes()
-    started = time.perf_counter()
-    gallery = synthetic_gallery(tiles, dim, path=None if memmap is None else memmap / "gallery.npy")
-    made_s = time.perf_counter() - started
+    with stopwatch() as making:
+        gallery = synthetic_gallery(tiles, dim, path=None if memmap is None else memmap / "gallery.npy")
     loaded = rss_bytes() - before
     probe = noisy_queries(gallery, queries)
 
-    started = time.perf_counter()
-    exact = search(probe, gallery, 1).indices[:, 0]  # all queries at once: the truth for recall
-    truth_s = time.perf_counter() - started
+    with stopwatch() as truth:
+        exact = search(probe, gallery, 1).indices[:, 0]  # all queries at once: the truth for recall
     exact_times = []
     for row in range(exact_queries):  # one query at a time, as a flight searches
-        start = time.perf_counter()
-        search(probe[row:row + 1], gallery, 10)
-        exact_times.append(time.perf_counter() - start)
+        with stopwatch() as timing:
+            search(probe[row:row + 1], gallery, 10)
+        exact_times.append(timing.wall_s)
 
-    started = time.perf_counter()
-    index = build_faiss(gallery, "ivfpq")
-    build_s = time.perf_counter() - started
+    with stopwatch() as building:
+        index = build_faiss(gallery, "ivfpq")
     faiss.write_index(index, os.fspath(folder / "faiss.index"))
     faiss_times, found = [], []
     for row in range(queries):
-        start = time.perf_counter()
-        result = rescore(probe[row:row + 1], gallery,
-                         faiss_candidates(index, probe[row:row + 1], FAISS_CANDIDATES), 10)
-        faiss_times.append(time.perf_counter() - start)
+        with stopwatch() as timing:
+            result = rescore(probe[row:row + 1], gallery,
+                             faiss_candidates(index, probe[row:row + 1], FAISS_CANDIDATES), 10)
+        faiss_times.append(timing.wall_s)
         found.append(result.indices[0, 0])
     return {
-        "tiles": tiles, "dim": dim, "made_s": made_s, "truth_s": truth_s, "build_s": build_s,
+        "tiles": tiles, "dim": dim, "made_s": making.wall_s, "truth_s": truth.wall_s,
+        "build_s": building.wall_s,
         "exact": exact_times, "faiss": faiss_times,
         "recall": float(np.mean(np.array(found) == exact)), "queries": queries,
         "embeddings_bytes": gallery.nbytes + 128,  # the .npy header of a 2-D array is 128 bytes
@@ -227,12 +207,11 @@ def embed_throughput(size: int, batch: int, threads: int, folder: Path, rounds: 
     for embed in (lambda: embed_arrays(encoder, images, batch_size=batch),
                   lambda: onnx_encoder.embed(images)):
         embed()
-        wall, cpu = time.perf_counter(), time.process_time()
-        for _ in range(rounds):
-            embed()
+        with stopwatch() as timing:
+            for _ in range(rounds):
+                embed()
         # Per CPU second of this process: what one core does, whatever other jobs took.
-        rates.append((batch * rounds / (time.perf_counter() - wall),
-                      batch * rounds / (time.process_time() - cpu)))
+        rates.append((batch * rounds / timing.wall_s, batch * rounds / timing.cpu_s))
     return rates[0], rates[1], onnx_encoder.metadata["embed_dim"]
 
 
@@ -251,9 +230,8 @@ def radius_stages(tiles: int, dim: int, queries: int, radius_m: float, folder: P
     lon, lat = 10 + col * spacing / np.cos(np.radians(45)), 45 - row * spacing
     card = ModelCard(backbone="mobilenet_v2", embed_dim=dim, image_size=128, tau=0.1)
     gallery = SearchMap(pd.DataFrame({"lon": lon, "lat": lat}), synthetic_gallery(tiles, dim), card)
-    started = time.perf_counter()
-    gallery.cells()
-    build_s = time.perf_counter() - started
+    with stopwatch() as building:
+        gallery.cells()
     probe = noisy_queries(gallery.embeddings, queries)
     centres = np.random.default_rng(2).choice(tiles, queries, replace=False)
     near = np.column_stack([lon[centres], lat[centres]])
@@ -265,16 +243,16 @@ def radius_stages(tiles: int, dim: int, queries: int, radius_m: float, folder: P
 
     scan_times, cell_times, inside = [], [], []
     for q in range(queries):
-        start = time.perf_counter()
-        expected, count = full_scan(q)
-        scan_times.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        found = gallery.search(probe[q:q + 1], 10, near=tuple(near[q]), radius_m=radius_m)
-        cell_times.append(time.perf_counter() - start)
+        with stopwatch() as scanning:
+            expected, count = full_scan(q)
+        with stopwatch() as looking_up:
+            found = gallery.search(probe[q:q + 1], 10, near=tuple(near[q]), radius_m=radius_m)
+        scan_times.append(scanning.wall_s)
+        cell_times.append(looking_up.wall_s)
         if not np.array_equal(found.indices, expected):
             raise SystemExit(f"query {q}: the cell search differs from the full scan")
         inside.append(count)
-    return {"scan": scan_times, "cells": cell_times, "build_s": build_s,
+    return {"scan": scan_times, "cells": cell_times, "build_s": building.wall_s,
             "inside": float(np.median(inside)),
             "cell_count": len(np.unique(gallery.cells().sorted_keys))}
 
@@ -289,8 +267,8 @@ def gallery_plan(args) -> int:
     lines = [
         "# Gallery plan: embedding throughput and the prior-radius search",
         "",
-        f"`python benchmarks/bench_localise.py {' '.join(sys.argv[1:])}`; {os.cpu_count()} cores "
-        f"**shared with other jobs** (load average {os.getloadavg()[0]:.1f} at the end): timings "
+        f"`python -m benchmarks.bench_localise {' '.join(sys.argv[1:])}`; {os.cpu_count()} cores "
+        f"**shared with other jobs** (load average {load_average():.1f} at the end): timings "
         "are noisy, ratios were measured in the same run.",
         "",
         f"- Embedding, default encoder (mobilenet_v2, {args.size} px, {embed_dim}-D), batch "
@@ -300,7 +278,7 @@ def gallery_plan(args) -> int:
         f"- Prior radius {args.radius:g} m in {args.tiles:,} tiles x {args.dim}-D float16 on a 20 m "
         f"grid (median {radius['inside']:.0f} tiles inside), top-10 exact, {args.radius_queries} "
         f"queries: cells p50 **{cells[0]:.2f} ms** (p95 {cells[1]:.2f}) against a haversine scan of "
-        f"every centre p50 {scan[0]:.1f} ms (p95 {scan[1]:.1f}): **{scan[0] / cells[0]:.0f}x**; "
+        f"every centre p50 {scan[0]:.1f} ms (p95 {scan[1]:.1f}): **{ratio(scan[0], cells[0]):.0f}x**; "
         f"the same results for every query (checked). The cell index ({radius['cell_count']:,} "
         f"cells of 0.01 degrees) took {radius['build_s']:.1f} s to build, once per loaded gallery.",
         "",
@@ -313,7 +291,7 @@ def _write_results(out: Path, lines: list[str]) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out, "\n".join(lines))
     print("\n".join(lines))
-    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f} GB")
+    print(f"peak RSS {peak_rss_mb() / 1024:.2f} GiB")
     return 0
 
 
@@ -369,7 +347,7 @@ def main(argv=None) -> int:
                 return rescore(vector, gallery, faiss_candidates(index, vector, FAISS_CANDIDATES),
                                10)
 
-            whole = (timed(frame, args.frames)
+            whole = (repeat_seconds(frame, args.frames, warmup=2)
                      if args.dim == onnx_encoder.metadata["embed_dim"] else [])
         finally:
             if mapped is not None:
@@ -382,12 +360,12 @@ def main(argv=None) -> int:
             (f"search exact, {args.tiles:,} x {args.dim} float16", search_result["exact"]),
             (f"search faiss IVF-PQ + exact re-score, {args.tiles:,}", search_result["faiss"]),
             ("whole frame (decode, north-up, onnx embed, faiss search)", whole)]
-    speedup = np.median(torch_times) / np.median(onnx_times)
-    exact_vs_faiss = np.median(search_result["exact"]) / np.median(search_result["faiss"])
+    speedup = ratio(torch_times, onnx_times)
+    exact_vs_faiss = ratio(search_result["exact"], search_result["faiss"])
     lines = [
         "# Localisation latency per frame",
         "",
-        f"`python benchmarks/bench_localise.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
+        f"`python -m benchmarks.bench_localise {' '.join(argv if argv is not None else sys.argv[1:])}`"
         f"; {os.cpu_count()} cores **shared with "
         "other jobs** while it ran (timings are noisy; the ratios were measured in the same run). "
         f"Photo: {photo.name}.",

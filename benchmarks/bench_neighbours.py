@@ -1,8 +1,6 @@
 """Time exact kNN on random global locations and check a random sample against brute force.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/bench_neighbours.py [--count 1000000] [--k 16]
-
-(``PYTHONPATH=.`` until the package is pip-installed.)
+    .venv/bin/python -m benchmarks.bench_neighbours [--count 1000000] [--k 16]
 
 Exits 1 if any sampled location's neighbour distances differ from the brute-force ones, or if
 its ids differ where no tie makes the choice arbitrary.
@@ -12,13 +10,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 import numpy as np
 
 from geotiles.geodesy import haversine_m
 from geotiles.index import make_locations
 from geotiles.neighbours import nearest_neighbours, neighbour_table
+
+from .measure import machine, stopwatch
 
 
 def sampled_mismatches(lon, lat, k, neighbour_index, distance_m, sample) -> int:
@@ -42,31 +41,31 @@ def sampled_mismatches(lon, lat, k, neighbour_index, distance_m, sample) -> int:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--count", type=int, default=1_000_000)
-    parser.add_argument("--k", type=int, default=16)
-    parser.add_argument("--sample", type=int, default=200)
+    parser.add_argument("--count", type=int, default=1_000_000, help="random locations")
+    parser.add_argument("--k", type=int, default=16, help="neighbours per location")
+    parser.add_argument("--sample", type=int, default=200, help="locations checked by brute force")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    print(machine().header())
 
     rng = np.random.default_rng(args.seed)
     lon = rng.uniform(-180, 180, args.count)
     lat = np.degrees(np.arcsin(rng.uniform(-1, 1, args.count)))  # uniform on the sphere
 
-    start = time.perf_counter()
-    neighbour_index, distance_m = nearest_neighbours(lon, lat, args.k)
-    knn_s = time.perf_counter() - start
-    print(f"nearest_neighbours: {args.count} locations, k={args.k}: {knn_s:.2f} s")
+    with stopwatch() as knn:
+        neighbour_index, distance_m = nearest_neighbours(lon, lat, args.k)
+    print(f"nearest_neighbours: {args.count} locations, k={args.k}: {knn.wall_s:.2f} s")
 
     locations = make_locations(np.char.add("L", np.arange(args.count).astype(str)), lon, lat)
-    start = time.perf_counter()
-    table = neighbour_table(locations, args.k)
-    print(f"neighbour_table (kNN + {len(table)}-row table): {time.perf_counter() - start:.2f} s")
+    with stopwatch() as tabulating:
+        table = neighbour_table(locations, args.k)
+    print(f"neighbour_table (kNN + {len(table)}-row table): {tabulating.wall_s:.2f} s")
 
     sample = rng.choice(args.count, size=min(args.sample, args.count), replace=False)
-    start = time.perf_counter()
-    mismatches = sampled_mismatches(lon, lat, args.k, neighbour_index, distance_m, sample)
+    with stopwatch() as checking:
+        mismatches = sampled_mismatches(lon, lat, args.k, neighbour_index, distance_m, sample)
     print(f"brute-force check of {len(sample)} sampled locations: {mismatches} mismatches "
-          f"({time.perf_counter() - start:.2f} s)")
+          f"({checking.wall_s:.2f} s)")
     return 1 if mismatches else 0
 
 

@@ -1,18 +1,20 @@
 """Registration after retrieval: metres below the grid, and Recall@1 re-ranked by geometry.
 
-    python benchmarks/bench_register.py --region banepa-xp     # cross-platform (1.44 m shifted map)
-    python benchmarks/bench_register.py --region banepa-ss     # same source: views and tiles
+    python -m benchmarks.bench_register --region banepa-xp     # cross-platform (1.44 m shifted map)
+    python -m benchmarks.bench_register --region banepa-ss     # same source: views and tiles
                                                                # from the 13 cm orthophoto
-    python benchmarks/bench_register.py --region brighton      # the 18 real DJI photos
+    python -m benchmarks.bench_register --region brighton      # the 18 real DJI photos
 
-Each region is prepared with the region pipeline's own steps and a model is trained once with
-the ablation's row-8 budget (L_P + L_G, seed 0, the last checkpoint; ``benchmarks/ablation.py``
-reuses the same run directories), so registration is measured behind a cheap but reasonable
-retrieval. Then, in one run, the baseline (retrieval: the top-1 tile centre) and registration
-against the top ``--k`` tiles are measured on the same queries: the error against the truth,
-against the map's own frame where the map is shifted by design (banepa-xp's satellite version,
-``regions.satellite_version``), Recall@1/5 before and after re-ranking and milliseconds per
-query per stage. Written to ``benchmarks/results/register_REGION.md``.
+Each region (any of ``benchmarks/regions.py``) is prepared with the region pipeline's own steps
+and a model is trained once with the ablation's row-8 budget (L_P + L_G, seed 0, the last
+checkpoint; ``benchmarks/ablation.py`` reuses the same run directories), so registration is
+measured behind a cheap but reasonable retrieval. Then, in one run, the baseline (retrieval: the
+top-1 tile centre) and registration against the top ``--k`` tiles are measured on the same
+queries (a region's real photos where it has them, else the simulated views of its test split):
+the error against the truth, against the map's own frame where the map is shifted by design
+(banepa-xp's satellite version, ``regions.satellite_version``, or a look's), Recall@1/5 before
+and after re-ranking and milliseconds per query per stage. Written to
+``benchmarks/results/register_REGION.md``.
 
 Nothing here reads ``../shared/data/holdout``. The registration settings are
 ``g2cl.position.register.RegisterConfig``'s defaults, set before any of these runs.
@@ -21,52 +23,20 @@ Nothing here reads ``../shared/data/holdout``. The registration settings are
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
-import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-HERE = Path(__file__).resolve().parent
+from g2cl.model.devices import resolve_device
+from geotiles.outputs import write_text_atomic
 
-from ablation import (  # noqa: E402
-    ABLATION_BUDGET,
-    DEFAULT_WORK,
-    RESULTS,
-    ROW_BY_NAME,
-    _cpu_name,
-    prepare_region,
-    run_config,
-    run_one,
-)
-from regions import REGIONS, SHARED_DATA, Region, satellite_version  # noqa: E402
+from .ablation import ABLATION_BUDGET, ROW_BY_NAME, add_run_options, prepare_region, run_config, run_one
+from .measure import machine, ratio, stopwatch
+from .regions import REGIONS, SHARED_DATA, Region
 
-from g2cl.model.devices import resolve_device  # noqa: E402
-from geotiles.outputs import write_text_atomic  # noqa: E402
-
-BRIGHTON_PHOTOS = "brighton_uav"
-EXTRA_REGIONS = {
-    "banepa-ss": Region(
-        name="banepa-ss",
-        kind="same source: UAV views and satellite tiles both from the 13 cm Banepa orthophoto",
-        ortho="oam/banepa_13cm.tif", satellite=("oam/banepa_13cm.tif",), nodata=0.0),
-    # The README's Brighton recipe: the point-cloud orthophoto is 60% empty, so tiles are small
-    # and may be partly empty; the photos are the queries, the simulated views only train.
-    "brighton": Region(
-        name="brighton",
-        kind="real DJI photos (EXIF GPS as truth) against the site's point-cloud orthophoto",
-        ortho="brighton_uav/brighton_pointcloud_rgb_0p1m.tif",
-        satellite=("brighton_uav/brighton_pointcloud_rgb_0p1m.tif",), nodata=None,
-        preset=dict(size_m=28.0, spacing_m=5.0, tile_px=128, altitudes_m=(35.0, 40.0, 45.0),
-                    hfov_deg=81.0, view_size=(256, 144), max_invalid=0.3, buffer_m=10.0,
-                    test_fraction=0.2),
-        budget=dict(epochs=20, batch_size=16, image_size=128)),
-}
-ALL_REGIONS = {**REGIONS, **EXTRA_REGIONS}
 WITHIN = (1, 2, 5)
 
 
@@ -78,13 +48,6 @@ def trained_model(region: Region, work: Path, device: str, progress: bool) -> tu
     config = run_config(data, ROW_BY_NAME["8"], 0, budget, work / region.name / "cache", device)
     run_one(data, out, config, progress)
     return data, out / "train" / "last.pt"
-
-
-def map_shift_m(region: Region) -> tuple[float, float] | None:
-    """(east, north) metres by which the region's map is shifted by design, or None."""
-    if not any(name.startswith("derived:") for name in region.satellite):
-        return None
-    return tuple(inspect.signature(satellite_version).parameters["shift_m"].default)
 
 
 def moved(lon, lat, shift):
@@ -121,18 +84,17 @@ def measure_views(region: Region, work: Path, k: int, device: str, progress: boo
     queries, _ = query_views(index)
     search_map = SearchMap.from_index(engine, index, progress=progress)
     gallery = search_map.tiles
-    started = time.perf_counter()
-    query_features = engine.embed_files([index.image_path(p) for p in queries["image"]],
-                                        headings=queries["heading_deg"].to_numpy(), view="uav",
-                                        progress=progress)
-    embedded = time.perf_counter()
-    evaluation = evaluate_features(queries, query_features, gallery, search_map.embeddings,
-                                   index.locations, temperature=engine.card.temperature,
-                                   device=device)
-    searched = time.perf_counter()
-    register_evaluation(evaluation, index, RegisterConfig(k=k), north_up=engine.card.north_up,
-                        progress=progress)
-    registered_at = time.perf_counter()
+    with stopwatch() as embedding:
+        query_features = engine.embed_files([index.image_path(p) for p in queries["image"]],
+                                            headings=queries["heading_deg"].to_numpy(), view="uav",
+                                            progress=progress)
+    with stopwatch() as searching:
+        evaluation = evaluate_features(queries, query_features, gallery, search_map.embeddings,
+                                       index.locations, temperature=engine.card.temperature,
+                                       device=device)
+    with stopwatch() as registering:
+        register_evaluation(evaluation, index, RegisterConfig(k=k), north_up=engine.card.north_up,
+                            progress=progress)
     out = work / region.name / f"register-k{k}"
     out.mkdir(parents=True, exist_ok=True)
     write_evaluation(evaluation, out, {"checkpoint": str(checkpoint)})
@@ -141,7 +103,7 @@ def measure_views(region: Region, work: Path, k: int, device: str, progress: boo
     count = len(table)
     rows = [error_row("retrieval: top-1 tile centre", "truth", table["top1_error_m"]),
             error_row(f"registered (top-{k}), else top-1", "truth", table["error_m"])]
-    shift = map_shift_m(region)
+    shift = region.map_shift_m
     if shift is not None:
         lon, lat = moved(table["true_lon"].to_numpy(), table["true_lat"].to_numpy(), shift)
         top1 = gallery.set_index("tile_id").loc[
@@ -151,13 +113,13 @@ def measure_views(region: Region, work: Path, k: int, device: str, progress: boo
                  error_row(f"registered (top-{k}), else top-1", "map frame",
                            haversine_m(table["lon"], table["lat"], lon, lat))]
     block = evaluation.metrics["registered"]
-    stages = {"query embedding (north-up, encoder)": (embedded - started) / count * 1e3,
-              "search and metrics": (searched - embedded) / count * 1e3,
+    stages = {"query embedding (north-up, encoder)": embedding.wall_s / count * 1e3,
+              "search and metrics": searching.wall_s / count * 1e3,
               **{f"registration: {name.removeprefix('ms_').replace('_', ' ')} (median)":
                  float(table[name].median()) for name in
                  ("ms_view", "ms_view_features", "ms_tile_features", "ms_match")},
               "registration, whole (mean, tile features cached after first use)":
-                  (registered_at - searched) / count * 1e3}
+                  registering.wall_s / count * 1e3}
     return {"region": region, "queries": count, "gallery": len(gallery), "errors": rows,
             "shift": shift, "recall": {
                 "retrieval R@1": evaluation.metrics["recall@1"],
@@ -166,7 +128,7 @@ def measure_views(region: Region, work: Path, k: int, device: str, progress: boo
                 "re-ranked R@5": block["reranked_recall@5"],
                 "registration rate": block["registration_rate"]},
             "stages_ms": stages,
-            "ratio": (registered_at - searched) / (searched - started),
+            "ratio": ratio(registering.wall_s, embedding.wall_s + searching.wall_s),
             "checkpoint": checkpoint, "out": out}
 
 
@@ -182,17 +144,16 @@ def measure_photos(region: Region, work: Path, k: int, device: str, progress: bo
 
     data, checkpoint = trained_model(region, work, device, progress)
     engine = load_engine(checkpoint, device=device)
-    photos = find_photos(SHARED_DATA / BRIGHTON_PHOTOS)
+    photos = find_photos(SHARED_DATA / region.photos)
 
     def localised(register=None):  # the gallery embedded at every call, as `--index` does
         search_map = SearchMap.from_index(engine, read_index(data))
         return localise(engine, search_map, photos, refine_k=1, register=register)[0]
 
-    started = time.perf_counter()
-    retrieval = localised()
-    retrieved = time.perf_counter()
-    table = localised(RegisterConfig(k=k))
-    registered_at = time.perf_counter()
+    with stopwatch() as retrieving:
+        retrieval = localised()
+    with stopwatch() as registering:
+        table = localised(RegisterConfig(k=k))
     # Diagnostic, chosen after seeing the photos: DJI_0024-0029's XMP yaw is ~180 deg off their
     # content, which the heading check rightly refuses; without it, what would register?
     unchecked = localised(RegisterConfig(k=k, max_rotation_deg=180.0))
@@ -219,15 +180,15 @@ def measure_photos(region: Region, work: Path, k: int, device: str, progress: bo
                               "no heading check: fix_m": unchecked["fix_error_m"].round(2),
                               "rotation deg": unchecked["registered_heading_correction_deg"].round(1)})
     stages = {"localise, retrieval only (gallery embedding included)":
-                  (retrieved - started) / count * 1e3,
+                  retrieving.wall_s / count * 1e3,
               "localise with registration (gallery embedding included)":
-                  (registered_at - retrieved) / count * 1e3}
+                  registering.wall_s / count * 1e3}
     return {"region": region, "queries": count, "gallery": None, "errors": rows, "shift": None,
             "recall": {"registration rate": float(table["registered"].mean()),
                        "registration rate, no heading check (diagnostic)":
                            float(unchecked["registered"].mean())},
             "stages_ms": stages, "per_photo": per_photo,
-            "ratio": (registered_at - retrieved) / (retrieved - started),
+            "ratio": ratio(registering, retrieving),
             "checkpoint": checkpoint, "out": out}
 
 
@@ -254,8 +215,8 @@ def write_markdown(result: dict, k: int, command: str, target: Path) -> Path:
                      + " | ".join(f"{100 * row[f'within_{m}m']:.1f}%" for m in WITHIN) + " |")
     lines += ["", "| recall / rate | value |", "|---|---|"]
     lines += [f"| {name} | {100 * value:.1f}% |" for name, value in result["recall"].items()]
-    lines += ["", f"Milliseconds per query, {_cpu_name()}, {os.cpu_count()} cores, one thread, "
-              "measured while other jobs shared the 2 cores:", "",
+    lines += ["", f"Milliseconds per query, one thread, on {machine().header()} (other jobs may "
+              "share the cores):", "",
               "| stage | ms per query |", "|---|---|"]
     lines += [f"| {name} | {value:.1f} |" for name, value in result["stages_ms"].items()]
     lines += ["", f"Ratio of registration time to retrieval time in this run: "
@@ -274,20 +235,17 @@ def write_markdown(result: dict, k: int, command: str, target: Path) -> Path:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--region", required=True, choices=sorted(ALL_REGIONS))
+    parser.add_argument("--region", required=True, choices=sorted(REGIONS))
     parser.add_argument("--k", type=int, default=5, help="tiles registered per query")
-    parser.add_argument("--work", default=str(DEFAULT_WORK), help="the ablation's work folder")
-    parser.add_argument("--results", default=str(RESULTS))
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("-q", "--quiet", action="store_true")
+    add_run_options(parser, work_help="the ablation's work folder")
     args = parser.parse_args(argv)
-    region = ALL_REGIONS[args.region]
+    region = REGIONS[args.region]
     work = Path(args.work).resolve()
     device = resolve_device(args.device)
     progress = not args.quiet and sys.stderr.isatty()
-    measure = measure_photos if region.name == "brighton" else measure_views
+    measure = measure_photos if region.photos else measure_views
     result = measure(region, work, args.k, device, progress)
-    command = f"python benchmarks/bench_register.py --region {region.name} --k {args.k}"
+    command = f"python -m benchmarks.bench_register --region {region.name} --k {args.k}"
     target = write_markdown(result, args.k, command,
                             Path(args.results) / f"register_{region.name}.md")
     for row in result["errors"]:

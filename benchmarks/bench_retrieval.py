@@ -6,7 +6,7 @@ the first ``--dense-gallery`` items only (default 100,000: a 4 GB matrix), takes
 and scales that time linearly to the full gallery: what a dense approach would cost if memory
 allowed, without its 40 GB. Both use the same threads, in the same run.
 
-    .venv/bin/python benchmarks/bench_retrieval.py [--queries N] [--gallery N] [--threads N]
+    .venv/bin/python -m benchmarks.bench_retrieval [--queries N] [--gallery N] [--threads N]
 
 Peak RSS is read after the search and again after the dense baseline, so the first figure is
 the search's own peak (gallery included).
@@ -15,24 +15,20 @@ the search's own peak (gallery included).
 from __future__ import annotations
 
 import argparse
-import resource
-import time
 
 import torch
 
 from g2cl.search.retrieval import search
 
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+from .measure import machine, peak_rss_mb, ratio, stopwatch
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--queries", type=int, default=10_000)
-    parser.add_argument("--gallery", type=int, default=1_000_000)
-    parser.add_argument("--dim", type=int, default=512)
-    parser.add_argument("--k", type=int, default=100)
+    parser.add_argument("--gallery", type=int, default=1_000_000, help="gallery items")
+    parser.add_argument("--dim", type=int, default=512, help="feature dimension")
+    parser.add_argument("--k", type=int, default=100, help="top-k kept per query")
     parser.add_argument("--dense-gallery", type=int, default=100_000,
                         help="gallery items in the dense baseline's one matrix product")
     parser.add_argument("--query-chunk", type=int, default=2048)
@@ -44,25 +40,26 @@ def main() -> None:
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
+    print(machine().header())
     generator = torch.Generator().manual_seed(0)
-    started = time.perf_counter()
-    gallery = torch.randn(args.gallery, args.dim, generator=generator)
-    queries = torch.randn(args.queries, args.dim, generator=generator)
-    positives = None
-    if args.positives:
-        positives = torch.randint(0, args.gallery, (args.queries, args.positives),
-                                  generator=generator).numpy()
+    with stopwatch() as making:
+        gallery = torch.randn(args.gallery, args.dim, generator=generator)
+        queries = torch.randn(args.queries, args.dim, generator=generator)
+        positives = None
+        if args.positives:
+            positives = torch.randint(0, args.gallery, (args.queries, args.positives),
+                                      generator=generator).numpy()
     print(f"features: {args.queries:,} queries, {args.gallery:,} gallery, d={args.dim}, "
           f"{args.threads} threads, device {args.device} "
-          f"(made in {time.perf_counter() - started:.1f} s)")
+          f"(made in {making.wall_s:.1f} s)")
     print(f"memory before search: peak RSS {peak_rss_mb():,.0f} MB")
 
-    started = time.perf_counter()
-    result = search(queries, gallery, args.k, positives=positives, device=args.device,
-                    query_chunk=args.query_chunk, gallery_chunk=args.gallery_chunk)
-    if args.device != "cpu":
-        torch.cuda.synchronize()
-    search_s = time.perf_counter() - started
+    with stopwatch() as searching:
+        result = search(queries, gallery, args.k, positives=positives, device=args.device,
+                        query_chunk=args.query_chunk, gallery_chunk=args.gallery_chunk)
+        if args.device != "cpu":
+            torch.cuda.synchronize()
+    search_s = searching.wall_s
     flops = 2.0 * args.queries * args.gallery * args.dim
     print(f"chunked search top-{args.k}: {search_s:.1f} s ({args.queries / search_s:,.0f} "
           f"queries/s, {flops / search_s / 1e9:.0f} GFLOP/s of product), "
@@ -79,19 +76,19 @@ def main() -> None:
 
     dense_items = min(args.dense_gallery, args.gallery)
     dense_gallery = gallery[:dense_items]
-    started = time.perf_counter()
-    scores = (queries / queries.norm(dim=1, keepdim=True)) @ (
-        dense_gallery / dense_gallery.norm(dim=1, keepdim=True)).T
-    scores.topk(args.k, dim=1)
-    if args.device != "cpu":
-        torch.cuda.synchronize()
-    dense_s = time.perf_counter() - started
+    with stopwatch() as dense:
+        scores = (queries / queries.norm(dim=1, keepdim=True)) @ (
+            dense_gallery / dense_gallery.norm(dim=1, keepdim=True)).T
+        scores.topk(args.k, dim=1)
+        if args.device != "cpu":
+            torch.cuda.synchronize()
+    dense_s = dense.wall_s
     scale = args.gallery / dense_items
     print(f"dense baseline: normalise + one {args.queries:,} x {dense_items:,} product "
           f"+ top-{args.k} in {dense_s:.1f} s; x{scale:g} to {args.gallery:,} items = {dense_s * scale:.1f} s "
           f"(its full matrix would be {args.queries * args.gallery * 4 / 1e9:,.0f} GB); "
           f"peak RSS now {peak_rss_mb():,.0f} MB")
-    print(f"chunked / dense-extrapolated time: {search_s / (dense_s * scale):.2f}")
+    print(f"chunked / dense-extrapolated time: {ratio(search_s, dense_s * scale):.2f}")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 gallery, for one photo, and a call that fails on a missing photo, against another checkout of
 the code in the same run.
 
-    python benchmarks/bench_startup.py --baseline-code DIR      # e.g. `git worktree add DIR dd4ed0f`
+    python -m benchmarks.bench_startup --baseline-code DIR      # e.g. `git worktree add DIR dd4ed0f`
 
 Each code (this checkout and DIR) makes its own model and gallery with its own command line, the
 same commands for both: the embedded sample cut (2 scales, 96 px tiles), views simulated,
@@ -18,16 +18,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
+from .measure import machine, median, ratio, stopwatch
+from .regions import REPO, SAMPLE
+
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-SAMPLE = ROOT / "sample" / "banepa_sample.tif"
 BIN = Path(sys.executable).parent
 # Prints whether torch was imported, after the command ran (or failed).
 PROBE = ("import sys; sys.argv = ['g2cl', *sys.argv[1:]]\n"
@@ -69,12 +67,11 @@ def prepare(code: Path, work: Path) -> tuple[Path, Path, Path]:
 def timed(code: Path, args: list[str]) -> tuple[float, int, bool]:
     """(seconds, exit code, torch imported) of one `g2cl ARGS` process of ``code``."""
     env = {**os.environ, "PYTHONPATH": str(code)}
-    started = time.perf_counter()
     # Run from the code's own folder: `python -c` puts the working folder first on the path.
-    result = subprocess.run([sys.executable, "-c", PROBE, *args], env=env, capture_output=True,
-                            text=True, cwd=code)
-    seconds = time.perf_counter() - started
-    return seconds, result.returncode, "torch imported: True" in result.stderr
+    with stopwatch() as timing:
+        result = subprocess.run([sys.executable, "-c", PROBE, *args], env=env, capture_output=True,
+                                text=True, cwd=code)
+    return timing.wall_s, result.returncode, "torch imported: True" in result.stderr
 
 
 def main(argv=None) -> int:
@@ -85,7 +82,7 @@ def main(argv=None) -> int:
     parser.add_argument("--work", type=Path, default=HERE / "_work" / "startup")
     parser.add_argument("--results", type=Path, default=HERE / "results")
     args = parser.parse_args(argv)
-    codes = {"baseline": args.baseline_code.resolve(), "this code": ROOT}
+    codes = {"baseline": args.baseline_code.resolve(), "this code": REPO}
     cases = {}
     for name, code in codes.items():
         photo, model, gallery = prepare(code, args.work / name.replace(" ", "_"))
@@ -111,19 +108,19 @@ def main(argv=None) -> int:
                 times[name, case].append(seconds)
                 torch_loaded[name, case] = loaded
     lines = ["# Start-up of `g2cl localise` on board", "",
-             f"Command: `python benchmarks/bench_startup.py --baseline-code {args.baseline_code}"
+             f"Command: `python -m benchmarks.bench_startup --baseline-code {args.baseline_code}"
              f" --repeat {args.repeat}`", "",
-             f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; wall clock of "
+             f"{machine().header()}; wall clock of "
              f"the whole process, median of {args.repeat} in turns.", "",
              "| case | baseline s | this code s | ratio | torch imported (baseline, this code) |",
              "|---|---|---|---|---|"]
     for case in cases["this code"]:
-        before = statistics.median(times["baseline", case])
-        after = statistics.median(times["this code", case])
-        lines.append(f"| {case} | {before:.2f} | {after:.2f} | {before / after:.1f}x faster | "
+        before, after = times["baseline", case], times["this code", case]
+        lines.append(f"| {case} | {median(before):.2f} | {median(after):.2f} | "
+                     f"{ratio(before, after):.1f}x faster | "
                      f"{torch_loaded['baseline', case]}, {torch_loaded['this code', case]} |")
-    one_photo = statistics.median(times["this code", "localise one photo (onnx, gallery)"])
-    refused = statistics.median(times["this code", "a missing photo refused"])
+    one_photo = median(times["this code", "localise one photo (onnx, gallery)"])
+    refused = median(times["this code", "a missing photo refused"])
     lines += ["", f"Goals: one photo under 1.5 s: {one_photo:.2f} s, "
               f"{'met' if one_photo < 1.5 else 'missed'}; a missing photo refused under 1 s: "
               f"{refused:.2f} s, {'met' if refused < 1 else 'missed'}.", ""]

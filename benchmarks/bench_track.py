@@ -1,15 +1,17 @@
 """Tracking whole flights: per-frame errors raw / filtered / smoothed, and the filter's cost.
 
-    python benchmarks/bench_track.py                      # banepa-xp flights, Brighton, speed
-    python benchmarks/bench_track.py --parts banepa-xp,naip-xt,brighton,speed
+    python -m benchmarks.bench_track                      # banepa-xp flights, Brighton, speed
+    python -m benchmarks.bench_track --parts banepa-xp,naip-xt,brighton,speed
 
-- ``banepa-xp`` / ``naip-xt``: the ablation's dataset of the region (``benchmarks/regions.py``)
-  and a row-8 model (L_P + L_G, alpha 3, seed 0) trained under the ablation's budget
-  (``benchmarks/ablation.py``), cached under ``benchmarks/_work/track``; then `geotiles fly`
-  flights inside the test split (lawnmower surveys and random paths, seeds 100 and 101, not
-  the seeds the filter's settings were looked at with) and `g2cl track` on them.
-- ``brighton``: the README's Brighton region run (``pipelines/train_region.py``), then the 18
-  real photos as one sequence in EXIF time order.
+- ``banepa-xp`` / ``naip-xt`` (the regions with flights in ``benchmarks/regions.py``): the
+  ablation's dataset of the region and a row-8 model (L_P + L_G, alpha 3, seed 0) trained
+  under the ablation's budget (``benchmarks/ablation.py``), cached under
+  ``benchmarks/_work/track``; then `geotiles fly` flights inside the test split (the region's
+  lawnmower surveys and random paths, seeds 100 and 101, not the seeds the filter's settings
+  were looked at with) and `g2cl track` on them.
+- ``brighton``: the README's Brighton region run (``g2cl.pipeline.run_region``, as
+  ``pipelines/train_region.py`` runs it, with the brighton region's settings), then the 18 real
+  photos as one sequence in EXIF time order.
 - ``explore``: the flights the filter's falloff and estimate radius were chosen on (banepa-xp,
   seeds 0-3, in a copy of the dataset) and the settings compared there.
 - ``explore-register``: the exploratory flights again, retrieval only and with registration:
@@ -30,208 +32,33 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
+from g2cl.position.hmm import ForwardFilter, StateGrid, retrieval_likelihood, track
+from g2cl.position.settings import TrackConfig
+from geotiles.flight import FlightConfig
 
-from regions import REGIONS  # noqa: E402
-
-from g2cl.position.hmm import ForwardFilter, StateGrid, retrieval_likelihood, track  # noqa: E402
-from g2cl.position.settings import TrackConfig  # noqa: E402
-from geotiles.flight import FlightConfig  # noqa: E402
-
-WORK = HERE / "_work" / "track"
-RESULTS = HERE / "results"
-SHARED = ROOT.parent / "shared" / "data"
-BRIGHTON = SHARED / "brighton_uav"
-AFTER = 5  # "no frame beyond 20 m after the 5th"
-
-# Flights per region: fitted to the test blocks (banepa-xp's are 80-140 m across) and to the
-# region's camera (the preset's altitudes and view size).
-FLIGHTS = {
-    "banepa-xp": dict(
-        common=dict(altitude_m=90.0, altitude_noise_m=2.0, width_px=256, height_px=192,
-                    speed_m_s=5.0, frame_interval_s=2.0, split="test"),
-        lawnmower=dict(flights=6, legs=3, leg_length_m=80.0, leg_spacing_m=20.0, seed=100),
-        random=dict(flights=6, frames=15, seed=101),
-        max_speed_m_s=15.0,
-    ),
-    "naip-xt": dict(
-        common=dict(altitude_m=440.0, altitude_noise_m=10.0, width_px=160, height_px=120,
-                    speed_m_s=15.0, frame_interval_s=5.0, split="test"),
-        lawnmower=dict(flights=4, legs=3, leg_length_m=450.0, leg_spacing_m=150.0, seed=100),
-        random=dict(flights=4, frames=12, seed=101),
-        max_speed_m_s=20.0,
-    ),
-}
-
-
-def log(message: str) -> None:
-    print(f"[bench_track] {message}", flush=True)
-
-
-def region_model(name: str) -> tuple[Path, Path]:
-    """(dataset, checkpoint) of a region: the ablation's data and a row-8 model, cached."""
-    from ablation import ABLATION_BUDGET, ROW_BY_NAME, prepare_region, run_config
-
-    from g2cl.train.state import LAST
-    from g2cl.train.trainer import train
-
-    region = REGIONS[name]
-    data = prepare_region(region, WORK, progress=False)
-    model = WORK / name / "model"
-    if not (model / LAST).is_file():
-        config = run_config(data, ROW_BY_NAME["8"], 0, {**ABLATION_BUDGET, **region.budget},
-                            WORK / name / "cache", "cpu")
-        started = time.perf_counter()
-        train(config, model, overwrite=True, progress=False)
-        log(f"{name}: trained row 8 in {time.perf_counter() - started:.0f} s")
-    return data, model / LAST
-
-
-def fly_flights(name: str, data: Path) -> None:
-    from geotiles.flight import fly
-
-    region, spec = REGIONS[name], FLIGHTS[name]
-    _, ortho = region.inputs(WORK / name / "inputs")
-    for pattern in ("lawnmower", "random"):
-        config = FlightConfig(pattern=pattern, **spec["common"], **spec[pattern])
-        started = time.perf_counter()
-        report = fly(ortho, data, config, nodata=region.nodata, overwrite=True)
-        log(f"{name}: {report.flights} {pattern} flights, {report.frames} frames in "
-            f"{time.perf_counter() - started:.0f} s")
-
-
-def run_tracking(checkpoint: Path, data: Path, sequences_of, config: TrackConfig,
-                 register=None):
-    """(frames table, metrics, seconds of embedding (+ registration) + filtering, config)."""
-    import torch
-
-    from g2cl.deploy.engines import load_engine
-    from g2cl.position.track import track_sequences
-    from g2cl.search.map import SearchMap
-    from geotiles.index import read_index
-
-    torch.set_num_threads(1)
-    engine = load_engine(checkpoint)
-    index = read_index(data)
-    sequences = sequences_of(index)
-    config = config.for_model(engine.card)
-    started = time.perf_counter()
-    frames, metrics = track_sequences(engine, SearchMap.from_index(engine, index), sequences,
-                                      config, register=register)
-    seconds = time.perf_counter() - started
-    return frames, metrics["sequences"], seconds, config
-
-
-def filter_ms_per_frame(frames: pd.DataFrame, data: Path, config: TrackConfig) -> float:
-    """The forward filter alone (no embedding) per frame, on the region's grid at the flights'
-    frame times; random emissions, as its cost does not depend on their values."""
-    from geotiles.index import read_index
-
-    index = read_index(data)
-    gallery_ids = index.satellite()["location_id"].unique()
-    centres = index.locations.set_index("location_id").loc[sorted(gallery_ids)]
-    grid = StateGrid(centres["lon"].to_numpy(), centres["lat"].to_numpy())
-    rng = np.random.default_rng(0)
-    times = frames["time_s"].to_numpy()
-    times = np.cumsum(np.concatenate([[0.0], np.clip(np.diff(times), 0.5, None)]))
-    likelihoods = retrieval_likelihood(rng.uniform(0, 1, (len(times), len(grid))),
-                                       config.temperature, config.floor)
-    online = ForwardFilter(grid, config)
-    online.update(likelihoods[0], times[0])  # builds the kernel once, as on board
-    started = time.perf_counter()
-    for likelihood, moment in zip(likelihoods[1:], times[1:]):
-        online.update(likelihood, moment, int(np.argmax(likelihood)))
-    return 1000 * (time.perf_counter() - started) / max(len(times) - 1, 1)
-
-
-def metrics_rows(metrics: dict) -> list[str]:
-    lines = ["| sequence | estimate | median m | mean m | max m | <5 m | <10 m | <20 m | "
-             f"worst after frame {AFTER} m | time to <10 m s |", "|" + "---|" * 10]
-    for sequence_id, by_estimate in metrics.items():
-        for name, m in by_estimate.items():
-            worst = m[f"worst_after_{AFTER}_m"]
-            first = m["time_to_10m_s"]
-            lines.append(
-                f"| {sequence_id} | {name} | {m['median_m']:.1f} | {m['mean_m']:.1f} | "
-                f"{m['max_m']:.1f} | {100 * m['within_5m']:.0f}% | {100 * m['within_10m']:.0f}% | "
-                f"{100 * m['within_20m']:.0f}% | {'-' if worst is None else f'{worst:.1f}'} | "
-                f"{'never' if first is None else f'{first:.0f}'} |")
-    return lines
-
-
-def pooled(frames: pd.DataFrame) -> dict:
-    """Every frame of every sequence with truth together, per estimate."""
-
-    from g2cl.search.positions import error_summary, position_errors
-
-    known = frames.dropna(subset=["true_lon", "true_lat"])
-    later = (known["frame"] >= AFTER).to_numpy()
-    out = {}
-    for name in ("raw", "filtered", "smoothed"):
-        errors = position_errors(known[[f"{name}_lon", f"{name}_lat"]].to_numpy(np.float64),
-                                 known[["true_lon", "true_lat"]].to_numpy(np.float64))
-        out[name] = {**error_summary(errors),
-                     f"worst_after_{AFTER}_m": float(errors[later].max()),
-                     "frames_beyond_20m_after_5": int((errors[later] > 20).sum())}
-    return out
-
-
-def pooled_rows(summary: dict) -> list[str]:
-    lines = ["| estimate | median m | mean m | max m | <5 m | <10 m | <20 m | "
-             f"worst after frame {AFTER} m | frames > 20 m after frame {AFTER} |", "|" + "---|" * 9]
-    for name, m in summary.items():
-        lines.append(f"| {name} | {m['median_m']:.1f} | {m['mean_m']:.1f} | {m['max_m']:.1f} | "
-                     f"{100 * m['within_5m']:.1f}% | {100 * m['within_10m']:.1f}% | "
-                     f"{100 * m['within_20m']:.1f}% | {m[f'worst_after_{AFTER}_m']:.1f} | "
-                     f"{m['frames_beyond_20m_after_5']} |")
-    return lines
-
-
-def write_result(name: str, lines: list[str], frames: pd.DataFrame,
-                 registered: pd.DataFrame) -> None:
-    RESULTS.mkdir(exist_ok=True)
-    target = RESULTS / f"track_{name}.md"
-    temporary = target.with_suffix(".md.partial")
-    temporary.write_text("\n".join(lines) + "\n")
-    os.replace(temporary, target)
-    frames.drop(columns=["image"]).to_csv(RESULTS / f"track_{name}.csv", index=False)
-    registered.drop(columns=["image"]).to_csv(RESULTS / f"track_{name}_register.csv", index=False)
-    log(f"-> {target}")
-
-
-def registration_lines(frames: pd.DataFrame, seconds: float, plain_seconds: float) -> list[str]:
-    """How the frames registered, what the filter made of the fixes, and what it cost."""
-    from geotiles.geodesy import haversine_m
-
-    registered = frames["registered"].to_numpy(bool)
-    error = haversine_m(frames["registered_lon"], frames["registered_lat"], frames["true_lon"],
-                        frames["true_lat"])[registered]
-    wrong = int((error > 10).sum())
-    ms = frames["registration_ms"]
-    return [
-        f"Registration: {registered.sum()} of {len(frames)} frames registered "
-        f"({100 * registered.mean():.1f}%); the filter used {int(frames['fix_used'].sum())} fixes "
-        f"and rejected {int(frames['fix_rejected'].sum())} as impossible. Registered fixes "
-        f"against the truth: median {np.median(error):.2f} m, max {error.max():.2f} m, "
-        f"{wrong} more than 10 m off." if registered.any() else
-        f"Registration: none of the {len(frames)} frames registered.",
-        f"Registration time: median {ms.median():.0f} ms, mean {ms.mean():.0f} ms per frame "
-        "(north-up view, SIFT, tile features on first use, matching of the top 5); the whole "
-        f"run {1000 * seconds / len(frames):.0f} ms per frame against "
-        f"{1000 * plain_seconds / len(frames):.0f} without registration (ratio "
-        f"{seconds / plain_seconds:.2f}; gallery embedding included in both). Measured on 2 CPU "
-        "cores shared with other jobs.",
-    ]
+from .measure import machine, median, ratio, stopwatch
+from .regions import EXPLORE_FLIGHTS, REGIONS, SHARED_DATA
+from .tracking import (
+    AFTER,
+    FLIGHTS,
+    RESULTS,
+    WORK,
+    filter_ms_per_frame,
+    fly_flights,
+    log,
+    metrics_rows,
+    pooled,
+    pooled_rows,
+    region_model,
+    registration_lines,
+    run_tracking,
+    write_result,
+)
 
 
 def bench_region(name: str) -> None:
@@ -281,7 +108,7 @@ def bench_region(name: str) -> None:
         f"{int(frames['rejected'].sum())} raw fixes rejected. Retrieval only: embedding + "
         f"filtering + smoothing {1000 * seconds / len(frames):.0f} ms per frame (gallery "
         f"embedded once, included); the filter alone: {ms:.2f} ms per frame on this grid. "
-        "Measured on 2 CPU cores shared with other jobs.", rejection, "",
+        f"Measured on {machine().header()}.", rejection, "",
         *registration_lines(registered, registered_seconds, seconds), "",
         "## Goals" if name == "banepa-xp" else "## The banepa-xp goals' measures (the issue "
         "sets them for banepa-xp only)", "",
@@ -300,15 +127,6 @@ def bench_region(name: str) -> None:
     write_result(name, lines, frames, registered)
 
 
-# The exploratory flights (made before the benchmark's, with these settings).
-EXPLORE_FLIGHTS = [
-    dict(pattern="lawnmower", flights=3, legs=3, leg_length_m=80.0, leg_spacing_m=20.0, seed=0,
-         split="test"),
-    dict(pattern="random", flights=2, frames=12, speed_m_s=4.0, seed=1, split="test"),
-    dict(pattern="lawnmower", flights=6, legs=3, leg_length_m=80.0, leg_spacing_m=20.0, seed=2,
-         **FLIGHTS["banepa-xp"]["common"]),
-    dict(pattern="random", flights=6, frames=15, seed=3, **FLIGHTS["banepa-xp"]["common"]),
-]
 EXPLORE_SETTINGS = [dict(falloff=None), dict(), dict(falloff=0.3), dict(falloff=0.7),
                     dict(estimate_spacings=0.0), dict(estimate_spacings=1.0),
                     dict(estimate_spacings=2.1), dict(max_speed_m_s=10.0),
@@ -418,15 +236,18 @@ def bench_explore_register() -> None:
 
 
 def brighton_run() -> tuple[Path, Path]:
-    run = WORK / "brighton"
+    """The README's Brighton region run, made once: the region pipeline on the brighton region,
+    given the settings in which it differs from the pipeline's defaults."""
+    from g2cl.pipeline import PRESETS, RegionJob, run_region
+
+    region, run = REGIONS["brighton"], WORK / "brighton"
     if not (run / "report.md").is_file():
-        command = [sys.executable, str(ROOT / "pipelines" / "train_region.py"),
-                   str(BRIGHTON / "brighton_pointcloud_rgb_0p1m.tif"), "--out", str(run),
-                   "--photos", str(BRIGHTON), "--size", "28", "--spacing", "5", "--tile-px",
-                   "128", "--altitudes", "35,40,45", "--hfov", "81", "--view-size", "256x144",
-                   "--epochs", "20", "--batch-size", "16", "--max-nodata", "0.3", "--buffer",
-                   "10", "--test-fraction", "0.2"]
-        subprocess.run(command, check=True)
+        rasters, _ = region.inputs(run / "inputs")
+        overrides = {name: value for name, value in {**region.preset, **region.budget}.items()
+                     if getattr(PRESETS["default"], name) != value}
+        run_region(RegionJob(rasters=tuple(rasters), out=str(run), nodata=region.nodata,
+                             overrides=overrides, photos=str(SHARED_DATA / region.photos),
+                             progress=sys.stderr.isatty()))
     return run / "data", run / "train" / "last.pt"
 
 
@@ -439,7 +260,7 @@ def bench_brighton() -> None:
 
     data, checkpoint = brighton_run()
     config = TrackConfig(max_speed_m_s=FLIGHTS["banepa-xp"]["max_speed_m_s"])
-    sequences_of = lambda index: [photo_sequence(BRIGHTON)]  # noqa: E731
+    sequences_of = lambda index: [photo_sequence(SHARED_DATA / REGIONS["brighton"].photos)]  # noqa: E731
     frames, metrics, seconds, config = run_tracking(checkpoint, data, sequences_of, config)
     registered, registered_metrics, registered_seconds, _ = run_tracking(
         checkpoint, data, sequences_of, config, register=RegisterConfig())
@@ -460,7 +281,7 @@ def bench_brighton() -> None:
              "sequence in EXIF DateTimeOriginal order (7-9 s apart), turned north-up by their "
              f"gimbal yaw. Filter: {json.dumps(dataclasses.asdict(config))}. Run twice: "
              "retrieval only, and with registration (`RegisterConfig()` defaults, k = 5, fixes "
-             "of sigma 2 m). Measured on 2 CPU cores shared with other jobs: "
+             f"of sigma 2 m). Measured on {machine().header()}: "
              f"{1000 * seconds / len(frames):.0f} ms per frame retrieval only, "
              f"{1000 * registered_seconds / len(frames):.0f} with registration (gallery "
              "embedding included in both).", "",
@@ -503,10 +324,9 @@ def bench_speed() -> None:
     lat = 27.6 + north / 111_195.0
     lon = 85.5 + east / (111_195.0 * np.cos(np.radians(27.6)))
     config = TrackConfig(temperature=0.1)  # G2CL's training value; the emissions are random
-    started = time.perf_counter()
-    grid = StateGrid(lon, lat, spacing_m=spacing)
-    kernel, _ = grid.kernel(config.max_speed_m_s * 1.0 + spacing * np.sqrt(2))
-    build = time.perf_counter() - started
+    with stopwatch() as building:
+        grid = StateGrid(lon, lat, spacing_m=spacing)
+        kernel, _ = grid.kernel(config.max_speed_m_s * 1.0 + spacing * np.sqrt(2))
     rng = np.random.default_rng(0)
     frames = 50
     similarities = rng.uniform(0.0, 1.0, (frames, len(grid))).astype(np.float32)
@@ -516,31 +336,31 @@ def bench_speed() -> None:
     for _ in range(5):
         online = ForwardFilter(grid, config)
         online.update(retrieval_likelihood(similarities[0], config.temperature, config.floor), 0.0)
-        started = time.perf_counter()
-        for t in range(1, frames):
-            likelihood = retrieval_likelihood(similarities[t], config.temperature, config.floor)
-            online.update(likelihood, float(t), int(np.argmax(similarities[t])))
-        passes.append(1000 * (time.perf_counter() - started) / (frames - 1))
-    sparse_ms, median_ms = min(passes), float(np.median(passes))
-    started = time.perf_counter()
-    result = track(grid, retrieval_likelihood(similarities[:20], config.temperature, config.floor),
-                   np.arange(20.0), config)
-    smooth_ms = 1000 * (time.perf_counter() - started) / 20
+        with stopwatch() as filtering:
+            for t in range(1, frames):
+                likelihood = retrieval_likelihood(similarities[t], config.temperature, config.floor)
+                online.update(likelihood, float(t), int(np.argmax(similarities[t])))
+        passes.append(1000 * filtering.wall_s / (frames - 1))
+    sparse_ms, median_ms = min(passes), median(passes)
+    with stopwatch() as smoothing:
+        result = track(grid, retrieval_likelihood(similarities[:20], config.temperature, config.floor),
+                       np.arange(20.0), config)
+    smooth_ms = 1000 * smoothing.wall_s / 20
     del result  # 20 x 100,000 marginals, twice
 
     small = 5000
     dense = np.full((small, small), 1.0 / small)
     vector = np.full(small, 1.0 / small)
-    started = time.perf_counter()
-    for _ in range(20):
-        vector = dense.T @ vector
-    dense_ms = 1000 * (time.perf_counter() - started) / 20 * (len(grid) / small) ** 2
+    with stopwatch() as products:
+        for _ in range(20):
+            vector = dense.T @ vector
+    dense_ms = 1000 * products.wall_s / 20 * (len(grid) / small) ** 2
     lines = ["# Filter cost on a 100,000-location grid", "",
              f"{len(grid):,} locations 20 m apart ({side} x {side}), frames 1 s apart at "
              f"{config.max_speed_m_s} m/s: {kernel.nnz / len(grid):.1f} states per transition "
-             f"row ({kernel.nnz:,} non-zeros), built once in {build:.1f} s. Random similarities "
-             "(the filter's cost does not depend on their values). Measured on 2 CPU cores "
-             "shared with other jobs, one thread.", "",
+             f"row ({kernel.nnz:,} non-zeros), built once in {building.wall_s:.1f} s. Random similarities "
+             f"(the filter's cost does not depend on their values). Measured on {machine().header()}, "
+             "one thread.", "",
              "| what | ms per frame |", "|---|---|",
              f"| forward filter (predict, emission softmax, update, rejection test), best of 5 "
              f"passes of {frames - 1} frames | {sparse_ms:.1f} |",
@@ -548,7 +368,7 @@ def bench_speed() -> None:
              f"| forward filter + smoothing + estimates, 20 frames | {smooth_ms:.1f} |",
              f"| baseline: dense transition matrix-vector product alone (measured on {small:,} "
              f"locations, x {(len(grid) / small) ** 2:.0f}) | {dense_ms:.0f} |", "",
-             f"Sparse filter (median pass) vs dense baseline: **{dense_ms / median_ms:.0f}x** "
+             f"Sparse filter (median pass) vs dense baseline: **{ratio(dense_ms, median_ms):.0f}x** "
              f"faster (goal: <= 10 ms per frame, judged on the median pass: "
              f"{'met' if median_ms <= 10 else 'missed'})."]
     target = RESULTS / "track_speed.md"
@@ -563,20 +383,20 @@ def main(argv=None) -> int:
                              "explore-register, speed")
     args = parser.parse_args(argv)
     for part in args.parts.split(","):
-        started = time.perf_counter()
-        if part in FLIGHTS:
-            bench_region(part)
-        elif part == "brighton":
-            bench_brighton()
-        elif part == "speed":
-            bench_speed()
-        elif part == "explore":
-            bench_explore()
-        elif part == "explore-register":
-            bench_explore_register()
-        else:
-            parser.error(f"unknown part {part!r}")
-        log(f"{part} done in {time.perf_counter() - started:.0f} s")
+        with stopwatch() as clock:
+            if part in FLIGHTS:
+                bench_region(part)
+            elif part == "brighton":
+                bench_brighton()
+            elif part == "speed":
+                bench_speed()
+            elif part == "explore":
+                bench_explore()
+            elif part == "explore-register":
+                bench_explore_register()
+            else:
+                parser.error(f"unknown part {part!r}")
+        log(f"{part} done in {clock.wall_s:.0f} s")
     return 0
 
 

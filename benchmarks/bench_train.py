@@ -12,7 +12,7 @@ pairs/s counts its training steps only (validation is off, the cache is built be
 epoch); each resumed epoch pays its first step's allocations, which the bare blocks do not, so
 the ratio errs low.
 
-    python benchmarks/bench_train.py --index DIR [--batch-size 32 --image-size 128 --epochs 3]
+    python -m benchmarks.bench_train --index DIR [--batch-size 32 --image-size 128 --epochs 3]
 
 DIR is any geotiles index with neighbours (e.g. a region made with `geotiles cut`, `simulate`
 and `neighbours`).
@@ -21,8 +21,8 @@ and `neighbours`).
 from __future__ import annotations
 
 import argparse
+import statistics
 import tempfile
-import time
 
 import torch
 
@@ -30,6 +30,8 @@ from g2cl.model.embed import normalise
 from g2cl.model.encoder import build_encoder
 from g2cl.train.config import TrainConfig
 from g2cl.train.trainer import train
+
+from .measure import machine, ratio, stopwatch
 
 
 def bare_pairs_per_second(config: TrainConfig, image_size: int, steps: int) -> float:
@@ -51,10 +53,10 @@ def bare_pairs_per_second(config: TrainConfig, image_size: int, steps: int) -> f
         optimizer.step()
 
     step()  # first-call allocations are not part of steady-state speed
-    started = time.perf_counter()
-    for _ in range(steps):
-        step()
-    return steps * config.batch_size / (time.perf_counter() - started)
+    with stopwatch() as timing:
+        for _ in range(steps):
+            step()
+    return steps * config.batch_size / timing.wall_s
 
 
 def main() -> None:
@@ -82,12 +84,13 @@ def main() -> None:
             trainer.append(float(result.history[-1]["pairs_per_s"]))
     bare.append(bare_pairs_per_second(config, args.image_size, args.bare_steps))
 
+    print(machine().header())
     print(f"backbone {args.backbone}, batch {args.batch_size} pairs, {args.image_size} px, "
           f"{torch.get_num_threads()} threads")
     print("bare forward+backward blocks: " + ", ".join(f"{v:.2f}" for v in bare) + " pairs/s")
     print("trainer epochs: " + ", ".join(f"{v:.2f}" for v in trainer) + " pairs/s")
-    ratio = (sum(trainer) / len(trainer)) / (sum(bare) / len(bare))
-    print(f"ratio trainer / bare: {ratio:.3f}")
+    # Means over the alternating blocks: each side meets the machine's moods alike.
+    print(f"ratio trainer / bare: {ratio(statistics.fmean(trainer), statistics.fmean(bare)):.3f}")
 
 
 if __name__ == "__main__":

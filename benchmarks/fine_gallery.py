@@ -1,13 +1,13 @@
 """How close the pushed model places the UAV when the satellite gallery is cut finer.
 
-    python benchmarks/fine_gallery.py --region banepa-xp [--spacing 5]
+    python -m benchmarks.fine_gallery --region banepa-xp [--spacing 5]
 
 The training grid puts a location every 20 m, so a correct top-1 tile is up to half a grid step
 (plus the view's own offset) from the truth. Localisation does not need the training grid: the
 region's satellite raster is cut again with locations every SPACING m (same tile sizes and
 scales) into WORK/REGION/fine-SPACINGm, and the queries of the ablation's test split (UAV views
 with their true positions) are localised against it with the pushed run's last checkpoint
-(``ablation.py --region REGION --push`` first). The estimate is the top-1 tile centre or the
+(``python -m benchmarks.ablation --region REGION --push`` first). The estimate is the top-1 tile centre or the
 softmax-weighted mean of the top-k centres (``g2cl localise --refine-k``). The 20 m gallery is
 measured in the same run, the same way, as the baseline. Written to
 ``benchmarks/results/fine_gallery_REGION.md``.
@@ -19,17 +19,15 @@ import argparse
 import dataclasses
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
+from g2cl.model.devices import resolve_device
 
-from ablation import DEFAULT_WORK, RESULTS, prepare_region  # noqa: E402
-from regions import REGIONS  # noqa: E402
-
-from g2cl.model.devices import resolve_device  # noqa: E402
+from .ablation import add_run_options, prepare_region
+from .measure import stopwatch
+from .regions import REGIONS
 
 REFINE_KS = (1, 3, 5)
 
@@ -62,10 +60,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--region", required=True, choices=sorted(REGIONS))
     parser.add_argument("--spacing", type=float, default=5.0, help="fine gallery spacing, m")
-    parser.add_argument("--work", default=str(DEFAULT_WORK))
-    parser.add_argument("--results", default=str(RESULTS))
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("-q", "--quiet", action="store_true")
+    add_run_options(parser)
     args = parser.parse_args(argv)
     region = REGIONS[args.region]
     work = Path(args.work).resolve()
@@ -74,7 +69,7 @@ def main(argv=None) -> int:
 
     checkpoint = work / region.name / "runs" / "push" / "seed0" / "train" / "last.pt"
     if not checkpoint.is_file():
-        raise InputError(checkpoint, "missing: run `benchmarks/ablation.py --region "
+        raise InputError(checkpoint, "missing: run `python -m benchmarks.ablation --region "
                                      f"{region.name} --push` first")
     engine = load_engine(checkpoint, device=device)
     data = prepare_region(region, work, progress)
@@ -89,28 +84,28 @@ def main(argv=None) -> int:
              f"Model: `{checkpoint.relative_to(work)}` (the pushed recipe). Queries: the "
              f"{len(queries)} UAV views of the ablation's test locations, true positions known "
              "(up to 5 m off their grid point).", "",
-             f"Command: `python benchmarks/fine_gallery.py --region {region.name} "
+             f"Command: `python -m benchmarks.fine_gallery --region {region.name} "
              f"--spacing {args.spacing:g}`", "",
              "| gallery | tiles | estimate | median m | p90 m | <5 m | <10 m |",
              "|---|---|---|---|---|---|---|"]
     for name, gallery_index in (("training grid, 20 m", index),
                                 (f"fine, {args.spacing:g} m",
                                  read_index(fine_gallery(region, work, args.spacing, progress)))):
-        started = time.perf_counter()
-        search_map = SearchMap.from_index(engine, gallery_index, progress=progress)
-        gallery = search_map.tiles
-        for k in REFINE_KS:
-            table = localise_features(query_features, search_map.embeddings, gallery,
-                                      temperature=engine.card.temperature, refine_k=k,
-                                      device=device)
-            summary = error_summary(position_errors(table[["lon", "lat"]].to_numpy(np.float64),
-                                                    truth))
-            estimate = "top-1 centre" if k == 1 else f"top-{k} weighted"
-            lines.append(f"| {name} | {len(gallery)} | {estimate} | {summary['median_m']:.2f} | "
-                         f"{summary['p90_m']:.2f} | {summary['within_5m']:.1%} | "
-                         f"{summary['within_10m']:.1%} |")
-            print(lines[-1], file=sys.stderr, flush=True)
-        print(f"[fine_gallery] {name}: {time.perf_counter() - started:.0f} s", file=sys.stderr)
+        with stopwatch() as clock:
+            search_map = SearchMap.from_index(engine, gallery_index, progress=progress)
+            gallery = search_map.tiles
+            for k in REFINE_KS:
+                table = localise_features(query_features, search_map.embeddings, gallery,
+                                          temperature=engine.card.temperature, refine_k=k,
+                                          device=device)
+                summary = error_summary(position_errors(table[["lon", "lat"]].to_numpy(np.float64),
+                                                        truth))
+                estimate = "top-1 centre" if k == 1 else f"top-{k} weighted"
+                lines.append(f"| {name} | {len(gallery)} | {estimate} | {summary['median_m']:.2f} | "
+                             f"{summary['p90_m']:.2f} | {summary['within_5m']:.1%} | "
+                             f"{summary['within_10m']:.1%} |")
+                print(lines[-1], file=sys.stderr, flush=True)
+        print(f"[fine_gallery] {name}: {clock.wall_s:.0f} s", file=sys.stderr)
     lines.append("")
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)

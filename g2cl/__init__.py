@@ -1,17 +1,9 @@
 """g2cl: Geographic-information-guided contrastive learning for UAV self-positioning.
 
-The names a notebook needs, imported on first use (so ``import g2cl`` and ``g2cl --help`` stay
-light; torch loads with a torch model, never with an ONNX one)::
-
-    import g2cl
-    from geotiles.index import read_index
-
-    engine = g2cl.load_engine("runs/sample")          # a run folder, a .pt or an exported .onnx
-    index = read_index("runs/sample/data")
-    search_map = g2cl.SearchMap.from_index(engine, index)    # the model's own gallery tiles
-    table, warnings = g2cl.localise(engine, search_map, ["photo.jpg"])
-    g2cl.build_gallery(engine, index, "galleries/sample")    # the map embedded once, then:
-    search_map = g2cl.SearchMap.from_gallery(g2cl.read_gallery("galleries/sample"), engine)
+The names a notebook needs (``PUBLIC``: ``load_engine``, ``SearchMap``, ``localise``,
+``build_gallery``, ``evaluate``, ``track_sequences``, ...), imported on first use, so
+``import g2cl`` and ``g2cl --help`` stay light and torch loads with a torch model, never with an
+ONNX one. The README's "Python" section shows them at work on the sample (the tests run it).
 
 The engine carries the model's card (:class:`ModelCard`: image size, temperature, north-up,
 batch-norm mode, the tiles it was trained on), so no call passes them by hand.

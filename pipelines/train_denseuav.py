@@ -22,7 +22,8 @@ from g2cl.train.config import TrainConfig
 TRAIN_OPTIONS = ("epochs", "batch_size", "image_size", "backbone", "weights", "seed", "device")
 
 
-def main(argv=None) -> int:
+def make_parser() -> OneLineParser:
+    """The script's options (the README's doc check reads them too)."""
     parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("root", help="DenseUAV root (train/, test/, Dense_GPS_*.txt)")
     parser.add_argument("--setting", type=int, choices=range(1, 7), required=True,
@@ -32,6 +33,11 @@ def main(argv=None) -> int:
     parser.add_settings(TrainConfig, TRAIN_OPTIONS)
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = make_parser()
     args = parser.parse_args(argv)
     run.QUIET = args.quiet
     with parser.worded():

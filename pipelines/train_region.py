@@ -42,7 +42,8 @@ def _size(text: str) -> tuple[int, int]:
     return int(width), int(height)
 
 
-def main(argv=None) -> int:
+def make_parser() -> OneLineParser:
+    """The script's options (the README's doc check reads them too)."""
     parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("rasters", nargs="+", help="satellite raster(s): epochs of one region")
     parser.add_argument("--out", required=True, help="run directory")
@@ -62,6 +63,11 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--overwrite", action="store_true", help="start again in an existing RUN")
     parser.add_argument("-q", "--quiet", action="store_true")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = make_parser()
     args = parser.parse_args(argv)
     run.QUIET = args.quiet
     overrides = {name: getattr(args, name) for name in OVERRIDABLE if getattr(args, name) is not None}

@@ -9,8 +9,6 @@ import rasterio
 from pyproj import Transformer
 from rasterio.transform import from_origin
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-
 
 def write_raster(path, data, crs, transform, nodata=None, colorinterp=None, **profile):
     data = np.asarray(data)

@@ -10,10 +10,11 @@ import time
 
 import pytest
 
+from benchmarks.regions import SHARED_DATA
 from geotiles.cut import CutOptions, cut
 from geotiles.cut.dask import cut_on_dask, shard_folder
 from geotiles.index import read_index
-from tests.rasters import SHARED_DATA, position_raster
+from tests.rasters import position_raster
 from tests.test_cut import _tree_digest
 
 TILE = CutOptions(scales=2, spacing_m=20, size_m=40, scale_ratio=1.5, tile_px=33, image_format="jpg")

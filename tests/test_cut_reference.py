@@ -11,9 +11,9 @@ import pytest
 import rasterio
 from PIL import Image
 
+from benchmarks.regions import SHARED_DATA
 from geotiles.cut import CutOptions, cut_chunk, plan_cut, tile_path
 from tests.cut_reference import reference_tiles
-from tests.rasters import SHARED_DATA
 
 needs_shared_data = [
     pytest.mark.shared_data,

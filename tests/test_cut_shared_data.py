@@ -10,9 +10,9 @@ from PIL import Image
 from pyproj import Geod, Transformer
 from rasterio.transform import Affine
 
+from benchmarks.regions import SHARED_DATA
 from geotiles.cut import CutOptions, cut
 from geotiles.index import read_index
-from tests.rasters import SHARED_DATA
 
 pytestmark = [
     pytest.mark.shared_data,

@@ -4,6 +4,7 @@ count too), geotiles never reaches for g2cl or torch, and nothing edits sys.path
 from __future__ import annotations
 
 import ast
+import os
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,12 +87,26 @@ def test_geotiles_needs_neither_g2cl_nor_torch():
         assert not reached & {"g2cl", "torch", "torchvision", "timm"}, path
 
 
+TEXT_SUFFIXES = (".py", ".md", ".sh", ".toml", ".cfg", ".ipynb")
+
+
+def text_files() -> list[Path]:
+    """Every text file of the repository (code, documents, scripts, settings, notebooks), outside
+    the virtual environment and git's own folder."""
+    found = []
+    for folder, names, files in os.walk(ROOT):
+        names[:] = [name for name in names if name not in (".venv", ".git")]
+        found += [Path(folder) / name for name in files if name.endswith(TEXT_SUFFIXES)]
+    return sorted(found)
+
+
 def test_nothing_edits_sys_path():
-    for folder in ("geotiles", "g2cl", "pipelines", "benchmarks", "tests", "notebooks"):
-        for path in (ROOT / folder).rglob("*.py"):
-            if path == Path(__file__).resolve():
-                continue
-            assert "sys.path.insert" not in path.read_text() and "sys.path.append" not in path.read_text(), path
+    """Code is found as installed packages, `python -m` from the repository root, or PYTHONPATH
+    in a child's environment; not by editing sys.path, nor by a program text that would, nor by
+    a page telling anyone to (the string is not allowed anywhere but here)."""
+    files = [path for path in text_files() if path != Path(__file__).resolve()]
+    assert ROOT / "benchmarks" / "robust.py" in files and ROOT / "README.md" in files
+    assert [path for path in files if "sys" + ".path" in path.read_text(errors="replace")] == []
 
 
 # g2cl's rooms, lowest first: a module may import from its own room and the rooms before it,

@@ -21,6 +21,7 @@ import torchvision
 from PIL import Image
 from safetensors.torch import save_file
 
+from benchmarks.regions import SHARED_DATA
 from g2cl.model import backbones
 from g2cl.model.backbones import (
     BACKBONES,
@@ -33,7 +34,7 @@ from g2cl.model.backbones import (
 from g2cl.model.encoder import build_encoder
 from geotiles.errors import InputError
 
-BRIGHTON = Path(__file__).resolve().parents[2] / "shared" / "data" / "brighton_uav"
+BRIGHTON = SHARED_DATA / "brighton_uav"
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")

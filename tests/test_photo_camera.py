@@ -4,8 +4,8 @@ import math
 
 import pytest
 
+from benchmarks.regions import SHARED_DATA
 from g2cl.pipeline.presets import photo_camera
-from tests.rasters import SHARED_DATA
 
 BRIGHTON = SHARED_DATA / "brighton_uav"
 

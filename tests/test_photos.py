@@ -12,13 +12,13 @@ from click.testing import CliRunner
 from PIL import Image
 from shapely.geometry import Point
 
+from benchmarks.regions import SHARED_DATA
 from geotiles.cli import main
 from geotiles.errors import InputError
 from geotiles.geodesy import haversine_m
 from geotiles.index import make_locations, make_tiles, read_index, write_index
 from geotiles.photos import EQUIVALENT_FRAME_WIDTH_MM, ground_rectangle, read_pose
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BRIGHTON = SHARED_DATA / "brighton_uav"
 GEOD = pyproj.Geod(ellps="WGS84")
 

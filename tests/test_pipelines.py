@@ -81,11 +81,13 @@ def test_train_region_quick_on_the_sample(tmp_path, monkeypatch):
     # The README's Python example runs as it stands in the folder the README's first command
     # leaves (runs/sample), twice (a rerun replaces its own gallery).
     monkeypatch.chdir(tmp_path)
+    (tmp_path / "sample").symlink_to(ROOT / "sample")  # the example's photos, sample/flight
     example = readme_example()
     for _ in range(2):
         scope = {}
         exec(compile(example, "README.md", "exec"), scope)
-        assert len(scope["table"]) == 3 and scope["warnings"] == []
+        assert len(scope["table"]) == 15 and scope["warnings"] == []
+        assert scope["table"]["error_m"].notna().all()  # the photos' EXIF GPS is the truth
         assert scope["search_map"].card.selection == scope["engine"].card.selection
         assert scope["saved"].gallery.card == scope["engine"].card
     # The run folder is a model for every model command.
@@ -98,10 +100,10 @@ def test_train_region_quick_on_the_sample(tmp_path, monkeypatch):
 
 
 def readme_example() -> str:
-    """The README's Python example: the first python block after its api-example marker."""
+    """The README's Python example: the python block of its api-example part."""
     text = (ROOT / "README.md").read_text()
-    block = text.split("<!-- api-example -->", 1)[1].split("```python", 1)[1]
-    return block.split("```", 1)[0]
+    part = text.split("[start:api-example]", 1)[1].split("[end:api-example]", 1)[0]
+    return part.split("```python", 1)[1].split("```", 1)[0]
 
 
 def _g2cl(*args):

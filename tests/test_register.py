@@ -19,6 +19,7 @@ from PIL import Image
 from rasterio.transform import from_origin
 from scipy import ndimage
 
+from benchmarks.regions import SHARED_DATA
 from g2cl.cli import main
 from g2cl.evaluation.registered import registered_metrics, registered_table
 from g2cl.position.register import RegisterConfig, register_view, reranked_order
@@ -33,7 +34,7 @@ from geotiles.errors import InputError
 from geotiles.geodesy import haversine_m
 from geotiles.index import read_index
 from geotiles.simulate import SimulateConfig, simulate
-from tests.rasters import SHARED_DATA, write_raster
+from tests.rasters import write_raster
 from tests.test_evaluate import (
     checkpoint,  # noqa: F401  (an untrained MobileNetV2 at 32 px)
 )

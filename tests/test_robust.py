@@ -1,4 +1,5 @@
-"""benchmarks/robust.py's table: published rows survive a new work folder, new runs join them."""
+"""benchmarks/robust.py's table: published rows survive a new work folder, new runs join them;
+its looks (benchmarks/looks.py) and its --start-until clock."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from datetime import UTC
 import pandas as pd
 import pytest
 
-from benchmarks import ablation, robust
+from benchmarks import ablation, looks, robust, robust_table, studies
 from geotiles.errors import InputError
 
 
@@ -21,11 +22,11 @@ def _metrics(recall: float) -> dict:
 
 def _finish(work, study_name: str, region: str, recipe: str, seed: int, recall: float) -> None:
     """A finished run as run_study leaves it: result.json with the run's own config."""
-    study = next(s for s in robust.studies(work)[study_name] if s.region.name == region)
+    study = next(s for s in studies.STUDIES[study_name] if s.region.name == region)
     row, _, overrides = study.rows[0]
     data = work / region / "prep" / "data"
-    config = robust.config_for(data, study, overrides, seed, work / region / "cache")
-    out = robust.run_folder(work, study, recipe, row, seed)
+    config = studies.config_for(data, study, overrides, seed, work / region / "cache")
+    out = studies.run_folder(work, study, recipe, row, seed)
     out.mkdir(parents=True)
     (out / "result.json").write_text(json.dumps({
         "config": ablation._settings(config), "metrics": _metrics(recall),
@@ -51,7 +52,7 @@ def test_a_new_work_folder_keeps_the_published_rows_and_adds_its_runs(tmp_path):
     _finish(work, "gap2", "banepa-hx", "today", 0, 0.55)
     _finish(work, "naip", "naip-xt", "today", 0, 0.65)  # the same key as a published row
 
-    markdown = robust.write_table(work, results).read_text()
+    markdown = robust_table.write_table(work, results).read_text()
     table = pd.read_csv(results / "robust.csv", dtype={"row": str})
     found = {(r.study, r.region, r.recipe, r.seed): r["recall@1"] for _, r in table.iterrows()}
     assert found == {("naip", "naip-xt", "today", 0): 0.65,  # replaced by the work folder's run
@@ -65,13 +66,13 @@ def test_a_new_work_folder_keeps_the_published_rows_and_adds_its_runs(tmp_path):
 
     # A work folder with nothing finished republishes the published rows unchanged.
     before = (results / "robust.csv").read_text()
-    robust.write_table(tmp_path / "empty", results)
+    robust_table.write_table(tmp_path / "empty", results)
     assert (results / "robust.csv").read_text() == before
 
 
 def test_nothing_published_and_nothing_finished_is_refused(tmp_path):
     with pytest.raises(InputError, match="no finished run"):
-        robust.write_table(tmp_path / "empty", tmp_path / "results")
+        robust_table.write_table(tmp_path / "empty", tmp_path / "results")
     assert not (tmp_path / "results" / "robust.md").exists()
 
 
@@ -82,9 +83,9 @@ def test_the_seasonal_look_dries_vegetation_and_leaves_grey_ground_grey(monkeypa
     rgb = np.zeros((96, 96, 3), np.uint8)
     rgb[:, :48] = (60, 130, 50)
     rgb[:, 48:] = (110, 110, 110)
-    out = robust.seasonal_look(rgb, np.random.default_rng(0), 95).astype(np.float32)
-    monkeypatch.setattr(robust, "SEASON_DRY_SHARE", 0.0)  # the same look, clouds and noise, not dried
-    wet = robust.seasonal_look(rgb, np.random.default_rng(0), 95).astype(np.float32)
+    out = looks.seasonal_look(rgb, np.random.default_rng(0), 95).astype(np.float32)
+    monkeypatch.setattr(looks, "SEASON_DRY_SHARE", 0.0)  # the same look, clouds and noise, not dried
+    wet = looks.seasonal_look(rgb, np.random.default_rng(0), 95).astype(np.float32)
 
     def green_excess(pixels):
         return float(np.mean(pixels[..., 1] - 0.5 * (pixels[..., 0] + pixels[..., 2])))
@@ -101,7 +102,7 @@ def test_the_seasonal_look_dries_vegetation_and_leaves_grey_ground_grey(monkeypa
 def test_cloud_fields_are_smooth_partial_covers():
     import numpy as np
 
-    field = robust.cloud_field(np.random.default_rng(3), 400, 500, cell_px=50)
+    field = looks.cloud_field(np.random.default_rng(3), 400, 500, cell_px=50)
     assert field.shape == (400, 500) and field.min() >= 0.0 and field.max() <= 1.0
     covered = float((field > 0).mean())
     assert 0.05 < covered < 0.45  # where unit noise stands above 0.8, about a fifth
@@ -126,7 +127,7 @@ def test_the_pansharp_look_keeps_luminance_detail_and_coarsens_colour():
         chroma = image - (image @ weights)[..., None]
         return np.abs(np.diff(chroma[8:24, 40:60], axis=1)).mean()
 
-    out = robust.pansharp_look(rgb, np.random.default_rng(0), 95)
+    out = looks.pansharp_look(rgb, np.random.default_rng(0), 95)
     # The grey stripes survive as luminance steps; the colour columns do not survive as colour.
     assert np.abs(np.diff((out @ weights)[8:24, 4:28], axis=1)).mean() > 40
     assert colour_steps(out) < 0.25 * colour_steps(rgb)
@@ -139,9 +140,9 @@ def test_the_wet_look_deepens_vegetation_hazes_unevenly_and_smears_along_x(monke
     rgb = np.zeros((96, 96, 3), np.uint8)
     rgb[:, :48] = (60, 130, 50)
     rgb[:, 48:] = (110, 110, 110)
-    out = robust.wet_look(rgb, np.random.default_rng(0), 95, gsd_m=1.1).astype(np.float32)
-    monkeypatch.setattr(robust, "WET_DEEPEN", 0.0)  # the same haze and noise, vegetation as it was
-    dry = robust.wet_look(rgb, np.random.default_rng(0), 95, gsd_m=1.1).astype(np.float32)
+    out = looks.wet_look(rgb, np.random.default_rng(0), 95, gsd_m=1.1).astype(np.float32)
+    monkeypatch.setattr(looks, "WET_DEEPEN", 0.0)  # the same haze and noise, vegetation as it was
+    dry = looks.wet_look(rgb, np.random.default_rng(0), 95, gsd_m=1.1).astype(np.float32)
     # The grey side has no green excess: untouched by the season (JPEG aside).
     assert np.abs(out[8:-8, 56:-8] - dry[8:-8, 56:-8]).mean() < 1.0
     # The vegetation darker (60 % of the way to 0.75 of itself) and greener (saturation 1.4).
@@ -155,8 +156,8 @@ def test_the_wet_look_deepens_vegetation_hazes_unevenly_and_smears_along_x(monke
     # The smear: a vertical edge (across x) spreads wider than a horizontal one (across y).
     step = np.zeros((64, 64, 3), np.uint8)
     step[:, 32:] = 200
-    across_x = robust.wet_look(step, np.random.default_rng(1), 100).astype(np.float32)
-    across_y = robust.wet_look(np.ascontiguousarray(step.transpose(1, 0, 2)), np.random.default_rng(1),
+    across_x = looks.wet_look(step, np.random.default_rng(1), 100).astype(np.float32)
+    across_y = looks.wet_look(np.ascontiguousarray(step.transpose(1, 0, 2)), np.random.default_rng(1),
                                100).astype(np.float32)
     ramp_x = across_x[20:44, 28:36].mean(axis=(0, 2))
     ramp_y = across_y[28:36, 20:44].mean(axis=(1, 2))
@@ -170,9 +171,9 @@ def test_the_archive_look_vignettes_each_frame_fades_colour_and_clumps_its_grain
     # A flat, coloured scene four frames wide (the frame is 300 m: 375 px at 0.8 m).
     rgb = np.zeros((750, 750, 3), np.uint8)
     rgb[:] = (150, 110, 70)
-    monkeypatch.setattr(robust, "ARCHIVE_GRAIN", 0.0)
-    monkeypatch.setattr(robust, "ARCHIVE_CONTRAST", 1.0)  # on a flat scene: none either way
-    out = robust.archive_look(rgb, np.random.default_rng(0), 100).astype(np.float32)
+    monkeypatch.setattr(looks, "ARCHIVE_GRAIN", 0.0)
+    monkeypatch.setattr(looks, "ARCHIVE_CONTRAST", 1.0)  # on a flat scene: none either way
+    out = looks.archive_look(rgb, np.random.default_rng(0), 100).astype(np.float32)
     luma = out @ np.array([0.299, 0.587, 0.114], np.float32)
     # Vignetting: each frame darker towards its edges than at its centre. Walk one row: the
     # brightest points are frame centres, the darkest the seams, about 12.5 % apart (one axis).
@@ -186,8 +187,8 @@ def test_the_archive_look_vignettes_each_frame_fades_colour_and_clumps_its_grain
     spread = out[..., 0] - out[..., 2]
     assert spread.mean() < 0.8 * 80
     # Grain: noise clumped over neighbouring pixels, not independent per pixel.
-    monkeypatch.setattr(robust, "ARCHIVE_GRAIN", 5.0)
-    grainy = robust.archive_look(rgb, np.random.default_rng(0), 100).astype(np.float32)
+    monkeypatch.setattr(looks, "ARCHIVE_GRAIN", 5.0)
+    grainy = looks.archive_look(rgb, np.random.default_rng(0), 100).astype(np.float32)
     noise = (grainy - out).mean(axis=2)[100:300, 100:300]
     assert 3.0 < noise.std() < 7.0
     neighbours = np.corrcoef(noise[:, :-1].ravel(), noise[:, 1:].ravel())[0, 1]
@@ -205,12 +206,12 @@ def test_the_ortho_look_displaces_the_ground_smoothly_burns_highlights_and_poste
     ramp[..., 1] = np.arange(size)[:, None]
     changes = (("DUST_GAINS", (1.0, 1.0, 1.0)), ("DUST_HAZE", 0.0), ("ORTHO_EXPOSURE", 1.0),
                ("ORTHO_BLACK", 0.0), ("ORTHO_LEVELS", 256))
-    looks = {name: getattr(robust, name) for name, _ in changes}
+    kept = {name: getattr(looks, name) for name, _ in changes}
     for name, value in changes:
-        monkeypatch.setattr(robust, name, value)
-    monkeypatch.setattr(robust, "decode_jpeg", lambda data: data)  # the values before JPEG
-    monkeypatch.setattr(robust, "encode_jpeg", lambda rgb, quality: rgb)
-    out = robust.ortho_look(ramp, np.random.default_rng(0), 100).astype(np.float32)
+        monkeypatch.setattr(looks, name, value)
+    monkeypatch.setattr(looks, "decode_jpeg", lambda data: data)  # the values before JPEG
+    monkeypatch.setattr(looks, "encode_jpeg", lambda rgb, quality: rgb)
+    out = looks.ortho_look(ramp, np.random.default_rng(0), 100).astype(np.float32)
     inner = np.s_[20:-20, 20:-20]  # away from the clamped edges
     moved_c = (out[..., 0] - ramp[..., 0])[inner]
     moved_r = (out[..., 1] - ramp[..., 1])[inner]
@@ -220,13 +221,13 @@ def test_the_ortho_look_displaces_the_ground_smoothly_burns_highlights_and_poste
         assert 0.6 < moved.std() < 3.5
         assert np.corrcoef(moved[:, :-1].ravel(), moved[:, 1:].ravel())[0, 1] > 0.9
     assert np.corrcoef(moved_c.ravel(), moved_r.ravel())[0, 1] ** 2 < 0.5  # each axis its own
-    for name, value in looks.items():
-        monkeypatch.setattr(robust, name, value)
+    for name, value in kept.items():
+        monkeypatch.setattr(looks, name, value)
     # Bright roofs burn out, dark ground is lifted, and the levels are posterised to 32.
     scene = np.zeros((64, 128, 3), np.uint8)
     scene[:, :64] = (215, 215, 215)
     scene[:, 64:] = (0, 0, 0)
-    plain = robust.ortho_look(scene, np.random.default_rng(0), 100)
+    plain = looks.ortho_look(scene, np.random.default_rng(0), 100)
     assert (plain[8:-8, 8:56, :2] == 255).all()  # red and green clip; blue's dust gain is 0.8
     assert (plain[8:-8, 72:-8] >= 0.06 * 255).all()  # no black left
     levels = np.unique(plain)

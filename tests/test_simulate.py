@@ -13,6 +13,7 @@ from rasterio.enums import ColorInterp
 from rasterio.transform import from_origin
 from shapely.geometry import box
 
+from benchmarks.regions import SHARED_DATA
 from geotiles.appearance import (
     Appearance,
     AppearanceRanges,
@@ -365,7 +366,7 @@ def test_appearance_draws_stay_in_range_and_repeat_with_the_seed():
         AppearanceRanges(haze=(0.0, 1.5))
 
 
-BRIGHTON = Path(__file__).resolve().parents[1] / "../shared/data/brighton_uav/brighton_pointcloud_rgb_0p1m.tif"
+BRIGHTON = SHARED_DATA / "brighton_uav" / "brighton_pointcloud_rgb_0p1m.tif"
 
 
 @pytest.mark.shared_data

@@ -27,6 +27,8 @@ from .options import finite
 def _click_type(kind: type, spec: Spec) -> click.ParamType | type:
     if spec.choices is not None:
         return click.Choice([str(choice) for choice in spec.choices])
+    if kind is int and spec.low is None and spec.high is None:
+        return int  # an IntRange without bounds would print "[x<=None]" in --help
     if kind is int:
         return click.IntRange(None if spec.low is None else int(spec.low),
                               None if spec.high is None else int(spec.high),

@@ -186,7 +186,6 @@ def seasonal_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
 
 
-
 # gap6's look, fixed on 2026-12-21 before any run of it (see results/robust_notes.md): a product
 # of the wet season from a pushbroom sensor, under valley haze that thickens and thins.
 WET_DEEPEN, WET_GREEN_SPAN, WET_DARKEN, WET_SATURATION = 0.6, 0.06, 0.75, 1.4
@@ -316,8 +315,6 @@ def ortho_look(rgb: np.ndarray, rng: np.random.Generator, jpeg_quality: int,
     x = ORTHO_BLACK + (1 - ORTHO_BLACK) * x
     x = np.rint(np.round(x * (ORTHO_LEVELS - 1)) / (ORTHO_LEVELS - 1) * 255.0)
     return decode_jpeg(encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), jpeg_quality))
-
-
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ import os
 import platform
 import resource
 import statistics
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -140,13 +141,18 @@ class Machine:
     cores: int
     load: float  # the load average over the last minute when it was read
     date: str  # UTC
+    python: str = platform.python_version()
+    torch: str | None = None  # torch's version where the benchmark runs it, else None
 
     def header(self) -> str:
         """The line a results file opens with: what ran it and how busy it was."""
-        return f"{self.cpu}, {self.cores} cores, load average {self.load:.1f}, {self.date}"
+        software = f", Python {self.python}" + (f", torch {self.torch}" if self.torch else "")
+        return f"{self.cpu}, {self.cores} cores, load average {self.load:.1f}{software}, {self.date}"
 
 
 def machine() -> Machine:
-    """The machine and its load now."""
+    """The machine and its load now; torch's version if this process has imported it."""
+    torch = sys.modules.get("torch")
     return Machine(cpu_name(), os.cpu_count() or 1, load_average(),
-                   datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"))
+                   datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"), platform.python_version(),
+                   getattr(torch, "__version__", None))

@@ -279,8 +279,6 @@ def run_study(study: Study, work: Path, seeds, code: Path | None, progress: bool
                     after_each()
 
 
-
-
 def collect(work: Path):
     """One record per finished (study, region, recipe, row, seed, checkpoint) in ``work``."""
     import pandas as pd

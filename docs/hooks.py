@@ -1,7 +1,5 @@
 """MkDocs hooks: pages that live outside docs/ join the site where they are, never as copies.
 
-- ``notebooks/quickstart.ipynb`` becomes ``tutorials/quickstart.ipynb`` (rendered by
-  mkdocs-jupyter, not executed: the test suite runs it);
 - every file of ``benchmarks/results/`` becomes ``results/files/<name>``, its README the index,
   so the results pages link the measurements they quote;
 - a line ``--8<-- "README.md:NAME"`` takes a part of the README in (see ``on_page_markdown``);
@@ -19,7 +17,6 @@ from mkdocs.structure.files import File, Files
 
 ROOT = Path(__file__).resolve().parents[1]
 EXTERNAL = {
-    "tutorials": (ROOT / "notebooks", "*.ipynb"),
     "results/files": (ROOT / "benchmarks" / "results", "*"),
 }
 

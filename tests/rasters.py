@@ -9,6 +9,10 @@ import rasterio
 from pyproj import Transformer
 from rasterio.transform import from_origin
 
+# The shared data folder, found by the region catalogue; named here too for the tests that take
+# their rasters from this module.
+from benchmarks.regions import SHARED_DATA as SHARED_DATA
+
 
 def write_raster(path, data, crs, transform, nodata=None, colorinterp=None, **profile):
     data = np.asarray(data)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import platform
 import subprocess
 import sys
 import time
@@ -44,6 +45,8 @@ def test_the_header_names_the_machine_and_its_load():
     assert machine.cores >= 1 and machine.cpu
     assert machine.header().startswith(f"{machine.cpu}, {machine.cores} cores, load average ")
     assert machine.header().endswith(" UTC")
+    assert f", Python {platform.python_version()}" in machine.header()
+    assert ("torch" in sys.modules) == (machine.torch is not None)
 
 
 def test_every_region_is_in_one_catalogue_under_its_own_name():

@@ -90,3 +90,11 @@ def test_the_site_has_guides_results_cli_and_api_and_every_page_is_in_it():
         assert f"guides/{name}.md" in listed
     for name in ("robust", "ablation", "registration", "tracking", "speed"):
         assert f"results/{name}.md" in listed
+
+
+def test_the_tutorial_page_is_the_tested_notebook_itself():
+    nbformat = pytest.importorskip("nbformat")
+    page = ROOT / "docs" / "tutorials" / "quickstart.ipynb"
+    notebook = ROOT / "notebooks" / "quickstart.ipynb"
+    assert page.is_symlink() and page.resolve() == notebook.resolve()  # a link, never a copy
+    nbformat.validate(nbformat.read(notebook, as_version=4))  # mkdocs-jupyter needs a valid one

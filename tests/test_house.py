@@ -1,11 +1,17 @@
 """The house rules, checked on the source: no import circles (lazy imports inside functions
-count too), geotiles never reaches for g2cl or torch, and nothing edits sys.path to find code."""
+count too), geotiles never reaches for g2cl or torch, nothing edits sys.path to find code, and
+the benchmarks are a package of small modules with one region catalogue, each a command that
+imports quietly, and an index of their results."""
 
 from __future__ import annotations
 
 import ast
+import fnmatch
 import os
+import re
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("geotiles", "g2cl")
@@ -87,17 +93,50 @@ def test_geotiles_needs_neither_g2cl_nor_torch():
         assert not reached & {"g2cl", "torch", "torchvision", "timm"}, path
 
 
-TEXT_SUFFIXES = (".py", ".md", ".sh", ".toml", ".cfg", ".ipynb")
+_IGNORE_PATTERNS = (ROOT / ".gitignore").read_text().split()
+
+
+def _ignored(path: Path) -> bool:
+    """Whether git would leave ``path`` out: a pattern of the repository's .gitignore, its own
+    folder, or a folder a tool keeps for itself (a .gitignore of ``*`` inside, as caches have)."""
+    if path.name == ".git" or (path.is_dir() and (path / ".gitignore").is_file()
+                               and "*" in (path / ".gitignore").read_text().split()):
+        return True
+    relative = path.relative_to(ROOT).as_posix()
+    for pattern in _IGNORE_PATTERNS:
+        pattern = pattern.rstrip("/")
+        if pattern.startswith("/") and relative == pattern[1:]:
+            return True
+        if "/" in pattern.strip("/") and relative == pattern.strip("/"):
+            return True
+        if "/" not in pattern and fnmatch.fnmatch(path.name, pattern):
+            return True
+    return False
 
 
 def text_files() -> list[Path]:
-    """Every text file of the repository (code, documents, scripts, settings, notebooks), outside
-    the virtual environment and git's own folder."""
+    """Every text file git would see in the repository (code, documents, scripts, settings,
+    results, notebooks): not ignored, and without a NUL byte in its first 8 KB (images, models
+    and rasters have one)."""
     found = []
     for folder, names, files in os.walk(ROOT):
-        names[:] = [name for name in names if name not in (".venv", ".git")]
-        found += [Path(folder) / name for name in files if name.endswith(TEXT_SUFFIXES)]
+        names[:] = [name for name in names if not _ignored(Path(folder) / name)]
+        for name in files:
+            path = Path(folder) / name
+            if not _ignored(path):
+                with open(path, "rb") as stream:
+                    if b"\0" not in stream.read(8192):
+                        found.append(path)
     return sorted(found)
+
+
+def test_the_text_files_are_what_git_would_see():
+    files = set(text_files())
+    assert {ROOT / "README.md", ROOT / ".ci" / "run", ROOT / "benchmarks" / "robust.py",
+            ROOT / "benchmarks" / "results" / "robust.csv"} <= files
+    assert not [path for path in files if {".venv", ".git", "__pycache__", ".pytest_cache",
+                                           "_work"} & set(path.relative_to(ROOT).parts)]
+    assert ROOT / "sample" / "banepa_sample.tif" not in files  # binary
 
 
 def test_nothing_edits_sys_path():
@@ -105,8 +144,154 @@ def test_nothing_edits_sys_path():
     in a child's environment; not by editing sys.path, nor by a program text that would, nor by
     a page telling anyone to (the string is not allowed anywhere but here)."""
     files = [path for path in text_files() if path != Path(__file__).resolve()]
-    assert ROOT / "benchmarks" / "robust.py" in files and ROOT / "README.md" in files
     assert [path for path in files if "sys" + ".path" in path.read_text(errors="replace")] == []
+
+
+BENCHMARKS = ROOT / "benchmarks"
+MAX_BENCHMARK_LINES = 500
+
+
+def test_benchmark_modules_are_at_most_500_lines():
+    too_long = [f"{path.relative_to(ROOT)}: {length} lines" for path in sorted(BENCHMARKS.rglob("*.py"))
+                if (length := len(path.read_text().splitlines())) > MAX_BENCHMARK_LINES]
+    assert too_long == []
+
+
+def region_definitions(source: str) -> list[str]:
+    """The region names ``source`` defines: the ``name`` of each ``Region(...)`` it builds, of each
+    ``replace(..., name=...)``, and the first argument (or ``name``) of each call of a function
+    it defines to return a Region."""
+    tree = ast.parse(source)
+    makers = {"Region"} | {node.name for node in ast.walk(tree)
+                           if isinstance(node, ast.FunctionDef) and isinstance(node.returns, ast.Name)
+                           and node.returns.id == "Region"}
+    names = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Call):
+            continue
+        called = node.func.id if isinstance(node.func, ast.Name) else getattr(node.func, "attr", "")
+        if called not in makers and called != "replace":
+            continue
+        given = [keyword.value for keyword in node.keywords if keyword.arg == "name"]
+        if called in makers and node.args:
+            given.append(node.args[0])
+        names += [g.value for g in given if isinstance(g, ast.Constant) and isinstance(g.value, str)]
+    return names
+
+
+def test_the_region_finder_finds_every_way_of_defining_one():
+    source = ("from dataclasses import replace\n"
+              "A = Region(name='a', kind='k', ortho='o', satellite=(), nodata=None)\n"
+              "EXTRA = {'b': replace(REGIONS['a'], name='b', kind='same source')}\n"
+              "def _look_region(name: str, look) -> Region:\n"
+              "    return Region(name=name, kind='', ortho='', satellite=(), nodata=0.0)\n"
+              "C = [_look_region('c', None), region_model('not-a-definition')]\n")
+    assert sorted(region_definitions(source)) == ["a", "b", "c"]
+
+
+def test_every_region_is_defined_once_in_the_catalogue():
+    defined = {path.name: region_definitions(path.read_text()) for path in sorted(BENCHMARKS.glob("*.py"))}
+    elsewhere = {name: found for name, found in defined.items() if found and name != "regions.py"}
+    assert elsewhere == {}
+    catalogue = defined["regions.py"]
+    assert len(catalogue) == len(set(catalogue)) and {"banepa-xp", "banepa-ss", "brighton",
+                                                      "banepa-ux", "banepa-rx"} <= set(catalogue)
+
+
+def shared_data_paths(source: str) -> list[int]:
+    """Lines of ``source`` that build a path to the shared data folder: ``X / "shared" / "data"``,
+    a path string naming ``shared/data`` joined with ``/`` or passed to ``Path``/``join``, or
+    ``"shared", "data"`` side by side in such a call. Words in strings (help, messages,
+    docstrings) are not paths."""
+
+    def last(node):
+        return last(node.right) if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Div) else node
+
+    def text(node) -> str | None:
+        return node.value if isinstance(node, ast.Constant) and isinstance(node.value, str) else None
+
+    lines = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Div):
+            parts = [text(last(node.left)), text(node.right)]
+            if parts == ["shared", "data"] or any("shared/data" in (part or "") for part in parts):
+                lines.append(node.lineno)
+        elif isinstance(node, ast.Call):
+            called = node.func.id if isinstance(node.func, ast.Name) else getattr(node.func, "attr", "")
+            parts = [text(arg) for arg in node.args]
+            if called in ("Path", "PurePath", "join") and (
+                    any("shared/data" in (part or "") for part in parts)
+                    or any(pair == ("shared", "data") for pair in zip(parts, parts[1:]))):
+                lines.append(node.lineno)
+    return sorted(set(lines))
+
+
+def test_the_shared_data_finder_finds_paths_not_words():
+    source = ('"""Reads ../shared/data when it is there."""\n'
+              'A = Path(__file__).resolve().parents[1].parent / "shared" / "data"\n'
+              'B = ROOT / "../shared/data/brighton_uav/x.tif"\n'
+              'C = os.path.join(ROOT, "..", "shared", "data")\n'
+              'D = Path("../shared/data")\n'
+              'parser.add_argument("--data", help="the ../shared/data folder")\n'
+              'E = SHARED_DATA / "brighton_uav"\n')
+    assert shared_data_paths(source) == [2, 3, 4, 5]
+
+
+def test_the_shared_data_folder_is_found_in_one_place():
+    catalogue = BENCHMARKS / "regions.py"
+    assert shared_data_paths(catalogue.read_text())  # the one place
+    found = {str(path.relative_to(ROOT)): lines for path in text_files()
+             if path.suffix == ".py" and path != catalogue
+             and (lines := shared_data_paths(path.read_text()))}
+    assert found == {}
+
+
+def benchmark_scripts() -> list[str]:
+    """The modules of benchmarks/ that are commands (``python -m benchmarks.NAME``)."""
+    return sorted(path.stem for path in BENCHMARKS.glob("*.py")
+                  if 'if __name__ == "__main__":' in path.read_text())
+
+
+def _tree(folder: Path) -> dict[str, int]:
+    return {str(path.relative_to(folder)): path.stat().st_mtime_ns for path in folder.rglob("*")
+            if path.is_file() and "__pycache__" not in path.parts}
+
+
+@pytest.mark.slow
+def test_every_benchmark_imports_quietly_and_answers_help():
+    import subprocess
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+
+    scripts = benchmark_scripts()
+    assert {"ablation", "bench_cut", "bench_track", "robust"} <= set(scripts) and len(scripts) >= 14
+    before = _tree(BENCHMARKS)
+    # Imported in a fresh process (this one may hold some already): no output, no file written.
+    imports = "import importlib\n" + "".join(f"importlib.import_module('benchmarks.{name}')\n"
+                                              for name in scripts)
+    imported = subprocess.run([sys.executable, "-c", imports], cwd=ROOT, capture_output=True,
+                              text=True, timeout=300)
+    assert (imported.returncode, imported.stdout, imported.stderr) == (0, "", "")
+
+    def help_of(name: str) -> tuple[str, int, str]:
+        done = subprocess.run([sys.executable, "-m", f"benchmarks.{name}", "--help"], cwd=ROOT,
+                              capture_output=True, text=True, timeout=300)
+        return name, done.returncode, done.stdout
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        answers = list(pool.map(help_of, scripts))
+    assert [(name, code) for name, code, _ in answers if code != 0] == []
+    assert all(text.startswith("usage:") for _, _, text in answers)
+    assert _tree(BENCHMARKS) == before
+
+
+def test_the_results_index_links_every_results_file():
+    results = BENCHMARKS / "results"
+    index = (results / "README.md").read_text()
+    linked = set(re.findall(r"\]\(([^)#\s]+)\)", index))
+    files = {path.name for path in results.iterdir() if path.is_file() and path.name != "README.md"}
+    assert sorted(files - linked) == []
+    assert sorted(name for name in linked if not (results / name).is_file()) == []
 
 
 # g2cl's rooms, lowest first: a module may import from its own room and the rooms before it,

@@ -164,7 +164,6 @@ def test_the_wet_look_deepens_vegetation_hazes_unevenly_and_smears_along_x(monke
     assert np.abs(np.diff(ramp_x)).max() < 0.8 * np.abs(np.diff(ramp_y)).max()
 
 
-
 def test_the_archive_look_vignettes_each_frame_fades_colour_and_clumps_its_grain(monkeypatch):
     import numpy as np
 

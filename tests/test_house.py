@@ -93,7 +93,8 @@ def test_geotiles_needs_neither_g2cl_nor_torch():
         assert not reached & {"g2cl", "torch", "torchvision", "timm"}, path
 
 
-_IGNORE_PATTERNS = (ROOT / ".gitignore").read_text().split()
+_IGNORE_PATTERNS = [line.strip() for line in (ROOT / ".gitignore").read_text().splitlines()
+                    if line.strip() and not line.lstrip().startswith(("#", "!"))]
 
 
 def _ignored(path: Path) -> bool:

@@ -56,6 +56,19 @@ class Camera:
         return np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
 
 
+def check_horizon(camera: Camera, max_tilt_deg: float) -> None:
+    """Refuse settings under which a view tilted by up to ``max_tilt_deg`` would have a corner
+    ray within MIN_DEPRESSION_DEG of the horizon (:func:`image_to_ground` refuses such a pose),
+    before any view is drawn."""
+    half_diagonal = math.degrees(
+        math.atan(math.hypot(camera.width_px, camera.height_px) / 2 / camera.focal_px))
+    if half_diagonal + max_tilt_deg > 90.0 - MIN_DEPRESSION_DEG:
+        from .errors import InputError
+
+        raise InputError(None, f"hfov_deg {camera.hfov_deg:g} tilted by max_tilt_deg "
+                               f"{max_tilt_deg:g} would see the horizon")
+
+
 @dataclass(frozen=True)
 class Pose:
     """Camera position (metres, relative to the location centre) and orientation (degrees)."""

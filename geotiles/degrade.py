@@ -45,12 +45,18 @@ from tqdm import tqdm
 from .errors import InputError
 from .geodesy import local_crs
 from .image_effects import decode_jpeg, encode_jpeg, masked_blur, scale_saturation, to_uint8, tone_curve, white_balance
+from .limits import MAX_GROUND_M, MAX_SEED
 from .outputs import atomic_file, check_destination, locked
 from .raster import RasterSource, all_valid, open_source
 from .settings import check_settings, setting
 
-# Past this many pixels a side the GSD is a typo (1 mm over a city), not a plan.
+# Past this many pixels a side the GSD is a typo (1 mm over a city), not a plan; below this
+# many the output is not an image of the orthophoto but a few averaged pixels.
 MAX_OUTPUT_SIDE_PX = 200_000
+MIN_OUTPUT_SIDE_PX = 8
+MAX_GSD_M = 1_000.0  # coarser than MODIS' 250 m: not an image of a UAV's orthophoto
+MAX_BLUR_PX = 50.0  # the blur's margin (4 sigma) is read around every block
+MAX_GAIN = 10.0  # of saturation, white balance and gamma: past it every pixel clips
 # JPEG codes 16 x 16 pixel blocks (4:2:0 chroma): blocks and margins are multiples of it, so a
 # block's JPEG round trip codes the same pixel groups as one of the whole raster would.
 JPEG_BLOCK_PX = 16
@@ -85,28 +91,33 @@ class DegradeSettings:
     """
 
     gsd_m: float = setting(0.5, "Ground metres per output pixel (converted to the CRS's units "
-                                "at the centre).", unit="m", low=0, low_open=True, flag="--gsd")
+                                "at the centre).", unit="m", low=0, low_open=True,
+                           high=MAX_GSD_M, flag="--gsd")
     crs: str = setting("utm", "Output CRS: 'utm' (the zone of the centre) or any CRS PROJ knows, "
                               "e.g. EPSG:3857.")
     blur_sigma_px: float = setting(0.8, "Gaussian blur sigma (optics, atmosphere); 0: none.",
-                                   unit="px", low=0, flag="--blur")
-    saturation: float = setting(0.75, "Colour saturation factor (1: unchanged, 0: grey).", low=0)
+                                   unit="px", low=0, high=MAX_BLUR_PX, flag="--blur")
+    saturation: float = setting(0.75, "Colour saturation factor (1: unchanged, 0: grey).", low=0,
+                                high=MAX_GAIN)
     white_balance: tuple[float, float, float] = setting(
-        (0.94, 0.98, 1.06), "Gains R,G,B (this default: cooler).", low=0, low_open=True, count=3)
-    gamma: float = setting(1.15, "Tone-curve exponent (> 1 darkens the mid-tones).", low=0,
-                           low_open=True)
+        (0.94, 0.98, 1.06), "Gains R,G,B (this default: cooler).", low=0, low_open=True,
+        high=MAX_GAIN, count=3)
+    gamma: float = setting(1.15, "Tone-curve exponent (> 1 darkens the mid-tones).",
+                           low=1 / MAX_GAIN, high=MAX_GAIN)
     black_level: float = setting(0.08, "Output black level (lifted blacks: haze).", low=0, high=1,
                                  option=False)
     white_level: float = setting(0.93, "Output white level (lowered whites: haze).", low=0,
                                  high=1, option=False)
     noise_sigma: float = setting(3.0, "Gaussian noise sigma on the 0..255 scale; 0: none.", low=0,
-                                 flag="--noise")
+                                 high=255, flag="--noise")
     jpeg_quality: int | None = setting(50, "Quality of a JPEG round trip of the pixels (None: "
                                            "none).", low=1, high=100, option=False)
     shift_m: tuple[float, float] = setting(
         (0.0, 0.0), "EAST,NORTH ground metres the image is moved by against its true place (a "
-        "co-registration error).", unit="m", count=2, flag="--shift")
-    seed: int = setting(0, "Seed of the noise: the same seed gives the same bytes.", low=0)
+        "co-registration error; each at most the raster's own extent).", unit="m",
+        low=-MAX_GROUND_M, high=MAX_GROUND_M, count=2, flag="--shift")
+    seed: int = setting(0, "Seed of the noise: the same seed gives the same bytes.", low=0,
+                        high=MAX_SEED)
     block_px: int = setting(256, "Output pixels a side processed at once.", unit="px",
                             low=JPEG_BLOCK_PX, option=False)
 
@@ -185,6 +196,26 @@ def output_grid(dataset: DatasetReader, settings: DegradeSettings) -> OutputGrid
         dataset.crs, crs, dataset.width, dataset.height, *dataset.bounds,
         resolution=(settings.gsd_m * per_east, settings.gsd_m * per_north))
     return OutputGrid(crs, transform, width, height, shift_in_crs(crs, lon, lat, settings.shift_m))
+
+
+def check_grid(grid: OutputGrid, settings: DegradeSettings, ortho: str | os.PathLike) -> None:
+    """Refuse, once the raster is open, an output that is not an image of it (too many or too
+    few pixels a side for the GSD) or a shift that moves it beyond its own extent."""
+    size = f"makes a {grid.width} x {grid.height} px output"
+    if max(grid.width, grid.height) > MAX_OUTPUT_SIDE_PX:
+        raise InputError(ortho, f"a GSD of {settings.gsd_m:g} m {size}, past "
+                                f"{MAX_OUTPUT_SIDE_PX:,} a side")
+    if min(grid.width, grid.height) < MIN_OUTPUT_SIDE_PX:
+        raise InputError(ortho, f"a GSD of {settings.gsd_m:g} m {size}, below "
+                                f"{MIN_OUTPUT_SIDE_PX} a side: lower {{gsd_m}}",
+                         arguments={"gsd_m": "gsd_m"})
+    extent = (grid.width * settings.gsd_m, grid.height * settings.gsd_m)  # ground metres
+    if any(abs(shift) > side for shift, side in zip(settings.shift_m, extent)):
+        east, north = settings.shift_m
+        raise InputError(ortho, f"a shift of {east:g},{north:g} m ({{shift_m}}) moves the image "
+                                f"beyond its own {extent[0]:,.0f} x {extent[1]:,.0f} m extent; a "
+                                "co-registration error is at most that",
+                         arguments={"shift_m": "shift_m"})
 
 
 def noise_field(seed: int, row0: int, col0: int, shape: tuple[int, int], sigma: float) -> np.ndarray:
@@ -291,9 +322,7 @@ def degrade(ortho: str | os.PathLike, out: str | os.PathLike,
     try:
         with locked(out), source.open() as dataset:
             grid = output_grid(dataset, settings)
-            if max(grid.width, grid.height) > MAX_OUTPUT_SIDE_PX:
-                raise InputError(ortho, f"a GSD of {settings.gsd_m:g} m makes a {grid.width} x "
-                                        f"{grid.height} px output, past {MAX_OUTPUT_SIDE_PX:,} a side")
+            check_grid(grid, settings, ortho)
             with atomic_file(out) as temporary:
                 valid_count = _write(dataset, source, grid, settings, temporary, progress)
     except BaseException:

@@ -54,17 +54,19 @@ class _GpsFile:
 
 
 def _parse_gps_line(line: str, path: Path, number: int) -> tuple[list[str], float, float]:
-    """(image path parts, lon, lat) of one line, or InputError naming the file and line."""
+    """(image path parts, lon, lat) of one line, or InputError naming the file and line.
+
+    The line itself is never quoted, only described: the file may be anything (a symlink to a
+    system file), and its contents do not belong in a message that logs and users pass on."""
     fields = line.split()
     where = f"line {number}"
     if len(fields) not in (3, 4):
-        raise InputError(
-            path, f"{where}: expected '<path> E<lon> N<lat> [<altitude>]', got {line!r}"
-        )
+        raise InputError(path, f"{where}: expected '<path> E<lon> N<lat> [<altitude>]', found "
+                               f"{len(fields)} field(s)")
     image, east, north = fields[:3]
     parts = image.replace("\\", "/").split("/")
     if len(parts) < 3:
-        raise InputError(path, f"{where}: {image!r} is not <split>/<kind>/<id>/<file>")
+        raise InputError(path, f"{where}: its image path is not <split>/<kind>/<id>/<file>")
     if not (east[:1].upper() == "E" and north[:1].upper() == "N"):
         raise InputError(path, f"{where}: longitude must start with E and latitude with N")
     try:
@@ -72,12 +74,13 @@ def _parse_gps_line(line: str, path: Path, number: int) -> tuple[list[str], floa
         if len(fields) == 4:
             float(fields[3])
     except ValueError:
-        problem = f"{where}: {line.strip()!r} has a field that is not a number"
-        raise InputError(path, problem) from None
+        raise InputError(path, f"{where}: its longitude, latitude or altitude is not a "
+                               "number") from None
     if any(part in ("", ".", "..") for part in parts):
-        raise InputError(path, f"{where}: {image!r} has an empty, '.' or '..' part")
+        raise InputError(path, f"{where}: its image path has an empty, '.' or '..' part")
     if not (-180 <= lon <= 180 and -90 <= lat <= 90):
-        raise InputError(path, f"{where}: position ({lon}, {lat}) is outside the globe")
+        raise InputError(path, f"{where}: its position is outside the globe (longitude beyond "
+                               "180 degrees or latitude beyond 90)")
     return parts, lon, lat
 
 
@@ -249,7 +252,8 @@ def import_denseuav(
     overwrite: bool = False,
 ) -> DenseUavImport:
     """Write the index of a DenseUAV tree into ``out_dir`` without copying any image."""
-    out_dir = check_destination(out_dir, [root], overwrite=overwrite)
+    out_dir = check_destination(out_dir, [root], overwrite=overwrite,
+                                command="geotiles import-denseuav")
     result = read_denseuav(root, out_dir, skip_bad=skip_bad)
     if setting is not None:
         result.tiles = select_setting(result.tiles, setting)

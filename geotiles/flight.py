@@ -39,12 +39,12 @@ from pyproj import Proj
 from scipy.spatial import cKDTree
 
 from .appearance import AppearanceRanges, appearance_setting, draw_appearance
-from .camera import DEFAULT_HFOV_DEG, Camera, Pose
+from .camera import DEFAULT_HFOV_DEG, Camera, Pose, check_horizon
 from .errors import InputError
-from .geodesy import EARTH_RADIUS_M, unit_vectors
+from .geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
 from .index import index_path, read_index, update_index, with_tiles_replaced
-from .limits import MAX_ALTITUDE_M, MAX_PLANNED_TILES, MAX_VIEW_PX
-from .outputs import OutputExists, holds_lock, staged_subtree
+from .limits import MAX_ALTITUDE_M, MAX_GROUND_M, MAX_SEED, MAX_SPEED_M_S, MAX_VIEW_PX
+from .outputs import OutputExists, free_disk_bytes, holds_lock, staged_subtree
 from .photos import nearest_locations
 from .raster import RasterSource, open_source
 from .render import local_frame, ortho_meta, render_views, save_view, view_record
@@ -52,6 +52,14 @@ from .settings import check_settings, setting
 
 FLIGHT_DIR = "flights"
 PATTERNS = ("lawnmower", "random")
+MAX_FLIGHTS = 10_000
+MAX_LEGS = 1_000
+# A flight of more frames (a day at 1 Hz), or a plan of more frames in all, is a typo (a leg of
+# 10,000 km, an interval of 1e-300 s) until --force.
+MAX_FLIGHT_FRAMES = 100_000
+MAX_PLANNED_FRAMES = 1_000_000
+# Disk estimate per frame pixel (JPEG at q95 of aerial imagery is ~0.3 B/px, as in a cut).
+BYTES_PER_FRAME_PIXEL = 0.5
 
 
 @dataclass(frozen=True)
@@ -61,31 +69,34 @@ class FlightConfig:
 
     pattern: str = setting("lawnmower", "A back-and-forth survey or a smooth random path.",
                            choices=PATTERNS)
-    flights: int = setting(1, "Flights to draw.", low=1)
-    legs: int = setting(3, "Lawnmower: parallel legs.", low=1)
+    flights: int = setting(1, "Flights to draw.", low=1, high=MAX_FLIGHTS)
+    legs: int = setting(3, "Lawnmower: parallel legs.", low=1, high=MAX_LEGS)
     leg_length_m: float = setting(100.0, "Lawnmower: length of a leg.", unit="m", low=0,
-                                  low_open=True, flag="--leg-length")
+                                  low_open=True, high=MAX_GROUND_M, flag="--leg-length")
     leg_spacing_m: float = setting(25.0, "Lawnmower: distance between legs.", unit="m", low=0,
-                                   flag="--leg-spacing")
+                                   high=MAX_GROUND_M, flag="--leg-spacing")
     leg_direction_deg: float | None = setting(
         None, "Lawnmower: compass bearing of the first leg [default: random per flight].",
-        unit="deg", flag="--leg-direction")
+        unit="deg", low=-360, high=360, flag="--leg-direction")
     # Random paths only; a survey has as many frames as its length needs.
-    frames: int = setting(30, "Random path: frames per flight.", low=2)
+    frames: int = setting(30, "Random path: frames per flight.", low=2, high=MAX_FLIGHT_FRAMES)
     turn_sigma_deg: float = setting(10.0, "Random path: course random walk, per square-root "
-                                          "second.", unit="deg", low=0, flag="--turn-sigma")
-    speed_m_s: float = setting(5.0, "Ground speed.", unit="m/s", low=0, low_open=True,
+                                          "second.", unit="deg", low=0, high=180,
+                                    flag="--turn-sigma")
+    speed_m_s: float = setting(5.0, "Ground speed.", unit="m/s", low=0.1, high=MAX_SPEED_M_S,
                                flag="--speed")
-    frame_interval_s: float = setting(2.0, "Time between frames.", unit="s", low=0,
-                                      low_open=True, flag="--interval")
+    # 100 frames a second (a video) to one an hour.
+    frame_interval_s: float = setting(2.0, "Time between frames.", unit="s", low=0.01,
+                                      high=3600, flag="--interval")
     altitude_m: float = setting(90.0, "Height above ground.", unit="m", low=0, low_open=True,
                                 high=MAX_ALTITUDE_M, flag="--altitude")
     altitude_noise_m: float = setting(2.0, "Standard deviation of the height, per frame.",
-                                      unit="m", low=0, flag="--altitude-noise")
+                                      unit="m", low=0, high=MAX_ALTITUDE_M,
+                                      flag="--altitude-noise")
     max_crab_deg: float = setting(5.0, "Largest crab angle (heading minus course), one per "
-                                       "flight.", unit="deg", low=0, flag="--max-crab")
+                                       "flight.", unit="deg", low=0, high=90, flag="--max-crab")
     max_tilt_deg: float = setting(3.0, "Largest random off-nadir tilt.", unit="deg", low=0,
-                                  flag="--max-tilt")
+                                  high=90, flag="--max-tilt")
     width_px: int = setting(256, "Frame width.", unit="px", low=8, high=MAX_VIEW_PX, option=False)
     height_px: int = setting(192, "Frame height.", unit="px", low=8, high=MAX_VIEW_PX,
                              option=False)
@@ -97,14 +108,26 @@ class FlightConfig:
     split: str | None = setting(None, "Keep every frame over locations of this split (e.g. test).")
     max_tries: int = setting(200, "Placements drawn per flight before it is given up.", low=1,
                              option=False)
-    seed: int = setting(0, "Seed of the random draws.", low=0)
+    seed: int = setting(0, "Seed of the random draws.", low=0, high=MAX_SEED)
     appearance: AppearanceRanges = appearance_setting("frame")
 
     def __post_init__(self) -> None:
         check_settings(self)
-        if self.flights * self.frames > MAX_PLANNED_TILES:
-            raise InputError(None, f"flights x frames must be at most {MAX_PLANNED_TILES:,}, not "
-                                   f"{self.flights} x {self.frames}")
+        check_horizon(self.camera(), self.max_tilt_deg)
+
+    def path_length_m(self) -> float:
+        """Ground length of one flight's path: the legs and the cross-overs between them for a
+        survey, the frames' steps for a random path."""
+        if self.pattern == "lawnmower":
+            return self.legs * self.leg_length_m + (self.legs - 1) * self.leg_spacing_m
+        return (self.frames - 1) * self.speed_m_s * self.frame_interval_s
+
+    def frames_per_flight(self) -> int:
+        """Frames of one flight: a survey's path sampled every speed x interval metres."""
+        if self.pattern == "lawnmower":
+            return math.floor(self.path_length_m() / (self.speed_m_s * self.frame_interval_s)
+                              + 1e-9) + 1
+        return self.frames
 
     def camera(self) -> Camera:
         return Camera(self.width_px, self.height_px, self.hfov_deg)
@@ -271,16 +294,56 @@ def _draw_flight(source: RasterSource, config: FlightConfig, flight: int, locati
                      "tries: make the flight smaller")
 
 
+def check_flight_plan(config: FlightConfig, locations: pd.DataFrame, spacing_m: float,
+                      where: Path, *, force: bool = False) -> None:
+    """Stop before the first draw when no placement can fit (a survey wider than the dataset's
+    locations), or, unless ``force``, when the frames are past a sane number or the free disk."""
+    if config.pattern == "lawnmower":
+        span = math.hypot(config.leg_length_m, (config.legs - 1) * config.leg_spacing_m)
+        lon, lat = locations["lon"].to_numpy(), locations["lat"].to_numpy()
+        extent = float(haversine_m(lon.min(), lat.min(), lon.max(), lat.max())) + 2 * spacing_m
+        if span > extent:
+            raise InputError(where, f"a survey of {config.legs} leg(s) of {config.leg_length_m:g} m, "
+                             f"{config.leg_spacing_m:g} m apart, spans {span:,.0f} m, wider than the "
+                             f"{extent:,.0f} m the dataset's locations span: no placement can keep "
+                             "its frames over them; lower {leg_length_m}, {legs} or "
+                             "{leg_spacing_m}",
+                             arguments={name: name for name in ("leg_length_m", "legs",
+                                                                "leg_spacing_m")})
+    frames = config.frames_per_flight()
+    total = frames * config.flights
+    needed = total * config.width_px * config.height_px * BYTES_PER_FRAME_PIXEL
+    summary = (f"the plan is {config.flights:,} flight(s) of {frames:,} frames "
+               f"({config.path_length_m():,.0f} m each at {config.speed_m_s:g} m/s, a frame every "
+               f"{config.frame_interval_s:g} s), about {needed / 1e9:.1f} GB")
+    fewer = ("lower {leg_length_m} or {legs}, raise {speed_m_s} or {frame_interval_s}"
+             if config.pattern == "lawnmower" else "lower {frames}")
+    words = {name: name for name in ("leg_length_m", "legs", "speed_m_s", "frame_interval_s",
+                                     "frames", "flights")}
+    words["force"] = "force=True"
+    if force:
+        return
+    if frames > MAX_FLIGHT_FRAMES or total > MAX_PLANNED_FRAMES:
+        raise InputError(where, f"{summary}: more than {MAX_FLIGHT_FRAMES:,} frames a flight or "
+                         f"{MAX_PLANNED_FRAMES:,} in all; {fewer}, lower {{flights}}, or pass "
+                         "{force} if you mean it", arguments=words)
+    free = free_disk_bytes(where)
+    if needed > free:
+        raise InputError(where, f"{summary}, and {free / 1e9:.1f} GB are free there; {fewer}, "
+                         "lower {flights}, or pass {force}", arguments=words)
+
+
 @holds_lock("directory")
 def fly(ortho: str | os.PathLike, directory: str | os.PathLike, config: FlightConfig = FlightConfig(),
         *, nodata: float | None = None, epoch: str | None = None,
-        overwrite: bool = False) -> FlightReport:
+        overwrite: bool = False, force: bool = False) -> FlightReport:
     """Render ``config.flights`` flights over the dataset in ``directory`` from ``ortho`` and
     index their frames, as ``directory/flights/<ortho stem>/<pattern>-s<seed>/<flight>/f<frame>.jpg``
     with sequence ids ``<pattern>-s<seed>:<flight>``.
 
     A second run with the same orthophoto, pattern and seed refuses unless ``overwrite``, which
-    replaces those flights and keeps every other tile.
+    replaces those flights and keeps every other tile. A plan past a sane size or the free disk
+    (:func:`check_flight_plan`) refuses unless ``force``.
     """
     index = read_index(directory)
     locations = index.locations.reset_index(drop=True)
@@ -288,6 +351,7 @@ def fly(ortho: str | os.PathLike, directory: str | os.PathLike, config: FlightCo
         raise InputError(index_path(directory), f"has no location of split {config.split!r} "
                          "(run `geotiles split` first)")
     spacing = grid_spacing_m(locations["lon"].to_numpy(), locations["lat"].to_numpy())
+    check_flight_plan(config, locations, spacing, index.root, force=force)
     source = open_source(ortho, nodata)
     stem, epoch = source.path.stem, epoch or source.epoch
     owned = f"{FLIGHT_DIR}/{stem}/{flight_set(config)}"

@@ -18,7 +18,10 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from . import journal
 from .errors import InputError
+
+_held: dict[Path, int] = {}  # the targets whose lock this process holds, with its depth
 
 
 class OutputBusy(InputError):
@@ -80,9 +83,13 @@ def locked(target: str | os.PathLike) -> Iterator[None]:
         lock.acquire()
     except Timeout:
         raise OutputBusy(target, f"is in use by {_holder(lock_file)}; wait for it to finish") from None
+    _held[target] = _held.get(target, 0) + 1
     try:
         yield
     finally:
+        _held[target] -= 1
+        if not _held[target]:
+            del _held[target]
         if lock.lock_counter == 1:
             # Unlinked while still held, so nothing is left behind and no later process can
             # lock the old file (filelock retries when it finds its lock file unlinked).
@@ -90,9 +97,24 @@ def locked(target: str | os.PathLike) -> Iterator[None]:
         lock.release()
 
 
+def held() -> set[Path]:
+    """The (absolute) targets whose lock this process holds now."""
+    return set(_held)
+
+
+def refuse_if_busy(target: Path) -> None:
+    """OutputBusy when another process holds ``target``'s lock now: the lock taken and let go at
+    once (a lock file left by a killed process is not held; this process's own hold is
+    re-entrant)."""
+    if lock_path(target).exists():
+        with locked(target):
+            pass
+
+
 def holds_lock(argument: str) -> Callable[[Callable], Callable]:
     """Decorate a function that reads, changes and replaces a dataset: it runs holding the lock
-    of the folder given as its parameter ``argument``, so no concurrent update is lost."""
+    of the folder given as its parameter ``argument``, so no concurrent update is lost. Once it
+    returns, the update is whole (:func:`geotiles.journal.published`)."""
 
     def decorate(function):
         signature = inspect.signature(function)
@@ -101,7 +123,9 @@ def holds_lock(argument: str) -> Callable[[Callable], Callable]:
         def wrapper(*args, **kwargs):
             folder = signature.bind(*args, **kwargs).arguments[argument]
             with locked(folder):
-                return function(*args, **kwargs)
+                result = function(*args, **kwargs)
+                journal.published(folder)
+                return result
 
         return wrapper
 

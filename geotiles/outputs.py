@@ -1,9 +1,11 @@
 """The rules that keep a user's data safe, in one place: what an output may replace, one writer
 at a time, and files and folders that appear whole or not at all.
 
-- **Ownership.** Every folder a command of this project makes carries a manifest
-  (:data:`MANIFEST`) naming that command. ``--overwrite`` replaces only a folder with a manifest,
-  and never one that is, or holds, an input of the command.
+- **Ownership** (:mod:`geotiles.ownership`). Every folder a command of this project makes
+  carries a manifest (:data:`MANIFEST`) naming that command and listing the files written into
+  it; every rename below records what it put in place on that list. ``--overwrite`` replaces
+  only a folder made by the same command that holds nothing else, never one that is, or holds,
+  an input of the command, and no output that is a device, FIFO or socket.
 - **Locks.** One lock per output folder or dataset, a hidden file beside it
   (``.NAME.lock``, :func:`locked`, from :mod:`geotiles.locks`). A second writer fails at once
   with a message that names the holder (its command, process and start time) instead of
@@ -20,33 +22,38 @@ at a time, and files and folders that appear whole or not at all.
 from __future__ import annotations
 
 import glob
-import json
 import os
 import shutil
+import signal
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .errors import InputError, describe_failure
+from . import journal
+from .failures import failure_message
 from .locks import OutputBusy, check_writable_place, holds_lock, lock_path, locked
+from .ownership import (
+    MANIFEST,
+    TOOL,
+    OutputExists,
+    check_destination,
+    check_owned,
+    is_scratch,
+    read_manifest,
+    record,
+    write_manifest,
+)
 
 __all__ = [  # the locks are part of these rules: geotiles.locks holds them, here they are named
     "MANIFEST", "TOOL", "OutputBusy", "OutputExists", "StagedSubtree", "atomic_file",
     "atomic_leftovers", "check_destination", "check_writable_place", "failure_message",
     "file_mode", "folder_mode", "free_disk_bytes", "holds_lock", "lock_path", "locked",
     "owned_folder", "process_alive", "publish", "read_manifest", "recover", "staged_files",
-    "staged_folder", "staged_subtree", "write_manifest", "write_text_atomic",
+    "staged_folder", "staged_subtree", "write_manifest", "write_text_atomic", "check_owned",
+    "is_scratch", "record",
 ]
-
-MANIFEST = ".geotiles-g2cl.json"
-TOOL = "geotiles-g2cl"
-
-
-class OutputExists(InputError):
-    """The output is already there and ``overwrite`` was not asked for. The CLI names its flag."""
 
 
 def _umask() -> int:
@@ -81,7 +88,7 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
         yield temporary
         if temporary.exists():
             os.chmod(temporary, file_mode())
-            os.replace(temporary, path)
+            _rename_into_place([(temporary, path)])
     finally:
         if temporary.exists():
             temporary.unlink()
@@ -123,9 +130,9 @@ def staged_files(directory: str | os.PathLike) -> Iterator[Callable[[str], Path]
 
     try:
         yield stage
-        for temporary, target in staged:
+        for temporary, _ in staged:
             os.chmod(temporary, file_mode())  # mkstemp's 0600 is not what the user expects
-            os.replace(temporary, target)
+        _rename_into_place(staged)
     finally:
         for temporary, _ in staged:
             if temporary.exists():
@@ -151,86 +158,6 @@ def free_disk_bytes(out: str | os.PathLike) -> int:
     return shutil.disk_usage(place).free
 
 
-def failure_message(exc: BaseException) -> str | None:
-    """The one line a command prints for an expected failure (None: a bug, keep the traceback).
-    An output that exists is worded with the flag that replaces it."""
-    message = describe_failure(exc)
-    if message is None:
-        return None
-    if isinstance(exc, OutputExists):
-        message += "; pass --overwrite to replace it"
-    return " ".join(message.split())
-
-
-# --- ownership ----------------------------------------------------------------------------------
-
-
-def read_manifest(folder: str | os.PathLike) -> dict | None:
-    """The manifest of a folder this project made, or None."""
-    try:
-        content = json.loads((Path(folder) / MANIFEST).read_text())
-    except (OSError, ValueError):
-        return None
-    return content if isinstance(content, dict) and content.get("tool") == TOOL else None
-
-
-def write_manifest(folder: str | os.PathLike, command: str, **facts: Any) -> None:
-    # No time stamp: a rerun with the same arguments makes the same bytes.
-    content = {"tool": TOOL, "made_by": command, "version": __version__, **facts}
-    write_text_atomic(Path(folder) / MANIFEST, json.dumps(content, indent=2, sort_keys=True) + "\n")
-
-
-def _is_within(path: Path, folder: Path) -> bool:
-    return path == folder or folder in path.parents
-
-
-def check_destination(out: str | os.PathLike, inputs: Iterable[str | os.PathLike] = (), *, overwrite: bool = False,
-                      folder: bool = True) -> Path:
-    """The absolute ``out`` after the ownership rules; raises before anything is written.
-
-    ``inputs`` are the files and folders the command reads: ``out`` may not be one of them nor
-    hold one. An existing non-empty ``out`` needs ``overwrite`` and, for a folder, a manifest.
-    """
-    out = Path(os.path.abspath(out))
-    if out == Path(out.anchor):
-        raise InputError(out, "is the root of the file system; choose a folder for the output")
-    for item in inputs:
-        item = Path(os.path.abspath(item))
-        for candidate in {item, item.resolve()}:
-            if _is_within(candidate, out) or _is_within(candidate, out.resolve()):
-                raise InputError(out, f"holds the input {item}; choose another output")
-    if out.exists() or out.is_symlink():
-        if folder and not out.is_dir():
-            raise InputError(out, "exists and is not a folder")
-        if not folder and out.is_dir():
-            raise InputError(out, "is a folder; give a file name for the output")
-        if folder and not any(out.iterdir()):
-            check_writable_place(out)
-            return out
-        _refuse_if_busy(out)  # a job writing it now: say so, not what its half-made state lacks
-        if not overwrite:
-            raise OutputExists(out, "already exists")
-        if folder and read_manifest(out) is None:
-            raise InputError(out, f"has no manifest ({MANIFEST}): it was not made by this "
-                                  "version of geotiles/g2cl, so {overwrite} will not replace it; "
-                                  "remove it yourself or choose another output",
-                             arguments={"overwrite": "overwrite=True"})
-    check_writable_place(out)
-    return out
-
-
-# --- locks --------------------------------------------------------------------------------------
-
-
-def _refuse_if_busy(target: Path) -> None:
-    """OutputBusy when another process holds ``target``'s lock now: the lock taken and let go at
-    once (a lock file left by a killed process is not held; this process's own hold is
-    re-entrant)."""
-    if lock_path(target).exists():
-        with locked(target):
-            pass
-
-
 # --- staged folders -----------------------------------------------------------------------------
 
 
@@ -252,7 +179,7 @@ def staged_folder(out: str | os.PathLike, command: str, inputs: Iterable[str | o
     """
     with locked(out):
         recover(Path(os.path.abspath(out)))  # before the rules look at it
-    out = check_destination(out, inputs, overwrite=overwrite)
+    out = check_destination(out, inputs, overwrite=overwrite, command=command)
     with locked(out):
         for stale in _stale_staging(out):  # left by an interrupted run: never resumed half-made
             shutil.rmtree(stale, ignore_errors=True)
@@ -262,6 +189,8 @@ def staged_folder(out: str | os.PathLike, command: str, inputs: Iterable[str | o
         try:
             yield staging
             write_manifest(staging, command, **facts)
+            if out.is_dir() and any(out.iterdir()):
+                check_owned(out, command)  # again: a file saved into it while this run worked
             publish(staging, out)
         finally:
             if staging.exists():
@@ -276,23 +205,75 @@ def publish(staging: Path, out: Path, then: Callable[[], object] | None = None) 
     what describes it never disagree. The replaced folder is removed only at the end.
     """
     recover(out)
-    old = None
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-        os.replace(out, old / out.name)
+    old, old_spent, placed = None, False, False  # old_spent: nothing in it is needed any more
     out.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(staging, out)
-    if then is not None:
+    try:
+        with _signals_deferred():  # the two renames, and the output known to be in place, as one
+            if out.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+                os.replace(out, old / out.name)
+            os.replace(staging, out)
+            old_spent = True
+            if then is None:
+                journal.published(out)
+                placed = True
+        if then is not None:
+            try:
+                then()
+            except BaseException:
+                old_spent = False  # until the old folder is back in place
+                os.replace(out, staging)
+                if old is not None:
+                    os.replace(old / out.name, out)
+                old_spent = True
+                raise
+            journal.published(out)
+            placed = True
+    finally:  # even when a signal came once the output was in place
+        if placed:
+            record([out])
+        if old is not None and old_spent:  # the old folder, or once put back its empty shell
+            _remove_whole(old)
+
+
+def _rename_into_place(renames: list[tuple[Path, Path]]) -> None:
+    """Rename each temporary file to its target, then put the targets on the list of the folder
+    they were written into (:func:`geotiles.ownership.record`)."""
+    placed = []
+    try:
+        with _signals_deferred():  # the renames, and the files known to be in place, as one
+            for temporary, target in renames:
+                os.replace(temporary, target)
+                journal.published(target)
+                placed.append(target)
+    finally:  # even when a signal came once they were in place
+        record(placed)
+
+
+@contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM wait for the end of the block (a few renames), so a signal never finds
+    an output in place that the messages do not know of."""
+    deferred = {signal.SIGINT, signal.SIGTERM}
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, deferred)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+
+def _remove_whole(folder: Path) -> None:
+    """Remove ``folder`` even if a signal comes meanwhile (the output is in place already: it
+    must not leave the old one behind); the signal is let through afterwards."""
+    interrupted = None
+    while True:
         try:
-            then()
-        except BaseException:
-            os.replace(out, staging)
-            if old is not None:
-                os.replace(old / out.name, out)
-                shutil.rmtree(old, ignore_errors=True)
-            raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+            shutil.rmtree(folder, ignore_errors=True)
+            break
+        except KeyboardInterrupt as exc:
+            interrupted = exc
+    if interrupted is not None:
+        raise interrupted
 
 
 class StagedSubtree:
@@ -366,8 +347,10 @@ def owned_folder(out: str | os.PathLike, command: str, inputs: Iterable[str | os
         # The rules are checked under the lock: a run holding it may have made the folder and
         # not yet its manifest, and a second run must be told the folder is in use, not ownerless.
         if not keep:
-            out = check_destination(out, inputs, overwrite=overwrite)
+            out = check_destination(out, inputs, overwrite=overwrite, command=command,
+                                    in_place=True)
         existed = out.exists()
+        continued = existed and keep and any(out.iterdir())
         if existed and not keep and any(out.iterdir()):
             for child in out.iterdir():
                 if child.is_dir() and not child.is_symlink():
@@ -375,11 +358,15 @@ def owned_folder(out: str | os.PathLike, command: str, inputs: Iterable[str | os
                 else:
                     child.unlink()
         out.mkdir(parents=True, exist_ok=True)
-        if read_manifest(out) is None:
-            write_manifest(out, command, **facts)
+        if read_manifest(out) is None:  # a continued folder of unknown files: none listed
+            write_manifest(out, command, listed=not continued, **facts)
+        record([out])
+        journal.opened(out)
         try:
             yield out
         except BaseException:
+            journal.closed(out, finished=False)
             if not existed and not (worth_keeping is not None and worth_keeping(out)):
                 shutil.rmtree(out, ignore_errors=True)
             raise
+        journal.closed(out, finished=True)

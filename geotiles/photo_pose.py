@@ -1,6 +1,11 @@
 """A drone photo's pose from its headers: EXIF GPS position and time, DJI XMP height above
 ground and heading, with its ground footprint.
 
+Two parts of it serve two purposes. The camera's own record (its time, its height above ground,
+its heading, its lens) is what positioning uses, and a UAV keeps all of it when its GPS is lost
+or jammed. The EXIF GPS position is the truth a fix is measured against, where there is one: it
+is required only where a photo is placed by it (``geotiles photos``), never to position one.
+
 EXIF is read by Pillow (headers only, no pixels); every value is then checked for its type, count
 and range here, since a malformed file can hold anything. The DJI XMP packet is parsed here.
 """
@@ -19,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pyproj
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
 from shapely.geometry import Polygon
 
 from .errors import InputError
@@ -37,11 +42,12 @@ _FOCAL_35MM, _DATE_ORIGINAL, _SUBSEC_ORIGINAL = 0xA405, 0x9003, 0x9291
 
 @dataclass(frozen=True)
 class PhotoPose:
-    """Where and how a photo was taken; optional fields are None when the file does not say."""
+    """Where and how a photo was taken; optional fields are None when the file does not say
+    (``lon`` and ``lat`` too, for a photo without GPS read with ``require_gps=False``)."""
 
     path: Path
-    lon: float
-    lat: float
+    lon: float | None
+    lat: float | None
     width_px: int
     height_px: int
     altitude_msl_m: float | None = None
@@ -75,7 +81,7 @@ class PhotoPose:
     def footprint(self) -> Polygon | None:
         """The ground rectangle of a nadir shot, image top towards the heading (else north)."""
         size = self.ground_size_m()
-        if size is None:
+        if size is None or self.lon is None or self.lat is None:
             return None
         return ground_rectangle(self.lon, self.lat, size[0], size[1], self.heading_deg or 0.0)
 
@@ -115,7 +121,8 @@ def _degrees(dms, ref, path: Path, name: str, limit: float) -> float:
     """Degrees from EXIF's (degrees, minutes, seconds) rationals and its N/S or E/W reference."""
     parts = [_number(v) for v in dms] if isinstance(dms, tuple) and len(dms) == 3 else [None]
     if None in parts or min(parts) < 0 or parts[1] >= 60 or parts[2] >= 60 + 1e-6:
-        raise InputError(path, f"EXIF GPS {name} is not three valid rationals ({dms!r:.60})")
+        raise InputError(path, f"EXIF GPS {name} is not three valid rationals (degrees, "
+                               "minutes, seconds)")
     value = parts[0] + parts[1] / 60 + parts[2] / 3600
     if value > limit:
         raise InputError(path, f"EXIF GPS {name} {value:g} is beyond {limit:g} degrees")
@@ -159,25 +166,24 @@ def _dji_values(xmp: bytes, path: Path) -> dict[str, float]:
 
 
 def _headers(path: Path):
-    """(width, height, GPS directory, EXIF directory, XMP packet) read by Pillow, no pixels."""
+    """(format, width, height, GPS directory, EXIF directory, XMP packet) read by Pillow, no
+    pixels. A file Pillow cannot identify is refused as not an image."""
     try:
         with warnings.catch_warnings():
             # Pillow warns about each malformed tag; read_pose judges the values instead.
             warnings.simplefilter("ignore")
             with Image.open(path) as image:
-                if image.format not in ("JPEG", "MPO"):  # DJI writes MPO: JPEG plus a preview
-                    raise InputError(path, f"not a JPEG file ({image.format or 'unknown'} format)")
                 exif = image.getexif()
-                return (*image.size, _ifd(exif, _GPS_IFD), _ifd(exif, _EXIF_IFD),
+                return (image.format, *image.size, _ifd(exif, _GPS_IFD), _ifd(exif, _EXIF_IFD),
                         image.info.get("xmp", b""))
-    except InputError:
-        raise
     except Image.DecompressionBombError as exc:
         raise InputError(path, str(exc).split(", could be")[0]) from None
-    except OSError as exc:  # not found, unreadable, UnidentifiedImageError
+    except UnidentifiedImageError:
+        raise InputError(path, "not an image (no image format Pillow knows)") from None
+    except OSError as exc:  # not found, unreadable
         raise InputError(path, f"cannot read the photo ({exc.strerror or exc})") from None
     except Exception as exc:  # noqa: BLE001 - malformed EXIF makes Pillow raise many types
-        raise InputError(path, f"corrupt EXIF or JPEG header ({type(exc).__name__}: {exc})"
+        raise InputError(path, f"corrupt EXIF or image header ({type(exc).__name__}: {exc})"
                          ) from None
 
 
@@ -187,34 +193,30 @@ def _heading(xmp: dict[str, float]) -> float | None:
     return xmp.get("GimbalYawDegree", xmp.get("FlightYawDegree"))
 
 
-def read_heading(path: str | os.PathLike) -> float | None:
-    """The DJI XMP heading of a JPEG photo, in [0, 360), or None: with or without GPS, since a
-    UAV whose GPS is lost still knows its heading from its compass."""
-    path = Path(path)
-    *_, xmp_packet = _headers(path)
-    heading = _heading(_dji_values(xmp_packet if isinstance(xmp_packet, bytes) else b"", path))
-    return None if heading is None else heading % 360.0
+def read_pose(path: str | os.PathLike, *, require_gps: bool = True) -> PhotoPose:
+    """The pose of one photo: EXIF GPS position and time, DJI XMP height above ground and
+    heading, the 35 mm equivalent focal length.
 
-
-def read_pose(path: str | os.PathLike) -> PhotoPose:
-    """The pose of one JPEG photo: EXIF GPS position, DJI XMP height above ground and heading.
+    ``require_gps`` (``geotiles photos``, which places a photo by its GPS): a JPEG whose EXIF
+    has no valid GPS position is an InputError. Without it (positioning, where the GPS is only
+    the truth): any image Pillow reads, with ``lon`` and ``lat`` None when its GPS is absent or
+    unusable (a receiver without a fix writes empty or zero rationals); the rest is read alike.
 
     Every value is checked for its type and range, so a malformed file gives one InputError
-    naming it, never a wrong pose or another exception.
+    naming it, never a wrong pose or another exception; a file that is not an image is one.
     """
     path = Path(path)
-    width_px, height_px, gps, exif, xmp_packet = _headers(path)
+    image_format, width_px, height_px, gps, exif, xmp_packet = _headers(path)
+    if require_gps and image_format not in ("JPEG", "MPO"):  # DJI writes MPO: JPEG + preview
+        raise InputError(path, f"not a JPEG file ({image_format or 'unknown'} format)")
     if width_px < 1 or height_px < 1:
-        raise InputError(path, "corrupt JPEG: no image size")
-    if 2 not in gps or 4 not in gps:
-        raise InputError(path, "no GPS position in EXIF")
-    lat = _degrees(gps[2], gps.get(1, "N"), path, "latitude", 90.0)
-    lon = _degrees(gps[4], gps.get(3, "E"), path, "longitude", 180.0)
-    altitude = _number(gps.get(6))
-    if altitude is not None:
-        reference = gps.get(5)
-        below_sea = reference in (1, b"\x01") or (isinstance(reference, bytes) and reference[:1] == b"\x01")
-        altitude = -altitude if below_sea else altitude
+        raise InputError(path, "corrupt image: no image size")
+    try:
+        lon, lat, altitude = _gps_position(gps, path)
+    except InputError:
+        if require_gps:
+            raise
+        lon = lat = altitude = None
     xmp = _dji_values(xmp_packet if isinstance(xmp_packet, bytes) else b"", path)
     heading = _heading(xmp)
     height = xmp.get("RelativeAltitude")
@@ -233,6 +235,20 @@ def read_pose(path: str | os.PathLike) -> PhotoPose:
         date=_exif_date(date),
         taken_at=_taken_at(date, exif.get(_SUBSEC_ORIGINAL)),
     )
+
+
+def _gps_position(gps: dict, path: Path) -> tuple[float, float, float | None]:
+    """(lon, lat, altitude above sea level or None) of the EXIF GPS directory."""
+    if 2 not in gps or 4 not in gps:
+        raise InputError(path, "no GPS position in EXIF")
+    lat = _degrees(gps[2], gps.get(1, "N"), path, "latitude", 90.0)
+    lon = _degrees(gps[4], gps.get(3, "E"), path, "longitude", 180.0)
+    altitude = _number(gps.get(6))
+    if altitude is not None:
+        reference = gps.get(5)
+        below_sea = reference in (1, b"\x01") or (isinstance(reference, bytes) and reference[:1] == b"\x01")
+        altitude = -altitude if below_sea else altitude
+    return lon, lat, altitude
 
 
 def _exif_date(value) -> str | None:

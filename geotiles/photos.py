@@ -29,7 +29,6 @@ from .photo_pose import (  # noqa: F401 - the pose's names lived here first
     check_decodes,
     find_photos,
     ground_rectangle,
-    read_heading,
     read_pose,
 )
 

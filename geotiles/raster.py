@@ -24,6 +24,7 @@ from rasterio.io import DatasetReader
 from rasterio.transform import Affine
 
 from .errors import InputError
+from .ownership import special_kind
 
 # The longest side of the decimated mask read that finds the valid-data extent.
 EXTENT_PROBE_PX = 2048
@@ -152,7 +153,8 @@ def open_source(path: str | os.PathLike, nodata: float | None = None) -> RasterS
     """Check one input and describe it; every fault becomes an InputError naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "no such file")
+        kind = special_kind(path) or ("a folder" if path.is_dir() else None)
+        raise InputError(path, f"is {kind}, not a raster file" if kind else "no such file")
     try:
         with rasterio.open(path) as dataset:
             if dataset.crs is None or dataset.transform == Affine.identity():

@@ -60,10 +60,10 @@ class Spec:
         """The range in words, e.g. ``> 0``, ``0 to 1``, ``one of jpg, png``; '' when free."""
         if self.choices is not None:
             return "one of " + ", ".join(map(str, self.choices))
-        low = None if self.low is None else f"{'>' if self.low_open else '>='} {self.low:g}"
-        high = None if self.high is None else f"{'<' if self.high_open else '<='} {self.high:g}"
+        low = None if self.low is None else f"{'>' if self.low_open else '>='} {_number(self.low)}"
+        high = None if self.high is None else f"{'<' if self.high_open else '<='} {_number(self.high)}"
         if low and high and not self.low_open and not self.high_open:
-            return f"{self.low:g} to {self.high:g}"
+            return f"{_number(self.low)} to {_number(self.high)}"
         return " and ".join(part for part in (low, high) if part)
 
     def admits(self, value: float) -> bool:
@@ -74,6 +74,13 @@ class Spec:
                                           else value <= self.high):
             return False
         return True
+
+
+def _number(value: float) -> str:
+    """A bound as people write it: whole numbers in full (4294967295, not 4.29497e+09)."""
+    if float(value).is_integer() and abs(value) < 1e15:
+        return str(int(value))
+    return f"{value:g}"
 
 
 def setting(default: Any = MISSING, help: str = "", *, default_factory: Any = MISSING,

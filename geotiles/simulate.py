@@ -24,10 +24,10 @@ import numpy as np
 from tqdm import tqdm
 
 from .appearance import Appearance, AppearanceRanges, appearance_setting, draw_appearance
-from .camera import DEFAULT_HFOV_DEG, MIN_DEPRESSION_DEG, Camera, Pose
+from .camera import DEFAULT_HFOV_DEG, Camera, Pose, check_horizon
 from .errors import InputError
 from .index import index_path, read_index, update_index, with_tiles_replaced
-from .limits import MAX_ALTITUDE_M, MAX_PLANNED_TILES, MAX_VIEW_PX, MAX_VIEWS_PER_ALTITUDE
+from .limits import MAX_ALTITUDE_M, MAX_PLANNED_TILES, MAX_SEED, MAX_VIEW_PX, MAX_VIEWS_PER_ALTITUDE
 from .outputs import OutputExists, free_disk_bytes, holds_lock, staged_subtree
 from .raster import RasterSource, open_source
 from .render import (  # noqa: F401 - fill_invalid, local_ground_to_pixel: their old home
@@ -44,6 +44,8 @@ from .settings import check_settings, setting
 DEFAULT_SIZE = (512, 384)
 JPEG_BYTES_PER_PIXEL = 0.5  # disk estimate of a view saved as JPEG at q95
 UAV_DIR = "uav"
+# A camera this far off its location sees another location: a jitter is metres, not kilometres.
+MAX_JITTER_M = 1_000.0
 
 
 @dataclass(frozen=True)
@@ -71,27 +73,21 @@ class SimulateConfig:
         low_open=True, high_open=True, flag="--hfov")
     heading_deg: float | None = setting(
         None, "Compass bearing of the image top [default: random per view].", unit="deg",
-        flag="--heading")
+        low=-360, high=360, flag="--heading")
     max_tilt_deg: float = setting(3.0, "Largest random off-nadir tilt.", unit="deg", low=0,
-                                  flag="--max-tilt")
+                                  high=90, flag="--max-tilt")
     jitter_m: float = setting(
         0.0, "Largest random horizontal offset of the camera from the location centre.",
-        unit="m", low=0)
+        unit="m", low=0, high=MAX_JITTER_M)
     max_invalid: float = setting(
         0.01, "Skip a view when more than this share of it is off the raster or nodata.", low=0,
         high=1, high_open=True)
-    seed: int = setting(0, "Seed of the random draws.", low=0)
+    seed: int = setting(0, "Seed of the random draws.", low=0, high=MAX_SEED)
     appearance: AppearanceRanges = appearance_setting("view")
 
     def __post_init__(self) -> None:
         check_settings(self)
-        camera = self.camera()
-        half_diagonal = math.degrees(
-            math.atan(math.hypot(camera.width_px, camera.height_px) / 2 / camera.focal_px)
-        )
-        if half_diagonal + self.max_tilt_deg > 90.0 - MIN_DEPRESSION_DEG:
-            raise InputError(None, f"hfov_deg {self.hfov_deg:g} tilted by max_tilt_deg "
-                                   f"{self.max_tilt_deg:g} would see the horizon")
+        check_horizon(self.camera(), self.max_tilt_deg)
 
     def camera(self) -> Camera:
         return Camera(self.width_px, self.height_px, self.hfov_deg)

@@ -12,6 +12,7 @@ g2cl.pipeline.run_denseuav (g2cl/pipeline/denseuav.py).
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from g2cl.pipeline import DenseUAVJob, run, run_denseuav
@@ -20,6 +21,19 @@ from g2cl.train.config import TrainConfig
 
 # The training settings this script offers (the rest: TrainConfig's defaults).
 TRAIN_OPTIONS = ("epochs", "batch_size", "image_size", "backbone", "weights", "seed", "device")
+MAX_NEIGHBOURS = 1024  # the geographic loss weighs a location's own neighbourhood, not the map
+
+
+def neighbour_count(text: str) -> int:
+    """An argparse type: a whole number of neighbours from 1 to MAX_NEIGHBOURS."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or not 1 <= value <= MAX_NEIGHBOURS:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of neighbours from 1 "
+                                         f"to {MAX_NEIGHBOURS}")
+    return value
 
 
 def make_parser() -> OneLineParser:
@@ -29,7 +43,8 @@ def make_parser() -> OneLineParser:
     parser.add_argument("--setting", type=int, choices=range(1, 7), required=True,
                         help="satellite images per location as in the paper's Table 1")
     parser.add_argument("--out", required=True, help="run directory")
-    parser.add_argument("--k", type=int, default=8, help="neighbours per location for the geographic loss")
+    parser.add_argument("--k", type=neighbour_count, default=8,
+                        help=f"neighbours per location for the geographic loss (1 to {MAX_NEIGHBOURS})")
     parser.add_settings(TrainConfig, TRAIN_OPTIONS)
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")

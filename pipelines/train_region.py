@@ -50,11 +50,12 @@ def make_parser() -> OneLineParser:
     parser.add_argument("--ortho", help="orthophoto the UAV views are rendered from (default: first raster)")
     parser.add_argument("--nodata", type=finite_float, help="value of empty areas in files without a nodata tag")
     parser.add_argument("--quick", action="store_true", help="the small preset (embedded sample, minutes)")
-    parser.add_argument("--photos", help="a folder of real drone photos with EXIF GPS to localise after training; "
-                        "the simulated camera (field of view, aspect) is taken from their EXIF")
+    parser.add_argument("--photos", help="a folder of real drone photos to localise after training (their EXIF "
+                        "GPS, where present, is the truth of the errors; none is needed); the "
+                        "simulated camera (field of view, aspect) is taken from their EXIF")
     parser.add_settings(Preset, [name for name in OVERRIDABLE if name != "view_size"])
     parser.add_argument("--view-px", "--view-size", dest="view_size", type=_size,
-                        help="simulated view size in pixels WxH, e.g. 256x144")
+                        help="simulated view size in pixels WxH, e.g. 256x144 (8 to 4096 a side)")
     parser.add_argument("--register", action="store_true",
                         help="also register the test views (and photos) against their top-5 tiles")
     parser.add_argument("--flights", type=flight_count, default=0,

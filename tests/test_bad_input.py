@@ -607,10 +607,14 @@ def test_overwrite_replaces_only_what_this_project_made(tmp_path):
     assert runner.invoke(geotiles_main, [*args, "--out", str(tmp_path / "ds")]).exit_code == 0
     manifest = json.loads((tmp_path / "ds" / ".geotiles-g2cl.json").read_text())
     assert manifest["made_by"] == "geotiles cut"
-    (tmp_path / "ds" / "stale.txt").write_text("from an earlier cut\n")
+    # A file the cut did not write blocks the replacement, named, and stays where it is.
+    (tmp_path / "ds" / "stale.txt").write_text("the user's notes\n")
+    refused = runner.invoke(geotiles_main, [*args, "--out", str(tmp_path / "ds"), "--overwrite"])
+    assert refused.exit_code == 1 and "holds stale.txt, which geotiles cut did not write" in refused.output
+    assert (tmp_path / "ds" / "stale.txt").read_text() == "the user's notes\n"
+    (tmp_path / "ds" / "stale.txt").unlink()
     again = runner.invoke(geotiles_main, [*args, "--out", str(tmp_path / "ds"), "--overwrite"])
     assert again.exit_code == 0, again.output
-    assert not (tmp_path / "ds" / "stale.txt").exists()  # replaced whole, never mixed
     assert (tmp_path / "ds" / "index.gpkg").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "in.tif"]  # no staging, no lock
 

@@ -200,7 +200,7 @@ def test_weights_that_do_not_fit_are_refused_naming_the_file(tmp_path):
 
     not_weights = tmp_path / "notes.pth"
     not_weights.write_text("not a weights file")
-    with pytest.raises(InputError, match="cannot be read"):
+    with pytest.raises(InputError, match="not a readable weights file"):
         build_encoder("mobilenet_v2", not_weights)
 
     with pytest.raises(InputError, match="not found"):

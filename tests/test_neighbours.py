@@ -272,7 +272,9 @@ def test_neighbour_tensors_refuse_missing_stale_or_incomplete_tables(tmp_path):
     with pytest.raises(InputError, match="has no neighbours"):
         neighbour_tensors(read_index(tmp_path))
     compute_neighbours(tmp_path, 2)
-    update_index(tmp_path, locations=locations.iloc[1:])
+    kept = read_index(tmp_path).tiles
+    kept = kept[kept["location_id"] != locations["location_id"].iloc[0]]
+    update_index(tmp_path, locations=locations.iloc[1:], tiles=kept)  # a location, with its tiles
     with pytest.raises(InputError, match="stale"):
         neighbour_tensors(read_index(tmp_path))
     index = read_index(tmp_path)

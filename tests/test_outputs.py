@@ -6,7 +6,8 @@ import os
 
 import pytest
 
-from geotiles.outputs import OutputExists, publish, recover, staged_folder
+from geotiles.errors import InputError
+from geotiles.outputs import publish, recover, staged_folder
 
 
 def _folder(path, text):
@@ -39,7 +40,7 @@ def test_a_swap_killed_between_its_renames_is_recovered(tmp_path):
 
 def test_a_new_run_sees_the_recovered_folder_and_does_not_replace_it_unasked(tmp_path):
     _folder(tmp_path / ".data.x1.old" / "data", "kept")
-    with pytest.raises(OutputExists, match="already exists"):
+    with pytest.raises(InputError, match="has no manifest"):  # not ours, so not even --overwrite
         with staged_folder(tmp_path / "data", "test"):
             pass
     assert (tmp_path / "data" / "f.txt").read_text() == "kept"

@@ -196,15 +196,19 @@ def test_bad_inputs_are_named(dataset, tmp_path):
     index = read_index(dataset)
     tile = np.zeros((64, 64, 3), np.uint8)
     corners = footprint_corners(index.satellite().geometry.iloc[0], "t", None)
-    with pytest.raises(InputError, match="too small to register"):
-        register_view(np.zeros((20, 40, 3), np.uint8), (10, 10), [tile], [corners])
+    # A view too small to register is not registered, as one without a plausible fit is not:
+    # the retrieval estimate stands for it, and the flight it belongs to goes on.
+    small = register_view(np.zeros((20, 40, 3), np.uint8), (10, 10), [tile], [corners])
+    assert not small.registered and small.tile == -1 and np.isnan(small.lon)
+    assert small.failure == "view of 40x20 px is too small to register (at least 32 px a side)"
     tiny = tmp_path / "tiny.jpg"
     Image.fromarray(np.full((30, 40, 3), 128, np.uint8)).save(tiny)
     views = pd.DataFrame([{"image": tiny, "heading_deg": 10.0, "altitude_m": np.nan,
                            "gsd_m": np.nan, "tilt_deg": 0.0, "tilt_azimuth_deg": 0.0}])
-    with pytest.raises(InputError, match="tiny.jpg: view of 22x22 px is too small"):
-        register_queries(views, TileCache(index, index.satellite().reset_index(drop=True),
-                                          RegisterConfig(k=1)), np.array([[0]]))
+    found = register_queries(views, TileCache(index, index.satellite().reset_index(drop=True),
+                                              RegisterConfig(k=1)), np.array([[0]]))
+    assert not found["registered"].iloc[0] and found["tile_row"].iloc[0] == -1
+    assert found["failure"].iloc[0].startswith("view of 22x22 px is too small to register")
     with pytest.raises(InputError, match="matcher must be one of sift, not 'lightglue'"):
         RegisterConfig(matcher="lightglue")
     gallery = index.satellite().reset_index(drop=True)

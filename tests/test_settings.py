@@ -121,15 +121,17 @@ def test_every_field_has_a_spec_and_a_default_that_passes_its_check(cls):
 
 
 @pytest.mark.parametrize("cls, changes, words", [
-    (CutOptions, {"spacing_m": -1}, "spacing_m must be > 0 m, not -1"),
+    (CutOptions, {"spacing_m": -1}, "spacing_m must be > 0 and <= 100000 m, not -1"),
     (CutOptions, {"max_invalid": 1.5}, "max_invalid must be 0 to 1, not 1.5"),
     (CutOptions, {"image_format": "tif"}, "image_format must be one of jpg, png, not 'tif'"),
     (SimulateConfig, {"altitudes_m": (80.0, 0.0)}, "altitudes_m must be > 0 and <= 10000 m, not 0"),
     (SimulateConfig, {"max_invalid": 1.0}, "max_invalid must be >= 0 and < 1, not 1"),
     (SimulateConfig, {"hfov_deg": 170.0, "max_tilt_deg": 20.0}, "would see the horizon"),
-    (FlightConfig, {"frames": 1}, "frames must be >= 2, not 1"),
+    (FlightConfig, {"frames": 1}, "frames must be 2 to 100000, not 1"),
     (FlightConfig, {"pattern": "spiral"}, "pattern must be one of lawnmower, random"),
-    (FlightConfig, {"flights": 100_000, "frames": 1000}, "flights x frames must be at most"),
+    (FlightConfig, {"flights": 100_000}, "flights must be 1 to 10000, not 100000"),
+    (FlightConfig, {"frame_interval_s": 1e-300}, "frame_interval_s must be 0.01 to 3600 s"),
+    (FlightConfig, {"max_tilt_deg": 80.0}, "would see the horizon"),
     (DegradeSettings, {"white_balance": (1.0, 1.0)}, "white_balance must have 3 values, not 2"),
     (DegradeSettings, {"black_level": 0.5, "white_level": 0.4}, "black_level must be below white_level"),
     (DegradeSettings, {"block_px": 40}, "block_px must be a multiple of 16"),

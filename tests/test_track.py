@@ -327,7 +327,7 @@ def test_cli_register_k_below_one_fails_in_one_line_and_leaves_nothing(tmp_path)
                                        "--out", str(out), "--register", "--register-k", "0"])
     assert result.exit_code == 1
     assert result.output.strip().count("\n") == 0
-    assert "'--register-k': 0 is not in the range x>=1" in result.output
+    assert "'--register-k': 0 is not in the range 1<=x<=100" in result.output
     assert not out.exists()
 
 

@@ -10,6 +10,8 @@ from geotiles.cli import options
 
 from . import model_options as opts
 
+MAX_DEPTH = 10_000  # rankings.csv has a row per query and rank
+
 
 @click.command(cls=options.Command,
                short_help="Recall@K, AP, SDM@K and localisation error of a model.")
@@ -22,7 +24,7 @@ from . import model_options as opts
 @opts.tiles_options
 @click.option("--query-split", default="test", show_default=True,
               help="Split whose UAV views are the queries (all views when the index has none).")
-@click.option("--depth", type=click.IntRange(min=10), default=100, show_default=True,
+@click.option("--depth", type=click.IntRange(10, MAX_DEPTH), default=100, show_default=True,
               help="Ranks kept per query in rankings.csv.")
 @opts.refine_k_option
 @opts.register_options

@@ -40,7 +40,8 @@ def build(model: Path, index_dir: Path, out_dir: Path, float16: bool, faiss_kind
     from geotiles.outputs import check_destination
 
     inputs = [index_dir, model]
-    check_destination(out_dir, inputs, overwrite=overwrite)  # before minutes of embedding
+    check_destination(out_dir, inputs, overwrite=overwrite,  # before minutes of embedding
+                      command="g2cl gallery build")
     from geotiles.index import read_index
 
     from ..search.gallery import build_gallery

@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from geotiles.cli import options
+from geotiles.limits import MAX_EARTH_DISTANCE_M
 
 from . import model_options as opts
 from .maps import open_map
@@ -24,19 +25,20 @@ from .maps import open_map
 @click.option("--out", "out_file", type=click.Path(dir_okay=False, path_type=Path),
               default="localise.csv", show_default=True,
               help="One fix per image; the suffix picks the format: .csv, .geojson, .gpx, .gpkg.")
-@click.option("--top-k", type=click.IntRange(min=1), default=5, show_default=True,
+@click.option("--top-k", type=click.IntRange(1, opts.MAX_LISTED), default=5, show_default=True,
               help="Best-matching locations listed per image.")
-@click.option("--heading", "headings", type=options.finite(), default=None, metavar="DEG",
+@click.option("--heading", "headings", type=options.finite(-360, 360), default=None, metavar="DEG",
               help="Compass bearing (deg) of the images' top edge; overrides each photo's DJI "
                    "XMP yaw.")
 @click.option("--unrotated", is_flag=True,
               help="Images without a heading are north-up already: use them as they are.")
 @click.option("--near", type=str, callback=options.lonlat, default=None, metavar="LON,LAT",
               help="Prior position (a last fix, an INS estimate); needs --radius.")
-@click.option("--radius", "radius_m", type=options.finite(min=0, min_open=True), default=None,
+@click.option("--radius", "radius_m", type=options.finite(0, MAX_EARTH_DISTANCE_M, min_open=True),
+              default=None,
               help="Search only the tiles whose centre lies within this many metres of --near.")
 @click.option("--exact", is_flag=True, help="Exact search even when the gallery has a faiss index.")
-@click.option("--refine-k", type=click.IntRange(min=1), default=1, show_default=True,
+@click.option("--refine-k", type=click.IntRange(1, opts.MAX_LISTED), default=1, show_default=True,
               help="The estimate is the similarity-weighted mean of this many best tile centres "
                    "(1: the best tile's centre, the better estimate in our evaluations).")
 @opts.register_options
@@ -55,6 +57,8 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
     locations with their scores and a confidence (the softmax probability of the best location
     at the training temperature, see g2cl.position.localise). Photos with EXIF GPS also get the
     GPS position and the error of the estimate; one outside the map's extent gets a warning.
+    GPS is never needed to localise: photos without it are localised alike (their EXIF time,
+    DJI XMP heading and height, and lens), only their error is unknown.
     A model trained north-up turns each image by its heading: its DJI XMP yaw, or --heading.
     With --register (and --index), each image is also registered against its top --register-k
     tiles: the fix is the registered position where one registered, else the retrieval

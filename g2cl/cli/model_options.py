@@ -23,6 +23,10 @@ if TYPE_CHECKING:
     from ..deploy.engines import Engine
     from ..model.card import ModelCard, Selection
 
+# Images per forward pass: past this a batch of 2048 px inputs would not fit any GPU.
+MAX_BATCH_SIZE = 4096
+# Locations listed (--top-k) or averaged (--refine-k) per query: a reading list, not the map.
+MAX_LISTED = 100
 MODEL_HELP = ("The model: a checkpoint, a training run folder (its last.pt), a pipeline run "
               "folder (its train/last.pt) or an exported .onnx (run by onnxruntime, no torch).")
 
@@ -55,11 +59,11 @@ image_size_option = click.option(
     help=f"Square side fed to the encoder, 16 to {MAX_IMAGE_SIZE} [default: the model's].",
 )
 batch_size_option = click.option(
-    "--batch-size", type=click.IntRange(min=1), default=64, show_default=True,
+    "--batch-size", type=click.IntRange(1, MAX_BATCH_SIZE), default=64, show_default=True,
     help="Images per forward pass.",
 )
 refine_k_option = click.option(
-    "--refine-k", type=click.IntRange(min=1), default=5, show_default=True,
+    "--refine-k", type=click.IntRange(1, MAX_LISTED), default=5, show_default=True,
     help="The estimate is the similarity-weighted mean of this many best tile centres.",
 )
 

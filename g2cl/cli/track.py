@@ -9,10 +9,14 @@ import click
 
 from geotiles.cli import options
 from geotiles.cli.settings import pop_settings, setting_options
+from geotiles.limits import MAX_GROUND_M
 
 from ..position.settings import REGISTERED_SIGMA_M, TrackConfig
 from . import model_options as opts
 from .maps import open_map
+
+# Photos ordered by name: from a 1000 Hz burst to one a day.
+MIN_INTERVAL_S, MAX_INTERVAL_S = 1e-3, 86_400.0
 
 
 @click.command(cls=options.Command, short_help="Position a whole flight: filtered and smoothed tracks.")
@@ -27,8 +31,10 @@ from .maps import open_map
 @click.option("--sequence", "sequence_ids", multiple=True,
               help="A simulated flight of --index (repeatable) [default: every flight there].")
 @click.option("--photos", "photo_dir", type=click.Path(file_okay=False, path_type=Path),
-              help="A folder of drone photos, ordered by EXIF time, instead of simulated flights.")
-@click.option("--interval", type=options.finite(min=0, min_open=True), default=None,
+              help="A folder of drone photos, ordered by EXIF time, instead of simulated flights. "
+                   "GPS is not needed: where the photos have it, it is the truth the errors are "
+                   "measured against.")
+@click.option("--interval", type=options.finite(MIN_INTERVAL_S, MAX_INTERVAL_S), default=None,
               help="With --photos: order by file name, this many seconds apart (for photos "
                    "without an EXIF time, which are refused otherwise).")
 @click.option("--frames", "frames_csv", type=click.Path(dir_okay=False, path_type=Path),
@@ -37,7 +43,7 @@ from .maps import open_map
               help="LON,LAT of the first frame [default: no prior, anywhere on the grid].")
 @setting_options(TrackConfig)
 @opts.register_options
-@click.option("--register-sigma", type=options.finite(min=0, min_open=True),
+@click.option("--register-sigma", type=options.finite(0.01, MAX_GROUND_M),
               default=REGISTERED_SIGMA_M, show_default=True,
               help="Sigma in metres of a registered fix in the filter (the registration errors "
                    "measured in benchmarks/results/register_*.md).")
@@ -62,7 +68,9 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     local features (g2cl.position.register); a registered position enters the filter as a
     Gaussian fix of --register-sigma metres, unless the filter rejects it as impossible, and a
     frame whose most probable location agrees with its fix is placed at the fix. Frames that
-    do not register contribute retrieval only; track.csv's `source` says which did what.
+    do not register (too few inliers, or a frame too small to register) contribute
+    retrieval only, and the track goes on; track.csv's `source` says which did what, and
+    `registered_failure` why a frame did not register.
     Registration reads the tiles' images, which a gallery does not hold: with --gallery it
     needs --index too.
     """
@@ -74,7 +82,7 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     registration = opts.register_config(register, matcher, k)
     sequences = _frames_from_files(photo_dir, frames_csv, interval)  # before the model loads
     inputs = [p for p in (index_dir, gallery_dir, model, photo_dir, frames_csv) if p is not None]
-    check_destination(out_dir, inputs, overwrite=overwrite)
+    check_destination(out_dir, inputs, overwrite=overwrite, command="g2cl track")
     from ..deploy.track_files import write_track
     from ..position.sequences import index_sequences
     from ..position.track import track_sequences

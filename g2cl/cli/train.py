@@ -12,7 +12,7 @@ import click
 from geotiles.cli import options
 from geotiles.cli.settings import pop_settings, setting_options
 
-from ..train.config import TrainConfig
+from ..train.config import MAX_EPOCHS, TrainConfig
 
 
 def _settings(pairs: tuple[str, ...]) -> dict[str, str]:
@@ -34,7 +34,7 @@ def _settings(pairs: tuple[str, ...]) -> dict[str, str]:
               help="YAML file of TrainConfig settings (command-line options override it).")
 @click.option("--resume", type=click.Path(file_okay=False, path_type=Path),
               help="Continue the run saved in this directory up to --epochs in total.")
-@click.option("--stop-after", type=click.IntRange(min=1),
+@click.option("--stop-after", type=click.IntRange(1, MAX_EPOCHS),
               help="End this invocation after that epoch, keeping the schedule of --epochs "
                    "(continue later with --resume).")
 @setting_options(TrainConfig, unset=True)
@@ -74,6 +74,11 @@ def train(index: Path | None, out: Path | None, config_file: Path | None, resume
     _run(config, out, resume is not None, stop_after, overwrite, quiet)
 
 
+def _say(line: str) -> None:
+    """A stage of the training, on stderr: there whether or not a terminal shows the bars."""
+    click.echo(line, err=True)
+
+
 def _run(config: TrainConfig, out: Path, resume: bool, stop_after, overwrite: bool,
          quiet: bool) -> None:
     from ..train.state import NonFiniteLoss
@@ -81,7 +86,8 @@ def _run(config: TrainConfig, out: Path, resume: bool, stop_after, overwrite: bo
 
     try:
         result = run_training(config, out, resume=resume, overwrite=overwrite,
-                              stop_after=stop_after, progress=options.show_progress(quiet))
+                              stop_after=stop_after, progress=options.show_progress(quiet),
+                              log=None if quiet else _say)
     except NonFiniteLoss as exc:
         raise click.ClickException(str(exc)) from exc
     if not quiet and result.history:

@@ -22,7 +22,7 @@ import numpy as np
 
 from geotiles.errors import InputError
 
-from ..model.card import CARD_KEY, ModelCard
+from ..model.card import CARD_KEY, VIEWS, ModelCard
 
 INPUT_NAME, OUTPUT_NAME = "images", "embeddings"
 # Keys besides the card; "view" is null where the views share their batch-norm statistics and
@@ -85,6 +85,28 @@ class OnnxEncoder:
                              ) from None
         self.metadata = parse_metadata(props, path)
         self.card: ModelCard = self.metadata["card"]
+        self._check_graph()
+
+    def _check_graph(self) -> None:
+        """The graph's own sizes and view must be the card's: metadata edited apart from the
+        graph would have galleries record a model that is not the one that ran."""
+        if self.metadata["view"] not in (None, *VIEWS):
+            raise InputError(self.path, f"metadata view must be one of {', '.join(VIEWS)} or null")
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        names = ([i.name for i in inputs], [o.name for o in outputs])
+        if INPUT_NAME not in names[0] or OUTPUT_NAME not in names[1]:
+            raise InputError(self.path, f"not a g2cl encoder export (no {INPUT_NAME!r} input or "
+                                        f"{OUTPUT_NAME!r} output)")
+        side = inputs[names[0].index(INPUT_NAME)].shape
+        width = outputs[names[1].index(OUTPUT_NAME)].shape
+        size = self.card.image_size
+        if len(side) != 4 or any(isinstance(n, int) and n != want
+                                 for n, want in zip(side[1:], (size, size, 3))):
+            raise InputError(self.path, f"model card: image_size {size} is not the graph's input "
+                                        f"{side}")
+        if len(width) != 2 or (isinstance(width[1], int) and width[1] != self.card.embed_dim):
+            raise InputError(self.path, f"model card: embed_dim {self.card.embed_dim} is not the "
+                                        f"graph's output {width}")
 
     @property
     def view(self) -> str | None:

@@ -30,7 +30,7 @@ def check_output(out_dir: str | os.PathLike, overwrite: bool,
                  inputs: Iterable[str | os.PathLike] = ()) -> Path:
     """The output directory after the ownership rules (:mod:`geotiles.outputs`); makes nothing:
     the evaluation is built in a staging folder and appears whole, or not at all."""
-    return check_destination(out_dir, inputs, overwrite=overwrite)
+    return check_destination(out_dir, inputs, overwrite=overwrite, command="g2cl evaluate")
 
 
 def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context: dict,

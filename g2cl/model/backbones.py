@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING
 
 from geotiles.errors import InputError
 
+from .torch_files import failed_load, torch_load
+
 if TYPE_CHECKING:  # torch and timm are imported where a network is built, not to read a spec
     import torch
     from torch import Tensor, nn
@@ -254,15 +256,6 @@ def _packaged_file(packaged: PackagedWeights) -> Path:
     return path
 
 
-def load_failure(exc: BaseException) -> str:
-    """Why torch could not load a file, in one line; torch's own advice to load with
-    ``weights_only=False`` (which would run code from the file) is left out."""
-    reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    if "weights_only" in reason or len(reason) > 160:
-        reason = type(exc).__name__
-    return reason
-
-
 def read_state_dict(path: str | Path) -> StateDict:
     """The tensors of a weights file (.pth/.pt/.bin via torch.load, or .safetensors), unwrapped.
 
@@ -276,15 +269,13 @@ def read_state_dict(path: str | Path) -> StateDict:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "weights file not found")
-    try:
-        if path.suffix == ".safetensors":
+    if path.suffix == ".safetensors":
+        try:
             content = load_safetensors(path)
-        else:
-            content = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch.load raises many unrelated types for a file that is not its own
-        reason = load_failure(exc)
-        kind = "" if reason == type(exc).__name__ else f"{type(exc).__name__}: "
-        raise InputError(path, f"cannot be read as a weights file ({kind}{reason})") from None
+        except Exception as exc:  # safetensors raises its own error types, and OSError
+            raise failed_load(path, "weights file", exc) from None
+    else:
+        content = torch_load(path, "weights file")
     for wrapper in ("state_dict", "model", "model_state_dict"):
         if isinstance(content, Mapping) and isinstance(content.get(wrapper), Mapping):
             content = content[wrapper]

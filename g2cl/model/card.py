@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from geotiles.errors import InputError
+from geotiles.limits import MAX_IMAGE_SIZE
 
 # The two sides of a pair. A model with per-view batch norm (BATCH_NORM) is told which one it
 # embeds; one with shared statistics embeds both alike.
@@ -29,6 +30,8 @@ BATCH_NORM = ("shared", "per-view")
 PHOTOMETRIC = ("none", "channel")
 # The key under which checkpoints, ONNX metadata and galleries store the card.
 CARD_KEY = "model_card"
+# Past this a card's embedding width is damage, not a network (the widest backbone gives 1280).
+MAX_EMBED_DIM = 65_536
 
 
 @dataclass(frozen=True)
@@ -59,13 +62,19 @@ class Selection:
         if values is None:
             return cls()
         if not isinstance(values, dict):
-            raise InputError(source, f"model card: selection must be a mapping, not {values!r}")
+            raise InputError(source, f"model card: selection must be a mapping, not {_shown(values)}")
         setting = values.get("setting")
         if setting is not None and (not isinstance(setting, int) or not 1 <= setting <= 6):
             raise InputError(source, f"model card: selection setting must be 1 to 6 or empty, "
-                                     f"not {setting!r}")
+                                     f"not {_shown(setting)}")
         return cls(setting, _numbers(values.get("scales"), int, "scales", source),
                    _numbers(values.get("altitudes"), float, "altitudes", source))
+
+
+def _shown(value: object) -> str:
+    """A value of a card in a message, cut short (a damaged file may hold anything)."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _numbers(values, kind, name: str, source):
@@ -75,7 +84,7 @@ def _numbers(values, kind, name: str, source):
             isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
             for v in values):
         raise InputError(source, f"model card: selection {name} must be a list of numbers, "
-                                 f"not {values!r}")
+                                 f"not {_shown(values)}")
     return tuple(kind(v) for v in values)
 
 
@@ -127,26 +136,29 @@ class ModelCard:
     def check(self, source: str | os.PathLike | None = None) -> None:
         """Refuse a card no model could have: one :class:`InputError` naming the field."""
         problems = []
-        if not isinstance(self.backbone, str) or not self.backbone:
-            problems.append(f"backbone must be a name, not {self.backbone!r}")
-        for name in ("embed_dim", "image_size"):
+        if not isinstance(self.backbone, str) or not 0 < len(self.backbone) <= 100:
+            problems.append(f"backbone must be a name, not {_shown(self.backbone)}")
+        for name, most in (("embed_dim", MAX_EMBED_DIM), ("image_size", MAX_IMAGE_SIZE)):
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                problems.append(f"{name} must be a positive whole number, not {value!r}")
-        if not isinstance(self.tau, (int, float)) or not math.isfinite(self.tau) or self.tau <= 0:
-            problems.append(f"tau must be a positive number, not {self.tau!r}")
+            if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= most:
+                problems.append(f"{name} must be a positive whole number up to {most}, not "
+                                f"{_shown(value)}")
+        if not isinstance(self.tau, (int, float)) or isinstance(self.tau, bool) or not math.isfinite(
+                self.tau) or self.tau <= 0:
+            problems.append(f"tau must be a positive number, not {_shown(self.tau)}")
         if not isinstance(self.north_up, bool):
-            problems.append(f"north_up must be true or false, not {self.north_up!r}")
+            problems.append(f"north_up must be true or false, not {_shown(self.north_up)}")
         if self.batch_norm not in BATCH_NORM:
             problems.append(f"batch_norm must be one of {', '.join(BATCH_NORM)}, "
-                            f"not {self.batch_norm!r}")
+                            f"not {_shown(self.batch_norm)}")
         if self.photometric not in PHOTOMETRIC:
             problems.append(f"photometric must be one of {', '.join(PHOTOMETRIC)}, "
-                            f"not {self.photometric!r}")
+                            f"not {_shown(self.photometric)}")
         if self.checkpoint_sha256 is not None and not (
-                isinstance(self.checkpoint_sha256, str) and len(self.checkpoint_sha256) == 64):
+                isinstance(self.checkpoint_sha256, str) and len(self.checkpoint_sha256) == 64
+                and set(self.checkpoint_sha256) <= set("0123456789abcdef")):
             problems.append(f"checkpoint_sha256 must be 64 hex digits, not "
-                            f"{self.checkpoint_sha256!r}")
+                            f"{_shown(self.checkpoint_sha256)}")
         if problems:
             raise InputError(source, f"model card: {problems[0]}")
 

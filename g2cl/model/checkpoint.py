@@ -20,8 +20,9 @@ from typing import TYPE_CHECKING
 
 from geotiles.errors import InputError
 
-from .backbones import BACKBONES, load_failure
+from .backbones import BACKBONES
 from .card import BATCH_NORM, CARD_KEY, PHOTOMETRIC, ModelCard
+from .torch_files import torch_load
 
 if TYPE_CHECKING:  # torch loads with a checkpoint, never with a card or an ONNX model
     import torch
@@ -70,16 +71,10 @@ def is_onnx(path: str | os.PathLike) -> bool:
 def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
     """The raw content of a checkpoint file (``path``: as :func:`model_file` resolves it),
     checked for the keys and the format this version reads; ``content["path"]`` is the file."""
-    import torch
-
     path = model_file(path)
     if is_onnx(path):
         raise InputError(path, "is an ONNX export, not a training checkpoint")
-    try:
-        content = torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:  # torch.load raises many unrelated types for a foreign file
-        raise InputError(path, f"not a readable g2cl checkpoint, damaged or of another kind "
-                               f"({load_failure(exc)})") from None
+    content = torch_load(path, "g2cl checkpoint", map_location=device)
     if not isinstance(content, dict) or any(key not in content for key in REQUIRED_KEYS):
         raise InputError(path, "not a g2cl training checkpoint (keys missing)")
     if content["format"] != CHECKPOINT_FORMAT:
@@ -87,6 +82,13 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
                                f"{CHECKPOINT_FORMAT}")
     if not isinstance(content["config"], dict):
         raise InputError(path, "not a g2cl training checkpoint (its config is not a mapping)")
+    epoch = content["epoch"]
+    if not isinstance(epoch, int) or isinstance(epoch, bool) or epoch < 0:
+        raise InputError(path, f"checkpoint epoch must be a whole number of at least 0, not "
+                               f"{type(epoch).__name__}")
+    for key in ("model", "optimizer", "scheduler", "rng_state", "metrics", CARD_KEY):
+        if key in content and not isinstance(content[key], dict):
+            raise InputError(path, f"not a g2cl training checkpoint (its {key} is not a mapping)")
     content["path"] = path
     return content
 
@@ -146,7 +148,20 @@ def load_model(path: str | os.PathLike,
     check_weights_fit(encoder, content["model"], source, settings.backbone)
     encoder.load_state_dict(content["model"])
     card = checkpoint_card(content, encoder.embed_dim, encoder.input_size, file_sha256(source))
+    check_card_fits(card, settings, encoder.embed_dim, source)
     return encoder.to(device).eval(), card
+
+
+def check_card_fits(card: ModelCard, settings: SimpleNamespace, embed_dim: int,
+                    source: str | os.PathLike) -> None:
+    """The card a checkpoint carries must describe the network its config rebuilds: a card
+    edited apart from it would have galleries and exports say what the model is not."""
+    facts = {"backbone": settings.backbone, "embed_dim": embed_dim,
+             "batch_norm": settings.batch_norm, "photometric": settings.photometric}
+    for name, value in facts.items():
+        if getattr(card, name) != value:
+            raise InputError(source, f"model card: {name} {getattr(card, name)!r} is not the "
+                                     f"network's ({value!r})")
 
 
 def check_weights_fit(model: nn.Module, state: dict, path: Path, backbone: str) -> None:

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -98,20 +97,25 @@ def finite_float(text: str) -> float:
 
 def exit_cleanly(main: Callable[[], int | None]) -> None:
     """Run ``main``; an expected failure (bad input, a file system or decoder error) becomes
-    one line on stderr and exit code 1, and SIGTERM unwinds like Ctrl-C so temporary files go."""
-    signal.signal(signal.SIGTERM, _interrupt)
+    one line on stderr and exit code 1, and SIGTERM unwinds like Ctrl-C so temporary files go
+    (a signal after the run is complete says so, exit code 0). A device, FIFO or socket on the
+    command line is refused before anything opens it."""
+    from geotiles import journal
+    from geotiles.cli import catch_signals, interrupted_after
+    from geotiles.ownership import refuse_special_arguments
+
+    catch_signals()
+    journal.begin()
     try:
+        refuse_special_arguments(sys.argv[1:])
         sys.exit(main())
     except KeyboardInterrupt:
-        click.echo("Aborted!", err=True)
-        sys.exit(1)
+        finished = interrupted_after()
+        click.echo(finished or "Aborted!", err=True)
+        sys.exit(0 if finished else 1)
     except Exception as exc:
         message = failure_message(exc)
         if message is None:
             raise
         click.ClickException(message).show()
         sys.exit(1)
-
-
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt

@@ -13,17 +13,19 @@ from geotiles.errors import InputError
 from geotiles.flight import FlightConfig
 from geotiles.limits import (
     MAX_ALTITUDE_M,
+    MAX_GROUND_M,
     MAX_IMAGE_SIZE,
     MAX_SCALES,
+    MAX_SEED,
     MAX_TILE_PX,
     MAX_VIEW_PX,
     MAX_VIEWS_PER_ALTITUDE,
 )
 from geotiles.settings import check_settings, setting, specs
-from geotiles.simulate import SimulateConfig
+from geotiles.simulate import MAX_JITTER_M, SimulateConfig
 
 from ..model.card import BATCH_NORM
-from ..train.config import TrainConfig
+from ..train.config import MAX_BATCH_PAIRS, MAX_EPOCHS, TrainConfig
 
 
 @dataclass(frozen=True)
@@ -38,9 +40,9 @@ class Preset:
     """
 
     size_m: float = setting(62.0, "Ground footprint of the smallest tile.", unit="m", low=0,
-                            low_open=True, flag="--size")
+                            low_open=True, high=specs(CutOptions)["size_m"].high, flag="--size")
     spacing_m: float = setting(20.0, "Distance between locations.", unit="m", low=0,
-                               low_open=True, flag="--spacing")
+                               low_open=True, high=MAX_GROUND_M, flag="--spacing")
     scales: int = setting(2, "Tile scales.", low=1, high=MAX_SCALES)
     tile_px: int = setting(160, "Satellite tile side.", unit="px", low=8, high=MAX_TILE_PX)
     altitudes_m: tuple[float, ...] = setting((80.0, 90.0, 100.0), "UAV altitudes, e.g. 80,90,100.",
@@ -55,21 +57,22 @@ class Preset:
     # A UAV is never exactly above a grid point: views are taken up to 5 m off it, so the error
     # in metres measures the position, not the distance between grid points.
     jitter_m: float = setting(5.0, "Largest offset of a view from its location.", unit="m",
-                              low=0, option=False)
+                              low=0, high=MAX_JITTER_M, option=False)
     # Point-cloud orthophotos have holes.
     max_invalid: float = setting(0.01, "Largest share of a kept tile or view that is off the "
                                  "data.", low=0, high=1, aliases=("--max-nodata",))
     neighbours_k: int = setting(8, "Neighbours per location for the geographic loss.", low=1,
-                                option=False)
+                                high=1024, option=False)
     test_fraction: float = setting(0.3, "Share of locations in test blocks.", low=0, high=1,
                                    low_open=True, high_open=True)
     buffer_m: float = setting(40.0, "Metres around test locations left out of training.",
-                              unit="m", low=0, flag="--buffer")
-    epochs: int = setting(12, "Training epochs.", low=1)
-    batch_size: int = setting(64, "Pairs per training batch.", low=1)
+                              unit="m", low=0, high=MAX_GROUND_M, flag="--buffer")
+    epochs: int = setting(12, "Training epochs.", low=1, high=MAX_EPOCHS)
+    batch_size: int = setting(64, "Pairs per training batch.", low=1, high=MAX_BATCH_PAIRS)
     image_size: int = setting(128, "Encoder input side.", unit="px", low=16, high=MAX_IMAGE_SIZE)
-    lr: float = setting(3e-4, "Peak learning rate.", low=0, low_open=True, option=False)
-    seed: int = setting(0, "Random seed of the views, the split and the training.", option=False)
+    lr: float = setting(3e-4, "Peak learning rate.", low=0, low_open=True, high=1, option=False)
+    seed: int = setting(0, "Random seed of the views, the split and the training.", low=0,
+                        high=MAX_SEED, option=False)
     # The sensor-gap randomisation of the satellite tiles, TrainConfig's unless the map is coarse
     # (g2cl.pipeline.fitting.fit_budget_to_map widens it there).
     appearance_strength: float = setting(TrainConfig.appearance_strength, "Strength of the "
@@ -133,12 +136,13 @@ def simulate_config(preset: Preset) -> SimulateConfig:
 def photo_camera(photo_dir: str | os.PathLike, view_width_px: int) -> dict:
     """The simulated camera that matches the real photos: ``hfov_deg`` from their 35 mm
     equivalent focal length and ``view_size`` of ``view_width_px`` with their aspect (medians
-    over the photos; {} for what no photo says), so that training views look like the photos."""
+    over the photos; {} for what no photo says), so that training views look like the photos.
+    Their lens and frame are the camera's own record: photos without GPS give them alike."""
     import numpy as np
 
     from geotiles.photos import find_photos, read_pose
 
-    poses = [read_pose(path) for path in find_photos(photo_dir)]
+    poses = [read_pose(path, require_gps=False) for path in find_photos(photo_dir)]
     camera = {}
     fovs = [fov for fov in (pose.horizontal_fov_deg() for pose in poses) if fov is not None]
     if fovs:

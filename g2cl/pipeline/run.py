@@ -15,11 +15,13 @@ from collections.abc import Iterable
 from contextlib import ExitStack
 from pathlib import Path
 
+from geotiles import journal
 from geotiles.outputs import (
     OutputExists,
     check_destination,
     locked,
     read_manifest,
+    record,
     write_manifest,
     write_text_atomic,
 )
@@ -47,20 +49,24 @@ class Run:
         if out.exists() and any(out.iterdir()):
             state = _read_state(self.path)
             if state is None or state["settings"] != settings:
-                if not overwrite:
-                    why = "was made with other settings" if state else "is not a pipeline run"
-                    raise OutputExists(out, why)
-                check_destination(out, inputs, overwrite=True)
+                why = "was made with other settings" if state else "is not a pipeline run"
+                try:  # refuses what overwrite could not replace before advising it
+                    check_destination(out, inputs, overwrite=overwrite, command=command,
+                                      in_place=True)
+                except OutputExists:
+                    raise OutputExists(out, why) from None
                 for child in out.iterdir():
                     if child.is_dir() and not child.is_symlink():
                         shutil.rmtree(child)
                     else:
                         child.unlink()
         else:
-            check_destination(out, inputs)
+            check_destination(out, inputs, command=command, in_place=True)
         out.mkdir(parents=True, exist_ok=True)
-        if read_manifest(out) is None:
-            write_manifest(out, command)
+        if read_manifest(out) is None:  # a run continued without one: its files are not listed
+            write_manifest(out, command, listed=not any(out.iterdir()))
+        record([out])
+        journal.opened(out)
         self.state = json.loads(self.path.read_text()) if self.path.is_file() else {
             "settings": settings, "done": {}}
         self._save()
@@ -72,6 +78,7 @@ class Run:
         """A run that failed before any step finished, in a folder it made, leaves nothing."""
         if exc_type is not None and self._made_here and not self.state["done"]:
             shutil.rmtree(self.out, ignore_errors=True)
+        journal.closed(self.out, finished=exc_type is None)
         self.close()
 
     def close(self) -> None:

@@ -70,7 +70,8 @@ def train_step(run: Run, config: TrainConfig, progress: bool) -> None:
     from ..train.trainer import train
 
     resume = (run.out / "train" / "last.pt").is_file()
-    train(config, run.out / "train", resume=resume, overwrite=not resume, progress=progress)
+    train(config, run.out / "train", resume=resume, overwrite=not resume, progress=progress,
+          log=log)
 
 
 def _engine(run: Run, device: str):
@@ -96,8 +97,8 @@ def evaluate_step(run: Run, data: Path, device: str, progress: bool, *, into: st
 
 def photos_step(run: Run, data: Path, photo_dir: str | os.PathLike, device: str,
                 register: bool) -> None:
-    """Real drone photos (EXIF GPS = truth) localised against the satellite tiles into
-    RUN/photos.csv."""
+    """Real drone photos localised against the satellite tiles into RUN/photos.csv (their
+    EXIF GPS, where they have one, is the truth of the errors; none is needed)."""
     from geotiles.photos import find_photos
 
     from ..position.localise import localise

@@ -12,7 +12,7 @@ import pandas as pd
 
 from geotiles.errors import InputError
 from geotiles.geodesy import haversine_m
-from geotiles.photo_pose import read_heading, read_pose
+from geotiles.photo_pose import read_pose
 
 from ..search.positions import position_errors
 
@@ -25,28 +25,20 @@ POSE_COLUMNS = ("gps_lon", "gps_lat", "heading_deg", "altitude_m", "hfov_deg")
 
 def photo_poses(image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
     """(N, 5) per image, as POSE_COLUMNS: lon, lat, heading, height above ground and horizontal
-    field of view from its EXIF GPS and DJI XMP, NaN where absent.
+    field of view from its EXIF and DJI XMP, NaN where absent.
 
-    A simulated view or a screenshot has no GPS and is still localised; only its error is
-    unknown. The heading (the camera's yaw, which a UAV knows from its compass without GPS, so
-    it is read from photos without GPS too) turns the photo north-up for a model trained that
-    way.
+    Only the GPS position is the truth (the error of a fix); the rest is the camera's own record,
+    which a GPS-denied UAV keeps, so it is read alike from photos with and without GPS. A
+    simulated view or a screenshot has none of it and is still localised. The heading (the
+    camera's yaw, from its compass) turns the photo north-up for a model trained that way. A
+    file that is not an image is refused here, before anything asks for its heading.
     """
     poses = np.full((len(image_paths), len(POSE_COLUMNS)), np.nan)
     for row, path in enumerate(image_paths):
-        try:
-            pose = read_pose(path)
-        except InputError:  # no GPS (a GPS-denied frame) or not a JPEG: the heading may remain
-            try:
-                heading = read_heading(path)
-            except InputError:
-                heading = None
-            poses[row, 2] = np.nan if heading is None else heading
-            continue
+        pose = read_pose(path, require_gps=False)
         fov = pose.horizontal_fov_deg()
-        poses[row] = (pose.lon, pose.lat, np.nan if pose.heading_deg is None else pose.heading_deg,
-                      np.nan if pose.height_above_ground_m is None else pose.height_above_ground_m,
-                      np.nan if fov is None else fov)
+        poses[row] = [np.nan if value is None else value for value in (
+            pose.lon, pose.lat, pose.heading_deg, pose.height_above_ground_m, fov)]
     return poses
 
 

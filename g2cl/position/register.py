@@ -31,7 +31,6 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from geotiles.errors import InputError
 from geotiles.geodesy import haversine_m
 from geotiles.geodesy import to_local as local_transformer
 
@@ -45,6 +44,15 @@ from .settings import RegisterConfig
 # Anything smaller than this (after turning north-up and resizing) has too few SIFT octaves to
 # give a trustworthy fit.
 MIN_VIEW_PX = 32
+
+
+def size_failure(view: np.ndarray) -> str:
+    """Why ``view`` (H x W x channels) is too small to register, or '' when it is not: one
+    such frame is not registered, as one without a plausible fit is not."""
+    height, width = view.shape[:2]
+    if min(width, height) >= MIN_VIEW_PX:
+        return ""
+    return f"view of {width}x{height} px is too small to register (at least {MIN_VIEW_PX} px a side)"
 
 
 @dataclass(frozen=True)
@@ -159,9 +167,10 @@ def register_view(view: np.ndarray, point_px: ArrayLike, tiles: list[np.ndarray]
     ``tile_features`` / ``view_features``: precomputed features (a gallery's may be cached).
     """
     height, width = view.shape[:2]
-    if min(width, height) < MIN_VIEW_PX:
-        raise InputError(None, f"view of {width}x{height} px is too small to register "
-                               f"(at least {MIN_VIEW_PX} px a side)")
+    too_small = size_failure(view)
+    if too_small:
+        return Registration(False, -1, math.nan, math.nan, math.nan, math.nan, math.nan, 0, 0,
+                            math.nan, too_small, (0,) * len(tiles), tuple(range(len(tiles))))
     if view_features is None:
         view_features = sift_features(view, config.max_features)
     if tile_features is None:

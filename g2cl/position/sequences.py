@@ -8,7 +8,11 @@
 - a CSV ``path,time_s[,heading_deg,altitude_m]`` (frames taken from a video, say; paths
   relative to the CSV's folder), with no truth.
 
-Every reader checks what the filter needs: two frames or more, times that increase strictly.
+Every reader checks what the filter needs: two frames or more, times that increase strictly, and
+the numbers of every frame in the ranges of :data:`FRAME_VALUES` (the command line's): a CSV
+refuses a NaN or an infinite value as ``--heading nan`` is refused; only an empty cell of an
+optional column means "not known". GPS is never required: photos without it are tracked alike,
+and only the error against the truth is then unknown.
 """
 
 from __future__ import annotations
@@ -23,10 +27,19 @@ import pandas as pd
 
 from geotiles.errors import InputError
 from geotiles.index import Index, index_path
+from geotiles.limits import MAX_ALTITUDE_M
 from geotiles.photo_pose import find_photos, read_pose
+from geotiles.settings import Spec
 
 CSV_COLUMNS = ("path", "time_s")
 CSV_OPTIONAL = ("heading_deg", "altitude_m")
+# The numbers of a frame, wherever it comes from; NaN in the arrays is "not known".
+FRAME_VALUES = {
+    "time_s": Spec("Time of the frame.", unit="s"),
+    "heading_deg": Spec("Compass bearing of the image top.", unit="deg", low=-360, high=360),
+    "altitude_m": Spec("Height above ground.", unit="m", low=0, low_open=True,
+                       high=MAX_ALTITUDE_M),
+}
 
 
 @dataclass
@@ -65,10 +78,32 @@ def checked(sequence: Sequence, source: str | os.PathLike | None) -> Sequence:
         raise InputError(source, f"times do not increase in sequence {sequence.sequence_id!r}: "
                          f"frame {sequence.frame_ids[at]} at {times[at]:g} s comes after "
                          f"{times[at - 1]:g} s")
+    for name in ("heading_deg", "altitude_m"):
+        values = getattr(sequence, name)
+        bad = _outside(values, FRAME_VALUES[name]) & ~np.isnan(values)
+        if bad.any():
+            at = int(np.argmax(bad))
+            raise InputError(source, f"frame {sequence.frame_ids[at]} of sequence "
+                             f"{sequence.sequence_id!r} has {name} {values[at]:g}, outside "
+                             f"{_range(FRAME_VALUES[name])}")
     for image in sequence.images:
         if not image.is_file():
             raise InputError(image, "no such image file")
     return sequence
+
+
+def _outside(values: np.ndarray, spec: Spec) -> np.ndarray:
+    """Where ``values`` are not finite numbers in the range of ``spec``."""
+    inside = np.isfinite(values)
+    if spec.low is not None:
+        inside &= values > spec.low if spec.low_open else values >= spec.low
+    if spec.high is not None:
+        inside &= values < spec.high if spec.high_open else values <= spec.high
+    return ~inside
+
+
+def _range(spec: Spec) -> str:
+    return " ".join(filter(None, (spec.describe_range() or "finite", spec.unit)))
 
 
 def index_sequences(index: Index, sequence_ids: Collection[str] | None = None) -> list[Sequence]:
@@ -101,7 +136,7 @@ def photo_sequence(directory: str | os.PathLike, *, interval_s: float | None = N
     """The photos of ``directory`` in EXIF time order; with ``interval_s``, in file-name order
     ``interval_s`` apart (for cameras that write no time)."""
     directory = Path(directory)
-    poses = [read_pose(path) for path in find_photos(directory)]
+    poses = [read_pose(path, require_gps=False) for path in find_photos(directory)]
     if interval_s is None:
         untimed = [pose.path for pose in poses if pose.taken_at is None]
         if untimed:
@@ -126,7 +161,8 @@ def photo_sequence(directory: str | os.PathLike, *, interval_s: float | None = N
         time_s=time_s.astype(np.float64),
         heading_deg=np.array([optional(p.heading_deg) for p in poses], dtype=np.float64),
         altitude_m=np.array([optional(p.height_above_ground_m) for p in poses], dtype=np.float64),
-        true_lonlat=np.array([[p.lon, p.lat] for p in poses], dtype=np.float64),
+        true_lonlat=np.array([[optional(p.lon), optional(p.lat)] for p in poses],
+                             dtype=np.float64),
         source="photos",
     ), directory)
 
@@ -135,22 +171,15 @@ def csv_sequence(path: str | os.PathLike) -> Sequence:
     """Frames listed in a CSV (see the module notes), in the CSV's order."""
     path = Path(path)
     try:
-        table = pd.read_csv(path)
+        # As text: pandas would read "nan" and "inf" as numbers, and an empty cell as NaN too.
+        table = pd.read_csv(path, dtype=str, keep_default_na=False)
     except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise InputError(path, f"not a readable CSV ({exc})") from exc
     missing = [c for c in CSV_COLUMNS if c not in table.columns]
     if missing:
         raise InputError(path, f"lacks the column(s) {', '.join(missing)} "
                          "(expected path,time_s[,heading_deg,altitude_m])")
-    numbers = {}
-    for column in ("time_s", *CSV_OPTIONAL):
-        values = table[column] if column in table.columns else pd.Series(np.nan, index=table.index)
-        converted = pd.to_numeric(values, errors="coerce")
-        bad = converted.isna() & values.notna()
-        if bad.any():
-            raise InputError(path, f"column {column} has a non-number on line "
-                             f"{int(np.argmax(bad.to_numpy())) + 2}: {values[bad].iloc[0]!r}")
-        numbers[column] = converted.to_numpy(np.float64)
+    numbers = {column: _csv_column(table, column, path) for column in FRAME_VALUES}
     images = [(path.parent / str(p)).resolve() for p in table["path"]]
     return checked(Sequence(
         sequence_id=path.stem,
@@ -162,3 +191,30 @@ def csv_sequence(path: str | os.PathLike) -> Sequence:
         true_lonlat=np.full((len(table), 2), np.nan),
         source="csv",
     ), path)
+
+
+def _csv_column(table: pd.DataFrame, column: str, path: Path) -> np.ndarray:
+    """The numbers of one column of a frames CSV, NaN for an empty cell of an optional column;
+    the first cell that is not a number in the column's range is an InputError naming its line
+    (the cell itself is not quoted)."""
+    texts = table[column].str.strip() if column in table.columns else pd.Series("", index=table.index)
+    values = np.full(len(texts), np.nan)
+    spec = FRAME_VALUES[column]
+    for row, text in enumerate(texts):
+        line = row + 2  # the header is line 1
+        if not text:
+            if column in CSV_COLUMNS:
+                raise InputError(path, f"column {column} has no value on line {line}: every "
+                                 "frame needs one")
+            continue
+        try:
+            values[row] = float(text)
+        except ValueError:
+            raise InputError(path, f"column {column} has a non-number on line {line}") from None
+        if not np.isfinite(values[row]):
+            raise InputError(path, f"column {column} has a value that is not a finite number "
+                             f"on line {line}")
+        if _outside(values[row:row + 1], spec)[0]:
+            raise InputError(path, f"column {column} has {values[row]:g} on line {line}, "
+                             f"outside {_range(spec)}")
+    return values

@@ -9,12 +9,15 @@ import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from geotiles.limits import MAX_GROUND_M, MAX_SPEED_M_S
 from geotiles.settings import check_settings, setting
 
 if TYPE_CHECKING:
     from ..model.card import ModelCard
 
 MATCHERS = ("sift",)
+# Each tile registered costs a SIFT match (milliseconds to tens of them): past this, minutes a view.
+MAX_REGISTER_K = 100
 # A multirotor survey drone cruises at 5-15 m/s (DJI Phantom / Mavic class tops out near 16-20):
 # 15 m/s lets any plausible survey through and still rules out jumps of a few hundred metres
 # between frames seconds apart.
@@ -47,7 +50,7 @@ class RegisterConfig:
     matcher: str = setting("sift", "Local features for registration (LightGlue is not "
                            "implemented).", choices=MATCHERS)
     k: int = setting(5, "Retrieved tiles each view is registered against.", low=1,
-                     flag="--register-k")
+                     high=MAX_REGISTER_K, flag="--register-k")
     ratio: float = setting(0.8, "Lowe's ratio test.", low=0, high=1, low_open=True, option=False)
     max_features: int = setting(4000, "SIFT features per image.", low=2, option=False)
     ransac_px: float = setting(3.0, "RANSAC residual.", unit="tile px", low=0, low_open=True,
@@ -73,16 +76,18 @@ class TrackConfig:
 
     max_speed_m_s: float = setting(
         DEFAULT_MAX_SPEED_M_S, "Fastest ground speed the transition allows (a multirotor "
-        "survey's cruise).", unit="m/s", low=0, low_open=True, flag="--max-speed")
+        "survey's cruise).", unit="m/s", low=0, low_open=True, high=MAX_SPEED_M_S,
+        flag="--max-speed")
     temperature: float | None = setting(
         None, "Softmax temperature of the retrieval emission [default: the model's training "
-        "tau, its scores' own scale].", low=0, low_open=True)
+        "tau, its scores' own scale].", low=1e-3, high=10)
     floor: float = setting(1e-3, "Uniform share mixed into every frame's emission.", low=0,
                            high=1, high_open=True, option=False)
     gate: float = setting(1e-3, "A fix in the least likely share of the prediction is "
                           "rejected.", low=0, high=1, high_open=True, option=False)
     confidence_radius_m: float = setting(10.0, "Confidence = posterior mass within this radius.",
-                                         unit="m", low=0, flag="--confidence-radius")
+                                         unit="m", low=0, high=MAX_GROUND_M,
+                                         flag="--confidence-radius")
     estimate_spacings: float = setting(1.5, "Radius of the estimate's neighbourhood: the 8 "
                                        "neighbours of a square grid, not the next ring.",
                                        unit="grid spacings", low=0, option=False)

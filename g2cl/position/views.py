@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # for annotations; the functions that use pandas import it th
 
     from geotiles.index import Index
 from .features import Features, sift_features
-from .register import _tile_gsd, register_view
+from .register import _tile_gsd, register_view, size_failure
 from .settings import RegisterConfig
 
 
@@ -189,21 +189,20 @@ def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, 
                                 tilt_azimuth_deg=_number(view.tilt_azimuth_deg),
                                 working_gsd_m=min(finite) if finite else None)
         viewed = time.perf_counter()
-        view_features = sift_features(prepared.image, config.max_features)
+        # A view too small to register is not registered (register_view says why): no features.
+        usable = not size_failure(prepared.image)
+        view_features = sift_features(prepared.image, config.max_features) if usable else None
         featured = time.perf_counter()
         cached = [tiles.get(int(row)) for row in rows]
         tiled = time.perf_counter()
         expected = [prepared.gsd_m / gsd if np.isfinite(prepared.gsd_m) else None
                     for _, _, _, gsd in cached]
-        try:
-            result = register_view(
-                prepared.image, prepared.point_px, [c[0] for c in cached],
-                [c[2] for c in cached], expected_scales=expected, check_rotation=prepared.turned,
-                focal_px=prepared.focal_px if np.isfinite(prepared.focal_px) else None,
-                tile_features=[c[1] for c in cached], view_features=view_features,
-                config=config)
-        except InputError as exc:  # name the file whose view is at fault
-            raise InputError(view.image, exc.problem) from None
+        result = register_view(
+            prepared.image, prepared.point_px, [c[0] for c in cached],
+            [c[2] for c in cached], expected_scales=expected, check_rotation=prepared.turned,
+            focal_px=prepared.focal_px if np.isfinite(prepared.focal_px) else None,
+            tile_features=[c[1] for c in cached], view_features=view_features,
+            config=config)
         done = time.perf_counter()
         record = {name: getattr(result, name) for name in (
             "registered", "lon", "lat", "heading_correction_deg", "scale", "altitude_m",
@@ -238,7 +237,8 @@ def uav_views(index: Index, view_ids: Iterable[str]) -> pd.DataFrame:
 
 def photo_views(image_paths: Iterable[str | os.PathLike], headings: Iterable[float]) -> pd.DataFrame:
     """:data:`VIEW_COLUMNS` of image files: height above ground and GSD from their EXIF and
-    DJI XMP where they have them (NaN otherwise), ``headings`` as given, nadir assumed."""
+    DJI XMP where they have them (NaN otherwise: a simulated view, a screenshot), with or
+    without GPS, ``headings`` as given, nadir assumed."""
     import pandas as pd
 
     from geotiles.photo_pose import read_pose
@@ -246,11 +246,8 @@ def photo_views(image_paths: Iterable[str | os.PathLike], headings: Iterable[flo
     rows = []
     for path, heading in zip(image_paths, headings):
         altitude = gsd = math.nan
-        try:
-            pose = read_pose(path)
-        except InputError:  # no EXIF GPS: a simulated view or a screenshot
-            pose = None
-        if pose is not None and pose.ground_size_m() is not None:
+        pose = read_pose(path, require_gps=False)
+        if pose.ground_size_m() is not None:
             altitude = pose.height_above_ground_m
             gsd = pose.ground_size_m()[0] / pose.width_px
         rows.append({"image": Path(path), "heading_deg": heading, "altitude_m": altitude,

@@ -13,7 +13,9 @@ Folder layout (built in a staging folder and published whole, :func:`geotiles.ou
   checkpoint's sha256, so a gallery is refused with any other model) and where that model's
   file was, the tiles it holds (the selection and splits), the sha256 of the data files (a
   damaged file is refused), the lon/lat extent of the footprints and, with faiss, its
-  parameters and the Recall@1 against exact search measured when it was built.
+  parameters and the Recall@1 against exact search measured when it was built; the sha256 of
+  the model file that embedded it and the digest of its tiles in the index
+  (:mod:`g2cl.search.gallery_checks`: what these protect against, and what not).
 
 A gallery is searched as a :class:`g2cl.search.map.SearchMap` (``SearchMap.from_gallery``).
 """
@@ -42,6 +44,18 @@ from .approximate import (
     build_faiss,
     recall_at_1,
 )
+from .gallery_checks import (
+    EMBEDDINGS,
+    FAISS_FILE,
+    META,
+    TILE_COLUMNS,
+    TILES,
+    check_model_file,
+    checked_meta,
+    checked_tiles,
+    model_sha256,
+    tiles_digest,
+)
 from .map import SearchMap, check_same_model
 
 if TYPE_CHECKING:  # geopandas, faiss and the index reader load only where they are needed
@@ -54,8 +68,6 @@ if TYPE_CHECKING:  # geopandas, faiss and the index reader load only where they 
 
 GALLERY_FORMAT = 2
 READABLE_FORMATS = (1, 2)  # format 1 kept the card's fields at the top level of gallery.json
-EMBEDDINGS, TILES, META, FAISS_FILE = "embeddings.npy", "tiles.csv", "gallery.json", "faiss.index"
-TILE_COLUMNS = ("tile_id", "location_id", "lon", "lat", "scale", "epoch", "footprint_wkt")
 
 
 @dataclass
@@ -79,8 +91,10 @@ class Gallery:
         return tuple(self.meta["extent"])
 
     def check_engine(self, engine: Embedder) -> None:
-        """Refuse an engine (:class:`g2cl.deploy.engines.Engine`) of another model or image size."""
+        """Refuse an engine (:class:`g2cl.deploy.engines.Engine`) of another model or image size
+        (:mod:`g2cl.search.gallery_checks`: what binds a gallery to its model)."""
         check_same_model(self.folder, self.card, engine.card)
+        check_model_file(self, engine)
 
     def check_index(self, index: Index) -> None:
         """Refuse an index other than the one the gallery was built from: its tiles' images
@@ -110,7 +124,8 @@ def build_gallery(engine: Embedder, index: Index, out: str | os.PathLike, *,
     """Embed the satellite tiles of ``index`` (as :func:`g2cl.search.queries.gallery_tiles`
     picks them; ``selection`` by default the model's, from its card) with ``engine`` and write
     the gallery folder ``out``; returns its gallery.json."""
-    check_destination(out, inputs, overwrite=overwrite)  # before minutes of embedding
+    # Before minutes of embedding.
+    check_destination(out, inputs, overwrite=overwrite, command="g2cl gallery build")
     if faiss_kind is not None and faiss_kind not in FAISS_KINDS:
         raise InputError(None, f"faiss index {faiss_kind!r} is not one of {', '.join(FAISS_KINDS)}")
     selection = engine.card.selection if selection is None else selection
@@ -128,6 +143,8 @@ def build_gallery(engine: Embedder, index: Index, out: str | os.PathLike, *,
         "dtype": "float16" if float16 else "float32",
         "extent": _extent(embedded.tiles),
         "index": os.fspath(Path(index.root).resolve()),
+        "index_digest": tiles_digest(embedded.tiles),
+        "model_sha256": model_sha256(engine),
         "faiss": None,
     }
     faiss_index = None
@@ -157,27 +174,22 @@ def _read_meta(folder: Path) -> tuple[dict, ModelCard]:
         raise InputError(folder, f"not a gallery (no {META}); make one with g2cl gallery build")
     try:
         meta = json.loads(meta_path.read_text())
-        if not isinstance(meta, dict) or meta.get("format") not in READABLE_FORMATS:
-            raise ValueError(f"format {meta.get('format') if isinstance(meta, dict) else '?'}, "
-                             f"this version reads {', '.join(map(str, READABLE_FORMATS))}")
-        if not isinstance(meta["sha256"], dict):
-            raise ValueError("its sha256 entry is not a mapping of file names to digests")
-        int(meta["count"])
-        card_values = meta[CARD_KEY] if CARD_KEY in meta else {
-            **{key: meta[key] for key in ("checkpoint_sha256", "backbone", "image_size",
+    except (ValueError, UnicodeError) as exc:
+        raise InputError(meta_path, f"corrupt gallery metadata (not JSON: {exc})") from None
+    meta = checked_meta(meta, meta_path, READABLE_FORMATS, FAISS_KINDS)
+    card_values = meta[CARD_KEY] if CARD_KEY in meta else {
+        **{key: meta.get(key) for key in ("checkpoint_sha256", "backbone", "image_size",
                                           "embed_dim", "tau", "north_up")},
-            "selection": meta.get("selection")}
-    except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(meta_path, f"corrupt gallery metadata ({exc})") from None
+        "selection": meta.get("selection")}
     return meta, ModelCard.from_dict(card_values, meta_path)
 
 
 def read_gallery(folder: str | os.PathLike) -> Gallery:
-    """A gallery folder, checked: every file's sha256, shapes and finite values. Every fault
-    is an InputError naming the file."""
+    """A gallery folder, checked (:mod:`g2cl.search.gallery_checks`): every field's type, every
+    file's sha256, shapes and finite values. Every fault is an InputError naming the file."""
     folder = Path(folder)
     meta, card = _read_meta(folder)
-    count, dim = int(meta["count"]), card.embed_dim
+    count, dim = meta["count"], card.embed_dim
     for name, digest in meta["sha256"].items():
         path = folder / name
         if not path.is_file():
@@ -189,16 +201,20 @@ def read_gallery(folder: str | os.PathLike) -> Gallery:
         embeddings = np.load(folder / EMBEDDINGS, allow_pickle=False)
     except (ValueError, OSError) as exc:
         raise InputError(folder / EMBEDDINGS, f"corrupt gallery embeddings ({exc})") from None
-    if embeddings.shape != (count, dim) or embeddings.dtype not in (np.float16, np.float32):
+    if embeddings.shape != (count, dim) or embeddings.dtype != np.dtype(meta["dtype"]):
         raise InputError(folder / EMBEDDINGS, f"holds {embeddings.dtype} {embeddings.shape}, "
-                                              f"the gallery says float ({count}, {dim})")
+                                              f"the gallery says {meta['dtype']} ({count}, {dim})")
     for start in range(0, count, 65536):
         if not np.isfinite(embeddings[start:start + 65536]).all():
             raise InputError(folder / EMBEDDINGS, "holds NaN or infinite values")
-    tiles = pd.read_csv(folder / TILES, dtype={"tile_id": str, "location_id": str, "epoch": str},
-                        keep_default_na=False, na_values={"lon": [""], "lat": [""], "scale": [""]})
-    if list(tiles.columns) != list(TILE_COLUMNS) or len(tiles) != count:
-        raise InputError(folder / TILES, f"expected {count} rows of {', '.join(TILE_COLUMNS)}")
+    try:
+        tiles = pd.read_csv(folder / TILES, dtype={"tile_id": str, "location_id": str,
+                                                   "epoch": str, "footprint_wkt": str},
+                            keep_default_na=False,
+                            na_values={"lon": [""], "lat": [""], "scale": [""]})
+    except (ValueError, UnicodeError) as exc:  # pandas' ParserError is a ValueError
+        raise InputError(folder / TILES, f"not a readable CSV table ({str(exc)[:120]})") from None
+    tiles = checked_tiles(tiles, count, folder / TILES)
     faiss_index = None
     if meta.get("faiss"):
         import faiss
@@ -208,4 +224,7 @@ def read_gallery(folder: str | os.PathLike) -> Gallery:
         except RuntimeError as exc:
             raise InputError(folder / FAISS_FILE, f"unreadable faiss index "
                                                   f"({str(exc).splitlines()[0][:120]})") from None
+        if (faiss_index.ntotal, faiss_index.d) != (count, dim):
+            raise InputError(folder / FAISS_FILE, f"indexes {faiss_index.ntotal} vectors of "
+                                                  f"{faiss_index.d}, the gallery {count} of {dim}")
     return Gallery(folder, meta, card, tiles, embeddings, faiss_index)

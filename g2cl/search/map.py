@@ -78,8 +78,11 @@ class SearchMap:
     def from_gallery(cls, gallery: SavedGallery, engine: Embedder | None = None,
                      index: Index | None = None) -> SearchMap:
         """A saved gallery (:func:`g2cl.search.gallery.read_gallery`) as the map: nothing is
-        embedded. ``engine``, when given, must be the gallery's model; ``index``, when given,
-        must be the gallery's own (its tiles' images then serve registration and plots)."""
+        embedded but a few of its tiles, whose stored embeddings must be what ``engine`` makes
+        of them (:mod:`g2cl.search.gallery_checks`). ``engine``, when given, must be the
+        gallery's model; ``index``, when given, must be the gallery's own, its tiles as they
+        were (their images then serve registration and plots)."""
+        from .gallery_checks import check_index_digest, recorded_index_tiles, verify_rows
         from .queries import saved_tiles
 
         if engine is not None:
@@ -88,6 +91,12 @@ class SearchMap:
         if index is not None:
             gallery.check_index(index)
             tiles = saved_tiles(index, gallery)
+            check_index_digest(gallery, tiles, index)
+        if engine is not None:
+            # The embeddings against the model, wherever the tiles' images are at hand.
+            images = (index, tiles) if index is not None else recorded_index_tiles(gallery)
+            if images is not None:
+                verify_rows(gallery, engine, images[1], images[0])
         return cls(tiles, gallery.embeddings, gallery.card, index, gallery)
 
     def footprints(self) -> gpd.GeoDataFrame:

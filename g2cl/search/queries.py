@@ -41,6 +41,7 @@ class SavedGallery(Protocol):
     map's and so this one): what :func:`saved_tiles` and :class:`g2cl.search.map.SearchMap` use."""
 
     folder: Path
+    meta: dict
     card: ModelCard
     tiles: pd.DataFrame
     embeddings: np.ndarray

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from geotiles.errors import InputError
-from geotiles.outputs import free_disk_bytes, process_alive
+from geotiles.outputs import free_disk_bytes, process_alive, record
 
 from ..model.images import _headings, load_resized
 
@@ -72,6 +72,7 @@ def build_image_cache(paths: Sequence[Path], size: int, cache_dir: str | os.Path
         array.flush()
         del array
         os.replace(tmp, target)
+        record([target])  # a run folder's list names its cache (geotiles.ownership)
     finally:
         if tmp.exists():
             tmp.unlink()

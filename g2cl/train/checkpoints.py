@@ -15,11 +15,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from geotiles.errors import InputError
 from geotiles.outputs import atomic_file
 
 from ..model.card import CARD_KEY, ModelCard
-from ..model.checkpoint import CHECKPOINT_FORMAT, read_checkpoint
+from ..model.checkpoint import CHECKPOINT_FORMAT, check_weights_fit, read_checkpoint
 from ..model.encoder import Encoder, build_encoder
+from ..model.torch_files import load_failure
 from .config import TrainConfig, config_from_dict, config_to_dict
 
 
@@ -119,6 +121,26 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     content["config"] = config_from_dict({"photometric": "none", **content["config"]},
                                          source=source)
     return content
+
+
+def restore_training(checkpoint: dict, encoder: Encoder, optimizer: torch.optim.Optimizer,
+                     scheduler: torch.optim.lr_scheduler.LRScheduler,
+                     scaler: torch.amp.GradScaler | None) -> None:
+    """A resumed run's states (:func:`load_checkpoint`'s content) loaded into its objects; a
+    state that does not fit them (a checkpoint edited, or of another run's shape) is one
+    InputError naming the file, not torch's list of every key."""
+    source = checkpoint["path"]
+    check_weights_fit(encoder, checkpoint["model"], source, checkpoint["config"].backbone)
+    try:
+        encoder.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        scheduler.load_state_dict(checkpoint["scheduler"])
+        if scaler is not None and checkpoint.get("scaler") is not None:
+            scaler.load_state_dict(checkpoint["scaler"])
+        restore_rng_state(checkpoint["rng_state"])
+    except (KeyError, ValueError, TypeError, RuntimeError, IndexError, AttributeError) as exc:
+        raise InputError(source, f"not a g2cl checkpoint this run can resume from "
+                                 f"({load_failure(exc)})") from None
 
 
 def encoder_from_config(config: TrainConfig, weights: str | None = None) -> Encoder:

@@ -17,7 +17,7 @@ import yaml
 
 from geotiles import settings
 from geotiles.errors import InputError
-from geotiles.limits import MAX_IMAGE_SIZE
+from geotiles.limits import MAX_ALTITUDE_M, MAX_GROUND_M, MAX_IMAGE_SIZE, MAX_SEED
 from geotiles.outputs import write_text_atomic
 
 from ..model.backbones import BACKBONES, DEFAULT_BACKBONE
@@ -25,6 +25,14 @@ from ..model.card import BATCH_NORM, PHOTOMETRIC
 from .parts import GEOGRAPHIC_PARTS, PARTS
 
 CONFIG_FILE = "config.yaml"
+# Past these a value is a typo, not a run: a year of epochs, batches no GPU holds, threads by the
+# thousand, an embedding wider than any backbone's features.
+MAX_EPOCHS = 10_000
+MAX_BATCH_PAIRS = 65_536
+MAX_THREADS = 256
+MAX_EMBED_DIM = 8192
+# An index's `scale` is a scale number (geotiles cut) or a footprint in metres (DenseUAV's H80).
+MAX_SCALE_VALUE = int(10 * MAX_GROUND_M)
 APPEARANCE_SIDES = ("off", "satellite", "uav", "both")
 
 
@@ -39,9 +47,11 @@ class TrainConfig:
     setting: int | None = settings.setting(None, "DenseUAV Table 1 setting; empty keeps every satellite "
                                   "tile.", low=1, high=6)
     scales: tuple[int, ...] | None = settings.setting(None, "Satellite `scale` values of the index to "
-                                             "keep; empty keeps all.", low=0)
+                                             "keep; empty keeps all.", low=0,
+                                             high=MAX_SCALE_VALUE)
     altitudes: tuple[float, ...] | None = settings.setting(None, "UAV altitudes to keep; empty keeps "
-                                                  "all.", unit="m", low=0, low_open=True)
+                                                  "all.", unit="m", low=0, low_open=True,
+                                                  high=MAX_ALTITUDE_M)
     image_size: int | None = settings.setting(None, "Square side fed to the encoder; empty: the "
                                      "backbone's own.", unit="px", low=16, high=MAX_IMAGE_SIZE)
     # A compass works without GPS: views turned north-up by their recorded heading share the
@@ -50,14 +60,14 @@ class TrainConfig:
                              "feeds them as they are.")
     cache_dir: str | None = settings.setting(None, "Decoded-image cache; empty: RUN/cache.")
     workers: int = settings.setting(2, "Threads that decode images into the cache (PIL releases the "
-                           "GIL).", low=0)
+                           "GIL).", low=0, high=MAX_THREADS)
 
     # model
     backbone: str = settings.setting(DEFAULT_BACKBONE, "Encoder backbone (the paper uses convnext_tiny; "
                             "mobilenet_v2 trains on a CPU).", choices=tuple(BACKBONES))
     weights: str = settings.setting("imagenet", '"imagenet", "random" or a weights file.')
     embed_dim: int | None = settings.setting(None, "Size of a projection after pooling; empty keeps the "
-                                    "backbone's pooled feature size.", low=1)
+                                    "backbone's pooled feature size.", low=1, high=MAX_EMBED_DIM)
     # g2cl.model.encoder.standardise: "channel" standardises each image per channel, blind to
     # gains, offsets and haze.
     photometric: str = settings.setting("none", "What the encoder does to each image before its "
@@ -69,32 +79,34 @@ class TrainConfig:
                               choices=BATCH_NORM)
 
     # batches
-    batch_size: int = settings.setting(128, "Pairs in a global batch (all ranks together).", low=1)
+    batch_size: int = settings.setting(128, "Pairs in a global batch (all ranks together).", low=1,
+                                       high=MAX_BATCH_PAIRS)
     pairs_per_location: int = settings.setting(2, "V: same-location pairs per location in a batch, for "
-                                      "L_GS/L_GU.", low=1)
+                                      "L_GS/L_GU.", low=1, high=64)
     cluster_size: int = settings.setting(8, "Neighbouring locations drawn together, so phi has "
-                                "neighbours to act on.", low=1)
+                                "neighbours to act on.", low=1, high=1024)
 
     # loss
     parts: tuple[str, ...] = settings.setting(("P", "GS", "GU", "GC"), "Parts of the loss.",
                                      choices=PARTS)
     tau: float = settings.setting(0.1, "Temperature of the contrastive loss, and of the model's "
-                         "similarities after it.", low=0, low_open=True)
-    alpha: float = settings.setting(3.0, "Base weight of phi (the paper's value).", low=0)
+                         "similarities after it.", low=1e-3, high=10)
+    alpha: float = settings.setting(3.0, "Base weight of phi (the paper's value).", low=0, high=100)
     symmetric: bool = settings.setting(False, "Both directions of eq. (1) (the paper: one).")
     label_smoothing: float = settings.setting(0.0, "Label smoothing of the InfoNCE.", low=0, high=1,
                                      high_open=True)
-    margin: float = settings.setting(0.3, "Margin of the triplet baselines.", low=0)
+    margin: float = settings.setting(0.3, "Margin of the triplet baselines.", low=0, high=10)
 
     # optimisation
-    epochs: int = settings.setting(50, "Epochs in total.", low=1)
-    lr: float = settings.setting(1e-4, "Peak learning rate of AdamW.", low=0, low_open=True)
+    epochs: int = settings.setting(50, "Epochs in total.", low=1, high=MAX_EPOCHS)
+    lr: float = settings.setting(1e-4, "Peak learning rate of AdamW.", low=0, low_open=True, high=1)
     weight_decay: float = settings.setting(0.05, "AdamW's weight decay (its usual choice for ConvNeXt; "
-                                  "the paper gives none).", low=0)
+                                  "the paper gives none).", low=0, high=10)
     warmup_epochs: float = settings.setting(1.0, "Linear warm-up, then cosine decay to 0, both per step.",
-                                   low=0)
+                                   low=0, high=MAX_EPOCHS)
     grad_clip: float | None = settings.setting(100.0, "Gradient norm clip, a guard against spikes, not "
-                                      "a regulariser; empty: none.", low=0, low_open=True)
+                                      "a regulariser; empty: none.", low=0, low_open=True,
+                                      high=1e6)
     amp: bool = settings.setting(True, "Autocast where g2cl.model.backbones.autocast_dtype says it pays "
                         "off.")
 
@@ -130,8 +142,8 @@ class TrainConfig:
 
     # validation, run, device
     val_every: int = settings.setting(1, "Epochs between validations (when the index has 'val' "
-                             "locations); 0: never.", low=0)
-    seed: int = settings.setting(0, "Random seed.")
+                             "locations); 0: never.", low=0, high=MAX_EPOCHS)
+    seed: int = settings.setting(0, "Random seed.", low=0, high=MAX_SEED)
     device: str = settings.setting("auto", "auto, cpu, cuda or cuda:N.")
 
     def __post_init__(self) -> None:

@@ -28,9 +28,9 @@ import os
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
 
 from geotiles.errors import InputError
 from geotiles.index import read_index
@@ -43,7 +43,7 @@ from .checkpoints import (
     capture_rng_state,
     encoder_from_config,
     load_checkpoint,
-    restore_rng_state,
+    restore_training,
     save_checkpoint,
 )
 from .config import (
@@ -60,6 +60,7 @@ from .history import metric_columns, read_metrics, write_metrics
 from .pairs import pair_tables
 from .processes import Ranks, seed_everything, start_processes
 from .schedule import warmup_cosine
+from .stages import Log, stage
 from .state import BEST, LAST, METRICS_FILE, Progress, Trainer, TrainResult
 from .steps import _run_epoch
 from .validation import validation_metrics
@@ -82,12 +83,15 @@ def resume_config(out: str | os.PathLike, overrides: dict | None = None) -> Trai
 
 def train(config: TrainConfig, out: str | os.PathLike, *, resume: bool = False,
           overwrite: bool = False, stop_after: int | None = None,
-          progress: bool = False) -> TrainResult:
+          progress: bool = False, log: Log | None = None) -> TrainResult:
     """Train (or with ``resume``, continue RUN's last.pt) up to ``config.epochs`` epochs.
 
     ``stop_after`` ends this invocation after that epoch while keeping the schedule of
     ``config.epochs`` (a time-boxed job; ``resume`` later continues on the same curve).
-    Raises InputError for unusable data or settings and NonFiniteLoss if the loss diverges.
+    ``progress``: progress bars (a terminal); ``log``: called with one line as each stage
+    starts and as each epoch ends (:mod:`g2cl.train.stages`), on rank 0; None: quiet.
+    Raises InputError for unusable data or settings (memory that runs out in a stage too) and
+    NonFiniteLoss if the loss diverges.
     """
     out = Path(out)
     ranks = start_processes(config.device)
@@ -105,9 +109,11 @@ def train(config: TrainConfig, out: str | os.PathLike, *, resume: bool = False,
 
             if ranks.is_main and not resume:  # the cheap refusal, before reading any data
                 with _naming_resume(out):
-                    check_destination(out, inputs, overwrite=overwrite)
+                    check_destination(out, inputs, overwrite=overwrite, command="g2cl train",
+                                      in_place=True)
             return _train(config, out, ranks, resume=resume, stop_after=stop_after,
-                          progress=progress and ranks.is_main, claim=claim)
+                          progress=progress and ranks.is_main, claim=claim,
+                          log=log if ranks.is_main else None)
     finally:
         if ranks.world_size > 1 and dist.is_initialized():
             dist.destroy_process_group()
@@ -123,29 +129,38 @@ def _naming_resume(out: Path):
                            arguments={"resume": "resume=True"}) from None
 
 
-def _train(config, out: Path, ranks: Ranks, *, resume, stop_after, progress, claim):
+def _train(config, out: Path, ranks: Ranks, *, resume, stop_after, progress, claim, log):
     check_world_size(config, ranks.world_size)
     if not config.index:
         raise InputError(None, "no index given ({index})", arguments={"index": "index="})
-    checkpoint = load_checkpoint(out / LAST) if resume else None
-    trainer = _prepare(config, out, ranks, resume=resume, progress=progress, claim=claim)
-    state = _start(trainer, checkpoint, progress)
+    checkpoint = None
+    if resume:
+        with stage(f"reading the checkpoint {out / LAST}", log):
+            checkpoint = load_checkpoint(out / LAST)
+    trainer = _prepare(config, out, ranks, resume=resume, progress=progress, claim=claim,
+                       log=log)
+    state = _start(trainer, checkpoint, progress, log)
     last_epoch = min(config.epochs, stop_after) if stop_after is not None else config.epochs
     for epoch in range(state.epoch + 1, last_epoch + 1):
-        row = _run_epoch(trainer, epoch, progress)
-        _end_epoch(trainer, state, row, final=epoch == last_epoch, progress=progress)
+        steps = len(trainer.tables.train_rows) // trainer.locations_per_batch
+        with stage(f"epoch {epoch} of {config.epochs}: {steps} steps of {config.batch_size} "
+                   "pairs", log, sized=True):
+            row = _run_epoch(trainer, epoch, progress)
+        _end_epoch(trainer, state, row, final=epoch == last_epoch, progress=progress, log=log)
     return TrainResult(out=out, encoder=trainer.encoder, history=state.history,
                        best_epoch=state.best_epoch)
 
 
-def _prepare(config: TrainConfig, out: Path, ranks: Ranks, *, resume, progress, claim) -> Trainer:
+def _prepare(config: TrainConfig, out: Path, ranks: Ranks, *, resume, progress, claim,
+             log) -> Trainer:
     """The data (pairs, neighbours, the decoded-image cache), the model, the optimiser, the
     schedule and mixed precision; the run folder is claimed once the data checks passed."""
     device = ranks.device
     seed_everything(config.seed)
-    index = read_index(config.index)
-    tables = pair_tables(index, config)
-    neighbour_index, neighbour_distance_m = neighbour_tensors(index)
+    with stage(f"reading the index {config.index}", log):
+        index = read_index(config.index)
+        tables = pair_tables(index, config)
+        neighbour_index, neighbour_distance_m = neighbour_tensors(index)
     locations_per_batch = config.batch_size // config.pairs_per_location
     steps_per_epoch = len(tables.train_rows) // locations_per_batch
     if steps_per_epoch == 0:
@@ -153,21 +168,12 @@ def _prepare(config: TrainConfig, out: Path, ranks: Ranks, *, resume, progress, 
                          f"{locations_per_batch} training locations, the index has "
                          f"{len(tables.train_rows)}; lower {{batch_size}}",
                          arguments={"batch_size": "batch_size"})
-    encoder = encoder_from_config(config, weights="random" if resume else None).to(device)
-    image_size = config.image_size or encoder.input_size
-    cache_dir = Path(config.cache_dir) if config.cache_dir else out / "cache"
+    weights = "random" if resume else config.weights  # a resumed run's are in its checkpoint
+    with stage(f"building the encoder ({config.backbone}, weights {weights})", log):
+        encoder = encoder_from_config(config, weights="random" if resume else None).to(device)
     claim()
-    if ranks.is_main:
-        if not resume:
-            for stale in (LAST, BEST, METRICS_FILE):
-                (out / stale).unlink(missing_ok=True)
-        save_config(config, out / CONFIG_FILE)
-        cache = build_image_cache(tables.images, image_size, cache_dir, headings=tables.headings,
-                                  workers=config.workers, progress=progress)
-    ranks.barrier()
-    if not ranks.is_main:
-        cache = build_image_cache(tables.images, image_size, cache_dir, headings=tables.headings,
-                                  workers=config.workers)
+    cache = _image_cache(config, tables, config.image_size or encoder.input_size, out, ranks,
+                         resume=resume, progress=progress, log=log)
     loss_neighbours = None
     if uses_neighbours(config):
         loss_neighbours = (torch.from_numpy(neighbour_index).to(device),
@@ -193,33 +199,53 @@ def _prepare(config: TrainConfig, out: Path, ranks: Ranks, *, resume, progress, 
                    local_pairs, validating, metric_columns(config, validating))
 
 
-def _start(trainer: Trainer, checkpoint: dict | None, progress: bool) -> Progress:
+def _image_cache(config: TrainConfig, tables, image_size: int, out: Path, ranks: Ranks, *,
+                 resume: bool, progress: bool, log) -> np.ndarray:
+    """Rank 0 writes the run's config and decodes the images into the cache (unless a cache of
+    them is there), then the other ranks read it."""
+    cache_dir = Path(config.cache_dir) if config.cache_dir else out / "cache"
+    if ranks.is_main:
+        if not resume:
+            for stale in (LAST, BEST, METRICS_FILE):
+                (out / stale).unlink(missing_ok=True)
+        save_config(config, out / CONFIG_FILE)
+        with stage(f"the decoded-image cache: {len(tables.images):,} images at {image_size} px "
+                   f"in {cache_dir}", log):
+            cache = build_image_cache(tables.images, image_size, cache_dir,
+                                      headings=tables.headings, workers=config.workers,
+                                      progress=progress)
+    ranks.barrier()
+    if not ranks.is_main:
+        cache = build_image_cache(tables.images, image_size, cache_dir, headings=tables.headings,
+                                  workers=config.workers)
+    return cache
+
+
+def _start(trainer: Trainer, checkpoint: dict | None, progress: bool, log) -> Progress:
     """A resumed run's state from its checkpoint; a new run's epoch 0 (the untrained encoder,
     the baseline training must beat) when it validates."""
     state = Progress()
     ranks = trainer.ranks
     metrics_path = trainer.out / METRICS_FILE
     if checkpoint is not None:
-        trainer.encoder.load_state_dict(checkpoint["model"])
-        trainer.optimizer.load_state_dict(checkpoint["optimizer"])
-        trainer.scheduler.load_state_dict(checkpoint["scheduler"])
-        if trainer.scaler is not None and checkpoint["scaler"] is not None:
-            trainer.scaler.load_state_dict(checkpoint["scaler"])
-        restore_rng_state(checkpoint["rng_state"])
+        restore_training(checkpoint, trainer.encoder, trainer.optimizer, trainer.scheduler,
+                         trainer.scaler)
         state.epoch = checkpoint["epoch"]
         state.best_score = checkpoint["metrics"].get("best_score")
         state.best_epoch = checkpoint["metrics"].get("best_epoch")
         state.history = read_metrics(metrics_path, state.epoch) if ranks.is_main else []
     elif ranks.is_main and trainer.validating:
-        state.history.append({"epoch": 0, **validation_metrics(
-            trainer.encoder, trainer.tables, trainer.cache, ranks.device, progress)})
+        with stage("validating the untrained encoder (epoch 0)", log):
+            state.history.append({"epoch": 0, **validation_metrics(
+                trainer.encoder, trainer.tables, trainer.cache, ranks.device, progress)})
     if ranks.is_main:
         write_metrics(metrics_path, trainer.columns, state.history)
     ranks.barrier()
     return state
 
 
-def _end_epoch(trainer: Trainer, state: Progress, row: dict, *, final: bool, progress: bool) -> None:
+def _end_epoch(trainer: Trainer, state: Progress, row: dict, *, final: bool, progress: bool,
+               log=None) -> None:
     """Rank 0 validates when due, keeps the best score, and writes last.pt (best.pt when the
     validation score improved) and metrics.csv.
 
@@ -230,8 +256,9 @@ def _end_epoch(trainer: Trainer, state: Progress, row: dict, *, final: bool, pro
     validating = trainer.validating and (epoch % config.val_every == 0 or final)
     if ranks.is_main:
         if validating:
-            row.update(validation_metrics(trainer.encoder, trainer.tables, trainer.cache,
-                                          ranks.device, progress))
+            with stage(f"validating epoch {epoch}", log):
+                row.update(validation_metrics(trainer.encoder, trainer.tables, trainer.cache,
+                                              ranks.device, progress))
         score = (row["val_recall_1"], row["val_sdm_1"]) if validating else None
         improved = score is not None and (state.best_score is None
                                           or tuple(score) > tuple(state.best_score))
@@ -246,8 +273,8 @@ def _end_epoch(trainer: Trainer, state: Progress, row: dict, *, final: bool, pro
             save_checkpoint(trainer.out / BEST, **saved)
         state.history.append(row)
         write_metrics(trainer.out / METRICS_FILE, trainer.columns, state.history)
-        if progress:
-            tqdm.write(_summary(row))
+        if log is not None:
+            log(_summary(row))
     state.epoch = epoch
     ranks.barrier()
 

@@ -43,12 +43,30 @@ class LazyGroup(click.Group):
         module, attribute = spec.split(":")
         return getattr(importlib.import_module(module), attribute)
 
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        from ..errors import InputError
+        from ..ownership import refuse_special_arguments
+
+        try:
+            refuse_special_arguments(args)
+        except InputError as exc:
+            raise click.ClickException(str(exc)) from None
+        return super().parse_args(ctx, args)
+
     def invoke(self, ctx: click.Context) -> Any:
+        from .. import journal
+
         # SIGTERM (a scheduler, `kill`) unwinds like Ctrl-C, so temporary files are removed.
-        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
-            signal.signal(signal.SIGTERM, _interrupt)
+        catch_signals()
+        journal.begin()
         try:
             return super().invoke(ctx)
+        except KeyboardInterrupt:
+            finished = interrupted_after()
+            if finished is None:
+                raise
+            click.echo(finished, err=True)
+            ctx.exit(0)
         except click.MissingParameter:
             raise
         except click.BadParameter as exc:
@@ -71,8 +89,31 @@ class LazyGroup(click.Group):
             raise click.ClickException(message) from exc
 
 
+def catch_signals() -> None:
+    """SIGTERM and SIGINT unwind as KeyboardInterrupt, noting first what was being written."""
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _interrupt)
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _interrupt)
+
+
 def _interrupt(signum, frame):
+    from .. import journal
+    from ..locks import held
+
+    journal.signalled(held())
     raise KeyboardInterrupt
+
+
+def interrupted_after() -> str | None:
+    """What to say of a signal that came once the command's output was complete (None: it came
+    before, and the command failed)."""
+    from .. import journal
+
+    finished = journal.complete()
+    if finished is None:
+        return None
+    return f"{finished}: complete (interrupted after it was written; nothing to run again)"
 
 
 @click.group(cls=LazyGroup, commands_spec=COMMANDS)

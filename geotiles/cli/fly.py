@@ -26,12 +26,19 @@ from .settings import pop_settings, setting_options
 @options.epoch
 @setting_options(FlightConfig, ["seed"])
 @options.overwrite
+@options.force
 def fly(ortho: Path, directory: Path, size: tuple[int, int], nodata: float | None, epoch: str | None,
-        overwrite: bool, **settings: Any) -> None:
-    """Render FLIGHTS flights over the dataset OUT from ORTHO and index their frames."""
+        overwrite: bool, force: bool, **settings: Any) -> None:
+    """Render FLIGHTS flights over the dataset OUT from ORTHO and index their frames.
+
+    A survey wider than the dataset's locations stops before anything is drawn; so does a plan
+    of more than 100,000 frames a flight or 1,000,000 in all (a lawnmower has its path length
+    / (--speed x --interval) frames), or larger than the free disk, unless --force.
+    """
     from ..flight import fly as run_fly
 
     config = FlightConfig(**pop_settings(FlightConfig, settings), width_px=size[0], height_px=size[1])
-    report = run_fly(ortho, directory, config, nodata=nodata, epoch=epoch, overwrite=overwrite)
+    report = run_fly(ortho, directory, config, nodata=nodata, epoch=epoch, overwrite=overwrite,
+                     force=force)
     click.echo(f"{report.flights} flight(s), {report.frames} frames written to "
                f"{report.output_dir}", err=True)

@@ -19,7 +19,7 @@ overwrite = click.option(
 )
 workers = click.option(
     "--workers", type=click.IntRange(min=1), default=1, show_default=True,
-    help="Worker processes.",
+    help="Worker processes (more than this machine's cores only with --force).",
 )
 
 
@@ -37,10 +37,11 @@ class FiniteFloat(click.FloatRange):
         return "finite" if self.min is None and self.max is None else super()._describe_range()
 
     def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> float:
-        number = super().convert(value, param, ctx)
+        # Finite first: "inf is not a finite number" says more than "inf is not in 0<x<=10".
+        number = click.FLOAT.convert(value, param, ctx)
         if not math.isfinite(number):
             self.fail(f"{value!r} is not a finite number", param, ctx)
-        return number
+        return super().convert(number, param, ctx)
 
 
 def finite(min: float | None = None, max: float | None = None, *, min_open: bool = False,
@@ -71,7 +72,8 @@ epoch = click.option(
 )
 force = click.option(
     "--force", is_flag=True,
-    help="Go ahead although the plan is past the sane size or the estimated free disk.",
+    help="Go ahead although the plan is past the sane size or the estimated free disk, or "
+         "asks for more worker processes than this machine has cores.",
 )
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 
+from ..limits import MAX_EARTH_DISTANCE_M
 from . import options
 
 
@@ -14,7 +15,7 @@ from . import options
     help="Dataset directory (made by `geotiles cut`) whose index the photos join.",
 )
 @click.option(
-    "--max-offset", type=options.finite(min=0), default=None,
+    "--max-offset", type=options.finite(0, MAX_EARTH_DISTANCE_M), default=None,
     help="Refuse a photo farther than this many metres from every location "
          "[default: twice the locations' median spacing, at least 50 m].",
 )

@@ -30,8 +30,10 @@ from .settings import pop_settings, setting_options
 def simulate(ortho: Path, directory: Path, size: tuple[int, int], nodata: float | None, epoch: str | None,
              workers: int, overwrite: bool, force: bool, quiet: bool, **settings: Any) -> None:
     """Render what a nadir UAV camera would see over every location of OUT from ORTHO."""
+    from ..limits import check_workers
     from ..simulate import simulate as run_simulate
 
+    check_workers(workers, force=force)
     config = SimulateConfig(**pop_settings(SimulateConfig, settings), width_px=size[0], height_px=size[1])
     report = run_simulate(
         ortho, directory, config, nodata=nodata, epoch=epoch, overwrite=overwrite, force=force,

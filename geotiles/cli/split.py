@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 
+from ..limits import MAX_GROUND_M, MAX_SEED
 from . import options
 
 
@@ -14,12 +15,12 @@ from . import options
     help="Share of all locations to put in test (whole blocks, so approximately).",
 )
 @click.option(
-    "--buffer", "buffer_m", type=options.finite(min=0), required=True,
+    "--buffer", "buffer_m", type=options.finite(0, MAX_GROUND_M), required=True,
     help="Metres: other locations whose centre is closer than this to a test centre are set "
     "aside as 'buffer' (neither train nor query).",
 )
 @click.option(
-    "--block", "block_m", type=options.finite(min=0, min_open=True), default=None,
+    "--block", "block_m", type=options.finite(0, MAX_GROUND_M, min_open=True), default=None,
     help="Side of the square blocks in metres [default: a fifth of the region's longest "
     "side, at least the buffer].",
 )
@@ -28,7 +29,8 @@ from . import options
     help="Share of all locations to put in 'val' blocks, apart from test and train by the "
     "buffer: the queries g2cl train validates on (best.pt), never the test views.",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Which blocks go to test.")
+@click.option("--seed", type=click.IntRange(0, MAX_SEED), default=0, show_default=True,
+              help="Which blocks go to test.")
 @options.overwrite
 def split(directory: str, test_fraction: float, buffer_m: float, block_m: float | None, val_fraction: float,
           seed: int, overwrite: bool) -> None:

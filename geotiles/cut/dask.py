@@ -45,6 +45,7 @@ from tqdm import tqdm
 
 from .. import __version__
 from ..errors import InputError
+from ..limits import check_workers
 from ..outputs import check_destination, locked, staged_folder
 from ..timing import StageTimes
 from .index_rows import TileRow, tile_path
@@ -98,29 +99,32 @@ def plan_digest(plan: Plan) -> str:
     return hashlib.sha256(json.dumps(facts, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def parse_dask(dask: str) -> int | str:
-    """``local`` (a worker per core), ``local:N``, or a scheduler address (kept as given)."""
+def parse_dask(dask: str, *, force: bool = False) -> int | str:
+    """``local`` (a worker per core), ``local:N``, or a scheduler address (kept as given). A
+    local cluster of more workers than cores is refused unless ``force``."""
     if dask == "local":
         return os.cpu_count() or 1
     if dask.startswith("local:"):
         count = dask.removeprefix("local:")
         if not count.isdigit() or int(count) < 1:
             raise InputError(dask, "a local cluster is local:N, N a whole number of workers >= 1")
+        check_workers(int(count), force=force, what="a local cluster", path=dask)
         return int(count)
     return dask
 
 
 @contextmanager
-def dask_client(dask: str | Client) -> Iterator[Client]:
+def dask_client(dask: str | Client, *, force: bool = False) -> Iterator[Client]:
     """A distributed Client for ``dask``: a Client (used as it is), ``local[:N]`` (a LocalCluster
-    of N one-thread worker processes, closed at the end) or a scheduler's address."""
+    of N one-thread worker processes, closed at the end; more than the cores only with
+    ``force``) or a scheduler's address."""
     from dask import config as dask_config
     from distributed import Client, LocalCluster
 
     if isinstance(dask, Client):
         yield dask
         return
-    target = parse_dask(dask)
+    target = parse_dask(dask, force=force)
     if isinstance(target, int):
         with dask_config.set(LOCAL_WORKER_CONFIG), LocalCluster(
                 n_workers=target, threads_per_worker=1, processes=True,
@@ -194,7 +198,9 @@ def cut_on_dask(rasters: Iterable[str | os.PathLike], out: str | os.PathLike, op
 
     times = times or StageTimes()
     rasters = list(rasters)
-    out = check_destination(out, rasters, overwrite=overwrite)
+    if isinstance(dask, str):
+        parse_dask(dask, force=force)  # a malformed or oversized local cluster fails at once
+    out = check_destination(out, rasters, overwrite=overwrite, command="geotiles cut")
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_BYTES):
         with times.stage("plan"):
             plan = plan_cut(rasters, options)
@@ -202,7 +208,7 @@ def cut_on_dask(rasters: Iterable[str | os.PathLike], out: str | os.PathLike, op
         digest = plan_digest(plan)
         shards = shard_folder(out)
         with locked(out):
-            with dask_client(dask) as client:
+            with dask_client(dask, force=force) as client:
                 workers = max(1, sum(client.nthreads().values()))
                 units = work_units(plan, workers)
                 names = [f"{digest}-{unit.name}" for unit in units]

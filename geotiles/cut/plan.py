@@ -13,7 +13,7 @@ from pyproj import CRS, Transformer
 
 from ..errors import InputError
 from ..grid import LocationGrid, grid_over, region_crs, to_ground
-from ..limits import MAX_PLANNED_TILES, MAX_SCALES, MAX_TILE_PX
+from ..limits import MAX_GROUND_M, MAX_PLANNED_TILES, MAX_SCALES, MAX_TILE_PX
 from ..outputs import free_disk_bytes
 from ..raster import RasterSource, open_source, valid_pixel_bounds
 from ..settings import check_settings, setting
@@ -26,6 +26,8 @@ CHUNK_BUFFER_PX = 2048
 # Largest side (in full-resolution source pixels) of a chunk's window, decoded at once in memory:
 # 8192 px of 3 bands and a mask are 270 MB, which bounds the memory of a very fine raster.
 CHUNK_SOURCE_PX = 8192
+# Past this, the largest of 12 scales is 10^12 times the smallest: a typo, not a pyramid.
+MAX_SCALE_RATIO = 10.0
 
 
 @dataclass(frozen=True)
@@ -35,11 +37,13 @@ class CutOptions:
 
     scales: int = setting(3, "Number of scales.", low=1, high=MAX_SCALES)
     spacing_m: float = setting(20.0, "Ground distance between neighbouring locations (DenseUAV: 20).",
-                               unit="m", low=0, low_open=True, flag="--spacing")
+                               unit="m", low=0, low_open=True, high=MAX_GROUND_M, flag="--spacing")
+    # A footprint larger than the raster is refused by the plan, which says by how much.
     size_m: float = setting(100.0, "Ground footprint of the smallest scale.", unit="m", low=0,
-                            low_open=True, flag="--size")
+                            low_open=True, high=10 * MAX_GROUND_M, flag="--size")
     scale_ratio: float = setting(1.2, "Footprint of scale s is size * ratio**s (DenseUAV's "
-                                      "640:768:896 px crops: 1.2).", low=0, low_open=True)
+                                      "640:768:896 px crops: 1.2).", low=0, low_open=True,
+                                 high=MAX_SCALE_RATIO)
     tile_px: int = setting(256, "Output image side.", unit="px", low=8, high=MAX_TILE_PX)
     nodata: float | None = setting(None, "Sample value that marks empty areas in files that "
                                          "carry no nodata tag (e.g. 0).")

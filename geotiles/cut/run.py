@@ -167,7 +167,7 @@ def cut(rasters: Iterable[str | os.PathLike], out: str | os.PathLike, options: C
 
 def _cut(rasters, out: Path, options: CutOptions, workers: int, overwrite: bool, force: bool,
          progress: bool, times: StageTimes) -> Path:
-    check_destination(out, rasters, overwrite=overwrite)  # before minutes of planning
+    check_destination(out, rasters, overwrite=overwrite, command="geotiles cut")  # before planning
     with times.stage("plan"):
         plan = plan_cut(rasters, options)
     check_plan(plan, out, force=force)

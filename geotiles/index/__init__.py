@@ -22,11 +22,15 @@ sees half an index and an interrupted command leaves the previous index intact.
 
 An index of at least :data:`PARQUET_MIN_ROWS` locations and tiles also gets a GeoParquet copy
 of ``locations`` and ``tiles`` in ``index.parquet/``, which readers use where it matches the
+GeoPackage (:mod:`geotiles.index_parquet`).
 
-The modules: :mod:`.schema` (the columns, :class:`Index`), :mod:`.read`, :mod:`.write` and
-:mod:`.neighbour_layer` (the stored form of the neighbours); every name is importable from here.
+The modules: :mod:`.schema` (the columns, :class:`Index`), :mod:`.read`, :mod:`.validate` (what
+a read checks), :mod:`.write`, :mod:`.neighbour_layer` (the stored form of the neighbours) and
+:mod:`.digest` (a digest of some rows, which galleries record); every name is importable from
+here.
 """
 
+from .digest import rows_digest
 from .neighbour_layer import large_strings, neighbour_sets
 from .read import read_index, read_index_meta, read_locations
 from .schema import (
@@ -50,5 +54,6 @@ __all__ = [
     "CRS", "IMAGE_ROOTS", "INDEX_FILE", "LOCATION_COLUMNS", "NEIGHBOUR_COLUMNS", "NEIGHBOUR_SETS",
     "NEIGHBOURS", "PARQUET_MIN_ROWS", "TILE_COLUMNS", "UNSYNCED_OPTION", "Index", "index_path",
     "large_strings", "make_locations", "make_tiles", "neighbour_sets", "read_index",
-    "read_index_meta", "read_locations", "update_index", "with_tiles_replaced", "write_index",
+    "read_index_meta", "read_locations", "rows_digest", "update_index", "with_tiles_replaced",
+    "write_index",
 ]

@@ -4,12 +4,12 @@ metadata or its locations. Layers come from the Parquet copy where it matches th
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import geopandas as gpd
 import pandas as pd
+import pyarrow as pa
 import pyogrio
 
 from ..errors import InputError
@@ -23,9 +23,9 @@ from .schema import (
     NEIGHBOURS,
     TILE_COLUMNS,
     Index,
-    _conform,
     index_path,
 )
+from .validate import check_locations, check_neighbours, check_tiles, conformed, parsed_meta
 
 
 def _read_layer(path: Path, name: str, spatial: bool) -> pd.DataFrame:
@@ -55,9 +55,16 @@ def _existing_gpkg(directory: str | os.PathLike) -> Path:
 
 
 def _stored_meta(path: Path) -> dict:
-    """The ``metadata`` layer as stored, with the digests of the Parquet copies."""
+    """The ``metadata`` layer as stored, with the digests of the Parquet copies (dropped where
+    an edit left them other than a mapping of layers to digests: the GeoPackage is then read)."""
     rows = _read_layer(path, "metadata", spatial=False)
-    return {k: json.loads(v) for k, v in zip(rows["key"], rows["value"])}
+    if "key" not in rows.columns or "value" not in rows.columns:
+        raise InputError(path, "metadata lacks its key and value columns")
+    meta = parsed_meta(rows["key"], rows["value"], path)
+    copies = meta.get(COPY_KEY, {})
+    if not isinstance(copies, dict) or not all(isinstance(v, str) for v in copies.values()):
+        meta.pop(COPY_KEY)
+    return meta
 
 
 def read_index_meta(path: str | os.PathLike) -> dict:
@@ -74,15 +81,23 @@ def read_locations(directory: str | os.PathLike) -> pd.DataFrame:
     try:
         copies = matching_copies(path, _stored_meta(path).get(COPY_KEY, {}))
         frame = _layer(path, "locations", False, copies)
+    except InputError:
+        raise
     except Exception as exc:  # pyogrio raises its own DataSourceError subclasses
         raise InputError(path, f"not a readable GeoPackage ({exc})") from exc
-    return _conform(frame, LOCATION_COLUMNS)
+    frame = conformed(frame, LOCATION_COLUMNS, "locations", path)
+    check_locations(frame, path)
+    return frame
 
 
 def _layer(path: Path, name: str, geometry: bool, copies: dict) -> pd.DataFrame:
-    """A layer from its Parquet copy where that matches the GeoPackage, else from the GeoPackage."""
+    """A layer from its Parquet copy where that matches the GeoPackage, else from the GeoPackage
+    (also where the copy's stamp matches and its data does not read: the copy only saves time)."""
     if name in copies:
-        return read_copy(path, name, geometry)
+        try:
+            return read_copy(path, name, geometry)
+        except (OSError, pa.ArrowException):
+            pass
     return _read_layer(path, name, spatial=geometry)
 
 
@@ -95,6 +110,8 @@ def read_index(directory: str | os.PathLike, *, geometry: bool = True,
     at millions of tiles would otherwise spend most of the read decoding polygons.
     ``neighbours=False`` leaves ``Index.neighbours`` None. Layers come from the Parquet copy
     where it matches the GeoPackage (:mod:`geotiles.index_parquet`); the frames are the same.
+    What the tools depend on is checked (:mod:`geotiles.index.validate`): an index another
+    program edited into nonsense is one InputError naming the layer, column and row.
     """
     path = _existing_gpkg(directory)
     try:
@@ -106,11 +123,14 @@ def read_index(directory: str | os.PathLike, *, geometry: bool = True,
         raise InputError(path, f"index lacks the layer(s) {', '.join(sorted(missing))}")
     meta = _stored_meta(path)
     copies = matching_copies(path, meta.pop(COPY_KEY, {}))
-    locations = _conform(_layer(path, "locations", geometry, copies), LOCATION_COLUMNS)
-    tiles = _conform(_layer(path, "tiles", geometry, copies), TILE_COLUMNS)
+    locations = conformed(_layer(path, "locations", geometry, copies), LOCATION_COLUMNS,
+                          "locations", path)
+    tiles = conformed(_layer(path, "tiles", geometry, copies), TILE_COLUMNS, "tiles", path)
+    check_tiles(tiles, check_locations(locations, path), path)
     table = _read_neighbours(path, names, copies) if neighbours else None
     if table is not None:
-        table = _conform(table, NEIGHBOUR_COLUMNS)
+        table = conformed(table, NEIGHBOUR_COLUMNS, "neighbours", path)
+        check_neighbours(table, path)
     if geometry:
         locations = gpd.GeoDataFrame(locations, geometry="geometry", crs=CRS)
         tiles = gpd.GeoDataFrame(tiles, geometry="geometry", crs=CRS)

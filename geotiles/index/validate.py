@@ -1,0 +1,251 @@
+"""What an index read back must hold before any tool uses it, checked in one place.
+
+An index is data that other programs may have edited (QGIS, ogr2ogr, sqlite3, a script), so
+every reader (:func:`geotiles.index.read_index`, :func:`geotiles.index.read_locations`) checks
+what the tools depend on and refuses the first fault in one :class:`InputError` naming the
+GeoPackage, the layer and column, the value and the row (``locations.lon: 200 is outside
+[-180, 180] (location r0003c0004)``), instead of computing neighbours 10,000 km away from it:
+
+- the columns every reader needs are there (:data:`REQUIRED`; the others are optional and
+  filled in for older indexes, :func:`geotiles.index.schema._conform`) and convert to their
+  types;
+- locations: ids non-empty and unique, lon in [-180, 180], lat in [-90, 90], both finite;
+- tiles: ids non-empty and unique, each naming a known location, a platform of
+  :data:`PLATFORMS`; where present (null is "not known"), finite numbers in
+  the ranges of :data:`TILE_RANGES`; the frames of a flight (``sequence_id`` set) numbered
+  once each, with finite times that do not run backwards;
+- neighbours: ranks from 1, finite distances of at least 0 m (that the ids name locations of
+  the index is checked where they are used, :func:`geotiles.neighbours.neighbour_tensors`:
+  a 16M-row membership test would cost more than the rest together);
+- metadata: every value JSON, the recorded image folders a list of paths.
+
+Every check is a few numpy or Arrow operations over whole columns: at 1M locations and 3M tiles
+they cost a small share of the read (benchmarks/results/validate.md). Where tile images may lie
+is checked when one is opened (:meth:`geotiles.index.schema.Index.image_path`). Text read from
+the index (ids) is quoted, cut short, never run.
+
+Not caught: a number replaced by text in SQLite's untyped columns reads as 0 through GDAL, which
+is a valid longitude; an edit made to the GeoPackage with plain SQLite, which GDAL's
+``last_change`` does not see, is not seen by readers of the Parquet copy either
+(:mod:`geotiles.index_parquet`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from ..errors import InputError
+from ..limits import MAX_ALTITUDE_M
+from .schema import IMAGE_ROOTS, _conform
+
+REQUIRED = {
+    "locations": ("location_id", "lon", "lat"),
+    "tiles": ("tile_id", "location_id", "platform"),
+    "neighbours": ("location_id", "rank", "neighbour_id", "distance_m"),
+}
+PLATFORMS = ("satellite", "uav")
+LOCATION_RANGES = {"lon": (-180.0, 180.0), "lat": (-90.0, 90.0)}
+# Where present: null is "not known" (a satellite tile's heading, an older index's centre).
+TILE_RANGES = {
+    "lon": (-180.0, 180.0),
+    "lat": (-90.0, 90.0),
+    "heading_deg": (-360.0, 360.0),
+    "altitude_m": (0.0, MAX_ALTITUDE_M),
+    "gsd_m": (0.0, 100_000.0),
+    "nodata_fraction": (0.0, 1.0),
+    "scale": (0.0, 1e9),
+    "time_s": (0.0, 1e9),
+}
+QUOTED = 40  # characters of an id quoted in a message
+
+
+def _quoted(value: object) -> str:
+    text = str(value)
+    return repr(text if len(text) <= QUOTED else text[:QUOTED] + "...")
+
+
+def _number(value: object) -> str:
+    return "null" if pd.isna(value) else f"{float(value):g}"
+
+
+def conformed(frame: pd.DataFrame, columns: dict, layer: str, path: Path) -> pd.DataFrame:
+    """``frame`` with the schema's columns and types (:func:`_conform`), once its required
+    columns are known to be there; a column whose values do not convert is an InputError."""
+    missing = [name for name in REQUIRED[layer] if name not in frame.columns]
+    if missing:
+        raise InputError(path, f"{layer} lacks the column {missing[0]}, which every reader needs")
+    try:
+        return _conform(frame, columns)
+    except (ValueError, TypeError):
+        pass
+    for name, kind in columns.items():  # which column did not convert
+        if name in frame.columns and kind is not str:
+            try:
+                frame[name].astype(kind)
+            except (ValueError, TypeError):
+                what = "numbers" if kind is float else "whole numbers"
+                raise InputError(path, f"{layer}.{name}: holds values that are not {what}") from None
+    raise InputError(path, f"{layer}: columns of the wrong types")
+
+
+def _arrow(values: pd.Series) -> pa.Array | pa.ChunkedArray:
+    """A str column as Arrow, without a copy where pandas keeps it in Arrow already."""
+    return pa.array(values if values.dtype != object else values.astype(str), pa.large_string())
+
+
+def _first(mask: pa.Array | pa.ChunkedArray | np.ndarray) -> int | None:
+    """The first row where ``mask`` is true, or None (Arrow masks stay in Arrow: no copy)."""
+    if isinstance(mask, np.ndarray):
+        rows = np.flatnonzero(mask)
+        return int(rows[0]) if len(rows) else None
+    return pc.index(mask, True).as_py() if pc.any(mask).as_py() else None
+
+
+def _ascending(text: pa.Array | pa.ChunkedArray) -> bool:
+    """Whether every value sorts after the one before: then no two are equal. Writers of this
+    package write ids in order (a grid's row-major ids), and comparing neighbours costs a
+    hundredth of a hash table's build (benchmarks/results/validate.md)."""
+    return len(text) < 2 or pc.all(pc.less(text[:-1], text[1:])).as_py()
+
+
+def _check_ids(values: pd.Series, layer: str, column: str, path: Path) -> pa.Array | pa.ChunkedArray:
+    """Ids non-empty and unique; returns them as Arrow (for the membership test of tiles)."""
+    ids = _arrow(values)
+    empty = _first(pc.equal(ids, ""))
+    if empty is not None:
+        raise InputError(path, f"{layer}.{column}: empty in row {empty + 1}")
+    # Otherwise a hash of every id: Arrow's unique, 2x faster than pandas' (which makes Python
+    # strings of them) and than Arrow's count_distinct.
+    if not _ascending(ids) and len(pc.unique(ids)) != len(ids):
+        repeated = values[values.duplicated()].iloc[0]
+        raise InputError(path, f"{layer}.{column}: {_quoted(repeated)} appears more than once")
+    return ids
+
+
+def _check_ranges(frame: pd.DataFrame, ranges: dict, layer: str, label: str, ids: pd.Series,
+                  path: Path, *, required: tuple[str, ...] = ()) -> None:
+    for column, (low, high) in ranges.items():
+        values = frame[column].to_numpy(dtype=np.float64, na_value=np.nan)
+        if len(values) == 0:
+            continue
+        # The extremes first (fmin/fmax skip NaN, an infinity lies past either bound): the
+        # row-by-row mask only for a column that fails.
+        missing = column in required and np.isnan(values.min())
+        lowest, highest = np.fmin.reduce(values), np.fmax.reduce(values)  # NaN where all are
+        if not missing and (np.isnan(lowest) or low <= lowest and highest <= high):
+            continue
+        # NaN compares false both ways: a null is refused only where the column is required.
+        bad = np.isinf(values) | (values < low) | (values > high)
+        if column in required:
+            bad |= np.isnan(values)
+        row = _first(bad)
+        what = "is not a finite number" if not np.isfinite(values[row]) else (
+            f"is outside [{low:g}, {high:g}]")
+        raise InputError(path, f"{layer}.{column}: {_number(values[row])} {what} "
+                               f"({label} {_quoted(ids.iloc[row])})")
+
+
+def check_locations(locations: pd.DataFrame, path: Path) -> pa.Array:
+    """The locations layer (conformed); returns its ids as Arrow."""
+    ids = _check_ids(locations["location_id"], "locations", "location_id", path)
+    _check_ranges(locations, LOCATION_RANGES, "locations", "location", locations["location_id"],
+                  path, required=tuple(LOCATION_RANGES))
+    return ids
+
+
+def check_tiles(tiles: pd.DataFrame, location_ids: pa.Array, path: Path) -> None:
+    """The tiles layer (conformed), against the ids of the locations layer."""
+    tile_ids = tiles["tile_id"]
+    _check_ids(tile_ids, "tiles", "tile_id", path)
+    row = _unknown_location(_arrow(tiles["location_id"]), location_ids)
+    if row is not None:
+        raise InputError(path, f"tiles.location_id: {_quoted(tiles['location_id'].iloc[row])} "
+                               f"is not in the locations layer (tile {_quoted(tile_ids.iloc[row])})")
+    row = _first(pc.invert(pc.is_in(_arrow(tiles["platform"]), value_set=pa.array(PLATFORMS))))
+    if row is not None:
+        raise InputError(path, f"tiles.platform: {_quoted(tiles['platform'].iloc[row])} is not "
+                               f"one of {', '.join(PLATFORMS)} (tile {_quoted(tile_ids.iloc[row])})")
+    _check_ranges(tiles, TILE_RANGES, "tiles", "tile", tile_ids, path)
+    _check_frames(tiles, path)
+
+
+def _unknown_location(named: pa.Array, location_ids: pa.Array) -> int | None:
+    """The first row of ``named`` whose id is not one of ``location_ids``, or None. A location's
+    tiles follow one another, so each run of one id is looked up once; where the runs are the
+    locations themselves, in their order, no lookup is needed."""
+    if len(named) == 0:
+        return None
+    changes = pc.indices_nonzero(pc.not_equal(named[1:], named[:-1])).to_numpy()
+    starts = np.r_[0, changes + 1]
+    runs = named.take(pa.array(starts))
+    if len(runs) == len(location_ids) and pc.all(pc.equal(runs, location_ids)).as_py():
+        return None
+    run = _first(pc.invert(pc.is_in(runs, value_set=location_ids)))
+    return None if run is None else int(starts[run])
+
+
+def _check_frames(tiles: pd.DataFrame, path: Path) -> None:
+    """The frames of flights: each numbered once in its sequence, timed, in time order."""
+    in_flight = pc.not_equal(_arrow(tiles["sequence_id"]), "")
+    if not pc.any(in_flight).as_py():
+        return
+    in_flight = np.asarray(in_flight)
+    frames = tiles.loc[in_flight, ["tile_id", "sequence_id", "frame", "time_s"]]
+    number = frames["frame"].to_numpy(dtype=np.float64, na_value=np.nan)
+    time_s = frames["time_s"].to_numpy(dtype=np.float64, na_value=np.nan)
+    for column, values in (("frame", number), ("time_s", time_s)):
+        row = _first(~np.isfinite(values) | (values < 0))
+        if row is not None:
+            raise InputError(path, f"tiles.{column}: {_number(values[row])} for a frame of flight "
+                                   f"{_quoted(frames['sequence_id'].iloc[row])}, which needs a "
+                                   f"number of at least 0 (tile {_quoted(frames['tile_id'].iloc[row])})")
+    ordered = frames.assign(frame=number).sort_values(["sequence_id", "frame"], kind="stable")
+    same = (ordered["sequence_id"].to_numpy() == np.roll(ordered["sequence_id"].to_numpy(), 1))
+    same[0] = False
+    step = ordered["frame"].to_numpy() - np.roll(ordered["frame"].to_numpy(), 1)
+    back = ordered["time_s"].to_numpy(dtype=np.float64) - np.roll(
+        ordered["time_s"].to_numpy(dtype=np.float64), 1)
+    for problem, mask in (("is numbered twice", same & (step == 0)),
+                          ("is timed before the frame before it", same & (back < 0))):
+        row = _first(mask)
+        if row is not None:
+            raise InputError(path, f"tiles.frame: frame {ordered['frame'].iloc[row]:g} of flight "
+                                   f"{_quoted(ordered['sequence_id'].iloc[row])} {problem} "
+                                   f"(tile {_quoted(ordered['tile_id'].iloc[row])})")
+
+
+def check_neighbours(table: pd.DataFrame, path: Path) -> None:
+    """The neighbour table (conformed, one row per neighbour)."""
+    rank = table["rank"].to_numpy()
+    distance = table["distance_m"].to_numpy(dtype=np.float64)
+    if len(rank) == 0 or (rank.min() >= 1 and distance.min() >= 0 and distance.max() < np.inf):
+        return  # min() is NaN where any distance is: NaN >= 0 is false
+    for column, bad, what in (("rank", rank < 1, "is below 1"),
+                              ("distance_m", ~np.isfinite(distance) | (distance < 0),
+                               "is not a finite distance of at least 0 m")):
+        row = _first(bad)
+        if row is not None:
+            value = rank[row] if column == "rank" else _number(distance[row])
+            raise InputError(path, f"neighbours.{column}: {value} {what} (location "
+                                   f"{_quoted(table['location_id'].iloc[row])})")
+
+
+def parsed_meta(keys: pd.Series, values: pd.Series, path: Path) -> dict:
+    """The ``metadata`` layer's key/value rows as a dict of JSON values, checked."""
+    meta = {}
+    for key, value in zip(keys, values):
+        try:
+            meta[str(key)] = json.loads(value)
+        except (TypeError, ValueError):
+            raise InputError(path, f"metadata.{_quoted(key)}: its value is not JSON") from None
+    roots = meta.get(IMAGE_ROOTS, [])
+    if not isinstance(roots, list) or not all(isinstance(r, str) and r for r in roots):
+        raise InputError(path, f"metadata.{IMAGE_ROOTS}: not a list of folder paths")
+    return meta
+

@@ -1,0 +1,300 @@
+"""Bad input on the command line and in the files that stand for it (issue 31): options without
+bounds, NaN and infinity; a flight's CSV checked like the command line; files that are not
+images; a DenseUAV GPS file whose contents must not be echoed; the pipeline's advice. Every
+case keeps the table's assertions of tests/test_bad_input.py: exit 1 (2 for a usage error), one
+line on stderr naming the problem, no traceback, inputs byte-identical, nothing left behind.
+
+The audit behind the option cases: every numeric option of every `geotiles` and `g2cl` command
+and of the two pipeline scripts has a finite range stated in its --help (the settings
+dataclasses' ``setting(low=, high=)`` where they generate the option); the cases take each
+kind of bound once or more: the range itself, a bound that needs the input (degrade's shift
+against the raster's extent, a survey against the dataset's), a plan past a sane size (fly's
+frames), and the worker count against the machine's cores (--force goes past the last two).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from geotiles.cli import main as geotiles_main
+from tests.test_bad_input import G2, Case, run_case, tree_state, world  # noqa: F401 (a fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+CORES = os.cpu_count() or 1
+
+
+@pytest.fixture(scope="module")
+def extended(world) -> Path:  # noqa: F811 (the imported fixture)
+    """The shared world, with the inputs of these cases beside its own."""
+    into = world / "options"
+    into.mkdir()
+    frames = "path,time_s,heading_deg,altitude_m\n../small/L000_uav_80.jpg,0,0,80\n"
+    (into / "frames_nan.csv").write_text(frames + "../small/L001_uav_80.jpg,1,nan,80\n")
+    (into / "frames_low.csv").write_text(
+        "path,time_s,heading_deg,altitude_m\n../small/L000_uav_80.jpg,0,0,-50\n"
+        "../small/L001_uav_80.jpg,1,0,80\n")
+    (into / "frames_inf.csv").write_text(frames + "../small/L001_uav_80.jpg,inf,0,80\n")
+    (into / "frames_heading.csv").write_text(frames + "../small/L001_uav_80.jpg,1,720,80\n")
+    (into / "not_images").mkdir()
+    (into / "not_images" / "frame.jpg").write_text("a JPEG this is not\n")
+    dense = into / "denseuav_link"
+    (dense / "train" / "drone" / "000000").mkdir(parents=True)
+    (dense / "Dense_GPS_train.txt").symlink_to("/etc/passwd")
+    (dense / "Dense_GPS_test.txt").write_text("")
+    return world
+
+
+ORTHO = lambda w: str(w / "inputs" / "ortho.tif")  # noqa: E731
+DEGRADE = lambda *extra: (lambda w: ["degrade", ORTHO(w), "--out", str(w / "sat.tif"), *extra])  # noqa: E731
+FLY = lambda *extra: (lambda w: ["fly", ORTHO(w), "--out", str(w / "ds"), *extra])  # noqa: E731
+CUT = lambda *extra: (lambda w: ["cut", ORTHO(w), "--out", str(w / "o"), *extra])  # noqa: E731
+SIMULATE = lambda *extra: (lambda w: ["simulate", ORTHO(w), "--out", str(w / "ds"), *extra])  # noqa: E731
+MODEL = lambda w: ["--checkpoint", str(w / "models" / "good.pt")]  # noqa: E731
+TRACK = lambda *extra, frames="timed_frames.csv": (lambda w: [  # noqa: E731
+    "track", *MODEL(w), "--index", str(w / "small"), "--frames", str(w / "inputs" / frames),
+    "--out", str(w / "o"), *extra, *G2])
+FRAMES = lambda name: (lambda w: [  # noqa: E731
+    "track", *MODEL(w), "--index", str(w / "small"), "--frames", str(w / "options" / name),
+    "--out", str(w / "o"), *G2])
+LOCALISE = lambda *extra: (lambda w: [  # noqa: E731
+    "localise", str(w / "small" / "L000_uav_80.jpg"), *MODEL(w), "--gallery",
+    str(w / "galleries" / "good"), "--heading", "0", "--out", str(w / "o.csv"), *extra, *G2])
+EVALUATE = lambda *extra: (lambda w: [  # noqa: E731
+    "evaluate", *MODEL(w), "--index", str(w / "small"), "--out", str(w / "o"), *extra, *G2])
+TRAIN = lambda *extra: (lambda w: [  # noqa: E731
+    "train", "--index", str(w / "small"), "--out", str(w / "o"), "--weights", "random", *extra, *G2])
+HUGE = "1" + "0" * 30  # past any 64-bit integer
+SLOW = (pytest.mark.slow,)
+
+CASES = {
+    # --- degrade: the range, then the bounds that need the raster
+    "degrade/shift 1e9,0": Case("geotiles", DEGRADE("--shift", "1e9,0"),
+                                r"--shift.*1000000000\.0 is not in the range -100000\.0<=x<=100000\.0"),
+    "degrade/shift past the raster's extent": Case(
+        "geotiles", DEGRADE("--shift", "0,400"),
+        r"ortho\.tif: a shift of 0,400 m \(--shift V,V\) moves the image beyond its own 300 x 300 m extent"),
+    "degrade/GSD leaves a few pixels": Case(
+        "geotiles", DEGRADE("--gsd", "100"),
+        r"ortho\.tif: a GSD of 100 m makes a 4 x 4 px output, below 8 a side: lower --gsd"),
+    "degrade/GSD 1e300": Case("geotiles", DEGRADE("--gsd", "1e300"), r"'--gsd'.*0<x<=1000"),
+    "degrade/blur 1e9": Case("geotiles", DEGRADE("--blur", "1e9"), r"'--blur'.*0<=x<=50"),
+    "degrade/noise 1e300": Case("geotiles", DEGRADE("--noise", "1e300"), r"'--noise'.*0<=x<=255"),
+    "degrade/gamma 1e-300": Case("geotiles", DEGRADE("--gamma", "1e-300"), r"'--gamma'.*0\.1<=x<=10"),
+    "degrade/saturation inf": Case("geotiles", DEGRADE("--saturation", "inf"), r"'--saturation'"),
+    "degrade/white balance 1e300": Case("geotiles", DEGRADE("--white-balance", "1e300,1,1"),
+                                        r"'--white-balance'.*0<x<=10"),
+    "degrade/seed past 32 bits": Case("geotiles", DEGRADE("--seed", HUGE), r"'--seed'.*0<=x<=4294967295"),
+    # --- fly: the ranges, a survey that cannot fit, a plan past a sane size
+    "fly/leg length 1e7": Case("geotiles", FLY("--leg-length", "1e7"),
+                               r"'--leg-length'.*10000000\.0 is not in the range 0<x<=100000"),
+    "fly/survey wider than the dataset": Case(
+        "geotiles", FLY("--leg-length", "5000"),
+        r"ds: a survey of 3 leg\(s\) of 5000 m, 25 m apart, spans 5,000 m, wider than the \d+ m the "
+        r"dataset's locations span: .* lower --leg-length, --legs or --leg-spacing"),
+    "fly/interval 1e-300": Case("geotiles", FLY("--interval", "1e-300"),
+                                r"'--interval': 1e-300 is not in the range 0\.01<=x<=3600"),
+    "fly/interval nan": Case("geotiles", FLY("--interval", "nan"), r"'--interval'.*not a finite number"),
+    "fly/a million frames of random paths": Case(
+        "geotiles", FLY("--pattern", "random", "--frames", "100000", "--flights", "100"),
+        r"ds: the plan is 100 flight\(s\) of 100,000 frames .*, about [\d.]+ GB: more than 100,000 "
+        r"frames a flight or 1,000,000 in all; lower --frames, lower --flights, or pass --force"),
+    "fly/a survey of 3 million frames": Case(
+        "geotiles", FLY("--leg-length", "300", "--legs", "10", "--leg-spacing", "1", "--speed", "0.1",
+                        "--interval", "0.01"),
+        r"the plan is 1 flight\(s\) of 3,009,001 frames \(3,009 m each at 0\.1 m/s, a frame every "
+        r"0\.01 s\).*raise --speed or --interval, lower --flights, or pass --force"),
+    "fly/tilt that sees the horizon": Case("geotiles", FLY("--max-tilt", "80"), r"would see the horizon"),
+    "fly/legs 100000": Case("geotiles", FLY("--legs", "100000"), r"'--legs'.*1<=x<=1000"),
+    "fly/speed 1e300": Case("geotiles", FLY("--speed", "1e300"), r"'--speed'.*0\.1<=x<=100"),
+    "fly/flights 1e6": Case("geotiles", FLY("--flights", "1000000"), r"'--flights'.*1<=x<=10000"),
+    "fly/leg direction 1e300": Case("geotiles", FLY("--leg-direction", "1e300"), r"'--leg-direction'"),
+    "fly/altitude noise 1e300": Case("geotiles", FLY("--altitude-noise", "1e300"), r"'--altitude-noise'"),
+    "fly/crab 1e300": Case("geotiles", FLY("--max-crab", "1e300"), r"'--max-crab'.*0<=x<=90"),
+    "fly/seed past 32 bits": Case("geotiles", FLY("--seed", HUGE), r"'--seed'"),
+    # --- workers against the machine's cores
+    "cut/--dask local:100000": Case(
+        "geotiles", CUT("--dask", "local:100000"),
+        rf"local:100000: a local cluster asks for 100,000 worker processes, more than the {CORES} cores "
+        r"of this machine; ask for fewer, or pass --force if you mean it"),
+    "cut/--workers 100000": Case("geotiles", CUT("--workers", "100000"),
+                                 rf"--workers asks for 100,000 worker processes, more than the {CORES} cores"),
+    "cut/scale ratio 1e300": Case("geotiles", CUT("--scale-ratio", "1e300"), r"'--scale-ratio'.*0<x<=10"),
+    "cut/spacing 1e300": Case("geotiles", CUT("--spacing", "1e300"), r"'--spacing'"),
+    "simulate/--workers 100000": Case("geotiles", SIMULATE("--workers", "100000"), r"--workers asks for 100,000"),
+    "simulate/jitter 1e300": Case("geotiles", SIMULATE("--jitter-m", "1e300"), r"'--jitter-m'.*0<=x<=1000"),
+    "simulate/heading 1e300": Case("geotiles", SIMULATE("--heading", "1e300"), r"'--heading'.*-360<=x<=360"),
+    "split/seed -1": Case("geotiles", lambda w: ["split", str(w / "ds"), "--test-fraction", "0.3", "--buffer",
+                                                "20", "--seed", "-1"], r"'--seed': -1 is not in the range"),
+    "split/block 1e300": Case("geotiles", lambda w: ["split", str(w / "ds"), "--test-fraction", "0.3",
+                                                    "--buffer", "20", "--block", "1e300"], r"'--block'"),
+    "photos/max offset 1e300": Case("geotiles", lambda w: ["photos", str(w / "photos" / "far"), "--out",
+                                                          str(w / "ds"), "--max-offset", "1e300"],
+                                    r"'--max-offset'"),
+    # --- a flight's CSV, checked as the command line is
+    "track/CSV heading NaN": Case("g2cl", FRAMES("frames_nan.csv"),
+                                  r"frames_nan\.csv: column heading_deg has a value that is not a finite "
+                                  r"number on line 3"),
+    "track/CSV altitude -50": Case("g2cl", FRAMES("frames_low.csv"),
+                                   r"frames_low\.csv: column altitude_m has -50 on line 2, outside > 0 and "
+                                   r"<= 10000 m"),
+    "track/CSV time inf": Case("g2cl", FRAMES("frames_inf.csv"),
+                               r"frames_inf\.csv: column time_s has a value that is not a finite number on line 3"),
+    "track/CSV heading 720": Case("g2cl", FRAMES("frames_heading.csv"),
+                                  r"frames_heading\.csv: column heading_deg has 720 on line 3, outside -360 to "
+                                  r"360 deg"),
+    # --- g2cl's options
+    "track/max speed 1e300": Case("g2cl", TRACK("--max-speed", "1e300"), r"'--max-speed'.*0<x<=100"),
+    "track/temperature 1e-300": Case("g2cl", TRACK("--temperature", "1e-300"), r"'--temperature'.*0\.001<=x<=10"),
+    "track/interval 1e-300": Case("g2cl", lambda w: ["track", *MODEL(w), "--index", str(w / "small"), "--photos",
+                                                    str(w / "photos" / "far"), "--interval", "1e-300",
+                                                    "--out", str(w / "o"), *G2], r"'--interval'"),
+    "track/register sigma 1e300": Case("g2cl", TRACK("--register", "--register-sigma", "1e300"),
+                                       r"'--register-sigma'"),
+    "track/register-k 1e6": Case("g2cl", TRACK("--register", "--register-k", "1000000"),
+                                 r"'--register-k'.*1<=x<=100"),
+    "track/confidence radius 1e300": Case("g2cl", TRACK("--confidence-radius", "1e300"),
+                                          r"'--confidence-radius'"),
+    "localise/top-k 1e6": Case("g2cl", LOCALISE("--top-k", "1000000"), r"'--top-k'.*1<=x<=100"),
+    "localise/refine-k 1e6": Case("g2cl", LOCALISE("--refine-k", "1000000"), r"'--refine-k'"),
+    "localise/heading 1e300": Case("g2cl", LOCALISE("--heading", "1e300"), r"'--heading'.*-360<=x<=360"),
+    "localise/batch size 1e9": Case("g2cl", LOCALISE("--batch-size", "1000000000"), r"'--batch-size'.*1<=x<=4096"),
+    "localise/radius 1e300": Case("g2cl", LOCALISE("--near", "10,45", "--radius", "1e300"), r"'--radius'"),
+    "evaluate/depth 1e9": Case("g2cl", EVALUATE("--depth", "1000000000"), r"'--depth'.*10<=x<=10000"),
+    "evaluate/refine-k 1e6": Case("g2cl", EVALUATE("--refine-k", "1000000"), r"'--refine-k'"),
+    "gallery/batch size 1e9": Case("g2cl", lambda w: ["gallery", "build", *MODEL(w), "--index", str(w / "small"),
+                                                     "--out", str(w / "g"), "--batch-size", "1000000000", *G2],
+                                   r"'--batch-size'"),
+    "train/--set seed=-1": Case("g2cl", TRAIN("--set", "seed=-1"), r"seed must be 0 to 4294967295, not -1"),
+    "train/epochs 1e9": Case("g2cl", TRAIN("--epochs", "1000000000"), r"'--epochs'.*1<=x<=10000"),
+    "train/--set tau=1e-9": Case("g2cl", TRAIN("--set", "tau=1e-9"), r"tau must be 0\.001 to 10, not 1e-09"),
+    "train/batch size 1e9": Case("g2cl", TRAIN("--batch-size", "1000000000"), r"'--batch-size'"),
+    "train/stop after 1e9": Case("g2cl", TRAIN("--stop-after", "1000000000"), r"'--stop-after'"),
+    "train/decoding threads 100000": Case("g2cl", TRAIN("--workers", "100000"), r"'--workers'.*0<=x<=256"),
+    # --- inputs that are not what they claim
+    "localise/not an image, for a north-up model": Case(
+        "g2cl", lambda w: ["localise", str(w / "models" / "notes.txt"), *MODEL(w), "--gallery",
+                           str(w / "galleries" / "good"), "--out", str(w / "o.csv"), *G2],
+        r"notes\.txt: not an image"),
+    "track/a photo that is not an image": Case(
+        "g2cl", lambda w: ["track", *MODEL(w), "--index", str(w / "small"), "--photos",
+                           str(w / "options" / "not_images"), "--interval", "1", "--out", str(w / "o"), *G2],
+        r"not_images/frame\.jpg: not an image \(no image format Pillow knows\)"),
+    "import-denseuav/GPS file a symlink to /etc/passwd": Case(
+        "geotiles", lambda w: ["import-denseuav", str(w / "options" / "denseuav_link"), "--out", str(w / "o")],
+        r"Dense_GPS_train\.txt: line 1: expected '<path> E<lon> N<lat> \[<altitude>\]', found \d+ field"),
+    # --- the pipeline scripts (a real process each)
+    "train_region/epochs 1e9": Case("pipelines/train_region.py",
+                                    lambda w: [ORTHO(w), "--out", str(w / "o"), "--epochs", "1000000000", "-q"],
+                                    r"--epochs: '1000000000' is not 1 to 10000", marks=SLOW),
+    "train_region/view 100000x100000": Case("pipelines/train_region.py",
+                                            lambda w: [ORTHO(w), "--out", str(w / "o"), "--view-px",
+                                                       "100000x100000", "-q"],
+                                            r"view_size must be 8 to 4096 px", marks=SLOW),
+    "train_denseuav/k -5": Case("pipelines/train_denseuav.py",
+                                lambda w: [str(w / "denseuav"), "--setting", "1", "--out", str(w / "o"), "--k=-5",
+                                           "-q"],
+                                r"--k: '-5' is not a whole number of neighbours from 1 to 1024", marks=SLOW),
+    "train_region/a user's folder: no advice --overwrite would refuse": Case(
+        "pipelines/train_region.py", lambda w: [ORTHO(w), "--out", str(w / "user_folder"), "-q"],
+        r"^(?!.*pass --overwrite).*user_folder: has no manifest .* will not replace it", marks=SLOW),
+}
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=c.marks) for n, c in CASES.items()])
+def test_bad_option_or_input(name, extended, monkeypatch):
+    case = CASES[name]
+    before = tree_state(extended)
+    code, stderr, ended = run_case(case, extended, monkeypatch)
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert ended == "exit", f"ended by an exception, not a message: {ended}\n{stderr}"
+    assert "Traceback" not in stderr
+    assert code == case.code, stderr
+    assert len(lines) == 1, f"expected one line on stderr:\n{stderr}"
+    assert re.search(case.problem, lines[0]), lines[0]
+    assert tree_state(extended) == before, "an input changed or something was left behind"
+
+
+def test_a_denseuav_gps_file_is_described_never_quoted(extended, monkeypatch):
+    """A GPS file that is a link to /etc/passwd: the message names the file and the line, and
+    none of the linked file's contents."""
+    first_line = Path("/etc/passwd").read_text().splitlines()[0]
+    case = CASES["import-denseuav/GPS file a symlink to /etc/passwd"]
+    _, stderr, _ = run_case(case, extended, monkeypatch)
+    problem = stderr.split("Dense_GPS_train.txt: ", 1)[1]  # the path may hold any word
+    assert problem.startswith("line 1: expected") and first_line not in problem
+    assert not any(word in problem for word in re.split(r"[:/]", first_line) if len(word) > 2)
+
+
+def test_force_is_the_way_past_the_worker_count(tmp_path):
+    """What the message advises works: --force lets more workers than cores past the check,
+    into the next one (a raster smaller than one tile), which stops the cut before it writes."""
+    from geotiles.cut.dask import parse_dask
+    from tests.rasters import position_raster
+
+    ortho = position_raster(tmp_path / "o.tif", "EPSG:32633", 15.0, 45.0, extent_m=120, res_m=1.0)
+    args = ["cut", str(ortho), "--out", str(tmp_path / "out"), "--size", "1e6", "--workers",
+            str(CORES + 1)]
+    refused = CliRunner().invoke(geotiles_main, args)
+    assert refused.exit_code == 1 and "worker processes, more than" in refused.output
+    forced = CliRunner().invoke(geotiles_main, [*args, "--force"])
+    assert forced.exit_code == 1 and "smaller than one 1e+06 m tile" in forced.output, forced.output
+    assert not (tmp_path / "out").exists()
+    assert parse_dask(f"local:{CORES + 1}", force=True) == CORES + 1
+    assert parse_dask(f"local:{CORES}") == CORES
+
+
+def test_force_is_the_way_past_a_flight_plan_of_many_frames():
+    """The plan check refuses a million frames unless forced, never a survey that cannot fit."""
+    import numpy as np
+    import pandas as pd
+
+    from geotiles.errors import InputError
+    from geotiles.flight import FlightConfig, check_flight_plan
+
+    # 11 x 11 locations 20 m apart: 200 m a side, about 283 m corner to corner
+    lon, lat = np.meshgrid(15.0 + np.arange(11) * 20 / 78_850, 45.0 + np.arange(11) * 20 / 111_132)
+    locations = pd.DataFrame({"lon": lon.ravel(), "lat": lat.ravel()})
+    many = FlightConfig(pattern="random", frames=100_000, flights=20)
+    assert many.frames_per_flight() == 100_000
+    with pytest.raises(InputError, match="of 100,000 frames .* more than 100,000 frames a flight "
+                                         "or 1,000,000 in all; lower frames, lower flights, or "
+                                         "pass force=True"):
+        check_flight_plan(many, locations, 20.0, Path("/tmp"))
+    check_flight_plan(many, locations, 20.0, Path("/tmp"), force=True)
+    survey = FlightConfig(legs=3, leg_length_m=200.0, leg_spacing_m=20.0, speed_m_s=5.0,
+                          frame_interval_s=2.0)
+    # 3 legs of 200 m and 2 cross-overs of 20 m, a frame every 10 m, the first at 0 m
+    assert survey.path_length_m() == 640.0 and survey.frames_per_flight() == 65
+    check_flight_plan(survey, locations, 20.0, Path("/tmp"))
+    wide = FlightConfig(legs=3, leg_length_m=400.0, leg_spacing_m=20.0)
+    for force in (False, True):
+        with pytest.raises(InputError, match=r"spans 402 m, wider than the 32\d m"):
+            check_flight_plan(wide, locations, 20.0, Path("/tmp"), force=force)
+
+
+def test_a_training_stage_says_what_it_does_and_names_itself_when_memory_runs_out():
+    """`g2cl train` under a memory limit printed nothing for minutes, then a traceback: each
+    stage now says what it starts (unless quiet), and memory that runs out in it is one line."""
+    from g2cl.train.stages import stage
+    from geotiles.errors import InputError
+
+    said = []
+    with stage("building the encoder (mobilenet_v2, weights imagenet)", said.append):
+        pass
+    assert said == ["building the encoder (mobilenet_v2, weights imagenet)"]
+    with pytest.raises(InputError) as caught, stage("building the encoder", None):
+        raise MemoryError()
+    assert str(caught.value) == ("not enough memory for building the encoder; free memory or "
+                                 "raise the process's limit (ulimit -v)")
+    with pytest.raises(InputError) as caught, stage("epoch 1 of 2", None, sized=True):
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:117] data. DefaultCPUAllocator: "
+                           "can't allocate memory: you tried to allocate 1073741824 bytes.")
+    assert caught.value.worded({"batch_size": "--batch-size", "image_size": "--image-size"}).problem == (
+        "not enough memory for epoch 1 of 2; lower --batch-size or --image-size")
+    with pytest.raises(RuntimeError, match="something else"), stage("epoch 1", None):
+        raise RuntimeError("something else")  # not memory: left as it is

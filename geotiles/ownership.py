@@ -372,11 +372,34 @@ def check_destination(out: str | os.PathLike, inputs: Iterable[str | os.PathLike
             refuse_if_busy(out)  # a job writing it now: say so, not what its half-made state lacks
             if folder:  # before any advice to overwrite: never advise what would be refused
                 check_owned(out, command)
+            else:
+                _refuse_part_of_folder(out)
             if not overwrite:
                 raise OutputExists(out, "already exists")
     check_writable_place(out)
     journal.declare(out)
     return out
+
+
+def _refuse_part_of_folder(out: Path) -> None:
+    """Refuse a file output that is part of a folder a command made: its manifest or list, or a
+    file on that list (``--out DATASET/index.gpkg`` would replace the dataset's index). A file
+    written there from elsewhere (``g2cl localise --out DATASET/fixes.csv``) is not on the list
+    and may be replaced by its own command."""
+    real = Path(os.path.realpath(out))
+    for owner in real.parents:
+        manifest = read_manifest(owner)
+        if manifest is None:
+            continue
+        rel = real.relative_to(owner).as_posix()
+        listed = rel in (MANIFEST, LISTING) or any(
+            name == rel or (value == OWNED and rel.startswith(name + "/"))
+            for name, value in _Listing(owner, manifest))
+        if listed:
+            raise InputError(out, f"is part of {owner}, made by {_made_by(manifest)}, so "
+                                  "{overwrite} will not replace it; choose another output",
+                             arguments=_OVERWRITE)
+        return
 
 
 def _refuse_current_folder(out: Path) -> None:

@@ -191,6 +191,18 @@ CASES = {
     "train_region/a user's folder, no --overwrite: no advice to use it": Case(
         "pipelines/train_region.py", lambda w: [*ORTHO(w, "--out", str(w / "user_folder"), "-q")],
         r"has no manifest .*choose another output$", marks=(pytest.mark.slow,)),
+    # --- a file of an output made by another command
+    "localise/--out the index of its own --index, --overwrite": Case(
+        "g2cl", lambda w: ["localise", str(w / "small" / "L000_uav_80.jpg"), *MODEL(w), "--index", str(w / "small"),
+                           "--out", str(w / "ds" / "index.gpkg"), "--overwrite", *G2],
+        r"ds/index\.gpkg: is part of \S*ds, made by geotiles cut, so --overwrite will not replace it"),
+    "localise/--out a dataset's manifest, --overwrite": Case(
+        "g2cl", lambda w: ["localise", str(w / "small" / "L000_uav_80.jpg"), *MODEL(w), "--index", str(w / "small"),
+                           "--out", str(w / "ds" / MANIFEST), "--overwrite", *G2], r"is part of \S*ds, made by"),
+    "localise/--out a gallery's tiles.csv, --overwrite": Case(
+        "g2cl", lambda w: ["localise", str(w / "small" / "L000_uav_80.jpg"), *MODEL(w), "--index", str(w / "small"),
+                           "--out", str(w / "gallery" / "tiles.csv"), "--overwrite", *G2],
+        r"gallery/tiles\.csv: is part of \S*gallery, made by g2cl gallery build"),
     # --- devices, FIFOs, sockets
     "cut/--out a FIFO": Case("geotiles", lambda w: ["cut", *ORTHO(w, "--out", str(w / "fifo"))],
                              r"--out \S*fifo: is a FIFO \(named pipe\), not a file or folder"),
@@ -482,3 +494,19 @@ def test_a_pipeline_rerun_with_overwrite_replaces_its_own_run(tmp_path):
         assert_list_is_true(tmp_path / "run")
     assert {name for name, value in listed(tmp_path / "run") if value == "owned"} == {"data", "train", "eval"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_a_file_output_may_replace_its_own_file_inside_a_dataset_never_the_datasets(tmp_path):
+    folder = tmp_path / "made"
+    folder.mkdir()
+    (folder / "index.gpkg").write_bytes(b"the dataset's index")
+    (folder / "sub").mkdir()
+    (folder / "sub" / "tile.jpg").write_bytes(b"a tile")
+    write_manifest(folder, "geotiles cut")  # lists index.gpkg and sub/tile.jpg
+    (folder / "fixes.csv").write_text("written later by localise, not on the list\n")
+    for ours in ("index.gpkg", "sub/tile.jpg", MANIFEST, LISTING):
+        with pytest.raises(InputError, match=r"is part of .*made by geotiles cut"):
+            check_destination(folder / ours, folder=False, overwrite=True)
+    assert check_destination(folder / "fixes.csv", folder=False, overwrite=True) == folder / "fixes.csv"
+    assert check_destination(folder / "sub" / "new.csv", folder=False) == folder / "sub" / "new.csv"
+    assert (folder / "index.gpkg").read_bytes() == b"the dataset's index"

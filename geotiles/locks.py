@@ -56,6 +56,24 @@ def _holder_note(fd: int) -> None:
     os.pwrite(fd, json.dumps(note).encode(), 0)
 
 
+def is_lock_file(path: Path) -> bool:
+    """Whether an existing ``.NAME.lock`` is one of this project's: empty, or the JSON note of
+    the process that holds it (:func:`_holder_note`); a user's file of that name is neither."""
+    try:
+        if not path.is_file() or path.stat().st_size > 4096:
+            return False
+        text = path.read_bytes()
+    except OSError:
+        return False
+    if not text.strip():
+        return True
+    try:
+        note = json.loads(text)
+    except ValueError:
+        return False
+    return isinstance(note, dict) and set(note) == {"pid", "host", "command", "since"}
+
+
 def _holder(lock_file: Path) -> str:
     try:
         note = json.loads(lock_file.read_text())
@@ -78,6 +96,9 @@ def locked(target: str | os.PathLike) -> Iterator[None]:
     check_writable_place(target)
     lock_file = lock_path(target)
     lock_file.parent.mkdir(parents=True, exist_ok=True)
+    if os.path.lexists(lock_file) and not is_lock_file(lock_file):
+        raise InputError(lock_file, f"is the lock of {target.name} but not a lock file of "
+                                    "geotiles/g2cl (it holds other data); move it away")
     lock = FileLock(lock_file, timeout=0, is_singleton=True, on_acquired=_holder_note)
     try:
         lock.acquire()

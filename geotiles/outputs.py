@@ -40,9 +40,12 @@ from .ownership import (
     OutputExists,
     check_destination,
     check_owned,
+    is_our_scratch,
     is_scratch,
+    mark_scratch,
     read_manifest,
     record,
+    unmark_scratch,
     write_manifest,
 )
 
@@ -99,7 +102,7 @@ def atomic_leftovers(path: str | os.PathLike) -> list[Path]:
     before it could remove them (a caller holding the lock of their folder may delete them)."""
     path = Path(path)
     pattern = f"{glob.escape('.' + path.stem)}.*.partial{glob.escape(path.suffix)}"
-    return sorted(path.parent.glob(pattern))
+    return [p for p in sorted(path.parent.glob(pattern)) if is_our_scratch(p)]
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
@@ -162,9 +165,10 @@ def free_disk_bytes(out: str | os.PathLike) -> int:
 
 
 def _stale_staging(out: Path) -> list[Path]:
-    return sorted(out.parent.glob(f".{out.name}.*.partial")) + [
-        p for p in (out.parent / f".{out.name}.partial", out.parent / f".{out.name}.old") if p.exists()
-    ]
+    """The staging folders of ``out`` that an interrupted run left (marked as ours: a user's
+    ``.NAME.v1.partial`` is not one)."""
+    return [p for p in sorted(out.parent.glob(f"{glob.escape('.' + out.name)}.*.partial"))
+            if is_our_scratch(p)]
 
 
 @contextmanager
@@ -184,7 +188,8 @@ def staged_folder(out: str | os.PathLike, command: str, inputs: Iterable[str | o
         for stale in _stale_staging(out):  # left by an interrupted run: never resumed half-made
             shutil.rmtree(stale, ignore_errors=True)
         out.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+        staging = mark_scratch(Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial",
+                                                     dir=out.parent)))
         os.chmod(staging, folder_mode())
         try:
             yield staging
@@ -210,9 +215,11 @@ def publish(staging: Path, out: Path, then: Callable[[], object] | None = None) 
     try:
         with _signals_deferred():  # the two renames, and the output known to be in place, as one
             if out.exists():
-                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+                old = mark_scratch(Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old",
+                                                         dir=out.parent)))
                 os.replace(out, old / out.name)
             os.replace(staging, out)
+            unmark_scratch(out)
             old_spent = True
             if then is None:
                 journal.published(out)
@@ -306,8 +313,9 @@ def staged_subtree(root: str | os.PathLike, relative: str) -> Iterator[StagedSub
     prefix = "." + relative.replace("/", "-") + "."
     with locked(root):
         for stale in root.glob(f"{glob.escape(prefix)}*.partial"):
-            shutil.rmtree(stale, ignore_errors=True)
-        staging = Path(tempfile.mkdtemp(prefix=prefix, suffix=".partial", dir=root))
+            if is_our_scratch(stale):
+                shutil.rmtree(stale, ignore_errors=True)
+        staging = mark_scratch(Path(tempfile.mkdtemp(prefix=prefix, suffix=".partial", dir=root)))
         os.chmod(staging, folder_mode())
         try:
             staged = StagedSubtree(staging, root / relative)
@@ -320,11 +328,13 @@ def staged_subtree(root: str | os.PathLike, relative: str) -> Iterator[StagedSub
 
 def recover(out: Path) -> None:
     """Put back a folder that a publish killed between its two renames had moved aside."""
+    olds = [old for old in sorted(out.parent.glob(f"{glob.escape('.' + out.name)}.*.old"))
+            if is_our_scratch(old)]  # a user's .NAME.backup.old is left alone
     if out.exists():
-        for old in out.parent.glob(f".{out.name}.*.old"):  # the swap had finished
+        for old in olds:  # the swap had finished
             shutil.rmtree(old, ignore_errors=True)
         return
-    for old in sorted(out.parent.glob(f".{out.name}.*.old")):
+    for old in olds:
         if (old / out.name).exists():
             os.replace(old / out.name, out)
             shutil.rmtree(old, ignore_errors=True)

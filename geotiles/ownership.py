@@ -22,6 +22,7 @@ files written into it, and the outputs that are neither a file nor a folder.
 from __future__ import annotations
 
 import hashlib
+import hmac
 import json
 import os
 import re
@@ -33,13 +34,23 @@ from typing import Any
 
 from . import __version__, journal
 from .errors import InputError, literal
-from .locks import check_writable_place, held, refuse_if_busy
+from .locks import check_writable_place, held, is_lock_file, refuse_if_busy
 
 MANIFEST = ".geotiles-g2cl.json"
 LISTING = ".geotiles-g2cl.files"
 TOOL = "geotiles-g2cl"
 OWNED = "owned"  # the list's entry of a folder that carries its own manifest
-_SCRATCH = re.compile(r"^\..*(\.lock|\.old|\.partial(\.[^/]*)?)$")
+# The marker inside every scratch folder this project makes (a staging folder, the folder a
+# replaced output is moved into): only a folder that holds it is ours to remove.
+SCRATCH_MARK = ".geotiles-g2cl.scratch"
+_TOKEN = r"[a-z0-9_]{8}"  # tempfile's random part
+_SCRATCH_NAME = re.compile(r"^\..*(\.lock|\.old|\.partial(\.[^/]*)?)$")
+# mkstemp's names, and the image cache's (g2cl.train.cache: the builder's process id).
+_SCRATCH_FILE = re.compile(rf"^\..+([.-]{_TOKEN}\.partial(\.[^/.]*)?|\.[0-9]{{1,10}}\.partial)$")
+_SCRATCH_FOLDER = re.compile(rf"^\..+\.{_TOKEN}\.(partial|old)$")
+_LOCK_FILE = re.compile(r"^\..+\.lock$")
+# Where the key that vouches for the lists lives (:func:`_vouch`), unless this is set.
+CONFIG_ENV = "GEOTILES_G2CL_CONFIG"
 _OVERWRITE = {"overwrite": "overwrite=True"}
 _SPECIAL = ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
             (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"))
@@ -50,8 +61,44 @@ class OutputExists(InputError):
 
 
 def is_scratch(name: str) -> bool:
-    """Whether ``name`` is one this project's writers give a lock or a temporary file or folder."""
-    return bool(_SCRATCH.match(name))
+    """Whether ``name`` is of the form this project's writers give a lock or a temporary file or
+    folder (whether such an entry is really one of theirs: :func:`is_our_scratch`)."""
+    return bool(_SCRATCH_NAME.match(name))
+
+
+def is_our_scratch(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a leftover of this project's writers, safe to remove: a temporary
+    file named as :func:`tempfile.mkstemp` names ours (``.NAME.XXXXXXXX.partial[.EXT]``), a
+    scratch folder (``.NAME.XXXXXXXX.partial`` or ``.old``) that holds :data:`SCRATCH_MARK`, or
+    a lock file that is empty or holds the note of its holder. A user's ``.thesis.old`` is none
+    of these."""
+    path = Path(path)
+    try:
+        mode = path.lstat().st_mode
+    except OSError:
+        return False
+    name = path.name
+    if stat.S_ISDIR(mode):
+        return bool(_SCRATCH_FOLDER.match(name)) and os.path.isfile(path / SCRATCH_MARK)
+    if not stat.S_ISREG(mode):
+        return False
+    if _SCRATCH_FILE.match(name):
+        return True
+    return bool(_LOCK_FILE.match(name)) and is_lock_file(path)
+
+
+def mark_scratch(folder: Path) -> Path:
+    """Mark a scratch folder just made (:func:`tempfile.mkdtemp`) as this project's."""
+    (folder / SCRATCH_MARK).touch()
+    return folder
+
+
+def unmark_scratch(folder: Path) -> None:
+    """Remove the mark of a scratch folder that has become an output (its publish)."""
+    try:
+        (folder / SCRATCH_MARK).unlink()
+    except FileNotFoundError:
+        pass
 
 
 def special_kind(path: str | os.PathLike) -> str | None:
@@ -117,12 +164,68 @@ def _write(folder: Path, manifest: dict, entries: Iterable[tuple[str, str]] | No
                 stream.write(line)
                 digest.update(line)
                 count += 1
-        manifest["files"] = {"count": count, "sha256": digest.hexdigest()}
+        sha256 = digest.hexdigest()
+        manifest["files"] = {"count": count, "sha256": sha256, "mac": _vouch(count, sha256)}
         os.replace(listing, folder / LISTING)
     text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
     with _ScratchFile(folder / MANIFEST) as (stream, temporary):
         stream.write(text.encode())
     os.replace(temporary, folder / MANIFEST)
+
+
+def _vouch(count: int, sha256: str) -> str | None:
+    """The keyed digest with which a manifest vouches for its list: HMAC-SHA256 under this
+    user's key (:func:`_key_bytes`). A list's own sha256 can be recomputed by anyone who writes
+    one by hand; this cannot without the key, so a forged list vouches for nothing. None where
+    no key can be had (then no list is vouched for, and ``--overwrite`` replaces nothing)."""
+    key = _key_bytes()
+    if key is None:
+        return None
+    return hmac.new(key, f"{count}:{sha256}".encode(), hashlib.sha256).hexdigest()
+
+
+def key_file() -> Path:
+    """Where this user's key lives: ``$GEOTILES_G2CL_CONFIG/key``, else
+    ``$XDG_CONFIG_HOME/geotiles-g2cl/key`` (``~/.config`` by default)."""
+    base = os.environ.get(CONFIG_ENV)
+    if not base:
+        config = os.environ.get("XDG_CONFIG_HOME") or os.path.join(os.path.expanduser("~"), ".config")
+        base = os.path.join(config, "geotiles-g2cl")
+    return Path(base) / "key"
+
+
+_KEYS: dict[Path, bytes | None] = {}
+
+
+def _key_bytes() -> bytes | None:
+    """This user's key, made on first use (32 random bytes, mode 0600, published whole by a
+    link so that two first uses agree); None where it can be neither read nor made."""
+    path = key_file()
+    if path in _KEYS:
+        return _KEYS[path]
+    key = None
+    try:
+        key = bytes.fromhex(path.read_text().strip())
+    except (OSError, ValueError):
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+            fd, temporary = tempfile.mkstemp(prefix=".key.", dir=path.parent)  # mode 0600
+            try:
+                os.write(fd, os.urandom(32).hex().encode() + b"\n")
+                os.close(fd)
+                try:
+                    os.link(temporary, path)
+                except FileExistsError:  # another process made it first: use that one
+                    pass
+            finally:
+                os.unlink(temporary)
+            key = bytes.fromhex(path.read_text().strip())
+        except (OSError, ValueError):
+            key = None
+    if key is not None and len(key) < 16:
+        key = None
+    _KEYS[path] = key
+    return key
 
 
 class _ScratchFile:
@@ -167,7 +270,9 @@ def _walk(folder: Path, prefix: str = "") -> Iterator[tuple[str, str]]:
     with os.scandir(folder) as scan:
         entries = sorted(scan, key=lambda entry: entry.name)
     for entry in entries:
-        if is_scratch(entry.name) or (not prefix and entry.name in (MANIFEST, LISTING)):
+        if not prefix and entry.name in (MANIFEST, LISTING, SCRATCH_MARK):
+            continue
+        if is_scratch(entry.name) and is_our_scratch(entry.path):
             continue
         rel = prefix + entry.name
         if entry.is_dir(follow_symlinks=False):
@@ -176,7 +281,13 @@ def _walk(folder: Path, prefix: str = "") -> Iterator[tuple[str, str]]:
             else:
                 yield from _walk(Path(entry.path), rel + "/")
         else:
-            yield rel, str(entry.stat(follow_symlinks=False).st_size)
+            yield rel, _file_value(entry.stat(follow_symlinks=False))
+
+
+def _file_value(info: os.stat_result) -> str:
+    """A file's entry in a list: its size and modification time (ns). An edit that keeps the
+    size (SQLite rewrites whole pages; a tile overwritten in place) changes the time."""
+    return f"{info.st_size}:{info.st_mtime_ns}"
 
 
 class _Listing:
@@ -185,7 +296,8 @@ class _Listing:
 
     def __init__(self, folder: Path, manifest: dict):
         files = manifest.get("files")
-        self.expected = (files.get("count"), files.get("sha256")) if isinstance(files, dict) else None
+        self.expected = (files.get("count"), files.get("sha256"), files.get("mac")) if isinstance(
+            files, dict) else None
         self.path, self.valid = folder / LISTING, False
 
     def __iter__(self) -> Iterator[tuple[str, str]]:
@@ -198,7 +310,10 @@ class _Listing:
                 count += 1
                 value, _, rel = line.decode("utf-8", "surrogateescape").rstrip("\n").partition("\t")
                 yield _unescape(rel), value
-        self.valid = (count, digest.hexdigest()) == self.expected
+        sha256 = digest.hexdigest()
+        mac = _vouch(count, sha256)
+        self.valid = (count, sha256) == self.expected[:2] and mac is not None and isinstance(
+            self.expected[2], str) and hmac.compare_digest(mac, self.expected[2])
 
 
 # --- keeping the list true ----------------------------------------------------------------------
@@ -229,7 +344,7 @@ def _entries_at(path: Path, rel: str) -> Iterator[tuple[str, str]]:
         if os.path.lexists(path / MANIFEST):
             return iter([(rel, OWNED)])
         return _walk(path, rel + "/")
-    return iter([(rel, str(path.lstat().st_size))])
+    return iter([(rel, _file_value(path.lstat()))])
 
 
 def _merge(owner: Path, manifest: dict, rel: str, fresh: Iterator[tuple[str, str]]) -> None:
@@ -297,6 +412,13 @@ def _first_stranger(folder: Path, manifest: dict, prefix: str) -> str | None:
     list its manifest disowns), or None; ``prefix`` names it inside the folder checked."""
     made_by = _made_by(manifest)
     listing = _Listing(folder, manifest)
+    if listing.expected is not None:  # a list not vouched for is named as such, whatever it says
+        for _ in listing:
+            pass
+        if not listing.valid:
+            return (f"has a list of files ({literal(prefix)}{LISTING}) that its manifest does not "
+                    "vouch for, so {overwrite} will not replace it; remove it yourself or choose "
+                    "another output")
     listed = iter(listing)
     current = next(listed, None)
     for rel, value in _walk(folder):
@@ -310,8 +432,8 @@ def _first_stranger(folder: Path, manifest: dict, prefix: str) -> str | None:
         if current is None or current[0] != rel or (OWNED in (value, current[1]) and value != current[1]):
             return f"holds {name}, which {made_by} did not write; move it away or choose another output"
         if value != current[1]:
-            return (f"holds {name}, changed since {made_by} wrote it; move it away or "
-                    "choose another output")
+            return (f"holds {name}, changed since {made_by} wrote it (its size or time); move "
+                    "it away or choose another output")
         if value == OWNED:
             inner = read_manifest(folder / rel)
             problem = (f"holds {name}, which {made_by} did not write; move it away or choose "

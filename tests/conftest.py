@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import pytest
+
+# The key that vouches for the outputs' lists of files (geotiles.ownership) lives in a folder of
+# the session's own, not in the user's ~/.config; commands run as subprocesses inherit it.
+os.environ.setdefault("GEOTILES_G2CL_CONFIG", tempfile.mkdtemp(prefix="geotiles-g2cl-config-"))
 
 
 @pytest.fixture

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import hmac
 import json
 import os
 import re
@@ -40,7 +41,7 @@ from geotiles.outputs import (
     owned_folder,
     write_manifest,
 )
-from geotiles.ownership import LISTING, refuse_special_arguments, special_kind
+from geotiles.ownership import LISTING, key_file, refuse_special_arguments, special_kind
 from tests.rasters import position_raster
 from tests.test_bad_input import G2, LAT0, LON0, Case, run_case, world  # noqa: F401 (the fixture)
 from tests.test_data import make_dataset
@@ -56,7 +57,12 @@ def listed(folder: Path) -> list[tuple[str, str]]:
     """The entries of a folder's list of files, after checking the manifest vouches for them."""
     manifest = json.loads((folder / MANIFEST).read_text())
     raw = (folder / LISTING).read_bytes()
-    assert manifest["files"] == {"count": raw.count(b"\n"), "sha256": hashlib.sha256(raw).hexdigest()}
+    files = manifest["files"]
+    assert {k: files[k] for k in ("count", "sha256")} == {
+        "count": raw.count(b"\n"), "sha256": hashlib.sha256(raw).hexdigest()}
+    assert files["mac"] == hmac.new(bytes.fromhex(key_file().read_text().strip()),
+                                    f"{files['count']}:{files['sha256']}".encode(),
+                                    hashlib.sha256).hexdigest()
     return [tuple(line.split("\t", 1)[::-1]) for line in raw.decode().splitlines()]
 
 
@@ -72,7 +78,8 @@ def on_disk(folder: Path) -> list[tuple[str, str]]:
         if path.is_dir() and (path / MANIFEST).exists():
             found.append((relative.as_posix(), "owned"))
         elif not path.is_dir() and relative.as_posix() not in (MANIFEST, LISTING):
-            found.append((relative.as_posix(), str(path.lstat().st_size)))
+            info = path.lstat()
+            found.append((relative.as_posix(), f"{info.st_size}:{info.st_mtime_ns}"))
     return sorted(found, key=lambda entry: entry[0].split("/"))
 
 
@@ -133,6 +140,24 @@ def outputs_world(world, tmp_path_factory) -> Path:  # noqa: F811 (world: the sh
     _forged(root / "thesis_listed", {"count": 1, "sha256": "0" * 64}, "3\tthesis.txt\n")
     size = len("four years of work\n")
     _forged(root / "thesis_unvouched", {"count": 1, "sha256": "0" * 64}, f"{size}\tthesis.txt\n")
+    # A forger who recomputes the list's sha256 (anyone can) still lacks the key of its mac.
+    forged_list = f"{size}\tthesis.txt\n"
+    _forged(root / "thesis_rehashed", {"count": 1, "sha256": hashlib.sha256(forged_list.encode()).hexdigest(),
+                                       "mac": "0" * 64}, forged_list)
+    (root / "lookalikes").mkdir()  # a user's files named like this project's leftovers
+    (root / "lookalikes" / ".thesis.docx.old").write_text("a draft\n")
+    (root / "lookalikes" / ".photos.lock").mkdir()
+    (root / "lookalikes" / ".photos.lock" / "a.jpg").write_bytes(b"a photo")
+    (root / "lookalikes" / ".ds.backup12.old").mkdir()  # a scratch folder's name, not its mark
+    (root / "lookalikes" / ".ds.backup12.old" / "thesis.docx").write_text("the thesis\n")
+    (root / "lookalikes" / ".new.v1.partial").mkdir()
+    (root / "lookalikes" / ".new.v1.partial" / "draft.txt").write_text("a draft\n")
+    cut([root / "inputs" / "ortho.tif"], root / "lookalikes" / "ds", OPTIONS)
+    (root / "lookalikes" / ".ds.lock").write_text("my notes on the lock\n")
+    shutil.copytree(root / "ds", root / "dotted")
+    (root / "dotted" / ".thesis.docx.old").write_text("a draft\n")
+    (root / "dotted" / ".photos.lock").mkdir()
+    (root / "dotted" / ".photos.lock" / "a.jpg").write_bytes(b"a photo")
     (root / "user_folder").mkdir()
     (root / "user_folder" / "notes.txt").write_text("precious\n")
     (root / "empty").mkdir()
@@ -153,13 +178,22 @@ CASES = {
         r"thesis: holds thesis\.txt, and its manifest .* lists no files"),
     "cut/forged list naming the thesis at another size": Case(
         "geotiles", lambda w: ["cut", *ORTHO(w, "--out", str(w / "thesis_listed"), "--overwrite")],
-        r"holds thesis\.txt, changed since geotiles cut wrote it"),
+        r"has a list of files \(\.geotiles-g2cl\.files\) that its manifest does not vouch for"),
     "cut/forged list its manifest does not vouch for": Case(
         "geotiles", lambda w: ["cut", *ORTHO(w, "--out", str(w / "thesis_unvouched"), "--overwrite")],
         r"has a list of files \(\.geotiles-g2cl\.files\) that its manifest does not vouch for"),
     "train/forged manifest beside a thesis, --overwrite": Case(
         "g2cl", lambda w: ["train", "--index", str(w / "small"), "--out", str(w / "thesis"), "--overwrite",
                            "--batch-size", "8", *G2], r"was made by geotiles cut, not by g2cl train"),
+    "cut/forged list with its sha256 recomputed": Case(
+        "geotiles", lambda w: ["cut", *ORTHO(w, "--out", str(w / "thesis_rehashed"), "--overwrite")],
+        r"has a list of files \(\.geotiles-g2cl\.files\) that its manifest does not vouch for"),
+    "cut/a user's .NAME.old file and .NAME.lock folder inside a dataset, --overwrite": Case(
+        "geotiles", lambda w: ["cut", *ORTHO(w, "--out", str(w / "dotted"), "--overwrite")],
+        r"dotted: holds \.photos\.lock/a\.jpg, " + NOT_OURS),
+    "cut/a user's .NAME.lock file beside a dataset": Case(
+        "geotiles", lambda w: ["cut", *ORTHO(w, "--out", str(w / "lookalikes" / "ds"), "--overwrite")],
+        r"\.ds\.lock: is the lock of ds but not a lock file of geotiles/g2cl"),
     "cut/manifest of an older version": Case(
         "geotiles", lambda w: ["cut", *ORTHO(w, "--out", str(w / "legacy"), "--overwrite")],
         r"legacy: holds index\.gpkg, and its manifest .* lists no files .*remove it yourself"),
@@ -510,3 +544,42 @@ def test_a_file_output_may_replace_its_own_file_inside_a_dataset_never_the_datas
     assert check_destination(folder / "fixes.csv", folder=False, overwrite=True) == folder / "fixes.csv"
     assert check_destination(folder / "sub" / "new.csv", folder=False) == folder / "sub" / "new.csv"
     assert (folder / "index.gpkg").read_bytes() == b"the dataset's index"
+
+
+def test_only_marked_leftovers_beside_an_output_are_removed(tmp_path):
+    """A user's folders named like this project's scratch folders survive a cut and its
+    overwrite; a marked staging folder left by a killed run is removed."""
+    from geotiles.ownership import SCRATCH_MARK
+
+    raster = tmp_path / "ortho.tif"
+    position_raster(raster, "EPSG:32633", LON0, LAT0, extent_m=200, res_m=1.0)
+    mine = {tmp_path / ".out.backup12.old" / "thesis.docx": "the thesis\n",
+            tmp_path / ".out.v1.partial" / "draft.txt": "a draft\n",
+            tmp_path / ".out.abcdefgh.partial" / "plan.txt": "a name like ours, but no mark\n"}
+    for path, text in mine.items():
+        path.parent.mkdir()
+        path.write_text(text)
+    killed = tmp_path / ".out.k1l2e3d4.partial"  # as a killed run leaves it: marked
+    killed.mkdir()
+    (killed / SCRATCH_MARK).touch()
+    (killed / "half.jpg").write_bytes(b"half a tile")
+    cut([raster], tmp_path / "out", OPTIONS)
+    assert not killed.exists()
+    cut([raster], tmp_path / "out", OPTIONS, overwrite=True)
+    assert {path: path.read_text() for path in mine} == mine
+    assert not (tmp_path / "out" / SCRATCH_MARK).exists()
+    assert_list_is_true(tmp_path / "out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [".out.backup12.old", ".out.v1.partial", ".out.abcdefgh.partial", "ortho.tif", "out"])
+
+
+def test_an_edit_that_keeps_a_files_size_blocks_the_overwrite(tmp_path):
+    raster = tmp_path / "ortho.tif"
+    position_raster(raster, "EPSG:32633", LON0, LAT0, extent_m=200, res_m=1.0)
+    cut([raster], tmp_path / "out", OPTIONS)
+    tile = next((tmp_path / "out" / "satellite").rglob("*.jpg"))
+    edited = bytes(255 - b for b in tile.read_bytes())  # other bytes, the same size
+    tile.write_bytes(edited)
+    with pytest.raises(InputError, match=r"holds satellite/\S+\.jpg, changed since geotiles cut wrote it"):
+        cut([raster], tmp_path / "out", OPTIONS, overwrite=True)
+    assert tile.read_bytes() == edited

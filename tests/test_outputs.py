@@ -8,6 +8,7 @@ import pytest
 
 from geotiles.errors import InputError
 from geotiles.outputs import publish, recover, staged_folder
+from geotiles.ownership import SCRATCH_MARK
 
 
 def _folder(path, text):
@@ -32,14 +33,16 @@ def test_a_failed_index_write_puts_the_old_folder_back(tmp_path):
 
 def test_a_swap_killed_between_its_renames_is_recovered(tmp_path):
     # What publish leaves when killed after moving the old folder aside, before the new one is in.
-    aside = tmp_path / ".run.k2j4.old"
+    aside = tmp_path / ".run.k2j4abcd.old"  # mkdtemp's name, and the mark publish puts in it
     _folder(aside / "run", "results")
+    (aside / SCRATCH_MARK).touch()
     recover(tmp_path / "run")
     assert (tmp_path / "run" / "f.txt").read_text() == "results" and not aside.exists()
 
 
 def test_a_new_run_sees_the_recovered_folder_and_does_not_replace_it_unasked(tmp_path):
-    _folder(tmp_path / ".data.x1.old" / "data", "kept")
+    _folder(tmp_path / ".data.x1y2z3w4.old" / "data", "kept")
+    (tmp_path / ".data.x1y2z3w4.old" / SCRATCH_MARK).touch()
     with pytest.raises(InputError, match="has no manifest"):  # not ours, so not even --overwrite
         with staged_folder(tmp_path / "data", "test"):
             pass
@@ -131,12 +134,17 @@ def test_a_staged_subtree_clears_the_partials_a_killed_run_left(tmp_path):
     from geotiles.outputs import staged_subtree
 
     dataset = _folder(tmp_path / "ds", "index")
-    stale = _folder(dataset / ".uav-ortho.k1ll3d.partial" / "h80", "half")
-    other = _folder(dataset / ".uav-other.x.partial", "another subtree's")
+    stale = _folder(dataset / ".uav-ortho.k1ll3dab.partial" / "h80", "half")
+    (dataset / ".uav-ortho.k1ll3dab.partial" / SCRATCH_MARK).touch()  # as staged_subtree marks it
+    other = _folder(dataset / ".uav-other.x1234567.partial", "another subtree's")
+    (dataset / ".uav-other.x1234567.partial" / SCRATCH_MARK).touch()
+    unmarked = _folder(dataset / ".uav-ortho.v1v2v3v4.partial", "the user's, not marked")
     with staged_subtree(dataset, "uav/ortho") as staged:
         assert not stale.exists() and staged.folder.exists()
         (staged.folder / "a.jpg").write_text("view")
-    assert not (dataset / ".uav-ortho.k1ll3d.partial").exists() and other.exists()
+    assert not (dataset / ".uav-ortho.k1ll3dab.partial").exists() and other.exists()
+    assert (unmarked / "f.txt").read_text() == "the user's, not marked"
+    assert not (dataset / "uav" / "ortho" / SCRATCH_MARK).exists()
     assert (dataset / "uav" / "ortho" / "a.jpg").read_text() == "view"
 
 
@@ -175,6 +183,14 @@ def test_the_leftovers_of_an_atomic_file_are_found_and_only_they(tmp_path):
     with atomic_file(target) as temporary:
         temporary.write_text("x")
         assert atomic_leftovers(target) == [temporary]
-    (tmp_path / ".tiles.k1ll3d.partial.parquet").write_text("killed")
-    (tmp_path / ".locations.k1ll3d.partial.parquet").write_text("another file's")
-    assert atomic_leftovers(target) == [tmp_path / ".tiles.k1ll3d.partial.parquet"]
+    (tmp_path / ".tiles.k1ll3dab.partial.parquet").write_text("killed")
+    (tmp_path / ".locations.k1ll3dab.partial.parquet").write_text("another file's")
+    (tmp_path / ".tiles.my-notes.partial.parquet").write_text("a user's, named otherwise")
+    assert atomic_leftovers(target) == [tmp_path / ".tiles.k1ll3dab.partial.parquet"]
+
+
+def test_a_users_folder_named_like_an_aside_is_never_taken_for_one(tmp_path):
+    _folder(tmp_path / ".run.backup12.old" / "run", "the user's")  # no mark: not publish's
+    recover(tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+    assert (tmp_path / ".run.backup12.old" / "run" / "f.txt").read_text() == "the user's"

@@ -2,19 +2,21 @@
 files written into it, and the outputs that are neither a file nor a folder.
 
 - **Manifest** (:data:`MANIFEST`): the tool, the command that made the folder (``made_by``) and
-  the count and sha256 of its **list of files** (:data:`LISTING`, beside it): one line per file
-  (its size and path), a folder that carries its own manifest (a pipeline run's ``data``) as one
+  the count, sha256 and keyed digest (:func:`_vouch`: an HMAC under the user's key, which a
+  list written by hand cannot carry) of its **list of files** (:data:`LISTING`, beside it): one
+  line per file (its size, modification time and path), a folder that carries its own manifest (a pipeline run's ``data``) as one
   line. The list is written when the folder is published, and kept true by :func:`record`: every
   file or subtree that :mod:`geotiles.outputs` renames into a folder whose lock this process
   holds (an update of a dataset, a checkpoint of a training run, a step of a pipeline run) is
   recorded in the list of that folder.
 - **Replacing** (:func:`check_owned`): ``--overwrite`` replaces a folder only when it was made by
   the same command (a rerun: no command replaces another's output, a gallery never a dataset)
-  and everything in it is on the list with the size it was written with. Otherwise it refuses,
+  and everything in it is on the list with the size and time it was written with. Otherwise it refuses,
   naming the first file that is not: a user's file added to a dataset, or one changed since.
-  A manifest without a list (one of an older version, or written by hand) vouches for nothing:
-  the folder may then be replaced only if it holds nothing else. The leftovers of interrupted
-  writes (``.NAME.lock``, ``.NAME.*.partial``, ``.NAME.*.old``) are ours and do not count.
+  A manifest without a list, or with one it does not vouch for (an older version's, one written
+  by hand, one from another user's key), vouches for nothing: the folder may then be replaced
+  only if it holds nothing else. The leftovers of interrupted writes are ours and do not count
+  where they are recognisably ours (:func:`is_our_scratch`); a user's ``.thesis.old`` is not.
 - **Special files** (:func:`special_kind`): a device, FIFO or socket (or a link to one) is
   refused as an output, with or without ``overwrite``, and named as what it is.
 """

@@ -43,11 +43,12 @@ from rasterio.windows import Window, from_bounds
 from tqdm import tqdm
 
 from .errors import InputError
+from .failures import out_of_room
 from .geodesy import local_crs
 from .image_effects import decode_jpeg, encode_jpeg, masked_blur, scale_saturation, to_uint8, tone_curve, white_balance
 from .limits import MAX_GROUND_M, MAX_SEED
 from .outputs import atomic_file, check_destination, locked
-from .raster import RasterSource, all_valid, open_source
+from .raster import RasterSource, all_valid, open_source, quiet_libtiff
 from .settings import check_settings, setting
 
 # Past this many pixels a side the GSD is a typo (1 mm over a city), not a plan; below this
@@ -324,7 +325,15 @@ def degrade(ortho: str | os.PathLike, out: str | os.PathLike,
             grid = output_grid(dataset, settings)
             check_grid(grid, settings, ortho)
             with atomic_file(out) as temporary:
-                valid_count = _write(dataset, source, grid, settings, temporary, progress)
+                try:
+                    valid_count = _write(dataset, source, grid, settings, temporary, progress)
+                except Exception as exc:
+                    # GDAL's write error ("write error at scanline 0") names no cause: find it
+                    # while the file is there.
+                    cause = None if isinstance(exc, InputError) else out_of_room(temporary, out)
+                    if cause is None:
+                        raise
+                    raise cause from exc
     except BaseException:
         for folder in made:  # only the folders this run made, once empty again
             if folder.is_dir() and not any(folder.iterdir()):
@@ -345,6 +354,7 @@ def _write(dataset, source: RasterSource, grid: OutputGrid, settings: DegradeSet
                    photometric="RGB", interleave="pixel")
     count = math.ceil(grid.width / settings.block_px) * math.ceil(grid.height / settings.block_px)
     valid_count = 0
+    quiet_libtiff()  # its "_tiffWriteProc: File too large." would be a second line
     with rasterio.open(path, "w", **profile) as dst:
         for core, outer in tqdm(blocks(grid, settings), total=count, unit="block",
                                 disable=not progress):

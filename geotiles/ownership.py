@@ -2,13 +2,13 @@
 files written into it, and the outputs that are neither a file nor a folder.
 
 - **Manifest** (:data:`MANIFEST`): the tool, the command that made the folder (``made_by``) and
-  the count, sha256 and keyed digest (:func:`_vouch`: an HMAC under the user's key, which a
+  the count, sha256 and keyed digest (:func:`geotiles.vouch.vouch`: an HMAC under the user's key, which a
   list written by hand cannot carry) of its **list of files** (:data:`LISTING`, beside it): one
-  line per file (its size, modification time and path), a folder that carries its own manifest (a pipeline run's ``data``) as one
-  line. The list is written when the folder is published, and kept true by :func:`record`: every
-  file or subtree that :mod:`geotiles.outputs` renames into a folder whose lock this process
-  holds (an update of a dataset, a checkpoint of a training run, a step of a pipeline run) is
-  recorded in the list of that folder.
+  line per file (its size, modification time and path), a folder that carries its own manifest
+  (a pipeline run's ``data``) as one line. The list is written when the folder is published,
+  and kept true by :func:`record`: every file or subtree that :mod:`geotiles.outputs` renames
+  into a folder whose lock this process holds (an update of a dataset, a checkpoint of a
+  training run, a step of a pipeline run) is recorded in the list of that folder.
 - **Replacing** (:func:`check_owned`): ``--overwrite`` replaces a folder only when it was made by
   the same command (a rerun: no command replaces another's output, a gallery never a dataset)
   and everything in it is on the list with the size and time it was written with. Otherwise it refuses,
@@ -16,8 +16,8 @@ files written into it, and the outputs that are neither a file nor a folder.
   A manifest without a list, or with one it does not vouch for (an older version's, one written
   by hand, one from another user's key), vouches for nothing: the folder may then be replaced
   only if it holds nothing else. The leftovers of interrupted writes are ours and do not count
-  where they are recognisably ours (:func:`is_our_scratch`); a user's ``.thesis.old`` is not.
-- **Special files** (:func:`special_kind`): a device, FIFO or socket (or a link to one) is
+  where they are recognisably ours (:func:`geotiles.scratch.is_our_scratch`); a user's ``.thesis.old`` is not.
+- **Special files** (:func:`geotiles.special_files.special_kind`): a device, FIFO or socket (or a link to one) is
   refused as an output, with or without ``overwrite``, and named as what it is.
 """
 
@@ -28,108 +28,40 @@ import hmac
 import json
 import os
 import re
-import stat
-import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 from . import __version__, journal
 from .errors import InputError, literal
-from .locks import check_writable_place, held, is_lock_file, refuse_if_busy
+from .locks import check_writable_place, held, refuse_if_busy
+from .scratch import (
+    SCRATCH_MARK,
+    ScratchFile,
+    is_our_scratch,
+    is_scratch,
+    mark_scratch,
+    unmark_scratch,
+)
+from .special_files import refuse_special_arguments, special_kind
+from .vouch import key_file, vouch
+
+__all__ = [  # the scratch, special-file and key rules are part of these: named here too
+    "LISTING", "MANIFEST", "OWNED", "SCRATCH_MARK", "TOOL", "OutputExists", "check_destination",
+    "check_owned", "is_our_scratch", "is_scratch", "key_file", "mark_scratch", "read_manifest",
+    "record", "refuse_special_arguments", "special_kind", "unmark_scratch", "write_manifest",
+]
 
 MANIFEST = ".geotiles-g2cl.json"
 LISTING = ".geotiles-g2cl.files"
 TOOL = "geotiles-g2cl"
 OWNED = "owned"  # the list's entry of a folder that carries its own manifest
-# The marker inside every scratch folder this project makes (a staging folder, the folder a
-# replaced output is moved into): only a folder that holds it is ours to remove.
-SCRATCH_MARK = ".geotiles-g2cl.scratch"
-_TOKEN = r"[a-z0-9_]{8}"  # tempfile's random part
-_SCRATCH_NAME = re.compile(r"^\..*(\.lock|\.old|\.partial(\.[^/]*)?)$")
-# mkstemp's names, and the image cache's (g2cl.train.cache: the builder's process id).
-_SCRATCH_FILE = re.compile(rf"^\..+([.-]{_TOKEN}\.partial(\.[^/.]*)?|\.[0-9]{{1,10}}\.partial)$")
-_SCRATCH_FOLDER = re.compile(rf"^\..+\.{_TOKEN}\.(partial|old)$")
-_LOCK_FILE = re.compile(r"^\..+\.lock$")
-# Where the key that vouches for the lists lives (:func:`_vouch`), unless this is set.
-CONFIG_ENV = "GEOTILES_G2CL_CONFIG"
+
 _OVERWRITE = {"overwrite": "overwrite=True"}
-_SPECIAL = ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
-            (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"))
 
 
 class OutputExists(InputError):
     """The output is already there and ``overwrite`` was not asked for. The CLI names its flag."""
-
-
-def is_scratch(name: str) -> bool:
-    """Whether ``name`` is of the form this project's writers give a lock or a temporary file or
-    folder (whether such an entry is really one of theirs: :func:`is_our_scratch`)."""
-    return bool(_SCRATCH_NAME.match(name))
-
-
-def is_our_scratch(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is a leftover of this project's writers, safe to remove: a temporary
-    file named as :func:`tempfile.mkstemp` names ours (``.NAME.XXXXXXXX.partial[.EXT]``), a
-    scratch folder (``.NAME.XXXXXXXX.partial`` or ``.old``) that holds :data:`SCRATCH_MARK`, or
-    a lock file that is empty or holds the note of its holder. A user's ``.thesis.old`` is none
-    of these."""
-    path = Path(path)
-    try:
-        mode = path.lstat().st_mode
-    except OSError:
-        return False
-    name = path.name
-    if stat.S_ISDIR(mode):
-        return bool(_SCRATCH_FOLDER.match(name)) and os.path.isfile(path / SCRATCH_MARK)
-    if not stat.S_ISREG(mode):
-        return False
-    if _SCRATCH_FILE.match(name):
-        return True
-    return bool(_LOCK_FILE.match(name)) and is_lock_file(path)
-
-
-def mark_scratch(folder: Path) -> Path:
-    """Mark a scratch folder just made (:func:`tempfile.mkdtemp`) as this project's."""
-    (folder / SCRATCH_MARK).touch()
-    return folder
-
-
-def unmark_scratch(folder: Path) -> None:
-    """Remove the mark of a scratch folder that has become an output (its publish)."""
-    try:
-        (folder / SCRATCH_MARK).unlink()
-    except FileNotFoundError:
-        pass
-
-
-def special_kind(path: str | os.PathLike) -> str | None:
-    """What ``path`` is if it is neither a regular file nor a folder (``a FIFO (named pipe)``,
-    ``a link to a character device (/dev/null)``); None for those and for nothing at all."""
-    try:
-        mode = os.stat(path).st_mode
-    except (OSError, ValueError):
-        return None
-    kind = next((name for test, name in _SPECIAL if test(mode)), None)
-    if kind is not None and os.path.islink(path):
-        return f"a link to {kind} ({os.path.realpath(path)})"
-    return kind
-
-
-def refuse_special_arguments(arguments: Iterable[str]) -> None:
-    """Refuse a command line that names a device, FIFO or socket (``--out /dev/null``, a FIFO as
-    an input), before anything opens it: reading a FIFO would wait forever, writing a device
-    would replace it."""
-    previous = ""
-    for argument in map(os.fspath, arguments):
-        flag, value = previous, argument
-        if argument.startswith("--") and "=" in argument:
-            flag, value = argument.split("=", 1)
-        kind = special_kind(value)
-        if kind is not None:
-            name = f"{flag} {value}" if flag.startswith("-") else value
-            raise InputError(name, f"is {kind}, not a file or folder")
-        previous = argument
 
 
 # --- the manifest and its list ------------------------------------------------------------------
@@ -160,97 +92,19 @@ def _write(folder: Path, manifest: dict, entries: Iterable[tuple[str, str]] | No
     manifest = {k: v for k, v in manifest.items() if k != "files"}
     if entries is not None:
         digest, count = hashlib.sha256(), 0
-        with _ScratchFile(folder / LISTING) as (stream, listing):
+        with ScratchFile(folder / LISTING) as (stream, listing):
             for rel, value in entries:
                 line = f"{value}\t{_escape(rel)}\n".encode("utf-8", "surrogateescape")
                 stream.write(line)
                 digest.update(line)
                 count += 1
         sha256 = digest.hexdigest()
-        manifest["files"] = {"count": count, "sha256": sha256, "mac": _vouch(count, sha256)}
+        manifest["files"] = {"count": count, "sha256": sha256, "mac": vouch(count, sha256)}
         os.replace(listing, folder / LISTING)
     text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
-    with _ScratchFile(folder / MANIFEST) as (stream, temporary):
+    with ScratchFile(folder / MANIFEST) as (stream, temporary):
         stream.write(text.encode())
     os.replace(temporary, folder / MANIFEST)
-
-
-def _vouch(count: int, sha256: str) -> str | None:
-    """The keyed digest with which a manifest vouches for its list: HMAC-SHA256 under this
-    user's key (:func:`_key_bytes`). A list's own sha256 can be recomputed by anyone who writes
-    one by hand; this cannot without the key, so a forged list vouches for nothing. None where
-    no key can be had (then no list is vouched for, and ``--overwrite`` replaces nothing)."""
-    key = _key_bytes()
-    if key is None:
-        return None
-    return hmac.new(key, f"{count}:{sha256}".encode(), hashlib.sha256).hexdigest()
-
-
-def key_file() -> Path:
-    """Where this user's key lives: ``$GEOTILES_G2CL_CONFIG/key``, else
-    ``$XDG_CONFIG_HOME/geotiles-g2cl/key`` (``~/.config`` by default)."""
-    base = os.environ.get(CONFIG_ENV)
-    if not base:
-        config = os.environ.get("XDG_CONFIG_HOME") or os.path.join(os.path.expanduser("~"), ".config")
-        base = os.path.join(config, "geotiles-g2cl")
-    return Path(base) / "key"
-
-
-_KEYS: dict[Path, bytes | None] = {}
-
-
-def _key_bytes() -> bytes | None:
-    """This user's key, made on first use (32 random bytes, mode 0600, published whole by a
-    link so that two first uses agree); None where it can be neither read nor made."""
-    path = key_file()
-    if path in _KEYS:
-        return _KEYS[path]
-    key = None
-    try:
-        key = bytes.fromhex(path.read_text().strip())
-    except (OSError, ValueError):
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-            fd, temporary = tempfile.mkstemp(prefix=".key.", dir=path.parent)  # mode 0600
-            try:
-                os.write(fd, os.urandom(32).hex().encode() + b"\n")
-                os.close(fd)
-                try:
-                    os.link(temporary, path)
-                except FileExistsError:  # another process made it first: use that one
-                    pass
-            finally:
-                os.unlink(temporary)
-            key = bytes.fromhex(path.read_text().strip())
-        except (OSError, ValueError):
-            key = None
-    if key is not None and len(key) < 16:
-        key = None
-    _KEYS[path] = key
-    return key
-
-
-class _ScratchFile:
-    """A new file beside ``path`` (a scratch name, the usual permissions), removed on failure."""
-
-    def __init__(self, path: Path):
-        fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".partial", dir=path.parent)
-        os.fchmod(fd, 0o666 & ~_umask())
-        self.stream, self.path = os.fdopen(fd, "wb"), Path(name)
-
-    def __enter__(self) -> tuple[Any, Path]:
-        return self.stream, self.path
-
-    def __exit__(self, kind, *_) -> None:
-        self.stream.close()
-        if kind is not None:
-            self.path.unlink(missing_ok=True)
-
-
-def _umask() -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return umask
 
 
 def _escape(rel: str) -> str:
@@ -313,7 +167,7 @@ class _Listing:
                 value, _, rel = line.decode("utf-8", "surrogateescape").rstrip("\n").partition("\t")
                 yield _unescape(rel), value
         sha256 = digest.hexdigest()
-        mac = _vouch(count, sha256)
+        mac = vouch(count, sha256)
         self.valid = (count, sha256) == self.expected[:2] and mac is not None and isinstance(
             self.expected[2], str) and hmac.compare_digest(mac, self.expected[2])
 

@@ -28,6 +28,7 @@ from PIL import Image, UnidentifiedImageError
 from shapely.geometry import Polygon
 
 from .errors import InputError
+from .ownership import special_kind
 
 # The 35 mm equivalent focal length is defined on the 43.27 mm diagonal of a 36 x 24 mm frame.
 # Drone cameras have 4:3 sensors and record wider formats (16:9) as crops of the full width, so
@@ -165,9 +166,19 @@ def _dji_values(xmp: bytes, path: Path) -> dict[str, float]:
     return values
 
 
+def refuse_special(path: str | os.PathLike, what: str = "a photo") -> None:
+    """Refuse a device, FIFO or socket (or a link to one) standing for an image, before
+    anything opens it: opening a FIFO waits for a writer forever, a device never ends. One
+    stat; a regular file, a folder or nothing passes (the opener then says what is wrong)."""
+    kind = special_kind(path)
+    if kind is not None:
+        raise InputError(path, f"is {kind}, not {what}")
+
+
 def _headers(path: Path):
     """(format, width, height, GPS directory, EXIF directory, XMP packet) read by Pillow, no
     pixels. A file Pillow cannot identify is refused as not an image."""
+    refuse_special(path)
     try:
         with warnings.catch_warnings():
             # Pillow warns about each malformed tag; read_pose judges the values instead.
@@ -278,6 +289,7 @@ def _taken_at(date, subsec) -> str | None:
 def check_decodes(path: Path) -> None:
     """Decode the whole photo (at 1/8 scale, which still reads every byte of the scan) so a
     truncated or corrupt file is refused when it is added, not when it is first used."""
+    refuse_special(path)
     try:
         with Image.open(path) as image:
             image.draft("RGB", (max(1, image.width // 8), max(1, image.height // 8)))
@@ -292,7 +304,8 @@ PHOTO_SUFFIXES = {".jpg", ".jpeg"}
 
 
 def find_photos(directory: str | os.PathLike) -> list[Path]:
-    """The photos of a folder (.jpg, .jpeg), sorted by name."""
+    """The photos of a folder (.jpg, .jpeg), sorted by name. A FIFO or a device among them is
+    listed too, not passed over: :func:`read_pose` refuses it before opening it."""
     directory = Path(directory)
     if not directory.is_dir():
         raise InputError(directory, "not a directory")

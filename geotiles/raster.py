@@ -6,6 +6,7 @@ it themselves with :meth:`RasterSource.open`, so no GDAL handle ever crosses a f
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import re
@@ -147,6 +148,30 @@ def _probe(dataset, bands: tuple[int, ...]):
     samples = dataset.read(list(bands), out_shape=(len(bands), *shape), resampling=Resampling.nearest)
     valid = dataset.dataset_mask(out_shape=shape, resampling=Resampling.nearest) > 0
     return samples, valid
+
+
+@functools.cache
+def quiet_libtiff() -> None:
+    """Stop libtiff printing its errors on stderr itself. GDAL hands libtiff a handler for each
+    file, but the write errors of its I/O layer reach libtiff's default one, which prints them
+    (``_tiffWriteProc: File too large.``) beside the exception GDAL raises for the same fault;
+    the command's one line says what happened (:mod:`geotiles.failures`). Where the libtiff in
+    use cannot be found (not Linux), nothing changes."""
+    import ctypes
+
+    try:
+        maps = Path("/proc/self/maps").read_text()
+    except OSError:
+        return
+    libraries = {line.split()[-1] for line in maps.splitlines()
+                 if line.rsplit("/", 1)[-1].startswith("libtiff") and "/" in line}
+    for library in sorted(libraries):
+        try:
+            handler = ctypes.CDLL(library).TIFFSetErrorHandler
+        except (OSError, AttributeError):
+            continue
+        handler.argtypes, handler.restype = [ctypes.c_void_p], ctypes.c_void_p
+        handler(None)
 
 
 def open_source(path: str | os.PathLike, nodata: float | None = None) -> RasterSource:

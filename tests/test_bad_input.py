@@ -300,7 +300,7 @@ CASES = {
                                                              str(w / "sat.tif")], r"plain\.tif: the raster has no"),
     "degrade/levels reversed": Case("geotiles", lambda w: ["degrade", str(w / "inputs" / "ortho.tif"), "--out",
                                                            str(w / "sat.tif"), "--levels", "0.9,0.1"],
-                                    r"black_level must be below white_level"),
+                                    r"--levels.*the black level must be below the white level"),
     "degrade/shift nan": Case("geotiles", lambda w: ["degrade", str(w / "inputs" / "ortho.tif"), "--out",
                                                      str(w / "sat.tif"), "--shift", "1,nan"], r"--shift.*not a finite number"),
     "degrade/unknown CRS": Case("geotiles", lambda w: ["degrade", str(w / "inputs" / "ortho.tif"), "--out",

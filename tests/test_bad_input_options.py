@@ -14,15 +14,33 @@ frames), and the worker count against the machine's cores (--force goes past the
 
 from __future__ import annotations
 
+import errno
 import os
 import re
+import resource
+import shutil
+import stat
+import subprocess
+import sys
+import threading
 from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
 
+from g2cl.cli import main as g2cl_main
 from geotiles.cli import main as geotiles_main
-from tests.test_bad_input import G2, Case, run_case, tree_state, world  # noqa: F401 (a fixture)
+from tests.test_bad_input import (  # noqa: F401 (a fixture)
+    G2,
+    LAT0,
+    LON0,
+    REPO,
+    Case,
+    run_case,
+    tree_state,
+    world,
+)
+from tests.test_photos import write_photo
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 CORES = os.cpu_count() or 1
@@ -46,6 +64,10 @@ def extended(world) -> Path:  # noqa: F811 (the imported fixture)
     (dense / "train" / "drone" / "000000").mkdir(parents=True)
     (dense / "Dense_GPS_train.txt").symlink_to("/etc/passwd")
     (dense / "Dense_GPS_test.txt").write_text("")
+    (into / "no_heading").mkdir()  # photos without EXIF yaw: no heading to turn them north-up by
+    write_photo(into / "no_heading" / "a.jpg", lon=LON0, lat=LAT0)
+    write_photo(into / "no_heading" / "b.jpg")
+    (into / "frames_no_heading.csv").write_text(frames + "../small/L001_uav_80.jpg,1,,80\n")
     return world
 
 
@@ -184,6 +206,20 @@ CASES = {
         "g2cl", lambda w: ["track", *MODEL(w), "--index", str(w / "small"), "--photos",
                            str(w / "options" / "not_images"), "--interval", "1", "--out", str(w / "o"), *G2],
         r"not_images/frame\.jpg: not an image \(no image format Pillow knows\)"),
+    # --- a north-up model and frames without a heading: refused as localise refuses them
+    "track/photos without a heading, north-up model": Case(
+        "g2cl", lambda w: ["track", *MODEL(w), "--index", str(w / "small"), "--photos",
+                           str(w / "options" / "no_heading"), "--interval", "2", "--out", str(w / "o"), *G2],
+        r"no_heading/a\.jpg: no usable heading \(no DJI XMP yaw\) and the model was trained north-up; "
+        r"give it with --heading DEG, or pass --unrotated if the image is north-up already$"),
+    "track/CSV with an empty heading, north-up model": Case(
+        "g2cl", FRAMES("frames_no_heading.csv"),
+        r"L001_uav_80\.jpg: no usable heading \(an empty heading_deg in the frames CSV\) and the model "
+        r"was trained north-up; give it with --heading DEG, or pass --unrotated"),
+    "track/CSV with an empty heading, from a gallery": Case(
+        "g2cl", lambda w: ["track", *MODEL(w), "--gallery", str(w / "galleries" / "good"), "--frames",
+                           str(w / "options" / "frames_no_heading.csv"), "--out", str(w / "o"), *G2],
+        r"L001_uav_80\.jpg: no usable heading \(an empty heading_deg in the frames CSV\)"),
     "import-denseuav/GPS file a symlink to /etc/passwd": Case(
         "geotiles", lambda w: ["import-denseuav", str(w / "options" / "denseuav_link"), "--out", str(w / "o")],
         r"Dense_GPS_train\.txt: line 1: expected '<path> E<lon> N<lat> \[<altitude>\]', found \d+ field"),
@@ -298,3 +334,259 @@ def test_a_training_stage_says_what_it_does_and_names_itself_when_memory_runs_ou
         "not enough memory for epoch 1 of 2; lower --batch-size or --image-size")
     with pytest.raises(RuntimeError, match="something else"), stage("epoch 1", None):
         raise RuntimeError("something else")  # not memory: left as it is
+
+
+# --- devices and FIFOs inside an input (issue: a FIFO among the photos hung the command) --------
+#
+# Not in the shared world, whose tree_state reads every file: they live in a folder of their own,
+# and a thread opens each FIFO for writing whenever a reader blocks on it, so a regression fails
+# its test (the reader sees an empty file) instead of hanging the suite.
+
+
+def _unblock_fifos(fifos: list[Path], stop: threading.Event) -> None:
+    while not stop.wait(0.2):
+        for fifo in fifos:
+            try:
+                os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+            except OSError:  # ENXIO: nobody is reading it, as it should be
+                pass
+
+
+def special_state(root: Path) -> dict[str, tuple]:
+    """Every entry under ``root`` by what it is, regular files by their bytes (nothing else is
+    opened)."""
+    state = {}
+    for path in sorted(root.rglob("*")):
+        mode = path.lstat().st_mode
+        content = path.read_bytes() if stat.S_ISREG(mode) else None
+        state[str(path.relative_to(root))] = (stat.S_IFMT(mode), content)
+    return state
+
+
+@pytest.fixture(scope="module")
+def specials(world, tmp_path_factory):  # noqa: F811 (the imported fixture)
+    """Photos beside a FIFO, frames CSVs naming a FIFO and /dev/zero, a copy of the world's
+    `small` dataset whose last satellite tile is a FIFO."""
+    from geotiles.index import read_index
+
+    root = tmp_path_factory.mktemp("specials")
+    photos = root / "photos_fifo"
+    photos.mkdir()
+    write_photo(photos / "a.jpg", lon=LON0, lat=LAT0)  # GPS, no heading
+    (root / "only_fifo").mkdir()
+    fifos = [photos / "x.jpg", root / "only_fifo" / "x.jpg"]
+    (root / "frames_fifo.csv").write_text("path,time_s,heading_deg\nphotos_fifo/a.jpg,0,0\n"
+                                          "photos_fifo/x.jpg,1,0\n")
+    (root / "frames_zero.csv").write_text("path,time_s,heading_deg\nphotos_fifo/a.jpg,0,0\n"
+                                          "/dev/zero,1,0\n")
+    shutil.copytree(world / "small", root / "fifo_tile")
+    tiles = read_index(root / "fifo_tile").tiles
+    last = root / "fifo_tile" / tiles.loc[tiles["platform"] == "satellite", "location"].iloc[-1]
+    last.unlink()
+    fifos.append(last)
+    for fifo in fifos:
+        os.mkfifo(fifo)
+    stop = threading.Event()
+    rescuer = threading.Thread(target=_unblock_fifos, args=(fifos, stop), daemon=True)
+    rescuer.start()
+    yield root
+    stop.set()
+    rescuer.join()
+
+
+S = lambda *parts: "{s}/" + "/".join(parts)  # noqa: E731 (a path in the specials folder)
+SPECIAL_CASES = {
+    "track/--photos with a FIFO among them": (
+        "g2cl", ["track", "--checkpoint", "{w}/models/good.pt", "--index", "{w}/small", "--photos",
+                 S("photos_fifo"), "--interval", "2", "--out", S("o"), *G2],
+        r"photos_fifo/x\.jpg: is a FIFO \(named pipe\), not a photo$"),
+    "photos/a FIFO among the photos": (
+        "geotiles", ["photos", S("photos_fifo"), "--out", "{w}/ds"],
+        r"photos_fifo/x\.jpg: is a FIFO \(named pipe\), not a photo$"),
+    "photos/a FIFO alone, --skip-bad": (
+        "geotiles", ["photos", S("only_fifo"), "--out", "{w}/ds", "--skip-bad"],
+        r"only_fifo: no usable photo \(all were skipped\)"),
+    "localise/a FIFO in the folder": (
+        "g2cl", ["localise", S("photos_fifo"), "--checkpoint", "{w}/models/good.pt", "--gallery",
+                 "{w}/galleries/good", "--heading", "0", "--out", S("o.csv"), *G2],
+        r"photos_fifo/x\.jpg: is a FIFO \(named pipe\), not an image file$"),
+    "track/frames CSV names a FIFO": (
+        "g2cl", ["track", "--checkpoint", "{w}/models/good.pt", "--index", "{w}/small", "--frames",
+                 S("frames_fifo.csv"), "--out", S("o"), *G2],
+        r"photos_fifo/x\.jpg: is a FIFO \(named pipe\), not an image file$"),
+    "track/frames CSV names /dev/zero": (
+        "g2cl", ["track", "--checkpoint", "{w}/models/good.pt", "--index", "{w}/small", "--frames",
+                 S("frames_zero.csv"), "--out", S("o"), *G2],
+        r"Error: /dev/zero: is a character device, not an image file$"),
+    "gallery build/a tile image is a FIFO": (
+        "g2cl", ["gallery", "build", "--checkpoint", "{w}/models/good.pt", "--index", S("fifo_tile"),
+                 "--out", S("g"), "--batch-size", "1", *G2],
+        r"fifo_tile/\S+\.jpg: is a FIFO \(named pipe\), not an image file$"),
+    "evaluate/a tile image is a FIFO": (
+        "g2cl", ["evaluate", "--checkpoint", "{w}/models/good.pt", "--index", S("fifo_tile"),
+                 "--out", S("e"), *G2],
+        r"fifo_tile/\S+\.jpg: is a FIFO \(named pipe\), not an image file$"),
+}
+
+
+@pytest.mark.parametrize("name", list(SPECIAL_CASES))
+def test_a_fifo_or_device_inside_an_input_is_refused_unopened(name, specials, world):  # noqa: F811
+    program, args, problem = SPECIAL_CASES[name]
+    before, before_specials = tree_state(world), special_state(specials)
+    main = geotiles_main if program == "geotiles" else g2cl_main
+    result = CliRunner().invoke(main, [a.format(w=world, s=specials) for a in args])
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert isinstance(result.exception, SystemExit), repr(result.exception)
+    assert "Traceback" not in result.stderr
+    assert result.exit_code == 1, result.stderr
+    assert len(lines) == 1, f"expected one line on stderr:\n{result.stderr}"
+    assert re.search(problem, lines[0]), lines[0]
+    assert tree_state(world) == before, "an input changed or something was left behind"
+    assert special_state(specials) == before_specials, "a FIFO was opened or something left behind"
+
+
+def test_the_library_refuses_a_fifo_before_opening_it(specials):
+    """Every opener of an image or photo, called directly: the FIFO named, never opened; a
+    photo import with skip_bad lists it among the skipped."""
+    import geopandas as gpd
+
+    from g2cl.model.images import check_image_files, load_resized
+    from g2cl.position.inputs import image_files
+    from g2cl.train.cache import build_image_cache
+    from geotiles.errors import InputError
+    from geotiles.photo_pose import check_decodes, read_pose
+    from geotiles.photos import photo_tiles
+
+    fifo = specials / "photos_fifo" / "x.jpg"
+    for call in (lambda: read_pose(fifo), lambda: read_pose(fifo, require_gps=False),
+                 lambda: check_decodes(fifo)):
+        with pytest.raises(InputError, match=r"x\.jpg: is a FIFO \(named pipe\), not a photo$"):
+            call()
+    for call in (lambda: load_resized(fifo, 16), lambda: check_image_files([Path("/dev/zero")]),
+                 lambda: image_files([specials / "photos_fifo"]),
+                 lambda: build_image_cache([fifo], 16, specials / "cache")):
+        with pytest.raises(InputError, match=r"is (a FIFO \(named pipe\)|a character device), "
+                                             r"not an image file$"):
+            call()
+    assert not (specials / "cache").exists()
+    locations = gpd.GeoDataFrame({"location_id": ["L0"], "lon": [LON0], "lat": [LAT0]},
+                                 geometry=gpd.points_from_xy([LON0], [LAT0]), crs="EPSG:4326")
+    found = photo_tiles([specials / "photos_fifo" / "a.jpg", fifo], locations, specials,
+                        skip_bad=True)
+    assert len(found.tiles) == 1 and len(found.skipped) == 1
+    assert found.skipped[0].endswith("x.jpg: is a FIFO (named pipe), not a photo")
+
+
+# --- track: the way out that localise gives (--heading, --unrotated) ---------------------------
+
+
+def test_track_takes_localises_heading_and_unrotated(extended, tmp_path):
+    """Photos without a heading for a north-up model: refused (the table), tracked as they are
+    with --unrotated, or turned by --heading; the options are localise's own."""
+    import pandas as pd
+
+    from g2cl.cli.localise import localise
+    from g2cl.cli.track import track
+
+    def options(command):
+        return {p.name: (p.opts, p.help, p.type.__class__, p.is_flag) for p in command.params
+                if p.name in ("headings", "unrotated")}
+
+    assert options(track) == options(localise) and len(options(track)) == 2
+    base = ["track", *MODEL(extended), "--index", str(extended / "small"), "--photos",
+            str(extended / "options" / "no_heading"), "--interval", "2", *G2]
+    for extra, heading in ((["--unrotated"], None), (["--heading", "30"], 30.0)):
+        out = tmp_path / f"t{len(extra)}"
+        result = CliRunner().invoke(g2cl_main, [*base, *extra, "--out", str(out)])
+        assert result.exit_code == 0, result.output
+        table = pd.read_csv(out / "track.csv")
+        assert len(table) == 2
+        if heading is None:
+            assert table["heading_deg"].isna().all()
+        else:
+            assert (table["heading_deg"] == heading).all()
+    refused = CliRunner().invoke(g2cl_main, ["track", *MODEL(extended), "--index", str(extended / "small"),
+                                             "--heading", "30", "--out", str(tmp_path / "x"), *G2])
+    assert refused.exit_code == 2 and "--heading goes with --photos or --frames" in refused.output
+
+
+def test_track_sequences_names_its_python_arguments_for_a_missing_heading(extended):
+    from g2cl.deploy.engines import load_engine
+    from g2cl.position.sequences import photo_sequence
+    from g2cl.position.track import check_headings
+    from geotiles.errors import InputError
+
+    engine = load_engine(extended / "models" / "good.pt")
+    assert engine.card.north_up
+    sequence = photo_sequence(extended / "options" / "no_heading", interval_s=2.0)
+    with pytest.raises(InputError, match=r"a\.jpg: no usable heading \(no DJI XMP yaw\) .* give it "
+                                         r"with a heading_deg per frame \(Sequence\.heading_deg\), "
+                                         r"or pass unrotated=True"):
+        check_headings([sequence], north_up=True)
+    check_headings([sequence], north_up=True, unrotated=True)
+    check_headings([sequence], north_up=False)
+
+
+# --- a write past the file size limit, or onto a full disk, whichever library made it -----------
+
+SAMPLE = REPO / "sample" / "banepa_sample.tif"
+LIMIT = 50 * 1024  # `ulimit -f 50`
+
+
+def _geotiles_limited(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", "import sys; from geotiles.cli import main; "
+         "sys.argv[0] = 'geotiles'; main()", *args],
+        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (LIMIT, LIMIT)))
+
+
+@pytest.mark.parametrize("command, out", [
+    # GDAL's GeoTIFF writer: libtiff printed "_tiffWriteProc: File too large." twice, then
+    # "TIFFAppendToStrip:Write error at scanline 0"
+    (["degrade", str(SAMPLE)], "lim.tif"),
+    # the tiles fit, the GeoPackage does not: SQLite's "no such table: gpkg_contents"
+    (["cut", str(SAMPLE), "--scales", "1", "--size", "62", "--tile-px", "32"], "lim"),
+])
+def test_a_file_size_limit_is_one_line_whichever_gdal_driver_hit_it(tmp_path, command, out):
+    result = _geotiles_limited(tmp_path, *command, "--out", out)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 1 and len(lines) == 1, result.stderr
+    assert lines[0] == (f"Error: file too large writing {tmp_path / out} (files may hold at most "
+                        f"{LIMIT:,} bytes here: see ulimit -f)")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_gdal_write_onto_a_full_disk_is_disk_full(tmp_path, monkeypatch):
+    """GDAL names no cause for a write that found no room; the file system's room does."""
+    import pyogrio.errors
+
+    from geotiles import failures, journal
+    from geotiles.failures import failure_message, out_of_room
+
+    written = tmp_path / ".x.k3j.partial.tif"
+    written.write_bytes(b"II*\x00")
+    out = tmp_path / "x.tif"
+    assert out_of_room(written, out) is None  # room left, no limit: not the cause
+    real = os.statvfs
+
+    def full(path):
+        room = real(path)
+        return os.statvfs_result((room.f_bsize, room.f_frsize, room.f_blocks, 0, 0, room.f_files,
+                                  room.f_ffree, room.f_favail, room.f_flag, room.f_namemax))
+
+    monkeypatch.setattr(failures.os, "statvfs", full)
+    cause = out_of_room(written, out)
+    assert cause.errno == errno.ENOSPC and cause.filename == str(out)
+    assert failure_message(cause) == f"disk full writing {out}"
+    journal.begin()
+    journal.declare(tmp_path / "ds")
+    gpkg = pyogrio.errors.DataLayerError("Error while writing batch to OGR layer: sqlite3_exec("
+                                         "INSERT INTO gpkg_contents ...) failed: no such table: "
+                                         "gpkg_contents")
+    assert failure_message(gpkg) == f"disk full writing {tmp_path / 'ds'}"
+    read = pyogrio.errors.DataSourceError(f"{tmp_path / 'in.gpkg'}: not recognized as a supported "
+                                          "file format")
+    assert "disk full" not in failure_message(read)  # a read that fails on a full disk is a read
+    journal.begin()

@@ -56,6 +56,10 @@ def _edited_indexes(root: Path, into: Path) -> None:
                "UPDATE tiles SET location_id = 'L999' WHERE tile_id = 'L002_satellite_50'")
     edit_index(_copy(small, into / "heading_inf"),
                "UPDATE tiles SET heading_deg = 9e999 WHERE tile_id = 'L001_uav_80'")
+    # Text in a number column, which GDAL reads as 0 (a valid longitude, a valid heading).
+    edit_index(_copy(small, into / "lon_abc"), "UPDATE locations SET lon = 'abc' WHERE location_id = 'L003'")
+    edit_index(_copy(small, into / "heading_text"),
+               "UPDATE tiles SET heading_deg = 'nan' WHERE tile_id = 'L001_uav_80'")
     # Through GDAL, as QGIS or ogr2ogr would: the layer rewritten with one latitude past the pole.
     qgis = _copy(small, into / "lat_95")
     locations = pyogrio.read_dataframe(qgis / "index.gpkg", layer="locations")
@@ -129,6 +133,26 @@ def _tiles_csv_edited(root: Path, into: Path) -> None:
     _rewrite_meta(gallery, lambda m: m["sha256"].update({"tiles.csv": _sha256(gallery / "tiles.csv")}))
 
 
+def _tiles_csv_swapped(root: Path, into: Path) -> None:
+    """tiles.csv with two rows swapped whole (each row still the index's for its tile, the
+    embeddings now on the other tile's row), and with only the location_id of two rows
+    swapped; the recorded sha256 rewritten to match."""
+    import csv
+    import io
+
+    for name, columns in (("rows_swapped", range(7)), ("locations_swapped", [1])):
+        gallery = _copy(root / "galleries" / "good", into / name)
+        rows = list(csv.reader(io.StringIO((gallery / "tiles.csv").read_text())))
+        assert rows[1][1] != rows[3][1]  # tiles of two locations
+        for column in columns:
+            rows[1][column], rows[3][column] = rows[3][column], rows[1][column]
+        text = io.StringIO()
+        csv.writer(text, lineterminator="\n").writerows(rows)
+        (gallery / "tiles.csv").write_text(text.getvalue())
+        digest = _sha256(gallery / "tiles.csv")
+        _rewrite_meta(gallery, lambda m, digest=digest: m["sha256"].update({"tiles.csv": digest}))
+
+
 @pytest.fixture(scope="module")
 def edited(world) -> Path:  # noqa: F811 (the imported fixture)
     into = world / "reads"
@@ -138,6 +162,7 @@ def edited(world) -> Path:  # noqa: F811 (the imported fixture)
     _edited_models(world, into)
     _moved_after_the_gallery(world, into)
     _tiles_csv_edited(world, into)
+    _tiles_csv_swapped(world, into)
     return world
 
 
@@ -189,6 +214,8 @@ def _train_weights(weights: str):
                       "--batch-size", "8", *G2]
 
 
+WITH_AND_WITHOUT_INDEX = (("", ()), (", with --index", ("--index", "{w}/small")))
+
 CASES = {
     **_index_cases("lon_nan", r"lon_nan/index\.gpkg: locations\.lon: null is not a finite number "
                               r"\(location 'L003'\)"),
@@ -199,6 +226,10 @@ CASES = {
     **_index_cases("heading_inf", r"index\.gpkg: tiles\.heading_deg: inf is not a finite number "
                                   r"\(tile 'L001_uav_80'\)", of_locations=False),
     **_index_cases("lat_95", r"index\.gpkg: locations\.lat: 95 is outside \[-90, 90\] \(location 'L005'\)"),
+    **_index_cases("lon_abc", r"lon_abc/index\.gpkg: locations\.lon: the text 'abc' is not a number "
+                              r"\(location 'L003'\)"),
+    **_index_cases("heading_text", r"heading_text/index\.gpkg: tiles\.heading_deg: the text 'nan' is not a "
+                                   r"number \(tile 'L001_uav_80'\)", of_locations=False),
     # --- galleries
     "localise/gallery sha256 map a string": Case(
         "g2cl", _localise(_read("sha_string")),
@@ -216,6 +247,16 @@ CASES = {
         "g2cl", _localise(_read("swapped"), "--index", "{w}/small"), SWAPPED),
     "track/swapped embeddings, hashes rewritten": Case("g2cl", _track(_read("swapped")), SWAPPED),
     "evaluate/swapped embeddings, hashes rewritten": Case("g2cl", _evaluate("--gallery", _read("swapped")), SWAPPED),
+    # Rows of tiles.csv swapped, its sha256 rewritten: refused with the index given, and without
+    # it where the index recorded at build time is still there as it was (here: small).
+    **{f"localise/tiles.csv rows swapped{label}": Case(
+        "g2cl", _localise(_read("rows_swapped"), *extra),
+        r"rows_swapped/tiles\.csv: row 1 names tile 'L001_satellite_50', but the embedding of row 1 "
+        r"is of tile 'L000_satellite_50'") for label, extra in WITH_AND_WITHOUT_INDEX},
+    **{f"localise/tiles.csv location ids swapped{label}": Case(
+        "g2cl", _localise(_read("locations_swapped"), *extra),
+        r"locations_swapped/tiles\.csv: row 1 \(tile 'L000_satellite_50'\): location_id 'L001' is not "
+        r"the index's 'L000'") for label, extra in WITH_AND_WITHOUT_INDEX},
     "localise/index changed since the gallery": Case(
         "g2cl", _localise(_read("moved_gallery"), "--index", _read("moved")),
         r"moved_gallery: its tiles have changed in \S*moved since the gallery was built"),
@@ -297,6 +338,33 @@ def test_an_index_written_before_the_optional_columns_reads(tmp_path):
     edit_index(dataset, "ALTER TABLE tiles DROP COLUMN platform")
     with pytest.raises(InputError, match="tiles lacks the column platform, which every reader needs"):
         read_index(dataset)
+
+
+def test_numbers_stored_as_text_or_blobs_are_found_in_every_layer_read_from_the_geopackage(tmp_path):
+    """What GDAL reads as 0 (or as the number a text starts with): text and blobs in a number
+    column, found by SQLite; a neighbour distance only where it reads as 0 m (validate.py)."""
+    dataset = make_dataset(tmp_path / "ds")  # with its neighbours (k = 4)
+    gpkg = dataset / "index.gpkg"
+    shutil.copyfile(gpkg, tmp_path / "as_made.gpkg")
+    for sql, problem in (
+            ("UPDATE tiles SET scale = x'0102' WHERE tile_id = 'L002_satellite_50'",
+             r"tiles\.scale: a blob of 2 bytes is not a number \(tile 'L002_satellite_50'\)"),
+            ("UPDATE locations SET lat = '" + "x" * 300 + "' WHERE location_id = 'L001'",
+             r"locations\.lat: the text 'x{40}\.\.\.' is not a number \(location 'L001'\)$"),
+            ("UPDATE neighbour_sets SET distance_m_3 = '' WHERE location_id = 'L004'",
+             r"neighbour_sets\.distance_m_3: the text '' is not a number \(location 'L004'\)")):
+        shutil.copyfile(tmp_path / "as_made.gpkg", gpkg)
+        edit_index(dataset, sql)
+        with pytest.raises(InputError, match=problem):
+            read_index(dataset)
+    shutil.copyfile(tmp_path / "as_made.gpkg", gpkg)
+    edit_index(dataset, "UPDATE neighbour_sets SET distance_m_3 = '12 m' WHERE location_id = 'L004'")
+    assert 12.0 in read_index(dataset).neighbours["distance_m"].to_numpy()  # the documented limit
+    shutil.copyfile(tmp_path / "as_made.gpkg", gpkg)  # a layer rewritten with lon as text: converted
+    locations = pyogrio.read_dataframe(gpkg, layer="locations")
+    pyogrio.write_dataframe(locations.assign(lon=locations["lon"].astype(str)), gpkg, layer="locations",
+                            layer_options={"OVERWRITE": "YES"})
+    assert read_index(dataset).locations["lon"].dtype == np.float64
 
 
 def test_the_rows_digest_follows_values_not_layout():

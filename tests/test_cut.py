@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 
 import numpy as np
@@ -213,11 +214,21 @@ def test_float_rasters_are_refused(tmp_path):
 
 
 def _tree_digest(directory):
+    """The dataset's bytes, less what records this copy on this disk rather than its content:
+    the GeoPackage's time stamps, and the list of files (their times) with its entry in the
+    manifest (a digest under this user's key)."""
+    from geotiles.ownership import LISTING, MANIFEST
+
     digest = hashlib.sha256()
     for path in sorted(directory.rglob("*")):
-        if path.is_file() and path.suffix != ".gpkg":
+        if path.is_file() and path.suffix != ".gpkg" and path.name != LISTING:
             digest.update(str(path.relative_to(directory)).encode())
-            digest.update(path.read_bytes())
+            if path.name == MANIFEST:
+                manifest = json.loads(path.read_text())
+                manifest.pop("files", None)
+                digest.update(json.dumps(manifest, sort_keys=True).encode())
+            else:
+                digest.update(path.read_bytes())
     return digest.hexdigest()
 
 

@@ -231,7 +231,7 @@ def test_a_crash_between_the_copy_and_the_geopackage_leaves_a_consistent_index(t
     assert sorted(p.name for p in (tmp_path / "index.parquet").iterdir()) == [
         f"{name}.parquet" for name in sorted(LAYERS)]  # no temporary file left
 
-    killed = tmp_path / "index.parquet" / ".tiles.x1y2.partial.parquet"  # a writer killed -9
+    killed = tmp_path / "index.parquet" / ".tiles.x1y2z3w4.partial.parquet"  # a writer killed -9
     killed.write_bytes(b"half a file")
     update_index(tmp_path, locations=changed)  # the next update puts it right
     assert not killed.exists()

@@ -27,11 +27,7 @@ from .maps import open_map
               help="One fix per image; the suffix picks the format: .csv, .geojson, .gpx, .gpkg.")
 @click.option("--top-k", type=click.IntRange(1, opts.MAX_LISTED), default=5, show_default=True,
               help="Best-matching locations listed per image.")
-@click.option("--heading", "headings", type=options.finite(-360, 360), default=None, metavar="DEG",
-              help="Compass bearing (deg) of the images' top edge; overrides each photo's DJI "
-                   "XMP yaw.")
-@click.option("--unrotated", is_flag=True,
-              help="Images without a heading are north-up already: use them as they are.")
+@opts.heading_options
 @click.option("--near", type=str, callback=options.lonlat, default=None, metavar="LON,LAT",
               help="Prior position (a last fix, an INS estimate); needs --radius.")
 @click.option("--radius", "radius_m", type=options.finite(0, MAX_EARTH_DISTANCE_M, min_open=True),

@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING
 from .model_options import open_engine, selection_of
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from ..deploy.engines import Engine
     from ..search.map import SearchMap
 
@@ -16,10 +18,14 @@ if TYPE_CHECKING:
 def open_map(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
              engine: str | None, device: str, setting: int | None,
              gallery_splits: tuple[str, ...], image_size: int | None, batch_size: int,
-             quiet: bool, register: bool = False) -> tuple[Engine, SearchMap]:
+             quiet: bool, register: bool = False,
+             check: Callable[[Engine], None] | None = None) -> tuple[Engine, SearchMap]:
     """(engine, :class:`g2cl.search.map.SearchMap`). With a gallery and no model, the model
     the gallery names (where it was when the gallery was built). ``register``: the map must
-    hold the tiles' images, which a gallery needs its index for."""
+    hold the tiles' images, which a gallery needs its index for. ``check``: called with the
+    engine once it is loaded, before an index's tiles are embedded (after a gallery's own
+    checks, which are cheap): what needs the model's card, such as a north-up model's
+    headings."""
     from geotiles.cli import options
     from geotiles.errors import InputError
     from geotiles.index import read_index
@@ -30,6 +36,8 @@ def open_map(model: Path | None, index_dir: Path | None, gallery_dir: Path | Non
     index = None if index_dir is None else read_index(index_dir)  # the cheap checks first
     if gallery_dir is None:
         engine = open_engine(model, engine, device, image_size)
+        if check is not None:
+            check(engine)
         return engine, SearchMap.from_index(
             engine, index, selection=selection_of(engine.card, setting), splits=gallery_splits,
             batch_size=batch_size, progress=options.show_progress(quiet))
@@ -46,4 +54,7 @@ def open_map(model: Path | None, index_dir: Path | None, gallery_dir: Path | Non
                                           "hand: give the model with --checkpoint")
         model = gallery.model
     engine = open_engine(model, engine, device, image_size or gallery.card.image_size)
-    return engine, SearchMap.from_gallery(gallery, engine, index)
+    search_map = SearchMap.from_gallery(gallery, engine, index)  # its own faults first
+    if check is not None:
+        check(engine)
+    return engine, search_map

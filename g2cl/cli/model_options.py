@@ -62,6 +62,17 @@ batch_size_option = click.option(
     "--batch-size", type=click.IntRange(1, MAX_BATCH_SIZE), default=64, show_default=True,
     help="Images per forward pass.",
 )
+# How a north-up model turns images without a heading (g2cl.position.photos.query_headings):
+# localise and track alike.
+heading_option = click.option(
+    "--heading", "headings", type=options.finite(-360, 360), default=None, metavar="DEG",
+    help="Compass bearing (deg) of the images' top edge; overrides each image's own (a "
+         "photo's DJI XMP yaw, a frames CSV's heading_deg).",
+)
+unrotated_option = click.option(
+    "--unrotated", is_flag=True,
+    help="Images without a heading are north-up already: use them as they are.",
+)
 refine_k_option = click.option(
     "--refine-k", type=click.IntRange(1, MAX_LISTED), default=5, show_default=True,
     help="The estimate is the similarity-weighted mean of this many best tile centres.",
@@ -128,6 +139,8 @@ def _stacked(*decorators):
 # replace and print (--overwrite, --quiet).
 run_options = _stacked(engine_option, image_size_option, batch_size_option, device_option,
                        options.overwrite, options.quiet)
+# --heading DEG and --unrotated.
+heading_options = _stacked(heading_option, unrotated_option)
 # The model and the dataset: --checkpoint, --index.
 model_index_options = _stacked(model_option(), index_option())
 # The gallery's tiles of an index: --setting, --gallery-split.

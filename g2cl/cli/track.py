@@ -41,6 +41,7 @@ MIN_INTERVAL_S, MAX_INTERVAL_S = 1e-3, 86_400.0
               help="A CSV path,time_s[,heading_deg,altitude_m] of frames (e.g. from a video).")
 @click.option("--start", callback=options.lonlat, default=None,
               help="LON,LAT of the first frame [default: no prior, anywhere on the grid].")
+@opts.heading_options
 @setting_options(TrackConfig)
 @opts.register_options
 @click.option("--register-sigma", type=options.finite(0.01, MAX_GROUND_M),
@@ -52,7 +53,8 @@ MIN_INTERVAL_S, MAX_INTERVAL_S = 1e-3, 86_400.0
 def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
           engine: str | None, out_dir: Path, sequence_ids: tuple[str, ...],
           photo_dir: Path | None, interval: float | None, frames_csv: Path | None,
-          start: tuple[float, float] | None, register: bool, matcher: str, k: int,
+          start: tuple[float, float] | None, headings: float | None, unrotated: bool,
+          register: bool, matcher: str, k: int,
           register_sigma: float, setting: int | None, image_size: int | None, batch_size: int,
           device: str, overwrite: bool, quiet: bool, **settings: Any) -> None:
     """Filter (online) and smooth (after the flight) the positions of a flight's frames.
@@ -73,27 +75,34 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     `registered_failure` why a frame did not register.
     Registration reads the tiles' images, which a gallery does not hold: with --gallery it
     needs --index too.
+    A model trained north-up turns each frame by its heading (a photo's DJI XMP yaw, the
+    CSV's heading_deg, or --heading); a frame with none is refused, as localise refuses it,
+    unless --unrotated says such frames are north-up already.
     """
     from geotiles.outputs import check_destination
 
     _check_choices(index_dir, gallery_dir, model, photo_dir, frames_csv, sequence_ids,
-                   interval, setting, register)
+                   interval, setting, register, headings)
     config = TrackConfig(**pop_settings(TrackConfig, settings))
     registration = opts.register_config(register, matcher, k)
-    sequences = _frames_from_files(photo_dir, frames_csv, interval)  # before the model loads
+    sequences = _frames_from_files(photo_dir, frames_csv, interval, headings)  # before the model
     inputs = [p for p in (index_dir, gallery_dir, model, photo_dir, frames_csv) if p is not None]
     check_destination(out_dir, inputs, overwrite=overwrite, command="g2cl track")
     from ..deploy.track_files import write_track
     from ..position.sequences import index_sequences
-    from ..position.track import track_sequences
+    from ..position.track import check_headings, track_sequences
+
+    def check(engine) -> None:  # the frames' headings, before the map's tiles are embedded
+        check_headings(sequences or (), north_up=engine.card.north_up, unrotated=unrotated)
 
     engine, search_map = open_map(model, index_dir, gallery_dir, engine, device, setting, (),
-                                  image_size, batch_size, quiet, register=registration is not None)
+                                  image_size, batch_size, quiet, register=registration is not None,
+                                  check=check)
     if sequences is None:
         sequences = index_sequences(search_map.index, sequence_ids)
     frames, metrics = track_sequences(
         engine, search_map, sequences, config, start=start, register=registration,
-        register_sigma_m=register_sigma, batch_size=batch_size,
+        register_sigma_m=register_sigma, batch_size=batch_size, unrotated=unrotated,
         progress=options.show_progress(quiet))
     write_track(out_dir, frames, metrics, search_map)
     if not quiet:
@@ -101,7 +110,7 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
 
 
 def _check_choices(index_dir, gallery_dir, model, photo_dir, frames_csv, sequence_ids, interval,
-                   setting, register) -> None:
+                   setting, register, headings) -> None:
     if index_dir is None and gallery_dir is None:
         raise click.UsageError("give --index, --gallery or both")
     if model is None and gallery_dir is None:
@@ -119,17 +128,25 @@ def _check_choices(index_dir, gallery_dir, model, photo_dir, frames_csv, sequenc
                                "--photos or --frames")
     if interval is not None and photo_dir is None:
         raise click.UsageError("--interval orders --photos by name; it needs --photos")
+    if headings is not None and photo_dir is None and frames_csv is None:
+        raise click.UsageError("--heading goes with --photos or --frames: a simulated flight's "
+                               "frames have their own")
 
 
-def _frames_from_files(photo_dir, frames_csv, interval):
-    """The sequence of --photos or --frames (checked before the model loads), else None."""
+def _frames_from_files(photo_dir, frames_csv, interval, heading):
+    """The sequence of --photos or --frames (checked before the model loads), its frames
+    turned by ``heading`` where given (as localise's --heading), else None."""
     from ..position.sequences import csv_sequence, photo_sequence
 
     if photo_dir is not None:
-        return [photo_sequence(photo_dir, interval_s=interval)]
-    if frames_csv is not None:
-        return [csv_sequence(frames_csv)]
-    return None
+        sequence = photo_sequence(photo_dir, interval_s=interval)
+    elif frames_csv is not None:
+        sequence = csv_sequence(frames_csv)
+    else:
+        return None
+    if heading is not None:
+        sequence.heading_deg[:] = heading
+    return [sequence]
 
 
 def _report(metrics: dict, out_dir: Path) -> None:

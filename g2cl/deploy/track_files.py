@@ -30,6 +30,7 @@ from geotiles.outputs import staged_folder
 
 from ..evaluation.plots import new_figure
 from ..evaluation.tables import write_csv, write_json
+from ..model.images import check_image_files
 
 if TYPE_CHECKING:
     from ..search.map import SearchMap
@@ -91,6 +92,7 @@ def plot_track(path: str | os.PathLike, frames: pd.DataFrame, gallery: gpd.GeoDa
                 axes.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="0.75",
                           linewidth=0.5)
                 continue
+            check_image_files([root / tile["location"]])
             with Image.open(root / tile["location"]) as image:
                 axes.imshow(np.asarray(image.convert("RGB")), extent=(x0, x1, y0, y1),
                             interpolation="bilinear")

@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 
 from geotiles.geodesy import local_metres
+from geotiles.ownership import special_kind
 
 if TYPE_CHECKING:  # matplotlib loads only where a plot is drawn
     from matplotlib.axes import Axes
@@ -129,6 +130,8 @@ def _tile_mosaic(tiles: pd.DataFrame, image_path, low, high) -> np.ndarray | Non
         col0, col1 = round((x0 - low[0]) / metres_per_px), round((x1 - low[0]) / metres_per_px)
         row0, row1 = round((high[1] - y1) / metres_per_px), round((high[1] - y0) / metres_per_px)
         if col1 - col0 < 1 or row1 - row0 < 1:
+            continue
+        if special_kind(image_path(location)) is not None:  # a FIFO would block the open
             continue
         try:
             with Image.open(image_path(location)) as image:

@@ -13,7 +13,7 @@ from torch import Tensor
 
 from .backbones import autocast_dtype
 from .encoder import Encoder
-from .images import _headings, load_resized
+from .images import _headings, check_image_files, load_resized
 
 
 def normalise(images: Tensor, mean: Sequence[float], std: Sequence[float]) -> Tensor:
@@ -75,15 +75,22 @@ def embed_images(encoder: Encoder, paths: Sequence[str | os.PathLike], *, image_
         return torch.empty((0, encoder.embed_dim))
 
     def decode(rows):
-        return np.stack([load_resized(paths[row], size, headings[row]) for row in rows])
+        return np.stack([load_resized(paths[row], size, headings[row], checked=True)
+                         for row in rows])
+
+    def submit(pool, rows):
+        # Here, not in the thread: a FIFO opened there would block it, and the pool's exit
+        # would wait for it forever (SIGTERM and Ctrl-C included).
+        check_image_files(paths[row] for row in rows)
+        return pool.submit(decode, rows)
 
     chunks = []
     with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = pool.submit(decode, batches[0])
+        pending = submit(pool, batches[0])
         for number in tqdm(range(len(batches)), disable=not progress, desc="embed", leave=False):
             arrays = pending.result()
             if number + 1 < len(batches):
-                pending = pool.submit(decode, batches[number + 1])
+                pending = submit(pool, batches[number + 1])
             chunks.append(embed_arrays(encoder, arrays, batch_size=batch_size, device=device,
                                        view=view))
     return torch.cat(chunks)

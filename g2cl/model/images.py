@@ -4,11 +4,13 @@ square, identically in training, evaluation and on board (PIL and numpy only, no
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 
 import numpy as np
 from PIL import Image
 
 from geotiles.errors import InputError
+from geotiles.ownership import special_kind
 
 RESAMPLE = Image.Resampling.BILINEAR
 
@@ -47,7 +49,23 @@ def north_up(image: Image.Image, heading_deg: float) -> Image.Image:
     return turned.crop((round(cx - side / 2), round(cy - side / 2), round(cx + side / 2), round(cy + side / 2)))
 
 
-def load_resized(path: str | os.PathLike, size: int, heading_deg: float | None = None) -> np.ndarray:
+def check_image_files(paths: Iterable[str | os.PathLike]) -> None:
+    """Refuse the first of ``paths`` that is a device, FIFO or socket (or a link to one), before
+    anything opens it: opening a FIFO waits for a writer forever (in a decoding thread, past
+    Ctrl-C), a device never ends. One stat a file, a few microseconds beside its decoding; the
+    callers that decode in threads call this first, in their own thread."""
+    for path in paths:
+        kind = special_kind(path)
+        if kind is not None:
+            raise InputError(path, f"is {kind}, not an image file")
+
+
+def load_resized(path: str | os.PathLike, size: int, heading_deg: float | None = None, *,
+                 checked: bool = False) -> np.ndarray:
+    """:func:`resized_array` of an image file; ``checked``: :func:`check_image_files` has
+    passed it already (else it is checked here)."""
+    if not checked:
+        check_image_files([path])
     try:
         with Image.open(path) as image:
             return resized_array(image, size, heading_deg)

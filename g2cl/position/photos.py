@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from geotiles.errors import InputError
+from geotiles.errors import InputError, literal
 from geotiles.geodesy import haversine_m
 from geotiles.photo_pose import read_pose
 
@@ -54,13 +54,24 @@ def query_headings(image_paths: Sequence[str | os.PathLike], poses: np.ndarray,
     if headings is not None:
         given = np.asarray(headings, dtype=np.float64)
         used = np.where(np.isfinite(given), given, used)
-    missing = np.flatnonzero(~np.isfinite(used))
-    if len(missing) and not unrotated:
-        raise InputError(image_paths[missing[0]], "no usable heading (no DJI XMP yaw) and the "
-                         "model was trained north-up; give it with {headings}, or pass "
-                         "{unrotated} if the image is north-up already",
-                         arguments={"headings": "headings=...", "unrotated": "unrotated=True"})
+    refuse_missing_headings(image_paths, used, unrotated=unrotated)
     return used
+
+
+def refuse_missing_headings(image_paths: Sequence[str | os.PathLike], headings: np.ndarray, *,
+                            unrotated: bool, why: str = "no DJI XMP yaw",
+                            given: str = "headings=...") -> None:
+    """For a model trained north-up: refuse the first image whose heading is NaN, unless
+    ``unrotated`` says such images are north-up already. ``why``: what such an image lacks;
+    ``given``: how the caller gives a heading, in Python's words (a command line names its
+    --heading instead)."""
+    missing = np.flatnonzero(~np.isfinite(np.asarray(headings, dtype=np.float64)))
+    if not len(missing) or unrotated:
+        return
+    raise InputError(image_paths[int(missing[0])], f"no usable heading ({literal(why)}) and the model "
+                     "was trained north-up; give it with {headings}, or pass {unrotated} if the "
+                     "image is north-up already",
+                     arguments={"headings": given, "unrotated": "unrotated=True"})
 
 
 def with_photo_columns(table: pd.DataFrame, image_paths: Iterable[str | os.PathLike], poses: np.ndarray,

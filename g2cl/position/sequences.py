@@ -28,6 +28,7 @@ import pandas as pd
 from geotiles.errors import InputError
 from geotiles.index import Index, index_path
 from geotiles.limits import MAX_ALTITUDE_M
+from geotiles.ownership import special_kind
 from geotiles.photo_pose import find_photos, read_pose
 from geotiles.settings import Spec
 
@@ -87,6 +88,9 @@ def checked(sequence: Sequence, source: str | os.PathLike | None) -> Sequence:
                              f"{sequence.sequence_id!r} has {name} {values[at]:g}, outside "
                              f"{_range(FRAME_VALUES[name])}")
     for image in sequence.images:
+        kind = special_kind(image)  # a FIFO, /dev/zero: there, but no image (and never opened)
+        if kind is not None:
+            raise InputError(image, f"is {kind}, not an image file")
         if not image.is_file():
             raise InputError(image, "no such image file")
     return sequence

@@ -118,11 +118,32 @@ def register_sequence(sequence: Sequence, search_map: SearchMap, tiles: TileCach
     return fixes, table
 
 
+# What a frame without a heading lacks, by where its sequence comes from (Sequence.source).
+_NO_HEADING = {"photos": "no DJI XMP yaw", "csv": "an empty heading_deg in the frames CSV",
+               "index": "no heading_deg in the index"}
+
+
+def check_headings(sequences: Collection[Sequence], *, north_up: bool,
+                   unrotated: bool = False) -> None:
+    """For a model trained north-up, every frame needs a heading to be turned north-up by, as
+    localise's photos do (:func:`g2cl.position.photos.query_headings`): the first frame
+    without one is an InputError naming its image, unless ``unrotated`` says such frames are
+    north-up already (they are then used as they are)."""
+    from .photos import refuse_missing_headings
+
+    if not north_up:
+        return
+    for sequence in sequences:
+        refuse_missing_headings(sequence.images, sequence.heading_deg, unrotated=unrotated,
+                                why=_NO_HEADING.get(sequence.source, "no heading"),
+                                given="a heading_deg per frame (Sequence.heading_deg)")
+
+
 def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collection[Sequence],
                     config: TrackConfig | None = None, *, start: tuple[float, float] | None = None,
                     register: RegisterConfig | None = None,
                     register_sigma_m: float = REGISTERED_SIGMA_M, batch_size: int = 64,
-                    progress: bool = False) -> tuple[pd.DataFrame, dict]:
+                    unrotated: bool = False, progress: bool = False) -> tuple[pd.DataFrame, dict]:
     """Retrieve every frame of ``sequences`` (:mod:`g2cl.position.sequences`), embedded by
     ``engine`` (:func:`g2cl.deploy.engines.load_engine`; north-up when its model was trained so),
     against the tiles of ``search_map`` (:class:`g2cl.search.map.SearchMap`), then filter and
@@ -133,7 +154,9 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
     ``register``: a :class:`g2cl.position.register.RegisterConfig` to register every frame
     against its top-k tiles and feed the registered positions to the filter as fixes of
     ``register_sigma_m`` (:func:`register_sequence`; the map needs its index); without it, a
-    sequence's own ``fixes`` are used, if any.
+    sequence's own ``fixes`` are used, if any. A north-up model needs every frame's heading
+    (:func:`check_headings`), unless ``unrotated`` says the frames without one are north-up
+    already.
 
     Returns (frames, metrics): one row per frame (``sequence_id``, ``frame``, ``frame_id``,
     ``image``, the :func:`sequence_table` columns, ``source``, ``true_lon``/``true_lat``, NaN
@@ -141,6 +164,7 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
     ``g2cl track``'s metrics.json (:func:`track_metrics`).
     """
     search_map.check_engine(engine)
+    check_headings(sequences, north_up=engine.card.north_up, unrotated=unrotated)
     config = (config or TrackConfig()).for_model(engine.card)
     tiles = None
     if register is not None:

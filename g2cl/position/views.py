@@ -17,7 +17,7 @@ from PIL import Image
 from geotiles.camera import Camera, Pose, apply_homography, ground_to_image
 from geotiles.errors import InputError
 
-from ..model.images import north_up
+from ..model.images import check_image_files, north_up
 
 if TYPE_CHECKING:  # for annotations; the functions that use pandas import it themselves
     import os
@@ -62,6 +62,7 @@ def prepare_view(path: str | os.PathLike, *, heading_deg: float, altitude_m: flo
     give the focal length, hence the nadir pixel of a tilted view and the altitude estimate.
     """
     path = Path(path)
+    check_image_files([path])
     try:
         with Image.open(path) as image:
             full_width, full_height = image.size
@@ -140,6 +141,7 @@ class TileCache:
             tile = self.gallery.iloc[row]
             corners = footprint_corners(tile.geometry, tile["tile_id"], self.where)
             path = self.index.image_path(tile["location"])
+            check_image_files([path])
             if not path.is_file():
                 raise InputError(path, f"image of gallery tile {tile['tile_id']!r} is missing")
             try:

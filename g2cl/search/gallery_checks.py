@@ -15,8 +15,14 @@ also bound to things outside its folder:
   of the file that embedded the gallery, and an ONNX export used in its place must be that
   same file (another export of the checkpoint: build the gallery with it);
 - *the index*: ``index_digest`` is :func:`geotiles.index.rows_digest` of the gallery's tiles as
-  the index held them (ids, location, centre, scale, epoch, image path), so a gallery used with
-  an index that was cut again, or edited, since it was built is refused;
+  the index held them (ids, location, centre, scale, epoch, image path), in the order they were
+  embedded. A gallery used with an index is refused where the index's rows of the tile ids of
+  ``tiles.csv``, taken in ``tiles.csv``'s order, have another digest: an index that was cut
+  again, or edited, since the gallery was built, or a ``tiles.csv`` whose rows were moved or
+  swapped (named as such where the index still holds the tiles as they were embedded:
+  :func:`check_embedded_order`). And ``tiles.csv``'s own columns (location, lon/lat, scale,
+  epoch; not the footprints) must be the index's for the same tile (:func:`check_saved_rows`),
+  since the digest covers only the index's rows;
 - *the embeddings themselves*: where the tiles' images are at hand, :data:`VERIFIED_ROWS` rows
   drawn at random at each use are embedded again by the model in use and must match the stored
   rows (cosine at least :data:`MIN_COSINE`: float16 storage gave 0.9999999, bf16 autocast
@@ -26,13 +32,26 @@ also bound to things outside its folder:
   else of the index recorded at build time where it is still there and still holds the
   gallery's tiles as they were (their digest matches).
 
-What this does not catch: where no index is at hand (a gallery carried alone to a flight
-computer, or one whose recorded ``index`` or ``index_digest`` a forger rewrote too), nothing
-outside the folder says what the embeddings should be, and a gallery whose embeddings were
-replaced, with ``gallery.json`` rewritten to match, is accepted as long as it names the model in
-use; ``--index`` makes the check certain for any whole-file swap. A forgery of only some rows is
-caught with probability ``1 - (1 - share) ** VERIFIED_ROWS`` per use. And ``tiles.csv``'s
-positions, which a search without an index reports, are checked for their types and ranges only.
+The same checks of ``tiles.csv`` are made without ``--index`` where the index recorded at
+build time is still there and holds the gallery's tiles as they were.
+
+What this does not catch:
+
+- where no index is at hand (a gallery carried alone to a flight computer, or one whose
+  recorded ``index`` or ``index_digest`` a forger rewrote too), nothing outside the folder says
+  what the embeddings or the tiles should be: a gallery whose embeddings were replaced, with
+  ``gallery.json`` rewritten to match, is accepted as long as it names the model in use, and
+  ``tiles.csv``'s positions, which a search without an index reports, are checked for their
+  types and ranges only (rows of it swapped, with the sha256 rewritten, are accepted there).
+  ``--index`` makes the check certain for any whole-file swap and for any edit of ``tiles.csv``
+  but of its footprints;
+- rows of ``embeddings.npy`` moved or swapped among themselves, or a few of them replaced
+  (with the sha256 rewritten), even with ``--index``: only :data:`VERIFIED_ROWS` rows drawn at
+  random are embedded again at each use, so two swapped rows of a gallery of G tiles are seen
+  in about ``2 * VERIFIED_ROWS / G`` of its uses (a forgery of a share of the rows with
+  probability ``1 - (1 - share) ** VERIFIED_ROWS`` per use); a gallery of 100,000 tiles with
+  two rows swapped is used unnoticed 9,999 times in 10,000. Nothing records a digest of each
+  row's embedding apart from the file's sha256, which whoever swaps rows rewrites too.
 """
 
 from __future__ import annotations
@@ -58,6 +77,11 @@ EMBEDDINGS, TILES, META, FAISS_FILE = "embeddings.npy", "tiles.csv", "gallery.js
 TILE_COLUMNS = ("tile_id", "location_id", "lon", "lat", "scale", "epoch", "footprint_wkt")
 # The index's columns a gallery depends on: its digest covers these of each gallery tile.
 DIGEST_COLUMNS = ("tile_id", "location_id", "lon", "lat", "scale", "epoch", "location")
+# The columns of tiles.csv that must be the index's for the same tile (its footprint_wkt is not
+# compared: parsing millions of polygons to compare them would cost more than the search).
+SAVED_COLUMNS = ("location_id", "lon", "lat", "scale", "epoch")
+SAME_DEGREES = 1e-9  # lon/lat that differ by less (0.1 mm) are the same: CSV's decimal round trip
+QUOTED = 40  # characters of a value from a file quoted in a message
 DTYPES = ("float16", "float32")
 VERIFIED_ROWS = 4
 MIN_COSINE = 0.95
@@ -175,13 +199,92 @@ def check_model_file(gallery: SavedGallery, engine: Embedder) -> None:
 
 
 def check_index_digest(gallery: SavedGallery, tiles: pd.DataFrame, index: Index) -> None:
-    """The index's rows of the gallery's tiles (:func:`g2cl.search.queries.saved_tiles`) must
-    be those the gallery was built from."""
+    """The index's rows of the gallery's tiles (:func:`g2cl.search.queries.saved_tiles`, in
+    the gallery's row order) must be those the gallery was built from, in that order. Where
+    they are not, and the index still holds the gallery's tiles as they were in the order they
+    were embedded (:func:`embedded_tiles`), it is ``tiles.csv`` whose rows were moved or
+    replaced: that is named instead."""
     recorded = gallery.meta.get("index_digest")
-    if recorded is not None and tiles_digest(tiles) != recorded:
-        raise InputError(gallery.folder, f"its tiles have changed in {index.root} since the "
-                                         "gallery was built (their digest differs): build the "
-                                         "gallery again")
+    if recorded is None or tiles_digest(tiles) == recorded:
+        return
+    check_embedded_order(gallery, index)
+    raise InputError(gallery.folder, f"its tiles have changed in {index.root} since the "
+                                     "gallery was built (their digest differs): build the "
+                                     "gallery again")
+
+
+def embedded_tiles(gallery: SavedGallery, index: Index) -> pd.DataFrame | None:
+    """The tiles of ``index`` that the gallery's build would embed now, in their order
+    (:func:`g2cl.search.queries.gallery_tiles` of its recorded selection and splits), where
+    their digest is the recorded one: then the index holds the gallery's tiles as they were,
+    and row i of the embeddings is row i of these. Else None (the index changed)."""
+    from ..model.card import Selection
+    from .queries import gallery_tiles
+
+    recorded = gallery.meta.get("index_digest")
+    if recorded is None:
+        return None
+    try:
+        selection = Selection.from_dict(gallery.meta.get("selection"))
+        tiles = gallery_tiles(index, selection, splits=gallery.meta.get("splits"))
+    except InputError:
+        return None
+    return tiles if tiles_digest(tiles) == recorded else None
+
+
+def check_embedded_order(gallery: SavedGallery, index: Index) -> None:
+    """Where the index holds the gallery's tiles as they were embedded (:func:`embedded_tiles`),
+    ``tiles.csv`` must list them in that order: a row moved, swapped or replaced (with the
+    recorded sha256 rewritten) would put another tile's position on an embedding."""
+    embedded = embedded_tiles(gallery, index)
+    if embedded is None:
+        return
+    listed = gallery.tiles["tile_id"].astype(str).to_numpy()
+    moved = listed != embedded["tile_id"].astype(str).to_numpy()
+    if moved.any():
+        row = int(np.flatnonzero(moved)[0])
+        raise InputError(gallery.folder / TILES,
+                         f"row {row + 1} names tile {_shown(listed[row])}, but the embedding of "
+                         f"row {row + 1} is of tile {_shown(embedded['tile_id'].iloc[row])} "
+                         f"({index.root} holds the gallery's tiles as they were built): its "
+                         "rows were moved or replaced since; build the gallery again")
+
+
+def _shown(value: object) -> str:
+    text = str(value)
+    return repr(text if len(text) <= QUOTED else text[:QUOTED] + "...")
+
+
+def check_saved_rows(gallery: SavedGallery, tiles: pd.DataFrame, index: Index) -> None:
+    """``tiles.csv``'s own columns (:data:`SAVED_COLUMNS`) must be the index's, row by row,
+    for the same tile ids (``tiles``: :func:`g2cl.search.queries.saved_tiles`): its positions
+    are what a search of the gallery alone reports, and the digest covers only the index's
+    rows, so an edit of the file alone (with its sha256 rewritten) is seen here."""
+    from geotiles.index import index_path
+
+    saved = gallery.tiles
+    for column in SAVED_COLUMNS:
+        if column in ("lon", "lat", "scale"):
+            mine = saved[column].to_numpy(dtype=np.float64, na_value=np.nan)
+            theirs = tiles[column].to_numpy(dtype=np.float64, na_value=np.nan)
+            same = (np.abs(mine - theirs) <= SAME_DEGREES) | (np.isnan(mine) & np.isnan(theirs))
+        else:
+            mine = saved[column].astype(str).to_numpy()
+            theirs = tiles[column].astype(str).to_numpy()
+            same = mine == theirs
+        if not same.all():
+            row = int(np.flatnonzero(~same)[0])
+            raise InputError(gallery.folder / TILES,
+                             f"row {row + 1} (tile {_shown(saved['tile_id'].iloc[row])}): "
+                             f"{column} {_value(mine[row])} is not the index's "
+                             f"{_value(theirs[row])} ({index_path(index.root)}): the file was "
+                             "edited since the gallery was built; build the gallery again")
+
+
+def _value(value: object) -> str:
+    if isinstance(value, (float, np.floating)):
+        return "empty" if np.isnan(value) else f"{float(value):.10g}"
+    return _shown(value)
 
 
 def verify_rows(gallery: SavedGallery, engine: Embedder, tiles: pd.DataFrame, index: Index) -> None:
@@ -204,7 +307,9 @@ def verify_rows(gallery: SavedGallery, engine: Embedder, tiles: pd.DataFrame, in
 
 def recorded_index_tiles(gallery: SavedGallery) -> tuple[Index, pd.DataFrame] | None:
     """The index the gallery was built from and the gallery's tiles in it, where that index is
-    still there and still holds them as they were (its digest matches); else None."""
+    still there and still holds them as they were (its digest matches); else None. Where it
+    does, ``tiles.csv`` must agree with it (:func:`check_saved_rows`, and
+    :func:`check_embedded_order` where its rows' digest differs): an InputError otherwise."""
     from geotiles.index import index_path, read_index
 
     from .queries import saved_tiles
@@ -214,9 +319,14 @@ def recorded_index_tiles(gallery: SavedGallery) -> tuple[Index, pd.DataFrame] | 
         return None
     try:
         index = read_index(root, geometry=False, neighbours=False)
-        tiles = saved_tiles(index, gallery)
     except InputError:
         return None
-    if tiles_digest(tiles) != gallery.meta["index_digest"]:
+    try:
+        tiles = saved_tiles(index, gallery)
+    except InputError:  # a tile of tiles.csv that the index lacks
+        tiles = None
+    if tiles is None or tiles_digest(tiles) != gallery.meta["index_digest"]:
+        check_embedded_order(gallery, index)
         return None
+    check_saved_rows(gallery, tiles, index)
     return index, tiles

@@ -81,8 +81,16 @@ class SearchMap:
         embedded but a few of its tiles, whose stored embeddings must be what ``engine`` makes
         of them (:mod:`g2cl.search.gallery_checks`). ``engine``, when given, must be the
         gallery's model; ``index``, when given, must be the gallery's own, its tiles as they
-        were (their images then serve registration and plots)."""
-        from .gallery_checks import check_index_digest, recorded_index_tiles, verify_rows
+        were, and the gallery's ``tiles.csv`` must list them in the order they were embedded,
+        with the index's ids, locations, centres, scales and epochs (their images then serve
+        registration and plots). Without ``index``, the same holds of the index recorded at
+        build time where it is still there and holds the gallery's tiles as they were."""
+        from .gallery_checks import (
+            check_index_digest,
+            check_saved_rows,
+            recorded_index_tiles,
+            verify_rows,
+        )
         from .queries import saved_tiles
 
         if engine is not None:
@@ -92,6 +100,7 @@ class SearchMap:
             gallery.check_index(index)
             tiles = saved_tiles(index, gallery)
             check_index_digest(gallery, tiles, index)
+            check_saved_rows(gallery, tiles, index)
         if engine is not None:
             # The embeddings against the model, wherever the tiles' images are at hand.
             images = (index, tiles) if index is not None else recorded_index_tiles(gallery)

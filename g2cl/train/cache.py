@@ -7,25 +7,29 @@ import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from stat import S_ISREG
 
 import numpy as np
 
 from geotiles.errors import InputError
 from geotiles.outputs import free_disk_bytes, process_alive, record
 
-from ..model.images import _headings, load_resized
+from ..model.images import _headings, check_image_files, load_resized
 
 
 def cache_file(cache_dir: str | os.PathLike, paths: Sequence[Path], size: int,
                headings: Sequence[float] | None = None) -> Path:
     """Where the cache of these images at this size lives; the name changes with any file's
-    path, size, modification time or north-up turn, so a stale cache is never read."""
+    path, size, modification time or north-up turn, so a stale cache is never read. A device,
+    FIFO or socket among them is refused here, before a decoding thread would block on it."""
     digest = hashlib.sha256(str(size).encode())
     for path, heading in zip(paths, _headings(headings, len(paths))):
         try:
             stat = os.stat(path)
         except OSError as exc:
             raise InputError(path, f"image listed in the index is missing ({exc.strerror})") from None
+        if not S_ISREG(stat.st_mode):
+            check_image_files([path])  # one stat more, for what is not a regular file only
         digest.update(f"{path}\0{stat.st_size}\0{stat.st_mtime_ns}\0{heading!r}\n".encode())
     return Path(cache_dir) / f"images-{size}px-{digest.hexdigest()[:16]}.npy"
 
@@ -65,7 +69,8 @@ def build_image_cache(paths: Sequence[Path], size: int, cache_dir: str | os.Path
         array = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8,
                                           shape=(len(paths), size, size, 3))
         with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-            decoded = pool.map(lambda row: load_resized(paths[row], size, headings[row]), range(len(paths)))
+            decoded = pool.map(lambda row: load_resized(paths[row], size, headings[row], checked=True),
+                               range(len(paths)))
             for row, pixels in enumerate(tqdm(decoded, total=len(paths), disable=not progress,
                                               desc="decode", leave=False)):
                 array[row] = pixels

@@ -90,7 +90,11 @@ class LazyGroup(click.Group):
 
 
 def catch_signals() -> None:
-    """SIGTERM and SIGINT unwind as KeyboardInterrupt, noting first what was being written."""
+    """SIGTERM and SIGINT unwind as KeyboardInterrupt, noting first what was being written; a
+    write past the file size limit is noted (:func:`geotiles.failures.watch_file_size_limit`)."""
+    from ..failures import watch_file_size_limit
+
+    watch_file_size_limit()
     if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
         signal.signal(signal.SIGTERM, _interrupt)
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:

@@ -21,6 +21,9 @@ def _levels(ctx, param, value):
         numbers = ()
     if len(numbers) != 2 or not all(math.isfinite(n) for n in numbers):
         raise click.BadParameter(f"{value!r} is not BLACK,WHITE output levels in 0..1", param=param)
+    if not numbers[0] < numbers[1]:
+        raise click.BadParameter(f"{value!r}: the black level must be below the white level",
+                                 param=param)
     return numbers
 
 

@@ -1,6 +1,7 @@
 """Reading an index: the whole of it into an :class:`~geotiles.index.schema.Index`, or only its
 metadata or its locations. Layers come from the Parquet copy where it matches the GeoPackage
-(:mod:`geotiles.index_parquet`), else from the GeoPackage."""
+(:mod:`geotiles.index_parquet`), else from the GeoPackage, whose numbers SQLite is then asked
+about too (:func:`geotiles.index.validate.check_stored_numbers`)."""
 
 from __future__ import annotations
 
@@ -25,7 +26,16 @@ from .schema import (
     Index,
     index_path,
 )
-from .validate import check_locations, check_neighbours, check_tiles, conformed, parsed_meta
+from .validate import (
+    STORED_NUMBERS,
+    check_locations,
+    check_neighbour_numbers,
+    check_neighbours,
+    check_stored_numbers,
+    check_tiles,
+    conformed,
+    parsed_meta,
+)
 
 
 def _read_layer(path: Path, name: str, spatial: bool) -> pd.DataFrame:
@@ -36,12 +46,16 @@ def _read_layer(path: Path, name: str, spatial: bool) -> pd.DataFrame:
 def _read_neighbours(path: Path, names: set[str], copies: dict) -> pd.DataFrame | None:
     if NEIGHBOUR_SETS in copies:
         return _long_neighbours(read_copy(path, NEIGHBOUR_SETS, geometry=False))
-    if NEIGHBOUR_SETS in names:
-        return _long_neighbours(pyogrio.read_arrow(path, layer=NEIGHBOUR_SETS,
-                                                   read_geometry=False)[1])
-    if NEIGHBOURS in names:
-        return _read_layer(path, NEIGHBOURS, spatial=False)
-    return None
+    layer = NEIGHBOUR_SETS if NEIGHBOUR_SETS in names else NEIGHBOURS if NEIGHBOURS in names else None
+    if layer is None:
+        return None
+    if layer == NEIGHBOUR_SETS:
+        table = _long_neighbours(pyogrio.read_arrow(path, layer=NEIGHBOUR_SETS,
+                                                    read_geometry=False)[1])
+    else:
+        table = _read_layer(path, NEIGHBOURS, spatial=False)
+    check_neighbour_numbers(table, path, layer)
+    return table
 
 
 def _existing_gpkg(directory: str | os.PathLike) -> Path:
@@ -98,7 +112,9 @@ def _layer(path: Path, name: str, geometry: bool, copies: dict) -> pd.DataFrame:
             return read_copy(path, name, geometry)
         except (OSError, pa.ArrowException):
             pass
-    return _read_layer(path, name, spatial=geometry)
+    frame = _read_layer(path, name, spatial=geometry)
+    check_stored_numbers(path, name, *STORED_NUMBERS[name])
+    return frame
 
 
 def read_index(directory: str | os.PathLike, *, geometry: bool = True,

@@ -17,22 +17,43 @@ GeoPackage, the layer and column, the value and the row (``locations.lon: 200 is
 - neighbours: ranks from 1, finite distances of at least 0 m (that the ids name locations of
   the index is checked where they are used, :func:`geotiles.neighbours.neighbour_tensors`:
   a 16M-row membership test would cost more than the rest together);
-- metadata: every value JSON, the recorded image folders a list of paths.
+- metadata: every value JSON, the recorded image folders a list of paths;
+- numbers stored as numbers (:func:`check_stored_numbers`): SQLite keeps whatever a plain
+  ``UPDATE`` gives a column, and GDAL reads text or a blob in a REAL or INTEGER column as the
+  number its text starts with, else 0 (``lon = 'abc'`` reads as longitude 0, a valid one). So
+  where a layer is read from the GeoPackage itself (not from its Parquet copy, whose columns
+  are typed), its numeric columns of :data:`STORED_NUMBERS` are scanned with SQLite for a value
+  stored as text or a blob: ``locations.lon: the text 'abc' is not a number (location
+  'r0000c0003')``.
 
 Every check is a few numpy or Arrow operations over whole columns: at 1M locations and 3M tiles
-they cost a small share of the read (benchmarks/results/validate.md). Where tile images may lie
-is checked when one is opened (:meth:`geotiles.index.schema.Index.image_path`). Text read from
-the index (ids) is quoted, cut short, never run.
+they cost a small share of the read (benchmarks/results/validate.md: 1.2 % of
+``read_index(DIR)``, which reads locations and tiles from the Parquet copy). The SQLite scan of
+the GeoPackage's numbers is one pass over the rows of each layer it reads, a larger share of a
+read of the GeoPackage itself: with it the checks are 11 % of such a read at 1M locations
+(0.9 s of 9 s CPU), 14 % at 100,000 (an index without the copy). Where tile images may lie is checked when one is opened
+(:meth:`geotiles.index.schema.Index.image_path`). Text read from the index (ids) is quoted,
+cut short, never run.
 
-Not caught: a number replaced by text in SQLite's untyped columns reads as 0 through GDAL, which
-is a valid longitude; an edit made to the GeoPackage with plain SQLite, which GDAL's
-``last_change`` does not see, is not seen by readers of the Parquet copy either
-(:mod:`geotiles.index_parquet`).
+Not caught:
+
+- text in a neighbour distance (``neighbour_sets.distance_m_N``, an older index's
+  ``neighbours.distance_m``) that starts with a number: that layer, read from the GeoPackage
+  even where the others have a copy, is scanned only for the columns where a distance of
+  exactly 0 m was read (what GDAL makes of text that does not start with a number, of an
+  empty text and of a blob): a scan of every distance column would take the checks of
+  ``read_index(DIR)`` from 1.2 % of it to 7.8 % (0.49 s of 7.5 s CPU at 1M locations, k = 16),
+  past the 5 % they may cost. ``'12abc'`` there reads as 12 m;
+- an edit made to the GeoPackage with plain SQLite, which GDAL's ``last_change`` does not see,
+  is not seen by readers of the Parquet copy either (:mod:`geotiles.index_parquet`): they read
+  the copy, which holds the layer as it was written.
 """
 
 from __future__ import annotations
 
 import json
+import sqlite3
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +63,7 @@ import pyarrow.compute as pc
 
 from ..errors import InputError
 from ..limits import MAX_ALTITUDE_M
-from .schema import IMAGE_ROOTS, _conform
+from .schema import IMAGE_ROOTS, LOCATION_COLUMNS, NEIGHBOURS, TILE_COLUMNS, _conform
 
 REQUIRED = {
     "locations": ("location_id", "lon", "lat"),
@@ -63,6 +84,13 @@ TILE_RANGES = {
     "time_s": (0.0, 1e9),
 }
 QUOTED = 40  # characters of an id quoted in a message
+# Numeric columns of each layer that SQLite is asked about (where read from the GeoPackage):
+# layer: (columns, id column, what one row is called in a message).
+STORED_NUMBERS = {
+    "locations": ([n for n, kind in LOCATION_COLUMNS.items() if kind is not str], "location_id",
+                  "location"),
+    "tiles": ([n for n, kind in TILE_COLUMNS.items() if kind is not str], "tile_id", "tile"),
+}
 
 
 def _quoted(value: object) -> str:
@@ -249,3 +277,79 @@ def parsed_meta(keys: pd.Series, values: pd.Series, path: Path) -> dict:
         raise InputError(path, f"metadata.{IMAGE_ROOTS}: not a list of folder paths")
     return meta
 
+
+
+def _numeric_affinity(declared: str) -> bool:
+    """Whether SQLite gives a column of this declared type INTEGER, REAL or NUMERIC affinity
+    (https://sqlite.org/datatype3.html, 3.1): GDAL reads such a column as numbers. A TEXT
+    column is read as text, which :func:`conformed` converts or refuses."""
+    declared = declared.upper()
+    if "INT" in declared:
+        return True
+    return not any(word in declared for word in ("CHAR", "CLOB", "TEXT", "BLOB")) and declared != ""
+
+
+def _identifier(name: str) -> str:
+    """A table or column name quoted for SQL."""
+    return '"' + name.replace('"', '""') + '"'
+
+
+def check_stored_numbers(path: Path, layer: str, columns: Sequence[str], id_column: str,
+                         label: str) -> None:
+    """No value of ``columns`` (those of them that ``layer`` holds, with a numeric type) of the
+    GeoPackage's table ``layer`` is stored as text or a blob, which GDAL would read as a number
+    (module notes). One pass of SQLite over the table (read-only); the row of a fault is then
+    looked up by its rowid to name the column, the value (cut short) and the row's id."""
+    try:
+        connection = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True)
+    except sqlite3.Error as exc:
+        raise InputError(path, f"not a readable GeoPackage ({exc})") from None
+    try:
+        kinds = dict(connection.execute(
+            "SELECT name, type FROM pragma_table_info(?) WHERE ? IN "
+            "(SELECT name FROM sqlite_master WHERE type = 'table')", (layer, layer)).fetchall())
+        numeric = [c for c in columns if c in kinds and _numeric_affinity(kinds[c] or "")]
+        if not numeric:
+            return
+        # In a column of numeric affinity, text and blobs sort after every number and a null
+        # compares as null, so ``c >= ''`` holds exactly for values stored as text or blobs
+        # (the literal stays text: '' is not a well-formed number). A third of the cost of
+        # typeof(c) NOT IN (...) (benchmarks/results/validate.md).
+        table, quoted = _identifier(layer), [_identifier(c) for c in numeric]
+        stored_as_text = " OR ".join(f"{c} >= ''" for c in quoted)
+        found = connection.execute(
+            f"SELECT rowid FROM {table} WHERE {stored_as_text} LIMIT 1").fetchone()
+        if found is None:
+            return
+        row_id = f"substr(CAST({_identifier(id_column)} AS TEXT), 1, {QUOTED + 1})"
+        for name, column in zip(numeric, quoted):
+            kind, text, size, named = connection.execute(
+                f"SELECT typeof({column}), CASE typeof({column}) WHEN 'text' THEN "
+                f"substr({column}, 1, {QUOTED + 1}) END, length(CAST({column} AS BLOB)), "
+                f"{row_id} FROM {table} WHERE rowid = ?", found).fetchone()
+            if kind in ("text", "blob"):
+                what = f"the text {_quoted(text)}" if kind == "text" else f"a blob of {size} bytes"
+                raise InputError(path, f"{layer}.{name}: {what} is not a number "
+                                       f"({label} {_quoted(named)})")
+    except sqlite3.Error as exc:
+        raise InputError(path, f"not a readable GeoPackage ({exc})") from None
+    finally:
+        connection.close()
+
+
+def check_neighbour_numbers(table: pd.DataFrame, path: Path, layer: str) -> None:
+    """:func:`check_stored_numbers` for a neighbour layer read from the GeoPackage (``table``:
+    the long form read), asking only about the columns where a distance of exactly 0 m was
+    read, which is what GDAL makes of a text without a leading number or of a blob (module
+    notes: a scan of every column costs more than the rest of the checks together)."""
+    if "distance_m" not in table.columns or not pd.api.types.is_numeric_dtype(table["distance_m"]):
+        return  # a column that is not read as numbers: conformed() converts or refuses it
+    zero = table["distance_m"].to_numpy(dtype=np.float64, na_value=np.nan) == 0
+    if not zero.any():
+        return
+    if layer == NEIGHBOURS:  # an older index: one row per neighbour
+        columns = ["distance_m"]
+    else:
+        ranks = np.unique(table["rank"].to_numpy()[zero])
+        columns = [f"distance_m_{int(rank)}" for rank in ranks]
+    check_stored_numbers(path, layer, columns, "location_id", "location")

@@ -557,17 +557,23 @@ def run_case(case: Case, world: Path, monkeypatch) -> tuple[int, str, str]:
     return result.exit_code, result.stderr, ended
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=c.marks) for n, c in CASES.items()])
-def test_bad_input(name, world, monkeypatch):
-    case = CASES[name]
-    before = tree_state(world)
-    code, stderr, ended = run_case(case, world, monkeypatch)
+def assert_one_line(case: Case, code: int, stderr: str, ended: str) -> None:
+    """The table's assertions on how a case ended: by a message (no exception, no traceback),
+    with the case's exit code and one line on stderr that names its problem."""
     lines = [line for line in stderr.splitlines() if line.strip()]
     assert ended == "exit", f"ended by an exception, not a message: {ended}\n{stderr}"
     assert "Traceback" not in stderr
     assert code == case.code, stderr
     assert len(lines) == 1, f"expected one line on stderr:\n{stderr}"
     assert re.search(case.problem, lines[0]), lines[0]
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=c.marks) for n, c in CASES.items()])
+def test_bad_input(name, world, monkeypatch):
+    case = CASES[name]
+    before = tree_state(world)
+    code, stderr, ended = run_case(case, world, monkeypatch)
+    assert_one_line(case, code, stderr, ended)
     assert tree_state(world) == before, "an input changed or something was left behind"
     assert not Path("/proc/geotiles_out").exists()
 

@@ -36,6 +36,7 @@ from tests.test_bad_input import (  # noqa: F401 (a fixture)
     LON0,
     REPO,
     Case,
+    assert_one_line,
     run_case,
     tree_state,
     world,
@@ -246,12 +247,7 @@ def test_bad_option_or_input(name, extended, monkeypatch):
     case = CASES[name]
     before = tree_state(extended)
     code, stderr, ended = run_case(case, extended, monkeypatch)
-    lines = [line for line in stderr.splitlines() if line.strip()]
-    assert ended == "exit", f"ended by an exception, not a message: {ended}\n{stderr}"
-    assert "Traceback" not in stderr
-    assert code == case.code, stderr
-    assert len(lines) == 1, f"expected one line on stderr:\n{stderr}"
-    assert re.search(case.problem, lines[0]), lines[0]
+    assert_one_line(case, code, stderr, ended)
     assert tree_state(extended) == before, "an input changed or something was left behind"
 
 

@@ -14,7 +14,6 @@ import hashlib
 import hmac
 import json
 import os
-import re
 import resource
 import shutil
 import signal
@@ -43,7 +42,7 @@ from geotiles.outputs import (
 )
 from geotiles.ownership import LISTING, key_file, refuse_special_arguments, special_kind
 from tests.rasters import position_raster
-from tests.test_bad_input import G2, LAT0, LON0, Case, run_case, world  # noqa: F401 (the fixture)
+from tests.test_bad_input import G2, LAT0, LON0, Case, assert_one_line, run_case, world  # noqa: F401 (the fixture)
 from tests.test_data import make_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -275,12 +274,7 @@ def test_bad_output(name, outputs_world, monkeypatch):
     case = CASES[name]
     before = state(outputs_world)
     code, stderr, ended = run_case(case, outputs_world, monkeypatch)
-    lines = [line for line in stderr.splitlines() if line.strip()]
-    assert ended == "exit", f"ended by an exception, not a message: {ended}\n{stderr}"
-    assert "Traceback" not in stderr
-    assert code == case.code, stderr
-    assert len(lines) == 1, f"expected one line on stderr:\n{stderr}"
-    assert re.search(case.problem, lines[0]), lines[0]
+    assert_one_line(case, code, stderr, ended)
     assert state(outputs_world) == before, "an input changed or something was left behind"
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import sqlite3
 from pathlib import Path
@@ -22,7 +21,7 @@ import torch
 from g2cl.search.gallery import EMBEDDINGS, META, read_gallery
 from geotiles.errors import InputError
 from geotiles.index import read_index, rows_digest
-from tests.test_bad_input import G2, Case, run_case, tree_state, world  # noqa: F401 (a fixture)
+from tests.test_bad_input import G2, Case, assert_one_line, run_case, tree_state, world  # noqa: F401 (a fixture)
 from tests.test_data import make_dataset
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -290,12 +289,7 @@ def test_bad_input_read_back(name, edited, monkeypatch):
     case = CASES[name]
     before = tree_state(edited)
     code, stderr, ended = run_case(case, edited, monkeypatch)
-    lines = [line for line in stderr.splitlines() if line.strip()]
-    assert ended == "exit", f"ended by an exception, not a message: {ended}\n{stderr}"
-    assert "Traceback" not in stderr
-    assert code == case.code, stderr
-    assert len(lines) == 1, f"expected one line on stderr:\n{stderr}"
-    assert re.search(case.problem, lines[0]), lines[0]
+    assert_one_line(case, code, stderr, ended)
     assert "weights_only" not in stderr and "trusted" not in stderr  # torch's advice, never
     assert tree_state(edited) == before, "an input changed or something was left behind"
 

@@ -40,6 +40,7 @@ from scipy.spatial import cKDTree
 
 from .appearance import AppearanceRanges, appearance_setting, draw_appearance
 from .camera import DEFAULT_HFOV_DEG, Camera, Pose, check_horizon
+from .compass import check_compass, has_compass_faults, reported_headings
 from .errors import InputError
 from .geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
 from .index import index_path, read_index, update_index, with_tiles_replaced
@@ -110,10 +111,26 @@ class FlightConfig:
                              option=False)
     seed: int = setting(0, "Seed of the random draws.", low=0, high=MAX_SEED)
     appearance: AppearanceRanges = appearance_setting("frame")
+    # A compass that lies (geotiles.compass): the frames' truth keeps the real heading, and
+    # the index's compass_deg column what the frames' metadata reports.
+    compass_offset_deg: float = setting(0.0, "Compass fault: a constant offset of the heading "
+                                             "the frames report.", unit="deg", low=-180, high=180,
+                                        flag="--compass-offset")
+    compass_noise_deg: float = setting(0.0, "Compass fault: Gaussian noise of the reported "
+                                            "heading, per frame.", unit="deg", low=0, high=180,
+                                       flag="--compass-noise")
+    compass_flip_every: int = setting(0, "Compass fault: the reported heading turned by 180 deg "
+                                         "on every Nth leg of a survey (2: legs 2, 4, ...); 0: "
+                                         "none.", low=0, high=MAX_LEGS, flag="--compass-flip-every")
+    compass_flip_probability: float = setting(0.0, "Compass fault: the reported heading turned "
+                                                   "by 180 deg on each leg of a survey (each "
+                                                   "frame of a random path) with this chance.",
+                                              low=0, high=1, flag="--compass-flip-probability")
 
     def __post_init__(self) -> None:
         check_settings(self)
         check_horizon(self.camera(), self.max_tilt_deg)
+        check_compass(self)
 
     def path_length_m(self) -> float:
         """Ground length of one flight's path: the legs and the cross-overs between them for a
@@ -136,13 +153,14 @@ class FlightConfig:
 @dataclass
 class Trajectory:
     """Camera positions (F, 2) in metres east/north of the first frame, course over ground and
-    camera heading (F,) in degrees, altitude (F,) and time (F,) in seconds."""
+    camera heading (F,) in degrees, altitude (F,), time (F,) in seconds and survey leg (F,)."""
 
     east_north: np.ndarray
     course_deg: np.ndarray
     heading_deg: np.ndarray
     altitude_m: np.ndarray
     time_s: np.ndarray
+    leg: np.ndarray  # (F,) the survey leg of each frame from 0, -1 on a cross-over or a random path
 
 
 # A drawn placement: the trajectory, each frame's lon and lat, each frame's nearest location row.
@@ -156,9 +174,9 @@ class FlightReport:
     output_dir: Path
 
 
-def _along_polyline(vertices: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points every ``step_m`` of arc length along a polyline from its start, and the course
-    (compass degrees) of the segment each lies on."""
+def _along_polyline(vertices: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points every ``step_m`` of arc length along a polyline from its start, the course
+    (compass degrees) of the segment each lies on, and that segment's number."""
     segments = np.diff(vertices, axis=0)
     lengths = np.hypot(segments[:, 0], segments[:, 1])
     ends = np.cumsum(lengths)
@@ -167,12 +185,13 @@ def _along_polyline(vertices: np.ndarray, step_m: float) -> tuple[np.ndarray, np
     into = arc - (ends[which] - lengths[which])
     points = vertices[which] + segments[which] * (into / lengths[which])[:, None]
     course = np.degrees(np.arctan2(segments[which, 0], segments[which, 1])) % 360.0
-    return points, course
+    return points, course, which
 
 
-def lawnmower_path(config: FlightConfig, direction_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """Sampled positions and course of a survey whose first leg runs along ``direction_deg``
-    from (0, 0), the later legs stepping to its right."""
+def lawnmower_path(config: FlightConfig, direction_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sampled positions, course and leg (from 0; -1 on the cross-over between legs) of a
+    survey whose first leg runs along ``direction_deg`` from (0, 0), the later legs stepping
+    to its right."""
     along = np.array([math.sin(math.radians(direction_deg)), math.cos(math.radians(direction_deg))])
     right = np.array([along[1], -along[0]])
     vertices = []
@@ -180,7 +199,9 @@ def lawnmower_path(config: FlightConfig, direction_deg: float) -> tuple[np.ndarr
         start, end = (0.0, config.leg_length_m) if leg % 2 == 0 else (config.leg_length_m, 0.0)
         offset = leg * config.leg_spacing_m * right
         vertices += [offset + start * along, offset + end * along]
-    return _along_polyline(np.array(vertices), config.speed_m_s * config.frame_interval_s)
+    points, course, segment = _along_polyline(np.array(vertices),
+                                              config.speed_m_s * config.frame_interval_s)
+    return points, course, np.where(segment % 2 == 0, segment // 2, -1)
 
 
 def random_path(config: FlightConfig, rng: np.random.Generator,
@@ -201,15 +222,16 @@ def draw_trajectory(config: FlightConfig, rng: np.random.Generator) -> Trajector
     if config.pattern == "lawnmower":
         if config.leg_direction_deg is not None:
             direction = config.leg_direction_deg % 360.0
-        points, course = lawnmower_path(config, direction)
+        points, course, leg = lawnmower_path(config, direction)
     else:
         points, course = random_path(config, rng, direction)
+        leg = np.full(len(points), -1)
     crab = rng.uniform(-config.max_crab_deg, config.max_crab_deg)
     altitude = config.altitude_m + rng.normal(0.0, config.altitude_noise_m, len(points))
     # A noisy altitude stays well above ground: at least a fifth of the nominal one.
     altitude = np.maximum(altitude, config.altitude_m / 5)
     return Trajectory(points, course, (course + crab) % 360.0, altitude,
-                      np.arange(len(points)) * config.frame_interval_s)
+                      np.arange(len(points)) * config.frame_interval_s, leg)
 
 
 def grid_spacing_m(lon: ArrayLike, lat: ArrayLike) -> float:
@@ -253,6 +275,8 @@ def render_flight(source: RasterSource, config: FlightConfig, flight: int, place
     trajectory, lon, lat, nearest = placed
     camera = config.camera()
     sequence_id = f"{flight_set(config)}:{flight:03d}"
+    compass = reported_headings(config, flight, trajectory.heading_deg,
+                                trajectory.leg) if has_compass_faults(config) else None
     records = []
     for k in range(len(lon)):
         rng = np.random.default_rng([config.seed, flight, k])
@@ -271,7 +295,8 @@ def render_flight(source: RasterSource, config: FlightConfig, flight: int, place
                   staging / Path(relative).relative_to(Path(FLIGHT_DIR) / stem / flight_set(config)))
         records.append(view_record(relative, locations["location_id"].iloc[nearest[k]], epoch, camera,
                                    pose, view, frame, (lon[k], lat[k]), sequence_id=sequence_id,
-                                   frame=k, time_s=float(trajectory.time_s[k])))
+                                   frame=k, time_s=float(trajectory.time_s[k]),
+                                   **({} if compass is None else {"compass_deg": float(compass[k])})))
     return records
 
 

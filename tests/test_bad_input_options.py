@@ -122,6 +122,16 @@ CASES = {
     "fly/interval 1e-300": Case("geotiles", FLY("--interval", "1e-300"),
                                 r"'--interval': 1e-300 is not in the range 0\.01<=x<=3600"),
     "fly/interval nan": Case("geotiles", FLY("--interval", "nan"), r"'--interval'.*not a finite number"),
+    "fly/compass flips by two rules": Case(
+        "geotiles", FLY("--compass-flip-every", "2", "--compass-flip-probability", "0.5"),
+        r"--compass-flip-every and --compass-flip-probability are two rules for the same flips"),
+    "fly/compass flips on legs of a random path": Case(
+        "geotiles", FLY("--pattern", "random", "--compass-flip-every", "2"),
+        r"--compass-flip-every flips the compass on legs, which only a lawnmower survey has"),
+    "fly/compass offset nan": Case("geotiles", FLY("--compass-offset", "nan"),
+                                   r"'--compass-offset'.*not a finite number"),
+    "fly/compass noise negative": Case("geotiles", FLY("--compass-noise", "-5"),
+                                       r"'--compass-noise'.*not in the range"),
     "fly/a million frames of random paths": Case(
         "geotiles", FLY("--pattern", "random", "--frames", "100000", "--flights", "100"),
         r"ds: the plan is 100 flight\(s\) of 100,000 frames .*, about [\d.]+ GB: more than 100,000 "

@@ -43,13 +43,14 @@ def site(tmp_path):
 
 def test_lawnmower_path_by_hand():
     config = FlightConfig(**SMALL)
-    points, course = lawnmower_path(config, 90.0)  # first leg due east, then a step south
+    points, course, leg = lawnmower_path(config, 90.0)  # first leg due east, then a step south
     east_leg = [(10.0 * k, 0.0) for k in range(7)]
     cross = [(60.0, -10.0), (60.0, -20.0)]
     west_leg = [(60.0 - 10.0 * k, -20.0) for k in range(1, 7)]
     assert points == pytest.approx(np.array(east_leg + cross + west_leg), abs=1e-9)
     # A point at a vertex belongs to the segment it starts, so the first turn's course is south.
     assert course.tolist() == pytest.approx([90.0] * 6 + [180.0] * 2 + [270.0] * 7)
+    assert leg.tolist() == [0] * 6 + [-1] * 2 + [1] * 7  # the cross-over is no leg
 
 
 def test_random_path_steps_at_the_speed_and_turns_smoothly():
@@ -161,3 +162,41 @@ def test_flight_frames_are_not_single_view_queries(site):
     after, _ = query_views(read_index(dataset))
     assert len(flight_rows(dataset)) > 0
     assert sorted(after["query_id"]) == sorted(before["query_id"])
+
+
+def test_a_lying_compass_changes_only_the_reported_heading(tmp_path):
+    """Compass faults (an offset, a flip on every second leg) leave every frame's image, pose and
+    true heading as without them; compass_deg is the truth plus the faults, by hand."""
+    ortho = utm_ortho(tmp_path / "ortho.tif", size_m=300.0, pixel_m=0.5)
+    config = dict(**{**SMALL, "legs": 3, "leg_length_m": 40.0}, seed=5)
+    fly(ortho, grid_dataset(tmp_path / "true"), FlightConfig(**config))
+    fly(ortho, grid_dataset(tmp_path / "lying"),
+        FlightConfig(**config, compass_offset_deg=25.0, compass_flip_every=2))
+    true, lying = flight_rows(tmp_path / "true"), flight_rows(tmp_path / "lying")
+    assert images_of(tmp_path / "true" / "flights") == images_of(tmp_path / "lying" / "flights")
+    assert "compass_deg" not in true.columns
+    assert lying["heading_deg"].tolist() == true["heading_deg"].tolist()
+    # Legs of 40 m and cross-overs of 20 m, a frame every 10 m: leg 2 (from 1) is frames 6-9,
+    # the cross-overs 4-5 and 10-11 (a frame at a vertex belongs to the segment it starts).
+    on_second_leg = np.isin(lying["frame"].to_numpy(), [6, 7, 8, 9])
+    expected = (true["heading_deg"].to_numpy() + 25.0 + 180.0 * on_second_leg) % 360.0
+    assert lying["compass_deg"].to_numpy() == pytest.approx(expected)
+    from geotiles.index import reported_heading
+
+    # The prior that tracking and evaluation are given: the compass where it lied, else the truth.
+    assert reported_heading(flight_rows(tmp_path / "lying")) == pytest.approx(expected)
+    assert reported_heading(flight_rows(tmp_path / "true")) == pytest.approx(true["heading_deg"].to_numpy())
+    from g2cl.position.sequences import index_sequences
+
+    (sequence,) = index_sequences(read_index(tmp_path / "lying"))
+    assert sequence.heading_deg == pytest.approx(expected)  # what g2cl track turns frames by
+
+
+@pytest.mark.parametrize("faults, problem", [
+    (dict(compass_flip_every=2, compass_flip_probability=0.5), "two rules for the same flips"),
+    (dict(pattern="random", compass_flip_every=2), "which only a lawnmower survey has"),
+    (dict(compass_flip_every=5), "flips no leg of a survey of 2 leg"),
+])
+def test_compass_faults_that_contradict_each_other_are_refused(faults, problem):
+    with pytest.raises(InputError, match=problem):
+        FlightConfig(**SMALL, **faults)

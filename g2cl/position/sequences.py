@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from geotiles.errors import InputError
-from geotiles.index import Index, index_path
+from geotiles.index import Index, index_path, reported_heading
 from geotiles.limits import MAX_ALTITUDE_M
 from geotiles.ownership import special_kind
 from geotiles.photo_pose import find_photos, read_pose
@@ -128,7 +128,7 @@ def index_sequences(index: Index, sequence_ids: Collection[str] | None = None) -
             frame_ids=list(rows["tile_id"]),
             images=[index.image_path(p) for p in rows["location"]],
             time_s=rows["time_s"].to_numpy(np.float64),
-            heading_deg=rows["heading_deg"].to_numpy(np.float64),
+            heading_deg=reported_heading(rows),  # what the frames' metadata reports
             altitude_m=rows["altitude_m"].to_numpy(np.float64),
             true_lonlat=rows[["lon", "lat"]].to_numpy(np.float64),
             source="index",

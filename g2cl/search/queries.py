@@ -22,7 +22,7 @@ import pandas as pd
 
 from geotiles.denseuav import select_setting
 from geotiles.errors import InputError
-from geotiles.index import Index, index_path
+from geotiles.index import Index, index_path, reported_heading
 
 from ..model.card import ModelCard, Selection
 
@@ -135,7 +135,7 @@ def query_views(index: Index, split: str = QUERY_SPLIT,
         "lon": uav["lon"].to_numpy(np.float64),
         "lat": uav["lat"].to_numpy(np.float64),
         "altitude_m": uav["altitude_m"].to_numpy(np.float64),
-        "heading_deg": uav["heading_deg"].to_numpy(np.float64),
+        "heading_deg": reported_heading(uav),  # the prior, as its metadata reports it
         "image": uav["location"].to_numpy(),
     })
     return queries, (split if has_split else None)

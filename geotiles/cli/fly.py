@@ -24,6 +24,8 @@ from .settings import pop_settings, setting_options
 @setting_options(FlightConfig, ["hfov_deg", "max_invalid", "split"])
 @options.ortho_nodata
 @options.epoch
+@setting_options(FlightConfig, ["compass_offset_deg", "compass_noise_deg", "compass_flip_every",
+                                "compass_flip_probability"])
 @setting_options(FlightConfig, ["seed"])
 @options.overwrite
 @options.force
@@ -34,6 +36,9 @@ def fly(ortho: Path, directory: Path, size: tuple[int, int], nodata: float | Non
     A survey wider than the dataset's locations stops before anything is drawn; so does a plan
     of more than 100,000 frames a flight or 1,000,000 in all (a lawnmower has its path length
     / (--speed x --interval) frames), or larger than the free disk, unless --force.
+
+    The --compass-* faults change only the heading the frames report (the index's compass_deg,
+    which track and evaluate take as the heading prior); their truth keeps the real one.
     """
     from ..flight import fly as run_fly
 

@@ -47,6 +47,7 @@ from .schema import (
     index_path,
     make_locations,
     make_tiles,
+    reported_heading,
 )
 from .write import UNSYNCED_OPTION, update_index, with_tiles_replaced, write_index
 
@@ -54,6 +55,6 @@ __all__ = [
     "CRS", "IMAGE_ROOTS", "INDEX_FILE", "LOCATION_COLUMNS", "NEIGHBOUR_COLUMNS", "NEIGHBOUR_SETS",
     "NEIGHBOURS", "PARQUET_MIN_ROWS", "TILE_COLUMNS", "UNSYNCED_OPTION", "Index", "index_path",
     "large_strings", "make_locations", "make_tiles", "neighbour_sets", "read_index",
-    "read_index_meta", "read_locations", "rows_digest", "update_index", "with_tiles_replaced",
+    "read_index_meta", "read_locations", "reported_heading", "rows_digest", "update_index", "with_tiles_replaced",
     "write_index",
 ]

@@ -56,6 +56,17 @@ NEIGHBOURS, NEIGHBOUR_SETS = "neighbours", "neighbour_sets"
 PARQUET_MIN_ROWS = 100_000
 
 
+def reported_heading(tiles: pd.DataFrame) -> np.ndarray:
+    """The heading (F,) that each view's metadata reports, the prior a user of the views has:
+    ``compass_deg`` where a simulated compass lied (:mod:`geotiles.compass`), else
+    ``heading_deg`` (a true compass, or a photo's own metadata). NaN: not known."""
+    heading = tiles["heading_deg"].to_numpy(np.float64, na_value=np.nan)
+    if "compass_deg" not in tiles.columns:
+        return heading
+    compass = tiles["compass_deg"].to_numpy(np.float64, na_value=np.nan)
+    return np.where(np.isfinite(compass), compass, heading)
+
+
 @dataclass
 class Index:
     """An index read into memory. ``root`` is the directory that image paths are relative to."""

@@ -77,6 +77,7 @@ TILE_RANGES = {
     "lon": (-180.0, 180.0),
     "lat": (-90.0, 90.0),
     "heading_deg": (-360.0, 360.0),
+    "compass_deg": (-360.0, 360.0),  # a flight's reported heading (geotiles.compass), optional
     "altitude_m": (0.0, MAX_ALTITUDE_M),
     "gsd_m": (0.0, 100_000.0),
     "nodata_fraction": (0.0, 1.0),
@@ -159,6 +160,8 @@ def _check_ids(values: pd.Series, layer: str, column: str, path: Path) -> pa.Arr
 def _check_ranges(frame: pd.DataFrame, ranges: dict, layer: str, label: str, ids: pd.Series,
                   path: Path, *, required: tuple[str, ...] = ()) -> None:
     for column, (low, high) in ranges.items():
+        if column not in frame.columns:  # an optional column no writer of this index made
+            continue
         values = frame[column].to_numpy(dtype=np.float64, na_value=np.nan)
         if len(values) == 0:
             continue

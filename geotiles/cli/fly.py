@@ -37,8 +37,10 @@ def fly(ortho: Path, directory: Path, size: tuple[int, int], nodata: float | Non
     of more than 100,000 frames a flight or 1,000,000 in all (a lawnmower has its path length
     / (--speed x --interval) frames), or larger than the free disk, unless --force.
 
-    The --compass-* faults change only the heading the frames report (the index's compass_deg,
-    which track and evaluate take as the heading prior); their truth keeps the real one.
+    The compass faults (--compass-offset, --compass-noise, --compass-flip-every,
+    --compass-flip-probability) change only the heading the frames report (the index's
+    compass_deg, which track and evaluate take as the heading prior); their truth keeps the
+    real one.
     """
     from ..flight import fly as run_fly
 

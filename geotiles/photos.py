@@ -33,6 +33,7 @@ from .photo_pose import (  # noqa: F401 - the pose's names lived here first
 )
 
 MIN_MAX_OFFSET_M = 50.0
+MIN_OFF_MAP_M = 10.0
 TILE_PREFIX = "photo_"
 
 
@@ -40,6 +41,12 @@ TILE_PREFIX = "photo_"
 class PhotoImport:
     tiles: gpd.GeoDataFrame  # the new UAV rows, as written
     skipped: list[str]  # one message per photo left out under skip_bad
+    off_map_m: float | None = None  # farther than this from every location: ``off_map``
+
+    @property
+    def off_map(self) -> int:
+        """Photos kept although no location is near them (a map hole, the map's edge)."""
+        return int(self.tiles["off_map"].sum()) if "off_map" in self.tiles else 0
 
 
 def nearest_locations(locations: gpd.GeoDataFrame, lon: ArrayLike,
@@ -61,10 +68,14 @@ def photo_tiles(
     *,
     skip_bad: bool = False,
     max_offset_m: float | None = None,
+    off_map_m: float | None = None,
 ) -> PhotoImport:
     """UAV tile rows for ``photos`` attached to their nearest of ``locations``.
 
     Image paths are stored relative to ``root`` (the index directory); the photos are not copied.
+    A photo farther than ``max_offset_m`` from every location is refused (it lies outside the
+    region); one farther than ``off_map_m`` is kept with ``off_map`` true: it looks at ground
+    the map does not cover (a hole, the edge), and evaluations count it apart.
     """
     poses, skipped = [], []
     for photo in photos:
@@ -77,7 +88,7 @@ def photo_tiles(
                 raise
             skipped.append(str(exc))
     if not poses:
-        return PhotoImport(make_tiles([], []), skipped)
+        return PhotoImport(make_tiles([], []), skipped, off_map_m)
     lon = np.array([p.lon for p in poses])
     lat = np.array([p.lat for p in poses])
     nearest, offset = nearest_locations(locations, lon, lat)
@@ -93,38 +104,56 @@ def photo_tiles(
                 raise fault
             skipped.append(str(fault))
             continue
-        size = pose.ground_size_m()
-        records.append(
-            {
-                "tile_id": TILE_PREFIX + pose.path.stem,
-                "location_id": locations["location_id"].iloc[where],
-                "platform": "uav",
-                "epoch": pose.date or "",
-                "altitude_m": pose.height_above_ground_m,
-                "heading_deg": pose.heading_deg,
-                "gsd_m": np.nan if size is None else size[0] / pose.width_px,
-                "lon": pose.lon,
-                "lat": pose.lat,
-                "nodata_fraction": 0.0,
-                "location": os.path.relpath(pose.path.resolve(), root.resolve()),
-                "offset_m": float(distance),
-            }
-        )
+        records.append(_record(pose, locations["location_id"].iloc[where], float(distance), root,
+                               off_map=off_map_m is not None and distance > off_map_m))
         footprints.append(pose.footprint())
-    return PhotoImport(make_tiles(records, footprints), skipped)
+    return PhotoImport(make_tiles(records, footprints), skipped, off_map_m)
+
+
+def _record(pose: PhotoPose, location_id: str, distance: float, root: Path, *,
+            off_map: bool) -> dict:
+    """The tiles row of one photo, a UAV view of ``location_id``, ``distance`` metres away."""
+    size = pose.ground_size_m()
+    return {
+        "tile_id": TILE_PREFIX + pose.path.stem,
+        "location_id": location_id,
+        "platform": "uav",
+        "epoch": pose.date or "",
+        "altitude_m": pose.height_above_ground_m,
+        "heading_deg": pose.heading_deg,
+        "gsd_m": np.nan if size is None else size[0] / pose.width_px,
+        "lon": pose.lon,
+        "lat": pose.lat,
+        "nodata_fraction": 0.0,
+        "location": os.path.relpath(pose.path.resolve(), root.resolve()),
+        "offset_m": distance,
+        "off_map": bool(off_map),
+    }
 
 
 def default_max_offset_m(locations: gpd.GeoDataFrame) -> float:
-    """How far from its nearest location a photo of the dataset's area can be: twice the
-    median spacing of the locations, at least MIN_MAX_OFFSET_M (a photo 11,000 km away is a
-    mistake, not a view)."""
+    """How far from its nearest location a photo of the region can be: the region's own extent
+    (the diagonal of its locations' bounds), at least MIN_MAX_OFFSET_M. A photo farther out is
+    a mistake (a photo 11,000 km away), not a view; one nearer but off the grid is kept
+    (:func:`default_off_map_m`)."""
+    lon, lat = locations["lon"].to_numpy(), locations["lat"].to_numpy()
+    extent = float(haversine_m(lon.min(), lat.min(), lon.max(), lat.max())) if len(lon) else 0.0
+    return max(MIN_MAX_OFFSET_M, extent)
+
+
+def default_off_map_m(locations: gpd.GeoDataFrame) -> float:
+    """Farther than this from its nearest location a photo looks at ground the map does not
+    cover (a hole of nodata, the edge): twice the median spacing of the locations, at least
+    MIN_OFF_MAP_M (a photo's GPS error). On the Brighton point-cloud orthophoto cut on a 5 m grid
+    this flags the six photos over its empty part (20-24 m from every location) and none of
+    the twelve over mapped ground (at most 7.5 m)."""
     if len(locations) < 2:
-        return MIN_MAX_OFFSET_M
+        return MIN_OFF_MAP_M
     points = unit_vectors(locations["lon"].to_numpy(), locations["lat"].to_numpy())
     _, nearest = cKDTree(points).query(points, k=2)
     lon, lat = locations["lon"].to_numpy(), locations["lat"].to_numpy()
     spacing = np.median(haversine_m(lon, lat, lon[nearest[:, 1]], lat[nearest[:, 1]]))
-    return max(MIN_MAX_OFFSET_M, 2.0 * float(spacing))
+    return max(MIN_OFF_MAP_M, 2.0 * float(spacing))
 
 
 @holds_lock("dataset_dir")
@@ -145,6 +174,7 @@ def add_photos(
     result = photo_tiles(
         find_photos(photo_dir), index.locations, index.root,
         skip_bad=skip_bad, max_offset_m=max_offset_m,
+        off_map_m=min(default_off_map_m(index.locations), max_offset_m),
     )
     if result.tiles.empty:
         raise InputError(photo_dir, "no usable photo (all were skipped)")

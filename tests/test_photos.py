@@ -6,6 +6,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pyproj
 import pytest
 from click.testing import CliRunner
@@ -204,3 +205,57 @@ def test_brighton_photos_join_the_index_at_their_true_positions(tmp_path):
     # footprints: about 69 x 39 m each at 40 m above ground (the data README says ~65 x 37 m)
     areas = index.uav().to_crs(index.uav().estimate_utm_crs()).area
     assert areas.between(0.85 * 65 * 37, 1.25 * 65 * 37).all()
+
+
+def test_a_photo_over_a_hole_of_the_map_is_kept_off_map_and_one_outside_the_region_refused(tmp_path):
+    """A 10 m grid of 9 x 9 locations (80 m a side, 113 m across): a photo 60 m past its edge
+    lies off the grid (farther than twice the spacing) but inside the region's extent: kept,
+    flagged off_map, with a warning; one 400 m away is refused."""
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    dataset = grid_dataset(tmp_path / "ds", 7.0, 45.0)
+    east_edge, _, _ = GEOD.fwd(7.0, 45.0, 90.0, 40.0)
+    hole_lon, _, _ = GEOD.fwd(east_edge, 45.0, 90.0, 60.0)
+    write_photo(photos / "over_hole.jpg", lon=hole_lon, lat=45.0)
+    write_photo(photos / "on_map.jpg", lon=7.0, lat=45.0)
+    result = CliRunner().invoke(main, ["photos", str(photos), "--out", str(dataset)])
+    assert result.exit_code == 0, result.output
+    assert "warning: 1 photo(s) lie farther than 20 m from every location" in result.stderr
+    uav = read_index(dataset).uav().set_index("tile_id")
+    assert uav.loc["photo_over_hole", "offset_m"] == pytest.approx(60.0, abs=0.5)
+    assert bool(uav.loc["photo_over_hole", "off_map"]) and not bool(uav.loc["photo_on_map", "off_map"])
+
+    far = tmp_path / "far"
+    far.mkdir()
+    far_lon, _, _ = GEOD.fwd(east_edge, 45.0, 90.0, 400.0)
+    write_photo(far / "outside.jpg", lon=far_lon, lat=45.0)
+    refused = CliRunner().invoke(main, ["photos", str(far), "--out", str(dataset)])
+    assert refused.exit_code == 1
+    assert "outside.jpg" in refused.output and "outside the dataset" in refused.output
+
+
+def test_off_map_queries_are_counted_apart(tmp_path):
+    """summarise's by_coverage block: the on-map and off-map queries' metrics, each the same as
+    the metrics of that subset alone."""
+    from g2cl.evaluation.summary import summarise
+
+    locations = pd.DataFrame({"location_id": ["A", "B"], "lon": [7.0, 7.001], "lat": [45.0, 45.0]})
+    gallery = pd.DataFrame({"tile_id": ["a", "b"], "location_id": ["A", "B"], "lon": [7.0, 7.001],
+                            "lat": [45.0, 45.0], "scale": [50, 50], "epoch": ["", ""],
+                            "location": ["a.jpg", "b.jpg"]})
+    queries = pd.DataFrame({"query_id": ["q1", "q2", "q3"], "location_id": ["A", "B", "A"],
+                            "lon": [7.0, 7.001, 7.0], "lat": [45.0] * 3, "altitude_m": [80.0] * 3,
+                            "heading_deg": [0.0] * 3, "image": ["1", "2", "3"], "ap": [1.0, 1.0, 0.5],
+                            "ap_scale_50": [1.0, 1.0, 0.5], "off_map": [False, False, True]})
+    # q1, q2 find their location first; q3 (off the map) ranks the wrong one first.
+    rankings = pd.DataFrame({"query_id": ["q1", "q1", "q2", "q2", "q3", "q3"],
+                             "rank": [1, 2, 1, 2, 1, 2], "tile_id": ["a", "b", "b", "a", "b", "a"],
+                             "location_id": ["A", "B", "B", "A", "B", "A"],
+                             "score": [0.9, 0.1, 0.8, 0.2, 0.7, 0.3]})
+    metrics = summarise(rankings, queries, gallery, locations, {"50": rankings})
+    assert metrics["recall@1"] == pytest.approx(2 / 3)
+    assert metrics["by_coverage"]["on_map"]["recall@1"] == 1.0
+    assert metrics["by_coverage"]["off_map"]["recall@1"] == 0.0
+    assert metrics["by_coverage"]["off_map"]["queries"] == 1
+    plain = summarise(rankings, queries.drop(columns="off_map"), gallery, locations, {"50": rankings})
+    assert "by_coverage" not in plain

@@ -62,6 +62,14 @@ def summarise(rankings: pd.DataFrame, queries: pd.DataFrame, gallery: pd.DataFra
         key: compute(rankings[rankings["query_id"].isin(rows["query_id"])], rows, gallery, "ap")
         for key, rows in sorted(queries.groupby(keys), key=lambda group: _numeric_first(group[0]))
     }
+    if "off_map" in queries.columns and queries["off_map"].astype(bool).any():
+        # Views of ground the map does not cover (geotiles.photos' off_map) apart from the rest.
+        off_map = queries["off_map"].astype(bool)
+        metrics["by_coverage"] = {
+            key: compute(rankings[rankings["query_id"].isin(rows["query_id"])], rows, gallery, "ap")
+            for key, rows in (("on_map", queries[~off_map]), ("off_map", queries[off_map]))
+            if len(rows)
+        }
     gallery_scales = gallery["scale"].map(lambda s: "" if pd.isna(s) else scale_key(s))
     metrics["by_scale"] = {
         key: compute(scale_rankings[key], queries, gallery[gallery_scales == key],

@@ -138,6 +138,9 @@ def query_views(index: Index, split: str = QUERY_SPLIT,
         "heading_deg": reported_heading(uav),  # the prior, as its metadata reports it
         "image": uav["location"].to_numpy(),
     })
+    if "off_map" in uav.columns and uav["off_map"].fillna(False).astype(bool).any():
+        # Photos over ground the map does not cover (geotiles.photos): counted apart.
+        queries["off_map"] = uav["off_map"].fillna(False).astype(bool).to_numpy()
     return queries, (split if has_split else None)
 
 

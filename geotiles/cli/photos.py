@@ -16,8 +16,10 @@ from . import options
 )
 @click.option(
     "--max-offset", type=options.finite(0, MAX_EARTH_DISTANCE_M), default=None,
-    help="Refuse a photo farther than this many metres from every location "
-         "[default: twice the locations' median spacing, at least 50 m].",
+    help="Refuse a photo farther than this many metres from every location [default: the "
+         "region's own extent, at least 50 m]. Nearer photos off the grid (over a map hole or "
+         "past its edge: farther than twice the locations' spacing) are kept and flagged "
+         "off_map.",
 )
 @click.option("--skip-bad", is_flag=True, help="Skip and list faulty photos instead of stopping.")
 @options.overwrite
@@ -33,6 +35,10 @@ def photos(photo_dir: str, dataset_dir: str, max_offset: float | None, skip_bad:
     )
     for message in result.skipped:
         click.echo(f"skipped: {message}", err=True)
+    if result.off_map:
+        click.echo(f"warning: {result.off_map} photo(s) lie farther than {result.off_map_m:.0f} m "
+                   "from every location (over a hole of the map or past its edge): kept as "
+                   "off_map, counted apart by g2cl evaluate", err=True)
     offsets = result.tiles["offset_m"]
     click.echo(
         f"added {len(result.tiles)} photos ({len(result.skipped)} skipped); "

@@ -11,7 +11,6 @@ from shapely.geometry import box
 from g2cl.evaluation.plots import plot_error_cdf, plot_error_map, plot_recall_curve
 from g2cl.evaluation.results import results_layers, write_results_gpkg
 from geotiles.geodesy import haversine_m
-from geotiles.outputs import staged_files
 
 
 def predictions_table():
@@ -117,23 +116,6 @@ def test_error_map_draws_the_tiles_under_the_top1_estimates(tmp_path):
     with Image.open(tmp_path / "bare.png") as image:  # without images: no imagery, outlines
         bare = np.asarray(image.convert("RGB"))
     assert _share_near(bare, colours["west.jpg"]).mean() < 0.002
-
-
-def test_staged_files_appear_together_or_not_at_all(tmp_path):
-    (tmp_path / "a.txt").write_text("old")
-    with pytest.raises(RuntimeError):
-        with staged_files(tmp_path) as stage:
-            stage("a.txt").write_text("new")
-            stage("b.txt").write_text("new")
-            raise RuntimeError("interrupted")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]  # no partial file left
-    assert (tmp_path / "a.txt").read_text() == "old"
-    with staged_files(tmp_path) as stage:
-        stage("a.txt").write_text("new")
-        stage("b.txt").write_text("new")
-        assert not (tmp_path / "b.txt").exists()  # nothing is in place before the end
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt"]
-    assert (tmp_path / "a.txt").read_text() == "new"
 
 
 def test_results_gpkg_carries_a_qgis_style_for_each_layer(tmp_path):

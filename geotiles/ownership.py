@@ -272,9 +272,7 @@ def _first_stranger(folder: Path, manifest: dict, prefix: str) -> str | None:
         for _ in listing:
             pass
         if not listing.valid:
-            return (f"has a list of files ({literal(prefix)}{LISTING}) that its manifest does not "
-                    "vouch for, so {overwrite} will not replace it; remove it yourself or choose "
-                    "another output")
+            return _unvouched(prefix)
     listed = iter(listing)
     current = next(listed, None)
     for rel, value in _walk(folder):
@@ -300,9 +298,18 @@ def _first_stranger(folder: Path, manifest: dict, prefix: str) -> str | None:
     for _ in listed:  # read to its end: only then is it known to be the one vouched for
         pass
     if listing.expected is not None and not listing.valid:
-        return (f"has a list of files ({literal(prefix)}{LISTING}) that its manifest does not vouch for, so "
-                "{overwrite} will not replace it; remove it yourself or choose another output")
+        return _unvouched(prefix)
     return None
+
+
+def _unvouched(prefix: str) -> str:
+    """Why a folder whose list is not vouched for is not replaced: a list written elsewhere (by
+    hand, by another user), or no key here to vouch with at all."""
+    why = "" if vouch(0, "") is not None else (
+        f" (no key to vouch with: {key_file()} can be neither read nor made)")
+    return (f"has a list of files ({literal(prefix)}{LISTING}) that its manifest does not vouch "
+            f"for{why}, so {{overwrite}} will not replace it; remove it yourself or choose "
+            "another output")
 
 
 def _made_by(manifest: dict) -> str:

@@ -577,3 +577,22 @@ def test_an_edit_that_keeps_a_files_size_blocks_the_overwrite(tmp_path):
     with pytest.raises(InputError, match=r"holds satellite/\S+\.jpg, changed since geotiles cut wrote it"):
         cut([raster], tmp_path / "out", OPTIONS, overwrite=True)
     assert tile.read_bytes() == edited
+
+
+def test_without_a_key_nothing_is_replaced_and_the_message_says_why(tmp_path, monkeypatch):
+    """Where the key can be neither read nor made (its folder under a file), lists carry no
+    keyed digest: --overwrite replaces nothing, and says it is for want of a key."""
+    import geotiles.vouch as vouch
+
+    monkeypatch.setenv("GEOTILES_G2CL_CONFIG", str(tmp_path / "a-file" / "config"))
+    (tmp_path / "a-file").write_text("not a folder")
+    monkeypatch.setattr(vouch, "_KEYS", {})
+    folder = tmp_path / "out"
+    folder.mkdir()
+    (folder / "a.txt").write_text("written by the command")
+    write_manifest(folder, "geotiles cut")
+    assert json.loads((folder / MANIFEST).read_text())["files"]["mac"] is None
+    with pytest.raises(InputError, match=r"does not vouch for \(no key to vouch with: .*a-file/config/key "
+                                         r"can be neither read nor made\)"):
+        check_owned(folder, "geotiles cut")
+    assert (folder / "a.txt").read_text() == "written by the command"

@@ -126,3 +126,35 @@ def test_cli_localise_images_and_a_gps_photo(tmp_path, checkpoint):  # noqa: F81
     assert again.exit_code == 1 and "pass --overwrite" in again.output
     missing = CliRunner().invoke(main, args[:-2] + ["--overwrite", str(tmp_path / "nothing.jpg")])
     assert missing.exit_code == 1 and "nothing.jpg: no such image file" in missing.output
+
+
+def test_a_folder_of_the_toolkits_own_views_is_localised_in_one_call(tmp_path, checkpoint):  # noqa: F811
+    """Views an index holds carry their heading there: a north-up model localises them all in
+    one call without --heading; a copy of one outside the index has none and is refused."""
+    import shutil
+
+    from geotiles.index import read_index, update_index
+
+    torch.set_num_threads(1)
+    dataset = write_dataset(tmp_path / "data")
+    index = read_index(dataset)
+    tiles = index.tiles.copy()
+    uav = tiles["platform"] == "uav"
+    tiles.loc[uav, "heading_deg"] = [30.0, 120.0, 210.0, 300.0][: int(uav.sum())]
+    update_index(dataset, tiles=tiles)
+    views = sorted(dataset.glob("uav_*.jpg"))
+    out = tmp_path / "fixes.csv"
+    result = CliRunner().invoke(main, ["localise", "--checkpoint", str(checkpoint), "--index",
+                                       str(dataset), "--out", str(out), "--device", "cpu",
+                                       *map(str, views)])
+    assert result.exit_code == 0, result.output
+    table = pd.read_csv(out)
+    expected = tiles[uav].set_index("location")["heading_deg"]
+    assert table["heading_deg"].tolist() == [expected[v.name] for v in views]
+    stray = tmp_path / "elsewhere" / views[0].name
+    stray.parent.mkdir()
+    shutil.copy(views[0], stray)
+    refused = CliRunner().invoke(main, ["localise", "--checkpoint", str(checkpoint), "--index",
+                                        str(dataset), "--out", str(tmp_path / "stray.csv"),
+                                        "--device", "cpu", str(stray)])
+    assert refused.exit_code == 1 and "no usable heading" in refused.output

@@ -66,8 +66,9 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
     (real drone photos), ``gps_lon``, ``gps_lat`` and ``error_m``: the haversine distance from
     the GPS position to the estimate. A model trained north-up turns each image north-up by its
     heading (:func:`g2cl.position.photos.query_headings`: ``headings`` per image, else its DJI
-    XMP yaw; ``unrotated`` says images with neither are north-up already); ``heading_deg`` says
-    which was used. The warnings: one line per photo whose EXIF GPS lies outside the map.
+    XMP yaw, else, for a view the map's index holds, the index's heading of it; ``unrotated``
+    says images with none are north-up already); ``heading_deg`` says which was used. The
+    warnings: one line per photo whose EXIF GPS lies outside the map.
 
     ``register`` (a :class:`g2cl.position.register.RegisterConfig`): also register each image
     against its top-k tiles (the map needs its index, whose tile images are matched); adds the
@@ -83,6 +84,15 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
         if not path.is_file():
             raise InputError(path, "no such image file")
     poses = photo_poses(image_paths)
+    if search_map.index is not None and engine.card.north_up:
+        # Views the index holds (this toolkit's own) carry their heading there.
+        from .photos import index_headings
+
+        from_index = index_headings(search_map.index, image_paths)
+        given = np.full(len(image_paths), np.nan) if headings is None else np.asarray(
+            headings, dtype=np.float64)
+        headings = np.where(np.isfinite(given), given,
+                            np.where(np.isfinite(poses[:, 2]), np.nan, from_index))
     used_headings = query_headings(image_paths, poses, headings, north_up=engine.card.north_up,
                                    unrotated=unrotated)
     warnings = extent_warnings(image_paths, poses, search_map.extent(),

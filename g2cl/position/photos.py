@@ -12,12 +12,15 @@ import pandas as pd
 
 from geotiles.errors import InputError, literal
 from geotiles.geodesy import haversine_m
+from geotiles.index import reported_heading
 from geotiles.photo_pose import read_pose
 
 from ..search.positions import position_errors
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
+
+    from geotiles.index import Index
 
 # Columns of photo_poses.
 POSE_COLUMNS = ("gps_lon", "gps_lat", "heading_deg", "altitude_m", "hfov_deg")
@@ -40,6 +43,18 @@ def photo_poses(image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
         poses[row] = [np.nan if value is None else value for value in (
             pose.lon, pose.lat, pose.heading_deg, pose.height_above_ground_m, fov)]
     return poses
+
+
+def index_headings(index: Index, image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
+    """The heading an index holds for each image that is one of its UAV views (a simulated view
+    or frame of this toolkit, a photo added by ``geotiles photos``), as its metadata reports it
+    (:func:`geotiles.index.reported_heading`); NaN for any other image."""
+    uav = index.uav()
+    root = os.path.realpath(index.root)
+    relative = [os.path.relpath(os.path.realpath(p), root) for p in image_paths]
+    known = pd.Series(reported_heading(uav), index=uav["location"].to_numpy())
+    known = known[~known.index.duplicated()]
+    return known.reindex(relative).to_numpy(np.float64, na_value=np.nan)
 
 
 def query_headings(image_paths: Sequence[str | os.PathLike], poses: np.ndarray,

@@ -311,11 +311,17 @@ def test_cli_localise_register_places_images_without_heading_or_altitude(
         dataset, tmp_path, checkpoint, one_thread):  # noqa: F811 (the fixture)
     """Plain JPEGs with no EXIF: no compass, no altitude prior; SIFT's rotation and scale
     invariance must still place them."""
+    import shutil
+
     index = read_index(dataset)
     views = index.uav().iloc[:3]
     out = tmp_path / "where.csv"
+    # Copies outside the index: the index's own views would take their heading from it.
+    (tmp_path / "plain").mkdir()
+    plain = [shutil.copy(index.image_path(p), tmp_path / "plain" / f"{i}.jpg")
+             for i, p in enumerate(views["location"])]
     result = CliRunner().invoke(main, [
-        "localise", *[str(index.image_path(p)) for p in views["location"]],
+        "localise", *map(str, plain),
         "--checkpoint", str(checkpoint), "--index", str(dataset), "--out", str(out),
         "--device", "cpu", "--register", "--register-k", "16", "--unrotated"])
     assert result.exit_code == 0, result.output

@@ -46,6 +46,16 @@ def literal(text: str) -> str:
     return str(text).replace("{", "{{").replace("}", "}}")
 
 
+QUOTED = 40  # characters of a value read from a file that a message quotes
+
+
+def quoted(value: object) -> str:
+    """A value read from a file (an id, a cell) as a message quotes it: repr, cut short (the
+    file may hold anything)."""
+    text = str(value)
+    return repr(text if len(text) <= QUOTED else text[:QUOTED] + "...")
+
+
 def describe_failure(exc: BaseException) -> str | None:
     """One line for an expected failure that did not come as an InputError, else None (a bug).
 

@@ -34,15 +34,13 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from numpy.typing import ArrayLike
 from pyproj import Proj
-from scipy.spatial import cKDTree
 
 from .appearance import AppearanceRanges, appearance_setting, draw_appearance
 from .camera import DEFAULT_HFOV_DEG, Camera, Pose, check_horizon
 from .compass import check_compass, has_compass_faults, reported_headings
 from .errors import InputError
-from .geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
+from .geodesy import grid_spacing_m, haversine_m
 from .index import index_path, read_index, update_index, with_tiles_replaced
 from .limits import MAX_ALTITUDE_M, MAX_GROUND_M, MAX_SEED, MAX_SPEED_M_S, MAX_VIEW_PX
 from .outputs import OutputExists, free_disk_bytes, holds_lock, staged_subtree
@@ -232,15 +230,6 @@ def draw_trajectory(config: FlightConfig, rng: np.random.Generator) -> Trajector
     altitude = np.maximum(altitude, config.altitude_m / 5)
     return Trajectory(points, course, (course + crab) % 360.0, altitude,
                       np.arange(len(points)) * config.frame_interval_s, leg)
-
-
-def grid_spacing_m(lon: ArrayLike, lat: ArrayLike) -> float:
-    """Median distance from a location to its nearest other one: the grid's spacing."""
-    if len(lon) < 2:
-        raise ValueError("a grid spacing needs at least two locations")
-    tree = cKDTree(unit_vectors(lon, lat))
-    chord, _ = tree.query(tree.data, k=2)
-    return float(np.median(2 * EARTH_RADIUS_M * np.arcsin(chord[:, 1] / 2)))
 
 
 def draw_placement(config: FlightConfig, rng: np.random.Generator, locations: pd.DataFrame,

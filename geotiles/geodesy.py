@@ -71,3 +71,13 @@ def unit_vectors(lon: ArrayLike, lat: ArrayLike) -> np.ndarray:
     cos_lat = np.cos(lat)
     return np.stack([cos_lat * np.cos(lon), cos_lat * np.sin(lon), np.sin(lat)], axis=-1)
 
+
+def grid_spacing_m(lon: ArrayLike, lat: ArrayLike) -> float:
+    """Median distance from a location to its nearest other one: the grid's spacing."""
+    if len(lon) < 2:
+        raise ValueError("a grid spacing needs at least two locations")
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(unit_vectors(lon, lat))
+    chord, _ = tree.query(tree.data, k=2)
+    return float(np.median(2 * EARTH_RADIUS_M * np.arcsin(chord[:, 1] / 2)))

@@ -295,10 +295,6 @@ def _first_stranger(folder: Path, manifest: dict, prefix: str) -> str | None:
                            folder / rel, inner, f"{prefix}{rel}/")
             if problem is not None:
                 return problem
-    for _ in listed:  # read to its end: only then is it known to be the one vouched for
-        pass
-    if listing.expected is not None and not listing.valid:
-        return _unvouched(prefix)
     return None
 
 

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike
 from scipy.spatial import cKDTree
 
 from .errors import InputError
-from .geodesy import haversine_m, unit_vectors
+from .geodesy import grid_spacing_m, haversine_m, unit_vectors
 from .index import IMAGE_ROOTS, index_path, make_tiles, read_index, update_index
 from .outputs import OutputExists, holds_lock
 from .photo_pose import (  # noqa: F401 - the pose's names lived here first
@@ -149,11 +149,8 @@ def default_off_map_m(locations: gpd.GeoDataFrame) -> float:
     the twelve over mapped ground (at most 7.5 m)."""
     if len(locations) < 2:
         return MIN_OFF_MAP_M
-    points = unit_vectors(locations["lon"].to_numpy(), locations["lat"].to_numpy())
-    _, nearest = cKDTree(points).query(points, k=2)
-    lon, lat = locations["lon"].to_numpy(), locations["lat"].to_numpy()
-    spacing = np.median(haversine_m(lon, lat, lon[nearest[:, 1]], lat[nearest[:, 1]]))
-    return max(MIN_OFF_MAP_M, 2.0 * float(spacing))
+    spacing = grid_spacing_m(locations["lon"].to_numpy(), locations["lat"].to_numpy())
+    return max(MIN_OFF_MAP_M, 2.0 * spacing)
 
 
 @holds_lock("dataset_dir")

@@ -272,8 +272,8 @@ def test_without_split_every_uav_view_is_a_query(tmp_path):
     assert split is None and len(queries) == 4
 
 
-@pytest.fixture
-def checkpoint(tmp_path):
+def random_checkpoint(path):
+    """A checkpoint of an untrained MobileNetV2 at 32 px (seeded: the same file every time)."""
     from g2cl.model.encoder import build_encoder
     from g2cl.train.checkpoints import capture_rng_state, save_checkpoint
     from g2cl.train.config import TrainConfig
@@ -283,9 +283,13 @@ def checkpoint(tmp_path):
     optimizer = torch.optim.AdamW(encoder.parameters())
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
     config = TrainConfig(backbone="mobilenet_v2", weights="random", image_size=32)
-    return save_checkpoint(tmp_path / "model.pt", model=encoder, optimizer=optimizer,
-                           scheduler=scheduler, epoch=1, config=config,
-                           rng_state=capture_rng_state(), metrics={})
+    return save_checkpoint(path, model=encoder, optimizer=optimizer, scheduler=scheduler,
+                           epoch=1, config=config, rng_state=capture_rng_state(), metrics={})
+
+
+@pytest.fixture
+def checkpoint(tmp_path):
+    return random_checkpoint(tmp_path / "model.pt")
 
 
 @pytest.mark.slow

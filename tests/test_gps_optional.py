@@ -63,20 +63,9 @@ def strip_gps(source: Path, target: Path) -> Path:
 def model(folder: Path) -> Path:
     """An untrained MobileNetV2 at 32 px: the fixes are random, which is all a comparison of
     the two runs needs (any difference in what positioning reads would show)."""
-    import torch
+    from tests.test_evaluate import random_checkpoint
 
-    from g2cl.model.encoder import build_encoder
-    from g2cl.train.checkpoints import capture_rng_state, save_checkpoint
-    from g2cl.train.config import TrainConfig
-
-    torch.manual_seed(0)
-    encoder = build_encoder("mobilenet_v2", "random")
-    optimizer = torch.optim.AdamW(encoder.parameters())
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
-    config = TrainConfig(backbone="mobilenet_v2", weights="random", image_size=32)
-    return save_checkpoint(folder / "model.pt", model=encoder, optimizer=optimizer,
-                           scheduler=scheduler, epoch=1, config=config,
-                           rng_state=capture_rng_state(), metrics={})
+    return random_checkpoint(folder / "model.pt")
 
 
 @pytest.fixture(scope="module")

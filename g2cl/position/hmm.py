@@ -63,8 +63,7 @@ import pandas as pd
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from geotiles.flight import grid_spacing_m
-from geotiles.geodesy import EARTH_RADIUS_M, haversine_m, unit_vectors
+from geotiles.geodesy import EARTH_RADIUS_M, grid_spacing_m, haversine_m, unit_vectors
 
 from .settings import TrackConfig
 

@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from geotiles.errors import InputError
+from geotiles.errors import InputError, quoted
 
 from ..model.checkpoint import file_sha256, is_onnx
 
@@ -81,7 +81,6 @@ DIGEST_COLUMNS = ("tile_id", "location_id", "lon", "lat", "scale", "epoch", "loc
 # compared: parsing millions of polygons to compare them would cost more than the search).
 SAVED_COLUMNS = ("location_id", "lon", "lat", "scale", "epoch")
 SAME_DEGREES = 1e-9  # lon/lat that differ by less (0.1 mm) are the same: CSV's decimal round trip
-QUOTED = 40  # characters of a value from a file quoted in a message
 DTYPES = ("float16", "float32")
 VERIFIED_ROWS = 4
 MIN_COSINE = 0.95
@@ -244,15 +243,10 @@ def check_embedded_order(gallery: SavedGallery, index: Index) -> None:
     if moved.any():
         row = int(np.flatnonzero(moved)[0])
         raise InputError(gallery.folder / TILES,
-                         f"row {row + 1} names tile {_shown(listed[row])}, but the embedding of "
-                         f"row {row + 1} is of tile {_shown(embedded['tile_id'].iloc[row])} "
+                         f"row {row + 1} names tile {quoted(listed[row])}, but the embedding of "
+                         f"row {row + 1} is of tile {quoted(embedded['tile_id'].iloc[row])} "
                          f"({index.root} holds the gallery's tiles as they were built): its "
                          "rows were moved or replaced since; build the gallery again")
-
-
-def _shown(value: object) -> str:
-    text = str(value)
-    return repr(text if len(text) <= QUOTED else text[:QUOTED] + "...")
 
 
 def check_saved_rows(gallery: SavedGallery, tiles: pd.DataFrame, index: Index) -> None:
@@ -275,7 +269,7 @@ def check_saved_rows(gallery: SavedGallery, tiles: pd.DataFrame, index: Index) -
         if not same.all():
             row = int(np.flatnonzero(~same)[0])
             raise InputError(gallery.folder / TILES,
-                             f"row {row + 1} (tile {_shown(saved['tile_id'].iloc[row])}): "
+                             f"row {row + 1} (tile {quoted(saved['tile_id'].iloc[row])}): "
                              f"{column} {_value(mine[row])} is not the index's "
                              f"{_value(theirs[row])} ({index_path(index.root)}): the file was "
                              "edited since the gallery was built; build the gallery again")
@@ -284,7 +278,7 @@ def check_saved_rows(gallery: SavedGallery, tiles: pd.DataFrame, index: Index) -
 def _value(value: object) -> str:
     if isinstance(value, (float, np.floating)):
         return "empty" if np.isnan(value) else f"{float(value):.10g}"
-    return _shown(value)
+    return quoted(value)
 
 
 def verify_rows(gallery: SavedGallery, engine: Embedder, tiles: pd.DataFrame, index: Index) -> None:

@@ -61,7 +61,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from ..errors import InputError
+from ..errors import QUOTED, InputError, quoted
 from ..limits import MAX_ALTITUDE_M
 from .schema import IMAGE_ROOTS, LOCATION_COLUMNS, NEIGHBOURS, TILE_COLUMNS, _conform
 
@@ -84,7 +84,6 @@ TILE_RANGES = {
     "scale": (0.0, 1e9),
     "time_s": (0.0, 1e9),
 }
-QUOTED = 40  # characters of an id quoted in a message
 # Numeric columns of each layer that SQLite is asked about (where read from the GeoPackage):
 # layer: (columns, id column, what one row is called in a message).
 STORED_NUMBERS = {
@@ -92,11 +91,6 @@ STORED_NUMBERS = {
                   "location"),
     "tiles": ([n for n, kind in TILE_COLUMNS.items() if kind is not str], "tile_id", "tile"),
 }
-
-
-def _quoted(value: object) -> str:
-    text = str(value)
-    return repr(text if len(text) <= QUOTED else text[:QUOTED] + "...")
 
 
 def _number(value: object) -> str:
@@ -153,7 +147,7 @@ def _check_ids(values: pd.Series, layer: str, column: str, path: Path) -> pa.Arr
     # strings of them) and than Arrow's count_distinct.
     if not _ascending(ids) and len(pc.unique(ids)) != len(ids):
         repeated = values[values.duplicated()].iloc[0]
-        raise InputError(path, f"{layer}.{column}: {_quoted(repeated)} appears more than once")
+        raise InputError(path, f"{layer}.{column}: {quoted(repeated)} appears more than once")
     return ids
 
 
@@ -179,7 +173,7 @@ def _check_ranges(frame: pd.DataFrame, ranges: dict, layer: str, label: str, ids
         what = "is not a finite number" if not np.isfinite(values[row]) else (
             f"is outside [{low:g}, {high:g}]")
         raise InputError(path, f"{layer}.{column}: {_number(values[row])} {what} "
-                               f"({label} {_quoted(ids.iloc[row])})")
+                               f"({label} {quoted(ids.iloc[row])})")
 
 
 def check_locations(locations: pd.DataFrame, path: Path) -> pa.Array:
@@ -196,12 +190,12 @@ def check_tiles(tiles: pd.DataFrame, location_ids: pa.Array, path: Path) -> None
     _check_ids(tile_ids, "tiles", "tile_id", path)
     row = _unknown_location(_arrow(tiles["location_id"]), location_ids)
     if row is not None:
-        raise InputError(path, f"tiles.location_id: {_quoted(tiles['location_id'].iloc[row])} "
-                               f"is not in the locations layer (tile {_quoted(tile_ids.iloc[row])})")
+        raise InputError(path, f"tiles.location_id: {quoted(tiles['location_id'].iloc[row])} "
+                               f"is not in the locations layer (tile {quoted(tile_ids.iloc[row])})")
     row = _first(pc.invert(pc.is_in(_arrow(tiles["platform"]), value_set=pa.array(PLATFORMS))))
     if row is not None:
-        raise InputError(path, f"tiles.platform: {_quoted(tiles['platform'].iloc[row])} is not "
-                               f"one of {', '.join(PLATFORMS)} (tile {_quoted(tile_ids.iloc[row])})")
+        raise InputError(path, f"tiles.platform: {quoted(tiles['platform'].iloc[row])} is not "
+                               f"one of {', '.join(PLATFORMS)} (tile {quoted(tile_ids.iloc[row])})")
     _check_ranges(tiles, TILE_RANGES, "tiles", "tile", tile_ids, path)
     _check_frames(tiles, path)
 
@@ -234,8 +228,8 @@ def _check_frames(tiles: pd.DataFrame, path: Path) -> None:
         row = _first(~np.isfinite(values) | (values < 0))
         if row is not None:
             raise InputError(path, f"tiles.{column}: {_number(values[row])} for a frame of flight "
-                                   f"{_quoted(frames['sequence_id'].iloc[row])}, which needs a "
-                                   f"number of at least 0 (tile {_quoted(frames['tile_id'].iloc[row])})")
+                                   f"{quoted(frames['sequence_id'].iloc[row])}, which needs a "
+                                   f"number of at least 0 (tile {quoted(frames['tile_id'].iloc[row])})")
     ordered = frames.assign(frame=number).sort_values(["sequence_id", "frame"], kind="stable")
     same = (ordered["sequence_id"].to_numpy() == np.roll(ordered["sequence_id"].to_numpy(), 1))
     same[0] = False
@@ -247,8 +241,8 @@ def _check_frames(tiles: pd.DataFrame, path: Path) -> None:
         row = _first(mask)
         if row is not None:
             raise InputError(path, f"tiles.frame: frame {ordered['frame'].iloc[row]:g} of flight "
-                                   f"{_quoted(ordered['sequence_id'].iloc[row])} {problem} "
-                                   f"(tile {_quoted(ordered['tile_id'].iloc[row])})")
+                                   f"{quoted(ordered['sequence_id'].iloc[row])} {problem} "
+                                   f"(tile {quoted(ordered['tile_id'].iloc[row])})")
 
 
 def check_neighbours(table: pd.DataFrame, path: Path) -> None:
@@ -264,7 +258,7 @@ def check_neighbours(table: pd.DataFrame, path: Path) -> None:
         if row is not None:
             value = rank[row] if column == "rank" else _number(distance[row])
             raise InputError(path, f"neighbours.{column}: {value} {what} (location "
-                                   f"{_quoted(table['location_id'].iloc[row])})")
+                                   f"{quoted(table['location_id'].iloc[row])})")
 
 
 def parsed_meta(keys: pd.Series, values: pd.Series, path: Path) -> dict:
@@ -274,7 +268,7 @@ def parsed_meta(keys: pd.Series, values: pd.Series, path: Path) -> dict:
         try:
             meta[str(key)] = json.loads(value)
         except (TypeError, ValueError):
-            raise InputError(path, f"metadata.{_quoted(key)}: its value is not JSON") from None
+            raise InputError(path, f"metadata.{quoted(key)}: its value is not JSON") from None
     roots = meta.get(IMAGE_ROOTS, [])
     if not isinstance(roots, list) or not all(isinstance(r, str) and r for r in roots):
         raise InputError(path, f"metadata.{IMAGE_ROOTS}: not a list of folder paths")
@@ -318,22 +312,22 @@ def check_stored_numbers(path: Path, layer: str, columns: Sequence[str], id_colu
         # compares as null, so ``c >= ''`` holds exactly for values stored as text or blobs
         # (the literal stays text: '' is not a well-formed number). A third of the cost of
         # typeof(c) NOT IN (...) (benchmarks/results/validate.md).
-        table, quoted = _identifier(layer), [_identifier(c) for c in numeric]
-        stored_as_text = " OR ".join(f"{c} >= ''" for c in quoted)
+        table, sql_columns = _identifier(layer), [_identifier(c) for c in numeric]
+        stored_as_text = " OR ".join(f"{c} >= ''" for c in sql_columns)
         found = connection.execute(
             f"SELECT rowid FROM {table} WHERE {stored_as_text} LIMIT 1").fetchone()
         if found is None:
             return
         row_id = f"substr(CAST({_identifier(id_column)} AS TEXT), 1, {QUOTED + 1})"
-        for name, column in zip(numeric, quoted):
+        for name, column in zip(numeric, sql_columns):
             kind, text, size, named = connection.execute(
                 f"SELECT typeof({column}), CASE typeof({column}) WHEN 'text' THEN "
                 f"substr({column}, 1, {QUOTED + 1}) END, length(CAST({column} AS BLOB)), "
                 f"{row_id} FROM {table} WHERE rowid = ?", found).fetchone()
             if kind in ("text", "blob"):
-                what = f"the text {_quoted(text)}" if kind == "text" else f"a blob of {size} bytes"
+                what = f"the text {quoted(text)}" if kind == "text" else f"a blob of {size} bytes"
                 raise InputError(path, f"{layer}.{name}: {what} is not a number "
-                                       f"({label} {_quoted(named)})")
+                                       f"({label} {quoted(named)})")
     except sqlite3.Error as exc:
         raise InputError(path, f"not a readable GeoPackage ({exc})") from None
     finally:

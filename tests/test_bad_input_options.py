@@ -222,11 +222,11 @@ CASES = {
         "g2cl", lambda w: ["track", *MODEL(w), "--index", str(w / "small"), "--photos",
                            str(w / "options" / "no_heading"), "--interval", "2", "--out", str(w / "o"), *G2],
         r"no_heading/a\.jpg: no usable heading \(no DJI XMP yaw\) and the model was trained north-up; "
-        r"give it with --heading DEG, or pass --unrotated if the image is north-up already$"),
+        r"give it with --heading DEG\|unknown, or pass --unrotated if the image is north-up already$"),
     "track/CSV with an empty heading, north-up model": Case(
         "g2cl", FRAMES("frames_no_heading.csv"),
         r"L001_uav_80\.jpg: no usable heading \(an empty heading_deg in the frames CSV\) and the model "
-        r"was trained north-up; give it with --heading DEG, or pass --unrotated"),
+        r"was trained north-up; give it with --heading DEG\|unknown, or pass --unrotated"),
     "track/CSV with an empty heading, from a gallery": Case(
         "g2cl", lambda w: ["track", *MODEL(w), "--gallery", str(w / "galleries" / "good"), "--frames",
                            str(w / "options" / "frames_no_heading.csv"), "--out", str(w / "o"), *G2],
@@ -513,7 +513,7 @@ def test_track_takes_localises_heading_and_unrotated(extended, tmp_path):
             assert (table["heading_deg"] == heading).all()
     refused = CliRunner().invoke(g2cl_main, ["track", *MODEL(extended), "--index", str(extended / "small"),
                                              "--heading", "30", "--out", str(tmp_path / "x"), *G2])
-    assert refused.exit_code == 2 and "--heading goes with --photos or --frames" in refused.output
+    assert refused.exit_code == 2 and "--heading DEG goes with --photos or --frames" in refused.output
 
 
 def test_track_sequences_names_its_python_arguments_for_a_missing_heading(extended):

@@ -67,4 +67,4 @@ def test_a_missing_heading_names_arguments_in_python_and_flags_on_the_command_li
     result = CliRunner().invoke(g2cl_main, ["localise", str(view), "--checkpoint", str(checkpoint),
                                             "--index", str(dataset), "--out", str(tmp_path / "x.csv")])
     assert result.exit_code == 1
-    assert "give it with --heading DEG, or pass --unrotated" in result.output
+    assert "give it with --heading DEG|unknown, or pass --unrotated" in result.output

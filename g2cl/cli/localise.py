@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from geotiles.cli import options
+from geotiles.errors import InputError
 from geotiles.limits import MAX_EARTH_DISTANCE_M
 
 from . import model_options as opts
@@ -28,6 +29,10 @@ from .maps import open_map
 @click.option("--top-k", type=click.IntRange(1, opts.MAX_LISTED), default=5, show_default=True,
               help="Best-matching locations listed per image.")
 @opts.heading_options
+@click.option("--headings", "headings_file", type=click.Path(dir_okay=False, path_type=Path),
+              default=None, metavar="CSV",
+              help="Headings per image: a CSV image,heading_deg[,heading_sigma_deg] (image: a "
+                   "path relative to the CSV, or a file name); overrides the images' own.")
 @click.option("--near", type=str, callback=options.lonlat, default=None, metavar="LON,LAT",
               help="Prior position (a last fix, an INS estimate); needs --radius.")
 @click.option("--radius", "radius_m", type=options.finite(0, MAX_EARTH_DISTANCE_M, min_open=True),
@@ -41,8 +46,9 @@ from .maps import open_map
 @opts.tiles_options
 @opts.run_options
 def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | None,
-             gallery_dir: Path | None, out_file: Path, top_k: int, headings: float | None,
-             unrotated: bool, near: tuple[float, float] | None, radius_m: float | None,
+             gallery_dir: Path | None, out_file: Path, top_k: int,
+             headings: float | str | None, heading_sigma: float, flips: bool, turns: int,
+             unrotated: bool, headings_file: Path | None, near: tuple[float, float] | None, radius_m: float | None,
              exact: bool, refine_k: int, register: bool, matcher: str, k: int,
              engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
              image_size: int | None, batch_size: int, device: str, overwrite: bool,
@@ -66,7 +72,10 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
 
     _check_choices(index_dir, gallery_dir, model, near, radius_m, register, setting,
                    gallery_splits)
+    if headings is not None and headings_file is not None:
+        raise click.UsageError("give --heading or --headings, not both")
     paths = image_files(images)  # the cheap checks first: no model is loaded for a typo
+    given, sigmas = _given_headings(headings, headings_file, heading_sigma, paths)
     registration = opts.register_config(register, matcher, k)
     check_destination(out_file, [p for p in (*images, index_dir, gallery_dir, model) if p],
                       overwrite=overwrite, folder=False)
@@ -78,7 +87,8 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
                                   gallery_splits, image_size, batch_size, quiet,
                                   register=registration is not None)
     table, warnings = run_localise(
-        engine, search_map, paths, headings=None if headings is None else [headings] * len(paths),
+        engine, search_map, paths, headings=given, heading_sigmas=sigmas,
+        prior=opts.prior_settings(headings, heading_sigma, flips, turns),
         unrotated=unrotated, near=near, radius_m=radius_m, use_faiss=not exact, top_k=top_k,
         refine_k=refine_k, batch_size=batch_size, progress=options.show_progress(quiet),
         register=registration)
@@ -88,6 +98,22 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
     if not quiet:
         _report(table, top_k)
         click.echo(f"-> {out_file}")
+
+
+def _given_headings(heading, headings_file, sigma, paths):
+    """(headings, sigmas) per image from --heading or --headings (NaN where not given)."""
+    import numpy as np
+
+    if headings_file is not None:
+        from ..position.photos import headings_csv
+
+        if not headings_file.is_file():
+            raise InputError(headings_file, "no such headings CSV")
+        given, sigmas = headings_csv(headings_file, paths)
+        return given, np.where(np.isfinite(sigmas), sigmas, sigma)
+    count = len(paths)
+    value = np.nan if heading is None or heading == opts.UNKNOWN_HEADING else float(heading)
+    return np.full(count, value), np.full(count, sigma)
 
 
 def _check_choices(index_dir, gallery_dir, model, near, radius_m, register, setting,

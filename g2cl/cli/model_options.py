@@ -5,7 +5,7 @@ after seconds of loading torch."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -13,6 +13,7 @@ from geotiles.cli import options
 from geotiles.cli.settings import setting_options
 from geotiles.limits import MAX_IMAGE_SIZE
 
+from ..position.heading import DEFAULT_SIGMA_DEG, DEFAULT_TURNS, TURN_CHOICES, WIDE_SIGMA_DEG
 from ..position.settings import RegisterConfig
 
 if TYPE_CHECKING:
@@ -22,6 +23,7 @@ if TYPE_CHECKING:
 
     from ..deploy.engines import Engine
     from ..model.card import ModelCard, Selection
+    from ..position.flight_headings import PriorSettings
 
 # Images per forward pass: past this a batch of 2048 px inputs would not fit any GPU.
 MAX_BATCH_SIZE = 4096
@@ -64,10 +66,49 @@ batch_size_option = click.option(
 )
 # How a north-up model turns images without a heading (g2cl.position.photos.query_headings):
 # localise and track alike.
+def prior_settings(headings: float | str | None, sigma: float, flips: bool,
+                   turns: int) -> PriorSettings:
+    """The heading prior settings of --heading, --heading-sigma, --heading-flips, --turns."""
+    from ..position.flight_headings import PriorSettings
+
+    return PriorSettings(sigma_deg=sigma, flips=flips, turns=turns,
+                         unknown=headings == UNKNOWN_HEADING)
+
+
+class HeadingValue(options.FiniteFloat):
+    """--heading: a finite bearing in degrees, or 'unknown' (no prior at all)."""
+
+    name = "deg|unknown"
+
+    def convert(self, value: Any, param: click.Parameter | None,
+                ctx: click.Context | None) -> float | str:
+        if isinstance(value, str) and value.strip().lower() == UNKNOWN_HEADING:
+            return UNKNOWN_HEADING
+        return super().convert(value, param, ctx)
+
+
+UNKNOWN_HEADING = "unknown"
 heading_option = click.option(
-    "--heading", "headings", type=options.finite(-360, 360), default=None, metavar="DEG",
+    "--heading", "headings", type=HeadingValue(-360, 360), default=None, metavar="DEG|unknown",
     help="Compass bearing (deg) of the images' top edge; overrides each image's own (a "
-         "photo's DJI XMP yaw, a frames CSV's heading_deg).",
+         "photo's DJI XMP yaw, a frames CSV's heading_deg). 'unknown': no heading prior at all; "
+         "each image is embedded at --turns bearings and registration accepts any rotation.",
+)
+heading_sigma_option = click.option(
+    "--heading-sigma", type=options.finite(0, 180), default=DEFAULT_SIGMA_DEG, show_default=True,
+    metavar="DEG", help="Standard deviation of every heading prior (metadata or --heading): "
+                        f"registration accepts rotations within 3 sigma; past {WIDE_SIGMA_DEG:g} "
+                        "the heading counts as unknown.",
+)
+heading_flips_option = click.option(
+    "--heading-flips/--no-heading-flips", "flips", default=True, show_default=True,
+    help="The prior covers a heading 180 deg off (a leg whose compass or yaw tag is reversed): "
+         "images are also embedded turned by 180 deg, and registration accepts such a fit.",
+)
+turns_option = click.option(
+    "--turns", type=click.Choice([str(t) for t in TURN_CHOICES]), default=str(DEFAULT_TURNS),
+    show_default=True, callback=lambda ctx, param, value: int(value),
+    help="Bearings each image without a usable heading prior is embedded at (evenly spaced).",
 )
 unrotated_option = click.option(
     "--unrotated", is_flag=True,
@@ -139,8 +180,9 @@ def _stacked(*decorators):
 # replace and print (--overwrite, --quiet).
 run_options = _stacked(engine_option, image_size_option, batch_size_option, device_option,
                        options.overwrite, options.quiet)
-# --heading DEG and --unrotated.
-heading_options = _stacked(heading_option, unrotated_option)
+# --heading DEG|unknown, its prior's spread and hypotheses, and --unrotated.
+heading_options = _stacked(heading_option, heading_sigma_option, heading_flips_option,
+                           turns_option, unrotated_option)
 # The model and the dataset: --checkpoint, --index.
 model_index_options = _stacked(model_option(), index_option())
 # The gallery's tiles of an index: --setting, --gallery-split.

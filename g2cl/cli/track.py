@@ -53,8 +53,8 @@ MIN_INTERVAL_S, MAX_INTERVAL_S = 1e-3, 86_400.0
 def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
           engine: str | None, out_dir: Path, sequence_ids: tuple[str, ...],
           photo_dir: Path | None, interval: float | None, frames_csv: Path | None,
-          start: tuple[float, float] | None, headings: float | None, unrotated: bool,
-          register: bool, matcher: str, k: int,
+          start: tuple[float, float] | None, headings: float | str | None, heading_sigma: float,
+          flips: bool, turns: int, unrotated: bool, register: bool, matcher: str, k: int,
           register_sigma: float, setting: int | None, image_size: int | None, batch_size: int,
           device: str, overwrite: bool, quiet: bool, **settings: Any) -> None:
     """Filter (online) and smooth (after the flight) the positions of a flight's frames.
@@ -70,20 +70,22 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     local features (g2cl.position.register); a registered position enters the filter as a
     Gaussian fix of --register-sigma metres, unless the filter rejects it as impossible, and a
     frame whose most probable location agrees with its fix is placed at the fix. Frames that
-    do not register (too few inliers, or a frame too small to register) contribute
-    retrieval only, and the track goes on; track.csv's `source` says which did what, and
-    `registered_failure` why a frame did not register.
-    Registration reads the tiles' images, which a gallery does not hold: with --gallery it
-    needs --index too.
-    A model trained north-up turns each frame by its heading (a photo's DJI XMP yaw, the
-    CSV's heading_deg, or --heading); a frame with none is refused, as localise refuses it,
-    unless --unrotated says such frames are north-up already.
+    do not register contribute retrieval only; track.csv's `source` says which did what,
+    and `registered_failure` why a frame did not register.
+    Registration reads the tiles' images: with --gallery it needs --index too.
+    A north-up model turns each frame by its heading (a photo's DJI XMP yaw, the CSV's
+    heading_deg, or --heading); a frame with none is refused unless --unrotated says such
+    frames are north-up already. A heading is a prior of --heading-sigma degrees (covering a
+    reversed leg unless --no-heading-flips); with --register, the heading a registered frame
+    measured is carried to the unregistered frames around it, which are then tried again.
     """
     from geotiles.outputs import check_destination
 
     _check_choices(index_dir, gallery_dir, model, photo_dir, frames_csv, sequence_ids,
                    interval, setting, register, headings)
     config = TrackConfig(**pop_settings(TrackConfig, settings))
+    prior = opts.prior_settings(headings, heading_sigma, flips, turns)
+    headings = None if prior.unknown else headings
     registration = opts.register_config(register, matcher, k)
     sequences = _frames_from_files(photo_dir, frames_csv, interval, headings)  # before the model
     inputs = [p for p in (index_dir, gallery_dir, model, photo_dir, frames_csv) if p is not None]
@@ -93,7 +95,8 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     from ..position.track import check_headings, track_sequences
 
     def check(engine) -> None:  # the frames' headings, before the map's tiles are embedded
-        check_headings(sequences or (), north_up=engine.card.north_up, unrotated=unrotated)
+        if not prior.unknown:
+            check_headings(sequences or (), north_up=engine.card.north_up, unrotated=unrotated)
 
     engine, search_map = open_map(model, index_dir, gallery_dir, engine, device, setting, (),
                                   image_size, batch_size, quiet, register=registration is not None,
@@ -102,7 +105,7 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
         sequences = index_sequences(search_map.index, sequence_ids)
     frames, metrics = track_sequences(
         engine, search_map, sequences, config, start=start, register=registration,
-        register_sigma_m=register_sigma, batch_size=batch_size, unrotated=unrotated,
+        register_sigma_m=register_sigma, batch_size=batch_size, unrotated=unrotated, prior=prior,
         progress=options.show_progress(quiet))
     write_track(out_dir, frames, metrics, search_map)
     if not quiet:
@@ -128,9 +131,9 @@ def _check_choices(index_dir, gallery_dir, model, photo_dir, frames_csv, sequenc
                                "--photos or --frames")
     if interval is not None and photo_dir is None:
         raise click.UsageError("--interval orders --photos by name; it needs --photos")
-    if headings is not None and photo_dir is None and frames_csv is None:
-        raise click.UsageError("--heading goes with --photos or --frames: a simulated flight's "
-                               "frames have their own")
+    if headings not in (None, opts.UNKNOWN_HEADING) and photo_dir is None and frames_csv is None:
+        raise click.UsageError("--heading DEG goes with --photos or --frames: a simulated "
+                               "flight's frames have their own (--heading unknown ignores them)")
 
 
 def _frames_from_files(photo_dir, frames_csv, interval, heading):

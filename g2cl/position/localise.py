@@ -22,7 +22,9 @@ from geotiles.errors import InputError
 from ..search.map import SearchMap
 from ..search.positions import CONFIDENCE_K, estimates, position_errors
 from ..search.retrieval import search
-from .photos import extent_warnings, photo_poses, query_headings, with_photo_columns
+from ..search.rotations import search_hypotheses
+from .flight_headings import PriorSettings, hypothesis_features
+from .photos import extent_warnings, photo_poses, query_priors, with_photo_columns
 
 if TYPE_CHECKING:
     import torch
@@ -51,24 +53,26 @@ def localise_features(query_features: np.ndarray | torch.Tensor,
 
 
 def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str | os.PathLike], *,
-             headings: ArrayLike | None = None,
-             unrotated: bool = False, near: tuple[float, float] | None = None,
-             radius_m: float | None = None, use_faiss: bool = True, top_k: int = 5,
-             refine_k: int = 1, confidence_k: int = CONFIDENCE_K, batch_size: int = 64,
-             progress: bool = False,
+             headings: ArrayLike | None = None, heading_sigmas: ArrayLike | None = None,
+             prior: PriorSettings = PriorSettings(), unrotated: bool = False,
+             near: tuple[float, float] | None = None, radius_m: float | None = None,
+             use_faiss: bool = True, top_k: int = 5, refine_k: int = 1,
+             confidence_k: int = CONFIDENCE_K, batch_size: int = 64, progress: bool = False,
              register: RegisterConfig | None = None) -> tuple[pd.DataFrame, list[str]]:
     """Localise each image in ``search_map`` with ``engine`` (which must be the map's model),
-    as :func:`localise_features` describes; the estimate is the top-1 tile's centre by default
-    (``refine_k`` 1). ``near`` (lon, lat) with ``radius_m`` searches only the tiles within that
-    radius (a last fix, an INS estimate).
+    as :func:`localise_features` describes. ``near`` (lon, lat) with ``radius_m`` searches
+    only the tiles within that radius (a last fix, an INS estimate).
 
-    Returns (table, warnings). The table has ``image`` first and, for photos with EXIF GPS
-    (real drone photos), ``gps_lon``, ``gps_lat`` and ``error_m``: the haversine distance from
-    the GPS position to the estimate. A model trained north-up turns each image north-up by its
+    Returns (table, warnings): ``image`` first and, for photos with EXIF GPS, ``gps_lon``,
+    ``gps_lat`` and ``error_m`` (from the GPS position). A model trained north-up turns each image north-up by its
     heading (:func:`g2cl.position.photos.query_headings`: ``headings`` per image, else its DJI
     XMP yaw, else, for a view the map's index holds, the index's heading of it; ``unrotated``
-    says images with none are north-up already); ``heading_deg`` says which was used. The
-    warnings: one line per photo whose EXIF GPS lies outside the map.
+    says images with none are north-up already). Each heading is a prior
+    (:mod:`g2cl.position.heading`) of ``heading_sigmas`` (per image, NaN: ``prior.sigma_deg``)
+    made as ``prior`` (a :class:`g2cl.position.flight_headings.PriorSettings`) says: the image
+    is embedded at each of its prior's bearings and every tile scored by its best; columns
+    ``heading_deg`` (the prior's mean), ``heading_sigma_deg``, ``heading_prior``,
+    ``retrieval_heading_deg`` (the top-1's bearing). Warnings: photos whose GPS is off the map.
 
     ``register`` (a :class:`g2cl.position.register.RegisterConfig`): also register each image
     against its top-k tiles (the map needs its index, whose tile images are matched); adds the
@@ -80,11 +84,48 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
         raise InputError(search_map.where, "registration reads the tiles' images, which a "
                                            "gallery does not hold: give the map its index")
     image_paths = [Path(p) for p in image_paths]
-    for path in image_paths:
-        if not path.is_file():
-            raise InputError(path, "no such image file")
+    for path in (p for p in image_paths if not p.is_file()):
+        raise InputError(path, "no such image file")
     poses = photo_poses(image_paths)
-    if search_map.index is not None and engine.card.north_up:
+    priors = _priors(engine, search_map, image_paths, poses, headings, heading_sigmas, prior,
+                     unrotated)
+    warnings = extent_warnings(image_paths, poses, search_map.extent(),
+                               search_map.tiles[["lon", "lat"]].to_numpy(np.float64))
+    features, bias = hypothesis_features(engine, image_paths, priors, batch_size=batch_size,
+                                         progress=progress)
+
+    def top(queries, k):
+        return search_map.search(queries, k, near=near, radius_m=radius_m,
+                                 use_faiss=use_faiss, device=engine.device)
+
+    found, best = search_hypotheses(top, features, max(top_k, refine_k, confidence_k), bias)
+    table = estimates(found, search_map.tiles, temperature=engine.card.temperature,
+                      refine_k=refine_k, confidence_k=confidence_k, top_k=top_k)
+    table = with_photo_columns(table, image_paths, poses, priors.turned_by())
+    _heading_columns(table, priors, best)
+    if register is not None:
+        def exact(queries, k):
+            return search_map.search(queries, k, near=near, radius_m=radius_m,
+                                     use_faiss=False, device=engine.device)
+
+        ranked = search_hypotheses(exact, features, register.k, bias)[0].indices
+        _register(table, image_paths, priors, ranked, search_map, register, poses[:, :2],
+                  progress=progress)
+    return table, warnings
+
+
+def _heading_columns(table: pd.DataFrame, priors, best: np.ndarray) -> None:
+    """The prior of each image and the bearing its top-1 was retrieved at, in place."""
+    table["heading_sigma_deg"] = np.where(priors.wide(), np.nan, priors.sigma_deg)
+    table["heading_prior"] = np.where(priors.as_is(), "none (as is)",
+                                      np.where(priors.wide(), "unknown", "prior"))
+    table["retrieval_heading_deg"] = [b[i] for b, i in zip(priors.hypotheses(), best)]
+
+
+def _priors(engine, search_map, image_paths, poses, headings, sigmas, prior: PriorSettings,
+            unrotated: bool):
+    """The heading prior of each image (see :func:`localise`)."""
+    if search_map.index is not None and engine.card.north_up and not prior.unknown:
         # Views the index holds (this toolkit's own) carry their heading there.
         from .photos import index_headings
 
@@ -93,40 +134,27 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
             headings, dtype=np.float64)
         headings = np.where(np.isfinite(given), given,
                             np.where(np.isfinite(poses[:, 2]), np.nan, from_index))
-    used_headings = query_headings(image_paths, poses, headings, north_up=engine.card.north_up,
-                                   unrotated=unrotated)
-    warnings = extent_warnings(image_paths, poses, search_map.extent(),
-                               search_map.tiles[["lon", "lat"]].to_numpy(np.float64))
-    features = engine.embed_files(image_paths, headings=used_headings, batch_size=batch_size,
-                                  progress=progress, view="uav")
-    found = search_map.search(features, max(top_k, refine_k, confidence_k), near=near,
-                              radius_m=radius_m, use_faiss=use_faiss, device=engine.device)
-    table = estimates(found, search_map.tiles, temperature=engine.card.temperature,
-                      refine_k=refine_k, confidence_k=confidence_k, top_k=top_k)
-    table = with_photo_columns(table, image_paths, poses, used_headings)
-    if register is not None:
-        ranked = search_map.search(features, register.k, near=near, radius_m=radius_m,
-                                   use_faiss=False, device=engine.device).indices
-        _register(table, image_paths, used_headings, ranked, search_map, register, poses[:, :2],
-                  progress=progress)
-    return table, warnings
+    return query_priors(image_paths, poses, headings, sigmas, north_up=engine.card.north_up,
+                        unrotated=unrotated, unknown=prior.unknown, flips=prior.flips,
+                        turns=prior.turns, default_sigma_deg=prior.sigma_deg)
 
 
-def _register(table, image_paths, headings, ranked, search_map: SearchMap, config, gps, *,
+def _register(table, image_paths, priors, ranked, search_map: SearchMap, config, gps, *,
               progress) -> None:
     """The registration columns of :func:`localise`'s table, filled in place."""
     from .views import TileCache, photo_views, register_queries
 
     gallery = search_map.tiles
-    registered = register_queries(photo_views(image_paths, headings),
+    registered = register_queries(photo_views(image_paths, priors.turned_by()),
                                   TileCache(search_map.index, gallery, config), ranked,
-                                  progress=progress)
+                                  priors=priors, progress=progress)
     ok = registered["registered"].to_numpy(bool)
     winner = registered["tile_row"].to_numpy()
     table["registered"] = ok
     table["registered_lon"], table["registered_lat"] = registered["lon"], registered["lat"]
     table["registered_tile_id"] = np.where(ok, gallery["tile_id"].to_numpy()[winner], "")
-    for column in ("heading_correction_deg", "scale", "inliers", "inlier_share", "failure"):
+    for column in ("heading_correction_deg", "corrected_heading_deg", "scale", "inliers",
+                   "inlier_share", "failure"):
         table[f"registered_{column}"] = registered[column].to_numpy()
     table["registered_altitude_m"] = registered["altitude_m"].to_numpy()
     table["fix_lon"] = np.where(ok, registered["lon"], table["lon"])

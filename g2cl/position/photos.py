@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -16,6 +17,7 @@ from geotiles.index import reported_heading
 from geotiles.photo_pose import read_pose
 
 from ..search.positions import position_errors
+from .heading import DEFAULT_SIGMA_DEG, DEFAULT_TURNS, HeadingPriors
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -71,6 +73,58 @@ def query_headings(image_paths: Sequence[str | os.PathLike], poses: np.ndarray,
         used = np.where(np.isfinite(given), given, used)
     refuse_missing_headings(image_paths, used, unrotated=unrotated)
     return used
+
+
+HEADINGS_COLUMNS = ("image", "heading_deg")
+HEADINGS_OPTIONAL = ("heading_sigma_deg",)
+
+
+def headings_csv(path: str | os.PathLike,
+                 image_paths: Sequence[str | os.PathLike]) -> tuple[np.ndarray, np.ndarray]:
+    """(headings, sigmas) per image from a CSV ``image,heading_deg[,heading_sigma_deg]``: an
+    image is named by its path (relative to the CSV's folder) or its file name; an empty cell
+    is "not known" (the image's own heading, the default sigma), NaN where the CSV does not
+    name the image. Every value is checked as ``--heading`` and ``--heading-sigma`` are."""
+    from .sequences import FRAME_VALUES, read_number_columns
+
+    path = Path(path)
+    table = read_number_columns(path, HEADINGS_COLUMNS, HEADINGS_OPTIONAL, FRAME_VALUES,
+                                expected="image,heading_deg[,heading_sigma_deg]")
+    names = [str(p) for p in table["image"]]
+    by_path = {os.path.realpath(path.parent / name): row for row, name in enumerate(names)}
+    by_name: dict[str, int | None] = {}
+    for row, name in enumerate(names):
+        key = Path(name).name
+        by_name[key] = None if key in by_name else row  # a name listed twice is ambiguous
+    headings, sigmas = np.full(len(image_paths), np.nan), np.full(len(image_paths), np.nan)
+    for number, image in enumerate(image_paths):
+        row = by_path.get(os.path.realpath(image), by_name.get(Path(image).name))
+        if row is not None:
+            headings[number] = table["heading_deg"][row]
+            sigmas[number] = table["heading_sigma_deg"][row]
+    return headings, sigmas
+
+
+def query_priors(image_paths: Sequence[str | os.PathLike], poses: np.ndarray,
+                 headings: ArrayLike | None = None, sigmas: ArrayLike | None = None, *,
+                 north_up: bool, unrotated: bool = False, unknown: bool = False,
+                 flips: bool = True, turns: int = DEFAULT_TURNS,
+                 default_sigma_deg: float = DEFAULT_SIGMA_DEG) -> HeadingPriors:
+    """The heading prior of each image (:mod:`g2cl.position.heading`): its mean from
+    :func:`query_headings` (``headings`` where given, else the DJI XMP yaw), its sigma from
+    ``sigmas`` (per image, NaN: ``default_sigma_deg``). ``unknown``: no image has a prior (each
+    is embedded at ``turns`` bearings). Images used as they are (a model not trained north-up,
+    or ``unrotated`` ones without a heading) get mean NaN and sigma 0: one bearing, as is."""
+    count = len(image_paths)
+    if not north_up:
+        return HeadingPriors(np.full(count, np.nan), np.zeros(count), flips=flips, turns=turns)
+    if unknown:
+        return HeadingPriors.unknown(count, turns=turns)
+    means = query_headings(image_paths, poses, headings, north_up=True, unrotated=unrotated)
+    spread = np.full(count, default_sigma_deg) if sigmas is None else np.asarray(sigmas, np.float64)
+    spread = np.where(np.isfinite(spread), spread, default_sigma_deg)
+    return HeadingPriors(means, np.where(np.isfinite(means), spread, 0.0), flips=flips,
+                         turns=turns)
 
 
 def refuse_missing_headings(image_paths: Sequence[str | os.PathLike], headings: np.ndarray, *,

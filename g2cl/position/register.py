@@ -35,7 +35,7 @@ from geotiles.geodesy import haversine_m
 from geotiles.geodesy import to_local as local_transformer
 
 if TYPE_CHECKING:  # for annotations; the functions that use pandas import it themselves
-    from collections.abc import Sequence
+    from collections.abc import Callable, Sequence
 
     from numpy.typing import ArrayLike
 from .features import Features, hull_share, mutual_ratio_matches, sift_features
@@ -78,13 +78,15 @@ class TileMatch:
 
 
 def match_tile(view: Features, view_size: tuple[int, int], tile: Features, *,
-               expected_scale: float | None, check_rotation: bool,
+               expected_scale: float | None, check_rotation: bool | Callable[[float], bool],
                config: RegisterConfig) -> TileMatch:
     """Fit and judge the similarity taking ``view`` onto ``tile``.
 
     ``view_size``: (width, height) of the view; ``expected_scale``: tile pixels per view pixel
     that the altitude prior predicts (None: no prior, any scale from 1/8 to 8 is accepted);
-    ``check_rotation``: whether the view was turned north-up by a known heading.
+    ``check_rotation``: whether the view was turned north-up by a known heading (its fit may
+    then turn it at most ``config.max_rotation_deg``), or which rotations its heading prior
+    allows (:meth:`g2cl.position.heading.HeadingPriors.allows`).
     """
     pairs = mutual_ratio_matches(view.descriptors, tile.descriptors, config.ratio)
     if len(pairs) < max(3, config.min_inliers):
@@ -107,11 +109,18 @@ def match_tile(view: Features, view_size: tuple[int, int], tile: Features, *,
         failure = f"{int(inliers.sum())} inliers, fewer than {config.min_inliers}"
     elif not low <= scale <= high:
         failure = f"scale {scale:.3f} outside the altitude prior [{low:.3f}, {high:.3f}]"
-    elif check_rotation and abs(rotation) > config.max_rotation_deg:
+    elif not _rotation_allowed(rotation, check_rotation, config.max_rotation_deg):
         failure = f"rotation {rotation:.1f} deg beyond the heading uncertainty"
     elif spread < config.min_spread:
         failure = f"inliers cover {spread:.1%} of the view, packed in one place"
     return TileMatch(len(pairs), int(inliers.sum()), scale, rotation, spread, matrix, failure)
+
+
+def _rotation_allowed(rotation: float, check: bool | Callable[[float], bool],
+                      max_rotation_deg: float) -> bool:
+    if callable(check):
+        return bool(check(rotation))
+    return not check or abs(rotation) <= max_rotation_deg
 
 
 def tile_point_lonlat(corners_lonlat: np.ndarray, tile_size: tuple[int, int],
@@ -153,7 +162,8 @@ class Registration:
 
 def register_view(view: np.ndarray, point_px: ArrayLike, tiles: list[np.ndarray],
                   tile_corners_lonlat: Sequence[ArrayLike], *,
-                  expected_scales: Sequence[float | None] | None = None, check_rotation: bool = True,
+                  expected_scales: Sequence[float | None] | None = None,
+                  check_rotation: bool | Callable[[float], bool] = True,
                   focal_px: float | None = None, tile_features: list[Features] | None = None,
                   config: RegisterConfig = RegisterConfig(),
                   view_features: Features | None = None) -> Registration:

@@ -40,6 +40,8 @@ FRAME_VALUES = {
     "heading_deg": Spec("Compass bearing of the image top.", unit="deg", low=-360, high=360),
     "altitude_m": Spec("Height above ground.", unit="m", low=0, low_open=True,
                        high=MAX_ALTITUDE_M),
+    "heading_sigma_deg": Spec("Standard deviation of the heading prior.", unit="deg", low=0,
+                              high=180),
 }
 
 
@@ -174,42 +176,54 @@ def photo_sequence(directory: str | os.PathLike, *, interval_s: float | None = N
 def csv_sequence(path: str | os.PathLike) -> Sequence:
     """Frames listed in a CSV (see the module notes), in the CSV's order."""
     path = Path(path)
-    try:
-        # As text: pandas would read "nan" and "inf" as numbers, and an empty cell as NaN too.
-        table = pd.read_csv(path, dtype=str, keep_default_na=False)
-    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not a readable CSV ({exc})") from exc
-    missing = [c for c in CSV_COLUMNS if c not in table.columns]
-    if missing:
-        raise InputError(path, f"lacks the column(s) {', '.join(missing)} "
-                         "(expected path,time_s[,heading_deg,altitude_m])")
-    numbers = {column: _csv_column(table, column, path) for column in FRAME_VALUES}
+    table = read_number_columns(path, CSV_COLUMNS, CSV_OPTIONAL, FRAME_VALUES,
+                                expected="path,time_s[,heading_deg,altitude_m]")
     images = [(path.parent / str(p)).resolve() for p in table["path"]]
     return checked(Sequence(
         sequence_id=path.stem,
         frame_ids=[str(p) for p in table["path"]],
         images=images,
-        time_s=numbers["time_s"],
-        heading_deg=numbers["heading_deg"],
-        altitude_m=numbers["altitude_m"],
-        true_lonlat=np.full((len(table), 2), np.nan),
+        time_s=table["time_s"],
+        heading_deg=table["heading_deg"],
+        altitude_m=table["altitude_m"],
+        true_lonlat=np.full((len(images), 2), np.nan),
         source="csv",
     ), path)
 
 
-def _csv_column(table: pd.DataFrame, column: str, path: Path) -> np.ndarray:
-    """The numbers of one column of a frames CSV, NaN for an empty cell of an optional column;
-    the first cell that is not a number in the column's range is an InputError naming its line
+def read_number_columns(path: Path, required: tuple[str, ...], optional: tuple[str, ...],
+                        specs: dict[str, Spec], *, expected: str) -> dict[str, object]:
+    """The columns of a small CSV: the first of ``required`` as text, the others as numbers
+    checked against ``specs`` (an empty cell of an optional column is NaN). Any problem is one
+    InputError naming the file, the column and the line (never the cell's text)."""
+    try:
+        # As text: pandas would read "nan" and "inf" as numbers, and an empty cell as NaN too.
+        table = pd.read_csv(path, dtype=str, keep_default_na=False)
+    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not a readable CSV ({exc})") from exc
+    missing = [c for c in required if c not in table.columns]
+    if missing:
+        raise InputError(path, f"lacks the column(s) {', '.join(missing)} (expected {expected})")
+    columns: dict[str, object] = {required[0]: list(table[required[0]])}
+    for column in (*required[1:], *optional):
+        columns[column] = _csv_column(table, column, path, specs[column],
+                                      required=column in required)
+    return columns
+
+
+def _csv_column(table: pd.DataFrame, column: str, path: Path, spec: Spec, *,
+                required: bool) -> np.ndarray:
+    """The numbers of one column of a CSV, NaN for an empty cell of an optional column; the
+    first cell that is not a number in the column's range is an InputError naming its line
     (the cell itself is not quoted)."""
     texts = table[column].str.strip() if column in table.columns else pd.Series("", index=table.index)
     values = np.full(len(texts), np.nan)
-    spec = FRAME_VALUES[column]
     for row, text in enumerate(texts):
         line = row + 2  # the header is line 1
         if not text:
-            if column in CSV_COLUMNS:
+            if required:
                 raise InputError(path, f"column {column} has no value on line {line}: every "
-                                 "frame needs one")
+                                 "row needs one")
             continue
         try:
             values[row] = float(text)

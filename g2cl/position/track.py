@@ -15,14 +15,9 @@ from geotiles.errors import InputError
 
 from ..search.map import SearchMap
 from ..search.positions import WITHIN_RULE, error_summary, position_errors
-from .hmm import (
-    StateGrid,
-    TrackResult,
-    location_similarities,
-    retrieval_likelihood,
-    start_prior,
-    track,
-)
+from .flight_headings import PriorSettings, hypothesis_features, hypothesis_similarities
+from .heading import HeadingPriors
+from .hmm import StateGrid, TrackResult, retrieval_likelihood, start_prior, track
 from .sequences import Sequence
 from .settings import REGISTERED_SIGMA_M, TrackConfig
 
@@ -80,26 +75,30 @@ def flight_metrics(table: pd.DataFrame, *, after_frames: int = AFTER_FRAMES,
 
 
 def register_sequence(sequence: Sequence, search_map: SearchMap, tiles: TileCache,
-                      features: np.ndarray, *,
-                      north_up: bool, sigma_m: float, device: str = "cpu",
+                      features: np.ndarray, bias: np.ndarray, priors: HeadingPriors, *,
+                      sigma_m: float, device: str = "cpu",
                       progress: bool = False) -> tuple[np.ndarray, pd.DataFrame]:
     """Register each frame of ``sequence`` against its top-k tiles of ``search_map`` (exact
-    search; ``tiles`` a :class:`g2cl.position.views.TileCache`, whose config gives k).
+    search over the frame's heading hypotheses: ``features`` (F, R, D) and ``bias`` as
+    :func:`g2cl.position.flight_headings.hypothesis_features` makes them; ``tiles`` a
+    :class:`g2cl.position.views.TileCache`, whose config gives k). Each frame is turned by its
+    prior's mean and its fit may turn it as far as ``priors`` allow.
 
     Returns (fixes (F, 3): lon, lat, ``sigma_m`` of the registered frames, NaN rows for the
     others; per frame ``registered``, ``registered_lon``/``_lat``, ``registered_inliers``,
-    ``registered_inlier_share``, ``registered_tile_id``, ``registered_failure`` and
-    ``registration_ms``, the registration's own time: view, features, match)."""
+    ``registered_inlier_share``, ``registered_tile_id``, ``registered_failure``,
+    ``registered_heading_deg`` (the heading the fit measured) and ``registration_ms``, the
+    registration's own time: view, features, match)."""
+    from .flight_headings import ranked_rows
     from .views import TIMING_COLUMNS, photo_views, register_queries, uav_views
 
     if sequence.source == "index":  # simulated frames: the index knows their GSD and tilt
         views = uav_views(search_map.index, sequence.frame_ids)
     else:
         views = photo_views(sequence.images, sequence.heading_deg)
-    if not north_up:
-        views["heading_deg"] = np.nan
-    ranked = search_map.search(features, tiles.config.k, use_faiss=False, device=device).indices
-    found = register_queries(views, tiles, ranked, progress=progress)
+    views["heading_deg"] = priors.turned_by()  # the prior, never the index's true heading
+    ranked = ranked_rows(features, bias, search_map, tiles.config.k, device)
+    found = register_queries(views, tiles, ranked, priors=priors, progress=progress)
     ok = found["registered"].to_numpy(bool)
     table = pd.DataFrame({
         "registered": ok,
@@ -110,6 +109,7 @@ def register_sequence(sequence: Sequence, search_map: SearchMap, tiles: TileCach
         "registered_tile_id": np.where(ok, tiles.gallery["tile_id"].to_numpy()[
             found["tile_row"].to_numpy()], ""),
         "registered_failure": found["failure"].to_numpy(),
+        "registered_heading_deg": found["corrected_heading_deg"].to_numpy(np.float64),
         "registration_ms": found[list(TIMING_COLUMNS)].sum(axis=1).to_numpy(),
     })
     fixes = np.full((len(table), 3), np.nan)
@@ -143,7 +143,8 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
                     config: TrackConfig | None = None, *, start: tuple[float, float] | None = None,
                     register: RegisterConfig | None = None,
                     register_sigma_m: float = REGISTERED_SIGMA_M, batch_size: int = 64,
-                    unrotated: bool = False, progress: bool = False) -> tuple[pd.DataFrame, dict]:
+                    unrotated: bool = False, prior: PriorSettings = PriorSettings(),
+                    progress: bool = False) -> tuple[pd.DataFrame, dict]:
     """Retrieve every frame of ``sequences`` (:mod:`g2cl.position.sequences`), embedded by
     ``engine`` (:func:`g2cl.deploy.engines.load_engine`; north-up when its model was trained so),
     against the tiles of ``search_map`` (:class:`g2cl.search.map.SearchMap`), then filter and
@@ -156,7 +157,10 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
     ``register_sigma_m`` (:func:`register_sequence`; the map needs its index); without it, a
     sequence's own ``fixes`` are used, if any. A north-up model needs every frame's heading
     (:func:`check_headings`), unless ``unrotated`` says the frames without one are north-up
-    already.
+    already or ``prior`` (:class:`g2cl.position.flight_headings.PriorSettings`) says there is
+    no heading prior at all. Each frame is retrieved over its prior's heading hypotheses, and
+    with ``register`` a registered frame's heading is carried to its neighbours
+    (:mod:`g2cl.position.flight_headings`).
 
     Returns (frames, metrics): one row per frame (``sequence_id``, ``frame``, ``frame_id``,
     ``image``, the :func:`sequence_table` columns, ``source``, ``true_lon``/``true_lat``, NaN
@@ -164,31 +168,27 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
     ``g2cl track``'s metrics.json (:func:`track_metrics`).
     """
     search_map.check_engine(engine)
-    check_headings(sequences, north_up=engine.card.north_up, unrotated=unrotated)
+    if not prior.unknown:
+        check_headings(sequences, north_up=engine.card.north_up, unrotated=unrotated)
     config = (config or TrackConfig()).for_model(engine.card)
-    tiles = None
-    if register is not None:
-        from .views import TileCache
-
-        if search_map.index is None:
-            raise InputError(search_map.where, "registration reads the tiles' images, which a "
-                                               "gallery does not hold: give the map its index")
-        tiles = TileCache(search_map.index, search_map.tiles, register)
+    tiles = _tile_cache(search_map, register)
     tables, grid = [], None
     for sequence in sequences:
-        headings = sequence.heading_deg if engine.card.north_up else None
-        features = engine.embed_files(sequence.images, headings=headings,
-                                      batch_size=batch_size, progress=progress, view="uav")
-        ids, similarities = location_similarities(features, search_map.embeddings,
-                                                  search_map.tiles["location_id"])
+        priors = prior.priors(sequence.heading_deg, north_up=engine.card.north_up)
+        features, bias = hypothesis_features(engine, sequence.images, priors,
+                                             batch_size=batch_size, progress=progress)
+        ids, similarities = hypothesis_similarities(features, bias, search_map)
         if grid is None:  # one grid for all sequences: its transition kernels are shared
             centres = search_map.state_centres(ids)
             grid = StateGrid(centres[:, 0], centres[:, 1])
         fixes, registration = sequence.fixes, None
         if tiles is not None:
             fixes, registration = register_sequence(
-                sequence, search_map, tiles, features, north_up=engine.card.north_up,
-                sigma_m=register_sigma_m, device=engine.device, progress=progress)
+                sequence, search_map, tiles, features, bias, priors, sigma_m=register_sigma_m,
+                device=engine.device, progress=progress)
+            if engine.card.north_up and not priors.as_is().all():
+                _carry_headings(engine, search_map, tiles, sequence, priors, similarities,
+                                fixes, registration, register_sigma_m, batch_size)
         result = track(grid, retrieval_likelihood(similarities, config.temperature, config.floor),
                        sequence.time_s, config,
                        prior=None if start is None else start_prior(grid, *start, config),
@@ -197,7 +197,45 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
                                     "registered" if tiles is not None else "given fix"))
     frames = pd.concat(tables, ignore_index=True)
     return frames, track_metrics(frames, sequences, config, engine, search_map, start=start,
-                                 register=register, register_sigma_m=register_sigma_m)
+                                 register=register, register_sigma_m=register_sigma_m,
+                                 prior=prior)
+
+
+def _tile_cache(search_map: SearchMap, register: RegisterConfig | None) -> TileCache | None:
+    """The tiles registration matches (None without registration)."""
+    if register is None:
+        return None
+    from .views import TileCache
+
+    if search_map.index is None:
+        raise InputError(search_map.where, "registration reads the tiles' images, which a "
+                                           "gallery does not hold: give the map its index")
+    return TileCache(search_map.index, search_map.tiles, register)
+
+
+def _carry_headings(engine, search_map, tiles, sequence, priors, similarities, fixes,
+                    registration, sigma_m, batch_size) -> None:
+    """The registered heading carried forward (:mod:`g2cl.position.flight_headings`): frames
+    that did not register, near one that did, embedded and registered again at the heading it
+    measured; ``similarities``, ``fixes`` and ``registration`` updated in place."""
+    from .flight_headings import CARRIED_SIGMA_DEG, carried_headings, subset
+
+    carried = carried_headings(priors.turned_by(), registration["registered_heading_deg"],
+                               registration["registered"])
+    registration["heading_carried"] = np.isfinite(carried)
+    rows = np.flatnonzero(np.isfinite(carried))
+    if not len(rows):
+        return
+    again = HeadingPriors.known(carried[rows], CARRIED_SIGMA_DEG, flips=False)
+    features, bias = hypothesis_features(engine, [sequence.images[r] for r in rows], again,
+                                         batch_size=batch_size, progress=False)
+    similarities[rows] = hypothesis_similarities(features, bias, search_map)[1]
+    new_fixes, table = register_sequence(subset(sequence, rows, carried[rows]), search_map, tiles,
+                                         features, bias, again, sigma_m=sigma_m,
+                                         device=engine.device)
+    table.index = registration.index[rows]
+    registration.loc[table.index, table.columns] = table
+    fixes[rows] = new_fixes
 
 
 def _frames_table(sequence: Sequence, grid: StateGrid, result, ids: np.ndarray, registration,
@@ -222,7 +260,8 @@ def track_metrics(frames: pd.DataFrame, sequences: Collection[Sequence], config:
                   engine: Embedder, search_map: SearchMap, *,
                   start: tuple[float, float] | None = None,
                   register: RegisterConfig | None = None,
-                  register_sigma_m: float = REGISTERED_SIGMA_M) -> dict:
+                  register_sigma_m: float = REGISTERED_SIGMA_M,
+                  prior: PriorSettings = PriorSettings()) -> dict:
     """The content of ``g2cl track``'s metrics.json: :func:`flight_metrics` per sequence with
     truth, the frames and rejected raw fixes, the filter's settings, the start prior, the stage
     and (with ``register``) :func:`registration_summary`, and what the track was made from."""
@@ -241,6 +280,7 @@ def track_metrics(frames: pd.DataFrame, sequences: Collection[Sequence], config:
                   "retrieval + registered fixes"),
         "registration": None if register is None else registration_summary(
             frames, register, register_sigma_m),
+        "heading_prior": dataclasses.asdict(prior),
         "within_rule": WITHIN_RULE,
         "model": None if engine.source is None else os.fspath(engine.source),
         "engine": engine.kind,

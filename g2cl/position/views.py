@@ -29,6 +29,7 @@ if TYPE_CHECKING:  # for annotations; the functions that use pandas import it th
 
     from geotiles.index import Index
 from .features import Features, sift_features
+from .heading import HeadingPriors, corrected_heading
 from .register import _tile_gsd, register_view, size_failure
 from .settings import RegisterConfig
 
@@ -165,6 +166,7 @@ TIMING_COLUMNS = ("ms_view", "ms_view_features", "ms_tile_features", "ms_match")
 
 
 def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, *,
+                     priors: HeadingPriors | None = None,
                      progress: bool = False) -> pd.DataFrame:
     """Register each view against the first ``config.k`` gallery rows of its ranking.
 
@@ -172,15 +174,19 @@ def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, 
     heading means the view is used as it is, no altitude or GSD means no scale prior);
     ``ranked``: (Q, D) gallery rows in retrieval order. Returns one row per view with the
     :class:`Registration` fields, the winning gallery row (``tile_row``, -1 for none), the
-    re-ranked first k rows (``reranked_rows``) and the milliseconds of each stage.
+    re-ranked first k rows (``reranked_rows``), the heading the fit measured
+    (``corrected_heading_deg``) and the milliseconds of each stage. ``priors`` (one per view,
+    :class:`g2cl.position.heading.HeadingPriors`): the rotations each view's fit may have;
+    without them a view turned by a heading may turn at most ``config.max_rotation_deg``.
     """
     import pandas as pd
     from tqdm import tqdm
 
     config = tiles.config
     records = []
-    for view, rows in tqdm(zip(views.itertuples(index=False), np.asarray(ranked)),
-                           total=len(views), disable=not progress, desc="registering"):
+    for number, (view, rows) in enumerate(tqdm(
+            zip(views.itertuples(index=False), np.asarray(ranked)), total=len(views),
+            disable=not progress, desc="registering")):
         rows = rows[: config.k]
         started = time.perf_counter()
         tile_gsds = [tiles.gallery.iloc[row].get("gsd_m", math.nan) for row in rows]
@@ -201,7 +207,8 @@ def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, 
                     for _, _, _, gsd in cached]
         result = register_view(
             prepared.image, prepared.point_px, [c[0] for c in cached],
-            [c[2] for c in cached], expected_scales=expected, check_rotation=prepared.turned,
+            [c[2] for c in cached], expected_scales=expected,
+            check_rotation=_rotation_check(prepared.turned, priors, number, config),
             focal_px=prepared.focal_px if np.isfinite(prepared.focal_px) else None,
             tile_features=[c[1] for c in cached], view_features=view_features,
             config=config)
@@ -209,12 +216,23 @@ def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, 
         record = {name: getattr(result, name) for name in (
             "registered", "lon", "lat", "heading_correction_deg", "scale", "altitude_m",
             "inliers", "matches", "inlier_share", "failure")}
+        record["corrected_heading_deg"] = (
+            corrected_heading(_number(view.heading_deg), result.heading_correction_deg)
+            if result.registered else math.nan)
         record["tile_row"] = int(rows[result.tile]) if result.registered else -1
         record["reranked_rows"] = rows[list(result.reranked)]
         record.update(zip(TIMING_COLUMNS, np.array([viewed - started, featured - viewed,
                                                     tiled - featured, done - tiled]) * 1e3))
         records.append(record)
     return pd.DataFrame.from_records(records)
+
+
+def _rotation_check(turned: bool, priors: HeadingPriors | None, row: int,
+                    config: RegisterConfig):
+    """What register_view's ``check_rotation`` is for one view (see register_queries)."""
+    if not turned or priors is None:
+        return turned
+    return lambda rotation: priors.allows(rotation, row, config.max_rotation_deg)
 
 
 def _number(value) -> float:

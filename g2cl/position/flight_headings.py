@@ -1,12 +1,14 @@
 """Headings over a flight: each frame's prior, retrieval over its hypotheses, and the heading a
 registered frame measured carried to its unregistered neighbours.
 
-Consecutive frames agree on heading far better than a compass does: a compass off by a constant
-offset, or reversed on a leg, is off alike on the frames around a registered one. So the
-correction a registration measured (its heading minus the frame's compass) is carried to the
-frames within :data:`CARRY_FRAMES` of it that did not register, nearest first; those frames
-are embedded again at their corrected heading (one bearing, no flip: the correction has been
-measured) and registered again. A frame with no registered frame within reach keeps its prior.
+Consecutive frames agree on heading far better than a compass does: a vehicle flying a leg
+keeps its heading, while its compass is off by an offset, by noise that differs frame to frame,
+or by 180 deg on a reversed leg. So the heading a registration measured is carried to the
+frames within :data:`CARRY_FRAMES` of it that did not register (nearest first), turned only
+where the compass says the vehicle turned (:data:`TURN_DEG`); those frames are embedded again
+at the carried heading and registered again, with their own sigma and flips (the nearest
+registered frame may lie across a turn). A frame with no registered frame within reach keeps
+its prior.
 """
 
 from __future__ import annotations
@@ -27,9 +29,12 @@ if TYPE_CHECKING:
 # A survey leg at 1 frame per 2 s and 5-15 m/s is 10-30 frames: 3 frames either side stays on
 # the leg around a registered frame, where a reversed compass is reversed alike.
 CARRY_FRAMES = 3
-# The corrected heading's sigma: a registration measures rotation to about a degree; the
-# vehicle may turn a little between frames.
-CARRIED_SIGMA_DEG = 10.0
+# Rounds of carrying: a frame registered by the carry carries its heading further.
+CARRY_ROUNDS = 3
+# Below this change of compass between two frames the vehicle is taken to fly straight (the
+# change is the compass's noise); at or above it, to turn by that much (a survey's turn onto
+# the cross-over is 90 deg).
+TURN_DEG = 45.0
 
 
 @dataclass(frozen=True)
@@ -95,23 +100,30 @@ def ranked_rows(features: np.ndarray, bias: np.ndarray, search_map: SearchMap, k
 
 
 def carried_headings(turned_by: np.ndarray, corrected: np.ndarray, registered: np.ndarray,
-                     reach: int = CARRY_FRAMES) -> np.ndarray:
-    """Per frame that did not register, its heading corrected as its nearest registered frame
-    within ``reach`` frames was (the earlier one on a tie); NaN for the others. ``turned_by``:
-    each frame's prior heading (NaN: none, whose correction is the measured heading itself)."""
+                     reach: int = CARRY_FRAMES, *, flips: bool = True) -> np.ndarray:
+    """Per frame that did not register, the heading its nearest registered frame within
+    ``reach`` frames measured (the earlier one on a tie), turned by as much as the compass
+    turned between the two where that is a turn (:data:`TURN_DEG` or more; with ``flips`` a
+    reversal of the compass alone is not one); NaN for the other frames. ``turned_by``: each
+    frame's prior heading (NaN: none; the neighbour's heading is then carried as it is)."""
     turned_by = np.asarray(turned_by, np.float64)
     registered = np.asarray(registered, bool)
-    base = np.where(np.isfinite(turned_by), turned_by, 0.0)
-    correction = wrap_deg(np.asarray(corrected, np.float64) - base)
+    measured = np.asarray(corrected, np.float64)
     out = np.full(len(turned_by), np.nan)
     done = np.flatnonzero(registered)
     if not len(done):
         return out
     for frame in np.flatnonzero(~registered):
         gaps = np.abs(done - frame)
+        if gaps.min() > reach:
+            continue
         nearest = done[np.argmin(gaps)]  # argmin takes the first, i.e. the earlier, on a tie
-        if gaps.min() <= reach:
-            out[frame] = float(wrap_deg(base[frame] + correction[nearest])) % 360.0
+        turn = float(wrap_deg(turned_by[frame] - turned_by[nearest]))
+        if not np.isfinite(turn):
+            turn = 0.0
+        if flips:  # a compass reversed on one of the two frames only: not a turn
+            turn = float(wrap_deg(2 * turn)) / 2
+        out[frame] = (measured[nearest] + (turn if abs(turn) >= TURN_DEG else 0.0)) % 360.0
     return out
 
 

@@ -16,7 +16,7 @@ from geotiles.errors import InputError
 from ..search.map import SearchMap
 from ..search.positions import WITHIN_RULE, error_summary, position_errors
 from .flight_headings import PriorSettings, hypothesis_features, hypothesis_similarities
-from .heading import HeadingPriors
+from .heading import DEFAULT_SIGMA_DEG, HeadingPriors, wrap_deg
 from .hmm import StateGrid, TrackResult, retrieval_likelihood, start_prior, track
 from .sequences import Sequence
 from .settings import REGISTERED_SIGMA_M, TrackConfig
@@ -218,19 +218,36 @@ def _carry_headings(engine, search_map, tiles, sequence, priors, similarities, f
     """The registered heading carried forward (:mod:`g2cl.position.flight_headings`): frames
     that did not register, near one that did, embedded and registered again at the heading it
     measured; ``similarities``, ``fixes`` and ``registration`` updated in place."""
-    from .flight_headings import CARRIED_SIGMA_DEG, carried_headings, subset
+    from .flight_headings import CARRY_ROUNDS, carried_headings
 
-    carried = carried_headings(priors.turned_by(), registration["registered_heading_deg"],
-                               registration["registered"])
-    registration["heading_carried"] = np.isfinite(carried)
-    rows = np.flatnonzero(np.isfinite(carried))
-    if not len(rows):
-        return
-    again = HeadingPriors.known(carried[rows], CARRIED_SIGMA_DEG, flips=False)
+    tried = np.full(len(registration), np.nan)
+    registration["heading_carried"] = False
+    for _ in range(CARRY_ROUNDS):  # a frame registered by the carry may carry further
+        carried = carried_headings(priors.turned_by(), registration["registered_heading_deg"],
+                                   registration["registered"], flips=priors.flips)
+        fresh = np.isfinite(carried) & ~(np.abs(wrap_deg(carried - tried)) < 1.0)
+        rows = np.flatnonzero(fresh)
+        if not len(rows):
+            return
+        tried[rows] = carried[rows]
+        registration.loc[registration.index[rows], "heading_carried"] = True
+        _register_again(engine, search_map, tiles, sequence, priors, rows, carried[rows],
+                        similarities, fixes, registration, sigma_m, batch_size)
+
+
+def _register_again(engine, search_map, tiles, sequence, priors, rows, headings, similarities,
+                    fixes, registration, sigma_m, batch_size) -> None:
+    """Frames ``rows`` embedded and registered again around ``headings``, in place."""
+    from .flight_headings import subset
+
+    sigma = priors.sigma_deg[rows]
+    # A frame without a prior gets the default one around the heading carried to it.
+    again = HeadingPriors.known(headings, np.where(sigma > 0, sigma, DEFAULT_SIGMA_DEG),
+                                flips=priors.flips, turns=priors.turns)
     features, bias = hypothesis_features(engine, [sequence.images[r] for r in rows], again,
                                          batch_size=batch_size, progress=False)
     similarities[rows] = hypothesis_similarities(features, bias, search_map)[1]
-    new_fixes, table = register_sequence(subset(sequence, rows, carried[rows]), search_map, tiles,
+    new_fixes, table = register_sequence(subset(sequence, rows, headings), search_map, tiles,
                                          features, bias, again, sigma_m=sigma_m,
                                          device=engine.device)
     table.index = registration.index[rows]

@@ -3,6 +3,7 @@ gallery tiles' pixels and features, and the batch of queries against their retri
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import OrderedDict
@@ -29,7 +30,7 @@ if TYPE_CHECKING:  # for annotations; the functions that use pandas import it th
 
     from geotiles.index import Index
 from .features import Features, sift_features
-from .heading import HeadingPriors, corrected_heading
+from .heading import HeadingPriors, corrected_heading, wrap_deg
 from .register import _tile_gsd, register_view, size_failure
 from .settings import RegisterConfig
 
@@ -161,6 +162,9 @@ class TileCache:
         return self._tiles[row]
 
 
+# A tilted view registered this far from its prior heading is registered again at the heading
+# measured (its nadir pixel moves with the heading).
+REFINE_DEG = 1.0
 VIEW_COLUMNS = ("image", "heading_deg", "altitude_m", "gsd_m", "tilt_deg", "tilt_azimuth_deg")
 TIMING_COLUMNS = ("ms_view", "ms_view_features", "ms_tile_features", "ms_match")
 
@@ -188,43 +192,63 @@ def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, 
             zip(views.itertuples(index=False), np.asarray(ranked)), total=len(views),
             disable=not progress, desc="registering")):
         rows = rows[: config.k]
-        started = time.perf_counter()
-        tile_gsds = [tiles.gallery.iloc[row].get("gsd_m", math.nan) for row in rows]
-        finite = [g for g in tile_gsds if np.isfinite(g)]
-        prepared = prepare_view(view.image, heading_deg=_number(view.heading_deg),
-                                altitude_m=_number(view.altitude_m), gsd_m=_number(view.gsd_m),
-                                tilt_deg=_number(view.tilt_deg),
-                                tilt_azimuth_deg=_number(view.tilt_azimuth_deg),
-                                working_gsd_m=min(finite) if finite else None)
-        viewed = time.perf_counter()
-        # A view too small to register is not registered (register_view says why): no features.
-        usable = not size_failure(prepared.image)
-        view_features = sift_features(prepared.image, config.max_features) if usable else None
-        featured = time.perf_counter()
-        cached = [tiles.get(int(row)) for row in rows]
-        tiled = time.perf_counter()
-        expected = [prepared.gsd_m / gsd if np.isfinite(prepared.gsd_m) else None
-                    for _, _, _, gsd in cached]
-        result = register_view(
-            prepared.image, prepared.point_px, [c[0] for c in cached],
-            [c[2] for c in cached], expected_scales=expected,
-            check_rotation=_rotation_check(prepared.turned, priors, number, config),
-            focal_px=prepared.focal_px if np.isfinite(prepared.focal_px) else None,
-            tile_features=[c[1] for c in cached], view_features=view_features,
-            config=config)
-        done = time.perf_counter()
+        heading = _number(view.heading_deg)
+        result, times = _register_one(view, heading, rows, tiles,
+                                      _rotation_check(np.isfinite(heading), priors, number, config))
+        corrected = (corrected_heading(heading, result.heading_correction_deg)
+                     if result.registered else math.nan)
+        tilt = _number(view.tilt_deg)
+        if result.registered and tilt > 0 and abs(result.heading_correction_deg) > REFINE_DEG:
+            # A tilted view's nadir pixel depends on its heading: register again, at the
+            # heading measured, against the winning tile.
+            again, more = _register_one(view, corrected, rows[[result.tile]], tiles, True)
+            times[-1] += sum(more)
+            if again.registered:
+                corrected = corrected_heading(corrected, again.heading_correction_deg)
+                result = dataclasses.replace(
+                    again, tile=result.tile, heading_correction_deg=float(wrap_deg(
+                        corrected - (heading if np.isfinite(heading) else 0.0))),
+                    verified_inliers=result.verified_inliers, reranked=result.reranked)
         record = {name: getattr(result, name) for name in (
             "registered", "lon", "lat", "heading_correction_deg", "scale", "altitude_m",
             "inliers", "matches", "inlier_share", "failure")}
-        record["corrected_heading_deg"] = (
-            corrected_heading(_number(view.heading_deg), result.heading_correction_deg)
-            if result.registered else math.nan)
+        record["corrected_heading_deg"] = corrected
         record["tile_row"] = int(rows[result.tile]) if result.registered else -1
         record["reranked_rows"] = rows[list(result.reranked)]
-        record.update(zip(TIMING_COLUMNS, np.array([viewed - started, featured - viewed,
-                                                    tiled - featured, done - tiled]) * 1e3))
+        record.update(zip(TIMING_COLUMNS, times))
         records.append(record)
     return pd.DataFrame.from_records(records)
+
+
+def _register_one(view, heading: float, rows: np.ndarray, tiles: TileCache, check):
+    """register_view of one view turned by ``heading`` against gallery ``rows``; returns the
+    Registration and the milliseconds of each stage (:data:`TIMING_COLUMNS`)."""
+    config = tiles.config
+    started = time.perf_counter()
+    tile_gsds = [tiles.gallery.iloc[row].get("gsd_m", math.nan) for row in rows]
+    finite = [g for g in tile_gsds if np.isfinite(g)]
+    prepared = prepare_view(view.image, heading_deg=heading,
+                            altitude_m=_number(view.altitude_m), gsd_m=_number(view.gsd_m),
+                            tilt_deg=_number(view.tilt_deg),
+                            tilt_azimuth_deg=_number(view.tilt_azimuth_deg),
+                            working_gsd_m=min(finite) if finite else None)
+    viewed = time.perf_counter()
+    # A view too small to register is not registered (register_view says why): no features.
+    usable = not size_failure(prepared.image)
+    view_features = sift_features(prepared.image, config.max_features) if usable else None
+    featured = time.perf_counter()
+    cached = [tiles.get(int(row)) for row in rows]
+    tiled = time.perf_counter()
+    expected = [prepared.gsd_m / gsd if np.isfinite(prepared.gsd_m) else None
+                for _, _, _, gsd in cached]
+    result = register_view(
+        prepared.image, prepared.point_px, [c[0] for c in cached], [c[2] for c in cached],
+        expected_scales=expected, check_rotation=check,
+        focal_px=prepared.focal_px if np.isfinite(prepared.focal_px) else None,
+        tile_features=[c[1] for c in cached], view_features=view_features, config=config)
+    done = time.perf_counter()
+    return result, list(np.array([viewed - started, featured - viewed, tiled - featured,
+                                  done - tiled]) * 1e3)
 
 
 def _rotation_check(turned: bool, priors: HeadingPriors | None, row: int,

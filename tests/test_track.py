@@ -512,3 +512,52 @@ def test_cli_track_with_a_gallery_gives_the_index_track(tmp_path, checkpoint):  
         np.testing.assert_allclose(onnx[positions], by_index[positions], rtol=0, atol=1e-8)
         np.testing.assert_allclose(onnx[confidences], by_index[confidences], rtol=0, atol=1e-4)
         assert onnx["rejected"].tolist() == by_index["rejected"].tolist()
+
+
+@pytest.mark.slow
+def test_cli_tracks_a_flight_whose_compass_lies(tmp_path, checkpoint):  # noqa: F811
+    """A lawnmower flight whose compass is 25 deg off and reversed on every second leg: with
+    the default prior (15 deg, flips covered) registration measures the true heading, carries
+    it along the legs and places every frame; trusting the compass (--heading-sigma 1, no
+    flips) registers none of the frames of the reversed legs."""
+    import torch
+    from rasterio.transform import from_origin
+
+    from geotiles.cli import main as geotiles_main
+    from geotiles.index import read_index as read
+    from tests.rasters import write_raster
+    from tests.test_register import UTM, X0, Y0, scene
+
+    torch.set_num_threads(1)
+    ortho = write_raster(tmp_path / "ortho.tif", scene(0), UTM, from_origin(X0, Y0, 0.3, 0.3))
+    data = tmp_path / "data"
+    for args in (["cut", str(ortho), "--size", "50", "--spacing", "50", "--tile-px", "160",
+                  "--scales", "1", "--out", str(data), "-q"],
+                 ["fly", str(ortho), "--out", str(data), "--legs", "2", "--leg-length", "60",
+                  "--leg-spacing", "40", "--hfov", "72", "--altitude", "50", "--speed", "8",
+                  "--compass-offset", "25", "--compass-flip-every", "2"]):
+        result = CliRunner().invoke(geotiles_main, args)
+        assert result.exit_code == 0, result.output
+    frames = read(data).uav().set_index("tile_id")
+    tables = {}
+    for name, extra in (("prior", []), ("trusted", ["--heading-sigma", "1", "--no-heading-flips"])):
+        out = tmp_path / name
+        result = CliRunner().invoke(main, ["track", "--checkpoint", str(checkpoint), "--index",
+                                           str(data), "--out", str(out), "--device", "cpu",
+                                           "--register", "--register-k", "16", "-q", *extra])
+        assert result.exit_code == 0, result.output
+        tables[name] = pd.read_csv(out / "track.csv")
+    table = tables["prior"]
+    truth = frames.loc[table["frame_id"], "heading_deg"].to_numpy()
+    compass = frames.loc[table["frame_id"], "compass_deg"].to_numpy()
+    reversed_leg = np.abs((compass - truth + 180) % 360 - 180) > 90
+    assert reversed_leg.any() and table["registered"].all(), table["registered_failure"].tolist()
+    measured = table["registered_heading_deg"].to_numpy()
+    assert np.abs((measured - truth + 180) % 360 - 180).max() < 2.0
+    errors = haversine_m(table["smoothed_lon"], table["smoothed_lat"], table["true_lon"],
+                         table["true_lat"])
+    assert errors.max() < 5.0
+    assert not tables["trusted"]["registered"].to_numpy()[reversed_leg].any()
+    metrics = json.loads((tmp_path / "prior" / "metrics.json").read_text())
+    assert metrics["heading_prior"] == {"sigma_deg": 15.0, "flips": True, "turns": 4,
+                                        "unknown": False}

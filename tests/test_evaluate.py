@@ -324,9 +324,41 @@ def test_cli_evaluate_end_to_end(tmp_path, checkpoint):
     layers = {name for name, _ in pyogrio.list_layers(out / "results.gpkg")}
     assert layers == {"queries", "predictions", "errors", "gallery", "layer_styles"}
 
+    # The calibration is fitted on the training location's view only: no query leaks into it.
+    calibration = metrics["calibration"]
+    assert calibration["fitted_view_ids"] == ["uav_L2_80"] and calibration["fitted_views"] == 1
+    assert not set(calibration["fitted_view_ids"]) & set(queries["query_id"])
+    assert calibration["views"] == 3 and calibration["rule"].endswith(">= 0.99")
+
     again = CliRunner().invoke(main, args)
     assert again.exit_code == 1 and "pass --overwrite" in again.output
     assert CliRunner().invoke(main, args + ["--overwrite"]).exit_code == 0
+
+
+def test_calibration_never_fits_on_the_query_split_and_is_right_by_hand():
+    from g2cl.evaluation.calibration import Calibration, calibration_split, fit_platt, reliability
+
+    assert calibration_split({"train", "buffer", "test"}, "test") == "buffer"
+    assert calibration_split({"train", "test"}, "test") == "train"
+    assert calibration_split({"train", "test"}, "train") is None
+    assert calibration_split({""}, None) is None
+    # Views drawn from a known logistic curve: the fit finds it again.
+    rng = np.random.default_rng(0)
+    confidence = rng.uniform(0.01, 0.99, 20000)
+    logit = np.log(confidence / (1 - confidence))
+    hit = rng.uniform(size=confidence.size) < 1 / (1 + np.exp(-(2.0 * logit - 1.0)))
+    curve = fit_platt(confidence, hit)
+    assert (curve.a, curve.b) == pytest.approx((2.0, -1.0), abs=0.1)
+    # Reliability by hand: bins [0, .5) and [.5, 1]; ECE = .5 * |.2 - .5| + .5 * |.8 - 1|.
+    table, ece = reliability(np.array([0.2, 0.2, 0.8, 0.8]), np.array([True, False, True, True]),
+                             bins=2)
+    assert [(r["views"], r["predicted"], r["observed"]) for r in table] == [
+        (2, pytest.approx(0.2), 0.5), (2, pytest.approx(0.8), 1.0)]
+    assert ece == pytest.approx(0.5 * 0.3 + 0.5 * 0.2)
+    # "Confident" is the 20 m curve at 0.99, and the block counts confident misses.
+    fitted = Calibration.fit(confidence, np.where(hit, 1.0, 50.0), "by hand")
+    block = fitted.block(np.array([0.999, 0.999, 0.2]), np.array([1.0, 30.0, 1.0]))
+    assert block["confident_views"] == 2 and block["confident_beyond_20m"] == 1
 
 
 def test_cli_evaluate_bad_inputs_are_one_line_errors(tmp_path):

@@ -46,6 +46,7 @@ from ..search.metrics import average_precision, rankings_frame
 from ..search.positions import CONFIDENCE_K, WITHIN_RULE, estimates, position_errors
 from ..search.queries import QUERY_SPLIT, query_views
 from ..search.retrieval import positives_from_labels, search
+from .calibration import calibrate_evaluation
 from .files import check_output, write_evaluation
 from .flights import flights_block, flights_of_split, track_flights
 from .registered import register_evaluation
@@ -181,6 +182,8 @@ def evaluate(engine: Embedder, index: Index, out_dir: str | os.PathLike, *,
         queries, query_features, search_map.tiles, search_map.embeddings, index.locations,
         temperature=engine.card.temperature, depth=depth, refine_k=refine_k,
         device=engine.device)
+    calibrate_evaluation(engine, index, search_map, evaluation, selection, used_split,
+                         batch_size=batch_size, progress=progress)
     if register is not None:
         register_evaluation(evaluation, index, register, north_up=engine.card.north_up,
                             progress=progress)

@@ -48,16 +48,20 @@ class PriorSettings:
     turns: int = DEFAULT_TURNS
     unknown: bool = False
 
-    def priors(self, headings: np.ndarray, *, north_up: bool = True) -> HeadingPriors:
-        """One prior per heading (NaN: used as it is, as ``--unrotated`` says; a model not
-        trained north-up uses every image as it is)."""
+    def priors(self, headings: np.ndarray, sigmas: np.ndarray | None = None, *,
+               north_up: bool = True) -> HeadingPriors:
+        """One prior per heading, of ``sigmas`` (per image, NaN: ``sigma_deg``); a NaN heading
+        is used as it is, as ``--unrotated`` says, and a model not trained north-up uses every
+        image as it is."""
         headings = np.asarray(headings, np.float64)
         if not north_up:
             return HeadingPriors(np.full(len(headings), np.nan), np.zeros(len(headings)),
                                  flips=self.flips, turns=self.turns)
         if self.unknown:
             return HeadingPriors.unknown(len(headings), turns=self.turns)
-        return HeadingPriors(headings, np.where(np.isfinite(headings), self.sigma_deg, 0.0),
+        spread = np.full(len(headings), np.nan) if sigmas is None else np.asarray(sigmas, float)
+        spread = np.where(np.isfinite(spread), spread, self.sigma_deg)
+        return HeadingPriors(headings, np.where(np.isfinite(headings), spread, 0.0),
                              flips=self.flips, turns=self.turns)
 
 

@@ -24,7 +24,7 @@ from ..search.positions import CONFIDENCE_K, estimates, position_errors
 from ..search.retrieval import search
 from ..search.rotations import search_hypotheses
 from .flight_headings import PriorSettings, hypothesis_features
-from .photos import extent_warnings, photo_poses, query_priors, with_photo_columns
+from .photos import extent_warnings, photo_poses, query_headings, with_photo_columns
 
 if TYPE_CHECKING:
     import torch
@@ -134,9 +134,12 @@ def _priors(engine, search_map, image_paths, poses, headings, sigmas, prior: Pri
             headings, dtype=np.float64)
         headings = np.where(np.isfinite(given), given,
                             np.where(np.isfinite(poses[:, 2]), np.nan, from_index))
-    return query_priors(image_paths, poses, headings, sigmas, north_up=engine.card.north_up,
-                        unrotated=unrotated, unknown=prior.unknown, flips=prior.flips,
-                        turns=prior.turns, default_sigma_deg=prior.sigma_deg)
+    if engine.card.north_up and not prior.unknown:
+        headings = query_headings(image_paths, poses, headings, north_up=True,
+                                  unrotated=unrotated)
+    else:
+        headings = np.full(len(image_paths), np.nan)
+    return prior.priors(headings, sigmas, north_up=engine.card.north_up)
 
 
 def _register(table, image_paths, priors, ranked, search_map: SearchMap, config, gps, *,

@@ -17,7 +17,6 @@ from geotiles.index import reported_heading
 from geotiles.photo_pose import read_pose
 
 from ..search.positions import position_errors
-from .heading import DEFAULT_SIGMA_DEG, DEFAULT_TURNS, HeadingPriors
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -103,28 +102,6 @@ def headings_csv(path: str | os.PathLike,
             headings[number] = table["heading_deg"][row]
             sigmas[number] = table["heading_sigma_deg"][row]
     return headings, sigmas
-
-
-def query_priors(image_paths: Sequence[str | os.PathLike], poses: np.ndarray,
-                 headings: ArrayLike | None = None, sigmas: ArrayLike | None = None, *,
-                 north_up: bool, unrotated: bool = False, unknown: bool = False,
-                 flips: bool = True, turns: int = DEFAULT_TURNS,
-                 default_sigma_deg: float = DEFAULT_SIGMA_DEG) -> HeadingPriors:
-    """The heading prior of each image (:mod:`g2cl.position.heading`): its mean from
-    :func:`query_headings` (``headings`` where given, else the DJI XMP yaw), its sigma from
-    ``sigmas`` (per image, NaN: ``default_sigma_deg``). ``unknown``: no image has a prior (each
-    is embedded at ``turns`` bearings). Images used as they are (a model not trained north-up,
-    or ``unrotated`` ones without a heading) get mean NaN and sigma 0: one bearing, as is."""
-    count = len(image_paths)
-    if not north_up:
-        return HeadingPriors(np.full(count, np.nan), np.zeros(count), flips=flips, turns=turns)
-    if unknown:
-        return HeadingPriors.unknown(count, turns=turns)
-    means = query_headings(image_paths, poses, headings, north_up=True, unrotated=unrotated)
-    spread = np.full(count, default_sigma_deg) if sigmas is None else np.asarray(sigmas, np.float64)
-    spread = np.where(np.isfinite(spread), spread, default_sigma_deg)
-    return HeadingPriors(means, np.where(np.isfinite(means), spread, 0.0), flips=flips,
-                         turns=turns)
 
 
 def refuse_missing_headings(image_paths: Sequence[str | os.PathLike], headings: np.ndarray, *,

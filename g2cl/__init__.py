@@ -31,6 +31,7 @@ PUBLIC = {
     "read_gallery": "g2cl.search.gallery:read_gallery",
     "evaluate": "g2cl.evaluation.evaluate:evaluate",
     "localise": "g2cl.position.localise:localise",
+    "read_calibration": "g2cl.search.calibration:read_calibration",
     "RegisterConfig": "g2cl.position.settings:RegisterConfig",
     "TrackConfig": "g2cl.position.settings:TrackConfig",
     "track_sequences": "g2cl.position.track:track_sequences",

@@ -15,9 +15,12 @@ The camera's heading is the course over ground plus a crab angle drawn once per 
 from a local frame centred on the camera, so frames far apart keep the renderer's affine exact.
 
 A frame joins the index as a UAV view of its nearest location, with ``sequence_id``, ``frame``,
-``time_s`` and its true lon/lat. With ``split``, a flight is placed only where every frame's
-nearest location belongs to that split and lies within one grid spacing: with ``test`` a flight
-never crosses training ground. Placements are drawn until one fits (``max_tries``).
+``time_s`` and its true lon/lat. A flight is placed only where every frame's nearest location
+lies within one grid spacing, and with ``split`` belongs to that split: with ``test`` a flight
+never crosses training ground. With ``off_map_m`` a frame may lie that far from every location
+(the orthophoto still shows its ground: a hole in the map, or beyond its edge) and is flagged
+``off_map``, as ``geotiles photos`` flags photos; the first and last frames stay on the map.
+Placements are drawn until one fits (``max_tries``).
 
 Randomness comes from generators seeded by (seed, flight number[, frame]): a flight is the same
 whatever the other flights are.
@@ -105,6 +108,11 @@ class FlightConfig:
                                        "the orthophoto or on nodata.", low=0, high=1,
                                  high_open=True)
     split: str | None = setting(None, "Keep every frame over locations of this split (e.g. test).")
+    off_map_m: float = setting(0.0, "Frames may lie this far from every location: across a map "
+                                    "hole or past the map's edge (flagged off_map; the first "
+                                    "and last frames stay on the map) [default: one grid "
+                                    "spacing, none off the map].", unit="m", low=0,
+                               high=MAX_GROUND_M, flag="--off-map")
     max_tries: int = setting(200, "Placements drawn per flight before it is given up.", low=1,
                              option=False)
     seed: int = setting(0, "Seed of the random draws.", low=0, high=MAX_SEED)
@@ -161,8 +169,9 @@ class Trajectory:
     leg: np.ndarray  # (F,) the survey leg of each frame from 0, -1 on a cross-over or a random path
 
 
-# A drawn placement: the trajectory, each frame's lon and lat, each frame's nearest location row.
-Placement = tuple[Trajectory, np.ndarray, np.ndarray, np.ndarray]
+# A drawn placement: the trajectory, each frame's lon and lat, each frame's nearest location row,
+# whether each frame is off the map (farther than one grid spacing from every location).
+Placement = tuple[Trajectory, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 @dataclass
@@ -234,17 +243,20 @@ def draw_trajectory(config: FlightConfig, rng: np.random.Generator) -> Trajector
 
 def draw_placement(config: FlightConfig, rng: np.random.Generator, locations: pd.DataFrame,
                    allowed: np.ndarray, spacing_m: float) -> Placement | None:
-    """One draw of a flight's trajectory and start location: (trajectory, frame lon, frame lat,
-    nearest location rows), or None when a frame is farther than one spacing from a location
-    or nearest to one outside ``allowed``."""
+    """One draw of a flight's trajectory and start location (a :data:`Placement`), or None when
+    a frame is nearest to a location outside ``allowed``, farther than one spacing from every
+    location (with ``off_map_m``: farther than that, or the first or last frame farther than
+    one spacing)."""
     trajectory = draw_trajectory(config, rng)
     start = locations.iloc[int(rng.choice(np.flatnonzero(allowed)))]
     frame = local_frame(float(start["lon"]), float(start["lat"]))
     lon, lat = frame(trajectory.east_north[:, 0], trajectory.east_north[:, 1], inverse=True)
     nearest, distance = nearest_locations(locations, lon, lat)
-    if not (allowed[nearest].all() and (distance <= spacing_m).all()):
+    on_map = distance <= spacing_m
+    if not (allowed[nearest].all() and on_map[[0, -1]].all()
+            and (distance <= max(spacing_m, config.off_map_m)).all()):
         return None
-    return trajectory, np.asarray(lon), np.asarray(lat), nearest
+    return trajectory, np.asarray(lon), np.asarray(lat), nearest, ~on_map
 
 
 def flight_set(config: FlightConfig) -> str:
@@ -261,7 +273,7 @@ def render_flight(source: RasterSource, config: FlightConfig, flight: int, place
                   staging: Path) -> list[dict] | None:
     """Render and save every frame of a placed flight; None when a frame falls off the
     orthophoto or on too much nodata (the caller then draws another placement)."""
-    trajectory, lon, lat, nearest = placed
+    trajectory, lon, lat, nearest, off_map = placed
     camera = config.camera()
     sequence_id = f"{flight_set(config)}:{flight:03d}"
     compass = reported_headings(config, flight, trajectory.heading_deg,
@@ -285,7 +297,8 @@ def render_flight(source: RasterSource, config: FlightConfig, flight: int, place
         records.append(view_record(relative, locations["location_id"].iloc[nearest[k]], epoch, camera,
                                    pose, view, frame, (lon[k], lat[k]), sequence_id=sequence_id,
                                    frame=k, time_s=float(trajectory.time_s[k]),
-                                   **({} if compass is None else {"compass_deg": float(compass[k])})))
+                                   **({} if compass is None else {"compass_deg": float(compass[k])}),
+                                   **({"off_map": bool(off_map[k])} if config.off_map_m else {})))
     return records
 
 

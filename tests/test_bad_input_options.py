@@ -15,6 +15,7 @@ frames), and the worker count against the machine's cores (--force goes past the
 from __future__ import annotations
 
 import errno
+import json
 import os
 import re
 import resource
@@ -69,6 +70,13 @@ def extended(world) -> Path:  # noqa: F811 (the imported fixture)
     write_photo(into / "no_heading" / "a.jpg", lon=LON0, lat=LAT0)
     write_photo(into / "no_heading" / "b.jpg")
     (into / "frames_no_heading.csv").write_text(frames + "../small/L001_uav_80.jpg,1,,80\n")
+    (into / "calibration_text.json").write_text("not JSON\n")
+    (into / "calibration_other.json").write_text('{"kind": "something else"}\n')
+    curves = '{"within_5m": {"a": 1, "b": 0}, "within_20m": {"a": NaN, "b": 0}}'
+    (into / "calibration_nan.json").write_text(f'{{"kind": "g2cl calibration", "curves": {curves}}}\n')
+    (into / "calibration_foreign.json").write_text(json.dumps({
+        "kind": "g2cl calibration", "checkpoint_sha256": "0" * 64,
+        "curves": {"within_5m": {"a": 1, "b": 0}, "within_20m": {"a": 1, "b": 0}}}))
     return world
 
 
@@ -208,6 +216,21 @@ CASES = {
     "localise/turns 5": Case("g2cl", LOCALISE("--turns", "5"), r"'--turns'.*'5' is not one of '4', '8'"),
     "track/turns 0": Case("g2cl", TRACK("--turns", "0"), r"'--turns'.*'0' is not one of '4', '8'"),
     "track/heading sigma inf": Case("g2cl", TRACK("--heading-sigma", "inf"), r"'--heading-sigma'.*not a finite number"),
+    "localise/calibration missing": Case("g2cl", LOCALISE("--calibration", "nowhere.json"),
+                                         r"nowhere\.json: no such calibration file"),
+    "localise/calibration not JSON": Case(
+        "g2cl", lambda w: LOCALISE("--calibration", str(w / "options" / "calibration_text.json"))(w),
+        r"calibration_text\.json: corrupt calibration \(not JSON"),
+    "track/calibration of another kind": Case(
+        "g2cl", lambda w: TRACK("--calibration", str(w / "options" / "calibration_other.json"))(w),
+        r"calibration_other\.json: not a calibration"),
+    "localise/calibration curve NaN": Case(
+        "g2cl", lambda w: LOCALISE("--calibration", str(w / "options" / "calibration_nan.json"))(w),
+        r"calibration_nan\.json: calibration: curve within_20m must hold finite numbers"),
+    "localise/calibration of another model": Case(
+        "g2cl", lambda w: LOCALISE("--calibration", str(w / "options" / "calibration_foreign.json"))(w),
+        r"calibration_foreign\.json: calibration fitted for checkpoint 000000000000\.\.\., not for this "
+        r"model"),
     "localise/batch size 1e9": Case("g2cl", LOCALISE("--batch-size", "1000000000"), r"'--batch-size'.*1<=x<=4096"),
     "localise/radius 1e300": Case("g2cl", LOCALISE("--near", "10,45", "--radius", "1e300"), r"'--radius'"),
     "evaluate/depth 1e9": Case("g2cl", EVALUATE("--depth", "1000000000"), r"'--depth'.*10<=x<=10000"),

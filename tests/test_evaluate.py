@@ -329,6 +329,24 @@ def test_cli_evaluate_end_to_end(tmp_path, checkpoint):
     assert calibration["fitted_view_ids"] == ["uav_L2_80"] and calibration["fitted_views"] == 1
     assert not set(calibration["fitted_view_ids"]) & set(queries["query_id"])
     assert calibration["views"] == 3 and calibration["rule"].endswith(">= 0.99")
+    # calibration.json holds the same curves, tied to this checkpoint, and localise takes it.
+    from g2cl.model.checkpoint import file_sha256
+    from g2cl.search.calibration import read_calibration
+
+    saved = read_calibration(out / "calibration.json")
+    assert saved.checkpoint_sha256 == file_sha256(checkpoint)
+    assert {k: vars(v) for k, v in saved.curves.items()} == {
+        float(k.removeprefix("within_").removesuffix("m")): v
+        for k, v in calibration["curves"].items()}
+    fixes = tmp_path / "fixes.csv"
+    located = CliRunner().invoke(main, [
+        "localise", str(dataset / queries["image"].iloc[0]), "--checkpoint", str(checkpoint),
+        "--index", str(dataset), "--calibration", str(out / "calibration.json"), "--heading",
+        "0", "--out", str(fixes), "--device", "cpu", "-q"])
+    assert located.exit_code == 0, located.output
+    row = pd.read_csv(fixes).iloc[0]
+    assert row["confident"] == (saved.probability(np.array([row["confidence"]]), 20.0)[0] >= 0.99)
+    assert row["stage"] == ("retrieval" if row["confident"] else "none")
 
     again = CliRunner().invoke(main, args)
     assert again.exit_code == 1 and "pass --overwrite" in again.output
@@ -336,7 +354,8 @@ def test_cli_evaluate_end_to_end(tmp_path, checkpoint):
 
 
 def test_calibration_never_fits_on_the_query_split_and_is_right_by_hand():
-    from g2cl.evaluation.calibration import Calibration, calibration_split, fit_platt, reliability
+    from g2cl.evaluation.calibration import calibration_split
+    from g2cl.search.calibration import Calibration, fit_platt, reliability
 
     assert calibration_split({"train", "buffer", "test"}, "test") == "buffer"
     assert calibration_split({"train", "test"}, "test") == "train"

@@ -34,10 +34,10 @@ _GPS_IFD = 0x8825
 # What a fix is, in localise's and track's tables: equal with and without GPS.
 LOCALISE_FIX = ["lon", "lat", "top1_tile_id", "confidence", "location_1", "score_1", "stage",
                 "heading_deg", "altitude_m", "hfov_deg", "registered", "registered_lon",
-                "registered_lat", "registered_failure", "fix_lon", "fix_lat", "fix_source"]
+                "registered_lat", "registered_failure", "fix_lon", "fix_lat"]
 TRACK_FIX = ["frame_id", "time_s", "raw_lon", "raw_lat", "filtered_lon", "filtered_lat",
              "smoothed_lon", "smoothed_lat", "filtered_confidence", "smoothed_confidence",
-             "source", "heading_deg", "altitude_m", "registered", "registered_lon",
+             "source", "smoothed_stage", "heading_deg", "altitude_m", "registered", "registered_lon",
              "registered_lat", "registered_failure"]
 
 
@@ -131,7 +131,8 @@ def test_localise_gives_the_same_fixes_without_gps(brighton, tmp_path):
     assert np.isfinite(blind[["heading_deg", "altitude_m", "hfov_deg"]].to_numpy()).all()
     assert (blind["registered"] | (blind["registered_failure"] != "")).all()
     # GPS is the truth only: the errors exist where it does
-    assert np.isfinite(shot["error_m"]).all() and np.isfinite(shot["fix_error_m"]).all()
+    assert np.isfinite(shot["error_m"]).all()
+    assert (np.isfinite(shot["fix_error_m"]) == (shot["stage"] != "none")).all()
     assert blind[["gps_lon", "gps_lat", "error_m", "fix_error_m"]].isna().all().all()
 
 
@@ -256,6 +257,7 @@ def test_a_frame_too_small_to_register_falls_back_to_retrieval(small, tmp_path):
                                        "--register", "--out", str(fixes), "--device", "cpu", "-q"])
     assert result.exit_code == 0, result.output
     row = pd.read_csv(fixes).iloc[0]
-    assert not row["registered"] and row["fix_source"] == "retrieval"
-    assert (row["fix_lon"], row["fix_lat"]) == (row["lon"], row["lat"])
+    # Neither registered nor calibrated: no fix, the retrieval's guess kept apart.
+    assert not row["registered"] and row["stage"] == "none"
+    assert np.isnan(row["fix_lon"]) and np.isfinite(row["lon"])
     assert "too small to register" in row["registered_failure"]

@@ -326,8 +326,7 @@ def test_cli_localise_register_places_images_without_heading_or_altitude(
         "--device", "cpu", "--register", "--register-k", "16", "--unrotated"])
     assert result.exit_code == 0, result.output
     table = pd.read_csv(out)
-    assert table["registered"].all() and (table["fix_source"] == "registered").all()
-    assert (table["stage"] == "registered").all()
+    assert table["registered"].all() and (table["stage"] == "registered").all()
     # Without the camera's attitude the fix is the ground point of the image centre, which the
     # simulator's footprint gives: where its diagonals cross (a homography keeps lines).
     centres = np.array([diagonal_crossing(np.asarray(g.exterior.coords)[:4])
@@ -367,7 +366,7 @@ def test_region_report_shows_retrieval_and_registered_estimates_side_by_side(tmp
         "retrieval_top1_localisation": retrieval,
         "reranked_recall@1": 0.92, "reranked_recall@5": 0.95}}
     photos = pd.DataFrame({"image": ["a/DJI_1.JPG"], "error_m": [9.7], "fix_error_m": [1.3],
-                           "fix_source": ["registered"]})
+                           "stage": ["registered"]})
     report = tmp_path / "report.md"
     report.write_text("# Region run\n")
     add_registration_report(report, metrics, photos)

@@ -352,7 +352,12 @@ def test_cli_track_writes_every_output_for_a_csv_of_frames(tmp_path, checkpoint)
     tracks = pyogrio.read_dataframe(out / "track.gpkg", layer="tracks")
     assert sorted(tracks["estimate"]) == ["filtered", "raw", "smoothed"]  # no truth in a CSV
     gpx = pyogrio.read_dataframe(out / "track.gpx", layer="track_points")
-    assert len(gpx) == 3 and gpx["ele"].tolist() == [80.0, 80.0, 100.0]
+    named = pyogrio.read_dataframe(out / "track.gpx", layer="tracks")["name"].tolist()
+    assert named == ["frames raw", "frames filtered", "frames smoothed"]  # the CSV's stem
+    assert len(gpx) == 9 and gpx["ele"].tolist() == [80.0, 80.0, 100.0] * 3
+    # No clock time in a CSV: each point's time is its seconds since the first frame, from 1970.
+    assert (gpx["time"] - pd.Timestamp(0, tz="UTC")).dt.total_seconds().tolist() == [0, 2, 4] * 3
+    assert set(table["smoothed_stage"]) <= {"filter", "none"}  # no fixes, no calibration
     assert (out / "track.png").read_bytes()[:4] == b"\x89PNG"
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frames"] == 3 and metrics["stage"].startswith("retrieval")
@@ -386,7 +391,12 @@ def test_brighton_photos_are_tracked_in_exif_time_order(tmp_path, checkpoint):  
     table = pd.read_csv(out / "track.csv")
     for photo, row in zip(sorted(BRIGHTON.glob("DJI_*.JPG")), table.itertuples()):
         assert (row.true_lon, row.true_lat) == pytest.approx(pil_position(photo), abs=1e-7)
-    assert len(pyogrio.read_dataframe(out / "track.gpx", layer="track_points")) == 18
+    gpx = pyogrio.read_dataframe(out / "track.gpx", layer="track_points")
+    assert len(gpx) == 3 * 18  # raw, filtered and smoothed tracks
+    # Each point's time is the photo's own EXIF DateTimeOriginal (local: no zone is written).
+    exif = [read_pose(p, require_gps=False).taken_at for p in sorted(BRIGHTON.glob("DJI_*.JPG"))]
+    assert [t.isoformat() for t in gpx["time"][:18]] == exif
+    assert table["time"].tolist() == exif
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["sequences"]["brighton_uav"]) == {"raw", "filtered", "smoothed"}
 

@@ -43,6 +43,7 @@ from .maps import open_map
               help="The estimate is the similarity-weighted mean of this many best tile centres "
                    "(1: the best tile's centre, the better estimate in our evaluations).")
 @opts.register_options
+@opts.calibration_option
 @opts.tiles_options
 @opts.run_options
 def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | None,
@@ -50,7 +51,7 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
              headings: float | str | None, heading_sigma: float, flips: bool, turns: int,
              unrotated: bool, headings_file: Path | None, near: tuple[float, float] | None, radius_m: float | None,
              exact: bool, refine_k: int, register: bool, matcher: str, k: int,
-             engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
+             calibration_file: Path | None, engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
              image_size: int | None, batch_size: int, device: str, overwrite: bool,
              quiet: bool) -> None:
     """Localise each IMAGE (a file, or a folder of images) against --gallery or --index.
@@ -63,8 +64,9 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
     DJI XMP heading and height, and lens), only their error is unknown.
     A model trained north-up turns each image by its heading: its DJI XMP yaw, or --heading.
     With --register (and --index), each image is also registered against its top --register-k
-    tiles: the fix is the registered position where one registered, else the retrieval
-    estimate, and the stage column says which.
+    tiles. The fix (fix_lon, fix_lat) and its stage: the registered position where one
+    registered (stage registered), else the retrieval estimate where --calibration calls it
+    confident (stage retrieval), else no fix (stage none; lon, lat keep the retrieval's guess).
     """
     from geotiles.outputs import check_destination
 
@@ -77,7 +79,9 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
     paths = image_files(images)  # the cheap checks first: no model is loaded for a typo
     given, sigmas = _given_headings(headings, headings_file, heading_sigma, paths)
     registration = opts.register_config(register, matcher, k)
-    check_destination(out_file, [p for p in (*images, index_dir, gallery_dir, model) if p],
+    calibration = opts.read_calibration_option(calibration_file)
+    check_destination(out_file, [p for p in (*images, index_dir, gallery_dir, model,
+                                             calibration_file) if p],
                       overwrite=overwrite, folder=False)
     from ..deploy.fixes import check_fix_suffix, write_fixes
     from ..position.localise import localise as run_localise
@@ -86,12 +90,14 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
     engine, search_map = open_map(model, index_dir, gallery_dir, engine, device, setting,
                                   gallery_splits, image_size, batch_size, quiet,
                                   register=registration is not None)
+    if calibration is not None:
+        calibration.check_model(engine.card.checkpoint_sha256, calibration_file)
     table, warnings = run_localise(
         engine, search_map, paths, headings=given, heading_sigmas=sigmas,
         prior=opts.prior_settings(headings, heading_sigma, flips, turns),
         unrotated=unrotated, near=near, radius_m=radius_m, use_faiss=not exact, top_k=top_k,
         refine_k=refine_k, batch_size=batch_size, progress=options.show_progress(quiet),
-        register=registration)
+        register=registration, calibration=calibration)
     write_fixes(table, out_file)
     for line in warnings:  # after the output: a failed run says one thing, its error
         click.echo(f"Warning: {line}", err=True)
@@ -142,8 +148,9 @@ def _report(table, top_k):
         if "registered" in row:
             line += (f"; registered at lon {row['fix_lon']:.7f} lat {row['fix_lat']:.7f} "
                      f"({row['registered_inliers']} inliers)" if row["registered"] else
-                     f"; not registered ({row['registered_failure']}): the retrieval "
-                     "estimate stands")
-            if pd.notna(row["fix_error_m"]):
-                line += f", {row['fix_error_m']:.1f} m from its GPS position"
+                     f"; not registered ({row['registered_failure']})")
+        line += {"registered": "", "retrieval": "; a confident retrieval: the fix",
+                 "none": "; no fix (stage none)"}[row["stage"]]
+        if row["stage"] == "registered" and pd.notna(row["fix_error_m"]):
+            line += f", {row['fix_error_m']:.1f} m from its GPS position"
         click.echo(line)

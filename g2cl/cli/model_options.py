@@ -119,6 +119,22 @@ refine_k_option = click.option(
     help="The estimate is the similarity-weighted mean of this many best tile centres.",
 )
 
+calibration_option = click.option(
+    "--calibration", "calibration_file", type=click.Path(dir_okay=False, path_type=Path),
+    default=None, metavar="JSON",
+    help="The model's calibration (calibration.json of a g2cl evaluate of it): a retrieval "
+         "it calls confident is a fix; without it only registered images get one, the others "
+         "stage none.")
+
+
+def read_calibration_option(path: Path | None):
+    """The calibration --calibration names (None without one), read before any model."""
+    if path is None:
+        return None
+    from ..search.calibration import read_calibration
+
+    return read_calibration(path)
+
 
 def index_option(required: bool = True,
                  help: str = "Dataset directory (or its index.gpkg).") -> Callable[[FC], FC]:

@@ -48,6 +48,7 @@ MIN_INTERVAL_S, MAX_INTERVAL_S = 1e-3, 86_400.0
               default=REGISTERED_SIGMA_M, show_default=True,
               help="Sigma in metres of a registered fix in the filter (the registration errors "
                    "measured in benchmarks/results/register_*.md).")
+@opts.calibration_option
 @opts.setting_option
 @opts.run_options
 def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
@@ -55,8 +56,8 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
           photo_dir: Path | None, interval: float | None, frames_csv: Path | None,
           start: tuple[float, float] | None, headings: float | str | None, heading_sigma: float,
           flips: bool, turns: int, unrotated: bool, register: bool, matcher: str, k: int,
-          register_sigma: float, setting: int | None, image_size: int | None, batch_size: int,
-          device: str, overwrite: bool, quiet: bool, **settings: Any) -> None:
+          register_sigma: float, calibration_file: Path | None, setting: int | None,
+          image_size: int | None, batch_size: int, device: str, overwrite: bool, quiet: bool, **settings: Any) -> None:
     """Filter (online) and smooth (after the flight) the positions of a flight's frames.
 
     Each frame is retrieved against the satellite tiles of --index, or of --gallery (the map
@@ -78,6 +79,9 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     frames are north-up already. A heading is a prior of --heading-sigma degrees (covering a
     reversed leg unless --no-heading-flips); with --register, the heading a registered frame
     measured is carried to the unregistered frames around it, which are then tried again.
+    Each estimate's stage (track.csv's filtered_stage, smoothed_stage): registered (a fix the
+    filter used), retrieval (a retrieval --calibration calls confident), filter (the posterior
+    is concentrated), else none: the filter's prediction, marked as no fix.
     """
     from geotiles.outputs import check_destination
 
@@ -87,8 +91,10 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     prior = opts.prior_settings(headings, heading_sigma, flips, turns)
     headings = None if prior.unknown else headings
     registration = opts.register_config(register, matcher, k)
+    calibration = opts.read_calibration_option(calibration_file)
     sequences = _frames_from_files(photo_dir, frames_csv, interval, headings)  # before the model
-    inputs = [p for p in (index_dir, gallery_dir, model, photo_dir, frames_csv) if p is not None]
+    inputs = [p for p in (index_dir, gallery_dir, model, photo_dir, frames_csv,
+                          calibration_file) if p is not None]
     check_destination(out_dir, inputs, overwrite=overwrite, command="g2cl track")
     from ..deploy.track_files import write_track
     from ..position.sequences import index_sequences
@@ -101,12 +107,14 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     engine, search_map = open_map(model, index_dir, gallery_dir, engine, device, setting, (),
                                   image_size, batch_size, quiet, register=registration is not None,
                                   check=check)
+    if calibration is not None:
+        calibration.check_model(engine.card.checkpoint_sha256, calibration_file)
     if sequences is None:
         sequences = index_sequences(search_map.index, sequence_ids)
     frames, metrics = track_sequences(
         engine, search_map, sequences, config, start=start, register=registration,
         register_sigma_m=register_sigma, batch_size=batch_size, unrotated=unrotated, prior=prior,
-        progress=options.show_progress(quiet))
+        calibration=calibration, progress=options.show_progress(quiet))
     write_track(out_dir, frames, metrics, search_map)
     if not quiet:
         _report(metrics, out_dir)

@@ -1,11 +1,14 @@
 """Position fixes written for the tools a UAV operator uses: CSV, GeoJSON, GPX or a GeoPackage.
 
-The format is the output's suffix. Every format carries each fix's confidence and the stage that
-gave it (``retrieval``: the centre of a retrieved tile; ``registered``: a position registered
-against the tile by ``--register``). Points are
-WGS84 lon/lat. GPX holds waypoints, one per image: ``name`` is the image's file name, ``desc``
-says the stage and confidence, and the other columns ride in GDAL's GPX extensions
-(``ogr:confidence`` ...). Files are written under a temporary name and renamed when complete.
+The format is the output's suffix. Every format carries each image's confidence and the stage of
+its fix (:func:`g2cl.search.calibration.fix_stages`: ``registered``, a position registered
+against a tile by ``--register``; ``retrieval``, a retrieved tile's centre the calibration calls
+confident; ``none``, no fix). Points are WGS84 lon/lat at the fix; an image of stage ``none``
+keeps its row with an empty geometry (CSV: empty ``fix_lon, fix_lat``; ``lon, lat`` stay the
+retrieval's guess). GPX holds waypoints, one per fix (an image without one has no waypoint):
+``name`` is the image's file name, ``desc`` says the stage and confidence, and the other columns
+ride in GDAL's GPX extensions (``ogr:confidence`` ...), with the photo's EXIF time as ``time``
+where it has one. Files are written under a temporary name and renamed when complete.
 """
 
 from __future__ import annotations
@@ -40,13 +43,14 @@ def check_fix_suffix(path: str | os.PathLike) -> str:
 
 
 def fix_points(table: pd.DataFrame) -> gpd.GeoDataFrame:
-    """The table as WGS84 points at each fix: the registered position where the image
-    registered (``localise --register``), else the retrieval estimate."""
+    """The table as WGS84 points at each fix (``fix_lon, fix_lat``); an empty geometry where
+    there is none."""
     import geopandas as gpd
+    from shapely.geometry import Point
 
-    lon, lat = ("fix_lon", "fix_lat") if "fix_lon" in table else ("lon", "lat")
-    return gpd.GeoDataFrame(table.copy(), geometry=gpd.points_from_xy(table[lon], table[lat]),
-                            crs=WGS84)
+    geometry = [Point(x, y) if stage != "none" else None
+                for x, y, stage in zip(table["fix_lon"], table["fix_lat"], table["stage"])]
+    return gpd.GeoDataFrame(table.copy(), geometry=geometry, crs=WGS84)
 
 
 def write_fixes(table: pd.DataFrame, out: str | os.PathLike) -> None:
@@ -64,12 +68,16 @@ def write_fixes(table: pd.DataFrame, out: str | os.PathLike) -> None:
 
         points = fix_points(table)
         if suffix == ".gpx":
+            fixed = (table["stage"] != "none").to_numpy()
+            rows = table[fixed]
             waypoints = gpd.GeoDataFrame({
-                "name": [Path(p).name for p in table["image"]],
+                "name": [Path(p).name for p in rows["image"]],
                 "desc": [f"{stage} fix, confidence {c:.3f}"
-                         for stage, c in zip(table["stage"], table["confidence"])],
-                **{column: table[column].to_numpy() for column in GPX_COLUMNS if column in table},
-            }, geometry=points.geometry, crs=WGS84)
+                         for stage, c in zip(rows["stage"], rows["confidence"])],
+                **({"time": pd.to_datetime(rows["time"].replace("", None), format="ISO8601")}
+                   if "time" in rows else {}),
+                **{column: rows[column].to_numpy() for column in GPX_COLUMNS if column in rows},
+            }, geometry=points.geometry[fixed].to_numpy(), crs=WGS84)
             pyogrio.write_dataframe(waypoints, temporary, driver="GPX", layer="waypoints",
                                     dataset_options={"GPX_USE_EXTENSIONS": "YES"})
         else:

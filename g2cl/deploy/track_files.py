@@ -5,8 +5,10 @@
 - ``track.gpkg``: layer ``frames`` (points at the smoothed position, every column) and layer
   ``tracks`` (a LineString per sequence and estimate: ``raw``, ``filtered``, ``smoothed`` and,
   when known, ``true``);
-- ``track.gpx``: the smoothed track of each sequence as GPX track points (pyogrio's GPX driver;
-  ``ele`` is the height above ground where known, no time: frames carry seconds since the first);
+- ``track.gpx``: the raw, filtered and smoothed tracks of each sequence, named by sequence and
+  estimate (pyogrio's GPX driver; each point's ``time`` as :func:`write_gpx` says, ``ele`` the
+  height above ground where known, ``desc`` the stage of the estimate: ``none`` marks the
+  filter's prediction where nothing supports a fix);
 - ``track.png``: the tracks over the gallery's satellite tiles;
 - ``metrics.json``, written last: errors per sequence with truth, and how the track was made.
 """
@@ -55,17 +57,35 @@ def track_layers(frames: pd.DataFrame) -> dict[str, gpd.GeoDataFrame]:
 
 
 def write_gpx(frames: pd.DataFrame, path: str | os.PathLike) -> None:
-    codes, _ = pd.factorize(frames["sequence_id"])
-    points = gpd.GeoDataFrame({
-        "track_fid": codes,
-        "track_seg_id": 0,
-        "name": frames["frame_id"].astype(str),
-        "desc": [f"{s} t={t:.1f} s confidence {c:.2f} {source}{' rejected fix' if r else ''}"
-                 for s, t, c, source, r in zip(frames["sequence_id"], frames["time_s"],
-                                               frames["smoothed_confidence"], frames["source"],
-                                               frames["rejected"])],
-        "ele": frames["altitude_m"] if "altitude_m" in frames else np.nan,
-    }, geometry=gpd.points_from_xy(frames["smoothed_lon"], frames["smoothed_lat"]), crs=CRS)
+    """The raw, filtered and smoothed track of each sequence as GPX tracks named
+    ``SEQUENCE ESTIMATE``; each point's ``time`` is the frame's clock time where known (a photo's
+    EXIF time, local: written without a zone) when every frame has one, else its seconds since
+    the first frame counted from 1970-01-01T00:00:00Z; ``desc`` says the stage of the estimate and its confidence."""
+    clock = frames["time"].fillna("").astype(str) if "time" in frames else None
+    if clock is not None and (clock != "").all():
+        times = list(clock)
+    else:  # one zone for all: a file mixes no clock times with relative ones
+        epoch = pd.Timestamp(0, tz="UTC")
+        times = [(epoch + pd.Timedelta(seconds=t)).isoformat() for t in frames["time_s"]]
+    parts = []
+    for track, (estimate, (sequence_id, rows)) in enumerate(
+            (e, g) for e in ("raw", "filtered", "smoothed")
+            for g in frames.groupby("sequence_id", sort=False)):
+        stage = rows[f"{estimate}_stage"] if f"{estimate}_stage" in rows else rows["source"]
+        confidence = (rows[f"{estimate}_confidence"] if estimate != "raw"
+                      else rows.get("retrieval_confidence", pd.Series(np.nan, rows.index)))
+        parts.append(gpd.GeoDataFrame({
+            "track_fid": track, "track_seg_id": 0, "track_name": f"{sequence_id} {estimate}",
+            "name": rows["frame_id"].astype(str).to_numpy(),
+            "time": [times[i] for i in frames.index.get_indexer(rows.index)],
+            "desc": [f"t={t:.1f} s, {s} fix, confidence {c:.2f}" if s != "none" else
+                     f"t={t:.1f} s, no fix (the filter's prediction), confidence {c:.2f}"
+                     for t, s, c in zip(rows["time_s"], stage, confidence)],
+            "ele": rows["altitude_m"].to_numpy() if "altitude_m" in rows else np.nan,
+        }, geometry=gpd.points_from_xy(rows[f"{estimate}_lon"], rows[f"{estimate}_lat"]),
+            crs=CRS))
+    points = pd.concat(parts, ignore_index=True)
+    points["time"] = pd.to_datetime(points["time"], format="ISO8601")
     pyogrio.write_dataframe(points, path, layer="track_points", driver="GPX")
 
 

@@ -191,6 +191,7 @@ def evaluate(engine: Embedder, index: Index, out_dir: str | os.PathLike, *,
     if sequences:
         config = (track or TrackConfig()).for_model(engine.card)
         evaluation.flights = track_flights(engine, search_map, sequences, config,
+                                           calibration=evaluation.calibration,
                                            batch_size=batch_size, progress=progress)
         evaluation.metrics["flights"] = flights_block(evaluation.flights, config, left_out)
     context = evaluation_context(engine.card, queries, search_map.tiles, used_split, selection,

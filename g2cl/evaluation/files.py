@@ -13,6 +13,7 @@ import pyogrio
 from geotiles.errors import InputError
 from geotiles.outputs import check_destination, staged_folder
 
+from ..search.calibration import CALIBRATION_FILE, write_calibration
 from ..search.metrics import recall_at_k
 from .flights import FLIGHTS_FILE
 from .plots import plot_error_cdf, plot_error_map, plot_recall_curve
@@ -53,6 +54,8 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
         files["registered"] = REGISTERED_FILE
     if evaluation.flights is not None:
         files["flights"] = FLIGHTS_FILE
+    if evaluation.calibration is not None:
+        files["calibration"] = CALIBRATION_FILE
     content = {**evaluation.metrics, **context, "files": files}
     gallery_columns = ["tile_id", "location_id", "lon", "lat", "scale", "epoch", "location"]
     predictions = evaluation.predictions
@@ -68,6 +71,8 @@ def write_evaluation(evaluation: Evaluation, out_dir: str | os.PathLike, context
             write_csv(evaluation.registered, stage(files["registered"]))
         if evaluation.flights is not None:
             write_csv(evaluation.flights, stage(files["flights"]))
+        if evaluation.calibration is not None:
+            write_calibration(evaluation.calibration, stage(CALIBRATION_FILE))
         results = stage(RESULTS_FILE)
         write_results_gpkg(results_layers(predictions, evaluation.gallery), results)
         if evaluation.registered is not None:

@@ -44,6 +44,7 @@ from ..search.positions import WITHIN_RULE, error_summary, position_errors
 
 if TYPE_CHECKING:
     from ..model.protocols import Embedder
+    from ..search.calibration import Calibration
 
 FLIGHTS_FILE = "flights.csv"
 WORST_KEY = f"worst_after_{AFTER_FRAMES}_m"
@@ -68,12 +69,13 @@ def flights_of_split(index: Index, split: str | None) -> tuple[list[Sequence], l
 
 
 def track_flights(engine: Embedder, search_map: SearchMap, sequences: Collection[Sequence],
-                  config: TrackConfig, *,
+                  config: TrackConfig, *, calibration: Calibration | None = None,
                   batch_size: int = 64, progress: bool = False) -> pd.DataFrame:
     """flights.csv: one row per frame of every flight, tracked over ``search_map``
-    (:func:`g2cl.position.track.track_sequences`), with each estimate's error."""
+    (:func:`g2cl.position.track.track_sequences`, its stages by ``calibration``), with each
+    estimate's error."""
     frames, _ = track_sequences(engine, search_map, sequences, config, batch_size=batch_size,
-                                progress=progress)
+                                calibration=calibration, progress=progress)
     for name in ESTIMATES:
         frames[f"{name}_error_m"] = _errors(frames, name)
     return frames

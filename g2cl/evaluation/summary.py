@@ -8,6 +8,7 @@ import geopandas as gpd
 import numpy as np
 import pandas as pd
 
+from ..search.calibration import Calibration
 from ..search.metrics import metrics_from_rankings
 
 RANKING_DEPTH = 100
@@ -27,6 +28,7 @@ class Evaluation:
     scale_rankings: dict[str, pd.DataFrame] = field(default_factory=dict)
     registered: pd.DataFrame | None = None  # registered.csv, with --register
     flights: pd.DataFrame | None = None  # flights.csv, when the index holds flights to track
+    calibration: Calibration | None = None  # calibration.json, when there were views to fit on
 
 
 def scale_key(scale: float) -> str:

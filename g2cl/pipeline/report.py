@@ -170,9 +170,10 @@ def add_registration_report(report: Path, metrics: dict | None, photos: pd.DataF
         lines.append("")
     if photos is not None and "fix_error_m" in photos:
         lines += ["Real photos (metres from the EXIF GPS position):", "",
-                  "| photo | retrieval estimate | registered, else retrieval | source |",
+                  "| photo | retrieval estimate | fix | stage |",
                   "|---|---|---|---|"]
-        lines += [f"| {Path(r.image).name} | {r.error_m:.1f} | {r.fix_error_m:.1f} | {r.fix_source} |"
+        lines += [f"| {Path(r.image).name} | {r.error_m:.1f} | "
+                  f"{'no fix' if r.stage == 'none' else f'{r.fix_error_m:.1f}'} | {r.stage} |"
                   for r in photos.itertuples()]
         lines.append("")
     write_text_atomic(report, report.read_text().rstrip("\n") + "\n" + "\n".join(lines))

@@ -103,11 +103,15 @@ def photos_step(run: Run, data: Path, photo_dir: str | os.PathLike, device: str,
 
     from ..position.localise import localise
     from ..position.settings import RegisterConfig
+    from ..search.calibration import CALIBRATION_FILE, read_calibration
     from ..search.map import SearchMap
 
     engine = _engine(run, device)
     search_map = SearchMap.from_index(engine, read_index(data))
+    calibration = run.out / "eval" / CALIBRATION_FILE  # fitted on views, never on photos
     table, _ = localise(engine, search_map, find_photos(photo_dir),
-                        register=RegisterConfig() if register else None)
+                        register=RegisterConfig() if register else None,
+                        calibration=read_calibration(calibration) if calibration.is_file()
+                        else None)
     with atomic_file(run.out / "photos.csv") as temporary:
         table.to_csv(temporary, index=False)

@@ -139,4 +139,5 @@ def subset(sequence: Sequence, rows: np.ndarray, headings: np.ndarray) -> Sequen
         images=[sequence.images[r] for r in rows], time_s=sequence.time_s[rows],
         heading_deg=np.asarray(headings, np.float64), altitude_m=sequence.altitude_m[rows],
         true_lonlat=sequence.true_lonlat[rows],
-        fixes=None if sequence.fixes is None else sequence.fixes[rows])
+        fixes=None if sequence.fixes is None else sequence.fixes[rows],
+        off_map=None if sequence.off_map is None else sequence.off_map[rows])

@@ -19,12 +19,13 @@ import pandas as pd
 
 from geotiles.errors import InputError
 
+from ..search.calibration import Calibration, fix_stages
 from ..search.map import SearchMap
 from ..search.positions import CONFIDENCE_K, estimates, position_errors
 from ..search.retrieval import search
 from ..search.rotations import search_hypotheses
 from .flight_headings import PriorSettings, hypothesis_features
-from .photos import extent_warnings, photo_poses, query_headings, with_photo_columns
+from .photos import extent_warnings, photo_poses, photo_times, query_headings, with_photo_columns
 
 if TYPE_CHECKING:
     import torch
@@ -58,7 +59,8 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
              near: tuple[float, float] | None = None, radius_m: float | None = None,
              use_faiss: bool = True, top_k: int = 5, refine_k: int = 1,
              confidence_k: int = CONFIDENCE_K, batch_size: int = 64, progress: bool = False,
-             register: RegisterConfig | None = None) -> tuple[pd.DataFrame, list[str]]:
+             register: RegisterConfig | None = None,
+             calibration: Calibration | None = None) -> tuple[pd.DataFrame, list[str]]:
     """Localise each image in ``search_map`` with ``engine`` (which must be the map's model),
     as :func:`localise_features` describes. ``near`` (lon, lat) with ``radius_m`` searches
     only the tiles within that radius (a last fix, an INS estimate).
@@ -76,8 +78,12 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
 
     ``register`` (a :class:`g2cl.position.register.RegisterConfig`): also register each image
     against its top-k tiles (the map needs its index, whose tile images are matched); adds the
-    ``registered_*`` columns and the fix (``fix_lon``, ``fix_lat``, ``fix_source``: the
-    registered position, else the retrieval estimate, said as such).
+    ``registered_*`` columns. ``calibration`` (:class:`g2cl.search.calibration.Calibration`):
+    adds ``calibrated_p5m``, ``calibrated_p20m`` and ``confident``. Every table ends with the
+    fix: ``stage`` (:func:`g2cl.search.calibration.fix_stages`: ``registered``, ``retrieval``
+    where the retrieval is confident, else ``none``), ``fix_lon``, ``fix_lat`` (NaN for
+    ``none``: ``lon, lat`` stay the retrieval's guess) and ``fix_error_m``. Without a
+    calibration no retrieval is confident, and a warning says so.
     """
     search_map.check_engine(engine)
     if register is not None and search_map.index is None:
@@ -102,6 +108,7 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
     table = estimates(found, search_map.tiles, temperature=engine.card.temperature,
                       refine_k=refine_k, confidence_k=confidence_k, top_k=top_k)
     table = with_photo_columns(table, image_paths, poses, priors.turned_by())
+    table.insert(1, "time", photo_times(image_paths))
     _heading_columns(table, priors, best)
     if register is not None:
         def exact(queries, k):
@@ -109,9 +116,39 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
                                      use_faiss=False, device=engine.device)
 
         ranked = search_hypotheses(exact, features, register.k, bias)[0].indices
-        _register(table, image_paths, priors, ranked, search_map, register, poses[:, :2],
-                  progress=progress)
+        _register(table, image_paths, priors, ranked, search_map, register, progress=progress)
+    warnings += _fix_columns(table, calibration, poses[:, :2])
     return table, warnings
+
+
+def _fix_columns(table: pd.DataFrame, calibration: Calibration | None,
+                 gps: np.ndarray) -> list[str]:
+    """The calibration's columns and the fix (:func:`localise`), in place; the warning of an
+    uncalibrated run whose retrievals are therefore no fixes."""
+    warnings = []
+    if calibration is not None:
+        for name, values in calibration.columns(table["confidence"].to_numpy()).items():
+            table[name] = values
+    registered = table["registered"].to_numpy(bool) if "registered" in table else np.zeros(
+        len(table), bool)
+    confident = table["confident"].to_numpy(bool) if calibration is not None else np.zeros(
+        len(table), bool)
+    if calibration is None and not registered.all():
+        warnings.append(f"no calibration: {int((~registered).sum())} of {len(table)} images "
+                        "rest on retrieval alone and get no fix (stage none); give "
+                        "--calibration EVAL/calibration.json (written by g2cl evaluate) to "
+                        "accept confident retrievals")
+    table.insert(1, "stage", fix_stages(registered, confident))
+    lon, lat = (("registered_lon", "registered_lat") if "registered_lon" in table else
+                ("lon", "lat"))
+    table["fix_lon"] = np.where(registered, table[lon], np.where(confident, table["lon"], np.nan))
+    table["fix_lat"] = np.where(registered, table[lat], np.where(confident, table["lat"], np.nan))
+    table["fix_error_m"] = np.nan
+    known = np.isfinite(gps).all(axis=1) & (table["stage"] != "none").to_numpy()
+    if known.any():
+        table.loc[known, "fix_error_m"] = position_errors(
+            table.loc[known, ["fix_lon", "fix_lat"]].to_numpy(), gps[known])
+    return warnings
 
 
 def _heading_columns(table: pd.DataFrame, priors, best: np.ndarray) -> None:
@@ -142,7 +179,7 @@ def _priors(engine, search_map, image_paths, poses, headings, sigmas, prior: Pri
     return prior.priors(headings, sigmas, north_up=engine.card.north_up)
 
 
-def _register(table, image_paths, priors, ranked, search_map: SearchMap, config, gps, *,
+def _register(table, image_paths, priors, ranked, search_map: SearchMap, config, *,
               progress) -> None:
     """The registration columns of :func:`localise`'s table, filled in place."""
     from .views import TileCache, photo_views, register_queries
@@ -160,12 +197,3 @@ def _register(table, image_paths, priors, ranked, search_map: SearchMap, config,
                    "inlier_share", "failure"):
         table[f"registered_{column}"] = registered[column].to_numpy()
     table["registered_altitude_m"] = registered["altitude_m"].to_numpy()
-    table["fix_lon"] = np.where(ok, registered["lon"], table["lon"])
-    table["fix_lat"] = np.where(ok, registered["lat"], table["lat"])
-    table["fix_source"] = np.where(ok, "registered", "retrieval")
-    table["stage"] = table["fix_source"]
-    known = np.isfinite(gps).all(axis=1)
-    table["fix_error_m"] = np.nan
-    if known.any():
-        table.loc[known, "fix_error_m"] = position_errors(
-            table.loc[known, ["fix_lon", "fix_lat"]].to_numpy(), gps[known])

@@ -46,6 +46,12 @@ def photo_poses(image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
     return poses
 
 
+def photo_times(image_paths: Sequence[str | os.PathLike]) -> list[str]:
+    """Each image's EXIF DateTimeOriginal (ISO 8601, local: EXIF has no zone), '' where it has
+    none."""
+    return [read_pose(path, require_gps=False).taken_at or "" for path in image_paths]
+
+
 def index_headings(index: Index, image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
     """The heading an index holds for each image that is one of its UAV views (a simulated view
     or frame of this toolkit, a photo added by ``geotiles photos``), as its metadata reports it
@@ -124,7 +130,6 @@ def with_photo_columns(table: pd.DataFrame, image_paths: Iterable[str | os.PathL
                        used_headings: np.ndarray) -> pd.DataFrame:
     """``image`` first; then the heading used, the EXIF pose and, with GPS, the error."""
     table.insert(0, "image", [os.fspath(p) for p in image_paths])
-    table["stage"] = "retrieval"
     gps = poses[:, :2]
     table["heading_deg"] = used_headings
     table["gps_lon"], table["gps_lat"] = gps[:, 0], gps[:, 1]

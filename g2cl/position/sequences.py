@@ -51,7 +51,9 @@ class Sequence:
     are NaN where unknown. ``source``: where the frames come from, 'index' (a simulated flight:
     ``frame_ids`` are its UAV tile ids), 'photos' or 'csv'. ``fixes`` (F, 3): lon, lat and sigma
     in metres of a position fix of another stage, NaN where a frame has none; None: no fixes
-    at all (`g2cl track --register` makes them from registration instead)."""
+    at all (`g2cl track --register` makes them from registration instead). ``start_time``: the
+    clock time of the first frame (ISO 8601; a photo's EXIF time, local and without a zone),
+    None where unknown."""
 
     sequence_id: str
     frame_ids: list[str]
@@ -62,6 +64,15 @@ class Sequence:
     true_lonlat: np.ndarray
     source: str
     fixes: np.ndarray | None = None
+    start_time: str | None = None
+    off_map: np.ndarray | None = None  # (F,) bool: a frame over ground the map lacks (truth)
+
+    def clock_times(self) -> list[str]:
+        """Each frame's clock time (ISO 8601, as ``start_time`` is), '' where unknown."""
+        if self.start_time is None:
+            return [""] * len(self.time_s)
+        start = pd.Timestamp(self.start_time)
+        return [(start + pd.Timedelta(seconds=float(t))).isoformat() for t in self.time_s]
 
     def has_truth(self) -> bool:
         return bool(np.isfinite(self.true_lonlat).all())
@@ -134,6 +145,8 @@ def index_sequences(index: Index, sequence_ids: Collection[str] | None = None) -
             altitude_m=rows["altitude_m"].to_numpy(np.float64),
             true_lonlat=rows[["lon", "lat"]].to_numpy(np.float64),
             source="index",
+            off_map=(rows["off_map"].fillna(False).astype(bool).to_numpy()
+                     if "off_map" in rows else None),
         ), source))
     return sequences
 
@@ -170,6 +183,7 @@ def photo_sequence(directory: str | os.PathLike, *, interval_s: float | None = N
         true_lonlat=np.array([[optional(p.lon), optional(p.lat)] for p in poses],
                              dtype=np.float64),
         source="photos",
+        start_time=poses[0].taken_at if interval_s is None else None,
     ), directory)
 
 

@@ -13,6 +13,7 @@ import pandas as pd
 
 from geotiles.errors import InputError
 
+from ..search.calibration import CONFIDENT_RULE
 from ..search.map import SearchMap
 from ..search.positions import WITHIN_RULE, error_summary, position_errors
 from .flight_headings import PriorSettings, hypothesis_features, hypothesis_similarities
@@ -20,11 +21,13 @@ from .heading import DEFAULT_SIGMA_DEG, HeadingPriors, wrap_deg
 from .hmm import StateGrid, TrackResult, retrieval_likelihood, start_prior, track
 from .sequences import Sequence
 from .settings import REGISTERED_SIGMA_M, TrackConfig
+from .track_stages import FILTER_CONFIDENT, frame_stages, retrieval_confidence, stage_metrics
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
     from ..model.protocols import Embedder
+    from ..search.calibration import Calibration
     from .settings import RegisterConfig
     from .views import TileCache
 
@@ -144,6 +147,7 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
                     register: RegisterConfig | None = None,
                     register_sigma_m: float = REGISTERED_SIGMA_M, batch_size: int = 64,
                     unrotated: bool = False, prior: PriorSettings = PriorSettings(),
+                    calibration: Calibration | None = None,
                     progress: bool = False) -> tuple[pd.DataFrame, dict]:
     """Retrieve every frame of ``sequences`` (:mod:`g2cl.position.sequences`), embedded by
     ``engine`` (:func:`g2cl.deploy.engines.load_engine`; north-up when its model was trained so),
@@ -160,12 +164,15 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
     already or ``prior`` (:class:`g2cl.position.flight_headings.PriorSettings`) says there is
     no heading prior at all. Each frame is retrieved over its prior's heading hypotheses, and
     with ``register`` a registered frame's heading is carried to its neighbours
-    (:mod:`g2cl.position.flight_headings`).
+    (:mod:`g2cl.position.flight_headings`). ``calibration``
+    (:class:`g2cl.search.calibration.Calibration`) says which frames' retrievals are confident.
 
     Returns (frames, metrics): one row per frame (``sequence_id``, ``frame``, ``frame_id``,
-    ``image``, the :func:`sequence_table` columns, ``source``, ``true_lon``/``true_lat``, NaN
-    without truth, and with ``register`` the registration's columns) and the content of
-    ``g2cl track``'s metrics.json (:func:`track_metrics`).
+    ``image``, the :func:`sequence_table` columns, ``source``, ``retrieval_confidence``,
+    ``confident``, ``filtered_stage`` and ``smoothed_stage``
+    (:mod:`g2cl.position.track_stages`), ``true_lon``/``true_lat``, NaN without truth, and with
+    ``register`` the registration's columns) and the content of ``g2cl track``'s metrics.json
+    (:func:`track_metrics`).
     """
     search_map.check_engine(engine)
     if not prior.unknown:
@@ -193,12 +200,37 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
                        sequence.time_s, config,
                        prior=None if start is None else start_prior(grid, *start, config),
                        raw=similarities.argmax(axis=1), fixes=fixes)
-        tables.append(_frames_table(sequence, grid, result, ids, registration,
-                                    "registered" if tiles is not None else "given fix"))
+        table = _frames_table(sequence, grid, result, ids, registration,
+                              "registered" if tiles is not None else "given fix")
+        _stage_columns(table, ids, similarities, engine.card.temperature, calibration)
+        tables.append(table)
     frames = pd.concat(tables, ignore_index=True)
-    return frames, track_metrics(frames, sequences, config, engine, search_map, start=start,
-                                 register=register, register_sigma_m=register_sigma_m,
-                                 prior=prior)
+    metrics = track_metrics(frames, sequences, config, engine, search_map, start=start,
+                            register=register, register_sigma_m=register_sigma_m, prior=prior)
+    fitted = (f"fitted on {calibration.fitted_on}" if calibration is not None else
+              "no calibration given: none is")
+    metrics["stages"] = {
+        "rule": (f"registered or given fix: a fix the filter used; retrieval: {CONFIDENT_RULE} "
+                 f"({fitted}); filter: posterior mass within {config.confidence_radius_m:g} m "
+                 f">= {FILTER_CONFIDENT}; else none"),
+        **{sequence_id: {estimate: stage_metrics(rows, estimate)
+                         for estimate in ("filtered", "smoothed")}
+           for sequence_id, rows in frames.groupby("sequence_id", sort=False)},
+    }
+    return frames, metrics
+
+
+def _stage_columns(table: pd.DataFrame, ids, similarities, temperature: float,
+                   calibration: Calibration | None) -> None:
+    """The retrieval's confidence and each estimate's stage (:mod:`.track_stages`), in place."""
+    confidence = retrieval_confidence(ids, similarities, temperature=temperature)
+    table["retrieval_confidence"] = confidence
+    table["confident"] = (calibration.confident(confidence) if calibration is not None
+                          else np.zeros(len(table), bool))
+    for estimate in ("filtered", "smoothed"):
+        table[f"{estimate}_stage"] = frame_stages(
+            table["source"].to_numpy(), table["fix_used"].to_numpy(bool),
+            table["confident"].to_numpy(bool), table[f"{estimate}_confidence"].to_numpy())
 
 
 def _tile_cache(search_map: SearchMap, register: RegisterConfig | None) -> TileCache | None:
@@ -263,10 +295,13 @@ def _frames_table(sequence: Sequence, grid: StateGrid, result, ids: np.ndarray, 
     table.insert(1, "frame", np.arange(len(table)))
     table.insert(2, "frame_id", sequence.frame_ids)
     table.insert(3, "image", [os.fspath(p) for p in sequence.images])
+    table.insert(5, "time", sequence.clock_times())
     table["source"] = np.where(result.fix_used, fix_source, "retrieval")
     table["raw_location_id"] = ids[result.raw]
     table["heading_deg"], table["altitude_m"] = sequence.heading_deg, sequence.altitude_m
     table["true_lon"], table["true_lat"] = sequence.true_lonlat.T
+    if sequence.off_map is not None:
+        table["off_map"] = sequence.off_map
     if registration is not None:
         table = pd.concat([table, registration], axis=1)
         table["fix_rejected"] = table["registered"] & ~table["fix_used"]

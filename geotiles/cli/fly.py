@@ -21,7 +21,7 @@ from .settings import pop_settings, setting_options
                                 "frame_interval_s", "altitude_m", "altitude_noise_m", "max_crab_deg",
                                 "max_tilt_deg"])
 @options.view_size(FlightConfig, "Image size WIDTHxHEIGHT in pixels.")
-@setting_options(FlightConfig, ["hfov_deg", "max_invalid", "split"])
+@setting_options(FlightConfig, ["hfov_deg", "max_invalid", "split", "off_map_m"])
 @options.ortho_nodata
 @options.epoch
 @setting_options(FlightConfig, ["compass_offset_deg", "compass_noise_deg", "compass_flip_every",
@@ -40,7 +40,9 @@ def fly(ortho: Path, directory: Path, size: tuple[int, int], nodata: float | Non
     The compass faults (--compass-offset, --compass-noise, --compass-flip-every,
     --compass-flip-probability) change only the heading the frames report (the index's
     compass_deg, which track and evaluate take as the heading prior); their truth keeps the
-    real one.
+    real one. --off-map lets frames cross ground the map does not cover (ORTHO shows it, the
+    dataset's tiles do not): such frames are flagged off_map, and track and evaluate count how
+    they were answered apart.
     """
     from ..flight import fly as run_fly
 

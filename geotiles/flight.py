@@ -18,8 +18,7 @@ A frame joins the index as a UAV view of its nearest location, with ``sequence_i
 ``time_s`` and its true lon/lat. A flight is placed only where every frame's nearest location
 lies within one grid spacing, and with ``split`` belongs to that split: with ``test`` a flight
 never crosses training ground. With ``off_map_m`` a frame may lie that far from every location
-(the orthophoto still shows its ground: a hole in the map, or beyond its edge) and is flagged
-``off_map``, as ``geotiles photos`` flags photos; the first and last frames stay on the map.
+(a hole in the map, past its edge) and is flagged ``off_map``; the first and last stay on it.
 Placements are drawn until one fits (``max_tries``).
 
 Randomness comes from generators seeded by (seed, flight number[, frame]): a flight is the same

@@ -89,9 +89,8 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
     check_fix_suffix(out_file)
     engine, search_map = open_map(model, index_dir, gallery_dir, engine, device, setting,
                                   gallery_splits, image_size, batch_size, quiet,
-                                  register=registration is not None)
-    if calibration is not None:
-        calibration.check_model(engine.card.checkpoint_sha256, calibration_file)
+                                  register=registration is not None,
+                                  check=opts.calibration_check(calibration, calibration_file))
     table, warnings = run_localise(
         engine, search_map, paths, headings=given, heading_sigmas=sigmas,
         prior=opts.prior_settings(headings, heading_sigma, flips, turns),

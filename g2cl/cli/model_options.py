@@ -136,6 +136,14 @@ def read_calibration_option(path: Path | None):
     return read_calibration(path)
 
 
+def calibration_check(calibration, path: Path | None):
+    """For :func:`g2cl.cli.maps.open_map`'s ``check``: refuse a calibration fitted for another
+    model than the engine's (None without a calibration)."""
+    if calibration is None:
+        return None
+    return lambda engine: calibration.check_model(engine.card.checkpoint_sha256, path)
+
+
 def index_option(required: bool = True,
                  help: str = "Dataset directory (or its index.gpkg).") -> Callable[[FC], FC]:
     return click.option("--index", "index_dir", required=required,

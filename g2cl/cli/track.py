@@ -60,28 +60,22 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
           image_size: int | None, batch_size: int, device: str, overwrite: bool, quiet: bool, **settings: Any) -> None:
     """Filter (online) and smooth (after the flight) the positions of a flight's frames.
 
-    Each frame is retrieved against the satellite tiles of --index, or of --gallery (the map
-    embedded once: only the frames are embedded); an HMM over the map's locations combines the
-    retrieval scores (softmax at --temperature) with a transition that allows what the elapsed
-    time at --max-speed allows (see g2cl.position.hmm). Per frame: the raw top-1 fix, the
-    filtered and smoothed positions, a confidence, and whether the raw fix was rejected as
-    impossible.
+    Each frame is retrieved against the tiles of --index or --gallery; an HMM over the map's
+    locations (and unmapped ground, --unmapped-margin) combines the retrieval scores (softmax
+    at --temperature) with the moves --max-speed allows (g2cl.position.hmm).
 
     With --register, each frame is also registered against its top --register-k tiles by
     local features (g2cl.position.register); a registered position enters the filter as a
     Gaussian fix of --register-sigma metres, unless the filter rejects it as impossible, and a
-    frame whose most probable location agrees with its fix is placed at the fix. Frames that
-    do not register contribute retrieval only; track.csv's `source` says which did what,
-    and `registered_failure` why a frame did not register.
-    Registration reads the tiles' images: with --gallery it needs --index too.
+    frame whose most probable location agrees with its fix is placed at it (track.csv's
+    `source`, `registered_failure`). With --gallery, registration needs --index too.
     A north-up model turns each frame by its heading (a photo's DJI XMP yaw, the CSV's
-    heading_deg, or --heading); a frame with none is refused unless --unrotated says such
-    frames are north-up already. A heading is a prior of --heading-sigma degrees (covering a
-    reversed leg unless --no-heading-flips); with --register, the heading a registered frame
-    measured is carried to the unregistered frames around it, which are then tried again.
-    Each estimate's stage (track.csv's filtered_stage, smoothed_stage): registered (a fix the
-    filter used), retrieval (a retrieval --calibration calls confident), filter (the posterior
-    is concentrated), else none: the filter's prediction, marked as no fix.
+    heading_deg, or --heading); none is refused unless --unrotated (north-up already). A
+    heading is a prior of --heading-sigma degrees (covering a reversed leg unless
+    --no-heading-flips); with --register, the heading a registered frame measured is carried
+    to the unregistered frames around it, which are then tried again.
+    Each estimate's stage: registered, retrieval (--calibration calls it confident), filter
+    (concentrated posterior), else none (the filter's prediction, marked as no fix).
     """
     from geotiles.outputs import check_destination
 
@@ -93,9 +87,8 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     registration = opts.register_config(register, matcher, k)
     calibration = opts.read_calibration_option(calibration_file)
     sequences = _frames_from_files(photo_dir, frames_csv, interval, headings)  # before the model
-    inputs = [p for p in (index_dir, gallery_dir, model, photo_dir, frames_csv,
-                          calibration_file) if p is not None]
-    check_destination(out_dir, inputs, overwrite=overwrite, command="g2cl track")
+    inputs = (index_dir, gallery_dir, model, photo_dir, frames_csv, calibration_file)
+    check_destination(out_dir, [p for p in inputs if p], overwrite=overwrite, command="g2cl track")
     from ..deploy.track_files import write_track
     from ..position.sequences import index_sequences
     from ..position.track import check_headings, track_sequences
@@ -103,12 +96,12 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     def check(engine) -> None:  # the frames' headings, before the map's tiles are embedded
         if not prior.unknown:
             check_headings(sequences or (), north_up=engine.card.north_up, unrotated=unrotated)
+        if calibration is not None:
+            calibration.check_model(engine.card.checkpoint_sha256, calibration_file)
 
     engine, search_map = open_map(model, index_dir, gallery_dir, engine, device, setting, (),
                                   image_size, batch_size, quiet, register=registration is not None,
                                   check=check)
-    if calibration is not None:
-        calibration.check_model(engine.card.checkpoint_sha256, calibration_file)
     if sequences is None:
         sequences = index_sequences(search_map.index, sequence_ids)
     frames, metrics = track_sequences(

@@ -77,7 +77,9 @@ def _chord(metres: float) -> float:
 
 
 class StateGrid:
-    """The states: locations (lon, lat in degrees) and their exact haversine neighbourhoods."""
+    """The states: locations (lon, lat in degrees) and their exact haversine neighbourhoods;
+    the first ``mapped`` are the map's locations, the rest unmapped ground
+    (:meth:`over_map`)."""
 
     def __init__(self, lon: ArrayLike, lat: ArrayLike, spacing_m: float | None = None):
         self.lon = np.asarray(lon, dtype=np.float64)
@@ -86,7 +88,21 @@ class StateGrid:
             raise ValueError("a state grid needs at least two locations as 1-D lon/lat arrays")
         self.tree = cKDTree(unit_vectors(self.lon, self.lat))
         self.spacing_m = spacing_m or grid_spacing_m(self.lon, self.lat)
+        self.mapped = len(self.lon)
         self._kernels: dict[tuple, tuple[sparse.csr_matrix, sparse.csr_matrix]] = {}
+
+    @classmethod
+    def over_map(cls, lon: ArrayLike, lat: ArrayLike, margin_spacings: float) -> StateGrid:
+        """The map's locations, then the unmapped states of its holes and of a margin of
+        ``margin_spacings`` spacings (:mod:`g2cl.position.unmapped`)."""
+        from .unmapped import unmapped_points
+
+        lon, lat = np.asarray(lon, np.float64), np.asarray(lat, np.float64)
+        spacing = grid_spacing_m(lon, lat)
+        extra_lon, extra_lat = unmapped_points(lon, lat, spacing, margin_spacings)
+        grid = cls(np.concatenate([lon, extra_lon]), np.concatenate([lat, extra_lat]), spacing)
+        grid.mapped = len(lon)
+        return grid
 
     def __len__(self) -> int:
         return len(self.lon)

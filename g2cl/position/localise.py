@@ -25,7 +25,7 @@ from ..search.positions import CONFIDENCE_K, estimates, position_errors
 from ..search.retrieval import search
 from ..search.rotations import search_hypotheses
 from .flight_headings import PriorSettings, hypothesis_features
-from .photos import extent_warnings, photo_poses, photo_times, query_headings, with_photo_columns
+from .photos import check_image_paths, extent_warnings, photo_poses, photo_times, query_headings, with_photo_columns
 
 if TYPE_CHECKING:
     import torch
@@ -65,11 +65,11 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
     as :func:`localise_features` describes. ``near`` (lon, lat) with ``radius_m`` searches
     only the tiles within that radius (a last fix, an INS estimate).
 
-    Returns (table, warnings): ``image`` first and, for photos with EXIF GPS, ``gps_lon``,
-    ``gps_lat`` and ``error_m`` (from the GPS position). A model trained north-up turns each image north-up by its
-    heading (:func:`g2cl.position.photos.query_headings`: ``headings`` per image, else its DJI
-    XMP yaw, else, for a view the map's index holds, the index's heading of it; ``unrotated``
-    says images with none are north-up already). Each heading is a prior
+    Returns (table, warnings): ``image`` first; with EXIF GPS, ``gps_lon``, ``gps_lat`` and
+    ``error_m``. A model trained north-up turns each image north-up by its heading
+    (:func:`g2cl.position.photos.query_headings`: ``headings`` per image, else its DJI XMP yaw,
+    else the map's index's heading of a view it holds; ``unrotated``: images with none are
+    north-up already). Each heading is a prior
     (:mod:`g2cl.position.heading`) of ``heading_sigmas`` (per image, NaN: ``prior.sigma_deg``)
     made as ``prior`` (a :class:`g2cl.position.flight_headings.PriorSettings`) says: the image
     is embedded at each of its prior's bearings and every tile scored by its best; columns
@@ -78,20 +78,17 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
 
     ``register`` (a :class:`g2cl.position.register.RegisterConfig`): also register each image
     against its top-k tiles (the map needs its index, whose tile images are matched); adds the
-    ``registered_*`` columns. ``calibration`` (:class:`g2cl.search.calibration.Calibration`):
-    adds ``calibrated_p5m``, ``calibrated_p20m`` and ``confident``. Every table ends with the
-    fix: ``stage`` (:func:`g2cl.search.calibration.fix_stages`: ``registered``, ``retrieval``
-    where the retrieval is confident, else ``none``), ``fix_lon``, ``fix_lat`` (NaN for
-    ``none``: ``lon, lat`` stay the retrieval's guess) and ``fix_error_m``. Without a
-    calibration no retrieval is confident, and a warning says so.
+    ``registered_*`` columns. ``calibration`` (a :class:`g2cl.search.calibration.Calibration`)
+    adds ``calibrated_p5m``, ``calibrated_p20m``, ``confident``. The fix: ``stage``
+    (:func:`g2cl.search.calibration.fix_stages`), ``fix_lon``, ``fix_lat`` (NaN for ``none``:
+    ``lon, lat`` stay the retrieval's guess), ``fix_error_m``; a warning when uncalibrated.
     """
     search_map.check_engine(engine)
     if register is not None and search_map.index is None:
         raise InputError(search_map.where, "registration reads the tiles' images, which a "
                                            "gallery does not hold: give the map its index")
     image_paths = [Path(p) for p in image_paths]
-    for path in (p for p in image_paths if not p.is_file()):
-        raise InputError(path, "no such image file")
+    check_image_paths(image_paths)
     poses = photo_poses(image_paths)
     priors = _priors(engine, search_map, image_paths, poses, headings, heading_sigmas, prior,
                      unrotated)
@@ -100,23 +97,20 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
     features, bias = hypothesis_features(engine, image_paths, priors, batch_size=batch_size,
                                          progress=progress)
 
-    def top(queries, k):
-        return search_map.search(queries, k, near=near, radius_m=radius_m,
-                                 use_faiss=use_faiss, device=engine.device)
+    def top(queries, k, faiss=use_faiss):
+        return search_map.search(queries, k, near=near, radius_m=radius_m, use_faiss=faiss,
+                                 device=engine.device)
 
     found, best = search_hypotheses(top, features, max(top_k, refine_k, confidence_k), bias)
     table = estimates(found, search_map.tiles, temperature=engine.card.temperature,
                       refine_k=refine_k, confidence_k=confidence_k, top_k=top_k)
-    table = with_photo_columns(table, image_paths, poses, priors.turned_by())
-    table.insert(1, "time", photo_times(image_paths))
+    table = with_photo_columns(table, image_paths, poses, priors.turned_by(),
+                               photo_times(image_paths))
     _heading_columns(table, priors, best)
     if register is not None:
-        def exact(queries, k):
-            return search_map.search(queries, k, near=near, radius_m=radius_m,
-                                     use_faiss=False, device=engine.device)
-
-        ranked = search_hypotheses(exact, features, register.k, bias)[0].indices
-        _register(table, image_paths, priors, ranked, search_map, register, progress=progress)
+        exact = search_hypotheses(lambda q, k: top(q, k, faiss=False), features, register.k, bias)
+        _register(table, image_paths, priors, exact[0].indices, search_map, register,
+                  progress=progress)
     warnings += _fix_columns(table, calibration, poses[:, :2])
     return table, warnings
 

@@ -27,6 +27,13 @@ if TYPE_CHECKING:
 POSE_COLUMNS = ("gps_lon", "gps_lat", "heading_deg", "altitude_m", "hfov_deg")
 
 
+def check_image_paths(image_paths: Iterable[Path]) -> None:
+    """Refuse the first path that is no file."""
+    for path in image_paths:
+        if not Path(path).is_file():
+            raise InputError(path, "no such image file")
+
+
 def photo_poses(image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
     """(N, 5) per image, as POSE_COLUMNS: lon, lat, heading, height above ground and horizontal
     field of view from its EXIF and DJI XMP, NaN where absent.
@@ -127,9 +134,11 @@ def refuse_missing_headings(image_paths: Sequence[str | os.PathLike], headings: 
 
 
 def with_photo_columns(table: pd.DataFrame, image_paths: Iterable[str | os.PathLike], poses: np.ndarray,
-                       used_headings: np.ndarray) -> pd.DataFrame:
-    """``image`` first; then the heading used, the EXIF pose and, with GPS, the error."""
+                       used_headings: np.ndarray, times: Sequence[str]) -> pd.DataFrame:
+    """``image`` and its EXIF ``time`` first; then the heading used, the EXIF pose and, with
+    GPS, the error."""
     table.insert(0, "image", [os.fspath(p) for p in image_paths])
+    table.insert(1, "time", list(times))
     gps = poses[:, :2]
     table["heading_deg"] = used_headings
     table["gps_lon"], table["gps_lat"] = gps[:, 0], gps[:, 1]

@@ -97,6 +97,10 @@ class TrackConfig:
                                   "steps.", low=1, option=False)
     falloff: float | None = setting(0.5, "Gaussian fall-off of the transition, a share of its "
                                     "radius (None: uniform).", low=0, low_open=True, option=False)
+    unmapped_margin: float = setting(2.0, "States over ground the map lacks: its holes and this "
+                                     "far past its edge (g2cl.position.unmapped).",
+                                     unit="grid spacings", low=0, high=20,
+                                     flag="--unmapped-margin")
 
     def __post_init__(self) -> None:
         check_settings(self)

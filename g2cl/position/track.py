@@ -13,7 +13,6 @@ import pandas as pd
 
 from geotiles.errors import InputError
 
-from ..search.calibration import CONFIDENT_RULE
 from ..search.map import SearchMap
 from ..search.positions import WITHIN_RULE, error_summary, position_errors
 from .flight_headings import PriorSettings, hypothesis_features, hypothesis_similarities
@@ -21,7 +20,8 @@ from .heading import DEFAULT_SIGMA_DEG, HeadingPriors, wrap_deg
 from .hmm import StateGrid, TrackResult, retrieval_likelihood, start_prior, track
 from .sequences import Sequence
 from .settings import REGISTERED_SIGMA_M, TrackConfig
-from .track_stages import FILTER_CONFIDENT, frame_stages, retrieval_confidence, stage_metrics
+from .track_stages import frame_stages, mass_within, retrieval_confidence, stages_block
+from .unmapped import with_unmapped
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -150,29 +150,25 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
                     calibration: Calibration | None = None,
                     progress: bool = False) -> tuple[pd.DataFrame, dict]:
     """Retrieve every frame of ``sequences`` (:mod:`g2cl.position.sequences`), embedded by
-    ``engine`` (:func:`g2cl.deploy.engines.load_engine`; north-up when its model was trained so),
-    against the tiles of ``search_map`` (:class:`g2cl.search.map.SearchMap`), then filter and
-    smooth each sequence over the map's locations.
+    ``engine``, against the tiles of ``search_map``, then filter and smooth each sequence over
+    the map's locations and its unmapped ground (:mod:`g2cl.position.unmapped`).
 
-    ``config``: the filter's settings (default: :class:`TrackConfig`'s; a temperature of None
-    is the model's). ``start``: (lon, lat) of the first frame of every sequence, else no prior.
+    ``config``: the filter's settings (a temperature of None is the model's). ``start``:
+    (lon, lat) of the first frame of every sequence, else no prior.
     ``register``: a :class:`g2cl.position.register.RegisterConfig` to register every frame
     against its top-k tiles and feed the registered positions to the filter as fixes of
-    ``register_sigma_m`` (:func:`register_sequence`; the map needs its index); without it, a
-    sequence's own ``fixes`` are used, if any. A north-up model needs every frame's heading
+    ``register_sigma_m`` (:func:`register_sequence`; the map needs its index), else the
+    sequence's own ``fixes``, if any. A north-up model needs every frame's heading
     (:func:`check_headings`), unless ``unrotated`` says the frames without one are north-up
     already or ``prior`` (:class:`g2cl.position.flight_headings.PriorSettings`) says there is
     no heading prior at all. Each frame is retrieved over its prior's heading hypotheses, and
     with ``register`` a registered frame's heading is carried to its neighbours
-    (:mod:`g2cl.position.flight_headings`). ``calibration``
-    (:class:`g2cl.search.calibration.Calibration`) says which frames' retrievals are confident.
+    (:mod:`g2cl.position.flight_headings`). ``calibration``: which retrievals are confident.
 
-    Returns (frames, metrics): one row per frame (``sequence_id``, ``frame``, ``frame_id``,
-    ``image``, the :func:`sequence_table` columns, ``source``, ``retrieval_confidence``,
-    ``confident``, ``filtered_stage`` and ``smoothed_stage``
-    (:mod:`g2cl.position.track_stages`), ``true_lon``/``true_lat``, NaN without truth, and with
-    ``register`` the registration's columns) and the content of ``g2cl track``'s metrics.json
-    (:func:`track_metrics`).
+    Returns (frames, metrics): per frame ``sequence_id``, ``frame``, ``frame_id``, ``image``, the
+    :func:`sequence_table` columns, ``source``, ``true_lon``/``true_lat`` (NaN without truth),
+    the stages' (:mod:`g2cl.position.track_stages`) and with ``register`` the registration's
+    columns; the content of ``g2cl track``'s metrics.json (:func:`track_metrics`).
     """
     search_map.check_engine(engine)
     if not prior.unknown:
@@ -187,50 +183,56 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
         ids, similarities = hypothesis_similarities(features, bias, search_map)
         if grid is None:  # one grid for all sequences: its transition kernels are shared
             centres = search_map.state_centres(ids)
-            grid = StateGrid(centres[:, 0], centres[:, 1])
-        fixes, registration = sequence.fixes, None
-        if tiles is not None:
-            fixes, registration = register_sequence(
-                sequence, search_map, tiles, features, bias, priors, sigma_m=register_sigma_m,
-                device=engine.device, progress=progress)
-            if engine.card.north_up and not priors.as_is().all():
-                _carry_headings(engine, search_map, tiles, sequence, priors, similarities,
-                                fixes, registration, register_sigma_m, batch_size)
-        result = track(grid, retrieval_likelihood(similarities, config.temperature, config.floor),
-                       sequence.time_s, config,
+            grid = StateGrid.over_map(centres[:, 0], centres[:, 1], config.unmapped_margin)
+        fixes, registration = _registered(engine, search_map, tiles, sequence, features, bias,
+                                          priors, similarities, register_sigma_m, batch_size,
+                                          progress)
+        emission = with_unmapped(retrieval_likelihood(similarities, config.temperature,
+                                                      config.floor), len(grid) - grid.mapped)
+        result = track(grid, emission, sequence.time_s, config,
                        prior=None if start is None else start_prior(grid, *start, config),
                        raw=similarities.argmax(axis=1), fixes=fixes)
         table = _frames_table(sequence, grid, result, ids, registration,
                               "registered" if tiles is not None else "given fix")
-        _stage_columns(table, ids, similarities, engine.card.temperature, calibration)
+        _stage_columns(table, grid, result, ids, similarities, engine.card.temperature,
+                       calibration)
         tables.append(table)
     frames = pd.concat(tables, ignore_index=True)
     metrics = track_metrics(frames, sequences, config, engine, search_map, start=start,
                             register=register, register_sigma_m=register_sigma_m, prior=prior)
-    fitted = (f"fitted on {calibration.fitted_on}" if calibration is not None else
-              "no calibration given: none is")
-    metrics["stages"] = {
-        "rule": (f"registered or given fix: a fix the filter used; retrieval: {CONFIDENT_RULE} "
-                 f"({fitted}); filter: posterior mass within {config.confidence_radius_m:g} m "
-                 f">= {FILTER_CONFIDENT}; else none"),
-        **{sequence_id: {estimate: stage_metrics(rows, estimate)
-                         for estimate in ("filtered", "smoothed")}
-           for sequence_id, rows in frames.groupby("sequence_id", sort=False)},
-    }
+    metrics["stages"] = stages_block(frames, calibration)
     return frames, metrics
 
 
-def _stage_columns(table: pd.DataFrame, ids, similarities, temperature: float,
-                   calibration: Calibration | None) -> None:
-    """The retrieval's confidence and each estimate's stage (:mod:`.track_stages`), in place."""
+def _registered(engine, search_map, tiles, sequence, features, bias, priors, similarities,
+                sigma_m, batch_size, progress):
+    """(fixes, registration table) of a sequence: :func:`register_sequence` with the headings
+    carried; the sequence's own fixes and None without registration (``tiles`` None)."""
+    if tiles is None:
+        return sequence.fixes, None
+    fixes, registration = register_sequence(sequence, search_map, tiles, features, bias, priors,
+                                            sigma_m=sigma_m, device=engine.device,
+                                            progress=progress)
+    if engine.card.north_up and not priors.as_is().all():
+        _carry_headings(engine, search_map, tiles, sequence, priors, similarities, fixes,
+                        registration, sigma_m, batch_size)
+    return fixes, registration
+
+
+def _stage_columns(table: pd.DataFrame, grid: StateGrid, result: TrackResult, ids,
+                   similarities, temperature: float, calibration: Calibration | None) -> None:
+    """The retrieval's confidence, the posterior mass near each estimate and each estimate's
+    stage (:mod:`.track_stages`), in place."""
+    table["filtered_p20m"] = mass_within(grid, result.alphas, result.filtered)
+    table["smoothed_p20m"] = mass_within(grid, result.gammas, result.smoothed)
     confidence = retrieval_confidence(ids, similarities, temperature=temperature)
     table["retrieval_confidence"] = confidence
     table["confident"] = (calibration.confident(confidence) if calibration is not None
                           else np.zeros(len(table), bool))
     for estimate in ("filtered", "smoothed"):
         table[f"{estimate}_stage"] = frame_stages(
-            table["source"].to_numpy(), table["fix_used"].to_numpy(bool),
-            table["confident"].to_numpy(bool), table[f"{estimate}_confidence"].to_numpy())
+            table["source"].to_numpy(), table[f"{estimate}_on_fix"].to_numpy(bool),
+            table["confident"].to_numpy(bool), table[f"{estimate}_p20m"].to_numpy())
 
 
 def _tile_cache(search_map: SearchMap, register: RegisterConfig | None) -> TileCache | None:

@@ -2,12 +2,13 @@
 
 A frame's estimate (filtered or smoothed) is a fix of stage:
 
-- ``registered`` (or ``given fix``): a position fix entered the filter at this frame and the
-  filter used it;
+- ``registered`` (or ``given fix``): a position fix entered the filter at this frame, and the
+  estimate sits on it (the filter's ``on_fix``: its most probable location agrees with the fix);
 - ``retrieval``: the frame's own retrieval is confident by the calibrated rule
   (:mod:`g2cl.search.calibration`; without a calibration no retrieval is);
 - ``filter``: the filter's posterior is concentrated: at least :data:`FILTER_CONFIDENT` of its
-  mass lies within the filter's ``confidence_radius_m`` of the estimate;
+  mass lies within :data:`FILTER_RADIUS_M` of the estimate (``filtered_p20m``,
+  ``smoothed_p20m``: :func:`mass_within`);
 - ``none``: none of these. The estimate stays in the outputs as the filter's prediction, marked
   ``none``: no fix.
 
@@ -20,9 +21,11 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from ..search.calibration import CONFIDENT_RULE, Calibration
 from ..search.positions import CONFIDENCE_K, location_confidence, position_errors
 
 FILTER_CONFIDENT = 0.95
+FILTER_RADIUS_M = 20.0
 FIX_STAGES = ("registered", "given fix", "retrieval", "filter", "none")
 BEYOND_M = 20.0
 
@@ -37,14 +40,37 @@ def retrieval_confidence(ids: np.ndarray, similarities: np.ndarray, *, temperatu
     return location_confidence(np.asarray(ids)[order], scores, temperature=temperature, k=k)
 
 
-def frame_stages(source: np.ndarray, fix_used: np.ndarray, confident: np.ndarray,
+def mass_within(grid, marginals: np.ndarray, estimates: np.ndarray,
+                radius_m: float = FILTER_RADIUS_M) -> np.ndarray:
+    """(F,) posterior mass of each frame's marginal (F, N) within ``radius_m`` of its (F, 2)
+    lon/lat estimate, over the states of ``grid`` (a :class:`g2cl.position.hmm.StateGrid`)."""
+    return np.array([marginal[grid.within(lon, lat, radius_m)].sum()
+                     for marginal, (lon, lat) in zip(marginals, estimates)])
+
+
+def frame_stages(source: np.ndarray, on_fix: np.ndarray, confident: np.ndarray,
                  posterior_confidence: np.ndarray) -> np.ndarray:
     """The stage of each frame's estimate (module notes); ``source``: what each frame's fix was
-    (``registered`` or ``given fix``) where the filter used one."""
-    return np.where(np.asarray(fix_used, bool), np.asarray(source, dtype=object),
+    (``registered`` or ``given fix``) where the estimate sits on one (``on_fix``)."""
+    return np.where(np.asarray(on_fix, bool), np.asarray(source, dtype=object),
                     np.where(np.asarray(confident, bool), "retrieval",
                              np.where(np.asarray(posterior_confidence) >= FILTER_CONFIDENT,
                                       "filter", "none")))
+
+
+def stages_block(frames: pd.DataFrame, calibration: Calibration | None) -> dict:
+    """metrics.json's ``stages``: the rule, and :func:`stage_metrics` per sequence and
+    estimate."""
+    fitted = (f"fitted on {calibration.fitted_on}" if calibration is not None else
+              "no calibration given: none is")
+    return {
+        "rule": (f"registered or given fix: the estimate sits on a fix the filter used; "
+                 f"retrieval: {CONFIDENT_RULE} ({fitted}); filter: posterior mass within "
+                 f"{FILTER_RADIUS_M:g} m >= {FILTER_CONFIDENT}; else none"),
+        **{sequence_id: {estimate: stage_metrics(rows, estimate)
+                         for estimate in ("filtered", "smoothed")}
+           for sequence_id, rows in frames.groupby("sequence_id", sort=False)},
+    }
 
 
 def stage_metrics(table: pd.DataFrame, estimate: str) -> dict:

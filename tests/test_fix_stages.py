@@ -184,3 +184,23 @@ def checkpoint(tmp_path):
     from tests.test_evaluate import random_checkpoint
 
     return random_checkpoint(tmp_path / "model.pt")
+
+
+def test_the_calibration_is_monotone_and_never_extrapolated_below_its_views():
+    """Brighton's case: every fitted view but one within 20 m, the miss among the most
+    confident. An unconstrained curve falls with the confidence and calls the least confident
+    views (those over unmapped ground) the surest; this one is flat, and a view less confident
+    than any fitted is never confident."""
+    from g2cl.search.calibration import fit_platt
+
+    rng = np.random.default_rng(1)
+    confidence = rng.uniform(0.16, 0.32, 60)
+    errors = np.full(60, 3.0)
+    errors[np.argmax(confidence)] = 31.0
+    curve = fit_platt(confidence, errors < 20.0)
+    assert curve.a == 0.0  # the slope the data would ask for is negative: held at 0
+    assert curve(np.array([0.1]))[0] == pytest.approx(59 / 60, abs=1e-3)
+    sure = Calibration.fit(np.linspace(0.3, 0.9, 400), np.full(400, 1.0), "all hits")
+    assert sure.probability(np.array([0.12]), 20.0)[0] >= 0.99  # a flat, sure curve...
+    assert sure.support == pytest.approx(0.3)
+    assert sure.confident(np.array([0.12, 0.5])).tolist() == [False, True]  # ...not below 0.3

@@ -8,8 +8,12 @@ fitted by maximum likelihood (scipy) on views the model was **not** tested on
 (:mod:`g2cl.evaluation.calibration` fits it in every ``g2cl evaluate`` and writes it as
 ``calibration.json``, :func:`write_calibration`).
 
-A fix is *confident* when its calibrated probability of being within 20 m is at least
-:data:`CONFIDENT_P`: if the calibration holds, at most 1 % of confident fixes are farther.
+The curve is monotone (its slope is held at 0 or above: a more confident retrieval is never
+less likely right), so a view less confident than those fitted on cannot borrow a high
+probability from a slope the data do not support. A fix is *confident* when its calibrated
+probability of being within 20 m is at least :data:`CONFIDENT_P` and its confidence is at least
+the lowest of the fitted views' (``support``: the curve is not extrapolated below the data it
+was fitted on): if the calibration holds, at most 1 % of confident fixes are farther.
 :func:`fix_stages` names what a fix rests on: ``registered`` (matched against a tile),
 ``retrieval`` (a confident retrieval), else ``none``: no fix, whatever the retrieval guessed.
 "Within" is :func:`g2cl.search.positions.within`'s rule, strictly below.
@@ -33,7 +37,8 @@ from geotiles.special_files import special_kind
 WITHIN = (5.0, 20.0)
 CONFIDENT_P = 0.99
 CONFIDENT_WITHIN_M = 20.0
-CONFIDENT_RULE = f"confident: calibrated P(within {CONFIDENT_WITHIN_M:g} m) >= {CONFIDENT_P}"
+CONFIDENT_RULE = (f"confident: calibrated P(within {CONFIDENT_WITHIN_M:g} m) >= {CONFIDENT_P}, "
+                  "and a confidence no lower than the fitted views' lowest")
 BINS = 10
 CALIBRATION_FILE = "calibration.json"
 STAGES = ("registered", "retrieval", "none")
@@ -59,7 +64,7 @@ class Platt:
 
 def fit_platt(confidence: np.ndarray, hit: np.ndarray) -> Platt:
     """The maximum-likelihood logistic curve of ``hit`` (bool) on the logit of
-    ``confidence``."""
+    ``confidence``, its slope held at 0 or above (module notes)."""
     x, y = _logit(confidence), np.asarray(hit, np.float64)
 
     def loss(params):
@@ -69,7 +74,8 @@ def fit_platt(confidence: np.ndarray, hit: np.ndarray) -> Platt:
         p = 1.0 / (1.0 + np.exp(-z))
         return value.mean(), np.array([((p - y) * x).mean(), (p - y).mean()])
 
-    found = minimize(loss, np.array([1.0, 0.0]), jac=True, method="L-BFGS-B")
+    found = minimize(loss, np.array([1.0, 0.0]), jac=True, method="L-BFGS-B",
+                     bounds=[(0.0, None), (None, None)])
     return Platt(float(found.x[0]), float(found.x[1]))
 
 
@@ -93,20 +99,23 @@ def reliability(predicted: np.ndarray, hit: np.ndarray, bins: int = BINS) -> tup
 
 @dataclass(frozen=True)
 class Calibration:
-    """The fitted curves (one per distance of :data:`WITHIN`), where they were fitted and the
-    sha256 of the checkpoint whose confidences they map (None: not tied to one)."""
+    """The fitted curves (one per distance of :data:`WITHIN`), where they were fitted, the
+    sha256 of the checkpoint whose confidences they map (None: not tied to one) and the
+    lowest confidence among the fitted views (``support``)."""
 
     curves: dict[float, Platt]
     fitted_on: str
     views: int
     checkpoint_sha256: str | None = None
+    support: float = 0.0
 
     @classmethod
     def fit(cls, confidence: np.ndarray, errors_m: np.ndarray, fitted_on: str,
             checkpoint_sha256: str | None = None) -> Calibration:
-        errors_m = np.asarray(errors_m, np.float64)
+        errors_m, confidence = np.asarray(errors_m, np.float64), np.asarray(confidence, np.float64)
         return cls({m: fit_platt(confidence, errors_m < m) for m in WITHIN}, fitted_on,
-                   len(errors_m), checkpoint_sha256)
+                   len(errors_m), checkpoint_sha256,
+                   float(confidence.min()) if len(confidence) else 1.0)
 
     def probability(self, confidence: np.ndarray, within_m: float) -> np.ndarray:
         """Calibrated P(error < ``within_m``), one of :data:`WITHIN`."""
@@ -114,7 +123,9 @@ class Calibration:
 
     def confident(self, confidence: np.ndarray) -> np.ndarray:
         """The fixes the rule calls confident (module notes)."""
-        return self.probability(confidence, CONFIDENT_WITHIN_M) >= CONFIDENT_P
+        confidence = np.asarray(confidence, np.float64)
+        return ((self.probability(confidence, CONFIDENT_WITHIN_M) >= CONFIDENT_P)
+                & (confidence >= self.support))
 
     def columns(self, confidence: np.ndarray) -> dict[str, np.ndarray]:
         """``calibrated_p5m``, ``calibrated_p20m`` and ``confident`` of these confidences."""
@@ -130,7 +141,7 @@ class Calibration:
         out = {
             "rule": CONFIDENT_RULE,
             "method": "Platt scaling of the logit of the retrieval confidence",
-            "fitted_on": self.fitted_on, "fitted_views": self.views,
+            "fitted_on": self.fitted_on, "fitted_views": self.views, "support": self.support,
             "curves": {f"within_{m:g}m": asdict(c) for m, c in self.curves.items()},
             "views": len(errors_m),
             "confident_share": float(confident.mean()) if len(confident) else None,
@@ -148,7 +159,7 @@ class Calibration:
         return {"kind": _KIND, "rule": CONFIDENT_RULE,
                 "curves": {f"within_{m:g}m": asdict(c) for m, c in self.curves.items()},
                 "fitted_on": self.fitted_on, "fitted_views": self.views,
-                "checkpoint_sha256": self.checkpoint_sha256}
+                "checkpoint_sha256": self.checkpoint_sha256, "support": self.support}
 
     @classmethod
     def from_dict(cls, values: object, source: str | os.PathLike) -> Calibration:
@@ -168,9 +179,12 @@ class Calibration:
         sha = values.get("checkpoint_sha256")
         if sha is not None and not (isinstance(sha, str) and len(sha) == 64):
             raise InputError(source, "calibration: checkpoint_sha256 must be 64 hex digits")
-        views = values.get("fitted_views")
+        views, support = values.get("fitted_views"), values.get("support", 0.0)
+        if not (isinstance(support, (int, float)) and not isinstance(support, bool)
+                and 0.0 <= support <= 1.0):
+            raise InputError(source, "calibration: support must be a confidence from 0 to 1")
         return cls(curves, str(values.get("fitted_on", "")),
-                   views if isinstance(views, int) else 0, sha)
+                   views if isinstance(views, int) else 0, sha, float(support))
 
     def check_model(self, checkpoint_sha256: str | None, source: str | os.PathLike) -> None:
         """Refuse a calibration fitted for another model's confidences."""

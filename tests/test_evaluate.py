@@ -328,7 +328,7 @@ def test_cli_evaluate_end_to_end(tmp_path, checkpoint):
     calibration = metrics["calibration"]
     assert calibration["fitted_view_ids"] == ["uav_L2_80"] and calibration["fitted_views"] == 1
     assert not set(calibration["fitted_view_ids"]) & set(queries["query_id"])
-    assert calibration["views"] == 3 and calibration["rule"].endswith(">= 0.99")
+    assert calibration["views"] == 3 and ">= 0.99" in calibration["rule"]
     # calibration.json holds the same curves, tied to this checkpoint, and localise takes it.
     from g2cl.model.checkpoint import file_sha256
     from g2cl.search.calibration import read_calibration
@@ -345,7 +345,9 @@ def test_cli_evaluate_end_to_end(tmp_path, checkpoint):
         "0", "--out", str(fixes), "--device", "cpu", "-q"])
     assert located.exit_code == 0, located.output
     row = pd.read_csv(fixes).iloc[0]
-    assert row["confident"] == (saved.probability(np.array([row["confidence"]]), 20.0)[0] >= 0.99)
+    sure = saved.probability(np.array([row["confidence"]]), 20.0)[0] >= 0.99
+    assert row["confident"] == (sure and row["confidence"] >= saved.support)
+    assert 0 < saved.support <= 1  # the one fitted view's confidence
     assert row["stage"] == ("retrieval" if row["confident"] else "none")
 
     again = CliRunner().invoke(main, args)

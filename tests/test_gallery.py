@@ -64,12 +64,19 @@ def test_gallery_then_localise_ranks_as_evaluate(tmp_path, checkpoint, one_threa
     first = rankings[rankings["rank"] == 1].set_index("query_id")
 
     images = [str(dataset / name) for name in QUERIES]
+    # A calibration sure of every retrieval, so that each image has a fix to write.
+    from g2cl.search.calibration import Calibration, Platt, write_calibration
+
+    sure = tmp_path / "sure.json"
+    write_calibration(Calibration({5.0: Platt(0.0, 10.0), 20.0: Platt(0.0, 10.0)}, "by hand", 0),
+                      sure)
     fixes = {}
     for engine, suffix in (("torch", ".csv"), ("onnx", ".csv"), ("torch", ".geojson"),
                            ("torch", ".gpx"), ("torch", ".gpkg")):
         out = tmp_path / f"fixes-{engine}{suffix}"
         invoke(["localise", *images, "--checkpoint", str(checkpoint), "--gallery", str(gallery),
-                "--engine", engine, "--unrotated", "--out", str(out), "-q"])
+                "--engine", engine, "--unrotated", "--calibration", str(sure), "--out", str(out),
+                "-q"])
         fixes[engine, suffix] = out
     table = pd.read_csv(fixes["torch", ".csv"])
     tiles = pd.read_csv(gallery / "tiles.csv").set_index("tile_id")
@@ -80,7 +87,8 @@ def test_gallery_then_localise_ranks_as_evaluate(tmp_path, checkpoint, one_threa
         # The default estimate is the best tile's centre, not a weighted mean.
         assert (row.lon, row.lat) == pytest.approx((tiles.loc[row.top1_tile_id, "lon"],
                                                     tiles.loc[row.top1_tile_id, "lat"]), abs=1e-12)
-        assert row.stage == "retrieval" and 0 < row.confidence <= 1
+        assert row.stage == "retrieval" and row.confident and 0 < row.confidence <= 1
+        assert (row.fix_lon, row.fix_lat) == (row.lon, row.lat)
     onnx = pd.read_csv(fixes["onnx", ".csv"])
     assert onnx["top1_tile_id"].tolist() == table["top1_tile_id"].tolist()
     np.testing.assert_allclose(onnx["score_1"], table["score_1"], atol=1e-4)
@@ -137,7 +145,8 @@ def test_gallery_refuses_another_model_and_warns_of_far_photos(tmp_path, checkpo
                                        "30", "--out", str(tmp_path / "p.csv"), "-q"])
     assert result.exit_code == 0, result.output
     warnings = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(warnings) == 1 and str(far) in warnings[0] and "outside the gallery" in warnings[0]
+    assert len(warnings) == 2 and str(far) in warnings[0] and "outside the gallery" in warnings[0]
+    assert warnings[1].startswith("Warning: no calibration: 2 of 2 images")
     expected_km = WGS84.inv(151.2, -33.9, 7.0, 45.0)[2] / 1000
     assert float(warnings[0].split(", ")[-1].split(" km")[0]) == pytest.approx(expected_km, rel=0.01)
     table = pd.read_csv(tmp_path / "p.csv")

@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     from ..deploy.engines import Engine
     from ..model.card import ModelCard, Selection
     from ..position.flight_headings import PriorSettings
+    from ..search.calibration import Calibration
 
 # Images per forward pass: past this a batch of 2048 px inputs would not fit any GPU.
 MAX_BATCH_SIZE = 4096
@@ -127,7 +128,7 @@ calibration_option = click.option(
          "stage none.")
 
 
-def read_calibration_option(path: Path | None):
+def read_calibration_option(path: Path | None) -> Calibration | None:
     """The calibration --calibration names (None without one), read before any model."""
     if path is None:
         return None
@@ -136,7 +137,8 @@ def read_calibration_option(path: Path | None):
     return read_calibration(path)
 
 
-def calibration_check(calibration, path: Path | None):
+def calibration_check(calibration: Calibration | None,
+                      path: Path | None) -> Callable[[Engine], None] | None:
     """For :func:`g2cl.cli.maps.open_map`'s ``check``: refuse a calibration fitted for another
     model than the engine's (None without a calibration)."""
     if calibration is None:

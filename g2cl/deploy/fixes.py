@@ -79,7 +79,9 @@ def write_fixes(table: pd.DataFrame, out: str | os.PathLike) -> None:
                 **{column: rows[column].to_numpy() for column in GPX_COLUMNS if column in rows},
             }, geometry=points.geometry[fixed].to_numpy(), crs=WGS84)
             pyogrio.write_dataframe(waypoints, temporary, driver="GPX", layer="waypoints",
+                                    geometry_type="Point",
                                     dataset_options={"GPX_USE_EXTENSIONS": "YES"})
-        else:
+        else:  # the type said: a file of "none" rows alone has no geometry to tell it
             driver = "GeoJSON" if suffix == ".geojson" else "GPKG"
-            pyogrio.write_dataframe(points, temporary, driver=driver, layer=FIXES_LAYER)
+            pyogrio.write_dataframe(points, temporary, driver=driver, layer=FIXES_LAYER,
+                                    geometry_type="Point")

@@ -23,6 +23,7 @@ import pandas as pd
 
 from ..search.calibration import CONFIDENT_RULE, Calibration
 from ..search.positions import CONFIDENCE_K, location_confidence, position_errors
+from .hmm import StateGrid
 
 FILTER_CONFIDENT = 0.95
 FILTER_RADIUS_M = 20.0
@@ -40,7 +41,7 @@ def retrieval_confidence(ids: np.ndarray, similarities: np.ndarray, *, temperatu
     return location_confidence(np.asarray(ids)[order], scores, temperature=temperature, k=k)
 
 
-def mass_within(grid, marginals: np.ndarray, estimates: np.ndarray,
+def mass_within(grid: StateGrid, marginals: np.ndarray, estimates: np.ndarray,
                 radius_m: float = FILTER_RADIUS_M) -> np.ndarray:
     """(F,) posterior mass of each frame's marginal (F, N) within ``radius_m`` of its (F, 2)
     lon/lat estimate, over the states of ``grid`` (a :class:`g2cl.position.hmm.StateGrid`)."""

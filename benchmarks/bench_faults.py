@@ -1,0 +1,322 @@
+"""Real-flight faults (issue 36): a compass that lies, a map with holes, and fixes that say
+"none" when the evidence is weak.
+
+    python -m benchmarks.bench_faults                       # every part
+    python -m benchmarks.bench_faults --parts brighton,banepa-xp,calibration
+
+- ``brighton``: the README's Brighton region run (``bench_track``'s, cached under
+  ``benchmarks/_work/track/brighton``), its calibration from ``g2cl evaluate`` (fitted on its
+  buffer views), then the 18 real photos localised (``--register --calibration``) and tracked
+  (``track --register --calibration``) against their EXIF GPS, per photo.
+- ``banepa-xp``: the region's row-8 model (``bench_track``'s), then in a copy of its dataset
+  lawnmower flights over the test split (the region's surveys, seed 102) whose compass lies:
+  offset 25 deg, noise 15 deg, reversed on every second leg. Tracked retrieval only and with
+  registration. Then the same flights over a map with holes: the satellite tiles of every
+  location within 25 m of each flight's middle frame removed (the frames there keep their true
+  positions and are flagged ``off_map``). Then retrieval alone on the test split's views with
+  the true heading, the true heading plus the flip hypothesis and ``--heading unknown`` at
+  k = 4 and 8 bearings: Recall@1 and milliseconds per view, measured in one run.
+- ``calibration``: ``g2cl evaluate`` of banepa-xp, zanzibar-xp and naip-xt with their row-8
+  models: the calibration block (fitted on the buffer split, tested on the test split).
+
+Nothing here reads ``../shared/data/holdout``. The settings were chosen before these runs: the
+heading prior's defaults (sigma 15 deg, flips, k = 4) and the flip weight (0.3) on the shipped
+sample's test views, the stage rules (P(within 20 m) >= 0.99; posterior mass within 20 m >=
+0.95) on the sample's flights. Results: ``benchmarks/results/faults.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from geotiles.outputs import write_text_atomic
+
+from .measure import machine, ratio, stopwatch
+from .regions import REGIONS, SHARED_DATA
+from .tracking import FLIGHTS, RESULTS, WORK, log, region_model
+
+FAULTS = dict(compass_offset_deg=25.0, compass_noise_deg=15.0, compass_flip_every=2)
+HOLE_RADIUS_M = 25.0
+TWELVE = [f"DJI_00{k}.JPG" for k in range(24, 36)]  # a gallery location within 10 m of each
+SIX = [f"DJI_00{k}.JPG" for k in range(18, 24)]  # over the empty part of the map
+PARTS = ("brighton", "banepa-xp", "calibration")
+
+
+def evaluate_region(data: Path, checkpoint: Path, out: Path) -> dict:
+    """``g2cl evaluate`` of a region (cached): its metrics.json."""
+    from g2cl.deploy.engines import load_engine
+    from g2cl.evaluation.evaluate import evaluate
+    from geotiles.index import read_index
+
+    if not (out / "metrics.json").is_file():
+        evaluate(load_engine(checkpoint), read_index(data), out, overwrite=True)
+    return json.loads((out / "metrics.json").read_text())
+
+
+def bench_brighton() -> list[str]:
+    from g2cl.deploy.engines import load_engine
+    from g2cl.position.localise import localise
+    from g2cl.position.sequences import photo_sequence
+    from g2cl.position.settings import RegisterConfig
+    from g2cl.position.track import track_sequences
+    from g2cl.search.calibration import read_calibration
+    from g2cl.search.map import SearchMap
+    from geotiles.geodesy import haversine_m
+    from geotiles.index import read_index
+
+    from .bench_track import brighton_run
+
+    data, checkpoint = brighton_run()
+    evaluated = evaluate_region(data, checkpoint, WORK / "brighton" / "eval-faults")
+    calibration = read_calibration(WORK / "brighton" / "eval-faults" / "calibration.json")
+    engine, index = load_engine(checkpoint), read_index(data)
+    search_map = SearchMap.from_index(engine, index)
+    photos = sorted((SHARED_DATA / REGIONS["brighton"].photos).glob("DJI_*.JPG"))
+    table, _ = localise(engine, search_map, photos, register=RegisterConfig(),
+                        calibration=calibration)
+    sequence = photo_sequence(SHARED_DATA / REGIONS["brighton"].photos)
+    frames, _ = track_sequences(engine, search_map, [sequence], register=RegisterConfig(),
+                                calibration=calibration)
+    smoothed = haversine_m(frames["smoothed_lon"], frames["smoothed_lat"], frames["true_lon"],
+                           frames["true_lat"])
+    lines = ["## Brighton: 18 real photos against their EXIF GPS", "",
+             f"Calibration: {calibration.fitted_on}, {calibration.views} views; on the region's "
+             f"test views ECE(20 m) {evaluated['calibration']['within_20m']['ece']:.3f}.", "",
+             "| photo | localise stage | localise fix m | retrieval guess m | calibrated P(20 m) | "
+             "track stage (smoothed) | track smoothed m |", "|" + "---|" * 7]
+    for (_, row), (_, frame), error in zip(table.iterrows(), frames.iterrows(), smoothed):
+        fix = "-" if row["stage"] == "none" else f"{row['fix_error_m']:.1f}"
+        lines.append(f"| {Path(row['image']).name} | {row['stage']} | {fix} | "
+                     f"{row['error_m']:.1f} | {row['calibrated_p20m']:.3f} | "
+                     f"{frame['smoothed_stage']} | {error:.1f} |")
+    names = [Path(p).name for p in table["image"]]
+    twelve, six = np.isin(names, TWELVE), np.isin(names, SIX)
+    fixed = (table["stage"] != "none").to_numpy()
+    within = fixed & (table["fix_error_m"].to_numpy() < 5.0)
+    track_fixed = (frames["smoothed_stage"] != "none").to_numpy()
+    track_within = track_fixed & (smoothed < 5.0)
+    lines += ["", f"Of the 12 photos with a gallery location within 10 m (DJI_0024-0035): localise "
+              f"{int(within[twelve].sum())} fixes within 5 m, track {int(track_within[twelve].sum())} "
+              "(goal: 11).",
+              f"Of the 6 over the empty part of the map (DJI_0018-0023): fixes more than 20 m off: "
+              f"localise {int((fixed & ~(table['fix_error_m'].to_numpy() < 20))[six].sum())}, track "
+              f"{int((track_fixed & ~(smoothed < 20))[six].sum())} (goal: 0).", ""]
+    return lines
+
+
+def faulty_dataset(data: Path) -> Path:
+    """A copy of the region's dataset with its faulty-compass flights (cached)."""
+    from geotiles.flight import FlightConfig, fly
+
+    target = WORK / "banepa-xp" / "faults"
+    if (target / "index.gpkg").is_file():
+        return target
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.copytree(data, target)
+    region, spec = REGIONS["banepa-xp"], FLIGHTS["banepa-xp"]
+    _, ortho = region.inputs(WORK / "banepa-xp" / "inputs")
+    config = FlightConfig(pattern="lawnmower", **spec["common"],
+                          **{**spec["lawnmower"], "seed": 102}, **FAULTS)
+    report = fly(ortho, target, config, nodata=region.nodata, overwrite=True)
+    log(f"banepa-xp: {report.flights} faulty-compass flights, {report.frames} frames")
+    return target
+
+
+def holed_dataset(faulty: Path, sequence_ids: list[str]) -> Path:
+    """A copy of ``faulty`` whose map has a hole under each flight's middle frame: the
+    satellite tiles of every location within HOLE_RADIUS_M of it removed, and the frames
+    farther than one grid spacing from every location left flagged ``off_map`` (cached)."""
+    from geotiles.geodesy import grid_spacing_m, haversine_m
+    from geotiles.index import read_index, update_index
+    from geotiles.photos import nearest_locations
+
+    target = WORK / "banepa-xp" / "faults-holed"
+    if (target / "index.gpkg").is_file():
+        return target
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.copytree(faulty, target)
+    index = read_index(target)
+    frames = index.uav()
+    middles = [rows.sort_values("frame").iloc[len(rows) // 2]
+               for _, rows in frames[frames["sequence_id"].isin(sequence_ids)].groupby("sequence_id")]
+    locations = index.locations
+    holed = np.zeros(len(locations), bool)
+    for middle in middles:
+        holed |= haversine_m(locations["lon"], locations["lat"], middle["lon"],
+                             middle["lat"]) <= HOLE_RADIUS_M
+    gone = set(locations["location_id"][holed])
+    tiles = index.tiles
+    tiles = tiles[~((tiles["platform"] == "satellite") & tiles["location_id"].isin(gone))]
+    mapped = locations[~holed]
+    spacing = grid_spacing_m(locations["lon"].to_numpy(), locations["lat"].to_numpy())
+    uav = tiles["platform"] == "uav"
+    _, distance = nearest_locations(mapped, tiles.loc[uav, "lon"].to_numpy(),
+                                    tiles.loc[uav, "lat"].to_numpy())
+    tiles = tiles.assign(off_map=False)
+    tiles.loc[uav, "off_map"] = distance > spacing
+    update_index(target, tiles=tiles)
+    log(f"banepa-xp: a hole of {len(gone)} locations under each of {len(middles)} flights")
+    return target
+
+
+def track_runs(checkpoint: Path, data: Path, sequence_ids: list[str], calibration,
+               label: str, register: bool, prior=None) -> tuple[list[str], pd.DataFrame]:
+    """One table row per estimate of a tracking run of the flights ``sequence_ids``."""
+    from g2cl.deploy.engines import load_engine
+    from g2cl.position.flight_headings import PriorSettings
+    from g2cl.position.sequences import index_sequences
+    from g2cl.position.settings import RegisterConfig, TrackConfig
+    from g2cl.position.track import track_sequences
+    from g2cl.search.map import SearchMap
+    from geotiles.index import read_index
+
+    engine, index = load_engine(checkpoint), read_index(data)
+    config = TrackConfig(max_speed_m_s=FLIGHTS["banepa-xp"]["max_speed_m_s"])
+    with stopwatch() as run:
+        frames, metrics = track_sequences(
+            engine, SearchMap.from_index(engine, index), index_sequences(index, sequence_ids),
+            config, register=RegisterConfig() if register else None, calibration=calibration,
+            prior=prior or PriorSettings())
+    errors = {e: haversine(frames, e) for e in ("raw", "filtered", "smoothed")}
+    registered = frames["registered"].mean() if "registered" in frames else float("nan")
+    rows = []
+    for estimate in ("filtered", "smoothed"):
+        stage = frames[f"{estimate}_stage"]
+        fixed = (stage != "none").to_numpy()
+        error = errors[estimate]
+        line = (f"| {label} | {estimate} | {registered:.1%} | {np.median(error):.2f} | "
+                f"{(error < 5).mean():.1%} | {(error < 50).mean():.1%} | {fixed.mean():.1%} | "
+                f"{int((fixed & ~(error < 20)).sum())} |")
+        if "off_map" in frames:
+            holes = [metrics["stages"][s][estimate] for s in sequence_ids]
+            slowest = [h.get("slowest_recovery_frames") for h in holes]
+            line += (f" {sum(h.get('off_map_frames', 0) for h in holes)} | "
+                     f"{sum(h.get('off_map_fixes_beyond_20m', 0) for h in holes)} | "
+                     f"{'never' if None in slowest else max(s for s in slowest)} |")
+        rows.append(line)
+    log(f"banepa-xp: {label} in {run.wall_s:.0f} s")
+    return rows, frames
+
+
+def haversine(frames: pd.DataFrame, estimate: str) -> np.ndarray:
+    from geotiles.geodesy import haversine_m
+
+    return np.asarray(haversine_m(frames[f"{estimate}_lon"], frames[f"{estimate}_lat"],
+                                  frames["true_lon"], frames["true_lat"]))
+
+
+def heading_retrieval(checkpoint: Path, data: Path) -> list[str]:
+    """Recall@1 and ms per view of the test split's views under four heading priors, in one
+    run, after one warm-up."""
+    from g2cl.deploy.engines import load_engine
+    from g2cl.model.card import Selection
+    from g2cl.position.flight_headings import PriorSettings
+    from g2cl.position.localise import localise
+    from g2cl.search.map import SearchMap
+    from g2cl.search.queries import query_views
+    from geotiles.index import read_index
+
+    engine, index = load_engine(checkpoint), read_index(data)
+    search_map = SearchMap.from_index(engine, index)
+    views, _ = query_views(index, "test", Selection.of(engine.card))
+    images = [index.image_path(p) for p in views["image"]]
+    priors = {"true heading, k = 1": PriorSettings(flips=False),
+              "true heading and its flip, k = 2": PriorSettings(),
+              "--heading unknown, k = 4": PriorSettings(unknown=True, turns=4),
+              "--heading unknown, k = 8": PriorSettings(unknown=True, turns=8)}
+    localise(engine, search_map, images[:8], prior=PriorSettings(flips=False))  # warm-up
+    found = {}
+    for name, prior in priors.items():
+        with stopwatch() as run:
+            table, _ = localise(engine, search_map, images, prior=prior)
+        hit = (table["location_1"].to_numpy() == views["location_id"].to_numpy()).mean()
+        found[name] = (hit, 1000 * run.wall_s / len(images))
+    base = found["true heading, k = 1"][1]
+    lines = [f"Retrieval alone on the {len(images)} test views ({machine().header()}; the "
+             "map embedded beforehand, each view embedded at every bearing of its prior):", "",
+             "| heading prior | Recall@1 | ms per view | cost against k = 1 |", "|---|---|---|---|"]
+    lines += [f"| {name} | {hit:.3f} | {ms:.1f} | {ratio(ms, base):.2f}x |"
+              for name, (hit, ms) in found.items()]
+    gap = found["true heading, k = 1"][0] - found["--heading unknown, k = 4"][0]
+    lines += ["", f"Recall@1 lost to `--heading unknown` (k = 4): {100 * gap:.1f} points (goal: "
+              f"at most 5); k = 4 costs {ratio(found['--heading unknown, k = 4'][1], base):.2f}x "
+              "k = 1 (goal: at most 2.5x).", ""]
+    return lines
+
+
+def bench_banepa() -> list[str]:
+    data, checkpoint = region_model("banepa-xp")
+    evaluate_region(data, checkpoint, WORK / "banepa-xp" / "eval-faults")
+    from g2cl.search.calibration import read_calibration
+    from geotiles.index import read_index
+
+    calibration = read_calibration(WORK / "banepa-xp" / "eval-faults" / "calibration.json")
+    faulty = faulty_dataset(data)
+    uav = read_index(faulty).uav()
+    flights = sorted(s for s in uav["sequence_id"].unique() if s.startswith("lawnmower-s102:"))
+    holed = holed_dataset(faulty, flights)
+    header = ("| run | estimate | frames registered | median m | < 5 m | < 50 m | share given a "
+              "fix | fixes >= 20 m off |")
+    lines = ["## banepa-xp: flights whose compass lies", "",
+             f"{len(flights)} lawnmower flights over the test split (seed 102), compass offset "
+             f"{FAULTS['compass_offset_deg']:g} deg, noise {FAULTS['compass_noise_deg']:g} deg, "
+             "reversed on every second leg; errors against the simulator's truth; "
+             f"calibration: {calibration.fitted_on}.", "", header, "|" + "---|" * 8]
+    for label, register in (("retrieval only", False), ("--register", True)):
+        lines += track_runs(checkpoint, faulty, flights, calibration, label, register)[0]
+    lines += ["", "## banepa-xp: the same flights over a map with holes", "",
+              f"The satellite tiles of every location within {HOLE_RADIUS_M:g} m of each flight's "
+              "middle frame removed; frames farther than one grid spacing from every remaining "
+              "location are over a hole.", "",
+              header + " frames over a hole | of them fixes >= 20 m off | slowest recovery, "
+              "frames |", "|" + "---|" * 11]
+    lines += track_runs(checkpoint, holed, flights, calibration, "--register", True)[0]
+    lines += ["", *heading_retrieval(checkpoint, data)]
+    return lines
+
+
+def bench_calibration(names=("banepa-xp", "zanzibar-xp", "naip-xt")) -> list[str]:
+    lines = ["## Calibration: fitted on each region's buffer views, tested on its test views", "",
+             "| region | fitted views | test views | ECE 5 m | ECE 20 m | confident | confident "
+             ">= 20 m off |", "|" + "---|" * 7]
+    for name in names:
+        data, checkpoint = region_model(name)
+        block = evaluate_region(data, checkpoint, WORK / name / "eval-faults")["calibration"]
+        share = block["confident_beyond_20m_share"]
+        lines.append(f"| {name} | {block['fitted_views']} | {block['views']} | "
+                     f"{block['within_5m']['ece']:.3f} | {block['within_20m']['ece']:.3f} | "
+                     f"{block['confident_share']:.1%} | {block['confident_beyond_20m']} "
+                     f"({'-' if share is None else f'{share:.1%}'}) |")
+    return lines + ["", f"Rule: {block['rule']}.", ""]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated: {PARTS}")
+    args = parser.parse_args(argv)
+    parts = [p for p in args.parts.split(",") if p]
+    unknown = sorted(set(parts) - set(PARTS))
+    if unknown:
+        parser.error(f"unknown part(s) {', '.join(unknown)}; choose from {', '.join(PARTS)}")
+    runs = {"brighton": bench_brighton, "banepa-xp": bench_banepa,
+            "calibration": bench_calibration}
+    lines = ["# Real-flight faults: a lying compass, map holes, and \"none\" as an answer", "",
+             f"Command: `python -m benchmarks.bench_faults --parts {','.join(parts)}`; "
+             f"{machine().header()}.", ""]
+    for part in parts:
+        lines += runs[part]()
+    RESULTS.mkdir(exist_ok=True)
+    write_text_atomic(RESULTS / "faults.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

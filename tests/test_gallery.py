@@ -16,6 +16,7 @@ from pyproj import Geod
 from g2cl.cli import main
 from g2cl.model.card import ModelCard
 from g2cl.search.approximate import build_faiss, recall_at_1, rescore
+from g2cl.search.calibration import read_calibration
 from g2cl.search.gallery import EMBEDDINGS, META, read_gallery
 from g2cl.search.map import SearchMap
 from g2cl.search.retrieval import search
@@ -37,9 +38,16 @@ def invoke(args):
 def test_gallery_then_localise_ranks_as_evaluate(tmp_path, checkpoint, one_thread):  # noqa: F811
     dataset = write_dataset(tmp_path / "data")
     gallery = tmp_path / "gallery"
+    # A calibration sure of every retrieval, kept in the gallery: each image then has a fix.
+    from g2cl.search.calibration import Calibration, Platt, write_calibration
+
+    sure = tmp_path / "sure.json"
+    write_calibration(Calibration({5.0: Platt(0.0, 10.0), 20.0: Platt(0.0, 10.0)}, "by hand", 0),
+                      sure)
     built = invoke(["gallery", "build", "--checkpoint", str(checkpoint), "--index", str(dataset),
-                    "--out", str(gallery), "-q"])
+                    "--calibration", str(sure), "--out", str(gallery), "-q"])
     assert built.output == ""
+    assert read_gallery(gallery).calibration == read_calibration(sure)
     meta = json.loads((gallery / META).read_text())
     card = meta["model_card"]
     assert card["checkpoint_sha256"] == hashlib.sha256(checkpoint.read_bytes()).hexdigest()
@@ -64,19 +72,12 @@ def test_gallery_then_localise_ranks_as_evaluate(tmp_path, checkpoint, one_threa
     first = rankings[rankings["rank"] == 1].set_index("query_id")
 
     images = [str(dataset / name) for name in QUERIES]
-    # A calibration sure of every retrieval, so that each image has a fix to write.
-    from g2cl.search.calibration import Calibration, Platt, write_calibration
-
-    sure = tmp_path / "sure.json"
-    write_calibration(Calibration({5.0: Platt(0.0, 10.0), 20.0: Platt(0.0, 10.0)}, "by hand", 0),
-                      sure)
     fixes = {}
     for engine, suffix in (("torch", ".csv"), ("onnx", ".csv"), ("torch", ".geojson"),
                            ("torch", ".gpx"), ("torch", ".gpkg")):
         out = tmp_path / f"fixes-{engine}{suffix}"
         invoke(["localise", *images, "--checkpoint", str(checkpoint), "--gallery", str(gallery),
-                "--engine", engine, "--unrotated", "--calibration", str(sure), "--out", str(out),
-                "-q"])
+                "--engine", engine, "--unrotated", "--out", str(out), "-q"])
         fixes[engine, suffix] = out
     table = pd.read_csv(fixes["torch", ".csv"])
     tiles = pd.read_csv(gallery / "tiles.csv").set_index("tile_id")
@@ -104,6 +105,12 @@ def test_gallery_then_localise_ranks_as_evaluate(tmp_path, checkpoint, one_threa
             assert back["desc"].str.startswith("retrieval fix, confidence").all()
         else:
             assert back["top1_tile_id"].tolist() == table["top1_tile_id"].tolist()
+    # A damaged calibration in gallery.json is refused on read, naming the file.
+    meta = json.loads((gallery / META).read_text())
+    meta["calibration"]["curves"]["within_20m"]["a"] = float("nan")
+    (gallery / META).write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="gallery.json: calibration: curve within_20m"):
+        read_gallery(gallery)
 
 
 @pytest.mark.slow

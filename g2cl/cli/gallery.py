@@ -25,21 +25,24 @@ def gallery() -> None:
 @click.option("--faiss", "faiss_kind", type=click.Choice(["ivfpq", "hnsw"]), default=None,
               help="Also build an approximate faiss index (for galleries of millions of tiles); "
                    "its Recall@1 against exact search is measured and printed.")
+@opts.calibration_option
 @opts.tiles_options
 @opts.run_options
 def build(model: Path, index_dir: Path, out_dir: Path, float16: bool, faiss_kind: str | None,
-          engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
+          calibration_file: Path | None, engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
           image_size: int | None, batch_size: int, device: str, overwrite: bool,
           quiet: bool) -> None:
     """Embed every satellite tile of --index with the encoder of --checkpoint into --out.
 
     The gallery holds the embeddings, each tile's lon/lat, footprint, scale and epoch, and the
     model's card (with the checkpoint's sha256: it is refused with another model) and where the
-    model's file is, so localise --gallery finds it; with --faiss, also a faiss index.
+    model's file is, so localise --gallery finds it; with --faiss, also a faiss index; with
+    --calibration, the model's calibration, which localise and track --gallery then use.
     """
     from geotiles.outputs import check_destination
 
-    inputs = [index_dir, model]
+    calibration = opts.read_calibration_option(calibration_file)
+    inputs = [p for p in (index_dir, model, calibration_file) if p]
     check_destination(out_dir, inputs, overwrite=overwrite,  # before minutes of embedding
                       command="g2cl gallery build")
     from geotiles.index import read_index
@@ -51,7 +54,7 @@ def build(model: Path, index_dir: Path, out_dir: Path, float16: bool, faiss_kind
     meta = build_gallery(engine, index, out_dir, selection=opts.selection_of(engine.card, setting),
                          splits=gallery_splits, float16=float16, faiss_kind=faiss_kind,
                          batch_size=batch_size, overwrite=overwrite, inputs=inputs,
-                         progress=options.show_progress(quiet))
+                         calibration=calibration, progress=options.show_progress(quiet))
     if not quiet:
         card = meta["model_card"]
         line = (f"{meta['count']} tiles, {card['embed_dim']}-D {meta['dtype']}, "

@@ -91,6 +91,7 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
                                   gallery_splits, image_size, batch_size, quiet,
                                   register=registration is not None,
                                   check=opts.calibration_check(calibration, calibration_file))
+    calibration = calibration or opts.gallery_calibration(search_map)
     table, warnings = run_localise(
         engine, search_map, paths, headings=given, heading_sigmas=sigmas,
         prior=opts.prior_settings(headings, heading_sigma, flips, turns),

@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from ..model.card import ModelCard, Selection
     from ..position.flight_headings import PriorSettings
     from ..search.calibration import Calibration
+    from ..search.map import SearchMap
 
 # Images per forward pass: past this a batch of 2048 px inputs would not fit any GPU.
 MAX_BATCH_SIZE = 4096
@@ -124,8 +125,8 @@ calibration_option = click.option(
     "--calibration", "calibration_file", type=click.Path(dir_okay=False, path_type=Path),
     default=None, metavar="JSON",
     help="The model's calibration (calibration.json of a g2cl evaluate of it): a retrieval "
-         "it calls confident is a fix; without it only registered images get one, the others "
-         "stage none.")
+         "it calls confident is a fix; without it (and none in --gallery) only registered "
+         "images get one, the others stage none.")
 
 
 def read_calibration_option(path: Path | None) -> Calibration | None:
@@ -144,6 +145,11 @@ def calibration_check(calibration: Calibration | None,
     if calibration is None:
         return None
     return lambda engine: calibration.check_model(engine.card.checkpoint_sha256, path)
+
+
+def gallery_calibration(search_map: SearchMap) -> Calibration | None:
+    """The calibration a map's gallery holds (None: no gallery, or none in it)."""
+    return None if search_map.gallery is None else search_map.gallery.calibration
 
 
 def index_option(required: bool = True,

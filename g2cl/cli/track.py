@@ -104,6 +104,7 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
                                   check=check)
     if sequences is None:
         sequences = index_sequences(search_map.index, sequence_ids)
+    calibration = calibration or opts.gallery_calibration(search_map)
     frames, metrics = track_sequences(
         engine, search_map, sequences, config, start=start, register=registration,
         register_sigma_m=register_sigma, batch_size=batch_size, unrotated=unrotated, prior=prior,

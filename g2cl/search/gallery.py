@@ -15,7 +15,9 @@ Folder layout (built in a staging folder and published whole, :func:`geotiles.ou
   damaged file is refused), the lon/lat extent of the footprints and, with faiss, its
   parameters and the Recall@1 against exact search measured when it was built; the sha256 of
   the model file that embedded it and the digest of its tiles in the index
-  (:mod:`g2cl.search.gallery_checks`: what these protect against, and what not).
+  (:mod:`g2cl.search.gallery_checks`: what these protect against, and what not); with
+  ``calibration``, the model's calibration (:mod:`g2cl.search.calibration`), which localise
+  and track with the gallery use unless given another.
 
 A gallery is searched as a :class:`g2cl.search.map.SearchMap` (``SearchMap.from_gallery``).
 """
@@ -44,6 +46,7 @@ from .approximate import (
     build_faiss,
     recall_at_1,
 )
+from .calibration import Calibration
 from .gallery_checks import (
     EMBEDDINGS,
     FAISS_FILE,
@@ -83,6 +86,12 @@ class Gallery:
     faiss_index: faiss.Index | None = None
 
     @property
+    def calibration(self) -> Calibration | None:
+        """The model's calibration the gallery was built with (``--calibration``), or None."""
+        values = self.meta.get("calibration")
+        return None if values is None else Calibration.from_dict(values, self.folder / META)
+
+    @property
     def model(self) -> Path | None:
         """Where the model that embedded the gallery was when it was built (None: not known)."""
         return None if self.meta.get("model") is None else Path(self.meta["model"])
@@ -120,12 +129,15 @@ def build_gallery(engine: Embedder, index: Index, out: str | os.PathLike, *,
                   selection: Selection | None = None, splits: Collection[str] | None = None,
                   float16: bool = False, faiss_kind: str | None = None, batch_size: int = 64,
                   overwrite: bool = False, inputs: Iterable[str | os.PathLike] = (),
-                  progress: bool = False) -> dict:
+                  calibration: Calibration | None = None, progress: bool = False) -> dict:
     """Embed the satellite tiles of ``index`` (as :func:`g2cl.search.queries.gallery_tiles`
     picks them; ``selection`` by default the model's, from its card) with ``engine`` and write
-    the gallery folder ``out``; returns its gallery.json."""
+    the gallery folder ``out``; returns its gallery.json. ``calibration``: the model's
+    (:mod:`g2cl.search.calibration`), kept in gallery.json for whoever localises with it."""
     # Before minutes of embedding.
     check_destination(out, inputs, overwrite=overwrite, command="g2cl gallery build")
+    if calibration is not None:
+        calibration.check_model(engine.card.checkpoint_sha256, out)
     if faiss_kind is not None and faiss_kind not in FAISS_KINDS:
         raise InputError(None, f"faiss index {faiss_kind!r} is not one of {', '.join(FAISS_KINDS)}")
     selection = engine.card.selection if selection is None else selection
@@ -146,6 +158,7 @@ def build_gallery(engine: Embedder, index: Index, out: str | os.PathLike, *,
         "index_digest": tiles_digest(embedded.tiles),
         "model_sha256": model_sha256(engine),
         "faiss": None,
+        **({} if calibration is None else {"calibration": calibration.to_dict()}),
     }
     faiss_index = None
     if faiss_kind is not None:
@@ -227,4 +240,6 @@ def read_gallery(folder: str | os.PathLike) -> Gallery:
         if (faiss_index.ntotal, faiss_index.d) != (count, dim):
             raise InputError(folder / FAISS_FILE, f"indexes {faiss_index.ntotal} vectors of "
                                                   f"{faiss_index.d}, the gallery {count} of {dim}")
-    return Gallery(folder, meta, card, tiles, embeddings, faiss_index)
+    gallery = Gallery(folder, meta, card, tiles, embeddings, faiss_index)
+    _ = gallery.calibration  # checked now: a damaged one is refused on read, not on first use
+    return gallery

@@ -9,7 +9,7 @@
   buffer views), then the 18 real photos localised (``--register --calibration``) and tracked
   (``track --register --calibration``) against their EXIF GPS, per photo.
 - ``banepa-xp``: the region's row-8 model (``bench_track``'s), then in a copy of its dataset
-  lawnmower flights over the test split (the region's surveys, seed 102) whose compass lies:
+  lawnmower flights over the test split (the region's surveys, seed 103) whose compass lies:
   offset 25 deg, noise 15 deg, reversed on every second leg. Tracked retrieval only and with
   registration. Then the same flights over a map with holes: the satellite tiles of every
   location within 25 m of each flight's middle frame removed (the frames there keep their true
@@ -43,6 +43,9 @@ from .regions import REGIONS, SHARED_DATA
 from .tracking import FLIGHTS, RESULTS, WORK, log, region_model
 
 FAULTS = dict(compass_offset_deg=25.0, compass_noise_deg=15.0, compass_flip_every=2)
+# The flights the registration candidates of a doubted bearing and the heading carry's rounds
+# and ties were settled on (seed 102), and those the results are measured on (seed 103).
+DESIGN_SEED, SEED = 102, 103
 HOLE_RADIUS_M = 25.0
 TWELVE = [f"DJI_00{k}.JPG" for k in range(24, 36)]  # a gallery location within 10 m of each
 SIX = [f"DJI_00{k}.JPG" for k in range(18, 24)]  # over the empty part of the map
@@ -111,11 +114,11 @@ def bench_brighton() -> list[str]:
     return lines
 
 
-def faulty_dataset(data: Path) -> Path:
-    """A copy of the region's dataset with its faulty-compass flights (cached)."""
+def faulty_dataset(data: Path, seed: int = SEED) -> Path:
+    """A copy of the region's dataset with its faulty-compass flights of ``seed`` (cached)."""
     from geotiles.flight import FlightConfig, fly
 
-    target = WORK / "banepa-xp" / "faults"
+    target = WORK / "banepa-xp" / f"faults-s{seed}"
     if (target / "index.gpkg").is_file():
         return target
     shutil.rmtree(target, ignore_errors=True)
@@ -123,7 +126,7 @@ def faulty_dataset(data: Path) -> Path:
     region, spec = REGIONS["banepa-xp"], FLIGHTS["banepa-xp"]
     _, ortho = region.inputs(WORK / "banepa-xp" / "inputs")
     config = FlightConfig(pattern="lawnmower", **spec["common"],
-                          **{**spec["lawnmower"], "seed": 102}, **FAULTS)
+                          **{**spec["lawnmower"], "seed": seed}, **FAULTS)
     report = fly(ortho, target, config, nodata=region.nodata, overwrite=True)
     log(f"banepa-xp: {report.flights} faulty-compass flights, {report.frames} frames")
     return target
@@ -137,7 +140,7 @@ def holed_dataset(faulty: Path, sequence_ids: list[str]) -> Path:
     from geotiles.index import read_index, update_index
     from geotiles.photos import nearest_locations
 
-    target = WORK / "banepa-xp" / "faults-holed"
+    target = faulty.with_name(faulty.name + "-holed")
     if (target / "index.gpkg").is_file():
         return target
     shutil.rmtree(target, ignore_errors=True)
@@ -162,7 +165,7 @@ def holed_dataset(faulty: Path, sequence_ids: list[str]) -> Path:
     tiles = tiles.assign(off_map=False)
     tiles.loc[uav, "off_map"] = distance > spacing
     update_index(target, tiles=tiles)
-    log(f"banepa-xp: a hole of {len(gone)} locations under each of {len(middles)} flights")
+    log(f"banepa-xp: holes of {len(gone)} locations in all under {len(middles)} flights")
     return target
 
 
@@ -260,12 +263,14 @@ def bench_banepa() -> list[str]:
     calibration = read_calibration(WORK / "banepa-xp" / "eval-faults" / "calibration.json")
     faulty = faulty_dataset(data)
     uav = read_index(faulty).uav()
-    flights = sorted(s for s in uav["sequence_id"].unique() if s.startswith("lawnmower-s102:"))
+    flights = sorted(s for s in uav["sequence_id"].unique() if s.startswith(f"lawnmower-s{SEED}:"))
     holed = holed_dataset(faulty, flights)
     header = ("| run | estimate | frames registered | median m | < 5 m | < 50 m | share given a "
               "fix | fixes >= 20 m off |")
     lines = ["## banepa-xp: flights whose compass lies", "",
-             f"{len(flights)} lawnmower flights over the test split (seed 102), compass offset "
+             f"{len(flights)} lawnmower flights over the test split (seed {SEED}; the "
+             f"registration candidates of a doubted bearing and the heading carry's rounds and "
+             f"ties were settled on seed {DESIGN_SEED}'s), compass offset "
              f"{FAULTS['compass_offset_deg']:g} deg, noise {FAULTS['compass_noise_deg']:g} deg, "
              "reversed on every second leg; errors against the simulator's truth; "
              f"calibration: {calibration.fitted_on}.", "", header, "|" + "---|" * 8]

@@ -124,3 +124,38 @@ def test_headings_csv_names_images_by_path_or_name(tmp_path):
         tmp_path / "neg.csv", index=False)
     with pytest.raises(InputError, match="heading_sigma_deg has -3 on line 2, outside"):
         headings_csv(tmp_path / "neg.csv", images)
+
+
+def test_registration_candidates_include_a_doubted_bearings_own_best_tiles():
+    """Bearing 1 (a reversed compass) is penalised: its best tiles lose the merged top-k to
+    bearing 0's, but still come after them, ceil(k / 2) of them, without repeats."""
+    from g2cl.search.rotations import candidate_rows
+    from g2cl.search.topk import SearchResult
+
+    scores = np.array([[0.9, 0.8, 0.7, 0.6, 0.5, 0.1, 0.1, 0.1],   # bearing 0, over 8 tiles
+                       [0.1, 0.1, 0.1, 0.1, 0.2, 0.85, 0.84, 0.83]])  # bearing 1
+
+    def search(queries, k):  # queries: (1, D) holding which bearing they are
+        row = scores[int(queries[0, 0])]
+        order = np.argsort(-row, kind="stable")[:k]
+        return SearchResult(order[None, :], row[order][None, :].astype(np.float32))
+
+    features = np.array([[[0.0], [1.0]]], np.float32)
+    bias = np.array([[0.0, -0.2]])
+    rows = candidate_rows(search, features, 3, bias)
+    # Merged with the penalty: 0.9, 0.8, 0.7 (bearing 1's 0.85 - 0.2 = 0.65 loses); then
+    # bearing 1's own top 2: tiles 5 and 6.
+    assert rows.tolist() == [[0, 1, 2, 5, 6]]
+    assert candidate_rows(search, features, 3, np.zeros((1, 2))).tolist() == [[0, 5, 6]]
+
+
+def test_a_frame_between_two_registered_frames_is_carried_from_either_side():
+    turned = np.array([90.0, 90.0, 0.0, 0.0, 0.0])
+    measured = np.array([91.0, np.nan, np.nan, np.nan, 2.0])
+    registered = np.array([True, False, False, False, True])
+    earlier = carried_headings(turned, measured, registered)
+    later = carried_headings(turned, measured, registered, later=True)
+    # Frames 1 and 3 have one nearest registered frame; frame 2 is two from each: the earlier
+    # one's heading turned as the compass turned (90 deg), or with later the later one's.
+    assert earlier[[1, 3]] == pytest.approx([91.0, 2.0]) and later[[1, 3]] == pytest.approx([91.0, 2.0])
+    assert earlier[2] == pytest.approx(91.0 - 90.0) and later[2] == pytest.approx(2.0)

@@ -30,7 +30,7 @@ if TYPE_CHECKING:
 # the leg around a registered frame, where a reversed compass is reversed alike.
 CARRY_FRAMES = 3
 # Rounds of carrying: a frame registered by the carry carries its heading further.
-CARRY_ROUNDS = 3
+CARRY_ROUNDS = 8
 # Below this change of compass between two frames the vehicle is taken to fly straight (the
 # change is the compass's noise); at or above it, to turn by that much (a survey's turn onto
 # the cross-over is 90 deg).
@@ -93,20 +93,25 @@ def hypothesis_similarities(features: np.ndarray, bias: np.ndarray,
 
 
 def ranked_rows(features: np.ndarray, bias: np.ndarray, search_map: SearchMap, k: int,
-                device: str | None) -> np.ndarray:
-    """(F, k) gallery rows of each frame, best bearing first (exact search)."""
-    from ..search.rotations import search_hypotheses
+                device: str | None, *, near: tuple[float, float] | None = None,
+                radius_m: float | None = None) -> np.ndarray:
+    """(F, C) gallery rows each frame is registered against (exact search, within ``radius_m``
+    of ``near`` if given): :func:`g2cl.search.rotations.candidate_rows`."""
+    from ..search.rotations import candidate_rows
 
     def exact(queries, depth):
-        return search_map.search(queries, depth, use_faiss=False, device=device)
+        return search_map.search(queries, depth, near=near, radius_m=radius_m, use_faiss=False,
+                                 device=device)
 
-    return search_hypotheses(exact, features, k, bias)[0].indices
+    return candidate_rows(exact, features, k, bias)
 
 
 def carried_headings(turned_by: np.ndarray, corrected: np.ndarray, registered: np.ndarray,
-                     reach: int = CARRY_FRAMES, *, flips: bool = True) -> np.ndarray:
+                     reach: int = CARRY_FRAMES, *, flips: bool = True,
+                     later: bool = False) -> np.ndarray:
     """Per frame that did not register, the heading its nearest registered frame within
-    ``reach`` frames measured (the earlier one on a tie), turned by as much as the compass
+    ``reach`` frames measured (on a tie the earlier one, or with ``later`` the later one: a
+    frame between two legs may belong to either), turned by as much as the compass
     turned between the two where that is a turn (:data:`TURN_DEG` or more; with ``flips`` a
     reversal of the compass alone is not one); NaN for the other frames. ``turned_by``: each
     frame's prior heading (NaN: none; the neighbour's heading is then carried as it is)."""
@@ -121,7 +126,8 @@ def carried_headings(turned_by: np.ndarray, corrected: np.ndarray, registered: n
         gaps = np.abs(done - frame)
         if gaps.min() > reach:
             continue
-        nearest = done[np.argmin(gaps)]  # argmin takes the first, i.e. the earlier, on a tie
+        # argmin takes the first, i.e. the earlier, on a tie; reversed, the later.
+        nearest = done[len(done) - 1 - np.argmin(gaps[::-1])] if later else done[np.argmin(gaps)]
         turn = float(wrap_deg(turned_by[frame] - turned_by[nearest]))
         if not np.isfinite(turn):
             turn = 0.0

@@ -24,7 +24,7 @@ from ..search.map import SearchMap
 from ..search.positions import CONFIDENCE_K, estimates, position_errors
 from ..search.retrieval import search
 from ..search.rotations import search_hypotheses
-from .flight_headings import PriorSettings, hypothesis_features
+from .flight_headings import PriorSettings, hypothesis_features, ranked_rows
 from .photos import check_image_paths, extent_warnings, photo_poses, photo_times, query_headings, with_photo_columns
 
 if TYPE_CHECKING:
@@ -97,8 +97,8 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
     features, bias = hypothesis_features(engine, image_paths, priors, batch_size=batch_size,
                                          progress=progress)
 
-    def top(queries, k, faiss=use_faiss):
-        return search_map.search(queries, k, near=near, radius_m=radius_m, use_faiss=faiss,
+    def top(queries, k):
+        return search_map.search(queries, k, near=near, radius_m=radius_m, use_faiss=use_faiss,
                                  device=engine.device)
 
     found, best = search_hypotheses(top, features, max(top_k, refine_k, confidence_k), bias)
@@ -108,9 +108,9 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
                                photo_times(image_paths))
     _heading_columns(table, priors, best)
     if register is not None:
-        exact = search_hypotheses(lambda q, k: top(q, k, faiss=False), features, register.k, bias)
-        _register(table, image_paths, priors, exact[0].indices, search_map, register,
-                  progress=progress)
+        ranked = ranked_rows(features, bias, search_map, register.k, engine.device, near=near,
+                             radius_m=radius_m)
+        _register(table, image_paths, priors, ranked, search_map, register, progress=progress)
     warnings += _fix_columns(table, calibration, poses[:, :2])
     return table, warnings
 
@@ -181,7 +181,7 @@ def _register(table, image_paths, priors, ranked, search_map: SearchMap, config,
     gallery = search_map.tiles
     registered = register_queries(photo_views(image_paths, priors.turned_by()),
                                   TileCache(search_map.index, gallery, config), ranked,
-                                  priors=priors, progress=progress)
+                                  priors=priors, depth=ranked.shape[1], progress=progress)
     ok = registered["registered"].to_numpy(bool)
     winner = registered["tile_row"].to_numpy()
     table["registered"] = ok

@@ -101,7 +101,8 @@ def register_sequence(sequence: Sequence, search_map: SearchMap, tiles: TileCach
         views = photo_views(sequence.images, sequence.heading_deg)
     views["heading_deg"] = priors.turned_by()  # the prior, never the index's true heading
     ranked = ranked_rows(features, bias, search_map, tiles.config.k, device)
-    found = register_queries(views, tiles, ranked, priors=priors, progress=progress)
+    found = register_queries(views, tiles, ranked, priors=priors, depth=ranked.shape[1],
+                             progress=progress)
     ok = found["registered"].to_numpy(bool)
     table = pd.DataFrame({
         "registered": ok,
@@ -256,13 +257,18 @@ def _carry_headings(engine, search_map, tiles, sequence, priors, similarities, f
 
     tried = np.full(len(registration), np.nan)
     registration["heading_carried"] = False
-    for _ in range(CARRY_ROUNDS):  # a frame registered by the carry may carry further
+    idle = 0
+    for round_number in range(CARRY_ROUNDS):  # a frame registered by the carry may carry further
         carried = carried_headings(priors.turned_by(), registration["registered_heading_deg"],
-                                   registration["registered"], flips=priors.flips)
+                                   registration["registered"], flips=priors.flips,
+                                   later=bool(round_number % 2))  # ties: each side in turn
         fresh = np.isfinite(carried) & ~(np.abs(wrap_deg(carried - tried)) < 1.0)
         rows = np.flatnonzero(fresh)
-        if not len(rows):
+        idle = idle + 1 if not len(rows) else 0
+        if idle == 2:  # neither side has a heading left to try
             return
+        if not len(rows):
+            continue
         tried[rows] = carried[rows]
         registration.loc[registration.index[rows], "heading_carried"] = True
         _register_again(engine, search_map, tiles, sequence, priors, rows, carried[rows],

@@ -170,9 +170,10 @@ TIMING_COLUMNS = ("ms_view", "ms_view_features", "ms_tile_features", "ms_match")
 
 
 def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, *,
-                     priors: HeadingPriors | None = None,
+                     priors: HeadingPriors | None = None, depth: int | None = None,
                      progress: bool = False) -> pd.DataFrame:
-    """Register each view against the first ``config.k`` gallery rows of its ranking.
+    """Register each view against the first ``depth`` (default ``config.k``) gallery rows of
+    its ranking (-1: no row; :func:`g2cl.search.rotations.candidate_rows`).
 
     ``views``: a table with :data:`VIEW_COLUMNS` (``image`` a path; NaN where unknown: no
     heading means the view is used as it is, no altitude or GSD means no scale prior);
@@ -191,7 +192,8 @@ def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, 
     for number, (view, rows) in enumerate(tqdm(
             zip(views.itertuples(index=False), np.asarray(ranked)), total=len(views),
             disable=not progress, desc="registering")):
-        rows = rows[: config.k]
+        rows = rows[: depth or config.k]
+        rows = rows[rows >= 0]
         heading = _number(view.heading_deg)
         result, times = _register_one(view, heading, rows, tiles,
                                       _rotation_check(np.isfinite(heading), priors, number, config))

@@ -84,6 +84,31 @@ def search_hypotheses(search: Callable[[np.ndarray, int], SearchResult], feature
     return SearchResult(out_indices, out_scores), best
 
 
+def candidate_rows(search: Callable[[np.ndarray, int], SearchResult], features: np.ndarray,
+                   k: int, bias: np.ndarray | None = None) -> np.ndarray:
+    """(Q, C) gallery rows to register each query against, -1 where a row has fewer: its top
+    ``k`` by the best bearing (:func:`search_hypotheses`), then the top ``ceil(k / 2)`` of each
+    bearing its prior doubts (a bias below the query's best: a reversed compass) that are not
+    among them. Registration decides the heading, so a doubted bearing still proposes its own
+    best tiles rather than only those that beat the prior's penalty."""
+    merged, _ = search_hypotheses(search, features, k, bias)
+    if features.shape[1] == 1 or bias is None:
+        return merged.indices
+    bias = np.asarray(bias)
+    doubted = bias < bias.max(axis=1, keepdims=True)
+    extra = -(-k // 2)
+    found = {r: search(np.ascontiguousarray(features[:, r]), extra).indices
+             for r in range(features.shape[1]) if doubted[:, r].any()}
+    out = np.full((len(features), k + extra * len(found)), -1, np.int64)
+    for q in range(len(features)):
+        rows = list(merged.indices[q])
+        for r, top in found.items():
+            if doubted[q, r]:
+                rows += [row for row in top[q] if row not in rows]
+        out[q, :len(rows)] = rows
+    return out
+
+
 def best_over_hypotheses(similarities: Callable[[np.ndarray], np.ndarray],
                          features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Elementwise best of ``similarities(features[:, r])`` ((Q, N) scores) over the bearings

@@ -132,48 +132,46 @@ def faulty_dataset(data: Path, seed: int = SEED) -> Path:
     return target
 
 
-def holed_dataset(faulty: Path, sequence_ids: list[str]) -> Path:
-    """A copy of ``faulty`` whose map has a hole under each flight's middle frame: the
-    satellite tiles of every location within HOLE_RADIUS_M of it removed, and the frames
-    farther than one grid spacing from every location left flagged ``off_map`` (cached)."""
+def holed_dataset(faulty: Path, sequence_id: str) -> Path:
+    """A copy of ``faulty`` whose map has a hole under the middle frame of flight
+    ``sequence_id``: the satellite tiles of every location within HOLE_RADIUS_M of it removed,
+    and the frames farther than one grid spacing from every remaining location flagged
+    ``off_map`` (cached). One flight's hole at a time: a hole under one flight must not fall
+    on another's start."""
     from geotiles.geodesy import grid_spacing_m, haversine_m
     from geotiles.index import read_index, update_index
     from geotiles.photos import nearest_locations
 
-    target = faulty.with_name(faulty.name + "-holed")
+    target = faulty.with_name(f"{faulty.name}-hole-{sequence_id.rsplit(':', 1)[-1]}")
     if (target / "index.gpkg").is_file():
         return target
     shutil.rmtree(target, ignore_errors=True)
     shutil.copytree(faulty, target)
     index = read_index(target)
     frames = index.uav()
-    middles = [rows.sort_values("frame").iloc[len(rows) // 2]
-               for _, rows in frames[frames["sequence_id"].isin(sequence_ids)].groupby("sequence_id")]
+    rows = frames[frames["sequence_id"] == sequence_id].sort_values("frame")
+    middle = rows.iloc[len(rows) // 2]
     locations = index.locations
-    holed = np.zeros(len(locations), bool)
-    for middle in middles:
-        holed |= haversine_m(locations["lon"], locations["lat"], middle["lon"],
-                             middle["lat"]) <= HOLE_RADIUS_M
+    holed = np.asarray(haversine_m(locations["lon"], locations["lat"], middle["lon"],
+                                   middle["lat"]) <= HOLE_RADIUS_M)
     gone = set(locations["location_id"][holed])
     tiles = index.tiles
     tiles = tiles[~((tiles["platform"] == "satellite") & tiles["location_id"].isin(gone))]
-    mapped = locations[~holed]
     spacing = grid_spacing_m(locations["lon"].to_numpy(), locations["lat"].to_numpy())
     uav = tiles["platform"] == "uav"
-    _, distance = nearest_locations(mapped, tiles.loc[uav, "lon"].to_numpy(),
+    _, distance = nearest_locations(locations[~holed], tiles.loc[uav, "lon"].to_numpy(),
                                     tiles.loc[uav, "lat"].to_numpy())
     tiles = tiles.assign(off_map=False)
     tiles.loc[uav, "off_map"] = distance > spacing
     update_index(target, tiles=tiles)
-    log(f"banepa-xp: holes of {len(gone)} locations in all under {len(middles)} flights")
+    log(f"banepa-xp: a hole of {len(gone)} locations under {sequence_id}")
     return target
 
 
-def track_runs(checkpoint: Path, data: Path, sequence_ids: list[str], calibration,
-               label: str, register: bool, prior=None) -> tuple[list[str], pd.DataFrame]:
-    """One table row per estimate of a tracking run of the flights ``sequence_ids``."""
+def run_track(checkpoint: Path, data: Path, sequence_ids: list[str], calibration,
+              register: bool) -> tuple[pd.DataFrame, dict]:
+    """(frames, metrics) of ``g2cl track`` of the flights ``sequence_ids``."""
     from g2cl.deploy.engines import load_engine
-    from g2cl.position.flight_headings import PriorSettings
     from g2cl.position.sequences import index_sequences
     from g2cl.position.settings import RegisterConfig, TrackConfig
     from g2cl.position.track import track_sequences
@@ -182,30 +180,32 @@ def track_runs(checkpoint: Path, data: Path, sequence_ids: list[str], calibratio
 
     engine, index = load_engine(checkpoint), read_index(data)
     config = TrackConfig(max_speed_m_s=FLIGHTS["banepa-xp"]["max_speed_m_s"])
-    with stopwatch() as run:
-        frames, metrics = track_sequences(
-            engine, SearchMap.from_index(engine, index), index_sequences(index, sequence_ids),
-            config, register=RegisterConfig() if register else None, calibration=calibration,
-            prior=prior or PriorSettings())
-    errors = {e: haversine(frames, e) for e in ("raw", "filtered", "smoothed")}
+    return track_sequences(engine, SearchMap.from_index(engine, index),
+                           index_sequences(index, sequence_ids), config,
+                           register=RegisterConfig() if register else None,
+                           calibration=calibration)
+
+
+def track_rows(label: str, frames: pd.DataFrame, stages: dict) -> list[str]:
+    """One table row per estimate of a tracking run (``stages``: metrics.json's, per flight)."""
     registered = frames["registered"].mean() if "registered" in frames else float("nan")
     rows = []
     for estimate in ("filtered", "smoothed"):
-        stage = frames[f"{estimate}_stage"]
-        fixed = (stage != "none").to_numpy()
-        error = errors[estimate]
+        fixed = (frames[f"{estimate}_stage"] != "none").to_numpy()
+        error = haversine(frames, estimate)
         line = (f"| {label} | {estimate} | {registered:.1%} | {np.median(error):.2f} | "
                 f"{(error < 5).mean():.1%} | {(error < 50).mean():.1%} | {fixed.mean():.1%} | "
                 f"{int((fixed & ~(error < 20)).sum())} |")
         if "off_map" in frames:
-            holes = [metrics["stages"][s][estimate] for s in sequence_ids]
-            slowest = [h.get("slowest_recovery_frames") for h in holes]
+            holes = [stages[s][estimate] for s in frames["sequence_id"].unique()]
+            slowest = [h.get("slowest_recovery_frames") for h in holes if h.get("holes")]
+            recovered = [s for s in slowest if s is not None]
             line += (f" {sum(h.get('off_map_frames', 0) for h in holes)} | "
                      f"{sum(h.get('off_map_fixes_beyond_20m', 0) for h in holes)} | "
-                     f"{'never' if None in slowest else max(s for s in slowest)} |")
+                     f"{len(recovered)} of {len(slowest)} flights, in at most "
+                     f"{max(recovered) if recovered else '-'} |")
         rows.append(line)
-    log(f"banepa-xp: {label} in {run.wall_s:.0f} s")
-    return rows, frames
+    return rows
 
 
 def haversine(frames: pd.DataFrame, estimate: str) -> np.ndarray:
@@ -255,16 +255,15 @@ def heading_retrieval(checkpoint: Path, data: Path) -> list[str]:
 
 
 def bench_banepa() -> list[str]:
-    data, checkpoint = region_model("banepa-xp")
-    evaluate_region(data, checkpoint, WORK / "banepa-xp" / "eval-faults")
     from g2cl.search.calibration import read_calibration
     from geotiles.index import read_index
 
+    data, checkpoint = region_model("banepa-xp")
+    evaluate_region(data, checkpoint, WORK / "banepa-xp" / "eval-faults")
     calibration = read_calibration(WORK / "banepa-xp" / "eval-faults" / "calibration.json")
     faulty = faulty_dataset(data)
     uav = read_index(faulty).uav()
     flights = sorted(s for s in uav["sequence_id"].unique() if s.startswith(f"lawnmower-s{SEED}:"))
-    holed = holed_dataset(faulty, flights)
     header = ("| run | estimate | frames registered | median m | < 5 m | < 50 m | share given a "
               "fix | fixes >= 20 m off |")
     lines = ["## banepa-xp: flights whose compass lies", "",
@@ -275,16 +274,22 @@ def bench_banepa() -> list[str]:
              "reversed on every second leg; errors against the simulator's truth; "
              f"calibration: {calibration.fitted_on}.", "", header, "|" + "---|" * 8]
     for label, register in (("retrieval only", False), ("--register", True)):
-        lines += track_runs(checkpoint, faulty, flights, calibration, label, register)[0]
-    lines += ["", "## banepa-xp: the same flights over a map with holes", "",
-              f"The satellite tiles of every location within {HOLE_RADIUS_M:g} m of each flight's "
-              "middle frame removed; frames farther than one grid spacing from every remaining "
-              "location are over a hole.", "",
-              header + " frames over a hole | of them fixes >= 20 m off | slowest recovery, "
-              "frames |", "|" + "---|" * 11]
-    lines += track_runs(checkpoint, holed, flights, calibration, "--register", True)[0]
-    lines += ["", *heading_retrieval(checkpoint, data)]
-    return lines
+        with stopwatch() as run:
+            frames, metrics = run_track(checkpoint, faulty, flights, calibration, register)
+        lines += track_rows(label, frames, metrics["stages"])
+        log(f"banepa-xp: {label} in {run.wall_s:.0f} s")
+    holed = [run_track(checkpoint, holed_dataset(faulty, flight), [flight], calibration, True)
+             for flight in flights]
+    frames = pd.concat([f for f, _ in holed], ignore_index=True)
+    stages = {k: v for _, m in holed for k, v in m["stages"].items() if k != "rule"}
+    lines += ["", "## banepa-xp: the same flights, each over a map with a hole", "",
+              f"For each flight, a map without the satellite tiles of every location within "
+              f"{HOLE_RADIUS_M:g} m of its middle frame; its frames farther than one grid spacing "
+              "from every remaining location are over the hole. Recovery: the first frame "
+              "after a hole within 20 m of the truth, before the next hole.", "",
+              header + " frames over a hole | of them fixes >= 20 m off | holes recovered, "
+              "in frames |", "|" + "---|" * 11, *track_rows("--register", frames, stages)]
+    return lines + ["", *heading_retrieval(checkpoint, data)]
 
 
 def bench_calibration(names=("banepa-xp", "zanzibar-xp", "naip-xt")) -> list[str]:

@@ -20,7 +20,13 @@ from .heading import DEFAULT_SIGMA_DEG, HeadingPriors, wrap_deg
 from .hmm import StateGrid, TrackResult, retrieval_likelihood, start_prior, track
 from .sequences import Sequence
 from .settings import REGISTERED_SIGMA_M, TrackConfig
-from .track_stages import frame_stages, mass_within, retrieval_confidence, stages_block
+from .track_stages import (
+    FILTER_RADIUS_M,
+    frame_stages,
+    mass_within,
+    retrieval_confidence,
+    stages_block,
+)
 from .unmapped import with_unmapped
 
 if TYPE_CHECKING:
@@ -230,10 +236,14 @@ def _stage_columns(table: pd.DataFrame, grid: StateGrid, result: TrackResult, id
     table["retrieval_confidence"] = confidence
     table["confident"] = (calibration.confident(confidence) if calibration is not None
                           else np.zeros(len(table), bool))
+    raw = table[["raw_lon", "raw_lat"]].to_numpy(np.float64)
     for estimate in ("filtered", "smoothed"):
+        # A confident retrieval supports the estimate only where the estimate is at it.
+        at_raw = position_errors(table[[f"{estimate}_lon", f"{estimate}_lat"]].to_numpy(
+            np.float64), raw) < FILTER_RADIUS_M
         table[f"{estimate}_stage"] = frame_stages(
             table["source"].to_numpy(), table[f"{estimate}_on_fix"].to_numpy(bool),
-            table["confident"].to_numpy(bool), table[f"{estimate}_p20m"].to_numpy())
+            table["confident"].to_numpy(bool) & at_raw, table[f"{estimate}_p20m"].to_numpy())
 
 
 def _tile_cache(search_map: SearchMap, register: RegisterConfig | None) -> TileCache | None:

@@ -5,7 +5,8 @@ A frame's estimate (filtered or smoothed) is a fix of stage:
 - ``registered`` (or ``given fix``): a position fix entered the filter at this frame, and the
   estimate sits on it (the filter's ``on_fix``: its most probable location agrees with the fix);
 - ``retrieval``: the frame's own retrieval is confident by the calibrated rule
-  (:mod:`g2cl.search.calibration`; without a calibration no retrieval is);
+  (:mod:`g2cl.search.calibration`; without a calibration no retrieval is) and the estimate lies
+  within :data:`FILTER_RADIUS_M` of the retrieved location (a smoother may move it away);
 - ``filter``: the filter's posterior is concentrated: at least :data:`FILTER_CONFIDENT` of its
   mass lies within :data:`FILTER_RADIUS_M` of the estimate (``filtered_p20m``,
   ``smoothed_p20m``: :func:`mass_within`);
@@ -66,7 +67,8 @@ def stages_block(frames: pd.DataFrame, calibration: Calibration | None) -> dict:
               "no calibration given: none is")
     return {
         "rule": (f"registered or given fix: the estimate sits on a fix the filter used; "
-                 f"retrieval: {CONFIDENT_RULE} ({fitted}); filter: posterior mass within "
+                 f"retrieval: {CONFIDENT_RULE} ({fitted}), the estimate within "
+                 f"{FILTER_RADIUS_M:g} m of the retrieved location; filter: posterior mass within "
                  f"{FILTER_RADIUS_M:g} m >= {FILTER_CONFIDENT}; else none"),
         **{sequence_id: {estimate: stage_metrics(rows, estimate)
                          for estimate in ("filtered", "smoothed")}
@@ -96,14 +98,15 @@ def stage_metrics(table: pd.DataFrame, estimate: str) -> dict:
 
 def hole_metrics(off_map: np.ndarray, fixed: np.ndarray, errors: np.ndarray) -> dict:
     """Frames over map holes: how many, how many of them were reported as fixes 20 m or more
-    off, and per hole the frames after it until the first estimate within 20 m (1: the first
-    frame after the hole; None: never), with the slowest recovery; a hole that ends the
-    flight has no recovery."""
+    off, and per hole the frames after it until the first estimate within 20 m before the next
+    hole (1: the first frame after the hole; None: none), with the slowest recovery; a hole
+    that ends the flight has no recovery."""
     edges = np.diff(np.concatenate([[0], off_map.astype(int), [0]]))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # ends: exclusive
     recoveries = []
     for end in ends[ends < len(off_map)]:
-        back = np.flatnonzero(errors[end:] < BEYOND_M)
+        later = starts[starts > end]
+        back = np.flatnonzero(errors[end:later[0] if len(later) else len(errors)] < BEYOND_M)
         recoveries.append(int(back[0]) + 1 if len(back) else None)
     known = [r for r in recoveries if r is not None]
     return {

@@ -102,13 +102,12 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     engine, search_map = open_map(model, index_dir, gallery_dir, engine, device, setting, (),
                                   image_size, batch_size, quiet, register=registration is not None,
                                   check=check)
-    if sequences is None:
-        sequences = index_sequences(search_map.index, sequence_ids)
-    calibration = calibration or opts.gallery_calibration(search_map)
     frames, metrics = track_sequences(
-        engine, search_map, sequences, config, start=start, register=registration,
-        register_sigma_m=register_sigma, batch_size=batch_size, unrotated=unrotated, prior=prior,
-        calibration=calibration, progress=options.show_progress(quiet))
+        engine, search_map, sequences or index_sequences(search_map.index, sequence_ids), config,
+        start=start, register=registration, register_sigma_m=register_sigma,
+        batch_size=batch_size, unrotated=unrotated, prior=prior,
+        calibration=calibration or opts.gallery_calibration(search_map),
+        progress=options.show_progress(quiet))
     write_track(out_dir, frames, metrics, search_map)
     if not quiet:
         _report(metrics, out_dir)

@@ -13,8 +13,10 @@ A frame's estimate (filtered or smoothed) is a fix of stage:
 - ``none``: none of these. The estimate stays in the outputs as the filter's prediction, marked
   ``none``: no fix.
 
-:data:`FILTER_CONFIDENT` was chosen on the shipped sample's lawnmower flights (retrieval only,
-true compass), where every frame of smoothed confidence 0.95 or more was within 20 m.
+:data:`FILTER_CONFIDENT` was set before any benchmark, and looked at on the shipped sample's
+lawnmower flights: retrieval alone, the smoothed posterior mass within 20 m stayed below 0.7
+there (every frame within 20 m of the truth, or not, was "none" by it), so the ``filter``
+stage is left to posteriors that fixes have pinned, and to frames between them.
 """
 
 from __future__ import annotations

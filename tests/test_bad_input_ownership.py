@@ -410,6 +410,8 @@ def signalled(*args, **kwargs):
     return result
 
 setattr(hooked, name, signalled)
+# A job started in the background of a shell inherits SIGINT ignored; a user's command has it.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 sys.argv = [program, *sys.argv[4:]]
 from geotiles.cli import main
 main()

@@ -251,8 +251,9 @@ def _clear_other_shards(shards: Path, names: set[str]) -> None:
 
 def _run_tasks(client, plan, units, shards: Path, names, digest, progress, times, merge) -> None:
     """Run the units not yet in a complete shard; ``merge`` each complete shard, the ones found
-    first, then each as its task ends. If a merge fails, the tasks still running are waited for
-    (their shards stay complete for a rerun) before its error is raised."""
+    first, then each as its task ends. If a task or a merge fails, the tasks not started are
+    cancelled and those still running waited for (their shards stay complete for a rerun)
+    before its error is raised: nothing writes into the shards once the caller has it."""
     from distributed import as_completed
 
     run = uuid.uuid4().hex[:8]  # task keys of their own: a long-lived cluster keeps old results
@@ -271,7 +272,15 @@ def _run_tasks(client, plan, units, shards: Path, names, digest, progress, times
                 bar.update(unit.stop - unit.start)
                 merge(shards / name)
         for future in as_completed(futures):
-            done, seconds = future.result()
+            if future.cancelled():
+                continue
+            try:
+                done, seconds = future.result()
+            except Exception as exc:  # noqa: BLE001 - raised below, once no task writes
+                if failure is None:
+                    failure = exc
+                    client.cancel([f for f in futures if not f.done()])
+                continue
             times.add(seconds)
             bar.update(done)
             if failure is None:

@@ -71,7 +71,8 @@ def test_heading_of_a_photo_without_gps(tmp_path):
 
     denied = write_photo(tmp_path / "denied.jpg", xmp=dji_xmp(GimbalYawDegree=-30))
     plain = write_photo(tmp_path / "plain.jpg")
-    poses = photo_poses([denied, plain])
+    poses, times = photo_poses([denied, plain])
+    assert times == ["2021-05-06T10:11:12"] * 2  # write_photo's DateTimeOriginal, as ISO 8601
     assert np.isnan(poses[:, :2]).all()  # no GPS in either
     assert poses[0, 2] == pytest.approx(330.0) and np.isnan(poses[1, 2])
 
@@ -79,7 +80,7 @@ def test_heading_of_a_photo_without_gps(tmp_path):
 def test_gps_positions_of_photos_and_of_images_without_gps(tmp_path):
     photo = write_photo(tmp_path / "drone.jpg", lon=7.00012, lat=45.00034)
     plain = write_photo(tmp_path / "plain.jpg")
-    positions = photo_poses([photo, plain])[:, :2]
+    positions = photo_poses([photo, plain])[0][:, :2]
     np.testing.assert_allclose(positions[0], [7.00012, 45.00034], atol=1e-8)
     assert np.isnan(positions[1]).all()
 

@@ -25,7 +25,14 @@ from ..search.positions import CONFIDENCE_K, estimates, position_errors
 from ..search.retrieval import search
 from ..search.rotations import search_hypotheses
 from .flight_headings import PriorSettings, hypothesis_features, ranked_rows
-from .photos import check_image_paths, extent_warnings, photo_poses, photo_times, query_headings, with_photo_columns
+from .photos import (
+    check_image_paths,
+    extent_warnings,
+    index_headings,
+    photo_poses,
+    query_headings,
+    with_photo_columns,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -89,7 +96,7 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
                                            "gallery does not hold: give the map its index")
     image_paths = [Path(p) for p in image_paths]
     check_image_paths(image_paths)
-    poses = photo_poses(image_paths)
+    poses, times = photo_poses(image_paths)
     priors = _priors(engine, search_map, image_paths, poses, headings, heading_sigmas, prior,
                      unrotated)
     warnings = extent_warnings(image_paths, poses, search_map.extent(),
@@ -104,8 +111,7 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
     found, best = search_hypotheses(top, features, max(top_k, refine_k, confidence_k), bias)
     table = estimates(found, search_map.tiles, temperature=engine.card.temperature,
                       refine_k=refine_k, confidence_k=confidence_k, top_k=top_k)
-    table = with_photo_columns(table, image_paths, poses, priors.turned_by(),
-                               photo_times(image_paths))
+    table = with_photo_columns(table, image_paths, poses, priors.turned_by(), times)
     _heading_columns(table, priors, best)
     if register is not None:
         ranked = ranked_rows(features, bias, search_map, register.k, engine.device, near=near,
@@ -156,21 +162,17 @@ def _heading_columns(table: pd.DataFrame, priors, best: np.ndarray) -> None:
 def _priors(engine, search_map, image_paths, poses, headings, sigmas, prior: PriorSettings,
             unrotated: bool):
     """The heading prior of each image (see :func:`localise`)."""
-    if search_map.index is not None and engine.card.north_up and not prior.unknown:
-        # Views the index holds (this toolkit's own) carry their heading there.
-        from .photos import index_headings
-
+    if not engine.card.north_up or prior.unknown:
+        return prior.priors(np.full(len(image_paths), np.nan), sigmas,
+                            north_up=engine.card.north_up)
+    if search_map.index is not None:  # views the index holds (this toolkit's) carry theirs
         from_index = index_headings(search_map.index, image_paths)
         given = np.full(len(image_paths), np.nan) if headings is None else np.asarray(
             headings, dtype=np.float64)
         headings = np.where(np.isfinite(given), given,
                             np.where(np.isfinite(poses[:, 2]), np.nan, from_index))
-    if engine.card.north_up and not prior.unknown:
-        headings = query_headings(image_paths, poses, headings, north_up=True,
-                                  unrotated=unrotated)
-    else:
-        headings = np.full(len(image_paths), np.nan)
-    return prior.priors(headings, sigmas, north_up=engine.card.north_up)
+    headings = query_headings(image_paths, poses, headings, north_up=True, unrotated=unrotated)
+    return prior.priors(headings, sigmas, north_up=True)
 
 
 def _register(table, image_paths, priors, ranked, search_map: SearchMap, config, *,

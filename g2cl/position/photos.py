@@ -34,9 +34,10 @@ def check_image_paths(image_paths: Iterable[Path]) -> None:
             raise InputError(path, "no such image file")
 
 
-def photo_poses(image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
-    """(N, 5) per image, as POSE_COLUMNS: lon, lat, heading, height above ground and horizontal
-    field of view from its EXIF and DJI XMP, NaN where absent.
+def photo_poses(image_paths: Sequence[str | os.PathLike]) -> tuple[np.ndarray, list[str]]:
+    """((N, 5) per image, as POSE_COLUMNS: lon, lat, heading, height above ground and horizontal
+    field of view from its EXIF and DJI XMP, NaN where absent; each image's EXIF
+    DateTimeOriginal, ISO 8601 and local (EXIF has no zone), '' where it has none).
 
     Only the GPS position is the truth (the error of a fix); the rest is the camera's own record,
     which a GPS-denied UAV keeps, so it is read alike from photos with and without GPS. A
@@ -44,19 +45,14 @@ def photo_poses(image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
     camera's yaw, from its compass) turns the photo north-up for a model trained that way. A
     file that is not an image is refused here, before anything asks for its heading.
     """
-    poses = np.full((len(image_paths), len(POSE_COLUMNS)), np.nan)
+    poses, times = np.full((len(image_paths), len(POSE_COLUMNS)), np.nan), []
     for row, path in enumerate(image_paths):
         pose = read_pose(path, require_gps=False)
         fov = pose.horizontal_fov_deg()
         poses[row] = [np.nan if value is None else value for value in (
             pose.lon, pose.lat, pose.heading_deg, pose.height_above_ground_m, fov)]
-    return poses
-
-
-def photo_times(image_paths: Sequence[str | os.PathLike]) -> list[str]:
-    """Each image's EXIF DateTimeOriginal (ISO 8601, local: EXIF has no zone), '' where it has
-    none."""
-    return [read_pose(path, require_gps=False).taken_at or "" for path in image_paths]
+        times.append(pose.taken_at or "")
+    return poses, times
 
 
 def index_headings(index: Index, image_paths: Sequence[str | os.PathLike]) -> np.ndarray:

@@ -58,35 +58,36 @@ def track_layers(frames: pd.DataFrame) -> dict[str, gpd.GeoDataFrame]:
 
 def write_gpx(frames: pd.DataFrame, path: str | os.PathLike) -> None:
     """The raw, filtered and smoothed track of each sequence as GPX tracks named
-    ``SEQUENCE ESTIMATE``; each point's ``time`` is the frame's clock time where known (a photo's
-    EXIF time, local: written without a zone) when every frame has one, else its seconds since
-    the first frame counted from 1970-01-01T00:00:00Z; ``desc`` says the stage of the estimate and its confidence."""
-    clock = frames["time"].fillna("").astype(str) if "time" in frames else None
-    if clock is not None and (clock != "").all():
-        times = list(clock)
-    else:  # one zone for all: a file mixes no clock times with relative ones
-        epoch = pd.Timestamp(0, tz="UTC")
-        times = [(epoch + pd.Timedelta(seconds=t)).isoformat() for t in frames["time_s"]]
+    ``SEQUENCE ESTIMATE``. Each point's ``time`` is the frame's clock time when every frame has
+    one (a photo's EXIF time, local: written without a zone), else its seconds since the first
+    frame counted from 1970-01-01T00:00:00Z; ``desc`` says the stage of the estimate (the raw
+    one's: ``retrieval`` where the calibration calls it confident) and its confidence."""
+    clock = frames["time"].fillna("").astype(str)
+    times = (pd.to_datetime(clock, format="ISO8601") if (clock != "").all() else
+             pd.Timestamp(0, tz="UTC") + pd.to_timedelta(frames["time_s"], unit="s"))
+    stages = {"raw": np.where(frames["confident"], "retrieval", "none"),
+              "filtered": frames["filtered_stage"].to_numpy(),
+              "smoothed": frames["smoothed_stage"].to_numpy()}
+    guesses = {"raw": "the retrieval's guess", "filtered": "the filter's prediction",
+               "smoothed": "the filter's prediction"}
     parts = []
-    for track, (estimate, (sequence_id, rows)) in enumerate(
-            (e, g) for e in ("raw", "filtered", "smoothed")
-            for g in frames.groupby("sequence_id", sort=False)):
-        stage = rows[f"{estimate}_stage"] if f"{estimate}_stage" in rows else rows["source"]
-        confidence = (rows[f"{estimate}_confidence"] if estimate != "raw"
-                      else rows.get("retrieval_confidence", pd.Series(np.nan, rows.index)))
-        parts.append(gpd.GeoDataFrame({
-            "track_fid": track, "track_seg_id": 0, "track_name": f"{sequence_id} {estimate}",
-            "name": rows["frame_id"].astype(str).to_numpy(),
-            "time": [times[i] for i in frames.index.get_indexer(rows.index)],
-            "desc": [f"t={t:.1f} s, {s} fix, confidence {c:.2f}" if s != "none" else
-                     f"t={t:.1f} s, no fix (the filter's prediction), confidence {c:.2f}"
-                     for t, s, c in zip(rows["time_s"], stage, confidence)],
-            "ele": rows["altitude_m"].to_numpy() if "altitude_m" in rows else np.nan,
-        }, geometry=gpd.points_from_xy(rows[f"{estimate}_lon"], rows[f"{estimate}_lat"]),
-            crs=CRS))
-    points = pd.concat(parts, ignore_index=True)
-    points["time"] = pd.to_datetime(points["time"], format="ISO8601")
-    pyogrio.write_dataframe(points, path, layer="track_points", driver="GPX")
+    for estimate, stage in stages.items():
+        confidence = frames["retrieval_confidence" if estimate == "raw" else
+                            f"{estimate}_confidence"].to_numpy()
+        desc = [f"t={t:.1f} s, {s} fix, confidence {c:.2f}" if s != "none" else
+                f"t={t:.1f} s, no fix ({guesses[estimate]}), confidence {c:.2f}"
+                for t, s, c in zip(frames["time_s"], stage, confidence)]
+        for sequence_id, rows in frames.groupby("sequence_id", sort=False):
+            at = frames.index.get_indexer(rows.index)
+            parts.append(gpd.GeoDataFrame({
+                "track_fid": len(parts), "track_seg_id": 0,
+                "track_name": f"{sequence_id} {estimate}",
+                "name": rows["frame_id"].astype(str).to_numpy(), "time": times.iloc[at].to_numpy(),
+                "desc": [desc[i] for i in at], "ele": rows["altitude_m"].to_numpy(),
+            }, geometry=gpd.points_from_xy(rows[f"{estimate}_lon"], rows[f"{estimate}_lat"]),
+                crs=CRS))
+    pyogrio.write_dataframe(pd.concat(parts, ignore_index=True), path, layer="track_points",
+                            driver="GPX")
 
 
 def plot_track(path: str | os.PathLike, frames: pd.DataFrame, gallery: gpd.GeoDataFrame,

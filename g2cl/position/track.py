@@ -15,7 +15,15 @@ from geotiles.errors import InputError
 
 from ..search.map import SearchMap
 from ..search.positions import WITHIN_RULE, error_summary, position_errors
-from .flight_headings import PriorSettings, hypothesis_features, hypothesis_similarities
+from .flight_headings import (
+    CARRY_ROUNDS,
+    PriorSettings,
+    carried_headings,
+    hypothesis_features,
+    hypothesis_similarities,
+    ranked_rows,
+    subset,
+)
 from .heading import DEFAULT_SIGMA_DEG, HeadingPriors, wrap_deg
 from .hmm import StateGrid, TrackResult, retrieval_likelihood, start_prior, track
 from .sequences import Sequence
@@ -98,7 +106,6 @@ def register_sequence(sequence: Sequence, search_map: SearchMap, tiles: TileCach
     ``registered_inlier_share``, ``registered_tile_id``, ``registered_failure``,
     ``registered_heading_deg`` (the heading the fit measured) and ``registration_ms``, the
     registration's own time: view, features, match)."""
-    from .flight_headings import ranked_rows
     from .views import TIMING_COLUMNS, photo_views, register_queries, uav_views
 
     if sequence.source == "index":  # simulated frames: the index knows their GSD and tilt
@@ -263,8 +270,6 @@ def _carry_headings(engine, search_map, tiles, sequence, priors, similarities, f
     """The registered heading carried forward (:mod:`g2cl.position.flight_headings`): frames
     that did not register, near one that did, embedded and registered again at the heading it
     measured; ``similarities``, ``fixes`` and ``registration`` updated in place."""
-    from .flight_headings import CARRY_ROUNDS, carried_headings
-
     tried = np.full(len(registration), np.nan)
     registration["heading_carried"] = False
     idle = 0
@@ -288,8 +293,6 @@ def _carry_headings(engine, search_map, tiles, sequence, priors, similarities, f
 def _register_again(engine, search_map, tiles, sequence, priors, rows, headings, similarities,
                     fixes, registration, sigma_m, batch_size) -> None:
     """Frames ``rows`` embedded and registered again around ``headings``, in place."""
-    from .flight_headings import subset
-
     sigma = priors.sigma_deg[rows]
     # A frame without a prior gets the default one around the heading carried to it.
     again = HeadingPriors.known(headings, np.where(sigma > 0, sigma, DEFAULT_SIGMA_DEG),

@@ -401,10 +401,9 @@ def test_brighton_photos_are_tracked_in_exif_time_order(tmp_path, checkpoint):  
     assert set(metrics["sequences"]["brighton_uav"]) == {"raw", "filtered", "smoothed"}
 
 
-@pytest.mark.slow
-def test_cli_tracks_the_flights_of_an_index_with_registration(tmp_path, checkpoint):  # noqa: F811
-    """`geotiles cut`, `split`, `fly`, then `g2cl track --register` on the index's own flights:
-    the registration columns, and registered fixes that land where the simulator put the UAV."""
+def flown_scene(tmp_path: Path, *fly: str) -> Path:
+    """test_register's ground (240 m at 0.3 m) cut into 50 m tiles 50 m apart, with the flights
+    of `geotiles fly` ``fly`` flown over it from 50 m up; one thread for torch."""
     import torch
     from rasterio.transform import from_origin
 
@@ -413,15 +412,22 @@ def test_cli_tracks_the_flights_of_an_index_with_registration(tmp_path, checkpoi
     from tests.test_register import UTM, X0, Y0, scene
 
     torch.set_num_threads(1)
-    # test_register's ground (240 m at 0.3 m): 50 m tiles 50 m apart, flights from 50 m up.
     ortho = write_raster(tmp_path / "ortho.tif", scene(0), UTM, from_origin(X0, Y0, 0.3, 0.3))
     data = tmp_path / "data"
     for args in (["cut", str(ortho), "--size", "50", "--spacing", "50", "--tile-px", "160",
                   "--scales", "1", "--out", str(data), "-q"],
-                 ["fly", str(ortho), "--out", str(data), "--pattern", "random", "--frames", "4",
-                  "--flights", "2", "--hfov", "72", "--altitude", "50", "--speed", "8"]):
+                 ["fly", str(ortho), "--out", str(data), "--hfov", "72", "--altitude", "50",
+                  "--speed", "8", *fly]):
         result = CliRunner().invoke(geotiles_main, args)
         assert result.exit_code == 0, result.output
+    return data
+
+
+@pytest.mark.slow
+def test_cli_tracks_the_flights_of_an_index_with_registration(tmp_path, checkpoint):  # noqa: F811
+    """`geotiles cut`, `split`, `fly`, then `g2cl track --register` on the index's own flights:
+    the registration columns, and registered fixes that land where the simulator put the UAV."""
+    data = flown_scene(tmp_path, "--pattern", "random", "--frames", "4", "--flights", "2")
     out = tmp_path / "track"
     result = CliRunner().invoke(main, ["track", "--checkpoint", str(checkpoint), "--index",
                                        str(data), "--out", str(out), "--device", "cpu",
@@ -530,24 +536,10 @@ def test_cli_tracks_a_flight_whose_compass_lies(tmp_path, checkpoint):  # noqa: 
     the default prior (15 deg, flips covered) registration measures the true heading, carries
     it along the legs and places every frame; trusting the compass (--heading-sigma 1, no
     flips) registers none of the frames of the reversed legs."""
-    import torch
-    from rasterio.transform import from_origin
-
-    from geotiles.cli import main as geotiles_main
     from geotiles.index import read_index as read
-    from tests.rasters import write_raster
-    from tests.test_register import UTM, X0, Y0, scene
 
-    torch.set_num_threads(1)
-    ortho = write_raster(tmp_path / "ortho.tif", scene(0), UTM, from_origin(X0, Y0, 0.3, 0.3))
-    data = tmp_path / "data"
-    for args in (["cut", str(ortho), "--size", "50", "--spacing", "50", "--tile-px", "160",
-                  "--scales", "1", "--out", str(data), "-q"],
-                 ["fly", str(ortho), "--out", str(data), "--legs", "2", "--leg-length", "60",
-                  "--leg-spacing", "40", "--hfov", "72", "--altitude", "50", "--speed", "8",
-                  "--compass-offset", "25", "--compass-flip-every", "2"]):
-        result = CliRunner().invoke(geotiles_main, args)
-        assert result.exit_code == 0, result.output
+    data = flown_scene(tmp_path, "--legs", "2", "--leg-length", "60", "--leg-spacing", "40",
+                       "--compass-offset", "25", "--compass-flip-every", "2")
     frames = read(data).uav().set_index("tile_id")
     tables = {}
     for name, extra in (("prior", []), ("trusted", ["--heading-sigma", "1", "--no-heading-flips"])):

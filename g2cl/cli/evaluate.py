@@ -31,7 +31,7 @@ MAX_DEPTH = 10_000  # rankings.csv has a row per query and rank
 @opts.run_options
 def evaluate(model: Path, index_dir: Path, out_dir: Path, gallery_dir: Path | None,
              engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
-             query_split: str, depth: int, refine_k: int, register: bool, matcher: str, k: int,
+             query_split: str, depth: int, refine_k: int, register: bool, matcher: str, k: int, against: str,
              image_size: int | None, batch_size: int, device: str, overwrite: bool,
              quiet: bool) -> None:
     """Rank every query UAV view of --index against all its satellite tiles and score it.
@@ -51,7 +51,7 @@ def evaluate(model: Path, index_dir: Path, out_dir: Path, gallery_dir: Path | No
     if gallery_dir is not None and (setting is not None or gallery_splits):
         raise click.UsageError("a gallery's tiles were chosen when it was built: --setting and "
                                "--gallery-split go without --gallery")
-    registration = opts.register_config(register, matcher, k)
+    registration = opts.register_config(register, matcher, k, against)
     check_output(out_dir, overwrite, inputs=[index_dir, model])  # before minutes of embedding
     metrics = _run(model, index_dir, out_dir, gallery_dir, engine, setting, gallery_splits,
                    query_split, depth, refine_k, registration, image_size, batch_size, device,

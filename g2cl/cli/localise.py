@@ -50,7 +50,7 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
              gallery_dir: Path | None, out_file: Path, top_k: int,
              headings: float | str | None, heading_sigma: float, flips: bool, turns: int,
              unrotated: bool, headings_file: Path | None, near: tuple[float, float] | None, radius_m: float | None,
-             exact: bool, refine_k: int, register: bool, matcher: str, k: int,
+             exact: bool, refine_k: int, register: bool, matcher: str, k: int, against: str,
              calibration_file: Path | None, engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
              image_size: int | None, batch_size: int, device: str, overwrite: bool,
              quiet: bool) -> None:
@@ -78,7 +78,7 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
         raise click.UsageError("give --heading or --headings, not both")
     paths = image_files(images)  # the cheap checks first: no model is loaded for a typo
     given, sigmas = _given_headings(headings, headings_file, heading_sigma, paths)
-    registration = opts.register_config(register, matcher, k)
+    registration = opts.register_config(register, matcher, k, against)
     calibration = opts.read_calibration_option(calibration_file)
     check_destination(out_file, [p for p in (*images, index_dir, gallery_dir, model,
                                              calibration_file) if p],
@@ -89,7 +89,7 @@ def localise(images: tuple[Path, ...], model: Path | None, index_dir: Path | Non
     check_fix_suffix(out_file)
     engine, search_map = open_map(model, index_dir, gallery_dir, engine, device, setting,
                                   gallery_splits, image_size, batch_size, quiet,
-                                  register=registration is not None,
+                                  register=opts.reads_tiles(registration),
                                   check=opts.calibration_check(calibration, calibration_file))
     calibration = calibration or opts.gallery_calibration(search_map)
     table, warnings = run_localise(

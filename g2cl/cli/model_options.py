@@ -159,17 +159,24 @@ def index_option(required: bool = True,
 
 
 def register_options(command: FC) -> FC:
-    """--register and the registration settings (:class:`RegisterConfig`'s matcher and k)."""
-    command = setting_options(RegisterConfig, ["matcher", "k"])(command)
+    """--register and the registration settings (:class:`RegisterConfig`'s matcher, k and
+    target)."""
+    command = setting_options(RegisterConfig, ["matcher", "k", "against"])(command)
     return click.option(
         "--register", is_flag=True,
         help="Also register each view against its top --register-k tiles by local features "
              "and re-rank them by verified inliers (g2cl.position.register).")(command)
 
 
-def register_config(register: bool, matcher: str, k: int) -> RegisterConfig | None:
+def register_config(register: bool, matcher: str, k: int,
+                    against: str = "tiles") -> RegisterConfig | None:
     """The registration settings, or None without --register."""
-    return RegisterConfig(matcher=matcher, k=k) if register else None
+    return RegisterConfig(matcher=matcher, k=k, against=against) if register else None
+
+
+def reads_tiles(registration: RegisterConfig | None) -> bool:
+    """Whether registration reads the gallery tiles' images (which a gallery alone lacks)."""
+    return registration is not None and registration.against == "tiles"
 
 
 def model_path(model: Path | None) -> Path | None:

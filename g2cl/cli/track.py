@@ -55,7 +55,7 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
           engine: str | None, out_dir: Path, sequence_ids: tuple[str, ...],
           photo_dir: Path | None, interval: float | None, frames_csv: Path | None,
           start: tuple[float, float] | None, headings: float | str | None, heading_sigma: float,
-          flips: bool, turns: int, unrotated: bool, register: bool, matcher: str, k: int,
+          flips: bool, turns: int, unrotated: bool, register: bool, matcher: str, k: int, against: str,
           register_sigma: float, calibration_file: Path | None, setting: int | None,
           image_size: int | None, batch_size: int, device: str, overwrite: bool, quiet: bool, **settings: Any) -> None:
     """Filter (online) and smooth (after the flight) the positions of a flight's frames.
@@ -84,7 +84,7 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
     config = TrackConfig(**pop_settings(TrackConfig, settings))
     prior = opts.prior_settings(headings, heading_sigma, flips, turns)
     headings = None if prior.unknown else headings
-    registration = opts.register_config(register, matcher, k)
+    registration = opts.register_config(register, matcher, k, against)
     calibration = opts.read_calibration_option(calibration_file)
     sequences = _frames_from_files(photo_dir, frames_csv, interval, headings)  # before the model
     inputs = (index_dir, gallery_dir, model, photo_dir, frames_csv, calibration_file)
@@ -100,7 +100,7 @@ def track(model: Path | None, index_dir: Path | None, gallery_dir: Path | None,
             calibration.check_model(engine.card.checkpoint_sha256, calibration_file)
 
     engine, search_map = open_map(model, index_dir, gallery_dir, engine, device, setting, (),
-                                  image_size, batch_size, quiet, register=registration is not None,
+                                  image_size, batch_size, quiet, register=opts.reads_tiles(registration),
                                   check=check)
     frames, metrics = track_sequences(
         engine, search_map, sequences or index_sequences(search_map.index, sequence_ids), config,

@@ -124,7 +124,7 @@ def register_evaluation(evaluation: Evaluation, index: Index, config: RegisterCo
                         north_up: bool, progress: bool) -> None:
     """Register every query against its top-k tiles: ``evaluation.registered`` and the
     ``registered`` block of its metrics (the retrieval metrics stay as they are)."""
-    from ..position.views import TileCache, register_queries, uav_views
+    from ..position.views import register_queries, registration_targets, uav_views
 
     depth = evaluation.metrics["ranking_depth"]
     gallery = evaluation.gallery
@@ -134,7 +134,8 @@ def register_evaluation(evaluation: Evaluation, index: Index, config: RegisterCo
     views = uav_views(index, evaluation.queries["query_id"])
     if not north_up:
         views["heading_deg"] = np.nan
-    found = register_queries(views, TileCache(index, gallery, config), ranked, progress=progress)
+    found = register_queries(views, registration_targets(index, gallery, config), ranked,
+                             progress=progress)
     evaluation.registered = registered_table(evaluation.queries, gallery, ranked, found,
                                              max(config.k, *RERANKED_RECALL_KS))
     evaluation.metrics["registered"] = registered_metrics(evaluation.registered, k=config.k,

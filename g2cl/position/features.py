@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import cv2
@@ -16,6 +16,8 @@ if TYPE_CHECKING:  # for annotations; the functions that use pandas import it th
 class Features:
     points: np.ndarray  # (N, 2) float32, continuous pixel coordinates
     descriptors: np.ndarray  # (N, D) float32
+    # What a learned matcher needs besides (LightGlue: the extractor's own tensors).
+    extra: dict | None = field(default=None, compare=False, repr=False)
 
 
 def sift_features(image: np.ndarray, max_features: int) -> Features:

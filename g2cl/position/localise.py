@@ -17,8 +17,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from geotiles.errors import InputError
-
 from ..search.calibration import Calibration, fix_stages
 from ..search.map import SearchMap
 from ..search.positions import CONFIDENCE_K, estimates, position_errors
@@ -91,9 +89,6 @@ def localise(engine: Embedder, search_map: SearchMap, image_paths: Iterable[str 
     ``lon, lat`` stay the retrieval's guess), ``fix_error_m``; a warning when uncalibrated.
     """
     search_map.check_engine(engine)
-    if register is not None and search_map.index is None:
-        raise InputError(search_map.where, "registration reads the tiles' images, which a "
-                                           "gallery does not hold: give the map its index")
     image_paths = [Path(p) for p in image_paths]
     check_image_paths(image_paths)
     poses, times = photo_poses(image_paths)
@@ -178,11 +173,13 @@ def _priors(engine, search_map, image_paths, poses, headings, sigmas, prior: Pri
 def _register(table, image_paths, priors, ranked, search_map: SearchMap, config, *,
               progress) -> None:
     """The registration columns of :func:`localise`'s table, filled in place."""
-    from .views import TileCache, photo_views, register_queries
+    from .views import photo_views, register_queries, registration_targets
 
     gallery = search_map.tiles
-    registered = register_queries(photo_views(image_paths, priors.turned_by()),
-                                  TileCache(search_map.index, gallery, config), ranked,
+    targets = registration_targets(search_map.index, gallery, config, where=search_map.where,
+                                   meta=None if search_map.gallery is None else
+                                   search_map.gallery.meta)
+    registered = register_queries(photo_views(image_paths, priors.turned_by()), targets, ranked,
                                   priors=priors, depth=ranked.shape[1], progress=progress)
     ok = registered["registered"].to_numpy(bool)
     winner = registered["tile_row"].to_numpy()

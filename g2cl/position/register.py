@@ -39,7 +39,11 @@ if TYPE_CHECKING:  # for annotations; the functions that use pandas import it th
 
     from numpy.typing import ArrayLike
 from .features import Features, hull_share, mutual_ratio_matches, sift_features
+from .heading import wrap_deg
 from .settings import RegisterConfig
+
+if TYPE_CHECKING:
+    from .matchers import Matcher
 
 # Anything smaller than this (after turning north-up and resizing) has too few SIFT octaves to
 # give a trustworthy fit.
@@ -79,16 +83,21 @@ class TileMatch:
 
 def match_tile(view: Features, view_size: tuple[int, int], tile: Features, *,
                expected_scale: float | None, check_rotation: bool | Callable[[float], bool],
-               config: RegisterConfig) -> TileMatch:
+               config: RegisterConfig, matcher: Matcher | None = None,
+               north_deg: float = 0.0) -> TileMatch:
     """Fit and judge the similarity taking ``view`` onto ``tile``.
 
     ``view_size``: (width, height) of the view; ``expected_scale``: tile pixels per view pixel
     that the altitude prior predicts (None: no prior, any scale from 1/8 to 8 is accepted);
     ``check_rotation``: whether the view was turned north-up by a known heading (its fit may
     then turn it at most ``config.max_rotation_deg``), or which rotations its heading prior
-    allows (:meth:`g2cl.position.heading.HeadingPriors.allows`).
+    allows (:meth:`g2cl.position.heading.HeadingPriors.allows`). ``matcher``: the feature
+    matcher (:mod:`g2cl.position.matchers`; SIFT's mutual ratio test by default);
+    ``north_deg``: where north points in the tile (a map window's grid convergence), which the
+    fitted rotation is measured from.
     """
-    pairs = mutual_ratio_matches(view.descriptors, tile.descriptors, config.ratio)
+    pairs = (mutual_ratio_matches(view.descriptors, tile.descriptors, config.ratio)
+             if matcher is None else matcher.pairs(view, tile))
     if len(pairs) < max(3, config.min_inliers):
         return TileMatch(len(pairs), 0, math.nan, math.nan, 0.0, None,
                          f"{len(pairs)} matches, fewer than {config.min_inliers}")
@@ -101,6 +110,8 @@ def match_tile(view: Features, view_size: tuple[int, int], tile: Features, *,
     inliers = mask.ravel().astype(bool)
     scale = float(math.hypot(matrix[0, 0], matrix[1, 0]))
     rotation = float(math.degrees(math.atan2(matrix[1, 0], matrix[0, 0])))
+    if north_deg:
+        rotation = float(wrap_deg(rotation - north_deg))
     spread = hull_share(source[inliers], *view_size)
     low, high = (1 / 8, 8.0) if expected_scale is None else (
         expected_scale * (1 - config.scale_tolerance), expected_scale * (1 + config.scale_tolerance))
@@ -160,6 +171,31 @@ class Registration:
     reranked: tuple[int, ...]  # the tiles given, re-ranked (see :func:`reranked_order`)
 
 
+@dataclass(frozen=True, eq=False)
+class Target:
+    """What a view is registered against: a gallery tile (:func:`tile_target`) or a window of
+    the map (:mod:`g2cl.position.map_windows`). ``lonlat`` places one of its pixels on the
+    ground; ``gsd_m``: ground metres per pixel; ``north_deg``: where north points in it
+    (clockwise from up); ``window``: the map window, for the dense matcher."""
+
+    pixels: np.ndarray
+    features: Features | None
+    lonlat: Callable[[np.ndarray], tuple[float, float]]
+    centre: tuple[float, float]
+    gsd_m: float
+    north_deg: float = 0.0
+    window: object = None
+
+
+def tile_target(pixels: np.ndarray, corners_lonlat: ArrayLike,
+                features: Features | None = None) -> Target:
+    """A gallery tile as a target, placed by its footprint corners (:func:`tile_point_lonlat`)."""
+    corners = np.asarray(corners_lonlat, np.float64)[:4]
+    size = (pixels.shape[1], pixels.shape[0])
+    return Target(pixels, features, lambda point: tile_point_lonlat(corners, size, point),
+                  tuple(corners.mean(axis=0)), _tile_gsd(corners, pixels.shape[1]))
+
+
 def register_view(view: np.ndarray, point_px: ArrayLike, tiles: list[np.ndarray],
                   tile_corners_lonlat: Sequence[ArrayLike], *,
                   expected_scales: Sequence[float | None] | None = None,
@@ -176,20 +212,45 @@ def register_view(view: np.ndarray, point_px: ArrayLike, tiles: list[np.ndarray]
     which turns the fitted scale into an altitude (nadir view over flat ground).
     ``tile_features`` / ``view_features``: precomputed features (a gallery's may be cached).
     """
+    features = tile_features or [None] * len(tiles)
+    targets = [tile_target(tile, corners, found)
+               for tile, corners, found in zip(tiles, tile_corners_lonlat, features)]
+    return register_targets(view, point_px, targets, expected_scales=expected_scales,
+                            check_rotation=check_rotation, focal_px=focal_px, config=config,
+                            view_features=view_features)
+
+
+def register_targets(view: np.ndarray, point_px: ArrayLike, targets: list[Target], *,
+                     expected_scales: Sequence[float | None] | None = None,
+                     check_rotation: bool | Callable[[float], bool] = True,
+                     focal_px: float | None = None, config: RegisterConfig = RegisterConfig(),
+                     view_features: Features | None = None,
+                     matcher: Matcher | None = None) -> Registration:
+    """:func:`register_view` against any :class:`Target`, with a feature ``matcher``
+    (:mod:`g2cl.position.matchers`; SIFT by default)."""
     height, width = view.shape[:2]
     too_small = size_failure(view)
     if too_small:
         return Registration(False, -1, math.nan, math.nan, math.nan, math.nan, math.nan, 0, 0,
-                            math.nan, too_small, (0,) * len(tiles), tuple(range(len(tiles))))
+                            math.nan, too_small, (0,) * len(targets), tuple(range(len(targets))))
+    extract = ((lambda image: sift_features(image, config.max_features)) if matcher is None
+               else matcher.features)
     if view_features is None:
-        view_features = sift_features(view, config.max_features)
-    if tile_features is None:
-        tile_features = [sift_features(tile, config.max_features) for tile in tiles]
+        view_features = extract(view)
     if expected_scales is None:
-        expected_scales = [None] * len(tiles)
-    fits = [match_tile(view_features, (width, height), features, expected_scale=expected,
-                       check_rotation=check_rotation, config=config)
-            for features, expected in zip(tile_features, expected_scales)]
+        expected_scales = [None] * len(targets)
+    fits = [match_tile(view_features, (width, height),
+                       target.features if target.features is not None else extract(target.pixels),
+                       expected_scale=expected, check_rotation=check_rotation, config=config,
+                       matcher=matcher, north_deg=target.north_deg)
+            for target, expected in zip(targets, expected_scales)]
+    return decide(fits, targets, point_px, focal_px=focal_px, config=config)
+
+
+def decide(fits: list[TileMatch], targets: list[Target], point_px: ArrayLike, *,
+           focal_px: float | None, config: RegisterConfig) -> Registration:
+    """The registration the fits of one view against ``targets`` give: the plausible fit with
+    the most verified inliers wins (retrieval order breaks ties), and the targets re-ranked."""
     verified = tuple(fit.verified_inliers for fit in fits)
     if not fits:
         return Registration(False, -1, math.nan, math.nan, math.nan, math.nan, math.nan, 0, 0,
@@ -200,21 +261,16 @@ def register_view(view: np.ndarray, point_px: ArrayLike, tiles: list[np.ndarray]
                             best.inliers, best.matches, math.nan, best.failure, verified,
                             tuple(range(len(fits))))
     point = np.array([*np.asarray(point_px, np.float64), 1.0])
-    fixes = [tile_point_lonlat(np.asarray(corners), (tile.shape[1], tile.shape[0]),
-                               fit.matrix @ point) if fit.plausible else (math.nan, math.nan)
-             for fit, tile, corners in zip(fits, tiles, tile_corners_lonlat)]
+    fixes = [target.lonlat(fit.matrix @ point) if fit.plausible else (math.nan, math.nan)
+             for fit, target in zip(fits, targets)]
     winner = int(np.argmax(verified))  # first of the best: retrieval order breaks ties
     fit = fits[winner]
     lon, lat = fixes[winner]
     agrees = haversine_m(*np.array(fixes).T, lon, lat) <= config.agree_m
-    centres = np.array([np.asarray(corners)[:4].mean(axis=0) for corners in tile_corners_lonlat])
+    centres = np.array([target.centre for target in targets])
     from_centre = np.where(agrees, haversine_m(centres[:, 0], centres[:, 1], lon, lat), np.inf)
     order = reranked_order(np.where(agrees, verified[winner], verified), from_centre)
-    tile_width = tiles[winner].shape[1]
-    altitude = math.nan
-    if focal_px:
-        ground_per_tile_px = _tile_gsd(np.asarray(tile_corners_lonlat[winner]), tile_width)
-        altitude = fit.scale * ground_per_tile_px * focal_px
+    altitude = fit.scale * targets[winner].gsd_m * focal_px if focal_px else math.nan
     return Registration(True, winner, lon, lat, fit.rotation_deg, fit.scale, altitude,
                         fit.inliers, fit.matches, fit.inliers / fit.matches, "", verified,
                         tuple(int(i) for i in order))

@@ -9,13 +9,18 @@ import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from geotiles.errors import InputError
 from geotiles.limits import MAX_GROUND_M, MAX_SPEED_M_S
 from geotiles.settings import check_settings, setting
 
 if TYPE_CHECKING:
     from ..model.card import ModelCard
 
-MATCHERS = ("sift",)
+# Local features (SIFT; ALIKED, its rotation-robust n16rot and DISK with LightGlue, the
+# ``lightglue`` extra) or dense oriented gradients in a map window (g2cl.position.dense).
+MATCHERS = ("sift", "dense", "aliked", "aliked-n16rot", "disk")
+# What a view is registered against: the gallery's tile images, or windows of the map rasters.
+TARGETS = ("tiles", "map")
 # Each tile registered costs a SIFT match (milliseconds to tens of them): past this, minutes a view.
 MAX_REGISTER_K = 100
 # A multirotor survey drone cruises at 5-15 m/s (DJI Phantom / Mavic class tops out near 16-20):
@@ -45,10 +50,19 @@ class RegisterConfig:
     - ``agree_m`` 2: fits that place the view this close verify the same position
       (:func:`reranked_order`); added after the first banepa-xp run, where the larger tile of
       a neighbouring location often won on inliers.
+    - ``window_margin`` 1.5: a map window reaches 1.5 times the view's half-diagonal from the
+      candidate's centre, so that the view fits in it wherever it lies on the candidate tile.
+    - ``min_score`` 0.2, ``min_peak_ratio`` 1.2, ``min_map_share`` 0.5: the dense matcher's
+      gates (:mod:`g2cl.position.dense`), chosen on naip-xt's *training* views, tested on its
+      test views (``benchmarks/bench_register.py``).
     """
 
-    matcher: str = setting("sift", "Local features for registration (LightGlue is not "
-                           "implemented).", choices=MATCHERS)
+    matcher: str = setting("sift", "How views are matched: SIFT, dense oriented gradients (needs "
+                           "--register-on map, a heading and an altitude), or ALIKED / DISK "
+                           "with LightGlue (pip install .[lightglue]).", choices=MATCHERS)
+    against: str = setting("tiles", "Register against the gallery's tile images or windows of "
+                           "the map rasters the tiles were cut from.", choices=TARGETS,
+                           flag="--register-on")
     k: int = setting(5, "Retrieved tiles each view is registered against.", low=1,
                      high=MAX_REGISTER_K, flag="--register-k")
     ratio: float = setting(0.8, "Lowe's ratio test.", low=0, high=1, low_open=True, option=False)
@@ -64,9 +78,20 @@ class RegisterConfig:
                                 low=0, high=1, option=False)
     agree_m: float = setting(2.0, "Fits this close verify the same position.", unit="m", low=0,
                              option=False)
+    window_margin: float = setting(1.5, "Map window half-size, in view half-diagonals.", low=1,
+                                   high=10, option=False)
+    min_score: float = setting(0.2, "Dense: lowest correlation peak.", low=0, high=1,
+                               option=False)
+    min_peak_ratio: float = setting(1.2, "Dense: lowest ratio of the peak to the next.", low=1,
+                                    option=False)
+    min_map_share: float = setting(0.5, "Dense: least share of the view on mapped ground.",
+                                   low=0, high=1, option=False)
 
     def __post_init__(self) -> None:
         check_settings(self)
+        if self.matcher == "dense" and self.against != "map":
+            raise InputError(None, "the dense matcher searches a window of the map: register "
+                                   "against the map (--register-on map)")
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from geotiles.errors import InputError
-
 from ..search.map import SearchMap
 from ..search.positions import WITHIN_RULE, error_summary, position_errors
 from .flight_headings import (
@@ -257,12 +255,11 @@ def _tile_cache(search_map: SearchMap, register: RegisterConfig | None) -> TileC
     """The tiles registration matches (None without registration)."""
     if register is None:
         return None
-    from .views import TileCache
+    from .views import registration_targets
 
-    if search_map.index is None:
-        raise InputError(search_map.where, "registration reads the tiles' images, which a "
-                                           "gallery does not hold: give the map its index")
-    return TileCache(search_map.index, search_map.tiles, register)
+    return registration_targets(search_map.index, search_map.tiles, register,
+                                where=search_map.where, meta=None if search_map.gallery is None
+                                else search_map.gallery.meta)
 
 
 def _carry_headings(engine, search_map, tiles, sequence, priors, similarities, fixes,

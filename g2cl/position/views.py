@@ -56,12 +56,13 @@ def nadir_pixel(width: int, height: int, *, focal_px: float, altitude_m: float,
 
 def prepare_view(path: str | os.PathLike, *, heading_deg: float, altitude_m: float, gsd_m: float,
                  tilt_deg: float = 0.0, tilt_azimuth_deg: float = 0.0,
-                 working_gsd_m: float | None = None) -> PreparedView:
+                 working_gsd_m: float | None = None, turn: bool = True) -> PreparedView:
     """Read a UAV image, turn it north-up by its heading (the crop of
     :func:`g2cl.model.images.north_up`) and resize it to about ``working_gsd_m`` (never enlarged).
 
     ``gsd_m`` (ground metres per pixel of the file, as the index records) and ``altitude_m``
     give the focal length, hence the nadir pixel of a tilted view and the altitude estimate.
+    ``turn`` False keeps the view as it was taken (the dense matcher turns it itself).
     """
     path = Path(path)
     check_image_files([path])
@@ -86,7 +87,7 @@ def prepare_view(path: str | os.PathLike, *, heading_deg: float, altitude_m: flo
                             heading_deg=heading_deg if np.isfinite(heading_deg) else 0.0,
                             tilt_deg=tilt, tilt_azimuth_deg=tilt_azimuth_deg)
     point = point * decoded
-    turned = bool(np.isfinite(heading_deg))
+    turned = bool(np.isfinite(heading_deg)) and turn
     if turned:
         width, height = image.size
         side = min(width, height) / math.sqrt(2.0)
@@ -162,6 +163,24 @@ class TileCache:
         return self._tiles[row]
 
 
+def registration_targets(index: Index | None, tiles: pd.DataFrame, config: RegisterConfig, *,
+                         meta: dict | None = None, where=None):
+    """What views are registered against (``config.against``): the gallery tiles' images
+    (:class:`TileCache`, which needs the index) or windows of the map rasters
+    (:class:`g2cl.position.map_targets.MapTargets`; the rasters the index records, or a
+    gallery's ``meta`` where there is no index)."""
+    if config.against == "map":
+        from .map_targets import MapTargets
+
+        return MapTargets(tiles, index.meta if index is not None else meta or {}, config,
+                          where if index is None else Path(index.root))
+    if index is None:
+        raise InputError(where, "registration against the tiles reads their images, which a "
+                                "gallery does not hold: give the map its index, or register "
+                                "against the map (--register-on map)")
+    return TileCache(index, tiles, config)
+
+
 # A tilted view registered this far from its prior heading is registered again at the heading
 # measured (its nadir pixel moves with the heading).
 REFINE_DEG = 1.0
@@ -225,6 +244,8 @@ def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, 
 def _register_one(view, heading: float, rows: np.ndarray, tiles: TileCache, check):
     """register_view of one view turned by ``heading`` against gallery ``rows``; returns the
     Registration and the milliseconds of each stage (:data:`TIMING_COLUMNS`)."""
+    if not isinstance(tiles, TileCache):  # windows of the map (g2cl.position.map_targets)
+        return tiles.register(view, heading, rows, check)
     config = tiles.config
     started = time.perf_counter()
     tile_gsds = [tiles.gallery.iloc[row].get("gsd_m", math.nan) for row in rows]

@@ -156,6 +156,8 @@ def build_gallery(engine: Embedder, index: Index, out: str | os.PathLike, *,
         "extent": _extent(embedded.tiles),
         "index": os.fspath(Path(index.root).resolve()),
         "index_digest": tiles_digest(embedded.tiles),
+        # The rasters the tiles were cut from: registration against the map reads them.
+        "inputs": index.meta.get("inputs"),
         "model_sha256": model_sha256(engine),
         "faiss": None,
         **({} if calibration is None else {"calibration": calibration.to_dict()}),

@@ -1,0 +1,149 @@
+"""Registration against the map itself: per retrieved tile, a window of the raster it was cut
+from (:mod:`g2cl.position.map_windows`), matched by features (:mod:`g2cl.position.matchers`)
+or densely (:mod:`g2cl.position.dense`).
+
+The window is centred on the retrieved tile's centre and reaches ``config.window_margin``
+view half-diagonals either side, so the view fits in it wherever on the tile it lies. Its
+pixels are the view's working ground sampling: the view's own, or the raster's where that is
+coarser (neither image is ever enlarged). The fix goes through the window's georeferencing,
+the raster's own transform and CRS.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from geotiles.errors import InputError
+
+from .dense import dense_fit
+from .map_windows import MapRasters, map_inputs
+from .register import Registration, Target, decide, register_targets, size_failure
+from .settings import RegisterConfig
+
+if TYPE_CHECKING:
+    import os
+
+    import pandas as pd
+
+# The extra bearings a dense search tries where the heading prior allows them: the compass's
+# own, its flip, and the quarter turns when the prior allows any heading.
+DENSE_CORRECTIONS_DEG = (0.0, 180.0, 90.0, -90.0)
+
+
+class MapTargets:
+    """Windows of the map around the gallery's tiles (``tiles``: the gallery's rows, with
+    ``epoch``, ``lon``, ``lat``), and the registration of one view against them."""
+
+    def __init__(self, tiles: pd.DataFrame, meta: dict, config: RegisterConfig,
+                 where: str | os.PathLike | None):
+        from .matchers import make_matcher
+
+        self.tiles, self.config = tiles, config
+        self.rasters = MapRasters(map_inputs(meta, where), where)
+        self.rasters.check(tiles["epoch"].astype(str))
+        self.matcher = None if config.matcher == "dense" else make_matcher(config)
+        self._features: dict[int, object] = {}
+
+    def targets(self, rows: np.ndarray, half_m: float, gsd_m: float) -> list[Target]:
+        """One window per gallery row, ``half_m`` either side of its centre."""
+        found = []
+        for row in rows:
+            tile = self.tiles.iloc[int(row)]
+            window = self.rasters.window(str(tile["epoch"]), float(tile["lon"]),
+                                         float(tile["lat"]), half_m, gsd_m)
+            features = None
+            if self.matcher is not None:
+                if id(window) not in self._features or self._features[id(window)][0] is not window:
+                    self._features[id(window)] = (window, self.matcher.features(window.pixels))
+                    if len(self._features) > self.rasters.size:
+                        self._features.pop(next(iter(self._features)))
+                features = self._features[id(window)][1]
+            found.append(Target(window.pixels, features, window.lonlat,
+                                (float(tile["lon"]), float(tile["lat"])), window.gsd_m,
+                                window.north_deg, window))
+        return found
+
+    def working_gsd_m(self, rows: np.ndarray, view_gsd_m: float) -> float:
+        """The view's ground sampling, or the coarsest of its candidates' rasters'."""
+        native = max(self.rasters.native_gsd_m(str(self.tiles.iloc[int(r)]["epoch"]))
+                     for r in rows)
+        return max(native, view_gsd_m) if np.isfinite(view_gsd_m) else native
+
+    def register(self, view, heading: float, rows: np.ndarray, check) -> tuple[Registration,
+                                                                                 list[float]]:
+        """One view (a row of :data:`g2cl.position.views.VIEW_COLUMNS`) turned by ``heading``
+        against the windows of gallery ``rows``; the Registration and the milliseconds of
+        each stage (:data:`g2cl.position.views.TIMING_COLUMNS`)."""
+        from .views import _number, prepare_view
+
+        config = self.config
+        started = time.perf_counter()
+        gsd = _number(view.gsd_m)
+        work = self.working_gsd_m(rows, gsd) if len(rows) else gsd
+        dense = config.matcher == "dense"
+        prepared = prepare_view(view.image, heading_deg=heading,
+                                altitude_m=_number(view.altitude_m), gsd_m=gsd,
+                                tilt_deg=_number(view.tilt_deg),
+                                tilt_azimuth_deg=_number(view.tilt_azimuth_deg),
+                                working_gsd_m=work, turn=not dense)
+        viewed = time.perf_counter()
+        failure = size_failure(prepared.image)
+        if dense and not failure:
+            failure = _dense_failure(prepared, heading)
+        height, width = prepared.image.shape[:2]
+        ground = (prepared.gsd_m if np.isfinite(prepared.gsd_m) else work) * math.hypot(
+            width, height) / 2
+        view_features = (None if dense or failure else self.matcher.features(prepared.image))
+        featured = time.perf_counter()
+        targets = [] if failure else self.targets(rows, config.window_margin * ground, work)
+        tiled = time.perf_counter()
+        focal = prepared.focal_px if np.isfinite(prepared.focal_px) else None
+        if failure:
+            result = Registration(False, -1, math.nan, math.nan, math.nan, math.nan, math.nan,
+                                  0, 0, math.nan, failure, (0,) * len(rows),
+                                  tuple(range(len(rows))))
+        elif dense:
+            fits = [dense_fit(prepared.image, target.window, heading_deg=heading,
+                              corrections_deg=_corrections(check),
+                              scale=prepared.gsd_m / target.gsd_m, config=config)
+                    for target in targets]
+            result = decide(fits, targets, prepared.point_px, focal_px=focal, config=config)
+        else:
+            expected = [prepared.gsd_m / t.gsd_m if np.isfinite(prepared.gsd_m) else None
+                        for t in targets]
+            result = register_targets(prepared.image, prepared.point_px, targets,
+                                      expected_scales=expected, check_rotation=check,
+                                      focal_px=focal, config=config,
+                                      view_features=view_features, matcher=self.matcher)
+        done = time.perf_counter()
+        return result, list(np.array([viewed - started, featured - viewed, tiled - featured,
+                                      done - tiled]) * 1e3)
+
+
+def _dense_failure(prepared, heading: float) -> str:
+    if not np.isfinite(heading):
+        return "dense matching needs a heading (a compass, a prior or a registered neighbour)"
+    if not np.isfinite(prepared.gsd_m):
+        return "dense matching needs the view's ground sampling (an altitude)"
+    return ""
+
+
+def _corrections(check) -> tuple[float, ...]:
+    """The heading corrections a dense search tries: those the prior allows."""
+    if not callable(check):
+        return (0.0,)
+    return tuple(c for c in DENSE_CORRECTIONS_DEG if check(c)) or (0.0,)
+
+
+def map_targets(search_map, config: RegisterConfig) -> MapTargets:
+    """The map windows of a :class:`g2cl.search.map.SearchMap`: its index's rasters, or
+    those its gallery recorded."""
+    if search_map.index is not None:
+        return MapTargets(search_map.tiles, search_map.index.meta, config, search_map.where)
+    if search_map.gallery is None:
+        raise InputError(None, "registration against the map needs an index or a gallery")
+    return MapTargets(search_map.tiles, search_map.gallery.meta, config, search_map.where)

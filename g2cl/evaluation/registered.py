@@ -124,7 +124,8 @@ def register_evaluation(evaluation: Evaluation, index: Index, config: RegisterCo
                         north_up: bool, progress: bool) -> None:
     """Register every query against its top-k tiles: ``evaluation.registered`` and the
     ``registered`` block of its metrics (the retrieval metrics stay as they are)."""
-    from ..position.views import register_queries, registration_targets, uav_views
+    from ..position.map_targets import registration_targets
+    from ..position.views import register_queries, uav_views
 
     depth = evaluation.metrics["ranking_depth"]
     gallery = evaluation.gallery

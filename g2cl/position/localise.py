@@ -173,7 +173,8 @@ def _priors(engine, search_map, image_paths, poses, headings, sigmas, prior: Pri
 def _register(table, image_paths, priors, ranked, search_map: SearchMap, config, *,
               progress) -> None:
     """The registration columns of :func:`localise`'s table, filled in place."""
-    from .views import photo_views, register_queries, registration_targets
+    from .map_targets import registration_targets
+    from .views import photo_views, register_queries
 
     gallery = search_map.tiles
     targets = registration_targets(search_map.index, gallery, config, where=search_map.where,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -23,11 +24,15 @@ from .dense import dense_fit
 from .map_windows import MapRasters, map_inputs
 from .register import Registration, Target, decide, register_targets, size_failure
 from .settings import RegisterConfig
+from .views import TileCache, _number, prepare_view
 
 if TYPE_CHECKING:
     import os
+    from collections.abc import Callable
 
     import pandas as pd
+
+    from geotiles.index import Index
 
 # The extra bearings a dense search tries where the heading prior allows them: the compass's
 # own, its flip, and the quarter turns when the prior allows any heading.
@@ -73,13 +78,11 @@ class MapTargets:
                      for r in rows)
         return max(native, view_gsd_m) if np.isfinite(view_gsd_m) else native
 
-    def register(self, view, heading: float, rows: np.ndarray, check) -> tuple[Registration,
-                                                                                 list[float]]:
+    def register(self, view: tuple, heading: float, rows: np.ndarray,
+                 check: bool | Callable[[float], bool]) -> tuple[Registration, list[float]]:
         """One view (a row of :data:`g2cl.position.views.VIEW_COLUMNS`) turned by ``heading``
         against the windows of gallery ``rows``; the Registration and the milliseconds of
         each stage (:data:`g2cl.position.views.TIMING_COLUMNS`)."""
-        from .views import _number, prepare_view
-
         config = self.config
         started = time.perf_counter()
         gsd = _number(view.gsd_m)
@@ -139,11 +142,18 @@ def _corrections(check) -> tuple[float, ...]:
     return tuple(c for c in DENSE_CORRECTIONS_DEG if check(c)) or (0.0,)
 
 
-def map_targets(search_map, config: RegisterConfig) -> MapTargets:
-    """The map windows of a :class:`g2cl.search.map.SearchMap`: its index's rasters, or
-    those its gallery recorded."""
-    if search_map.index is not None:
-        return MapTargets(search_map.tiles, search_map.index.meta, config, search_map.where)
-    if search_map.gallery is None:
-        raise InputError(None, "registration against the map needs an index or a gallery")
-    return MapTargets(search_map.tiles, search_map.gallery.meta, config, search_map.where)
+def registration_targets(index: Index | None, tiles: pd.DataFrame, config: RegisterConfig, *,
+                         meta: dict | None = None,
+                         where: str | os.PathLike | None = None) -> TileCache | MapTargets:
+    """What views are registered against (``config.against``): the gallery tiles' images
+    (:class:`g2cl.position.views.TileCache`, which needs the index) or windows of the map
+    rasters (:class:`MapTargets`; the rasters the index records, or a gallery's ``meta``
+    where there is no index)."""
+    if config.against == "map":
+        return MapTargets(tiles, index.meta if index is not None else meta or {}, config,
+                          where if index is None else Path(index.root))
+    if index is None:
+        raise InputError(where, "registration against the tiles reads their images, which a "
+                                "gallery does not hold: give the map its index, or register "
+                                "against the map (--register-on map)")
+    return TileCache(index, tiles, config)

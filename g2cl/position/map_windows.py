@@ -22,11 +22,15 @@ import os
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from geotiles.errors import InputError
 from geotiles.geodesy import to_local
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
 
 
 @dataclass(frozen=True)
@@ -90,7 +94,7 @@ class MapRasters:
         self._open: dict[str, tuple[object, object, object, float]] = {}
         self._windows: OrderedDict[tuple, MapWindow] = OrderedDict()
 
-    def check(self, epochs) -> None:
+    def check(self, epochs: Iterable[str]) -> None:
         """Refuse, before any work, tiles of an epoch without a raster or a raster not there."""
         for epoch in dict.fromkeys(epochs):
             self._input(epoch)

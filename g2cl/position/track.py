@@ -255,7 +255,7 @@ def _tile_cache(search_map: SearchMap, register: RegisterConfig | None) -> TileC
     """The tiles registration matches (None without registration)."""
     if register is None:
         return None
-    from .views import registration_targets
+    from .map_targets import registration_targets
 
     return registration_targets(search_map.index, search_map.tiles, register,
                                 where=search_map.where, meta=None if search_map.gallery is None

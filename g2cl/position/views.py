@@ -163,24 +163,6 @@ class TileCache:
         return self._tiles[row]
 
 
-def registration_targets(index: Index | None, tiles: pd.DataFrame, config: RegisterConfig, *,
-                         meta: dict | None = None, where=None):
-    """What views are registered against (``config.against``): the gallery tiles' images
-    (:class:`TileCache`, which needs the index) or windows of the map rasters
-    (:class:`g2cl.position.map_targets.MapTargets`; the rasters the index records, or a
-    gallery's ``meta`` where there is no index)."""
-    if config.against == "map":
-        from .map_targets import MapTargets
-
-        return MapTargets(tiles, index.meta if index is not None else meta or {}, config,
-                          where if index is None else Path(index.root))
-    if index is None:
-        raise InputError(where, "registration against the tiles reads their images, which a "
-                                "gallery does not hold: give the map its index, or register "
-                                "against the map (--register-on map)")
-    return TileCache(index, tiles, config)
-
-
 # A tilted view registered this far from its prior heading is registered again at the heading
 # measured (its nadir pixel moves with the heading).
 REFINE_DEG = 1.0

@@ -2,6 +2,7 @@
 
     python -m benchmarks.bench_map_register                       # naip-xt and banepa-xp
     python -m benchmarks.bench_map_register --region naip-xt --lightglue-queries 60
+    python -m benchmarks.bench_map_register --flights naip-xt     # and its simulated flights
 
 Per region (its row-8 model, ``benchmarks/tracking.region_model``: trained once, cached under
 ``benchmarks/_work/track``), the test split's simulated views are ranked once; then, on the
@@ -36,7 +37,7 @@ import numpy as np
 from geotiles.outputs import write_text_atomic
 
 from .measure import machine, peak_rss_mb, ratio, stopwatch
-from .tracking import RESULTS, WORK, log, region_model
+from .tracking import RESULTS, WORK, log, region_model, run_tracking
 
 CONFIGS = [("tiles", "sift"), ("map", "sift"), ("map", "dense"), ("map", "aliked-n16rot"),
            ("map", "disk")]
@@ -110,13 +111,26 @@ def _first(evaluation, count: int):
 
 
 def _row(name, against, matcher, table, seconds) -> dict:
+    """One matcher's figures; errors against the map's own frame where the region's map is
+    shifted by design (banepa-xp's satellite version: truth + 1.44 m), else the truth."""
+    from geotiles.geodesy import haversine_m
+
+    from .bench_register import moved
+    from .regions import REGIONS
+
     registered = table["registered"].to_numpy(bool)
-    errors = table["error_m"].to_numpy()[registered]
+    shift = REGIONS[name].map_shift_m
+    if shift is None:
+        errors = table["error_m"].to_numpy()[registered]
+    else:
+        lon, lat = moved(table["true_lon"].to_numpy(), table["true_lat"].to_numpy(), shift)
+        errors = haversine_m(table["lon"], table["lat"], lon, lat)[registered]
     stats = {"median": np.median(errors), "p90": np.percentile(errors, 90),
              **{f"within {m} m": float((errors < m).mean()) for m in (1, 5, 10)},
              "beyond 50 m": int((errors >= 50).sum())} if registered.any() else {}
     return {"region": name, "against": against, "matcher": matcher, "views": len(table),
             "registered": float(registered.mean()), **stats,
+            "against_frame": "truth" if shift is None else "map frame",
             "ms": seconds / len(table) * 1e3}
 
 
@@ -146,14 +160,24 @@ def big_raster() -> Path:
 
 
 def memory_lines() -> list[str]:
-    """Windows of the big raster: peak RSS against the raster decoded whole."""
+    """Windows of the big raster read in a fresh process (``--memory-only``), so that its peak
+    resident memory is that of the reads, not of the models measured before."""
+    import subprocess
+
+    big_raster()
+    done = subprocess.run([sys.executable, "-m", "benchmarks.bench_map_register", "--memory-only"],
+                          capture_output=True, text=True, check=True, cwd=Path(__file__).parents[1])
+    return done.stdout.strip().splitlines()
+
+
+def read_windows() -> list[str]:
+    """40 windows of the big raster; the process's peak RSS before and after them."""
     import rasterio
     from pyproj import Transformer
 
     from g2cl.position.map_windows import MapInput, MapRasters
 
     path = big_raster()
-    before = peak_rss_mb()
     rasters = MapRasters({"big": MapInput(str(path), "big", (1, 2, 3), 0.0, 255.0)}, path, size=8)
     with rasterio.open(path) as source:
         to_lonlat = Transformer.from_crs(source.crs, 4326, always_xy=True)
@@ -161,23 +185,57 @@ def memory_lines() -> list[str]:
         points = [to_lonlat.transform(*(source.transform @ tuple(rng.uniform(1000, BIG_PX - 1000,
                                                                              2))))
                   for _ in range(40)]
+    before = peak_rss_mb()
     with stopwatch() as reading:
         for lon, lat in points:
             rasters.window("big", lon, lat, 80.0, 0.5)
     whole = BIG_PX * BIG_PX * 3 / 2**20
     return [f"Map raster: {BIG_PX} x {BIG_PX} px, 3 bands ({whole:.0f} MiB decoded whole), "
             f"tiled and JPEG-compressed, no overviews.", "",
-            f"40 windows of 160 m at 0.5 m: {reading.wall_s / 40 * 1e3:.0f} ms each; peak RSS "
-            f"of this process {before:.0f} MiB before them, {peak_rss_mb():.0f} MiB after."]
+            f"40 windows of 160 m at 0.5 m (320 px) read in a fresh process: "
+            f"{reading.wall_s / 40 * 1e3:.0f} ms each; its peak RSS {before:.0f} MiB before them "
+            f"(imports, raster opened), {peak_rss_mb():.0f} MiB after."]
+
+
+def flight_lines(name: str) -> list[str]:
+    """The region's simulated flights (bench_track's, over its test blocks) tracked with the
+    fixes of SIFT on the tiles and of the dense matcher on the map, in one run."""
+    from g2cl.position.sequences import index_sequences
+    from g2cl.position.settings import RegisterConfig, TrackConfig
+    from geotiles.geodesy import haversine_m
+
+    from .tracking import FLIGHTS, fly_flights, pooled, pooled_rows
+
+    data, checkpoint = region_model(name)
+    fly_flights(name, data)
+    config = TrackConfig(max_speed_m_s=FLIGHTS[name]["max_speed_m_s"])
+    lines = [f"## Flights: {name}", "", "bench_track's flights (`geotiles fly` over the test "
+             f"blocks: {FLIGHTS[name]}), the filter's defaults, k = 5.", ""]
+    for label, register in (("SIFT on the tiles", RegisterConfig()),
+                            ("dense on the map", RegisterConfig(matcher="dense", against="map"))):
+        frames, _, seconds, _ = run_tracking(checkpoint, data, index_sequences, config,
+                                             register=register)
+        share = float(frames["registered"].mean())
+        within = {estimate: float((haversine_m(frames[f"{estimate}_lon"],
+                                               frames[f"{estimate}_lat"], frames["true_lon"],
+                                               frames["true_lat"]) < 50).mean())
+                  for estimate in ("filtered", "smoothed")}
+        lines += [f"### {label}: {share:.1%} of {len(frames)} frames registered, "
+                  f"{seconds / len(frames) * 1e3:.0f} ms per frame (embedding, registration, "
+                  "filter)", "", *pooled_rows(pooled(frames)), "",
+                  f"Within 50 m: filtered {within['filtered']:.1%}, smoothed "
+                  f"{within['smoothed']:.1%} of the frames.", ""]
+        log(f"{name} flights, {label}: {share:.1%} registered")
+    return lines
 
 
 def table_lines(rows: list[dict], lightglue_queries: int) -> list[str]:
-    lines = ["| region | against | matcher | views | registered | median m | p90 m | within 1 m "
-             "| within 5 m | within 10 m | beyond 50 m | ms / view | x SIFT on tiles |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| region | registered on | matcher | views | registered | error vs | median m | "
+             "p90 m | within 1 m | within 5 m | within 10 m | beyond 50 m | ms / view | "
+             "x SIFT on tiles |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         cells = [row["region"], row["against"], row["matcher"], str(row["views"]),
-                 f"{row['registered']:.1%}"]
+                 f"{row['registered']:.1%}", row["against_frame"]]
         if "median" in row:
             cells += [f"{row['median']:.2f}", f"{row['p90']:.2f}",
                       *(f"{row[f'within {m} m']:.1%}" for m in (1, 5, 10)),
@@ -195,13 +253,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--region", action="append", help="naip-xt, banepa-xp, ... (repeat)")
     parser.add_argument("--k", type=int, default=5)
     parser.add_argument("--lightglue-queries", type=int, default=60)
+    parser.add_argument("--flights", action="append", default=[],
+                        help="also track this region's simulated flights (repeat)")
+    parser.add_argument("--memory-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.memory_only:
+        print("\n".join(read_windows()))
+        return 0
     regions = args.region or ["naip-xt", "banepa-xp"]
     rows = [row for name in regions for row in measure(name, args.k, args.lightglue_queries)]
     command = "python -m benchmarks.bench_map_register " + " ".join(sys.argv[1:])
     lines = ["# Registration against the map raster", "", f"Command: `{command.strip()}`", "",
              f"Machine: {machine().header()}", "", *table_lines(rows, args.lightglue_queries),
-             "", "## Memory", "", *memory_lines(), ""]
+             "", "## Memory", "", *memory_lines(), "",
+             *(line for name in args.flights for line in flight_lines(name))]
     target = RESULTS / "map_register.md"
     write_text_atomic(target, "\n".join(lines))
     print("\n".join(lines))

@@ -92,6 +92,13 @@ def test_a_window_is_read_at_its_ground_size_and_placed_by_the_rasters_georefere
     assert abs(window.north_deg) < 0.01  # Web Mercator's north is up everywhere
 
 
+def test_a_fix_enters_the_filter_with_the_larger_of_its_sigma_and_its_maps_pixels():
+    from g2cl.position.track import fix_sigmas
+
+    # 1.5 px of a 5 m window is 7.5 m; of a 0.5 m tile 0.75 m, below the 2 m given; no fix: 2
+    assert fix_sigmas(2.0, np.array([5.0, 0.5, np.nan])).tolist() == [7.5, 2.0, 2.0]
+
+
 def test_the_dense_matcher_refuses_gallery_tiles():
     with pytest.raises(InputError, match="register-on map"):
         RegisterConfig(matcher="dense")
@@ -183,3 +190,27 @@ def test_lightglue_loads_its_weights_from_the_wheel_without_the_network(dataset,
     assert found.registered, found.failure
     assert haversine_m(found.lon, found.lat, *truth) < 0.5
     assert abs(abs(found.heading_correction_deg) - 8.0) < 1.0
+
+
+@pytest.mark.slow
+def test_cli_tracks_a_flight_with_dense_fixes_from_the_map(tmp_path, checkpoint):  # noqa: F811
+    """`g2cl track --register --register-on map --matcher dense` on the index's own flights:
+    every frame registers on the map raster, where the simulator put the UAV."""
+    import json
+
+    from tests.test_track import flown_scene
+
+    data = flown_scene(tmp_path, "--pattern", "random", "--frames", "4", "--flights", "1")
+    out = tmp_path / "track"
+    result = CliRunner().invoke(main, ["track", "--checkpoint", str(checkpoint), "--index",
+                                       str(data), "--out", str(out), "--device", "cpu",
+                                       "--register", "--register-k", "16", "--register-on",
+                                       "map", "--matcher", "dense"])
+    assert result.exit_code == 0, result.output
+    table = pd.read_csv(out / "track.csv")
+    assert table["registered"].all(), table["registered_failure"].tolist()
+    assert json.loads((out / "metrics.json").read_text())["registration"]["matcher"] == "dense"
+    for name, bound in (("registered", 1.0), ("filtered", 5.0)):
+        errors = haversine_m(table[f"{name}_lon"], table[f"{name}_lat"], table["true_lon"],
+                             table["true_lat"])
+        assert errors.max() < bound, (name, errors)

@@ -47,7 +47,8 @@ MIN_INTERVAL_S, MAX_INTERVAL_S = 1e-3, 86_400.0
 @click.option("--register-sigma", type=options.finite(0.01, MAX_GROUND_M),
               default=REGISTERED_SIGMA_M, show_default=True,
               help="Sigma in metres of a registered fix in the filter (the registration errors "
-                   "measured in benchmarks/results/register_*.md).")
+                   "measured in benchmarks/results/register_*.md), or 1.5 pixels of the map "
+                   "it was fitted on where that is more.")
 @opts.calibration_option
 @opts.setting_option
 @opts.run_options

@@ -79,7 +79,8 @@ def _reranked(head: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return np.concatenate([np.asarray(head), rows[len(head):]])
 
 
-def registered_metrics(table: pd.DataFrame, *, k: int, matcher: str) -> dict:
+def registered_metrics(table: pd.DataFrame, *, k: int, matcher: str,
+                       against: str = "tiles") -> dict:
     """The `registered` block of metrics.json from registered.csv's table alone."""
     from ..search.positions import error_summary
 
@@ -90,6 +91,7 @@ def registered_metrics(table: pd.DataFrame, *, k: int, matcher: str) -> dict:
     block = {
         "k": k,
         "matcher": matcher,
+        "registered_on": against,
         "queries": len(table),
         "registration_rate": float(registered.mean()),
         "estimate": "the registered position where a tile registered, else the retrieval "
@@ -140,4 +142,5 @@ def register_evaluation(evaluation: Evaluation, index: Index, config: RegisterCo
     evaluation.registered = registered_table(evaluation.queries, gallery, ranked, found,
                                              max(config.k, *RERANKED_RECALL_KS))
     evaluation.metrics["registered"] = registered_metrics(evaluation.registered, k=config.k,
-                                                          matcher=config.matcher)
+                                                          matcher=config.matcher,
+                                                          against=config.against)

@@ -47,7 +47,8 @@ class MapTargets:
                  where: str | os.PathLike | None):
         from .matchers import make_matcher
 
-        self.tiles, self.config = tiles, config
+        self.tiles = self.gallery = tiles  # ``gallery`` as a TileCache names it
+        self.config = config
         self.rasters = MapRasters(map_inputs(meta, where), where)
         self.rasters.check(tiles["epoch"].astype(str))
         self.matcher = None if config.matcher == "dense" else make_matcher(config)

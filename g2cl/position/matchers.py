@@ -65,7 +65,7 @@ class LightGlueMatcher:
     def features(self, image: np.ndarray) -> Features:
         import torch
 
-        tensor = torch.from_numpy(np.ascontiguousarray(image)).to(self._device)
+        tensor = torch.tensor(np.asarray(image), device=self._device)  # a copy: maps are read-only
         tensor = (tensor.permute(2, 0, 1) if tensor.ndim == 3 else tensor[None]).float() / 255
         with torch.inference_mode():
             # No resizing (the package's default brings the long side to 1024 px): registration

@@ -169,6 +169,7 @@ class Registration:
     failure: str
     verified_inliers: tuple[int, ...]  # per tile given
     reranked: tuple[int, ...]  # the tiles given, re-ranked (see :func:`reranked_order`)
+    gsd_m: float = math.nan  # ground metres per pixel of the winning target
 
 
 @dataclass(frozen=True, eq=False)
@@ -273,7 +274,7 @@ def decide(fits: list[TileMatch], targets: list[Target], point_px: ArrayLike, *,
     altitude = fit.scale * targets[winner].gsd_m * focal_px if focal_px else math.nan
     return Registration(True, winner, lon, lat, fit.rotation_deg, fit.scale, altitude,
                         fit.inliers, fit.matches, fit.inliers / fit.matches, "", verified,
-                        tuple(int(i) for i in order))
+                        tuple(int(i) for i in order), targets[winner].gsd_m)
 
 
 def _tile_gsd(corners_lonlat: np.ndarray, tile_width: int) -> float:

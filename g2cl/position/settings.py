@@ -32,6 +32,10 @@ DEFAULT_MAX_SPEED_M_S = 15.0
 # against the map's own frame) and 1.3-2.0 m against the EXIF GPS for the 6 Brighton photos
 # that register: 2 m covers all of them at one sigma.
 REGISTERED_SIGMA_M = 2.0
+# ...at least this many pixels of the map the fix was fitted on: the dense matcher's fixes on
+# naip-xt's 5 m map windows were 4.9 m off at the median and 8.2 m at the 90th percentile on
+# its training views (benchmarks/bench_map_register.py), one to two pixels.
+REGISTERED_SIGMA_PX = 1.5
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from .flight_headings import (
 from .heading import DEFAULT_SIGMA_DEG, HeadingPriors, wrap_deg
 from .hmm import StateGrid, TrackResult, retrieval_likelihood, start_prior, track
 from .sequences import Sequence
-from .settings import REGISTERED_SIGMA_M, TrackConfig
+from .settings import REGISTERED_SIGMA_M, REGISTERED_SIGMA_PX, TrackConfig
 from .track_stages import (
     FILTER_RADIUS_M,
     frame_stages,
@@ -89,6 +89,13 @@ def flight_metrics(table: pd.DataFrame, *, after_frames: int = AFTER_FRAMES,
     return metrics
 
 
+def fix_sigmas(sigma_m: float, gsd_m: np.ndarray) -> np.ndarray:
+    """Each registered fix's sigma: ``sigma_m``, or REGISTERED_SIGMA_PX pixels of the map it
+    was fitted on where that is more (a 5 m map window against a 0.5 m tile); NaN GSDs (no
+    fix) give ``sigma_m``."""
+    return np.fmax(sigma_m, REGISTERED_SIGMA_PX * np.asarray(gsd_m, np.float64))
+
+
 def register_sequence(sequence: Sequence, search_map: SearchMap, tiles: TileCache,
                       features: np.ndarray, bias: np.ndarray, priors: HeadingPriors, *,
                       sigma_m: float, device: str = "cpu",
@@ -127,9 +134,9 @@ def register_sequence(sequence: Sequence, search_map: SearchMap, tiles: TileCach
         "registered_heading_deg": found["corrected_heading_deg"].to_numpy(np.float64),
         "registration_ms": found[list(TIMING_COLUMNS)].sum(axis=1).to_numpy(),
     })
+    sigma = fix_sigmas(sigma_m, found["gsd_m"].to_numpy(np.float64))
     fixes = np.full((len(table), 3), np.nan)
-    fixes[ok] = np.column_stack([table["registered_lon"], table["registered_lat"],
-                                 np.full(len(table), sigma_m)])[ok]
+    fixes[ok] = np.column_stack([table["registered_lon"], table["registered_lat"], sigma])[ok]
     return fixes, table
 
 
@@ -364,6 +371,7 @@ def registration_summary(frames: pd.DataFrame, config: RegisterConfig, sigma_m: 
     those fixes the filter used or rejected, and the registration's time."""
     return {
         "matcher": config.matcher,
+        "registered_on": config.against,
         "k": config.k,
         "sigma_m": sigma_m,
         "frames_registered": int(frames["registered"].sum()),

@@ -214,7 +214,7 @@ def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, 
                     verified_inliers=result.verified_inliers, reranked=result.reranked)
         record = {name: getattr(result, name) for name in (
             "registered", "lon", "lat", "heading_correction_deg", "scale", "altitude_m",
-            "inliers", "matches", "inlier_share", "failure")}
+            "inliers", "matches", "inlier_share", "failure", "gsd_m")}
         record["corrected_heading_deg"] = corrected
         record["tile_row"] = int(rows[result.tile]) if result.registered else -1
         record["reranked_rows"] = rows[list(result.reranked)]

@@ -185,7 +185,7 @@ def read_windows() -> list[str]:
         points = [to_lonlat.transform(*(source.transform @ tuple(rng.uniform(1000, BIG_PX - 1000,
                                                                              2))))
                   for _ in range(40)]
-    before = peak_rss_mb()
+    before = high_water_mb()
     with stopwatch() as reading:
         for lon, lat in points:
             rasters.window("big", lon, lat, 80.0, 0.5)
@@ -194,7 +194,16 @@ def read_windows() -> list[str]:
             f"tiled and JPEG-compressed, no overviews.", "",
             f"40 windows of 160 m at 0.5 m (320 px) read in a fresh process: "
             f"{reading.wall_s / 40 * 1e3:.0f} ms each; its peak RSS {before:.0f} MiB before them "
-            f"(imports, raster opened), {peak_rss_mb():.0f} MiB after."]
+            f"(imports, raster opened), {high_water_mb():.0f} MiB after."]
+
+
+def high_water_mb() -> float:
+    """This process's peak resident memory (VmHWM), MiB. Not getrusage's: its maximum
+    survives exec, so a child of a large parent would report the parent's."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return peak_rss_mb()
 
 
 def flight_lines(name: str) -> list[str]:

@@ -203,7 +203,8 @@ def register_view(view: np.ndarray, point_px: ArrayLike, tiles: list[np.ndarray]
                   check_rotation: bool | Callable[[float], bool] = True,
                   focal_px: float | None = None, tile_features: list[Features] | None = None,
                   config: RegisterConfig = RegisterConfig(),
-                  view_features: Features | None = None) -> Registration:
+                  view_features: Features | None = None,
+                  matcher: Matcher | None = None) -> Registration:
     """Register a north-up ``view`` (H x W x 3 uint8) against ``tiles`` (north-up images) and
     place its pixel ``point_px`` (e.g. the camera's nadir) on the ground.
 
@@ -211,14 +212,15 @@ def register_view(view: np.ndarray, point_px: ArrayLike, tiles: list[np.ndarray]
     ``expected_scales``: per tile, the tile pixels per view pixel the altitude prior predicts
     (None entries or None: no prior); ``focal_px``: the view's focal length in its own pixels,
     which turns the fitted scale into an altitude (nadir view over flat ground).
-    ``tile_features`` / ``view_features``: precomputed features (a gallery's may be cached).
+    ``tile_features`` / ``view_features``: precomputed features (a gallery's may be cached);
+    ``matcher``: the feature matcher (:mod:`g2cl.position.matchers`; SIFT by default).
     """
     features = tile_features or [None] * len(tiles)
     targets = [tile_target(tile, corners, found)
                for tile, corners, found in zip(tiles, tile_corners_lonlat, features)]
     return register_targets(view, point_px, targets, expected_scales=expected_scales,
                             check_rotation=check_rotation, focal_px=focal_px, config=config,
-                            view_features=view_features)
+                            view_features=view_features, matcher=matcher)
 
 
 def register_targets(view: np.ndarray, point_px: ArrayLike, targets: list[Target], *,

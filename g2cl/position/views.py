@@ -29,7 +29,9 @@ if TYPE_CHECKING:  # for annotations; the functions that use pandas import it th
     from shapely.geometry.base import BaseGeometry
 
     from geotiles.index import Index
-from .features import Features, sift_features
+
+    from .map_targets import MapTargets
+from .features import Features
 from .heading import HeadingPriors, corrected_heading, wrap_deg
 from .register import _tile_gsd, register_view, size_failure
 from .settings import RegisterConfig
@@ -133,7 +135,10 @@ class TileCache:
                  size: int = 2048):
         from geotiles.index import index_path
 
+        from .matchers import make_matcher
+
         self.index, self.gallery, self.config, self.size = index, gallery, config, size
+        self.matcher = make_matcher(config)
         self.where = index_path(index.root)
         self._tiles: OrderedDict[int, tuple[np.ndarray, Features, np.ndarray, float]] = (
             OrderedDict())
@@ -155,8 +160,7 @@ class TileCache:
             gsd = tile.get("gsd_m", math.nan)
             if not np.isfinite(gsd):
                 gsd = _tile_gsd(corners, pixels.shape[1])
-            self._tiles[row] = (pixels, sift_features(pixels, self.config.max_features), corners,
-                                float(gsd))
+            self._tiles[row] = (pixels, self.matcher.features(pixels), corners, float(gsd))
             if len(self._tiles) > self.size:
                 self._tiles.popitem(last=False)
         self._tiles.move_to_end(row)
@@ -170,7 +174,7 @@ VIEW_COLUMNS = ("image", "heading_deg", "altitude_m", "gsd_m", "tilt_deg", "tilt
 TIMING_COLUMNS = ("ms_view", "ms_view_features", "ms_tile_features", "ms_match")
 
 
-def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, *,
+def register_queries(views: pd.DataFrame, tiles: TileCache | MapTargets, ranked: np.ndarray, *,
                      priors: HeadingPriors | None = None, depth: int | None = None,
                      progress: bool = False) -> pd.DataFrame:
     """Register each view against the first ``depth`` (default ``config.k``) gallery rows of
@@ -240,7 +244,7 @@ def _register_one(view, heading: float, rows: np.ndarray, tiles: TileCache, chec
     viewed = time.perf_counter()
     # A view too small to register is not registered (register_view says why): no features.
     usable = not size_failure(prepared.image)
-    view_features = sift_features(prepared.image, config.max_features) if usable else None
+    view_features = tiles.matcher.features(prepared.image) if usable else None
     featured = time.perf_counter()
     cached = [tiles.get(int(row)) for row in rows]
     tiled = time.perf_counter()
@@ -250,7 +254,8 @@ def _register_one(view, heading: float, rows: np.ndarray, tiles: TileCache, chec
         prepared.image, prepared.point_px, [c[0] for c in cached], [c[2] for c in cached],
         expected_scales=expected, check_rotation=check,
         focal_px=prepared.focal_px if np.isfinite(prepared.focal_px) else None,
-        tile_features=[c[1] for c in cached], view_features=view_features, config=config)
+        tile_features=[c[1] for c in cached], view_features=view_features, config=config,
+        matcher=tiles.matcher)
     done = time.perf_counter()
     return result, list(np.array([viewed - started, featured - viewed, tiled - featured,
                                   done - tiled]) * 1e3)

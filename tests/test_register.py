@@ -209,7 +209,8 @@ def test_bad_inputs_are_named(dataset, tmp_path):
                                               RegisterConfig(k=1)), np.array([[0]]))
     assert not found["registered"].iloc[0] and found["tile_row"].iloc[0] == -1
     assert found["failure"].iloc[0].startswith("view of 22x22 px is too small to register")
-    with pytest.raises(InputError, match="matcher must be one of sift, not 'lightglue'"):
+    with pytest.raises(InputError, match="matcher must be one of sift, dense, aliked, "
+                                         "aliked-n16rot, disk, not 'lightglue'"):
         RegisterConfig(matcher="lightglue")
     gallery = index.satellite().reset_index(drop=True)
     no_footprint = gallery.copy()
@@ -227,7 +228,7 @@ def test_cli_refuses_an_unknown_matcher_in_one_line(tmp_path):
                                        "--index", str(tmp_path), "--out", str(tmp_path / "e"),
                                        "--register", "--matcher", "lightglue"])
     assert result.exit_code == 1
-    assert result.output.strip().count("\n") == 0 and "'lightglue' is not 'sift'" in result.output
+    assert result.output.strip().count("\n") == 0 and "'lightglue' is not one of 'sift', 'dense'" in result.output
     assert not (tmp_path / "e").exists()
 
 

@@ -29,8 +29,6 @@ if TYPE_CHECKING:  # for annotations; the functions that use pandas import it th
     from shapely.geometry.base import BaseGeometry
 
     from geotiles.index import Index
-
-    from .map_targets import MapTargets
 from .features import Features
 from .heading import HeadingPriors, corrected_heading, wrap_deg
 from .register import _tile_gsd, register_view, size_failure
@@ -174,7 +172,7 @@ VIEW_COLUMNS = ("image", "heading_deg", "altitude_m", "gsd_m", "tilt_deg", "tilt
 TIMING_COLUMNS = ("ms_view", "ms_view_features", "ms_tile_features", "ms_match")
 
 
-def register_queries(views: pd.DataFrame, tiles: TileCache | MapTargets, ranked: np.ndarray, *,
+def register_queries(views: pd.DataFrame, tiles: TileCache, ranked: np.ndarray, *,
                      priors: HeadingPriors | None = None, depth: int | None = None,
                      progress: bool = False) -> pd.DataFrame:
     """Register each view against the first ``depth`` (default ``config.k``) gallery rows of
@@ -182,7 +180,10 @@ def register_queries(views: pd.DataFrame, tiles: TileCache | MapTargets, ranked:
 
     ``views``: a table with :data:`VIEW_COLUMNS` (``image`` a path; NaN where unknown: no
     heading means the view is used as it is, no altitude or GSD means no scale prior);
-    ``ranked``: (Q, D) gallery rows in retrieval order. Returns one row per view with the
+    ``tiles``: what the views are registered against: the gallery's tiles (a
+    :class:`TileCache`) or windows of the map (a :class:`g2cl.position.map_targets.MapTargets`,
+    which registers each view itself); ``ranked``: (Q, D) gallery rows in retrieval order.
+    Returns one row per view with the
     :class:`Registration` fields, the winning gallery row (``tile_row``, -1 for none), the
     re-ranked first k rows (``reranked_rows``), the heading the fit measured
     (``corrected_heading_deg``) and the milliseconds of each stage. ``priors`` (one per view,

@@ -3,6 +3,7 @@
     python -m benchmarks.bench_map_register                       # naip-xt and banepa-xp
     python -m benchmarks.bench_map_register --region naip-xt --lightglue-queries 60
     python -m benchmarks.bench_map_register --flights naip-xt     # and its simulated flights
+    python -m benchmarks.bench_map_register --photos              # and the 18 Brighton photos
 
 Per region (its row-8 model, ``benchmarks/tracking.region_model``: trained once, cached under
 ``benchmarks/_work/track``), the test split's simulated views are ranked once; then, on the
@@ -238,6 +239,40 @@ def flight_lines(name: str) -> list[str]:
     return lines
 
 
+def photo_lines() -> list[str]:
+    """The 18 real Brighton photos (the README's Brighton run, bench_track's), localised and
+    registered on the tiles and on the map, by matcher, against their EXIF GPS."""
+    from g2cl.deploy.engines import load_engine
+    from g2cl.position.localise import localise
+    from g2cl.position.settings import RegisterConfig
+    from g2cl.search.map import SearchMap
+    from geotiles.index import read_index
+    from geotiles.photos import find_photos
+
+    from .bench_track import brighton_run
+    from .regions import REGIONS, SHARED_DATA
+
+    data, checkpoint = brighton_run()
+    engine = load_engine(checkpoint, device="cpu")
+    photos = find_photos(SHARED_DATA / REGIONS["brighton"].photos)
+    lines = ["## Brighton: 18 real photos against the point-cloud orthophoto", "",
+             "`g2cl localise` of the photos, heading priors from their XMP yaw (flips allowed), "
+             "k = 5; the error against each photo's EXIF GPS.", "",
+             "| registered on | matcher | registered | fix errors m | ms per photo |",
+             "|---|---|---|---|---|"]
+    for against, matcher in (("tiles", "sift"), ("map", "sift"), ("map", "dense")):
+        config = RegisterConfig(k=5, matcher=matcher, against=against)
+        with stopwatch() as registering:
+            table = localise(engine, SearchMap.from_index(engine, read_index(data)), photos,
+                             refine_k=1, register=config)[0]
+        errors = sorted(table.loc[table["registered"], "fix_error_m"].round(2))
+        lines.append(f"| {against} | {matcher} | {len(errors)} of {len(table)} | "
+                     f"{', '.join(f'{e:.2f}' for e in errors) or '-'} | "
+                     f"{registering.wall_s / len(table) * 1e3:.0f} |")
+        log(f"brighton: {against}/{matcher}: {len(errors)} registered")
+    return lines + ["", "ms per photo: the whole localise call (gallery embedding included)."]
+
+
 def table_lines(rows: list[dict], lightglue_queries: int) -> list[str]:
     lines = ["| region | registered on | matcher | views | registered | error vs | median m | "
              "p90 m | within 1 m | within 5 m | within 10 m | beyond 50 m | ms / view | "
@@ -264,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lightglue-queries", type=int, default=60)
     parser.add_argument("--flights", action="append", default=[],
                         help="also track this region's simulated flights (repeat)")
+    parser.add_argument("--photos", action="store_true",
+                        help="also the 18 real Brighton photos, tiles against map")
     parser.add_argument("--memory-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.memory_only:
@@ -275,7 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["# Registration against the map raster", "", f"Command: `{command.strip()}`", "",
              f"Machine: {machine().header()}", "", *table_lines(rows, args.lightglue_queries),
              "", "## Memory", "", *memory_lines(), "",
-             *(line for name in args.flights for line in flight_lines(name))]
+             *(line for name in args.flights for line in flight_lines(name)),
+             *(photo_lines() if args.photos else [])]
     target = RESULTS / "map_register.md"
     write_text_atomic(target, "\n".join(lines))
     print("\n".join(lines))

@@ -177,9 +177,11 @@ def read_windows() -> list[str]:
     from pyproj import Transformer
 
     from g2cl.position.map_windows import MapInput, MapRasters
+    from geotiles.raster import SampleScaling
 
     path = big_raster()
-    rasters = MapRasters({"big": MapInput(str(path), "big", (1, 2, 3), 0.0, 255.0)}, path, size=8)
+    rasters = MapRasters({"big": MapInput(str(path), "big", (1, 2, 3), SampleScaling())}, path,
+                         size=8)
     with rasterio.open(path) as source:
         to_lonlat = Transformer.from_crs(source.crs, 4326, always_xy=True)
         rng = np.random.default_rng(0)

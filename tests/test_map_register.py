@@ -99,6 +99,37 @@ def test_a_fix_enters_the_filter_with_the_larger_of_its_sigma_and_its_maps_pixel
     assert fix_sigmas(2.0, np.array([5.0, 0.5, np.nan])).tolist() == [7.5, 2.0, 2.0]
 
 
+def test_a_window_of_a_uint16_raster_with_nodata_is_scaled_as_the_cut_records_it(tmp_path):
+    """Samples 0..1000 scaled by (0, 1000) to 0..255, the nodata corner not valid; UTM, 1 m."""
+    from rasterio.transform import from_origin
+
+    from g2cl.position.map_windows import MapInput
+    from geotiles.geodesy import to_local
+    from geotiles.raster import SampleScaling
+    from tests.rasters import write_raster
+
+    samples = np.tile(np.arange(0, 1000, 5, dtype=np.uint16), (200, 1))  # 200 x 200, west to east
+    samples[:50, :50] = 65535
+    path = write_raster(tmp_path / "u16.tif", np.stack([samples] * 3), "EPSG:32632",
+                        from_origin(500_000.0, 5_000_200.0, 1.0, 1.0), nodata=65535)
+    rasters = MapRasters({"e": MapInput(str(path), "e", (1, 2, 3), SampleScaling(0.0, 1000.0))},
+                         path)
+    from pyproj import Transformer
+
+    lon, lat = Transformer.from_crs("EPSG:32632", 4326, always_xy=True).transform(500_100.0,
+                                                                                 5_000_100.0)
+    window = rasters.window("e", lon, lat, 100.0, 1.0)
+    assert window.pixels.shape == (200, 200, 3)
+    # The middle row, east of the nodata corner: sample 5 x column, scaled by 255 / 1000.
+    row = window.pixels[100, 60:190, 0].astype(float)
+    expected = np.rint(5 * np.arange(60, 190) * 255 / 1000)
+    assert np.abs(row - expected).max() <= 2  # UTM grid north vs the window's: a pixel at most
+    assert not window.valid[10, 10] and window.valid[150, 150]
+    assert haversine_m(*window.lonlat(np.array([100.0, 100.0])), lon, lat) < 1.0
+    east = to_local(lon, lat).transform(*window.lonlat(np.array([150.0, 100.0])))
+    assert east[0] == pytest.approx(50.0, abs=1.0) and abs(east[1]) < 1.0
+
+
 def test_the_dense_matcher_refuses_gallery_tiles():
     with pytest.raises(InputError, match="register-on map"):
         RegisterConfig(matcher="dense")

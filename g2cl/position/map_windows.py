@@ -28,6 +28,7 @@ import numpy as np
 
 from geotiles.errors import InputError
 from geotiles.geodesy import to_local
+from geotiles.raster import SampleScaling
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -40,15 +41,7 @@ class MapInput:
     path: str
     epoch: str
     bands: tuple[int, ...]
-    low: float
-    high: float
-
-    def scaled(self, samples: np.ndarray) -> np.ndarray:
-        """Raw samples to 0..255 uint8 by the cut's own scaling (one for the whole file)."""
-        if samples.dtype == np.uint8:
-            return samples
-        scaled = (samples.astype(np.float32) - self.low) * (255.0 / (self.high - self.low))
-        return np.clip(np.rint(scaled), 0, 255).astype(np.uint8)
+    scaling: SampleScaling  # the cut's own map of raw samples to 0..255
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,7 +74,8 @@ def map_inputs(meta: dict, where: str | os.PathLike | None) -> dict[str, MapInpu
                                 "built before galleries kept them): registration against the map "
                                 "needs them; rebuild it, or register against the tiles")
     return {entry["epoch"]: MapInput(entry["path"], entry["epoch"], tuple(entry["bands"]),
-                                     *entry.get("scaling", (0.0, 255.0))) for entry in inputs}
+                                     SampleScaling(*entry.get("scaling", (0.0, 255.0))))
+            for entry in inputs}
 
 
 class MapRasters:
@@ -162,7 +156,7 @@ class MapRasters:
                                masked=True)
         mask = np.ma.getmaskarray(samples).any(axis=0)
         filled = np.ma.filled(samples, 0)
-        pixels = np.ascontiguousarray(np.moveaxis(entry.scaled(filled), 0, -1))
+        pixels = np.ascontiguousarray(np.moveaxis(entry.scaling.apply(filled), 0, -1))
         if pixels.shape[2] == 1:
             pixels = np.repeat(pixels, 3, axis=2)
         transform = dataset.window_transform(window) @ Affine.scale(window.width / side,

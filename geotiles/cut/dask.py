@@ -35,6 +35,7 @@ import json
 import os
 import shutil
 import threading
+import time
 import uuid
 from contextlib import contextmanager
 from dataclasses import asdict
@@ -57,6 +58,8 @@ KEPT_FILE = "kept.npy"
 # A shard's kept rows: the fields of TileRow, in its order.
 KEPT_DTYPE = np.dtype(list(zip(TileRow._fields, ("<i8", "<i4", "<i4", "<f8"))))
 # A task that fails (not one whose worker died: Dask reruns those by itself) is tried this often more.
+# How long a failed cut waits for cancelled tasks' last writes before it gives up on them.
+SETTLE_S = 30.0
 RETRIES = 2
 CONNECT_TIMEOUT_S = 10
 # The cluster of `local:N`, as close to local processes in CPU time as it goes: no stack
@@ -207,7 +210,7 @@ def cut_on_dask(rasters: Iterable[str | os.PathLike], out: str | os.PathLike, op
         check_plan(plan, out, force=force)
         digest = plan_digest(plan)
         shards = shard_folder(out)
-        with locked(out):
+        with locked(out), _removed_on_bad_input(shards):
             with dask_client(dask, force=force) as client:
                 workers = max(1, sum(client.nthreads().values()))
                 units = work_units(plan, workers)
@@ -221,11 +224,7 @@ def cut_on_dask(rasters: Iterable[str | os.PathLike], out: str | os.PathLike, op
                         with times.stage("merge"):
                             kept.extend(merge_shard(plan, shard, staging, made))
 
-                    try:
-                        _run_tasks(client, plan, units, shards, names, digest, progress, times, merge)
-                    except InputError:  # bad input, which a rerun of this plan would meet again
-                        shutil.rmtree(shards, ignore_errors=True)
-                        raise
+                    _run_tasks(client, plan, units, shards, names, digest, progress, times, merge)
                     kept.sort()
                     finish_cut(plan, kept, staging, out, times)
                 # The shards go while the cluster closes (0.3-0.4 s each at 26,543 tiles).
@@ -235,6 +234,23 @@ def cut_on_dask(rasters: Iterable[str | os.PathLike], out: str | os.PathLike, op
     from ..index import INDEX_FILE
 
     return out / INDEX_FILE
+
+
+@contextmanager
+def _removed_on_bad_input(shards: Path) -> Iterator[None]:
+    """On bad input, which a rerun of this plan would meet again, remove the shards once the
+    cluster is closed, and again until they stay gone: a task that was running when its
+    future was cancelled goes on in its worker thread and may still write a tile or two."""
+    try:
+        yield
+    except InputError:
+        gone = 0
+        deadline = time.monotonic() + SETTLE_S
+        while gone < 3 and time.monotonic() < deadline:
+            shutil.rmtree(shards, ignore_errors=True)
+            time.sleep(0.2)
+            gone = gone + 1 if not shards.exists() else 0
+        raise
 
 
 def _clear_other_shards(shards: Path, names: set[str]) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -52,7 +53,8 @@ class MapTargets:
         self.rasters = MapRasters(map_inputs(meta, where), where)
         self.rasters.check(tiles["epoch"].astype(str))
         self.matcher = None if config.matcher == "dense" else make_matcher(config)
-        self._features: dict[int, object] = {}
+        # A window's features live as long as the raster cache keeps the window.
+        self._features: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
     def targets(self, rows: np.ndarray, half_m: float, gsd_m: float) -> list[Target]:
         """One window per gallery row, ``half_m`` either side of its centre."""
@@ -63,11 +65,9 @@ class MapTargets:
                                          float(tile["lat"]), half_m, gsd_m)
             features = None
             if self.matcher is not None:
-                if id(window) not in self._features or self._features[id(window)][0] is not window:
-                    self._features[id(window)] = (window, self.matcher.features(window.pixels))
-                    if len(self._features) > self.rasters.size:
-                        self._features.pop(next(iter(self._features)))
-                features = self._features[id(window)][1]
+                if window not in self._features:
+                    self._features[window] = self.matcher.features(window.pixels)
+                features = self._features[window]
             found.append(Target(window.pixels, features, window.lonlat,
                                 (float(tile["lon"]), float(tile["lat"])), window.gsd_m,
                                 window.north_deg, window))

@@ -70,6 +70,8 @@ class Region:
     # Simulated flights (bench_track): the `geotiles fly` settings of both patterns and the
     # filter's top speed.
     flights: dict | None = None
+    # Ground sampling of the derived satellite version (satellite_version), m.
+    satellite_gsd_m: float = 0.5
 
     def inputs(self, work: Path) -> tuple[list[str], str]:
         """(satellite rasters, orthophoto), deriving the satellite version when needed."""
@@ -83,7 +85,8 @@ class Region:
                 if self.look is not None:
                     self.look.make(ortho, target, self.nodata)
                 elif not target.is_file():
-                    satellite_version(ortho, target, nodata=self.nodata)
+                    satellite_version(ortho, target, nodata=self.nodata,
+                                      gsd_m=self.satellite_gsd_m)
                 rasters.append(str(target))
             else:
                 path = SHARED_DATA / name
@@ -143,6 +146,20 @@ def _look_region(name: str, file: str, kind: str, look: Look) -> Region:
                   nodata=0.0, preset=dict(tile_px=128), look=look)
 
 
+def _massgis_region(name: str, file: str, what: str) -> Region:
+    """A MassGIS 1 m aerial of suburban Boston: views rendered from it, tiles from a satellite
+    version of it at the same 1 m. 0.77 A of a view from 156-196 m is the 120 m tile."""
+    return Region(
+        name=name,
+        kind=f"cross-platform: views from a 1 m MassGIS aerial ({what}) against a degraded 1 m "
+             "satellite version",
+        ortho=f"massgis_1m/{file}.tif", satellite=(f"derived:{file}_satellite_1m.tif",),
+        nodata=None,  # both files carry nodata 255
+        preset=dict(size_m=120.0, spacing_m=60.0, tile_px=128, altitudes_m=(156.0, 176.0, 196.0),
+                    view_size=(160, 120), jitter_m=10.0, buffer_m=120.0),
+        satellite_gsd_m=1.0)
+
+
 _REGIONS = [
     Region(
         name="banepa-xp",
@@ -182,6 +199,9 @@ _REGIONS = [
         nodata=None,
         preset=dict(tile_px=128),
     ),
+    # The base model's further development regions (benchmarks/base_recipe.py).
+    _massgis_region("massgis-xp", "22978945_15", "8-bit"),
+    _massgis_region("massgis16-xp", "23429155_15", "16-bit samples"),
     Region(
         name="banepa-ss",
         kind="same source: UAV views and satellite tiles both from the 13 cm Banepa orthophoto",

@@ -1,7 +1,7 @@
 """The whole chain for one region: cut, simulate UAV views, neighbours, split, train, evaluate.
 
     python pipelines/train_region.py RASTER [RASTER ...] --out RUN [--ortho ORTHO] [--quick]
-        [--register] [--photos DIR] [--flights N]
+        [--register] [--photos DIR] [--flights N] [--from-base]
 
 A thin command line over g2cl.pipeline.run_region (see g2cl/pipeline/region.py for the chain
 and g2cl/pipeline/presets.py for the presets). RASTER(s) are the satellite epochs of the
@@ -12,7 +12,8 @@ training that leave RUN/eval as it is.
 Each step records its completion in RUN/pipeline.json with the settings it ran with. A rerun
 with the same settings skips the finished steps and picks up where an interrupted run stopped
 (training resumes from its last checkpoint); other settings are refused without --overwrite,
-so old and new outputs never mix.
+so old and new outputs never mix. --from-base fine-tunes the shipped base model for a third of
+the epochs instead of training from ImageNet weights.
 """
 
 from __future__ import annotations
@@ -61,6 +62,9 @@ def make_parser() -> OneLineParser:
     parser.add_argument("--flights", type=flight_count, default=0,
                         help=f"after training, fly this many lawnmower surveys (0 to {MAX_FLIGHTS}) "
                         "over the test split and track them (RUN/eval-flights)")
+    parser.add_argument("--from-base", action="store_true",
+                        help="fine-tune the shipped base model (a third of the epochs) instead of "
+                        "training from ImageNet weights")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--overwrite", action="store_true", help="start again in an existing RUN")
     parser.add_argument("-q", "--quiet", action="store_true")
@@ -77,6 +81,7 @@ def main(argv=None) -> int:
                              nodata=args.nodata, preset="quick" if args.quick else "default",
                              overrides=overrides, photos=args.photos, register=args.register,
                              flights=args.flights, device=args.device, overwrite=args.overwrite,
+                             from_base=args.from_base,
                              progress=not args.quiet and sys.stderr.isatty()))
     return 0
 

@@ -18,7 +18,8 @@ def gallery() -> None:
 
 @gallery.command(cls=options.Command,
                  short_help="Embed a dataset's satellite tiles into a gallery folder.")
-@opts.model_index_options
+@opts.model_option(required=False, extra=opts.BASE_DEFAULT)
+@opts.index_option()
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="The gallery folder to write.")
 @click.option("--float16", is_flag=True, help="Store the embeddings in float16 (half the size).")
@@ -28,11 +29,12 @@ def gallery() -> None:
 @opts.calibration_option
 @opts.tiles_options
 @opts.run_options
-def build(model: Path, index_dir: Path, out_dir: Path, float16: bool, faiss_kind: str | None,
+def build(model: Path | None, index_dir: Path, out_dir: Path, float16: bool, faiss_kind: str | None,
           calibration_file: Path | None, engine: str | None, setting: int | None, gallery_splits: tuple[str, ...],
           image_size: int | None, batch_size: int, device: str, overwrite: bool,
           quiet: bool) -> None:
-    """Embed every satellite tile of --index with the encoder of --checkpoint into --out.
+    """Embed every satellite tile of --index with the encoder of --checkpoint (the shipped
+    base model where none is given) into --out.
 
     The gallery holds the embeddings, each tile's lon/lat, footprint, scale and epoch, and the
     model's card (with the checkpoint's sha256: it is refused with another model) and where the
@@ -42,6 +44,7 @@ def build(model: Path, index_dir: Path, out_dir: Path, float16: bool, faiss_kind
     from geotiles.outputs import check_destination
 
     calibration = opts.read_calibration_option(calibration_file)
+    model = opts.model_or_base(model)
     inputs = [p for p in (index_dir, model, calibration_file) if p]
     check_destination(out_dir, inputs, overwrite=overwrite,  # before minutes of embedding
                       command="g2cl gallery build")

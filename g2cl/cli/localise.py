@@ -17,7 +17,8 @@ from .maps import open_map
 
 @click.command(cls=options.Command, short_help="Estimate where UAV images were taken.")
 @click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path))
-@opts.model_option(required=False, extra=" [default, with --gallery: the model that built it]")
+@opts.model_option(required=False, extra=" [default: with --gallery, the model that built it; "
+                                          "else the shipped base model, trained on other regions]")
 @opts.index_option(required=False, help="Dataset directory whose satellite tiles are embedded at "
                                     "every call (with --gallery: its index, whose tile images "
                                     "--register matches).")
@@ -126,8 +127,6 @@ def _check_choices(index_dir, gallery_dir, model, near, radius_m, register, sett
                    gallery_splits) -> None:
     if index_dir is None and gallery_dir is None:
         raise click.UsageError("give --index, --gallery or both")
-    if model is None and gallery_dir is None:
-        raise click.UsageError("give --checkpoint (only a gallery names its own model)")
     if (near is None) != (radius_m is None):
         raise click.UsageError("--near and --radius go together")
     if gallery_dir is not None and (setting is not None or gallery_splits):

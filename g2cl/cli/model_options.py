@@ -31,6 +31,7 @@ if TYPE_CHECKING:
 MAX_BATCH_SIZE = 4096
 # Locations listed (--top-k) or averaged (--refine-k) per query: a reading list, not the map.
 MAX_LISTED = 100
+BASE_DEFAULT = " [default: the shipped base model, trained on other regions]"
 MODEL_HELP = ("The model: a checkpoint, a training run folder (its last.pt), a pipeline run "
               "folder (its train/last.pt) or an exported .onnx (run by onnxruntime, no torch).")
 
@@ -185,6 +186,16 @@ def model_path(model: Path | None) -> Path | None:
     from ..model.checkpoint import model_file
 
     return None if model is None else model_file(model)
+
+
+def model_or_base(model: Path | None) -> Path:
+    """The model a --checkpoint names, or the shipped base model (:mod:`g2cl.model.base`)
+    where none is named."""
+    if model is not None:
+        return model
+    from ..model.base import base_model
+
+    return base_model()
 
 
 def open_engine(model: Path, engine: str | None, device: str,

@@ -20,7 +20,8 @@ MIN_INTERVAL_S, MAX_INTERVAL_S = 1e-3, 86_400.0
 
 
 @click.command(cls=options.Command, short_help="Position a whole flight: filtered and smoothed tracks.")
-@opts.model_option(required=False, extra=" [default, with --gallery: the model that built it]")
+@opts.model_option(required=False, extra=" [default: with --gallery, the model that built it; "
+                                          "else the shipped base model, trained on other regions]")
 @opts.index_option(required=False, help="Dataset directory: its satellite tiles are embedded at every "
                                     "call (unless --gallery), its simulated flights tracked.")
 @click.option("--gallery", "gallery_dir", type=click.Path(path_type=Path), default=None,
@@ -118,8 +119,6 @@ def _check_choices(index_dir, gallery_dir, model, photo_dir, frames_csv, sequenc
                    setting, register, headings) -> None:
     if index_dir is None and gallery_dir is None:
         raise click.UsageError("give --index, --gallery or both")
-    if model is None and gallery_dir is None:
-        raise click.UsageError("give --checkpoint (only a gallery names its own model)")
     if index_dir is None and photo_dir is None and frames_csv is None:
         raise click.UsageError("a gallery holds no flights: give --photos or --frames, or "
                                "--index for the index's simulated flights")

@@ -37,6 +37,9 @@ REQUIRED_KEYS = ("format", "model", "optimizer", "scheduler", "epoch", "config",
 MODEL_FILE = "last.pt"
 TRAIN_FOLDER = "train"
 ONNX_SUFFIX = ".onnx"
+# A base model (g2cl.model.base) is a checkpoint with this entry, whose format this version reads.
+BASE_KEY = "base"
+BASE_FORMAT = 1
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -82,6 +85,7 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
                                f"{CHECKPOINT_FORMAT}")
     if not isinstance(content["config"], dict):
         raise InputError(path, "not a g2cl training checkpoint (its config is not a mapping)")
+    check_base_entry(content, path)
     epoch = content["epoch"]
     if not isinstance(epoch, int) or isinstance(epoch, bool) or epoch < 0:
         raise InputError(path, f"checkpoint epoch must be a whole number of at least 0, not "
@@ -91,6 +95,18 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
             raise InputError(path, f"not a g2cl training checkpoint (its {key} is not a mapping)")
     content["path"] = path
     return content
+
+
+def check_base_entry(content: dict, path: str | os.PathLike) -> None:
+    """Refuse a base model file of another format than this version reads."""
+    entry = content.get(BASE_KEY)
+    if entry is None:
+        return
+    if not isinstance(entry, dict) or entry.get("format") != BASE_FORMAT:
+        found = entry.get("format") if isinstance(entry, dict) else entry
+        raise InputError(path, f"is a base model of format {found!r}; this version of g2cl reads "
+                               f"format {BASE_FORMAT}: use the base model it ships, or rebuild it "
+                               "with python -m benchmarks.train_base")
 
 
 def architecture(config: dict, source: str | os.PathLike | None) -> SimpleNamespace:

@@ -62,6 +62,9 @@ class RegionJob:
     device: str = "auto"
     overwrite: bool = False
     progress: bool = False
+    # Fine-tune the shipped base model (g2cl.model.base) for a third of the epochs, instead of
+    # training from ImageNet weights.
+    from_base: bool = False
 
     @property
     def view_source(self) -> str:
@@ -99,6 +102,7 @@ def _settings(job: RegionJob, preset: Preset, budget: str, device: str) -> dict:
         "nodata": job.nodata,
         "preset": asdict(preset),
         "device": job.device,
+        "from_base": job.from_base,
     }
 
 
@@ -111,6 +115,19 @@ def training_config(preset: Preset, data: Path, epochs: int, batch_size: int, de
                        appearance_probability=preset.appearance_probability,
                        batch_norm=preset.batch_norm, appearance_mix=preset.appearance_mix,
                        device=device, cache_dir=str(cache))
+
+
+def from_base(config: TrainConfig) -> TrainConfig:
+    """A training config made to fine-tune the shipped base model: its weights and batch-norm
+    mode (the network it starts from), a third of the epochs (rounded up), half an epoch of
+    warm-up."""
+    from ..model.base import base_model
+    from ..model.checkpoint import load_model
+
+    _, card = load_model(base_model())
+    return replace(config, weights="base", batch_norm=card.batch_norm, photometric=card.photometric,
+                   backbone=card.backbone, epochs=max(1, -(-config.epochs // 3)),
+                   warmup_epochs=min(config.warmup_epochs, 0.5))
 
 
 def run_region(job: RegionJob) -> Path:
@@ -134,8 +151,11 @@ def _run_steps(run: Run, job: RegionJob, preset: Preset, device: str) -> Path:
     if not run.done("train"):
         log("training")
         batch_size, epochs, fitted = fit_training_to_split(data, preset, job.overrides)
-        train_step(run, training_config(preset, data, epochs, batch_size, device, run.out / "cache"),
-                   job.progress)
+        config = training_config(preset, data, epochs, batch_size, device, run.out / "cache")
+        if job.from_base:
+            config = from_base(config)
+            epochs, fitted = config.epochs, f"{fitted}; from the base model, a third of the epochs"
+        train_step(run, config, job.progress)
         run.finish("train", batch_size=batch_size, epochs=epochs, fitted=fitted, seconds=seconds())
     if not run.done("evaluate"):
         log("evaluating")

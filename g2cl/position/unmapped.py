@@ -11,22 +11,48 @@ spacings, that lie farther than :data:`GAP_SPACINGS` spacings from every locatio
 emission is the mean emission of the mapped states: the map says nothing for or against them.
 A posterior that spreads over them says "somewhere the map does not show", and the track's
 stage there is ``none`` unless a fix places the frame.
+
+A map of several parts far apart (islands, or the regions of a merged index a continent apart)
+gets a lattice per part, each over its own bounding box in its own local frame: one box over
+all of them would be mostly ocean, and past a few regions more points than memory holds. Parts
+are the groups of locations linked by gaps shorter than twice the margin plus two spacings, so
+two parts never have overlapping margins.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from geotiles.geodesy import local_metres, to_local
+from geotiles.geodesy import EARTH_RADIUS_M, local_metres, to_local, unit_vectors
 
 GAP_SPACINGS = 0.75
+
+
+def map_parts(lon: np.ndarray, lat: np.ndarray, link_m: float) -> np.ndarray:
+    """A part number per location: locations closer than ``link_m`` share a part, and so do
+    the locations linked to them."""
+    xyz = unit_vectors(lon, lat)
+    pairs = cKDTree(xyz).query_pairs(2 * np.sin(link_m / (2 * EARTH_RADIUS_M)), output_type="ndarray")
+    links = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(xyz),) * 2)
+    return connected_components(links, directed=False)[1]
 
 
 def unmapped_points(lon: np.ndarray, lat: np.ndarray, spacing_m: float,
                     margin_spacings: float) -> tuple[np.ndarray, np.ndarray]:
     """(lon, lat) of the unmapped states of a map whose locations are (``lon``, ``lat``),
     ``spacing_m`` apart (module notes)."""
+    lon, lat = np.asarray(lon, np.float64), np.asarray(lat, np.float64)
+    parts = map_parts(lon, lat, (2 * margin_spacings + 2) * spacing_m)
+    found = [_part_points(lon[parts == part], lat[parts == part], spacing_m, margin_spacings)
+             for part in np.unique(parts)]
+    return (np.concatenate([f[0] for f in found]), np.concatenate([f[1] for f in found]))
+
+
+def _part_points(lon: np.ndarray, lat: np.ndarray, spacing_m: float,
+                 margin_spacings: float) -> tuple[np.ndarray, np.ndarray]:
     origin = (float(np.mean(lon)), float(np.mean(lat)))
     xy = local_metres(np.column_stack([lon, lat]), origin)
     low = xy.min(axis=0) - margin_spacings * spacing_m

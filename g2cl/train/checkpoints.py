@@ -18,10 +18,11 @@ from torch import nn
 from geotiles.errors import InputError
 from geotiles.outputs import atomic_file
 
+from ..model.base import BASE_NAME, base_model
 from ..model.card import CARD_KEY, ModelCard
-from ..model.checkpoint import CHECKPOINT_FORMAT, check_weights_fit, read_checkpoint
+from ..model.checkpoint import CHECKPOINT_FORMAT, architecture, check_weights_fit, read_checkpoint
 from ..model.encoder import Encoder, build_encoder
-from ..model.torch_files import load_failure
+from ..model.torch_files import load_failure, torch_load
 from .config import TrainConfig, config_from_dict, config_to_dict
 
 
@@ -144,6 +145,42 @@ def restore_training(checkpoint: dict, encoder: Encoder, optimizer: torch.optim.
 
 
 def encoder_from_config(config: TrainConfig, weights: str | None = None) -> Encoder:
-    """The encoder ``config`` trains: its backbone with ``weights`` (default: the config's)."""
-    return build_encoder(config.backbone, config.weights if weights is None else weights,
-                         config.embed_dim, config.photometric, config.batch_norm)
+    """The encoder ``config`` trains: its backbone with ``weights`` (default: the config's).
+
+    ``weights`` may name a trained g2cl model (a checkpoint, or "base": the shipped base model,
+    :mod:`g2cl.model.base`): the whole encoder then starts from it, which must be of the
+    network the config describes (backbone, projection, photometric and batch-norm modes)."""
+    weights = config.weights if weights is None else weights
+    if weights == BASE_NAME:
+        weights = os.fspath(base_model())
+    trained = _g2cl_model(weights)
+    if trained is None:
+        return build_encoder(config.backbone, weights, config.embed_dim, config.photometric,
+                             config.batch_norm)
+    return _encoder_from_model(config, trained)
+
+
+def _g2cl_model(weights: str) -> dict | None:
+    """The content of ``weights`` where it is a g2cl checkpoint, else None (a weights file in
+    a backbone's own layout, or a name)."""
+    if weights in ("imagenet", "random") or not Path(weights).is_file():
+        return None
+    content = torch_load(weights, "weights file")
+    if isinstance(content, dict) and all(key in content for key in ("format", "config", "model")):
+        return read_checkpoint(weights)
+    return None
+
+
+def _encoder_from_model(config: TrainConfig, content: dict) -> Encoder:
+    source = content["path"]
+    settings = architecture(content["config"], source)
+    for name in ("backbone", "embed_dim", "photometric", "batch_norm"):
+        theirs, ours = getattr(settings, name), getattr(config, name)
+        if theirs != ours:
+            raise InputError(source, f"is a model of {name} {theirs}, this run's {name} is "
+                                     f"{ours}: a run that starts from a model keeps its {name}")
+    encoder = build_encoder(config.backbone, "random", config.embed_dim, config.photometric,
+                            config.batch_norm)
+    check_weights_fit(encoder, content["model"], source, config.backbone)
+    encoder.load_state_dict(content["model"])
+    return encoder

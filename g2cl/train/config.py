@@ -65,7 +65,8 @@ class TrainConfig:
     # model
     backbone: str = settings.setting(DEFAULT_BACKBONE, "Encoder backbone (the paper uses convnext_tiny; "
                             "mobilenet_v2 trains on a CPU).", choices=tuple(BACKBONES))
-    weights: str = settings.setting("imagenet", '"imagenet", "random" or a weights file.')
+    weights: str = settings.setting("imagenet", '"imagenet", "random", a weights file, a g2cl model '
+                            'to fine-tune, or "base" (the shipped base model).')
     embed_dim: int | None = settings.setting(None, "Size of a projection after pooling; empty keeps the "
                                     "backbone's pooled feature size.", low=1, high=MAX_EMBED_DIM)
     # g2cl.model.encoder.standardise: "channel" standardises each image per channel, blind to

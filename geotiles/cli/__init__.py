@@ -23,6 +23,7 @@ COMMANDS = {
     "simulate": "geotiles.cli.simulate:simulate",
     "fly": "geotiles.cli.fly:fly",
     "degrade": "geotiles.cli.degrade:degrade",
+    "merge": "geotiles.cli.merge:merge",
 }
 
 

@@ -22,6 +22,7 @@ nav:
       - Position: guides/position.md
       - Data safety: guides/data-safety.md
       - Pipelines: guides/pipelines.md
+      - The base model: guides/base-model.md
       - Scale: guides/scale.md
       - A 100M-tile gallery: guides/gallery-100m.md
   - Results:
@@ -32,6 +33,7 @@ nav:
       - Tracking: results/tracking.md
       - Speed: results/speed.md
       - Whole regions: results/regions.md
+      - Zero-shot: results/zeroshot.md
       - Benchmark files: results/files/README.md
   - Reference:
       - Command line: reference/cli.md

@@ -6,6 +6,7 @@
 For each development region R (``benchmarks/base_recipe.py``), on R's own test queries:
 
 - **own**: the region's own model, the ablation's row 8 at its budget (6 epochs), trained on R;
+- **own, 12 epochs**: the same with the base recipe's 12 epochs: the base recipe on R alone;
 - **base without R**: the base recipe trained on every other development region, never on R;
 - **from base**: that base model fine-tuned on R with a third of the own model's epochs
   (``g2cl train --weights``), timed beside the own model's training in the same run.
@@ -36,7 +37,7 @@ from .regions import REGIONS
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 ZEROSHOT_WORK = BASE_WORK.parent / "zeroshot"
-MODELS = ("own", "base without it", "from base")
+MODELS = ("own", "own, 12 epochs", "base without it", "from base")
 
 
 def log(message: str) -> None:
@@ -71,6 +72,9 @@ def measure_region(name: str, seed: int, device: str, progress: bool) -> list[di
     own = run_one(data, work / "own", run_config(data, ROW_BY_NAME["8"], seed, own_budget(name),
                                                  cache, device), progress)
     log(f"{name}: own model R@1 {own['metrics']['recall@1']:.3f} ({own['train_seconds']} s)")
+    longer = run_one(data, work / "own-12", run_config(
+        data, ROW_BY_NAME["8"], seed, {**own_budget(name), "epochs": BASE_BUDGET["epochs"]},
+        cache, device), progress)
     others = tuple(region for region in DEVELOPMENT if region != name)
     base = base_run(others, work / "base", seed, device, progress)
     log(f"{name}: base without it trained in {base['train_seconds']} s")
@@ -81,7 +85,8 @@ def measure_region(name: str, seed: int, device: str, progress: bool) -> list[di
     log(f"{name}: zero-shot R@1 {zero['metrics']['recall@1']:.3f}, from base "
         f"{fine['metrics']['recall@1']:.3f} ({fine['train_seconds']} s)")
     zero["train_seconds"] = base["train_seconds"]
-    return [_row(name, "own", own), _row(name, "base without it", zero),
+    return [_row(name, "own", own), _row(name, "own, 12 epochs", longer),
+            _row(name, "base without it", zero),
             _row(name, "from base", fine)]
 
 
@@ -139,15 +144,19 @@ def write_table(rows: list[dict], seed: int) -> Path:
     lines = ["# Zero-shot: the base recipe on a region it never saw", "",
              f"`python -m benchmarks.zeroshot` (seed {seed}); {machine().header()}.", "",
              "Every row of a region is measured on that region's test queries. *own*: the "
-             "ablation's row 8 trained on the region; *base without it*: the base recipe "
+             "ablation's row 8 trained on the region at its budget (6 epochs); *own, 12 epochs*: "
+             "the same with the base recipe's epochs; *base without it*: the base recipe "
              "(benchmarks/base_recipe.py) trained on every other development region; *from "
              "base*: that base model fine-tuned on the region with a third of the own model's "
              "epochs. Training seconds are on this machine's 2 CPU cores.", "",
-             "| region | model | R@1 | R@5 | SDM@1 | median m | train s | gap to own R@1 |",
+             "| region | model | R@1 | R@5 | SDM@1 | median m | train s | R@1 minus the better own |",
              "|---|---|---|---|---|---|---|---|"]
-    own = {row["region"]: row["recall@1"] for row in rows if row["model"] == "own"}
+    own: dict[str, float] = {}
     for row in rows:
-        gap = 100 * (own[row["region"]] - row["recall@1"]) if row["model"] != "own" else None
+        if row["model"].startswith("own"):
+            own[row["region"]] = max(own.get(row["region"], 0.0), row["recall@1"])
+    for row in rows:
+        gap = None if row["model"].startswith("own") else 100 * (row["recall@1"] - own[row["region"]])
         lines.append(f"| {row['region']} | {row['model']} | {_cell(row['recall@1'])} | "
                      f"{_cell(row['recall@5'])} | {_cell(row['sdm@1'])} | "
                      f"{row['median_m']:.1f} | {_cell(row['train_seconds'], False)} | "

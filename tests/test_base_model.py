@@ -148,3 +148,15 @@ def test_the_new_region_pipeline_on_the_sample(tmp_path):
     args[args.index("96")] = "128"
     other = run()
     assert other.returncode == 1 and "--overwrite" in other.stderr
+
+
+def test_from_base_fine_tunes_the_base_models_network_for_a_third_of_the_epochs(dataset):  # noqa: F811
+    from g2cl.pipeline.region import from_base
+
+    config = from_base(tiny_config(dataset, epochs=7, batch_norm="per-view", warmup_epochs=2.0))
+    assert (config.weights, config.epochs, config.warmup_epochs) == ("base", 3, 0.5)
+    assert (config.backbone, config.batch_norm) == ("mobilenet_v2", "shared")
+    started = encoder_from_config(config)
+    shipped, _ = load_model(BASE_MODEL)
+    for name, tensor in shipped.state_dict().items():
+        assert torch.equal(started.state_dict()[name], tensor), name

@@ -163,7 +163,8 @@ def encoder_from_config(config: TrainConfig, weights: str | None = None) -> Enco
 def _g2cl_model(weights: str) -> dict | None:
     """The content of ``weights`` where it is a g2cl checkpoint, else None (a weights file in
     a backbone's own layout, or a name)."""
-    if weights in ("imagenet", "random") or not Path(weights).is_file():
+    if weights in ("imagenet", "random") or not Path(weights).is_file() \
+            or Path(weights).suffix == ".safetensors":
         return None
     content = torch_load(weights, "weights file")
     if isinstance(content, dict) and all(key in content for key in ("format", "config", "model")):

@@ -157,6 +157,8 @@ def _massgis_region(name: str, file: str, what: str) -> Region:
         nodata=None,  # both files carry nodata 255
         preset=dict(size_m=120.0, spacing_m=60.0, tile_px=128, altitudes_m=(156.0, 176.0, 196.0),
                     view_size=(160, 120), jitter_m=10.0, buffer_m=120.0),
+        # 22-23 training locations with views: batches of 16 pairs give 2-3 steps an epoch.
+        budget=dict(batch_size=16),
         satellite_gsd_m=1.0)
 
 

@@ -35,9 +35,7 @@ def make_parser() -> OneLineParser:
     parser.add_argument("--checkpoint", help="the model [default: the shipped base model]")
     parser.add_argument("--nodata", type=finite_float, help="value of empty areas in files without a nodata tag")
     parser.add_settings(Preset, TILE_SETTINGS)
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    parser.add_argument("--overwrite", action="store_true", help="start again in an existing RUN")
-    parser.add_argument("-q", "--quiet", action="store_true")
+    parser.add_run_options()
     return parser
 
 

@@ -65,9 +65,7 @@ def make_parser() -> OneLineParser:
     parser.add_argument("--from-base", action="store_true",
                         help="fine-tune the shipped base model (a third of the epochs) instead of "
                         "training from ImageNet weights")
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    parser.add_argument("--overwrite", action="store_true", help="start again in an existing RUN")
-    parser.add_argument("-q", "--quiet", action="store_true")
+    parser.add_run_options()
     return parser
 
 

@@ -48,6 +48,12 @@ class OneLineParser(argparse.ArgumentParser):
                               metavar=flag.removeprefix("--").upper().replace("-", "_"),
                               help=help_text(spec))
 
+    def add_run_options(self) -> None:
+        """--device, --overwrite and --quiet, as every region pipeline takes them."""
+        self.add_argument("--device", default="auto", help="auto | cpu | cuda")
+        self.add_argument("--overwrite", action="store_true", help="start again in an existing RUN")
+        self.add_argument("-q", "--quiet", action="store_true")
+
     @contextmanager
     def worded(self) -> Iterator[None]:
         """A library error raised in the block names this parser's flags, not Python's

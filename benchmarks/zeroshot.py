@@ -9,7 +9,9 @@ For each development region R (``benchmarks/base_recipe.py``), on R's own test q
 - **own, 12 epochs**: the same with the base recipe's 12 epochs: the base recipe on R alone;
 - **base without R**: the base recipe trained on every other development region, never on R;
 - **from base**: that base model fine-tuned on R with a third of the own model's epochs
-  (``g2cl train --weights``), timed beside the own model's training in the same run.
+  (``g2cl train --weights``), timed beside the own model's training in the same run;
+- **shipped base**: the shipped base model (g2cl/model/base), trained on every development
+  region's training split, R's included: not zero-shot, the figure a user of it gets on R.
 
 Each prints Recall@1, Recall@5, SDM@1 and the top-1 median error, the training seconds, and
 the base training's peak memory. Runs are kept under ``benchmarks/_work/track/zeroshot`` and
@@ -27,6 +29,7 @@ import resource
 import sys
 from pathlib import Path
 
+from g2cl.model.base import BASE_MODEL
 from geotiles.outputs import write_text_atomic
 
 from .ablation import ABLATION_BUDGET, ROW_BY_NAME, run_config, run_one
@@ -37,7 +40,7 @@ from .regions import REGIONS
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 ZEROSHOT_WORK = BASE_WORK.parent / "zeroshot"
-MODELS = ("own", "own, 12 epochs", "base without it", "from base")
+MODELS = ("own", "own, 12 epochs", "base without it", "from base", "shipped base")
 
 
 def log(message: str) -> None:
@@ -85,9 +88,10 @@ def measure_region(name: str, seed: int, device: str, progress: bool) -> list[di
     log(f"{name}: zero-shot R@1 {zero['metrics']['recall@1']:.3f}, from base "
         f"{fine['metrics']['recall@1']:.3f} ({fine['train_seconds']} s)")
     zero["train_seconds"] = base["train_seconds"]
+    shipped = evaluate_model(str(BASE_MODEL), data, work / "shipped", progress)
     return [_row(name, "own", own), _row(name, "own, 12 epochs", longer),
-            _row(name, "base without it", zero),
-            _row(name, "from base", fine)]
+            _row(name, "base without it", zero), _row(name, "from base", fine),
+            _row(name, "shipped base", shipped)]
 
 
 def evaluate_model(checkpoint: str, data: Path, out: Path, progress: bool) -> dict:
@@ -126,11 +130,15 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name in names:
         rows += measure_region(name, args.seed, args.device, progress)
-        write_table(rows, args.seed)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    log(f"peak resident memory {peak:.0f} MiB")
+        write_table(rows, args.seed, peak_mib())
+    log(f"peak resident memory {peak_mib():.0f} MiB")
     print(json.dumps(rows, indent=1))
     return 0
+
+
+def peak_mib() -> float:
+    """This process's peak resident memory so far (the base trainings' peak dominates)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _cell(value, percent: bool = True) -> str:
@@ -139,7 +147,7 @@ def _cell(value, percent: bool = True) -> str:
     return f"{100 * value:.1f}" if percent else f"{value:.1f}"
 
 
-def write_table(rows: list[dict], seed: int) -> Path:
+def write_table(rows: list[dict], seed: int, peak: float) -> Path:
     """benchmarks/results/zeroshot.md from the rows measured so far."""
     lines = ["# Zero-shot: the base recipe on a region it never saw", "",
              f"`python -m benchmarks.zeroshot` (seed {seed}); {machine().header()}.", "",
@@ -148,7 +156,10 @@ def write_table(rows: list[dict], seed: int) -> Path:
              "the same with the base recipe's epochs; *base without it*: the base recipe "
              "(benchmarks/base_recipe.py) trained on every other development region; *from "
              "base*: that base model fine-tuned on the region with a third of the own model's "
-             "epochs. Training seconds are on this machine's 2 CPU cores.", "",
+             "epochs; *shipped base*: the shipped model, trained on every region's training split, "
+             "this one's included (not zero-shot). Training seconds are on this machine's 2 CPU "
+             f"cores (kept from the run that trained them); this run's peak resident memory was {peak:.0f} "
+             "MiB (a training kept from an earlier run adds nothing to it).", "",
              "| region | model | R@1 | R@5 | SDM@1 | median m | train s | R@1 minus the better own |",
              "|---|---|---|---|---|---|---|---|"]
     own: dict[str, float] = {}

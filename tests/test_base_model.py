@@ -160,3 +160,20 @@ def test_from_base_fine_tunes_the_base_models_network_for_a_third_of_the_epochs(
     shipped, _ = load_model(BASE_MODEL)
     for name, tensor in shipped.state_dict().items():
         assert torch.equal(started.state_dict()[name], tensor), name
+
+
+def test_the_new_region_report_gives_the_fixes_errors_beside_the_top1_errors():
+    import pandas as pd
+
+    from g2cl.pipeline.new_region import _photo_errors, _track_errors
+
+    fixes = pd.DataFrame({"image": ["a/1.JPG", "a/2.JPG", "a/3.JPG"], "error_m": [4.0, 30.0, 12.0],
+                          "fix_error_m": [0.5, float("nan"), 6.0], "stage": ["registered", "none", "registered"]})
+    lines = _photo_errors(fixes)
+    # top-1: median of 4, 30, 12 is 12; 2 of 3 strictly below 20 m. Fixes: 0.5 and 6, median 3.25.
+    assert lines[0] == ("Top-1 tile centre against the EXIF GPS: median 12.0 m, within 20 m 67%. "
+                        "The 2 fixes: median 3.25 m, within 5 m 50%.")
+    assert "| 2.JPG | 30.0 |  | none |" in lines and "| 3.JPG | 12.0 | 6.00 | registered |" in lines
+    track = {"sequences": {"flight": {"filtered": {"median_m": 1.234}, "smoothed": {"median_m": 0.5}}}}
+    assert _track_errors(track) == " Against the EXIF GPS (flight): filtered median 1.23 m, smoothed median 0.50 m."
+    assert _track_errors({"sequences": {}}) == ""

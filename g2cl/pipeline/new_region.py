@@ -14,6 +14,7 @@ no fix (stage ``none``) however sure its top tile looks; ``register`` gives regi
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -160,6 +161,37 @@ def _track(run: Run, job: NewRegionJob, engine, search_map, started: float) -> d
     return json.loads((run.out / "track" / "metrics.json").read_text())
 
 
+def _photo_errors(fixes: pd.DataFrame) -> list[str]:
+    """The report's lines on the photos' errors against their EXIF GPS: the top-1 tile centre
+    of every photo, and the fix of those that have one."""
+    errors = fixes["error_m"]
+    lines = [f"Top-1 tile centre against the EXIF GPS: median {errors.median():.1f} m, "
+             f"within 20 m {(errors < 20).mean():.0%}."]
+    fixed = fixes["fix_error_m"].dropna() if "fix_error_m" in fixes else pd.Series(dtype=float)
+    if len(fixed):
+        lines[0] += (f" The {len(fixed)} fixes: median {fixed.median():.2f} m, "
+                     f"within 5 m {(fixed < 5).mean():.0%}.")
+    lines += ["", "![photos' top-1 estimates against their EXIF GPS](errors_map.png)", "",
+              "| photo | top-1 error (m) | fix error (m) | stage |", "|---|---|---|---|"]
+    for row in fixes.itertuples():
+        fix_error = getattr(row, "fix_error_m", math.nan)
+        lines.append(f"| {Path(row.image).name} | {row.error_m:.1f} | "
+                     f"{'' if math.isnan(fix_error) else f'{fix_error:.2f}'} | {row.stage} |")
+    return lines + [""]
+
+
+def _track_errors(track: dict) -> str:
+    """The tracked flight's errors against the photos' EXIF GPS, where they have it."""
+    parts = []
+    for name, sequence in track.get("sequences", {}).items():
+        for kind in ("filtered", "smoothed"):
+            if kind in sequence:
+                parts.append(f"{kind} median {sequence[kind]['median_m']:.2f} m")
+        if parts:
+            return f" Against the EXIF GPS ({name}): " + ", ".join(parts) + "."
+    return ""
+
+
 def _write_report(run: Run, fixes: pd.DataFrame | None, track: dict | None) -> None:
     lines = ["# New region, no training there", "",
              f"Model: `{run.state['settings']['model']}` (sha256 "
@@ -172,17 +204,10 @@ def _write_report(run: Run, fixes: pd.DataFrame | None, track: dict | None) -> N
             "Without test views there is no calibration, so a photo that does not register has "
             "no fix; its top-1 tile centre is in `lon`, `lat`.", ""]
         if "error_m" in fixes and fixes["error_m"].notna().any():
-            errors = fixes["error_m"]
-            lines += [f"Top-1 tile centre against the EXIF GPS: median {errors.median():.1f} m, "
-                      f"within 20 m {(errors <= 20).mean():.0%}.", "",
-                      "![photos' top-1 estimates against their EXIF GPS](errors_map.png)", "",
-                      "| photo | top-1 error (m) | stage |", "|---|---|---|"]
-            lines += [f"| {Path(r.image).name} | {r.error_m:.1f} | {r.stage} |"
-                      for r in fixes.itertuples()]
-            lines.append("")
+            lines += _photo_errors(fixes)
     if track is not None:
         lines += ["## Track", "", f"{track['frames']} frames, {track['rejected']} raw fixes "
-                  "rejected (`track/track.gpkg`, `track/track.png`).", "",
+                  "rejected (`track/track.gpkg`, `track/track.png`)." + _track_errors(track), "",
                   "![the tracked flight](track/track.png)", ""]
     lines += ["## Settings", "", "| setting | value |", "|---|---|"]
     lines += [f"| {name} | {value} |" for name, value in _flat(run.state["settings"])]

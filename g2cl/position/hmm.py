@@ -65,6 +65,7 @@ from scipy.spatial import cKDTree
 
 from geotiles.geodesy import EARTH_RADIUS_M, grid_spacing_m, haversine_m, unit_vectors
 
+from .bridge import bridge_fixes
 from .settings import TrackConfig
 
 if TYPE_CHECKING:
@@ -314,6 +315,13 @@ def estimate(grid: StateGrid, marginal: np.ndarray, config: TrackConfig,
     return np.array([lon, lat]), confidence, on_fix
 
 
+def _bridged(grid: StateGrid, marginal: np.ndarray, config: TrackConfig, bridge: np.ndarray):
+    """The estimate of a frame between two fixes, taking its bridge as a fix (g2cl.position.bridge):
+    it may sit on the bridge, but it is on no fix of its own."""
+    lonlat, confidence, _ = estimate(grid, marginal, config, bridge)
+    return lonlat, confidence, False
+
+
 def start_prior(grid: StateGrid, lon: float, lat: float, config: TrackConfig) -> np.ndarray:
     """The prior of a known start: a Gaussian of ``start_sigma_m`` cut at 3 sigma, or the
     nearest state when no state lies that close."""
@@ -354,7 +362,11 @@ def track(grid: StateGrid, likelihoods: ArrayLike, time_s: ArrayLike,
     gammas = smooth(alphas, used, time_s, grid, config)
     accepted = [fixes[t] if fix_used[t] else None for t in range(len(time_s))]
     filtered = [estimate(grid, alpha, config, fix) for alpha, fix in zip(alphas, accepted)]
-    smoothed = [estimate(grid, gamma, config, fix) for gamma, fix in zip(gammas, accepted)]
+    bridges = bridge_fixes(time_s, fixes, fix_used, max_speed_m_s=config.max_speed_m_s,
+                           bridge_s=config.bridge_s, max_sigma_m=grid.spacing_m / math.sqrt(12.0))
+    smoothed = [estimate(grid, gamma, config, fix) if fix is not None or np.isnan(bridge[0])
+                else _bridged(grid, gamma, config, bridge)
+                for gamma, fix, bridge in zip(gammas, accepted, bridges)]
 
     def column(estimates, k):
         return np.array([e[k] for e in estimates])

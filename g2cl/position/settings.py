@@ -131,6 +131,11 @@ class TrackConfig:
                                      unit="grid spacings", low=0, high=20,
                                      flag="--unmapped-margin")
 
+    bridge_s: float = setting(0.0, "Smoothed frames between two accepted fixes at most this "
+                              "far apart are placed on the constant-speed path between them "
+                              "(g2cl.position.bridge; 0: off).", unit="s", low=0, high=3600,
+                              flag="--bridge")
+
     def __post_init__(self) -> None:
         check_settings(self)
 

@@ -1,0 +1,71 @@
+"""Bridging the smoothed track between accepted fixes (g2cl.position.bridge), off against on.
+
+    python -m benchmarks.bench_bridge                       # naip-xt's flights, bridges of 30 s
+    python -m benchmarks.bench_bridge --region banepa-xp --bridge 20
+
+The region's simulated flights (bench_track's, over its test blocks), its row-8 model
+(``benchmarks/tracking.region_model``), fixes from the dense matcher on the map (bench_map_register's
+flight setting), tracked twice in one run: with the filter's defaults, and with ``bridge_s``
+set. Prints the pooled errors of both and the share of frames within 50 m, into
+``benchmarks/results/bridge_REGION.md``. The bridge length (30 s: six frames at bench_track's 5 s)
+was set before this benchmark first ran and is not tuned on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from geotiles.outputs import write_text_atomic
+
+from .measure import machine
+from .tracking import FLIGHTS, RESULTS, fly_flights, log, pooled, pooled_rows, region_model, run_tracking
+
+
+def within_50m(frames) -> dict[str, float]:
+    from geotiles.geodesy import haversine_m
+
+    return {estimate: float((haversine_m(frames[f"{estimate}_lon"], frames[f"{estimate}_lat"],
+                                         frames["true_lon"], frames["true_lat"]) < 50).mean())
+            for estimate in ("filtered", "smoothed")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--region", default="naip-xt", choices=sorted(FLIGHTS))
+    parser.add_argument("--bridge", type=float, default=30.0, help="bridge_s, seconds")
+    parser.add_argument("--matcher", default="dense", help="dense | sift")
+    parser.add_argument("--against", default="map", help="map | tiles")
+    args = parser.parse_args(argv)
+    from g2cl.position.sequences import index_sequences
+    from g2cl.position.settings import RegisterConfig, TrackConfig
+
+    data, checkpoint = region_model(args.region)
+    fly_flights(args.region, data)
+    config = TrackConfig(max_speed_m_s=FLIGHTS[args.region]["max_speed_m_s"])
+    register = RegisterConfig(matcher=args.matcher, against=args.against)
+    command = (f"python -m benchmarks.bench_bridge --region {args.region} --bridge {args.bridge:g} "
+               f"--matcher {args.matcher} --against {args.against}")
+    lines = [f"# Bridging between fixes: {args.region}", "", f"Command: `{command}`", "",
+             f"Machine: {machine().header()}", "",
+             f"bench_track's flights over the test blocks ({FLIGHTS[args.region]}), the row-8 "
+             f"model, fixes from {args.matcher} on the {args.against}, k = 5; the same run tracks "
+             "them without and with bridges (only the smoothed estimate can change).", ""]
+    for label, bridge in (("no bridge (the default)", 0.0), (f"bridges of {args.bridge:g} s", args.bridge)):
+        frames, _, seconds, _ = run_tracking(checkpoint, data, index_sequences,
+                                             dataclasses.replace(config, bridge_s=bridge), register=register)
+        within = within_50m(frames)
+        lines += [f"## {label}: {frames['registered'].mean():.1%} of {len(frames)} frames registered",
+                  "", *pooled_rows(pooled(frames)), "",
+                  f"Within 50 m: filtered {within['filtered']:.1%}, smoothed {within['smoothed']:.1%} "
+                  f"of the frames ({seconds / len(frames) * 1e3:.0f} ms per frame).", ""]
+        log(f"{args.region}, {label}: smoothed within 50 m {within['smoothed']:.1%}")
+    target = RESULTS / f"bridge_{args.region}.md"
+    write_text_atomic(target, "\n".join(lines))
+    print("\n".join(lines))
+    print(f"written to {target}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -19,15 +19,7 @@ import dataclasses
 from geotiles.outputs import write_text_atomic
 
 from .measure import machine
-from .tracking import FLIGHTS, RESULTS, fly_flights, log, pooled, pooled_rows, region_model, run_tracking
-
-
-def within_50m(frames) -> dict[str, float]:
-    from geotiles.geodesy import haversine_m
-
-    return {estimate: float((haversine_m(frames[f"{estimate}_lon"], frames[f"{estimate}_lat"],
-                                         frames["true_lon"], frames["true_lat"]) < 50).mean())
-            for estimate in ("filtered", "smoothed")}
+from .tracking import FLIGHTS, RESULTS, fly_flights, log, pooled, pooled_rows, region_model, run_tracking, within_50m
 
 
 def main(argv: list[str] | None = None) -> int:

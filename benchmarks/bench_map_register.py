@@ -214,9 +214,8 @@ def flight_lines(name: str) -> list[str]:
     fixes of SIFT on the tiles and of the dense matcher on the map, in one run."""
     from g2cl.position.sequences import index_sequences
     from g2cl.position.settings import RegisterConfig, TrackConfig
-    from geotiles.geodesy import haversine_m
 
-    from .tracking import FLIGHTS, fly_flights, pooled, pooled_rows
+    from .tracking import FLIGHTS, fly_flights, pooled, pooled_rows, within_50m
 
     data, checkpoint = region_model(name)
     fly_flights(name, data)
@@ -228,10 +227,7 @@ def flight_lines(name: str) -> list[str]:
         frames, _, seconds, _ = run_tracking(checkpoint, data, index_sequences, config,
                                              register=register)
         share = float(frames["registered"].mean())
-        within = {estimate: float((haversine_m(frames[f"{estimate}_lon"],
-                                               frames[f"{estimate}_lat"], frames["true_lon"],
-                                               frames["true_lat"]) < 50).mean())
-                  for estimate in ("filtered", "smoothed")}
+        within = within_50m(frames)
         lines += [f"### {label}: {share:.1%} of {len(frames)} frames registered, "
                   f"{seconds / len(frames) * 1e3:.0f} ms per frame (embedding, registration, "
                   "filter)", "", *pooled_rows(pooled(frames)), "",

@@ -135,6 +135,15 @@ def pooled(frames: pd.DataFrame) -> dict:
     return out
 
 
+def within_50m(frames: pd.DataFrame) -> dict[str, float]:
+    """The share of frames whose filtered and smoothed estimates lie within 50 m of the truth."""
+    from geotiles.geodesy import haversine_m
+
+    return {estimate: float((haversine_m(frames[f"{estimate}_lon"], frames[f"{estimate}_lat"],
+                                         frames["true_lon"], frames["true_lat"]) < 50).mean())
+            for estimate in ("filtered", "smoothed")}
+
+
 def pooled_rows(summary: dict) -> list[str]:
     lines = ["| estimate | median m | mean m | max m | <5 m | <10 m | <20 m | "
              f"worst after frame {AFTER} m | frames > 20 m after frame {AFTER} |", "|" + "---|" * 9]

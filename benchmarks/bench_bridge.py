@@ -16,9 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from geotiles.outputs import write_text_atomic
-
-from .measure import machine
+from .measure import machine, publish
 from .tracking import FLIGHTS, RESULTS, fly_flights, log, pooled, pooled_rows, region_model, run_tracking, within_50m
 
 
@@ -52,10 +50,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"Within 50 m: filtered {within['filtered']:.1%}, smoothed {within['smoothed']:.1%} "
                   f"of the frames ({seconds / len(frames) * 1e3:.0f} ms per frame).", ""]
         log(f"{args.region}, {label}: smoothed within 50 m {within['smoothed']:.1%}")
-    target = RESULTS / f"bridge_{args.region}.md"
-    write_text_atomic(target, "\n".join(lines))
-    print("\n".join(lines))
-    print(f"written to {target}")
+    publish(RESULTS / f"bridge_{args.region}.md", lines)
     return 0
 
 

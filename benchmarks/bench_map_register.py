@@ -35,9 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geotiles.outputs import write_text_atomic
-
-from .measure import machine, peak_rss_mb, ratio, stopwatch
+from .measure import machine, peak_rss_mb, publish, ratio, stopwatch
 from .tracking import RESULTS, WORK, log, region_model, run_tracking
 
 CONFIGS = [("tiles", "sift"), ("map", "sift"), ("map", "dense"), ("map", "aliked-n16rot"),
@@ -312,10 +310,7 @@ def main(argv: list[str] | None = None) -> int:
              "", "## Memory", "", *memory_lines(), "",
              *(line for name in args.flights for line in flight_lines(name)),
              *(photo_lines() if args.photos else [])]
-    target = RESULTS / "map_register.md"
-    write_text_atomic(target, "\n".join(lines))
-    print("\n".join(lines))
-    print(f"written to {target}")
+    publish(RESULTS / "map_register.md", lines)
     return 0
 
 

@@ -156,3 +156,13 @@ def machine() -> Machine:
     return Machine(cpu_name(), os.cpu_count() or 1, load_average(),
                    datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"), platform.python_version(),
                    getattr(torch, "__version__", None))
+
+
+def publish(target: Path, lines: Sequence[str]) -> Path:
+    """Write a results file's ``lines`` atomically, print them and where they went."""
+    from geotiles.outputs import write_text_atomic
+
+    write_text_atomic(target, "\n".join(lines))
+    print("\n".join(lines))
+    print(f"written to {target}")
+    return target

@@ -43,8 +43,10 @@ def build(model: Path | None, index_dir: Path, out_dir: Path, float16: bool, fai
     """
     from geotiles.outputs import check_destination
 
+    from ..model.base import model_or_base
+
     calibration = opts.read_calibration_option(calibration_file)
-    model = opts.model_or_base(model)
+    model = model_or_base(model)
     inputs = [p for p in (index_dir, model, calibration_file) if p]
     check_destination(out_dir, inputs, overwrite=overwrite,  # before minutes of embedding
                       command="g2cl gallery build")

@@ -17,8 +17,7 @@ from .maps import open_map
 
 @click.command(cls=options.Command, short_help="Estimate where UAV images were taken.")
 @click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path))
-@opts.model_option(required=False, extra=" [default: with --gallery, the model that built it; "
-                                          "else the shipped base model, trained on other regions]")
+@opts.model_option(required=False, extra=opts.GALLERY_OR_BASE_DEFAULT)
 @opts.index_option(required=False, help="Dataset directory whose satellite tiles are embedded at "
                                     "every call (with --gallery: its index, whose tile images "
                                     "--register matches).")

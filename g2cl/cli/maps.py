@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .model_options import model_or_base, open_engine, selection_of
+from .model_options import open_engine, selection_of
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -35,6 +35,8 @@ def open_map(model: Path | None, index_dir: Path | None, gallery_dir: Path | Non
 
     index = None if index_dir is None else read_index(index_dir)  # the cheap checks first
     if gallery_dir is None:
+        from ..model.base import model_or_base
+
         engine = open_engine(model_or_base(model), engine, device, image_size)
         if check is not None:
             check(engine)

@@ -32,6 +32,9 @@ MAX_BATCH_SIZE = 4096
 # Locations listed (--top-k) or averaged (--refine-k) per query: a reading list, not the map.
 MAX_LISTED = 100
 BASE_DEFAULT = " [default: the shipped base model, trained on other regions]"
+# --checkpoint of the commands that take --gallery too.
+GALLERY_OR_BASE_DEFAULT = (" [default: with --gallery, the model that built it; else the shipped "
+                           "base model, trained on other regions]")
 MODEL_HELP = ("The model: a checkpoint, a training run folder (its last.pt), a pipeline run "
               "folder (its train/last.pt) or an exported .onnx (run by onnxruntime, no torch).")
 
@@ -186,16 +189,6 @@ def model_path(model: Path | None) -> Path | None:
     from ..model.checkpoint import model_file
 
     return None if model is None else model_file(model)
-
-
-def model_or_base(model: Path | None) -> Path:
-    """The model a --checkpoint names, or the shipped base model (:mod:`g2cl.model.base`)
-    where none is named."""
-    if model is not None:
-        return model
-    from ..model.base import base_model
-
-    return base_model()
 
 
 def open_engine(model: Path, engine: str | None, device: str,

@@ -20,8 +20,7 @@ MIN_INTERVAL_S, MAX_INTERVAL_S = 1e-3, 86_400.0
 
 
 @click.command(cls=options.Command, short_help="Position a whole flight: filtered and smoothed tracks.")
-@opts.model_option(required=False, extra=" [default: with --gallery, the model that built it; "
-                                          "else the shipped base model, trained on other regions]")
+@opts.model_option(required=False, extra=opts.GALLERY_OR_BASE_DEFAULT)
 @opts.index_option(required=False, help="Dataset directory: its satellite tiles are embedded at every "
                                     "call (unless --gallery), its simulated flights tracked.")
 @click.option("--gallery", "gallery_dir", type=click.Path(path_type=Path), default=None,

@@ -45,6 +45,11 @@ def base_model() -> Path:
     return BASE_MODEL
 
 
+def model_or_base(model: str | os.PathLike | None) -> Path:
+    """The model ``model`` names, or the shipped base model where it names none."""
+    return base_model() if model is None else Path(model)
+
+
 def card_sha256(card: str | os.PathLike = MODEL_CARD) -> str:
     """The sha256 the model card names."""
     match = SHA256_LINE.search(Path(card).read_text())

@@ -77,7 +77,12 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     path = model_file(path)
     if is_onnx(path):
         raise InputError(path, "is an ONNX export, not a training checkpoint")
-    content = torch_load(path, "g2cl checkpoint", map_location=device)
+    return checked_checkpoint(torch_load(path, "g2cl checkpoint", map_location=device), path)
+
+
+def checked_checkpoint(content: object, path: Path) -> dict:
+    """``content``, loaded from the file ``path``, checked as :func:`read_checkpoint` checks a
+    checkpoint; ``content["path"]`` is the file."""
     if not isinstance(content, dict) or any(key not in content for key in REQUIRED_KEYS):
         raise InputError(path, "not a g2cl training checkpoint (keys missing)")
     if content["format"] != CHECKPOINT_FORMAT:

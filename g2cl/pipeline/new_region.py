@@ -25,6 +25,7 @@ from geotiles.cut import cut
 from geotiles.index import read_index
 from geotiles.outputs import atomic_file, write_text_atomic
 
+from ..model.base import model_or_base
 from ..model.checkpoint import file_sha256, model_file
 from ..model.devices import resolve_device
 from .presets import PRESETS, cut_options
@@ -50,14 +51,6 @@ class NewRegionJob:
     progress: bool = False
 
 
-def _model(job: NewRegionJob) -> Path:
-    if job.model is not None:
-        return model_file(job.model).resolve()
-    from ..model.base import base_model
-
-    return base_model()
-
-
 def run_new_region(job: NewRegionJob) -> Path:
     """Run (or pick up) the chain for ``job``; returns RUN/report.md."""
     unknown = set(job.tiles) - set(TILE_SETTINGS)
@@ -67,7 +60,7 @@ def run_new_region(job: NewRegionJob) -> Path:
         raise ValueError("tracking needs the photos (photos=...)")
     preset = replace(PRESETS["default"], **job.tiles)
     options = cut_options(preset, job.nodata)  # refuses a cut that cannot work, before any folder
-    model = _model(job)
+    model = model_file(model_or_base(job.model)).resolve()
     settings = {"rasters": [str(Path(r).resolve()) for r in job.rasters], "nodata": job.nodata,
                 "tiles": {name: getattr(preset, name) for name in TILE_SETTINGS},
                 "model": str(model), "model_sha256": file_sha256(model),

@@ -20,7 +20,7 @@ from geotiles.outputs import atomic_file
 
 from ..model.base import BASE_NAME, base_model
 from ..model.card import CARD_KEY, ModelCard
-from ..model.checkpoint import CHECKPOINT_FORMAT, architecture, check_weights_fit, read_checkpoint
+from ..model.checkpoint import CHECKPOINT_FORMAT, architecture, check_weights_fit, checked_checkpoint, read_checkpoint
 from ..model.encoder import Encoder, build_encoder
 from ..model.torch_files import load_failure, torch_load
 from .config import TrainConfig, config_from_dict, config_to_dict
@@ -168,7 +168,7 @@ def _g2cl_model(weights: str) -> dict | None:
         return None
     content = torch_load(weights, "weights file")
     if isinstance(content, dict) and all(key in content for key in ("format", "config", "model")):
-        return read_checkpoint(weights)
+        return checked_checkpoint(content, Path(weights))
     return None
 
 

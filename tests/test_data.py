@@ -192,6 +192,23 @@ def test_augment_with_probability_zero_only_scales_to_unit_range():
     assert torch.allclose(result, images.float() / 255, rtol=0, atol=1e-6)
 
 
+def test_heading_doubt_turns_every_view_by_its_draw_whatever_probability_chose():
+    """augment's doubt turn: (2 draw - 1) x degrees about the centre, on every image (here
+    probability 0 leaves everything else alone). Truth: at 90 deg a draw of 1 or 0 is an exact
+    quarter turn one way or the other, and a draw of 1/2 no turn at all."""
+    images = uint8_images(3)
+    x = images.float() / 255
+    turned = augment(images, no_pair_change(3), torch.rand(3, AUGMENT_DRAWS), probability=0.0,
+                     jitter=0.4, doubt=(torch.tensor([0.5, 1.0, 0.0]), 90.0))
+    assert torch.allclose(turned[0], x[0], atol=1e-5)
+    quarter = [torch.rot90(x[1], k, dims=(-2, -1)) for k in (1, -1)]
+    one_way = min(range(2), key=lambda k: (turned[1] - quarter[k]).abs().max().item())
+    assert torch.allclose(turned[1], quarter[one_way], atol=1e-4)
+    assert torch.allclose(turned[2], torch.rot90(x[2], 1 if one_way == 1 else -1, dims=(-2, -1)),
+                          atol=1e-4)
+    assert (turned[1] - x[1]).abs().mean() > 0.05  # the images are not symmetric
+
+
 def test_augment_jitters_as_the_formulas_say():
     images = uint8_images(2)
     # image 0: augmented with factors 1 (no change); image 1: brightness 1.2, contrast 0.8,

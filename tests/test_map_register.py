@@ -245,3 +245,38 @@ def test_cli_tracks_a_flight_with_dense_fixes_from_the_map(tmp_path, checkpoint)
         errors = haversine_m(table[f"{name}_lon"], table[f"{name}_lat"], table["true_lon"],
                              table["true_lat"])
         assert errors.max() < bound, (name, errors)
+
+
+def test_neighbouring_candidates_share_one_window_that_holds_each_ones_own(dataset):
+    """window_merge: a view's own tile and its four nearest neighbours (40 m apart) are read as
+    one window, which contains every member's own window; registration then reads fewer windows
+    and places every view as well as one window a candidate does (the simulator's truth)."""
+    index = read_index(dataset)
+    gallery = index.satellite().reset_index(drop=True)
+    views = index.uav().reset_index(drop=True).iloc[::6].reset_index(drop=True)
+    table = uav_views(index, views["tile_id"])
+    glon, glat = gallery["lon"].to_numpy(), gallery["lat"].to_numpy()
+    ranked = np.array([np.argsort(haversine_m(glon, glat, *glon[[own]], *glat[[own]]),
+                                  kind="stable")[:5] for own in own_tiles(gallery, views)[:, 0]])
+    found, reads = {}, {}
+    for merge in (0.0, 1.0):
+        config = RegisterConfig(k=5, matcher="sift", against="map", window_merge=merge)
+        targets = MapTargets(gallery, index.meta, config, dataset)
+        found[merge] = register_queries(table, targets, ranked)
+        reads[merge] = len(targets.rasters._windows)
+        assert found[merge]["registered"].all(), found[merge]["failure"].tolist()
+        errors = haversine_m(found[merge]["lon"], found[merge]["lat"], views["lon"], views["lat"])
+        assert errors.max() < 0.6, (merge, errors)
+    assert reads[1.0] <= len(views) * 2 < reads[0.0]
+    # each group's window holds each member's own: centre within (half - half_m) in both axes
+    targets = MapTargets(gallery, index.meta, RegisterConfig(matcher="sift", against="map"),
+                         dataset)
+    for rows in ranked:
+        groups = targets._groups(rows, 81.0)
+        assert sorted(m for group in groups for m in group[0]) == list(range(5))
+        assert len(groups) < 5
+        for members, _, lon, lat, half in groups:
+            for member in members:
+                east = haversine_m(glon[rows[member]], lat, lon, lat)
+                north = haversine_m(lon, glat[rows[member]], lon, lat)
+                assert max(east, north) <= half - 81.0 + 0.01  # metres

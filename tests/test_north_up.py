@@ -67,3 +67,30 @@ def test_simulated_views_of_any_heading_agree_once_north_up(tmp_path):
     with Image.open(east.image_path(east.uav().iloc[0]["location"])) as image:
         unturned = resized_array(image, 48).astype(np.float32)
     assert np.abs(unturned - crops[0.0]).mean() > 2 * np.abs(crops[90.0] - crops[0.0]).mean()
+
+
+def test_quarter_turns_of_one_file_are_made_once_and_match_their_own_resampling(tmp_path,
+                                                                               monkeypatch):
+    """load_resized_rows: a file at bearings a quarter turn apart is decoded and resampled once
+    a family; each square agrees with load_resized at its own bearing (PIL's own rotation)."""
+    from g2cl.model import images as images_module
+
+    for name, (width, height) in {"even": (160, 120), "odd": (161, 117)}.items():
+        Image.fromarray(_texture(width, height, seed=len(name))).save(tmp_path / f"{name}.png")
+    paths = [tmp_path / "even.png"] * 5 + [tmp_path / "odd.png"] * 4 + [tmp_path / "even.png"]
+    headings = np.array([10.0, 100.0, 190.0, 280.0, 55.0, 0.0, 90.0, 180.0, np.nan, -80.0])
+    separate = np.stack([images_module.load_resized(p, 48, h) for p, h in zip(paths, headings)])
+    calls = []
+    real = images_module.load_resized
+    monkeypatch.setattr(images_module, "load_resized",
+                        lambda *args, **kwargs: calls.append(args[1:]) or real(*args, **kwargs))
+    together = images_module.load_resized_rows(paths, 48, headings)
+    # decoded: even at 10 and 55, odd at 0 and as it is, even again (no longer straight after)
+    assert len(calls) == 5
+    assert together.shape == separate.shape and together.dtype == np.uint8
+    difference = np.abs(together.astype(np.float32) - separate.astype(np.float32))
+    assert difference.mean(axis=(1, 2, 3)).max() < 1.5  # grey levels, of 255
+    assert np.array_equal(together[[0, 4, 5, 8, 9]], separate[[0, 4, 5, 8, 9]])
+    # a wrong way round would be far off: the texture is not symmetric
+    wrong = np.rot90(together[0], 1, axes=(0, 1)).astype(np.float32)
+    assert np.abs(wrong - separate[1]).mean() > 10

@@ -66,7 +66,7 @@ class Engine:
                                 progress=progress, view=view).numpy()
         from tqdm import tqdm
 
-        from ..model.images import load_resized
+        from ..model.images import load_resized_rows
 
         paths = list(paths)
         headings = np.full(len(paths), np.nan) if headings is None else np.asarray(headings, float)
@@ -74,8 +74,8 @@ class Engine:
         for start in tqdm(range(0, len(paths), batch_size), disable=not progress, desc="embed",
                           leave=False):
             rows = range(start, min(start + batch_size, len(paths)))
-            chunks.append(self.runner.embed(np.stack(
-                [load_resized(paths[row], size, headings[row]) for row in rows]), view=view))
+            chunks.append(self.runner.embed(load_resized_rows(
+                [paths[row] for row in rows], size, headings[rows]), view=view))
         return np.concatenate(chunks)
 
 

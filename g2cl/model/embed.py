@@ -13,7 +13,7 @@ from torch import Tensor
 
 from .backbones import autocast_dtype
 from .encoder import Encoder
-from .images import _headings, check_image_files, load_resized
+from .images import _headings, check_image_files, load_resized_rows
 
 
 def normalise(images: Tensor, mean: Sequence[float], std: Sequence[float]) -> Tensor:
@@ -75,8 +75,7 @@ def embed_images(encoder: Encoder, paths: Sequence[str | os.PathLike], *, image_
         return torch.empty((0, encoder.embed_dim))
 
     def decode(rows):
-        return np.stack([load_resized(paths[row], size, headings[row], checked=True)
-                         for row in rows])
+        return load_resized_rows([paths[row] for row in rows], size, headings[rows], checked=True)
 
     def submit(pool, rows):
         # Here, not in the thread: a FIFO opened there would block it, and the pool's exit

@@ -4,7 +4,7 @@ square, identically in training, evaluation and on board (PIL and numpy only, no
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 from PIL import Image
@@ -83,3 +83,37 @@ def _headings(headings, count: int) -> np.ndarray:
     if headings.shape != (count,):
         raise ValueError(f"{len(headings)} headings for {count} images")
     return headings
+
+
+def load_resized_rows(paths: Sequence[str | os.PathLike], size: int, headings: np.ndarray, *,
+                      checked: bool = False) -> np.ndarray:
+    """(N, size, size, 3) uint8: :func:`load_resized` of each file at its heading, except that a
+    file listed again straight after itself is not decoded again where its heading is a whole
+    number of quarter turns from one already made: that square turned by them (``np.rot90``).
+    Turning a view by another 90 deg and cutting the same centred square is that square turned,
+    so heading hypotheses (a flip, ``--heading unknown``'s evenly spaced bearings) cost one
+    decode and one resampling a family, not one a bearing; the pixels agree with the separate
+    resampling's to a fraction of a grey level (half-pixel rounding of the crop)."""
+    out, made, last = [], {}, None
+    for path, heading in zip(paths, headings):
+        if path != last:
+            made, last = {}, path
+        image = _quarter_turned(made, float(heading))
+        if image is None:
+            image = load_resized(path, size, heading, checked=checked)
+            if np.isfinite(heading):
+                made[float(heading)] = image
+        out.append(image)
+    return np.stack(out) if out else np.empty((0, size, size, 3), np.uint8)
+
+
+def _quarter_turned(made: dict[float, np.ndarray], heading: float) -> np.ndarray | None:
+    """The square at ``heading`` made from one at a bearing a whole number of quarter turns away
+    (a bearing 90 deg further clockwise is the square turned clockwise: ``np.rot90(a, -1)``)."""
+    if not np.isfinite(heading):
+        return None
+    for bearing, image in made.items():
+        turns = (heading - bearing) / 90.0
+        if abs(turns - round(turns)) < 1e-9:
+            return np.ascontiguousarray(np.rot90(image, -round(turns) % 4, axes=(0, 1)))
+    return None

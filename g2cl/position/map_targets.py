@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from geotiles.errors import InputError
+from geotiles.geodesy import EARTH_RADIUS_M
 
 from .dense import dense_fit
 from .map_windows import MapRasters, map_inputs
@@ -57,21 +58,57 @@ class MapTargets:
         self._features: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
     def targets(self, rows: np.ndarray, half_m: float, gsd_m: float) -> list[Target]:
-        """One window per gallery row, ``half_m`` either side of its centre."""
-        found = []
-        for row in rows:
-            tile = self.tiles.iloc[int(row)]
-            window = self.rasters.window(str(tile["epoch"]), float(tile["lon"]),
-                                         float(tile["lat"]), half_m, gsd_m)
+        """One target per gallery row: a window of at least ``half_m`` either side of its centre.
+        With a feature matcher, neighbouring rows share one window that holds each one's own
+        (:meth:`_groups`), and so its features: registration fits them once."""
+        found: dict[int, Target] = {}
+        for members, epoch, lon, lat, half in self._groups(rows, half_m):
+            window = self.rasters.window(epoch, lon, lat, half, gsd_m)
             features = None
             if self.matcher is not None:
                 if window not in self._features:
                     self._features[window] = self.matcher.features(window.pixels)
                 features = self._features[window]
-            found.append(Target(window.pixels, features, window.lonlat,
-                                (float(tile["lon"]), float(tile["lat"])), window.gsd_m,
-                                window.north_deg, window))
-        return found
+            for member in members:
+                tile = self.tiles.iloc[int(rows[member])]
+                found[member] = Target(window.pixels, features, window.lonlat,
+                                       (float(tile["lon"]), float(tile["lat"])), window.gsd_m,
+                                       window.north_deg, window)
+        return [found[member] for member in range(len(rows))]
+
+    def _groups(self, rows: np.ndarray, half_m: float) -> list[tuple]:
+        """(members, epoch, lon, lat, half-size m) of each window to read: rows taken in order,
+        each joining the first group of its epoch whose centres, with it, still span at most
+        ``config.window_merge`` x ``half_m`` in both axes; a group's window is centred on its
+        centres' span and reaches ``half_m`` past each (a lone row: its own window, as before)."""
+        tiles = self.tiles.iloc[np.asarray(rows, np.int64)]
+        lons, lats = tiles["lon"].to_numpy(float), tiles["lat"].to_numpy(float)
+        epochs = tiles["epoch"].astype(str).to_numpy()
+        reach = self.config.window_merge * half_m if self.matcher is not None else 0.0
+        # Metres east and north of the first (equirectangular: a few km at most apart).
+        east = np.radians(lons - lons[:1]) * np.cos(np.radians(lats[:1])) * EARTH_RADIUS_M
+        north = np.radians(lats - lats[:1]) * EARTH_RADIUS_M
+        groups: list[list[int]] = []
+        for member in range(len(rows)):
+            for group in groups:
+                joined = group + [member]
+                if (epochs[group[0]] == epochs[member] and np.ptp(east[joined]) <= reach
+                        and np.ptp(north[joined]) <= reach):
+                    group.append(member)
+                    break
+            else:
+                groups.append([member])
+        out = []
+        for group in groups:
+            if len(group) == 1:
+                out.append((group, epochs[group[0]], lons[group[0]], lats[group[0]], half_m))
+                continue
+            # The centre of the span in lon/lat is the centre of its span in metres.
+            lon = (lons[group].max() + lons[group].min()) / 2
+            lat = (lats[group].max() + lats[group].min()) / 2
+            out.append((group, epochs[group[0]], float(lon), float(lat),
+                        half_m + max(np.ptp(east[group]), np.ptp(north[group])) / 2))
+        return out
 
     def working_gsd_m(self, rows: np.ndarray, view_gsd_m: float) -> float:
         """The view's ground sampling, or the coarsest of its candidates' rasters'."""

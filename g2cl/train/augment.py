@@ -16,7 +16,7 @@ AUGMENT_DRAWS = 8  # per image: augment?, three colour factors, shift x, shift y
 
 def augment(images: Tensor, pair_draws: Tensor, draws: Tensor, *, probability: float,
             jitter: float, shift: float = 0.0, turn_deg: float = 0.0,
-            scale: float = 0.0) -> Tensor:
+            scale: float = 0.0, doubt: tuple[Tensor, float] | None = None) -> Tensor:
     """Geometric and colour augmentation of one side of a batch: uint8 (B, 3, S, S) -> float in
     [0, 1].
 
@@ -34,11 +34,17 @@ def augment(images: Tensor, pair_draws: Tensor, draws: Tensor, *, probability: f
     that a real UAV's view has against its tile. All draws are uniform [0, 1) numbers drawn by
     the caller, so a run augments identically on any device, after a resume, and split over
     DDP ranks.
+
+    ``doubt`` = (draws (B,), degrees): every image first turned about its centre by
+    (2 draw - 1) x degrees (borders reflected), whatever ``probability`` chose: the heading error
+    of a view embedded at the bearing nearest its true one (``heading_doubt_deg``).
     """
     pair_draws = pair_draws.to(device=images.device, dtype=torch.float32)
     draws = draws.to(device=images.device, dtype=torch.float32)
     x = images.float() / 255.0
     x = _pair_geometry(x, pair_draws, probability)
+    if doubt is not None and doubt[1] > 0:
+        x = _turned(x, doubt[0].to(device=images.device, dtype=torch.float32), doubt[1])
     chosen = draws[:, 0] < probability
     if shift > 0 or turn_deg > 0 or scale > 0:
         x = _small_similarity(x, draws[:, 4:8], chosen, shift=shift, turn_deg=turn_deg,
@@ -75,6 +81,16 @@ def _small_similarity(x: Tensor, draws: Tensor, chosen: Tensor, *, shift: float,
     moved = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection",
                           align_corners=False)
     return torch.where(chosen[:, None, None, None], moved, x)
+
+
+def _turned(x: Tensor, draws: Tensor, degrees: float) -> Tensor:
+    """Each image turned about its centre by (2 draw - 1) x ``degrees`` (bilinear, reflected)."""
+    angle = torch.deg2rad(degrees * (2.0 * draws - 1.0))
+    cos, sin, zero = torch.cos(angle), torch.sin(angle), torch.zeros_like(angle)
+    theta = torch.stack([torch.stack([cos, -sin, zero], dim=1),
+                         torch.stack([sin, cos, zero], dim=1)], dim=1)
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
 
 
 def _colour_jitter(x: Tensor, factors: Tensor) -> Tensor:

@@ -123,6 +123,12 @@ class TrainConfig:
                                    low=0, high=0.25)
     augment_turn_deg: float = settings.setting(5.0, "Largest turn of one side.", unit="deg", low=0,
                                       high=45)
+    # A compass that lies: --heading unknown embeds a view at evenly spaced bearings, so the one
+    # nearest the truth is off by up to 180/k deg (45 at k = 4). Views trained turned by that much
+    # are what such retrieval needs (benchmarks/bench_faults.py measures it).
+    heading_doubt_deg: float = settings.setting(0.0, "Turn every UAV view by a uniform draw in "
+                                       "+-this before the rest (0: off).", unit="deg", low=0,
+                                       high=180)
     augment_scale: float = settings.setting(0.06, "Largest scale change of one side, a share.", low=0,
                                    high=0.5)
     # Sensor-gap randomisation (geotiles.sensor_gap.SensorGapRanges at this strength: per-channel

@@ -48,8 +48,10 @@ def _run_epoch(trainer: Trainer, epoch: int, progress: bool) -> dict:
 
 
 def _batch_images(trainer: Trainer, view_ids: np.ndarray, pair_draws: torch.Tensor,
-                  draws: torch.Tensor, appearance_seeds: np.ndarray | None) -> torch.Tensor:
-    """This rank's share of one side of a batch: decoded, augmented and normalised."""
+                  draws: torch.Tensor, appearance_seeds: np.ndarray | None,
+                  doubt: torch.Tensor | None = None) -> torch.Tensor:
+    """This rank's share of one side of a batch: decoded, augmented and normalised; ``doubt``
+    (the UAV side's, with heading_doubt_deg): each view's uniform draw for its doubt turn."""
     config, device = trainer.config, trainer.ranks.device
     local = trainer.local_pairs
     pixels = np.asarray(trainer.cache[view_ids[local]])
@@ -67,7 +69,8 @@ def _batch_images(trainer: Trainer, view_ids: np.ndarray, pair_draws: torch.Tens
     augmented = augment(pixels, pair_draws[local], draws[local],
                         probability=config.augment_probability, jitter=config.jitter,
                         shift=config.augment_shift, turn_deg=config.augment_turn_deg,
-                        scale=config.augment_scale)
+                        scale=config.augment_scale,
+                        doubt=None if doubt is None else (doubt[local], config.heading_doubt_deg))
     return normalise(augmented, trainer.encoder.mean, trainer.encoder.std)
 
 
@@ -84,9 +87,12 @@ def _step(trainer: Trainer, batch_rows, pair_rng, augment_rng, epoch: int, step:
     draws = torch.from_numpy(augment_rng.random((2, config.batch_size, AUGMENT_DRAWS),
                                                 dtype=np.float32))
     seeds = augment_rng.integers(0, 2**63 - 1, size=(2, config.batch_size))
+    # Drawn only when on, after the rest, so that runs without it draw exactly as before.
+    doubt = (torch.from_numpy(augment_rng.random(config.batch_size, dtype=np.float32))
+             if config.heading_doubt_deg > 0 else None)
     sides = {"satellite": (0,), "uav": (1,), "both": (0, 1), "off": ()}[config.appearance]
     images = [_batch_images(trainer, ids, pair_draws, draws[side],
-                            seeds[side] if side in sides else None)
+                            seeds[side] if side in sides else None, doubt if side == 1 else None)
               for side, ids in enumerate((satellite_ids, uav_ids))]
     location = torch.from_numpy(location_rows).to(device)
 

@@ -13,9 +13,8 @@
   offset 25 deg, noise 15 deg, reversed on every second leg. Tracked retrieval only and with
   registration. Then the same flights over a map with holes: the satellite tiles of every
   location within 25 m of each flight's middle frame removed (the frames there keep their true
-  positions and are flagged ``off_map``). Then retrieval alone on the test split's views with
-  the true heading, the true heading plus the flip hypothesis and ``--heading unknown`` at
-  k = 4 and 8 bearings: Recall@1 and milliseconds per view, measured in one run.
+  positions and are flagged ``off_map``). Retrieval alone under heading priors (the true
+  heading, its flip, ``--heading unknown``) is ``benchmarks/bench_headings.py``'s.
 - ``calibration``: ``g2cl evaluate`` of banepa-xp, zanzibar-xp and naip-xt with their row-8
   models: the calibration block (fitted on the buffer split, tested on the test split).
 
@@ -38,7 +37,7 @@ import pandas as pd
 
 from geotiles.outputs import write_text_atomic
 
-from .measure import machine, ratio, stopwatch
+from .measure import machine, stopwatch
 from .regions import REGIONS, SHARED_DATA
 from .tracking import FLIGHTS, RESULTS, WORK, log, region_model
 
@@ -215,45 +214,6 @@ def haversine(frames: pd.DataFrame, estimate: str) -> np.ndarray:
                                   frames["true_lon"], frames["true_lat"]))
 
 
-def heading_retrieval(checkpoint: Path, data: Path) -> list[str]:
-    """Recall@1 and ms per view of the test split's views under four heading priors, in one
-    run, after one warm-up."""
-    from g2cl.deploy.engines import load_engine
-    from g2cl.model.card import Selection
-    from g2cl.position.flight_headings import PriorSettings
-    from g2cl.position.localise import localise
-    from g2cl.search.map import SearchMap
-    from g2cl.search.queries import query_views
-    from geotiles.index import read_index
-
-    engine, index = load_engine(checkpoint), read_index(data)
-    search_map = SearchMap.from_index(engine, index)
-    views, _ = query_views(index, "test", Selection.of(engine.card))
-    images = [index.image_path(p) for p in views["image"]]
-    priors = {"true heading, k = 1": PriorSettings(flips=False),
-              "true heading and its flip, k = 2": PriorSettings(),
-              "--heading unknown, k = 4": PriorSettings(unknown=True, turns=4),
-              "--heading unknown, k = 8": PriorSettings(unknown=True, turns=8)}
-    localise(engine, search_map, images[:8], prior=PriorSettings(flips=False))  # warm-up
-    found = {}
-    for name, prior in priors.items():
-        with stopwatch() as run:
-            table, _ = localise(engine, search_map, images, prior=prior)
-        hit = (table["location_1"].to_numpy() == views["location_id"].to_numpy()).mean()
-        found[name] = (hit, 1000 * run.wall_s / len(images))
-    base = found["true heading, k = 1"][1]
-    lines = [f"Retrieval alone on the {len(images)} test views ({machine().header()}; the "
-             "map embedded beforehand, each view embedded at every bearing of its prior):", "",
-             "| heading prior | Recall@1 | ms per view | cost against k = 1 |", "|---|---|---|---|"]
-    lines += [f"| {name} | {hit:.3f} | {ms:.1f} | {ratio(ms, base):.2f}x |"
-              for name, (hit, ms) in found.items()]
-    gap = found["true heading, k = 1"][0] - found["--heading unknown, k = 4"][0]
-    lines += ["", f"Recall@1 lost to `--heading unknown` (k = 4): {100 * gap:.1f} points (goal: "
-              f"at most 5); k = 4 costs {ratio(found['--heading unknown, k = 4'][1], base):.2f}x "
-              "k = 1 (goal: at most 2.5x).", ""]
-    return lines
-
-
 def bench_banepa() -> list[str]:
     from g2cl.search.calibration import read_calibration
     from geotiles.index import read_index
@@ -289,7 +249,7 @@ def bench_banepa() -> list[str]:
               "after a hole within 20 m of the truth, before the next hole.", "",
               header + " frames over a hole | of them fixes >= 20 m off | holes recovered, "
               "in frames |", "|" + "---|" * 11, *track_rows("--register", frames, stages)]
-    return lines + ["", *heading_retrieval(checkpoint, data)]
+    return lines + [""]
 
 
 def bench_calibration(names=("banepa-xp", "zanzibar-xp", "naip-xt")) -> list[str]:

@@ -71,26 +71,32 @@ def test_simulated_views_of_any_heading_agree_once_north_up(tmp_path):
 
 def test_quarter_turns_of_one_file_are_made_once_and_match_their_own_resampling(tmp_path,
                                                                                monkeypatch):
-    """load_resized_rows: a file at bearings a quarter turn apart is decoded and resampled once
-    a family; each square agrees with load_resized at its own bearing (PIL's own rotation)."""
+    """load_resized_rows: a run of one file is opened once and each family of bearings a quarter
+    turn apart resampled once; each square agrees with load_resized at its own bearing (PIL's
+    own rotation), exactly for a half turn or no turn."""
     from g2cl.model import images as images_module
 
     for name, (width, height) in {"even": (160, 120), "odd": (161, 117)}.items():
         Image.fromarray(_texture(width, height, seed=len(name))).save(tmp_path / f"{name}.png")
-    paths = [tmp_path / "even.png"] * 5 + [tmp_path / "odd.png"] * 4 + [tmp_path / "even.png"]
-    headings = np.array([10.0, 100.0, 190.0, 280.0, 55.0, 0.0, 90.0, 180.0, np.nan, -80.0])
+    Image.fromarray(_texture(400, 300, seed=9)).save(tmp_path / "photo.jpg", quality=90)
+    paths = ([tmp_path / "even.png"] * 5 + [tmp_path / "odd.png"] * 4 + [tmp_path / "even.png"]
+             + [tmp_path / "photo.jpg"] * 3)
+    headings = np.array([10.0, 100.0, 190.0, 280.0, 55.0, 0.0, 90.0, 180.0, np.nan, -80.0,
+                         33.0, 213.0, 123.0])
     separate = np.stack([images_module.load_resized(p, 48, h) for p, h in zip(paths, headings)])
-    calls = []
-    real = images_module.load_resized
-    monkeypatch.setattr(images_module, "load_resized",
-                        lambda *args, **kwargs: calls.append(args[1:]) or real(*args, **kwargs))
+    opened, turned = [], []
+    real_open, real_turn = Image.open, images_module.north_up
+    monkeypatch.setattr(Image, "open", lambda *a, **k: opened.append(a[0]) or real_open(*a, **k))
+    monkeypatch.setattr(images_module, "north_up",
+                        lambda *a, **k: turned.append(a[1]) or real_turn(*a, **k))
     together = images_module.load_resized_rows(paths, 48, headings)
-    # decoded: even at 10 and 55, odd at 0 and as it is, even again (no longer straight after)
-    assert len(calls) == 5
+    assert len(opened) == 4  # even, odd, even again (no longer straight after), the photo
+    assert turned == [10.0, 55.0, 0.0, -80.0, 33.0]  # one resampling a family
     assert together.shape == separate.shape and together.dtype == np.uint8
     difference = np.abs(together.astype(np.float32) - separate.astype(np.float32))
     assert difference.mean(axis=(1, 2, 3)).max() < 1.5  # grey levels, of 255
-    assert np.array_equal(together[[0, 4, 5, 8, 9]], separate[[0, 4, 5, 8, 9]])
+    exact = [0, 2, 4, 5, 7, 8, 9, 10, 11]  # a family's first, and its half turns
+    assert np.array_equal(together[exact], separate[exact])
     # a wrong way round would be far off: the texture is not symmetric
     wrong = np.rot90(together[0], 1, axes=(0, 1)).astype(np.float32)
     assert np.abs(wrong - separate[1]).mean() > 10

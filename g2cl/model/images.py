@@ -4,7 +4,9 @@ square, identically in training, evaluation and on board (PIL and numpy only, no
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
+from itertools import groupby
 
 import numpy as np
 from PIL import Image
@@ -64,11 +66,19 @@ def load_resized(path: str | os.PathLike, size: int, heading_deg: float | None =
                  checked: bool = False) -> np.ndarray:
     """:func:`resized_array` of an image file; ``checked``: :func:`check_image_files` has
     passed it already (else it is checked here)."""
+    with _opened(path, checked) as image:
+        return resized_array(image, size, heading_deg)
+
+
+@contextmanager
+def _opened(path: str | os.PathLike, checked: bool) -> Iterator[Image.Image]:
+    """The image file opened by PIL; what goes wrong while it is read is an InputError naming
+    it. ``checked``: as :func:`load_resized`."""
     if not checked:
         check_image_files([path])
     try:
         with Image.open(path) as image:
-            return resized_array(image, size, heading_deg)
+            yield image
     except Image.DecompressionBombError as exc:
         raise InputError(path, f"its header claims a huge image ({exc})".split(", could be")[0]
                          ) from None
@@ -87,24 +97,39 @@ def _headings(headings, count: int) -> np.ndarray:
 
 def load_resized_rows(paths: Sequence[str | os.PathLike], size: int, headings: np.ndarray, *,
                       checked: bool = False) -> np.ndarray:
-    """(N, size, size, 3) uint8: :func:`load_resized` of each file at its heading, except that a
-    file listed again straight after itself is not decoded again where its heading is a whole
-    number of quarter turns from one already made: that square turned by them (``np.rot90``).
-    Turning a view by another 90 deg and cutting the same centred square is that square turned,
-    so heading hypotheses (a flip, ``--heading unknown``'s evenly spaced bearings) cost one
-    decode and one resampling a family, not one a bearing; the pixels agree with the separate
-    resampling's to a fraction of a grey level (half-pixel rounding of the crop)."""
-    out, made, last = [], {}, None
-    for path, heading in zip(paths, headings):
-        if path != last:
-            made, last = {}, path
-        image = _quarter_turned(made, float(heading))
-        if image is None:
-            image = load_resized(path, size, heading, checked=checked)
-            if np.isfinite(heading):
-                made[float(heading)] = image
-        out.append(image)
+    """(N, size, size, 3) uint8: :func:`load_resized` of each file at its (float, NaN: as it
+    is) heading, each run of one file listed several times in a row decoded once
+    (:func:`load_turns`)."""
+    out: list[np.ndarray] = []
+    rows = list(zip(paths, np.asarray(headings, np.float64)))
+    for path, run in groupby(rows, key=lambda row: row[0]):
+        out += load_turns(path, size, [heading for _, heading in run], checked=checked)
     return np.stack(out) if out else np.empty((0, size, size, 3), np.uint8)
+
+
+def load_turns(path: str | os.PathLike, size: int, headings: Sequence[float], *,
+               checked: bool = False) -> list[np.ndarray]:
+    """:func:`load_resized` of one file at each of ``headings`` (floats; NaN: as it is), the
+    file decoded once; a heading a whole number of quarter turns from one already made is that
+    square turned by them (``np.rot90``), not resampled again. Turning a view by another 90 deg
+    and cutting the same centred square is that square turned, so heading hypotheses (a flip,
+    ``--heading unknown``'s evenly spaced bearings) cost one decode a file and one resampling a
+    family of bearings; the pixels agree with the separate resampling's to a fraction of a grey
+    level (half-pixel rounding of the crop), exactly for a half turn."""
+    with _opened(path, checked) as image:
+        if image.format in ("JPEG", "MPO"):  # as resized_array with a (float) heading
+            image.draft("RGB", (2 * size, 2 * size))
+        decoded = image.convert("RGB")
+    out, made = [], {}
+    for heading in headings:
+        square = _quarter_turned(made, float(heading))
+        if square is None:
+            turned = north_up(decoded, heading) if np.isfinite(heading) else decoded
+            square = np.array(turned.resize((size, size), RESAMPLE), dtype=np.uint8)
+            if np.isfinite(heading):
+                made[float(heading)] = square
+        out.append(square)
+    return out
 
 
 def _quarter_turned(made: dict[float, np.ndarray], heading: float) -> np.ndarray | None:

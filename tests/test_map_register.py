@@ -248,9 +248,10 @@ def test_cli_tracks_a_flight_with_dense_fixes_from_the_map(tmp_path, checkpoint)
 
 
 def test_neighbouring_candidates_share_one_window_that_holds_each_ones_own(dataset):
-    """window_merge: a view's own tile and its four nearest neighbours (40 m apart) are read as
-    one window, which contains every member's own window; registration then reads fewer windows
-    and places every view as well as one window a candidate does (the simulator's truth)."""
+    """merge_windows: a view's own tile and its four nearest neighbours (40 m apart) are read in
+    fewer windows, each holding its members' own and no larger than theirs together;
+    registration then places every view as well as a window a candidate does (the simulator's
+    truth)."""
     index = read_index(dataset)
     gallery = index.satellite().reset_index(drop=True)
     views = index.uav().reset_index(drop=True).iloc[::6].reset_index(drop=True)
@@ -259,15 +260,15 @@ def test_neighbouring_candidates_share_one_window_that_holds_each_ones_own(datas
     ranked = np.array([np.argsort(haversine_m(glon, glat, *glon[[own]], *glat[[own]]),
                                   kind="stable")[:5] for own in own_tiles(gallery, views)[:, 0]])
     found, reads = {}, {}
-    for merge in (0.0, 1.0):
-        config = RegisterConfig(k=5, matcher="sift", against="map", window_merge=merge)
+    for merge in (False, True):
+        config = RegisterConfig(k=5, matcher="sift", against="map", merge_windows=merge)
         targets = MapTargets(gallery, index.meta, config, dataset)
         found[merge] = register_queries(table, targets, ranked)
         reads[merge] = len(targets.rasters._windows)
         assert found[merge]["registered"].all(), found[merge]["failure"].tolist()
         errors = haversine_m(found[merge]["lon"], found[merge]["lat"], views["lon"], views["lat"])
         assert errors.max() < 0.6, (merge, errors)
-    assert reads[1.0] <= len(views) * 2 < reads[0.0]
+    assert reads[True] <= len(views) * 2 < reads[False]
     # each group's window holds each member's own: centre within (half - half_m) in both axes
     targets = MapTargets(gallery, index.meta, RegisterConfig(matcher="sift", against="map"),
                          dataset)
@@ -276,7 +277,37 @@ def test_neighbouring_candidates_share_one_window_that_holds_each_ones_own(datas
         assert sorted(m for group in groups for m in group[0]) == list(range(5))
         assert len(groups) < 5
         for members, _, lon, lat, half in groups:
+            assert (2 * half) ** 2 <= len(members) * (2 * 81.0) ** 2 + 1e-6
             for member in members:
                 east = haversine_m(glon[rows[member]], lat, lon, lat)
                 north = haversine_m(lon, glat[rows[member]], lon, lat)
                 assert max(east, north) <= half - 81.0 + 0.01  # metres
+
+
+def test_a_window_inside_the_raster_reads_the_pixels_a_boundless_read_gives(dataset):
+    """The plain read MapRasters uses for a window inside the raster gives exactly the pixels
+    (and mask) of rasterio's boundless read of the same window at the raster's own resolution;
+    a window over the edge is still read boundless, its outside not valid."""
+    import rasterio
+    from pyproj import Transformer
+    from rasterio.enums import Resampling
+    from rasterio.windows import from_bounds
+
+    rasters = MapRasters(map_inputs(read_index(dataset).meta, dataset), dataset)
+    epoch = next(iter(rasters.inputs))
+    with rasterio.open(SAMPLE) as source:
+        to_lonlat = Transformer.from_crs(source.crs, 4326, always_xy=True)
+        inside = to_lonlat.transform(*(source.transform @ (source.width / 3, source.height / 2)))
+        edge = to_lonlat.transform(*(source.transform @ (2.0, source.height / 2)))
+        window = rasters.window(epoch, *inside, 30.0, 0.1)  # finer than the map: its own
+        assert window.gsd_m == pytest.approx(rasters.native_gsd_m(epoch), rel=0.02)
+        west, south, east, north = rasterio.transform.array_bounds(
+            window.pixels.shape[0], window.pixels.shape[1], window.transform)
+        boundless = source.read([1, 2, 3], window=from_bounds(west, south, east, north,
+                                                              source.transform),
+                                out_shape=(3, *window.pixels.shape[:2]),
+                                resampling=Resampling.average, boundless=True, masked=True)
+    assert window.valid.all()
+    assert np.array_equal(window.pixels, np.moveaxis(np.ma.filled(boundless, 0), 0, -1))
+    over = rasters.window(epoch, *edge, 30.0, 0.7)
+    assert 0.3 < over.valid.mean() < 0.7  # half of it past the raster's west edge

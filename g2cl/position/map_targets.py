@@ -59,8 +59,8 @@ class MapTargets:
 
     def targets(self, rows: np.ndarray, half_m: float, gsd_m: float) -> list[Target]:
         """One target per gallery row: a window of at least ``half_m`` either side of its centre.
-        With a feature matcher, neighbouring rows share one window that holds each one's own
-        (:meth:`_groups`), and so its features: registration fits them once."""
+        With SIFT, neighbouring rows share one window that holds each one's own (:meth:`_groups`),
+        and so its features: registration fits them once."""
         found: dict[int, Target] = {}
         for members, epoch, lon, lat, half in self._groups(rows, half_m):
             window = self.rasters.window(epoch, lon, lat, half, gsd_m)
@@ -77,23 +77,29 @@ class MapTargets:
         return [found[member] for member in range(len(rows))]
 
     def _groups(self, rows: np.ndarray, half_m: float) -> list[tuple]:
-        """(members, epoch, lon, lat, half-size m) of each window to read: rows taken in order,
-        each joining the first group of its epoch whose centres, with it, still span at most
-        ``config.window_merge`` x ``half_m`` in both axes; a group's window is centred on its
-        centres' span and reaches ``half_m`` past each (a lone row: its own window, as before)."""
+        """(members, epoch, lon, lat, half-size m) of each window to read. With
+        ``config.merge_windows`` and SIFT, rows are taken in order, each joining the first group
+        of its epoch whose window would still hold every member's own (``half_m`` either side
+        of its centre: the group's window is centred on the span of its centres and reaches
+        ``half_m`` past it) and be no larger than the members' own windows together (side
+        2 half_m + span, squared, at most n (2 half_m) squared). A lone row: its own window."""
         tiles = self.tiles.iloc[np.asarray(rows, np.int64)]
         lons, lats = tiles["lon"].to_numpy(float), tiles["lat"].to_numpy(float)
         epochs = tiles["epoch"].astype(str).to_numpy()
-        reach = self.config.window_merge * half_m if self.matcher is not None else 0.0
+        merge = self.config.merge_windows and getattr(self.matcher, "name", None) == "sift"
         # Metres east and north of the first (equirectangular: a few km at most apart).
         east = np.radians(lons - lons[:1]) * np.cos(np.radians(lats[:1])) * EARTH_RADIUS_M
         north = np.radians(lats - lats[:1]) * EARTH_RADIUS_M
+
+        def span(members: list[int]) -> float:
+            return max(np.ptp(east[members]), np.ptp(north[members]))
+
         groups: list[list[int]] = []
         for member in range(len(rows)):
-            for group in groups:
+            for group in groups if merge else ():
                 joined = group + [member]
-                if (epochs[group[0]] == epochs[member] and np.ptp(east[joined]) <= reach
-                        and np.ptp(north[joined]) <= reach):
+                if (epochs[group[0]] == epochs[member]
+                        and (2 * half_m + span(joined)) ** 2 <= len(joined) * (2 * half_m) ** 2):
                     group.append(member)
                     break
             else:
@@ -106,8 +112,7 @@ class MapTargets:
             # The centre of the span in lon/lat is the centre of its span in metres.
             lon = (lons[group].max() + lons[group].min()) / 2
             lat = (lats[group].max() + lats[group].min()) / 2
-            out.append((group, epochs[group[0]], float(lon), float(lat),
-                        half_m + max(np.ptp(east[group]), np.ptp(north[group])) / 2))
+            out.append((group, epochs[group[0]], float(lon), float(lat), half_m + span(group) / 2))
         return out
 
     def working_gsd_m(self, rows: np.ndarray, view_gsd_m: float) -> float:

@@ -151,9 +151,16 @@ class MapRasters:
         xs, ys = to_crs.transform(corner_lon, corner_lat)
         window = from_bounds(min(xs), min(ys), max(xs), max(ys), dataset.transform)
         side = max(8, math.ceil(2 * half_m / gsd))
+        # A window inside the raster is read directly; one over its edge, boundless (through a
+        # virtual raster: at the raster's resolution the same pixels, in 2-3 times the time;
+        # coarser, on a JPEG-YCbCr raster, its first band further from the area mean: 7.9
+        # grey levels against 4.7 on the sample).
+        inside = (window.col_off >= 0 and window.row_off >= 0
+                  and window.col_off + window.width <= dataset.width
+                  and window.row_off + window.height <= dataset.height)
         samples = dataset.read(list(entry.bands), window=window, out_shape=(len(entry.bands),
-                               side, side), resampling=Resampling.average, boundless=True,
-                               masked=True)
+                               side, side), resampling=Resampling.average,
+                               boundless=not inside, masked=True)
         mask = np.ma.getmaskarray(samples).any(axis=0)
         filled = np.ma.filled(samples, 0)
         pixels = np.ascontiguousarray(np.moveaxis(entry.scaling.apply(filled), 0, -1))

@@ -56,10 +56,10 @@ class RegisterConfig:
       a neighbouring location often won on inliers.
     - ``window_margin`` 1.5: a map window reaches 1.5 times the view's half-diagonal from the
       candidate's centre, so that the view fits in it wherever it lies on the candidate tile.
-    - ``window_merge`` 1: neighbouring candidates (their centres within one window half-size
-      of each other, in both axes) share one window that holds each one's own, so their
-      overlap is read, described and matched once; set for speed (issue 32's 100 ms a frame),
-      from the geometry alone, before it was measured.
+    - ``merge_windows`` on: SIFT's candidates share one window where it holds each one's own
+      and is no larger than their own windows together, so their overlap is read, described
+      and matched once; set for speed (issue 32's 100 ms a frame), from the geometry alone.
+      LightGlue keeps a window each (its keypoints are capped per image).
     - ``min_score`` 0.2, ``min_peak_ratio`` 1.2, ``min_map_share`` 0.5: the dense matcher's
       gates (:mod:`g2cl.position.dense`), chosen on naip-xt's *training* views, tested on its
       test views (``benchmarks/bench_register.py``).
@@ -88,9 +88,8 @@ class RegisterConfig:
                              option=False)
     window_margin: float = setting(1.5, "Map window half-size, in view half-diagonals.", low=1,
                                    high=10, option=False)
-    window_merge: float = setting(1.0, "Feature matchers: candidates whose centres all lie within "
-                                  "this many map-window half-sizes of each other are read and "
-                                  "matched as one window (0: each alone).", low=0, high=4,
+    merge_windows: bool = setting(True, "SIFT: neighbouring candidates read and matched as one "
+                                  "map window where that is no larger than theirs together.",
                                   option=False)
     min_score: float = setting(0.2, "Dense: lowest correlation peak.", low=0, high=1,
                                option=False)

@@ -284,7 +284,8 @@ def test_neighbouring_candidates_share_one_window_that_holds_each_ones_own(datas
                 assert max(east, north) <= half - 81.0 + 0.01  # metres
 
 
-def test_a_window_inside_the_raster_reads_the_pixels_a_boundless_read_gives(dataset):
+def test_a_window_inside_the_raster_reads_the_pixels_a_boundless_read_gives(dataset,
+                                                                            monkeypatch):
     """The plain read MapRasters uses for a window inside the raster gives exactly the pixels
     (and mask) of rasterio's boundless read of the same window at the raster's own resolution;
     a window over the edge is still read boundless, its outside not valid."""
@@ -295,6 +296,9 @@ def test_a_window_inside_the_raster_reads_the_pixels_a_boundless_read_gives(data
 
     rasters = MapRasters(map_inputs(read_index(dataset).meta, dataset), dataset)
     epoch = next(iter(rasters.inputs))
+    reads, real_read = [], rasterio.io.DatasetReader.read
+    monkeypatch.setattr(rasterio.io.DatasetReader, "read", lambda self, *a, **k: reads.append(
+        k.get("boundless")) or real_read(self, *a, **k))
     with rasterio.open(SAMPLE) as source:
         to_lonlat = Transformer.from_crs(source.crs, 4326, always_xy=True)
         inside = to_lonlat.transform(*(source.transform @ (source.width / 3, source.height / 2)))
@@ -311,3 +315,7 @@ def test_a_window_inside_the_raster_reads_the_pixels_a_boundless_read_gives(data
     assert np.array_equal(window.pixels, np.moveaxis(np.ma.filled(boundless, 0), 0, -1))
     over = rasters.window(epoch, *edge, 30.0, 0.7)
     assert 0.3 < over.valid.mean() < 0.7  # half of it past the raster's west edge
+    coarser = rasters.window(epoch, *inside, 30.0, 0.7)
+    assert coarser.valid.all()
+    # the window read directly, the test's own read, the edge's and the coarser, boundless
+    assert reads == [False, True, True, True]

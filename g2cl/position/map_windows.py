@@ -151,16 +151,18 @@ class MapRasters:
         xs, ys = to_crs.transform(corner_lon, corner_lat)
         window = from_bounds(min(xs), min(ys), max(xs), max(ys), dataset.transform)
         side = max(8, math.ceil(2 * half_m / gsd))
-        # A window inside the raster is read directly; one over its edge, boundless (through a
-        # virtual raster: at the raster's resolution the same pixels, in 2-3 times the time;
-        # coarser, on a JPEG-YCbCr raster, its first band further from the area mean: 7.9
-        # grey levels against 4.7 on the sample).
-        inside = (window.col_off >= 0 and window.row_off >= 0
+        # A window inside the raster at the raster's own resolution is read directly: the same
+        # pixels as a boundless read, which goes through a virtual raster, in less than half
+        # the time. A window over the raster's edge, or coarser than the raster, is read
+        # boundless: coarser, a direct read of a JPEG raster decodes its blocks whole into
+        # GDAL's cache (the 20,480 px benchmark raster: 457 MiB peak against 251).
+        direct = (window.col_off >= 0 and window.row_off >= 0
                   and window.col_off + window.width <= dataset.width
-                  and window.row_off + window.height <= dataset.height)
+                  and window.row_off + window.height <= dataset.height
+                  and max(window.width, window.height) <= side + 1)
         samples = dataset.read(list(entry.bands), window=window, out_shape=(len(entry.bands),
                                side, side), resampling=Resampling.average,
-                               boundless=not inside, masked=True)
+                               boundless=not direct, masked=True)
         mask = np.ma.getmaskarray(samples).any(axis=0)
         filled = np.ma.filled(samples, 0)
         pixels = np.ascontiguousarray(np.moveaxis(entry.scaling.apply(filled), 0, -1))

@@ -4,10 +4,11 @@ for the north-up row-8 model and for the heading-doubt recipe trained for ``--he
     python -m benchmarks.bench_headings [--region banepa-xp]
 
 - The models: the region's row-8 model (``benchmarks/tracking.region_model``, views trained
-  within 5 deg of north-up) and the same recipe with every UAV view turned by up to
-  +-45 deg (``heading_doubt_deg``: the error of the nearest of ``--heading unknown``'s four
-  bearings) and a longer schedule (:data:`DOUBT`), both trained here and cached under
-  ``benchmarks/_work/track/REGION``.
+  within 5 deg of north-up); the same recipe with every UAV view turned by up to +-45 deg
+  (``heading_doubt_deg``: the error of the nearest of ``--heading unknown``'s four bearings)
+  and a longer schedule (:data:`DOUBT`); and the north-up recipe at that schedule
+  (:data:`LONG`), to tell the schedule's share from the turns'. All trained here and cached
+  under ``benchmarks/_work/track/REGION``.
 - Each model embeds the map once; then the views of the buffer split (the recipe was chosen
   on these: never trained on, not the test split) and of the test split are localised under
   four priors: the true heading (k = 1), the true heading and its flip (k = 2),
@@ -38,14 +39,16 @@ from .tracking import RESULTS, WORK, log, region_model
 # own 6 epochs with both sides' small turn raised to 45 deg (p 0.5); that turn on every image,
 # 18 epochs; heading_doubt_deg 45 at 18, 30 and 60 epochs.
 DOUBT = {"heading_doubt_deg": 45.0, "epochs": 60}
+# The north-up recipe at the same schedule: what the longer training alone gives.
+LONG = {"epochs": DOUBT["epochs"]}
 PRIORS = ("true heading, k = 1", "true heading and its flip, k = 2", "--heading unknown, k = 4",
           "--heading unknown, k = 8")
 OFFSETS_DEG = (0.0, 15.0, 30.0, 45.0)
 REPEATS = 5
 
 
-def doubt_model(name: str) -> Path:
-    """The region's heading-doubt model (cached): row 8 with :data:`DOUBT`."""
+def recipe_model(name: str, folder: str, overrides: dict) -> Path:
+    """The region's row-8 model with ``overrides`` (cached in ``WORK/name/folder``)."""
     import dataclasses
 
     from g2cl.train.state import LAST
@@ -54,13 +57,13 @@ def doubt_model(name: str) -> Path:
     from .ablation import ABLATION_BUDGET, ROW_BY_NAME, run_config
 
     data, _ = region_model(name)
-    model = WORK / name / "doubt-model"
+    model = WORK / name / folder
     if not (model / LAST).is_file():
         config = run_config(data, ROW_BY_NAME["8"], 0, {**ABLATION_BUDGET, **REGIONS[name].budget},
                             WORK / name / "cache", "cpu")
         with stopwatch() as training:
-            train(dataclasses.replace(config, **DOUBT), model, overwrite=True, progress=False)
-        log(f"{name}: trained the heading-doubt recipe in {training.wall_s:.0f} s")
+            train(dataclasses.replace(config, **overrides), model, overwrite=True, progress=False)
+        log(f"{name}: trained row 8 with {overrides} in {training.wall_s:.0f} s")
     return model / LAST
 
 
@@ -155,10 +158,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--region", default="banepa-xp", choices=sorted(REGIONS))
     args = parser.parse_args(argv)
     data, north_up = region_model(args.region)
-    doubt = doubt_model(args.region)
+    doubt = recipe_model(args.region, "doubt-model", DOUBT)
     results = {"row 8 (north-up)": measure_model(north_up, data),
+               f"row 8, {LONG['epochs']} epochs (north-up)":
+                   measure_model(recipe_model(args.region, "long-model", LONG), data),
                "heading doubt": measure_model(doubt, data)}
     known = results["row 8 (north-up)"]["splits"]["test"][PRIORS[0]][0]
+    long_known = results[f"row 8, {LONG['epochs']} epochs (north-up)"]["splits"]["test"][
+        PRIORS[0]][0]
     own = results["heading doubt"]["splits"]["test"]
     unknown, cost = own[PRIORS[2]][0], ratio(own[PRIORS[2]][1], own[PRIORS[0]][1])
     lines = ["# Retrieval when the compass may lie", "",
@@ -176,8 +183,10 @@ def main(argv: list[str] | None = None) -> int:
     lines += ["", *photo_cost(doubt, data)]
     lines += ["", f"Test split: `--heading unknown` (k = 4) with the heading-doubt model "
               f"{unknown:.3f} against the north-up model's {known:.3f} with the true heading: "
-              f"{100 * (known - unknown):.1f} points lost (goal: at most 5); against its own "
-              f"true-heading figure {100 * (own[PRIORS[0]][0] - unknown):.1f} points. k = 4 "
+              f"{100 * (known - unknown):.1f} points lost (goal: at most 5); against the "
+              f"north-up recipe trained as long ({long_known:.3f}) "
+              f"{100 * (long_known - unknown):.1f} points; against its own true-heading figure "
+              f"{100 * (own[PRIORS[0]][0] - unknown):.1f} points. k = 4 "
               f"costs {cost:.2f}x k = 1 (goal: at most 2.5x).", ""]
     publish(RESULTS / f"headings_{args.region}.md", lines)
     return 0

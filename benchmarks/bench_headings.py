@@ -95,6 +95,7 @@ def measure_model(checkpoint: Path, data: Path) -> dict:
         tables, ms = timed_priors(engine, search_map, images)
         found[split] = {name: ((tables[name]["location_1"].to_numpy() == truth).mean(),
                                ms[name], len(images)) for name in PRIORS}
+    # the test split's views, the loop's last
     headings = views["heading_deg"].to_numpy()
     offsets = {}
     for offset in OFFSETS_DEG:

@@ -29,9 +29,19 @@ def resized_array(image: Image.Image, size: int, heading_deg: float | None = Non
     ``size`` wide (PIL's draft mode), several times faster than a full decode for large photos;
     training and evaluation both come through here, so they see identical pixels.
     """
+    return _square(_decoded(image, size, turning=heading_deg is not None), size, heading_deg)
+
+
+def _decoded(image: Image.Image, size: int, *, turning: bool) -> Image.Image:
+    """The image decoded to RGB, a JPEG at PIL's draft scale: at least ``size`` wide, or twice
+    that where it may be turned (the turn keeps a central square of side / sqrt 2)."""
     if image.format in ("JPEG", "MPO"):  # DJI cameras write MPO: a JPEG plus a preview
-        image.draft("RGB", (size, size) if heading_deg is None else (2 * size, 2 * size))
-    image = image.convert("RGB")
+        image.draft("RGB", (2 * size, 2 * size) if turning else (size, size))
+    return image.convert("RGB")
+
+
+def _square(image: Image.Image, size: int, heading_deg: float | None) -> np.ndarray:
+    """A decoded image turned north-up by a finite ``heading_deg`` and squeezed to size x size."""
     if heading_deg is not None and np.isfinite(heading_deg):
         image = north_up(image, heading_deg)
     return np.array(image.resize((size, size), RESAMPLE), dtype=np.uint8)
@@ -117,15 +127,12 @@ def load_turns(path: str | os.PathLike, size: int, headings: Sequence[float], *,
     family of bearings; the pixels agree with the separate resampling's to a fraction of a grey
     level (half-pixel rounding of the crop), exactly for a half turn."""
     with _opened(path, checked) as image:
-        if image.format in ("JPEG", "MPO"):  # as resized_array with a (float) heading
-            image.draft("RGB", (2 * size, 2 * size))
-        decoded = image.convert("RGB")
+        decoded = _decoded(image, size, turning=True)  # as resized_array with a float heading
     out, made = [], {}
     for heading in headings:
         square = _quarter_turned(made, float(heading))
         if square is None:
-            turned = north_up(decoded, heading) if np.isfinite(heading) else decoded
-            square = np.array(turned.resize((size, size), RESAMPLE), dtype=np.uint8)
+            square = _square(decoded, size, heading)
             if np.isfinite(heading):
                 made[float(heading)] = square
         out.append(square)

@@ -86,7 +86,7 @@ class MapTargets:
         tiles = self.tiles.iloc[np.asarray(rows, np.int64)]
         lons, lats = tiles["lon"].to_numpy(float), tiles["lat"].to_numpy(float)
         epochs = tiles["epoch"].astype(str).to_numpy()
-        merge = self.config.merge_windows and getattr(self.matcher, "name", None) == "sift"
+        merge = self.config.merge_windows and self.config.matcher == "sift"
         # Metres east and north of the first (equirectangular: a few km at most apart).
         east = np.radians(lons - lons[:1]) * np.cos(np.radians(lats[:1])) * EARTH_RADIUS_M
         north = np.radians(lats - lats[:1]) * EARTH_RADIUS_M

@@ -245,16 +245,17 @@ def register_targets(view: np.ndarray, point_px: ArrayLike, targets: list[Target
     fits, shared = [], {}
     for target, expected in zip(targets, expected_scales):
         # Targets that share one features object (neighbours in one map window) share its fit.
-        key = (id(target.features), expected, target.north_deg)
-        if target.features is None or key not in shared:
+        key = None if target.features is None else (id(target.features), expected,
+                                                    target.north_deg)
+        fit = shared.get(key)
+        if fit is None:
             fit = match_tile(view_features, (width, height),
-                             target.features if target.features is not None
-                             else extract(target.pixels),
+                             target.features if key else extract(target.pixels),
                              expected_scale=expected, check_rotation=check_rotation,
                              config=config, matcher=matcher, north_deg=target.north_deg)
-            if target.features is not None:
+            if key:
                 shared[key] = fit
-        fits.append(fit if target.features is None else shared[key])
+        fits.append(fit)
     return decide(fits, targets, point_px, focal_px=focal_px, config=config)
 
 

@@ -44,7 +44,10 @@ def augment(images: Tensor, pair_draws: Tensor, draws: Tensor, *, probability: f
     x = images.float() / 255.0
     x = _pair_geometry(x, pair_draws, probability)
     if doubt is not None and doubt[1] > 0:
-        x = _turned(x, doubt[0].to(device=images.device, dtype=torch.float32), doubt[1])
+        turns = torch.full((len(x), 4), 0.5, device=images.device)  # no shift, no scale
+        turns[:, 2] = doubt[0].to(device=images.device, dtype=torch.float32)
+        x = _small_similarity(x, turns, torch.ones(len(x), dtype=torch.bool, device=x.device),
+                              shift=0.0, turn_deg=doubt[1], scale=0.0)
     chosen = draws[:, 0] < probability
     if shift > 0 or turn_deg > 0 or scale > 0:
         x = _small_similarity(x, draws[:, 4:8], chosen, shift=shift, turn_deg=turn_deg,
@@ -81,16 +84,6 @@ def _small_similarity(x: Tensor, draws: Tensor, chosen: Tensor, *, shift: float,
     moved = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection",
                           align_corners=False)
     return torch.where(chosen[:, None, None, None], moved, x)
-
-
-def _turned(x: Tensor, draws: Tensor, degrees: float) -> Tensor:
-    """Each image turned about its centre by (2 draw - 1) x ``degrees`` (bilinear, reflected)."""
-    angle = torch.deg2rad(degrees * (2.0 * draws - 1.0))
-    cos, sin, zero = torch.cos(angle), torch.sin(angle), torch.zeros_like(angle)
-    theta = torch.stack([torch.stack([cos, -sin, zero], dim=1),
-                         torch.stack([sin, cos, zero], dim=1)], dim=1)
-    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
-    return F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
 
 
 def _colour_jitter(x: Tensor, factors: Tensor) -> Tensor:

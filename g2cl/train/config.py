@@ -125,7 +125,7 @@ class TrainConfig:
                                       high=45)
     # A compass that lies: --heading unknown embeds a view at evenly spaced bearings, so the one
     # nearest the truth is off by up to 180/k deg (45 at k = 4). Views trained turned by that much
-    # are what such retrieval needs (benchmarks/bench_faults.py measures it).
+    # are what such retrieval needs (benchmarks/bench_headings.py measures it).
     heading_doubt_deg: float = settings.setting(0.0, "Turn every UAV view by a uniform draw in "
                                        "+-this before the rest (0: off).", unit="deg", low=0,
                                        high=180)

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from .backbones import autocast_dtype
 from .encoder import Encoder
+from .folding import inference_module
 from .images import _headings, check_image_files, load_resized_rows
 
 
@@ -35,12 +36,14 @@ def embed_arrays(encoder: Encoder, images: np.ndarray, *, batch_size: int = 64,
                  device: str | torch.device = "cpu", indices: np.ndarray | None = None,
                  progress: bool = False, view: str | None = None) -> Tensor:
     """Embeddings (N, D) float32 on the CPU of uint8 (M, S, S, 3) images (``indices`` of them),
-    all of one ``view`` (g2cl.model.encoder.VIEWS; needed by an encoder with per-view batch norm)."""
+    all of one ``view`` (g2cl.model.encoder.VIEWS; needed by an encoder with per-view batch norm).
+    Embedded by the encoder's copy with its batch norms folded (:mod:`g2cl.model.folding`)."""
     from tqdm import tqdm
 
     device = torch.device(device)
     was_training = encoder.training
     encoder.eval()
+    runner = inference_module(encoder, view)
     order = np.arange(len(images)) if indices is None else np.asarray(indices)
     chunks = []
     try:
@@ -49,7 +52,7 @@ def embed_arrays(encoder: Encoder, images: np.ndarray, *, batch_size: int = 64,
             batch = torch.from_numpy(np.ascontiguousarray(images[order[start:start + batch_size]]))
             batch = normalise(batch.to(device).permute(0, 3, 1, 2), encoder.mean, encoder.std)
             with _device_autocast(device, encoder):
-                chunks.append(encoder(batch, view=view).float().cpu())
+                chunks.append(runner(batch, view=view).float().cpu())
     finally:
         encoder.train(was_training)
     if not chunks:

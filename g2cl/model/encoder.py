@@ -75,14 +75,17 @@ class _PerViewStatistics:
         return super().forward(x) if self.view == "satellite" else self._uav(x)
 
     def _uav(self, x: Tensor) -> Tensor:
-        own = [getattr(self, name) for name in _STATISTICS]
-        for name in _STATISTICS:  # the UAV buffers in their place, updated in place in training
-            setattr(self, name, getattr(self, f"{name}_uav"))
+        # The UAV buffers in their place (updated in place in training), swapped in the buffer
+        # table itself: no new buffer is registered, so no registration hook fires.
+        buffers = self._buffers
+        own = [buffers[name] for name in _STATISTICS]
+        for name in _STATISTICS:
+            buffers[name] = buffers[f"{name}_uav"]
         try:
             return super().forward(x)
         finally:
             for name, tensor in zip(_STATISTICS, own):
-                setattr(self, name, tensor)
+                buffers[name] = tensor
 
 
 _PER_VIEW_CLASSES: dict[type, type] = {}

@@ -1,16 +1,17 @@
 """Batch norms folded into the convolutions before them, for inference.
 
 In eval mode a batch norm is a fixed per-channel scale and shift, so a convolution followed by
-one equals a single convolution with scaled weights and a shifted bias. On a CPU the batch norms
-of MobileNetV2 or EfficientNet-Lite are about half the work of an embedding at 96 px, so the
-folded copy embeds about twice as fast; its embeddings differ from the encoder's by float
+one equals a single convolution with scaled weights and a shifted bias. On a CPU the folded
+copy of MobileNetV2 embeds 1.5-1.9x as fast at 96-128 px, EfficientNet-Lite0's 1.1-1.5x
+(``python -m benchmarks.bench_fold``); its embeddings differ from the encoder's by float
 rounding (below 1e-6 on unit-norm vectors).
 
 The encoder itself is never changed: :func:`inference_module` keeps one folded copy per view,
 made again whenever a weight or statistic of the encoder has changed since (training steps,
-``load_state_dict``). Which batch norm follows which convolution is read from one traced forward
-pass (a batch norm whose input is exactly a convolution's output), and the copy is checked
-against the encoder on that pass: where the two disagree, the encoder is used as it is.
+``load_state_dict``, ``.to()``) or a module was given a new parameter, buffer or submodule.
+Which batch norm follows which convolution is read from one traced forward pass (a batch norm
+whose input is exactly a convolution's output), and the copy is checked against the encoder on
+that pass: where the two disagree, the encoder is used as it is.
 """
 
 from __future__ import annotations
@@ -21,6 +22,11 @@ import weakref
 
 import torch
 from torch import Tensor, nn
+from torch.nn.modules.module import (
+    register_module_buffer_registration_hook,
+    register_module_module_registration_hook,
+    register_module_parameter_registration_hook,
+)
 from torch.nn.utils.fusion import fuse_conv_bn_weights
 
 from .encoder import _PER_VIEW_CLASSES, Encoder, _PerViewStatistics
@@ -28,7 +34,7 @@ from .encoder import _PER_VIEW_CLASSES, Encoder, _PerViewStatistics
 # Largest difference allowed between the folded copy's embeddings and the encoder's (unit-norm
 # vectors): float rounding is ~1e-6; a wrongly paired fold moves them by ~0.1 or more.
 _TOLERANCE = 1e-4
-# encoder -> {view: (its state's key, the module to embed that view with)}
+# encoder -> {view: (the registration count, its tensors, their versions, the module to embed with)}
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
@@ -59,9 +65,9 @@ def _statistics(norm: nn.Module, view: str | None) -> tuple[Tensor, Tensor]:
     return norm.running_mean, norm.running_var
 
 
-def _pairs(model: Encoder, sample: Tensor, view: str | None) -> list[tuple[str, str]]:
-    """(convolution, batch norm) module names where, in a forward pass of ``sample``, the batch
-    norm's input is the convolution's output itself."""
+def _pairs(model: Encoder, sample: Tensor, view: str | None) -> tuple[list[tuple[str, str]], Tensor]:
+    """((convolution, batch norm) module names where, in a forward pass of ``sample``, the batch
+    norm's input is the convolution's output itself; that pass's embeddings)."""
     names = {module: name for name, module in model.named_modules()}
     outputs, pairs, hooks = {}, [], []
 
@@ -79,20 +85,20 @@ def _pairs(model: Encoder, sample: Tensor, view: str | None) -> list[tuple[str, 
         elif isinstance(module, nn.modules.batchnorm._BatchNorm):
             hooks.append(module.register_forward_pre_hook(before_norm))
     try:
-        model(sample, view=view)
+        embedded = model(sample, view=view)
     finally:
         for hook in hooks:
             hook.remove()
     used = [conv for conv, _ in pairs]
     # a convolution whose output feeds two batch norms is not folded into either
-    return [(conv, norm) for conv, norm in pairs if used.count(conv) == 1]
+    return [(conv, norm) for conv, norm in pairs if used.count(conv) == 1], embedded
 
 
 def fold_batch_norms(encoder: Encoder, view: str | None = None, *,
                      sample: Tensor | None = None) -> tuple[nn.Module, int]:
     """(an eval-mode copy of ``encoder`` with its batch norms folded for ``view``, the number
-    folded). ``sample``: the (B, 3, S, S) batch the pairing is traced and checked on (random at
-    the encoder's input size by default). Returns the encoder itself, 0, when nothing folds or
+    folded). ``sample``: the (B, 3, S, S) batch the pairing is traced and checked on (one random
+    64 px image by default: a fold holds at every size). Returns the encoder itself, 0, when nothing folds or
     the copy does not match it (a convolution that does more than weights and a bias)."""
     was_training = encoder.training
     encoder.eval()
@@ -105,11 +111,11 @@ def fold_batch_norms(encoder: Encoder, view: str | None = None, *,
 def _folded_copy(encoder: Encoder, view: str | None, sample: Tensor | None) -> tuple[nn.Module, int]:
     if sample is None:
         generator = torch.Generator().manual_seed(0)
-        sample = torch.randn(2, 3, encoder.input_size, encoder.input_size, generator=generator)
+        sample = torch.randn(1, 3, 64, 64, generator=generator)
     device = next(encoder.parameters()).device
     sample = sample.to(device)
     with torch.no_grad():
-        pairs = _pairs(encoder, sample, view)
+        pairs, expected = _pairs(encoder, sample, view)
         if not pairs:
             return encoder, 0
         copied = copy.deepcopy(encoder)
@@ -128,24 +134,40 @@ def _folded_copy(encoder: Encoder, view: str | None, sample: Tensor | None) -> t
             folded += 1
         copied._per_view = [m for m in copied._per_view if any(m is n for n in copied.modules())]
         copied.eval()
-        if not folded or (copied(sample, view=view) - encoder(sample, view=view)).abs().max() > _TOLERANCE:
+        if not folded or (copied(sample, view=view) - expected).abs().max() > _TOLERANCE:
             return encoder, 0
     return copied, folded
 
 
-def _state_key(encoder: Encoder) -> tuple:
-    """Changes whenever a parameter or buffer of ``encoder`` is replaced or changed in place."""
-    return tuple((id(t), t._version, t.device) for t in itertools.chain(encoder.parameters(),
-                                                                          encoder.buffers()))
+def _count_registration(*_) -> None:
+    _REGISTRATIONS[0] += 1
+
+
+# Every parameter, buffer or submodule assigned to any module anywhere (torch's global hooks)
+# counts here: a cached copy made before the count last moved may belong to a changed encoder.
+_REGISTRATIONS = [0]
+for _register in (register_module_parameter_registration_hook, register_module_buffer_registration_hook,
+                  register_module_module_registration_hook):
+    _register(_count_registration)
+
+
+def _versions(tensors: list[Tensor]) -> tuple:
+    """Changes whenever one of ``tensors`` is changed in place (an optimiser step,
+    ``load_state_dict``) or given other data (``.to()``, ``.half()``)."""
+    return tuple((t._version, t.data_ptr(), t.dtype, t.device) for t in tensors)
 
 
 def inference_module(encoder: Encoder, view: str | None) -> nn.Module:
     """The module to embed ``view`` with in eval mode: the folded copy of ``encoder``
-    (:func:`fold_batch_norms`), kept on the encoder until its state changes."""
+    (:func:`fold_batch_norms`), kept until a parameter or buffer of the encoder changes, or any
+    module anywhere is given a new parameter, buffer or submodule (cheap to check: no walk over
+    the encoder's modules)."""
     if encoder.batch_norm == "per-view" and view is None:
         return encoder  # which statistics to fold is unknown: the encoder says so itself
     cache = _CACHE.setdefault(encoder, {})
-    key = _state_key(encoder)
-    if view not in cache or cache[view][0] != key:
-        cache[view] = (key, fold_batch_norms(encoder, view)[0])
-    return cache[view][1]
+    found = cache.get(view)
+    if found is None or found[0] != _REGISTRATIONS[0] or found[2] != _versions(found[1]):
+        module = fold_batch_norms(encoder, view)[0]
+        tensors = list(itertools.chain(encoder.parameters(), encoder.buffers()))
+        found = cache[view] = (_REGISTRATIONS[0], tensors, _versions(tensors), module)
+    return found[3]

@@ -79,6 +79,13 @@ def test_the_folded_copy_follows_the_encoders_changes():
     assert third is not second
     with torch.no_grad():
         assert (third(images) - other(images)).abs().max() < 1e-5
+    # a weight replaced by a new parameter object, not changed in place
+    stem = encoder.backbone.conv_stem
+    stem.weight = nn.Parameter(stem.weight.detach() * 0.5)
+    fourth = inference_module(encoder, "uav")
+    assert fourth is not third
+    with torch.no_grad():
+        assert (fourth(images) - encoder(images)).abs().max() < 1e-5
 
 
 class _SharedOutput(nn.Module):

@@ -12,7 +12,7 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike
-from pyproj import CRS, Transformer
+from pyproj import CRS, Geod, Transformer
 
 # IUGG mean Earth radius R1 = (2a + b) / 3 of the WGS84 ellipsoid: the sphere whose great-circle
 # distances are closest on average to the ellipsoid's (errors stay within about 0.5 %).
@@ -50,6 +50,19 @@ def to_local(lon0: float, lat0: float) -> Transformer:
     """lon/lat (WGS84, always x first) to :func:`local_crs` of (lon0, lat0); one per centre and
     process, since building a transformer takes milliseconds."""
     return Transformer.from_crs("EPSG:4326", local_crs(lon0, lat0), always_xy=True)
+
+
+_GEOD = Geod(ellps="WGS84")
+
+
+def from_local(lon0: float, lat0: float, east: ArrayLike, north: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """lon/lat of points ``east`` and ``north`` metres of (lon0, lat0) in :func:`local_crs`,
+    from the geodesic at their bearing and distance from the centre (which that projection
+    keeps exact), without building a transformer: microseconds rather than milliseconds."""
+    east, north = np.broadcast_arrays(np.asarray(east, np.float64), np.asarray(north, np.float64))
+    lons, lats, _ = _GEOD.fwd(np.full(east.shape, float(lon0)), np.full(east.shape, float(lat0)),
+                              np.degrees(np.arctan2(east, north)), np.hypot(east, north))
+    return np.asarray(lons, np.float64), np.asarray(lats, np.float64)
 
 
 def local_metres(lonlat: ArrayLike, origin: tuple[float, float]) -> np.ndarray:

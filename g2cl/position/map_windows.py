@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from geotiles.errors import InputError
-from geotiles.geodesy import to_local
+from geotiles.geodesy import from_local
 from geotiles.raster import SampleScaling
 
 if TYPE_CHECKING:
@@ -144,10 +144,8 @@ class MapRasters:
         dataset, to_crs, to_lonlat, native = self._dataset(epoch)
         entry = self.inputs[epoch]
         gsd = max(float(gsd_m), native)
-        local = to_local(lon, lat)
-        corner_lon, corner_lat = local.transform(np.array([-half_m, half_m, half_m, -half_m]),
-                                                 np.array([half_m, half_m, -half_m, -half_m]),
-                                                 direction="INVERSE")
+        corner_lon, corner_lat = from_local(lon, lat, [-half_m, half_m, half_m, -half_m],
+                                            [half_m, half_m, -half_m, -half_m])
         xs, ys = to_crs.transform(corner_lon, corner_lat)
         window = from_bounds(min(xs), min(ys), max(xs), max(ys), dataset.transform)
         side = max(8, math.ceil(2 * half_m / gsd))
@@ -172,7 +170,7 @@ class MapRasters:
                                                                     window.height / side)
         ground = _pixel_ground_m(transform, to_lonlat, side / 2, side / 2)
         centre_x, centre_y = to_crs.transform(lon, lat)
-        north_lon, north_lat = local.transform(0.0, 100.0, direction="INVERSE")
+        north_lon, north_lat = from_local(lon, lat, 0.0, 100.0)
         north_x, north_y = to_crs.transform(north_lon, north_lat)
         column, row = ~transform @ (north_x, north_y)
         column0, row0 = ~transform @ (centre_x, centre_y)

@@ -21,9 +21,10 @@ as a flight would share them). Last, the memory part: windows read from a 20,480
 GeoTIFF (made once from the Banepa orthophoto's blocks), with the process's peak resident
 memory beside what the raster would take decoded whole.
 
-The dense matcher's gates (``RegisterConfig``: ``min_score`` 0.2, ``min_peak_ratio`` 1.2,
-``min_map_share`` 0.5) were set before, and checked on naip-xt's training views only
-(578 views: 82 % registered, none beyond 20 m). Nothing here reads ``../shared/data/holdout``.
+The dense matcher's gates (``RegisterConfig``: ``min_peak_ratio`` 1.2, ``min_map_share`` 0.5)
+were set before, and checked on naip-xt's training views only (578 views: 82 % registered, none
+beyond 20 m); ``min_score``, first 0.2 with them, is 0.22 since 2026-12-25, chosen on naip-xt's
+buffer views (RegisterConfig's notes). Nothing here reads ``../shared/data/holdout``.
 Written to ``benchmarks/results/map_register.md``.
 """
 

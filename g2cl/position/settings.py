@@ -60,9 +60,15 @@ class RegisterConfig:
       and is no larger than their own windows together, so their overlap is read, described
       and matched once; set for speed (issue 32's 100 ms a frame), from the geometry alone.
       LightGlue keeps a window each (its keypoints are capped per image).
-    - ``min_score`` 0.2, ``min_peak_ratio`` 1.2, ``min_map_share`` 0.5: the dense matcher's
-      gates (:mod:`g2cl.position.dense`), chosen on naip-xt's *training* views, tested on its
-      test views (``benchmarks/bench_register.py``).
+    - ``min_peak_ratio`` 1.2, ``min_map_share`` 0.5: the dense matcher's gates
+      (:mod:`g2cl.position.dense`), chosen on naip-xt's *training* views, tested on its test
+      views (``benchmarks/bench_register.py``).
+    - ``min_score`` 0.22: the dense matcher's lowest correlation peak. First 0.2, set with the
+      other gates on the training views, where no fix was wrong. On naip-xt's *buffer* views
+      (neither trained on nor tested; 536 views, the row-8 model, k = 5, on the map) 0.2 let
+      3 fixes 84-3441 m off through, all with a peak of 0.201-0.216; 0.22 is the lowest
+      two-decimal value that passes none beyond 50 m there, at 72.4 % registered against
+      73.3 %.
     """
 
     matcher: str = setting("sift", "How views are matched: SIFT, dense oriented gradients (needs "
@@ -91,7 +97,7 @@ class RegisterConfig:
     merge_windows: bool = setting(True, "SIFT: neighbouring candidates read and matched as one "
                                   "map window where that is no larger than theirs together.",
                                   option=False)
-    min_score: float = setting(0.2, "Dense: lowest correlation peak.", low=0, high=1,
+    min_score: float = setting(0.22, "Dense: lowest correlation peak.", low=0, high=1,
                                option=False)
     min_peak_ratio: float = setting(1.2, "Dense: lowest ratio of the peak to the next.", low=1,
                                     option=False)

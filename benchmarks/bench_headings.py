@@ -37,7 +37,8 @@ from .tracking import RESULTS, WORK, log, region_model
 # The heading-doubt recipe: row 8 with every view turned up to +-45 deg, trained 60 epochs.
 # Chosen on banepa-xp's buffer views (Recall@1 under --heading unknown, k = 4) among: row 8's
 # own 6 epochs with both sides' small turn raised to 45 deg (p 0.5); that turn on every image,
-# 18 epochs; heading_doubt_deg 45 at 18, 30 and 60 epochs.
+# 18 epochs; heading_doubt_deg 45 at 18, 30, 60 and 90 epochs (90 on 2026-12-25: buffer
+# 0.773 at k = 4, 0.891 with the true heading, against 60's 0.781 and 0.906; not kept).
 DOUBT = {"heading_doubt_deg": 45.0, "epochs": 60}
 # The north-up recipe at the same schedule: what the longer training alone gives.
 LONG = {"epochs": DOUBT["epochs"]}
@@ -47,9 +48,18 @@ OFFSETS_DEG = (0.0, 15.0, 30.0, 45.0)
 REPEATS = 5
 
 
-def recipe_model(name: str, folder: str, overrides: dict) -> Path:
-    """The region's row-8 model with ``overrides`` (cached in ``WORK/name/folder``)."""
+def recipe_folder(overrides: dict) -> str:
+    """The cache folder of row 8 with ``overrides``: named by them, so that a changed recipe
+    never finds another recipe's model."""
+    return "row8-" + "-".join(f"{key}{value:g}" for key, value in sorted(overrides.items()))
+
+
+def recipe_model(name: str, overrides: dict) -> Path:
+    """The region's row-8 model with ``overrides`` (cached in ``WORK/name/recipe_folder(...)``;
+    a cached model whose config says otherwise is trained again)."""
     import dataclasses
+
+    import yaml
 
     from g2cl.train.state import LAST
     from g2cl.train.trainer import train
@@ -57,8 +67,11 @@ def recipe_model(name: str, folder: str, overrides: dict) -> Path:
     from .ablation import ABLATION_BUDGET, ROW_BY_NAME, run_config
 
     data, _ = region_model(name)
-    model = WORK / name / folder
-    if not (model / LAST).is_file():
+    model = WORK / name / recipe_folder(overrides)
+    cached = model / "config.yaml"
+    stale = cached.is_file() and any(
+        (yaml.safe_load(cached.read_text()) or {}).get(key) != value for key, value in overrides.items())
+    if stale or not (model / LAST).is_file():
         config = run_config(data, ROW_BY_NAME["8"], 0, {**ABLATION_BUDGET, **REGIONS[name].budget},
                             WORK / name / "cache", "cpu")
         with stopwatch() as training:
@@ -159,10 +172,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--region", default="banepa-xp", choices=sorted(REGIONS))
     args = parser.parse_args(argv)
     data, north_up = region_model(args.region)
-    doubt = recipe_model(args.region, "doubt-model", DOUBT)
+    doubt = recipe_model(args.region, DOUBT)
     results = {"row 8 (north-up)": measure_model(north_up, data),
                f"row 8, {LONG['epochs']} epochs (north-up)":
-                   measure_model(recipe_model(args.region, "long-model", LONG), data),
+                   measure_model(recipe_model(args.region, LONG), data),
                "heading doubt": measure_model(doubt, data)}
     known = results["row 8 (north-up)"]["splits"]["test"][PRIORS[0]][0]
     long_known = results[f"row 8, {LONG['epochs']} epochs (north-up)"]["splits"]["test"][

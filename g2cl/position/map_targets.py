@@ -53,6 +53,9 @@ class MapTargets:
         self.config = config
         self.rasters = MapRasters(map_inputs(meta, where), where)
         self.rasters.check(tiles["epoch"].astype(str))
+        # The columns read per candidate, as arrays: a pandas row lookup costs tens of µs.
+        self._lons, self._lats = tiles["lon"].to_numpy(float), tiles["lat"].to_numpy(float)
+        self._epochs = tiles["epoch"].astype(str).to_numpy()
         self.matcher = None if config.matcher == "dense" else make_matcher(config)
         # A window's features live as long as the raster cache keeps the window.
         self._features: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -70,10 +73,10 @@ class MapTargets:
                     self._features[window] = self.matcher.features(window.pixels)
                 features = self._features[window]
             for member in members:
-                tile = self.tiles.iloc[int(rows[member])]
+                row = int(rows[member])
                 found[member] = Target(window.pixels, features, window.lonlat,
-                                       (float(tile["lon"]), float(tile["lat"])), window.gsd_m,
-                                       window.north_deg, window)
+                                       (float(self._lons[row]), float(self._lats[row])),
+                                       window.gsd_m, window.north_deg, window)
         return [found[member] for member in range(len(rows))]
 
     def _groups(self, rows: np.ndarray, half_m: float) -> list[tuple]:
@@ -83,9 +86,8 @@ class MapTargets:
         of its centre: the group's window is centred on the span of its centres and reaches
         ``half_m`` past it) and be no larger than the members' own windows together (side
         2 half_m + span, squared, at most n (2 half_m) squared). A lone row: its own window."""
-        tiles = self.tiles.iloc[np.asarray(rows, np.int64)]
-        lons, lats = tiles["lon"].to_numpy(float), tiles["lat"].to_numpy(float)
-        epochs = tiles["epoch"].astype(str).to_numpy()
+        rows = np.asarray(rows, np.int64)
+        lons, lats, epochs = self._lons[rows], self._lats[rows], self._epochs[rows]
         merge = self.config.merge_windows and self.config.matcher == "sift"
         # Metres east and north of the first (equirectangular: a few km at most apart).
         east = np.radians(lons - lons[:1]) * np.cos(np.radians(lats[:1])) * EARTH_RADIUS_M
@@ -117,8 +119,7 @@ class MapTargets:
 
     def working_gsd_m(self, rows: np.ndarray, view_gsd_m: float) -> float:
         """The view's ground sampling, or the coarsest of its candidates' rasters'."""
-        native = max(self.rasters.native_gsd_m(str(self.tiles.iloc[int(r)]["epoch"]))
-                     for r in rows)
+        native = max(self.rasters.native_gsd_m(str(self._epochs[int(r)])) for r in rows)
         return max(native, view_gsd_m) if np.isfinite(view_gsd_m) else native
 
     def register(self, view: tuple, heading: float, rows: np.ndarray,

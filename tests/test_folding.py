@@ -110,6 +110,29 @@ def test_a_fold_that_changes_the_answer_is_refused():
     assert (module, count) == (encoder, 0)
 
 
+class _NoNorm(nn.Module):
+    num_features = 8
+
+    def __init__(self):
+        super().__init__()
+        self.conv = nn.Conv2d(3, 8, 3, padding=1)
+
+    def forward(self, x):
+        return self.conv(x).mean(dim=(2, 3))
+
+
+def test_an_encoder_with_nothing_to_fold_embeds_itself_and_is_not_kept_alive():
+    import gc
+    import weakref
+
+    encoder = Encoder("mobilenet_v2", _NoNorm(), None).eval()
+    assert inference_module(encoder, "uav") is encoder
+    gone = weakref.ref(encoder)
+    del encoder
+    gc.collect()
+    assert gone() is None  # the cache holds no reference to the encoder it is keyed on
+
+
 def test_embed_arrays_unchanged_by_folding():
     encoder = _with_statistics(build_encoder("mobilenet_v2", "random"), 6)
     rng = np.random.default_rng(0)

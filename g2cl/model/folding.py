@@ -34,7 +34,8 @@ from .encoder import _PER_VIEW_CLASSES, Encoder, _PerViewStatistics
 # Largest difference allowed between the folded copy's embeddings and the encoder's (unit-norm
 # vectors): float rounding is ~1e-6; a wrongly paired fold moves them by ~0.1 or more.
 _TOLERANCE = 1e-4
-# encoder -> {view: (the registration count, its tensors, their versions, the module to embed with)}
+# encoder -> {view: (the registration count, its tensors, their versions, the folded copy or None
+# where the encoder embeds as it is: never the encoder itself, which would keep its key alive)}
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
@@ -49,13 +50,11 @@ def _after_fold(norm: nn.Module) -> nn.Module | None:
     """What is left of ``norm`` once its scale and shift are in the convolution: nothing for a
     plain batch norm, timm's dropout and activation for its fused kind; None for any other kind
     (whose forward may do more, so it is not folded)."""
+    from timm.layers import BatchNormAct2d
+
     kind = _plain_class(norm)
     if kind is nn.BatchNorm2d:
         return nn.Identity()
-    try:
-        from timm.layers import BatchNormAct2d
-    except ImportError:  # pragma: no cover - timm is a dependency
-        return None
     return nn.Sequential(norm.drop, norm.act) if kind is BatchNormAct2d else None
 
 
@@ -97,9 +96,10 @@ def _pairs(model: Encoder, sample: Tensor, view: str | None) -> tuple[list[tuple
 def fold_batch_norms(encoder: Encoder, view: str | None = None, *,
                      sample: Tensor | None = None) -> tuple[nn.Module, int]:
     """(an eval-mode copy of ``encoder`` with its batch norms folded for ``view``, the number
-    folded). ``sample``: the (B, 3, S, S) batch the pairing is traced and checked on (one random
-    64 px image by default: a fold holds at every size). Returns the encoder itself, 0, when nothing folds or
-    the copy does not match it (a convolution that does more than weights and a bias)."""
+    folded). ``sample``: the (B, 3, S, S) batch the pairing is traced and checked on (one
+    random 64 px image by default: a fold holds at every size). Returns the encoder itself, 0,
+    when nothing folds or the copy does not match it (a convolution that does more than
+    weights and a bias)."""
     was_training = encoder.training
     encoder.eval()
     try:
@@ -132,7 +132,8 @@ def _folded_copy(encoder: Encoder, view: str | None, sample: Tensor | None) -> t
             parent_name, _, child = norm_name.rpartition(".")
             setattr(modules[parent_name] if parent_name else copied, child, rest)
             folded += 1
-        copied._per_view = [m for m in copied._per_view if any(m is n for n in copied.modules())]
+        kept = {id(m) for m in copied.modules()}
+        copied._per_view = [m for m in copied._per_view if id(m) in kept]
         copied.eval()
         if not folded or (copied(sample, view=view) - expected).abs().max() > _TOLERANCE:
             return encoder, 0
@@ -167,7 +168,7 @@ def inference_module(encoder: Encoder, view: str | None) -> nn.Module:
     cache = _CACHE.setdefault(encoder, {})
     found = cache.get(view)
     if found is None or found[0] != _REGISTRATIONS[0] or found[2] != _versions(found[1]):
-        module = fold_batch_norms(encoder, view)[0]
+        module, folded = fold_batch_norms(encoder, view)
         tensors = list(itertools.chain(encoder.parameters(), encoder.buffers()))
-        found = cache[view] = (_REGISTRATIONS[0], tensors, _versions(tensors), module)
-    return found[3]
+        found = cache[view] = (_REGISTRATIONS[0], tensors, _versions(tensors), module if folded else None)
+    return encoder if found[3] is None else found[3]

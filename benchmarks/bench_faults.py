@@ -52,14 +52,18 @@ PARTS = ("brighton", "banepa-xp", "calibration")
 
 
 def evaluate_region(data: Path, checkpoint: Path, out: Path) -> dict:
-    """``g2cl evaluate`` of a region (cached): its metrics.json."""
+    """``g2cl evaluate`` of a region (cached; evaluated again where the cached metrics.json
+    was written under another calibration rule): its metrics.json."""
     from g2cl.deploy.engines import load_engine
     from g2cl.evaluation.evaluate import evaluate
+    from g2cl.search.calibration import CONFIDENT_RULE
     from geotiles.index import read_index
 
-    if not (out / "metrics.json").is_file():
+    cached = out / "metrics.json"
+    block = json.loads(cached.read_text()).get("calibration", {}) if cached.is_file() else {}
+    if block.get("rule") != CONFIDENT_RULE or "fitted_cross_validation" not in block:
         evaluate(load_engine(checkpoint), read_index(data), out, overwrite=True)
-    return json.loads((out / "metrics.json").read_text())
+    return json.loads(cached.read_text())
 
 
 def bench_brighton() -> list[str]:
@@ -255,16 +259,27 @@ def bench_banepa() -> list[str]:
 def bench_calibration(names=("banepa-xp", "zanzibar-xp", "naip-xt")) -> list[str]:
     lines = ["## Calibration: fitted on each region's buffer views, tested on its test views", "",
              "| region | fitted views | test views | ECE 5 m | ECE 20 m | confident | confident "
-             ">= 20 m off |", "|" + "---|" * 7]
+             ">= 20 m off | fitted views' cross-validation: confident, >= 20 m off | the same, "
+             "the curve alone |", "|" + "---|" * 9]
     for name in names:
         data, checkpoint = region_model(name)
         block = evaluate_region(data, checkpoint, WORK / name / "eval-faults")["calibration"]
         share = block["confident_beyond_20m_share"]
+        folds = block["fitted_cross_validation"]
         lines.append(f"| {name} | {block['fitted_views']} | {block['views']} | "
                      f"{block['within_5m']['ece']:.3f} | {block['within_20m']['ece']:.3f} | "
                      f"{block['confident_share']:.1%} | {block['confident_beyond_20m']} "
-                     f"({'-' if share is None else f'{share:.1%}'}) |")
-    return lines + ["", f"Rule: {block['rule']}.", ""]
+                     f"({_share(share)}) | " + " | ".join(
+                         f"{folds[k]['confident_share']:.1%}, {_share(folds[k]['confident_beyond_20m_share'])}"
+                         for k in ("rule", "curve_alone")) + " |")
+    return lines + ["", f"Rule: {block['rule']}. Cross-validation: {folds['repeats']} random "
+                    f"{folds['folds']}-fold splits of the fitted views, each fold judged by a "
+                    "calibration fitted on the others; the curve alone: without the miss ceiling.",
+                    ""]
+
+
+def _share(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1%}"
 
 
 def main(argv=None) -> int:

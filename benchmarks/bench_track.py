@@ -37,7 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from g2cl.position.hmm import ForwardFilter, StateGrid, retrieval_likelihood, track
+from g2cl.position.emission import retrieval_likelihood
+from g2cl.position.hmm import ForwardFilter, StateGrid, track
 from g2cl.position.settings import TrackConfig
 from geotiles.flight import FlightConfig
 

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from g2cl.position.hmm import ForwardFilter, StateGrid, retrieval_likelihood
+from g2cl.position.emission import retrieval_likelihood
+from g2cl.position.hmm import ForwardFilter, StateGrid
 from g2cl.position.settings import TrackConfig
 from geotiles.flight import FlightConfig
 

@@ -75,8 +75,11 @@ def extended(world) -> Path:  # noqa: F811 (the imported fixture)
     curves = '{"within_5m": {"a": 1, "b": 0}, "within_20m": {"a": NaN, "b": 0}}'
     (into / "calibration_nan.json").write_text(f'{{"kind": "g2cl calibration", "curves": {curves}}}\n')
     (into / "calibration_foreign.json").write_text(json.dumps({
-        "kind": "g2cl calibration", "checkpoint_sha256": "0" * 64,
+        "kind": "g2cl calibration", "checkpoint_sha256": "0" * 64, "miss_ceiling": 0.0,
         "curves": {"within_5m": {"a": 1, "b": 0}, "within_20m": {"a": 1, "b": 0}}}))
+    (into / "calibration_old.json").write_text(json.dumps({  # before the miss ceiling
+        "kind": "g2cl calibration", "curves": {"within_5m": {"a": 1, "b": 0},
+                                               "within_20m": {"a": 1, "b": 0}}}))
     return world
 
 
@@ -235,6 +238,9 @@ CASES = {
         "g2cl", lambda w: LOCALISE("--calibration", str(w / "options" / "calibration_foreign.json"))(w),
         r"calibration_foreign\.json: calibration fitted for checkpoint 000000000000\.\.\., not for this "
         r"model"),
+    "track/calibration from an older g2cl": Case(
+        "g2cl", lambda w: TRACK("--calibration", str(w / "options" / "calibration_old.json"))(w),
+        r"calibration_old\.json: calibration: no miss_ceiling .*fit it again with g2cl evaluate"),
     "localise/batch size 1e9": Case("g2cl", LOCALISE("--batch-size", "1000000000"), r"'--batch-size'.*1<=x<=4096"),
     "localise/radius 1e300": Case("g2cl", LOCALISE("--near", "10,45", "--radius", "1e300"), r"'--radius'"),
     "evaluate/depth 1e9": Case("g2cl", EVALUATE("--depth", "1000000000"), r"'--depth'.*10<=x<=10000"),

@@ -346,7 +346,8 @@ def test_cli_evaluate_end_to_end(tmp_path, checkpoint):
     assert located.exit_code == 0, located.output
     row = pd.read_csv(fixes).iloc[0]
     sure = saved.probability(np.array([row["confidence"]]), 20.0)[0] >= 0.99
-    assert row["confident"] == (sure and row["confidence"] >= saved.support)
+    assert row["confident"] == (sure and row["confidence"] >= saved.support
+                                and row["confidence"] > saved.miss_ceiling)
     assert 0 < saved.support <= 1  # the one fitted view's confidence
     assert row["stage"] == ("retrieval" if row["confident"] else "none")
 

@@ -204,3 +204,43 @@ def test_the_calibration_is_monotone_and_never_extrapolated_below_its_views():
     assert sure.probability(np.array([0.12]), 20.0)[0] >= 0.99  # a flat, sure curve...
     assert sure.support == pytest.approx(0.3)
     assert sure.confident(np.array([0.12, 0.5])).tolist() == [False, True]  # ...not below 0.3
+
+
+def test_no_fix_is_confident_at_or_below_a_fitted_miss_and_the_cross_validation_counts_by_hand():
+    """The miss ceiling: a fitted view 20 m or more off at confidence 0.6 makes every fix at
+    0.6 or less unconfident, however sure the curve; 19.99 m is no miss. The cross-validation
+    of a calibration with no miss anywhere calls every held-out view above its fold's lowest
+    confident, and counts none of them off."""
+    from g2cl.search.calibration import cross_validate
+
+    confidence = np.linspace(0.3, 0.9, 401)
+    errors = np.full(401, 2.0)
+    errors[200] = 25.0  # confidence 0.6
+    errors[300] = 19.99  # 0.75: within 20 m
+    fitted = Calibration.fit(confidence, errors, "one miss")
+    assert fitted.miss_ceiling == pytest.approx(0.6)
+    assert fitted.probability(np.array([0.55]), 20.0)[0] >= 0.99  # the curve alone says sure
+    assert fitted.confident(np.array([0.55, 0.6, 0.6001, 0.8])).tolist() == [False, False, True, True]
+    again = Calibration.from_dict(fitted.to_dict(), "round trip")
+    assert again.miss_ceiling == fitted.miss_ceiling and again.support == fitted.support
+    assert Calibration.fit(confidence, np.full(401, 2.0), "no miss").miss_ceiling == 0.0
+
+    clean = cross_validate(confidence, np.full(401, 2.0), folds=5, repeats=3)
+    assert clean["rule"]["confident_beyond_20m_share"] == 0.0
+    # With no miss the curve is sure everywhere, so a held-out view is unconfident only below
+    # its fold's lowest fitted confidence: counted by hand over the same folds.
+    rng, by_hand = np.random.default_rng(0), 0
+    for _ in range(3):
+        fold = rng.permutation(401) % 5
+        by_hand += sum(int((confidence[fold == f] >= confidence[fold != f].min()).sum()) for f in range(5))
+    assert clean["rule"]["confident_share"] == pytest.approx(by_hand / (3 * 401))
+    assert 1 - 3 / 401 <= clean["rule"]["confident_share"] < 1
+    # With the one miss, the curve alone lets fixes beyond the ceiling through; the rule never
+    # calls the miss itself confident unless its fold's ceiling is lower (it is the only miss,
+    # so once held out, its fold has none): it is then counted, and counted the same by both.
+    one = cross_validate(confidence, errors, folds=5, repeats=3)
+    assert one["rule"]["confident_share"] < one["curve_alone"]["confident_share"]
+    wrong_rule = one["rule"]["confident_beyond_20m_share"] * one["rule"]["confident_share"] * 401 * 3
+    wrong_alone = (one["curve_alone"]["confident_beyond_20m_share"]
+                   * one["curve_alone"]["confident_share"] * 401 * 3)
+    assert wrong_rule == pytest.approx(wrong_alone) == pytest.approx(3)

@@ -93,7 +93,7 @@ def test_a_window_is_read_at_its_ground_size_and_placed_by_the_rasters_georefere
 
 
 def test_a_fix_enters_the_filter_with_the_larger_of_its_sigma_and_its_maps_pixels():
-    from g2cl.position.track import fix_sigmas
+    from g2cl.position.frame_registration import fix_sigmas
 
     # 1.5 px of a 5 m window is 7.5 m; of a 0.5 m tile 0.75 m, below the 2 m given; no fix: 2
     assert fix_sigmas(2.0, np.array([5.0, 0.5, np.nan])).tolist() == [7.5, 2.0, 2.0]

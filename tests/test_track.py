@@ -18,13 +18,13 @@ from click.testing import CliRunner
 from pyproj import Geod
 
 from g2cl.cli import main
+from g2cl.position.emission import retrieval_likelihood
 from g2cl.position.hmm import (
     ForwardFilter,
     StateGrid,
     TrackConfig,
     estimate,
     fix_likelihood,
-    retrieval_likelihood,
     start_prior,
     track,
 )
@@ -253,6 +253,40 @@ def test_a_far_wrong_registered_fix_is_rejected_by_the_speed_bound():
         assert on_fix.tolist() == used.tolist()
         assert errors[used].max() < 0.05  # on the registered fixes, below the 20 m grid
         assert errors[5] < 10.0  # the wrong fix did not drag frame 5 toward the corner
+
+
+def test_where_the_grid_is_coarse_a_fix_the_last_one_cannot_reach_is_rejected_unless_outvoted():
+    """naip-xt's case: cells 160 m apart, a frame every 5 s at 15 m/s (max 20 m/s). A fix
+    450 m off lies within the grid's reach, but not within the last fix's: 100 m plus 3 sigma."""
+    grid, _, _ = square_grid(n=12, spacing=160.0)
+
+    def at(east, north, sigma=3.0):
+        lon, lat, _ = GEOD.fwd(grid.lon[0], grid.lat[0], math.degrees(math.atan2(east, north)),
+                               math.hypot(east, north))
+        return (lon, lat, sigma)
+
+    config = TrackConfig(max_speed_m_s=20.0, temperature=0.1)
+    times, flat = np.arange(8) * 5.0, np.ones((8, len(grid)))
+    fixes = np.array([at(100 + 75 * k, 320) for k in range(8)])
+    fixes[4] = at(400, 770)  # 456 m from frame 3's fix
+    online = ForwardFilter(grid, config)
+    for k in range(4):
+        online.update(flat[k], times[k], fix=fixes[k])
+    assert not online._impossible(online.predict(times[4]), *fixes[4, :2])  # the grid's gate: in
+    result = track(grid, flat, times, config, fixes=fixes)
+    assert result.fix_used.tolist() == [True] * 4 + [False] + [True] * 3
+    truth = np.array([at(100 + 75 * k, 320) for k in range(8)])
+    errors = haversine_m(*result.filtered.T, *truth[:, :2].T)
+    assert errors[result.fix_used].max() < 3.0  # on the fixes, within their sigma
+    assert errors[4] < 160.0 < 300.0 < haversine_m(*result.filtered[4], *fixes[4, :2])
+    # A wrong first fix (200 m north) accepted for want of anything before it: frame 1 is out
+    # of its reach and rejected, frame 2 (out of its reach too) agrees with frame 1 and is
+    # used; frame 3 is within reach of frame 2.
+    fixes = np.array([at(100 + 75 * k, 320) for k in range(8)])
+    fixes[0] = at(100, 520)
+    result = track(grid, flat, times, config, fixes=fixes)
+    assert result.fix_used.tolist() == [True, False] + [True] * 6
+    assert haversine_m(*result.filtered[2:].T, *truth[2:, :2].T).max() < 3.0
 
 
 def test_frame_times_must_increase_and_a_sequence_needs_two_frames():
@@ -563,3 +597,42 @@ def test_cli_tracks_a_flight_whose_compass_lies(tmp_path, checkpoint):  # noqa: 
     metrics = json.loads((tmp_path / "prior" / "metrics.json").read_text())
     assert metrics["heading_prior"] == {"sigma_deg": 15.0, "flips": True, "turns": 4,
                                         "unknown": False}
+
+
+def test_carried_anchors_are_the_nearest_registered_frame_within_reach_by_hand():
+    from g2cl.position.frame_registration import carried_anchors
+
+    time_s = np.array([0.0, 5.0, 10.0, 12.0, 20.0, 40.0, 45.0])
+    registered = np.array([True, False, False, True, False, False, False])
+    tried = np.array([False, False, False, False, False, False, True])
+    # Frame 1: 0 at 5 s, 3 at 7 s; frame 2: 3 (2 s) before 0 (10 s); frame 4: 3, a frame
+    # away; frame 5: two frames from 3, within reach 2 but not 1; frame 6 was tried.
+    assert carried_anchors(time_s, registered, tried, 2).tolist() == [-1, 0, 3, -1, 3, 3, -1]
+    assert carried_anchors(time_s, registered, tried, 1).tolist() == [-1, 0, 3, -1, 3, -1, -1]
+    assert carried_anchors(time_s, np.zeros(7, bool), tried, 2).tolist() == [-1] * 7
+
+
+@pytest.mark.slow
+def test_a_frame_whose_top_tile_misses_registers_around_its_neighbours_fix(tmp_path, checkpoint):  # noqa: F811
+    """With one candidate per frame (--register-k 1) the untrained encoder's top tile misses
+    some frames; carried from a registered neighbour, each is registered again against the
+    best tile it can have reached, and lands where the simulator put it. --carry-frames 0
+    turns it off."""
+    data = flown_scene(tmp_path, "--pattern", "random", "--frames", "6", "--flights", "2")
+    tables = {}
+    for name, extra in (("carry", []), ("off", ["--carry-frames", "0"])):
+        result = CliRunner().invoke(main, ["track", "--checkpoint", str(checkpoint), "--index",
+                                           str(data), "--out", str(tmp_path / name), "--device",
+                                           "cpu", "--register", "--register-k", "1", "-q", *extra])
+        assert result.exit_code == 0, result.output
+        tables[name] = pd.read_csv(tmp_path / name / "track.csv")
+    carry, off = tables["carry"], tables["off"]
+    assert not off["position_carried"].any()
+    carried = carry["position_carried"].to_numpy(bool)
+    assert carried.any() and not off["registered"].to_numpy(bool)[carried].any()
+    assert (carry["registered"] == off["registered"] | carry["position_carried"]).all()
+    errors = haversine_m(carry["registered_lon"], carry["registered_lat"], carry["true_lon"],
+                         carry["true_lat"])
+    assert errors[carry["registered"].to_numpy(bool)].max() < 1.0
+    settings = json.loads((tmp_path / "off" / "metrics.json").read_text())["settings"]
+    assert settings["carry_frames"] == 0

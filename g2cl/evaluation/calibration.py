@@ -6,8 +6,10 @@ enter the fit (:func:`calibration_split`).
 The report, per evaluation: the reliability table (predicted against observed share, in bins of
 predicted probability) for 5 m and 20 m, the expected calibration error (the bin-weighted mean
 gap between predicted and observed), the share of confident fixes and how many of them are more
-than 20 m off; the fitted curves go to ``calibration.json``, which ``g2cl localise`` and ``g2cl
-track`` take (``--calibration``) to tell a fix from "none".
+than 20 m off; a cross-validation of the rule on the fitted views alone
+(``fitted_cross_validation``: what a user without test views can read of it); the fitted curves
+go to ``calibration.json``, which ``g2cl localise`` and ``g2cl track`` take (``--calibration``)
+to tell a fix from "none".
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..search.calibration import Calibration
+from ..search.calibration import Calibration, cross_validate
 
 if TYPE_CHECKING:
     from geotiles.index import Index
@@ -74,3 +76,5 @@ def calibrate_evaluation(engine: Embedder, index: Index, search_map: SearchMap,
     evaluation.metrics["calibration"] = calibration.block(
         confidence, predictions["top1_error_m"].to_numpy())
     evaluation.metrics["calibration"]["fitted_view_ids"] = sorted(views["query_id"])
+    evaluation.metrics["calibration"]["fitted_cross_validation"] = cross_validate(
+        fitted["confidence"].to_numpy(), errors)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from geotiles.geodesy import haversine_m, unit_vectors
 
@@ -40,6 +41,14 @@ def lens_half_width(reach_a: float, reach_b: float, apart: float) -> float:
     return math.sqrt(max(reach_a * reach_a - along * along, 0.0))
 
 
+def reachable(first: ArrayLike, second: ArrayLike, seconds: float, max_speed_m_s: float,
+              sigmas: float = 0.0) -> bool:
+    """Whether a UAV at fix ``first`` (lon, lat, sigma_m) can be at fix ``second`` ``seconds``
+    later at ``max_speed_m_s``, each fix allowed ``sigmas`` of its own sigma."""
+    apart = float(haversine_m(first[0], first[1], second[0], second[1]))
+    return apart <= max_speed_m_s * seconds + sigmas * math.hypot(first[2], second[2])
+
+
 def bridge_fixes(time_s: np.ndarray, fixes: np.ndarray, used: np.ndarray, *,
                  max_speed_m_s: float, bridge_s: float, max_sigma_m: float = math.inf) -> np.ndarray:
     """(F, 3) lon, lat, sigma_m of each frame's bridge (module notes); NaN rows where a frame
@@ -54,9 +63,9 @@ def bridge_fixes(time_s: np.ndarray, fixes: np.ndarray, used: np.ndarray, *,
         gap = time_s[b] - time_s[a]
         if b - a < 2 or gap > bridge_s:
             continue
-        apart = float(haversine_m(fixes[a, 0], fixes[a, 1], fixes[b, 0], fixes[b, 1]))
-        if apart > max_speed_m_s * gap:
+        if not reachable(fixes[a], fixes[b], gap, max_speed_m_s):
             continue
+        apart = float(haversine_m(fixes[a, 0], fixes[a, 1], fixes[b, 0], fixes[b, 1]))
         ends = unit_vectors(fixes[[a, b], 0], fixes[[a, b], 1])
         for t in range(a + 1, b):
             share = (time_s[t] - time_s[a]) / gap

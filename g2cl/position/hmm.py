@@ -29,7 +29,13 @@ matrix-vector product (about 1 ms per 100,000 states, see ``benchmarks/bench_tra
   the state stands for all the ground nearer to it than to any other location. A fix is first
   gated as the raw fix is (below): one that lies in the least likely ``gate`` share of the
   prediction is rejected and the frame contributes its retrieval only, in filtering and in
-  smoothing alike, so a wrong fix beyond the speed bound cannot drag the track.
+  smoothing alike, so a wrong fix beyond the speed bound cannot drag the track. Where the grid
+  is coarse beside a frame's reach (naip-xt: 5 s between frames, cells 160 m apart) that gate
+  lets through a fix several hundred metres from the last one; so a fix is also rejected when
+  the last accepted fix could not reach it at ``max_speed_m_s`` (3 sigma each,
+  :func:`~g2cl.position.bridge.reachable`), unless the fix rejected just before it can: two
+  fixes that agree with each other outvote one before them, and a wrong fix accepted once
+  locks out no more than the next.
 - **Filtering** (online, one frame at a time, :class:`ForwardFilter`):
   ``alpha_t = L_t * (K_t^T alpha_{t-1})``, normalised. **Smoothing** (after the flight):
   ``beta_{t-1} = K_t (L_t * beta_t)`` and ``gamma_t = alpha_t * beta_t``, normalised.
@@ -65,7 +71,8 @@ from scipy.spatial import cKDTree
 
 from geotiles.geodesy import EARTH_RADIUS_M, grid_spacing_m, haversine_m, unit_vectors
 
-from .bridge import bridge_fixes
+from .bridge import bridge_fixes, reachable
+from .emission import outside_credible
 from .settings import TrackConfig
 
 if TYPE_CHECKING:
@@ -153,15 +160,6 @@ class StateGrid:
         return [self.kernel(reach / steps + slack, config.falloff)] * steps
 
 
-def retrieval_likelihood(similarities: ArrayLike, temperature: float, floor: float) -> np.ndarray:
-    """(F, N) emission of each frame at each state from (F, N) similarities: softmax at the
-    temperature, mixed with a uniform share ``floor``; each row sums to 1."""
-    scores = np.asarray(similarities, dtype=np.float64)
-    weights = np.exp((scores - scores.max(axis=-1, keepdims=True)) / temperature)
-    softmax = weights / weights.sum(axis=-1, keepdims=True)
-    return (1.0 - floor) * softmax + floor / scores.shape[-1]
-
-
 def fix_likelihood(grid: StateGrid, lon: float, lat: float, sigma_m: float,
                    cut_sigmas: float | None = None) -> np.ndarray:
     """(N,) Gaussian likelihood of a position fix at each state, 0 beyond ``cut_sigmas``."""
@@ -170,13 +168,6 @@ def fix_likelihood(grid: StateGrid, lon: float, lat: float, sigma_m: float,
     if cut_sigmas is not None:
         likelihood[distance > cut_sigmas * sigma_m] = 0.0
     return likelihood
-
-
-def outside_credible(predicted: np.ndarray, candidates: np.ndarray, gate: float) -> bool:
-    """Whether every state of ``candidates`` is among the least likely ``gate`` of ``predicted``:
-    the states no more likely than the best candidate hold less than ``gate`` of the mass."""
-    best = predicted[candidates].max()
-    return bool(predicted[predicted <= best].sum() < gate * predicted.sum())
 
 
 @dataclass(frozen=True)
@@ -201,6 +192,9 @@ class ForwardFilter:
                       else np.asarray(prior, dtype=np.float64) / np.sum(prior))
         self.posterior: np.ndarray | None = None
         self.time_s: float | None = None
+        # The last accepted fix and the fix rejected after it: (lon, lat, sigma_m, time_s).
+        self.last_fix: tuple | None = None
+        self.challenger: tuple | None = None
 
     def predict(self, time_s: float) -> np.ndarray:
         """Where the UAV may be at ``time_s``: the last posterior carried over the elapsed time
@@ -230,12 +224,16 @@ class ForwardFilter:
         used = likelihood
         if fix is not None:
             lon, lat, sigma = fix
-            fix_rejected = self.posterior is not None and self._impossible(predicted, lon, lat)
+            stamped = (lon, lat, sigma, float(time_s))
+            fix_rejected = self.posterior is not None and (
+                self._impossible(predicted, lon, lat) or self._unreachable(stamped))
             if not fix_rejected:
                 cell_sigma = math.hypot(sigma, self.grid.spacing_m / math.sqrt(12.0))
                 used = likelihood * fix_likelihood(self.grid, lon, lat, cell_sigma)
                 if not (predicted * used).sum() > 0:  # a fix off the grid: nothing to weigh
                     used, fix_rejected = likelihood, True
+            self.last_fix, self.challenger = ((self.last_fix, stamped) if fix_rejected
+                                              else (stamped, None))
         posterior = predicted * used
         total = posterior.sum()
         if total > 0:
@@ -245,6 +243,15 @@ class ForwardFilter:
         self.posterior, self.time_s = posterior, float(time_s)
         return FrameUpdate(predicted, posterior, rejected, fix is not None and not fix_rejected,
                            used)
+
+    def _unreachable(self, fix: tuple) -> bool:
+        """The speed gate of ``fix`` (lon, lat, sigma_m, time_s): neither the last accepted
+        fix nor the fix rejected after it reaches it (module notes)."""
+        def reaches(before):
+            return before is not None and reachable(before, fix, fix[3] - before[3],
+                                                    self.config.max_speed_m_s, 3.0)
+
+        return self.last_fix is not None and not (reaches(self.last_fix) or reaches(self.challenger))
 
     def _impossible(self, predicted: np.ndarray, lon: float, lat: float, extra=None) -> bool:
         """Whether every state within one spacing of (lon, lat), and its nearest state (or

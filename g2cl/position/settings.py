@@ -149,6 +149,12 @@ class TrackConfig:
                               "(g2cl.position.bridge; 0: off).", unit="s", low=0, high=3600,
                               flag="--bridge")
 
+    carry_frames: int = setting(2, "With --register, a frame that did not register is "
+                                "registered again against the tiles it can have reached from "
+                                "a registered frame at most this many frames away "
+                                "(g2cl.position.frame_registration; 0: off).", unit="frames",
+                                low=0, high=20, flag="--carry-frames")
+
     def __post_init__(self) -> None:
         check_settings(self)
 

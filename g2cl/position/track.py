@@ -13,19 +13,12 @@ import pandas as pd
 
 from ..search.map import SearchMap
 from ..search.positions import WITHIN_RULE, error_summary, position_errors
-from .flight_headings import (
-    CARRY_ROUNDS,
-    PriorSettings,
-    carried_headings,
-    hypothesis_features,
-    hypothesis_similarities,
-    ranked_rows,
-    subset,
-)
-from .heading import DEFAULT_SIGMA_DEG, HeadingPriors, wrap_deg
-from .hmm import StateGrid, TrackResult, retrieval_likelihood, start_prior, track
+from .emission import retrieval_likelihood
+from .flight_headings import PriorSettings, hypothesis_features, hypothesis_similarities
+from .frame_registration import registered_frames
+from .hmm import StateGrid, TrackResult, start_prior, track
 from .sequences import Sequence
-from .settings import REGISTERED_SIGMA_M, REGISTERED_SIGMA_PX, TrackConfig
+from .settings import REGISTERED_SIGMA_M, TrackConfig
 from .track_stages import (
     FILTER_RADIUS_M,
     frame_stages,
@@ -87,57 +80,6 @@ def flight_metrics(table: pd.DataFrame, *, after_frames: int = AFTER_FRAMES,
                                        if len(near) else None),
         }
     return metrics
-
-
-def fix_sigmas(sigma_m: float, gsd_m: np.ndarray) -> np.ndarray:
-    """Each registered fix's sigma: ``sigma_m``, or REGISTERED_SIGMA_PX pixels of the map it
-    was fitted on where that is more (a 5 m map window against a 0.5 m tile); NaN GSDs (no
-    fix) give ``sigma_m``."""
-    return np.fmax(sigma_m, REGISTERED_SIGMA_PX * np.asarray(gsd_m, np.float64))
-
-
-def register_sequence(sequence: Sequence, search_map: SearchMap, tiles: TileCache,
-                      features: np.ndarray, bias: np.ndarray, priors: HeadingPriors, *,
-                      sigma_m: float, device: str = "cpu",
-                      progress: bool = False) -> tuple[np.ndarray, pd.DataFrame]:
-    """Register each frame of ``sequence`` against its top-k tiles of ``search_map`` (exact
-    search over the frame's heading hypotheses: ``features`` (F, R, D) and ``bias`` as
-    :func:`g2cl.position.flight_headings.hypothesis_features` makes them; ``tiles`` a
-    :class:`g2cl.position.views.TileCache`, whose config gives k). Each frame is turned by its
-    prior's mean and its fit may turn it as far as ``priors`` allow.
-
-    Returns (fixes (F, 3): lon, lat, ``sigma_m`` of the registered frames, NaN rows for the
-    others; per frame ``registered``, ``registered_lon``/``_lat``, ``registered_inliers``,
-    ``registered_inlier_share``, ``registered_tile_id``, ``registered_failure``,
-    ``registered_heading_deg`` (the heading the fit measured) and ``registration_ms``, the
-    registration's own time: view, features, match)."""
-    from .views import TIMING_COLUMNS, photo_views, register_queries, uav_views
-
-    if sequence.source == "index":  # simulated frames: the index knows their GSD and tilt
-        views = uav_views(search_map.index, sequence.frame_ids)
-    else:
-        views = photo_views(sequence.images, sequence.heading_deg)
-    views["heading_deg"] = priors.turned_by()  # the prior, never the index's true heading
-    ranked = ranked_rows(features, bias, search_map, tiles.config.k, device)
-    found = register_queries(views, tiles, ranked, priors=priors, depth=ranked.shape[1],
-                             progress=progress)
-    ok = found["registered"].to_numpy(bool)
-    table = pd.DataFrame({
-        "registered": ok,
-        "registered_lon": found["lon"].to_numpy(np.float64),
-        "registered_lat": found["lat"].to_numpy(np.float64),
-        "registered_inliers": found["inliers"].to_numpy(),
-        "registered_inlier_share": found["inlier_share"].to_numpy(np.float64),
-        "registered_tile_id": np.where(ok, tiles.gallery["tile_id"].to_numpy()[
-            found["tile_row"].to_numpy()], ""),
-        "registered_failure": found["failure"].to_numpy(),
-        "registered_heading_deg": found["corrected_heading_deg"].to_numpy(np.float64),
-        "registration_ms": found[list(TIMING_COLUMNS)].sum(axis=1).to_numpy(),
-    })
-    sigma = fix_sigmas(sigma_m, found["gsd_m"].to_numpy(np.float64))
-    fixes = np.full((len(table), 3), np.nan)
-    fixes[ok] = np.column_stack([table["registered_lon"], table["registered_lat"], sigma])[ok]
-    return fixes, table
 
 
 # What a frame without a heading lacks, by where its sequence comes from (Sequence.source).
@@ -203,9 +145,9 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
         if grid is None:  # one grid for all sequences: its transition kernels are shared
             centres = search_map.state_centres(ids)
             grid = StateGrid.over_map(centres[:, 0], centres[:, 1], config.unmapped_margin)
-        fixes, registration = _registered(engine, search_map, tiles, sequence, features, bias,
-                                          priors, similarities, register_sigma_m, batch_size,
-                                          progress)
+        fixes, registration = registered_frames(engine, search_map, tiles, sequence, features, bias,
+                                                priors, similarities, register_sigma_m, batch_size,
+                                                progress, config)
         emission = with_unmapped(retrieval_likelihood(similarities, config.temperature,
                                                       config.floor), len(grid) - grid.mapped)
         result = track(grid, emission, sequence.time_s, config,
@@ -221,21 +163,6 @@ def track_sequences(engine: Embedder, search_map: SearchMap, sequences: Collecti
                             register=register, register_sigma_m=register_sigma_m, prior=prior)
     metrics["stages"] = stages_block(frames, calibration)
     return frames, metrics
-
-
-def _registered(engine, search_map, tiles, sequence, features, bias, priors, similarities,
-                sigma_m, batch_size, progress):
-    """(fixes, registration table) of a sequence: :func:`register_sequence` with the headings
-    carried; the sequence's own fixes and None without registration (``tiles`` None)."""
-    if tiles is None:
-        return sequence.fixes, None
-    fixes, registration = register_sequence(sequence, search_map, tiles, features, bias, priors,
-                                            sigma_m=sigma_m, device=engine.device,
-                                            progress=progress)
-    if engine.card.north_up and not priors.as_is().all():
-        _carry_headings(engine, search_map, tiles, sequence, priors, similarities, fixes,
-                        registration, sigma_m, batch_size)
-    return fixes, registration
 
 
 def _stage_columns(table: pd.DataFrame, grid: StateGrid, result: TrackResult, ids,
@@ -267,49 +194,6 @@ def _tile_cache(search_map: SearchMap, register: RegisterConfig | None) -> TileC
     return registration_targets(search_map.index, search_map.tiles, register,
                                 where=search_map.where, meta=None if search_map.gallery is None
                                 else search_map.gallery.meta)
-
-
-def _carry_headings(engine, search_map, tiles, sequence, priors, similarities, fixes,
-                    registration, sigma_m, batch_size) -> None:
-    """The registered heading carried forward (:mod:`g2cl.position.flight_headings`): frames
-    that did not register, near one that did, embedded and registered again at the heading it
-    measured; ``similarities``, ``fixes`` and ``registration`` updated in place."""
-    tried = np.full(len(registration), np.nan)
-    registration["heading_carried"] = False
-    idle = 0
-    for round_number in range(CARRY_ROUNDS):  # a frame registered by the carry may carry further
-        carried = carried_headings(priors.turned_by(), registration["registered_heading_deg"],
-                                   registration["registered"], flips=priors.flips,
-                                   later=bool(round_number % 2))  # ties: each side in turn
-        fresh = np.isfinite(carried) & ~(np.abs(wrap_deg(carried - tried)) < 1.0)
-        rows = np.flatnonzero(fresh)
-        idle = idle + 1 if not len(rows) else 0
-        if idle == 2:  # neither side has a heading left to try
-            return
-        if not len(rows):
-            continue
-        tried[rows] = carried[rows]
-        registration.loc[registration.index[rows], "heading_carried"] = True
-        _register_again(engine, search_map, tiles, sequence, priors, rows, carried[rows],
-                        similarities, fixes, registration, sigma_m, batch_size)
-
-
-def _register_again(engine, search_map, tiles, sequence, priors, rows, headings, similarities,
-                    fixes, registration, sigma_m, batch_size) -> None:
-    """Frames ``rows`` embedded and registered again around ``headings``, in place."""
-    sigma = priors.sigma_deg[rows]
-    # A frame without a prior gets the default one around the heading carried to it.
-    again = HeadingPriors.known(headings, np.where(sigma > 0, sigma, DEFAULT_SIGMA_DEG),
-                                flips=priors.flips, turns=priors.turns)
-    features, bias = hypothesis_features(engine, [sequence.images[r] for r in rows], again,
-                                         batch_size=batch_size, progress=False)
-    similarities[rows] = hypothesis_similarities(features, bias, search_map)[1]
-    new_fixes, table = register_sequence(subset(sequence, rows, headings), search_map, tiles,
-                                         features, bias, again, sigma_m=sigma_m,
-                                         device=engine.device)
-    table.index = registration.index[rows]
-    registration.loc[table.index, table.columns] = table
-    fixes[rows] = new_fixes
 
 
 def _frames_table(sequence: Sequence, grid: StateGrid, result, ids: np.ndarray, registration,

@@ -11,9 +11,16 @@ fitted by maximum likelihood (scipy) on views the model was **not** tested on
 The curve is monotone (its slope is held at 0 or above: a more confident retrieval is never
 less likely right), so a view less confident than those fitted on cannot borrow a high
 probability from a slope the data do not support. A fix is *confident* when its calibrated
-probability of being within 20 m is at least :data:`CONFIDENT_P` and its confidence is at least
+probability of being within 20 m is at least :data:`CONFIDENT_P`, its confidence is at least
 the lowest of the fitted views' (``support``: the curve is not extrapolated below the data it
-was fitted on): if the calibration holds, at most 1 % of confident fixes are farther.
+was fitted on), and it is above the confidence of every fitted view that was 20 m or more off
+(``miss_ceiling``). If the calibration holds, at most 1 % of confident fixes are farther.
+
+The miss ceiling is there because a logistic curve is a shape, not the data: its tail at 0.99
+is set by the bulk of the views, and a few misses just above its threshold do not move it. On
+banepa-xp's buffer views (256, where the calibration is fitted) a 5-fold cross-validation of the
+curve alone left 1.6 % of confident fixes 20 m or more off, with the ceiling 1.0 %; on
+zanzibar-xp's and naip-xt's it changed nothing (``benchmarks/results/faults.md``).
 :func:`fix_stages` names what a fix rests on: ``registered`` (matched against a tile),
 ``retrieval`` (a confident retrieval), else ``none``: no fix, whatever the retrieval guessed.
 "Within" is :func:`g2cl.search.positions.within`'s rule, strictly below.
@@ -24,7 +31,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +45,8 @@ WITHIN = (5.0, 20.0)
 CONFIDENT_P = 0.99
 CONFIDENT_WITHIN_M = 20.0
 CONFIDENT_RULE = (f"confident: calibrated P(within {CONFIDENT_WITHIN_M:g} m) >= {CONFIDENT_P}, "
-                  "and a confidence no lower than the fitted views' lowest")
+                  "a confidence no lower than the fitted views' lowest, and above every fitted "
+                  f"view's that was {CONFIDENT_WITHIN_M:g} m or more off")
 BINS = 10
 CALIBRATION_FILE = "calibration.json"
 STAGES = ("registered", "retrieval", "none")
@@ -100,22 +108,26 @@ def reliability(predicted: np.ndarray, hit: np.ndarray, bins: int = BINS) -> tup
 @dataclass(frozen=True)
 class Calibration:
     """The fitted curves (one per distance of :data:`WITHIN`), where they were fitted, the
-    sha256 of the checkpoint whose confidences they map (None: not tied to one) and the
-    lowest confidence among the fitted views (``support``)."""
+    sha256 of the checkpoint whose confidences they map (None: not tied to one), the lowest
+    confidence among the fitted views (``support``) and the highest among those of them
+    :data:`CONFIDENT_WITHIN_M` or more off (``miss_ceiling``; 0: none was)."""
 
     curves: dict[float, Platt]
     fitted_on: str
     views: int
     checkpoint_sha256: str | None = None
     support: float = 0.0
+    miss_ceiling: float = 0.0
 
     @classmethod
     def fit(cls, confidence: np.ndarray, errors_m: np.ndarray, fitted_on: str,
             checkpoint_sha256: str | None = None) -> Calibration:
         errors_m, confidence = np.asarray(errors_m, np.float64), np.asarray(confidence, np.float64)
+        missed = ~(errors_m < CONFIDENT_WITHIN_M)
         return cls({m: fit_platt(confidence, errors_m < m) for m in WITHIN}, fitted_on,
                    len(errors_m), checkpoint_sha256,
-                   float(confidence.min()) if len(confidence) else 1.0)
+                   float(confidence.min()) if len(confidence) else 1.0,
+                   float(confidence[missed].max()) if missed.any() else 0.0)
 
     def probability(self, confidence: np.ndarray, within_m: float) -> np.ndarray:
         """Calibrated P(error < ``within_m``), one of :data:`WITHIN`."""
@@ -125,7 +137,7 @@ class Calibration:
         """The fixes the rule calls confident (module notes)."""
         confidence = np.asarray(confidence, np.float64)
         return ((self.probability(confidence, CONFIDENT_WITHIN_M) >= CONFIDENT_P)
-                & (confidence >= self.support))
+                & (confidence >= self.support) & (confidence > self.miss_ceiling))
 
     def columns(self, confidence: np.ndarray) -> dict[str, np.ndarray]:
         """``calibrated_p5m``, ``calibrated_p20m`` and ``confident`` of these confidences."""
@@ -142,6 +154,7 @@ class Calibration:
             "rule": CONFIDENT_RULE,
             "method": "Platt scaling of the logit of the retrieval confidence",
             "fitted_on": self.fitted_on, "fitted_views": self.views, "support": self.support,
+            "miss_ceiling": self.miss_ceiling,
             "curves": {f"within_{m:g}m": asdict(c) for m, c in self.curves.items()},
             "views": len(errors_m),
             "confident_share": float(confident.mean()) if len(confident) else None,
@@ -159,7 +172,8 @@ class Calibration:
         return {"kind": _KIND, "rule": CONFIDENT_RULE,
                 "curves": {f"within_{m:g}m": asdict(c) for m, c in self.curves.items()},
                 "fitted_on": self.fitted_on, "fitted_views": self.views,
-                "checkpoint_sha256": self.checkpoint_sha256, "support": self.support}
+                "checkpoint_sha256": self.checkpoint_sha256, "support": self.support,
+                "miss_ceiling": self.miss_ceiling}
 
     @classmethod
     def from_dict(cls, values: object, source: str | os.PathLike) -> Calibration:
@@ -180,11 +194,17 @@ class Calibration:
         if sha is not None and not (isinstance(sha, str) and len(sha) == 64):
             raise InputError(source, "calibration: checkpoint_sha256 must be 64 hex digits")
         views, support = values.get("fitted_views"), values.get("support", 0.0)
-        if not (isinstance(support, (int, float)) and not isinstance(support, bool)
-                and 0.0 <= support <= 1.0):
-            raise InputError(source, "calibration: support must be a confidence from 0 to 1")
+        if "miss_ceiling" not in values:
+            raise InputError(source, "calibration: no miss_ceiling (written by an older g2cl, "
+                                     "whose rule called more fixes confident); fit it again with "
+                                     "g2cl evaluate")
+        for name, value in (("support", support), ("miss_ceiling", values["miss_ceiling"])):
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                    and 0.0 <= value <= 1.0):
+                raise InputError(source, f"calibration: {name} must be a confidence from 0 to 1")
         return cls(curves, str(values.get("fitted_on", "")),
-                   views if isinstance(views, int) else 0, sha, float(support))
+                   views if isinstance(views, int) else 0, sha, float(support),
+                   float(values["miss_ceiling"]))
 
     def check_model(self, checkpoint_sha256: str | None, source: str | os.PathLike) -> None:
         """Refuse a calibration fitted for another model's confidences."""
@@ -194,6 +214,31 @@ class Calibration:
                                      f"{self.checkpoint_sha256[:12]}..., not for this model "
                                      f"({checkpoint_sha256[:12]}...); calibrate it with g2cl "
                                      "evaluate")
+
+
+def cross_validate(confidence: np.ndarray, errors_m: np.ndarray, *, folds: int = 5,
+                   repeats: int = 20, seed: int = 0) -> dict:
+    """How the rule would have fared on views it was not fitted on, from the fitted views alone:
+    ``repeats`` random ``folds``-fold splits, each fold's views judged by a calibration fitted on
+    the others. The shares of confident fixes and of them 20 m or more off, with the rule and
+    with the curve alone (no ``miss_ceiling``), pooled over every fold and repeat."""
+    confidence, errors_m = np.asarray(confidence, np.float64), np.asarray(errors_m, np.float64)
+    missed = ~(errors_m < CONFIDENT_WITHIN_M)
+    counts = {"rule": [0, 0], "curve_alone": [0, 0]}
+    rng = np.random.default_rng(seed)
+    for _ in range(repeats if len(confidence) >= folds else 0):
+        fold = rng.permutation(len(confidence)) % folds
+        for f in range(folds):
+            fitted = Calibration.fit(confidence[fold != f], errors_m[fold != f], "fold")
+            held = fold == f
+            for name, rule in (("rule", fitted), ("curve_alone", replace(fitted, miss_ceiling=0.0))):
+                sure = rule.confident(confidence[held])
+                counts[name][0] += int(sure.sum())
+                counts[name][1] += int((sure & missed[held]).sum())
+    judged = max(repeats * len(confidence), 1)
+    return {"folds": folds, "repeats": repeats, "seed": seed, **{
+        name: {"confident_share": sure / judged, "confident_beyond_20m_share": (
+            wrong / sure if sure else None)} for name, (sure, wrong) in counts.items()}}
 
 
 def write_calibration(calibration: Calibration, path: str | os.PathLike) -> None:

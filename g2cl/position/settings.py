@@ -63,12 +63,13 @@ class RegisterConfig:
     - ``min_peak_ratio`` 1.2, ``min_map_share`` 0.5: the dense matcher's gates
       (:mod:`g2cl.position.dense`), chosen on naip-xt's *training* views, tested on its test
       views (``benchmarks/bench_register.py``).
-    - ``min_score`` 0.22: the dense matcher's lowest correlation peak. First 0.2, set with the
-      other gates on the training views, where no fix was wrong. On naip-xt's *buffer* views
-      (neither trained on nor tested; 536 views, the row-8 model, k = 5, on the map) 0.2 let
-      3 fixes 84-3441 m off through, all with a peak of 0.201-0.216; 0.22 is the lowest
-      two-decimal value that passes none beyond 50 m there, at 72.4 % registered against
-      73.3 %.
+    - ``min_score`` 0.24: the dense matcher's lowest correlation peak: the lowest two-decimal
+      value under which no registered fix of naip-xt's non-test views is 50 m or more off
+      (``python -m benchmarks.bench_dense_gate``: its train and buffer views and two more per
+      location and altitude simulated there, 3344 views, the row-8 model, k = 5, on the map).
+      First 0.2, set with the other gates on the training views; then 0.22 by the same rule on
+      the buffer views alone (2026-12-25), where 0.2 let 3 fixes 84-3441 m off through; the
+      larger set still had one at 0.23 (1030 m off, peak 0.233).
     """
 
     matcher: str = setting("sift", "How views are matched: SIFT, dense oriented gradients (needs "
@@ -97,7 +98,7 @@ class RegisterConfig:
     merge_windows: bool = setting(True, "SIFT: neighbouring candidates read and matched as one "
                                   "map window where that is no larger than theirs together.",
                                   option=False)
-    min_score: float = setting(0.22, "Dense: lowest correlation peak.", low=0, high=1,
+    min_score: float = setting(0.24, "Dense: lowest correlation peak.", low=0, high=1,
                                option=False)
     min_peak_ratio: float = setting(1.2, "Dense: lowest ratio of the peak to the next.", low=1,
                                     option=False)

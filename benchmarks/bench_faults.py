@@ -270,7 +270,7 @@ def bench_calibration(names=("banepa-xp", "zanzibar-xp", "naip-xt")) -> list[str
                      f"{block['within_5m']['ece']:.3f} | {block['within_20m']['ece']:.3f} | "
                      f"{block['confident_share']:.1%} | {block['confident_beyond_20m']} "
                      f"({_share(share)}) | " + " | ".join(
-                         f"{folds[k]['confident_share']:.1%}, {_share(folds[k]['confident_beyond_20m_share'])}"
+                         f"{_share(folds[k]['confident_share'])}, {_share(folds[k]['confident_beyond_20m_share'])}"
                          for k in ("rule", "curve_alone")) + " |")
     return lines + ["", f"Rule: {block['rule']}. Cross-validation: {folds['repeats']} random "
                     f"{folds['folds']}-fold splits of the fitted views, each fold judged by a "

@@ -235,6 +235,9 @@ def test_no_fix_is_confident_at_or_below_a_fitted_miss_and_the_cross_validation_
         by_hand += sum(int((confidence[fold == f] >= confidence[fold != f].min()).sum()) for f in range(5))
     assert clean["rule"]["confident_share"] == pytest.approx(by_hand / (3 * 401))
     assert 1 - 3 / 401 <= clean["rule"]["confident_share"] < 1
+    few = cross_validate(confidence[:4], np.full(4, 2.0))  # fewer views than folds: not run
+    assert few["rule"] == few["curve_alone"] == {"confident_share": None,
+                                                 "confident_beyond_20m_share": None}
     # With the one miss, the curve alone lets fixes beyond the ceiling through; the rule never
     # calls the miss itself confident unless its fold's ceiling is lower (it is the only miss,
     # so once held out, its fold has none): it is then counted, and counted the same by both.

@@ -63,9 +63,9 @@ def bridge_fixes(time_s: np.ndarray, fixes: np.ndarray, used: np.ndarray, *,
         gap = time_s[b] - time_s[a]
         if b - a < 2 or gap > bridge_s:
             continue
-        if not reachable(fixes[a], fixes[b], gap, max_speed_m_s):
-            continue
         apart = float(haversine_m(fixes[a, 0], fixes[a, 1], fixes[b, 0], fixes[b, 1]))
+        if apart > max_speed_m_s * gap:  # reachable(), its distance kept for the lens
+            continue
         ends = unit_vectors(fixes[[a, b], 0], fixes[[a, b], 1])
         for t in range(a + 1, b):
             share = (time_s[t] - time_s[a]) / gap

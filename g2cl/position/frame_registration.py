@@ -156,15 +156,16 @@ def carry_positions(search_map: SearchMap, tiles: TileCache, sequence: Sequence,
             apart = haversine_m(lons[inside], lats[inside], fixes[a, 0], fixes[a, 1])
             chosen = inside[np.argsort(apart, kind="stable")][: tiles.config.k]
             ranked[i, : len(chosen)] = chosen
-        some = rows[(ranked >= 0).any(axis=1)]
-        if not len(some):
-            continue
+        has = (ranked >= 0).any(axis=1)
+        some = rows[has]
+        if not len(some):  # no frame registers: the next round would find no new anchor
+            return
         subset_priors = dataclasses.replace(priors, mean_deg=priors.mean_deg[some],
                                             sigma_deg=priors.sigma_deg[some])
         new_fixes, table = register_sequence(
             subset(sequence, some, np.asarray(sequence.heading_deg, np.float64)[some]), search_map,
             tiles, features[some], bias[some], subset_priors, sigma_m=sigma_m, device=device,
-            ranked=ranked[(ranked >= 0).any(axis=1)])
+            ranked=ranked[has])
         won = table["registered"].to_numpy(bool)
         table.index = registration.index[some]
         table = table[won]

@@ -68,8 +68,8 @@ class RegisterConfig:
       (``python -m benchmarks.bench_dense_gate``: its train and buffer views and two more per
       location and altitude simulated there, 3344 views, the row-8 model, k = 5, on the map).
       First 0.2, set with the other gates on the training views; then 0.22 by the same rule on
-      the buffer views alone (2026-12-25), where 0.2 let 3 fixes 84-3441 m off through; the
-      larger set still had one at 0.23 (1030 m off, peak 0.233).
+      the buffer views alone (2026-12-25), where 0.2 let 3 fixes 84-3441 m off through; on the
+      larger set 0.22 and 0.23 still let one through.
     """
 
     matcher: str = setting("sift", "How views are matched: SIFT, dense oriented gradients (needs "

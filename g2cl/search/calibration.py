@@ -235,10 +235,11 @@ def cross_validate(confidence: np.ndarray, errors_m: np.ndarray, *, folds: int =
                 sure = rule.confident(confidence[held])
                 counts[name][0] += int(sure.sum())
                 counts[name][1] += int((sure & missed[held]).sum())
-    judged = max(repeats * len(confidence), 1)
-    return {"folds": folds, "repeats": repeats, "seed": seed, **{
-        name: {"confident_share": sure / judged, "confident_beyond_20m_share": (
-            wrong / sure if sure else None)} for name, (sure, wrong) in counts.items()}}
+    judged = repeats * len(confidence) if len(confidence) >= folds else 0
+    return {"folds": folds, "repeats": repeats, "seed": seed, **{  # None: too few views to fold
+        name: {"confident_share": sure / judged if judged else None,
+               "confident_beyond_20m_share": wrong / sure if sure else None}
+        for name, (sure, wrong) in counts.items()}}
 
 
 def write_calibration(calibration: Calibration, path: str | os.PathLike) -> None:

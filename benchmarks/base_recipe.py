@@ -7,11 +7,21 @@ made by :func:`benchmarks.ablation.prepare_region`); the regions are merged into
 ``geotiles merge``, so that each keeps its neighbour sets and the geographic loss never crosses
 regions.
 
-The recipe was fixed before any zero-shot figure was measured and not tuned on them: the
-ablation's row 8 (L_P + L_GS + L_GU + L_GC, alpha 3, the sensor-gap randomisation on the
-satellite side) at its budget (batch 64, lr 3e-4, 96 px), with twice its epochs, since the
-merged data has about four times the locations of one region. It is therefore not chosen on
-the held-out figures it reports; no other recipe was tried.
+The recipe: the ablation's row 8 (L_P + L_GS + L_GU + L_GC, alpha 3) at its budget (batch 64,
+lr 3e-4, 96 px) for 24 epochs, with the sensor-gap randomisation on both sides at 1.5 times its
+reach on 80 % of the images, half of those with a second gap over part of the image and half
+with another sensor's colour (``BASE_APPEARANCE``). Chosen on one leave-one-region-out
+validation, naip-xt left out (the one development region whose map is real imagery of other
+years), among seven variants, each trained once (seed 0) on the other four regions:
+
+- row 8 for 12 epochs, the randomisation as the ablation has it (satellite side, strength 1,
+  half the tiles): R@1 41.9 (the recipe shipped before, fixed before any zero-shot figure);
+- the randomisation at 1.5 on 80 %: with a second gap on half of those 49.5, with colour too
+  49.9, on both sides 49.7, on both sides with colour 50.5; with per-view batch norm 27.4;
+- on both sides with colour, 24 epochs: 58.9, kept.
+
+The other regions' zero-shot figures were measured once, after the choice; none is a test
+figure in the strict sense except on the held-out regions, which are not used here.
 """
 
 from __future__ import annotations
@@ -27,7 +37,11 @@ from .tracking import WORK
 # orthophotos, NAIP across years, and the two MassGIS aerials (8- and 16-bit samples).
 DEVELOPMENT = ("banepa-xp", "naip-xt", "zanzibar-xp", "massgis-xp", "massgis16-xp")
 BASE_ROW = ROW_BY_NAME["8"]
-BASE_BUDGET = {**ABLATION_BUDGET, "epochs": 12}
+# The randomisation of the pipeline's coarse-map budget (g2cl.pipeline.fitting), on both sides
+# and with another sensor's colour on half the randomised images.
+BASE_APPEARANCE = dict(appearance="both", appearance_strength=1.5, appearance_probability=0.8,
+                       appearance_mix=0.5, appearance_colour=0.5)
+BASE_BUDGET = {**ABLATION_BUDGET, "epochs": 24, **BASE_APPEARANCE}
 BASE_WORK = WORK / "base"
 
 

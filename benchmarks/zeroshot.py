@@ -6,7 +6,7 @@
 For each development region R (``benchmarks/base_recipe.py``), on R's own test queries:
 
 - **own**: the region's own model, the ablation's row 8 at its budget (6 epochs), trained on R;
-- **own, 12 epochs**: the same with the base recipe's 12 epochs: the base recipe on R alone;
+- **own, 12 epochs**: the same with 12 epochs (the base recipe has 24, and more randomisation);
 - **base without R**: the base recipe trained on every other development region, never on R;
 - **from base**: that base model fine-tuned on R with a third of the own model's epochs
   (``g2cl train --weights``), timed beside the own model's training in the same run;
@@ -33,13 +33,14 @@ from g2cl.model.base import BASE_MODEL
 from geotiles.outputs import write_text_atomic
 
 from .ablation import ABLATION_BUDGET, ROW_BY_NAME, run_config, run_one
-from .base_recipe import BASE_BUDGET, BASE_WORK, DEVELOPMENT, base_run, region_datasets
+from .base_recipe import BASE_WORK, DEVELOPMENT, base_run, region_datasets
 from .measure import machine
 from .regions import REGIONS
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 ZEROSHOT_WORK = BASE_WORK.parent / "zeroshot"
+OWN_LONG_EPOCHS = 12
 MODELS = ("own", "own, 12 epochs", "base without it", "from base", "shipped base")
 
 
@@ -52,11 +53,10 @@ def own_budget(name: str) -> dict:
 
 
 def fine_tune_budget(name: str) -> dict:
-    """A third of the own model's epochs (rounded up), at the base model's image size (the
-    network it starts from saw that size), with a short warm-up."""
+    """A third of the own model's epochs (rounded up), with a short warm-up, at the region's own
+    image size: what ``train_region.py --from-base`` does (g2cl.pipeline.region.from_base)."""
     budget = own_budget(name)
-    return {**budget, "epochs": math.ceil(budget["epochs"] / 3), "warmup_epochs": 0.5,
-            "image_size": BASE_BUDGET["image_size"]}
+    return {**budget, "epochs": math.ceil(budget["epochs"] / 3), "warmup_epochs": 0.5}
 
 
 def _row(name: str, model: str, result: dict) -> dict:
@@ -76,7 +76,7 @@ def measure_region(name: str, seed: int, device: str, progress: bool) -> list[di
                                                  cache, device), progress)
     log(f"{name}: own model R@1 {own['metrics']['recall@1']:.3f} ({own['train_seconds']} s)")
     longer = run_one(data, work / "own-12", run_config(
-        data, ROW_BY_NAME["8"], seed, {**own_budget(name), "epochs": BASE_BUDGET["epochs"]},
+        data, ROW_BY_NAME["8"], seed, {**own_budget(name), "epochs": OWN_LONG_EPOCHS},
         cache, device), progress)
     others = tuple(region for region in DEVELOPMENT if region != name)
     base = base_run(others, work / "base", seed, device, progress)
@@ -153,7 +153,7 @@ def write_table(rows: list[dict], seed: int, peak: float) -> Path:
              f"`python -m benchmarks.zeroshot` (seed {seed}); {machine().header()}.", "",
              "Every row of a region is measured on that region's test queries. *own*: the "
              "ablation's row 8 trained on the region at its budget (6 epochs); *own, 12 epochs*: "
-             "the same with the base recipe's epochs; *base without it*: the base recipe "
+             "the same with 12 epochs; *base without it*: the base recipe "
              "(benchmarks/base_recipe.py) trained on every other development region; *from "
              "base*: that base model fine-tuned on the region with a third of the own model's "
              "epochs; *shipped base*: the shipped model, trained on every region's training split, "

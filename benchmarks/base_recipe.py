@@ -20,8 +20,10 @@ years), among seven variants, each trained once (seed 0) on the other four regio
   49.9, on both sides 49.7, on both sides with colour 50.5; with per-view batch norm 27.4;
 - on both sides with colour, 24 epochs: 58.9, kept.
 
-The other regions' zero-shot figures were measured once, after the choice; none is a test
-figure in the strict sense except on the held-out regions, which are not used here.
+The first and the last are ``benchmarks.zeroshot``'s naip-xt row under each recipe; the five
+between came from a one-off script (this recipe's machinery, other settings), not kept. The
+other regions' zero-shot figures were measured once, after the choice; the held-out regions
+are not used here.
 """
 
 from __future__ import annotations

@@ -6,9 +6,10 @@ for the north-up row-8 model and for the heading-doubt recipe trained for ``--he
 - The models: the region's row-8 model (``benchmarks/tracking.region_model``, views trained
   within 5 deg of north-up); the same recipe with every UAV view turned by up to +-45 deg
   (``heading_doubt_deg``: the error of the nearest of ``--heading unknown``'s four bearings)
-  and a longer schedule (:data:`DOUBT`); and the north-up recipe at that schedule
-  (:data:`LONG`), to tell the schedule's share from the turns'. All trained here and cached
-  under ``benchmarks/_work/track/REGION``.
+  and a longer schedule (:data:`DOUBT`), each view turned from the ground around it (and, to
+  show what that is worth, :data:`REFLECTED`, turned with reflected borders); and the
+  north-up recipe at that schedule (:data:`LONG`), to tell the schedule's share from the
+  turns'. All trained here and cached under ``benchmarks/_work/track/REGION``.
 - Each model embeds the map once; then the views of the buffer split (the recipe was chosen
   on these: never trained on, not the test split) and of the test split are localised under
   four priors: the true heading (k = 1), the true heading and its flip (k = 2),
@@ -38,8 +39,12 @@ from .tracking import RESULTS, WORK, log, region_model
 # Chosen on banepa-xp's buffer views (Recall@1 under --heading unknown, k = 4) among: row 8's
 # own 6 epochs with both sides' small turn raised to 45 deg (p 0.5); that turn on every image,
 # 18 epochs; heading_doubt_deg 45 at 18, 30, 60 and 90 epochs (90 on 2026-12-25: buffer
-# 0.773 at k = 4, 0.891 with the true heading, against 60's 0.781 and 0.906; not kept).
-DOUBT = {"heading_doubt_deg": 45.0, "epochs": 60}
+# 0.773 at k = 4, 0.891 with the true heading, against 60's 0.781 and 0.906; not kept). Then
+# the turn made from the ground around each view instead of reflected borders
+# (heading_doubt_ground, g2cl.train.ground): buffer 0.793 at k = 4 and 0.938 with the true
+# heading against 0.781 and 0.906; kept. The reflected turn stays in the table (REFLECTED).
+DOUBT = {"heading_doubt_deg": 45.0, "epochs": 60, "heading_doubt_ground": True}
+REFLECTED = {**DOUBT, "heading_doubt_ground": False}
 # The north-up recipe at the same schedule: what the longer training alone gives.
 LONG = {"epochs": DOUBT["epochs"]}
 PRIORS = ("true heading, k = 1", "true heading and its flip, k = 2", "--heading unknown, k = 4",
@@ -176,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     results = {"row 8 (north-up)": measure_model(north_up, data),
                f"row 8, {LONG['epochs']} epochs (north-up)":
                    measure_model(recipe_model(args.region, LONG), data),
+               "heading doubt, reflected borders":
+                   measure_model(recipe_model(args.region, REFLECTED), data),
                "heading doubt": measure_model(doubt, data)}
     known = results["row 8 (north-up)"]["splits"]["test"][PRIORS[0]][0]
     long_known = results[f"row 8, {LONG['epochs']} epochs (north-up)"]["splits"]["test"][

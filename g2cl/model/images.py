@@ -61,6 +61,22 @@ def north_up(image: Image.Image, heading_deg: float) -> Image.Image:
     return turned.crop((round(cx - side / 2), round(cy - side / 2), round(cx + side / 2), round(cy + side / 2)))
 
 
+def ground_square(path: str | os.PathLike, size: int, heading_deg: float, *,
+                  checked: bool = False) -> np.ndarray:
+    """(size, size, 3) uint8: the view turned north-up by ``heading_deg`` and cut to the central
+    square of its short side, not to :func:`north_up`'s square of side / sqrt 2. Corners may lie
+    outside the frame, but the inscribed disc is ground, so that square turned by any angle and
+    cut to side / sqrt 2 (g2cl.train.ground) is a view the camera could have taken: the turn a
+    heading error makes, with no corner made up."""
+    with _opened(path, checked) as image:
+        decoded = _decoded(image, size, turning=True)
+    side = min(decoded.size)
+    turned = decoded.rotate(-heading_deg, resample=RESAMPLE, expand=False)
+    cx, cy = decoded.size[0] / 2, decoded.size[1] / 2
+    box = (round(cx - side / 2), round(cy - side / 2), round(cx + side / 2), round(cy + side / 2))
+    return np.array(turned.crop(box).resize((size, size), RESAMPLE), dtype=np.uint8)
+
+
 def check_image_files(paths: Iterable[str | os.PathLike]) -> None:
     """Refuse the first of ``paths`` that is a device, FIFO or socket (or a link to one), before
     anything opens it: opening a FIFO waits for a writer forever (in a decoding thread, past

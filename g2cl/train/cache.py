@@ -14,11 +14,11 @@ import numpy as np
 from geotiles.errors import InputError
 from geotiles.outputs import free_disk_bytes, process_alive, record
 
-from ..model.images import _headings, check_image_files, load_resized
+from ..model.images import _headings, check_image_files, ground_square, load_resized
 
 
 def cache_file(cache_dir: str | os.PathLike, paths: Sequence[Path], size: int,
-               headings: Sequence[float] | None = None) -> Path:
+               headings: Sequence[float] | None = None, ground: bool = False) -> Path:
     """Where the cache of these images at this size lives; the name changes with any file's
     path, size, modification time or north-up turn, so a stale cache is never read. A device,
     FIFO or socket among them is refused here, before a decoding thread would block on it."""
@@ -31,7 +31,8 @@ def cache_file(cache_dir: str | os.PathLike, paths: Sequence[Path], size: int,
         if not S_ISREG(stat.st_mode):
             check_image_files([path])  # one stat more, for what is not a regular file only
         digest.update(f"{path}\0{stat.st_size}\0{stat.st_mtime_ns}\0{heading!r}\n".encode())
-    return Path(cache_dir) / f"images-{size}px-{digest.hexdigest()[:16]}.npy"
+    kind = "ground" if ground else "images"
+    return Path(cache_dir) / f"{kind}-{size}px-{digest.hexdigest()[:16]}.npy"
 
 
 def _remove_orphans(target: Path) -> None:
@@ -44,8 +45,9 @@ def _remove_orphans(target: Path) -> None:
 
 def build_image_cache(paths: Sequence[Path], size: int, cache_dir: str | os.PathLike, *,
                       headings: Sequence[float] | None = None, workers: int = 2,
-                      progress: bool = False) -> np.ndarray:
-    """uint8 (N, size, size, 3) memmap of the resized images, decoded once and then reused.
+                      progress: bool = False, ground: bool = False) -> np.ndarray:
+    """uint8 (N, size, size, 3) memmap of the resized images, decoded once and then reused;
+    ``ground``: each view's :func:`g2cl.model.images.ground_square` at its (finite) heading.
 
     Written under a temporary name and renamed when complete, so an interrupted build leaves
     nothing that a later run could take for a cache.
@@ -53,7 +55,8 @@ def build_image_cache(paths: Sequence[Path], size: int, cache_dir: str | os.Path
     from tqdm import tqdm
 
     headings = _headings(headings, len(paths))
-    target = cache_file(cache_dir, paths, size, headings)
+    target = cache_file(cache_dir, paths, size, headings, ground)
+    load = ground_square if ground else load_resized
     if target.is_file():
         return np.load(target, mmap_mode="r")
     needed = len(paths) * size * size * 3
@@ -69,7 +72,7 @@ def build_image_cache(paths: Sequence[Path], size: int, cache_dir: str | os.Path
         array = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8,
                                           shape=(len(paths), size, size, 3))
         with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-            decoded = pool.map(lambda row: load_resized(paths[row], size, headings[row], checked=True),
+            decoded = pool.map(lambda row: load(paths[row], size, headings[row], checked=True),
                                range(len(paths)))
             for row, pixels in enumerate(tqdm(decoded, total=len(paths), disable=not progress,
                                               desc="decode", leave=False)):

@@ -129,6 +129,9 @@ class TrainConfig:
     heading_doubt_deg: float = settings.setting(0.0, "Turn every UAV view by a uniform draw in "
                                        "+-this before the rest (0: off).", unit="deg", low=0,
                                        high=180)
+    # Turned from the ground around the view (g2cl.train.ground), not with reflected borders.
+    heading_doubt_ground: bool = settings.setting(True, "Make the heading-doubt turn from the "
+                                         "ground around each view (false: reflect its borders).")
     augment_scale: float = settings.setting(0.06, "Largest scale change of one side, a share.", low=0,
                                    high=0.5)
     # Sensor-gap randomisation (geotiles.sensor_gap.SensorGapRanges at this strength: per-channel

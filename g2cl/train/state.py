@@ -12,6 +12,7 @@ from ..model.encoder import Encoder
 from .config import (
     TrainConfig,
 )
+from .ground import GroundViews
 from .pairs import PairTables
 from .processes import Ranks
 
@@ -51,6 +52,7 @@ class Trainer:
     local_pairs: slice  # this rank's share of a global batch
     validating: bool  # the run validates (the index has 'val' queries and val_every > 0)
     columns: list[str]
+    ground: GroundViews | None = None  # heading_doubt_ground's views (g2cl.train.ground)
 
 
 @dataclass

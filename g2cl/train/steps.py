@@ -55,6 +55,10 @@ def _batch_images(trainer: Trainer, view_ids: np.ndarray, pair_draws: torch.Tens
     config, device = trainer.config, trainer.ranks.device
     local = trainer.local_pairs
     pixels = np.asarray(trainer.cache[view_ids[local]])
+    doubt = None if doubt is None else doubt[local]
+    if doubt is not None and trainer.ground is not None:
+        pixels, doubt = trainer.ground.turned(view_ids[local], pixels, doubt,
+                                              config.heading_doubt_deg)
     if appearance_seeds is not None:
         pixels = randomise_appearance(pixels, appearance_seeds[local],
                                       probability=config.appearance_probability,
@@ -70,7 +74,7 @@ def _batch_images(trainer: Trainer, view_ids: np.ndarray, pair_draws: torch.Tens
                         probability=config.augment_probability, jitter=config.jitter,
                         shift=config.augment_shift, turn_deg=config.augment_turn_deg,
                         scale=config.augment_scale,
-                        doubt=None if doubt is None else (doubt[local], config.heading_doubt_deg))
+                        doubt=None if doubt is None else (doubt, config.heading_doubt_deg))
     return normalise(augmented, trainer.encoder.mean, trainer.encoder.std)
 
 

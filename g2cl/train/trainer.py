@@ -56,6 +56,7 @@ from .config import (
     save_config,
     uses_neighbours,
 )
+from .ground import GroundViews, ground_views
 from .history import metric_columns, read_metrics, write_metrics
 from .pairs import pair_tables
 from .processes import Ranks, seed_everything, start_processes
@@ -172,8 +173,8 @@ def _prepare(config: TrainConfig, out: Path, ranks: Ranks, *, resume, progress, 
     with stage(f"building the encoder ({config.backbone}, weights {weights})", log):
         encoder = encoder_from_config(config, weights="random" if resume else None).to(device)
     claim()
-    cache = _image_cache(config, tables, config.image_size or encoder.input_size, out, ranks,
-                         resume=resume, progress=progress, log=log)
+    cache, ground = _image_cache(config, tables, config.image_size or encoder.input_size, out,
+                                 ranks, resume=resume, progress=progress, log=log)
     loss_neighbours = None
     if uses_neighbours(config):
         loss_neighbours = (torch.from_numpy(neighbour_index).to(device),
@@ -196,13 +197,16 @@ def _prepare(config: TrainConfig, out: Path, ranks: Ranks, *, resume, progress, 
     validating = tables.has_validation and config.val_every > 0
     return Trainer(config, out, ranks, tables, cache, neighbour_index, loss_neighbours, encoder,
                    model, optimizer, scheduler, scaler, amp_dtype, locations_per_batch,
-                   local_pairs, validating, metric_columns(config, validating))
+                   local_pairs, validating, metric_columns(config, validating), ground)
 
 
 def _image_cache(config: TrainConfig, tables, image_size: int, out: Path, ranks: Ranks, *,
-                 resume: bool, progress: bool, log) -> np.ndarray:
+                 resume: bool, progress: bool, log) -> tuple[np.ndarray, GroundViews | None]:
     """Rank 0 writes the run's config and decodes the images into the cache (unless a cache of
-    them is there), then the other ranks read it."""
+    them is there), then the other ranks read it; with the heading-doubt turn made from the
+    ground, its views' ground squares too (g2cl.train.ground)."""
+    wants_ground = config.heading_doubt_deg > 0 and config.heading_doubt_ground
+    ground = None
     cache_dir = Path(config.cache_dir) if config.cache_dir else out / "cache"
     if ranks.is_main:
         if not resume:
@@ -214,11 +218,17 @@ def _image_cache(config: TrainConfig, tables, image_size: int, out: Path, ranks:
             cache = build_image_cache(tables.images, image_size, cache_dir,
                                       headings=tables.headings, workers=config.workers,
                                       progress=progress)
+        if wants_ground:
+            with stage("the heading-doubt views' ground squares", log):
+                ground = ground_views(tables, image_size, cache_dir, workers=config.workers,
+                                      progress=progress)
     ranks.barrier()
     if not ranks.is_main:
         cache = build_image_cache(tables.images, image_size, cache_dir, headings=tables.headings,
                                   workers=config.workers)
-    return cache
+        if wants_ground:
+            ground = ground_views(tables, image_size, cache_dir, workers=config.workers)
+    return cache, ground
 
 
 def _start(trainer: Trainer, checkpoint: dict | None, progress: bool, log) -> Progress:

@@ -120,6 +120,14 @@ def _settings(config: TrainConfig) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
+def same_settings(stored: dict, expected: dict) -> bool:
+    """Whether a stored run's settings are ``expected``; a setting that TrainConfig gained
+    after the run was stored counts as its default there (a new setting's default is the
+    behaviour from before it), so adding one does not throw every finished run away."""
+    defaults = _settings(TrainConfig())
+    return all(stored.get(key, defaults.get(key)) == value for key, value in expected.items())
+
+
 def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
             also_on: Path | None = None) -> dict:
     """Train and evaluate one (row, seed) into ``out``; skipped when already finished alike.
@@ -136,7 +144,7 @@ def run_one(data: Path, out: Path, config: TrainConfig, progress: bool,
     done_file = out / "result.json"
     if done_file.is_file():
         result = json.loads(done_file.read_text())
-        if result["config"] == settings:
+        if same_settings(result["config"], settings):
             return result
     if out.exists():
         shutil.rmtree(out)  # unfinished or other settings: start clean, never mix
@@ -198,7 +206,7 @@ def result_frame(work: Path, region: Region, rows: list[Row], seeds: list[int], 
                 continue
             result = json.loads(path.read_text())
             expected = run_config(data, row, seed, budget, work / region.name / "cache", device)
-            if result["config"] != _settings(expected):
+            if not same_settings(result["config"], _settings(expected)):
                 continue
             records.append(_record(row, seed, result["metrics"], result))
             if "metrics_also" in result:

@@ -8,8 +8,9 @@ For each development region R (``benchmarks/base_recipe.py``), on R's own test q
 - **own**: the region's own model, the ablation's row 8 at its budget (6 epochs), trained on R;
 - **own, 12 epochs**: the same with 12 epochs (the base recipe has 24, and more randomisation);
 - **base without R**: the base recipe trained on every other development region, never on R;
-- **from base**: that base model fine-tuned on R with a third of the own model's epochs
-  (``g2cl train --weights``), timed beside the own model's training in the same run;
+- **from base**: that base model fine-tuned on R with a third of the longer own model's
+  epochs (4), its stem and first 2 stages kept (``g2cl train --weights``, ``frozen_stages``),
+  timed beside the own models' training;
 - **shipped base**: the shipped base model (g2cl/model/base), trained on every development
   region's training split, R's included: not zero-shot, the figure a user of it gets on R.
 
@@ -53,10 +54,13 @@ def own_budget(name: str) -> dict:
 
 
 def fine_tune_budget(name: str) -> dict:
-    """A third of the own model's epochs (rounded up), with a short warm-up, at the region's own
-    image size: what ``train_region.py --from-base`` does (g2cl.pipeline.region.from_base)."""
-    budget = own_budget(name)
-    return {**budget, "epochs": math.ceil(budget["epochs"] / 3), "warmup_epochs": 0.5}
+    """A third of the longer own model's epochs (rounded up), with a short warm-up, the stem and
+    first stages kept, at the region's own image size: what ``train_region.py --from-base``
+    does with a region's epochs (g2cl.pipeline.region.from_base)."""
+    from g2cl.pipeline.region import FROM_BASE_FROZEN_STAGES
+
+    return {**own_budget(name), "epochs": math.ceil(OWN_LONG_EPOCHS / 3), "warmup_epochs": 0.5,
+            "frozen_stages": FROM_BASE_FROZEN_STAGES}
 
 
 def _row(name: str, model: str, result: dict) -> dict:
@@ -155,9 +159,10 @@ def write_table(rows: list[dict], seed: int, peak: float) -> Path:
              "ablation's row 8 trained on the region at its budget (6 epochs); *own, 12 epochs*: "
              "the same with 12 epochs; *base without it*: the base recipe "
              "(benchmarks/base_recipe.py) trained on every other development region; *from "
-             "base*: that base model fine-tuned on the region with a third of the own model's "
-             "epochs; *shipped base*: the shipped model, trained on every region's training split, "
-             "this one's included (not zero-shot). Training seconds are on this machine's 2 CPU "
+             "base*: that base model fine-tuned on the region with a third of the longer own "
+             "model's epochs (4), its stem and first 2 stages kept; *shipped base*: the shipped "
+             "model, trained on every region's training split, this one's included (not "
+             "zero-shot). Training seconds are on this machine's 2 CPU "
              f"cores (kept from the run that trained them); this run's peak resident memory was {peak:.0f} "
              "MiB (a training kept from an earlier run adds nothing to it).", "",
              "| region | model | R@1 | R@5 | SDM@1 | median m | train s | R@1 minus the better own |",

@@ -155,7 +155,7 @@ def test_from_base_fine_tunes_the_base_models_network_for_a_third_of_the_epochs(
 
     config = from_base(tiny_config(dataset, epochs=7, batch_norm="per-view", warmup_epochs=2.0))
     assert (config.weights, config.epochs, config.warmup_epochs) == ("base", 3, 0.5)
-    assert (config.backbone, config.batch_norm) == ("mobilenet_v2", "shared")
+    assert (config.backbone, config.batch_norm, config.frozen_stages) == ("mobilenet_v2", "shared", 2)
     started = encoder_from_config(config)
     shipped, _ = load_model(BASE_MODEL)
     for name, tensor in shipped.state_dict().items():

@@ -117,17 +117,24 @@ def training_config(preset: Preset, data: Path, epochs: int, batch_size: int, de
                        device=device, cache_dir=str(cache))
 
 
+# The base model's stem and first stages kept when fine-tuning from it: chosen on naip-xt's
+# buffer views (benchmarks/zeroshot.py's fine-tuning, 4 epochs: Recall@1 67.5 with none frozen,
+# 68.3 with 2, 67.4 with 3, 62.1 with 4), in two thirds of the time of none.
+FROM_BASE_FROZEN_STAGES = 2
+
+
 def from_base(config: TrainConfig) -> TrainConfig:
     """A training config made to fine-tune the shipped base model: its weights and batch-norm
     mode (the network it starts from), a third of the epochs (rounded up), half an epoch of
-    warm-up."""
+    warm-up, its stem and first :data:`FROM_BASE_FROZEN_STAGES` stages kept."""
     from ..model.base import base_model
     from ..model.checkpoint import load_model
 
     _, card = load_model(base_model())
     return replace(config, weights="base", batch_norm=card.batch_norm, photometric=card.photometric,
                    backbone=card.backbone, epochs=max(1, -(-config.epochs // 3)),
-                   warmup_epochs=min(config.warmup_epochs, 0.5))
+                   warmup_epochs=min(config.warmup_epochs, 0.5),
+                   frozen_stages=FROM_BASE_FROZEN_STAGES)
 
 
 def run_region(job: RegionJob) -> Path:

@@ -129,6 +129,9 @@ class TrainConfig:
     heading_doubt_deg: float = settings.setting(0.0, "Turn every UAV view by a uniform draw in "
                                        "+-this before the rest (0: off).", unit="deg", low=0,
                                        high=180)
+    # Fine-tuning a trained model: its stem and first stages kept (g2cl.train.freezing).
+    frozen_stages: int = settings.setting(0, "Keep the network's stem and its first N stages as "
+                                  "they start (0: train everything).", low=0, high=16)
     # Turned from the ground around the view (g2cl.train.ground), not with reflected borders.
     heading_doubt_ground: bool = settings.setting(True, "Make the heading-doubt turn from the "
                                          "ground around each view (false: reflect its borders).")

@@ -56,6 +56,7 @@ from .config import (
     save_config,
     uses_neighbours,
 )
+from .freezing import freeze_stages
 from .ground import GroundViews, ground_views
 from .history import metric_columns, read_metrics, write_metrics
 from .pairs import pair_tables
@@ -172,6 +173,11 @@ def _prepare(config: TrainConfig, out: Path, ranks: Ranks, *, resume, progress, 
     weights = "random" if resume else config.weights  # a resumed run's are in its checkpoint
     with stage(f"building the encoder ({config.backbone}, weights {weights})", log):
         encoder = encoder_from_config(config, weights="random" if resume else None).to(device)
+    try:
+        freeze_stages(encoder.backbone, config.frozen_stages)
+    except ValueError as exc:
+        raise InputError(None, f"{{frozen_stages}} {config.frozen_stages}: {exc}",
+                         arguments={"frozen_stages": "frozen_stages"}) from None
     claim()
     cache, ground = _image_cache(config, tables, config.image_size or encoder.input_size, out,
                                  ranks, resume=resume, progress=progress, log=log)

@@ -4,9 +4,10 @@
 
 It lives with the benchmarks because its recipe and regions are theirs
 (benchmarks/base_recipe.py): every development region's dataset (made where missing, as the
-benchmarks make it), merged by `geotiles merge`, trained with the ablation's row 8 for 12
-epochs. The checkpoint is slimmed to a float16 base model file (g2cl/model/base.py) whose
-sha256 is printed; the model card (g2cl/model/base/MODEL_CARD.md) names the one shipped.
+benchmarks make it), merged by `geotiles merge`, trained with the base recipe (the ablation's
+row 8 with the base budget and randomisation). The checkpoint is slimmed to a float16 base
+model file (g2cl/model/base.py) whose sha256 is printed; the model card
+(g2cl/model/base/MODEL_CARD.md) names the one shipped.
 Finished steps are kept under benchmarks/_work/track/base, so a rerun with the same settings
 only writes the file again. Needs ../shared/data; never reads its holdout folder.
 """
@@ -35,7 +36,7 @@ def main(argv=None) -> int:
                           progress=sys.stderr.isatty())
         metrics = result["metrics"]
         facts = {"regions": list(DEVELOPMENT), "seed": args.seed, "row": BASE_ROW.label,
-                 "budget": BASE_BUDGET, "train_seconds": result["train_seconds"],
+                 "budget": BASE_BUDGET,
                  "merged_test": {k: metrics[k] for k in ("recall@1", "recall@5", "sdm@1")},
                  "rebuild": f"python -m benchmarks.train_base --seed {args.seed}"}
         digest = slim_checkpoint(result["checkpoint"], args.out, facts)

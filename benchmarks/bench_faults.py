@@ -11,7 +11,8 @@
 - ``banepa-xp``: the region's row-8 model (``bench_track``'s), then in a copy of its dataset
   lawnmower flights over the test split (the region's surveys, seed 103) whose compass lies:
   offset 25 deg, noise 15 deg, reversed on every second leg. Tracked retrieval only and with
-  registration. Then the same flights over a map with holes: the satellite tiles of every
+  registration, and retrieval only with ``bench_headings``' heading-doubt model under
+  ``--heading unknown`` (the compass ignored). Then the same flights over a map with holes: the satellite tiles of every
   location within 25 m of each flight's middle frame removed (the frames there keep their true
   positions and are flagged ``off_map``). Retrieval alone under heading priors (the true
   heading, its flip, ``--heading unknown``) is ``benchmarks/bench_headings.py``'s.
@@ -37,6 +38,7 @@ import pandas as pd
 
 from geotiles.outputs import write_text_atomic
 
+from .bench_headings import DOUBT, recipe_model
 from .measure import machine, stopwatch
 from .regions import REGIONS, SHARED_DATA
 from .tracking import FLIGHTS, RESULTS, WORK, log, region_model
@@ -49,6 +51,7 @@ HOLE_RADIUS_M = 25.0
 TWELVE = [f"DJI_00{k}.JPG" for k in range(24, 36)]  # a gallery location within 10 m of each
 SIX = [f"DJI_00{k}.JPG" for k in range(18, 24)]  # over the empty part of the map
 PARTS = ("brighton", "banepa-xp", "calibration")
+DOUBT_LABEL = "retrieval only, heading-doubt model, --heading unknown"
 
 
 def evaluate_region(data: Path, checkpoint: Path, out: Path) -> dict:
@@ -172,9 +175,11 @@ def holed_dataset(faulty: Path, sequence_id: str) -> Path:
 
 
 def run_track(checkpoint: Path, data: Path, sequence_ids: list[str], calibration,
-              register: bool) -> tuple[pd.DataFrame, dict]:
-    """(frames, metrics) of ``g2cl track`` of the flights ``sequence_ids``."""
+              register: bool, unknown_heading: bool = False) -> tuple[pd.DataFrame, dict]:
+    """(frames, metrics) of ``g2cl track`` of the flights ``sequence_ids`` (``unknown_heading``:
+    as ``--heading unknown``, 4 bearings a frame)."""
     from g2cl.deploy.engines import load_engine
+    from g2cl.position.flight_headings import PriorSettings
     from g2cl.position.sequences import index_sequences
     from g2cl.position.settings import RegisterConfig, TrackConfig
     from g2cl.position.track import track_sequences
@@ -186,7 +191,7 @@ def run_track(checkpoint: Path, data: Path, sequence_ids: list[str], calibration
     return track_sequences(engine, SearchMap.from_index(engine, index),
                            index_sequences(index, sequence_ids), config,
                            register=RegisterConfig() if register else None,
-                           calibration=calibration)
+                           calibration=calibration, prior=PriorSettings(unknown=unknown_heading))
 
 
 def track_rows(label: str, frames: pd.DataFrame, stages: dict) -> list[str]:
@@ -237,11 +242,19 @@ def bench_banepa() -> list[str]:
              f"{FAULTS['compass_offset_deg']:g} deg, noise {FAULTS['compass_noise_deg']:g} deg, "
              "reversed on every second leg; errors against the simulator's truth; "
              f"calibration: {calibration.fitted_on}.", "", header, "|" + "---|" * 8]
-    for label, register in (("retrieval only", False), ("--register", True)):
+    doubt = recipe_model("banepa-xp", DOUBT)
+    runs = (("retrieval only", checkpoint, calibration, False, False),
+            ("--register", checkpoint, calibration, True, False),
+            (DOUBT_LABEL, doubt, None, False, True))
+    for label, model, fitted, register, unknown in runs:
         with stopwatch() as run:
-            frames, metrics = run_track(checkpoint, faulty, flights, calibration, register)
+            frames, metrics = run_track(model, faulty, flights, fitted, register, unknown)
         lines += track_rows(label, frames, metrics["stages"])
         log(f"banepa-xp: {label} in {run.wall_s:.0f} s")
+    lines += ["", f"*{DOUBT_LABEL}*: `bench_headings`' heading-doubt model (row 8 with "
+              f"{DOUBT}), the compass ignored, each frame embedded at 4 bearings; no calibration "
+              "was fitted for it under an unknown heading, so no retrieval is confident and a "
+              "fix is the filter's own."]
     holed = [run_track(checkpoint, holed_dataset(faulty, flight), [flight], calibration, True)
              for flight in flights]
     frames = pd.concat([f for f, _ in holed], ignore_index=True)

@@ -12,10 +12,11 @@
   lawnmower flights over the test split (the region's surveys, seed 103) whose compass lies:
   offset 25 deg, noise 15 deg, reversed on every second leg. Tracked retrieval only and with
   registration, and retrieval only with ``bench_headings``' heading-doubt model under
-  ``--heading unknown`` (the compass ignored). Then the same flights over a map with holes: the satellite tiles of every
-  location within 25 m of each flight's middle frame removed (the frames there keep their true
-  positions and are flagged ``off_map``). Retrieval alone under heading priors (the true
-  heading, its flip, ``--heading unknown``) is ``benchmarks/bench_headings.py``'s.
+  ``--heading unknown`` (the compass ignored). Then the same flights over a map with holes:
+  the satellite tiles of every location within 25 m of each flight's middle frame removed
+  (the frames there keep their true positions and are flagged ``off_map``). Retrieval alone
+  under heading priors (the true heading, its flip, ``--heading unknown``) is
+  ``benchmarks/bench_headings.py``'s.
 - ``calibration``: ``g2cl evaluate`` of banepa-xp, zanzibar-xp and naip-xt with their row-8
   models: the calibration block (fitted on the buffer split, tested on the test split).
 

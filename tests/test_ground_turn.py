@@ -11,6 +11,7 @@ import pytest
 import torch
 from PIL import Image
 
+import g2cl.train.ground as ground_module
 import g2cl.train.steps as steps
 from g2cl.model.images import ground_square, load_resized
 from g2cl.train.augment import augment
@@ -81,22 +82,27 @@ def headed(tmp_path_factory):
 @pytest.mark.parametrize("from_ground", [True, False])
 def test_a_doubt_training_turns_its_views_from_the_ground(headed, tmp_path, monkeypatch, from_ground):
     """With heading_doubt_ground every training view comes turned from its ground square (its
-    ground cache is built, and augment is left no doubt turn); without, augment turns them."""
-    seen = []
+    ground cache is built, the squares are turned, and augment's turn is left at none);
+    without, augment turns them."""
+    seen, cut = [], []
 
     def spying(*args, doubt=None, **kwargs):
         if doubt is not None:
             seen.append(doubt[0].clone())
         return augment(*args, doubt=doubt, **kwargs)
 
+    def counting(squares, *args):
+        cut.append(len(squares))
+        return turn_and_cut(squares, *args)
+
     monkeypatch.setattr(steps, "augment", spying)
+    monkeypatch.setattr(ground_module, "turn_and_cut", counting)
     config = dataclasses.replace(tiny_config(headed, epochs=1), heading_doubt_deg=45.0,
                                  heading_doubt_ground=from_ground, cache_dir=str(tmp_path / "cache"))
     train(config, tmp_path / "run")
-    draws = torch.cat(seen)
-    assert len(draws) > 0
     grounds = list((tmp_path / "cache").glob(f"ground-{math.ceil(math.sqrt(2) * 32)}px-*.npy"))
-    if from_ground:
-        assert len(grounds) == 1 and bool((draws == 0.5).all())
+    if from_ground:  # augment's turn is left at draw 1/2: none
+        assert len(grounds) == 1 and sum(cut) > 0 and bool((torch.cat(seen) == 0.5).all())
     else:
-        assert grounds == [] and float((draws - 0.5).abs().max()) > 0.1
+        draws = torch.cat(seen)
+        assert grounds == [] and cut == [] and float((draws - 0.5).abs().max()) > 0.1

@@ -47,15 +47,17 @@ def _square(image: Image.Image, size: int, heading_deg: float | None) -> np.ndar
     return np.array(image.resize((size, size), RESAMPLE), dtype=np.uint8)
 
 
-def north_up(image: Image.Image, heading_deg: float) -> Image.Image:
+def north_up(image: Image.Image, heading_deg: float, *, whole: bool = False) -> Image.Image:
     """The view turned so that north is up, cropped to a square no heading leaves corners in.
 
     The image's top edge faces ``heading_deg`` (clockwise from north), so north lies
     ``heading_deg`` counter-clockwise from it: turning the picture clockwise by that much puts
     north up. The largest square inside a W x H frame turned by any angle has side
     min(W, H) / sqrt(2); a fixed side keeps the ground size of the crop the same for all headings.
+    ``whole``: cut the square of side min(W, H) instead; its corners may lie outside the frame,
+    its inscribed disc never does (:func:`ground_square`).
     """
-    side = min(image.size) / np.sqrt(2.0)
+    side = min(image.size) / (1.0 if whole else np.sqrt(2.0))
     turned = image.rotate(-heading_deg, resample=RESAMPLE, expand=False)
     cx, cy = image.size[0] / 2, image.size[1] / 2
     return turned.crop((round(cx - side / 2), round(cy - side / 2), round(cx + side / 2), round(cy + side / 2)))
@@ -69,12 +71,8 @@ def ground_square(path: str | os.PathLike, size: int, heading_deg: float, *,
     cut to side / sqrt 2 (g2cl.train.ground) is a view the camera could have taken: the turn a
     heading error makes, with no corner made up."""
     with _opened(path, checked) as image:
-        decoded = _decoded(image, size, turning=True)
-    side = min(decoded.size)
-    turned = decoded.rotate(-heading_deg, resample=RESAMPLE, expand=False)
-    cx, cy = decoded.size[0] / 2, decoded.size[1] / 2
-    box = (round(cx - side / 2), round(cy - side / 2), round(cx + side / 2), round(cy + side / 2))
-    return np.array(turned.crop(box).resize((size, size), RESAMPLE), dtype=np.uint8)
+        square = north_up(_decoded(image, size, turning=True), heading_deg, whole=True)
+    return np.array(square.resize((size, size), RESAMPLE), dtype=np.uint8)
 
 
 def check_image_files(paths: Iterable[str | os.PathLike]) -> None:
